@@ -1,0 +1,188 @@
+//! Non-uniform stiffness and mass of a coarse element by condensation of its fine voxels
+//! (paper §2.2). `direct` is the paper's method (eq. 2–4 with the full sub-nodes of eq. 6);
+//! `recursive` is Nesme et al. 2006 (eq. 1), kept as the reference; `remove_voxel` is eq. 5.
+
+use crate::hex::{self, Mat24};
+use crate::morton;
+use std::collections::BTreeMap;
+
+/// The level-0 (fine voxel) matrices K₀ and M₀ of one material.
+#[derive(Clone, Debug)]
+pub struct FineMatrices {
+    pub k0: Mat24,
+    pub m0: Mat24,
+}
+
+impl FineMatrices {
+    pub fn new(voxel: [f64; 3], young_modulus: f64, poisson_ratio: f64, density: f64) -> Self {
+        Self {
+            k0: hex::stiffness(voxel, young_modulus, poisson_ratio),
+            m0: hex::mass(voxel, density),
+        }
+    }
+}
+
+/// A coarse element's condensed matrices.
+#[derive(Clone, Debug)]
+pub struct Condensed {
+    pub k: Mat24,
+    pub m: Mat24,
+}
+
+impl Condensed {
+    pub fn zero() -> Self {
+        Self { k: Mat24::zeros(), m: Mat24::zeros() }
+    }
+    /// Σ of the mass matrix over one displacement component = the element's mass (kg).
+    pub fn total_mass(&self) -> f64 {
+        let mut s = 0.0;
+        for a in 0..8 {
+            for b in 0..8 {
+                s += self.m[(3 * a, 3 * b)];
+            }
+        }
+        s
+    }
+}
+
+/// One fine voxel inside a coarse cell: its octree index (eq. 6) and material index.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub struct CellVoxel {
+    pub material: u16,
+    pub morton: u64,
+}
+
+/// Direct condensation (paper eq. 2–4): for each homogeneous material, the sorted octree indices
+/// are split into maximal full sub-nodes; a sub-node at level l contributes
+/// H_(L−l)ᵀ (2^l K₀) H and H_(L−l)ᵀ (8^l M₀) H in one step. Sorts `voxels` in place.
+pub fn direct(voxels: &mut [CellVoxel], levels: u32, mats: &[FineMatrices]) -> Condensed {
+    voxels.sort_unstable();
+    let mut out = Condensed::zero();
+    let mut start = 0;
+    let mut indices = Vec::with_capacity(voxels.len());
+    while start < voxels.len() {
+        let mat = voxels[start].material;
+        let end = start + voxels[start..].iter().take_while(|v| v.material == mat).count();
+        indices.clear();
+        indices.extend(voxels[start..end].iter().map(|v| v.morton));
+        let fm = &mats[mat as usize];
+        for node in morton::full_nodes(&indices, 3, levels) {
+            let l = node.level;
+            let p = morton::decode3(node.start);
+            let off = [(p[0] >> l) as usize, (p[1] >> l) as usize, (p[2] >> l) as usize];
+            let w = hex::interpolation(off, 1 << (levels - l));
+            hex::condense_into(&mut out.k, &fm.k0, &w, (1u64 << l) as f64); // eq. (2)
+            hex::condense_into(&mut out.m, &fm.m0, &w, (1u64 << (3 * l)) as f64); // eq. (3)
+        }
+        start = end;
+    }
+    out
+}
+
+/// Recursive condensation (Nesme et al. 2006, paper eq. 1): level by level, each non-empty
+/// octree node is the sum of its children's matrices mapped by the one-level interpolation.
+/// Reference implementation for tests and the benchmark.
+pub fn recursive(voxels: &[CellVoxel], levels: u32, mats: &[FineMatrices]) -> Condensed {
+    let mut current: BTreeMap<u64, Condensed> = BTreeMap::new();
+    for v in voxels {
+        let fm = &mats[v.material as usize];
+        let e = current.entry(v.morton).or_insert_with(Condensed::zero);
+        e.k += fm.k0;
+        e.m += fm.m0;
+    }
+    let child_w: [[[f64; 8]; 8]; 8] = std::array::from_fn(|i| hex::interpolation(hex::corner(i), 2));
+    for _ in 0..levels {
+        let mut next: BTreeMap<u64, Condensed> = BTreeMap::new();
+        for (idx, c) in &current {
+            let parent = next.entry(idx >> 3).or_insert_with(Condensed::zero);
+            let w = &child_w[(idx & 7) as usize];
+            hex::condense_into(&mut parent.k, &c.k, w, 1.0);
+            hex::condense_into(&mut parent.m, &c.m, w, 1.0);
+        }
+        current = next;
+    }
+    current.remove(&0).unwrap_or_else(Condensed::zero)
+}
+
+/// Add (`sign = 1`) or subtract (`sign = −1`, paper eq. 5) one fine voxel's contribution
+/// H_(L)ᵀ A₀ H_(L) to a coarse element.
+pub fn apply_voxel(c: &mut Condensed, voxel: CellVoxel, levels: u32, mats: &[FineMatrices], sign: f64) {
+    let p = morton::decode3(voxel.morton);
+    let w = hex::interpolation([p[0] as usize, p[1] as usize, p[2] as usize], 1 << levels);
+    let fm = &mats[voxel.material as usize];
+    hex::condense_into(&mut c.k, &fm.k0, &w, sign);
+    hex::condense_into(&mut c.m, &fm.m0, &w, sign);
+}
+
+/// Paper eq. (5): remove a fine voxel from a coarse element.
+pub fn remove_voxel(c: &mut Condensed, voxel: CellVoxel, levels: u32, mats: &[FineMatrices]) {
+    apply_voxel(c, voxel, levels, mats, -1.0);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn mats() -> Vec<FineMatrices> {
+        vec![
+            FineMatrices::new([0.002, 0.002, 0.003], 3000.0, 0.45, 1000.0),
+            FineMatrices::new([0.002, 0.002, 0.003], 20000.0, 0.3, 1100.0),
+        ]
+    }
+
+    fn rel(a: &Mat24, b: &Mat24) -> f64 {
+        (a - b).norm() / b.norm().max(1e-300)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+        /// direct == recursive to 1e-9 relative on random partial fills, two materials.
+        #[test]
+        fn direct_equals_recursive(levels in 0u32..=3, fill in 0.05f64..1.0, seed in any::<u64>()) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let s = 1u32 << levels;
+            let mut vox = Vec::new();
+            for z in 0..s { for y in 0..s { for x in 0..s {
+                // blocky fills so that full sub-octants of every size occur
+                let block = (x / 2 + y / 2 + z / 2) % 3 == 0;
+                if block || rng.gen::<f64>() < fill {
+                    let material = if z >= s / 2 && rng.gen::<f64>() < 0.5 { 1 } else { 0 };
+                    vox.push(CellVoxel { material, morton: morton::encode3(x, y, z) });
+                }
+            }}}
+            prop_assume!(!vox.is_empty());
+            let m = mats();
+            let r = recursive(&vox, levels, &m);
+            let d = direct(&mut vox.clone(), levels, &m);
+            prop_assert!(rel(&d.k, &r.k) < 1e-9, "K rel err {}", rel(&d.k, &r.k));
+            prop_assert!(rel(&d.m, &r.m) < 1e-9, "M rel err {}", rel(&d.m, &r.m));
+            // Σ M = ρ V for the partial element
+            let expect: f64 = vox.iter().map(|v| if v.material == 0 { 1000.0 } else { 1100.0 } * 0.002 * 0.002 * 0.003).sum();
+            prop_assert!((d.total_mass() - expect).abs() < 1e-12 * expect);
+        }
+    }
+
+    #[test]
+    fn removing_a_voxel_equals_condensing_without_it() {
+        let m = mats();
+        let mut vox: Vec<CellVoxel> =
+            (0..64).map(|i| CellVoxel { material: (i % 2) as u16, morton: i }).collect();
+        let mut full = direct(&mut vox.clone(), 2, &m);
+        let gone = vox.remove(37);
+        remove_voxel(&mut full, gone, 2, &m);
+        let expect = direct(&mut vox, 2, &m);
+        assert!(rel(&full.k, &expect.k) < 1e-12);
+        assert!(rel(&full.m, &expect.m) < 1e-12);
+    }
+
+    #[test]
+    fn full_cell_is_two_to_the_l_k0() {
+        let m = mats();
+        let mut vox: Vec<CellVoxel> = (0..512).map(|i| CellVoxel { material: 0, morton: i }).collect();
+        let d = direct(&mut vox, 3, &m);
+        assert!(rel(&d.k, &(m[0].k0 * 8.0)) < 1e-12);
+        assert!(rel(&d.m, &(m[0].m0 * 512.0)) < 1e-12);
+    }
+}

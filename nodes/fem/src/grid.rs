@@ -1,0 +1,385 @@
+//! The Dynamic Branched Grid (paper §2.1, Fig. 3, Fig. 5).
+//!
+//! Level-L cells are blocks of 2^L × 2^L × 2^L fine voxels. Inside each cell, one *element* is
+//! created per connected component of its non-empty voxels (6-connectivity restricted to the
+//! cell); elements of one cell are *superimposed*: same extent, different material. Element corners
+//! become shared *nodes* by union-find: two elements in face-adjacent cells share the four corners
+//! of their common face only where a voxel of one touches a voxel of the other across that face.
+//! Edge- and corner-neighbours connect only through such face chains, exactly as the fine voxels do.
+//! An element's stiffness and mass come from its voxels by direct condensation (paper §2.2).
+
+use crate::condense::{self, CellVoxel, Condensed, FineMatrices};
+use crate::morton;
+use crate::volume::LabelVolume;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+
+pub const NONE: u32 = u32::MAX;
+
+/// A tissue material (SI units).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Material {
+    pub name: String,
+    /// Young's modulus E, Pa.
+    pub young_modulus: f64,
+    /// Poisson ratio ν, in (−1, 0.5).
+    pub poisson_ratio: f64,
+    /// Density ρ, kg/m³.
+    pub density: f64,
+}
+
+impl Material {
+    /// Soft tissue when nothing else is known (E = 5 kPa, ν = 0.45, ρ = 1000 kg/m³).
+    pub fn default_tissue() -> Self {
+        Self { name: "default".into(), young_modulus: 5e3, poisson_ratio: 0.45, density: 1000.0 }
+    }
+}
+
+/// Label → material. Labels not listed get `list[default]`; label 0 is always empty.
+#[derive(Clone, Debug)]
+pub struct Materials {
+    pub list: Vec<Material>,
+    pub by_label: BTreeMap<u32, u16>,
+    pub default: u16,
+}
+
+impl Materials {
+    pub fn uniform(m: Material) -> Self {
+        Self { list: vec![m], by_label: BTreeMap::new(), default: 0 }
+    }
+    #[inline]
+    pub fn of_label(&self, label: u32) -> u16 {
+        *self.by_label.get(&label).unwrap_or(&self.default)
+    }
+}
+
+/// One coarse finite element.
+#[derive(Clone, Debug)]
+pub struct Element {
+    /// Cell coordinates at level L.
+    pub cell: [u32; 3],
+    /// Global node of each corner (corner order of [`crate::hex::corner`]).
+    pub nodes: [u32; 8],
+    /// Fine voxels (linear indices into the volume) of this element's material component.
+    pub voxels: Vec<u32>,
+    /// Condensed K and M; shared between full homogeneous elements of one material.
+    pub matrices: Arc<Condensed>,
+}
+
+/// The branched grid over a label volume.
+#[derive(Clone, Debug)]
+pub struct BranchedGrid {
+    pub levels: u32,
+    /// Fine grid dimensions.
+    pub dims: [usize; 3],
+    /// Fine voxel size (m).
+    pub voxel: [f64; 3],
+    /// Cell grid dimensions (ceil(dims / 2^L)).
+    pub cell_dims: [usize; 3],
+    /// Element (cell) size (m).
+    pub cell_size: [f64; 3],
+    pub elements: Vec<Element>,
+    /// Lattice position (in cells) of each node.
+    pub node_corner: Vec<[u32; 3]>,
+    /// Element of each fine voxel, or [`NONE`].
+    pub voxel_element: Vec<u32>,
+    /// Material index of each fine voxel (meaningless where empty).
+    pub voxel_material: Vec<u16>,
+    /// Elements of each non-empty cell.
+    pub cells: HashMap<usize, Vec<u32>>,
+    pub materials: Materials,
+    /// Fine (level-0) K₀, M₀ per material.
+    pub fine: Vec<FineMatrices>,
+}
+
+impl BranchedGrid {
+    /// Build the grid. `progress(done, total)` is called as cells are processed.
+    pub fn build(vol: &LabelVolume, levels: u32, materials: &Materials, progress: &mut dyn FnMut(usize, usize)) -> Self {
+        let s = 1usize << levels;
+        let dims = vol.dims;
+        let cell_dims = [dims[0].div_ceil(s), dims[1].div_ceil(s), dims[2].div_ceil(s)];
+        let fine: Vec<FineMatrices> = materials
+            .list
+            .iter()
+            .map(|m| FineMatrices::new(vol.spacing, m.young_modulus, m.poisson_ratio, m.density))
+            .collect();
+        let voxel_material: Vec<u16> = vol.labels.iter().map(|&l| materials.of_label(l)).collect();
+        let mut voxel_element = vec![NONE; vol.labels.len()];
+        let mut elements: Vec<Element> = Vec::new();
+        let mut cells: HashMap<usize, Vec<u32>> = HashMap::new();
+        let total = cell_dims[0] * cell_dims[1] * cell_dims[2];
+        let mut local = vec![NONE; s * s * s];
+        let mut stack = Vec::new();
+        let mut done = 0;
+        // 1. components per cell (flood fill, 6-connectivity restricted to the cell)
+        for cz in 0..cell_dims[2] {
+            for cy in 0..cell_dims[1] {
+                for cx in 0..cell_dims[0] {
+                    let c = [cx, cy, cz];
+                    let lo = [cx * s, cy * s, cz * s];
+                    let hi = [(lo[0] + s).min(dims[0]), (lo[1] + s).min(dims[1]), (lo[2] + s).min(dims[2])];
+                    local.fill(NONE);
+                    let lidx = |p: [usize; 3]| (p[0] - lo[0]) + s * ((p[1] - lo[1]) + s * (p[2] - lo[2]));
+                    let mut cell_elems = Vec::new();
+                    for k in lo[2]..hi[2] {
+                        for j in lo[1]..hi[1] {
+                            for i in lo[0]..hi[0] {
+                                let g = vol.index(i, j, k);
+                                if vol.labels[g] == 0 || local[lidx([i, j, k])] != NONE {
+                                    continue;
+                                }
+                                let e = elements.len() as u32;
+                                let mut voxels = Vec::new();
+                                local[lidx([i, j, k])] = e;
+                                stack.push([i, j, k]);
+                                while let Some(p) = stack.pop() {
+                                    let gp = vol.index(p[0], p[1], p[2]);
+                                    voxels.push(gp as u32);
+                                    voxel_element[gp] = e;
+                                    for d in 0..3 {
+                                        for dir in [-1i64, 1] {
+                                            let q = p[d] as i64 + dir;
+                                            if q < lo[d] as i64 || q >= hi[d] as i64 {
+                                                continue;
+                                            }
+                                            let mut n = p;
+                                            n[d] = q as usize;
+                                            if vol.labels[vol.index(n[0], n[1], n[2])] != 0 && local[lidx(n)] == NONE {
+                                                local[lidx(n)] = e;
+                                                stack.push(n);
+                                            }
+                                        }
+                                    }
+                                }
+                                voxels.sort_unstable();
+                                elements.push(Element {
+                                    cell: [c[0] as u32, c[1] as u32, c[2] as u32],
+                                    nodes: std::array::from_fn(|a| 8 * e + a as u32),
+                                    voxels,
+                                    matrices: Arc::new(Condensed::zero()),
+                                });
+                                cell_elems.push(e);
+                            }
+                        }
+                    }
+                    if !cell_elems.is_empty() {
+                        cells.insert(cell_index(c, cell_dims), cell_elems);
+                    }
+                    done += 1;
+                }
+            }
+            progress(done / 2, total);
+        }
+        // 2. nodes: union the corners of face-connected elements
+        let mut uf = UnionFind::new(8 * elements.len());
+        for k in 0..dims[2] {
+            for j in 0..dims[1] {
+                for i in 0..dims[0] {
+                    let a = vol.index(i, j, k);
+                    let ea = voxel_element[a];
+                    if ea == NONE {
+                        continue;
+                    }
+                    let p = [i, j, k];
+                    for d in 0..3 {
+                        if (p[d] + 1) % s != 0 || p[d] + 1 >= dims[d] {
+                            continue;
+                        }
+                        let mut q = p;
+                        q[d] += 1;
+                        let eb = voxel_element[vol.index(q[0], q[1], q[2])];
+                        if eb == NONE {
+                            continue;
+                        }
+                        for c in 0..8usize {
+                            if (c >> d) & 1 == 1 {
+                                uf.union(8 * ea as usize + c, 8 * eb as usize + (c & !(1 << d)));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let mut compact = HashMap::new();
+        let mut node_corner = Vec::new();
+        for (e, el) in elements.iter_mut().enumerate() {
+            for a in 0..8 {
+                let root = uf.find(8 * e + a);
+                let id = *compact.entry(root).or_insert_with(|| {
+                    let cb = crate::hex::corner(a);
+                    node_corner.push([el.cell[0] + cb[0] as u32, el.cell[1] + cb[1] as u32, el.cell[2] + cb[2] as u32]);
+                    (node_corner.len() - 1) as u32
+                });
+                el.nodes[a] = id;
+            }
+        }
+        let mut grid = BranchedGrid {
+            levels,
+            dims,
+            voxel: vol.spacing,
+            cell_dims,
+            cell_size: [vol.spacing[0] * s as f64, vol.spacing[1] * s as f64, vol.spacing[2] * s as f64],
+            elements,
+            node_corner,
+            voxel_element,
+            voxel_material,
+            cells,
+            materials: materials.clone(),
+            fine,
+        };
+        // 3. condensation (direct), sharing matrices of full homogeneous cells
+        let mut shared: HashMap<u16, Arc<Condensed>> = HashMap::new();
+        let n = grid.elements.len();
+        for e in 0..n {
+            let m = grid.condense_element(e, &mut shared);
+            grid.elements[e].matrices = m;
+            if e % 64 == 0 {
+                progress(total / 2 + (total / 2) * e / n.max(1), total);
+            }
+        }
+        progress(total, total);
+        grid
+    }
+
+    fn condense_element(&self, e: usize, shared: &mut HashMap<u16, Arc<Condensed>>) -> Arc<Condensed> {
+        let mut cv = self.cell_voxels(e);
+        let s = 1usize << self.levels;
+        let homogeneous = cv.iter().all(|v| v.material == cv[0].material);
+        if cv.len() == s * s * s && homogeneous {
+            let mat = cv[0].material;
+            return shared
+                .entry(mat)
+                .or_insert_with(|| Arc::new(condense::direct(&mut cv, self.levels, &self.fine)))
+                .clone();
+        }
+        Arc::new(condense::direct(&mut cv, self.levels, &self.fine))
+    }
+
+    /// An element's voxels as (material, octree index within the cell).
+    pub fn cell_voxels(&self, e: usize) -> Vec<CellVoxel> {
+        let el = &self.elements[e];
+        el.voxels.iter().map(|&g| self.cell_voxel(el, g as usize)).collect()
+    }
+
+    #[inline]
+    pub fn cell_voxel(&self, el: &Element, g: usize) -> CellVoxel {
+        let p = self.voxel_coords(g);
+        let s = 1u32 << self.levels;
+        let local = [p[0] as u32 - el.cell[0] * s, p[1] as u32 - el.cell[1] * s, p[2] as u32 - el.cell[2] * s];
+        CellVoxel { material: self.voxel_material[g], morton: morton::encode3(local[0], local[1], local[2]) }
+    }
+
+    #[inline]
+    pub fn voxel_coords(&self, g: usize) -> [usize; 3] {
+        [g % self.dims[0], (g / self.dims[0]) % self.dims[1], g / (self.dims[0] * self.dims[1])]
+    }
+
+    pub fn nodes(&self) -> usize {
+        self.node_corner.len()
+    }
+
+    /// Grid-frame rest position of a node.
+    pub fn node_rest(&self, n: usize) -> nalgebra::Vector3<f64> {
+        let c = self.node_corner[n];
+        nalgebra::Vector3::new(
+            c[0] as f64 * self.cell_size[0],
+            c[1] as f64 * self.cell_size[1],
+            c[2] as f64 * self.cell_size[2],
+        )
+    }
+
+    /// Cells holding more than one element.
+    pub fn superimposed_cells(&self) -> usize {
+        self.cells.values().filter(|v| v.len() > 1).count()
+    }
+
+    /// Connected components of the coarse model (elements joined by shared nodes).
+    pub fn components(&self) -> usize {
+        let mut uf = UnionFind::new(self.nodes());
+        for el in &self.elements {
+            for a in 1..8 {
+                uf.union(el.nodes[0] as usize, el.nodes[a] as usize);
+            }
+        }
+        let mut roots: Vec<usize> = self.elements.iter().map(|el| uf.find(el.nodes[0] as usize)).collect();
+        roots.sort_unstable();
+        roots.dedup();
+        roots.len()
+    }
+
+    /// Total mass from the condensed mass matrices, kg.
+    pub fn mass(&self) -> f64 {
+        self.elements.iter().map(|e| e.matrices.total_mass()).sum()
+    }
+}
+
+#[inline]
+pub fn cell_index(c: [usize; 3], cell_dims: [usize; 3]) -> usize {
+    c[0] + cell_dims[0] * (c[1] + cell_dims[1] * c[2])
+}
+
+/// Disjoint sets with path halving and union by size.
+pub struct UnionFind {
+    parent: Vec<u32>,
+    size: Vec<u32>,
+}
+
+impl UnionFind {
+    pub fn new(n: usize) -> Self {
+        Self { parent: (0..n as u32).collect(), size: vec![1; n] }
+    }
+    pub fn find(&mut self, mut x: usize) -> usize {
+        while self.parent[x] as usize != x {
+            let gp = self.parent[self.parent[x] as usize];
+            self.parent[x] = gp;
+            x = gp as usize;
+        }
+        x
+    }
+    pub fn union(&mut self, a: usize, b: usize) {
+        let (mut ra, mut rb) = (self.find(a), self.find(b));
+        if ra == rb {
+            return;
+        }
+        if self.size[ra] < self.size[rb] {
+            std::mem::swap(&mut ra, &mut rb);
+        }
+        self.parent[rb] = ra as u32;
+        self.size[ra] += self.size[rb];
+    }
+}
+
+/// Independent recount for tests: connected components of the non-empty voxels (6-connectivity)
+/// by flood fill over the whole volume.
+pub fn voxel_components(vol: &LabelVolume) -> usize {
+    let mut seen = vec![false; vol.labels.len()];
+    let mut count = 0;
+    let mut stack = Vec::new();
+    for start in 0..vol.labels.len() {
+        if vol.labels[start] == 0 || seen[start] {
+            continue;
+        }
+        count += 1;
+        seen[start] = true;
+        stack.push(start);
+        while let Some(g) = stack.pop() {
+            let p = vol.coords(g);
+            for d in 0..3 {
+                for dir in [-1i64, 1] {
+                    let q = p[d] as i64 + dir;
+                    if q < 0 || q >= vol.dims[d] as i64 {
+                        continue;
+                    }
+                    let mut n = p;
+                    n[d] = q as usize;
+                    let gn = vol.index(n[0], n[1], n[2]);
+                    if vol.labels[gn] != 0 && !seen[gn] {
+                        seen[gn] = true;
+                        stack.push(gn);
+                    }
+                }
+            }
+        }
+    }
+    count
+}

@@ -1,0 +1,25 @@
+//! incise-fem: the simulation core of incise, after Jeřábková et al. (2010), "Volumetric modeling
+//! and interactive cutting of deformable bodies".
+//!
+//! Pipeline: a label [`volume`] (NIfTI or [`phantom`]) → the Dynamic Branched [`grid`] of coarse
+//! hexahedral elements, whose stiffness and mass are [`condense`]d from the fine voxels → a
+//! corotational implicit [`sim`]ulation solved with faer ([`solver`]). A [`scene`] TOML ties them.
+
+pub mod condense;
+pub mod error;
+pub mod grid;
+pub mod hex;
+pub mod morton;
+pub mod nifti;
+pub mod phantom;
+pub mod rotation;
+pub mod scene;
+pub mod sim;
+pub mod solver;
+pub mod volume;
+
+pub use error::{NiftiError, SceneError, SimError, VolumeError};
+pub use grid::{BranchedGrid, Material, Materials};
+pub use scene::Scene;
+pub use sim::{Simulation, SolverParams, StepStats};
+pub use volume::{Frame, LabelVolume};

@@ -1,0 +1,491 @@
+//! Scene files (TOML, documented key by key in `config/README.md`): the volume, the grid levels,
+//! materials per label, fixed regions and the solver. Every error names the file, the line and the
+//! key. Built-in scenes (`liver`, `breast`, `cantilever`, `sphere`, `u-tube`) are the files in
+//! `config/`, compiled in, so a name works wherever a path does.
+
+use crate::error::{SceneError, VolumeError};
+use crate::grid::{BranchedGrid, Material, Materials};
+use crate::sim::{Simulation, SolverParams};
+use crate::solver::Method;
+use crate::volume::LabelVolume;
+use crate::{nifti, phantom};
+use nalgebra::Vector3;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use toml::Spanned;
+
+/// The scenes compiled into the binary.
+pub const BUILTIN: [(&str, &str); 5] = [
+    ("liver", include_str!("../../../config/liver.toml")),
+    ("breast", include_str!("../../../config/breast.toml")),
+    ("cantilever", include_str!("../../../config/cantilever.toml")),
+    ("sphere", include_str!("../../../config/sphere.toml")),
+    ("u-tube", include_str!("../../../config/u-tube.toml")),
+];
+
+pub fn builtin(name: &str) -> Option<&'static str> {
+    BUILTIN.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SceneFile {
+    volume: VolumeSection,
+    #[serde(default)]
+    grid: GridSection,
+    #[serde(default)]
+    material: Vec<MaterialSection>,
+    default_material: Option<DefaultMaterialSection>,
+    #[serde(default)]
+    fixed: Vec<FixedSection>,
+    #[serde(default)]
+    solver: SolverSection,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct VolumeSection {
+    nifti: Option<Spanned<String>>,
+    phantom: Option<Spanned<String>>,
+    size: Option<Spanned<Vec<i64>>>,
+    voxel_size: Option<Spanned<toml::Value>>,
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct GridSection {
+    levels: Option<Spanned<i64>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MaterialSection {
+    label: Spanned<i64>,
+    name: Option<String>,
+    young_modulus: Spanned<f64>,
+    poisson_ratio: Spanned<f64>,
+    density: Spanned<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DefaultMaterialSection {
+    name: Option<String>,
+    young_modulus: Spanned<f64>,
+    poisson_ratio: Spanned<f64>,
+    density: Spanned<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FixedSection {
+    #[serde(rename = "box")]
+    bbox: Option<Spanned<BoxSpec>>,
+    label: Option<Spanned<i64>>,
+}
+
+#[derive(Deserialize, Clone, Copy)]
+#[serde(deny_unknown_fields)]
+struct BoxSpec {
+    min: [f64; 3],
+    max: [f64; 3],
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct SolverSection {
+    dt: Option<Spanned<f64>>,
+    gravity: Option<Spanned<toml::Value>>,
+    rayleigh_mass: Option<Spanned<f64>>,
+    rayleigh_stiffness: Option<Spanned<f64>>,
+    method: Option<Spanned<String>>,
+    tolerance: Option<Spanned<f64>>,
+    max_iterations: Option<Spanned<i64>>,
+    refactor_iterations: Option<Spanned<i64>>,
+}
+
+/// A region whose nodes do not move.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FixedRegion {
+    /// Axis-aligned box in world coordinates (m), bounds inclusive.
+    Box { min: Vector3<f64>, max: Vector3<f64> },
+    /// Every node next to a voxel of this label.
+    Label(u32),
+}
+
+/// A loaded scene.
+#[derive(Clone, Debug)]
+pub struct Scene {
+    /// The file, or `builtin:NAME`.
+    pub source: PathBuf,
+    /// The TOML text (kept for session metadata).
+    pub text: String,
+    pub volume: LabelVolume,
+    pub levels: u32,
+    pub materials: Materials,
+    pub fixed: Vec<FixedRegion>,
+    /// Line of each fixed region in `source` (for messages).
+    pub fixed_lines: Vec<usize>,
+    pub solver: SolverParams,
+}
+
+struct Ctx<'a> {
+    path: &'a Path,
+    src: &'a str,
+}
+
+impl Ctx<'_> {
+    fn line(&self, span: std::ops::Range<usize>) -> usize {
+        self.src[..span.start.min(self.src.len())].matches('\n').count() + 1
+    }
+    fn err<T>(&self, span: std::ops::Range<usize>, field: &str, why: impl Into<String>) -> Result<T, SceneError> {
+        Err(SceneError::Field { path: self.path.into(), line: self.line(span), field: field.into(), why: why.into() })
+    }
+}
+
+impl Scene {
+    /// Load a scene file, or a built-in scene by name.
+    pub fn load(spec: &str) -> Result<Scene, SceneError> {
+        let path = Path::new(spec);
+        if path.exists() {
+            let src = std::fs::read_to_string(path).map_err(|source| SceneError::Io { path: path.into(), source })?;
+            let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+            return Self::parse(&src, path, &base);
+        }
+        if let Some(src) = builtin(spec) {
+            let base = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config");
+            return Self::parse(src, &PathBuf::from(format!("builtin:{spec}")), &base);
+        }
+        Err(SceneError::Io {
+            path: path.into(),
+            source: std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!(
+                    "no such file, and not a built-in scene ({})",
+                    BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+                ),
+            ),
+        })
+    }
+
+    /// A scene around a bare label volume: default material, no fixed region, default solver.
+    pub fn from_volume(volume: LabelVolume, levels: u32, source: PathBuf) -> Scene {
+        Scene {
+            source,
+            text: String::new(),
+            volume,
+            levels,
+            materials: Materials::uniform(Material::default_tissue()),
+            fixed: Vec::new(),
+            fixed_lines: Vec::new(),
+            solver: SolverParams::default(),
+        }
+    }
+
+    /// Parse scene TOML; relative NIfTI paths resolve against `base`.
+    pub fn parse(src: &str, path: &Path, base: &Path) -> Result<Scene, SceneError> {
+        let cx = Ctx { path, src };
+        let file: SceneFile =
+            toml::from_str(src).map_err(|e| SceneError::Parse { path: path.into(), message: e.to_string() })?;
+
+        // [volume]
+        let v = &file.volume;
+        let volume = match (&v.nifti, &v.phantom) {
+            (Some(_), Some(p)) => return cx.err(p.span(), "volume.phantom", "give either `nifti` or `phantom`, not both"),
+            (None, None) => {
+                return Err(SceneError::Field {
+                    path: path.into(),
+                    line: cx.line(src.find("[volume]").map(|s| s..s).unwrap_or(0..0)),
+                    field: "volume".into(),
+                    why: "needs `nifti = \"file.nii.gz\"` or `phantom = \"box\"|\"sphere\"|\"u-tube\"|\"liver\"|\"breast\"`".into(),
+                })
+            }
+            (Some(n), None) => {
+                for (name, span) in [("size", v.size.as_ref().map(|s| s.span())), ("voxel_size", v.voxel_size.as_ref().map(|s| s.span()))] {
+                    if let Some(span) = span {
+                        return cx.err(span, &format!("volume.{name}"), "applies to phantoms only: a NIfTI file brings its own (never resampled silently)");
+                    }
+                }
+                let p = base.join(n.get_ref());
+                nifti::read(&p)?
+            }
+            (None, Some(ph)) => {
+                let name = ph.get_ref().as_str();
+                let Some((dsize, dvox)) = phantom::defaults(name) else {
+                    return cx.err(ph.span(), "volume.phantom", VolumeError::UnknownPhantom(name.into()).to_string());
+                };
+                let size = match &v.size {
+                    None => dsize,
+                    Some(s) => {
+                        let a = s.get_ref();
+                        if a.len() != 3 || a.iter().any(|&d| d < 1) {
+                            return cx.err(s.span(), "volume.size", format!("{a:?}: expected [nx, ny, nz] with every entry ≥ 1 (voxels)"));
+                        }
+                        [a[0] as usize, a[1] as usize, a[2] as usize]
+                    }
+                };
+                let voxel = match &v.voxel_size {
+                    None => dvox,
+                    Some(s) => match vec3_or_scalar(s.get_ref()) {
+                        Some(x) if x.iter().all(|c| c.is_finite() && *c > 0.0) => x,
+                        _ => return cx.err(s.span(), "volume.voxel_size", format!("{}: expected a length > 0 in metres, or [dx, dy, dz]", s.get_ref())),
+                    },
+                };
+                let span = v.size.as_ref().map(|s| s.span()).unwrap_or(ph.span());
+                match phantom::build(name, size, voxel) {
+                    Ok(vol) => vol,
+                    Err(e) => return cx.err(span, "volume.size", e.to_string()),
+                }
+            }
+        };
+
+        // [grid]
+        let levels = match &file.grid.levels {
+            None => 3,
+            Some(l) => {
+                let n = *l.get_ref();
+                if !(0..=10).contains(&n) {
+                    return cx.err(l.span(), "grid.levels", format!("{n}: expected 0 to 10"));
+                }
+                n as u32
+            }
+        };
+
+        // [[material]], [default_material]
+        let mut materials = Materials { list: Vec::new(), by_label: BTreeMap::new(), default: 0 };
+        let check_material = |idx: &str, e: &Spanned<f64>, nu: &Spanned<f64>, rho: &Spanned<f64>| -> Result<(), SceneError> {
+            let (ev, nuv, rhov) = (*e.get_ref(), *nu.get_ref(), *rho.get_ref());
+            if !(ev.is_finite() && ev > 0.0) {
+                return cx.err(e.span(), &format!("{idx}.young_modulus"), format!("{ev}: expected a finite modulus > 0 (Pa)"));
+            }
+            if !(nuv.is_finite() && nuv > -1.0 && nuv < 0.5) {
+                return cx.err(nu.span(), &format!("{idx}.poisson_ratio"), format!("{nuv}: expected a value in (−1, 0.5)"));
+            }
+            if !(rhov.is_finite() && rhov > 0.0) {
+                return cx.err(rho.span(), &format!("{idx}.density"), format!("{rhov}: expected a finite density > 0 (kg/m³)"));
+            }
+            Ok(())
+        };
+        match &file.default_material {
+            Some(d) => {
+                check_material("default_material", &d.young_modulus, &d.poisson_ratio, &d.density)?;
+                materials.list.push(Material {
+                    name: d.name.clone().unwrap_or_else(|| "default".into()),
+                    young_modulus: *d.young_modulus.get_ref(),
+                    poisson_ratio: *d.poisson_ratio.get_ref(),
+                    density: *d.density.get_ref(),
+                });
+            }
+            None => materials.list.push(Material::default_tissue()),
+        }
+        for (i, m) in file.material.iter().enumerate() {
+            let idx = format!("material[{i}]");
+            let label = *m.label.get_ref();
+            if !(1..=u32::MAX as i64).contains(&label) {
+                return cx.err(m.label.span(), &format!("{idx}.label"), format!("{label}: labels are integers ≥ 1 (0 is empty space)"));
+            }
+            if materials.by_label.contains_key(&(label as u32)) {
+                return cx.err(m.label.span(), &format!("{idx}.label"), format!("label {label} is given a material twice"));
+            }
+            check_material(&idx, &m.young_modulus, &m.poisson_ratio, &m.density)?;
+            materials.list.push(Material {
+                name: m.name.clone().unwrap_or_else(|| format!("label {label}")),
+                young_modulus: *m.young_modulus.get_ref(),
+                poisson_ratio: *m.poisson_ratio.get_ref(),
+                density: *m.density.get_ref(),
+            });
+            materials.by_label.insert(label as u32, (materials.list.len() - 1) as u16);
+        }
+
+        // [[fixed]]
+        let mut fixed = Vec::new();
+        for (i, f) in file.fixed.iter().enumerate() {
+            let idx = format!("fixed[{i}]");
+            match (&f.bbox, &f.label) {
+                (Some(b), None) => {
+                    let bs = b.get_ref();
+                    let ok = bs.min.iter().chain(&bs.max).all(|c| c.is_finite()) && (0..3).all(|d| bs.min[d] <= bs.max[d]);
+                    if !ok {
+                        return cx.err(b.span(), &format!("{idx}.box"), "expected finite min ≤ max on every axis (m)");
+                    }
+                    fixed.push((FixedRegion::Box { min: Vector3::from(bs.min), max: Vector3::from(bs.max) }, b.span()));
+                }
+                (None, Some(l)) => {
+                    let n = *l.get_ref();
+                    if !(1..=u32::MAX as i64).contains(&n) {
+                        return cx.err(l.span(), &format!("{idx}.label"), format!("{n}: labels are integers ≥ 1"));
+                    }
+                    fixed.push((FixedRegion::Label(n as u32), l.span()));
+                }
+                _ => {
+                    let span = f.bbox.as_ref().map(|b| b.span()).or(f.label.as_ref().map(|l| l.span())).unwrap_or(0..0);
+                    return cx.err(span, &idx, "give exactly one of `box = { min = [..], max = [..] }` or `label = n`");
+                }
+            }
+        }
+
+        // [solver]
+        let s = &file.solver;
+        let mut solver = SolverParams::default();
+        let pos = |x: &Option<Spanned<f64>>, name: &str, allow_zero: bool| -> Result<Option<f64>, SceneError> {
+            match x {
+                None => Ok(None),
+                Some(v) => {
+                    let f = *v.get_ref();
+                    if f.is_finite() && (f > 0.0 || (allow_zero && f == 0.0)) {
+                        Ok(Some(f))
+                    } else {
+                        cx.err(v.span(), &format!("solver.{name}"), format!("{f}: expected a finite value {}", if allow_zero { "≥ 0" } else { "> 0" }))
+                    }
+                }
+            }
+        };
+        if let Some(dt) = pos(&s.dt, "dt", false)? {
+            solver.dt = dt;
+        }
+        if let Some(a) = pos(&s.rayleigh_mass, "rayleigh_mass", true)? {
+            solver.rayleigh_mass = a;
+        }
+        if let Some(b) = pos(&s.rayleigh_stiffness, "rayleigh_stiffness", true)? {
+            solver.rayleigh_stiffness = b;
+        }
+        if let Some(t) = pos(&s.tolerance, "tolerance", false)? {
+            solver.tolerance = t;
+        }
+        if let Some(g) = &s.gravity {
+            match g.get_ref() {
+                toml::Value::Float(_) | toml::Value::Integer(_) => {
+                    let m = vec3_or_scalar(g.get_ref()).unwrap()[0];
+                    if !m.is_finite() {
+                        return cx.err(g.span(), "solver.gravity", "must be finite");
+                    }
+                    solver.gravity = Vector3::new(0.0, 0.0, -m.abs());
+                }
+                other => match vec3_or_scalar(other) {
+                    Some(v) if v.iter().all(|c| c.is_finite()) => solver.gravity = Vector3::from(v),
+                    _ => return cx.err(g.span(), "solver.gravity", format!("{other}: expected [gx, gy, gz] (m/s²) or a magnitude along −z")),
+                },
+            }
+        }
+        if let Some(m) = &s.method {
+            solver.method = match m.get_ref().as_str() {
+                "pcg-factor" => Method::PcgFactor,
+                "direct" => Method::Direct,
+                "pcg-jacobi" => Method::PcgJacobi,
+                other => return cx.err(m.span(), "solver.method", format!("`{other}`: expected \"pcg-factor\", \"direct\" or \"pcg-jacobi\"")),
+            };
+        }
+        for (field, value, target) in [
+            ("max_iterations", &s.max_iterations, &mut solver.max_iterations),
+            ("refactor_iterations", &s.refactor_iterations, &mut solver.refactor_iterations),
+        ] {
+            if let Some(v) = value {
+                let n = *v.get_ref();
+                if !(1..=1_000_000).contains(&n) {
+                    return cx.err(v.span(), &format!("solver.{field}"), format!("{n}: expected 1 to 1000000"));
+                }
+                *target = n as usize;
+            }
+        }
+
+        Ok(Scene {
+            source: path.into(),
+            text: src.into(),
+            volume,
+            levels,
+            materials,
+            fixed_lines: fixed.iter().map(|(_, span)| cx.line(span.clone())).collect(),
+            fixed: fixed.into_iter().map(|(f, _)| f).collect(),
+            solver,
+        })
+    }
+
+    /// Build the branched grid (progress as in [`BranchedGrid::build`]).
+    pub fn build_grid(&self, progress: &mut dyn FnMut(usize, usize)) -> BranchedGrid {
+        BranchedGrid::build(&self.volume, self.levels, &self.materials, progress)
+    }
+
+    /// Which nodes the fixed regions hold. A region that holds no node is an error: it is
+    /// almost always a unit mistake (mm for m) or a label that is not in the volume.
+    pub fn fixed_nodes(&self, grid: &BranchedGrid) -> Result<Vec<bool>, SceneError> {
+        let mut fixed = vec![false; grid.nodes()];
+        let tol = 1e-9 * grid.cell_size.iter().cloned().fold(0.0, f64::max);
+        let s = 1usize << grid.levels;
+        for (i, f) in self.fixed.iter().enumerate() {
+            let mut count = 0;
+            let mut hold = |n: u32, fixed: &mut Vec<bool>| {
+                count += !fixed[n as usize] as usize;
+                fixed[n as usize] = true;
+            };
+            match f {
+                FixedRegion::Box { min, max } => {
+                    for n in 0..grid.nodes() {
+                        let w = self.volume.frame.to_world(&grid.node_rest(n));
+                        if (0..3).all(|d| w[d] >= min[d] - tol && w[d] <= max[d] + tol) {
+                            hold(n as u32, &mut fixed);
+                        }
+                    }
+                }
+                FixedRegion::Label(l) => {
+                    for el in &grid.elements {
+                        for &g in &el.voxels {
+                            if self.volume.labels[g as usize] != *l {
+                                continue;
+                            }
+                            if s == 1 {
+                                for &n in &el.nodes {
+                                    hold(n, &mut fixed);
+                                }
+                                continue;
+                            }
+                            // the corner of the cell whose octant holds this voxel
+                            let p = grid.voxel_coords(g as usize);
+                            let a = (0..3).fold(0, |a, d| a | (((p[d] - el.cell[d] as usize * s >= s / 2) as usize) << d));
+                            hold(el.nodes[a], &mut fixed);
+                        }
+                    }
+                }
+            }
+            if count == 0 && self.region_is_void(f, grid, tol) {
+                return Err(SceneError::Field {
+                    path: self.source.clone(),
+                    line: self.fixed_lines.get(i).copied().unwrap_or(0),
+                    field: format!("fixed[{i}]"),
+                    why: format!("{f:?} holds no node of the model (box coordinates are metres in the world frame)"),
+                });
+            }
+        }
+        Ok(fixed)
+    }
+
+    fn region_is_void(&self, f: &FixedRegion, grid: &BranchedGrid, tol: f64) -> bool {
+        match f {
+            FixedRegion::Label(l) => !self.volume.labels.contains(l),
+            FixedRegion::Box { min, max } => !(0..grid.nodes()).any(|n| {
+                let w = self.volume.frame.to_world(&grid.node_rest(n));
+                (0..3).all(|d| w[d] >= min[d] - tol && w[d] <= max[d] + tol)
+            }),
+        }
+    }
+
+    /// Grid, fixed nodes and solver: a ready simulation.
+    pub fn simulation(&self, progress: &mut dyn FnMut(usize, usize)) -> Result<Simulation, SceneError> {
+        let grid = self.build_grid(progress);
+        let fixed = self.fixed_nodes(&grid)?;
+        Ok(Simulation::new(grid, self.volume.frame.clone(), self.solver.clone(), fixed))
+    }
+}
+
+fn vec3_or_scalar(v: &toml::Value) -> Option<[f64; 3]> {
+    let num = |v: &toml::Value| match v {
+        toml::Value::Float(f) => Some(*f),
+        toml::Value::Integer(i) => Some(*i as f64),
+        _ => None,
+    };
+    match v {
+        toml::Value::Array(a) if a.len() == 3 => Some([num(&a[0])?, num(&a[1])?, num(&a[2])?]),
+        other => num(other).map(|s| [s; 3]),
+    }
+}
+

@@ -1,0 +1,429 @@
+//! Corotational trilinear hexahedra on the branched grid, integrated by linearised implicit
+//! (backward) Euler with Rayleigh damping and gravity (DESIGN.md method, step 4).
+//!
+//! Per step, with C = α M + β K:
+//!   (M + dt C + dt² K) v⁺ = M v + dt f(x),   x⁺ = x + dt v⁺,
+//! where K = Σ_e R_e K_e R_eᵀ (warped stiffness) and f the gravity, external and corotational
+//! elastic forces f_e = −R_e K_e (R_eᵀ x_e − X_e). M is lumped (row sums of the condensed mass,
+//! which keeps Σ M = ρV exactly). All state is in the grid frame (see [`crate::volume`]).
+
+use crate::error::SimError;
+use crate::grid::{BranchedGrid, NONE};
+use crate::hex::{self, Mat24};
+use crate::rotation;
+use crate::solver::{LinearSolver, Method, SolveStats, System};
+use crate::volume::Frame;
+use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
+use std::time::Instant;
+
+/// Time integration and solver settings (scene `[solver]`).
+#[derive(Clone, Debug)]
+pub struct SolverParams {
+    /// Time step, s.
+    pub dt: f64,
+    /// Gravity in the world frame, m/s².
+    pub gravity: Vector3<f64>,
+    /// Rayleigh α (mass-proportional damping), 1/s.
+    pub rayleigh_mass: f64,
+    /// Rayleigh β (stiffness-proportional damping), s.
+    pub rayleigh_stiffness: f64,
+    pub method: Method,
+    /// Relative residual of the CG solves.
+    pub tolerance: f64,
+    pub max_iterations: usize,
+    /// PCG iterations above which the preconditioning factor is refreshed.
+    pub refactor_iterations: usize,
+}
+
+impl Default for SolverParams {
+    fn default() -> Self {
+        Self {
+            dt: 0.01,
+            gravity: Vector3::new(0.0, 0.0, -9.81),
+            rayleigh_mass: 0.1,
+            rayleigh_stiffness: 0.01,
+            method: Method::PcgFactor,
+            tolerance: 1e-8,
+            max_iterations: 500,
+            refactor_iterations: 8,
+        }
+    }
+}
+
+/// Wall time of each phase of a step, seconds.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepStats {
+    /// Rotations, corotational forces, system assembly.
+    pub fem: f64,
+    /// Linear solve.
+    pub solve: f64,
+    /// Position/velocity update.
+    pub integrate: f64,
+    pub solve_stats: SolveStats,
+}
+
+impl StepStats {
+    pub fn total(&self) -> f64 {
+        self.fem + self.solve + self.integrate
+    }
+}
+
+/// A deformable body: branched grid, state, and solver.
+pub struct Simulation {
+    pub grid: BranchedGrid,
+    pub frame: Frame,
+    pub params: SolverParams,
+    /// Rest positions (grid frame), m.
+    pub rest: Vec<Vector3<f64>>,
+    /// Current positions (grid frame), m.
+    pub x: Vec<Vector3<f64>>,
+    /// Velocities (grid frame), m/s.
+    pub v: Vec<Vector3<f64>>,
+    pub fixed: Vec<bool>,
+    /// Lumped nodal masses, kg.
+    pub mass: Vec<f64>,
+    /// External forces besides gravity (grid frame), N.
+    pub f_ext: Vec<Vector3<f64>>,
+    rotations: Vec<UnitQuaternion<f64>>,
+    /// Free-node equation number of each node, or NONE.
+    eq: Vec<u32>,
+    /// Per element, per corner pair (a, b): value index of block (a, b) entry (0, 0), or NONE.
+    blocks: Vec<[u32; 64]>,
+    /// Per free node: length of each of its columns.
+    col_len: Vec<u32>,
+    system: System,
+    solver: LinearSolver,
+    rhs: Vec<f64>,
+    sol: Vec<f64>,
+    force: Vec<Vector3<f64>>,
+    pub steps: u64,
+}
+
+impl Simulation {
+    pub fn new(grid: BranchedGrid, frame: Frame, params: SolverParams, fixed: Vec<bool>) -> Self {
+        let nn = grid.nodes();
+        assert_eq!(fixed.len(), nn);
+        let rest: Vec<Vector3<f64>> = (0..nn).map(|n| grid.node_rest(n)).collect();
+        let mut mass = vec![0.0; nn];
+        for el in &grid.elements {
+            let m = &el.matrices.m;
+            for a in 0..8 {
+                let row: f64 = (0..8).map(|b| m[(3 * a, 3 * b)]).sum();
+                mass[el.nodes[a] as usize] += row;
+            }
+        }
+        let solver = LinearSolver::new(params.method, params.tolerance, params.max_iterations, params.refactor_iterations);
+        let mut sim = Self {
+            rotations: vec![UnitQuaternion::identity(); grid.elements.len()],
+            x: rest.clone(),
+            v: vec![Vector3::zeros(); nn],
+            f_ext: vec![Vector3::zeros(); nn],
+            force: vec![Vector3::zeros(); nn],
+            rest,
+            fixed,
+            mass,
+            frame,
+            params,
+            grid,
+            eq: Vec::new(),
+            blocks: Vec::new(),
+            col_len: Vec::new(),
+            system: System::default(),
+            solver,
+            rhs: Vec::new(),
+            sol: Vec::new(),
+            steps: 0,
+        };
+        sim.build_pattern();
+        sim
+    }
+
+    /// Number of free (unknown) degrees of freedom.
+    pub fn dofs(&self) -> usize {
+        self.system.n
+    }
+
+    /// (Re)build the sparsity pattern and scatter maps; call after a topology change.
+    pub fn build_pattern(&mut self) {
+        let nn = self.grid.nodes();
+        self.eq = vec![NONE; nn];
+        let mut nf = 0u32;
+        for n in 0..nn {
+            if !self.fixed[n] {
+                self.eq[n] = nf;
+                nf += 1;
+            }
+        }
+        let mut nb: Vec<Vec<u32>> = vec![Vec::new(); nf as usize];
+        for el in &self.grid.elements {
+            for &a in &el.nodes {
+                let ea = self.eq[a as usize];
+                if ea == NONE {
+                    continue;
+                }
+                for &b in &el.nodes {
+                    let eb = self.eq[b as usize];
+                    if eb != NONE {
+                        nb[ea as usize].push(eb);
+                    }
+                }
+            }
+        }
+        for l in &mut nb {
+            l.sort_unstable();
+            l.dedup();
+        }
+        self.system = System::from_block_pattern(&nb);
+        self.col_len = nb.iter().map(|l| 3 * l.len() as u32).collect();
+        self.blocks = self
+            .grid
+            .elements
+            .iter()
+            .map(|el| {
+                let mut blk = [NONE; 64];
+                for a in 0..8 {
+                    let ea = self.eq[el.nodes[a] as usize];
+                    if ea == NONE {
+                        continue;
+                    }
+                    for b in 0..8 {
+                        let eb = self.eq[el.nodes[b] as usize];
+                        if eb == NONE {
+                            continue;
+                        }
+                        let pos = nb[eb as usize].binary_search(&ea).unwrap();
+                        blk[a * 8 + b] = (self.system.col_ptr[3 * eb as usize] + 3 * pos) as u32;
+                    }
+                }
+                blk
+            })
+            .collect();
+        self.solver.invalidate_pattern();
+        let n = self.system.n;
+        self.rhs = vec![0.0; n];
+        self.sol = vec![0.0; n];
+    }
+
+    /// Element rotations from the current positions (warm-started).
+    fn update_rotations(&mut self) {
+        let h = self.grid.cell_size;
+        for (e, el) in self.grid.elements.iter().enumerate() {
+            let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
+            let f = hex::centre_deformation_gradient(&xs, h);
+            rotation::extract(&f, &mut self.rotations[e], 8);
+        }
+    }
+
+    /// Corotational elastic forces into `self.force`, and (if `ck` or `cm` ≠ 0) the system matrix
+    /// `cm·M + ck·Σ R K Rᵀ` over the free dofs.
+    fn forces_and_assemble(&mut self, cm: f64, ck: f64) {
+        for f in &mut self.force {
+            *f = Vector3::zeros();
+        }
+        let assemble = ck != 0.0 || cm != 0.0;
+        if assemble {
+            self.system.values.fill(0.0);
+            for n in 0..self.eq.len() {
+                let e = self.eq[n];
+                if e != NONE {
+                    for c in 0..3 {
+                        self.system.values[self.system.diag[3 * e as usize + c]] += cm * self.mass[n];
+                    }
+                }
+            }
+        }
+        for (e, el) in self.grid.elements.iter().enumerate() {
+            let r = self.rotations[e].to_rotation_matrix().into_inner();
+            let rt = r.transpose();
+            let k: &Mat24 = &el.matrices.k;
+            let x0 = self.x[el.nodes[0] as usize];
+            let r0 = self.rest[el.nodes[0] as usize];
+            let mut u = SMatrix::<f64, 24, 1>::zeros();
+            for a in 0..8 {
+                let n = el.nodes[a] as usize;
+                let d = rt * (self.x[n] - x0) - (self.rest[n] - r0);
+                u.fixed_rows_mut::<3>(3 * a).copy_from(&d);
+            }
+            let fl = k * u;
+            for a in 0..8 {
+                let n = el.nodes[a] as usize;
+                self.force[n] -= r * fl.fixed_rows::<3>(3 * a);
+            }
+            if !assemble {
+                continue;
+            }
+            let blk = &self.blocks[e];
+            for a in 0..8 {
+                for b in a..8 {
+                    let base_ab = blk[a * 8 + b];
+                    if base_ab == NONE {
+                        continue;
+                    }
+                    let kab: Matrix3<f64> = k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
+                    let g = (r * kab * rt) * ck;
+                    let ln_b = self.col_len[self.eq[el.nodes[b] as usize] as usize] as usize;
+                    let base = base_ab as usize;
+                    for cj in 0..3 {
+                        for ci in 0..3 {
+                            self.system.values[base + cj * ln_b + ci] += g[(ci, cj)];
+                        }
+                    }
+                    if a != b {
+                        let base_ba = blk[b * 8 + a] as usize;
+                        let ln_a = self.col_len[self.eq[el.nodes[a] as usize] as usize] as usize;
+                        for cj in 0..3 {
+                            for ci in 0..3 {
+                                self.system.values[base_ba + cj * ln_a + ci] += g[(cj, ci)];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn gravity_grid(&self) -> Vector3<f64> {
+        self.frame.vector_to_grid(&self.params.gravity)
+    }
+
+    /// One implicit Euler step.
+    pub fn step(&mut self) -> Result<StepStats, SimError> {
+        let dt = self.params.dt;
+        let (alpha, beta) = (self.params.rayleigh_mass, self.params.rayleigh_stiffness);
+        let t0 = Instant::now();
+        self.update_rotations();
+        self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt);
+        let g = self.gravity_grid();
+        for n in 0..self.eq.len() {
+            let e = self.eq[n];
+            if e == NONE {
+                continue;
+            }
+            let f = self.force[n] + self.f_ext[n] + g * self.mass[n];
+            for c in 0..3 {
+                let i = 3 * e as usize + c;
+                self.rhs[i] = self.mass[n] * self.v[n][c] + dt * f[c];
+                self.sol[i] = self.v[n][c];
+            }
+        }
+        let t1 = Instant::now();
+        let ss = self.solver.solve(&self.system, &self.rhs, &mut self.sol)?;
+        let t2 = Instant::now();
+        for n in 0..self.eq.len() {
+            let e = self.eq[n];
+            if e == NONE {
+                continue;
+            }
+            let i = 3 * e as usize;
+            let vn = Vector3::new(self.sol[i], self.sol[i + 1], self.sol[i + 2]);
+            self.v[n] = vn;
+            self.x[n] += vn * dt;
+        }
+        self.steps += 1;
+        if !self.x.iter().all(|p| p.iter().all(|c| c.is_finite())) {
+            return Err(SimError::NonFinite { step: self.steps });
+        }
+        let t3 = Instant::now();
+        Ok(StepStats {
+            fem: (t1 - t0).as_secs_f64(),
+            solve: (t2 - t1).as_secs_f64(),
+            integrate: (t3 - t2).as_secs_f64(),
+            solve_stats: ss,
+        })
+    }
+
+    /// Static equilibrium under gravity and `f_ext` (corotational fixed-point iteration on the
+    /// warped stiffness; one iteration is the linear solution). Returns the iterations used.
+    pub fn solve_static(&mut self, max_iterations: usize) -> Result<usize, SimError> {
+        let mut lin = LinearSolver::new(Method::Direct, 0.0, 0, 0);
+        let g = self.gravity_grid();
+        let scale = self.grid.cell_size.iter().cloned().fold(0.0, f64::max);
+        for it in 1..=max_iterations {
+            self.update_rotations();
+            self.forces_and_assemble(0.0, 1.0);
+            for n in 0..self.eq.len() {
+                let e = self.eq[n];
+                if e == NONE {
+                    continue;
+                }
+                let f = self.force[n] + self.f_ext[n] + g * self.mass[n];
+                for c in 0..3 {
+                    self.rhs[3 * e as usize + c] = f[c];
+                    self.sol[3 * e as usize + c] = 0.0;
+                }
+            }
+            lin.solve(&self.system, &self.rhs, &mut self.sol)?;
+            let mut dmax: f64 = 0.0;
+            for n in 0..self.eq.len() {
+                let e = self.eq[n];
+                if e == NONE {
+                    continue;
+                }
+                let i = 3 * e as usize;
+                let d = Vector3::new(self.sol[i], self.sol[i + 1], self.sol[i + 2]);
+                dmax = dmax.max(d.amax());
+                self.x[n] += d;
+            }
+            if !self.x.iter().all(|p| p.iter().all(|c| c.is_finite())) {
+                return Err(SimError::NonFinite { step: self.steps });
+            }
+            if dmax <= 1e-12 * scale {
+                return Ok(it);
+            }
+        }
+        Ok(max_iterations)
+    }
+
+    /// Corotational elastic force on every node at the current positions (grid frame), N.
+    pub fn elastic_forces(&mut self) -> Vec<Vector3<f64>> {
+        self.update_rotations();
+        self.forces_and_assemble(0.0, 0.0);
+        self.force.clone()
+    }
+
+    /// Displacement of node n (grid frame).
+    pub fn displacement(&self, n: usize) -> Vector3<f64> {
+        self.x[n] - self.rest[n]
+    }
+
+    pub fn max_displacement(&self) -> f64 {
+        (0..self.x.len()).map(|n| self.displacement(n).norm()).fold(0.0, f64::max)
+    }
+
+    /// Displacement (world frame) at a world point, interpolated trilinearly in the element
+    /// whose material contains the point.
+    pub fn probe(&self, world: Vector3<f64>) -> Result<Vector3<f64>, SimError> {
+        let outside = || SimError::ProbeOutside { x: world.x, y: world.y, z: world.z };
+        let q = self.frame.to_grid(&world);
+        let mut p = [0usize; 3];
+        for d in 0..3 {
+            let f = q[d] / self.grid.voxel[d];
+            if !(f >= 0.0 && f < self.grid.dims[d] as f64) {
+                return Err(outside());
+            }
+            p[d] = f as usize;
+        }
+        let g = p[0] + self.grid.dims[0] * (p[1] + self.grid.dims[1] * p[2]);
+        let e = self.grid.voxel_element[g];
+        if e == NONE {
+            return Err(outside());
+        }
+        let el = &self.grid.elements[e as usize];
+        let u: [f64; 3] = std::array::from_fn(|d| (q[d] / self.grid.cell_size[d] - el.cell[d] as f64).clamp(0.0, 1.0));
+        let mut disp = Vector3::zeros();
+        for a in 0..8 {
+            disp += self.displacement(el.nodes[a] as usize) * hex::shape_value(a, u);
+        }
+        Ok(self.frame.vector_to_world(&disp))
+    }
+
+    /// Kinetic energy, J.
+    pub fn kinetic_energy(&self) -> f64 {
+        self.v.iter().zip(&self.mass).map(|(v, m)| 0.5 * m * v.norm_squared()).sum()
+    }
+
+    /// Current rotation of element e.
+    pub fn rotation(&self, e: usize) -> Matrix3<f64> {
+        self.rotations[e].to_rotation_matrix().into_inner()
+    }
+}

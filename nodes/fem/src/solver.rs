@@ -1,0 +1,297 @@
+//! Sparse SPD solves for the implicit step: the assembled system in faer's CSC form, and three
+//! strategies.
+//!
+//! - [`Method::PcgFactor`] (default): preconditioned CG whose preconditioner is a sparse Cholesky
+//!   factorisation of the system of an earlier step. Corotational systems change slowly (only the
+//!   element rotations move), so the old factor is an excellent preconditioner: a few iterations
+//!   per step, and a fresh numeric factorisation only when the iteration count exceeds
+//!   `refactor_iterations`. The symbolic analysis is reused until the topology changes.
+//! - [`Method::Direct`]: a fresh numeric Cholesky every step (symbolic reused). Exact, slower.
+//! - [`Method::PcgJacobi`]: CG with a 3×3 block-Jacobi preconditioner. No factorisation at all.
+
+use crate::error::SimError;
+use faer::linalg::solvers::Solve;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
+use faer::{MatMut, Side};
+use nalgebra::Matrix3;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    PcgFactor,
+    Direct,
+    PcgJacobi,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::PcgFactor => "pcg-factor",
+            Method::Direct => "direct",
+            Method::PcgJacobi => "pcg-jacobi",
+        }
+    }
+}
+
+/// A symmetric matrix stored with both triangles, CSC, and 3×3 node blocks.
+#[derive(Clone, Debug, Default)]
+pub struct System {
+    pub n: usize,
+    pub col_ptr: Vec<usize>,
+    pub row_idx: Vec<usize>,
+    pub values: Vec<f64>,
+    /// Value index of each diagonal entry.
+    pub diag: Vec<usize>,
+}
+
+impl System {
+    /// Pattern from the sorted block neighbour lists of each free node.
+    pub fn from_block_pattern(neighbours: &[Vec<u32>]) -> Self {
+        let nn = neighbours.len();
+        let n = 3 * nn;
+        let mut col_ptr = Vec::with_capacity(n + 1);
+        let mut row_idx = Vec::new();
+        let mut diag = vec![0; n];
+        col_ptr.push(0);
+        for (b, nb) in neighbours.iter().enumerate() {
+            for cj in 0..3 {
+                for &a in nb {
+                    for ci in 0..3 {
+                        let r = 3 * a as usize + ci;
+                        if r == 3 * b + cj {
+                            diag[r] = row_idx.len();
+                        }
+                        row_idx.push(r);
+                    }
+                }
+                col_ptr.push(row_idx.len());
+            }
+        }
+        let nnz = row_idx.len();
+        Self { n, col_ptr, row_idx, values: vec![0.0; nnz], diag }
+    }
+
+    fn symbolic(&self) -> SymbolicSparseColMatRef<'_, usize> {
+        SymbolicSparseColMatRef::new_checked(self.n, self.n, &self.col_ptr, None, &self.row_idx)
+    }
+
+    pub fn as_faer(&self) -> SparseColMatRef<'_, usize, f64> {
+        SparseColMatRef::new(self.symbolic(), &self.values)
+    }
+
+    /// y = A x.
+    pub fn mul(&self, x: &[f64], y: &mut [f64]) {
+        y.fill(0.0);
+        for j in 0..self.n {
+            let xj = x[j];
+            let (s, e) = (self.col_ptr[j], self.col_ptr[j + 1]);
+            for (r, v) in self.row_idx[s..e].iter().zip(&self.values[s..e]) {
+                y[*r] += v * xj;
+            }
+        }
+    }
+}
+
+/// Result of one linear solve.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SolveStats {
+    pub iterations: usize,
+    pub refactored: bool,
+    pub residual: f64,
+}
+
+/// Solver state kept between steps.
+pub struct LinearSolver {
+    pub method: Method,
+    pub tolerance: f64,
+    pub max_iterations: usize,
+    pub refactor_iterations: usize,
+    symbolic: Option<SymbolicLlt<usize>>,
+    factor: Option<Llt<usize, f64>>,
+    refactor_next: bool,
+    block_inv: Vec<Matrix3<f64>>,
+    r: Vec<f64>,
+    z: Vec<f64>,
+    p: Vec<f64>,
+    ap: Vec<f64>,
+}
+
+impl LinearSolver {
+    pub fn new(method: Method, tolerance: f64, max_iterations: usize, refactor_iterations: usize) -> Self {
+        Self {
+            method,
+            tolerance,
+            max_iterations,
+            refactor_iterations,
+            symbolic: None,
+            factor: None,
+            refactor_next: true,
+            block_inv: Vec::new(),
+            r: Vec::new(),
+            z: Vec::new(),
+            p: Vec::new(),
+            ap: Vec::new(),
+        }
+    }
+
+    /// Forget the symbolic analysis and the factor (the pattern changed).
+    pub fn invalidate_pattern(&mut self) {
+        self.symbolic = None;
+        self.factor = None;
+        self.refactor_next = true;
+    }
+
+    fn factorize(&mut self, a: &System) -> Result<(), SimError> {
+        if self.symbolic.is_none() {
+            self.symbolic = Some(
+                SymbolicLlt::try_new(a.symbolic(), Side::Lower).map_err(|e| SimError::Solver(format!("{e:?}")))?,
+            );
+        }
+        let sym = self.symbolic.clone().unwrap();
+        self.factor = Some(
+            Llt::try_new_with_symbolic(sym, a.as_faer(), Side::Lower)
+                .map_err(|e| SimError::NotPositiveDefinite(format!("{e:?}")))?,
+        );
+        self.refactor_next = false;
+        Ok(())
+    }
+
+    /// Solve A x = b; `x` holds the initial guess on entry.
+    pub fn solve(&mut self, a: &System, b: &[f64], x: &mut [f64]) -> Result<SolveStats, SimError> {
+        let n = a.n;
+        if n == 0 {
+            return Ok(SolveStats::default());
+        }
+        match self.method {
+            Method::Direct => {
+                self.factorize(a)?;
+                x.copy_from_slice(b);
+                self.factor.as_ref().unwrap().solve_in_place(MatMut::from_column_major_slice_mut(x, n, 1));
+                Ok(SolveStats { iterations: 1, refactored: true, residual: 0.0 })
+            }
+            Method::PcgFactor => {
+                let mut refactored = false;
+                if self.factor.is_none() || self.refactor_next {
+                    self.factorize(a)?;
+                    refactored = true;
+                }
+                match self.pcg(a, b, x) {
+                    Ok(mut st) => {
+                        st.refactored = refactored;
+                        if st.iterations > self.refactor_iterations {
+                            self.refactor_next = true;
+                        }
+                        Ok(st)
+                    }
+                    Err(_) if !refactored => {
+                        // the old factor no longer preconditions well: refresh and retry once
+                        self.factorize(a)?;
+                        let mut st = self.pcg(a, b, x)?;
+                        st.refactored = true;
+                        Ok(st)
+                    }
+                    Err(e) => Err(e),
+                }
+            }
+            Method::PcgJacobi => {
+                self.block_inv.clear();
+                for nb in 0..n / 3 {
+                    let mut m = Matrix3::zeros();
+                    for cj in 0..3 {
+                        let j = 3 * nb + cj;
+                        for k in a.col_ptr[j]..a.col_ptr[j + 1] {
+                            let r = a.row_idx[k];
+                            if r / 3 == nb {
+                                m[(r % 3, cj)] = a.values[k];
+                            }
+                        }
+                    }
+                    let inv = m.try_inverse().ok_or_else(|| SimError::NotPositiveDefinite("singular diagonal block".into()))?;
+                    self.block_inv.push(inv);
+                }
+                self.pcg(a, b, x)
+            }
+        }
+    }
+
+    fn precondition(&self, r: &[f64], z: &mut [f64]) {
+        match self.method {
+            Method::PcgJacobi => {
+                for (nb, inv) in self.block_inv.iter().enumerate() {
+                    let v = inv * nalgebra::Vector3::new(r[3 * nb], r[3 * nb + 1], r[3 * nb + 2]);
+                    z[3 * nb..3 * nb + 3].copy_from_slice(v.as_slice());
+                }
+            }
+            _ => {
+                z.copy_from_slice(r);
+                let n = z.len();
+                self.factor.as_ref().unwrap().solve_in_place(MatMut::from_column_major_slice_mut(z, n, 1));
+            }
+        }
+    }
+
+    fn pcg(&mut self, a: &System, b: &[f64], x: &mut [f64]) -> Result<SolveStats, SimError> {
+        let n = a.n;
+        let mut r = std::mem::take(&mut self.r);
+        let mut z = std::mem::take(&mut self.z);
+        let mut p = std::mem::take(&mut self.p);
+        let mut ap = std::mem::take(&mut self.ap);
+        for v in [&mut r, &mut z, &mut p, &mut ap] {
+            v.resize(n, 0.0);
+        }
+        let bnorm = dot(b, b).sqrt();
+        let result = (|| {
+            if bnorm == 0.0 {
+                x.fill(0.0);
+                return Ok(SolveStats::default());
+            }
+            a.mul(x, &mut ap);
+            for i in 0..n {
+                r[i] = b[i] - ap[i];
+            }
+            let tol = self.tolerance * bnorm;
+            let mut rnorm = dot(&r, &r).sqrt();
+            if rnorm <= tol {
+                return Ok(SolveStats { iterations: 0, refactored: false, residual: rnorm / bnorm });
+            }
+            self.precondition(&r, &mut z);
+            p.copy_from_slice(&z);
+            let mut rz = dot(&r, &z);
+            for it in 1..=self.max_iterations {
+                a.mul(&p, &mut ap);
+                let pap = dot(&p, &ap);
+                if !(pap > 0.0) {
+                    return Err(SimError::NotPositiveDefinite(format!("pᵀAp = {pap:e} in CG")));
+                }
+                let alpha = rz / pap;
+                for i in 0..n {
+                    x[i] += alpha * p[i];
+                    r[i] -= alpha * ap[i];
+                }
+                rnorm = dot(&r, &r).sqrt();
+                if rnorm <= tol {
+                    return Ok(SolveStats { iterations: it, refactored: false, residual: rnorm / bnorm });
+                }
+                self.precondition(&r, &mut z);
+                let rz_new = dot(&r, &z);
+                let beta = rz_new / rz;
+                rz = rz_new;
+                for i in 0..n {
+                    p[i] = z[i] + beta * p[i];
+                }
+            }
+            Err(SimError::NoConvergence { iterations: self.max_iterations, residual: rnorm / bnorm })
+        })();
+        self.r = r;
+        self.z = z;
+        self.p = p;
+        self.ap = ap;
+        result
+    }
+}
+
+#[inline]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
