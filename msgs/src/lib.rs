@@ -1,1 +1,150 @@
-//! lib
+//! incise-msgs: every type that crosses an incise process boundary.
+//!
+//! Today that is the machine-readable output of the `incise` command (`--json`), which tests,
+//! scripts and CI read; the iceoryx2 payloads and ROS 2 messages join them here as the nodes that
+//! exchange them are built. Units are SI and spelled out in field names where they could be in
+//! doubt (`_m`, `_kg`, `_ms`).
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// `incise scene info --json`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SceneInfo {
+    pub source: String,
+    /// Fine grid dimensions (voxels).
+    pub dims: [usize; 3],
+    /// Non-empty fine voxels.
+    pub fine_voxels: usize,
+    /// Voxel count per non-zero label.
+    pub labels: BTreeMap<u32, usize>,
+    pub levels: u32,
+    /// Non-empty coarse cells.
+    pub cells: usize,
+    pub elements: usize,
+    /// Cells holding more than one (superimposed) element.
+    pub superimposed_cells: usize,
+    pub nodes: usize,
+    pub fixed_nodes: usize,
+    /// Unknowns of the mechanical system (3 per free node).
+    pub dofs: usize,
+    /// Connected components of the coarse model.
+    pub components: usize,
+    /// Σ of the condensed mass matrices.
+    pub mass_kg: f64,
+    /// Non-empty voxels × voxel volume.
+    pub volume_m3: f64,
+    /// Fine voxel size per axis.
+    pub spacing_m: [f64; 3],
+    /// Coarse element size per axis.
+    pub element_size_m: [f64; 3],
+    pub build_s: f64,
+}
+
+/// Summary statistics of a timing series, milliseconds.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Default)]
+pub struct Timing {
+    pub median_ms: f64,
+    pub p90_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+    pub mean_ms: f64,
+    pub samples: u64,
+}
+
+/// `incise sim --json`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SimReport {
+    pub scene: String,
+    pub steps: u64,
+    #[serde(rename = "static")]
+    pub static_solve: bool,
+    pub method: String,
+    pub elements: usize,
+    pub dofs: usize,
+    /// Largest node displacement at the end.
+    pub max_displacement_m: f64,
+    /// The probe point (world frame), if one was given.
+    pub probe_m: Option<[f64; 3]>,
+    /// Displacement at the probe point (world frame), interpolated in its element.
+    pub probe_displacement_m: Option<[f64; 3]>,
+    pub kinetic_energy_j: f64,
+    /// Mean linear-solver iterations per step (static: corotational iterations).
+    pub iterations_mean: f64,
+    pub refactorizations: u64,
+    /// Per phase: `build` (grid + condensation), then per step `fem`, `solve`, `integrate`, `step`.
+    pub timings: BTreeMap<String, Timing>,
+}
+
+/// Direct vs recursive condensation, measured in one run.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct CondensationBench {
+    /// All elements of the scene: median over repeats of the whole pass.
+    pub scene_direct_ms: f64,
+    pub scene_recursive_ms: f64,
+    pub scene_speedup: f64,
+    /// One full coarse element at level 3 (512 voxels).
+    pub full_l3_direct_us: f64,
+    pub full_l3_recursive_us: f64,
+    pub full_l3_speedup: f64,
+    /// One partially filled element of the scene at its level, the fullest non-full one.
+    pub partial_direct_us: f64,
+    pub partial_recursive_us: f64,
+    pub partial_speedup: f64,
+    pub partial_voxels: usize,
+}
+
+/// `incise bench sim --json`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct BenchSimReport {
+    pub scene: String,
+    pub machine: String,
+    pub method: String,
+    pub steps: u64,
+    pub fine_voxels: usize,
+    pub elements: usize,
+    pub dofs: usize,
+    pub excitation: String,
+    /// `fem`, `solve`, `integrate`.
+    pub phases: BTreeMap<String, Timing>,
+    pub step: Timing,
+    pub steps_per_s_median: f64,
+    pub iterations_mean: f64,
+    pub refactorizations: u64,
+    pub condensation: CondensationBench,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scene_info_json_has_the_documented_keys() {
+        let info = SceneInfo {
+            source: "x".into(),
+            dims: [1, 2, 3],
+            fine_voxels: 6,
+            labels: [(1, 6)].into_iter().collect(),
+            levels: 0,
+            cells: 6,
+            elements: 6,
+            superimposed_cells: 0,
+            nodes: 24,
+            fixed_nodes: 0,
+            dofs: 72,
+            components: 1,
+            mass_kg: 1.0,
+            volume_m3: 1e-3,
+            spacing_m: [0.1; 3],
+            element_size_m: [0.1; 3],
+            build_s: 0.0,
+        };
+        let v: serde_json::Value = serde_json::to_value(&info).unwrap();
+        for k in ["fine_voxels", "labels", "levels", "cells", "elements", "superimposed_cells", "nodes", "dofs", "mass_kg", "volume_m3", "spacing_m"] {
+            assert!(v.get(k).is_some(), "missing {k}");
+        }
+        assert_eq!(v["labels"]["1"], 6);
+        let back: SceneInfo = serde_json::from_value(v).unwrap();
+        assert_eq!(back, info);
+    }
+}

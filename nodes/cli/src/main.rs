@@ -1,1 +1,64 @@
-fn main(){}
+//! `incise`: one command for every node and tool. This file only parses arguments and wires the
+//! libraries; the work lives in `incise-fem` (and, as they land, the other node crates).
+
+mod bench;
+mod commands;
+mod stats;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "incise", version, about = "Interactive cutting of deformable bodies from volumetric images (Jeřábková et al. 2010)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Inspect scenes and volumes.
+    Scene {
+        #[command(subcommand)]
+        command: SceneCommand,
+    },
+    /// Run a scene offline: dynamic steps or a static solve.
+    Sim(commands::SimArgs),
+    /// Benchmarks (median and tail over many runs).
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum SceneCommand {
+    /// Grid statistics of a scene (TOML or built-in name) or of a bare NIfTI label volume.
+    Info(commands::InfoArgs),
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// FEM step rate and phase split on a scene; direct vs recursive condensation.
+    Sim(bench::BenchSimArgs),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Scene { command: SceneCommand::Info(a) } => commands::info(a),
+        Command::Sim(a) => commands::sim(a),
+        Command::Bench { command: BenchCommand::Sim(a) } => bench::sim(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -18,9 +18,9 @@ pub fn defaults(name: &str) -> Option<([usize; 3], [f64; 3])> {
         "box" => ([16, 4, 4], [0.005; 3]),
         "sphere" => ([16, 16, 16], [0.005; 3]),
         "u-tube" => ([8, 4, 24], [0.005; 3]),
-        "liver" => ([64, 44, 20], [0.004, 0.004, 0.004]),
-        // MRI-like anisotropy: fine in-plane, thick slices (elements become boxes)
-        "breast" => ([128, 128, 16], [0.0015, 0.0015, 0.004]),
+        // CT/MRI-like anisotropy: fine in-plane, thick slices (elements become boxes)
+        "liver" => ([88, 64, 12], [0.004, 0.004, 0.008]),
+        "breast" => ([184, 136, 24], [0.0015, 0.0015, 0.004]),
         _ => return None,
     })
 }
@@ -66,21 +66,26 @@ fn u_tube(_u: [f64; 3], p: [usize; 3], n: [usize; 3]) -> u32 {
     (in_y && (arm || bend)) as u32
 }
 
-fn ellipsoid(u: [f64; 3], c: [f64; 3], r: [f64; 3]) -> f64 {
-    (0..3).map(|d| ((u[d] - c[d]) / r[d]).powi(2)).sum()
-}
-
-/// A flattened two-lobed wedge with a notch between the lobes and a vessel through the right lobe.
+/// A two-lobed wedge: a thick right lobe tapering into a thin left lobe, an interlobar fissure
+/// (which makes the branched grid superimpose elements across it), and a stiffer vessel through
+/// the right lobe. Thickness is along z (thick CT-like slices).
 fn liver(u: [f64; 3], _p: [usize; 3], _n: [usize; 3]) -> u32 {
-    // thickness tapers from the right lobe (x small) to the left lobe (x large)
-    let right = ellipsoid(u, [0.34, 0.52, 0.5], [0.33, 0.46, 0.48]) <= 1.0;
-    let left = ellipsoid(u, [0.74, 0.42, 0.62], [0.25, 0.30, 0.30]) <= 1.0;
-    let taper = u[2] <= 0.95 - 0.55 * u[0];
-    let notch = ellipsoid(u, [0.60, 0.95, 0.5], [0.06, 0.30, 1.0]) <= 1.0; // interlobar fissure
-    if !((right || left) && taper && !notch) {
+    // the organ floats above the bottom of the volume, as in a scan's field of view
+    let w = (u[2] - 0.25) / 0.75;
+    let lobe = |c: [f64; 2], r: [f64; 2], t: f64| {
+        let e = ((u[0] - c[0]) / r[0]).powi(2) + ((u[1] - c[1]) / r[1]).powi(2);
+        if e < 1.0 {
+            t * (1.0 - e).sqrt()
+        } else {
+            0.0
+        }
+    };
+    let thickness = lobe([0.33, 0.5], [0.30, 0.42], 0.9).max(lobe([0.72, 0.42], [0.26, 0.30], 0.4));
+    let fissure = (0.585..0.615).contains(&u[0]) && u[1] > 0.45;
+    if w < 0.0 || w >= thickness || fissure {
         return 0;
     }
-    let vessel = ((u[1] - 0.5).powi(2) / 0.0036 + (u[2] - 0.32).powi(2) / 0.01) <= 1.0 && u[0] > 0.12 && u[0] < 0.62;
+    let vessel = (u[1] - 0.5).abs() < 0.05 && (w - 0.2).abs() < 0.1 && (0.1..0.55).contains(&u[0]);
     if vessel {
         2
     } else {
@@ -88,19 +93,23 @@ fn liver(u: [f64; 3], _p: [usize; 3], _n: [usize; 3]) -> u32 {
     }
 }
 
-/// A half-ellipsoid mound (fat) with an inner fibroglandular cone, on a pectoral slab.
-fn breast(u: [f64; 3], _p: [usize; 3], _n: [usize; 3]) -> u32 {
-    let muscle = u[2] < 0.125;
-    let r2 = ((u[0] - 0.5) / 0.5).powi(2) + ((u[1] - 0.5) / 0.5).powi(2);
-    if muscle {
-        return if r2 <= 1.0 { 3 } else { 0 };
+/// A patch of the anterior chest wall (pectoral muscle, 2 voxels thick over the whole footprint)
+/// carrying a half-ellipsoid breast mound of fat with a fibroglandular core.
+fn breast(_u: [f64; 3], p: [usize; 3], n: [usize; 3]) -> u32 {
+    let wall = (n[2] / 12).max(1);
+    if p[2] < wall {
+        return 3;
     }
-    let h = (u[2] - 0.125) / 0.875;
-    if r2 + h * h > 1.0 {
+    let centre = [n[0] as f64 / 2.0, n[1] as f64 / 2.0];
+    let a = 0.43 * n[0].min(n[1]) as f64 / 2.0 * 1.25;
+    let c = 0.75 * n[2] as f64;
+    let (x, y, z) = (p[0] as f64 + 0.5 - centre[0], p[1] as f64 + 0.5 - centre[1], p[2] as f64 + 0.5 - wall as f64);
+    let e = (x / a).powi(2) + (y / a).powi(2) + (z / c).powi(2);
+    if e > 1.0 {
         return 0;
     }
-    let gland = ((u[0] - 0.5) / 0.3).powi(2) + ((u[1] - 0.5) / 0.3).powi(2) + ((h - 0.25) / 0.55).powi(2) <= 1.0;
-    if gland {
+    let g = (x / (0.6 * a)).powi(2) + (y / (0.6 * a)).powi(2) + ((z - 0.3 * c) / (0.5 * c)).powi(2);
+    if g <= 1.0 {
         2
     } else {
         1

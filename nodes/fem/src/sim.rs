@@ -210,7 +210,7 @@ impl Simulation {
         for (e, el) in self.grid.elements.iter().enumerate() {
             let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
             let f = hex::centre_deformation_gradient(&xs, h);
-            rotation::extract(&f, &mut self.rotations[e], 8);
+            rotation::extract(&f, &mut self.rotations[e], 30);
         }
     }
 

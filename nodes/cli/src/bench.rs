@@ -1,0 +1,186 @@
+//! `incise bench sim`: the FEM step on a scene, phase by phase, and direct vs recursive
+//! condensation measured in the same run. One core (faer runs sequentially).
+
+use crate::commands::{build_simulation, load_scene, parse_method};
+use crate::stats::{machine, Series};
+use anyhow::Result;
+use clap::Args;
+use incise_fem::condense::{self, CellVoxel};
+use incise_fem::morton;
+use incise_fem::solver::Method;
+use incise_msgs::{BenchSimReport, CondensationBench};
+use nalgebra::Vector3;
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct BenchSimArgs {
+    /// Built-in scene name (liver, breast, …) or scene TOML.
+    #[arg(long)]
+    pub scene: String,
+    #[arg(long, default_value_t = 1000)]
+    pub steps: u64,
+    /// Override the scene's solver method.
+    #[arg(long, value_parser = parse_method)]
+    pub method: Option<Method>,
+    #[arg(long)]
+    pub levels: Option<u32>,
+    /// Repeats of each condensation measurement.
+    #[arg(long, default_value_t = 15)]
+    pub condense_repeats: usize,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Lateral shaking keeps the element rotations changing every step, so the solver never sees a
+/// settled system: a(t) = 3 m/s² · sin(2π · 2 Hz · t) along x, on top of gravity.
+const SHAKE: &str = "gravity + lateral body acceleration 3 m/s² · sin(2π·2 Hz·t) along x";
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+pub fn sim(a: BenchSimArgs) -> Result<()> {
+    faer::set_global_parallelism(faer::Par::Seq);
+    let mut scene = load_scene(&a.scene, a.levels)?;
+    if let Some(m) = a.method {
+        scene.solver.method = m;
+    }
+    let (mut sim, _) = build_simulation(&scene)?;
+    let dt = sim.params.dt;
+    let (mut fem, mut solve, mut integ, mut step) = (Series::new(), Series::new(), Series::new(), Series::new());
+    let mut iterations = 0usize;
+    let mut refac = 0u64;
+    // warm-up (first factorisation, caches), not recorded
+    let warm = (a.steps / 20).clamp(5, 50);
+    for i in 0..warm + a.steps {
+        let t = (i as f64) * dt;
+        let acc = Vector3::new(3.0 * (2.0 * std::f64::consts::PI * 2.0 * t).sin(), 0.0, 0.0);
+        let acc = sim.frame.vector_to_grid(&acc);
+        for n in 0..sim.f_ext.len() {
+            sim.f_ext[n] = acc * sim.mass[n];
+        }
+        let st = sim.step()?;
+        if i < warm {
+            continue;
+        }
+        fem.record(st.fem);
+        solve.record(st.solve);
+        integ.record(st.integrate);
+        step.record(st.total());
+        iterations += st.solve_stats.iterations;
+        refac += st.solve_stats.refactored as u64;
+    }
+    let condensation = condensation_bench(&sim.grid, a.condense_repeats.max(3));
+    let st = step.timing();
+    let mut phases = BTreeMap::new();
+    phases.insert("fem".to_string(), fem.timing());
+    phases.insert("solve".to_string(), solve.timing());
+    phases.insert("integrate".to_string(), integ.timing());
+    let report = BenchSimReport {
+        scene: scene.source.display().to_string(),
+        machine: machine(),
+        method: scene.solver.method.name().into(),
+        steps: a.steps,
+        fine_voxels: scene.volume.non_empty(),
+        elements: sim.grid.elements.len(),
+        dofs: sim.dofs(),
+        excitation: SHAKE.into(),
+        steps_per_s_median: 1e3 / st.median_ms,
+        step: st,
+        phases,
+        iterations_mean: iterations as f64 / a.steps.max(1) as f64,
+        refactorizations: refac,
+        condensation,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("scene      {} ({} voxels, {} elements, {} dofs)", report.scene, report.fine_voxels, report.elements, report.dofs);
+        println!("machine    {}", report.machine);
+        println!("method     {} — {:.2} iterations/step, {} factorisations in {} steps", report.method, report.iterations_mean, report.refactorizations, report.steps);
+        println!("load       {}", report.excitation);
+        println!("{:<10} {:>10} {:>10} {:>10} {:>8}", "phase", "median ms", "p99 ms", "max ms", "share");
+        let total = report.step.mean_ms;
+        for (k, t) in &report.phases {
+            println!("{k:<10} {:>10.3} {:>10.3} {:>10.3} {:>7.1}%", t.median_ms, t.p99_ms, t.max_ms, 100.0 * t.mean_ms / total);
+        }
+        println!("{:<10} {:>10.3} {:>10.3} {:>10.3}", "step", report.step.median_ms, report.step.p99_ms, report.step.max_ms);
+        println!("steps/s    {:.0} (median)", report.steps_per_s_median);
+        let c = &report.condensation;
+        println!("condensation, direct vs recursive (same run):");
+        println!("  whole scene      {:.3} ms vs {:.3} ms  ({:.1}×)", c.scene_direct_ms, c.scene_recursive_ms, c.scene_speedup);
+        println!("  full L=3 element {:.1} µs vs {:.1} µs  ({:.1}×)", c.full_l3_direct_us, c.full_l3_recursive_us, c.full_l3_speedup);
+        println!("  partial element  {:.1} µs vs {:.1} µs  ({:.1}×, {} voxels)", c.partial_direct_us, c.partial_recursive_us, c.partial_speedup, c.partial_voxels);
+    }
+    Ok(())
+}
+
+fn time_it<F: FnMut()>(repeats: usize, mut f: F) -> f64 {
+    median(
+        (0..repeats)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+fn condensation_bench(grid: &incise_fem::BranchedGrid, repeats: usize) -> CondensationBench {
+    let levels = grid.levels;
+    let all: Vec<Vec<CellVoxel>> = (0..grid.elements.len()).map(|e| grid.cell_voxels(e)).collect();
+    let scene_direct = time_it(repeats, || {
+        for v in &all {
+            std::hint::black_box(condense::direct(&mut v.clone(), levels, &grid.fine));
+        }
+    });
+    let scene_recursive = time_it(repeats, || {
+        for v in &all {
+            std::hint::black_box(condense::recursive(v, levels, &grid.fine));
+        }
+    });
+    let full: Vec<CellVoxel> = (0..512).map(|m| CellVoxel { material: 0, morton: m }).collect();
+    let full_direct = time_it(repeats * 4, || {
+        std::hint::black_box(condense::direct(&mut full.clone(), 3, &grid.fine));
+    });
+    let full_recursive = time_it(repeats, || {
+        std::hint::black_box(condense::recursive(&full, 3, &grid.fine));
+    });
+    let s3 = 1usize << (3 * levels);
+    let partial = all.iter().filter(|v| v.len() < s3).max_by_key(|v| v.len()).cloned().unwrap_or_else(|| {
+        // no partial element in the scene: the octant of a ball centred on a cell corner
+        let s = 1u32 << levels;
+        let mut v = Vec::new();
+        for z in 0..s {
+            for y in 0..s {
+                for x in 0..s {
+                    if (x * x + y * y + z * z) as f64 <= (s * s) as f64 {
+                        v.push(CellVoxel { material: 0, morton: morton::encode3(x, y, z) });
+                    }
+                }
+            }
+        }
+        v
+    });
+    let pd = time_it(repeats * 4, || {
+        std::hint::black_box(condense::direct(&mut partial.clone(), levels, &grid.fine));
+    });
+    let pr = time_it(repeats, || {
+        std::hint::black_box(condense::recursive(&partial, levels, &grid.fine));
+    });
+    CondensationBench {
+        scene_direct_ms: scene_direct * 1e3,
+        scene_recursive_ms: scene_recursive * 1e3,
+        scene_speedup: scene_recursive / scene_direct,
+        full_l3_direct_us: full_direct * 1e6,
+        full_l3_recursive_us: full_recursive * 1e6,
+        full_l3_speedup: full_recursive / full_direct,
+        partial_direct_us: pd * 1e6,
+        partial_recursive_us: pr * 1e6,
+        partial_speedup: pr / pd,
+        partial_voxels: partial.len(),
+    }
+}

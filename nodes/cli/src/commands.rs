@@ -1,0 +1,234 @@
+//! `incise scene info` and `incise sim`.
+
+use crate::stats::Series;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use incise_fem::solver::Method;
+use incise_fem::{nifti, Scene, Simulation};
+use incise_msgs::{SceneInfo, SimReport};
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Vector3;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct InfoArgs {
+    /// Scene TOML, built-in scene name, or NIfTI label volume (.nii, .nii.gz).
+    pub input: String,
+    /// Override the number of coarsening levels.
+    #[arg(long)]
+    pub levels: Option<u32>,
+    /// Machine-readable output.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args)]
+pub struct SimArgs {
+    /// Scene TOML or built-in scene name.
+    pub scene: String,
+    /// Dynamic steps to run (ignored with --static).
+    #[arg(long, default_value_t = 100)]
+    pub steps: u64,
+    /// Solve for static equilibrium instead of stepping in time.
+    #[arg(long = "static")]
+    pub static_solve: bool,
+    /// World point (m) whose displacement to report: x,y,z.
+    #[arg(long, value_parser = parse_point, allow_hyphen_values = true)]
+    pub probe: Option<[f64; 3]>,
+    /// Override the scene's levels.
+    #[arg(long)]
+    pub levels: Option<u32>,
+    /// Override the scene's solver method.
+    #[arg(long, value_parser = parse_method)]
+    pub method: Option<Method>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|c| c.trim().parse::<f64>().map_err(|e| format!("`{c}`: {e}")))
+        .collect::<Result<_, _>>()?;
+    if v.len() != 3 || v.iter().any(|c| !c.is_finite()) {
+        return Err(format!("`{s}`: expected three finite numbers x,y,z in metres"));
+    }
+    Ok([v[0], v[1], v[2]])
+}
+
+pub fn parse_method(s: &str) -> Result<Method, String> {
+    match s {
+        "pcg-factor" => Ok(Method::PcgFactor),
+        "direct" => Ok(Method::Direct),
+        "pcg-jacobi" => Ok(Method::PcgJacobi),
+        _ => Err(format!("`{s}`: expected pcg-factor, direct or pcg-jacobi")),
+    }
+}
+
+fn is_nifti(p: &str) -> bool {
+    p.ends_with(".nii") || p.ends_with(".nii.gz")
+}
+
+/// Load a scene (file, built-in name, or bare NIfTI), applying a levels override.
+pub fn load_scene(input: &str, levels: Option<u32>) -> Result<Scene> {
+    let mut scene = if is_nifti(input) {
+        let vol = nifti::read(Path::new(input))?;
+        Scene::from_volume(vol, 3, PathBuf::from(input))
+    } else {
+        Scene::load(input)?
+    };
+    if let Some(l) = levels {
+        if l > 10 {
+            bail!("--levels {l}: expected 0 to 10");
+        }
+        scene.levels = l;
+    }
+    Ok(scene)
+}
+
+/// A progress bar on stderr (drawn only on a terminal) for grid building.
+pub fn progress_bar(label: &str) -> ProgressBar {
+    let pb = ProgressBar::new(1);
+    pb.set_style(ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed}").unwrap().progress_chars("=> "));
+    pb.set_message(label.to_string());
+    pb
+}
+
+pub fn build_simulation(scene: &Scene) -> Result<(Simulation, f64)> {
+    let pb = progress_bar("building branched grid");
+    let t = Instant::now();
+    let sim = scene.simulation(&mut |done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    })?;
+    pb.finish_and_clear();
+    Ok((sim, t.elapsed().as_secs_f64()))
+}
+
+pub fn scene_info(scene: &Scene, sim: &Simulation, build_s: f64) -> SceneInfo {
+    let g = &sim.grid;
+    SceneInfo {
+        source: scene.source.display().to_string(),
+        dims: scene.volume.dims,
+        fine_voxels: scene.volume.non_empty(),
+        labels: scene.volume.label_counts().into_iter().collect(),
+        levels: g.levels,
+        cells: g.cells.len(),
+        elements: g.elements.len(),
+        superimposed_cells: g.superimposed_cells(),
+        nodes: g.nodes(),
+        fixed_nodes: sim.fixed.iter().filter(|&&f| f).count(),
+        dofs: sim.dofs(),
+        components: g.components(),
+        mass_kg: g.mass(),
+        volume_m3: scene.volume.non_empty() as f64 * scene.volume.voxel_volume(),
+        spacing_m: scene.volume.spacing,
+        element_size_m: g.cell_size,
+        build_s,
+    }
+}
+
+pub fn info(a: InfoArgs) -> Result<()> {
+    let scene = load_scene(&a.input, a.levels)?;
+    let (sim, build_s) = build_simulation(&scene)?;
+    let info = scene_info(&scene, &sim, build_s);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&info)?);
+    } else {
+        println!("scene              {}", info.source);
+        println!("volume             {} × {} × {} voxels of {:.4} × {:.4} × {:.4} m", info.dims[0], info.dims[1], info.dims[2], info.spacing_m[0], info.spacing_m[1], info.spacing_m[2]);
+        println!("fine voxels        {}", info.fine_voxels);
+        for (l, n) in &info.labels {
+            println!("  label {l:<10} {n}");
+        }
+        println!("levels             {} (elements {:.4} × {:.4} × {:.4} m)", info.levels, info.element_size_m[0], info.element_size_m[1], info.element_size_m[2]);
+        println!("cells              {}", info.cells);
+        println!("elements           {}", info.elements);
+        println!("superimposed cells {}", info.superimposed_cells);
+        println!("nodes              {} ({} fixed)", info.nodes, info.fixed_nodes);
+        println!("dofs               {}", info.dofs);
+        println!("components         {}", info.components);
+        println!("mass               {:.6} kg", info.mass_kg);
+        println!("volume             {:.6e} m³", info.volume_m3);
+        println!("built in           {:.3} s", info.build_s);
+    }
+    Ok(())
+}
+
+pub fn sim(a: SimArgs) -> Result<()> {
+    let mut scene = load_scene(&a.scene, a.levels)?;
+    if let Some(m) = a.method {
+        scene.solver.method = m;
+    }
+    let (mut sim, build_s) = build_simulation(&scene)?;
+    let mut timings = BTreeMap::new();
+    let mut build = Series::new();
+    build.record(build_s);
+    timings.insert("build".to_string(), build.timing());
+    let (mut fem, mut solve, mut integ, mut step) = (Series::new(), Series::new(), Series::new(), Series::new());
+    let mut iterations = 0usize;
+    let mut refactorizations = 0u64;
+    let steps;
+    if a.static_solve {
+        let t = Instant::now();
+        let it = sim.solve_static(30).context("static solve")?;
+        step.record(t.elapsed().as_secs_f64());
+        iterations = it;
+        steps = 0;
+        timings.insert("static".to_string(), step.timing());
+    } else {
+        for _ in 0..a.steps {
+            let st = sim.step()?;
+            fem.record(st.fem);
+            solve.record(st.solve);
+            integ.record(st.integrate);
+            step.record(st.total());
+            iterations += st.solve_stats.iterations;
+            refactorizations += st.solve_stats.refactored as u64;
+        }
+        steps = a.steps;
+        for (k, s) in [("fem", &fem), ("solve", &solve), ("integrate", &integ), ("step", &step)] {
+            timings.insert(k.to_string(), s.timing());
+        }
+    }
+    let probe_displacement = match a.probe {
+        Some(p) => Some(sim.probe(Vector3::from(p))?),
+        None => None,
+    };
+    let report = SimReport {
+        scene: scene.source.display().to_string(),
+        steps,
+        static_solve: a.static_solve,
+        method: if a.static_solve { "direct (static)".into() } else { scene.solver.method.name().into() },
+        elements: sim.grid.elements.len(),
+        dofs: sim.dofs(),
+        max_displacement_m: sim.max_displacement(),
+        probe_m: a.probe,
+        probe_displacement_m: probe_displacement.map(|d| [d.x, d.y, d.z]),
+        kinetic_energy_j: sim.kinetic_energy(),
+        iterations_mean: if a.static_solve { iterations as f64 } else { iterations as f64 / steps.max(1) as f64 },
+        refactorizations,
+        timings,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("scene             {}", report.scene);
+        println!("elements / dofs   {} / {}", report.elements, report.dofs);
+        if report.static_solve {
+            println!("static solve      {} corotational iterations", iterations);
+        } else {
+            println!("steps             {} ({}), {:.1} solver iterations/step, {} factorisations", steps, report.method, report.iterations_mean, refactorizations);
+        }
+        println!("max displacement  {:.6e} m", report.max_displacement_m);
+        if let (Some(p), Some(d)) = (report.probe_m, report.probe_displacement_m) {
+            println!("probe {:?} m → displacement [{:.6e}, {:.6e}, {:.6e}] m", p, d[0], d[1], d[2]);
+        }
+        for (k, t) in &report.timings {
+            println!("  {k:<10} median {:.3} ms  p99 {:.3} ms", t.median_ms, t.p99_ms);
+        }
+    }
+    Ok(())
+}

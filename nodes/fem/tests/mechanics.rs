@@ -1,0 +1,196 @@
+//! Mechanics against independent values: cantilever vs Euler–Bernoulli/Timoshenko, coarse vs fine
+//! discretisation of the same mesh, patch tests, rigid rotations, Σ M = ρV, dynamics settling to
+//! the static solution, and the solver strategies agreeing.
+
+use incise_fem::grid::{BranchedGrid, Material, Materials};
+use incise_fem::solver::Method;
+use incise_fem::{phantom, Frame, Scene, Simulation, SolverParams};
+use nalgebra::{Rotation3, Vector3};
+
+fn material(e: f64, nu: f64, rho: f64) -> Materials {
+    Materials::uniform(Material { name: "m".into(), young_modulus: e, poisson_ratio: nu, density: rho })
+}
+
+/// A bar of `n` voxels (length along x) of size h, clamped at x = 0, at `levels`.
+fn cantilever(n: [usize; 3], h: f64, levels: u32, e: f64, nu: f64, rho: f64, g: f64) -> Simulation {
+    let vol = phantom::build("box", n, [h; 3]).unwrap();
+    let grid = BranchedGrid::build(&vol, levels, &material(e, nu, rho), &mut |_, _| {});
+    let fixed: Vec<bool> = (0..grid.nodes()).map(|i| grid.node_rest(i).x < 1e-12).collect();
+    let params = SolverParams { gravity: Vector3::new(0.0, 0.0, -g), ..Default::default() };
+    Simulation::new(grid, Frame::identity(), params, fixed)
+}
+
+fn tip_deflection(sim: &Simulation, len: f64, b: f64, t: f64) -> f64 {
+    -sim.probe(Vector3::new(len * (1.0 - 1e-9), b / 2.0, t / 2.0)).unwrap().z
+}
+
+#[test]
+fn cantilever_converges_to_beam_theory() {
+    // 0.16 m × 0.02 m × 0.02 m, E = 1 MPa, ν = 0, ρ = 1000, g = 0.1 m/s² (small: linear regime)
+    let (len, t, e, rho, g): (f64, f64, f64, f64, f64) = (0.16, 0.02, 1e6, 1000.0, 0.1);
+    let nu = 0.0;
+    let q = rho * g * t * t; // N/m
+    let i = t.powi(4) / 12.0;
+    let eb = q * len.powi(4) / (8.0 * e * i);
+    let gmod = e / (2.0 * (1.0 + nu));
+    let timoshenko = eb + q * len * len / (2.0 * (5.0 / 6.0) * gmod * t * t);
+    let mut errors = Vec::new();
+    for k in [1usize, 2, 4, 8] {
+        let mut sim = cantilever([8 * k, k, k], t / k as f64, 0, e, nu, rho, g);
+        sim.solve_static(20).unwrap();
+        let d = tip_deflection(&sim, len, t, t);
+        errors.push(((d - timoshenko) / timoshenko).abs());
+        eprintln!("{k} elements through the thickness: tip {d:.6e} m, EB {eb:.6e}, Timoshenko {timoshenko:.6e}, error {:.2}%", 100.0 * errors.last().unwrap());
+    }
+    for w in errors.windows(2) {
+        assert!(w[1] < w[0], "error must fall under refinement: {errors:?}");
+    }
+    assert!(*errors.last().unwrap() < 0.03, "finest mesh within 3% of beam theory: {errors:?}");
+}
+
+#[test]
+fn coarse_level_over_full_cells_equals_the_fine_discretisation_of_the_coarse_mesh() {
+    // level 1 over 32×4×4 voxels of h  ==  level 0 over 16×2×2 voxels of 2h  (paper eq. 2)
+    // and level 2 over 64×8×8 voxels of h/2 gives the same mesh again.
+    let runs = [([16, 2, 2], 0.01, 0), ([32, 4, 4], 0.005, 1), ([64, 8, 8], 0.0025, 2)];
+    let mut tips = Vec::new();
+    let mut states = Vec::new();
+    for (n, h, l) in runs {
+        let mut sim = cantilever(n, h, l, 2e5, 0.3, 1000.0, 1.0);
+        assert_eq!(sim.grid.elements.len(), 64);
+        sim.solve_static(20).unwrap();
+        tips.push(tip_deflection(&sim, 0.16, 0.02, 0.02));
+        let mut nodes: Vec<(Vector3<f64>, Vector3<f64>)> = (0..sim.grid.nodes()).map(|i| (sim.rest[i], sim.displacement(i))).collect();
+        nodes.sort_by(|a, b| a.0.iter().zip(b.0.iter()).map(|(x, y)| x.total_cmp(y)).find(|o| o.is_ne()).unwrap_or(std::cmp::Ordering::Equal));
+        states.push(nodes);
+    }
+    let scale = tips[0].abs();
+    for s in &states[1..] {
+        for ((xa, ua), (xb, ub)) in states[0].iter().zip(s) {
+            assert!((xa - xb).norm() < 1e-12);
+            assert!((ua - ub).norm() <= 1e-9 * scale, "{ua} vs {ub}");
+        }
+    }
+}
+
+#[test]
+fn patch_test_affine_displacement_is_reproduced_inside() {
+    // a ball at level 1 (partial elements at its surface); every node not surrounded by eight
+    // full elements gets the affine displacement; the rest must follow it exactly.
+    let vol = phantom::build("sphere", [24, 24, 24], [0.004; 3]).unwrap();
+    let grid = BranchedGrid::build(&vol, 1, &material(1e4, 0.35, 1000.0), &mut |_, _| {});
+    let full = 8usize;
+    let mut full_count = vec![0usize; grid.nodes()];
+    for el in &grid.elements {
+        if el.voxels.len() == full {
+            for &n in &el.nodes {
+                full_count[n as usize] += 1;
+            }
+        }
+    }
+    let prescribed: Vec<bool> = full_count.iter().map(|&c| c < 8).collect();
+    let free = prescribed.iter().filter(|&&p| !p).count();
+    assert!(free > 50, "enough interior nodes ({free})");
+    let a = nalgebra::Matrix3::new(2e-4, 5e-5, -3e-5, 5e-5, -1e-4, 4e-5, -3e-5, 4e-5, 3e-4); // symmetric: no rotation
+    let b = Vector3::new(1e-5, -2e-5, 3e-5);
+    let params = SolverParams { gravity: Vector3::zeros(), ..Default::default() };
+    let mut sim = Simulation::new(grid, Frame::identity(), params, prescribed.clone());
+    for n in 0..sim.x.len() {
+        if prescribed[n] {
+            sim.x[n] = sim.rest[n] + a * sim.rest[n] + b;
+        }
+    }
+    sim.solve_static(10).unwrap();
+    let mut worst: f64 = 0.0;
+    for n in 0..sim.x.len() {
+        let expect = a * sim.rest[n] + b;
+        worst = worst.max((sim.displacement(n) - expect).norm() / expect.norm());
+    }
+    assert!(worst < 1e-9, "affine field reproduced: worst relative error {worst:e}");
+}
+
+#[test]
+fn rigid_rotation_gives_zero_corotational_force() {
+    let scene = Scene::load("liver").unwrap();
+    let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
+    // reference force scale: a 1% stretch
+    for n in 0..sim.x.len() {
+        sim.x[n] = sim.rest[n] * 1.01;
+    }
+    let stretch: f64 = sim.elastic_forces().iter().map(|f| f.norm()).fold(0.0, f64::max);
+    assert!(stretch > 0.0);
+    for (axis, angle) in [(Vector3::x(), 0.4), (Vector3::new(1.0, 2.0, -0.5), 1.3), (Vector3::z(), 3.0)] {
+        let q = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
+        let t = Vector3::new(0.3, -1.0, 2.0);
+        let mut s2 = Simulation::new(sim.grid.clone(), Frame::identity(), sim.params.clone(), sim.fixed.clone());
+        for n in 0..s2.x.len() {
+            s2.x[n] = q * s2.rest[n] + t;
+        }
+        let worst: f64 = s2.elastic_forces().iter().map(|f| f.norm()).fold(0.0, f64::max);
+        assert!(worst < 1e-9 * stretch, "rotation by {angle} rad: force {worst:e} vs 1% stretch {stretch:e}");
+    }
+}
+
+#[test]
+fn mass_is_rho_v_per_element_and_globally() {
+    for name in ["liver", "breast", "u-tube", "sphere"] {
+        let scene = Scene::load(name).unwrap();
+        let grid = scene.build_grid(&mut |_, _| {});
+        let vv = scene.volume.voxel_volume();
+        let rho = |label: u32| scene.materials.list[scene.materials.of_label(label) as usize].density;
+        let mut total = 0.0;
+        for el in &grid.elements {
+            let expect: f64 = el.voxels.iter().map(|&g| rho(scene.volume.labels[g as usize]) * vv).sum();
+            let got = el.matrices.total_mass();
+            assert!((got - expect).abs() <= 1e-12 * expect, "{name}: element mass {got} vs ρV {expect}");
+            total += expect;
+        }
+        let counted: f64 = scene.volume.label_counts().iter().map(|(&l, &c)| rho(l) * vv * c as f64).sum();
+        assert!((grid.mass() - counted).abs() <= 1e-10 * counted, "{name}: {} vs {counted}", grid.mass());
+        assert!((total - counted).abs() <= 1e-10 * counted);
+    }
+}
+
+#[test]
+fn damped_dynamics_settle_to_the_static_solution() {
+    let mut stat = cantilever([16, 2, 2], 0.01, 0, 2e5, 0.3, 1000.0, 1.0);
+    stat.solve_static(20).unwrap();
+    let target = tip_deflection(&stat, 0.16, 0.02, 0.02);
+    let mut dynm = cantilever([16, 2, 2], 0.01, 0, 2e5, 0.3, 1000.0, 1.0);
+    dynm.params.rayleigh_mass = 5.0;
+    dynm.params.dt = 0.01;
+    for _ in 0..600 {
+        dynm.step().unwrap();
+    }
+    let got = tip_deflection(&dynm, 0.16, 0.02, 0.02);
+    assert!(((got - target) / target).abs() < 1e-3, "dynamic rest {got:e} vs static {target:e}");
+    assert!(dynm.kinetic_energy() < 1e-9);
+}
+
+#[test]
+fn solver_strategies_agree() {
+    let mut runs = Vec::new();
+    for m in [Method::Direct, Method::PcgFactor, Method::PcgJacobi] {
+        let mut scene = Scene::load("sphere").unwrap();
+        scene.solver.method = m;
+        scene.solver.tolerance = 1e-12;
+        let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
+        for _ in 0..40 {
+            sim.step().unwrap();
+        }
+        runs.push(sim.x.clone());
+    }
+    let scale = 1e-3;
+    for r in &runs[1..] {
+        let diff = r.iter().zip(&runs[0]).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
+        assert!(diff < 1e-8 * scale, "methods differ by {diff:e} m");
+    }
+}
+
+#[test]
+fn anisotropic_voxels_make_box_elements() {
+    let scene = Scene::load("breast").unwrap();
+    let grid = scene.build_grid(&mut |_, _| {});
+    assert_eq!(grid.cell_size, [0.0015 * 8.0, 0.0015 * 8.0, 0.004 * 8.0]);
+    assert_eq!(grid.voxel, [0.0015, 0.0015, 0.004]);
+}
