@@ -27,32 +27,19 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
     } else {
         Box::new(raw)
     };
+    let corrupt = |e: std::io::Error| NiftiError::NotNifti { path: p(), why: format!("gzip stream is corrupt: {e}") };
     let mut head = vec![0u8; 352];
-    let got = read_up_to(&mut reader, &mut head).map_err(|e| NiftiError::NotNifti {
-        path: p(),
-        why: format!("gzip stream is corrupt: {e}"),
-    })?;
-    if got < HEADER {
-        return Err(NiftiError::NotNifti {
-            path: p(),
-            why: format!("{got} bytes, shorter than the 348-byte NIfTI-1 header"),
-        });
+    let got = read_up_to(&mut reader, &mut head).map_err(corrupt)?;
+    // A corrupt gzip stream may decode to garbage before its CRC fails: on any error below,
+    // decode on (bounded) to tell corruption apart from a bad header.
+    let header_result = check_header(path, &head, got);
+    if let Err(e) = header_result {
+        if gz {
+            std::io::copy(&mut (&mut reader).take(1 << 26), &mut std::io::sink()).map_err(corrupt)?;
+        }
+        return Err(e);
     }
-    let little = i32::from_le_bytes(head[0..4].try_into().unwrap()) == 348;
-    let big = i32::from_be_bytes(head[0..4].try_into().unwrap()) == 348;
-    if !little && !big {
-        return Err(NiftiError::NotNifti { path: p(), why: "sizeof_hdr is not 348".into() });
-    }
-    let magic = &head[344..348];
-    if magic == b"ni1\0" {
-        return Err(NiftiError::NotNifti {
-            path: p(),
-            why: "this is the header of a .hdr/.img pair; convert it to a single .nii file".into(),
-        });
-    }
-    if magic != b"n+1\0" {
-        return Err(NiftiError::NotNifti { path: p(), why: format!("magic is {magic:?}, expected \"n+1\\0\"") });
-    }
+    let little = header_result.unwrap();
     let hdr = nifti::NiftiHeader::from_reader(&head[..HEADER])
         .map_err(|e| NiftiError::NotNifti { path: p(), why: e.to_string() })?;
     let field = |field: &'static str, why: String| NiftiError::Header { path: p(), field, why };
@@ -113,11 +100,12 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
     let want = offset + expected;
     if data.len() < want {
         let mut rest = Vec::new();
-        reader
-            .take((want - data.len()) as u64)
-            .read_to_end(&mut rest)
-            .map_err(|e| NiftiError::NotNifti { path: p(), why: format!("gzip stream is corrupt: {e}") })?;
+        (&mut reader).take((want - data.len()) as u64).read_to_end(&mut rest).map_err(corrupt)?;
         data.extend_from_slice(&rest);
+    }
+    if gz && data.len() >= want {
+        // reach the end of the stream so that its CRC is checked (bounded)
+        std::io::copy(&mut (&mut reader).take(1 << 26), &mut std::io::sink()).map_err(corrupt)?;
     }
     if data.len() < want {
         return Err(NiftiError::Truncated { path: p(), offset, expected, found: data.len().saturating_sub(offset) });
@@ -161,6 +149,33 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
         vol.labels[idx] = r as u32;
     }
     Ok(vol)
+}
+
+/// Size and magic of the fixed header; returns whether it is little-endian.
+fn check_header(path: &Path, head: &[u8], got: usize) -> Result<bool, NiftiError> {
+    let p = || PathBuf::from(path);
+    if got < HEADER {
+        return Err(NiftiError::NotNifti {
+            path: p(),
+            why: format!("{got} bytes, shorter than the 348-byte NIfTI-1 header"),
+        });
+    }
+    let little = i32::from_le_bytes(head[0..4].try_into().unwrap()) == 348;
+    let big = i32::from_be_bytes(head[0..4].try_into().unwrap()) == 348;
+    if !little && !big {
+        return Err(NiftiError::NotNifti { path: p(), why: "sizeof_hdr is not 348".into() });
+    }
+    let magic = &head[344..348];
+    if magic == b"ni1\0" {
+        return Err(NiftiError::NotNifti {
+            path: p(),
+            why: "this is the header of a .hdr/.img pair; convert it to a single .nii file".into(),
+        });
+    }
+    if magic != b"n+1\0" {
+        return Err(NiftiError::NotNifti { path: p(), why: format!("magic is {magic:?}, expected \"n+1\\0\"") });
+    }
+    Ok(little)
 }
 
 fn read_up_to(r: &mut dyn Read, buf: &mut [u8]) -> std::io::Result<usize> {
