@@ -140,7 +140,19 @@ mod tests {
             build_s: 0.0,
         };
         let v: serde_json::Value = serde_json::to_value(&info).unwrap();
-        for k in ["fine_voxels", "labels", "levels", "cells", "elements", "superimposed_cells", "nodes", "dofs", "mass_kg", "volume_m3", "spacing_m"] {
+        for k in [
+            "fine_voxels",
+            "labels",
+            "levels",
+            "cells",
+            "elements",
+            "superimposed_cells",
+            "nodes",
+            "dofs",
+            "mass_kg",
+            "volume_m3",
+            "spacing_m",
+        ] {
             assert!(v.get(k).is_some(), "missing {k}");
         }
         assert_eq!(v["labels"]["1"], 6);

@@ -49,7 +49,8 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
     }
     let (mut sim, _) = build_simulation(&scene)?;
     let dt = sim.params.dt;
-    let (mut fem, mut solve, mut integ, mut step) = (Series::new(), Series::new(), Series::new(), Series::new());
+    let (mut fem, mut solve, mut integ, mut step) =
+        (Series::new(), Series::new(), Series::new(), Series::new());
     let mut iterations = 0usize;
     let mut refac = 0u64;
     // warm-up (first factorisation, caches), not recorded
@@ -97,22 +98,49 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("scene      {} ({} voxels, {} elements, {} dofs)", report.scene, report.fine_voxels, report.elements, report.dofs);
+        println!(
+            "scene      {} ({} voxels, {} elements, {} dofs)",
+            report.scene, report.fine_voxels, report.elements, report.dofs
+        );
         println!("machine    {}", report.machine);
-        println!("method     {} — {:.2} iterations/step, {} factorisations in {} steps", report.method, report.iterations_mean, report.refactorizations, report.steps);
+        println!(
+            "method     {} — {:.2} iterations/step, {} factorisations in {} steps",
+            report.method, report.iterations_mean, report.refactorizations, report.steps
+        );
         println!("load       {}", report.excitation);
-        println!("{:<10} {:>10} {:>10} {:>10} {:>8}", "phase", "median ms", "p99 ms", "max ms", "share");
+        println!(
+            "{:<10} {:>10} {:>10} {:>10} {:>8}",
+            "phase", "median ms", "p99 ms", "max ms", "share"
+        );
         let total = report.step.mean_ms;
         for (k, t) in &report.phases {
-            println!("{k:<10} {:>10.3} {:>10.3} {:>10.3} {:>7.1}%", t.median_ms, t.p99_ms, t.max_ms, 100.0 * t.mean_ms / total);
+            println!(
+                "{k:<10} {:>10.3} {:>10.3} {:>10.3} {:>7.1}%",
+                t.median_ms,
+                t.p99_ms,
+                t.max_ms,
+                100.0 * t.mean_ms / total
+            );
         }
-        println!("{:<10} {:>10.3} {:>10.3} {:>10.3}", "step", report.step.median_ms, report.step.p99_ms, report.step.max_ms);
+        println!(
+            "{:<10} {:>10.3} {:>10.3} {:>10.3}",
+            "step", report.step.median_ms, report.step.p99_ms, report.step.max_ms
+        );
         println!("steps/s    {:.0} (median)", report.steps_per_s_median);
         let c = &report.condensation;
         println!("condensation, direct vs recursive (same run):");
-        println!("  whole scene      {:.3} ms vs {:.3} ms  ({:.1}×)", c.scene_direct_ms, c.scene_recursive_ms, c.scene_speedup);
-        println!("  full L=3 element {:.1} µs vs {:.1} µs  ({:.1}×)", c.full_l3_direct_us, c.full_l3_recursive_us, c.full_l3_speedup);
-        println!("  partial element  {:.1} µs vs {:.1} µs  ({:.1}×, {} voxels)", c.partial_direct_us, c.partial_recursive_us, c.partial_speedup, c.partial_voxels);
+        println!(
+            "  whole scene      {:.3} ms vs {:.3} ms  ({:.1}×)",
+            c.scene_direct_ms, c.scene_recursive_ms, c.scene_speedup
+        );
+        println!(
+            "  full L=3 element {:.1} µs vs {:.1} µs  ({:.1}×)",
+            c.full_l3_direct_us, c.full_l3_recursive_us, c.full_l3_speedup
+        );
+        println!(
+            "  partial element  {:.1} µs vs {:.1} µs  ({:.1}×, {} voxels)",
+            c.partial_direct_us, c.partial_recursive_us, c.partial_speedup, c.partial_voxels
+        );
     }
     Ok(())
 }
@@ -131,7 +159,9 @@ fn time_it<F: FnMut()>(repeats: usize, mut f: F) -> f64 {
 
 fn condensation_bench(grid: &incise_fem::BranchedGrid, repeats: usize) -> CondensationBench {
     let levels = grid.levels;
-    let all: Vec<Vec<CellVoxel>> = (0..grid.elements.len()).map(|e| grid.cell_voxels(e)).collect();
+    let all: Vec<Vec<CellVoxel>> = (0..grid.elements.len())
+        .map(|e| grid.cell_voxels(e))
+        .collect();
     let scene_direct = time_it(repeats, || {
         for v in &all {
             std::hint::black_box(condense::direct(&mut v.clone(), levels, &grid.fine));
@@ -142,7 +172,12 @@ fn condensation_bench(grid: &incise_fem::BranchedGrid, repeats: usize) -> Conden
             std::hint::black_box(condense::recursive(v, levels, &grid.fine));
         }
     });
-    let full: Vec<CellVoxel> = (0..512).map(|m| CellVoxel { material: 0, morton: m }).collect();
+    let full: Vec<CellVoxel> = (0..512)
+        .map(|m| CellVoxel {
+            material: 0,
+            morton: m,
+        })
+        .collect();
     let full_direct = time_it(repeats * 4, || {
         std::hint::black_box(condense::direct(&mut full.clone(), 3, &grid.fine));
     });
@@ -150,21 +185,29 @@ fn condensation_bench(grid: &incise_fem::BranchedGrid, repeats: usize) -> Conden
         std::hint::black_box(condense::recursive(&full, 3, &grid.fine));
     });
     let s3 = 1usize << (3 * levels);
-    let partial = all.iter().filter(|v| v.len() < s3).max_by_key(|v| v.len()).cloned().unwrap_or_else(|| {
-        // no partial element in the scene: the octant of a ball centred on a cell corner
-        let s = 1u32 << levels;
-        let mut v = Vec::new();
-        for z in 0..s {
-            for y in 0..s {
-                for x in 0..s {
-                    if (x * x + y * y + z * z) as f64 <= (s * s) as f64 {
-                        v.push(CellVoxel { material: 0, morton: morton::encode3(x, y, z) });
+    let partial = all
+        .iter()
+        .filter(|v| v.len() < s3)
+        .max_by_key(|v| v.len())
+        .cloned()
+        .unwrap_or_else(|| {
+            // no partial element in the scene: the octant of a ball centred on a cell corner
+            let s = 1u32 << levels;
+            let mut v = Vec::new();
+            for z in 0..s {
+                for y in 0..s {
+                    for x in 0..s {
+                        if (x * x + y * y + z * z) as f64 <= (s * s) as f64 {
+                            v.push(CellVoxel {
+                                material: 0,
+                                morton: morton::encode3(x, y, z),
+                            });
+                        }
                     }
                 }
             }
-        }
-        v
-    });
+            v
+        });
     let pd = time_it(repeats * 4, || {
         std::hint::black_box(condense::direct(&mut partial.clone(), levels, &grid.fine));
     });

@@ -12,6 +12,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// The scene a bare `incise sim` runs.
+pub const DEFAULT_SCENE: &str = "liver";
+
 #[derive(Args)]
 pub struct InfoArgs {
     /// Scene TOML, built-in scene name, or NIfTI label volume (.nii, .nii.gz).
@@ -27,6 +30,7 @@ pub struct InfoArgs {
 #[derive(Args)]
 pub struct SimArgs {
     /// Scene TOML or built-in scene name.
+    #[arg(default_value = DEFAULT_SCENE)]
     pub scene: String,
     /// Dynamic steps to run (ignored with --static).
     #[arg(long, default_value_t = 100)]
@@ -53,7 +57,9 @@ pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
         .map(|c| c.trim().parse::<f64>().map_err(|e| format!("`{c}`: {e}")))
         .collect::<Result<_, _>>()?;
     if v.len() != 3 || v.iter().any(|c| !c.is_finite()) {
-        return Err(format!("`{s}`: expected three finite numbers x,y,z in metres"));
+        return Err(format!(
+            "`{s}`: expected three finite numbers x,y,z in metres"
+        ));
     }
     Ok([v[0], v[1], v[2]])
 }
@@ -91,7 +97,11 @@ pub fn load_scene(input: &str, levels: Option<u32>) -> Result<Scene> {
 /// A progress bar on stderr (drawn only on a terminal) for grid building.
 pub fn progress_bar(label: &str) -> ProgressBar {
     let pb = ProgressBar::new(1);
-    pb.set_style(ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed}").unwrap().progress_chars("=> "));
+    pb.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed}")
+            .unwrap()
+            .progress_chars("=> "),
+    );
     pb.set_message(label.to_string());
     pb
 }
@@ -138,16 +148,30 @@ pub fn info(a: InfoArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&info)?);
     } else {
         println!("scene              {}", info.source);
-        println!("volume             {} × {} × {} voxels of {:.4} × {:.4} × {:.4} m", info.dims[0], info.dims[1], info.dims[2], info.spacing_m[0], info.spacing_m[1], info.spacing_m[2]);
+        println!(
+            "volume             {} × {} × {} voxels of {:.4} × {:.4} × {:.4} m",
+            info.dims[0],
+            info.dims[1],
+            info.dims[2],
+            info.spacing_m[0],
+            info.spacing_m[1],
+            info.spacing_m[2]
+        );
         println!("fine voxels        {}", info.fine_voxels);
         for (l, n) in &info.labels {
             println!("  label {l:<10} {n}");
         }
-        println!("levels             {} (elements {:.4} × {:.4} × {:.4} m)", info.levels, info.element_size_m[0], info.element_size_m[1], info.element_size_m[2]);
+        println!(
+            "levels             {} (elements {:.4} × {:.4} × {:.4} m)",
+            info.levels, info.element_size_m[0], info.element_size_m[1], info.element_size_m[2]
+        );
         println!("cells              {}", info.cells);
         println!("elements           {}", info.elements);
         println!("superimposed cells {}", info.superimposed_cells);
-        println!("nodes              {} ({} fixed)", info.nodes, info.fixed_nodes);
+        println!(
+            "nodes              {} ({} fixed)",
+            info.nodes, info.fixed_nodes
+        );
         println!("dofs               {}", info.dofs);
         println!("components         {}", info.components);
         println!("mass               {:.6} kg", info.mass_kg);
@@ -167,7 +191,8 @@ pub fn sim(a: SimArgs) -> Result<()> {
     let mut build = Series::new();
     build.record(build_s);
     timings.insert("build".to_string(), build.timing());
-    let (mut fem, mut solve, mut integ, mut step) = (Series::new(), Series::new(), Series::new(), Series::new());
+    let (mut fem, mut solve, mut integ, mut step) =
+        (Series::new(), Series::new(), Series::new(), Series::new());
     let mut iterations = 0usize;
     let mut refactorizations = 0u64;
     let steps;
@@ -189,7 +214,12 @@ pub fn sim(a: SimArgs) -> Result<()> {
             refactorizations += st.solve_stats.refactored as u64;
         }
         steps = a.steps;
-        for (k, s) in [("fem", &fem), ("solve", &solve), ("integrate", &integ), ("step", &step)] {
+        for (k, s) in [
+            ("fem", &fem),
+            ("solve", &solve),
+            ("integrate", &integ),
+            ("step", &step),
+        ] {
             timings.insert(k.to_string(), s.timing());
         }
     }
@@ -201,14 +231,22 @@ pub fn sim(a: SimArgs) -> Result<()> {
         scene: scene.source.display().to_string(),
         steps,
         static_solve: a.static_solve,
-        method: if a.static_solve { "direct (static)".into() } else { scene.solver.method.name().into() },
+        method: if a.static_solve {
+            "direct (static)".into()
+        } else {
+            scene.solver.method.name().into()
+        },
         elements: sim.grid.elements.len(),
         dofs: sim.dofs(),
         max_displacement_m: sim.max_displacement(),
         probe_m: a.probe,
         probe_displacement_m: probe_displacement.map(|d| [d.x, d.y, d.z]),
         kinetic_energy_j: sim.kinetic_energy(),
-        iterations_mean: if a.static_solve { iterations as f64 } else { iterations as f64 / steps.max(1) as f64 },
+        iterations_mean: if a.static_solve {
+            iterations as f64
+        } else {
+            iterations as f64 / steps.max(1) as f64
+        },
         refactorizations,
         timings,
     };
@@ -220,14 +258,23 @@ pub fn sim(a: SimArgs) -> Result<()> {
         if report.static_solve {
             println!("static solve      {} corotational iterations", iterations);
         } else {
-            println!("steps             {} ({}), {:.1} solver iterations/step, {} factorisations", steps, report.method, report.iterations_mean, refactorizations);
+            println!(
+                "steps             {} ({}), {:.1} solver iterations/step, {} factorisations",
+                steps, report.method, report.iterations_mean, refactorizations
+            );
         }
         println!("max displacement  {:.6e} m", report.max_displacement_m);
         if let (Some(p), Some(d)) = (report.probe_m, report.probe_displacement_m) {
-            println!("probe {:?} m → displacement [{:.6e}, {:.6e}, {:.6e}] m", p, d[0], d[1], d[2]);
+            println!(
+                "probe {:?} m → displacement [{:.6e}, {:.6e}, {:.6e}] m",
+                p, d[0], d[1], d[2]
+            );
         }
         for (k, t) in &report.timings {
-            println!("  {k:<10} median {:.3} ms  p99 {:.3} ms", t.median_ms, t.p99_ms);
+            println!(
+                "  {k:<10} median {:.3} ms  p99 {:.3} ms",
+                t.median_ms, t.p99_ms
+            );
         }
     }
     Ok(())

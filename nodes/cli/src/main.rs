@@ -9,7 +9,11 @@ use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "incise", version, about = "Interactive cutting of deformable bodies from volumetric images (Jeřábková et al. 2010)")]
+#[command(
+    name = "incise",
+    version,
+    about = "Interactive cutting of deformable bodies from volumetric images (Jeřábková et al. 2010)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -46,13 +50,19 @@ enum BenchCommand {
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Scene { command: SceneCommand::Info(a) } => commands::info(a),
+        Command::Scene {
+            command: SceneCommand::Info(a),
+        } => commands::info(a),
         Command::Sim(a) => commands::sim(a),
-        Command::Bench { command: BenchCommand::Sim(a) } => bench::sim(a),
+        Command::Bench {
+            command: BenchCommand::Sim(a),
+        } => bench::sim(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -10,7 +10,10 @@ pub struct Series {
 
 impl Series {
     pub fn new() -> Self {
-        Self { h: Histogram::new_with_bounds(1, 3_600_000_000_000, 3).expect("valid bounds"), sum: 0.0 }
+        Self {
+            h: Histogram::new_with_bounds(1, 3_600_000_000_000, 3).expect("valid bounds"),
+            sum: 0.0,
+        }
     }
     /// Record a duration in seconds.
     pub fn record(&mut self, seconds: f64) {
@@ -26,7 +29,11 @@ impl Series {
             p90_ms: ms(0.9),
             p99_ms: ms(0.99),
             max_ms: self.h.max() as f64 * 1e-6,
-            mean_ms: if n > 0 { self.sum * 1e3 / n as f64 } else { 0.0 },
+            mean_ms: if n > 0 {
+                self.sum * 1e3 / n as f64
+            } else {
+                0.0
+            },
             samples: n,
         }
     }
@@ -36,8 +43,18 @@ impl Series {
 pub fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
         .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    format!("{cpu} ({cores} cores visible), {} {}", std::env::consts::OS, std::env::consts::ARCH)
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    format!(
+        "{cpu} ({cores} cores visible), {} {}",
+        std::env::consts::OS,
+        std::env::consts::ARCH
+    )
 }

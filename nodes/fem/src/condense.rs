@@ -31,7 +31,10 @@ pub struct Condensed {
 
 impl Condensed {
     pub fn zero() -> Self {
-        Self { k: Mat24::zeros(), m: Mat24::zeros() }
+        Self {
+            k: Mat24::zeros(),
+            m: Mat24::zeros(),
+        }
     }
     /// Σ of the mass matrix over one displacement component = the element's mass (kg).
     pub fn total_mass(&self) -> f64 {
@@ -62,17 +65,26 @@ pub fn direct(voxels: &mut [CellVoxel], levels: u32, mats: &[FineMatrices]) -> C
     let mut indices = Vec::with_capacity(voxels.len());
     while start < voxels.len() {
         let mat = voxels[start].material;
-        let end = start + voxels[start..].iter().take_while(|v| v.material == mat).count();
+        let end = start
+            + voxels[start..]
+                .iter()
+                .take_while(|v| v.material == mat)
+                .count();
         indices.clear();
         indices.extend(voxels[start..end].iter().map(|v| v.morton));
         let fm = &mats[mat as usize];
         for node in morton::full_nodes(&indices, 3, levels) {
             let l = node.level;
             let p = morton::decode3(node.start);
-            let off = [(p[0] >> l) as usize, (p[1] >> l) as usize, (p[2] >> l) as usize];
+            let off = [
+                (p[0] >> l) as usize,
+                (p[1] >> l) as usize,
+                (p[2] >> l) as usize,
+            ];
             let w = hex::interpolation(off, 1 << (levels - l));
             hex::condense_into(&mut out.k, &fm.k0, &w, (1u64 << l) as f64); // eq. (2)
-            hex::condense_into(&mut out.m, &fm.m0, &w, (1u64 << (3 * l)) as f64); // eq. (3)
+            hex::condense_into(&mut out.m, &fm.m0, &w, (1u64 << (3 * l)) as f64);
+            // eq. (3)
         }
         start = end;
     }
@@ -90,7 +102,8 @@ pub fn recursive(voxels: &[CellVoxel], levels: u32, mats: &[FineMatrices]) -> Co
         e.k += fm.k0;
         e.m += fm.m0;
     }
-    let child_w: [[[f64; 8]; 8]; 8] = std::array::from_fn(|i| hex::interpolation(hex::corner(i), 2));
+    let child_w: [[[f64; 8]; 8]; 8] =
+        std::array::from_fn(|i| hex::interpolation(hex::corner(i), 2));
     for _ in 0..levels {
         let mut next: BTreeMap<u64, Condensed> = BTreeMap::new();
         for (idx, c) in &current {
@@ -106,7 +119,13 @@ pub fn recursive(voxels: &[CellVoxel], levels: u32, mats: &[FineMatrices]) -> Co
 
 /// Add (`sign = 1`) or subtract (`sign = −1`, paper eq. 5) one fine voxel's contribution
 /// H_(L)ᵀ A₀ H_(L) to a coarse element.
-pub fn apply_voxel(c: &mut Condensed, voxel: CellVoxel, levels: u32, mats: &[FineMatrices], sign: f64) {
+pub fn apply_voxel(
+    c: &mut Condensed,
+    voxel: CellVoxel,
+    levels: u32,
+    mats: &[FineMatrices],
+    sign: f64,
+) {
     let p = morton::decode3(voxel.morton);
     let w = hex::interpolation([p[0] as usize, p[1] as usize, p[2] as usize], 1 << levels);
     let fm = &mats[voxel.material as usize];
@@ -167,8 +186,12 @@ mod tests {
     #[test]
     fn removing_a_voxel_equals_condensing_without_it() {
         let m = mats();
-        let mut vox: Vec<CellVoxel> =
-            (0..64).map(|i| CellVoxel { material: (i % 2) as u16, morton: i }).collect();
+        let mut vox: Vec<CellVoxel> = (0..64)
+            .map(|i| CellVoxel {
+                material: (i % 2) as u16,
+                morton: i,
+            })
+            .collect();
         let mut full = direct(&mut vox.clone(), 2, &m);
         let gone = vox.remove(37);
         remove_voxel(&mut full, gone, 2, &m);
@@ -180,7 +203,12 @@ mod tests {
     #[test]
     fn full_cell_is_two_to_the_l_k0() {
         let m = mats();
-        let mut vox: Vec<CellVoxel> = (0..512).map(|i| CellVoxel { material: 0, morton: i }).collect();
+        let mut vox: Vec<CellVoxel> = (0..512)
+            .map(|i| CellVoxel {
+                material: 0,
+                morton: i,
+            })
+            .collect();
         let d = direct(&mut vox, 3, &m);
         assert!(rel(&d.k, &(m[0].k0 * 8.0)) < 1e-12);
         assert!(rel(&d.m, &(m[0].m0 * 512.0)) < 1e-12);

@@ -16,15 +16,33 @@ pub enum VolumeError {
 #[derive(Debug, Error)]
 pub enum NiftiError {
     #[error("{path}: cannot read: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: not a NIfTI-1 file: {why}")]
     NotNifti { path: PathBuf, why: String },
     #[error("{path}: header field `{field}`: {why}")]
-    Header { path: PathBuf, field: &'static str, why: String },
+    Header {
+        path: PathBuf,
+        field: &'static str,
+        why: String,
+    },
     #[error("{path}: truncated: the header promises {expected} bytes of voxel data at offset {offset}, the file has {found}")]
-    Truncated { path: PathBuf, offset: usize, expected: usize, found: usize },
+    Truncated {
+        path: PathBuf,
+        offset: usize,
+        expected: usize,
+        found: usize,
+    },
     #[error("{path}: voxel ({i}, {j}, {k}) holds {value}, which is not a label (labels are integers ≥ 0)")]
-    NotALabel { path: PathBuf, i: usize, j: usize, k: usize, value: f64 },
+    NotALabel {
+        path: PathBuf,
+        i: usize,
+        j: usize,
+        k: usize,
+        value: f64,
+    },
     #[error("{path}: {source}")]
     Volume { path: PathBuf, source: VolumeError },
 }
@@ -32,11 +50,19 @@ pub enum NiftiError {
 #[derive(Debug, Error)]
 pub enum SceneError {
     #[error("{path}: cannot read: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: {message}")]
     Parse { path: PathBuf, message: String },
     #[error("{path}:{line}: `{field}`: {why}")]
-    Field { path: PathBuf, line: usize, field: String, why: String },
+    Field {
+        path: PathBuf,
+        line: usize,
+        field: String,
+        why: String,
+    },
     #[error(transparent)]
     Nifti(#[from] NiftiError),
     #[error("{path}: [volume]: {source}")]

@@ -31,7 +31,12 @@ pub struct Material {
 impl Material {
     /// Soft tissue when nothing else is known (E = 5 kPa, ν = 0.45, ρ = 1000 kg/m³).
     pub fn default_tissue() -> Self {
-        Self { name: "default".into(), young_modulus: 5e3, poisson_ratio: 0.45, density: 1000.0 }
+        Self {
+            name: "default".into(),
+            young_modulus: 5e3,
+            poisson_ratio: 0.45,
+            density: 1000.0,
+        }
     }
 }
 
@@ -45,7 +50,11 @@ pub struct Materials {
 
 impl Materials {
     pub fn uniform(m: Material) -> Self {
-        Self { list: vec![m], by_label: BTreeMap::new(), default: 0 }
+        Self {
+            list: vec![m],
+            by_label: BTreeMap::new(),
+            default: 0,
+        }
     }
     #[inline]
     pub fn of_label(&self, label: u32) -> u16 {
@@ -94,10 +103,19 @@ pub struct BranchedGrid {
 
 impl BranchedGrid {
     /// Build the grid. `progress(done, total)` is called as cells are processed.
-    pub fn build(vol: &LabelVolume, levels: u32, materials: &Materials, progress: &mut dyn FnMut(usize, usize)) -> Self {
+    pub fn build(
+        vol: &LabelVolume,
+        levels: u32,
+        materials: &Materials,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Self {
         let s = 1usize << levels;
         let dims = vol.dims;
-        let cell_dims = [dims[0].div_ceil(s), dims[1].div_ceil(s), dims[2].div_ceil(s)];
+        let cell_dims = [
+            dims[0].div_ceil(s),
+            dims[1].div_ceil(s),
+            dims[2].div_ceil(s),
+        ];
         let fine: Vec<FineMatrices> = materials
             .list
             .iter()
@@ -108,7 +126,9 @@ impl BranchedGrid {
         let mut elements: Vec<Element> = Vec::new();
         let mut cells: HashMap<usize, Vec<u32>> = HashMap::new();
         let total = cell_dims[0] * cell_dims[1] * cell_dims[2];
-        let mut local = vec![NONE; s * s * s];
+        // per-cell scratch, clipped to the volume so that many levels over a small volume stay small
+        let ext = [s.min(dims[0]), s.min(dims[1]), s.min(dims[2])];
+        let mut local = vec![NONE; ext[0] * ext[1] * ext[2]];
         let mut stack = Vec::new();
         let mut done = 0;
         // 1. components per cell (flood fill, 6-connectivity restricted to the cell)
@@ -117,9 +137,15 @@ impl BranchedGrid {
                 for cx in 0..cell_dims[0] {
                     let c = [cx, cy, cz];
                     let lo = [cx * s, cy * s, cz * s];
-                    let hi = [(lo[0] + s).min(dims[0]), (lo[1] + s).min(dims[1]), (lo[2] + s).min(dims[2])];
+                    let hi = [
+                        (lo[0] + s).min(dims[0]),
+                        (lo[1] + s).min(dims[1]),
+                        (lo[2] + s).min(dims[2]),
+                    ];
                     local.fill(NONE);
-                    let lidx = |p: [usize; 3]| (p[0] - lo[0]) + s * ((p[1] - lo[1]) + s * (p[2] - lo[2]));
+                    let lidx = |p: [usize; 3]| {
+                        (p[0] - lo[0]) + ext[0] * ((p[1] - lo[1]) + ext[1] * (p[2] - lo[2]))
+                    };
                     let mut cell_elems = Vec::new();
                     for k in lo[2]..hi[2] {
                         for j in lo[1]..hi[1] {
@@ -144,7 +170,9 @@ impl BranchedGrid {
                                             }
                                             let mut n = p;
                                             n[d] = q as usize;
-                                            if vol.labels[vol.index(n[0], n[1], n[2])] != 0 && local[lidx(n)] == NONE {
+                                            if vol.labels[vol.index(n[0], n[1], n[2])] != 0
+                                                && local[lidx(n)] == NONE
+                                            {
                                                 local[lidx(n)] = e;
                                                 stack.push(n);
                                             }
@@ -207,7 +235,11 @@ impl BranchedGrid {
                 let root = uf.find(8 * e + a);
                 let id = *compact.entry(root).or_insert_with(|| {
                     let cb = crate::hex::corner(a);
-                    node_corner.push([el.cell[0] + cb[0] as u32, el.cell[1] + cb[1] as u32, el.cell[2] + cb[2] as u32]);
+                    node_corner.push([
+                        el.cell[0] + cb[0] as u32,
+                        el.cell[1] + cb[1] as u32,
+                        el.cell[2] + cb[2] as u32,
+                    ]);
                     (node_corner.len() - 1) as u32
                 });
                 el.nodes[a] = id;
@@ -218,7 +250,11 @@ impl BranchedGrid {
             dims,
             voxel: vol.spacing,
             cell_dims,
-            cell_size: [vol.spacing[0] * s as f64, vol.spacing[1] * s as f64, vol.spacing[2] * s as f64],
+            cell_size: [
+                vol.spacing[0] * s as f64,
+                vol.spacing[1] * s as f64,
+                vol.spacing[2] * s as f64,
+            ],
             elements,
             node_corner,
             voxel_element,
@@ -241,7 +277,11 @@ impl BranchedGrid {
         grid
     }
 
-    fn condense_element(&self, e: usize, shared: &mut HashMap<u16, Arc<Condensed>>) -> Arc<Condensed> {
+    fn condense_element(
+        &self,
+        e: usize,
+        shared: &mut HashMap<u16, Arc<Condensed>>,
+    ) -> Arc<Condensed> {
         let mut cv = self.cell_voxels(e);
         let s = 1usize << self.levels;
         let homogeneous = cv.iter().all(|v| v.material == cv[0].material);
@@ -258,20 +298,34 @@ impl BranchedGrid {
     /// An element's voxels as (material, octree index within the cell).
     pub fn cell_voxels(&self, e: usize) -> Vec<CellVoxel> {
         let el = &self.elements[e];
-        el.voxels.iter().map(|&g| self.cell_voxel(el, g as usize)).collect()
+        el.voxels
+            .iter()
+            .map(|&g| self.cell_voxel(el, g as usize))
+            .collect()
     }
 
     #[inline]
     pub fn cell_voxel(&self, el: &Element, g: usize) -> CellVoxel {
         let p = self.voxel_coords(g);
         let s = 1u32 << self.levels;
-        let local = [p[0] as u32 - el.cell[0] * s, p[1] as u32 - el.cell[1] * s, p[2] as u32 - el.cell[2] * s];
-        CellVoxel { material: self.voxel_material[g], morton: morton::encode3(local[0], local[1], local[2]) }
+        let local = [
+            p[0] as u32 - el.cell[0] * s,
+            p[1] as u32 - el.cell[1] * s,
+            p[2] as u32 - el.cell[2] * s,
+        ];
+        CellVoxel {
+            material: self.voxel_material[g],
+            morton: morton::encode3(local[0], local[1], local[2]),
+        }
     }
 
     #[inline]
     pub fn voxel_coords(&self, g: usize) -> [usize; 3] {
-        [g % self.dims[0], (g / self.dims[0]) % self.dims[1], g / (self.dims[0] * self.dims[1])]
+        [
+            g % self.dims[0],
+            (g / self.dims[0]) % self.dims[1],
+            g / (self.dims[0] * self.dims[1]),
+        ]
     }
 
     pub fn nodes(&self) -> usize {
@@ -301,7 +355,11 @@ impl BranchedGrid {
                 uf.union(el.nodes[0] as usize, el.nodes[a] as usize);
             }
         }
-        let mut roots: Vec<usize> = self.elements.iter().map(|el| uf.find(el.nodes[0] as usize)).collect();
+        let mut roots: Vec<usize> = self
+            .elements
+            .iter()
+            .map(|el| uf.find(el.nodes[0] as usize))
+            .collect();
         roots.sort_unstable();
         roots.dedup();
         roots.len()
@@ -326,7 +384,10 @@ pub struct UnionFind {
 
 impl UnionFind {
     pub fn new(n: usize) -> Self {
-        Self { parent: (0..n as u32).collect(), size: vec![1; n] }
+        Self {
+            parent: (0..n as u32).collect(),
+            size: vec![1; n],
+        }
     }
     pub fn find(&mut self, mut x: usize) -> usize {
         while self.parent[x] as usize != x {

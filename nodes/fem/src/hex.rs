@@ -226,7 +226,10 @@ mod tests {
     #[test]
     fn mass_sums_to_rho_v() {
         let m = mass([0.1, 0.2, 0.3], 1000.0);
-        let total: f64 = (0..8).flat_map(|a| (0..8).map(move |b| (a, b))).map(|(a, b)| m[(3 * a, 3 * b)]).sum();
+        let total: f64 = (0..8)
+            .flat_map(|a| (0..8).map(move |b| (a, b)))
+            .map(|(a, b)| m[(3 * a, 3 * b)])
+            .sum();
         assert!((total - 1000.0 * 0.006).abs() < 1e-12);
     }
 
@@ -269,7 +272,11 @@ mod tests {
         let h = [0.3, 0.2, 0.1];
         let x: [Vector3<f64>; 8] = std::array::from_fn(|a| {
             let c = corner(a);
-            Vector3::new(c[0] as f64 * h[0] + 5.0, c[1] as f64 * h[1], c[2] as f64 * h[2] - 1.0)
+            Vector3::new(
+                c[0] as f64 * h[0] + 5.0,
+                c[1] as f64 * h[1],
+                c[2] as f64 * h[2] - 1.0,
+            )
         });
         let f = centre_deformation_gradient(&x, h);
         assert!((f - Matrix3::identity()).norm() < 1e-12);

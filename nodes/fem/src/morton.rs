@@ -57,7 +57,7 @@ pub fn full_nodes(sorted: &[u64], bits: u32, max_level: u32) -> Vec<FullNode> {
         let mut level = 0;
         for l in (1..=max_level).rev() {
             let size = 1u64 << (bits * l);
-            if m % size == 0 {
+            if m.is_multiple_of(size) {
                 let last = p + size as usize - 1;
                 if last < sorted.len() && sorted[last] == m + size - 1 {
                     level = l;
@@ -116,7 +116,16 @@ mod tests {
         let nodes = full_nodes(&v, 2, 3);
         assert_eq!(nodes.len(), 10, "{nodes:?}");
         let expect = [
-            (0, 2), (16, 2), (33, 0), (36, 0), (37, 0), (39, 0), (48, 1), (52, 1), (57, 0), (60, 1),
+            (0, 2),
+            (16, 2),
+            (33, 0),
+            (36, 0),
+            (37, 0),
+            (39, 0),
+            (48, 1),
+            (52, 1),
+            (57, 0),
+            (60, 1),
         ];
         let got: Vec<(u64, u32)> = nodes.iter().map(|n| (n.start, n.level)).collect();
         assert_eq!(got, expect);

@@ -13,7 +13,10 @@ const HEADER: usize = 348;
 
 /// Read a NIfTI-1 label map. Any integer or float voxel type; float values must be integral.
 pub fn read(path: &Path) -> Result<LabelVolume, NiftiError> {
-    let raw = std::fs::read(path).map_err(|source| NiftiError::Io { path: path.into(), source })?;
+    let raw = std::fs::read(path).map_err(|source| NiftiError::Io {
+        path: path.into(),
+        source,
+    })?;
     parse(path, &raw)
 }
 
@@ -27,7 +30,10 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
     } else {
         Box::new(raw)
     };
-    let corrupt = |e: std::io::Error| NiftiError::NotNifti { path: p(), why: format!("gzip stream is corrupt: {e}") };
+    let corrupt = |e: std::io::Error| NiftiError::NotNifti {
+        path: p(),
+        why: format!("gzip stream is corrupt: {e}"),
+    };
     let mut head = vec![0u8; 352];
     let got = read_up_to(&mut reader, &mut head).map_err(corrupt)?;
     // A corrupt gzip stream may decode to garbage before its CRC fails: on any error below,
@@ -35,32 +41,49 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
     let header_result = check_header(path, &head, got);
     if let Err(e) = header_result {
         if gz {
-            std::io::copy(&mut (&mut reader).take(1 << 26), &mut std::io::sink()).map_err(corrupt)?;
+            std::io::copy(&mut (&mut reader).take(1 << 26), &mut std::io::sink())
+                .map_err(corrupt)?;
         }
         return Err(e);
     }
     let little = header_result.unwrap();
-    let hdr = nifti::NiftiHeader::from_reader(&head[..HEADER])
-        .map_err(|e| NiftiError::NotNifti { path: p(), why: e.to_string() })?;
-    let field = |field: &'static str, why: String| NiftiError::Header { path: p(), field, why };
+    let hdr =
+        nifti::NiftiHeader::from_reader(&head[..HEADER]).map_err(|e| NiftiError::NotNifti {
+            path: p(),
+            why: e.to_string(),
+        })?;
+    let field = |field: &'static str, why: String| NiftiError::Header {
+        path: p(),
+        field,
+        why,
+    };
 
     // dim (the crate stores NIfTI's i16 as u16: a negative dimension shows as > 32767)
     let nd = hdr.dim[0] as usize;
     if !(1..=7).contains(&nd) {
-        return Err(field("dim[0]", format!("{} dimensions; expected 1 to 7", hdr.dim[0] as i16)));
+        return Err(field(
+            "dim[0]",
+            format!("{} dimensions; expected 1 to 7", hdr.dim[0] as i16),
+        ));
     }
     let mut dims = [1usize; 3];
     for d in 0..nd {
         let v = hdr.dim[d + 1] as i16;
         if v <= 0 {
-            return Err(field("dim", format!("dim[{}] = {v}: every dimension must be ≥ 1", d + 1)));
+            return Err(field(
+                "dim",
+                format!("dim[{}] = {v}: every dimension must be ≥ 1", d + 1),
+            ));
         }
         if d < 3 {
             dims[d] = v as usize;
         } else if v != 1 {
             return Err(field(
                 "dim",
-                format!("dim[{}] = {v}: a label map has one 3-D volume, this file has more", d + 1),
+                format!(
+                    "dim[{}] = {v}: a label map has one 3-D volume, this file has more",
+                    d + 1
+                ),
             ));
         }
     }
@@ -85,11 +108,22 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
         }
     };
     if hdr.bitpix as usize != 8 * bytes {
-        return Err(field("bitpix", format!("{} does not match datatype {} ({} bits)", hdr.bitpix, hdr.datatype, 8 * bytes)));
+        return Err(field(
+            "bitpix",
+            format!(
+                "{} does not match datatype {} ({} bits)",
+                hdr.bitpix,
+                hdr.datatype,
+                8 * bytes
+            ),
+        ));
     }
     let vox_offset = hdr.vox_offset;
-    if !(vox_offset.is_finite() && vox_offset >= 348.0 && vox_offset < 1e9) {
-        return Err(field("vox_offset", format!("{vox_offset} is not a byte offset ≥ 348")));
+    if !(348.0..1e9).contains(&vox_offset) {
+        return Err(field(
+            "vox_offset",
+            format!("{vox_offset} is not a byte offset ≥ 348"),
+        ));
     }
     let offset = vox_offset as usize;
     let n = dims[0] * dims[1] * dims[2];
@@ -100,7 +134,10 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
     let want = offset + expected;
     if data.len() < want {
         let mut rest = Vec::new();
-        (&mut reader).take((want - data.len()) as u64).read_to_end(&mut rest).map_err(corrupt)?;
+        (&mut reader)
+            .take((want - data.len()) as u64)
+            .read_to_end(&mut rest)
+            .map_err(corrupt)?;
         data.extend_from_slice(&rest);
     }
     if gz && data.len() >= want {
@@ -108,7 +145,12 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
         std::io::copy(&mut (&mut reader).take(1 << 26), &mut std::io::sink()).map_err(corrupt)?;
     }
     if data.len() < want {
-        return Err(NiftiError::Truncated { path: p(), offset, expected, found: data.len().saturating_sub(offset) });
+        return Err(NiftiError::Truncated {
+            path: p(),
+            offset,
+            expected,
+            found: data.len().saturating_sub(offset),
+        });
     }
     let body = &data[offset..want];
 
@@ -117,24 +159,44 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
         1 => 1.0,
         2 | 0 => 1e-3,
         3 => 1e-6,
-        u => return Err(field("xyzt_units", format!("spatial unit code {u} is not m (1), mm (2) or µm (3)"))),
+        u => {
+            return Err(field(
+                "xyzt_units",
+                format!("spatial unit code {u} is not m (1), mm (2) or µm (3)"),
+            ))
+        }
     };
     for d in 0..3 {
         let s = hdr.pixdim[d + 1];
         if !(s.is_finite() && s > 0.0) {
-            return Err(field("pixdim", format!("pixdim[{}] = {s}: voxel sizes must be finite and > 0", d + 1)));
+            return Err(field(
+                "pixdim",
+                format!(
+                    "pixdim[{}] = {s}: voxel sizes must be finite and > 0",
+                    d + 1
+                ),
+            ));
         }
     }
     let (dir, origin, spacing_mm) = orientation(&hdr).map_err(|(f, why)| field(f, why))?;
-    let spacing = [spacing_mm[0] * unit, spacing_mm[1] * unit, spacing_mm[2] * unit];
+    let spacing = [
+        spacing_mm[0] * unit,
+        spacing_mm[1] * unit,
+        spacing_mm[2] * unit,
+    ];
     // The affine maps voxel *centres*; our grid frame starts at the outer corner of voxel 0.
     let half = Vector3::new(spacing[0], spacing[1], spacing[2]) * 0.5;
-    let frame = Frame { rotation: dir, translation: origin * unit - dir * half };
-    let mut vol = LabelVolume::new(dims, spacing, frame).map_err(|source| NiftiError::Volume { path: p(), source })?;
+    let frame = Frame {
+        rotation: dir,
+        translation: origin * unit - dir * half,
+    };
+    let mut vol = LabelVolume::new(dims, spacing, frame)
+        .map_err(|source| NiftiError::Volume { path: p(), source })?;
 
     let slope = hdr.scl_slope as f64;
     let inter = hdr.scl_inter as f64;
-    let scaled = slope != 0.0 && slope.is_finite() && inter.is_finite() && !(slope == 1.0 && inter == 0.0);
+    let scaled =
+        slope != 0.0 && slope.is_finite() && inter.is_finite() && !(slope == 1.0 && inter == 0.0);
     for idx in 0..n {
         let b = &body[idx * bytes..(idx + 1) * bytes];
         let mut v = kind.value(b, little);
@@ -144,7 +206,13 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
         let r = v.round();
         if !(v.is_finite() && v >= 0.0 && (v - r).abs() <= 1e-3 && r <= u32::MAX as f64) {
             let [i, j, k] = vol.coords(idx);
-            return Err(NiftiError::NotALabel { path: p(), i, j, k, value: v });
+            return Err(NiftiError::NotALabel {
+                path: p(),
+                i,
+                j,
+                k,
+                value: v,
+            });
         }
         vol.labels[idx] = r as u32;
     }
@@ -163,7 +231,10 @@ fn check_header(path: &Path, head: &[u8], got: usize) -> Result<bool, NiftiError
     let little = i32::from_le_bytes(head[0..4].try_into().unwrap()) == 348;
     let big = i32::from_be_bytes(head[0..4].try_into().unwrap()) == 348;
     if !little && !big {
-        return Err(NiftiError::NotNifti { path: p(), why: "sizeof_hdr is not 348".into() });
+        return Err(NiftiError::NotNifti {
+            path: p(),
+            why: "sizeof_hdr is not 348".into(),
+        });
     }
     let magic = &head[344..348];
     if magic == b"ni1\0" {
@@ -173,7 +244,10 @@ fn check_header(path: &Path, head: &[u8], got: usize) -> Result<bool, NiftiError
         });
     }
     if magic != b"n+1\0" {
-        return Err(NiftiError::NotNifti { path: p(), why: format!("magic is {magic:?}, expected \"n+1\\0\"") });
+        return Err(NiftiError::NotNifti {
+            path: p(),
+            why: format!("magic is {magic:?}, expected \"n+1\\0\""),
+        });
     }
     Ok(little)
 }
@@ -210,7 +284,11 @@ impl Kind {
         macro_rules! get {
             ($t:ty) => {{
                 let a = b.try_into().unwrap();
-                (if little { <$t>::from_le_bytes(a) } else { <$t>::from_be_bytes(a) }) as f64
+                (if little {
+                    <$t>::from_le_bytes(a)
+                } else {
+                    <$t>::from_be_bytes(a)
+                }) as f64
             }};
         }
         match self {
@@ -244,7 +322,10 @@ fn orientation(h: &nifti::NiftiHeader) -> Result<Orientation, (&'static str, Str
             t[r] = rows[r][3] as f64;
         }
         if !(a.iter().all(|v| v.is_finite()) && t.iter().all(|v| v.is_finite())) {
-            return Err(("srow_x/srow_y/srow_z", "the sform has non-finite entries".into()));
+            return Err((
+                "srow_x/srow_y/srow_z",
+                "the sform has non-finite entries".into(),
+            ));
         }
         let mut spacing = [0.0; 3];
         let mut dir = Matrix3::zeros();
@@ -252,7 +333,10 @@ fn orientation(h: &nifti::NiftiHeader) -> Result<Orientation, (&'static str, Str
             let col = a.column(c).into_owned();
             let n = col.norm();
             if !(n > 0.0) {
-                return Err(("srow_x/srow_y/srow_z", format!("sform column {c} is zero: the voxel axes are degenerate")));
+                return Err((
+                    "srow_x/srow_y/srow_z",
+                    format!("sform column {c} is zero: the voxel axes are degenerate"),
+                ));
             }
             spacing[c] = n;
             dir.set_column(c, &(col / n));
@@ -310,8 +394,10 @@ pub fn to_bytes(vol: &LabelVolume, ty: LabelType) -> Vec<u8> {
         LabelType::F64 => (64, 8),
     };
     let mut h = vec![0u8; 352];
-    let put_i16 = |h: &mut Vec<u8>, at: usize, v: i16| h[at..at + 2].copy_from_slice(&v.to_le_bytes());
-    let put_f32 = |h: &mut Vec<u8>, at: usize, v: f32| h[at..at + 4].copy_from_slice(&v.to_le_bytes());
+    let put_i16 =
+        |h: &mut Vec<u8>, at: usize, v: i16| h[at..at + 2].copy_from_slice(&v.to_le_bytes());
+    let put_f32 =
+        |h: &mut Vec<u8>, at: usize, v: f32| h[at..at + 4].copy_from_slice(&v.to_le_bytes());
     h[0..4].copy_from_slice(&348i32.to_le_bytes());
     put_i16(&mut h, 40, 3);
     for d in 0..3 {
@@ -341,14 +427,22 @@ pub fn to_bytes(vol: &LabelVolume, ty: LabelType) -> Vec<u8> {
         rq.set_column(2, &c);
     }
     let q = UnitQuaternion::from_matrix(&rq);
-    let q = if q.w < 0.0 { UnitQuaternion::new_unchecked(-q.into_inner()) } else { q };
+    let q = if q.w < 0.0 {
+        UnitQuaternion::new_unchecked(-q.into_inner())
+    } else {
+        q
+    };
     put_f32(&mut h, 256, q.i as f32);
     put_f32(&mut h, 260, q.j as f32);
     put_f32(&mut h, 264, q.k as f32);
     for r in 0..3 {
         put_f32(&mut h, 268 + 4 * r, origin[r] as f32);
         for c in 0..3 {
-            put_f32(&mut h, 280 + 16 * r + 4 * c, (dir[(r, c)] * vol.spacing[c] * 1e3) as f32);
+            put_f32(
+                &mut h,
+                280 + 16 * r + 4 * c,
+                (dir[(r, c)] * vol.spacing[c] * 1e3) as f32,
+            );
         }
         put_f32(&mut h, 280 + 16 * r + 12, origin[r] as f32);
     }
@@ -382,4 +476,3 @@ pub fn write(path: &Path, vol: &LabelVolume, ty: LabelType) -> std::io::Result<(
         std::fs::write(path, bytes)
     }
 }
-

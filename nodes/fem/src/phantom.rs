@@ -60,7 +60,11 @@ pub fn build(name: &str, size: [usize; 3], voxel: [f64; 3]) -> Result<LabelVolum
 fn u_tube(_u: [f64; 3], p: [usize; 3], n: [usize; 3]) -> u32 {
     let (x, y, z) = (p[0], p[1], p[2]);
     let half = n[0] / 2;
-    let in_y = if n[1] >= 3 { y >= 1 && y + 1 < n[1] } else { true };
+    let in_y = if n[1] >= 3 {
+        y >= 1 && y + 1 < n[1]
+    } else {
+        true
+    };
     let arm = (x >= 1 && x + 1 < half) || (x > half && x + 1 < n[0]);
     let bend = z < (n[2] / 4).max(1) && x >= 1 && x + 1 < n[0];
     (in_y && (arm || bend)) as u32
@@ -103,7 +107,11 @@ fn breast(_u: [f64; 3], p: [usize; 3], n: [usize; 3]) -> u32 {
     let centre = [n[0] as f64 / 2.0, n[1] as f64 / 2.0];
     let a = 0.43 * n[0].min(n[1]) as f64 / 2.0 * 1.25;
     let c = 0.75 * n[2] as f64;
-    let (x, y, z) = (p[0] as f64 + 0.5 - centre[0], p[1] as f64 + 0.5 - centre[1], p[2] as f64 + 0.5 - wall as f64);
+    let (x, y, z) = (
+        p[0] as f64 + 0.5 - centre[0],
+        p[1] as f64 + 0.5 - centre[1],
+        p[2] as f64 + 0.5 - wall as f64,
+    );
     let e = (x / a).powi(2) + (y / a).powi(2) + (z / c).powi(2);
     if e > 1.0 {
         return 0;

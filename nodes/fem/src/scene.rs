@@ -19,7 +19,10 @@ use toml::Spanned;
 pub const BUILTIN: [(&str, &str); 5] = [
     ("liver", include_str!("../../../config/liver.toml")),
     ("breast", include_str!("../../../config/breast.toml")),
-    ("cantilever", include_str!("../../../config/cantilever.toml")),
+    (
+        "cantilever",
+        include_str!("../../../config/cantilever.toml"),
+    ),
     ("sphere", include_str!("../../../config/sphere.toml")),
     ("u-tube", include_str!("../../../config/u-tube.toml")),
 ];
@@ -109,7 +112,10 @@ struct SolverSection {
 #[derive(Clone, Debug, PartialEq)]
 pub enum FixedRegion {
     /// Axis-aligned box in world coordinates (m), bounds inclusive.
-    Box { min: Vector3<f64>, max: Vector3<f64> },
+    Box {
+        min: Vector3<f64>,
+        max: Vector3<f64>,
+    },
     /// Every node next to a voxel of this label.
     Label(u32),
 }
@@ -137,10 +143,23 @@ struct Ctx<'a> {
 
 impl Ctx<'_> {
     fn line(&self, span: std::ops::Range<usize>) -> usize {
-        self.src[..span.start.min(self.src.len())].matches('\n').count() + 1
+        self.src[..span.start.min(self.src.len())]
+            .matches('\n')
+            .count()
+            + 1
     }
-    fn err<T>(&self, span: std::ops::Range<usize>, field: &str, why: impl Into<String>) -> Result<T, SceneError> {
-        Err(SceneError::Field { path: self.path.into(), line: self.line(span), field: field.into(), why: why.into() })
+    fn err<T>(
+        &self,
+        span: std::ops::Range<usize>,
+        field: &str,
+        why: impl Into<String>,
+    ) -> Result<T, SceneError> {
+        Err(SceneError::Field {
+            path: self.path.into(),
+            line: self.line(span),
+            field: field.into(),
+            why: why.into(),
+        })
     }
 }
 
@@ -149,7 +168,10 @@ impl Scene {
     pub fn load(spec: &str) -> Result<Scene, SceneError> {
         let path = Path::new(spec);
         if path.exists() {
-            let src = std::fs::read_to_string(path).map_err(|source| SceneError::Io { path: path.into(), source })?;
+            let src = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+                path: path.into(),
+                source,
+            })?;
             let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
             return Self::parse(&src, path, &base);
         }
@@ -163,7 +185,11 @@ impl Scene {
                 std::io::ErrorKind::NotFound,
                 format!(
                     "no such file, and not a built-in scene ({})",
-                    BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+                    BUILTIN
+                        .iter()
+                        .map(|(n, _)| *n)
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 ),
             ),
         })
@@ -186,8 +212,10 @@ impl Scene {
     /// Parse scene TOML; relative NIfTI paths resolve against `base`.
     pub fn parse(src: &str, path: &Path, base: &Path) -> Result<Scene, SceneError> {
         let cx = Ctx { path, src };
-        let file: SceneFile =
-            toml::from_str(src).map_err(|e| SceneError::Parse { path: path.into(), message: e.to_string() })?;
+        let file: SceneFile = toml::from_str(src).map_err(|e| SceneError::Parse {
+            path: path.into(),
+            message: e.to_string(),
+        })?;
 
         // [volume]
         let v = &file.volume;
@@ -253,23 +281,48 @@ impl Scene {
         };
 
         // [[material]], [default_material]
-        let mut materials = Materials { list: Vec::new(), by_label: BTreeMap::new(), default: 0 };
-        let check_material = |idx: &str, e: &Spanned<f64>, nu: &Spanned<f64>, rho: &Spanned<f64>| -> Result<(), SceneError> {
+        let mut materials = Materials {
+            list: Vec::new(),
+            by_label: BTreeMap::new(),
+            default: 0,
+        };
+        let check_material = |idx: &str,
+                              e: &Spanned<f64>,
+                              nu: &Spanned<f64>,
+                              rho: &Spanned<f64>|
+         -> Result<(), SceneError> {
             let (ev, nuv, rhov) = (*e.get_ref(), *nu.get_ref(), *rho.get_ref());
             if !(ev.is_finite() && ev > 0.0) {
-                return cx.err(e.span(), &format!("{idx}.young_modulus"), format!("{ev}: expected a finite modulus > 0 (Pa)"));
+                return cx.err(
+                    e.span(),
+                    &format!("{idx}.young_modulus"),
+                    format!("{ev}: expected a finite modulus > 0 (Pa)"),
+                );
             }
             if !(nuv.is_finite() && nuv > -1.0 && nuv < 0.5) {
-                return cx.err(nu.span(), &format!("{idx}.poisson_ratio"), format!("{nuv}: expected a value in (−1, 0.5)"));
+                return cx.err(
+                    nu.span(),
+                    &format!("{idx}.poisson_ratio"),
+                    format!("{nuv}: expected a value in (−1, 0.5)"),
+                );
             }
             if !(rhov.is_finite() && rhov > 0.0) {
-                return cx.err(rho.span(), &format!("{idx}.density"), format!("{rhov}: expected a finite density > 0 (kg/m³)"));
+                return cx.err(
+                    rho.span(),
+                    &format!("{idx}.density"),
+                    format!("{rhov}: expected a finite density > 0 (kg/m³)"),
+                );
             }
             Ok(())
         };
         match &file.default_material {
             Some(d) => {
-                check_material("default_material", &d.young_modulus, &d.poisson_ratio, &d.density)?;
+                check_material(
+                    "default_material",
+                    &d.young_modulus,
+                    &d.poisson_ratio,
+                    &d.density,
+                )?;
                 materials.list.push(Material {
                     name: d.name.clone().unwrap_or_else(|| "default".into()),
                     young_modulus: *d.young_modulus.get_ref(),
@@ -283,10 +336,18 @@ impl Scene {
             let idx = format!("material[{i}]");
             let label = *m.label.get_ref();
             if !(1..=u32::MAX as i64).contains(&label) {
-                return cx.err(m.label.span(), &format!("{idx}.label"), format!("{label}: labels are integers ≥ 1 (0 is empty space)"));
+                return cx.err(
+                    m.label.span(),
+                    &format!("{idx}.label"),
+                    format!("{label}: labels are integers ≥ 1 (0 is empty space)"),
+                );
             }
             if materials.by_label.contains_key(&(label as u32)) {
-                return cx.err(m.label.span(), &format!("{idx}.label"), format!("label {label} is given a material twice"));
+                return cx.err(
+                    m.label.span(),
+                    &format!("{idx}.label"),
+                    format!("label {label} is given a material twice"),
+                );
             }
             check_material(&idx, &m.young_modulus, &m.poisson_ratio, &m.density)?;
             materials.list.push(Material {
@@ -295,7 +356,9 @@ impl Scene {
                 poisson_ratio: *m.poisson_ratio.get_ref(),
                 density: *m.density.get_ref(),
             });
-            materials.by_label.insert(label as u32, (materials.list.len() - 1) as u16);
+            materials
+                .by_label
+                .insert(label as u32, (materials.list.len() - 1) as u16);
         }
 
         // [[fixed]]
@@ -305,22 +368,46 @@ impl Scene {
             match (&f.bbox, &f.label) {
                 (Some(b), None) => {
                     let bs = b.get_ref();
-                    let ok = bs.min.iter().chain(&bs.max).all(|c| c.is_finite()) && (0..3).all(|d| bs.min[d] <= bs.max[d]);
+                    let ok = bs.min.iter().chain(&bs.max).all(|c| c.is_finite())
+                        && (0..3).all(|d| bs.min[d] <= bs.max[d]);
                     if !ok {
-                        return cx.err(b.span(), &format!("{idx}.box"), "expected finite min ≤ max on every axis (m)");
+                        return cx.err(
+                            b.span(),
+                            &format!("{idx}.box"),
+                            "expected finite min ≤ max on every axis (m)",
+                        );
                     }
-                    fixed.push((FixedRegion::Box { min: Vector3::from(bs.min), max: Vector3::from(bs.max) }, b.span()));
+                    fixed.push((
+                        FixedRegion::Box {
+                            min: Vector3::from(bs.min),
+                            max: Vector3::from(bs.max),
+                        },
+                        b.span(),
+                    ));
                 }
                 (None, Some(l)) => {
                     let n = *l.get_ref();
                     if !(1..=u32::MAX as i64).contains(&n) {
-                        return cx.err(l.span(), &format!("{idx}.label"), format!("{n}: labels are integers ≥ 1"));
+                        return cx.err(
+                            l.span(),
+                            &format!("{idx}.label"),
+                            format!("{n}: labels are integers ≥ 1"),
+                        );
                     }
                     fixed.push((FixedRegion::Label(n as u32), l.span()));
                 }
                 _ => {
-                    let span = f.bbox.as_ref().map(|b| b.span()).or(f.label.as_ref().map(|l| l.span())).unwrap_or(0..0);
-                    return cx.err(span, &idx, "give exactly one of `box = { min = [..], max = [..] }` or `label = n`");
+                    let span = f
+                        .bbox
+                        .as_ref()
+                        .map(|b| b.span())
+                        .or(f.label.as_ref().map(|l| l.span()))
+                        .unwrap_or(0..0);
+                    return cx.err(
+                        span,
+                        &idx,
+                        "give exactly one of `box = { min = [..], max = [..] }` or `label = n`",
+                    );
                 }
             }
         }
@@ -328,7 +415,10 @@ impl Scene {
         // [solver]
         let s = &file.solver;
         let mut solver = SolverParams::default();
-        let pos = |x: &Option<Spanned<f64>>, name: &str, allow_zero: bool| -> Result<Option<f64>, SceneError> {
+        let pos = |x: &Option<Spanned<f64>>,
+                   name: &str,
+                   allow_zero: bool|
+         -> Result<Option<f64>, SceneError> {
             match x {
                 None => Ok(None),
                 Some(v) => {
@@ -336,7 +426,14 @@ impl Scene {
                     if f.is_finite() && (f > 0.0 || (allow_zero && f == 0.0)) {
                         Ok(Some(f))
                     } else {
-                        cx.err(v.span(), &format!("solver.{name}"), format!("{f}: expected a finite value {}", if allow_zero { "≥ 0" } else { "> 0" }))
+                        cx.err(
+                            v.span(),
+                            &format!("solver.{name}"),
+                            format!(
+                                "{f}: expected a finite value {}",
+                                if allow_zero { "≥ 0" } else { "> 0" }
+                            ),
+                        )
                     }
                 }
             }
@@ -364,7 +461,15 @@ impl Scene {
                 }
                 other => match vec3_or_scalar(other) {
                     Some(v) if v.iter().all(|c| c.is_finite()) => solver.gravity = Vector3::from(v),
-                    _ => return cx.err(g.span(), "solver.gravity", format!("{other}: expected [gx, gy, gz] (m/s²) or a magnitude along −z")),
+                    _ => {
+                        return cx.err(
+                            g.span(),
+                            "solver.gravity",
+                            format!(
+                                "{other}: expected [gx, gy, gz] (m/s²) or a magnitude along −z"
+                            ),
+                        )
+                    }
                 },
             }
         }
@@ -373,17 +478,35 @@ impl Scene {
                 "pcg-factor" => Method::PcgFactor,
                 "direct" => Method::Direct,
                 "pcg-jacobi" => Method::PcgJacobi,
-                other => return cx.err(m.span(), "solver.method", format!("`{other}`: expected \"pcg-factor\", \"direct\" or \"pcg-jacobi\"")),
+                other => {
+                    return cx.err(
+                        m.span(),
+                        "solver.method",
+                        format!("`{other}`: expected \"pcg-factor\", \"direct\" or \"pcg-jacobi\""),
+                    )
+                }
             };
         }
         for (field, value, target) in [
-            ("max_iterations", &s.max_iterations, &mut solver.max_iterations),
-            ("refactor_iterations", &s.refactor_iterations, &mut solver.refactor_iterations),
+            (
+                "max_iterations",
+                &s.max_iterations,
+                &mut solver.max_iterations,
+            ),
+            (
+                "refactor_iterations",
+                &s.refactor_iterations,
+                &mut solver.refactor_iterations,
+            ),
         ] {
             if let Some(v) = value {
                 let n = *v.get_ref();
                 if !(1..=1_000_000).contains(&n) {
-                    return cx.err(v.span(), &format!("solver.{field}"), format!("{n}: expected 1 to 1000000"));
+                    return cx.err(
+                        v.span(),
+                        &format!("solver.{field}"),
+                        format!("{n}: expected 1 to 1000000"),
+                    );
                 }
                 *target = n as usize;
             }
@@ -395,7 +518,10 @@ impl Scene {
             volume,
             levels,
             materials,
-            fixed_lines: fixed.iter().map(|(_, span)| cx.line(span.clone())).collect(),
+            fixed_lines: fixed
+                .iter()
+                .map(|(_, span)| cx.line(span.clone()))
+                .collect(),
             fixed: fixed.into_iter().map(|(f, _)| f).collect(),
             solver,
         })
@@ -441,7 +567,9 @@ impl Scene {
                             }
                             // the corner of the cell whose octant holds this voxel
                             let p = grid.voxel_coords(g as usize);
-                            let a = (0..3).fold(0, |a, d| a | (((p[d] - el.cell[d] as usize * s >= s / 2) as usize) << d));
+                            let a = (0..3).fold(0, |a, d| {
+                                a | (((p[d] - el.cell[d] as usize * s >= s / 2) as usize) << d)
+                            });
                             hold(el.nodes[a], &mut fixed);
                         }
                     }
@@ -470,10 +598,18 @@ impl Scene {
     }
 
     /// Grid, fixed nodes and solver: a ready simulation.
-    pub fn simulation(&self, progress: &mut dyn FnMut(usize, usize)) -> Result<Simulation, SceneError> {
+    pub fn simulation(
+        &self,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Simulation, SceneError> {
         let grid = self.build_grid(progress);
         let fixed = self.fixed_nodes(&grid)?;
-        Ok(Simulation::new(grid, self.volume.frame.clone(), self.solver.clone(), fixed))
+        Ok(Simulation::new(
+            grid,
+            self.volume.frame.clone(),
+            self.solver.clone(),
+            fixed,
+        ))
     }
 }
 
@@ -488,4 +624,3 @@ fn vec3_or_scalar(v: &toml::Value) -> Option<[f64; 3]> {
         other => num(other).map(|s| [s; 3]),
     }
 }
-

@@ -112,7 +112,12 @@ impl Simulation {
                 mass[el.nodes[a] as usize] += row;
             }
         }
-        let solver = LinearSolver::new(params.method, params.tolerance, params.max_iterations, params.refactor_iterations);
+        let solver = LinearSolver::new(
+            params.method,
+            params.tolerance,
+            params.max_iterations,
+            params.refactor_iterations,
+        );
         let mut sim = Self {
             rotations: vec![UnitQuaternion::identity(); grid.elements.len()],
             x: rest.clone(),
@@ -227,7 +232,8 @@ impl Simulation {
                 let e = self.eq[n];
                 if e != NONE {
                     for c in 0..3 {
-                        self.system.values[self.system.diag[3 * e as usize + c]] += cm * self.mass[n];
+                        self.system.values[self.system.diag[3 * e as usize + c]] +=
+                            cm * self.mass[n];
                     }
                 }
             }
@@ -387,13 +393,19 @@ impl Simulation {
     }
 
     pub fn max_displacement(&self) -> f64 {
-        (0..self.x.len()).map(|n| self.displacement(n).norm()).fold(0.0, f64::max)
+        (0..self.x.len())
+            .map(|n| self.displacement(n).norm())
+            .fold(0.0, f64::max)
     }
 
     /// Displacement (world frame) at a world point, interpolated trilinearly in the element
     /// whose material contains the point.
     pub fn probe(&self, world: Vector3<f64>) -> Result<Vector3<f64>, SimError> {
-        let outside = || SimError::ProbeOutside { x: world.x, y: world.y, z: world.z };
+        let outside = || SimError::ProbeOutside {
+            x: world.x,
+            y: world.y,
+            z: world.z,
+        };
         let q = self.frame.to_grid(&world);
         let mut p = [0usize; 3];
         for d in 0..3 {
@@ -409,7 +421,9 @@ impl Simulation {
             return Err(outside());
         }
         let el = &self.grid.elements[e as usize];
-        let u: [f64; 3] = std::array::from_fn(|d| (q[d] / self.grid.cell_size[d] - el.cell[d] as f64).clamp(0.0, 1.0));
+        let u: [f64; 3] = std::array::from_fn(|d| {
+            (q[d] / self.grid.cell_size[d] - el.cell[d] as f64).clamp(0.0, 1.0)
+        });
         let mut disp = Vector3::zeros();
         for a in 0..8 {
             disp += self.displacement(el.nodes[a] as usize) * hex::shape_value(a, u);
@@ -419,7 +433,11 @@ impl Simulation {
 
     /// Kinetic energy, J.
     pub fn kinetic_energy(&self) -> f64 {
-        self.v.iter().zip(&self.mass).map(|(v, m)| 0.5 * m * v.norm_squared()).sum()
+        self.v
+            .iter()
+            .zip(&self.mass)
+            .map(|(v, m)| 0.5 * m * v.norm_squared())
+            .sum()
     }
 
     /// Current rotation of element e.

@@ -69,7 +69,13 @@ impl System {
             }
         }
         let nnz = row_idx.len();
-        Self { n, col_ptr, row_idx, values: vec![0.0; nnz], diag }
+        Self {
+            n,
+            col_ptr,
+            row_idx,
+            values: vec![0.0; nnz],
+            diag,
+        }
     }
 
     fn symbolic(&self) -> SymbolicSparseColMatRef<'_, usize> {
@@ -118,7 +124,12 @@ pub struct LinearSolver {
 }
 
 impl LinearSolver {
-    pub fn new(method: Method, tolerance: f64, max_iterations: usize, refactor_iterations: usize) -> Self {
+    pub fn new(
+        method: Method,
+        tolerance: f64,
+        max_iterations: usize,
+        refactor_iterations: usize,
+    ) -> Self {
         Self {
             method,
             tolerance,
@@ -145,7 +156,8 @@ impl LinearSolver {
     fn factorize(&mut self, a: &System) -> Result<(), SimError> {
         if self.symbolic.is_none() {
             self.symbolic = Some(
-                SymbolicLlt::try_new(a.symbolic(), Side::Lower).map_err(|e| SimError::Solver(format!("{e:?}")))?,
+                SymbolicLlt::try_new(a.symbolic(), Side::Lower)
+                    .map_err(|e| SimError::Solver(format!("{e:?}")))?,
             );
         }
         let sym = self.symbolic.clone().unwrap();
@@ -167,8 +179,15 @@ impl LinearSolver {
             Method::Direct => {
                 self.factorize(a)?;
                 x.copy_from_slice(b);
-                self.factor.as_ref().unwrap().solve_in_place(MatMut::from_column_major_slice_mut(x, n, 1));
-                Ok(SolveStats { iterations: 1, refactored: true, residual: 0.0 })
+                self.factor
+                    .as_ref()
+                    .unwrap()
+                    .solve_in_place(MatMut::from_column_major_slice_mut(x, n, 1));
+                Ok(SolveStats {
+                    iterations: 1,
+                    refactored: true,
+                    residual: 0.0,
+                })
             }
             Method::PcgFactor => {
                 let mut refactored = false;
@@ -207,7 +226,9 @@ impl LinearSolver {
                             }
                         }
                     }
-                    let inv = m.try_inverse().ok_or_else(|| SimError::NotPositiveDefinite("singular diagonal block".into()))?;
+                    let inv = m.try_inverse().ok_or_else(|| {
+                        SimError::NotPositiveDefinite("singular diagonal block".into())
+                    })?;
                     self.block_inv.push(inv);
                 }
                 self.pcg(a, b, x)
@@ -226,7 +247,10 @@ impl LinearSolver {
             _ => {
                 z.copy_from_slice(r);
                 let n = z.len();
-                self.factor.as_ref().unwrap().solve_in_place(MatMut::from_column_major_slice_mut(z, n, 1));
+                self.factor
+                    .as_ref()
+                    .unwrap()
+                    .solve_in_place(MatMut::from_column_major_slice_mut(z, n, 1));
             }
         }
     }
@@ -253,7 +277,11 @@ impl LinearSolver {
             let tol = self.tolerance * bnorm;
             let mut rnorm = dot(&r, &r).sqrt();
             if rnorm <= tol {
-                return Ok(SolveStats { iterations: 0, refactored: false, residual: rnorm / bnorm });
+                return Ok(SolveStats {
+                    iterations: 0,
+                    refactored: false,
+                    residual: rnorm / bnorm,
+                });
             }
             self.precondition(&r, &mut z);
             p.copy_from_slice(&z);
@@ -262,7 +290,9 @@ impl LinearSolver {
                 a.mul(&p, &mut ap);
                 let pap = dot(&p, &ap);
                 if !(pap > 0.0) {
-                    return Err(SimError::NotPositiveDefinite(format!("pᵀAp = {pap:e} in CG")));
+                    return Err(SimError::NotPositiveDefinite(format!(
+                        "pᵀAp = {pap:e} in CG"
+                    )));
                 }
                 let alpha = rz / pap;
                 for i in 0..n {
@@ -271,7 +301,11 @@ impl LinearSolver {
                 }
                 rnorm = dot(&r, &r).sqrt();
                 if rnorm <= tol {
-                    return Ok(SolveStats { iterations: it, refactored: false, residual: rnorm / bnorm });
+                    return Ok(SolveStats {
+                        iterations: it,
+                        refactored: false,
+                        residual: rnorm / bnorm,
+                    });
                 }
                 self.precondition(&r, &mut z);
                 let rz_new = dot(&r, &z);
@@ -281,7 +315,10 @@ impl LinearSolver {
                     p[i] = z[i] + beta * p[i];
                 }
             }
-            Err(SimError::NoConvergence { iterations: self.max_iterations, residual: rnorm / bnorm })
+            Err(SimError::NoConvergence {
+                iterations: self.max_iterations,
+                residual: rnorm / bnorm,
+            })
         })();
         self.r = r;
         self.z = z;

@@ -21,7 +21,10 @@ pub struct Frame {
 
 impl Frame {
     pub fn identity() -> Self {
-        Self { rotation: Matrix3::identity(), translation: Vector3::zeros() }
+        Self {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        }
     }
     pub fn to_world(&self, grid: &Vector3<f64>) -> Vector3<f64> {
         self.rotation * grid + self.translation
@@ -66,7 +69,12 @@ impl LabelVolume {
             }
         }
         let n = dims[0] * dims[1] * dims[2];
-        Ok(Self { dims, spacing, frame, labels: vec![0; n] })
+        Ok(Self {
+            dims,
+            spacing,
+            frame,
+            labels: vec![0; n],
+        })
     }
 
     #[inline]
@@ -122,8 +130,11 @@ impl LabelVolume {
 }
 
 pub(crate) fn check_dims(dims: [usize; 3]) -> Result<(), VolumeError> {
-    if dims.iter().any(|&d| d == 0) {
-        return Err(VolumeError::Dimensions { dims, why: "every dimension must be at least 1".into() });
+    if dims.contains(&0) {
+        return Err(VolumeError::Dimensions {
+            dims,
+            why: "every dimension must be at least 1".into(),
+        });
     }
     let n = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
     match n {

@@ -7,7 +7,12 @@ use nalgebra::Vector3;
 use proptest::prelude::*;
 
 fn mats() -> Materials {
-    Materials::uniform(Material { name: "m".into(), young_modulus: 1e4, poisson_ratio: 0.4, density: 1000.0 })
+    Materials::uniform(Material {
+        name: "m".into(),
+        young_modulus: 1e4,
+        poisson_ratio: 0.4,
+        density: 1000.0,
+    })
 }
 
 #[test]
@@ -22,11 +27,24 @@ fn u_tube_arms_in_one_cell_get_superimposed_elements_and_move_independently() {
     assert_eq!(g.components(), 1);
     assert_eq!(voxel_components(&scene.volume), 1);
     // which element holds the left arm (x < 4) in the top cell?
-    let top: Vec<u32> = g.cells.iter().find(|(_, v)| v.len() == 2 && g.elements[v[0] as usize].cell[2] == 2).unwrap().1.clone();
+    let top: Vec<u32> = g
+        .cells
+        .iter()
+        .find(|(_, v)| v.len() == 2 && g.elements[v[0] as usize].cell[2] == 2)
+        .unwrap()
+        .1
+        .clone();
     let is_left = |e: u32| g.voxel_coords(g.elements[e as usize].voxels[0] as usize)[0] < 4;
-    let (left, right) = if is_left(top[0]) { (top[0], top[1]) } else { (top[1], top[0]) };
+    let (left, right) = if is_left(top[0]) {
+        (top[0], top[1])
+    } else {
+        (top[1], top[0])
+    };
     // superimposed: same cell, disjoint nodes
-    let (ln, rn) = (g.elements[left as usize].nodes, g.elements[right as usize].nodes);
+    let (ln, rn) = (
+        g.elements[left as usize].nodes,
+        g.elements[right as usize].nodes,
+    );
     assert!(ln.iter().all(|n| !rn.contains(n)));
     // push the left arm's top face sideways
     for a in 4..8 {
@@ -37,12 +55,21 @@ fn u_tube_arms_in_one_cell_get_superimposed_elements_and_move_independently() {
     assert!(left_tip > 1e-4, "left arm moves ({left_tip:e} m)");
     // every node of the right arm stays at rest
     let right_nodes: Vec<usize> = g_arm_nodes(&sim, false);
-    let right_max = right_nodes.iter().map(|&n| sim.displacement(n).norm()).fold(0.0, f64::max);
-    assert!(right_max <= 1e-12 * left_tip, "right arm moved {right_max:e} m");
+    let right_max = right_nodes
+        .iter()
+        .map(|&n| sim.displacement(n).norm())
+        .fold(0.0, f64::max);
+    assert!(
+        right_max <= 1e-12 * left_tip,
+        "right arm moved {right_max:e} m"
+    );
     // and the same tube on a plain (non-branched) grid would drag the right arm along: with
     // both arms merged into one element per cell the right arm's voxels sit in the pushed element
     let merged = merged_grid_right_arm_motion(&scene.volume);
-    assert!(merged > 1e-2 * left_tip, "a merged grid couples the arms ({merged:e})");
+    assert!(
+        merged > 1e-2 * left_tip,
+        "a merged grid couples the arms ({merged:e})"
+    );
 }
 
 /// Nodes of all elements that hold voxels of the left (x < 4) or right arm above the bend.
@@ -77,14 +104,33 @@ fn merged_grid_right_arm_motion(vol: &LabelVolume) -> f64 {
         }
     }
     let mut m = mats();
-    m.list.push(Material { name: "bridge".into(), young_modulus: 1e-3, poisson_ratio: 0.0, density: 1e-6 });
+    m.list.push(Material {
+        name: "bridge".into(),
+        young_modulus: 1e-3,
+        poisson_ratio: 0.0,
+        density: 1e-6,
+    });
     m.by_label.insert(2, 1);
     let grid = BranchedGrid::build(&v, 3, &m, &mut |_, _| {});
-    assert_eq!(grid.superimposed_cells(), 0, "the bridge merges the arms into one element per cell");
-    let fixed: Vec<bool> = (0..grid.nodes()).map(|n| grid.node_rest(n).z < 0.0401).collect();
-    let params = SolverParams { gravity: Vector3::zeros(), ..Default::default() };
+    assert_eq!(
+        grid.superimposed_cells(),
+        0,
+        "the bridge merges the arms into one element per cell"
+    );
+    let fixed: Vec<bool> = (0..grid.nodes())
+        .map(|n| grid.node_rest(n).z < 0.0401)
+        .collect();
+    let params = SolverParams {
+        gravity: Vector3::zeros(),
+        ..Default::default()
+    };
     let mut sim = Simulation::new(grid, Frame::identity(), params, fixed);
-    let top = sim.grid.elements.iter().position(|e| e.cell[2] == 2).unwrap();
+    let top = sim
+        .grid
+        .elements
+        .iter()
+        .position(|e| e.cell[2] == 2)
+        .unwrap();
     let nodes = sim.grid.elements[top].nodes;
     for a in [4usize, 6] {
         // the x = 0 side of the top face: the left arm's side
@@ -92,7 +138,9 @@ fn merged_grid_right_arm_motion(vol: &LabelVolume) -> f64 {
     }
     sim.solve_static(20).unwrap();
     // right arm voxel at the top, x = 6: interpolate its displacement
-    sim.probe(Vector3::new(6.5 * 0.005, 2.0 * 0.005, 23.5 * 0.005)).unwrap().norm()
+    sim.probe(Vector3::new(6.5 * 0.005, 2.0 * 0.005, 23.5 * 0.005))
+        .unwrap()
+        .norm()
 }
 
 #[test]
@@ -120,7 +168,11 @@ fn diagonal_voxels_do_not_share_nodes_at_level_zero() {
     }
     let g = BranchedGrid::build(&vol, 0, &mats(), &mut |_, _| {});
     assert_eq!(g.elements.len(), 2);
-    assert_eq!(g.nodes(), 16, "an edge contact is not a material connection");
+    assert_eq!(
+        g.nodes(),
+        16,
+        "an edge contact is not a material connection"
+    );
     assert_eq!(g.components(), 2);
 }
 

@@ -11,7 +11,10 @@ use std::time::{Duration, Instant};
 
 fn sample_volume() -> LabelVolume {
     let r = Rotation3::from_euler_angles(0.3, -0.2, 1.1).into_inner();
-    let frame = Frame { rotation: r, translation: Vector3::new(-0.1, 0.05, 0.2) };
+    let frame = Frame {
+        rotation: r,
+        translation: Vector3::new(-0.1, 0.05, 0.2),
+    };
     let mut v = LabelVolume::new([7, 5, 4], [0.0008, 0.0011, 0.0025], frame).unwrap();
     for (i, l) in v.labels.iter_mut().enumerate() {
         *l = ((i * 7) % 5) as u32; // 0..4, with empty voxels
@@ -36,14 +39,25 @@ fn put_i16(b: &mut [u8], at: usize, v: i16) {
 fn nifti_roundtrip_keeps_labels_spacing_and_frame_for_every_type() {
     let dir = tempfile::tempdir().unwrap();
     let v = sample_volume();
-    for (ty, name) in [(LabelType::U8, "a.nii"), (LabelType::I16, "b.nii.gz"), (LabelType::U16, "c.nii"), (LabelType::I32, "d.nii.gz"), (LabelType::F32, "e.nii"), (LabelType::F64, "f.nii.gz")] {
+    for (ty, name) in [
+        (LabelType::U8, "a.nii"),
+        (LabelType::I16, "b.nii.gz"),
+        (LabelType::U16, "c.nii"),
+        (LabelType::I32, "d.nii.gz"),
+        (LabelType::F32, "e.nii"),
+        (LabelType::F64, "f.nii.gz"),
+    ] {
         let p = dir.path().join(name);
         nifti::write(&p, &v, ty).unwrap();
         let r = nifti::read(&p).unwrap();
         assert_eq!(r.dims, v.dims);
         assert_eq!(r.labels, v.labels, "{name}");
         for d in 0..3 {
-            assert!((r.spacing[d] - v.spacing[d]).abs() < 1e-9, "{name}: spacing {:?}", r.spacing);
+            assert!(
+                (r.spacing[d] - v.spacing[d]).abs() < 1e-9,
+                "{name}: spacing {:?}",
+                r.spacing
+            );
         }
         assert!((r.frame.rotation - v.frame.rotation).norm() < 1e-6);
         assert!((r.frame.translation - v.frame.translation).norm() < 1e-7);
@@ -56,7 +70,11 @@ fn nifti_world_coordinates_follow_the_sform_then_the_qform() {
     // srow · [i, j, k, 1] mm, computed here independently of the reader.
     let v = LabelVolume::new([4, 3, 2], [0.001; 3], Frame::identity()).unwrap();
     let mut b = nifti::to_bytes(&v, LabelType::U8);
-    let srow = [[-0.9f32, 0.0, 0.0, 40.0], [0.0, -1.2, 0.0, 30.0], [0.0, 0.0, 3.0, -10.0]];
+    let srow = [
+        [-0.9f32, 0.0, 0.0, 40.0],
+        [0.0, -1.2, 0.0, 30.0],
+        [0.0, 0.0, 3.0, -10.0],
+    ];
     for (r, row) in srow.iter().enumerate() {
         for (c, &x) in row.iter().enumerate() {
             put_f32(&mut b, 280 + 16 * r + 4 * c, x);
@@ -66,13 +84,25 @@ fn nifti_world_coordinates_follow_the_sform_then_the_qform() {
         put_f32(&mut b, 80 + 4 * d, *s);
     }
     let r = nifti::parse(Path::new("lps.nii"), &b).unwrap();
-    assert!((r.spacing[0] - 0.0009).abs() < 1e-9 && (r.spacing[1] - 0.0012).abs() < 1e-9 && (r.spacing[2] - 0.003).abs() < 1e-9);
+    assert!(
+        (r.spacing[0] - 0.0009).abs() < 1e-9
+            && (r.spacing[1] - 0.0012).abs() < 1e-9
+            && (r.spacing[2] - 0.003).abs() < 1e-9
+    );
     for (i, j, k) in [(0usize, 0usize, 0usize), (3, 2, 1), (1, 2, 0)] {
         let w = r.frame.to_world(&r.voxel_centre([i, j, k]));
         for row in 0..3 {
             let s = srow[row];
-            let expect = (s[0] as f64 * i as f64 + s[1] as f64 * j as f64 + s[2] as f64 * k as f64 + s[3] as f64) * 1e-3;
-            assert!((w[row] - expect).abs() < 1e-9, "voxel ({i},{j},{k}) axis {row}: {} vs {expect}", w[row]);
+            let expect = (s[0] as f64 * i as f64
+                + s[1] as f64 * j as f64
+                + s[2] as f64 * k as f64
+                + s[3] as f64)
+                * 1e-3;
+            assert!(
+                (w[row] - expect).abs() < 1e-9,
+                "voxel ({i},{j},{k}) axis {row}: {} vs {expect}",
+                w[row]
+            );
         }
     }
     // qform only (sform_code = 0): a 90° rotation about z, offset (5, 6, 7) mm, qfac = −1
@@ -93,7 +123,10 @@ fn nifti_world_coordinates_follow_the_sform_then_the_qform() {
         let w = r.frame.to_world(&r.voxel_centre([i, j, k]));
         let idx = Vector3::new(i as f64 * pix[0], j as f64 * pix[1], -(k as f64) * pix[2]);
         let expect = (rz * idx + Vector3::new(5.0, 6.0, 7.0)) * 1e-3;
-        assert!((w - expect).norm() < 1e-8, "qform voxel ({i},{j},{k}): {w} vs {expect}");
+        assert!(
+            (w - expect).norm() < 1e-8,
+            "qform voxel ({i},{j},{k}): {w} vs {expect}"
+        );
     }
     // metres as the unit (xyzt_units = 1)
     b[123] = 1;
@@ -113,10 +146,17 @@ fn nifti_float_labels_must_be_integral_and_scl_slope_applies() {
     put_f32(&mut b, 112, 1.0);
     put_f32(&mut b, 116, 0.0);
     put_f32(&mut b, 352 + 4 * 3, 2.5);
-    let e = nifti::parse(Path::new("half.nii"), &b).unwrap_err().to_string();
-    assert!(e.contains("half.nii") && e.contains("(1, 1, 0)") && e.contains("2.5"), "{e}");
+    let e = nifti::parse(Path::new("half.nii"), &b)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("half.nii") && e.contains("(1, 1, 0)") && e.contains("2.5"),
+        "{e}"
+    );
     put_f32(&mut b, 352, -1.0);
-    let e = nifti::parse(Path::new("neg.nii"), &b).unwrap_err().to_string();
+    let e = nifti::parse(Path::new("neg.nii"), &b)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("neg.nii") && e.contains("(0, 0, 0)"), "{e}");
 }
 
@@ -126,22 +166,136 @@ fn nifti_bad_input_gets_a_clear_error() {
     let v = sample_volume();
     let good = nifti::to_bytes(&v, LabelType::I16);
     let cases: Vec<(&str, Vec<u8>, &[&str])> = vec![
-        ("truncated.nii", good[..good.len() - 10].to_vec(), &["truncated", "280 bytes", "270"]),
-        ("header.nii", good[..200].to_vec(), &["shorter than the 348-byte"]),
+        (
+            "truncated.nii",
+            good[..good.len() - 10].to_vec(),
+            &["truncated", "280 bytes", "270"],
+        ),
+        (
+            "header.nii",
+            good[..200].to_vec(),
+            &["shorter than the 348-byte"],
+        ),
         ("empty.nii", Vec::new(), &["shorter"]),
-        ("text.nii", b"hello, this is not a nifti file at all, just some text".repeat(10), &["sizeof_hdr"]),
-        ("zero.nii", { let mut b = good.clone(); put_i16(&mut b, 44, 0); b }, &["dim", "≥ 1"]),
-        ("negative.nii", { let mut b = good.clone(); put_i16(&mut b, 42, -4); b }, &["dim[1] = -4"]),
-        ("absurd.nii", { let mut b = good.clone(); for d in 0..3 { put_i16(&mut b, 42 + 2 * d, 32000); } b }, &["memory guard", "[32000, 32000, 32000]"]),
-        ("nan.nii", { let mut b = good.clone(); put_f32(&mut b, 84, f32::NAN); put_i16(&mut b, 254, 0); put_i16(&mut b, 252, 0); b }, &["pixdim[2] = NaN"]),
-        ("nansform.nii", { let mut b = good.clone(); put_f32(&mut b, 280, f32::NAN); b }, &["sform", "non-finite"]),
-        ("type.nii", { let mut b = good.clone(); put_i16(&mut b, 70, 128); put_i16(&mut b, 72, 24); b }, &["datatype", "128"]),
-        ("bitpix.nii", { let mut b = good.clone(); put_i16(&mut b, 72, 8); b }, &["bitpix"]),
-        ("4d.nii", { let mut b = good.clone(); put_i16(&mut b, 40, 4); put_i16(&mut b, 48, 3); b }, &["dim[4] = 3"]),
-        ("magic.nii", { let mut b = good.clone(); b[344..348].copy_from_slice(b"abcd"); b }, &["magic"]),
-        ("pair.nii", { let mut b = good.clone(); b[344..348].copy_from_slice(b"ni1\0"); b }, &[".hdr/.img"]),
-        ("offset.nii", { let mut b = good.clone(); put_f32(&mut b, 108, 10.0); b }, &["vox_offset"]),
-        ("units.nii", { let mut b = good.clone(); b[123] = 5; b }, &["xyzt_units"]),
+        (
+            "text.nii",
+            b"hello, this is not a nifti file at all, just some text".repeat(10),
+            &["sizeof_hdr"],
+        ),
+        (
+            "zero.nii",
+            {
+                let mut b = good.clone();
+                put_i16(&mut b, 44, 0);
+                b
+            },
+            &["dim", "≥ 1"],
+        ),
+        (
+            "negative.nii",
+            {
+                let mut b = good.clone();
+                put_i16(&mut b, 42, -4);
+                b
+            },
+            &["dim[1] = -4"],
+        ),
+        (
+            "absurd.nii",
+            {
+                let mut b = good.clone();
+                for d in 0..3 {
+                    put_i16(&mut b, 42 + 2 * d, 32000);
+                }
+                b
+            },
+            &["memory guard", "[32000, 32000, 32000]"],
+        ),
+        (
+            "nan.nii",
+            {
+                let mut b = good.clone();
+                put_f32(&mut b, 84, f32::NAN);
+                put_i16(&mut b, 254, 0);
+                put_i16(&mut b, 252, 0);
+                b
+            },
+            &["pixdim[2] = NaN"],
+        ),
+        (
+            "nansform.nii",
+            {
+                let mut b = good.clone();
+                put_f32(&mut b, 280, f32::NAN);
+                b
+            },
+            &["sform", "non-finite"],
+        ),
+        (
+            "type.nii",
+            {
+                let mut b = good.clone();
+                put_i16(&mut b, 70, 128);
+                put_i16(&mut b, 72, 24);
+                b
+            },
+            &["datatype", "128"],
+        ),
+        (
+            "bitpix.nii",
+            {
+                let mut b = good.clone();
+                put_i16(&mut b, 72, 8);
+                b
+            },
+            &["bitpix"],
+        ),
+        (
+            "4d.nii",
+            {
+                let mut b = good.clone();
+                put_i16(&mut b, 40, 4);
+                put_i16(&mut b, 48, 3);
+                b
+            },
+            &["dim[4] = 3"],
+        ),
+        (
+            "magic.nii",
+            {
+                let mut b = good.clone();
+                b[344..348].copy_from_slice(b"abcd");
+                b
+            },
+            &["magic"],
+        ),
+        (
+            "pair.nii",
+            {
+                let mut b = good.clone();
+                b[344..348].copy_from_slice(b"ni1\0");
+                b
+            },
+            &[".hdr/.img"],
+        ),
+        (
+            "offset.nii",
+            {
+                let mut b = good.clone();
+                put_f32(&mut b, 108, 10.0);
+                b
+            },
+            &["vox_offset"],
+        ),
+        (
+            "units.nii",
+            {
+                let mut b = good.clone();
+                b[123] = 5;
+                b
+            },
+            &["xyzt_units"],
+        ),
     ];
     for (name, bytes, expect) in cases {
         let p = write_tmp(&dir, name, &bytes);
@@ -165,13 +319,26 @@ fn nifti_bad_input_gets_a_clear_error() {
     }
     let p = write_tmp(&dir, "corrupt.nii.gz", &gz);
     let e = nifti::read(&p).unwrap_err().to_string();
-    assert!(e.contains("corrupt.nii.gz") && (e.contains("gzip") || e.contains("truncated")), "{e}");
-    let e = nifti::read(&dir.path().join("missing.nii")).unwrap_err().to_string();
-    assert!(e.contains("missing.nii") && e.contains("cannot read"), "{e}");
+    assert!(
+        e.contains("corrupt.nii.gz") && (e.contains("gzip") || e.contains("truncated")),
+        "{e}"
+    );
+    let e = nifti::read(&dir.path().join("missing.nii"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("missing.nii") && e.contains("cannot read"),
+        "{e}"
+    );
 }
 
 fn fuzz_budget() -> Duration {
-    Duration::from_secs_f64(std::env::var("INCISE_FUZZ_SECS").ok().and_then(|s| s.parse().ok()).unwrap_or(5.0))
+    Duration::from_secs_f64(
+        std::env::var("INCISE_FUZZ_SECS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(5.0),
+    )
 }
 
 fn mutate(rng: &mut rand_chacha::ChaCha8Rng, base: &[u8], header_bias: usize) -> Vec<u8> {
@@ -193,7 +360,14 @@ fn mutate(rng: &mut rand_chacha::ChaCha8Rng, base: &[u8], header_bias: usize) ->
             3 if b.len() > 4 => {
                 // interesting values into a header field
                 let i = rng.gen_range(0..b.len().min(header_bias.max(1)) - 3);
-                let vals: [[u8; 4]; 6] = [0i32.to_le_bytes(), (-1i32).to_le_bytes(), i32::MAX.to_le_bytes(), f32::NAN.to_le_bytes(), f32::INFINITY.to_le_bytes(), 32767i32.to_le_bytes()];
+                let vals: [[u8; 4]; 6] = [
+                    0i32.to_le_bytes(),
+                    (-1i32).to_le_bytes(),
+                    i32::MAX.to_le_bytes(),
+                    f32::NAN.to_le_bytes(),
+                    f32::INFINITY.to_le_bytes(),
+                    32767i32.to_le_bytes(),
+                ];
                 b[i..i + 4].copy_from_slice(&vals[rng.gen_range(0..vals.len())]);
             }
             4 => {
@@ -210,7 +384,10 @@ fn mutate(rng: &mut rand_chacha::ChaCha8Rng, base: &[u8], header_bias: usize) ->
 #[test]
 fn fuzz_nifti_reader_never_panics() {
     let v = sample_volume();
-    let mut seeds = vec![nifti::to_bytes(&v, LabelType::I16), nifti::to_bytes(&v, LabelType::F32)];
+    let mut seeds = vec![
+        nifti::to_bytes(&v, LabelType::I16),
+        nifti::to_bytes(&v, LabelType::F32),
+    ];
     let mut gz = Vec::new();
     {
         use std::io::Write;
@@ -226,22 +403,32 @@ fn fuzz_nifti_reader_never_panics() {
     while start.elapsed() < fuzz_budget() || runs < 2000 {
         let base = &seeds[(runs % seeds.len() as u64) as usize];
         let input = mutate(&mut rng, base, 352);
-        let r = std::panic::catch_unwind(|| nifti::parse(Path::new("fuzz.nii"), &input).map(|v| v.labels.len()));
+        let r = std::panic::catch_unwind(|| {
+            nifti::parse(Path::new("fuzz.nii"), &input).map(|v| v.labels.len())
+        });
         match r {
-            Err(_) => panic!("reader panicked on input {:?}", &input[..input.len().min(400)]),
+            Err(_) => panic!(
+                "reader panicked on input {:?}",
+                &input[..input.len().min(400)]
+            ),
             Ok(Ok(_)) => oks += 1,
             Ok(Err(e)) => assert!(e.to_string().contains("fuzz.nii"), "{e}"),
         }
         runs += 1;
     }
-    eprintln!("nifti fuzz: {runs} inputs, {oks} accepted, in {:?}", start.elapsed());
+    eprintln!(
+        "nifti fuzz: {runs} inputs, {oks} accepted, in {:?}",
+        start.elapsed()
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
 // scene TOML
 
 fn scene_err(src: &str) -> String {
-    Scene::parse(src, Path::new("scene.toml"), Path::new(".")).unwrap_err().to_string()
+    Scene::parse(src, Path::new("scene.toml"), Path::new("."))
+        .unwrap_err()
+        .to_string()
 }
 
 const GOOD: &str = r#"
@@ -274,7 +461,10 @@ fn scene_good_file_parses_and_uses_every_key() {
     let s = Scene::parse(GOOD, Path::new("scene.toml"), Path::new(".")).unwrap();
     assert_eq!(s.volume.dims, [8, 2, 2]);
     assert_eq!(s.levels, 1);
-    assert_eq!(s.materials.list[s.materials.of_label(1) as usize].young_modulus, 1e4);
+    assert_eq!(
+        s.materials.list[s.materials.of_label(1) as usize].young_modulus,
+        1e4
+    );
     assert_eq!(s.solver.dt, 0.01);
     let sim = s.simulation(&mut |_, _| {}).unwrap();
     assert_eq!(sim.fixed.iter().filter(|&&f| f).count(), 4);
@@ -283,25 +473,85 @@ fn scene_good_file_parses_and_uses_every_key() {
 #[test]
 fn scene_errors_name_the_file_line_and_key() {
     let cases: Vec<(String, &[&str])> = vec![
-        (GOOD.replace("levels = 1", "levels = 1\nlevles = 2"), &["scene.toml", "unknown field `levles`", "line 9"]),
-        (GOOD.replace("dt = 0.01", "dt = \"fast\""), &["scene.toml", "dt", "line 20"]),
-        (GOOD.replace("voxel_size = 0.01", "voxel_size = nan"), &["scene.toml:5", "volume.voxel_size"]),
-        (GOOD.replace("voxel_size = 0.01", "voxel_size = [0.01, -0.01, 0.01]"), &["volume.voxel_size"]),
-        (GOOD.replace("size = [8, 2, 2]", "size = [8, 0, 2]"), &["scene.toml:4", "volume.size"]),
-        (GOOD.replace("size = [8, 2, 2]", "size = [100000, 100000, 100000]"), &["volume.size", "memory guard"]),
-        (GOOD.replace("young_modulus = 1e4", "young_modulus = -5"), &["scene.toml:12", "material[0].young_modulus", "-5"]),
-        (GOOD.replace("poisson_ratio = 0.3", "poisson_ratio = 0.5"), &["material[0].poisson_ratio"]),
-        (GOOD.replace("density = 1000", "density = inf"), &["material[0].density"]),
-        (GOOD.replace("label = 1", "label = 0"), &["material[0].label", "0 is empty"]),
-        (GOOD.replace("phantom = \"box\"", "phantom = \"torus\""), &["volume.phantom", "torus"]),
-        (GOOD.replace("phantom = \"box\"", "phantom = \"box\"\nnifti = \"x.nii\""), &["not both"]),
-        (GOOD.replace("phantom = \"box\"\n", ""), &["volume", "needs `nifti"]),
-        (GOOD.replace("max = [0.001, 1, 1]", "max = [-1.5, 1, 1]"), &["fixed[0].box", "min ≤ max"]),
-        (GOOD.replace("[solver]", "[solver]\nmethod = \"magic\""), &["solver.method", "magic"]),
-        (GOOD.replace("gravity = [0, 0, -9.81]", "gravity = [0, 0]"), &["solver.gravity"]),
-        (GOOD.replace("levels = 1", "levels = 40"), &["grid.levels", "40"]),
-        (GOOD.replace("[volume]", "[volume]\n[volume]"), &["scene.toml", "duplicate"]),
-        (GOOD.replace("[[fixed]]\nbox = { min = [-1, -1, -1], max = [0.001, 1, 1] }", "[[fixed]]\nlabel = 1\nbox = { min = [0, 0, 0], max = [1, 1, 1] }"), &["fixed[0]", "exactly one"]),
+        (
+            GOOD.replace("levels = 1", "levels = 1\nlevles = 2"),
+            &["scene.toml", "unknown field `levles`", "line 9"],
+        ),
+        (
+            GOOD.replace("dt = 0.01", "dt = \"fast\""),
+            &["scene.toml", "dt", "line 20"],
+        ),
+        (
+            GOOD.replace("voxel_size = 0.01", "voxel_size = nan"),
+            &["scene.toml:5", "volume.voxel_size"],
+        ),
+        (
+            GOOD.replace("voxel_size = 0.01", "voxel_size = [0.01, -0.01, 0.01]"),
+            &["volume.voxel_size"],
+        ),
+        (
+            GOOD.replace("size = [8, 2, 2]", "size = [8, 0, 2]"),
+            &["scene.toml:4", "volume.size"],
+        ),
+        (
+            GOOD.replace("size = [8, 2, 2]", "size = [100000, 100000, 100000]"),
+            &["volume.size", "memory guard"],
+        ),
+        (
+            GOOD.replace("young_modulus = 1e4", "young_modulus = -5"),
+            &["scene.toml:12", "material[0].young_modulus", "-5"],
+        ),
+        (
+            GOOD.replace("poisson_ratio = 0.3", "poisson_ratio = 0.5"),
+            &["material[0].poisson_ratio"],
+        ),
+        (
+            GOOD.replace("density = 1000", "density = inf"),
+            &["material[0].density"],
+        ),
+        (
+            GOOD.replace("label = 1", "label = 0"),
+            &["material[0].label", "0 is empty"],
+        ),
+        (
+            GOOD.replace("phantom = \"box\"", "phantom = \"torus\""),
+            &["volume.phantom", "torus"],
+        ),
+        (
+            GOOD.replace("phantom = \"box\"", "phantom = \"box\"\nnifti = \"x.nii\""),
+            &["not both"],
+        ),
+        (
+            GOOD.replace("phantom = \"box\"\n", ""),
+            &["volume", "needs `nifti"],
+        ),
+        (
+            GOOD.replace("max = [0.001, 1, 1]", "max = [-1.5, 1, 1]"),
+            &["fixed[0].box", "min ≤ max"],
+        ),
+        (
+            GOOD.replace("[solver]", "[solver]\nmethod = \"magic\""),
+            &["solver.method", "magic"],
+        ),
+        (
+            GOOD.replace("gravity = [0, 0, -9.81]", "gravity = [0, 0]"),
+            &["solver.gravity"],
+        ),
+        (
+            GOOD.replace("levels = 1", "levels = 40"),
+            &["grid.levels", "40"],
+        ),
+        (
+            GOOD.replace("[volume]", "[volume]\n[volume]"),
+            &["scene.toml", "duplicate"],
+        ),
+        (
+            GOOD.replace(
+                "[[fixed]]\nbox = { min = [-1, -1, -1], max = [0.001, 1, 1] }",
+                "[[fixed]]\nlabel = 1\nbox = { min = [0, 0, 0], max = [1, 1, 1] }",
+            ),
+            &["fixed[0]", "exactly one"],
+        ),
     ];
     for (src, expect) in cases {
         let e = scene_err(&src);
@@ -310,15 +560,32 @@ fn scene_errors_name_the_file_line_and_key() {
         }
     }
     // a fixed region that holds nothing (mm typed for m) fails when the model is built
-    let s = Scene::parse(&GOOD.replace("min = [-1, -1, -1], max = [0.001, 1, 1]", "min = [50, -1, -1], max = [60, 1, 1]"), Path::new("scene.toml"), Path::new(".")).unwrap();
+    let s = Scene::parse(
+        &GOOD.replace(
+            "min = [-1, -1, -1], max = [0.001, 1, 1]",
+            "min = [50, -1, -1], max = [60, 1, 1]",
+        ),
+        Path::new("scene.toml"),
+        Path::new("."),
+    )
+    .unwrap();
     let e = s.simulation(&mut |_, _| {}).err().unwrap().to_string();
-    assert!(e.contains("scene.toml:17") && e.contains("fixed[0]") && e.contains("holds no node"), "{e}");
+    assert!(
+        e.contains("scene.toml:17") && e.contains("fixed[0]") && e.contains("holds no node"),
+        "{e}"
+    );
     // a NIfTI that is not there
     let e = scene_err("[volume]\nnifti = \"nowhere.nii.gz\"\n");
-    assert!(e.contains("nowhere.nii.gz") && e.contains("cannot read"), "{e}");
+    assert!(
+        e.contains("nowhere.nii.gz") && e.contains("cannot read"),
+        "{e}"
+    );
     // size given with a NIfTI
     let e = scene_err("[volume]\nnifti = \"a.nii\"\nsize = [1, 2, 3]\n");
-    assert!(e.contains("volume.size") && e.contains("phantoms only"), "{e}");
+    assert!(
+        e.contains("volume.size") && e.contains("phantoms only"),
+        "{e}"
+    );
     // a missing scene file or name
     let e = Scene::load("no-such-scene").unwrap_err().to_string();
     assert!(e.contains("no-such-scene") && e.contains("liver"), "{e}");
@@ -341,7 +608,9 @@ fn scene_with_a_nifti_volume_resolves_relative_paths() {
 #[test]
 fn fuzz_scene_reader_never_panics() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x70e1);
-    let alphabet: Vec<char> = "[]{}=,.\"'#\n -+0123456789eEnaifINFboxlevelsizemateriallabelfixed_".chars().collect();
+    let alphabet: Vec<char> = "[]{}=,.\"'#\n -+0123456789eEnaifINFboxlevelsizemateriallabelfixed_"
+        .chars()
+        .collect();
     let start = Instant::now();
     let mut runs = 0u64;
     let mut oks = 0u64;
@@ -369,9 +638,15 @@ fn fuzz_scene_reader_never_panics() {
         match r {
             Err(_) => panic!("scene reader panicked on:\n{src}"),
             Ok(Ok(())) => oks += 1,
-            Ok(Err(e)) => assert!(e.to_string().contains("fuzz.toml") || e.to_string().contains("/nonexistent"), "{e}"),
+            Ok(Err(e)) => assert!(
+                e.to_string().contains("fuzz.toml") || e.to_string().contains("/nonexistent"),
+                "{e}"
+            ),
         }
         runs += 1;
     }
-    eprintln!("scene fuzz: {runs} inputs, {oks} accepted, in {:?}", start.elapsed());
+    eprintln!(
+        "scene fuzz: {runs} inputs, {oks} accepted, in {:?}",
+        start.elapsed()
+    );
 }

@@ -8,20 +8,32 @@ use incise_fem::{phantom, Frame, Scene, Simulation, SolverParams};
 use nalgebra::{Rotation3, Vector3};
 
 fn material(e: f64, nu: f64, rho: f64) -> Materials {
-    Materials::uniform(Material { name: "m".into(), young_modulus: e, poisson_ratio: nu, density: rho })
+    Materials::uniform(Material {
+        name: "m".into(),
+        young_modulus: e,
+        poisson_ratio: nu,
+        density: rho,
+    })
 }
 
 /// A bar of `n` voxels (length along x) of size h, clamped at x = 0, at `levels`.
 fn cantilever(n: [usize; 3], h: f64, levels: u32, e: f64, nu: f64, rho: f64, g: f64) -> Simulation {
     let vol = phantom::build("box", n, [h; 3]).unwrap();
     let grid = BranchedGrid::build(&vol, levels, &material(e, nu, rho), &mut |_, _| {});
-    let fixed: Vec<bool> = (0..grid.nodes()).map(|i| grid.node_rest(i).x < 1e-12).collect();
-    let params = SolverParams { gravity: Vector3::new(0.0, 0.0, -g), ..Default::default() };
+    let fixed: Vec<bool> = (0..grid.nodes())
+        .map(|i| grid.node_rest(i).x < 1e-12)
+        .collect();
+    let params = SolverParams {
+        gravity: Vector3::new(0.0, 0.0, -g),
+        ..Default::default()
+    };
     Simulation::new(grid, Frame::identity(), params, fixed)
 }
 
 fn tip_deflection(sim: &Simulation, len: f64, b: f64, t: f64) -> f64 {
-    -sim.probe(Vector3::new(len * (1.0 - 1e-9), b / 2.0, t / 2.0)).unwrap().z
+    -sim.probe(Vector3::new(len * (1.0 - 1e-9), b / 2.0, t / 2.0))
+        .unwrap()
+        .z
 }
 
 #[test]
@@ -45,14 +57,21 @@ fn cantilever_converges_to_beam_theory() {
     for w in errors.windows(2) {
         assert!(w[1] < w[0], "error must fall under refinement: {errors:?}");
     }
-    assert!(*errors.last().unwrap() < 0.03, "finest mesh within 3% of beam theory: {errors:?}");
+    assert!(
+        *errors.last().unwrap() < 0.03,
+        "finest mesh within 3% of beam theory: {errors:?}"
+    );
 }
 
 #[test]
 fn coarse_level_over_full_cells_equals_the_fine_discretisation_of_the_coarse_mesh() {
     // level 1 over 32×4×4 voxels of h  ==  level 0 over 16×2×2 voxels of 2h  (paper eq. 2)
     // and level 2 over 64×8×8 voxels of h/2 gives the same mesh again.
-    let runs = [([16, 2, 2], 0.01, 0), ([32, 4, 4], 0.005, 1), ([64, 8, 8], 0.0025, 2)];
+    let runs = [
+        ([16, 2, 2], 0.01, 0),
+        ([32, 4, 4], 0.005, 1),
+        ([64, 8, 8], 0.0025, 2),
+    ];
     let mut tips = Vec::new();
     let mut states = Vec::new();
     for (n, h, l) in runs {
@@ -60,8 +79,16 @@ fn coarse_level_over_full_cells_equals_the_fine_discretisation_of_the_coarse_mes
         assert_eq!(sim.grid.elements.len(), 64);
         sim.solve_static(20).unwrap();
         tips.push(tip_deflection(&sim, 0.16, 0.02, 0.02));
-        let mut nodes: Vec<(Vector3<f64>, Vector3<f64>)> = (0..sim.grid.nodes()).map(|i| (sim.rest[i], sim.displacement(i))).collect();
-        nodes.sort_by(|a, b| a.0.iter().zip(b.0.iter()).map(|(x, y)| x.total_cmp(y)).find(|o| o.is_ne()).unwrap_or(std::cmp::Ordering::Equal));
+        let mut nodes: Vec<(Vector3<f64>, Vector3<f64>)> = (0..sim.grid.nodes())
+            .map(|i| (sim.rest[i], sim.displacement(i)))
+            .collect();
+        nodes.sort_by(|a, b| {
+            a.0.iter()
+                .zip(b.0.iter())
+                .map(|(x, y)| x.total_cmp(y))
+                .find(|o| o.is_ne())
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
         states.push(nodes);
     }
     let scale = tips[0].abs();
@@ -93,7 +120,10 @@ fn patch_test_affine_displacement_is_reproduced_inside() {
     assert!(free > 50, "enough interior nodes ({free})");
     let a = nalgebra::Matrix3::new(2e-4, 5e-5, -3e-5, 5e-5, -1e-4, 4e-5, -3e-5, 4e-5, 3e-4); // symmetric: no rotation
     let b = Vector3::new(1e-5, -2e-5, 3e-5);
-    let params = SolverParams { gravity: Vector3::zeros(), ..Default::default() };
+    let params = SolverParams {
+        gravity: Vector3::zeros(),
+        ..Default::default()
+    };
     let mut sim = Simulation::new(grid, Frame::identity(), params, prescribed.clone());
     for n in 0..sim.x.len() {
         if prescribed[n] {
@@ -106,7 +136,10 @@ fn patch_test_affine_displacement_is_reproduced_inside() {
         let expect = a * sim.rest[n] + b;
         worst = worst.max((sim.displacement(n) - expect).norm() / expect.norm());
     }
-    assert!(worst < 1e-9, "affine field reproduced: worst relative error {worst:e}");
+    assert!(
+        worst < 1e-9,
+        "affine field reproduced: worst relative error {worst:e}"
+    );
 }
 
 #[test]
@@ -117,17 +150,37 @@ fn rigid_rotation_gives_zero_corotational_force() {
     for n in 0..sim.x.len() {
         sim.x[n] = sim.rest[n] * 1.01;
     }
-    let stretch: f64 = sim.elastic_forces().iter().map(|f| f.norm()).fold(0.0, f64::max);
+    let stretch: f64 = sim
+        .elastic_forces()
+        .iter()
+        .map(|f| f.norm())
+        .fold(0.0, f64::max);
     assert!(stretch > 0.0);
-    for (axis, angle) in [(Vector3::x(), 0.4), (Vector3::new(1.0, 2.0, -0.5), 1.3), (Vector3::z(), 3.0)] {
+    for (axis, angle) in [
+        (Vector3::x(), 0.4),
+        (Vector3::new(1.0, 2.0, -0.5), 1.3),
+        (Vector3::z(), 3.0),
+    ] {
         let q = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
         let t = Vector3::new(0.3, -1.0, 2.0);
-        let mut s2 = Simulation::new(sim.grid.clone(), Frame::identity(), sim.params.clone(), sim.fixed.clone());
+        let mut s2 = Simulation::new(
+            sim.grid.clone(),
+            Frame::identity(),
+            sim.params.clone(),
+            sim.fixed.clone(),
+        );
         for n in 0..s2.x.len() {
             s2.x[n] = q * s2.rest[n] + t;
         }
-        let worst: f64 = s2.elastic_forces().iter().map(|f| f.norm()).fold(0.0, f64::max);
-        assert!(worst < 1e-9 * stretch, "rotation by {angle} rad: force {worst:e} vs 1% stretch {stretch:e}");
+        let worst: f64 = s2
+            .elastic_forces()
+            .iter()
+            .map(|f| f.norm())
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 1e-9 * stretch,
+            "rotation by {angle} rad: force {worst:e} vs 1% stretch {stretch:e}"
+        );
     }
 }
 
@@ -137,16 +190,33 @@ fn mass_is_rho_v_per_element_and_globally() {
         let scene = Scene::load(name).unwrap();
         let grid = scene.build_grid(&mut |_, _| {});
         let vv = scene.volume.voxel_volume();
-        let rho = |label: u32| scene.materials.list[scene.materials.of_label(label) as usize].density;
+        let rho =
+            |label: u32| scene.materials.list[scene.materials.of_label(label) as usize].density;
         let mut total = 0.0;
         for el in &grid.elements {
-            let expect: f64 = el.voxels.iter().map(|&g| rho(scene.volume.labels[g as usize]) * vv).sum();
+            let expect: f64 = el
+                .voxels
+                .iter()
+                .map(|&g| rho(scene.volume.labels[g as usize]) * vv)
+                .sum();
             let got = el.matrices.total_mass();
-            assert!((got - expect).abs() <= 1e-12 * expect, "{name}: element mass {got} vs ρV {expect}");
+            assert!(
+                (got - expect).abs() <= 1e-12 * expect,
+                "{name}: element mass {got} vs ρV {expect}"
+            );
             total += expect;
         }
-        let counted: f64 = scene.volume.label_counts().iter().map(|(&l, &c)| rho(l) * vv * c as f64).sum();
-        assert!((grid.mass() - counted).abs() <= 1e-10 * counted, "{name}: {} vs {counted}", grid.mass());
+        let counted: f64 = scene
+            .volume
+            .label_counts()
+            .iter()
+            .map(|(&l, &c)| rho(l) * vv * c as f64)
+            .sum();
+        assert!(
+            (grid.mass() - counted).abs() <= 1e-10 * counted,
+            "{name}: {} vs {counted}",
+            grid.mass()
+        );
         assert!((total - counted).abs() <= 1e-10 * counted);
     }
 }
@@ -163,7 +233,10 @@ fn damped_dynamics_settle_to_the_static_solution() {
         dynm.step().unwrap();
     }
     let got = tip_deflection(&dynm, 0.16, 0.02, 0.02);
-    assert!(((got - target) / target).abs() < 1e-3, "dynamic rest {got:e} vs static {target:e}");
+    assert!(
+        ((got - target) / target).abs() < 1e-3,
+        "dynamic rest {got:e} vs static {target:e}"
+    );
     assert!(dynm.kinetic_energy() < 1e-9);
 }
 
@@ -182,7 +255,11 @@ fn solver_strategies_agree() {
     }
     let scale = 1e-3;
     for r in &runs[1..] {
-        let diff = r.iter().zip(&runs[0]).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
+        let diff = r
+            .iter()
+            .zip(&runs[0])
+            .map(|(a, b)| (a - b).norm())
+            .fold(0.0, f64::max);
         assert!(diff < 1e-8 * scale, "methods differ by {diff:e} m");
     }
 }
