@@ -2,7 +2,7 @@
 //! condensation measured in the same run. One core (faer runs sequentially).
 
 use crate::commands::{build_simulation, load_scene, parse_method};
-use crate::stats::{machine, Series};
+use crate::stats::{machine, StepSeries};
 use anyhow::Result;
 use clap::Args;
 use incise_fem::condense::{self, CellVoxel};
@@ -10,7 +10,6 @@ use incise_fem::morton;
 use incise_fem::solver::Method;
 use incise_msgs::{BenchSimReport, CondensationBench};
 use nalgebra::Vector3;
-use std::collections::BTreeMap;
 use std::time::Instant;
 
 #[derive(Args)]
@@ -49,10 +48,7 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
     }
     let (mut sim, _) = build_simulation(&scene)?;
     let dt = sim.params.dt;
-    let (mut fem, mut solve, mut integ, mut step) =
-        (Series::new(), Series::new(), Series::new(), Series::new());
-    let mut iterations = 0usize;
-    let mut refac = 0u64;
+    let mut series = StepSeries::new();
     // warm-up (first factorisation, caches), not recorded
     let warm = (a.steps / 20).clamp(5, 50);
     for i in 0..warm + a.steps {
@@ -66,19 +62,10 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
         if i < warm {
             continue;
         }
-        fem.record(st.fem);
-        solve.record(st.solve);
-        integ.record(st.integrate);
-        step.record(st.total());
-        iterations += st.solve_stats.iterations;
-        refac += st.solve_stats.refactored as u64;
+        series.record(&st);
     }
     let condensation = condensation_bench(&sim.grid, a.condense_repeats.max(3));
-    let st = step.timing();
-    let mut phases = BTreeMap::new();
-    phases.insert("fem".to_string(), fem.timing());
-    phases.insert("solve".to_string(), solve.timing());
-    phases.insert("integrate".to_string(), integ.timing());
+    let st = series.step();
     let report = BenchSimReport {
         scene: scene.source.display().to_string(),
         machine: machine(),
@@ -90,9 +77,9 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
         excitation: SHAKE.into(),
         steps_per_s_median: 1e3 / st.median_ms,
         step: st,
-        phases,
-        iterations_mean: iterations as f64 / a.steps.max(1) as f64,
-        refactorizations: refac,
+        phases: series.phases(),
+        iterations_mean: series.iterations as f64 / a.steps.max(1) as f64,
+        refactorizations: series.refactorizations,
         condensation,
     };
     if a.json {

@@ -1,6 +1,6 @@
 //! `incise scene info` and `incise sim`.
 
-use crate::stats::Series;
+use crate::stats::{Series, StepSeries};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use incise_fem::solver::Method;
@@ -191,37 +191,25 @@ pub fn sim(a: SimArgs) -> Result<()> {
     let mut build = Series::new();
     build.record(build_s);
     timings.insert("build".to_string(), build.timing());
-    let (mut fem, mut solve, mut integ, mut step) =
-        (Series::new(), Series::new(), Series::new(), Series::new());
-    let mut iterations = 0usize;
-    let mut refactorizations = 0u64;
+    let mut series = StepSeries::new();
     let steps;
+    let iterations_mean;
     if a.static_solve {
         let t = Instant::now();
         let it = sim.solve_static(30).context("static solve")?;
-        step.record(t.elapsed().as_secs_f64());
-        iterations = it;
+        let mut st = Series::new();
+        st.record(t.elapsed().as_secs_f64());
+        timings.insert("static".to_string(), st.timing());
+        iterations_mean = it as f64;
         steps = 0;
-        timings.insert("static".to_string(), step.timing());
     } else {
         for _ in 0..a.steps {
-            let st = sim.step()?;
-            fem.record(st.fem);
-            solve.record(st.solve);
-            integ.record(st.integrate);
-            step.record(st.total());
-            iterations += st.solve_stats.iterations;
-            refactorizations += st.solve_stats.refactored as u64;
+            series.record(&sim.step()?);
         }
         steps = a.steps;
-        for (k, s) in [
-            ("fem", &fem),
-            ("solve", &solve),
-            ("integrate", &integ),
-            ("step", &step),
-        ] {
-            timings.insert(k.to_string(), s.timing());
-        }
+        timings.extend(series.phases());
+        timings.insert("step".to_string(), series.step());
+        iterations_mean = series.iterations as f64 / steps.max(1) as f64;
     }
     let probe_displacement = match a.probe {
         Some(p) => Some(sim.probe(Vector3::from(p))?),
@@ -242,12 +230,8 @@ pub fn sim(a: SimArgs) -> Result<()> {
         probe_m: a.probe,
         probe_displacement_m: probe_displacement.map(|d| [d.x, d.y, d.z]),
         kinetic_energy_j: sim.kinetic_energy(),
-        iterations_mean: if a.static_solve {
-            iterations as f64
-        } else {
-            iterations as f64 / steps.max(1) as f64
-        },
-        refactorizations,
+        iterations_mean,
+        refactorizations: series.refactorizations,
         timings,
     };
     if a.json {
@@ -256,11 +240,14 @@ pub fn sim(a: SimArgs) -> Result<()> {
         println!("scene             {}", report.scene);
         println!("elements / dofs   {} / {}", report.elements, report.dofs);
         if report.static_solve {
-            println!("static solve      {} corotational iterations", iterations);
+            println!(
+                "static solve      {} corotational iterations",
+                report.iterations_mean
+            );
         } else {
             println!(
                 "steps             {} ({}), {:.1} solver iterations/step, {} factorisations",
-                steps, report.method, report.iterations_mean, refactorizations
+                steps, report.method, report.iterations_mean, report.refactorizations
             );
         }
         println!("max displacement  {:.6e} m", report.max_displacement_m);

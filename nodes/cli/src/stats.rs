@@ -1,7 +1,9 @@
 //! Timing series → median / tail, through an HDR histogram (ns resolution, 3 significant digits).
 
 use hdrhistogram::Histogram;
+use incise_fem::StepStats;
 use incise_msgs::Timing;
+use std::collections::BTreeMap;
 
 pub struct Series {
     h: Histogram<u64>,
@@ -57,4 +59,49 @@ pub fn machine() -> String {
         std::env::consts::OS,
         std::env::consts::ARCH
     )
+}
+
+/// Per-phase series of simulation steps, with solver counters.
+pub struct StepSeries {
+    fem: Series,
+    solve: Series,
+    integrate: Series,
+    step: Series,
+    pub iterations: usize,
+    pub refactorizations: u64,
+}
+
+impl StepSeries {
+    pub fn new() -> Self {
+        Self {
+            fem: Series::new(),
+            solve: Series::new(),
+            integrate: Series::new(),
+            step: Series::new(),
+            iterations: 0,
+            refactorizations: 0,
+        }
+    }
+    pub fn record(&mut self, st: &StepStats) {
+        self.fem.record(st.fem);
+        self.solve.record(st.solve);
+        self.integrate.record(st.integrate);
+        self.step.record(st.total());
+        self.iterations += st.solve_stats.iterations;
+        self.refactorizations += st.solve_stats.refactored as u64;
+    }
+    /// `fem`, `solve`, `integrate` (not the whole step).
+    pub fn phases(&self) -> BTreeMap<String, Timing> {
+        [
+            ("fem", &self.fem),
+            ("solve", &self.solve),
+            ("integrate", &self.integrate),
+        ]
+        .into_iter()
+        .map(|(k, s)| (k.to_string(), s.timing()))
+        .collect()
+    }
+    pub fn step(&self) -> Timing {
+        self.step.timing()
+    }
 }

@@ -292,13 +292,9 @@ impl Simulation {
         self.frame.vector_to_grid(&self.params.gravity)
     }
 
-    /// One implicit Euler step.
-    pub fn step(&mut self) -> Result<StepStats, SimError> {
-        let dt = self.params.dt;
-        let (alpha, beta) = (self.params.rayleigh_mass, self.params.rayleigh_stiffness);
-        let t0 = Instant::now();
-        self.update_rotations();
-        self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt);
+    /// For every free dof: rhs = `rhs(mass, velocity, total force)` and the solver's initial guess
+    /// `guess(mass, velocity)`; total force = elastic + external + gravity.
+    fn fill_rhs(&mut self, rhs: impl Fn(f64, f64, f64) -> f64, guess: impl Fn(f64, f64) -> f64) {
         let g = self.gravity_grid();
         for n in 0..self.eq.len() {
             let e = self.eq[n];
@@ -308,10 +304,21 @@ impl Simulation {
             let f = self.force[n] + self.f_ext[n] + g * self.mass[n];
             for c in 0..3 {
                 let i = 3 * e as usize + c;
-                self.rhs[i] = self.mass[n] * self.v[n][c] + dt * f[c];
-                self.sol[i] = self.v[n][c];
+                self.rhs[i] = rhs(self.mass[n], self.v[n][c], f[c]);
+                self.sol[i] = guess(self.mass[n], self.v[n][c]);
             }
         }
+    }
+
+    /// One implicit Euler step.
+    pub fn step(&mut self) -> Result<StepStats, SimError> {
+        let dt = self.params.dt;
+        let (alpha, beta) = (self.params.rayleigh_mass, self.params.rayleigh_stiffness);
+        let t0 = Instant::now();
+        self.update_rotations();
+        self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt);
+        // (M + dt C + dt² K) v⁺ = M v + dt f, solved from the guess v⁺ = v
+        self.fill_rhs(|m, v, f| m * v + dt * f, |_, v| v);
         let t1 = Instant::now();
         let ss = self.solver.solve(&self.system, &self.rhs, &mut self.sol)?;
         let t2 = Instant::now();
@@ -342,22 +349,11 @@ impl Simulation {
     /// warped stiffness; one iteration is the linear solution). Returns the iterations used.
     pub fn solve_static(&mut self, max_iterations: usize) -> Result<usize, SimError> {
         let mut lin = LinearSolver::new(Method::Direct, 0.0, 0, 0);
-        let g = self.gravity_grid();
         let scale = self.grid.cell_size.iter().cloned().fold(0.0, f64::max);
         for it in 1..=max_iterations {
             self.update_rotations();
             self.forces_and_assemble(0.0, 1.0);
-            for n in 0..self.eq.len() {
-                let e = self.eq[n];
-                if e == NONE {
-                    continue;
-                }
-                let f = self.force[n] + self.f_ext[n] + g * self.mass[n];
-                for c in 0..3 {
-                    self.rhs[3 * e as usize + c] = f[c];
-                    self.sol[3 * e as usize + c] = 0.0;
-                }
-            }
+            self.fill_rhs(|_, _, f| f, |_, _| 0.0);
             lin.solve(&self.system, &self.rhs, &mut self.sol)?;
             let mut dmax: f64 = 0.0;
             for n in 0..self.eq.len() {
