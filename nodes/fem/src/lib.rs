@@ -16,6 +16,7 @@ pub mod rotation;
 pub mod scene;
 pub mod sim;
 pub mod solver;
+pub mod topology;
 pub mod volume;
 
 pub use error::{NiftiError, SceneError, SimError, VolumeError};

@@ -104,14 +104,7 @@ impl Simulation {
         let nn = grid.nodes();
         assert_eq!(fixed.len(), nn);
         let rest: Vec<Vector3<f64>> = (0..nn).map(|n| grid.node_rest(n)).collect();
-        let mut mass = vec![0.0; nn];
-        for el in &grid.elements {
-            let m = &el.matrices.m;
-            for a in 0..8 {
-                let row: f64 = (0..8).map(|b| m[(3 * a, 3 * b)]).sum();
-                mass[el.nodes[a] as usize] += row;
-            }
-        }
+        let mass = lumped_mass(&grid);
         let solver = LinearSolver::new(
             params.method,
             params.tolerance,
@@ -207,6 +200,46 @@ impl Simulation {
         let n = self.system.n;
         self.rhs = vec![0.0; n];
         self.sol = vec![0.0; n];
+    }
+
+    /// Remove fine voxels (cutting): update the branched grid (paper §2.1 cases), carry the
+    /// mechanical state over to the new or duplicated nodes, and redo the symbolic solver work
+    /// only if the topology changed.
+    pub fn remove_voxels(&mut self, voxels: &[u32]) -> crate::topology::TopologyUpdate {
+        let upd = self.grid.remove_voxels(voxels);
+        if upd.removed_voxels == 0 {
+            return upd;
+        }
+        let pick = |v: &[Vector3<f64>]| {
+            upd.node_source
+                .iter()
+                .map(|&s| v[s as usize])
+                .collect::<Vec<_>>()
+        };
+        if upd.topology_changed {
+            self.x = pick(&self.x);
+            self.v = pick(&self.v);
+            self.f_ext = pick(&self.f_ext);
+            self.fixed = upd
+                .node_source
+                .iter()
+                .map(|&s| self.fixed[s as usize])
+                .collect();
+            self.rotations = upd
+                .element_source
+                .iter()
+                .map(|&s| self.rotations[s as usize])
+                .collect();
+            self.rest = (0..self.grid.nodes())
+                .map(|n| self.grid.node_rest(n))
+                .collect();
+            self.force = vec![Vector3::zeros(); self.grid.nodes()];
+        }
+        self.mass = lumped_mass(&self.grid);
+        if upd.topology_changed {
+            self.build_pattern();
+        }
+        upd
     }
 
     /// Element rotations from the current positions (warm-started).
@@ -440,4 +473,17 @@ impl Simulation {
     pub fn rotation(&self, e: usize) -> Matrix3<f64> {
         self.rotations[e].to_rotation_matrix().into_inner()
     }
+}
+
+/// Row-sum lumped nodal masses of the condensed element mass matrices.
+fn lumped_mass(grid: &BranchedGrid) -> Vec<f64> {
+    let mut mass = vec![0.0; grid.nodes()];
+    for el in &grid.elements {
+        let m = &el.matrices.m;
+        for a in 0..8 {
+            let row: f64 = (0..8).map(|b| m[(3 * a, 3 * b)]).sum();
+            mass[el.nodes[a] as usize] += row;
+        }
+    }
+    mass
 }

@@ -1,0 +1,391 @@
+//! Topology update of the Dynamic Branched Grid after fine voxels are removed (paper §2.1,
+//! Fig. 4–5): each touched element is classified as
+//! - **cell removal**: its last voxels are gone, the element goes;
+//! - **cell split**: its voxels fall into several components, one element per component
+//!   (superimposed, re-condensed);
+//! - **cell disconnect**: it stays whole but the voxels that joined it to a neighbour are gone, so
+//!   the nodes they shared are duplicated;
+//! - **no topological change**: K and M lose the removed voxels' contributions (eq. 5).
+//!
+//! Node sharing is recomputed only at the lattice points around the touched cells: the node at a
+//! point P is shared by the elements around P that are joined by face connections through P —
+//! the same rule the full build applies, so an update equals a fresh build of the remaining voxels.
+
+use crate::condense;
+use crate::grid::{cell_index, BranchedGrid, Element, UnionFind, NONE};
+use std::collections::{BTreeSet, HashMap, HashSet};
+use std::sync::Arc;
+
+/// What a removal did, and how to carry the mechanical state over.
+#[derive(Clone, Debug, Default)]
+pub struct TopologyUpdate {
+    pub removed_voxels: usize,
+    /// Elements removed (cell removal).
+    pub cells_removed: usize,
+    /// Elements split into several (cell split), and the elements that split created.
+    pub splits: usize,
+    pub new_elements: usize,
+    /// Elements that kept their material but lost a node connection (cell disconnect).
+    pub disconnects: usize,
+    /// Elements updated by eq. 5 only.
+    pub unchanged: usize,
+    /// Nodes created by duplication.
+    pub new_nodes: usize,
+    /// For each element after the update, the element it came from.
+    pub element_source: Vec<u32>,
+    /// For each node after the update, the node whose state it inherits.
+    pub node_source: Vec<u32>,
+    /// Elements or nodes were created or removed (the sparsity pattern changed).
+    pub topology_changed: bool,
+}
+
+impl BranchedGrid {
+    /// Remove fine voxels (linear indices; empty or out-of-range ones are ignored).
+    pub fn remove_voxels(&mut self, voxels: &[u32]) -> TopologyUpdate {
+        let nvox = self.voxel_element.len();
+        let mut upd = TopologyUpdate::default();
+        let mut touched: BTreeSet<u32> = BTreeSet::new();
+        for &g in voxels {
+            let g = g as usize;
+            if g >= nvox || self.voxel_element[g] == NONE {
+                continue;
+            }
+            let e = self.voxel_element[g];
+            let el = &self.elements[e as usize];
+            let cv = self.cell_voxel(el, g);
+            // paper eq. (5): subtract the voxel's contribution
+            condense::remove_voxel(
+                Arc::make_mut(&mut self.elements[e as usize].matrices),
+                cv,
+                self.levels,
+                &self.fine,
+            );
+            self.voxel_element[g] = NONE;
+            touched.insert(e);
+            upd.removed_voxels += 1;
+        }
+        if touched.is_empty() {
+            upd.element_source = (0..self.elements.len() as u32).collect();
+            upd.node_source = (0..self.nodes() as u32).collect();
+            return upd;
+        }
+        let old_elements = self.elements.len();
+        let mut dead: HashSet<u32> = HashSet::new();
+        let mut split_set: HashSet<u32> = HashSet::new();
+        let mut affected_cells: BTreeSet<[u32; 3]> = BTreeSet::new();
+        for &e in &touched {
+            let remaining: Vec<u32> = self.elements[e as usize]
+                .voxels
+                .iter()
+                .copied()
+                .filter(|&g| self.voxel_element[g as usize] == e)
+                .collect();
+            affected_cells.insert(self.elements[e as usize].cell);
+            if remaining.is_empty() {
+                dead.insert(e);
+                self.elements[e as usize].voxels.clear();
+                continue;
+            }
+            let comps = self.components_of(e, &remaining);
+            if comps.len() == 1 {
+                self.elements[e as usize].voxels = remaining;
+                continue;
+            }
+            // cell split: the first component keeps the element, the others become new ones
+            split_set.insert(e);
+            let template = self.elements[e as usize].clone();
+            for (i, comp) in comps.into_iter().enumerate() {
+                let id = if i == 0 {
+                    e
+                } else {
+                    self.elements.len() as u32
+                };
+                let mut el = Element {
+                    voxels: comp,
+                    ..template.clone()
+                };
+                for &g in &el.voxels {
+                    self.voxel_element[g as usize] = id;
+                }
+                let mut cv: Vec<_> = el
+                    .voxels
+                    .iter()
+                    .map(|&g| self.cell_voxel(&el, g as usize))
+                    .collect();
+                el.matrices = Arc::new(condense::direct(&mut cv, self.levels, &self.fine));
+                if i == 0 {
+                    self.elements[e as usize] = el;
+                } else {
+                    self.elements.push(el);
+                    upd.new_elements += 1;
+                }
+            }
+        }
+        let mut element_source: Vec<u32> = (0..old_elements as u32).collect();
+        for e in old_elements..self.elements.len() {
+            // a split part inherits the state of the element it came from (same cell, same nodes)
+            let cell = self.elements[e].cell;
+            let src = split_set
+                .iter()
+                .copied()
+                .find(|&s| self.elements[s as usize].cell == cell)
+                .unwrap();
+            element_source.push(src);
+        }
+        // cells: refresh the element lists of the affected cells (dead ones leave later)
+        for c in &affected_cells {
+            let ci = cell_index(
+                [c[0] as usize, c[1] as usize, c[2] as usize],
+                self.cell_dims,
+            );
+            let list: Vec<u32> = (0..self.elements.len() as u32)
+                .filter(|&e| self.elements[e as usize].cell == *c && !dead.contains(&e))
+                .collect();
+            self.cells.insert(ci, list);
+        }
+
+        // node sharing at every lattice point around the affected cells
+        let old_nodes = self.nodes() as u32;
+        let mut node_source: Vec<u32> = (0..old_nodes).collect();
+        let mut points: BTreeSet<[u32; 3]> = BTreeSet::new();
+        for c in &affected_cells {
+            for a in 0..8 {
+                let k = crate::hex::corner(a);
+                points.insert([c[0] + k[0] as u32, c[1] + k[1] as u32, c[2] + k[2] as u32]);
+            }
+        }
+        let mut renamed: HashSet<u32> = HashSet::new();
+        for p in points {
+            self.reshare_point(p, &dead, &mut node_source, &mut renamed);
+        }
+        upd.new_nodes = node_source.len() - old_nodes as usize;
+
+        // compact elements
+        let mut emap = vec![NONE; self.elements.len()];
+        let mut kept = Vec::with_capacity(self.elements.len());
+        let mut src = Vec::with_capacity(self.elements.len());
+        for (e, el) in std::mem::take(&mut self.elements).into_iter().enumerate() {
+            if dead.contains(&(e as u32)) {
+                continue;
+            }
+            emap[e] = kept.len() as u32;
+            kept.push(el);
+            src.push(element_source[e]);
+        }
+        self.elements = kept;
+        if !dead.is_empty() || upd.new_elements > 0 {
+            for v in self.voxel_element.iter_mut() {
+                if *v != NONE {
+                    *v = emap[*v as usize];
+                }
+            }
+            for list in self.cells.values_mut() {
+                for e in list.iter_mut() {
+                    *e = emap[*e as usize];
+                }
+            }
+            self.cells.retain(|_, l| !l.is_empty());
+        }
+        // compact nodes
+        let total_nodes = node_source.len();
+        let mut used = vec![false; total_nodes];
+        for el in &self.elements {
+            for &n in &el.nodes {
+                used[n as usize] = true;
+            }
+        }
+        let mut nmap = vec![NONE; total_nodes];
+        let mut corners = Vec::new();
+        let mut nsrc = Vec::new();
+        for n in 0..total_nodes {
+            if used[n] {
+                nmap[n] = corners.len() as u32;
+                corners.push(self.node_corner[n]);
+                // chase duplicates back to a node that existed before the update
+                let mut s = node_source[n];
+                while s >= old_nodes {
+                    s = node_source[s as usize];
+                }
+                nsrc.push(s);
+            }
+        }
+        let nodes_dropped = nsrc.len() < old_nodes as usize;
+        for el in &mut self.elements {
+            for n in el.nodes.iter_mut() {
+                *n = nmap[*n as usize];
+            }
+        }
+        self.node_corner = corners;
+
+        upd.cells_removed = dead.len();
+        upd.splits = split_set.len();
+        // disconnected: pre-existing elements, neither removed nor split, whose nodes changed
+        let disconnected = |e: &u32| {
+            (*e as usize) < old_elements
+                && !dead.contains(e)
+                && !split_set.contains(e)
+                && renamed.contains(e)
+        };
+        upd.disconnects = renamed.iter().filter(|e| disconnected(e)).count();
+        upd.unchanged = touched
+            .iter()
+            .filter(|e| !dead.contains(e) && !split_set.contains(e) && !renamed.contains(e))
+            .count();
+        upd.topology_changed =
+            upd.cells_removed > 0 || upd.new_elements > 0 || upd.new_nodes > 0 || nodes_dropped;
+        upd.element_source = src;
+        upd.node_source = nsrc;
+        upd
+    }
+
+    /// 6-connected components of `voxels` (all in element e's cell).
+    fn components_of(&self, e: u32, voxels: &[u32]) -> Vec<Vec<u32>> {
+        let mut comp: HashMap<u32, usize> = HashMap::with_capacity(voxels.len());
+        let mut out: Vec<Vec<u32>> = Vec::new();
+        let mut stack = Vec::new();
+        for &start in voxels {
+            if comp.contains_key(&start) {
+                continue;
+            }
+            let id = out.len();
+            out.push(Vec::new());
+            comp.insert(start, id);
+            stack.push(start);
+            while let Some(g) = stack.pop() {
+                out[id].push(g);
+                let p = self.voxel_coords(g as usize);
+                for d in 0..3 {
+                    for dir in [-1i64, 1] {
+                        let q = p[d] as i64 + dir;
+                        if q < 0 || q >= self.dims[d] as i64 {
+                            continue;
+                        }
+                        let mut n = p;
+                        n[d] = q as usize;
+                        let gn = (n[0] + self.dims[0] * (n[1] + self.dims[1] * n[2])) as u32;
+                        if self.voxel_element[gn as usize] == e && !comp.contains_key(&gn) {
+                            comp.insert(gn, id);
+                            stack.push(gn);
+                        }
+                    }
+                }
+            }
+        }
+        for c in &mut out {
+            c.sort_unstable();
+        }
+        out
+    }
+
+    /// Does element `a` (in cell ca) touch element `b` in the face neighbour ca + e_d?
+    fn face_connected(&self, a: u32, ca: [u32; 3], b: u32, d: usize) -> bool {
+        let s = 1usize << self.levels;
+        let layer = (ca[d] as usize + 1) * s - 1;
+        if layer + 1 >= self.dims[d] {
+            return false;
+        }
+        let (u, v) = ((d + 1) % 3, (d + 2) % 3);
+        let lo_u = ca[u] as usize * s;
+        let lo_v = ca[v] as usize * s;
+        for iu in lo_u..(lo_u + s).min(self.dims[u]) {
+            for iv in lo_v..(lo_v + s).min(self.dims[v]) {
+                let mut p = [0usize; 3];
+                p[d] = layer;
+                p[u] = iu;
+                p[v] = iv;
+                let g = p[0] + self.dims[0] * (p[1] + self.dims[1] * p[2]);
+                if self.voxel_element[g] != a {
+                    continue;
+                }
+                p[d] += 1;
+                let h = p[0] + self.dims[0] * (p[1] + self.dims[1] * p[2]);
+                if self.voxel_element[h] == b {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+
+    /// Recompute which elements share the node at lattice point `p`; duplicate nodes where a group
+    /// split. Elements whose node changed are added to `renamed`.
+    fn reshare_point(
+        &mut self,
+        p: [u32; 3],
+        dead: &HashSet<u32>,
+        node_source: &mut Vec<u32>,
+        renamed: &mut HashSet<u32>,
+    ) {
+        // (element, corner) pairs around p
+        let mut members: Vec<(u32, usize, [u32; 3])> = Vec::new();
+        for a in 0..8usize {
+            let k = crate::hex::corner(a);
+            // the cell that has p as its corner `a`
+            let c = [
+                p[0] as i64 - k[0] as i64,
+                p[1] as i64 - k[1] as i64,
+                p[2] as i64 - k[2] as i64,
+            ];
+            if (0..3).any(|d| c[d] < 0 || c[d] >= self.cell_dims[d] as i64) {
+                continue;
+            }
+            let cu = [c[0] as u32, c[1] as u32, c[2] as u32];
+            let ci = cell_index(
+                [cu[0] as usize, cu[1] as usize, cu[2] as usize],
+                self.cell_dims,
+            );
+            if let Some(list) = self.cells.get(&ci) {
+                for &e in list {
+                    if !dead.contains(&e) {
+                        members.push((e, a, cu));
+                    }
+                }
+            }
+        }
+        if members.is_empty() {
+            return;
+        }
+        let mut uf = UnionFind::new(members.len());
+        for i in 0..members.len() {
+            for j in 0..members.len() {
+                let (ea, _, ca) = members[i];
+                let (eb, _, cb) = members[j];
+                for d in 0..3 {
+                    let mut up = ca;
+                    up[d] += 1;
+                    if up == cb && self.face_connected(ea, ca, eb, d) {
+                        uf.union(i, j);
+                    }
+                }
+            }
+        }
+        let mut claimed: HashMap<u32, usize> = HashMap::new(); // node id → group root
+        let mut group_node: HashMap<usize, u32> = HashMap::new();
+        for i in 0..members.len() {
+            let root = uf.find(i);
+            if group_node.contains_key(&root) {
+                continue;
+            }
+            // the old node id most members of this group carry
+            let (e, a, _) = members[i];
+            let candidate = self.elements[e as usize].nodes[a];
+            let id = match claimed.get(&candidate) {
+                None => candidate,
+                Some(_) => {
+                    node_source.push(candidate);
+                    self.node_corner.push(p);
+                    (self.node_corner.len() - 1) as u32
+                }
+            };
+            claimed.insert(id, root);
+            group_node.insert(root, id);
+        }
+        for (i, &(e, a, _)) in members.iter().enumerate() {
+            let id = group_node[&uf.find(i)];
+            if self.elements[e as usize].nodes[a] != id {
+                self.elements[e as usize].nodes[a] = id;
+                renamed.insert(e);
+            }
+        }
+    }
+}

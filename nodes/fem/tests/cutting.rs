@@ -1,0 +1,264 @@
+//! Voxel removal and the grid-update cases of paper §2.1 (cell removal, split, disconnect, no
+//! topological change), each checked against an independent recount: a fresh branched grid built
+//! from the remaining voxels, and flood-fill components.
+
+use incise_fem::grid::{voxel_components, BranchedGrid, Material, Materials};
+use incise_fem::{Frame, LabelVolume, Simulation, SolverParams};
+use nalgebra::Vector3;
+use proptest::prelude::*;
+use std::collections::{BTreeMap, BTreeSet};
+
+fn mats() -> Materials {
+    let mut m = Materials::uniform(Material {
+        name: "a".into(),
+        young_modulus: 1e4,
+        poisson_ratio: 0.3,
+        density: 1000.0,
+    });
+    m.list.push(Material {
+        name: "b".into(),
+        young_modulus: 4e4,
+        poisson_ratio: 0.4,
+        density: 1100.0,
+    });
+    m.by_label.insert(2, 1);
+    m
+}
+
+fn full(dims: [usize; 3]) -> LabelVolume {
+    let mut v = LabelVolume::new(dims, [0.002, 0.003, 0.004], Frame::identity()).unwrap();
+    v.labels.iter_mut().for_each(|l| *l = 1);
+    v
+}
+
+fn remove(vol: &mut LabelVolume, pred: impl Fn(usize, usize, usize) -> bool) -> Vec<u32> {
+    let mut out = Vec::new();
+    for k in 0..vol.dims[2] {
+        for j in 0..vol.dims[1] {
+            for i in 0..vol.dims[0] {
+                let g = vol.index(i, j, k);
+                if pred(i, j, k) && vol.labels[g] != 0 {
+                    vol.labels[g] = 0;
+                    out.push(g as u32);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The updated grid equals a fresh build of the remaining voxels: same elements (matched by their
+/// voxel sets) with the same K and M, and the same node sharing.
+fn assert_equals_fresh(updated: &BranchedGrid, remaining: &LabelVolume) {
+    let fresh = BranchedGrid::build(
+        remaining,
+        updated.levels,
+        &updated.materials,
+        &mut |_, _| {},
+    );
+    assert_eq!(
+        updated.elements.len(),
+        fresh.elements.len(),
+        "element count"
+    );
+    assert_eq!(updated.nodes(), fresh.nodes(), "node count");
+    assert_eq!(updated.superimposed_cells(), fresh.superimposed_cells());
+    assert_eq!(updated.components(), voxel_components(remaining));
+    let key = |g: &BranchedGrid| -> BTreeMap<Vec<u32>, usize> {
+        g.elements
+            .iter()
+            .enumerate()
+            .map(|(e, el)| (el.voxels.clone(), e))
+            .collect()
+    };
+    let (ku, kf) = (key(updated), key(&fresh));
+    assert_eq!(
+        ku.keys().collect::<Vec<_>>(),
+        kf.keys().collect::<Vec<_>>(),
+        "same voxel sets"
+    );
+    for (vox, &eu) in &ku {
+        let ef = kf[vox];
+        let (mu, mf) = (&updated.elements[eu].matrices, &fresh.elements[ef].matrices);
+        assert!(
+            (mu.k - mf.k).norm() <= 1e-9 * mf.k.norm(),
+            "K after eq. 5 / recondensation"
+        );
+        assert!((mu.m - mf.m).norm() <= 1e-9 * mf.m.norm(), "M");
+        assert_eq!(updated.elements[eu].cell, fresh.elements[ef].cell);
+    }
+    // node sharing: partition of (voxel set, corner) by node must be identical
+    let partition = |g: &BranchedGrid,
+                     k: &BTreeMap<Vec<u32>, usize>|
+     -> BTreeSet<BTreeSet<(Vec<u32>, usize)>> {
+        let mut by_node: BTreeMap<u32, BTreeSet<(Vec<u32>, usize)>> = BTreeMap::new();
+        for (vox, &e) in k {
+            for a in 0..8 {
+                by_node
+                    .entry(g.elements[e].nodes[a])
+                    .or_default()
+                    .insert((vox.clone(), a));
+            }
+        }
+        by_node.into_values().collect()
+    };
+    assert!(
+        partition(updated, &ku) == partition(&fresh, &kf),
+        "node sharing differs from a fresh build"
+    );
+}
+
+fn grid(vol: &LabelVolume, levels: u32) -> BranchedGrid {
+    BranchedGrid::build(vol, levels, &mats(), &mut |_, _| {})
+}
+
+#[test]
+fn cell_removal() {
+    let mut vol = full([8, 4, 4]);
+    let mut g = grid(&vol, 2);
+    assert_eq!((g.elements.len(), g.nodes()), (2, 12));
+    let r = remove(&mut vol, |i, _, _| i >= 4);
+    let u = g.remove_voxels(&r);
+    assert_eq!(
+        (u.removed_voxels, u.cells_removed, u.splits, u.disconnects),
+        (64, 1, 0, 0)
+    );
+    assert!(u.topology_changed);
+    assert_eq!((g.elements.len(), g.nodes()), (1, 8));
+    assert_equals_fresh(&g, &vol);
+}
+
+#[test]
+fn cell_split_into_superimposed_elements() {
+    let mut vol = full([8, 4, 4]);
+    let mut g = grid(&vol, 2);
+    let r = remove(&mut vol, |i, _, _| i == 1 || i == 2);
+    let u = g.remove_voxels(&r);
+    assert_eq!((u.splits, u.new_elements, u.cells_removed), (1, 1, 0));
+    assert_eq!(g.elements.len(), 3);
+    assert_eq!(g.superimposed_cells(), 1);
+    assert_eq!(
+        g.components(),
+        2,
+        "the x = 0 slab is free, the x = 3 slab stays on cell 1"
+    );
+    assert_equals_fresh(&g, &vol);
+}
+
+#[test]
+fn two_cuts_through_one_element_both_take_effect() {
+    // paper Fig. 1d: two incisions in one coarse cell give three superimposed elements
+    let mut vol = full([8, 8, 8]);
+    let mut g = grid(&vol, 3);
+    assert_eq!(g.elements.len(), 1);
+    let first = remove(&mut vol, |i, _, _| i == 2);
+    let u1 = g.remove_voxels(&first);
+    assert_eq!((u1.splits, g.elements.len()), (1, 2));
+    let second = remove(&mut vol, |i, _, _| i == 5);
+    let u2 = g.remove_voxels(&second);
+    assert_eq!((u2.splits, g.elements.len()), (1, 3));
+    assert_eq!(g.superimposed_cells(), 1);
+    assert_eq!(g.components(), 3);
+    assert_eq!(g.nodes(), 24, "three independent elements");
+    assert_equals_fresh(&g, &vol);
+}
+
+#[test]
+fn cell_disconnect_duplicates_the_shared_nodes() {
+    let mut vol = full([8, 4, 4]);
+    let mut g = grid(&vol, 2);
+    let r = remove(&mut vol, |i, _, _| i == 3);
+    let u = g.remove_voxels(&r);
+    assert_eq!((u.splits, u.cells_removed), (0, 0));
+    assert_eq!(u.disconnects, 1, "{u:?}");
+    assert_eq!(
+        u.new_nodes, 4,
+        "the four nodes of the shared face are duplicated"
+    );
+    assert_eq!(g.nodes(), 16);
+    assert_equals_fresh(&g, &vol);
+}
+
+#[test]
+fn no_topological_change_updates_k_and_m_by_eq5() {
+    let mut vol = full([8, 4, 4]);
+    vol.labels[0] = 2; // a second material in the element (voxel 0, 0, 0)
+    let mut g = grid(&vol, 2);
+    let nodes_before: Vec<[u32; 8]> = g.elements.iter().map(|e| e.nodes).collect();
+    let r = remove(&mut vol, |i, j, k| {
+        (i, j, k) == (1, 1, 1) || (i, j, k) == (0, 0, 0)
+    });
+    let u = g.remove_voxels(&r);
+    assert_eq!(
+        (u.unchanged, u.splits, u.disconnects, u.cells_removed),
+        (1, 0, 0, 0)
+    );
+    assert!(!u.topology_changed);
+    assert_eq!(
+        g.elements.iter().map(|e| e.nodes).collect::<Vec<_>>(),
+        nodes_before
+    );
+    assert_equals_fresh(&g, &vol);
+}
+
+#[test]
+fn mechanical_state_carries_over_to_duplicated_nodes() {
+    let mut vol = full([8, 4, 4]);
+    let g = grid(&vol, 2);
+    let fixed: Vec<bool> = (0..g.nodes()).map(|n| g.node_rest(n).x < 1e-12).collect();
+    let mut sim = Simulation::new(g, Frame::identity(), SolverParams::default(), fixed);
+    for _ in 0..5 {
+        sim.step().unwrap();
+    }
+    let before: BTreeMap<[u32; 3], Vec<(Vector3<f64>, Vector3<f64>)>> = {
+        let mut m: BTreeMap<[u32; 3], Vec<_>> = BTreeMap::new();
+        for n in 0..sim.x.len() {
+            m.entry(sim.grid.node_corner[n])
+                .or_default()
+                .push((sim.x[n], sim.v[n]));
+        }
+        m
+    };
+    let r = remove(&mut vol, |i, _, _| i == 3);
+    let u = sim.remove_voxels(&r);
+    assert!(u.topology_changed && u.new_nodes == 4);
+    for n in 0..sim.x.len() {
+        let (x, v) = before[&sim.grid.node_corner[n]][0];
+        assert_eq!(sim.x[n], x);
+        assert_eq!(sim.v[n], v);
+    }
+    // and it keeps running: the cut-off part falls
+    for _ in 0..20 {
+        sim.step().unwrap();
+    }
+    assert_eq!(sim.dofs(), 3 * sim.fixed.iter().filter(|f| !**f).count());
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+    /// Any sequence of removals on any volume equals a fresh build of what remains.
+    #[test]
+    fn random_removals_equal_a_fresh_build(seed in any::<u64>(), levels in 0u32..=3, rounds in 1usize..5) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let dims = [rng.gen_range(2..12), rng.gen_range(2..12), rng.gen_range(2..10)];
+        let mut vol = LabelVolume::new(dims, [0.002, 0.003, 0.004], Frame::identity()).unwrap();
+        for l in vol.labels.iter_mut() {
+            if rng.gen::<f64>() < 0.7 { *l = rng.gen_range(1..3); }
+        }
+        let mut g = grid(&vol, levels);
+        for _ in 0..rounds {
+            // a random slab or ball, like a blade or a probe tip would remove
+            let c = [rng.gen_range(0..dims[0]) as f64, rng.gen_range(0..dims[1]) as f64, rng.gen_range(0..dims[2]) as f64];
+            let r = rng.gen_range(0.5..3.0);
+            let axis = rng.gen_range(0..4);
+            let r_vox = remove(&mut vol, |i, j, k| {
+                let p = [i as f64, j as f64, k as f64];
+                if axis < 3 { (p[axis] - c[axis]).abs() < r * 0.5 } else { (0..3).map(|d| (p[d] - c[d]).powi(2)).sum::<f64>() < r * r }
+            });
+            g.remove_voxels(&r_vox);
+            if vol.non_empty() == 0 { prop_assert_eq!(g.elements.len(), 0); break; }
+            assert_equals_fresh(&g, &vol);
+        }
+    }
+}
