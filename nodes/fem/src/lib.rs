@@ -16,6 +16,7 @@ pub mod rotation;
 pub mod scene;
 pub mod sim;
 pub mod solver;
+pub mod surface;
 pub mod topology;
 pub mod volume;
 

@@ -1,0 +1,524 @@
+//! The embedded surface (paper §3, Fig. 8–9): marching cubes on the fine voxel grid whose cube
+//! corners are the voxel centres, so that a voxel index addresses its eight cubes directly and a
+//! removed voxel names the cubes to re-extract.
+//!
+//! Triangulation: each cube face decides its own segments from its four corners — diagonal inside
+//! corners are kept apart (inside is 6-connected, as the branched grid's components are) — and the
+//! segments chain into loops that are fanned into triangles. Neighbouring cubes see the same face
+//! and so the same segments, traversed in opposite directions: the surface is closed, every edge
+//! is in exactly two triangles, and it never bridges two material components.
+//!
+//! Every vertex sits on a cube edge between an inside and an outside voxel centre; it is embedded
+//! (trilinear weights) in the element of the inside voxel. Taubin λ|μ smoothing (no shrinkage) is
+//! applied in the rest state, locally after a cut.
+
+use crate::grid::{BranchedGrid, NONE};
+use crate::hex;
+use crate::volume::Frame;
+use nalgebra::Vector3;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+
+/// Surface vertex.
+#[derive(Clone, Debug)]
+pub struct Vertex {
+    /// The inside fine voxel this vertex belongs to (its element embeds it).
+    pub voxel: u32,
+    /// Rest position on the voxel face, before smoothing (grid frame).
+    pub raw: Vector3<f64>,
+    /// Smoothed rest position (grid frame).
+    pub rest: Vector3<f64>,
+    /// Trilinear weights of `rest` in the inside voxel's cell.
+    pub weights: [f64; 8],
+    /// Triangles using this vertex (0 = free slot).
+    refs: u32,
+    /// Key of the cube edge it lies on.
+    key: u64,
+}
+
+/// Marching-cubes surface embedded in a branched grid.
+#[derive(Clone, Debug)]
+pub struct Surface {
+    dims: [usize; 3],
+    spacing: [f64; 3],
+    cell_size: [f64; 3],
+    levels: u32,
+    pub vertices: Vec<Vertex>,
+    free: Vec<u32>,
+    edge_vertex: HashMap<u64, u32>,
+    /// Triangles of each non-empty cube (cube id over the padded lattice).
+    pub cubes: BTreeMap<u32, Vec<[u32; 3]>>,
+    /// Deformed vertex positions (world frame), updated by [`Surface::deform`].
+    pub positions: Vec<Vector3<f64>>,
+    /// Taubin iterations (λ = 0.5, μ = −0.53).
+    pub smoothing_iterations: usize,
+}
+
+const LAMBDA: f64 = 0.5;
+const MU: f64 = -0.53;
+
+impl Surface {
+    /// Extract the whole surface of the grid's current voxels.
+    pub fn extract(grid: &BranchedGrid) -> Self {
+        let mut s = Surface {
+            dims: grid.dims,
+            spacing: grid.voxel,
+            cell_size: grid.cell_size,
+            levels: grid.levels,
+            vertices: Vec::new(),
+            free: Vec::new(),
+            edge_vertex: HashMap::new(),
+            cubes: BTreeMap::new(),
+            positions: Vec::new(),
+            smoothing_iterations: 6,
+        };
+        let [cx, cy, cz] = s.cube_dims();
+        for k in 0..cz {
+            for j in 0..cy {
+                for i in 0..cx {
+                    s.extract_cube(grid, [i, j, k]);
+                }
+            }
+        }
+        let all: Vec<u32> = (0..s.vertices.len() as u32).collect();
+        s.smooth(&all);
+        s
+    }
+
+    fn cube_dims(&self) -> [usize; 3] {
+        [self.dims[0] + 1, self.dims[1] + 1, self.dims[2] + 1]
+    }
+
+    fn cube_id(&self, c: [usize; 3]) -> u32 {
+        let d = self.cube_dims();
+        (c[0] + d[0] * (c[1] + d[1] * c[2])) as u32
+    }
+
+    /// Voxel at padded lattice point q (voxel = q − 1), if inside the volume.
+    fn voxel_at(&self, q: [usize; 3]) -> Option<usize> {
+        if (0..3).any(|d| q[d] == 0 || q[d] > self.dims[d]) {
+            return None;
+        }
+        Some((q[0] - 1) + self.dims[0] * ((q[1] - 1) + self.dims[1] * (q[2] - 1)))
+    }
+
+    fn lattice_id(&self, q: [usize; 3]) -> u64 {
+        let d = [self.dims[0] + 2, self.dims[1] + 2];
+        (q[0] + d[0] * (q[1] + d[1] * q[2])) as u64
+    }
+
+    /// The cubes (padded cube coordinates) that have voxel `g` as a corner.
+    pub fn cubes_of_voxel(&self, g: usize) -> impl Iterator<Item = [usize; 3]> {
+        let p = [
+            g % self.dims[0],
+            (g / self.dims[0]) % self.dims[1],
+            g / (self.dims[0] * self.dims[1]),
+        ];
+        // voxel p is padded lattice point p + 1, the corner `a` of cube p + 1 − bits(a)
+        (0..8).map(move |a| {
+            let b = hex::corner(a);
+            [p[0] + 1 - b[0], p[1] + 1 - b[1], p[2] + 1 - b[2]]
+        })
+    }
+
+    /// Triangulate one cube (replacing what it had).
+    fn extract_cube(&mut self, grid: &BranchedGrid, c: [usize; 3]) {
+        let id = self.cube_id(c);
+        if let Some(old) = self.cubes.remove(&id) {
+            for t in old {
+                for v in t {
+                    self.release(v);
+                }
+            }
+        }
+        // corner a at padded lattice point c + bits(a)
+        let mut inside = [false; 8];
+        let mut any = false;
+        for (a, ins) in inside.iter_mut().enumerate() {
+            let b = hex::corner(a);
+            let q = [c[0] + b[0], c[1] + b[1], c[2] + b[2]];
+            *ins = self
+                .voxel_at(q)
+                .is_some_and(|g| grid.voxel_element[g] != NONE);
+            any |= *ins;
+        }
+        if !any || inside.iter().all(|&x| x) {
+            return;
+        }
+        // segments per face: next[edge] = edge, edges named by (corner, corner) with corner < corner
+        let mut next: [u8; 64] = [u8::MAX; 64];
+        for d in 0..3 {
+            for side in 0..2 {
+                let order = face_corners(d, side);
+                let ins: [bool; 4] = std::array::from_fn(|i| inside[order[i]]);
+                let n_in = ins.iter().filter(|&&x| x).count();
+                if n_in == 0 || n_in == 4 {
+                    continue;
+                }
+                let diagonal = n_in == 2 && ins[0] == ins[2];
+                // runs of inside corners (cyclic); in the diagonal case each inside corner alone
+                let mut runs: Vec<(usize, usize)> = Vec::new();
+                if diagonal {
+                    for i in 0..4 {
+                        if ins[i] {
+                            runs.push((i, i));
+                        }
+                    }
+                } else {
+                    let first = (0..4).find(|&i| ins[i] && !ins[(i + 3) % 4]).unwrap();
+                    let mut last = first;
+                    while ins[(last + 1) % 4] {
+                        last = (last + 1) % 4;
+                    }
+                    runs.push((first, last));
+                }
+                for (f, l) in runs {
+                    let before = edge_key(order[(f + 3) % 4], order[f]);
+                    let after = edge_key(order[l], order[(l + 1) % 4]);
+                    next[after as usize] = before;
+                }
+            }
+        }
+        let mut tris = Vec::new();
+        let mut done = [false; 64];
+        for start in 0..64u8 {
+            if next[start as usize] == u8::MAX || done[start as usize] {
+                continue;
+            }
+            let mut lp = Vec::with_capacity(12);
+            let mut e = start;
+            while !done[e as usize] {
+                done[e as usize] = true;
+                lp.push(self.edge_vertex(c, e, &inside));
+                e = next[e as usize];
+            }
+            for i in 1..lp.len() - 1 {
+                tris.push([lp[0], lp[i + 1], lp[i]]);
+            }
+        }
+        for t in &tris {
+            for &v in t {
+                self.vertices[v as usize].refs += 1;
+            }
+        }
+        if !tris.is_empty() {
+            self.cubes.insert(id, tris);
+        }
+    }
+
+    /// Vertex on cube edge `e` (key of its two corners), created on first use.
+    fn edge_vertex(&mut self, c: [usize; 3], e: u8, inside: &[bool; 8]) -> u32 {
+        let (a, b) = ((e >> 3) as usize, (e & 7) as usize);
+        let (ia, ib) = if inside[a] { (a, b) } else { (b, a) };
+        let ca = hex::corner(ia);
+        let cb = hex::corner(ib);
+        let qa = [c[0] + ca[0], c[1] + ca[1], c[2] + ca[2]];
+        let qb = [c[0] + cb[0], c[1] + cb[1], c[2] + cb[2]];
+        let d = (0..3).find(|&d| qa[d] != qb[d]).unwrap();
+        let lo = if qa[d] < qb[d] { qa } else { qb };
+        let key = self.lattice_id(lo) * 3 + d as u64;
+        if let Some(&v) = self.edge_vertex.get(&key) {
+            return v;
+        }
+        let g = self.voxel_at(qa).unwrap();
+        // midpoint of the two voxel centres: the inside voxel's face (grid frame)
+        let mut raw = Vector3::zeros();
+        for k in 0..3 {
+            raw[k] = ((qa[k] + qb[k]) as f64 * 0.5 - 0.5) * self.spacing[k];
+        }
+        let vert = Vertex {
+            voxel: g as u32,
+            raw,
+            rest: raw,
+            weights: self.weights(g, &raw),
+            refs: 0,
+            key,
+        };
+        let id = match self.free.pop() {
+            Some(slot) => {
+                self.vertices[slot as usize] = vert;
+                slot
+            }
+            None => {
+                self.vertices.push(vert);
+                (self.vertices.len() - 1) as u32
+            }
+        };
+        self.edge_vertex.insert(key, id);
+        id
+    }
+
+    fn release(&mut self, v: u32) {
+        let vert = &mut self.vertices[v as usize];
+        vert.refs -= 1;
+        if vert.refs == 0 {
+            let key = vert.key;
+            self.free.push(v);
+            self.edge_vertex.remove(&key);
+        }
+    }
+
+    /// Trilinear weights of grid-frame point `q` in the cell of voxel `g`.
+    fn weights(&self, g: usize, q: &Vector3<f64>) -> [f64; 8] {
+        let s = 1usize << self.levels;
+        let p = [
+            g % self.dims[0],
+            (g / self.dims[0]) % self.dims[1],
+            g / (self.dims[0] * self.dims[1]),
+        ];
+        let u: [f64; 3] = std::array::from_fn(|d| q[d] / self.cell_size[d] - (p[d] / s) as f64);
+        std::array::from_fn(|a| hex::shape_value(a, u))
+    }
+
+    /// Taubin smoothing of the given vertices (others stay), starting from their raw positions.
+    fn smooth(&mut self, which: &[u32]) {
+        let set: std::collections::HashSet<u32> = which.iter().copied().collect();
+        let mut nbrs: HashMap<u32, BTreeSet<u32>> = HashMap::new();
+        for tris in self.cubes.values() {
+            for t in tris {
+                for i in 0..3 {
+                    if set.contains(&t[i]) {
+                        let e = nbrs.entry(t[i]).or_default();
+                        e.insert(t[(i + 1) % 3]);
+                        e.insert(t[(i + 2) % 3]);
+                    }
+                }
+            }
+        }
+        for &v in which {
+            let raw = self.vertices[v as usize].raw;
+            self.vertices[v as usize].rest = raw;
+        }
+        let order: Vec<u32> = which
+            .iter()
+            .copied()
+            .filter(|v| nbrs.contains_key(v))
+            .collect();
+        for _ in 0..self.smoothing_iterations {
+            for f in [LAMBDA, MU] {
+                let moved: Vec<Vector3<f64>> = order
+                    .iter()
+                    .map(|v| {
+                        let n = &nbrs[v];
+                        let avg = n
+                            .iter()
+                            .map(|&u| self.vertices[u as usize].rest)
+                            .sum::<Vector3<f64>>()
+                            / n.len() as f64;
+                        let vert = &self.vertices[*v as usize];
+                        let mut p = vert.rest + (avg - vert.rest) * f;
+                        // constrained: a vertex stays within half a voxel of its voxel face, so
+                        // thin (two-voxel) structures keep their volume too
+                        for d in 0..3 {
+                            let h = 0.5 * self.spacing[d];
+                            p[d] = p[d].clamp(vert.raw[d] - h, vert.raw[d] + h);
+                        }
+                        p
+                    })
+                    .collect();
+                for (v, p) in order.iter().zip(moved) {
+                    self.vertices[*v as usize].rest = p;
+                }
+            }
+        }
+        for &v in &order {
+            let vert = &self.vertices[v as usize];
+            let w = self.weights(vert.voxel as usize, &vert.rest);
+            self.vertices[v as usize].weights = w;
+        }
+    }
+
+    /// Re-extract the cubes the removed voxels define (and smooth around them).
+    pub fn update_removed(&mut self, grid: &BranchedGrid, removed: &[u32]) {
+        let mut cubes: BTreeSet<[usize; 3]> = BTreeSet::new();
+        for &g in removed {
+            cubes.extend(self.cubes_of_voxel(g as usize));
+        }
+        for &c in &cubes {
+            self.extract_cube(grid, c);
+        }
+        // smooth the vertices of the re-extracted cubes and of their neighbours
+        let mut near: BTreeSet<u32> = BTreeSet::new();
+        let cd = self.cube_dims();
+        for c in &cubes {
+            for dz in -2i64..=2 {
+                for dy in -2i64..=2 {
+                    for dx in -2i64..=2 {
+                        let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
+                        if (0..3).any(|d| n[d] < 0 || n[d] >= cd[d] as i64) {
+                            continue;
+                        }
+                        if let Some(t) = self.cubes.get(&self.cube_id([
+                            n[0] as usize,
+                            n[1] as usize,
+                            n[2] as usize,
+                        ])) {
+                            near.extend(t.iter().flatten());
+                        }
+                    }
+                }
+            }
+        }
+        let near: Vec<u32> = near.into_iter().collect();
+        self.smooth(&near);
+    }
+
+    /// Deformed positions (world frame) from the current node positions.
+    pub fn deform(&mut self, grid: &BranchedGrid, x: &[Vector3<f64>], frame: &Frame) {
+        self.positions.resize(self.vertices.len(), Vector3::zeros());
+        for (v, vert) in self.vertices.iter().enumerate() {
+            if vert.refs == 0 {
+                continue;
+            }
+            let e = grid.voxel_element[vert.voxel as usize];
+            let nodes = &grid.elements[e as usize].nodes;
+            let mut p = Vector3::zeros();
+            for a in 0..8 {
+                p += x[nodes[a] as usize] * vert.weights[a];
+            }
+            self.positions[v] = frame.to_world(&p);
+        }
+    }
+
+    /// All triangles (deterministic order).
+    pub fn triangles(&self) -> impl Iterator<Item = &[u32; 3]> {
+        self.cubes.values().flatten()
+    }
+
+    pub fn triangle_count(&self) -> usize {
+        self.cubes.values().map(Vec::len).sum()
+    }
+
+    /// Vertices in use.
+    pub fn vertex_count(&self) -> usize {
+        self.vertices.iter().filter(|v| v.refs > 0).count()
+    }
+
+    pub fn is_live(&self, v: u32) -> bool {
+        self.vertices[v as usize].refs > 0
+    }
+
+    /// Closed, consistently oriented 2-manifold: every directed edge once, and its reverse once.
+    pub fn check_closed_manifold(&self) -> Result<(), String> {
+        let mut directed: HashMap<(u32, u32), u32> = HashMap::new();
+        for t in self.triangles() {
+            if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
+                return Err(format!("degenerate triangle {t:?}"));
+            }
+            for i in 0..3 {
+                *directed.entry((t[i], t[(i + 1) % 3])).or_insert(0) += 1;
+            }
+        }
+        for (&(a, b), &n) in &directed {
+            if n != 1 {
+                return Err(format!("directed edge {a}→{b} used {n} times"));
+            }
+            if directed.get(&(b, a)) != Some(&1) {
+                return Err(format!(
+                    "edge {a}–{b} has no opposite half: the surface is open"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Enclosed volume of the given vertex positions (divergence theorem), m³.
+    pub fn enclosed_volume(&self, pos: &[Vector3<f64>]) -> f64 {
+        self.triangles()
+            .map(|t| pos[t[0] as usize].dot(&pos[t[1] as usize].cross(&pos[t[2] as usize])) / 6.0)
+            .sum()
+    }
+
+    /// Rest positions (grid frame), smoothed or raw.
+    pub fn rest_positions(&self, smoothed: bool) -> Vec<Vector3<f64>> {
+        self.vertices
+            .iter()
+            .map(|v| if smoothed { v.rest } else { v.raw })
+            .collect()
+    }
+
+    /// Write the current deformed surface as PLY (ASCII) or OBJ, by extension; vertices carry the
+    /// label of their voxel in PLY.
+    pub fn export(
+        &self,
+        path: &std::path::Path,
+        labels: &dyn Fn(u32) -> u32,
+    ) -> std::io::Result<()> {
+        use std::io::Write;
+        let live: Vec<u32> = (0..self.vertices.len() as u32)
+            .filter(|&v| self.is_live(v))
+            .collect();
+        let mut index = vec![u32::MAX; self.vertices.len()];
+        for (i, &v) in live.iter().enumerate() {
+            index[v as usize] = i as u32;
+        }
+        let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+        let obj = path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("obj"));
+        if obj {
+            writeln!(
+                w,
+                "# incise surface: {} vertices, {} triangles, metres",
+                live.len(),
+                self.triangle_count()
+            )?;
+            for &v in &live {
+                let p = self.positions[v as usize];
+                writeln!(w, "v {} {} {}", p.x, p.y, p.z)?;
+            }
+            for t in self.triangles() {
+                writeln!(
+                    w,
+                    "f {} {} {}",
+                    index[t[0] as usize] + 1,
+                    index[t[1] as usize] + 1,
+                    index[t[2] as usize] + 1
+                )?;
+            }
+        } else {
+            writeln!(w, "ply\nformat ascii 1.0\ncomment incise surface, metres")?;
+            writeln!(w, "element vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uint label", live.len())?;
+            writeln!(
+                w,
+                "element face {}\nproperty list uchar uint vertex_indices\nend_header",
+                self.triangle_count()
+            )?;
+            for &v in &live {
+                let p = self.positions[v as usize];
+                writeln!(
+                    w,
+                    "{} {} {} {}",
+                    p.x,
+                    p.y,
+                    p.z,
+                    labels(self.vertices[v as usize].voxel)
+                )?;
+            }
+            for t in self.triangles() {
+                writeln!(
+                    w,
+                    "3 {} {} {}",
+                    index[t[0] as usize], index[t[1] as usize], index[t[2] as usize]
+                )?;
+            }
+        }
+        w.flush()
+    }
+}
+
+/// Corners of face (axis d, side) in counter-clockwise order seen from outside the cube.
+fn face_corners(d: usize, side: usize) -> [usize; 4] {
+    let (u, v) = ((d + 1) % 3, (d + 2) % 3);
+    let at = |cu: usize, cv: usize| (side << d) | (cu << u) | (cv << v);
+    if side == 1 {
+        [at(0, 0), at(1, 0), at(1, 1), at(0, 1)]
+    } else {
+        [at(0, 0), at(0, 1), at(1, 1), at(1, 0)]
+    }
+}
+
+#[inline]
+fn edge_key(a: usize, b: usize) -> u8 {
+    let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+    (lo * 8 + hi) as u8
+}
