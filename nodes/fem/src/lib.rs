@@ -6,6 +6,7 @@
 //! corotational implicit [`sim`]ulation solved with faer ([`solver`]). A [`scene`] TOML ties them.
 
 pub mod condense;
+pub mod cut;
 pub mod error;
 pub mod grid;
 pub mod hex;
@@ -17,6 +18,8 @@ pub mod scene;
 pub mod sim;
 pub mod solver;
 pub mod surface;
+pub mod tool;
+pub mod toolpath;
 pub mod topology;
 pub mod volume;
 

@@ -7,6 +7,7 @@ use crate::error::{SceneError, VolumeError};
 use crate::grid::{BranchedGrid, Material, Materials};
 use crate::sim::{Simulation, SolverParams};
 use crate::solver::Method;
+use crate::tool::Tool;
 use crate::volume::LabelVolume;
 use crate::{nifti, phantom};
 use nalgebra::Vector3;
@@ -44,6 +45,22 @@ struct SceneFile {
     fixed: Vec<FixedSection>,
     #[serde(default)]
     solver: SolverSection,
+    tool: Option<ToolSection>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ToolSection {
+    shape: Spanned<String>,
+    radius: Option<Spanned<f64>>,
+    cut_radius: Option<Spanned<f64>>,
+    length: Option<Spanned<f64>>,
+    half_extents: Option<Spanned<[f64; 3]>>,
+    cut_half_extents: Option<Spanned<[f64; 3]>>,
+    height: Option<Spanned<f64>>,
+    thickness: Option<Spanned<f64>>,
+    edge_radius: Option<Spanned<f64>>,
+    contact_stiffness: Option<Spanned<f64>>,
 }
 
 #[derive(Deserialize)]
@@ -134,6 +151,8 @@ pub struct Scene {
     /// Line of each fixed region in `source` (for messages).
     pub fixed_lines: Vec<usize>,
     pub solver: SolverParams,
+    /// The `[tool]`, if the scene has one.
+    pub tool: Option<Tool>,
 }
 
 struct Ctx<'a> {
@@ -206,6 +225,7 @@ impl Scene {
             fixed: Vec::new(),
             fixed_lines: Vec::new(),
             solver: SolverParams::default(),
+            tool: None,
         }
     }
 
@@ -512,7 +532,12 @@ impl Scene {
             }
         }
 
+        let tool = match &file.tool {
+            None => None,
+            Some(t) => Some(parse_tool(&cx, t)?),
+        };
         Ok(Scene {
+            tool,
             source: path.into(),
             text: src.into(),
             volume,
@@ -611,6 +636,122 @@ impl Scene {
             fixed,
         ))
     }
+}
+
+/// Default penalty stiffness per unit contact area, Pa/m: 1 N at 1 mm over 1 cm².
+pub const DEFAULT_CONTACT_STIFFNESS: f64 = 1e7;
+
+fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
+    let shape = t.shape.get_ref().as_str();
+    let need = |v: &Option<Spanned<f64>>, key: &str| -> Result<f64, SceneError> {
+        match v {
+            None => cx.err(
+                t.shape.span(),
+                &format!("tool.{key}"),
+                format!("a `{shape}` tool needs `{key}` (m)"),
+            ),
+            Some(x) if x.get_ref().is_finite() && *x.get_ref() > 0.0 => Ok(*x.get_ref()),
+            Some(x) => cx.err(
+                x.span(),
+                &format!("tool.{key}"),
+                format!("{}: expected a finite length > 0 (m)", x.get_ref()),
+            ),
+        }
+    };
+    let opt = |v: &Option<Spanned<f64>>, key: &str| -> Result<f64, SceneError> {
+        match v {
+            None => Ok(0.0),
+            Some(x) if x.get_ref().is_finite() && *x.get_ref() >= 0.0 => Ok(*x.get_ref()),
+            Some(x) => cx.err(
+                x.span(),
+                &format!("tool.{key}"),
+                format!("{}: expected a finite length ≥ 0 (m)", x.get_ref()),
+            ),
+        }
+    };
+    let vec3 = |v: &Option<Spanned<[f64; 3]>>,
+                key: &str,
+                required: bool|
+     -> Result<Option<Vector3<f64>>, SceneError> {
+        match v {
+            None if required => cx.err(
+                t.shape.span(),
+                &format!("tool.{key}"),
+                format!("a `{shape}` tool needs `{key} = [hx, hy, hz]` (m)"),
+            ),
+            None => Ok(None),
+            Some(x) if x.get_ref().iter().all(|c| c.is_finite() && *c > 0.0) => {
+                Ok(Some(Vector3::from(*x.get_ref())))
+            }
+            Some(x) => cx.err(
+                x.span(),
+                &format!("tool.{key}"),
+                "expected three finite half extents > 0 (m)",
+            ),
+        }
+    };
+    let k = match &t.contact_stiffness {
+        None => DEFAULT_CONTACT_STIFFNESS,
+        Some(x) if x.get_ref().is_finite() && *x.get_ref() > 0.0 => *x.get_ref(),
+        Some(x) => {
+            return cx.err(
+                x.span(),
+                "tool.contact_stiffness",
+                format!("{}: expected a finite stiffness > 0 (Pa/m)", x.get_ref()),
+            )
+        }
+    };
+    let nested = |inner: f64,
+                  outer: f64,
+                  key: &str,
+                  span: std::ops::Range<usize>|
+     -> Result<(), SceneError> {
+        if inner >= outer {
+            return cx.err(span, &format!("tool.{key}"), format!("{inner} must be smaller than the repulsion shape ({outer}): the cutting shape is nested inside it"));
+        }
+        Ok(())
+    };
+    let span_of = |v: &Option<Spanned<f64>>| v.as_ref().map(|x| x.span()).unwrap_or(t.shape.span());
+    Ok(match shape {
+        "sphere" => {
+            let r = need(&t.radius, "radius")?;
+            let c = opt(&t.cut_radius, "cut_radius")?;
+            nested(c, r, "cut_radius", span_of(&t.cut_radius))?;
+            Tool::sphere(r, c, k)
+        }
+        "capsule" => {
+            let r = need(&t.radius, "radius")?;
+            let l = need(&t.length, "length")?;
+            let c = opt(&t.cut_radius, "cut_radius")?;
+            nested(c, r, "cut_radius", span_of(&t.cut_radius))?;
+            Tool::capsule(r, l, c, k)
+        }
+        "box" => {
+            let h = vec3(&t.half_extents, "half_extents", true)?.unwrap();
+            let c = vec3(&t.cut_half_extents, "cut_half_extents", false)?;
+            if let (Some(c), Some(sp)) = (c, &t.cut_half_extents) {
+                if (0..3).any(|d| c[d] >= h[d]) {
+                    return cx.err(sp.span(), "tool.cut_half_extents", "must be smaller than half_extents on every axis: the cutting box is nested inside");
+                }
+            }
+            Tool::boxed(h, c, k)
+        }
+        "blade" => {
+            let l = need(&t.length, "length")?;
+            let h = need(&t.height, "height")?;
+            let th = need(&t.thickness, "thickness")?;
+            let e = need(&t.edge_radius, "edge_radius")?;
+            nested(e, th / 2.0, "edge_radius", span_of(&t.edge_radius))?;
+            Tool::blade(l, h, th, e, k)
+        }
+        other => {
+            return cx.err(
+                t.shape.span(),
+                "tool.shape",
+                format!("`{other}`: expected \"sphere\", \"capsule\", \"box\" or \"blade\""),
+            )
+        }
+    })
 }
 
 fn vec3_or_scalar(v: &toml::Value) -> Option<[f64; 3]> {

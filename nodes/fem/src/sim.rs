@@ -50,6 +50,17 @@ impl Default for SolverParams {
     }
 }
 
+/// A penalty contact spring on one surface point, added to the implicit system so that contact
+/// is integrated implicitly (stable for stiff penalties): stiffness `k` along `normal` (grid
+/// frame) at the point with trilinear `weights` in `element`.
+#[derive(Clone, Copy, Debug)]
+pub struct ContactSpring {
+    pub element: u32,
+    pub weights: [f64; 8],
+    pub normal: Vector3<f64>,
+    pub stiffness: f64,
+}
+
 /// Wall time of each phase of a step, seconds.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct StepStats {
@@ -84,6 +95,8 @@ pub struct Simulation {
     pub mass: Vec<f64>,
     /// External forces besides gravity (grid frame), N.
     pub f_ext: Vec<Vector3<f64>>,
+    /// Contact springs of this step (their forces are in `f_ext`).
+    pub springs: Vec<ContactSpring>,
     rotations: Vec<UnitQuaternion<f64>>,
     /// Free-node equation number of each node, or NONE.
     eq: Vec<u32>,
@@ -116,6 +129,7 @@ impl Simulation {
             x: rest.clone(),
             v: vec![Vector3::zeros(); nn],
             f_ext: vec![Vector3::zeros(); nn],
+            springs: Vec::new(),
             force: vec![Vector3::zeros(); nn],
             rest,
             fixed,
@@ -321,6 +335,30 @@ impl Simulation {
         }
     }
 
+    /// Add the contact springs `ck · k w_a w_b n nᵀ` to the assembled system.
+    fn assemble_springs(&mut self, ck: f64) {
+        for sp in &self.springs {
+            let el = &self.grid.elements[sp.element as usize];
+            let blk = &self.blocks[sp.element as usize];
+            let nn = sp.normal * sp.normal.transpose() * (ck * sp.stiffness);
+            for a in 0..8 {
+                for b in 0..8 {
+                    let base = blk[a * 8 + b];
+                    if base == NONE {
+                        continue;
+                    }
+                    let ln_b = self.col_len[self.eq[el.nodes[b] as usize] as usize] as usize;
+                    let w = sp.weights[a] * sp.weights[b];
+                    for cj in 0..3 {
+                        for ci in 0..3 {
+                            self.system.values[base as usize + cj * ln_b + ci] += w * nn[(ci, cj)];
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     fn gravity_grid(&self) -> Vector3<f64> {
         self.frame.vector_to_grid(&self.params.gravity)
     }
@@ -350,6 +388,7 @@ impl Simulation {
         let t0 = Instant::now();
         self.update_rotations();
         self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt);
+        self.assemble_springs(dt * beta + dt * dt);
         // (M + dt C + dt² K) v⁺ = M v + dt f, solved from the guess v⁺ = v
         self.fill_rhs(|m, v, f| m * v + dt * f, |_, v| v);
         let t1 = Instant::now();
@@ -386,6 +425,7 @@ impl Simulation {
         for it in 1..=max_iterations {
             self.update_rotations();
             self.forces_and_assemble(0.0, 1.0);
+            self.assemble_springs(1.0);
             self.fill_rhs(|_, _, f| f, |_, _| 0.0);
             lin.solve(&self.system, &self.rhs, &mut self.sol)?;
             let mut dmax: f64 = 0.0;
@@ -407,6 +447,32 @@ impl Simulation {
             }
         }
         Ok(max_iterations)
+    }
+
+    /// Solve (K + contact springs + M/T²) X = B for several right-hand sides over the free dofs
+    /// (columns of `b`, length `dofs()` each): the tissue's compliance over a horizon T, which the
+    /// contact model needs (T → ∞ is the static compliance; a finite T keeps parts that a cut set
+    /// free well-posed). Overwrites the assembled system (the next step rebuilds it).
+    pub fn solve_compliance(&mut self, b: &mut [Vec<f64>], horizon: f64) -> Result<(), SimError> {
+        self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
+        self.assemble_springs(1.0);
+        let mut lin = LinearSolver::new(Method::Direct, 0.0, 0, 0);
+        for col in b.iter_mut() {
+            let rhs = col.clone();
+            lin.solve(&self.system, &rhs, col)?;
+            // later columns reuse the factor
+            lin.method = Method::PcgFactor;
+            lin.tolerance = 1e-10;
+            lin.max_iterations = 50;
+            lin.refactor_iterations = usize::MAX;
+        }
+        Ok(())
+    }
+
+    /// Free-dof index of (node, component), if the node is free.
+    pub fn dof(&self, node: usize, component: usize) -> Option<usize> {
+        let e = self.eq[node];
+        (e != NONE).then(|| 3 * e as usize + component)
     }
 
     /// Corotational elastic force on every node at the current positions (grid frame), N.

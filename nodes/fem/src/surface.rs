@@ -33,6 +33,8 @@ pub struct Vertex {
     refs: u32,
     /// Key of the cube edge it lies on.
     key: u64,
+    /// A third of the (raw, rest) area of its triangles, m²: its share of the surface.
+    pub area: f64,
 }
 
 /// Marching-cubes surface embedded in a branched grid.
@@ -125,7 +127,9 @@ impl Surface {
         let id = self.cube_id(c);
         if let Some(old) = self.cubes.remove(&id) {
             for t in old {
+                let third = self.raw_area(&t) / 3.0;
                 for v in t {
+                    self.vertices[v as usize].area -= third;
                     self.release(v);
                 }
             }
@@ -196,8 +200,10 @@ impl Surface {
             }
         }
         for t in &tris {
+            let third = self.raw_area(t) / 3.0;
             for &v in t {
                 self.vertices[v as usize].refs += 1;
+                self.vertices[v as usize].area += third;
             }
         }
         if !tris.is_empty() {
@@ -232,6 +238,7 @@ impl Surface {
             weights: self.weights(g, &raw),
             refs: 0,
             key,
+            area: 0.0,
         };
         let id = match self.free.pop() {
             Some(slot) => {
@@ -247,10 +254,16 @@ impl Surface {
         id
     }
 
+    fn raw_area(&self, t: &[u32; 3]) -> f64 {
+        let p = |i: usize| self.vertices[t[i] as usize].raw;
+        0.5 * (p(1) - p(0)).cross(&(p(2) - p(0))).norm()
+    }
+
     fn release(&mut self, v: u32) {
         let vert = &mut self.vertices[v as usize];
         vert.refs -= 1;
         if vert.refs == 0 {
+            vert.area = 0.0;
             let key = vert.key;
             self.free.push(v);
             self.edge_vertex.remove(&key);

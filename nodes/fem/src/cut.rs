@@ -1,0 +1,335 @@
+//! A deformable body with its surface and a tool: penalty contact, the contact model for the
+//! haptic loop, and cutting by voxel removal (paper §3). One [`Tissue::step`] runs the paper's
+//! phases: collision, PDE/FEM/integration, propagation, branched-grid update, remeshing.
+
+use crate::error::SimError;
+use crate::grid::NONE;
+use crate::hex;
+use crate::sim::{ContactSpring, Simulation, StepStats};
+use crate::surface::Surface;
+use crate::tool::{Pose, Tool};
+use nalgebra::{SMatrix, Vector3, Vector6};
+use std::collections::HashSet;
+use std::time::Instant;
+
+/// One contact between the repulsion shape and a surface vertex (world frame).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Contact {
+    /// The deformed surface point, m.
+    pub point: Vector3<f64>,
+    /// Unit normal out of the tool: the direction the tissue is pushed.
+    pub normal: Vector3<f64>,
+    /// Penetration depth, m (> 0).
+    pub depth: f64,
+    /// Penalty stiffness of this contact, N/m.
+    pub stiffness: f64,
+}
+
+/// What the haptic loop needs to extrapolate the force near `pose` (DESIGN.md "Haptic coupling").
+#[derive(Clone, Debug, PartialEq)]
+pub struct ContactModel {
+    pub pose: Pose,
+    /// Force (N) and torque about the tool origin (N·m) on the tool, world frame.
+    pub wrench: Vector6<f64>,
+    /// −∂wrench/∂(tool twist) at `pose`, [v; ω] ordering, world frame: the penalty springs in
+    /// series with the tissue's static compliance. Symmetric positive semi-definite.
+    pub stiffness: SMatrix<f64, 6, 6>,
+    /// Stiffness of the penalty springs alone (rigid tissue), for comparison.
+    pub penalty_stiffness: SMatrix<f64, 6, 6>,
+    pub contacts: Vec<Contact>,
+}
+
+impl ContactModel {
+    fn empty(pose: Pose) -> Self {
+        Self {
+            pose,
+            wrench: Vector6::zeros(),
+            stiffness: SMatrix::zeros(),
+            penalty_stiffness: SMatrix::zeros(),
+            contacts: Vec::new(),
+        }
+    }
+}
+
+/// Time of each phase of a cutting step, seconds; the paper's split (§4.1) is PDE/FEM/integration
+/// 60 %, collision 15 %, propagation 2 %, grid update 10 %, remeshing 2 %.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CutStepStats {
+    /// Deforming the embedded surface.
+    pub embed: f64,
+    /// Contact detection and penalty forces.
+    pub collision: f64,
+    /// FEM step (see `fem_stats` for its own split).
+    pub fem: f64,
+    /// Finding the voxels inside the cutting shape.
+    pub propagation: f64,
+    /// Branched-grid update and state transfer.
+    pub grid_update: f64,
+    /// Local surface re-extraction.
+    pub remesh: f64,
+    /// Contact model (6×6 with tissue compliance).
+    pub contact_model: f64,
+    pub fem_stats: StepStats,
+    pub removed_voxels: usize,
+    pub contacts: usize,
+}
+
+impl CutStepStats {
+    pub fn total(&self) -> f64 {
+        self.embed
+            + self.collision
+            + self.fem
+            + self.propagation
+            + self.grid_update
+            + self.remesh
+            + self.contact_model
+    }
+}
+
+/// Body + surface + tool.
+pub struct Tissue {
+    pub sim: Simulation,
+    pub surface: Surface,
+    pub tool: Tool,
+    pub pose: Pose,
+    /// Fine voxels removed so far.
+    pub removed_voxels: usize,
+    /// Compute the 6×6 contact stiffness with the tissue's compliance every this many steps
+    /// (0 = never; the penalty part is always computed).
+    pub compliance_every: u64,
+    /// Horizon T of the contact model, s: the tissue's compliance includes its inertia over T
+    /// (M/T²), the time the haptic loop extrapolates one model (a ~40 Hz update: 25 ms).
+    pub model_horizon: f64,
+    pub model: ContactModel,
+}
+
+impl Tissue {
+    pub fn new(sim: Simulation, tool: Tool) -> Self {
+        let mut surface = Surface::extract(&sim.grid);
+        surface.deform(&sim.grid, &sim.x, &sim.frame);
+        Self {
+            sim,
+            surface,
+            tool,
+            pose: Pose::at(Vector3::new(1e9, 1e9, 1e9)),
+            removed_voxels: 0,
+            compliance_every: 1,
+            model_horizon: 0.025,
+            model: ContactModel::empty(Pose::identity()),
+        }
+    }
+
+    /// One step with the tool at `pose`.
+    pub fn step(&mut self, pose: Pose) -> Result<CutStepStats, SimError> {
+        let mut st = CutStepStats::default();
+        self.pose = pose;
+        let t0 = Instant::now();
+        self.surface
+            .deform(&self.sim.grid, &self.sim.x, &self.sim.frame);
+        let t1 = Instant::now();
+        self.collide();
+        st.contacts = self.model.contacts.len();
+        let t2 = Instant::now();
+        st.fem_stats = self.sim.step()?;
+        let t3 = Instant::now();
+        let cut = self.propagate();
+        let t4 = Instant::now();
+        if !cut.is_empty() {
+            let upd = self.sim.remove_voxels(&cut);
+            st.removed_voxels = upd.removed_voxels;
+            self.removed_voxels += upd.removed_voxels;
+        }
+        let t5 = Instant::now();
+        if !cut.is_empty() {
+            self.surface.update_removed(&self.sim.grid, &cut);
+        }
+        let t6 = Instant::now();
+        if self.compliance_every > 0
+            && self.sim.steps % self.compliance_every == 0
+            && !self.model.contacts.is_empty()
+        {
+            self.model.stiffness = self.compliant_stiffness()?;
+        }
+        let t7 = Instant::now();
+        st.embed = (t1 - t0).as_secs_f64();
+        st.collision = (t2 - t1).as_secs_f64();
+        st.fem = (t3 - t2).as_secs_f64();
+        st.propagation = (t4 - t3).as_secs_f64();
+        st.grid_update = (t5 - t4).as_secs_f64();
+        st.remesh = (t6 - t5).as_secs_f64();
+        st.contact_model = (t7 - t6).as_secs_f64();
+        Ok(st)
+    }
+
+    /// Penalty contact of the repulsion shape with the deformed surface: forces into `f_ext`,
+    /// springs into the implicit system, the wrench and penalty stiffness into the model.
+    fn collide(&mut self) {
+        let sim = &mut self.sim;
+        for f in &mut sim.f_ext {
+            *f = Vector3::zeros();
+        }
+        sim.springs.clear();
+        let mut model = ContactModel::empty(self.pose);
+        let bound = self.tool.repulsion.bound();
+        for (v, vert) in self.surface.vertices.iter().enumerate() {
+            if !self.surface.is_live(v as u32) {
+                continue;
+            }
+            let p = self.surface.positions[v];
+            if (p - self.pose.position).norm() > bound {
+                continue;
+            }
+            let (d, n_local) = self.tool.repulsion.distance(&self.pose.to_local(&p));
+            if d >= 0.0 || vert.area <= 0.0 {
+                continue;
+            }
+            let depth = -d;
+            let k = self.tool.contact_stiffness * vert.area;
+            let n = self.pose.rotation * n_local;
+            let f = n * (k * depth); // on the tissue
+            let e = sim.grid.voxel_element[vert.voxel as usize];
+            let nodes = sim.grid.elements[e as usize].nodes;
+            let fg = sim.frame.vector_to_grid(&f);
+            for a in 0..8 {
+                sim.f_ext[nodes[a] as usize] += fg * vert.weights[a];
+            }
+            sim.springs.push(ContactSpring {
+                element: e,
+                weights: vert.weights,
+                normal: sim.frame.vector_to_grid(&n),
+                stiffness: k,
+            });
+            let r = p - self.pose.position;
+            let mut w = Vector6::zeros();
+            w.fixed_rows_mut::<3>(0).copy_from(&(-f));
+            w.fixed_rows_mut::<3>(3).copy_from(&r.cross(&(-f)));
+            model.wrench += w;
+            let a6 = contact_row(&r, &n);
+            model.penalty_stiffness += a6 * a6.transpose() * k;
+            model.contacts.push(Contact {
+                point: p,
+                normal: n,
+                depth,
+                stiffness: k,
+            });
+        }
+        model.stiffness = model.penalty_stiffness;
+        let keep = std::mem::replace(&mut self.model, model);
+        // keep the last compliant stiffness between refreshes
+        if self.compliance_every > 1
+            && !self.model.contacts.is_empty()
+            && self.sim.steps % self.compliance_every != 0
+        {
+            self.model.stiffness = keep.stiffness;
+        }
+    }
+
+    /// The 6×6 stiffness felt through the tissue (Woodbury form of springs in series with the
+    /// tissue): K = K_pen − Hᵀ (K_t + Σ k g gᵀ + M/T²)⁻¹ H, H = Σ k g aᵀ, where a = [n; r × n]
+    /// maps tool twist to contact-normal motion and g maps node displacements to it.
+    fn compliant_stiffness(&mut self) -> Result<SMatrix<f64, 6, 6>, SimError> {
+        let sim = &mut self.sim;
+        let n = sim.dofs();
+        let mut h: Vec<Vec<f64>> = vec![vec![0.0; n]; 6];
+        for (c, sp) in self.model.contacts.iter().zip(&sim.springs) {
+            let a6 = contact_row(&(c.point - self.pose.position), &c.normal);
+            let nodes = sim.grid.elements[sp.element as usize].nodes;
+            for a in 0..8 {
+                for comp in 0..3 {
+                    if let Some(i) = sim.dof(nodes[a] as usize, comp) {
+                        let g = sp.weights[a] * sp.normal[comp] * sp.stiffness;
+                        for (col, hc) in h.iter_mut().enumerate() {
+                            hc[i] += g * a6[col];
+                        }
+                    }
+                }
+            }
+        }
+        let mut x = h.clone();
+        sim.solve_compliance(&mut x, self.model_horizon)?;
+        let mut k = self.model.penalty_stiffness;
+        for r in 0..6 {
+            for c in 0..6 {
+                k[(r, c)] -= h[r].iter().zip(&x[c]).map(|(a, b)| a * b).sum::<f64>();
+            }
+        }
+        Ok((k + k.transpose()) * 0.5)
+    }
+
+    /// Voxels whose deformed centres are inside the cutting shape, by propagation from the
+    /// surface vertices the cutting shape reaches (paper Fig. 9b) — never a scan of the volume.
+    fn propagate(&self) -> Vec<u32> {
+        let Some(cut) = self.tool.cutting else {
+            return Vec::new();
+        };
+        let grid = &self.sim.grid;
+        let bound = cut.bound() + grid.voxel.iter().cloned().fold(0.0, f64::max) * 2.0;
+        let inside = |g: usize| -> bool {
+            let c = self.voxel_centre_world(g);
+            (c - self.pose.position).norm() <= bound
+                && cut.distance(&self.pose.to_local(&c)).0 < 0.0
+        };
+        let mut seen: HashSet<u32> = HashSet::new();
+        let mut stack = Vec::new();
+        let mut out = Vec::new();
+        for (v, vert) in self.surface.vertices.iter().enumerate() {
+            if !self.surface.is_live(v as u32)
+                || (self.surface.positions[v] - self.pose.position).norm() > bound
+            {
+                continue;
+            }
+            if seen.insert(vert.voxel) && inside(vert.voxel as usize) {
+                stack.push(vert.voxel);
+            }
+        }
+        while let Some(g) = stack.pop() {
+            out.push(g);
+            let p = grid.voxel_coords(g as usize);
+            for d in 0..3 {
+                for dir in [-1i64, 1] {
+                    let q = p[d] as i64 + dir;
+                    if q < 0 || q >= grid.dims[d] as i64 {
+                        continue;
+                    }
+                    let mut nb = p;
+                    nb[d] = q as usize;
+                    let gn = (nb[0] + grid.dims[0] * (nb[1] + grid.dims[1] * nb[2])) as u32;
+                    if grid.voxel_element[gn as usize] != NONE
+                        && seen.insert(gn)
+                        && inside(gn as usize)
+                    {
+                        stack.push(gn);
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+
+    /// Deformed centre of a non-empty voxel (world frame), interpolated in its element.
+    pub fn voxel_centre_world(&self, g: usize) -> Vector3<f64> {
+        let grid = &self.sim.grid;
+        let e = grid.voxel_element[g];
+        let el = &grid.elements[e as usize];
+        let p = grid.voxel_coords(g);
+        let s = (1usize << grid.levels) as f64;
+        let mut x = Vector3::zeros();
+        let u: [f64; 3] = std::array::from_fn(|d| (p[d] as f64 + 0.5) / s - el.cell[d] as f64);
+        for a in 0..8 {
+            x += self.sim.x[el.nodes[a] as usize] * hex::shape_value(a, u);
+        }
+        self.sim.frame.to_world(&x)
+    }
+
+    /// Total energy-like check quantity: kinetic energy of the body, J.
+    pub fn kinetic_energy(&self) -> f64 {
+        self.sim.kinetic_energy()
+    }
+}
+
+/// a = [n; r × n]: contact-normal motion per unit tool twist [v; ω].
+fn contact_row(r: &Vector3<f64>, n: &Vector3<f64>) -> Vector6<f64> {
+    let m = r.cross(n);
+    Vector6::new(n.x, n.y, n.z, m.x, m.y, m.z)
+}

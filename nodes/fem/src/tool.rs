@@ -1,0 +1,251 @@
+//! The rigid tool (paper §3, Fig. 11): two nested shapes, an outer *repulsion shape* that pushes
+//! the tissue by penalty contact on surface vertices, and an inner *cutting shape*; fine voxels
+//! whose deformed centres fall inside the cutting shape are removed. A broad face spreads a force
+//! over many contacts and penetrates little; an edge concentrates it, penetrates deeper, and its
+//! cutting shape reaches the voxels.
+//!
+//! Shapes are given in the tool frame; the tool pose maps the tool frame to the world.
+
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// A rigid pose: world = rotation · local + position.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pose {
+    pub position: Vector3<f64>,
+    pub rotation: UnitQuaternion<f64>,
+}
+
+impl Pose {
+    pub fn identity() -> Self {
+        Self {
+            position: Vector3::zeros(),
+            rotation: UnitQuaternion::identity(),
+        }
+    }
+    pub fn at(position: Vector3<f64>) -> Self {
+        Self {
+            position,
+            rotation: UnitQuaternion::identity(),
+        }
+    }
+    pub fn to_local(&self, world: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation
+            .inverse_transform_vector(&(world - self.position))
+    }
+    pub fn to_world(&self, local: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation * local + self.position
+    }
+    /// Linear position, spherical orientation interpolation.
+    pub fn lerp(&self, other: &Pose, s: f64) -> Pose {
+        Pose {
+            position: self.position.lerp(&other.position, s),
+            rotation: self.rotation.slerp(&other.rotation, s),
+        }
+    }
+}
+
+/// A primitive in the tool frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Shape {
+    /// Ball of `radius` centred at `centre`.
+    Sphere { centre: Vector3<f64>, radius: f64 },
+    /// Segment from `a` to `b` swept by a ball of `radius`.
+    Capsule {
+        a: Vector3<f64>,
+        b: Vector3<f64>,
+        radius: f64,
+    },
+    /// Axis-aligned box (in the tool frame) centred at `centre`.
+    Box {
+        centre: Vector3<f64>,
+        half: Vector3<f64>,
+    },
+}
+
+impl Shape {
+    /// Signed distance (negative inside) and outward unit normal at local point `p`.
+    pub fn distance(&self, p: &Vector3<f64>) -> (f64, Vector3<f64>) {
+        match *self {
+            Shape::Sphere { centre, radius } => {
+                let d = p - centre;
+                let n = d.norm();
+                (n - radius, if n > 1e-15 { d / n } else { Vector3::z() })
+            }
+            Shape::Capsule { a, b, radius } => {
+                let ab = b - a;
+                let t = if ab.norm_squared() > 0.0 {
+                    ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                let c = a + ab * t;
+                let d = p - c;
+                let n = d.norm();
+                (n - radius, if n > 1e-15 { d / n } else { Vector3::z() })
+            }
+            Shape::Box { centre, half } => {
+                let q = p - centre;
+                let out = Vector3::new(q.x.abs() - half.x, q.y.abs() - half.y, q.z.abs() - half.z);
+                let outside = Vector3::new(out.x.max(0.0), out.y.max(0.0), out.z.max(0.0));
+                if outside.norm() > 0.0 {
+                    let n = Vector3::new(
+                        outside.x * q.x.signum(),
+                        outside.y * q.y.signum(),
+                        outside.z * q.z.signum(),
+                    );
+                    (outside.norm(), n.normalize())
+                } else {
+                    // inside: nearest face
+                    let k = if out.x >= out.y && out.x >= out.z {
+                        0
+                    } else if out.y >= out.z {
+                        1
+                    } else {
+                        2
+                    };
+                    let mut n = Vector3::zeros();
+                    n[k] = if q[k] >= 0.0 { 1.0 } else { -1.0 };
+                    (out[k], n)
+                }
+            }
+        }
+    }
+
+    /// Radius of a ball about the tool origin that contains the shape.
+    pub fn bound(&self) -> f64 {
+        match *self {
+            Shape::Sphere { centre, radius } => centre.norm() + radius,
+            Shape::Capsule { a, b, radius } => a.norm().max(b.norm()) + radius,
+            Shape::Box { centre, half } => centre.norm() + half.norm(),
+        }
+    }
+}
+
+/// Tool description (scene `[tool]`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tool {
+    pub name: String,
+    pub repulsion: Shape,
+    /// `None`: a tool that only pushes.
+    pub cutting: Option<Shape>,
+    /// Penalty stiffness per unit contact area, Pa/m (N/m per m² of surface).
+    pub contact_stiffness: f64,
+}
+
+impl Tool {
+    /// A sphere of `radius` with a cutting ball of `cut_radius` (0 = does not cut).
+    pub fn sphere(radius: f64, cut_radius: f64, contact_stiffness: f64) -> Tool {
+        let c = Vector3::zeros();
+        Tool {
+            name: "sphere".into(),
+            repulsion: Shape::Sphere { centre: c, radius },
+            cutting: (cut_radius > 0.0).then_some(Shape::Sphere {
+                centre: c,
+                radius: cut_radius,
+            }),
+            contact_stiffness,
+        }
+    }
+    /// A capsule along the tool's z axis.
+    pub fn capsule(radius: f64, length: f64, cut_radius: f64, contact_stiffness: f64) -> Tool {
+        let (a, b) = (
+            Vector3::new(0.0, 0.0, -length / 2.0),
+            Vector3::new(0.0, 0.0, length / 2.0),
+        );
+        Tool {
+            name: "capsule".into(),
+            repulsion: Shape::Capsule { a, b, radius },
+            cutting: (cut_radius > 0.0).then_some(Shape::Capsule {
+                a,
+                b,
+                radius: cut_radius,
+            }),
+            contact_stiffness,
+        }
+    }
+    /// A box with an optional inner cutting box.
+    pub fn boxed(
+        half: Vector3<f64>,
+        cut_half: Option<Vector3<f64>>,
+        contact_stiffness: f64,
+    ) -> Tool {
+        let c = Vector3::zeros();
+        Tool {
+            name: "box".into(),
+            repulsion: Shape::Box { centre: c, half },
+            cutting: cut_half.map(|h| Shape::Box { centre: c, half: h }),
+            contact_stiffness,
+        }
+    }
+    /// A blade: a thin plate (`thickness` along x, `length` along y, `height` along z) whose
+    /// cutting shape is its lower edge — a capsule of `edge_radius` along y just inside the plate
+    /// at z = −height/2 (paper Fig. 11b: the plate pushes, the sharp edge cuts).
+    pub fn blade(
+        length: f64,
+        height: f64,
+        thickness: f64,
+        edge_radius: f64,
+        contact_stiffness: f64,
+    ) -> Tool {
+        let z = -height / 2.0 + edge_radius;
+        let hl = length / 2.0 - edge_radius;
+        Tool {
+            name: "blade".into(),
+            repulsion: Shape::Box {
+                centre: Vector3::zeros(),
+                half: Vector3::new(thickness / 2.0, length / 2.0, height / 2.0),
+            },
+            cutting: Some(Shape::Capsule {
+                a: Vector3::new(0.0, -hl, z),
+                b: Vector3::new(0.0, hl, z),
+                radius: edge_radius,
+            }),
+            contact_stiffness,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn signed_distances() {
+        let s = Shape::Sphere {
+            centre: Vector3::zeros(),
+            radius: 1.0,
+        };
+        assert_eq!(s.distance(&Vector3::new(0.0, 2.0, 0.0)).0, 1.0);
+        let b = Shape::Box {
+            centre: Vector3::zeros(),
+            half: Vector3::new(1.0, 2.0, 3.0),
+        };
+        let (d, n) = b.distance(&Vector3::new(0.5, 0.0, 2.9));
+        assert!((d + 0.1).abs() < 1e-12 && n == Vector3::z());
+        let (d, n) = b.distance(&Vector3::new(2.0, 0.0, 0.0));
+        assert!((d - 1.0).abs() < 1e-12 && n == Vector3::x());
+        let c = Shape::Capsule {
+            a: Vector3::zeros(),
+            b: Vector3::new(0.0, 0.0, 1.0),
+            radius: 0.5,
+        };
+        assert!((c.distance(&Vector3::new(1.0, 0.0, 0.5)).0 - 0.5).abs() < 1e-12);
+        assert!((c.distance(&Vector3::new(0.0, 0.0, 2.0)).0 - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn blade_edge_is_inside_the_plate() {
+        let t = Tool::blade(0.04, 0.02, 0.002, 0.0005, 1e6);
+        let Shape::Capsule { a, b, radius } = t.cutting.unwrap() else {
+            panic!()
+        };
+        for p in [a, b] {
+            for off in [
+                Vector3::new(radius, 0.0, 0.0),
+                Vector3::new(0.0, 0.0, -radius),
+            ] {
+                assert!(t.repulsion.distance(&(p + off)).0 <= 1e-12);
+            }
+        }
+    }
+}

@@ -1,0 +1,272 @@
+//! Tool contact and cutting (paper §3): Fig. 11 (a broad face pushes, an edge under the same force
+//! cuts), a bar sliced through whose free part falls, the contact model's stiffness against a
+//! finite difference, and a long random session that stays finite, closed and mass-consistent.
+
+use incise_fem::cut::Tissue;
+use incise_fem::grid::{voxel_components, BranchedGrid, Material, Materials};
+use incise_fem::tool::{Pose, Tool};
+use incise_fem::{phantom, Frame, Simulation, SolverParams};
+use nalgebra::{UnitQuaternion, Vector3};
+
+fn block(
+    n: [usize; 3],
+    h: f64,
+    levels: u32,
+    e: f64,
+    gravity: f64,
+    fix: impl Fn(Vector3<f64>) -> bool,
+) -> Simulation {
+    let vol = phantom::build("box", n, [h; 3]).unwrap();
+    let m = Materials::uniform(Material {
+        name: "gel".into(),
+        young_modulus: e,
+        poisson_ratio: 0.3,
+        density: 1000.0,
+    });
+    let grid = BranchedGrid::build(&vol, levels, &m, &mut |_, _| {});
+    let fixed = (0..grid.nodes()).map(|i| fix(grid.node_rest(i))).collect();
+    let params = SolverParams {
+        gravity: Vector3::new(0.0, 0.0, -gravity),
+        rayleigh_mass: 2.0,
+        ..Default::default()
+    };
+    Simulation::new(grid, Frame::identity(), params, fixed)
+}
+
+/// Lower the tool at 2 cm/s while the contact force is below `target` N, else hold; returns
+/// (largest |F| seen, voxels cut).
+fn press(tissue: &mut Tissue, start: Pose, target: f64, steps: usize) -> (f64, usize) {
+    let mut pose = start;
+    let dt = tissue.sim.params.dt;
+    let (mut force, mut most) = (0.0, 0.0f64);
+    for _ in 0..steps {
+        if force < target {
+            pose.position.z -= 0.02 * dt;
+        }
+        tissue.step(pose).unwrap();
+        force = tissue.model.wrench.fixed_rows::<3>(0).norm();
+        most = most.max(force);
+    }
+    (most, tissue.removed_voxels)
+}
+
+#[test]
+fn fig11_a_broad_face_pushes_while_an_edge_under_the_same_force_cuts() {
+    // 4 × 4 × 2 cm gel block on a table (bottom fixed); a 3 cm × 2 cm × 6 mm blade whose
+    // edge (2 mm radius) is thin compared with its face but not with the 2.5 mm voxels
+    let make = || block([16, 16, 8], 0.0025, 1, 2e4, 0.0, |p| p.z < 1e-9);
+    let blade = Tool::blade(0.03, 0.02, 0.006, 0.002, 1e7);
+    let top = 0.02;
+    // edge down: identity orientation, the edge is the lowest part
+    let mut edge = Tissue::new(make(), blade.clone());
+    let (f_edge, cut_edge) = press(
+        &mut edge,
+        Pose::at(Vector3::new(0.02, 0.02, top + 0.0101)),
+        3.0,
+        200,
+    );
+    // flat down: the plate turned so its broad face looks down
+    let mut flat = Tissue::new(make(), blade);
+    let q = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::FRAC_PI_2);
+    let (f_flat, cut_flat) = press(
+        &mut flat,
+        Pose {
+            position: Vector3::new(0.02, 0.02, top + 0.0031),
+            rotation: q,
+        },
+        3.0,
+        200,
+    );
+    eprintln!("edge: |F| {f_edge:.3} N, {cut_edge} voxels cut; flat: |F| {f_flat:.3} N, {cut_flat} voxels cut");
+    assert!(
+        f_flat > 2.7 && f_flat < 4.5,
+        "the face presses with about 3 N ({f_flat:.2})"
+    );
+    assert!(
+        f_edge <= f_flat,
+        "the edge cut under no more force ({f_edge:.2} N) than the face bore without cutting"
+    );
+    assert_eq!(cut_flat, 0, "the broad face does not cut");
+    assert!(cut_edge > 0, "the edge cuts");
+    edge.surface.check_closed_manifold().unwrap();
+}
+
+#[test]
+fn a_bar_sliced_through_separates_and_its_free_part_falls() {
+    // 8 × 2 × 2 cm bar of 2.5 mm voxels, clamped at x = 0, level 1
+    let sim = block([32, 8, 8], 0.0025, 1, 1e6, 9.81, |p| p.x < 1e-9);
+    let mut t = Tissue::new(sim, Tool::blade(0.04, 0.03, 0.006, 0.002, 2e7));
+    let mut pose = Pose::at(Vector3::new(0.0501, 0.01, 0.02 + 0.0151));
+    let dt = t.sim.params.dt;
+    let mut steps = 0;
+    while voxel_components_now(&t) < 2 && steps < 600 {
+        pose.position.z -= 0.05 * dt; // 5 cm/s down through the bar
+        t.step(pose).unwrap();
+        steps += 1;
+    }
+    assert_eq!(
+        voxel_components_now(&t),
+        2,
+        "sliced through after {steps} steps"
+    );
+    assert_eq!(t.sim.grid.components(), 2, "the coarse model separates too");
+    t.surface.check_closed_manifold().unwrap();
+    // withdraw the blade and let the free part fall for 0.3 s
+    let free: Vec<usize> = (0..t.sim.x.len())
+        .filter(|&n| t.sim.rest[n].x > 0.06)
+        .collect();
+    let z0: f64 = free.iter().map(|&n| t.sim.x[n].z).sum::<f64>() / free.len() as f64;
+    let away = Pose::at(Vector3::new(1.0, 1.0, 1.0));
+    for _ in 0..30 {
+        t.step(away).unwrap();
+    }
+    let z1: f64 = free.iter().map(|&n| t.sim.x[n].z).sum::<f64>() / free.len() as f64;
+    assert!(
+        z0 - z1 > 0.2,
+        "the free part falls ({:.3} m in 0.3 s; free fall 0.44 m)",
+        z0 - z1
+    );
+    let held: f64 = (0..t.sim.x.len())
+        .filter(|&n| t.sim.rest[n].x < 0.03)
+        .map(|n| t.sim.displacement(n).norm())
+        .fold(0.0, f64::max);
+    assert!(held < 0.01, "the clamped part stays ({held:.4} m)");
+}
+
+fn voxel_components_now(t: &Tissue) -> usize {
+    let g = &t.sim.grid;
+    let mut vol = incise_fem::LabelVolume::new(g.dims, g.voxel, Frame::identity()).unwrap();
+    for (i, &e) in g.voxel_element.iter().enumerate() {
+        vol.labels[i] = (e != incise_fem::grid::NONE) as u32;
+    }
+    voxel_components(&vol)
+}
+
+#[test]
+fn contact_stiffness_includes_the_tissue_and_matches_a_finite_difference() {
+    let sim = block([12, 12, 6], 0.004, 1, 5e3, 0.0, |p| p.z < 1e-9);
+    let mut t = Tissue::new(sim, Tool::sphere(0.01, 0.0, 1e7));
+    let pose = Pose::at(Vector3::new(0.024, 0.024, 0.024 + 0.0085));
+    // settle at the pose (quasi-static: heavy damping, many steps)
+    t.sim.params.rayleigh_mass = 50.0;
+    for _ in 0..300 {
+        t.step(pose).unwrap();
+    }
+    let k = t.model.stiffness;
+    let kp = t.model.penalty_stiffness;
+    let f0 = t.model.wrench[2];
+    assert!(
+        k[(2, 2)] > 0.0 && k[(2, 2)] < 0.9 * kp[(2, 2)],
+        "tissue compliance softens the contact: {} vs {}",
+        k[(2, 2)],
+        kp[(2, 2)]
+    );
+    // finite difference: 0.2 mm further down, settle again
+    let d = 0.0002;
+    let mut p2 = pose;
+    p2.position.z -= d;
+    for _ in 0..300 {
+        t.step(p2).unwrap();
+    }
+    let fd = (t.model.wrench[2] - f0) / d; // tool force grows upwards as it goes down: dFz/d(−z)
+    eprintln!(
+        "k_zz: model {:.1} N/m, finite difference {:.1} N/m, penalty only {:.1} N/m",
+        k[(2, 2)],
+        fd,
+        kp[(2, 2)]
+    );
+    assert!(
+        (fd - k[(2, 2)]).abs() < 0.25 * fd,
+        "model {} vs finite difference {fd}",
+        k[(2, 2)]
+    );
+    // symmetric
+    assert!((k - k.transpose()).norm() < 1e-9 * k.norm());
+}
+
+#[test]
+fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
+    use rand::{Rng, SeedableRng};
+    let steps: usize = std::env::var("INCISE_RANDOM_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10_000);
+    let sim = block([12, 12, 12], 0.004, 2, 3e3, 9.81, |p| p.z < 1e-9);
+    let mut t = Tissue::new(sim, Tool::sphere(0.006, 0.004, 1e7));
+    t.compliance_every = 50;
+    let vv = 0.004f64.powi(3);
+    let initial_voxels = t
+        .sim
+        .grid
+        .voxel_element
+        .iter()
+        .filter(|&&e| e != incise_fem::grid::NONE)
+        .count();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut pos = Vector3::new(0.024, 0.024, 0.06);
+    let mut max_ke: f64 = 0.0;
+    for i in 0..steps {
+        // a random walk biased into the block, bounded to a box around it
+        let step = Vector3::new(
+            rng.gen_range(-1.0..1.0),
+            rng.gen_range(-1.0..1.0),
+            rng.gen_range(-1.2..0.8),
+        ) * 0.0015;
+        pos = (pos + step)
+            .sup(&Vector3::new(-0.01, -0.01, 0.0))
+            .inf(&Vector3::new(0.058, 0.058, 0.07));
+        let rot = UnitQuaternion::from_euler_angles(
+            rng.gen_range(-0.1..0.1),
+            rng.gen_range(-0.1..0.1),
+            0.0,
+        );
+        let st = t
+            .step(Pose {
+                position: pos,
+                rotation: rot,
+            })
+            .unwrap_or_else(|e| panic!("step {i}: {e}"));
+        let ke = t.kinetic_energy();
+        assert!(
+            ke.is_finite() && t.model.wrench.iter().all(|w| w.is_finite()),
+            "step {i}"
+        );
+        assert!(t.model.stiffness.iter().all(|w| w.is_finite()));
+        max_ke = max_ke.max(ke);
+        assert!(ke < 1.0, "energy blow-up at step {i}: {ke} J");
+        if st.removed_voxels > 0 && i % 97 == 0 {
+            t.surface
+                .check_closed_manifold()
+                .unwrap_or_else(|e| panic!("step {i}: {e}"));
+        }
+    }
+    t.surface.check_closed_manifold().unwrap();
+    let remaining = t
+        .sim
+        .grid
+        .voxel_element
+        .iter()
+        .filter(|&&e| e != incise_fem::grid::NONE)
+        .count();
+    assert_eq!(
+        initial_voxels - remaining,
+        t.removed_voxels,
+        "removed voxels are counted exactly"
+    );
+    assert!(
+        t.removed_voxels > 50,
+        "the random tool cut ({} voxels)",
+        t.removed_voxels
+    );
+    // removed volume is exactly removed voxels × voxel volume: the condensed masses say the same
+    let mass = t.sim.grid.mass();
+    assert!(
+        (mass - 1000.0 * vv * remaining as f64).abs() < 1e-9 * mass,
+        "Σ M = ρ V of the remaining voxels"
+    );
+    eprintln!(
+        "{steps} steps: {} voxels cut, max kinetic energy {max_ke:.3e} J, {} elements",
+        t.removed_voxels,
+        t.sim.grid.elements.len()
+    );
+}
