@@ -72,8 +72,22 @@ pub struct SimReport {
     /// Mean linear-solver iterations per step (static: corotational iterations).
     pub iterations_mean: f64,
     pub refactorizations: u64,
-    /// Per phase: `build` (grid + condensation), then per step `fem`, `solve`, `integrate`, `step`.
+    /// Per phase: `build` (grid + condensation), then per step `fem`, `solve`, `integrate`, `step`;
+    /// with a tool also `embed`, `collision`, `propagation`, `grid_update`, `remesh`,
+    /// `contact_model` (and `fem` is then the whole FEM step).
     pub timings: BTreeMap<String, Timing>,
+    /// With a tool path: fine voxels cut in the session.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub removed_voxels: Option<usize>,
+    /// Surface triangles at the end.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub triangles: Option<usize>,
+    /// Force on the tool at the end (world frame), N.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub tool_force_n: Option<[f64; 3]>,
+    /// Largest |force| on the tool during the session, N.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub tool_force_max_n: Option<f64>,
 }
 
 /// Direct vs recursive condensation, measured in one run.
@@ -94,6 +108,15 @@ pub struct CondensationBench {
     pub partial_voxels: usize,
 }
 
+/// Share of the step time per phase, ours beside the paper's (§4.1), percent.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PhaseShare {
+    pub phase: String,
+    pub ours_percent: f64,
+    /// `None` where the paper reports no figure.
+    pub paper_percent: Option<f64>,
+}
+
 /// `incise bench sim --json`.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct BenchSimReport {
@@ -112,6 +135,11 @@ pub struct BenchSimReport {
     pub iterations_mean: f64,
     pub refactorizations: u64,
     pub condensation: CondensationBench,
+    /// With `--cut`: voxels removed, and the paper's phase split beside ours.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub removed_voxels: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub paper_split: Option<Vec<PhaseShare>>,
 }
 
 #[cfg(test)]

@@ -8,7 +8,7 @@ use clap::Args;
 use incise_fem::condense::{self, CellVoxel};
 use incise_fem::morton;
 use incise_fem::solver::Method;
-use incise_msgs::{BenchSimReport, CondensationBench};
+use incise_msgs::{BenchSimReport, CondensationBench, PhaseShare};
 use nalgebra::Vector3;
 use std::time::Instant;
 
@@ -24,6 +24,14 @@ pub struct BenchSimArgs {
     pub method: Option<Method>,
     #[arg(long)]
     pub levels: Option<u32>,
+    /// Push and cut with the scene's tool along the scripted trajectory (down over the centre,
+    /// then back and forth), and time the whole step: FEM, contact, cut, grid update, surface.
+    #[arg(long)]
+    pub cut: bool,
+    /// With --cut: refresh the contact model's tissue compliance every N steps (the penalty part,
+    /// the wrench and the contacts are fresh every step).
+    #[arg(long, default_value_t = 1)]
+    pub model_every: u64,
     /// Repeats of each condensation measurement.
     #[arg(long, default_value_t = 15)]
     pub condense_repeats: usize,
@@ -41,10 +49,12 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 pub fn sim(a: BenchSimArgs) -> Result<()> {
-    faer::set_global_parallelism(faer::Par::Seq);
     let mut scene = load_scene(&a.scene, a.levels)?;
     if let Some(m) = a.method {
         scene.solver.method = m;
+    }
+    if a.cut {
+        return cut(&scene, &a);
     }
     let (mut sim, _) = build_simulation(&scene)?;
     let dt = sim.params.dt;
@@ -81,8 +91,14 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
         iterations_mean: series.iterations as f64 / a.steps.max(1) as f64,
         refactorizations: series.refactorizations,
         condensation,
+        removed_voxels: None,
+        paper_split: None,
     };
-    if a.json {
+    print_report(&report, a.json)
+}
+
+fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
+    if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
@@ -128,8 +144,119 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
             "  partial element  {:.1} µs vs {:.1} µs  ({:.1}×, {} voxels)",
             c.partial_direct_us, c.partial_recursive_us, c.partial_speedup, c.partial_voxels
         );
+        if let (Some(r), Some(split)) = (report.removed_voxels, &report.paper_split) {
+            println!("cut        {r} voxels removed");
+            println!("{:<26} {:>8} {:>8}", "phase split (mean)", "ours", "paper");
+            for p in split {
+                let paper = p
+                    .paper_percent
+                    .map(|v| format!("{v:.0}%"))
+                    .unwrap_or_else(|| "—".into());
+                println!("{:<26} {:>7.1}% {:>8}", p.phase, p.ours_percent, paper);
+            }
+        }
     }
     Ok(())
+}
+
+/// `--cut`: the whole cutting step on the scene's tool and a scripted trajectory.
+fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
+    use crate::tissue::{body_bounds, scripted_cut, CutSeries};
+    if scene.tool.is_none() {
+        anyhow::bail!(
+            "{}: --cut needs a [tool] in the scene",
+            scene.source.display()
+        );
+    }
+    let mut tissue = scene.tissue(&mut |_, _| {})?;
+    tissue.compliance_every = a.model_every;
+    let (lo, hi) = body_bounds(&tissue);
+    let margin = tissue.tool.as_ref().unwrap().repulsion.bound();
+    let dt = tissue.sim.params.dt;
+    let mut series = CutSeries::new();
+    let warm = (a.steps / 20).clamp(5, 50);
+    for i in 0..warm + a.steps {
+        let pose = scripted_cut(lo, hi, margin, (i + 1) as f64 * dt);
+        let st = tissue.step(pose)?;
+        if i >= warm {
+            series.record(&st, tissue.model.wrench.fixed_rows::<3>(0).norm());
+        }
+    }
+    eprintln!(
+        "topology changes: {} of {} steps",
+        series.topology_changes, a.steps
+    );
+    let t = series.timings();
+    let step = t["step"];
+    let share = |k: &[&str]| 100.0 * k.iter().map(|k| t[*k].mean_ms).sum::<f64>() / step.mean_ms;
+    let paper_split = vec![
+        PhaseShare {
+            phase: "PDE / FEM / integration".into(),
+            ours_percent: share(&["fem"]),
+            paper_percent: Some(60.0),
+        },
+        PhaseShare {
+            phase: "collision (+ embedding)".into(),
+            ours_percent: share(&["collision", "embed"]),
+            paper_percent: Some(15.0),
+        },
+        PhaseShare {
+            phase: "propagation".into(),
+            ours_percent: share(&["propagation"]),
+            paper_percent: Some(2.0),
+        },
+        PhaseShare {
+            phase: "branched grid update".into(),
+            ours_percent: share(&["grid_update"]),
+            paper_percent: Some(10.0),
+        },
+        PhaseShare {
+            phase: "remeshing".into(),
+            ours_percent: share(&["remesh"]),
+            paper_percent: Some(2.0),
+        },
+        PhaseShare {
+            phase: "contact model (6×6)".into(),
+            ours_percent: share(&["contact_model"]),
+            paper_percent: None,
+        },
+    ];
+    let phases = [
+        "embed",
+        "collision",
+        "fem",
+        "solve",
+        "propagation",
+        "grid_update",
+        "remesh",
+        "contact_model",
+    ]
+    .iter()
+    .map(|k| (k.to_string(), t[*k]))
+    .collect();
+    let report = BenchSimReport {
+        scene: scene.source.display().to_string(),
+        machine: machine(),
+        method: scene.solver.method.name().into(),
+        steps: a.steps,
+        fine_voxels: scene.volume.non_empty(),
+        elements: tissue.sim.grid.elements.len(),
+        dofs: tissue.sim.dofs(),
+        excitation: format!(
+            "{} down over the centre at 2 cm/s to 30 % of the height, then back and forth along x at 2 cm/s; gravity; contact-model compliance every {} step(s)",
+            tissue.tool.as_ref().unwrap().name,
+            a.model_every
+        ),
+        phases,
+        steps_per_s_median: 1e3 / step.median_ms,
+        step,
+        iterations_mean: series.iterations as f64 / a.steps.max(1) as f64,
+        refactorizations: series.refactorizations,
+        condensation: condensation_bench(&tissue.sim.grid, a.condense_repeats.max(3)),
+        removed_voxels: Some(tissue.removed_voxels),
+        paper_split: Some(paper_split),
+    };
+    print_report(&report, a.json)
 }
 
 fn time_it<F: FnMut()>(repeats: usize, mut f: F) -> f64 {

@@ -32,9 +32,15 @@ pub struct SimArgs {
     /// Scene TOML or built-in scene name.
     #[arg(default_value = DEFAULT_SCENE)]
     pub scene: String,
-    /// Dynamic steps to run (ignored with --static).
-    #[arg(long, default_value_t = 100)]
-    pub steps: u64,
+    /// Dynamic steps to run (ignored with --static). Default: 100, or the tool path's duration.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Scripted tool trajectory: lines of `t, x, y, z[, qx, qy, qz, qw]` (s, m, world frame).
+    #[arg(long)]
+    pub tool_path: Option<PathBuf>,
+    /// Write the deformed surface at the end (.ply or .obj); with --steps 0 the rest surface.
+    #[arg(long)]
+    pub export_surface: Option<PathBuf>,
     /// Solve for static equilibrium instead of stepping in time.
     #[arg(long = "static")]
     pub static_solve: bool,
@@ -186,6 +192,12 @@ pub fn sim(a: SimArgs) -> Result<()> {
     if let Some(m) = a.method {
         scene.solver.method = m;
     }
+    if a.tool_path.is_some() || a.export_surface.is_some() {
+        if a.static_solve {
+            bail!("--static cannot be combined with --tool-path or --export-surface");
+        }
+        return crate::tissue::run(&scene, &a);
+    }
     let (mut sim, build_s) = build_simulation(&scene)?;
     let mut timings = BTreeMap::new();
     let mut build = Series::new();
@@ -203,10 +215,10 @@ pub fn sim(a: SimArgs) -> Result<()> {
         iterations_mean = it as f64;
         steps = 0;
     } else {
-        for _ in 0..a.steps {
+        steps = a.steps.unwrap_or(100);
+        for _ in 0..steps {
             series.record(&sim.step()?);
         }
-        steps = a.steps;
         timings.extend(series.phases());
         timings.insert("step".to_string(), series.step());
         iterations_mean = series.iterations as f64 / steps.max(1) as f64;
@@ -233,8 +245,16 @@ pub fn sim(a: SimArgs) -> Result<()> {
         iterations_mean,
         refactorizations: series.refactorizations,
         timings,
+        removed_voxels: None,
+        triangles: None,
+        tool_force_n: None,
+        tool_force_max_n: None,
     };
-    if a.json {
+    print_sim_report(&report, a.json)
+}
+
+pub fn print_sim_report(report: &SimReport, json: bool) -> Result<()> {
+    if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!("scene             {}", report.scene);
@@ -247,10 +267,19 @@ pub fn sim(a: SimArgs) -> Result<()> {
         } else {
             println!(
                 "steps             {} ({}), {:.1} solver iterations/step, {} factorisations",
-                steps, report.method, report.iterations_mean, report.refactorizations
+                report.steps, report.method, report.iterations_mean, report.refactorizations
             );
         }
         println!("max displacement  {:.6e} m", report.max_displacement_m);
+        if let (Some(r), Some(t)) = (report.removed_voxels, report.triangles) {
+            println!("cut               {r} voxels removed, {t} surface triangles");
+        }
+        if let (Some(f), Some(m)) = (report.tool_force_n, report.tool_force_max_n) {
+            println!(
+                "tool force        [{:.4}, {:.4}, {:.4}] N at the end, {:.4} N at most",
+                f[0], f[1], f[2], m
+            );
+        }
         if let (Some(p), Some(d)) = (report.probe_m, report.probe_displacement_m) {
             println!(
                 "probe {:?} m → displacement [{:.6e}, {:.6e}, {:.6e}] m",
@@ -259,7 +288,7 @@ pub fn sim(a: SimArgs) -> Result<()> {
         }
         for (k, t) in &report.timings {
             println!(
-                "  {k:<10} median {:.3} ms  p99 {:.3} ms",
+                "  {k:<14} median {:.3} ms  p99 {:.3} ms",
                 t.median_ms, t.p99_ms
             );
         }

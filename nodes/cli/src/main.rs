@@ -4,6 +4,7 @@
 mod bench;
 mod commands;
 mod stats;
+mod tissue;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -55,6 +56,8 @@ fn main() -> ExitCode {
         )
         .init();
     let cli = Cli::parse();
+    // One core, and the same arithmetic order every run (replay compares bit for bit).
+    faer::set_global_parallelism(faer::Par::Seq);
     let result = match cli.command {
         Command::Scene {
             command: SceneCommand::Info(a),

@@ -72,6 +72,8 @@ pub struct CutStepStats {
     pub fem_stats: StepStats,
     pub removed_voxels: usize,
     pub contacts: usize,
+    /// The cut changed the grid's topology (new pattern, new symbolic analysis).
+    pub topology_changed: bool,
 }
 
 impl CutStepStats {
@@ -90,7 +92,8 @@ impl CutStepStats {
 pub struct Tissue {
     pub sim: Simulation,
     pub surface: Surface,
-    pub tool: Tool,
+    /// `None`: no tool in the scene (the surface still deforms).
+    pub tool: Option<Tool>,
     pub pose: Pose,
     /// Fine voxels removed so far.
     pub removed_voxels: usize,
@@ -101,12 +104,15 @@ pub struct Tissue {
     /// (M/T²), the time the haptic loop extrapolates one model (a ~40 Hz update: 25 ms).
     pub model_horizon: f64,
     pub model: ContactModel,
+    /// Broad-phase candidates of this step (collision and propagation share them).
+    candidates: Vec<u32>,
 }
 
 impl Tissue {
-    pub fn new(sim: Simulation, tool: Tool) -> Self {
+    pub fn new(sim: Simulation, tool: impl Into<Option<Tool>>) -> Self {
+        let tool = tool.into();
         let mut surface = Surface::extract(&sim.grid);
-        surface.deform(&sim.grid, &sim.x, &sim.frame);
+        surface.deform(&sim.x, &sim.fixed, &sim.frame);
         Self {
             sim,
             surface,
@@ -115,6 +121,7 @@ impl Tissue {
             removed_voxels: 0,
             compliance_every: 1,
             model_horizon: 0.025,
+            candidates: Vec::new(),
             model: ContactModel::empty(Pose::identity()),
         }
     }
@@ -125,7 +132,7 @@ impl Tissue {
         self.pose = pose;
         let t0 = Instant::now();
         self.surface
-            .deform(&self.sim.grid, &self.sim.x, &self.sim.frame);
+            .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
         let t1 = Instant::now();
         self.collide();
         st.contacts = self.model.contacts.len();
@@ -133,19 +140,26 @@ impl Tissue {
         st.fem_stats = self.sim.step()?;
         let t3 = Instant::now();
         let cut = self.propagate();
+        let mut topology_changed = false;
         let t4 = Instant::now();
         if !cut.is_empty() {
             let upd = self.sim.remove_voxels(&cut);
             st.removed_voxels = upd.removed_voxels;
             self.removed_voxels += upd.removed_voxels;
+            topology_changed = upd.topology_changed;
+            st.topology_changed = topology_changed;
         }
         let t5 = Instant::now();
         if !cut.is_empty() {
             self.surface.update_removed(&self.sim.grid, &cut);
+            if topology_changed {
+                // node numbers changed: re-point the embedding of every vertex
+                self.surface.refresh_nodes(&self.sim.grid);
+            }
         }
         let t6 = Instant::now();
         if self.compliance_every > 0
-            && self.sim.steps % self.compliance_every == 0
+            && self.sim.steps.is_multiple_of(self.compliance_every)
             && !self.model.contacts.is_empty()
         {
             self.model.stiffness = self.compliant_stiffness()?;
@@ -161,30 +175,69 @@ impl Tissue {
         Ok(st)
     }
 
+    /// Live surface vertices of the cells whose deformed elements come within `radius` of the
+    /// tool origin (broad phase; vertices lie in their element's hull up to smoothing, so the
+    /// cell boxes are grown by one voxel).
+    fn candidates(&self, radius: f64) -> Vec<u32> {
+        let grid = &self.sim.grid;
+        let grow = grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt();
+        let c = self.pose.position;
+        let mut out = Vec::new();
+        for (&cell, elems) in &grid.cells {
+            let (mut lo, mut hi) = (
+                Vector3::repeat(f64::INFINITY),
+                Vector3::repeat(f64::NEG_INFINITY),
+            );
+            for &e in elems {
+                for &n in &grid.elements[e as usize].nodes {
+                    let w = self.sim.frame.to_world(&self.sim.x[n as usize]);
+                    lo = lo.inf(&w);
+                    hi = hi.sup(&w);
+                }
+            }
+            let nearest = c
+                .sup(&(lo - Vector3::repeat(grow)))
+                .inf(&(hi + Vector3::repeat(grow)));
+            if (nearest - c).norm() <= radius {
+                if let Some(vs) = self.surface.cell_vertices.get(&(cell as u32)) {
+                    out.extend(vs.iter().copied().filter(|&v| self.surface.is_live(v)));
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+
     /// Penalty contact of the repulsion shape with the deformed surface: forces into `f_ext`,
     /// springs into the implicit system, the wrench and penalty stiffness into the model.
     fn collide(&mut self) {
-        let sim = &mut self.sim;
-        for f in &mut sim.f_ext {
+        for f in &mut self.sim.f_ext {
             *f = Vector3::zeros();
         }
-        sim.springs.clear();
+        self.sim.springs.clear();
         let mut model = ContactModel::empty(self.pose);
-        let bound = self.tool.repulsion.bound();
-        for (v, vert) in self.surface.vertices.iter().enumerate() {
-            if !self.surface.is_live(v as u32) {
-                continue;
-            }
-            let p = self.surface.positions[v];
+        let Some(tool) = &self.tool else {
+            self.model = model;
+            return;
+        };
+        let bound = tool.repulsion.bound();
+        // one broad phase for both shapes, grown by what the tissue can move in a step
+        let reach = bound.max(tool.cutting.map(|c| c.bound()).unwrap_or(0.0))
+            + 2.0 * self.sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
+        self.candidates = self.candidates(reach);
+        let sim = &mut self.sim;
+        for &v in &self.candidates {
+            let vert = &self.surface.vertices[v as usize];
+            let p = self.surface.positions[v as usize];
             if (p - self.pose.position).norm() > bound {
                 continue;
             }
-            let (d, n_local) = self.tool.repulsion.distance(&self.pose.to_local(&p));
+            let (d, n_local) = tool.repulsion.distance(&self.pose.to_local(&p));
             if d >= 0.0 || vert.area <= 0.0 {
                 continue;
             }
             let depth = -d;
-            let k = self.tool.contact_stiffness * vert.area;
+            let k = tool.contact_stiffness * vert.area;
             let n = self.pose.rotation * n_local;
             let f = n * (k * depth); // on the tissue
             let e = sim.grid.voxel_element[vert.voxel as usize];
@@ -218,7 +271,7 @@ impl Tissue {
         // keep the last compliant stiffness between refreshes
         if self.compliance_every > 1
             && !self.model.contacts.is_empty()
-            && self.sim.steps % self.compliance_every != 0
+            && !self.sim.steps.is_multiple_of(self.compliance_every)
         {
             self.model.stiffness = keep.stiffness;
         }
@@ -259,7 +312,7 @@ impl Tissue {
     /// Voxels whose deformed centres are inside the cutting shape, by propagation from the
     /// surface vertices the cutting shape reaches (paper Fig. 9b) — never a scan of the volume.
     fn propagate(&self) -> Vec<u32> {
-        let Some(cut) = self.tool.cutting else {
+        let Some(cut) = self.tool.as_ref().and_then(|t| t.cutting) else {
             return Vec::new();
         };
         let grid = &self.sim.grid;

@@ -622,6 +622,17 @@ impl Scene {
         }
     }
 
+    /// Simulation, embedded surface and the scene's tool.
+    pub fn tissue(
+        &self,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<crate::cut::Tissue, SceneError> {
+        Ok(crate::cut::Tissue::new(
+            self.simulation(progress)?,
+            self.tool.clone(),
+        ))
+    }
+
     /// Grid, fixed nodes and solver: a ready simulation.
     pub fn simulation(
         &self,

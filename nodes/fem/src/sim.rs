@@ -43,7 +43,7 @@ impl Default for SolverParams {
             rayleigh_mass: 0.1,
             rayleigh_stiffness: 0.01,
             method: Method::PcgFactor,
-            tolerance: 1e-8,
+            tolerance: 1e-6,
             max_iterations: 500,
             refactor_iterations: 8,
         }
@@ -106,6 +106,8 @@ pub struct Simulation {
     col_len: Vec<u32>,
     system: System,
     solver: LinearSolver,
+    /// Direct solver for the contact model's compliance (its symbolic analysis is kept).
+    compliance_solver: LinearSolver,
     rhs: Vec<f64>,
     sol: Vec<f64>,
     force: Vec<Vector3<f64>>,
@@ -142,6 +144,7 @@ impl Simulation {
             col_len: Vec::new(),
             system: System::default(),
             solver,
+            compliance_solver: LinearSolver::new(Method::Direct, 0.0, 0, 0),
             rhs: Vec::new(),
             sol: Vec::new(),
             steps: 0,
@@ -211,6 +214,7 @@ impl Simulation {
             })
             .collect();
         self.solver.invalidate_pattern();
+        self.compliance_solver.invalidate_pattern();
         let n = self.system.n;
         self.rhs = vec![0.0; n];
         self.sol = vec![0.0; n];
@@ -456,15 +460,11 @@ impl Simulation {
     pub fn solve_compliance(&mut self, b: &mut [Vec<f64>], horizon: f64) -> Result<(), SimError> {
         self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
         self.assemble_springs(1.0);
-        let mut lin = LinearSolver::new(Method::Direct, 0.0, 0, 0);
+        let n = self.system.n;
+        self.compliance_solver.factor_only(&self.system)?;
         for col in b.iter_mut() {
-            let rhs = col.clone();
-            lin.solve(&self.system, &rhs, col)?;
-            // later columns reuse the factor
-            lin.method = Method::PcgFactor;
-            lin.tolerance = 1e-10;
-            lin.max_iterations = 50;
-            lin.refactor_iterations = usize::MAX;
+            debug_assert_eq!(col.len(), n);
+            self.compliance_solver.apply_factor(col);
         }
         Ok(())
     }

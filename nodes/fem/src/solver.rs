@@ -169,6 +169,19 @@ impl LinearSolver {
         Ok(())
     }
 
+    /// A fresh numeric factorisation of `a` (symbolic analysis kept while the pattern is).
+    pub fn factor_only(&mut self, a: &System) -> Result<(), SimError> {
+        self.factorize(a)
+    }
+
+    /// x ← F⁻¹ x with the current factor (after [`LinearSolver::factor_only`] or a solve).
+    pub fn apply_factor(&self, x: &mut [f64]) {
+        let n = x.len();
+        if let Some(f) = &self.factor {
+            f.solve_in_place(MatMut::from_column_major_slice_mut(x, n, 1));
+        }
+    }
+
     /// Solve A x = b; `x` holds the initial guess on entry.
     pub fn solve(&mut self, a: &System, b: &[f64], x: &mut [f64]) -> Result<SolveStats, SimError> {
         let n = a.n;

@@ -35,6 +35,11 @@ pub struct Vertex {
     key: u64,
     /// A third of the (raw, rest) area of its triangles, m²: its share of the surface.
     pub area: f64,
+    /// The embedding element's nodes (refreshed after topology changes).
+    pub nodes: [u32; 8],
+    /// 0: not yet classified, 1: static (every weighted node is fixed; position stored),
+    /// 2: moving. Reset when the vertex or its nodes change.
+    motion: u8,
 }
 
 /// Marching-cubes surface embedded in a branched grid.
@@ -53,6 +58,8 @@ pub struct Surface {
     pub positions: Vec<Vector3<f64>>,
     /// Taubin iterations (λ = 0.5, μ = −0.53).
     pub smoothing_iterations: usize,
+    /// Live vertices of each coarse cell (by the cell of their voxel): the broad phase of contact.
+    pub cell_vertices: HashMap<u32, Vec<u32>>,
 }
 
 const LAMBDA: f64 = 0.5;
@@ -72,6 +79,7 @@ impl Surface {
             cubes: BTreeMap::new(),
             positions: Vec::new(),
             smoothing_iterations: 6,
+            cell_vertices: HashMap::new(),
         };
         let [cx, cy, cz] = s.cube_dims();
         for k in 0..cz {
@@ -82,7 +90,7 @@ impl Surface {
             }
         }
         let all: Vec<u32> = (0..s.vertices.len() as u32).collect();
-        s.smooth(&all);
+        s.smooth(&all, None);
         s
     }
 
@@ -192,7 +200,7 @@ impl Surface {
             let mut e = start;
             while !done[e as usize] {
                 done[e as usize] = true;
-                lp.push(self.edge_vertex(c, e, &inside));
+                lp.push(self.edge_vertex(grid, c, e, &inside));
                 e = next[e as usize];
             }
             for i in 1..lp.len() - 1 {
@@ -212,7 +220,13 @@ impl Surface {
     }
 
     /// Vertex on cube edge `e` (key of its two corners), created on first use.
-    fn edge_vertex(&mut self, c: [usize; 3], e: u8, inside: &[bool; 8]) -> u32 {
+    fn edge_vertex(
+        &mut self,
+        grid: &BranchedGrid,
+        c: [usize; 3],
+        e: u8,
+        inside: &[bool; 8],
+    ) -> u32 {
         let (a, b) = ((e >> 3) as usize, (e & 7) as usize);
         let (ia, ib) = if inside[a] { (a, b) } else { (b, a) };
         let ca = hex::corner(ia);
@@ -239,6 +253,8 @@ impl Surface {
             refs: 0,
             key,
             area: 0.0,
+            nodes: grid.elements[grid.voxel_element[g] as usize].nodes,
+            motion: 0,
         };
         let id = match self.free.pop() {
             Some(slot) => {
@@ -251,7 +267,32 @@ impl Surface {
             }
         };
         self.edge_vertex.insert(key, id);
+        let cell = self.cell_of(g);
+        self.cell_vertices.entry(cell).or_default().push(id);
         id
+    }
+
+    /// Coarse cell (linear index over the cell grid) of voxel g.
+    pub fn cell_of(&self, g: usize) -> u32 {
+        let s = 1usize << self.levels;
+        let p = [
+            g % self.dims[0],
+            (g / self.dims[0]) % self.dims[1],
+            g / (self.dims[0] * self.dims[1]),
+        ];
+        let cd = [self.dims[0].div_ceil(s), self.dims[1].div_ceil(s)];
+        ((p[0] / s) + cd[0] * ((p[1] / s) + cd[1] * (p[2] / s))) as u32
+    }
+
+    /// Refresh every vertex's embedding nodes (after the grid's topology changed).
+    pub fn refresh_nodes(&mut self, grid: &BranchedGrid) {
+        for v in self.vertices.iter_mut() {
+            let e = grid.voxel_element[v.voxel as usize];
+            if v.refs > 0 && e != NONE {
+                v.nodes = grid.elements[e as usize].nodes;
+                v.motion = 0;
+            }
+        }
     }
 
     fn raw_area(&self, t: &[u32; 3]) -> f64 {
@@ -265,8 +306,15 @@ impl Surface {
         if vert.refs == 0 {
             vert.area = 0.0;
             let key = vert.key;
+            let g = vert.voxel as usize;
             self.free.push(v);
             self.edge_vertex.remove(&key);
+            let cell = self.cell_of(g);
+            if let Some(list) = self.cell_vertices.get_mut(&cell) {
+                if let Some(i) = list.iter().position(|&x| x == v) {
+                    list.swap_remove(i);
+                }
+            }
         }
     }
 
@@ -283,10 +331,15 @@ impl Surface {
     }
 
     /// Taubin smoothing of the given vertices (others stay), starting from their raw positions.
-    fn smooth(&mut self, which: &[u32]) {
+    /// `scan`: the cubes whose triangles can touch `which` (None: all).
+    fn smooth(&mut self, which: &[u32], scan: Option<&BTreeSet<u32>>) {
         let set: std::collections::HashSet<u32> = which.iter().copied().collect();
         let mut nbrs: HashMap<u32, BTreeSet<u32>> = HashMap::new();
-        for tris in self.cubes.values() {
+        let lists: Vec<&Vec<[u32; 3]>> = match scan {
+            None => self.cubes.values().collect(),
+            Some(ids) => ids.iter().filter_map(|id| self.cubes.get(id)).collect(),
+        };
+        for tris in lists {
             for t in tris {
                 for i in 0..3 {
                     if set.contains(&t[i]) {
@@ -337,6 +390,7 @@ impl Surface {
             let vert = &self.vertices[v as usize];
             let w = self.weights(vert.voxel as usize, &vert.rest);
             self.vertices[v as usize].weights = w;
+            self.vertices[v as usize].motion = 0;
         }
     }
 
@@ -349,46 +403,59 @@ impl Surface {
         for &c in &cubes {
             self.extract_cube(grid, c);
         }
-        // smooth the vertices of the re-extracted cubes and of their neighbours
-        let mut near: BTreeSet<u32> = BTreeSet::new();
+        // smooth the vertices of the re-extracted cubes and of their neighbours (2 cubes away);
+        // their triangles lie within 3 cubes
         let cd = self.cube_dims();
-        for c in &cubes {
-            for dz in -2i64..=2 {
-                for dy in -2i64..=2 {
-                    for dx in -2i64..=2 {
-                        let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
-                        if (0..3).any(|d| n[d] < 0 || n[d] >= cd[d] as i64) {
-                            continue;
-                        }
-                        if let Some(t) = self.cubes.get(&self.cube_id([
-                            n[0] as usize,
-                            n[1] as usize,
-                            n[2] as usize,
-                        ])) {
-                            near.extend(t.iter().flatten());
+        let around = |r: i64| -> BTreeSet<u32> {
+            let mut ids = BTreeSet::new();
+            for c in &cubes {
+                for dz in -r..=r {
+                    for dy in -r..=r {
+                        for dx in -r..=r {
+                            let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
+                            if (0..3).all(|d| n[d] >= 0 && n[d] < cd[d] as i64) {
+                                ids.insert(self.cube_id([
+                                    n[0] as usize,
+                                    n[1] as usize,
+                                    n[2] as usize,
+                                ]));
+                            }
                         }
                     }
                 }
             }
-        }
+            ids
+        };
+        let near_cubes = around(2);
+        let scan = around(3);
+        let near: BTreeSet<u32> = near_cubes
+            .iter()
+            .filter_map(|id| self.cubes.get(id))
+            .flatten()
+            .flatten()
+            .copied()
+            .collect();
         let near: Vec<u32> = near.into_iter().collect();
-        self.smooth(&near);
+        self.smooth(&near, Some(&scan));
     }
 
     /// Deformed positions (world frame) from the current node positions.
-    pub fn deform(&mut self, grid: &BranchedGrid, x: &[Vector3<f64>], frame: &Frame) {
+    /// Vertices whose weighted nodes are all `fixed` are computed once and then skipped.
+    pub fn deform(&mut self, x: &[Vector3<f64>], fixed: &[bool], frame: &Frame) {
         self.positions.resize(self.vertices.len(), Vector3::zeros());
-        for (v, vert) in self.vertices.iter().enumerate() {
-            if vert.refs == 0 {
+        for (vert, out) in self.vertices.iter_mut().zip(self.positions.iter_mut()) {
+            if vert.refs == 0 || vert.motion == 1 {
                 continue;
             }
-            let e = grid.voxel_element[vert.voxel as usize];
-            let nodes = &grid.elements[e as usize].nodes;
             let mut p = Vector3::zeros();
             for a in 0..8 {
-                p += x[nodes[a] as usize] * vert.weights[a];
+                p += x[vert.nodes[a] as usize] * vert.weights[a];
             }
-            self.positions[v] = frame.to_world(&p);
+            *out = frame.to_world(&p);
+            if vert.motion == 0 {
+                let still = (0..8).all(|a| vert.weights[a] == 0.0 || fixed[vert.nodes[a] as usize]);
+                vert.motion = if still { 1 } else { 2 };
+            }
         }
     }
 

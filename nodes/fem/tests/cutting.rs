@@ -210,7 +210,8 @@ fn mechanical_state_carries_over_to_duplicated_nodes() {
     for _ in 0..5 {
         sim.step().unwrap();
     }
-    let before: BTreeMap<[u32; 3], Vec<(Vector3<f64>, Vector3<f64>)>> = {
+    type State = Vec<(Vector3<f64>, Vector3<f64>)>;
+    let before: BTreeMap<[u32; 3], State> = {
         let mut m: BTreeMap<[u32; 3], Vec<_>> = BTreeMap::new();
         for n in 0..sim.x.len() {
             m.entry(sim.grid.node_corner[n])

@@ -117,7 +117,7 @@ fn surface_follows_a_rigid_motion_of_the_nodes() {
     let x: Vec<Vector3<f64>> = (0..grid.nodes())
         .map(|n| rot * grid.node_rest(n) + t)
         .collect();
-    s.deform(&grid, &x, &Frame::identity());
+    s.deform(&x, &vec![false; grid.nodes()], &Frame::identity());
     for (v, vert) in s.vertices.iter().enumerate() {
         if s.is_live(v as u32) {
             let expect = rot * vert.rest + t;
