@@ -207,3 +207,159 @@ fn bad_input_fails_with_a_clear_message() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--probe"));
 }
+
+#[test]
+fn sim_with_a_tool_path_cuts_and_exports_the_surface() {
+    let dir = tempfile::tempdir().unwrap();
+    // a bar (8 × 2 × 2 cm of 2.5 mm voxels, clamped at x = 0) sliced at x = 5 cm, top to bottom
+    let scene = dir.path().join("bar.toml");
+    std::fs::write(
+        &scene,
+        "[volume]\nphantom = \"box\"\nsize = [32, 8, 8]\nvoxel_size = 0.0025\n[grid]\nlevels = 1\n\
+         [[material]]\nlabel = 1\nyoung_modulus = 1e6\npoisson_ratio = 0.3\ndensity = 1000\n\
+         [[fixed]]\nbox = { min = [-1, -1, -1], max = [0.0001, 1, 1] }\n[solver]\nrayleigh_mass = 2.0\n\
+         [tool]\nshape = \"blade\"\nlength = 0.04\nheight = 0.03\nthickness = 0.006\nedge_radius = 0.002\ncontact_stiffness = 2e7\n",
+    )
+    .unwrap();
+    let path = dir.path().join("slice.csv");
+    std::fs::write(
+        &path,
+        "# t, x, y, z\n0.0, 0.0501, 0.01, 0.0351\n1.2, 0.0501, 0.01, -0.0249\n",
+    )
+    .unwrap();
+    let ply = dir.path().join("cut.ply");
+    let (r, v): (SimReport, _) = ok_json(&[
+        "sim",
+        scene.to_str().unwrap(),
+        "--tool-path",
+        path.to_str().unwrap(),
+        "--export-surface",
+        ply.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(r.steps, 120, "the path's duration / dt");
+    assert!(r.removed_voxels.unwrap() > 0, "the blade cut");
+    for k in ["removed_voxels", "elements", "triangles"] {
+        assert!(v.get(k).is_some(), "missing {k}");
+    }
+    for k in [
+        "collision",
+        "fem",
+        "propagation",
+        "grid_update",
+        "remesh",
+        "embed",
+        "step",
+    ] {
+        assert!(r.timings.contains_key(k), "missing timing {k}");
+    }
+    let text = std::fs::read_to_string(&ply).unwrap();
+    assert!(text.starts_with("ply\nformat ascii 1.0"));
+    let faces: usize = text
+        .lines()
+        .find(|l| l.starts_with("element face"))
+        .unwrap()
+        .split_whitespace()
+        .nth(2)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(faces, r.triangles.unwrap());
+}
+
+#[test]
+fn export_with_zero_steps_writes_the_rest_surface() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("rest.obj");
+    let (r, _): (SimReport, _) = ok_json(&[
+        "sim",
+        "sphere",
+        "--steps",
+        "0",
+        "--export-surface",
+        obj.to_str().unwrap(),
+        "--json",
+    ]);
+    let scene = incise_fem::Scene::load("sphere").unwrap();
+    let grid = scene.build_grid(&mut |_, _| {});
+    let s = incise_fem::surface::Surface::extract(&grid);
+    let text = std::fs::read_to_string(&obj).unwrap();
+    let verts: Vec<[f64; 3]> = text
+        .lines()
+        .filter(|l| l.starts_with("v "))
+        .map(|l| {
+            let c: Vec<f64> = l[2..]
+                .split_whitespace()
+                .map(|x| x.parse().unwrap())
+                .collect();
+            [c[0], c[1], c[2]]
+        })
+        .collect();
+    assert_eq!(verts.len(), s.vertex_count());
+    assert_eq!(
+        text.lines().filter(|l| l.starts_with("f ")).count(),
+        s.triangle_count()
+    );
+    assert_eq!(r.triangles, Some(s.triangle_count()));
+    // rest positions: within half a voxel (smoothing's bound) of the phantom's box (16 × 5 mm)
+    assert!(verts
+        .iter()
+        .all(|p| p.iter().all(|&c| (-0.0025..=0.0825).contains(&c))));
+}
+
+#[test]
+fn bench_sim_cut_reports_the_paper_split() {
+    let (r, v): (BenchSimReport, _) = ok_json(&[
+        "bench",
+        "sim",
+        "--scene",
+        "cantilever",
+        "--cut",
+        "--steps",
+        "60",
+        "--condense-repeats",
+        "3",
+        "--json",
+    ]);
+    assert!(v.get("paper_split").is_some() && r.removed_voxels.is_some());
+    let split = r.paper_split.unwrap();
+    let phases: Vec<&str> = split.iter().map(|p| p.phase.as_str()).collect();
+    assert!(phases.contains(&"propagation") && phases.contains(&"branched grid update"));
+    let total: f64 = split.iter().map(|p| p.ours_percent).sum();
+    assert!(
+        total > 50.0 && total <= 100.0 + 1e-9,
+        "shares of one step ({total})"
+    );
+}
+
+#[test]
+fn tool_errors_are_clear() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(&bad, "0, 0, 0, 0\n0.5, 1, 2\n").unwrap();
+    fails_with(
+        &["sim", "cantilever", "--tool-path", bad.to_str().unwrap()],
+        &["bad.csv:2", "3 numbers"],
+    );
+    let p = dir.path().join("ok.csv");
+    std::fs::write(&p, "0, 0, 0, 0\n").unwrap();
+    fails_with(
+        &["sim", "u-tube", "--tool-path", p.to_str().unwrap()],
+        &["needs a [tool]"],
+    );
+    let scene = dir.path().join("t.toml");
+    std::fs::write(&scene, "[volume]\nphantom = \"box\"\n[tool]\nshape = \"sphere\"\nradius = 0.01\ncut_radius = 0.02\n").unwrap();
+    fails_with(
+        &["scene", "info", scene.to_str().unwrap()],
+        &["t.toml:6", "tool.cut_radius", "nested"],
+    );
+    std::fs::write(
+        &scene,
+        "[volume]\nphantom = \"box\"\n[tool]\nshape = \"blade\"\nlength = 0.01\n",
+    )
+    .unwrap();
+    fails_with(
+        &["scene", "info", scene.to_str().unwrap()],
+        &["tool.height"],
+    );
+}

@@ -9,7 +9,6 @@ use crate::sim::{ContactSpring, Simulation, StepStats};
 use crate::surface::Surface;
 use crate::tool::{Pose, Tool};
 use nalgebra::{SMatrix, Vector3, Vector6};
-use std::collections::HashSet;
 use std::time::Instant;
 
 /// One contact between the repulsion shape and a surface vertex (world frame).
@@ -106,6 +105,8 @@ pub struct Tissue {
     pub model: ContactModel,
     /// Broad-phase candidates of this step (collision and propagation share them).
     candidates: Vec<u32>,
+    /// Per-voxel visit stamps of the propagation.
+    visit: Vec<u32>,
 }
 
 impl Tissue {
@@ -122,6 +123,7 @@ impl Tissue {
             compliance_every: 1,
             model_horizon: 0.025,
             candidates: Vec::new(),
+            visit: Vec::new(),
             model: ContactModel::empty(Pose::identity()),
         }
     }
@@ -311,10 +313,11 @@ impl Tissue {
 
     /// Voxels whose deformed centres are inside the cutting shape, by propagation from the
     /// surface vertices the cutting shape reaches (paper Fig. 9b) — never a scan of the volume.
-    fn propagate(&self) -> Vec<u32> {
+    fn propagate(&mut self) -> Vec<u32> {
         let Some(cut) = self.tool.as_ref().and_then(|t| t.cutting) else {
             return Vec::new();
         };
+        let mut visit = std::mem::take(&mut self.visit);
         let grid = &self.sim.grid;
         let bound = cut.bound() + grid.voxel.iter().cloned().fold(0.0, f64::max) * 2.0;
         let inside = |g: usize| -> bool {
@@ -322,16 +325,28 @@ impl Tissue {
             (c - self.pose.position).norm() <= bound
                 && cut.distance(&self.pose.to_local(&c)).0 < 0.0
         };
-        let mut seen: HashSet<u32> = HashSet::new();
+        // visit marks by step stamp: no hashing, no clearing
+        let stamp = self.sim.steps as u32 + 1;
+        visit.resize(grid.voxel_element.len(), 0);
+        let mut seen = |g: u32| -> bool {
+            let fresh = visit[g as usize] != stamp;
+            visit[g as usize] = stamp;
+            fresh
+        };
         let mut stack = Vec::new();
         let mut out = Vec::new();
-        for (v, vert) in self.surface.vertices.iter().enumerate() {
-            if !self.surface.is_live(v as u32)
-                || (self.surface.positions[v] - self.pose.position).norm() > bound
+        let near = grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt();
+        for &v in &self.candidates {
+            let vert = &self.surface.vertices[v as usize];
+            // only vertices near the cutting shape can seed (their voxel centre is within a voxel)
+            if cut
+                .distance(&self.pose.to_local(&self.surface.positions[v as usize]))
+                .0
+                > 2.0 * near
             {
                 continue;
             }
-            if seen.insert(vert.voxel) && inside(vert.voxel as usize) {
+            if seen(vert.voxel) && inside(vert.voxel as usize) {
                 stack.push(vert.voxel);
             }
         }
@@ -347,15 +362,13 @@ impl Tissue {
                     let mut nb = p;
                     nb[d] = q as usize;
                     let gn = (nb[0] + grid.dims[0] * (nb[1] + grid.dims[1] * nb[2])) as u32;
-                    if grid.voxel_element[gn as usize] != NONE
-                        && seen.insert(gn)
-                        && inside(gn as usize)
-                    {
+                    if grid.voxel_element[gn as usize] != NONE && seen(gn) && inside(gn as usize) {
                         stack.push(gn);
                     }
                 }
             }
         }
+        self.visit = visit;
         out.sort_unstable();
         out
     }

@@ -10,11 +10,73 @@
 //! - [`Method::PcgJacobi`]: CG with a 3×3 block-Jacobi preconditioner. No factorisation at all.
 
 use crate::error::SimError;
-use faer::linalg::solvers::Solve;
-use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
+    SymmetricOrdering,
+};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
-use faer::{MatMut, Side};
+use faer::{Conj, MatMut, Par, Side};
 use nalgebra::Matrix3;
+
+/// A sparse Cholesky factor whose symbolic analysis, value storage and scratch are kept and
+/// reused: refactorising with the same pattern allocates nothing.
+struct Factor {
+    symbolic: SymbolicCholesky<usize>,
+    values: Vec<f64>,
+    numeric_scratch: MemBuffer,
+    solve_scratch: MemBuffer,
+    ready: bool,
+}
+
+impl Factor {
+    fn analyse(a: SymbolicSparseColMatRef<'_, usize>) -> Result<Self, SimError> {
+        // faer picks simplicial or supernodal by flop ratio; forcing simplicial was measured
+        // slower here (breast cut bench: 151–168 vs 176–213 steps/s).
+        let params = CholeskySymbolicParams::default();
+        let symbolic = factorize_symbolic_cholesky(a, Side::Lower, SymmetricOrdering::Amd, params)
+            .map_err(|e| SimError::Solver(format!("{e:?}")))?;
+        let numeric_scratch = MemBuffer::new(
+            symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()),
+        );
+        let solve_scratch = MemBuffer::new(symbolic.solve_in_place_scratch::<f64>(1, Par::Seq));
+        let values = vec![0.0; symbolic.len_val()];
+        Ok(Self {
+            symbolic,
+            values,
+            numeric_scratch,
+            solve_scratch,
+            ready: false,
+        })
+    }
+
+    fn factorize(&mut self, a: SparseColMatRef<'_, usize, f64>) -> Result<(), SimError> {
+        self.ready = false;
+        self.symbolic
+            .factorize_numeric_llt(
+                &mut self.values,
+                a,
+                Side::Lower,
+                Default::default(),
+                Par::Seq,
+                MemStack::new(&mut self.numeric_scratch),
+                Default::default(),
+            )
+            .map_err(|e| SimError::NotPositiveDefinite(format!("{e:?}")))?;
+        self.ready = true;
+        Ok(())
+    }
+
+    fn solve(&mut self, x: &mut [f64]) {
+        let n = x.len();
+        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(
+            Conj::No,
+            MatMut::from_column_major_slice_mut(x, n, 1),
+            Par::Seq,
+            MemStack::new(&mut self.solve_scratch),
+        );
+    }
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -113,8 +175,7 @@ pub struct LinearSolver {
     pub tolerance: f64,
     pub max_iterations: usize,
     pub refactor_iterations: usize,
-    symbolic: Option<SymbolicLlt<usize>>,
-    factor: Option<Llt<usize, f64>>,
+    factor: Option<Factor>,
     refactor_next: bool,
     block_inv: Vec<Matrix3<f64>>,
     r: Vec<f64>,
@@ -135,7 +196,6 @@ impl LinearSolver {
             tolerance,
             max_iterations,
             refactor_iterations,
-            symbolic: None,
             factor: None,
             refactor_next: true,
             block_inv: Vec::new(),
@@ -148,23 +208,15 @@ impl LinearSolver {
 
     /// Forget the symbolic analysis and the factor (the pattern changed).
     pub fn invalidate_pattern(&mut self) {
-        self.symbolic = None;
         self.factor = None;
         self.refactor_next = true;
     }
 
     fn factorize(&mut self, a: &System) -> Result<(), SimError> {
-        if self.symbolic.is_none() {
-            self.symbolic = Some(
-                SymbolicLlt::try_new(a.symbolic(), Side::Lower)
-                    .map_err(|e| SimError::Solver(format!("{e:?}")))?,
-            );
+        if self.factor.is_none() {
+            self.factor = Some(Factor::analyse(a.symbolic())?);
         }
-        let sym = self.symbolic.clone().unwrap();
-        self.factor = Some(
-            Llt::try_new_with_symbolic(sym, a.as_faer(), Side::Lower)
-                .map_err(|e| SimError::NotPositiveDefinite(format!("{e:?}")))?,
-        );
+        self.factor.as_mut().unwrap().factorize(a.as_faer())?;
         self.refactor_next = false;
         Ok(())
     }
@@ -175,10 +227,9 @@ impl LinearSolver {
     }
 
     /// x ← F⁻¹ x with the current factor (after [`LinearSolver::factor_only`] or a solve).
-    pub fn apply_factor(&self, x: &mut [f64]) {
-        let n = x.len();
-        if let Some(f) = &self.factor {
-            f.solve_in_place(MatMut::from_column_major_slice_mut(x, n, 1));
+    pub fn apply_factor(&mut self, x: &mut [f64]) {
+        if let Some(f) = self.factor.as_mut().filter(|f| f.ready) {
+            f.solve(x);
         }
     }
 
@@ -192,10 +243,7 @@ impl LinearSolver {
             Method::Direct => {
                 self.factorize(a)?;
                 x.copy_from_slice(b);
-                self.factor
-                    .as_ref()
-                    .unwrap()
-                    .solve_in_place(MatMut::from_column_major_slice_mut(x, n, 1));
+                self.factor.as_mut().unwrap().solve(x);
                 Ok(SolveStats {
                     iterations: 1,
                     refactored: true,
@@ -204,7 +252,7 @@ impl LinearSolver {
             }
             Method::PcgFactor => {
                 let mut refactored = false;
-                if self.factor.is_none() || self.refactor_next {
+                if !self.factor.as_ref().is_some_and(|f| f.ready) || self.refactor_next {
                     self.factorize(a)?;
                     refactored = true;
                 }
@@ -249,7 +297,7 @@ impl LinearSolver {
         }
     }
 
-    fn precondition(&self, r: &[f64], z: &mut [f64]) {
+    fn precondition(&mut self, r: &[f64], z: &mut [f64]) {
         match self.method {
             Method::PcgJacobi => {
                 for (nb, inv) in self.block_inv.iter().enumerate() {
@@ -259,11 +307,7 @@ impl LinearSolver {
             }
             _ => {
                 z.copy_from_slice(r);
-                let n = z.len();
-                self.factor
-                    .as_ref()
-                    .unwrap()
-                    .solve_in_place(MatMut::from_column_major_slice_mut(z, n, 1));
+                self.factor.as_mut().unwrap().solve(z);
             }
         }
     }

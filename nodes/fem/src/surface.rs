@@ -405,21 +405,24 @@ impl Surface {
         }
         // smooth the vertices of the re-extracted cubes and of their neighbours (2 cubes away);
         // their triangles lie within 3 cubes
+        // the box of the re-extracted cubes, grown by r cubes (cuts are compact: a box is far
+        // cheaper than a set of per-cube neighbourhoods)
         let cd = self.cube_dims();
-        let around = |r: i64| -> BTreeSet<u32> {
+        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+        for c in &cubes {
+            for d in 0..3 {
+                lo[d] = lo[d].min(c[d]);
+                hi[d] = hi[d].max(c[d]);
+            }
+        }
+        let around = |r: usize| -> BTreeSet<u32> {
             let mut ids = BTreeSet::new();
-            for c in &cubes {
-                for dz in -r..=r {
-                    for dy in -r..=r {
-                        for dx in -r..=r {
-                            let n = [c[0] as i64 + dx, c[1] as i64 + dy, c[2] as i64 + dz];
-                            if (0..3).all(|d| n[d] >= 0 && n[d] < cd[d] as i64) {
-                                ids.insert(self.cube_id([
-                                    n[0] as usize,
-                                    n[1] as usize,
-                                    n[2] as usize,
-                                ]));
-                            }
+            for z in lo[2].saturating_sub(r)..=(hi[2] + r).min(cd[2] - 1) {
+                for y in lo[1].saturating_sub(r)..=(hi[1] + r).min(cd[1] - 1) {
+                    for x in lo[0].saturating_sub(r)..=(hi[0] + r).min(cd[0] - 1) {
+                        let id = self.cube_id([x, y, z]);
+                        if self.cubes.contains_key(&id) {
+                            ids.insert(id);
                         }
                     }
                 }
