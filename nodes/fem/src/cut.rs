@@ -141,9 +141,17 @@ impl Tissue {
         let t2 = Instant::now();
         st.fem_stats = self.sim.step()?;
         let t3 = Instant::now();
+        // the contact model belongs to this step's contacts and grid: before the cut renumbers it
+        if self.compliance_every > 0
+            && self.sim.steps.is_multiple_of(self.compliance_every)
+            && !self.model.contacts.is_empty()
+        {
+            self.model.stiffness = self.compliant_stiffness()?;
+        }
+        let t4 = Instant::now();
         let cut = self.propagate();
         let mut topology_changed = false;
-        let t4 = Instant::now();
+        let t5 = Instant::now();
         if !cut.is_empty() {
             let upd = self.sim.remove_voxels(&cut);
             st.removed_voxels = upd.removed_voxels;
@@ -151,7 +159,7 @@ impl Tissue {
             topology_changed = upd.topology_changed;
             st.topology_changed = topology_changed;
         }
-        let t5 = Instant::now();
+        let t6 = Instant::now();
         if !cut.is_empty() {
             self.surface.update_removed(&self.sim.grid, &cut);
             if topology_changed {
@@ -159,21 +167,14 @@ impl Tissue {
                 self.surface.refresh_nodes(&self.sim.grid);
             }
         }
-        let t6 = Instant::now();
-        if self.compliance_every > 0
-            && self.sim.steps.is_multiple_of(self.compliance_every)
-            && !self.model.contacts.is_empty()
-        {
-            self.model.stiffness = self.compliant_stiffness()?;
-        }
         let t7 = Instant::now();
         st.embed = (t1 - t0).as_secs_f64();
         st.collision = (t2 - t1).as_secs_f64();
         st.fem = (t3 - t2).as_secs_f64();
-        st.propagation = (t4 - t3).as_secs_f64();
-        st.grid_update = (t5 - t4).as_secs_f64();
-        st.remesh = (t6 - t5).as_secs_f64();
-        st.contact_model = (t7 - t6).as_secs_f64();
+        st.contact_model = (t4 - t3).as_secs_f64();
+        st.propagation = (t5 - t4).as_secs_f64();
+        st.grid_update = (t6 - t5).as_secs_f64();
+        st.remesh = (t7 - t6).as_secs_f64();
         Ok(st)
     }
 

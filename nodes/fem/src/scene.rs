@@ -580,6 +580,17 @@ impl Scene {
                 }
                 FixedRegion::Label(l) => {
                     for el in &grid.elements {
+                        // an element made only of the held tissue is held whole
+                        if el
+                            .voxels
+                            .iter()
+                            .all(|&g| self.volume.labels[g as usize] == *l)
+                        {
+                            for &n in &el.nodes {
+                                hold(n, &mut fixed);
+                            }
+                            continue;
+                        }
                         for &g in &el.voxels {
                             if self.volume.labels[g as usize] != *l {
                                 continue;

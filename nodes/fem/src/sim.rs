@@ -462,9 +462,12 @@ impl Simulation {
         self.assemble_springs(1.0);
         let n = self.system.n;
         self.compliance_solver.factor_only(&self.system)?;
-        for col in b.iter_mut() {
-            debug_assert_eq!(col.len(), n);
-            self.compliance_solver.apply_factor(col);
+        // all columns in one multi-right-hand-side solve
+        let mut packed: Vec<f64> = b.iter().flat_map(|c| c.iter().copied()).collect();
+        debug_assert_eq!(packed.len(), n * b.len());
+        self.compliance_solver.apply_factor(&mut packed, b.len());
+        for (i, col) in b.iter_mut().enumerate() {
+            col.copy_from_slice(&packed[i * n..(i + 1) * n]);
         }
         Ok(())
     }

@@ -39,7 +39,8 @@ impl Factor {
         let numeric_scratch = MemBuffer::new(
             symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()),
         );
-        let solve_scratch = MemBuffer::new(symbolic.solve_in_place_scratch::<f64>(1, Par::Seq));
+        // enough for one right-hand side or the contact model's six
+        let solve_scratch = MemBuffer::new(symbolic.solve_in_place_scratch::<f64>(6, Par::Seq));
         let values = vec![0.0; symbolic.len_val()];
         Ok(Self {
             symbolic,
@@ -67,14 +68,19 @@ impl Factor {
         Ok(())
     }
 
-    fn solve(&mut self, x: &mut [f64]) {
-        let n = x.len();
+    /// x ← A⁻¹ x for `cols` column-major right-hand sides (at most 6).
+    fn solve_cols(&mut self, x: &mut [f64], cols: usize) {
+        let n = x.len() / cols;
         LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(
             Conj::No,
-            MatMut::from_column_major_slice_mut(x, n, 1),
+            MatMut::from_column_major_slice_mut(x, n, cols),
             Par::Seq,
             MemStack::new(&mut self.solve_scratch),
         );
+    }
+
+    fn solve(&mut self, x: &mut [f64]) {
+        self.solve_cols(x, 1);
     }
 }
 
@@ -227,9 +233,11 @@ impl LinearSolver {
     }
 
     /// x ← F⁻¹ x with the current factor (after [`LinearSolver::factor_only`] or a solve).
-    pub fn apply_factor(&mut self, x: &mut [f64]) {
+    /// `x` holds `cols` ≤ 6 right-hand sides column by column.
+    pub fn apply_factor(&mut self, x: &mut [f64], cols: usize) {
+        assert!(cols <= 6 && x.len() % cols.max(1) == 0);
         if let Some(f) = self.factor.as_mut().filter(|f| f.ready) {
-            f.solve(x);
+            f.solve_cols(x, cols);
         }
     }
 

@@ -186,6 +186,7 @@ fn contact_stiffness_includes_the_tissue_and_matches_a_finite_difference() {
 
 #[test]
 fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
+    // the contact model every third step: it must also coincide with topology changes
     use rand::{Rng, SeedableRng};
     let steps: usize = std::env::var("INCISE_RANDOM_STEPS")
         .ok()
@@ -193,7 +194,7 @@ fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
         .unwrap_or(10_000);
     let sim = block([12, 12, 12], 0.004, 2, 3e3, 9.81, |p| p.z < 1e-9);
     let mut t = Tissue::new(sim, Tool::sphere(0.006, 0.004, 1e7));
-    t.compliance_every = 50;
+    t.compliance_every = 3;
     let vv = 0.004f64.powi(3);
     let initial_voxels = t
         .sim
