@@ -235,7 +235,7 @@ impl LinearSolver {
     /// x ← F⁻¹ x with the current factor (after [`LinearSolver::factor_only`] or a solve).
     /// `x` holds `cols` ≤ 6 right-hand sides column by column.
     pub fn apply_factor(&mut self, x: &mut [f64], cols: usize) {
-        assert!(cols <= 6 && x.len() % cols.max(1) == 0);
+        assert!(cols <= 6 && x.len().is_multiple_of(cols.max(1)));
         if let Some(f) = self.factor.as_mut().filter(|f| f.ready) {
             f.solve_cols(x, cols);
         }
