@@ -8,6 +8,7 @@ use crate::hex;
 use crate::sim::{ContactSpring, Simulation, StepStats};
 use crate::surface::Surface;
 use crate::tool::{Pose, Tool};
+use crate::volume::{face_neighbours, linear};
 use nalgebra::{SMatrix, Vector3, Vector6};
 use std::time::Instant;
 
@@ -353,19 +354,10 @@ impl Tissue {
         }
         while let Some(g) = stack.pop() {
             out.push(g);
-            let p = grid.voxel_coords(g as usize);
-            for d in 0..3 {
-                for dir in [-1i64, 1] {
-                    let q = p[d] as i64 + dir;
-                    if q < 0 || q >= grid.dims[d] as i64 {
-                        continue;
-                    }
-                    let mut nb = p;
-                    nb[d] = q as usize;
-                    let gn = (nb[0] + grid.dims[0] * (nb[1] + grid.dims[1] * nb[2])) as u32;
-                    if grid.voxel_element[gn as usize] != NONE && seen(gn) && inside(gn as usize) {
-                        stack.push(gn);
-                    }
+            for nb in face_neighbours(grid.voxel_coords(g as usize), grid.dims) {
+                let gn = linear(nb, grid.dims) as u32;
+                if grid.voxel_element[gn as usize] != NONE && seen(gn) && inside(gn as usize) {
+                    stack.push(gn);
                 }
             }
         }

@@ -10,7 +10,7 @@
 
 use crate::condense::{self, CellVoxel, Condensed, FineMatrices};
 use crate::morton;
-use crate::volume::LabelVolume;
+use crate::volume::{face_neighbours, LabelVolume};
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
@@ -162,20 +162,16 @@ impl BranchedGrid {
                                     let gp = vol.index(p[0], p[1], p[2]);
                                     voxels.push(gp as u32);
                                     voxel_element[gp] = e;
-                                    for d in 0..3 {
-                                        for dir in [-1i64, 1] {
-                                            let q = p[d] as i64 + dir;
-                                            if q < lo[d] as i64 || q >= hi[d] as i64 {
-                                                continue;
-                                            }
-                                            let mut n = p;
-                                            n[d] = q as usize;
-                                            if vol.labels[vol.index(n[0], n[1], n[2])] != 0
-                                                && local[lidx(n)] == NONE
-                                            {
-                                                local[lidx(n)] = e;
-                                                stack.push(n);
-                                            }
+                                    // 6-neighbours restricted to the cell
+                                    for n in face_neighbours(p, dims) {
+                                        if (0..3).any(|d| n[d] < lo[d] || n[d] >= hi[d]) {
+                                            continue;
+                                        }
+                                        if vol.labels[vol.index(n[0], n[1], n[2])] != 0
+                                            && local[lidx(n)] == NONE
+                                        {
+                                            local[lidx(n)] = e;
+                                            stack.push(n);
                                         }
                                     }
                                 }
@@ -424,20 +420,11 @@ pub fn voxel_components(vol: &LabelVolume) -> usize {
         seen[start] = true;
         stack.push(start);
         while let Some(g) = stack.pop() {
-            let p = vol.coords(g);
-            for d in 0..3 {
-                for dir in [-1i64, 1] {
-                    let q = p[d] as i64 + dir;
-                    if q < 0 || q >= vol.dims[d] as i64 {
-                        continue;
-                    }
-                    let mut n = p;
-                    n[d] = q as usize;
-                    let gn = vol.index(n[0], n[1], n[2]);
-                    if vol.labels[gn] != 0 && !seen[gn] {
-                        seen[gn] = true;
-                        stack.push(gn);
-                    }
+            for n in face_neighbours(vol.coords(g), vol.dims) {
+                let gn = vol.index(n[0], n[1], n[2]);
+                if vol.labels[gn] != 0 && !seen[gn] {
+                    seen[gn] = true;
+                    stack.push(gn);
                 }
             }
         }

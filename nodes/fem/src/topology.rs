@@ -13,6 +13,7 @@
 
 use crate::condense;
 use crate::grid::{cell_index, BranchedGrid, Element, UnionFind, NONE};
+use crate::volume::{face_neighbours, linear};
 use std::collections::{BTreeSet, HashMap, HashSet};
 use std::sync::Arc;
 
@@ -253,20 +254,11 @@ impl BranchedGrid {
             stack.push(start);
             while let Some(g) = stack.pop() {
                 out[id].push(g);
-                let p = self.voxel_coords(g as usize);
-                for d in 0..3 {
-                    for dir in [-1i64, 1] {
-                        let q = p[d] as i64 + dir;
-                        if q < 0 || q >= self.dims[d] as i64 {
-                            continue;
-                        }
-                        let mut n = p;
-                        n[d] = q as usize;
-                        let gn = (n[0] + self.dims[0] * (n[1] + self.dims[1] * n[2])) as u32;
-                        if self.voxel_element[gn as usize] == e && !comp.contains_key(&gn) {
-                            comp.insert(gn, id);
-                            stack.push(gn);
-                        }
+                for n in face_neighbours(self.voxel_coords(g as usize), self.dims) {
+                    let gn = linear(n, self.dims) as u32;
+                    if self.voxel_element[gn as usize] == e && !comp.contains_key(&gn) {
+                        comp.insert(gn, id);
+                        stack.push(gn);
                     }
                 }
             }

@@ -129,6 +129,32 @@ impl LabelVolume {
     }
 }
 
+/// The up-to-six face neighbours (6-connectivity) of voxel `p` inside a grid of `dims`.
+pub fn face_neighbours(p: [usize; 3], dims: [usize; 3]) -> impl Iterator<Item = [usize; 3]> {
+    (0..6).filter_map(move |k| {
+        let (d, up) = (k / 2, k % 2 == 1);
+        let mut n = p;
+        if up {
+            if p[d] + 1 >= dims[d] {
+                return None;
+            }
+            n[d] += 1;
+        } else {
+            if p[d] == 0 {
+                return None;
+            }
+            n[d] -= 1;
+        }
+        Some(n)
+    })
+}
+
+/// Linear index (x fastest) of `p` in a grid of `dims`.
+#[inline]
+pub fn linear(p: [usize; 3], dims: [usize; 3]) -> usize {
+    p[0] + dims[0] * (p[1] + dims[1] * p[2])
+}
+
 pub(crate) fn check_dims(dims: [usize; 3]) -> Result<(), VolumeError> {
     if dims.contains(&0) {
         return Err(VolumeError::Dimensions {
