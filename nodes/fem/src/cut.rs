@@ -40,6 +40,50 @@ pub struct ContactModel {
 }
 
 impl ContactModel {
+    /// The fixed-size shared-memory form the haptic loop reads (`incise/sim/contact`).
+    pub fn to_msg(
+        &self,
+        seq: u64,
+        stamp_ns: u64,
+        tool_id: u32,
+        sim_step: u64,
+    ) -> incise_msgs::shm::ContactModel {
+        use incise_msgs::shm::ContactPoint;
+        let mut m = incise_msgs::shm::ContactModel {
+            seq,
+            stamp_ns,
+            tool_id,
+            sim_step,
+            ..Default::default()
+        };
+        m.position = [
+            self.pose.position.x,
+            self.pose.position.y,
+            self.pose.position.z,
+        ];
+        let q = self.pose.rotation.quaternion();
+        m.orientation = [q.i, q.j, q.k, q.w];
+        m.wrench.copy_from_slice(self.wrench.as_slice());
+        for r in 0..6 {
+            for c in 0..6 {
+                m.stiffness[r * 6 + c] = self.stiffness[(r, c)];
+                m.penalty_stiffness[r * 6 + c] = self.penalty_stiffness[(r, c)];
+            }
+        }
+        let points: Vec<ContactPoint> = self
+            .contacts
+            .iter()
+            .map(|c| ContactPoint {
+                point: c.point.into(),
+                normal: c.normal.into(),
+                depth: c.depth,
+                stiffness: c.stiffness,
+            })
+            .collect();
+        m.set_contacts(&points);
+        m
+    }
+
     fn empty(pose: Pose) -> Self {
         Self {
             pose,

@@ -1,0 +1,239 @@
+//! incise-haptic: the force a hand can trust, at 1 kHz, from a contact model that arrives at
+//! ~40 Hz (DESIGN.md "Haptic coupling").
+//!
+//! [`HapticCore::tick`] is the whole per-tick computation: take the newest pose and model, evaluate
+//! the model at the pose (unilateral per contact, extrapolating with the model's stiffness), blend
+//! from the previous model over a few ms, then the safety chain — watchdog fade when the model is
+//! stale, time-domain passivity observer/controller, force, torque and force-rate limits, and a
+//! finite-value guard. It allocates nothing, locks nothing and makes no system call, so the RT loop
+//! around it can run it at a hard deadline. Bad inputs are rejected and counted in [`Counters`];
+//! the loop's non-RT side reports them (once per kind).
+
+pub mod model;
+pub mod safety;
+
+use incise_msgs::shm::{wrench_flags, ContactModel, ToolPose, ToolWrench};
+pub use model::{Extrapolation, Prepared};
+use nalgebra::{UnitQuaternion, Vector3};
+pub use safety::{DeviceProfile, Passivity};
+
+/// Settings of the haptic core.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HapticConfig {
+    pub device: DeviceProfile,
+    /// Blend from the previous model to a new one over this time, s.
+    pub blend: f64,
+    /// The model is stale when older than this, s; the force then fades out…
+    pub stale_after: f64,
+    /// …linearly to zero over this time, s.
+    pub fade: f64,
+    pub extrapolation: Extrapolation,
+    /// Time-domain passivity control on or off.
+    pub passivity: bool,
+    /// Largest damping the passivity controller may add, N·s/m.
+    pub max_damping: f64,
+}
+
+impl Default for HapticConfig {
+    fn default() -> Self {
+        Self {
+            device: DeviceProfile::default(),
+            blend: 0.005,
+            stale_after: 0.025,
+            fade: 0.020,
+            extrapolation: Extrapolation::Model,
+            passivity: true,
+            max_damping: 40.0,
+        }
+    }
+}
+
+/// Rejected inputs and interventions, since start.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counters {
+    pub ticks: u64,
+    pub bad_poses: u64,
+    pub bad_models: u64,
+    pub stale_ticks: u64,
+    pub limited_ticks: u64,
+    pub passivity_ticks: u64,
+    pub nonfinite_outputs: u64,
+    pub models_accepted: u64,
+}
+
+/// The per-device haptic state.
+pub struct HapticCore {
+    pub config: HapticConfig,
+    pub counters: Counters,
+    current: Option<Prepared>,
+    previous: Option<Prepared>,
+    switch_ns: u64,
+    pose: Option<ToolPose>,
+    last_pose_position: Option<Vector3<f64>>,
+    last_tick_ns: Option<u64>,
+    last_force: Vector3<f64>,
+    passivity: Passivity,
+    seq: u64,
+}
+
+impl HapticCore {
+    pub fn new(config: HapticConfig) -> Self {
+        Self {
+            config,
+            counters: Counters::default(),
+            current: None,
+            previous: None,
+            switch_ns: 0,
+            pose: None,
+            last_pose_position: None,
+            last_tick_ns: None,
+            last_force: Vector3::zeros(),
+            passivity: Passivity::default(),
+            seq: 0,
+        }
+    }
+
+    /// Offer a new contact model (from the fem). Invalid or out-of-order models are rejected.
+    pub fn offer_model(&mut self, m: &ContactModel, now_ns: u64) -> bool {
+        let newer = self
+            .current
+            .as_ref()
+            .is_none_or(|c| m.seq > c.seq && m.stamp_ns >= c.stamp_ns);
+        let sane = m.is_valid()
+            && m.stamp_ns <= now_ns + 1_000_000
+            && m.wrench.iter().all(|w| w.abs() < 1e5);
+        if !sane {
+            self.counters.bad_models += 1;
+            return false;
+        }
+        if !newer {
+            return false;
+        }
+        self.previous = self.current.take();
+        self.current = Some(Prepared::new(m));
+        self.switch_ns = now_ns;
+        self.counters.models_accepted += 1;
+        true
+    }
+
+    /// Offer a new tool pose (from the device). Non-finite, absurd or non-unit poses are rejected.
+    pub fn offer_pose(&mut self, p: &ToolPose) -> bool {
+        if !p.is_valid(self.config.device.workspace) {
+            self.counters.bad_poses += 1;
+            return false;
+        }
+        if self.pose.is_none_or(|q| p.seq >= q.seq) {
+            self.pose = Some(*p);
+        }
+        true
+    }
+
+    /// One tick at `now_ns` (CLOCK_MONOTONIC): the force to send. A late tick uses the real
+    /// elapsed time for velocity, rate limit and passivity.
+    pub fn tick(&mut self, now_ns: u64) -> ToolWrench {
+        self.counters.ticks += 1;
+        let dt = match self.last_tick_ns {
+            Some(t) if now_ns > t => (now_ns - t) as f64 * 1e-9,
+            _ => 1e-3,
+        }
+        .min(0.1);
+        self.last_tick_ns = Some(now_ns);
+        let mut flags = 0;
+        let Some(pose) = self.pose else {
+            return self.output(now_ns, Vector3::zeros(), Vector3::zeros(), 0, 0, flags);
+        };
+        let x = Vector3::from(pose.position);
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            pose.orientation[3],
+            pose.orientation[0],
+            pose.orientation[1],
+            pose.orientation[2],
+        ));
+        let v = match self.last_pose_position {
+            Some(p) => (x - p) / dt,
+            None => Vector3::zeros(),
+        };
+        self.last_pose_position = Some(x);
+
+        // model evaluation with blending
+        let mode = self.config.extrapolation;
+        let (mut f, mut tau) = match &self.current {
+            None => (Vector3::zeros(), Vector3::zeros()),
+            Some(cur) => cur.evaluate(&x, &q, mode),
+        };
+        if let (Some(prev), Some(_)) = (&self.previous, &self.current) {
+            let s = ((now_ns.saturating_sub(self.switch_ns)) as f64 * 1e-9
+                / self.config.blend.max(1e-9))
+            .clamp(0.0, 1.0);
+            if s < 1.0 {
+                let (fp, tp) = prev.evaluate(&x, &q, mode);
+                f = fp * (1.0 - s) + f * s;
+                tau = tp * (1.0 - s) + tau * s;
+            }
+        }
+        // watchdog: fade out a stale model
+        if let Some(cur) = &self.current {
+            let age = now_ns.saturating_sub(cur.stamp_ns) as f64 * 1e-9;
+            if age > self.config.stale_after {
+                let g = (1.0 - (age - self.config.stale_after) / self.config.fade.max(1e-9))
+                    .clamp(0.0, 1.0);
+                f *= g;
+                tau *= g;
+                flags |= wrench_flags::STALE;
+                self.counters.stale_ticks += 1;
+            }
+        }
+        // time-domain passivity observer / controller on the translational port
+        if self.config.passivity {
+            let extra = self.passivity.control(&f, &v, dt, self.config.max_damping);
+            if extra != Vector3::zeros() {
+                f += extra;
+                flags |= wrench_flags::PASSIVITY;
+                self.counters.passivity_ticks += 1;
+            }
+        }
+        // device limits: force rate, force, torque
+        let (f, limited_f) = self.config.device.limit_force(&f, &self.last_force, dt);
+        let (tau, limited_t) = self.config.device.limit_torque(&tau);
+        if limited_f || limited_t {
+            flags |= wrench_flags::LIMITED;
+            self.counters.limited_ticks += 1;
+        }
+        self.output(now_ns, f, tau, pose.seq, pose.stamp_ns, flags)
+    }
+
+    fn output(
+        &mut self,
+        now_ns: u64,
+        f: Vector3<f64>,
+        tau: Vector3<f64>,
+        pose_seq: u64,
+        pose_stamp: u64,
+        mut flags: u32,
+    ) -> ToolWrench {
+        let (f, tau) = if f.iter().chain(tau.iter()).all(|c| c.is_finite()) {
+            (f, tau)
+        } else {
+            self.counters.nonfinite_outputs += 1;
+            flags |= wrench_flags::LIMITED;
+            (Vector3::zeros(), Vector3::zeros())
+        };
+        self.last_force = f;
+        self.seq += 1;
+        ToolWrench {
+            seq: self.seq,
+            stamp_ns: now_ns,
+            tool_id: self.pose.map(|p| p.tool_id).unwrap_or(0),
+            flags,
+            pose_seq,
+            pose_stamp_ns: pose_stamp,
+            force: [f.x, f.y, f.z],
+            torque: [tau.x, tau.y, tau.z],
+        }
+    }
+
+    /// Energy the passivity observer holds (J): ≥ 0 for a passive interaction.
+    pub fn observed_energy(&self) -> f64 {
+        self.passivity.energy
+    }
+}

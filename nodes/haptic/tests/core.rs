@@ -1,0 +1,328 @@
+//! The haptic core against the properties a device needs: unilateral contact, no allocation in
+//! the tick, bounded force steps across model switches, watchdog fade, passivity, rejection of bad
+//! input — and that extrapolating the contact model beats a zero-order hold against the fem run
+//! at 1 kHz as ground truth.
+
+use incise_haptic::{Extrapolation, HapticConfig, HapticCore};
+use incise_msgs::shm::{ContactModel, ContactPoint, ToolPose};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Counts allocations made by the thread that turned counting on (tests run in parallel).
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+thread_local! {
+    static COUNT_HERE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if COUNT_HERE.with(|c| c.get()) {
+            ALLOCS.fetch_add(1, Ordering::SeqCst);
+        }
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+}
+#[global_allocator]
+static A: Counting = Counting;
+
+const MS: u64 = 1_000_000;
+
+fn pose(seq: u64, z: f64) -> ToolPose {
+    ToolPose {
+        seq,
+        stamp_ns: seq * MS,
+        position: [0.0, 0.0, z],
+        ..Default::default()
+    }
+}
+
+/// A flat contact patch under the tool at z = 0: `n` contacts of stiffness k at depth d (normal
+/// +z pushes the tissue down... out of the tool, i.e. −z), wrench consistent with them.
+fn plane_model(seq: u64, stamp_ns: u64, depth: f64, k: f64, compliance: f64) -> ContactModel {
+    let mut m = ContactModel {
+        seq,
+        stamp_ns,
+        ..Default::default()
+    };
+    let pts: Vec<ContactPoint> = (0..4)
+        .map(|i| ContactPoint {
+            point: [0.01 * (i as f64 - 1.5), 0.0, -0.005],
+            normal: [0.0, 0.0, -1.0],
+            depth,
+            stiffness: k,
+        })
+        .collect();
+    m.set_contacts(&pts);
+    m.position = [0.0, 0.0, 0.0];
+    let fz = 4.0 * k * depth; // on the tool, upwards
+    m.wrench = [0.0, 0.0, fz, 0.0, 0.0, 0.0];
+    m.penalty_stiffness[2 * 6 + 2] = 4.0 * k;
+    m.stiffness[2 * 6 + 2] = 4.0 * k * compliance;
+    m
+}
+
+#[test]
+fn moving_away_releases_the_contact_and_pressing_in_stiffens_it() {
+    let mut h = HapticCore::new(HapticConfig {
+        passivity: false,
+        ..Default::default()
+    });
+    h.offer_model(&plane_model(1, 0, 0.001, 100.0, 0.5), 0);
+    let mut t = 0;
+    let mut at = |h: &mut HapticCore, z: f64| {
+        t += 100 * MS;
+        h.offer_pose(&pose(t / MS, z));
+        h.config.stale_after = 1e9;
+        // settle the rate limiter
+        let mut w = h.tick(t);
+        for i in 1..50 {
+            w = h.tick(t + i * MS);
+        }
+        t += 50 * MS;
+        w.force[2]
+    };
+    let f0 = at(&mut h, 0.0);
+    assert!(
+        (f0 - 0.4).abs() < 1e-9,
+        "the model's own force at its pose: {f0}"
+    );
+    // 1 mm down (into the tissue) with compliance 0.5: penetration +0.5 mm per contact
+    let f1 = at(&mut h, -0.001);
+    assert!((f1 - 0.6).abs() < 1e-9, "stiffer when pressing: {f1}");
+    // 2 mm up: the contacts release entirely, no pulling force
+    let f2 = at(&mut h, 0.002);
+    assert_eq!(f2, 0.0, "unilateral");
+}
+
+#[test]
+fn the_tick_does_not_allocate() {
+    let mut h = HapticCore::new(HapticConfig::default());
+    let models: Vec<ContactModel> = (1..=50)
+        .map(|i| plane_model(i, i * 25 * MS, 0.001 * (i % 3) as f64, 200.0, 0.7))
+        .collect();
+    let poses: Vec<ToolPose> = (1..=2000)
+        .map(|i| pose(i, -0.0005 * ((i as f64) * 0.01).sin()))
+        .collect();
+    let before = ALLOCS.load(Ordering::SeqCst);
+    COUNT_HERE.with(|c| c.set(true));
+    for (i, p) in poses.iter().enumerate() {
+        let now = (i as u64 + 1) * MS;
+        if i % 25 == 0 {
+            h.offer_model(&models[i / 40], now);
+        }
+        h.offer_pose(p);
+        std::hint::black_box(h.tick(now));
+    }
+    COUNT_HERE.with(|c| c.set(false));
+    let after = ALLOCS.load(Ordering::SeqCst);
+    assert_eq!(after - before, 0, "heap allocations inside the loop");
+}
+
+#[test]
+fn force_steps_are_bounded_across_model_switches() {
+    // a model switch from 0 N to 3 N (a jump) is blended and rate-limited
+    let cfg = HapticConfig {
+        passivity: false,
+        stale_after: 10.0,
+        ..Default::default()
+    };
+    let mut h = HapticCore::new(cfg);
+    h.offer_pose(&pose(1, 0.0));
+    h.offer_model(&plane_model(1, 0, 0.0, 100.0, 1.0), 0);
+    let mut last = 0.0f64;
+    let mut worst = 0.0f64;
+    for i in 1..200u64 {
+        let now = i * MS;
+        if i == 50 {
+            h.offer_model(&plane_model(2, now, 0.0075, 100.0, 1.0), now); // 3 N
+        }
+        let f = h.tick(now).force[2];
+        worst = worst.max((f - last).abs());
+        last = f;
+    }
+    assert!((last - 3.0).abs() < 1e-9 && last <= cfg.device.max_force);
+    let bound = cfg.device.max_force_rate * 1e-3; // 0.5 N per ms
+    assert!(
+        worst <= bound + 1e-12,
+        "largest step {worst} N/ms > {bound}"
+    );
+}
+
+#[test]
+fn a_stale_model_fades_to_zero_within_50_ms() {
+    let cfg = HapticConfig {
+        passivity: false,
+        ..Default::default()
+    };
+    let mut h = HapticCore::new(cfg);
+    h.offer_pose(&pose(1, 0.0));
+    h.offer_model(&plane_model(1, 0, 0.005, 100.0, 1.0), 0);
+    let mut zero_at = None;
+    for i in 1..200u64 {
+        let w = h.tick(i * MS);
+        if i < 20 {
+            assert!((w.force[2] - 2.0).abs() < 0.5 || i < 5);
+        }
+        if w.force[2] == 0.0 && zero_at.is_none() {
+            zero_at = Some(i);
+        }
+    }
+    let t = zero_at.expect("the force reaches zero");
+    assert!(t <= 50, "zero after {t} ms");
+    assert!(
+        t as f64 >= 1e3 * cfg.stale_after,
+        "and not before the model is stale ({t} ms)"
+    );
+    assert!(h.counters.stale_ticks > 0);
+}
+
+#[test]
+fn passivity_removes_energy_an_active_model_would_inject() {
+    // an "active" environment: the force follows the tool outwards (a model stamped fresh every
+    // tick whose penetration grows as the tool leaves) — the observer must keep E ≥ 0
+    let mut h = HapticCore::new(HapticConfig {
+        max_damping: 1e4,
+        ..Default::default()
+    });
+    let mut min_e = 0.0f64;
+    for i in 1..400u64 {
+        let now = i * MS;
+        let z = 0.00002 * i as f64; // moving up, away
+        h.offer_pose(&pose(i, z));
+        let mut m = plane_model(i, now, 0.002 + z, 100.0, 1.0);
+        m.position = [0.0, 0.0, z];
+        h.offer_model(&m, now);
+        h.tick(now);
+        min_e = min_e.min(h.observed_energy());
+    }
+    assert!(h.counters.passivity_ticks > 0, "the controller acted");
+    assert!(min_e >= -1e-9, "energy stays non-negative ({min_e})");
+}
+
+#[test]
+fn bad_input_is_rejected_counted_and_the_output_stays_safe() {
+    let cfg = HapticConfig::default();
+    let mut h = HapticCore::new(cfg);
+    h.offer_pose(&pose(1, 0.0));
+    h.offer_model(&plane_model(1, 0, 0.001, 100.0, 1.0), 0);
+    let mut bad = pose(2, 0.0);
+    for (i, p) in [
+        [f64::NAN, 0.0, 0.0],
+        [0.0, f64::INFINITY, 0.0],
+        [1e9, 0.0, 0.0],
+    ]
+    .iter()
+    .enumerate()
+    {
+        bad.position = *p;
+        bad.seq = 10 + i as u64;
+        assert!(!h.offer_pose(&bad));
+    }
+    let mut q = pose(20, 0.0);
+    q.orientation = [0.0, 0.0, 0.0, 0.0];
+    assert!(!h.offer_pose(&q));
+    assert_eq!(h.counters.bad_poses, 4);
+    // corrupt models
+    let mut m = plane_model(2, MS, 0.001, 100.0, 1.0);
+    m.stiffness[0] = f64::NAN;
+    assert!(!h.offer_model(&m, MS));
+    let mut m = plane_model(3, MS, 0.001, 100.0, 1.0);
+    m.n_contacts = 9999;
+    assert!(!h.offer_model(&m, MS));
+    let mut m = plane_model(4, MS, 0.001, 100.0, 1.0);
+    m.contacts[0].stiffness = 1e300; // absurd: the force would be huge
+    m.wrench[2] = 1e300;
+    assert!(!h.offer_model(&m, MS));
+    assert_eq!(h.counters.bad_models, 3);
+    // an absurdly stiff but valid model: output within the device limits, finite
+    let m = plane_model(5, 2 * MS, 0.01, 1e4, 1.0);
+    assert!(h.offer_model(&m, 2 * MS));
+    for i in 3..100 {
+        let w = h.tick(i * MS);
+        let f = (w.force[0].powi(2) + w.force[1].powi(2) + w.force[2].powi(2)).sqrt();
+        assert!(w.force.iter().all(|c| c.is_finite()) && f <= cfg.device.max_force + 1e-12);
+    }
+    assert!(h.counters.limited_ticks > 0);
+}
+
+/// The fem stepped at 1 kHz is the ground truth of a slow press; the coupled run sees its contact
+/// model only every 25 ms (40 Hz) and the haptic core extrapolates in between at 1 kHz. The same fem
+/// run feeds both, so the difference is the extrapolation alone.
+#[test]
+fn extrapolation_beats_zero_order_hold_on_a_slow_press() {
+    use incise_fem::cut::Tissue;
+    use incise_fem::tool::{Pose, Tool};
+    use nalgebra::Vector3;
+    let mut scene = incise_fem::Scene::load("sphere").unwrap();
+    scene.solver.dt = 0.001;
+    scene.solver.gravity = Vector3::zeros();
+    scene.solver.rayleigh_mass = 20.0;
+    let mut fem = Tissue::new(
+        scene.simulation(&mut |_, _| {}).unwrap(),
+        Tool::sphere(0.01, 0.0, 1e7),
+    );
+    // press the ball probe into the top of the sphere phantom (top at z = 0.08) at 1 cm/s
+    let top = 0.08;
+    let path = |t: f64| Pose::at(Vector3::new(0.04, 0.04, top + 0.0102 - 0.01 * t));
+    let n = 600;
+    let modes = [Extrapolation::Model, Extrapolation::Hold];
+    let mut cores: Vec<HapticCore> = modes
+        .iter()
+        .map(|&m| {
+            let cfg = HapticConfig {
+                extrapolation: m,
+                passivity: false,
+                stale_after: 1.0,
+                ..HapticConfig::default()
+            };
+            HapticCore::new(HapticConfig {
+                device: incise_haptic::DeviceProfile {
+                    max_force: 100.0,
+                    max_force_rate: 1e6,
+                    ..cfg.device
+                },
+                ..cfg
+            })
+        })
+        .collect();
+    let (mut err2, mut ref2) = ([0.0; 2], 0.0);
+    for i in 1..=n {
+        let now = i as u64 * MS;
+        let pose = path(i as f64 * 1e-3);
+        fem.step(pose).unwrap();
+        let truth = fem.model.wrench[2];
+        let msg = fem.model.to_msg(i as u64, now, 0, fem.sim.steps);
+        for (k, core) in cores.iter_mut().enumerate() {
+            if i % 25 == 1 {
+                core.offer_model(&msg, now);
+            }
+            let p = pose.position;
+            core.offer_pose(&ToolPose {
+                seq: i as u64,
+                stamp_ns: now,
+                position: [p.x, p.y, p.z],
+                ..Default::default()
+            });
+            let f = core.tick(now).force[2];
+            if i > 100 {
+                err2[k] += (f - truth).powi(2);
+            }
+        }
+        if i > 100 {
+            ref2 += truth * truth;
+        }
+    }
+    let errors = [(err2[0] / ref2).sqrt(), (err2[1] / ref2).sqrt()];
+    eprintln!("relative RMS force error vs the model at 1 kHz: extrapolation {:.4}, zero-order hold {:.4}", errors[0], errors[1]);
+    assert!(
+        errors[0] < 0.5 * errors[1],
+        "extrapolation must clearly beat the hold"
+    );
+    assert!(
+        errors[0] < 0.03,
+        "stated bound: within 3 % RMS of the 1 kHz ground truth"
+    );
+}
