@@ -5,6 +5,7 @@
 //! exchange them are built. Units are SI and spelled out in field names where they could be in
 //! doubt (`_m`, `_kg`, `_ms`).
 
+pub mod bus;
 pub mod shm;
 
 use serde::{Deserialize, Serialize};

@@ -3,6 +3,8 @@
 
 mod bench;
 mod commands;
+mod nodes;
+mod run;
 mod stats;
 mod tissue;
 
@@ -29,6 +31,14 @@ enum Command {
     },
     /// Run a scene offline: dynamic steps or a static solve.
     Sim(commands::SimArgs),
+    /// Launch a graph of nodes (default: devsim + haptic + fem on the default scene).
+    Run(run::RunArgs),
+    /// Node: a virtual haptic device publishing scripted poses (1 kHz).
+    Devsim(nodes::DevsimArgs),
+    /// Node: the 1 kHz haptic loop (contact model → safe force).
+    Haptic(nodes::HapticArgs),
+    /// Node: the simulation, publishing contact models and stats.
+    Fem(nodes::FemArgs),
     /// Benchmarks (median and tail over many runs).
     Bench {
         #[command(subcommand)]
@@ -66,6 +76,10 @@ fn main() -> ExitCode {
         Command::Bench {
             command: BenchCommand::Sim(a),
         } => bench::sim(a),
+        Command::Run(a) => run::run(a),
+        Command::Devsim(a) => nodes::devsim(a),
+        Command::Haptic(a) => nodes::haptic(a),
+        Command::Fem(a) => nodes::fem(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

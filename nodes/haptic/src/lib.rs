@@ -10,6 +10,7 @@
 //! the loop's non-RT side reports them (once per kind).
 
 pub mod model;
+pub mod rt;
 pub mod safety;
 
 use incise_msgs::shm::{wrench_flags, ContactModel, ToolPose, ToolWrench};

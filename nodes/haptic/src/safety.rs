@@ -52,7 +52,8 @@ impl DeviceProfile {
     pub fn limit_torque(&self, t: &Vector3<f64>) -> (Vector3<f64>, bool) {
         if t.norm() > self.max_torque {
             if self.max_torque <= 0.0 {
-                return (Vector3::zeros(), t.norm() > 0.0);
+                // a device without torque output: nothing to limit, torque is simply not rendered
+                return (Vector3::zeros(), false);
             }
             return (t * (self.max_torque / t.norm()), true);
         }

@@ -1,0 +1,95 @@
+//! The iceoryx2 vocabulary every node shares: one [`Bus`] per process (an iceoryx2 node), and
+//! publish/subscribe ports on the `incise/` services opened with the same settings everywhere
+//! (iceoryx2 refuses to open a service whose settings differ).
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use std::fmt::Debug;
+
+pub type Pub<T> = Publisher<ipc::Service, T, ()>;
+pub type Sub<T> = Subscriber<ipc::Service, T, ()>;
+
+/// One process's connection to the shared-memory services.
+pub struct Bus {
+    node: Node<ipc::Service>,
+}
+
+impl Bus {
+    /// `name` shows in iceoryx2's node list. Stale resources of killed nodes are cleaned up here.
+    pub fn new(name: &str) -> Result<Self, String> {
+        // iceoryx2 would warn on every start that no config file exists: defaults are intended
+        set_log_level(LogLevel::Error);
+        let node_name = NodeName::new(name).map_err(|e| format!("node name `{name}`: {e:?}"))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            // the nodes handle SIGINT/SIGTERM themselves
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| format!("iceoryx2 node `{name}`: {e:?}"))?;
+        // processes killed with -9 leave their ports behind: remove them before we open ours
+        let _ = Node::<ipc::Service>::list(node.config(), |state| {
+            if let NodeState::Dead(dead) = state {
+                let _ = dead.try_remove_stale_resources();
+            }
+            CallbackProgression::Continue
+        });
+        Ok(Self { node })
+    }
+
+    fn service<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+        String,
+    > {
+        let name = ServiceName::new(service).map_err(|e| format!("service `{service}`: {e:?}"))?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .max_publishers(4)
+            .max_subscribers(8)
+            .history_size(1)
+            .subscriber_max_buffer_size(16)
+            .open_or_create()
+            .map_err(|e| format!("service `{service}`: {e:?}"))
+    }
+
+    pub fn publisher<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<Pub<T>, String> {
+        self.service::<T>(service)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| format!("publisher on `{service}`: {e:?}"))
+    }
+
+    pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<Sub<T>, String> {
+        self.service::<T>(service)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| format!("subscriber on `{service}`: {e:?}"))
+    }
+}
+
+/// Send a copy of `value` (fixed-size payloads are small: one memcpy into shared memory).
+pub fn publish<T: Debug + ZeroCopySend + Copy + 'static>(p: &Pub<T>, value: T) -> bool {
+    match p.loan_uninit() {
+        Ok(s) => s.write_payload(value).send().is_ok(),
+        Err(_) => false,
+    }
+}
+
+/// Drain the subscriber and return the newest sample, without blocking.
+pub fn latest<T: Debug + ZeroCopySend + Copy + 'static>(s: &Sub<T>) -> Option<T> {
+    let mut newest = None;
+    while let Ok(Some(sample)) = s.receive() {
+        newest = Some(*sample.payload());
+    }
+    newest
+}

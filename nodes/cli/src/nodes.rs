@@ -1,0 +1,300 @@
+//! The node subcommands: `incise devsim`, `incise haptic`, `incise fem`. Each wires iceoryx2 ports
+//! (incise_msgs::bus) to a library (the fem's `Tissue`, the haptic `HapticCore`); nothing else.
+
+use anyhow::{anyhow, Context, Result};
+use clap::Args;
+use incise_haptic::rt::{self, RtSetup, Ticker};
+use incise_haptic::{HapticConfig, HapticCore};
+use incise_msgs::bus::{latest, publish, Bus};
+use incise_msgs::shm::{monotonic_ns, service, ContactModel, SimStats, ToolPose, ToolWrench};
+use nalgebra::Vector3;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// SIGINT / SIGTERM end the node's loop cleanly.
+pub fn install_stop_handler() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+pub fn stopped() -> bool {
+    STOP.load(Ordering::SeqCst)
+}
+
+fn until(duration: Option<f64>) -> impl Fn() -> bool {
+    let end = duration.map(|d| monotonic_ns() + (d * 1e9) as u64);
+    move || stopped() || end.is_some_and(|e| monotonic_ns() >= e)
+}
+
+#[derive(Args, Clone)]
+pub struct DevsimArgs {
+    /// Scene whose body the default press aims at.
+    #[arg(long, default_value = crate::commands::DEFAULT_SCENE)]
+    pub scene: String,
+    /// Scripted poses instead of the default press (`t, x, y, z[, q…]`, see config/README.md).
+    #[arg(long)]
+    pub tool_path: Option<PathBuf>,
+    #[arg(long, default_value_t = 1000.0)]
+    pub rate: f64,
+    #[arg(long)]
+    pub duration: Option<f64>,
+    #[arg(long, default_value_t = 0)]
+    pub tool_id: u32,
+    /// Default press speed, m/s (down over the body's centre, then hold at `depth`).
+    #[arg(long, default_value_t = 0.01)]
+    pub speed: f64,
+    /// Default press depth below the top of the body, m.
+    #[arg(long, default_value_t = 0.006)]
+    pub depth: f64,
+}
+
+/// `incise devsim`: a virtual device publishing scripted poses on `incise/tool/pose`.
+pub fn devsim(a: DevsimArgs) -> Result<()> {
+    install_stop_handler();
+    let path = match &a.tool_path {
+        Some(p) => Some(incise_fem::toolpath::ToolPath::read(p)?),
+        None => None,
+    };
+    let (centre, top, margin) = {
+        let scene = crate::commands::load_scene(&a.scene, None)?;
+        let v = &scene.volume;
+        let (mut lo, mut hi) = (
+            Vector3::repeat(f64::INFINITY),
+            Vector3::repeat(f64::NEG_INFINITY),
+        );
+        for (i, &l) in v.labels.iter().enumerate() {
+            if l != 0 {
+                let w = v.frame.to_world(&v.voxel_centre(v.coords(i)));
+                lo = lo.inf(&w);
+                hi = hi.sup(&w);
+            }
+        }
+        let margin = scene
+            .tool
+            .as_ref()
+            .map(|t| t.repulsion.bound())
+            .unwrap_or(0.01);
+        ((lo + hi) * 0.5, hi.z, margin)
+    };
+    let bus = Bus::new("incise-devsim").map_err(|e| anyhow!(e))?;
+    let publisher = bus
+        .publisher::<ToolPose>(service::TOOL_POSE)
+        .map_err(|e| anyhow!(e))?;
+    let mut ticker = Ticker::new((1e9 / a.rate) as u64, 50_000);
+    let t0 = monotonic_ns();
+    let done = until(a.duration);
+    let mut seq = 0;
+    while !done() {
+        let (now, _) = ticker.wait();
+        let t = (now - t0) as f64 * 1e-9;
+        let pose = match &path {
+            Some(p) => p.at(t),
+            None => {
+                let z = (top + margin - a.speed * t)
+                    .max(top + margin - a.speed * (margin + a.depth) / a.speed);
+                incise_fem::tool::Pose::at(Vector3::new(centre.x, centre.y, z))
+            }
+        };
+        seq += 1;
+        let q = pose.rotation.quaternion();
+        publish(
+            &publisher,
+            ToolPose {
+                seq,
+                stamp_ns: monotonic_ns(),
+                tool_id: a.tool_id,
+                position: [pose.position.x, pose.position.y, pose.position.z],
+                orientation: [q.i, q.j, q.k, q.w],
+                ..Default::default()
+            },
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args, Clone)]
+pub struct HapticArgs {
+    #[arg(long)]
+    pub duration: Option<f64>,
+    #[arg(long, default_value_t = 1000.0)]
+    pub rate: f64,
+    /// SCHED_FIFO priority (needs root or CAP_SYS_NICE; refused → a warning, normal priority).
+    #[arg(long)]
+    pub fifo: Option<i32>,
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Device force limit, N.
+    #[arg(long, default_value_t = 3.3)]
+    pub max_force: f64,
+    /// Write a JSON summary (counters, wake-up latency) here at exit.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
+}
+
+/// `incise haptic`: the 1 kHz loop. Inside the loop: shared-memory reads and writes, the core's
+/// arithmetic, and the sleep — no allocation, lock, logging or other system call.
+pub fn haptic(a: HapticArgs) -> Result<()> {
+    install_stop_handler();
+    let bus = Bus::new("incise-haptic").map_err(|e| anyhow!(e))?;
+    let poses = bus
+        .subscriber::<ToolPose>(service::TOOL_POSE)
+        .map_err(|e| anyhow!(e))?;
+    let models = bus
+        .subscriber::<ContactModel>(service::SIM_CONTACT)
+        .map_err(|e| anyhow!(e))?;
+    let wrench = bus
+        .publisher::<ToolWrench>(service::TOOL_WRENCH)
+        .map_err(|e| anyhow!(e))?;
+    for w in rt::apply(&RtSetup {
+        fifo_priority: a.fifo,
+        cpu: a.cpu,
+        lock_memory: true,
+    }) {
+        tracing::warn!("{w}");
+    }
+    let mut cfg = HapticConfig::default();
+    cfg.device.max_force = a.max_force;
+    let mut core = HapticCore::new(cfg);
+    let mut hist = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
+    let mut ticker = Ticker::new((1e9 / a.rate) as u64, 200_000);
+    let done = until(a.duration);
+    let mut reported = incise_haptic::Counters::default();
+    let mut last_report = monotonic_ns();
+    while !done() {
+        let (_, late) = ticker.wait();
+        let now = monotonic_ns();
+        if let Some(m) = latest(&models) {
+            core.offer_model(&m, now);
+        }
+        if let Some(p) = latest(&poses) {
+            core.offer_pose(&p);
+        }
+        let w = core.tick(now);
+        publish(&wrench, w);
+        hist.saturating_record(late.max(1));
+        // once a second, outside the time-critical part: log each kind of bad input once
+        if now - last_report > 1_000_000_000 {
+            last_report = now;
+            let c = core.counters;
+            if c.bad_poses > 0 && reported.bad_poses == 0 {
+                tracing::warn!(
+                    "rejected a non-finite, absurd or non-unit tool pose (counted: {})",
+                    c.bad_poses
+                );
+            }
+            if c.bad_models > 0 && reported.bad_models == 0 {
+                tracing::warn!(
+                    "rejected a corrupt contact model (counted: {})",
+                    c.bad_models
+                );
+            }
+            reported = c;
+        }
+    }
+    let c = core.counters;
+    let summary = serde_json::json!({
+        "ticks": c.ticks, "missed": ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
+        "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,
+        "models_accepted": c.models_accepted,
+        "wakeup_us": { "p50": hist.value_at_quantile(0.5) as f64 / 1e3, "p99": hist.value_at_quantile(0.99) as f64 / 1e3,
+                        "p999": hist.value_at_quantile(0.999) as f64 / 1e3, "max": hist.max() as f64 / 1e3 },
+    });
+    if let Some(p) = &a.summary {
+        std::fs::write(p, serde_json::to_string_pretty(&summary)?)
+            .with_context(|| format!("{}", p.display()))?;
+    }
+    Ok(())
+}
+
+#[derive(Args, Clone)]
+pub struct FemArgs {
+    #[arg(default_value = crate::commands::DEFAULT_SCENE)]
+    pub scene: String,
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Override the scene's time step (s); the node steps at 1/dt in real time.
+    #[arg(long)]
+    pub dt: Option<f64>,
+}
+
+/// `incise fem`: the simulation, paced to real time (a step every dt), reading the newest pose and
+/// publishing the contact model and step stats.
+pub fn fem(a: FemArgs) -> Result<()> {
+    install_stop_handler();
+    let mut scene = crate::commands::load_scene(&a.scene, None)?;
+    if let Some(dt) = a.dt {
+        anyhow::ensure!(
+            dt.is_finite() && dt > 0.0 && dt <= 0.1,
+            "--dt {dt}: expected a step in (0, 0.1] s"
+        );
+        scene.solver.dt = dt;
+    }
+    let mut tissue = scene.tissue(&mut |_, _| {})?;
+    let bus = Bus::new("incise-fem").map_err(|e| anyhow!(e))?;
+    let poses = bus
+        .subscriber::<ToolPose>(service::TOOL_POSE)
+        .map_err(|e| anyhow!(e))?;
+    let contact = bus
+        .publisher::<ContactModel>(service::SIM_CONTACT)
+        .map_err(|e| anyhow!(e))?;
+    let stats = bus
+        .publisher::<SimStats>(service::SIM_STATS)
+        .map_err(|e| anyhow!(e))?;
+    let dt_ns = (tissue.sim.params.dt * 1e9) as u64;
+    let mut ticker = Ticker::new(dt_ns, 0);
+    let done = until(a.duration);
+    let mut pose = incise_fem::tool::Pose::at(Vector3::repeat(1e9));
+    let mut tool_id = 0;
+    let mut seq = 0;
+    while !done() {
+        ticker.wait();
+        if let Some(p) = latest(&poses) {
+            if p.is_valid(1e3) {
+                let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    p.orientation[3],
+                    p.orientation[0],
+                    p.orientation[1],
+                    p.orientation[2],
+                ));
+                pose = incise_fem::tool::Pose {
+                    position: Vector3::from(p.position),
+                    rotation: q,
+                };
+                tool_id = p.tool_id;
+            }
+        }
+        let t = monotonic_ns();
+        let st = tissue.step(pose)?;
+        seq += 1;
+        let now = monotonic_ns();
+        publish(
+            &contact,
+            tissue.model.to_msg(seq, now, tool_id, tissue.sim.steps),
+        );
+        publish(
+            &stats,
+            SimStats {
+                seq,
+                stamp_ns: now,
+                step: tissue.sim.steps,
+                step_ns: now - t,
+                fem_ns: (st.fem * 1e9) as u64,
+                elements: tissue.sim.grid.elements.len() as u32,
+                dofs: tissue.sim.dofs() as u32,
+                removed_voxels: tissue.removed_voxels as u64,
+                triangles: tissue.surface.triangle_count() as u32,
+                contacts: st.contacts as u32,
+            },
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,107 @@
+//! The real-time side of the loop: absolute-deadline sleeping with a short final spin, and
+//! SCHED_FIFO / mlockall / CPU affinity when the process may have them.
+
+use incise_msgs::shm::monotonic_ns;
+
+/// What to ask of the OS.
+#[derive(Clone, Copy, Debug)]
+pub struct RtSetup {
+    /// SCHED_FIFO priority (1–99), if any.
+    pub fifo_priority: Option<i32>,
+    /// Pin to this CPU, if any.
+    pub cpu: Option<usize>,
+    pub lock_memory: bool,
+}
+
+/// Apply what is permitted; returns one warning per thing that was refused (to log once).
+pub fn apply(setup: &RtSetup) -> Vec<String> {
+    let mut warnings = Vec::new();
+    if setup.lock_memory {
+        // SAFETY: mlockall has no memory-safety preconditions.
+        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+            warnings.push(format!(
+                "mlockall refused ({}); page faults may delay the loop",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    if let Some(cpu) = setup.cpu {
+        // SAFETY: a zeroed cpu_set_t is valid; CPU_SET writes inside it.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(cpu, &mut set);
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                warnings.push(format!(
+                    "CPU affinity to {cpu} refused ({})",
+                    std::io::Error::last_os_error()
+                ));
+            }
+        }
+    }
+    if let Some(prio) = setup.fifo_priority {
+        let param = libc::sched_param {
+            sched_priority: prio,
+        };
+        // SAFETY: param is a valid sched_param for the calling thread.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+            warnings.push(format!(
+                "SCHED_FIFO {prio} refused ({}); running at normal priority",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    warnings
+}
+
+/// Periodic wake-ups at absolute deadlines: sleep until `spin` before the deadline, then spin.
+pub struct Ticker {
+    pub period_ns: u64,
+    pub spin_ns: u64,
+    next_ns: u64,
+    /// Deadlines skipped because a tick ran later than a whole period.
+    pub missed: u64,
+}
+
+impl Ticker {
+    pub fn new(period_ns: u64, spin_ns: u64) -> Self {
+        Self {
+            period_ns,
+            spin_ns,
+            next_ns: monotonic_ns() + period_ns,
+            missed: 0,
+        }
+    }
+
+    /// Wait for the next deadline. Returns (now, wake-up latency past the deadline), ns.
+    pub fn wait(&mut self) -> (u64, u64) {
+        let deadline = self.next_ns;
+        let sleep_to = deadline.saturating_sub(self.spin_ns);
+        if monotonic_ns() < sleep_to {
+            let ts = libc::timespec {
+                tv_sec: (sleep_to / 1_000_000_000) as libc::time_t,
+                tv_nsec: (sleep_to % 1_000_000_000) as libc::c_long,
+            };
+            // SAFETY: ts is a valid absolute CLOCK_MONOTONIC time; a null remainder is allowed.
+            unsafe {
+                libc::clock_nanosleep(
+                    libc::CLOCK_MONOTONIC,
+                    libc::TIMER_ABSTIME,
+                    &ts,
+                    std::ptr::null_mut(),
+                )
+            };
+        }
+        let mut now = monotonic_ns();
+        while now < deadline {
+            std::hint::spin_loop();
+            now = monotonic_ns();
+        }
+        self.next_ns += self.period_ns;
+        // a late tick computes with the real elapsed time; deadlines it overran are skipped
+        while self.next_ns <= now {
+            self.next_ns += self.period_ns;
+            self.missed += 1;
+        }
+        (now, now - deadline)
+    }
+}
