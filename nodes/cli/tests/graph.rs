@@ -1,0 +1,148 @@
+//! Several incise processes over real shared memory: kill -9 the fem mid-contact and the force
+//! fades out within 50 ms; restart it and contact resumes with no manual clean-up; bad poses from
+//! another process are rejected while the output stays finite and within the device limit.
+
+use incise_msgs::bus::{latest, publish, Bus};
+use incise_msgs::shm::{monotonic_ns, service, ToolPose, ToolWrench};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+fn node(args: &[&str]) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(args)
+        .spawn()
+        .expect("spawn node")
+}
+
+fn norm(w: &ToolWrench) -> f64 {
+    (w.force[0].powi(2) + w.force[1].powi(2) + w.force[2].powi(2)).sqrt()
+}
+
+/// Wait until the force stays above `f` for 100 ms; the newest wrench.
+fn wait_for_contact(
+    sub: &incise_msgs::bus::Sub<ToolWrench>,
+    f: f64,
+    within: Duration,
+) -> Option<ToolWrench> {
+    let start = Instant::now();
+    let mut since = None;
+    while start.elapsed() < within {
+        std::thread::sleep(Duration::from_millis(1));
+        if let Some(w) = latest(sub) {
+            if norm(&w) > f {
+                let s = *since.get_or_insert(Instant::now());
+                if s.elapsed() > Duration::from_millis(100) {
+                    return Some(w);
+                }
+            } else {
+                since = None;
+            }
+        }
+    }
+    None
+}
+
+#[test]
+fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("haptic.json");
+    let bus = Bus::new("incise-test-graph").unwrap();
+    let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH).unwrap();
+    let mut haptic = node(&[
+        "haptic",
+        "--duration",
+        "20",
+        "--summary",
+        summary.to_str().unwrap(),
+    ]);
+    let mut devsim = node(&[
+        "devsim",
+        "--scene",
+        "sphere",
+        "--duration",
+        "20",
+        "--depth",
+        "0.008",
+    ]);
+    let mut fem = node(&["fem", "sphere", "--duration", "20"]);
+    let cleanup = |children: &mut [&mut Child]| {
+        for c in children {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    };
+    let Some(w) = wait_for_contact(&wrench, 0.05, Duration::from_secs(8)) else {
+        cleanup(&mut [&mut haptic, &mut devsim, &mut fem]);
+        panic!("no contact force within 8 s");
+    };
+    eprintln!("in contact: |F| = {:.3} N", norm(&w));
+
+    // kill -9 the fem mid-contact: the haptic loop must fade the force to zero within 50 ms
+    fem.kill().unwrap();
+    let t_kill = monotonic_ns();
+    fem.wait().unwrap();
+    let mut faded_after = None;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(500) {
+        std::thread::sleep(Duration::from_micros(500));
+        if let Some(w) = latest(&wrench) {
+            if norm(&w) == 0.0 && w.stamp_ns > t_kill {
+                faded_after = Some((w.stamp_ns - t_kill) as f64 * 1e-6);
+                break;
+            }
+        }
+    }
+    let Some(ms) = faded_after else {
+        cleanup(&mut [&mut haptic, &mut devsim]);
+        panic!("the force did not reach zero within 500 ms of kill -9");
+    };
+    eprintln!("force zero {ms:.1} ms after kill -9");
+
+    // bad poses from another process, while the fem is down
+    let poses = bus.publisher::<ToolPose>(service::TOOL_POSE).unwrap();
+    for (i, p) in [
+        [f64::NAN, 0.0, 0.0],
+        [f64::INFINITY, 0.0, 0.0],
+        [1e12, 0.0, 0.0],
+    ]
+    .iter()
+    .enumerate()
+    {
+        publish(
+            &poses,
+            ToolPose {
+                seq: 1 << 40 | i as u64,
+                stamp_ns: monotonic_ns(),
+                position: *p,
+                ..Default::default()
+            },
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    // restart: the new fem opens the same services (stale resources of the killed one are cleaned)
+    let mut fem2 = node(&["fem", "sphere", "--duration", "20"]);
+    let resumed = wait_for_contact(&wrench, 0.05, Duration::from_secs(8));
+    let mut worst: f64 = 0.0;
+    for _ in 0..200 {
+        std::thread::sleep(Duration::from_millis(1));
+        if let Some(w) = latest(&wrench) {
+            assert!(w.force.iter().all(|c| c.is_finite()));
+            worst = worst.max(norm(&w));
+        }
+    }
+    // SAFETY: SIGTERM to our own child, so it writes its summary
+    unsafe { libc::kill(haptic.id() as i32, libc::SIGTERM) };
+    let _ = haptic.wait();
+    cleanup(&mut [&mut devsim, &mut fem2]);
+    assert!(ms <= 50.0, "faded to zero after {ms:.1} ms (> 50 ms)");
+    assert!(resumed.is_some(), "contact resumed after the fem restarted");
+    assert!(worst <= 3.3 + 1e-9, "within the device limit ({worst} N)");
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("haptic summary")).unwrap();
+    assert!(
+        s["bad_poses"].as_u64().unwrap() >= 3,
+        "bad poses counted: {s}"
+    );
+    assert!(s["stale_ticks"].as_u64().unwrap() > 0);
+}
