@@ -2,6 +2,7 @@
 //! libraries; the work lives in `incise-fem` (and, as they land, the other node crates).
 
 mod bench;
+mod benchloop;
 mod commands;
 mod nodes;
 mod run;
@@ -56,6 +57,8 @@ enum SceneCommand {
 enum BenchCommand {
     /// FEM step rate and phase split on a scene; direct vs recursive condensation.
     Sim(bench::BenchSimArgs),
+    /// The haptic loop under load beside cyclictest; pose → force latency over shared memory.
+    Loop(benchloop::BenchLoopArgs),
 }
 
 fn main() -> ExitCode {
@@ -76,6 +79,9 @@ fn main() -> ExitCode {
         Command::Bench {
             command: BenchCommand::Sim(a),
         } => bench::sim(a),
+        Command::Bench {
+            command: BenchCommand::Loop(a),
+        } => benchloop::run(a),
         Command::Run(a) => run::run(a),
         Command::Devsim(a) => nodes::devsim(a),
         Command::Haptic(a) => nodes::haptic(a),

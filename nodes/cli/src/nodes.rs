@@ -55,6 +55,9 @@ pub struct DevsimArgs {
     /// Default press depth below the top of the body, m.
     #[arg(long, default_value_t = 0.006)]
     pub depth: f64,
+    /// SCHED_FIFO priority (a device driver's servo loop is real-time too).
+    #[arg(long)]
+    pub fifo: Option<i32>,
 }
 
 /// `incise devsim`: a virtual device publishing scripted poses on `incise/tool/pose`.
@@ -86,6 +89,13 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
         ((lo + hi) * 0.5, hi.z, margin)
     };
     let bus = Bus::new("incise-devsim").map_err(|e| anyhow!(e))?;
+    for w in rt::apply(&RtSetup {
+        fifo_priority: a.fifo,
+        cpu: None,
+        lock_memory: a.fifo.is_some(),
+    }) {
+        tracing::warn!("{w}");
+    }
     let publisher = bus
         .publisher::<ToolPose>(service::TOOL_POSE)
         .map_err(|e| anyhow!(e))?;
@@ -138,6 +148,10 @@ pub struct HapticArgs {
     /// Write a JSON summary (counters, wake-up latency) here at exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,
+    /// After each deadline, wait up to this long (µs, spinning) for the device's pose of this
+    /// period, so that the force answers it at once (device and loop tick in phase).
+    #[arg(long, default_value_t = 300)]
+    pub pose_window_us: u64,
 }
 
 /// `incise haptic`: the 1 kHz loop. Inside the loop: shared-memory reads and writes, the core's
@@ -169,13 +183,20 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     let done = until(a.duration);
     let mut reported = incise_haptic::Counters::default();
     let mut last_report = monotonic_ns();
+    let window = a.pose_window_us * 1000;
     while !done() {
-        let (_, late) = ticker.wait();
+        let (woke, late) = ticker.wait();
+        // the pose of this period: poll (spin) briefly for it, then answer at once
+        let mut pose = latest(&poses);
+        while pose.is_none() && monotonic_ns() < woke + window {
+            std::hint::spin_loop();
+            pose = latest(&poses);
+        }
         let now = monotonic_ns();
         if let Some(m) = latest(&models) {
             core.offer_model(&m, now);
         }
-        if let Some(p) = latest(&poses) {
+        if let Some(p) = pose {
             core.offer_pose(&p);
         }
         let w = core.tick(now);
@@ -224,6 +245,9 @@ pub struct FemArgs {
     /// Override the scene's time step (s); the node steps at 1/dt in real time.
     #[arg(long)]
     pub dt: Option<f64>,
+    /// Step as fast as possible instead of in real time (load for benchmarks).
+    #[arg(long)]
+    pub free_run: bool,
 }
 
 /// `incise fem`: the simulation, paced to real time (a step every dt), reading the newest pose and
@@ -256,7 +280,9 @@ pub fn fem(a: FemArgs) -> Result<()> {
     let mut tool_id = 0;
     let mut seq = 0;
     while !done() {
-        ticker.wait();
+        if !a.free_run {
+            ticker.wait();
+        }
         if let Some(p) = latest(&poses) {
             if p.is_valid(1e3) {
                 let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
