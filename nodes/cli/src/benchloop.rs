@@ -32,6 +32,7 @@ fn percentiles(h: &hdrhistogram::Histogram<u64>, scale: f64) -> serde_json::Valu
 pub fn run(a: BenchLoopArgs) -> Result<()> {
     crate::nodes::install_stop_handler();
     let exe = std::env::current_exe()?;
+    let _ = &exe;
     let dir = tempfile_dir()?;
     let summary = dir.join("haptic.json");
     let path = dir.join("cut.csv");
@@ -49,19 +50,22 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         }
         std::fs::write(&path, text)?;
     }
-    let d = format!("{}", a.duration + 1.0);
     let spawn = |args: &[&str]| -> Result<Child> {
         Ok(Command::new(&exe)
             .args(args)
             .stdout(Stdio::null())
             .spawn()?)
     };
+    let prio = a.priority.to_string();
+    let phase = format!("{}", a.duration);
+    // the load, for the whole benchmark: the fem cutting at full speed (its device on CPU 0) and
+    // two CPU hogs
+    let total = format!("{}", 2.0 * a.duration + 3.0);
     let bus = Bus::new("incise-bench-loop").map_err(|e| anyhow!(e))?;
     let wrench = bus
         .subscriber::<ToolWrench>(service::TOOL_WRENCH)
         .map_err(|e| anyhow!(e))?;
-    let mut fem = spawn(&["fem", "breast", "--free-run", "--duration", &d])?;
-    let prio = a.priority.to_string();
+    let mut fem = spawn(&["fem", "breast", "--free-run", "--duration", &total])?;
     let mut devsim = spawn(&[
         "devsim",
         "--scene",
@@ -69,20 +73,12 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         "--tool-path",
         path.to_str().unwrap(),
         "--duration",
-        &d,
+        &total,
         "--fifo",
         &prio,
+        "--cpu",
+        "0",
     ])?;
-    let mut haptic = spawn(&[
-        "haptic",
-        "--fifo",
-        &prio,
-        "--duration",
-        &format!("{}", a.duration),
-        "--summary",
-        summary.to_str().unwrap(),
-    ])?;
-    // two CPU hogs
     let stop = Arc::new(AtomicBool::new(false));
     let hogs: Vec<_> = (0..2)
         .map(|_| {
@@ -96,57 +92,67 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
             })
         })
         .collect();
-    // cyclictest at the same priority, same period, same run
-    let ct_json = dir.join("cyclictest.json");
-    let cyclictest = Command::new("cyclictest")
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    // phase 1: the machine's floor — cyclictest at the priority, period and CPU of the loop
+    let ct = match Command::new("cyclictest")
         .args([
             "-t1",
             "-p",
             &prio,
             "-i",
             "1000",
+            "-a",
+            "1",
             "-m",
             "-q",
             "-D",
             &format!("{}", a.duration as u64),
             "-h",
             "20000",
-            &format!("--json={}", ct_json.display()),
         ])
         .stdout(Stdio::piped())
-        .spawn();
-    // pose → force latency from the message stamps
-    let mut shm = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
-    let end = monotonic_ns() + (a.duration * 1e9) as u64;
-    let mut last_seq = 0;
-    while monotonic_ns() < end && !crate::nodes::stopped() {
-        std::thread::sleep(std::time::Duration::from_micros(200));
-        while let Some(w) = latest(&wrench) {
-            if w.seq != last_seq && w.pose_stamp_ns > 0 && w.stamp_ns >= w.pose_stamp_ns {
-                shm.saturating_record((w.stamp_ns - w.pose_stamp_ns).max(1));
-                last_seq = w.seq;
-            }
-            break;
-        }
-    }
-    let ct = match cyclictest {
-        Ok(child) => {
-            let out = child.wait_with_output()?;
-            Some(parse_cyclictest_histogram(&String::from_utf8_lossy(
-                &out.stdout,
-            )))
-        }
+        .stderr(Stdio::null())
+        .spawn()
+    {
+        Ok(child) => Some(parse_cyclictest_histogram(&String::from_utf8_lossy(
+            &child.wait_with_output()?.stdout,
+        ))),
         Err(e) => {
             eprintln!("cyclictest not available ({e}): install Debian's rt-tests for the baseline");
             None
         }
     };
+    // phase 2: the haptic loop, same priority, period and CPU, same load
+    let mut haptic = spawn(&[
+        "haptic",
+        "--fifo",
+        &prio,
+        "--cpu",
+        "1",
+        "--duration",
+        &phase,
+        "--summary",
+        summary.to_str().unwrap(),
+    ])?;
+    let mut shm = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
+    let end = monotonic_ns() + (a.duration * 1e9) as u64;
+    let mut last_seq = 0;
+    while monotonic_ns() < end && !crate::nodes::stopped() {
+        std::thread::sleep(std::time::Duration::from_micros(200));
+        if let Some(w) = latest(&wrench) {
+            if w.seq != last_seq && w.pose_stamp_ns > 0 && w.stamp_ns >= w.pose_stamp_ns {
+                shm.saturating_record((w.stamp_ns - w.pose_stamp_ns).max(1));
+                last_seq = w.seq;
+            }
+        }
+    }
     let _ = haptic.wait();
     stop.store(true, Ordering::Relaxed);
     for h in hogs {
         let _ = h.join();
     }
     for c in [&mut fem, &mut devsim] {
+        // SAFETY: SIGTERM to our own children
         unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
         let _ = c.wait();
     }
@@ -171,7 +177,37 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        let row = |name: &str, v: &serde_json::Value| {
+            let g = |k: &str| {
+                v[k].as_f64()
+                    .map(|x| format!("{x:10.1}"))
+                    .unwrap_or_else(|| format!("{:>10}", "—"))
+            };
+            println!(
+                "{name:<28} {} {} {} {}",
+                g("p50"),
+                g("p99"),
+                g("p999"),
+                g("max")
+            );
+        };
+        println!(
+            "machine {}; SCHED_FIFO {}; load: {}",
+            report["machine"], a.priority, report["load"]
+        );
+        println!(
+            "{:<28} {:>10} {:>10} {:>10} {:>10}",
+            "µs", "p50", "p99", "p99.9", "max"
+        );
+        row("loop wake-up", &report["loop"]["wakeup_us"]);
+        row("cyclictest wake-up", &report["cyclictest"]["wakeup_us"]);
+        row("pose → force (shm)", &report["shm"]["pose_to_force_us"]);
+        println!(
+            "loop / cyclictest: p99 {:?}, p99.9 {:?}; missed deadlines {}",
+            report["ratio_to_cyclictest"]["p99"],
+            report["ratio_to_cyclictest"]["p999"],
+            report["loop"]["missed"]
+        );
     }
     Ok(())
 }

@@ -58,6 +58,8 @@ pub struct DevsimArgs {
     /// SCHED_FIFO priority (a device driver's servo loop is real-time too).
     #[arg(long)]
     pub fifo: Option<i32>,
+    #[arg(long)]
+    pub cpu: Option<usize>,
 }
 
 /// `incise devsim`: a virtual device publishing scripted poses on `incise/tool/pose`.
@@ -99,7 +101,8 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
     let publisher = bus
         .publisher::<ToolPose>(service::TOOL_POSE)
         .map_err(|e| anyhow!(e))?;
-    let mut ticker = Ticker::new((1e9 / a.rate) as u64, 50_000);
+    // a final spin: the device publishes right at its deadline, in phase with the haptic loop
+    let mut ticker = Ticker::new((1e9 / a.rate) as u64, 150_000);
     let t0 = monotonic_ns();
     let done = until(a.duration);
     let mut seq = 0;
@@ -179,6 +182,8 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     cfg.device.max_force = a.max_force;
     let mut core = HapticCore::new(cfg);
     let mut hist = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
+    // pose stamp → force stamp, for the poses this loop answered
+    let mut answer = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
     let mut ticker = Ticker::new((1e9 / a.rate) as u64, 200_000);
     let done = until(a.duration);
     let mut reported = incise_haptic::Counters::default();
@@ -201,6 +206,9 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         }
         let w = core.tick(now);
         publish(&wrench, w);
+        if let Some(p) = pose {
+            answer.saturating_record(monotonic_ns().saturating_sub(p.stamp_ns).max(1));
+        }
         hist.saturating_record(late.max(1));
         // once a second, outside the time-critical part: log each kind of bad input once
         if now - last_report > 1_000_000_000 {
@@ -226,6 +234,8 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         "ticks": c.ticks, "missed": ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
         "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,
         "models_accepted": c.models_accepted,
+        "pose_to_force_us": { "p50": answer.value_at_quantile(0.5) as f64 / 1e3, "p99": answer.value_at_quantile(0.99) as f64 / 1e3,
+                               "p999": answer.value_at_quantile(0.999) as f64 / 1e3, "max": answer.max() as f64 / 1e3, "samples": answer.len() },
         "wakeup_us": { "p50": hist.value_at_quantile(0.5) as f64 / 1e3, "p99": hist.value_at_quantile(0.99) as f64 / 1e3,
                         "p999": hist.value_at_quantile(0.999) as f64 / 1e3, "max": hist.max() as f64 / 1e3 },
     });

@@ -63,13 +63,21 @@ pub struct Ticker {
 }
 
 impl Ticker {
+    /// Deadlines fall on multiples of the period of CLOCK_MONOTONIC, so loops of the same period in
+    /// different processes (device and haptic loop) tick in phase.
     pub fn new(period_ns: u64, spin_ns: u64) -> Self {
+        let now = monotonic_ns();
         Self {
             period_ns,
             spin_ns,
-            next_ns: monotonic_ns() + period_ns,
+            next_ns: (now / period_ns + 1) * period_ns,
             missed: 0,
         }
+    }
+
+    /// The deadline the last `wait` returned for.
+    pub fn last_deadline(&self) -> u64 {
+        self.next_ns - self.period_ns
     }
 
     /// Wait for the next deadline. Returns (now, wake-up latency past the deadline), ns.
