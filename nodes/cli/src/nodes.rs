@@ -152,8 +152,9 @@ pub struct HapticArgs {
     #[arg(long)]
     pub summary: Option<PathBuf>,
     /// After each deadline, wait up to this long (µs, spinning) for the device's pose of this
-    /// period, so that the force answers it at once (device and loop tick in phase).
-    #[arg(long, default_value_t = 300)]
+    /// period, so that the force answers it at once (device and loop tick in phase; a late device
+    /// is still answered within its period).
+    #[arg(long, default_value_t = 900)]
     pub pose_window_us: u64,
 }
 
@@ -189,11 +190,14 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     let mut reported = incise_haptic::Counters::default();
     let mut last_report = monotonic_ns();
     let window = a.pose_window_us * 1000;
+    let mut last_pose_ns = 0u64;
     while !done() {
         let (woke, late) = ticker.wait();
-        // the pose of this period: poll (spin) briefly for it, then answer at once
+        // the pose of this period: poll (spin) for it, then answer at once — but only while a
+        // device is streaming (a pose in the last 10 ms), so an absent device costs no CPU
         let mut pose = latest(&poses);
-        while pose.is_none() && monotonic_ns() < woke + window {
+        let streaming = woke.saturating_sub(last_pose_ns) < 10_000_000;
+        while pose.is_none() && streaming && monotonic_ns() < woke + window {
             std::hint::spin_loop();
             pose = latest(&poses);
         }
@@ -203,6 +207,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         }
         if let Some(p) = pose {
             core.offer_pose(&p);
+            last_pose_ns = now;
         }
         let w = core.tick(now);
         publish(&wrench, w);
