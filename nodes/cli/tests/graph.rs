@@ -3,7 +3,7 @@
 //! another process are rejected while the output stays finite and within the device limit.
 
 use incise_msgs::bus::{latest, publish, Bus};
-use incise_msgs::shm::{monotonic_ns, service, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, service, ContactModel, ToolPose, ToolWrench};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
@@ -120,9 +120,30 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         std::thread::sleep(Duration::from_millis(5));
     }
 
+    // corrupt contact models from another process: rejected and counted
+    let models = bus.publisher::<ContactModel>(service::SIM_CONTACT).unwrap();
+    let mut m = ContactModel {
+        seq: 1,
+        stamp_ns: monotonic_ns(),
+        n_contacts: 9999,
+        ..Default::default()
+    };
+    publish(&models, m);
+    std::thread::sleep(Duration::from_millis(5));
+    m.n_contacts = 1;
+    m.stamp_ns = monotonic_ns();
+    m.stiffness[0] = f64::NAN;
+    publish(&models, m);
+    std::thread::sleep(Duration::from_millis(5));
+
     // restart: the new fem opens the same services (stale resources of the killed one are cleaned)
     let mut fem2 = node(&["fem", "sphere", "--duration", "20"]);
+    let t_restart = Instant::now();
     let resumed = wait_for_contact(&wrench, 0.05, Duration::from_secs(8));
+    eprintln!(
+        "contact resumed {:.2} s after the restart",
+        t_restart.elapsed().as_secs_f64()
+    );
     let mut worst: f64 = 0.0;
     for _ in 0..200 {
         std::thread::sleep(Duration::from_millis(1));
@@ -145,4 +166,8 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         "bad poses counted: {s}"
     );
     assert!(s["stale_ticks"].as_u64().unwrap() > 0);
+    assert!(
+        s["bad_models"].as_u64().unwrap() >= 2,
+        "corrupt models counted: {s}"
+    );
 }

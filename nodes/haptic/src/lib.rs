@@ -96,10 +96,11 @@ impl HapticCore {
 
     /// Offer a new contact model (from the fem). Invalid or out-of-order models are rejected.
     pub fn offer_model(&mut self, m: &ContactModel, now_ns: u64) -> bool {
+        // ordered by the shared monotonic stamp, not by seq: a restarted fem counts from 1 again
         let newer = self
             .current
             .as_ref()
-            .is_none_or(|c| m.seq > c.seq && m.stamp_ns >= c.stamp_ns);
+            .is_none_or(|c| m.stamp_ns > c.stamp_ns || (m.stamp_ns == c.stamp_ns && m.seq > c.seq));
         let sane = m.is_valid()
             && m.stamp_ns <= now_ns + 1_000_000
             && m.wrench.iter().all(|w| w.abs() < 1e5);
@@ -123,7 +124,7 @@ impl HapticCore {
             self.counters.bad_poses += 1;
             return false;
         }
-        if self.pose.is_none_or(|q| p.seq >= q.seq) {
+        if self.pose.is_none_or(|q| p.stamp_ns >= q.stamp_ns) {
             self.pose = Some(*p);
         }
         true

@@ -1,0 +1,288 @@
+//! ROS 2 message structs (serde, CDR field order) for the standard types the bridge speaks, and
+//! conversions from and to the shared-memory payloads. Stamps: ROS headers carry ROS time; our
+//! payloads carry CLOCK_MONOTONIC, so conversions take the offset `ros_ns − monotonic_ns`.
+
+use crate::shm::{ToolPose, ToolWrench};
+use serde::{Deserialize, Serialize};
+
+/// builtin_interfaces/msg/Time
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Time {
+    pub sec: i32,
+    pub nanosec: u32,
+}
+
+impl Time {
+    pub fn from_ns(ns: i64) -> Self {
+        Self {
+            sec: ns.div_euclid(1_000_000_000) as i32,
+            nanosec: ns.rem_euclid(1_000_000_000) as u32,
+        }
+    }
+    pub fn to_ns(self) -> i64 {
+        self.sec as i64 * 1_000_000_000 + self.nanosec as i64
+    }
+}
+
+/// std_msgs/msg/Header
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    pub stamp: Time,
+    pub frame_id: String,
+}
+
+/// geometry_msgs/msg/Point and Vector3 share a layout.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Vector3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+/// geometry_msgs/msg/Quaternion
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Quaternion {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub w: f64,
+}
+
+/// geometry_msgs/msg/Pose
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub position: Vector3,
+    pub orientation: Quaternion,
+}
+
+/// geometry_msgs/msg/PoseStamped
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PoseStamped {
+    pub header: Header,
+    pub pose: Pose,
+}
+
+/// geometry_msgs/msg/Wrench
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Wrench {
+    pub force: Vector3,
+    pub torque: Vector3,
+}
+
+/// geometry_msgs/msg/WrenchStamped
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct WrenchStamped {
+    pub header: Header,
+    pub wrench: Wrench,
+}
+
+/// The `.msg` texts of incise's own types (`incise_msgs/msg/*.msg`), shipped so a ROS user can build
+/// the package and so recordings can embed them.
+pub const MSG_TEXTS: [(&str, &str); 5] = [
+    ("ToolPose", include_str!("../msg/ToolPose.msg")),
+    ("ToolWrench", include_str!("../msg/ToolWrench.msg")),
+    ("ContactPoint", include_str!("../msg/ContactPoint.msg")),
+    ("ContactModel", include_str!("../msg/ContactModel.msg")),
+    ("SimStats", include_str!("../msg/SimStats.msg")),
+];
+
+/// PoseStamped → ToolPose (`seq` and tool id from the caller; the quaternion normalised; a zero
+/// quaternion becomes invalid so the haptic core rejects it).
+pub fn tool_pose_from_ros(
+    p: &PoseStamped,
+    seq: u64,
+    tool_id: u32,
+    ros_minus_monotonic_ns: i64,
+) -> ToolPose {
+    let q = p.pose.orientation;
+    let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+    let orientation = if n > 0.0 && n.is_finite() {
+        [q.x / n, q.y / n, q.z / n, q.w / n]
+    } else {
+        [0.0; 4]
+    };
+    ToolPose {
+        seq,
+        stamp_ns: (p.header.stamp.to_ns() - ros_minus_monotonic_ns).max(0) as u64,
+        tool_id,
+        position: [p.pose.position.x, p.pose.position.y, p.pose.position.z],
+        orientation,
+        ..Default::default()
+    }
+}
+
+/// ToolWrench → WrenchStamped in `frame_id`.
+pub fn wrench_to_ros(w: &ToolWrench, frame_id: &str, ros_minus_monotonic_ns: i64) -> WrenchStamped {
+    WrenchStamped {
+        header: Header {
+            stamp: Time::from_ns(w.stamp_ns as i64 + ros_minus_monotonic_ns),
+            frame_id: frame_id.into(),
+        },
+        wrench: Wrench {
+            force: Vector3 {
+                x: w.force[0],
+                y: w.force[1],
+                z: w.force[2],
+            },
+            torque: Vector3 {
+                x: w.torque[0],
+                y: w.torque[1],
+                z: w.torque[2],
+            },
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn time_roundtrips_including_negative() {
+        for ns in [
+            0i64,
+            1,
+            999_999_999,
+            1_000_000_000,
+            1_765_000_000_123_456_789,
+            -1,
+            -1_500_000_000,
+        ] {
+            assert_eq!(Time::from_ns(ns).to_ns(), ns);
+            assert!(Time::from_ns(ns).nanosec < 1_000_000_000);
+        }
+    }
+
+    #[test]
+    fn pose_and_wrench_conversions() {
+        let p = PoseStamped {
+            header: Header {
+                stamp: Time {
+                    sec: 100,
+                    nanosec: 5,
+                },
+                frame_id: "world".into(),
+            },
+            pose: Pose {
+                position: Vector3 {
+                    x: 0.1,
+                    y: -0.2,
+                    z: 0.3,
+                },
+                orientation: Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 2.0,
+                },
+            },
+        };
+        let offset = 40_000_000_000; // ROS time runs 40 s ahead of the monotonic clock
+        let t = tool_pose_from_ros(&p, 7, 1, offset);
+        assert_eq!(t.stamp_ns, 60_000_000_005);
+        assert_eq!(t.position, [0.1, -0.2, 0.3]);
+        assert_eq!(t.orientation, [0.0, 0.0, 0.0, 1.0], "normalised");
+        assert!(t.is_valid(10.0));
+        let mut bad = p.clone();
+        bad.pose.orientation = Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 0.0,
+        };
+        assert!(
+            !tool_pose_from_ros(&bad, 8, 1, offset).is_valid(10.0),
+            "a zero quaternion stays invalid"
+        );
+        let w = ToolWrench {
+            stamp_ns: 60_000_000_005,
+            force: [1.0, 2.0, 3.0],
+            torque: [0.1, 0.2, 0.3],
+            ..Default::default()
+        };
+        let r = wrench_to_ros(&w, "tool0", offset);
+        assert_eq!(
+            r.header.stamp,
+            Time {
+                sec: 100,
+                nanosec: 5
+            }
+        );
+        assert_eq!((r.wrench.force.z, r.wrench.torque.x), (3.0, 0.1));
+        let json = serde_json::to_string(&r).unwrap();
+        assert_eq!(serde_json::from_str::<WrenchStamped>(&json).unwrap(), r);
+    }
+
+    /// The `.msg` texts name exactly the payload fields, in order (what the recorder will embed).
+    #[test]
+    fn msg_texts_match_the_payloads() {
+        let fields = |text: &str| -> Vec<String> {
+            text.lines()
+                .map(|l| l.split('#').next().unwrap().trim())
+                .filter(|l| !l.is_empty())
+                .map(|l| l.split_whitespace().nth(1).unwrap().to_string())
+                .collect()
+        };
+        let expect: [(&str, &[&str]); 3] = [
+            (
+                "ToolPose",
+                &[
+                    "seq",
+                    "stamp_ns",
+                    "tool_id",
+                    "buttons",
+                    "position",
+                    "orientation",
+                    "gripper",
+                ],
+            ),
+            (
+                "ToolWrench",
+                &[
+                    "seq",
+                    "stamp_ns",
+                    "tool_id",
+                    "flags",
+                    "pose_seq",
+                    "pose_stamp_ns",
+                    "force",
+                    "torque",
+                ],
+            ),
+            (
+                "ContactModel",
+                &[
+                    "seq",
+                    "stamp_ns",
+                    "tool_id",
+                    "n_contacts",
+                    "sim_step",
+                    "position",
+                    "orientation",
+                    "wrench",
+                    "stiffness",
+                    "penalty_stiffness",
+                    "contacts",
+                ],
+            ),
+        ];
+        for (name, want) in expect {
+            let text = MSG_TEXTS.iter().find(|(n, _)| *n == name).unwrap().1;
+            assert_eq!(
+                fields(text),
+                want.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
+                "{name}.msg"
+            );
+        }
+        // the array sizes agree with the Rust types
+        let cm = MSG_TEXTS
+            .iter()
+            .find(|(n, _)| *n == "ContactModel")
+            .unwrap()
+            .1;
+        assert!(cm.contains(&format!(
+            "ContactPoint[{}] contacts",
+            crate::shm::MAX_CONTACTS
+        )));
+    }
+}
