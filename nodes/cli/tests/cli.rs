@@ -363,3 +363,30 @@ fn tool_errors_are_clear() {
         &["tool.height"],
     );
 }
+
+#[test]
+fn the_shipped_graph_parses_and_bad_graphs_fail_clearly() {
+    // run the shipped graph for a moment: every node starts and is stopped cleanly
+    let graph = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/graph-local.toml");
+    let out = incise(&["run", graph, "--duration", "1.5", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["exits"].as_array().unwrap().len(), 3);
+    assert!(v["deaths"].as_array().unwrap().is_empty(), "{v}");
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("g.toml");
+    std::fs::write(&bad, "[[node]]\nkind = \"teleporter\"\n").unwrap();
+    fails_with(
+        &["run", bad.to_str().unwrap(), "--duration", "1"],
+        &["teleporter", "devsim, haptic or fem"],
+    );
+    std::fs::write(&bad, "[[node]]\nkind = \"fem\"\nrestrat = true\n").unwrap();
+    fails_with(
+        &["run", bad.to_str().unwrap(), "--duration", "1"],
+        &["g.toml", "restrat"],
+    );
+}
