@@ -326,3 +326,67 @@ fn extrapolation_beats_zero_order_hold_on_a_slow_press() {
         "stated bound: within 3 % RMS of the 1 kHz ground truth"
     );
 }
+
+/// Cut-through: a blade slices a bar; the fem's own contact force drops abruptly when the bar
+/// separates, the haptic output may change by at most the rate limit per ms.
+#[test]
+fn force_stays_continuous_through_a_cut() {
+    use incise_fem::cut::Tissue;
+    use incise_fem::grid::{BranchedGrid, Material, Materials};
+    use incise_fem::tool::{Pose, Tool};
+    use incise_fem::{phantom, Frame, Simulation, SolverParams};
+    use nalgebra::Vector3;
+    let vol = phantom::build("box", [32, 8, 8], [0.0025; 3]).unwrap();
+    let m = Materials::uniform(Material {
+        name: "gel".into(),
+        young_modulus: 1e6,
+        poisson_ratio: 0.3,
+        density: 1000.0,
+    });
+    let grid = BranchedGrid::build(&vol, 1, &m, &mut |_, _| {});
+    let fixed = (0..grid.nodes())
+        .map(|i| grid.node_rest(i).x < 1e-9)
+        .collect();
+    let params = SolverParams {
+        dt: 0.001,
+        gravity: Vector3::zeros(),
+        rayleigh_mass: 2.0,
+        ..Default::default()
+    };
+    let mut fem = Tissue::new(
+        Simulation::new(grid, Frame::identity(), params, fixed),
+        Tool::blade(0.04, 0.03, 0.006, 0.002, 2e7),
+    );
+    fem.compliance_every = 5;
+    let cfg = HapticConfig::default();
+    let mut core = HapticCore::new(cfg);
+    let (mut raw_jump, mut out_jump) = (0.0f64, 0.0f64);
+    let (mut last_raw, mut last_out) = (0.0, 0.0);
+    let mut cut = 0;
+    for i in 1..=1400u64 {
+        let now = i * MS;
+        let z = 0.02 + 0.0151 - 0.05 * i as f64 * 1e-3; // 5 cm/s down through the bar
+        let pose = Pose::at(Vector3::new(0.0501, 0.01, z));
+        fem.step(pose).unwrap();
+        core.offer_model(&fem.model.to_msg(i, now, 0, fem.sim.steps), now);
+        core.offer_pose(&ToolPose {
+            seq: i,
+            stamp_ns: now,
+            position: [0.0501, 0.01, z],
+            ..Default::default()
+        });
+        let out = core.tick(now).force[2];
+        let raw = fem.model.wrench[2];
+        raw_jump = raw_jump.max((raw - last_raw).abs());
+        out_jump = out_jump.max((out - last_out).abs());
+        last_raw = raw;
+        last_out = out;
+        cut = fem.removed_voxels;
+    }
+    eprintln!("cut {cut} voxels; largest change per ms: fem contact force {raw_jump:.3} N, haptic output {out_jump:.3} N");
+    assert!(cut > 0, "the blade cut");
+    assert!(
+        out_jump <= cfg.device.max_force_rate * 1e-3 + 1e-12,
+        "output step {out_jump} N in 1 ms"
+    );
+}
