@@ -10,6 +10,18 @@ use std::fmt::Debug;
 pub type Pub<T> = Publisher<ipc::Service, T, ()>;
 pub type Sub<T> = Subscriber<ipc::Service, T, ()>;
 
+/// A service or port that could not be opened, with what and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BusError(pub String);
+
+impl std::fmt::Display for BusError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for BusError {}
+
 /// One process's connection to the shared-memory services.
 pub struct Bus {
     node: Node<ipc::Service>,
@@ -17,16 +29,17 @@ pub struct Bus {
 
 impl Bus {
     /// `name` shows in iceoryx2's node list. Stale resources of killed nodes are cleaned up here.
-    pub fn new(name: &str) -> Result<Self, String> {
+    pub fn new(name: &str) -> Result<Self, BusError> {
         // iceoryx2 would warn on every start that no config file exists: defaults are intended
         set_log_level(LogLevel::Error);
-        let node_name = NodeName::new(name).map_err(|e| format!("node name `{name}`: {e:?}"))?;
+        let node_name =
+            NodeName::new(name).map_err(|e| BusError(format!("node name `{name}`: {e:?}")))?;
         let node = NodeBuilder::new()
             .name(&node_name)
             // the nodes handle SIGINT/SIGTERM themselves
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(|e| format!("iceoryx2 node `{name}`: {e:?}"))?;
+            .map_err(|e| BusError(format!("iceoryx2 node `{name}`: {e:?}")))?;
         // processes killed with -9 leave their ports behind: remove them before we open ours
         let _ = Node::<ipc::Service>::list(node.config(), |state| {
             if let NodeState::Dead(dead) = state {
@@ -42,9 +55,10 @@ impl Bus {
         service: &str,
     ) -> Result<
         iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
-        String,
+        BusError,
     > {
-        let name = ServiceName::new(service).map_err(|e| format!("service `{service}`: {e:?}"))?;
+        let name = ServiceName::new(service)
+            .map_err(|e| BusError(format!("service `{service}`: {e:?}")))?;
         self.node
             .service_builder(&name)
             .publish_subscribe::<T>()
@@ -53,27 +67,27 @@ impl Bus {
             .history_size(1)
             .subscriber_max_buffer_size(16)
             .open_or_create()
-            .map_err(|e| format!("service `{service}`: {e:?}"))
+            .map_err(|e| BusError(format!("service `{service}`: {e:?}")))
     }
 
     pub fn publisher<T: Debug + ZeroCopySend + 'static>(
         &self,
         service: &str,
-    ) -> Result<Pub<T>, String> {
+    ) -> Result<Pub<T>, BusError> {
         self.service::<T>(service)?
             .publisher_builder()
             .create()
-            .map_err(|e| format!("publisher on `{service}`: {e:?}"))
+            .map_err(|e| BusError(format!("publisher on `{service}`: {e:?}")))
     }
 
     pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
         &self,
         service: &str,
-    ) -> Result<Sub<T>, String> {
+    ) -> Result<Sub<T>, BusError> {
         self.service::<T>(service)?
             .subscriber_builder()
             .create()
-            .map_err(|e| format!("subscriber on `{service}`: {e:?}"))
+            .map_err(|e| BusError(format!("subscriber on `{service}`: {e:?}")))
     }
 }
 

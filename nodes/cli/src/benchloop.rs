@@ -22,13 +22,6 @@ pub struct BenchLoopArgs {
     pub json: bool,
 }
 
-fn percentiles(h: &hdrhistogram::Histogram<u64>, scale: f64) -> serde_json::Value {
-    serde_json::json!({
-        "p50": h.value_at_quantile(0.5) as f64 * scale, "p99": h.value_at_quantile(0.99) as f64 * scale,
-        "p999": h.value_at_quantile(0.999) as f64 * scale, "max": h.max() as f64 * scale, "samples": h.len(),
-    })
-}
-
 pub fn run(a: BenchLoopArgs) -> Result<()> {
     crate::nodes::install_stop_handler();
     let exe = std::env::current_exe()?;
@@ -61,10 +54,8 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     // the load, for the whole benchmark: the fem cutting at full speed (its device on CPU 0) and
     // two CPU hogs
     let total = format!("{}", 2.0 * a.duration + 3.0);
-    let bus = Bus::new("incise-bench-loop").map_err(|e| anyhow!(e))?;
-    let wrench = bus
-        .subscriber::<ToolWrench>(service::TOOL_WRENCH)
-        .map_err(|e| anyhow!(e))?;
+    let bus = Bus::new("incise-bench-loop")?;
+    let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
     let mut fem = spawn(&["fem", "breast", "--free-run", "--duration", &total])?;
     let mut devsim = spawn(&[
         "devsim",
@@ -159,7 +150,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     let hs: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(&summary).map_err(|e| anyhow!("haptic summary: {e}"))?,
     )?;
-    let ct_v = ct.as_ref().map(|h| percentiles(h, 1.0));
+    let ct_v = ct.as_ref().map(|h| crate::stats::percentiles(h, 1.0));
     let ratio = |k: &str| {
         ct_v.as_ref()
             .and_then(|c| Some(hs["wakeup_us"][k].as_f64()? / c[k].as_f64()?.max(1e-9)))
@@ -172,7 +163,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         "loop": { "wakeup_us": hs["wakeup_us"], "missed": hs["missed"], "ticks": hs["ticks"] },
         "cyclictest": { "wakeup_us": ct_v },
         "ratio_to_cyclictest": { "p99": ratio("p99"), "p999": ratio("p999") },
-        "shm": { "pose_to_force_us": percentiles(&shm, 1e-3) },
+        "shm": { "pose_to_force_us": crate::stats::percentiles(&shm, 1e-3) },
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -1,7 +1,7 @@
 //! The node subcommands: `incise devsim`, `incise haptic`, `incise fem`. Each wires iceoryx2 ports
 //! (incise_msgs::bus) to a library (the fem's `Tissue`, the haptic `HapticCore`); nothing else.
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{Context, Result};
 use clap::Args;
 use incise_haptic::rt::{self, RtSetup, Ticker};
 use incise_haptic::{HapticConfig, HapticCore};
@@ -90,7 +90,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
             .unwrap_or(0.01);
         ((lo + hi) * 0.5, hi.z, margin)
     };
-    let bus = Bus::new("incise-devsim").map_err(|e| anyhow!(e))?;
+    let bus = Bus::new("incise-devsim")?;
     for w in rt::apply(&RtSetup {
         fifo_priority: a.fifo,
         cpu: None,
@@ -98,9 +98,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
     }) {
         tracing::warn!("{w}");
     }
-    let publisher = bus
-        .publisher::<ToolPose>(service::TOOL_POSE)
-        .map_err(|e| anyhow!(e))?;
+    let publisher = bus.publisher::<ToolPose>(service::TOOL_POSE)?;
     // a final spin: the device publishes right at its deadline, in phase with the haptic loop
     let mut ticker = Ticker::new((1e9 / a.rate) as u64, 150_000);
     let t0 = monotonic_ns();
@@ -162,16 +160,10 @@ pub struct HapticArgs {
 /// arithmetic, and the sleep — no allocation, lock, logging or other system call.
 pub fn haptic(a: HapticArgs) -> Result<()> {
     install_stop_handler();
-    let bus = Bus::new("incise-haptic").map_err(|e| anyhow!(e))?;
-    let poses = bus
-        .subscriber::<ToolPose>(service::TOOL_POSE)
-        .map_err(|e| anyhow!(e))?;
-    let models = bus
-        .subscriber::<ContactModel>(service::SIM_CONTACT)
-        .map_err(|e| anyhow!(e))?;
-    let wrench = bus
-        .publisher::<ToolWrench>(service::TOOL_WRENCH)
-        .map_err(|e| anyhow!(e))?;
+    let bus = Bus::new("incise-haptic")?;
+    let poses = bus.subscriber::<ToolPose>(service::TOOL_POSE)?;
+    let models = bus.subscriber::<ContactModel>(service::SIM_CONTACT)?;
+    let wrench = bus.publisher::<ToolWrench>(service::TOOL_WRENCH)?;
     for w in rt::apply(&RtSetup {
         fifo_priority: a.fifo,
         cpu: a.cpu,
@@ -239,10 +231,8 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         "ticks": c.ticks, "missed": ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
         "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,
         "models_accepted": c.models_accepted,
-        "pose_to_force_us": { "p50": answer.value_at_quantile(0.5) as f64 / 1e3, "p99": answer.value_at_quantile(0.99) as f64 / 1e3,
-                               "p999": answer.value_at_quantile(0.999) as f64 / 1e3, "max": answer.max() as f64 / 1e3, "samples": answer.len() },
-        "wakeup_us": { "p50": hist.value_at_quantile(0.5) as f64 / 1e3, "p99": hist.value_at_quantile(0.99) as f64 / 1e3,
-                        "p999": hist.value_at_quantile(0.999) as f64 / 1e3, "max": hist.max() as f64 / 1e3 },
+        "pose_to_force_us": crate::stats::percentiles(&answer, 1e-3),
+        "wakeup_us": crate::stats::percentiles(&hist, 1e-3),
     });
     if let Some(p) = &a.summary {
         std::fs::write(p, serde_json::to_string_pretty(&summary)?)
@@ -278,16 +268,10 @@ pub fn fem(a: FemArgs) -> Result<()> {
         scene.solver.dt = dt;
     }
     let mut tissue = scene.tissue(&mut |_, _| {})?;
-    let bus = Bus::new("incise-fem").map_err(|e| anyhow!(e))?;
-    let poses = bus
-        .subscriber::<ToolPose>(service::TOOL_POSE)
-        .map_err(|e| anyhow!(e))?;
-    let contact = bus
-        .publisher::<ContactModel>(service::SIM_CONTACT)
-        .map_err(|e| anyhow!(e))?;
-    let stats = bus
-        .publisher::<SimStats>(service::SIM_STATS)
-        .map_err(|e| anyhow!(e))?;
+    let bus = Bus::new("incise-fem")?;
+    let poses = bus.subscriber::<ToolPose>(service::TOOL_POSE)?;
+    let contact = bus.publisher::<ContactModel>(service::SIM_CONTACT)?;
+    let stats = bus.publisher::<SimStats>(service::SIM_STATS)?;
     let dt_ns = (tissue.sim.params.dt * 1e9) as u64;
     let mut ticker = Ticker::new(dt_ns, 0);
     let done = until(a.duration);

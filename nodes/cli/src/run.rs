@@ -84,13 +84,9 @@ pub fn run(a: RunArgs) -> Result<()> {
             bail!("node kind `{}`: expected devsim, haptic or fem", n.kind);
         }
     }
-    let bus = Bus::new("incise-run").map_err(|e| anyhow!(e))?;
-    let wrench = bus
-        .subscriber::<ToolWrench>(service::TOOL_WRENCH)
-        .map_err(|e| anyhow!(e))?;
-    let stats = bus
-        .subscriber::<SimStats>(service::SIM_STATS)
-        .map_err(|e| anyhow!(e))?;
+    let bus = Bus::new("incise-run")?;
+    let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
+    let stats = bus.subscriber::<SimStats>(service::SIM_STATS)?;
     let mut children: Vec<(NodeSpec, Child)> = Vec::new();
     for n in &graph.node {
         children.push((n.clone(), spawn(n)?));

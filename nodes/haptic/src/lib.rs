@@ -41,7 +41,7 @@ impl Default for HapticConfig {
             device: DeviceProfile::default(),
             blend: 0.005,
             stale_after: 0.025,
-            fade: 0.020,
+            fade: 0.015,
             extrapolation: Extrapolation::Model,
             passivity: true,
             max_damping: 40.0,
