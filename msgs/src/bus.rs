@@ -91,6 +91,72 @@ impl Bus {
     }
 }
 
+/// Surface publisher and subscriber: slices of triangles with a header.
+pub type SurfacePub =
+    Publisher<ipc::Service, [crate::shm::SurfaceTriangle], crate::shm::SurfaceHeader>;
+pub type SurfaceSub =
+    Subscriber<ipc::Service, [crate::shm::SurfaceTriangle], crate::shm::SurfaceHeader>;
+
+impl Bus {
+    fn surface_service(
+        &self,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+            ipc::Service,
+            [crate::shm::SurfaceTriangle],
+            crate::shm::SurfaceHeader,
+        >,
+        BusError,
+    > {
+        let service = crate::shm::service::SIM_SURFACE;
+        let name = ServiceName::new(service)
+            .map_err(|e| BusError(format!("service `{service}`: {e:?}")))?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<[crate::shm::SurfaceTriangle]>()
+            .user_header::<crate::shm::SurfaceHeader>()
+            .max_publishers(2)
+            .max_subscribers(8)
+            .history_size(1)
+            .subscriber_max_buffer_size(2)
+            .open_or_create()
+            .map_err(|e| BusError(format!("service `{service}`: {e:?}")))
+    }
+
+    /// The surface publisher (its shared memory grows as the surface does).
+    pub fn surface_publisher(&self, initial_triangles: usize) -> Result<SurfacePub, BusError> {
+        self.surface_service()?
+            .publisher_builder()
+            .initial_max_slice_len(initial_triangles.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| BusError(format!("surface publisher: {e:?}")))
+    }
+
+    pub fn surface_subscriber(&self) -> Result<SurfaceSub, BusError> {
+        self.surface_service()?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| BusError(format!("surface subscriber: {e:?}")))
+    }
+}
+
+/// Publish a surface: `n` triangles from `tri(i)`.
+pub fn publish_surface(
+    p: &SurfacePub,
+    header: crate::shm::SurfaceHeader,
+    n: usize,
+    tri: impl FnMut(usize) -> crate::shm::SurfaceTriangle,
+) -> bool {
+    match p.loan_slice_uninit(n) {
+        Ok(mut s) => {
+            *s.user_header_mut() = header;
+            s.write_from_fn(tri).send().is_ok()
+        }
+        Err(_) => false,
+    }
+}
+
 /// Send a copy of `value` (fixed-size payloads are small: one memcpy into shared memory).
 pub fn publish<T: Debug + ZeroCopySend + Copy + 'static>(p: &Pub<T>, value: T) -> bool {
     match p.loan_uninit() {

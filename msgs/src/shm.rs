@@ -292,3 +292,25 @@ mod tests {
         assert!(b >= a && a > 0);
     }
 }
+
+/// Header of a surface sample on `incise/sim/surface` (iceoryx2 user header).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("incise::SurfaceHeader")]
+pub struct SurfaceHeader {
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub sim_step: u64,
+    pub triangles: u32,
+    pub _pad: u32,
+}
+
+/// One triangle of the deformed surface, world frame, m (a triangle list, as RViz's
+/// TRIANGLE_LIST and most viewers take it), with the label of its tissue.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("incise::SurfaceTriangle")]
+pub struct SurfaceTriangle {
+    pub vertices: [[f32; 3]; 3],
+    pub label: u32,
+}

@@ -5,8 +5,11 @@ use anyhow::{Context, Result};
 use clap::Args;
 use incise_haptic::rt::{self, RtSetup, Ticker};
 use incise_haptic::{HapticConfig, HapticCore};
-use incise_msgs::bus::{latest, publish, Bus};
-use incise_msgs::shm::{monotonic_ns, service, ContactModel, SimStats, ToolPose, ToolWrench};
+use incise_msgs::bus::{latest, publish, publish_surface, Bus};
+use incise_msgs::shm::{
+    monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
+    ToolWrench,
+};
 use nalgebra::Vector3;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -253,6 +256,9 @@ pub struct FemArgs {
     /// Step as fast as possible instead of in real time (load for benchmarks).
     #[arg(long)]
     pub free_run: bool,
+    /// Publish the deformed surface (`incise/sim/surface`) at this rate, Hz (0: never).
+    #[arg(long, default_value_t = 30.0)]
+    pub surface_hz: f64,
 }
 
 /// `incise fem`: the simulation, paced to real time (a step every dt), reading the newest pose and
@@ -272,6 +278,14 @@ pub fn fem(a: FemArgs) -> Result<()> {
     let poses = bus.subscriber::<ToolPose>(service::TOOL_POSE)?;
     let contact = bus.publisher::<ContactModel>(service::SIM_CONTACT)?;
     let stats = bus.publisher::<SimStats>(service::SIM_STATS)?;
+    let surface = bus.surface_publisher(tissue.surface.triangle_count())?;
+    let surface_every_ns = if a.surface_hz > 0.0 {
+        (1e9 / a.surface_hz) as u64
+    } else {
+        u64::MAX
+    };
+    let mut last_surface = 0u64;
+    let mut tris: Vec<[u32; 3]> = Vec::new();
     let dt_ns = (tissue.sim.params.dt * 1e9) as u64;
     let mut ticker = Ticker::new(dt_ns, 0);
     let done = until(a.duration);
@@ -305,6 +319,32 @@ pub fn fem(a: FemArgs) -> Result<()> {
             &contact,
             tissue.model.to_msg(seq, now, tool_id, tissue.sim.steps),
         );
+        // the deformed surface for viewers, at their rate, not the step's
+        if now.saturating_sub(last_surface) >= surface_every_ns {
+            last_surface = now;
+            let s = &tissue.surface;
+            tris.clear();
+            tris.extend(s.triangles().copied());
+            let labels = &scene.volume.labels;
+            let header = SurfaceHeader {
+                seq,
+                stamp_ns: now,
+                sim_step: tissue.sim.steps,
+                triangles: tris.len() as u32,
+                _pad: 0,
+            };
+            publish_surface(&surface, header, tris.len(), |i| {
+                let t = tris[i];
+                let p = |k: usize| {
+                    let v = s.positions[t[k] as usize];
+                    [v.x as f32, v.y as f32, v.z as f32]
+                };
+                SurfaceTriangle {
+                    vertices: [p(0), p(1), p(2)],
+                    label: labels[s.vertices[t[0] as usize].voxel as usize],
+                }
+            });
+        }
         publish(
             &stats,
             SimStats {

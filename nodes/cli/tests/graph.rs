@@ -77,6 +77,32 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
     };
     eprintln!("in contact: |F| = {:.3} N", norm(&w));
 
+    // the deformed surface reaches viewers over shared memory (a triangle list, ~30 Hz)
+    let surface = bus.surface_subscriber().unwrap();
+    let start = Instant::now();
+    let mut got = None;
+    while got.is_none() && start.elapsed() < Duration::from_secs(2) {
+        std::thread::sleep(Duration::from_millis(5));
+        while let Ok(Some(sample)) = surface.receive() {
+            got = Some((*sample.user_header(), sample.payload().to_vec()));
+        }
+    }
+    let (header, tris) = got.expect("a surface sample");
+    assert_eq!(header.triangles as usize, tris.len());
+    let expect = incise_fem::surface::Surface::extract(
+        &incise_fem::Scene::load("sphere")
+            .unwrap()
+            .build_grid(&mut |_, _| {}),
+    )
+    .triangle_count();
+    assert_eq!(tris.len(), expect, "the whole sphere surface");
+    assert!(tris.iter().all(|t| t
+        .vertices
+        .iter()
+        .flatten()
+        .all(|c| c.is_finite() && c.abs() < 1.0)
+        && t.label == 1));
+
     // kill -9 the fem mid-contact: the haptic loop must fade the force to zero within 50 ms
     fem.kill().unwrap();
     let t_kill = monotonic_ns();
