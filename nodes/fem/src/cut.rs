@@ -315,13 +315,14 @@ impl Tissue {
             });
         }
         model.stiffness = model.penalty_stiffness;
-        let keep = std::mem::replace(&mut self.model, model);
-        // keep the last compliant stiffness between refreshes
+        let previous = std::mem::replace(&mut self.model, model);
+        // between refreshes the last compliant stiffness stands (a refresh due this step replaces
+        // it after the FEM step); a contact that has just begun has the penalty stiffness until then
         if self.compliance_every > 1
             && !self.model.contacts.is_empty()
-            && !self.sim.steps.is_multiple_of(self.compliance_every)
+            && !previous.contacts.is_empty()
         {
-            self.model.stiffness = keep.stiffness;
+            self.model.stiffness = previous.stiffness;
         }
     }
 

@@ -271,3 +271,30 @@ fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
         t.sim.grid.elements.len()
     );
 }
+
+#[test]
+fn between_compliance_refreshes_the_last_compliant_stiffness_stands() {
+    let sim = block([12, 12, 6], 0.004, 1, 5e3, 0.0, |p| p.z < 1e-9);
+    let mut t = Tissue::new(sim, Tool::sphere(0.01, 0.0, 1e7));
+    t.compliance_every = 5;
+    let pose = Pose::at(Vector3::new(0.024, 0.024, 0.024 + 0.0085));
+    let mut refreshed = false;
+    for i in 1..=40u64 {
+        t.step(pose).unwrap();
+        if t.model.contacts.is_empty() {
+            continue;
+        }
+        let k = t.model.stiffness[(2, 2)];
+        let kp = t.model.penalty_stiffness[(2, 2)];
+        if t.sim.steps % 5 == 0 {
+            refreshed = true;
+        }
+        if refreshed {
+            assert!(
+                k < 0.9 * kp,
+                "step {i}: the published stiffness fell back to the penalty springs ({k} vs {kp})"
+            );
+        }
+    }
+    assert!(refreshed);
+}
