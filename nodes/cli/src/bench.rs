@@ -189,38 +189,27 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
     let t = series.timings();
     let step = t["step"];
     let share = |k: &[&str]| 100.0 * k.iter().map(|k| t[*k].mean_ms).sum::<f64>() / step.mean_ms;
-    let paper_split = vec![
-        PhaseShare {
-            phase: "PDE / FEM / integration".into(),
-            ours_percent: share(&["fem"]),
-            paper_percent: Some(60.0),
-        },
-        PhaseShare {
-            phase: "collision (+ embedding)".into(),
-            ours_percent: share(&["collision", "embed"]),
-            paper_percent: Some(15.0),
-        },
-        PhaseShare {
-            phase: "propagation".into(),
-            ours_percent: share(&["propagation"]),
-            paper_percent: Some(2.0),
-        },
-        PhaseShare {
-            phase: "branched grid update".into(),
-            ours_percent: share(&["grid_update"]),
-            paper_percent: Some(10.0),
-        },
-        PhaseShare {
-            phase: "remeshing".into(),
-            ours_percent: share(&["remesh"]),
-            paper_percent: Some(2.0),
-        },
-        PhaseShare {
-            phase: "contact model (6×6)".into(),
-            ours_percent: share(&["contact_model"]),
-            paper_percent: None,
-        },
+    // ours beside the paper's §4.1 split (the paper reports no contact model)
+    let rows: [(&str, &[&str], Option<f64>); 6] = [
+        ("PDE / FEM / integration", &["fem"], Some(60.0)),
+        (
+            "collision (+ embedding)",
+            &["collision", "embed"],
+            Some(15.0),
+        ),
+        ("propagation", &["propagation"], Some(2.0)),
+        ("branched grid update", &["grid_update"], Some(10.0)),
+        ("remeshing", &["remesh"], Some(2.0)),
+        ("contact model (6×6)", &["contact_model"], None),
     ];
+    let paper_split = rows
+        .iter()
+        .map(|(phase, keys, paper)| PhaseShare {
+            phase: phase.to_string(),
+            ours_percent: share(keys),
+            paper_percent: *paper,
+        })
+        .collect();
     let phases = [
         "embed",
         "collision",

@@ -361,6 +361,11 @@ impl BranchedGrid {
         roots.len()
     }
 
+    /// Fine voxels still present (cutting removes them).
+    pub fn occupied_voxels(&self) -> usize {
+        self.voxel_element.iter().filter(|&&e| e != NONE).count()
+    }
+
     /// Total mass from the condensed mass matrices, kg.
     pub fn mass(&self) -> f64 {
         self.elements.iter().map(|e| e.matrices.total_mass()).sum()

@@ -196,13 +196,7 @@ fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
     let mut t = Tissue::new(sim, Tool::sphere(0.006, 0.004, 1e7));
     t.compliance_every = 3;
     let vv = 0.004f64.powi(3);
-    let initial_voxels = t
-        .sim
-        .grid
-        .voxel_element
-        .iter()
-        .filter(|&&e| e != incise_fem::grid::NONE)
-        .count();
+    let initial_voxels = t.sim.grid.occupied_voxels();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let mut pos = Vector3::new(0.024, 0.024, 0.06);
     let mut max_ke: f64 = 0.0;
@@ -242,13 +236,7 @@ fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
         }
     }
     t.surface.check_closed_manifold().unwrap();
-    let remaining = t
-        .sim
-        .grid
-        .voxel_element
-        .iter()
-        .filter(|&&e| e != incise_fem::grid::NONE)
-        .count();
+    let remaining = t.sim.grid.occupied_voxels();
     assert_eq!(
         initial_voxels - remaining,
         t.removed_voxels,
@@ -286,7 +274,7 @@ fn between_compliance_refreshes_the_last_compliant_stiffness_stands() {
         }
         let k = t.model.stiffness[(2, 2)];
         let kp = t.model.penalty_stiffness[(2, 2)];
-        if t.sim.steps % 5 == 0 {
+        if t.sim.steps.is_multiple_of(5) {
             refreshed = true;
         }
         if refreshed {
