@@ -25,11 +25,31 @@ impl std::error::Error for BusError {}
 /// One process's connection to the shared-memory services.
 pub struct Bus {
     node: Node<ipc::Service>,
+    domain: String,
 }
 
+/// The environment variable that separates graphs on one host (like `ROS_DOMAIN_ID`): nodes see
+/// only services of their own domain. Unset or empty: the default domain.
+pub const DOMAIN_VAR: &str = "INCISE_DOMAIN";
+
 impl Bus {
-    /// `name` shows in iceoryx2's node list. Stale resources of killed nodes are cleaned up here.
+    /// `name` shows in iceoryx2's node list; the domain comes from `INCISE_DOMAIN`. Stale
+    /// resources of killed nodes are cleaned up here.
     pub fn new(name: &str) -> Result<Self, BusError> {
+        let domain = std::env::var(DOMAIN_VAR).unwrap_or_default();
+        Self::in_domain(name, &domain)
+    }
+
+    /// A bus in the named domain (letters, digits, `-` and `_`; empty: the default domain).
+    pub fn in_domain(name: &str, domain: &str) -> Result<Self, BusError> {
+        if !domain
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(BusError(format!(
+                "{DOMAIN_VAR}=`{domain}`: expected letters, digits, `-` or `_`"
+            )));
+        }
         // iceoryx2 would warn on every start that no config file exists: defaults are intended
         set_log_level(LogLevel::Error);
         let node_name =
@@ -47,7 +67,19 @@ impl Bus {
             }
             CallbackProgression::Continue
         });
-        Ok(Self { node })
+        Ok(Self {
+            node,
+            domain: domain.to_string(),
+        })
+    }
+
+    /// The iceoryx2 service name of `service` in this bus's domain.
+    pub fn service_name(&self, service: &str) -> String {
+        if self.domain.is_empty() {
+            service.to_string()
+        } else {
+            format!("{}/{service}", self.domain)
+        }
     }
 
     fn service<T: Debug + ZeroCopySend + 'static>(
@@ -57,8 +89,9 @@ impl Bus {
         iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
         BusError,
     > {
-        let name = ServiceName::new(service)
-            .map_err(|e| BusError(format!("service `{service}`: {e:?}")))?;
+        let full = self.service_name(service);
+        let name =
+            ServiceName::new(&full).map_err(|e| BusError(format!("service `{full}`: {e:?}")))?;
         self.node
             .service_builder(&name)
             .publish_subscribe::<T>()
@@ -108,7 +141,7 @@ impl Bus {
         >,
         BusError,
     > {
-        let service = crate::shm::service::SIM_SURFACE;
+        let service = &self.service_name(crate::shm::service::SIM_SURFACE);
         let name = ServiceName::new(service)
             .map_err(|e| BusError(format!("service `{service}`: {e:?}")))?;
         self.node
@@ -168,8 +201,20 @@ pub fn publish<T: Debug + ZeroCopySend + Copy + 'static>(p: &Pub<T>, value: T) -
 /// Drain the subscriber and return the newest sample, without blocking.
 pub fn latest<T: Debug + ZeroCopySend + Copy + 'static>(s: &Sub<T>) -> Option<T> {
     let mut newest = None;
-    while let Ok(Some(sample)) = s.receive() {
-        newest = Some(*sample.payload());
-    }
+    drain(s, |v| newest = Some(v));
     newest
+}
+
+/// Hand every waiting sample, oldest first, to `each` (recorders; the subscriber buffer holds
+/// 16, so drain more often than every 16 publisher periods to lose none). Returns the count.
+pub fn drain<T: Debug + ZeroCopySend + Copy + 'static>(
+    s: &Sub<T>,
+    mut each: impl FnMut(T),
+) -> usize {
+    let mut n = 0;
+    while let Ok(Some(sample)) = s.receive() {
+        each(*sample.payload());
+        n += 1;
+    }
+    n
 }

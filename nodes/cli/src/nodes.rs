@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use incise_haptic::rt::{self, RtSetup, Ticker};
 use incise_haptic::{HapticConfig, HapticCore};
-use incise_msgs::bus::{latest, publish, publish_surface, Bus};
+use incise_msgs::bus::{drain, latest, publish, publish_surface, Bus};
 use incise_msgs::shm::{
     monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
     ToolWrench,
@@ -157,6 +157,22 @@ pub struct HapticArgs {
     /// is still answered within its period).
     #[arg(long, default_value_t = 900)]
     pub pose_window_us: u64,
+    /// Between contact models: `model` evaluates the newest model at the current pose (with the
+    /// tissue's compliance); `hold` keeps its force (zero-order hold, the baseline).
+    #[arg(long, value_enum, default_value = "model")]
+    pub extrapolation: ExtrapolationArg,
+    /// The watchdog: a model older than this (ms) is stale and its force fades out over
+    /// `--fade-ms`. Keep it above the fem's step period (25 ms at 40 Hz).
+    #[arg(long, default_value_t = 35.0)]
+    pub stale_ms: f64,
+    #[arg(long, default_value_t = 10.0)]
+    pub fade_ms: f64,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum ExtrapolationArg {
+    Model,
+    Hold,
 }
 
 /// `incise haptic`: the 1 kHz loop. Inside the loop: shared-memory reads and writes, the core's
@@ -174,7 +190,21 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     }) {
         tracing::warn!("{w}");
     }
-    let mut cfg = HapticConfig::default();
+    anyhow::ensure!(
+        a.stale_ms.is_finite() && a.stale_ms > 0.0 && a.fade_ms.is_finite() && a.fade_ms >= 0.0,
+        "--stale-ms {} / --fade-ms {}: expected a positive stale limit and a fade ≥ 0",
+        a.stale_ms,
+        a.fade_ms
+    );
+    let mut cfg = HapticConfig {
+        stale_after: a.stale_ms * 1e-3,
+        fade: a.fade_ms * 1e-3,
+        extrapolation: match a.extrapolation {
+            ExtrapolationArg::Model => incise_haptic::Extrapolation::Model,
+            ExtrapolationArg::Hold => incise_haptic::Extrapolation::Hold,
+        },
+        ..HapticConfig::default()
+    };
     cfg.device.max_force = a.max_force;
     let mut core = HapticCore::new(cfg);
     let mut hist = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
@@ -189,19 +219,27 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     while !done() {
         let (woke, late) = ticker.wait();
         // the pose of this period: poll (spin) for it, then answer at once — but only while a
-        // device is streaming (a pose in the last 10 ms), so an absent device costs no CPU
-        let mut pose = latest(&poses);
+        // device is streaming (a pose in the last 10 ms), so an absent device costs no CPU.
+        // Every waiting sample is offered (in order), so each bad one is seen and counted and a
+        // bad newest pose does not hide a good one before it.
+        let mut pose = None;
+        drain(&poses, |p| {
+            core.offer_pose(&p);
+            pose = Some(p);
+        });
         let streaming = woke.saturating_sub(last_pose_ns) < 10_000_000;
         while pose.is_none() && streaming && monotonic_ns() < woke + window {
             std::hint::spin_loop();
-            pose = latest(&poses);
+            drain(&poses, |p| {
+                core.offer_pose(&p);
+                pose = Some(p);
+            });
         }
         let now = monotonic_ns();
-        if let Some(m) = latest(&models) {
+        drain(&models, |m| {
             core.offer_model(&m, now);
-        }
-        if let Some(p) = pose {
-            core.offer_pose(&p);
+        });
+        if pose.is_some() {
             last_pose_ns = now;
         }
         let w = core.tick(now);

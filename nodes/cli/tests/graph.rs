@@ -2,60 +2,28 @@
 //! fades out within 50 ms; restart it and contact resumes with no manual clean-up; bad poses from
 //! another process are rejected while the output stays finite and within the device limit.
 
-use incise_msgs::bus::{latest, publish, Bus};
+mod common;
+
+use common::{norm, wait_for_contact, Nodes};
+use incise_msgs::bus::{latest, publish};
 use incise_msgs::shm::{monotonic_ns, service, ContactModel, ToolPose, ToolWrench};
-use std::process::{Child, Command};
 use std::time::{Duration, Instant};
-
-fn node(args: &[&str]) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args(args)
-        .spawn()
-        .expect("spawn node")
-}
-
-fn norm(w: &ToolWrench) -> f64 {
-    (w.force[0].powi(2) + w.force[1].powi(2) + w.force[2].powi(2)).sqrt()
-}
-
-/// Wait until the force stays above `f` for 100 ms; the newest wrench.
-fn wait_for_contact(
-    sub: &incise_msgs::bus::Sub<ToolWrench>,
-    f: f64,
-    within: Duration,
-) -> Option<ToolWrench> {
-    let start = Instant::now();
-    let mut since = None;
-    while start.elapsed() < within {
-        std::thread::sleep(Duration::from_millis(1));
-        if let Some(w) = latest(sub) {
-            if norm(&w) > f {
-                let s = *since.get_or_insert(Instant::now());
-                if s.elapsed() > Duration::from_millis(100) {
-                    return Some(w);
-                }
-            } else {
-                since = None;
-            }
-        }
-    }
-    None
-}
 
 #[test]
 fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
     let dir = tempfile::tempdir().unwrap();
     let summary = dir.path().join("haptic.json");
-    let bus = Bus::new("incise-test-graph").unwrap();
+    let mut nodes = Nodes::new("graph");
+    let bus = nodes.bus();
     let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH).unwrap();
-    let mut haptic = node(&[
+    let haptic = nodes.spawn(&[
         "haptic",
         "--duration",
         "20",
         "--summary",
         summary.to_str().unwrap(),
     ]);
-    let mut devsim = node(&[
+    nodes.spawn(&[
         "devsim",
         "--scene",
         "sphere",
@@ -64,18 +32,10 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         "--depth",
         "0.008",
     ]);
-    let mut fem = node(&["fem", "sphere", "--duration", "20"]);
-    let cleanup = |children: &mut [&mut Child]| {
-        for c in children {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    };
-    let Some(w) = wait_for_contact(&wrench, 0.05, Duration::from_secs(8)) else {
-        cleanup(&mut [&mut haptic, &mut devsim, &mut fem]);
-        panic!("no contact force within 8 s");
-    };
-    eprintln!("in contact: |F| = {:.3} N", norm(&w));
+    let fem = nodes.spawn(&["fem", "sphere", "--duration", "20"]);
+    let w = wait_for_contact(&wrench, 0.05, Duration::from_secs(8))
+        .expect("a contact force within 8 s");
+    eprintln!("in contact: |F| = {:.3} N", norm(&w.force));
 
     // the deformed surface reaches viewers over shared memory (a triangle list, ~30 Hz)
     let surface = bus.surface_subscriber().unwrap();
@@ -104,24 +64,21 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         && t.label == 1));
 
     // kill -9 the fem mid-contact: the haptic loop must fade the force to zero within 50 ms
-    fem.kill().unwrap();
+    nodes.children[fem].kill().unwrap();
     let t_kill = monotonic_ns();
-    fem.wait().unwrap();
+    nodes.children[fem].wait().unwrap();
     let mut faded_after = None;
     let start = Instant::now();
     while start.elapsed() < Duration::from_millis(500) {
         std::thread::sleep(Duration::from_micros(500));
         if let Some(w) = latest(&wrench) {
-            if norm(&w) == 0.0 && w.stamp_ns > t_kill {
+            if norm(&w.force) == 0.0 && w.stamp_ns > t_kill {
                 faded_after = Some((w.stamp_ns - t_kill) as f64 * 1e-6);
                 break;
             }
         }
     }
-    let Some(ms) = faded_after else {
-        cleanup(&mut [&mut haptic, &mut devsim]);
-        panic!("the force did not reach zero within 500 ms of kill -9");
-    };
+    let ms = faded_after.expect("the force reaches zero within 500 ms of kill -9");
     eprintln!("force zero {ms:.1} ms after kill -9");
 
     // bad poses from another process, while the fem is down
@@ -163,7 +120,7 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
     std::thread::sleep(Duration::from_millis(5));
 
     // restart: the new fem opens the same services (stale resources of the killed one are cleaned)
-    let mut fem2 = node(&["fem", "sphere", "--duration", "20"]);
+    nodes.spawn(&["fem", "sphere", "--duration", "20"]);
     let t_restart = Instant::now();
     let resumed = wait_for_contact(&wrench, 0.05, Duration::from_secs(8));
     eprintln!(
@@ -175,13 +132,12 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         std::thread::sleep(Duration::from_millis(1));
         if let Some(w) = latest(&wrench) {
             assert!(w.force.iter().all(|c| c.is_finite()));
-            worst = worst.max(norm(&w));
+            worst = worst.max(norm(&w.force));
         }
     }
-    // SAFETY: SIGTERM to our own child, so it writes its summary
-    unsafe { libc::kill(haptic.id() as i32, libc::SIGTERM) };
-    let _ = haptic.wait();
-    cleanup(&mut [&mut devsim, &mut fem2]);
+    // SIGTERM, so that the haptic node writes its summary
+    nodes.terminate(haptic);
+    nodes.stop();
     assert!(ms <= 50.0, "faded to zero after {ms:.1} ms (> 50 ms)");
     assert!(resumed.is_some(), "contact resumed after the fem restarted");
     assert!(worst <= 3.3 + 1e-9, "within the device limit ({worst} N)");

@@ -184,7 +184,15 @@ impl Tissue {
         self.collide();
         st.contacts = self.model.contacts.len();
         let t2 = Instant::now();
+        let x_before = if self.model.contacts.is_empty() {
+            Vec::new()
+        } else {
+            self.sim.x.clone()
+        };
         st.fem_stats = self.sim.step()?;
+        if !x_before.is_empty() {
+            self.settle_contacts(&x_before);
+        }
         let t3 = Instant::now();
         // the contact model belongs to this step's contacts and grid: before the cut renumbers it
         if self.compliance_every > 0
@@ -324,6 +332,31 @@ impl Tissue {
         {
             self.model.stiffness = previous.stiffness;
         }
+    }
+
+    /// The contacts as the implicit step left them: the springs were linearised at the surface
+    /// before the step, and the tissue has since given way by Δp at each contact point, so the
+    /// force the step applied is k·(d − n·Δp), not k·d. Publishing the pre-step force would
+    /// overstate it by about k·v·dt on a moving tool — at 40 Hz, a visible fraction of the press.
+    fn settle_contacts(&mut self, x_before: &[Vector3<f64>]) {
+        let sim = &self.sim;
+        let mut wrench = Vector6::zeros();
+        for (c, sp) in self.model.contacts.iter_mut().zip(&sim.springs) {
+            let nodes = sim.grid.elements[sp.element as usize].nodes;
+            let mut dp = Vector3::zeros();
+            for a in 0..8 {
+                let n = nodes[a] as usize;
+                dp += (sim.x[n] - x_before[n]) * sp.weights[a];
+            }
+            let dp = sim.frame.vector_to_world(&dp);
+            c.point += dp;
+            c.depth = (c.depth - c.normal.dot(&dp)).max(0.0);
+            let f = c.normal * (c.stiffness * c.depth); // on the tissue
+            let r = c.point - self.pose.position;
+            let t = r.cross(&(-f));
+            wrench += Vector6::new(-f.x, -f.y, -f.z, t.x, t.y, t.z);
+        }
+        self.model.wrench = wrench;
     }
 
     /// The 6×6 stiffness felt through the tissue (Woodbury form of springs in series with the

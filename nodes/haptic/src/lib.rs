@@ -40,8 +40,10 @@ impl Default for HapticConfig {
         Self {
             device: DeviceProfile::default(),
             blend: 0.005,
-            stale_after: 0.025,
-            fade: 0.015,
+            // 10 ms above a 40 Hz fem's 25 ms period (a late step is not a dead fem); with the fade,
+            // zero ≤ 45 ms after the last model. 3.3 N over 10 ms stays inside the rate limit.
+            stale_after: 0.035,
+            fade: 0.010,
             extrapolation: Extrapolation::Model,
             passivity: true,
             max_damping: 40.0,

@@ -1,0 +1,152 @@
+//! Helpers shared by the multi-process tests: spawning nodes of the one `incise` binary, and
+//! recording what they publish over real shared memory.
+#![allow(dead_code)] // each test binary uses its own subset
+
+use incise_msgs::bus::{drain, latest, Bus, Sub};
+use incise_msgs::shm::{service, ContactModel, SimStats, ToolPose, ToolWrench};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+/// Nodes of one test graph, in their own bus domain (tests of one binary run in parallel), killed
+/// when dropped so that a failing assertion leaves no node running.
+pub struct Nodes {
+    pub domain: String,
+    pub children: Vec<Child>,
+}
+
+impl Nodes {
+    pub fn new(domain: &str) -> Self {
+        Self {
+            domain: format!("{domain}-{}", std::process::id()),
+            children: Vec::new(),
+        }
+    }
+
+    /// This test's own connection to the graph's domain.
+    pub fn bus(&self) -> Bus {
+        Bus::in_domain(&format!("incise-test-{}", self.domain), &self.domain).unwrap()
+    }
+
+    /// Start `incise <args>`; its index in `children`.
+    pub fn spawn(&mut self, args: &[&str]) -> usize {
+        self.children.push(
+            Command::new(env!("CARGO_BIN_EXE_incise"))
+                .args(args)
+                .env(incise_msgs::bus::DOMAIN_VAR, &self.domain)
+                .spawn()
+                .expect("spawn node"),
+        );
+        self.children.len() - 1
+    }
+
+    /// SIGTERM one node (it ends its loop and writes its summary) and wait for it.
+    pub fn terminate(&mut self, i: usize) {
+        // SAFETY: a signal to our own child
+        unsafe { libc::kill(self.children[i].id() as i32, libc::SIGTERM) };
+        let _ = self.children[i].wait();
+    }
+
+    /// SIGTERM every node, then wait for them all.
+    pub fn stop(&mut self) {
+        for c in &mut self.children {
+            // SAFETY: a signal to our own child
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        }
+        for c in &mut self.children {
+            let _ = c.wait();
+        }
+        self.children.clear();
+    }
+}
+
+impl Drop for Nodes {
+    fn drop(&mut self) {
+        for c in &mut self.children {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+pub fn norm(f: &[f64; 3]) -> f64 {
+    (f[0].powi(2) + f[1].powi(2) + f[2].powi(2)).sqrt()
+}
+
+/// Wait until the force stays above `f` for 100 ms; the newest wrench.
+pub fn wait_for_contact(sub: &Sub<ToolWrench>, f: f64, within: Duration) -> Option<ToolWrench> {
+    let start = Instant::now();
+    let mut since = None;
+    while start.elapsed() < within {
+        std::thread::sleep(Duration::from_millis(1));
+        if let Some(w) = latest(sub) {
+            if norm(&w.force) > f {
+                let s = *since.get_or_insert(Instant::now());
+                if s.elapsed() > Duration::from_millis(100) {
+                    return Some(w);
+                }
+            } else {
+                since = None;
+            }
+        }
+    }
+    None
+}
+
+/// Every pose, wrench, contact model and step stat the graph publishes, as received.
+pub struct Recorder {
+    poses: Sub<ToolPose>,
+    wrenches: Sub<ToolWrench>,
+    models: Sub<ContactModel>,
+    stats: Sub<SimStats>,
+    pub pose: Vec<ToolPose>,
+    pub wrench: Vec<ToolWrench>,
+    pub model: Vec<ContactModel>,
+    pub stat: Vec<SimStats>,
+}
+
+impl Recorder {
+    pub fn new(bus: &Bus) -> Self {
+        Self {
+            poses: bus.subscriber(service::TOOL_POSE).unwrap(),
+            wrenches: bus.subscriber(service::TOOL_WRENCH).unwrap(),
+            models: bus.subscriber(service::SIM_CONTACT).unwrap(),
+            stats: bus.subscriber(service::SIM_STATS).unwrap(),
+            pose: Vec::new(),
+            wrench: Vec::new(),
+            model: Vec::new(),
+            stat: Vec::new(),
+        }
+    }
+
+    /// Record for `d`, draining every millisecond (the buffers hold 16 samples).
+    pub fn record(&mut self, d: Duration) {
+        let start = Instant::now();
+        while start.elapsed() < d {
+            std::thread::sleep(Duration::from_millis(1));
+            self.poll();
+        }
+    }
+
+    pub fn poll(&mut self) {
+        drain(&self.poses, |p| self.pose.push(p));
+        drain(&self.wrenches, |w| self.wrench.push(w));
+        drain(&self.models, |m| self.model.push(m));
+        drain(&self.stats, |s| self.stat.push(s));
+    }
+
+    /// Wrenches lost between the first and the last recorded (by their sequence numbers).
+    pub fn lost_wrenches(&self) -> u64 {
+        match (self.wrench.first(), self.wrench.last()) {
+            (Some(a), Some(b)) => (b.seq - a.seq + 1).saturating_sub(self.wrench.len() as u64),
+            _ => 0,
+        }
+    }
+
+    /// The position of the pose with this sequence number, if it was recorded.
+    pub fn pose_position(&self, seq: u64) -> Option<[f64; 3]> {
+        self.pose
+            .binary_search_by_key(&seq, |p| p.seq)
+            .ok()
+            .map(|i| self.pose[i].position)
+    }
+}
