@@ -198,6 +198,17 @@ pub fn publish<T: Debug + ZeroCopySend + Copy + 'static>(p: &Pub<T>, value: T) -
     }
 }
 
+/// Touch a publisher's shared memory without sending (loan a sample and give it back), so that
+/// the next real send finds it in cache.
+pub fn warm_publisher<T: Debug + ZeroCopySend + 'static>(p: &Pub<T>) {
+    drop(p.loan_uninit());
+}
+
+/// Touch a subscriber's queue without taking anything from it.
+pub fn warm_subscriber<T: Debug + ZeroCopySend + 'static>(s: &Sub<T>) {
+    let _ = s.has_samples();
+}
+
 /// Drain the subscriber and return the newest sample, without blocking.
 pub fn latest<T: Debug + ZeroCopySend + Copy + 'static>(s: &Sub<T>) -> Option<T> {
     let mut newest = None;

@@ -4,8 +4,8 @@
 
 use anyhow::{anyhow, Result};
 use clap::Args;
-use incise_msgs::bus::{latest, Bus};
-use incise_msgs::shm::{monotonic_ns, service, ToolWrench};
+use incise_msgs::bus::{drain, Bus};
+use incise_msgs::shm::{service, ToolWrench};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -18,6 +18,12 @@ pub struct BenchLoopArgs {
     /// run at normal priority and the report says so).
     #[arg(long, default_value_t = 80)]
     pub priority: i32,
+    /// The loop's final spin before each deadline, µs (`incise haptic --spin-us`).
+    #[arg(long, default_value_t = 400)]
+    pub spin_us: u64,
+    /// Turns each of cyclictest and the loop take (interleaved), splitting `duration`.
+    #[arg(long, default_value_t = 10)]
+    pub rounds: u32,
     #[arg(long)]
     pub json: bool,
 }
@@ -29,6 +35,8 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     let dir = tempfile_dir()?;
     let summary = dir.join("haptic.json");
     let path = dir.join("cut.csv");
+    // how long the load runs: it is stopped at the end, this only bounds it should we die
+    let load_s = 2.0 * a.duration + 2.0 * a.rounds as f64 + 30.0;
     // the breast scene's scripted cut as a device path
     {
         let scene = incise_fem::Scene::load("breast")?;
@@ -36,7 +44,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         let (lo, hi) = crate::tissue::body_bounds(&t);
         let margin = t.tool.as_ref().map(|t| t.repulsion.bound()).unwrap_or(0.01);
         let mut text = String::from("# incise bench loop: scripted cut\n");
-        for i in 0..=((a.duration + 2.0) * 100.0) as usize {
+        for i in 0..=(load_s * 100.0) as usize {
             let tt = i as f64 * 0.01;
             let p = crate::tissue::scripted_cut(lo, hi, margin, tt).position;
             text.push_str(&format!("{tt}, {}, {}, {}\n", p.x, p.y, p.z));
@@ -50,10 +58,9 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
             .spawn()?)
     };
     let prio = a.priority.to_string();
-    let phase = format!("{}", a.duration);
     // the load, for the whole benchmark: the fem cutting at full speed (its device on CPU 0) and
     // two CPU hogs
-    let total = format!("{}", 2.0 * a.duration + 3.0);
+    let total = format!("{load_s}");
     let bus = Bus::new("incise-bench-loop")?;
     let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
     let mut fem = spawn(&["fem", "breast", "--free-run", "--duration", &total])?;
@@ -84,60 +91,78 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         })
         .collect();
     std::thread::sleep(std::time::Duration::from_secs(1));
-    // phase 1: the machine's floor — cyclictest at the priority, period and CPU of the loop
-    let ct = match Command::new("cyclictest")
-        .args([
-            "-t1",
-            "-p",
-            &prio,
-            "-i",
-            "1000",
-            "-a",
-            "1",
-            "-m",
-            "-q",
-            "-D",
-            &format!("{}", a.duration as u64),
-            "-h",
-            "20000",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-    {
-        Ok(child) => Some(parse_cyclictest_histogram(&String::from_utf8_lossy(
-            &child.wait_with_output()?.stdout,
-        ))),
-        Err(e) => {
-            eprintln!("cyclictest not available ({e}): install Debian's rt-tests for the baseline");
-            None
-        }
-    };
-    // phase 2: the haptic loop, same priority, period and CPU, same load
-    let mut haptic = spawn(&[
-        "haptic",
-        "--fifo",
-        &prio,
-        "--cpu",
-        "1",
-        "--duration",
-        &phase,
-        "--summary",
-        summary.to_str().unwrap(),
-    ])?;
+    // cyclictest and the loop take turns, `rounds` times each, at the same priority, period and
+    // CPU under the same load: slow drifts of a shared or virtual machine hit both alike
+    let rounds = a.rounds.max(1);
+    let turn = a.duration / rounds as f64;
+    let mut ct: Option<hdrhistogram::Histogram<u64>> = None;
+    let mut ct_missing = None;
+    let mut ours = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
+    let mut ours_sleep = ours.clone();
     let mut shm = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
-    let end = monotonic_ns() + (a.duration * 1e9) as u64;
-    let mut last_seq = 0;
-    while monotonic_ns() < end && !crate::nodes::stopped() {
-        std::thread::sleep(std::time::Duration::from_micros(200));
-        if let Some(w) = latest(&wrench) {
-            if w.seq != last_seq && w.pose_stamp_ns > 0 && w.stamp_ns >= w.pose_stamp_ns {
-                shm.saturating_record((w.stamp_ns - w.pose_stamp_ns).max(1));
-                last_seq = w.seq;
+    let (mut ticks, mut missed) = (0u64, 0u64);
+    for _ in 0..rounds {
+        if crate::nodes::stopped() {
+            break;
+        }
+        if ct_missing.is_none() {
+            match cyclictest(&prio, turn) {
+                Ok(h) => {
+                    ct.get_or_insert_with(|| {
+                        hdrhistogram::Histogram::new_with_bounds(1, 10_000_000, 3).unwrap()
+                    })
+                    .add(&h)?;
+                }
+                Err(e) => {
+                    eprintln!(
+                        "cyclictest not available ({e}): install Debian's rt-tests for the baseline"
+                    );
+                    ct_missing = Some(e);
+                }
             }
         }
+        let mut haptic = spawn(&[
+            "haptic",
+            "--fifo",
+            &prio,
+            "--cpu",
+            "1",
+            "--duration",
+            &format!("{turn}"),
+            "--spin-us",
+            &a.spin_us.to_string(),
+            "--summary",
+            summary.to_str().unwrap(),
+        ])?;
+        // every wrench the loop publishes (the buffer holds 16: drain well within 16 ms); a pose
+        // is answered by the first wrench that carries it (later ticks that find no newer pose
+        // repeat it: those measure the device's gaps, not the path through shared memory)
+        let mut last_pose = 0;
+        while haptic.try_wait()?.is_none() {
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            drain(&wrench, |w| {
+                if w.pose_seq != last_pose && w.pose_stamp_ns > 0 && w.stamp_ns >= w.pose_stamp_ns {
+                    shm.saturating_record((w.stamp_ns - w.pose_stamp_ns).max(1));
+                    last_pose = w.pose_seq;
+                }
+            });
+        }
+        let hs: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&summary).map_err(|e| anyhow!("haptic summary: {e}"))?,
+        )?;
+        for (h, key) in [
+            (&mut ours, "wakeup_ns_histogram"),
+            (&mut ours_sleep, "sleep_wakeup_ns_histogram"),
+        ] {
+            anyhow::ensure!(
+                crate::stats::histogram_add_json(h, &hs[key]),
+                "haptic summary {}: no {key}",
+                summary.display()
+            );
+        }
+        ticks += hs["ticks"].as_u64().unwrap_or(0);
+        missed += hs["missed"].as_u64().unwrap_or(0);
     }
-    let _ = haptic.wait();
     stop.store(true, Ordering::Relaxed);
     for h in hogs {
         let _ = h.join();
@@ -147,20 +172,25 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
         let _ = c.wait();
     }
-    let hs: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(&summary).map_err(|e| anyhow!("haptic summary: {e}"))?,
-    )?;
+    let loop_v = crate::stats::percentiles(&ours, 1e-3);
     let ct_v = ct.as_ref().map(|h| crate::stats::percentiles(h, 1.0));
     let ratio = |k: &str| {
         ct_v.as_ref()
-            .and_then(|c| Some(hs["wakeup_us"][k].as_f64()? / c[k].as_f64()?.max(1e-9)))
+            .and_then(|c| Some(loop_v[k].as_f64()? / c[k].as_f64()?.max(1e-9)))
     };
     let report = serde_json::json!({
         "machine": crate::stats::machine(),
         "duration_s": a.duration,
         "priority": a.priority,
         "load": "fem on the breast scene cutting at full speed (free-running) + two CPU hogs",
-        "loop": { "wakeup_us": hs["wakeup_us"], "missed": hs["missed"], "ticks": hs["ticks"] },
+        "rounds": rounds,
+        "loop": {
+            "wakeup_us": loop_v,
+            "timer_wakeup_us": crate::stats::percentiles(&ours_sleep, 1e-3),
+            "missed": missed,
+            "ticks": ticks,
+            "spin_us": a.spin_us,
+        },
         "cyclictest": { "wakeup_us": ct_v },
         "ratio_to_cyclictest": { "p99": ratio("p99"), "p999": ratio("p999") },
         "shm": { "pose_to_force_us": crate::stats::percentiles(&shm, 1e-3) },
@@ -191,6 +221,10 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
             "µs", "p50", "p99", "p99.9", "max"
         );
         row("loop wake-up", &report["loop"]["wakeup_us"]);
+        row(
+            "  its timer (before spin)",
+            &report["loop"]["timer_wakeup_us"],
+        );
         row("cyclictest wake-up", &report["cyclictest"]["wakeup_us"]);
         row("pose → force (shm)", &report["shm"]["pose_to_force_us"]);
         println!(
@@ -201,6 +235,37 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// One cyclictest run on CPU 1 at `prio`, 1 ms period, for `secs`; its latency histogram (µs).
+fn cyclictest(prio: &str, secs: f64) -> Result<hdrhistogram::Histogram<u64>> {
+    let out = Command::new("cyclictest")
+        .args([
+            "-t1",
+            "-p",
+            prio,
+            "-i",
+            "1000",
+            "-a",
+            "1",
+            "-m",
+            "-q",
+            "-D",
+            &format!("{}", secs.ceil().max(1.0) as u64),
+            "-h",
+            "20000",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .output()?;
+    anyhow::ensure!(
+        out.status.success(),
+        "cyclictest exited with {}",
+        out.status
+    );
+    Ok(parse_cyclictest_histogram(&String::from_utf8_lossy(
+        &out.stdout,
+    )))
 }
 
 /// cyclictest -h: lines "NNNNNN CCCCCC" (µs, count) for the one thread.

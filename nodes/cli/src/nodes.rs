@@ -5,7 +5,9 @@ use anyhow::{Context, Result};
 use clap::Args;
 use incise_haptic::rt::{self, RtSetup, Ticker};
 use incise_haptic::{HapticConfig, HapticCore};
-use incise_msgs::bus::{drain, latest, publish, publish_surface, Bus};
+use incise_msgs::bus::{
+    drain, latest, publish, publish_surface, warm_publisher, warm_subscriber, Bus,
+};
 use incise_msgs::shm::{
     monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
     ToolWrench,
@@ -96,7 +98,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
     let bus = Bus::new("incise-devsim")?;
     for w in rt::apply(&RtSetup {
         fifo_priority: a.fifo,
-        cpu: None,
+        cpu: a.cpu,
         lock_memory: a.fifo.is_some(),
     }) {
         tracing::warn!("{w}");
@@ -108,7 +110,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
     let done = until(a.duration);
     let mut seq = 0;
     while !done() {
-        let (now, _) = ticker.wait();
+        let (now, _) = ticker.wait_warm(|| warm_publisher(&publisher));
         let t = (now - t0) as f64 * 1e-9;
         let pose = match &path {
             Some(p) => p.at(t),
@@ -157,6 +159,12 @@ pub struct HapticArgs {
     /// is still answered within its period).
     #[arg(long, default_value_t = 900)]
     pub pose_window_us: u64,
+    /// Sleep until this long (µs) before each deadline, then spin: wake-ups later than this
+    /// reach the loop as latency. On the reference VM timer wake-ups are p99 80–310 µs late
+    /// (idle is worse than loaded); 400 µs spends ~40 % of the loop's core spinning and met
+    /// pose → force p99 ≤ 20 µs there. On bare metal with an RT kernel ~100 µs suffices.
+    #[arg(long, default_value_t = 400)]
+    pub spin_us: u64,
     /// Between contact models: `model` evaluates the newest model at the current pose (with the
     /// tissue's compliance); `hold` keeps its force (zero-order hold, the baseline).
     #[arg(long, value_enum, default_value = "model")]
@@ -208,32 +216,44 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     cfg.device.max_force = a.max_force;
     let mut core = HapticCore::new(cfg);
     let mut hist = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
+    // the timer wake-up itself (before the final spin): the figure cyclictest reports
+    let mut sleep_hist = hist.clone();
     // pose stamp → force stamp, for the poses this loop answered
     let mut answer = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
-    let mut ticker = Ticker::new((1e9 / a.rate) as u64, 200_000);
+    let mut ticker = Ticker::new((1e9 / a.rate) as u64, a.spin_us * 1000);
     let done = until(a.duration);
     let mut reported = incise_haptic::Counters::default();
     let mut last_report = monotonic_ns();
     let window = a.pose_window_us * 1000;
     let mut last_pose_ns = 0u64;
     while !done() {
-        let (woke, late) = ticker.wait();
+        let (woke, late) = ticker.wait_warm(|| {
+            warm_subscriber(&poses);
+            warm_publisher(&wrench);
+        });
         // the pose of this period: poll (spin) for it, then answer at once — but only while a
         // device is streaming (a pose in the last 10 ms), so an absent device costs no CPU.
         // Every waiting sample is offered (in order), so each bad one is seen and counted and a
-        // bad newest pose does not hide a good one before it.
+        // bad newest pose does not hide a good one before it. A pose stamped before this
+        // period's window is last period's, arrived late: answer it, but still wait for this
+        // period's — taking it as this period's would lock the loop one period behind the
+        // device after a single late pose.
+        let deadline = ticker.last_deadline();
+        let fresh_after = deadline.saturating_sub(ticker.period_ns.saturating_sub(window));
         let mut pose = None;
-        drain(&poses, |p| {
-            core.offer_pose(&p);
-            pose = Some(p);
-        });
-        let streaming = woke.saturating_sub(last_pose_ns) < 10_000_000;
-        while pose.is_none() && streaming && monotonic_ns() < woke + window {
-            std::hint::spin_loop();
+        let mut fresh = false;
+        let take = |core: &mut HapticCore, pose: &mut Option<ToolPose>, fresh: &mut bool| {
             drain(&poses, |p| {
                 core.offer_pose(&p);
-                pose = Some(p);
+                *pose = Some(p);
+                *fresh |= p.stamp_ns >= fresh_after;
             });
+        };
+        take(&mut core, &mut pose, &mut fresh);
+        let streaming = woke.saturating_sub(last_pose_ns) < 10_000_000;
+        while !fresh && streaming && monotonic_ns() < deadline + window {
+            std::hint::spin_loop();
+            take(&mut core, &mut pose, &mut fresh);
         }
         let now = monotonic_ns();
         drain(&models, |m| {
@@ -248,6 +268,9 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
             answer.saturating_record(monotonic_ns().saturating_sub(p.stamp_ns).max(1));
         }
         hist.saturating_record(late.max(1));
+        if let Some(l) = ticker.last_sleep_late_ns {
+            sleep_hist.saturating_record(l.max(1));
+        }
         // once a second, outside the time-critical part: log each kind of bad input once
         if now - last_report > 1_000_000_000 {
             last_report = now;
@@ -274,6 +297,9 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         "models_accepted": c.models_accepted,
         "pose_to_force_us": crate::stats::percentiles(&answer, 1e-3),
         "wakeup_us": crate::stats::percentiles(&hist, 1e-3),
+        "wakeup_ns_histogram": crate::stats::histogram_to_json(&hist),
+        "sleep_wakeup_us": crate::stats::percentiles(&sleep_hist, 1e-3),
+        "sleep_wakeup_ns_histogram": crate::stats::histogram_to_json(&sleep_hist),
     });
     if let Some(p) = &a.summary {
         std::fs::write(p, serde_json::to_string_pretty(&summary)?)

@@ -113,3 +113,28 @@ pub fn percentiles(h: &Histogram<u64>, scale: f64) -> serde_json::Value {
         "p999": h.value_at_quantile(0.999) as f64 * scale, "max": h.max() as f64 * scale, "samples": h.len(),
     })
 }
+
+/// A histogram as `[[value, count], …]` (what a node hands its parent to merge).
+pub fn histogram_to_json(h: &Histogram<u64>) -> serde_json::Value {
+    serde_json::Value::Array(
+        h.iter_recorded()
+            .map(|v| serde_json::json!([v.value_iterated_to(), v.count_at_value()]))
+            .collect(),
+    )
+}
+
+/// Add `[[value, count], …]` into `h`; false when the JSON is not of that shape.
+pub fn histogram_add_json(h: &mut Histogram<u64>, v: &serde_json::Value) -> bool {
+    let Some(rows) = v.as_array() else {
+        return false;
+    };
+    for r in rows {
+        match (r[0].as_u64(), r[1].as_u64()) {
+            (Some(value), Some(n)) => {
+                let _ = h.record_n(value.max(1), n);
+            }
+            _ => return false,
+        }
+    }
+    true
+}

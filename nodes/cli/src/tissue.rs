@@ -141,9 +141,6 @@ pub fn run(scene: &incise_fem::Scene, a: &crate::commands::SimArgs) -> anyhow::R
         series.record(&st, tissue.model.wrench.fixed_rows::<3>(0).norm());
     }
     if let Some(out) = &a.export_surface {
-        tissue
-            .surface
-            .deform(&tissue.sim.x, &tissue.sim.fixed, &tissue.sim.frame);
         let labels = &scene.volume.labels;
         tissue
             .surface

@@ -248,7 +248,8 @@ fn the_device_force_stays_within_the_rate_limit_through_a_cut() {
     let mut nodes = Nodes::new("cut");
     let bus = nodes.bus();
     let mut rec = Recorder::new(&bus);
-    nodes.spawn(&["fem", scene, "--surface-hz", "0"]);
+    nodes.spawn(&["fem", scene]);
+    let surface = bus.surface_subscriber().unwrap();
     nodes.spawn(&["haptic"]);
     let start = std::time::Instant::now();
     while rec.stat.is_empty() || rec.wrench.is_empty() {
@@ -266,7 +267,32 @@ fn the_device_force_stays_within_the_rate_limit_through_a_cut() {
         path.to_str().unwrap(),
     ]);
     rec.record(Duration::from_secs_f64(t_down + 0.8));
+    // the surface viewers get after the cut: the bar in two, with the cut faces
+    let mut cut_surface = None;
+    while let Ok(Some(sample)) = surface.receive() {
+        cut_surface = Some((*sample.user_header(), sample.payload().to_vec()));
+    }
     nodes.stop();
+    let (header, tris) = cut_surface.expect("surfaces published through the cut");
+    let before = incise_fem::surface::Surface::extract(
+        &incise_fem::Scene::load(scene)
+            .unwrap()
+            .build_grid(&mut |_, _| {}),
+    )
+    .triangle_count();
+    eprintln!(
+        "surface: {} triangles before, {} after the cut (step {})",
+        before,
+        tris.len(),
+        header.sim_step
+    );
+    assert!(
+        tris.len() > before,
+        "the cut faces are in the published surface"
+    );
+    assert!(tris
+        .iter()
+        .all(|t| t.vertices.iter().flatten().all(|c| c.is_finite())));
 
     let removed = rec.stat.last().map(|s| s.removed_voxels).unwrap_or(0);
     let fem_force: Vec<f64> = rec

@@ -64,9 +64,10 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         && t.label == 1));
 
     // kill -9 the fem mid-contact: the haptic loop must fade the force to zero within 50 ms
-    nodes.children[fem].kill().unwrap();
+    let mut killed = nodes.children.remove(fem);
+    killed.kill().unwrap();
     let t_kill = monotonic_ns();
-    nodes.children[fem].wait().unwrap();
+    killed.wait().unwrap();
     let mut faded_after = None;
     let start = Instant::now();
     while start.elapsed() < Duration::from_millis(500) {

@@ -135,6 +135,8 @@ impl CutStepStats {
 /// Body + surface + tool.
 pub struct Tissue {
     pub sim: Simulation,
+    /// The embedded surface at the state the last step left (call `Surface::deform` after
+    /// changing `sim.x` by hand).
     pub surface: Surface,
     /// `None`: no tool in the scene (the surface still deforms).
     pub tool: Option<Tool>,
@@ -177,9 +179,7 @@ impl Tissue {
     pub fn step(&mut self, pose: Pose) -> Result<CutStepStats, SimError> {
         let mut st = CutStepStats::default();
         self.pose = pose;
-        let t0 = Instant::now();
-        self.surface
-            .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
+        // the surface already follows the state the last step left (see the end of this function)
         let t1 = Instant::now();
         self.collide();
         st.contacts = self.model.contacts.len();
@@ -221,7 +221,12 @@ impl Tissue {
             }
         }
         let t7 = Instant::now();
-        st.embed = (t1 - t0).as_secs_f64();
+        // embed: the surface follows the new state (new vertices of a cut included), so that
+        // the next collision, viewers and exports all see the step's result
+        self.surface
+            .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
+        let t8 = Instant::now();
+        st.embed = (t8 - t7).as_secs_f64();
         st.collision = (t2 - t1).as_secs_f64();
         st.fem = (t3 - t2).as_secs_f64();
         st.contact_model = (t4 - t3).as_secs_f64();

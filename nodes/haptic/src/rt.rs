@@ -60,6 +60,9 @@ pub struct Ticker {
     next_ns: u64,
     /// Deadlines skipped because a tick ran later than a whole period.
     pub missed: u64,
+    /// How late the last sleep woke past its wake-up time, ns (what cyclictest measures);
+    /// `None` when the last wait did not sleep (the tick ran into the spin window).
+    pub last_sleep_late_ns: Option<u64>,
 }
 
 impl Ticker {
@@ -72,6 +75,7 @@ impl Ticker {
             spin_ns,
             next_ns: (now / period_ns + 1) * period_ns,
             missed: 0,
+            last_sleep_late_ns: None,
         }
     }
 
@@ -82,8 +86,17 @@ impl Ticker {
 
     /// Wait for the next deadline. Returns (now, wake-up latency past the deadline), ns.
     pub fn wait(&mut self) -> (u64, u64) {
+        self.wait_warm(|| {})
+    }
+
+    /// [`Ticker::wait`], calling `warm` over and over during the final spin: after a sleep the
+    /// shared-memory path is cold (caches, TLB — on a virtual machine a first publish costs
+    /// ~7 µs, a warm one ~0.2 µs), so touching it just before the deadline takes that cost off
+    /// the pose → force path. `warm` must not allocate or block.
+    pub fn wait_warm(&mut self, mut warm: impl FnMut()) -> (u64, u64) {
         let deadline = self.next_ns;
         let sleep_to = deadline.saturating_sub(self.spin_ns);
+        self.last_sleep_late_ns = None;
         if monotonic_ns() < sleep_to {
             let ts = libc::timespec {
                 tv_sec: (sleep_to / 1_000_000_000) as libc::time_t,
@@ -98,9 +111,11 @@ impl Ticker {
                     std::ptr::null_mut(),
                 )
             };
+            self.last_sleep_late_ns = Some(monotonic_ns().saturating_sub(sleep_to));
         }
         let mut now = monotonic_ns();
         while now < deadline {
+            warm();
             std::hint::spin_loop();
             now = monotonic_ns();
         }

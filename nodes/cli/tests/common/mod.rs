@@ -46,16 +46,23 @@ impl Nodes {
         let _ = self.children[i].wait();
     }
 
-    /// SIGTERM every node, then wait for them all.
+    /// SIGTERM every node, then wait for them all; asserts that each ended cleanly (a node that
+    /// crashed mid-run fails the test that ran it).
     pub fn stop(&mut self) {
         for c in &mut self.children {
             // SAFETY: a signal to our own child
             unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
         }
-        for c in &mut self.children {
-            let _ = c.wait();
-        }
+        let statuses: Vec<_> = self.children.iter_mut().map(|c| c.wait()).collect();
         self.children.clear();
+        for (i, st) in statuses.into_iter().enumerate() {
+            let st = st.expect("wait for a node");
+            assert!(
+                st.success(),
+                "node {i} of `{}` ended with {st}",
+                self.domain
+            );
+        }
     }
 }
 
