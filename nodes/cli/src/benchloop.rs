@@ -195,6 +195,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         "ratio_to_cyclictest": { "p99": ratio("p99"), "p999": ratio("p999") },
         "shm": { "pose_to_force_us": crate::stats::percentiles(&shm, 1e-3) },
     });
+    let _ = std::fs::remove_dir_all(&dir);
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

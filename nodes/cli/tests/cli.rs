@@ -390,3 +390,47 @@ fn the_shipped_graph_parses_and_bad_graphs_fail_clearly() {
         &["g.toml", "restrat"],
     );
 }
+
+/// `incise bench loop` end to end (short): the documented JSON keys with sane values. The targets
+/// themselves are a benchmark's business (run on a quiet machine), not a test's.
+#[test]
+fn bench_loop_reports_the_documented_keys() {
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args([
+            "bench",
+            "loop",
+            "--duration",
+            "2",
+            "--rounds",
+            "2",
+            "--json",
+        ])
+        .env(
+            incise_msgs::bus::DOMAIN_VAR,
+            format!("bench-loop-{}", std::process::id()),
+        )
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "bench loop failed: {stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for key in ["p50", "p99", "p999", "max"] {
+        for (section, name) in [("loop", "wakeup_us"), ("shm", "pose_to_force_us")] {
+            let x = v[section][name][key].as_f64();
+            assert!(
+                x.is_some_and(|x| x.is_finite() && x >= 0.0),
+                "{section}.{name}.{key}: {x:?} in {v}"
+            );
+        }
+    }
+    assert!(v["loop"]["ticks"].as_u64().unwrap() > 1500, "{v}");
+    assert!(v["shm"]["pose_to_force_us"]["samples"].as_u64().unwrap() > 1000);
+    // p50 of pose → force through shared memory is microseconds even on a busy 2-core CI box
+    assert!(v["shm"]["pose_to_force_us"]["p50"].as_f64().unwrap() < 500.0);
+    if v["cyclictest"]["wakeup_us"].is_null() {
+        eprintln!("skipped the cyclictest half: cyclictest missing or refused (needs rt-tests and root): {stderr}");
+    } else {
+        assert!(v["cyclictest"]["wakeup_us"]["samples"].as_u64().unwrap() > 500);
+        assert!(v["ratio_to_cyclictest"]["p99"].as_f64().is_some());
+    }
+}
