@@ -12,6 +12,11 @@ mod tissue;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+// the RT loops (haptic, devsim) turn on a per-thread block cache so that iceoryx2's per-publish
+// allocation never reaches the system allocator inside the loop; other threads are unaffected
+#[global_allocator]
+static ALLOC: incise_haptic::rt_alloc::RtAlloc = incise_haptic::rt_alloc::RtAlloc;
+
 #[derive(Parser)]
 #[command(
     name = "incise",

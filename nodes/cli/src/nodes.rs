@@ -1,16 +1,14 @@
 //! The node subcommands: `incise devsim`, `incise haptic`, `incise fem`. Each wires iceoryx2 ports
-//! (incise_msgs::bus) to a library (the fem's `Tissue`, the haptic `HapticCore`); nothing else.
+//! (incise_msgs::bus) to a library (the fem's `Tissue`, the haptic `HapticLoop`); nothing else.
 
 use anyhow::{Context, Result};
 use clap::Args;
+use incise_haptic::node::{HapticLoop, LoopConfig};
 use incise_haptic::rt::{self, RtSetup, Ticker};
 use incise_haptic::{HapticConfig, HapticCore};
-use incise_msgs::bus::{
-    drain, latest, publish, publish_surface, warm_publisher, warm_subscriber, Bus,
-};
+use incise_msgs::bus::{latest, publish, publish_surface, warm_publisher, Bus};
 use incise_msgs::shm::{
     monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
-    ToolWrench,
 };
 use nalgebra::Vector3;
 use std::path::PathBuf;
@@ -108,6 +106,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
     let mut ticker = Ticker::new((1e9 / a.rate) as u64, 150_000);
     let t0 = monotonic_ns();
     let done = until(a.duration);
+    incise_haptic::rt_alloc::enable_for_this_thread();
     let mut seq = 0;
     while !done() {
         let (now, _) = ticker.wait_warm(|| warm_publisher(&publisher));
@@ -188,9 +187,6 @@ pub enum ExtrapolationArg {
 pub fn haptic(a: HapticArgs) -> Result<()> {
     install_stop_handler();
     let bus = Bus::new("incise-haptic")?;
-    let poses = bus.subscriber::<ToolPose>(service::TOOL_POSE)?;
-    let models = bus.subscriber::<ContactModel>(service::SIM_CONTACT)?;
-    let wrench = bus.publisher::<ToolWrench>(service::TOOL_WRENCH)?;
     for w in rt::apply(&RtSetup {
         fifo_priority: a.fifo,
         cpu: a.cpu,
@@ -214,67 +210,26 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         ..HapticConfig::default()
     };
     cfg.device.max_force = a.max_force;
-    let mut core = HapticCore::new(cfg);
-    let mut hist = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
-    // the timer wake-up itself (before the final spin): the figure cyclictest reports
-    let mut sleep_hist = hist.clone();
-    // pose stamp → force stamp, for the poses this loop answered
-    let mut answer = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).unwrap();
-    let mut ticker = Ticker::new((1e9 / a.rate) as u64, a.spin_us * 1000);
+    let mut lp = HapticLoop::new(
+        &bus,
+        HapticCore::new(cfg),
+        LoopConfig {
+            period_ns: (1e9 / a.rate) as u64,
+            spin_ns: a.spin_us * 1000,
+            pose_window_ns: a.pose_window_us * 1000,
+        },
+    )?;
     let done = until(a.duration);
+    incise_haptic::rt_alloc::enable_for_this_thread();
     let mut reported = incise_haptic::Counters::default();
     let mut last_report = monotonic_ns();
-    let window = a.pose_window_us * 1000;
-    let mut last_pose_ns = 0u64;
     while !done() {
-        let (woke, late) = ticker.wait_warm(|| {
-            warm_subscriber(&poses);
-            warm_publisher(&wrench);
-        });
-        // the pose of this period: poll (spin) for it, then answer at once — but only while a
-        // device is streaming (a pose in the last 10 ms), so an absent device costs no CPU.
-        // Every waiting sample is offered (in order), so each bad one is seen and counted and a
-        // bad newest pose does not hide a good one before it. A pose stamped before this
-        // period's window is last period's, arrived late: answer it, but still wait for this
-        // period's — taking it as this period's would lock the loop one period behind the
-        // device after a single late pose.
-        let deadline = ticker.last_deadline();
-        let fresh_after = deadline.saturating_sub(ticker.period_ns.saturating_sub(window));
-        let mut pose = None;
-        let mut fresh = false;
-        let take = |core: &mut HapticCore, pose: &mut Option<ToolPose>, fresh: &mut bool| {
-            drain(&poses, |p| {
-                core.offer_pose(&p);
-                *pose = Some(p);
-                *fresh |= p.stamp_ns >= fresh_after;
-            });
-        };
-        take(&mut core, &mut pose, &mut fresh);
-        let streaming = woke.saturating_sub(last_pose_ns) < 10_000_000;
-        while !fresh && streaming && monotonic_ns() < deadline + window {
-            std::hint::spin_loop();
-            take(&mut core, &mut pose, &mut fresh);
-        }
-        let now = monotonic_ns();
-        drain(&models, |m| {
-            core.offer_model(&m, now);
-        });
-        if pose.is_some() {
-            last_pose_ns = now;
-        }
-        let w = core.tick(now);
-        publish(&wrench, w);
-        if let Some(p) = pose {
-            answer.saturating_record(monotonic_ns().saturating_sub(p.stamp_ns).max(1));
-        }
-        hist.saturating_record(late.max(1));
-        if let Some(l) = ticker.last_sleep_late_ns {
-            sleep_hist.saturating_record(l.max(1));
-        }
+        let w = lp.tick();
+        let now = w.stamp_ns;
         // once a second, outside the time-critical part: log each kind of bad input once
         if now - last_report > 1_000_000_000 {
             last_report = now;
-            let c = core.counters;
+            let c = lp.core.counters;
             if c.bad_poses > 0 && reported.bad_poses == 0 {
                 tracing::warn!(
                     "rejected a non-finite, absurd or non-unit tool pose (counted: {})",
@@ -290,16 +245,17 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
             reported = c;
         }
     }
-    let c = core.counters;
+    let c = lp.core.counters;
     let summary = serde_json::json!({
-        "ticks": c.ticks, "missed": ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
+        "system_allocations_in_loop": incise_haptic::rt_alloc::system_allocations_here(),
+        "ticks": c.ticks, "missed": lp.ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
         "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,
         "models_accepted": c.models_accepted,
-        "pose_to_force_us": crate::stats::percentiles(&answer, 1e-3),
-        "wakeup_us": crate::stats::percentiles(&hist, 1e-3),
-        "wakeup_ns_histogram": crate::stats::histogram_to_json(&hist),
-        "sleep_wakeup_us": crate::stats::percentiles(&sleep_hist, 1e-3),
-        "sleep_wakeup_ns_histogram": crate::stats::histogram_to_json(&sleep_hist),
+        "pose_to_force_us": crate::stats::percentiles(&lp.pose_to_force, 1e-3),
+        "wakeup_us": crate::stats::percentiles(&lp.wakeup, 1e-3),
+        "wakeup_ns_histogram": crate::stats::histogram_to_json(&lp.wakeup),
+        "sleep_wakeup_us": crate::stats::percentiles(&lp.timer_wakeup, 1e-3),
+        "sleep_wakeup_ns_histogram": crate::stats::histogram_to_json(&lp.timer_wakeup),
     });
     if let Some(p) = &a.summary {
         std::fs::write(p, serde_json::to_string_pretty(&summary)?)

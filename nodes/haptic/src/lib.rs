@@ -10,7 +10,9 @@
 //! the loop's non-RT side reports them (once per kind).
 
 pub mod model;
+pub mod node;
 pub mod rt;
+pub mod rt_alloc;
 pub mod safety;
 
 use incise_msgs::shm::{wrench_flags, ContactModel, ToolPose, ToolWrench};

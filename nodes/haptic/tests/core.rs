@@ -5,28 +5,7 @@
 
 use incise_haptic::{Extrapolation, HapticConfig, HapticCore};
 use incise_msgs::shm::{ContactModel, ContactPoint, ToolPose};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-/// Counts allocations made by the thread that turned counting on (tests run in parallel).
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-thread_local! {
-    static COUNT_HERE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNT_HERE.with(|c| c.get()) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-}
-#[global_allocator]
-static A: Counting = Counting;
+mod common;
 
 const MS: u64 = 1_000_000;
 
@@ -106,19 +85,17 @@ fn the_tick_does_not_allocate() {
     let poses: Vec<ToolPose> = (1..=2000)
         .map(|i| pose(i, -0.0005 * ((i as f64) * 0.01).sin()))
         .collect();
-    let before = ALLOCS.load(Ordering::SeqCst);
-    COUNT_HERE.with(|c| c.set(true));
-    for (i, p) in poses.iter().enumerate() {
-        let now = (i as u64 + 1) * MS;
-        if i % 25 == 0 {
-            h.offer_model(&models[i / 40], now);
+    let (allocations, ()) = common::allocations_in(|| {
+        for (i, p) in poses.iter().enumerate() {
+            let now = (i as u64 + 1) * MS;
+            if i % 25 == 0 {
+                h.offer_model(&models[i / 40], now);
+            }
+            h.offer_pose(p);
+            std::hint::black_box(h.tick(now));
         }
-        h.offer_pose(p);
-        std::hint::black_box(h.tick(now));
-    }
-    COUNT_HERE.with(|c| c.set(false));
-    let after = ALLOCS.load(Ordering::SeqCst);
-    assert_eq!(after - before, 0, "heap allocations inside the loop");
+    });
+    assert_eq!(allocations, 0, "heap allocations inside the loop");
 }
 
 #[test]
