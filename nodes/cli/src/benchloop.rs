@@ -21,6 +21,11 @@ pub struct BenchLoopArgs {
     /// The loop's final spin before each deadline, µs (`incise haptic --spin-us`).
     #[arg(long, default_value_t = 400)]
     pub spin_us: u64,
+    /// CPU of the virtual device (the loop and cyclictest run on CPU 1). 0: beside the load.
+    /// 1: sharing the loop's core at one priority above it — measured worse here (the switch
+    /// to the loop costs ~10 µs and the device delays the loop's wake-up).
+    #[arg(long, default_value_t = 0)]
+    pub device_cpu: usize,
     /// Turns each of cyclictest and the loop take (interleaved), splitting `duration`.
     #[arg(long, default_value_t = 10)]
     pub rounds: u32,
@@ -58,6 +63,8 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
             .spawn()?)
     };
     let prio = a.priority.to_string();
+    // the device's servo loop one above the haptic loop, as a driver's would be
+    let dev_prio = (a.priority + 1).min(99).to_string();
     // the load, for the whole benchmark: the fem cutting at full speed (its device on CPU 0) and
     // two CPU hogs
     let total = format!("{load_s}");
@@ -73,9 +80,9 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         "--duration",
         &total,
         "--fifo",
-        &prio,
+        &dev_prio,
         "--cpu",
-        "0",
+        &a.device_cpu.to_string(),
     ])?;
     let stop = Arc::new(AtomicBool::new(false));
     let hogs: Vec<_> = (0..2)
@@ -99,6 +106,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     let mut ct_missing = None;
     let mut ours = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
     let mut ours_sleep = ours.clone();
+    let mut spin_gap = ours.clone();
     let mut shm = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
     let (mut ticks, mut missed) = (0u64, 0u64);
     for _ in 0..rounds {
@@ -153,6 +161,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         for (h, key) in [
             (&mut ours, "wakeup_ns_histogram"),
             (&mut ours_sleep, "sleep_wakeup_ns_histogram"),
+            (&mut spin_gap, "spin_gap_ns_histogram"),
         ] {
             anyhow::ensure!(
                 crate::stats::histogram_add_json(h, &hs[key]),
@@ -187,6 +196,9 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         "loop": {
             "wakeup_us": loop_v,
             "timer_wakeup_us": crate::stats::percentiles(&ours_sleep, 1e-3),
+            // the machine's own stalls of a running SCHED_FIFO thread, per final spin
+            "spin_gap_us": crate::stats::percentiles(&spin_gap, 1e-3),
+            "spins_stalled_over_20us": 1.0 - spin_gap.quantile_below(20_000),
             "missed": missed,
             "ticks": ticks,
             "spin_us": a.spin_us,
@@ -226,13 +238,15 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
             "  its timer (before spin)",
             &report["loop"]["timer_wakeup_us"],
         );
+        row("  stall while spinning", &report["loop"]["spin_gap_us"]);
         row("cyclictest wake-up", &report["cyclictest"]["wakeup_us"]);
         row("pose → force (shm)", &report["shm"]["pose_to_force_us"]);
         println!(
-            "loop / cyclictest: p99 {:?}, p99.9 {:?}; missed deadlines {}",
+            "loop / cyclictest: p99 {:?}, p99.9 {:?}; missed deadlines {}; spins the machine stalled > 20 µs: {:.1} %",
             report["ratio_to_cyclictest"]["p99"],
             report["ratio_to_cyclictest"]["p999"],
-            report["loop"]["missed"]
+            report["loop"]["missed"],
+            100.0 * report["loop"]["spins_stalled_over_20us"].as_f64().unwrap_or(f64::NAN)
         );
     }
     Ok(())

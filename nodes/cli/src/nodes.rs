@@ -164,6 +164,9 @@ pub struct HapticArgs {
     /// pose → force p99 ≤ 20 µs there. On bare metal with an RT kernel ~100 µs suffices.
     #[arg(long, default_value_t = 400)]
     pub spin_us: u64,
+    /// Leave the first ms out of the latency histograms (start-up: ports, page faults, caches).
+    #[arg(long, default_value_t = 200)]
+    pub warmup_ms: u64,
     /// Between contact models: `model` evaluates the newest model at the current pose (with the
     /// tissue's compliance); `hold` keeps its force (zero-order hold, the baseline).
     #[arg(long, value_enum, default_value = "model")]
@@ -217,6 +220,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
             period_ns: (1e9 / a.rate) as u64,
             spin_ns: a.spin_us * 1000,
             pose_window_ns: a.pose_window_us * 1000,
+            warmup_ns: a.warmup_ms * 1_000_000,
         },
     )?;
     let done = until(a.duration);
@@ -256,6 +260,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         "wakeup_ns_histogram": crate::stats::histogram_to_json(&lp.wakeup),
         "sleep_wakeup_us": crate::stats::percentiles(&lp.timer_wakeup, 1e-3),
         "sleep_wakeup_ns_histogram": crate::stats::histogram_to_json(&lp.timer_wakeup),
+        "spin_gap_ns_histogram": crate::stats::histogram_to_json(&lp.spin_gap),
     });
     if let Some(p) = &a.summary {
         std::fs::write(p, serde_json::to_string_pretty(&summary)?)

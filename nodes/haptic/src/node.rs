@@ -17,6 +17,10 @@ pub struct LoopConfig {
     pub spin_ns: u64,
     /// After the deadline, wait (spinning) up to this long for this period's pose.
     pub pose_window_ns: u64,
+    /// The histograms start this long after the loop does: the first periods of a process
+    /// connect ports, fault pages in and fill the allocation cache (a few ms), which is start-up,
+    /// not the loop's steady latency.
+    pub warmup_ns: u64,
 }
 
 /// The 1 kHz loop: ports, ticker, histograms (ns; preallocated, recording never allocates).
@@ -29,11 +33,14 @@ pub struct HapticLoop {
     pub timer_wakeup: Histogram<u64>,
     /// Pose stamp → force published, for each tick that received a pose.
     pub pose_to_force: Histogram<u64>,
+    /// The longest stall of the running thread in each final spin (see `Ticker`).
+    pub spin_gap: Histogram<u64>,
     poses: Sub<ToolPose>,
     models: Sub<ContactModel>,
     wrench: Pub<ToolWrench>,
     window_ns: u64,
     last_pose_ns: u64,
+    record_after_ns: u64,
 }
 
 fn histogram() -> Histogram<u64> {
@@ -48,11 +55,13 @@ impl HapticLoop {
             wakeup: histogram(),
             timer_wakeup: histogram(),
             pose_to_force: histogram(),
+            spin_gap: histogram(),
             poses: bus.subscriber(service::TOOL_POSE)?,
             models: bus.subscriber(service::SIM_CONTACT)?,
             wrench: bus.publisher(service::TOOL_WRENCH)?,
             window_ns: cfg.pose_window_ns,
             last_pose_ns: 0,
+            record_after_ns: monotonic_ns() + cfg.warmup_ns,
         })
     }
 
@@ -100,6 +109,9 @@ impl HapticLoop {
         }
         let w = core.tick(now);
         publish(&self.wrench, w);
+        if now < self.record_after_ns {
+            return w;
+        }
         if let Some(p) = pose {
             self.pose_to_force
                 .saturating_record(monotonic_ns().saturating_sub(p.stamp_ns).max(1));
@@ -108,6 +120,8 @@ impl HapticLoop {
         if let Some(l) = self.ticker.last_sleep_late_ns {
             self.timer_wakeup.saturating_record(l.max(1));
         }
+        self.spin_gap
+            .saturating_record(self.ticker.last_spin_gap_ns.max(1));
         w
     }
 }

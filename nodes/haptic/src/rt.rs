@@ -63,6 +63,10 @@ pub struct Ticker {
     /// How late the last sleep woke past its wake-up time, ns (what cyclictest measures);
     /// `None` when the last wait did not sleep (the tick ran into the spin window).
     pub last_sleep_late_ns: Option<u64>,
+    /// The longest gap between two clock reads in the last final spin, ns: time the machine took
+    /// from this thread while it was running (interrupts, a hypervisor) — latency no loop can
+    /// avoid.
+    pub last_spin_gap_ns: u64,
 }
 
 impl Ticker {
@@ -76,6 +80,7 @@ impl Ticker {
             next_ns: (now / period_ns + 1) * period_ns,
             missed: 0,
             last_sleep_late_ns: None,
+            last_spin_gap_ns: 0,
         }
     }
 
@@ -114,11 +119,15 @@ impl Ticker {
             self.last_sleep_late_ns = Some(monotonic_ns().saturating_sub(sleep_to));
         }
         let mut now = monotonic_ns();
+        let mut gap = 0;
         while now < deadline {
             warm();
             std::hint::spin_loop();
-            now = monotonic_ns();
+            let t = monotonic_ns();
+            gap = gap.max(t - now);
+            now = t;
         }
+        self.last_spin_gap_ns = gap;
         self.next_ns += self.period_ns;
         // a late tick computes with the real elapsed time; deadlines it overran are skipped
         while self.next_ns <= now {

@@ -27,6 +27,7 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
             spin_ns: 200_000,
             // the pose is published before the tick here, so there is nothing to wait for
             pose_window_ns: 0,
+            warmup_ns: 0,
         },
     )
     .unwrap();
