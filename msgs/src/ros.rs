@@ -76,6 +76,36 @@ pub struct WrenchStamped {
     pub wrench: Wrench,
 }
 
+/// omni_msgs/msg/OmniFeedback (Geomagic Touch / Phantom Omni ROS 2 drivers): the force to render
+/// and the position the device locks to (unused: zero).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct OmniFeedback {
+    pub force: Vector3,
+    pub position: Vector3,
+}
+
+/// std_msgs/msg/MultiArrayDimension
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MultiArrayDimension {
+    pub label: String,
+    pub size: u32,
+    pub stride: u32,
+}
+
+/// std_msgs/msg/MultiArrayLayout
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MultiArrayLayout {
+    pub dim: Vec<MultiArrayDimension>,
+    pub data_offset: u32,
+}
+
+/// std_msgs/msg/Float64MultiArray (forcedimension_ros2's controller commands: [fx, fy, fz]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Float64MultiArray {
+    pub layout: MultiArrayLayout,
+    pub data: Vec<f64>,
+}
+
 /// The `.msg` texts of incise's own types (`incise_msgs/msg/*.msg`), shipped so a ROS user can build
 /// the package and so recordings can embed them.
 pub const MSG_TEXTS: [(&str, &str); 5] = [

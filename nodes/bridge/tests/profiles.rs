@@ -1,0 +1,178 @@
+//! Device profiles: every built-in one loads; units, axes and limits convert as documented; bad
+//! profiles fail naming the key.
+
+use incise_bridge::{ForceMsg, ForceType, Profile, ProfileError};
+use incise_msgs::ros::{Header, Pose, PoseStamped, Quaternion, Vector3};
+
+fn pose(x: f64, y: f64, z: f64) -> PoseStamped {
+    PoseStamped {
+        header: Header::default(),
+        pose: Pose {
+            position: Vector3 { x, y, z },
+            orientation: Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            },
+        },
+    }
+}
+
+#[test]
+fn the_built_in_profiles_speak_their_drivers_topics_and_types() {
+    let expect = [
+        (
+            "generic",
+            "/incise/tool/pose",
+            "/incise/tool/wrench",
+            ForceType::WrenchStamped,
+            3.3,
+        ),
+        (
+            "omni",
+            "phantom/pose",
+            "phantom/force_feedback",
+            ForceType::OmniFeedback,
+            3.3,
+        ),
+        (
+            "forcedimension",
+            "/fd/ee_pose",
+            "/fd/fd_controller/commands",
+            ForceType::Float64MultiArray,
+            12.0,
+        ),
+        (
+            "crtk",
+            "measured_cp",
+            "servo_cf",
+            ForceType::WrenchStamped,
+            5.0,
+        ),
+    ];
+    for (name, pose_topic, force_topic, ty, limit) in expect {
+        let p = Profile::load(name).unwrap();
+        assert_eq!(
+            (
+                p.pose_topic.as_str(),
+                p.force_topic.as_str(),
+                p.force_type,
+                p.max_force
+            ),
+            (pose_topic, force_topic, ty, limit),
+            "{name}"
+        );
+    }
+    assert_eq!(
+        ForceType::OmniFeedback.ros_type(),
+        ("omni_msgs", "OmniFeedback")
+    );
+}
+
+#[test]
+fn omni_positions_are_millimetres_and_forces_are_clamped_to_the_device() {
+    let p = Profile::load("omni").unwrap();
+    let (x, _) = p.pose_to_world(&pose(10.0, -20.0, 30.0)).unwrap();
+    assert!((x - nalgebra::Vector3::new(0.01, -0.02, 0.03)).norm() < 1e-12);
+    let ForceMsg::Omni(m) = p.force_msg(&[0.0, 0.0, 10.0], 0) else {
+        panic!("omni feedback")
+    };
+    assert!((m.force.z - 3.3).abs() < 1e-12, "clamped to 3.3 N: {m:?}");
+    let ForceMsg::Omni(m) = p.force_msg(&[f64::NAN, 1.0, 0.0], 0) else {
+        panic!()
+    };
+    assert_eq!(
+        (m.force.x, m.force.y, m.force.z),
+        (0.0, 0.0, 0.0),
+        "non-finite → zero"
+    );
+}
+
+#[test]
+fn forcedimension_gets_fx_fy_fz_as_a_flat_array() {
+    let p = Profile::load("forcedimension").unwrap();
+    let ForceMsg::Array(a) = p.force_msg(&[1.0, -2.0, 0.5], 0) else {
+        panic!("array")
+    };
+    assert_eq!(a.data, vec![1.0, -2.0, 0.5]);
+    assert_eq!(a.layout.dim[0].size, 3);
+}
+
+#[test]
+fn axes_rotate_poses_in_and_forces_back_out() {
+    // a device whose x points along the world's −y and whose y along the world's x
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/devices/generic.toml"
+    ))
+    .unwrap()
+    .replace(r#"axes = ["x", "y", "z"]"#, r#"axes = ["y", "-x", "z"]"#);
+    let p = Profile::parse(&text, "rotated").unwrap();
+    let (x, q) = p.pose_to_world(&pose(1.0, 0.0, 0.0)).unwrap();
+    assert!(
+        (x - nalgebra::Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12,
+        "{x}"
+    );
+    assert!(q.angle() < 1e-12);
+    // the force in world axes comes back in device axes
+    let d = p.force_to_device(&[0.0, -1.0, 0.0]);
+    assert!(
+        (d - nalgebra::Vector3::new(1.0, 0.0, 0.0)).norm() < 1e-12,
+        "{d}"
+    );
+}
+
+#[test]
+fn bad_poses_are_refused() {
+    let p = Profile::load("generic").unwrap();
+    assert!(p.pose_to_world(&pose(f64::NAN, 0.0, 0.0)).is_none());
+    assert!(p.pose_to_world(&pose(1e9, 0.0, 0.0)).is_none());
+    let mut zero_q = pose(0.0, 0.0, 0.0);
+    zero_q.pose.orientation.w = 0.0;
+    assert!(p.pose_to_world(&zero_q).is_none());
+}
+
+#[test]
+fn bad_profiles_fail_naming_the_key() {
+    let generic = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/devices/generic.toml"
+    ))
+    .unwrap();
+    let cases = [
+        (
+            generic.replace("max_force = 3.3", "max_force = -1"),
+            "max_force",
+        ),
+        (
+            generic.replace(r#"axes = ["x", "y", "z"]"#, r#"axes = ["x", "x", "z"]"#),
+            "axes",
+        ),
+        (
+            generic.replace(r#"axes = ["x", "y", "z"]"#, r#"axes = ["x", "y", "w"]"#),
+            "axes[2]",
+        ),
+        (
+            generic.replace(r#"axes = ["x", "y", "z"]"#, r#"axes = ["-x", "y", "z"]"#),
+            "not a rotation",
+        ),
+        (
+            generic.replace("position_scale = 1.0", "position_scale = 0"),
+            "position_scale",
+        ),
+        (generic.replace("wrench_stamped", "wrench"), "force_type"),
+        (generic.clone() + "extra = 1\n", "extra"),
+    ];
+    for (text, key) in cases {
+        let e = Profile::parse(&text, "test.toml").unwrap_err().to_string();
+        assert!(
+            e.contains("test.toml") && e.contains(key),
+            "`{key}` in: {e}"
+        );
+    }
+    assert!(matches!(
+        Profile::load("no-such-device"),
+        Err(ProfileError::Unknown(_))
+    ));
+}
