@@ -3,6 +3,9 @@
 //! publishes the force in the driver's own message type. What a driver speaks is a device
 //! profile ([`profile::Profile`], `config/devices/*.toml`).
 
+pub mod dds;
+pub mod node;
 pub mod profile;
 
+pub use node::{run, BridgeConfig, BridgeError, BridgeStats};
 pub use profile::{ForceMsg, ForceType, Profile, ProfileError};

@@ -45,6 +45,8 @@ enum Command {
     Haptic(nodes::HapticArgs),
     /// Node: the simulation, publishing contact models and stats.
     Fem(nodes::FemArgs),
+    /// The ROS 2 bridge: a device driver's topics (per device profile) to and from the bus.
+    Bridge(nodes::BridgeArgs),
     /// Benchmarks (median and tail over many runs).
     Bench {
         #[command(subcommand)]
@@ -91,6 +93,7 @@ fn main() -> ExitCode {
         Command::Devsim(a) => nodes::devsim(a),
         Command::Haptic(a) => nodes::haptic(a),
         Command::Fem(a) => nodes::fem(a),
+        Command::Bridge(a) => nodes::bridge(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -388,3 +388,48 @@ pub fn fem(a: FemArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(Args, Clone)]
+pub struct BridgeArgs {
+    /// Device profile: generic, omni, forcedimension, crtk, or a profile TOML file
+    /// (config/devices/README.md).
+    #[arg(long, default_value = "generic")]
+    pub profile: String,
+    /// ROS namespace the profile's relative topics resolve in (e.g. /MTMR).
+    #[arg(long, default_value = "/")]
+    pub namespace: String,
+    /// Let DDS use this interface address instead of loopback only (a device on another host).
+    #[arg(long)]
+    pub interface: Option<std::net::IpAddr>,
+    #[arg(long, default_value_t = 0)]
+    pub tool_id: u32,
+    /// No pose for this long (ms): the driver is gone and its force fades out.
+    #[arg(long, default_value_t = 50)]
+    pub pose_timeout_ms: u64,
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Write the bridge's counters (JSON) here at exit.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
+}
+
+/// `incise bridge`: ROS 2 device topics ↔ the shared-memory bus (`ROS_DOMAIN_ID` honoured).
+pub fn bridge(a: BridgeArgs) -> Result<()> {
+    install_stop_handler();
+    let cfg = incise_bridge::BridgeConfig {
+        profile: incise_bridge::Profile::load(&a.profile)?,
+        namespace: a.namespace,
+        domain_id: incise_bridge::dds::domain_id_from_env()?,
+        interface: a.interface,
+        tool_id: a.tool_id,
+        pose_timeout: std::time::Duration::from_millis(a.pose_timeout_ms),
+        fade: std::time::Duration::from_millis(10),
+    };
+    let done = until(a.duration);
+    let st = incise_bridge::run(&cfg, &done)?;
+    if let Some(p) = &a.summary {
+        std::fs::write(p, serde_json::to_string_pretty(&st)?)
+            .with_context(|| format!("{}", p.display()))?;
+    }
+    Ok(())
+}

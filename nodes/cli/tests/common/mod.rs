@@ -12,6 +12,8 @@ use std::time::{Duration, Instant};
 pub struct Nodes {
     pub domain: String,
     pub children: Vec<Child>,
+    /// Extra environment for every node (e.g. ROS_DOMAIN_ID).
+    pub env: Vec<(String, String)>,
 }
 
 impl Nodes {
@@ -19,6 +21,7 @@ impl Nodes {
         Self {
             domain: format!("{domain}-{}", std::process::id()),
             children: Vec::new(),
+            env: Vec::new(),
         }
     }
 
@@ -33,6 +36,7 @@ impl Nodes {
             Command::new(env!("CARGO_BIN_EXE_incise"))
                 .args(args)
                 .env(incise_msgs::bus::DOMAIN_VAR, &self.domain)
+                .envs(self.env.iter().map(|(k, v)| (k, v)))
                 .spawn()
                 .expect("spawn node"),
         );

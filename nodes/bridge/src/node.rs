@@ -1,0 +1,257 @@
+//! The bridge loop: device pose (ROS 2) → `incise/tool/pose` (shared memory), and
+//! `incise/tool/wrench` → the device's force message. Bad input is counted and logged once per
+//! kind; a driver that stops publishing has its force faded out.
+
+use crate::dds::{self, DdsError};
+use crate::profile::{ForceMsg, ForceType, Profile};
+use incise_msgs::bus::{drain, publish, Bus, BusError};
+use incise_msgs::ros::{Float64MultiArray, OmniFeedback, PoseStamped, WrenchStamped};
+use incise_msgs::shm::{monotonic_ns, service, ToolPose, ToolWrench};
+use ros2_client::{
+    qos::{History, WhenFull},
+    MessageTypeName, Name, Node, Publisher, QosProfile, Subscription,
+};
+use std::net::IpAddr;
+use std::time::Duration;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    #[error(transparent)]
+    Dds(#[from] DdsError),
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("topic `{topic}`: {message}")]
+    Topic { topic: String, message: String },
+}
+
+#[derive(Clone, Debug)]
+pub struct BridgeConfig {
+    pub profile: Profile,
+    /// ROS namespace the profile's relative topics resolve in (e.g. `/MTMR` for a CRTK arm).
+    pub namespace: String,
+    pub domain_id: u16,
+    /// The interface DDS may use (default: loopback only).
+    pub interface: Option<IpAddr>,
+    pub tool_id: u32,
+    /// No pose for this long: the device is gone; its force fades out over `fade`.
+    pub pose_timeout: Duration,
+    pub fade: Duration,
+}
+
+/// What the bridge saw, since start.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct BridgeStats {
+    pub poses_in: u64,
+    pub forces_out: u64,
+    /// Non-finite, absurd or non-unit poses.
+    pub bad_poses: u64,
+    /// Samples that did not decode (malformed CDR).
+    pub bad_messages: u64,
+    /// Times the driver went silent for longer than the timeout.
+    pub driver_silences: u64,
+}
+
+enum ForcePub {
+    Wrench(Publisher<WrenchStamped>),
+    Omni(Publisher<OmniFeedback>),
+    Array(Publisher<Float64MultiArray>),
+}
+
+fn topic_name(t: &str) -> Result<Name, BridgeError> {
+    Name::parse(t).map_err(|e| BridgeError::Topic {
+        topic: t.into(),
+        message: format!("not a ROS topic name ({e:?})"),
+    })
+}
+
+/// Pose subscriptions are best effort: that matches reliable and best-effort driver
+/// publishers alike, and a late pose is worth nothing.
+pub fn pose_qos() -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability_best_effort()
+        .history(History::KeepLast { depth: 1 })
+}
+
+pub fn force_qos(reliable: bool) -> QosProfile {
+    let q = QosProfile::publisher_default().history(History::KeepLast { depth: 1 });
+    if reliable {
+        q.reliability_reliable(WhenFull::DEFAULT)
+    } else {
+        q.reliability_best_effort()
+    }
+}
+
+/// The bridge's ROS side: the pose subscription and the force publisher of a profile.
+pub struct RosSide {
+    pub node: Node,
+    poses: Subscription<PoseStamped>,
+    force: ForcePub,
+    pub profile: Profile,
+}
+
+impl RosSide {
+    pub fn new(cfg: &BridgeConfig) -> Result<Self, BridgeError> {
+        let mut node = dds::node(
+            "incise_bridge",
+            &cfg.namespace,
+            cfg.domain_id,
+            cfg.interface,
+        )?;
+        let p = &cfg.profile;
+        let err = |topic: &str| {
+            let topic = topic.to_string();
+            move |e: ros2_client::CreateError| BridgeError::Topic {
+                topic: topic.clone(),
+                message: format!("{e:?}"),
+            }
+        };
+        let pose_topic = node
+            .create_topic(
+                &topic_name(&p.pose_topic)?,
+                MessageTypeName::new("geometry_msgs", "PoseStamped"),
+                &pose_qos(),
+            )
+            .map_err(err(&p.pose_topic))?;
+        let poses = node
+            .create_subscription::<PoseStamped>(&pose_topic, None)
+            .map_err(err(&p.pose_topic))?;
+        let (pkg, ty) = p.force_type.ros_type();
+        let qos = force_qos(p.force_reliable);
+        let force_topic = node
+            .create_topic(
+                &topic_name(&p.force_topic)?,
+                MessageTypeName::new(pkg, ty),
+                &qos,
+            )
+            .map_err(err(&p.force_topic))?;
+        let force = match p.force_type {
+            ForceType::WrenchStamped => ForcePub::Wrench(
+                node.create_publisher(&force_topic, None)
+                    .map_err(err(&p.force_topic))?,
+            ),
+            ForceType::OmniFeedback => ForcePub::Omni(
+                node.create_publisher(&force_topic, None)
+                    .map_err(err(&p.force_topic))?,
+            ),
+            ForceType::Float64MultiArray => ForcePub::Array(
+                node.create_publisher(&force_topic, None)
+                    .map_err(err(&p.force_topic))?,
+            ),
+        };
+        Ok(Self {
+            node,
+            poses,
+            force,
+            profile: p.clone(),
+        })
+    }
+
+    fn send(&self, m: ForceMsg) -> bool {
+        match (&self.force, m) {
+            (ForcePub::Wrench(p), ForceMsg::Wrench(m)) => p.publish(m).is_ok(),
+            (ForcePub::Omni(p), ForceMsg::Omni(m)) => p.publish(m).is_ok(),
+            (ForcePub::Array(p), ForceMsg::Array(m)) => p.publish(m).is_ok(),
+            _ => false,
+        }
+    }
+}
+
+/// ROS time now, ns (the wall clock, as ROS 2 uses without sim time).
+pub fn ros_now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
+/// Run the bridge until `stop()`; its counters at the end.
+pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, BridgeError> {
+    let ros = RosSide::new(cfg)?;
+    let bus = Bus::new("incise-bridge")?;
+    let pose_pub = bus.publisher::<ToolPose>(service::TOOL_POSE)?;
+    let wrench_sub = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
+    let mut st = BridgeStats::default();
+    let mut logged = BridgeStats::default();
+    let (mut seq, mut last_pose_ns, mut silent) = (0u64, None::<u64>, false);
+    let timeout = cfg.pose_timeout.as_nanos() as u64;
+    let fade = cfg.fade.as_nanos().max(1) as u64;
+    let topic = &ros.profile.pose_topic;
+    while !stop() {
+        // every pose that has arrived, in order (drain until None)
+        loop {
+            match ros.poses.take() {
+                Ok(Some((p, _info))) => {
+                    let now = monotonic_ns();
+                    match ros.profile.pose_to_world(&p) {
+                        Some((x, q)) => {
+                            seq += 1;
+                            st.poses_in += 1;
+                            last_pose_ns = Some(now);
+                            let q = q.quaternion();
+                            // stamped on arrival: the device's clock is not ours
+                            publish(
+                                &pose_pub,
+                                ToolPose {
+                                    seq,
+                                    stamp_ns: now,
+                                    tool_id: cfg.tool_id,
+                                    position: [x.x, x.y, x.z],
+                                    orientation: [q.i, q.j, q.k, q.w],
+                                    ..Default::default()
+                                },
+                            );
+                        }
+                        None => st.bad_poses += 1,
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    st.bad_messages += 1;
+                    if logged.bad_messages == 0 {
+                        tracing::warn!("{topic}: a sample that does not decode as geometry_msgs/PoseStamped: {e:?} (counting, logged once)");
+                        logged.bad_messages = 1;
+                    }
+                    break;
+                }
+            }
+        }
+        if st.bad_poses > 0 && logged.bad_poses == 0 {
+            tracing::warn!(
+                "{topic}: rejected a non-finite, absurd or non-unit pose (counting, logged once)"
+            );
+            logged.bad_poses = 1;
+        }
+        // the newest force, faded out when the driver has gone silent
+        let mut newest = None;
+        drain(&wrench_sub, |w| newest = Some(w));
+        if let Some(w) = newest {
+            let now = monotonic_ns();
+            let age = last_pose_ns
+                .map(|t| now.saturating_sub(t))
+                .unwrap_or(u64::MAX);
+            let gain = if age <= timeout {
+                if silent {
+                    silent = false;
+                    tracing::info!("{topic}: poses again");
+                }
+                1.0
+            } else {
+                if !silent {
+                    silent = true;
+                    st.driver_silences += 1;
+                    tracing::warn!(
+                        "{topic}: no pose for {} ms: fading the force out",
+                        cfg.pose_timeout.as_millis()
+                    );
+                }
+                (1.0 - (age - timeout) as f64 / fade as f64).clamp(0.0, 1.0)
+            };
+            let f = [w.force[0] * gain, w.force[1] * gain, w.force[2] * gain];
+            if ros.send(ros.profile.force_msg(&f, ros_now_ns())) {
+                st.forces_out += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_micros(50));
+    }
+    Ok(st)
+}

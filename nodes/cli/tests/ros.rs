@@ -1,0 +1,166 @@
+//! The ROS 2 bridge in a graph: a device speaking the `generic` profile over DDS (this test, as
+//! an independent ROS 2 participant on loopback) presses the tool into the sphere and receives
+//! WrenchStamped forces; a driver that goes silent has its force faded out; NaN poses and
+//! samples that do not decode are counted while the bridge keeps running.
+
+mod common;
+
+use common::Nodes;
+use incise_bridge::dds;
+use incise_bridge::node::{force_qos, pose_qos};
+use incise_msgs::ros::{Header, Pose, PoseStamped, Quaternion, Time, Vector3, WrenchStamped};
+use ros2_client::{MessageTypeName, Name};
+use std::time::{Duration, Instant};
+
+fn pose_at(z: f64) -> PoseStamped {
+    PoseStamped {
+        header: Header {
+            stamp: Time::from_ns(incise_bridge::node::ros_now_ns()),
+            frame_id: "world".into(),
+        },
+        pose: Pose {
+            position: Vector3 {
+                x: 0.04,
+                y: 0.04,
+                z,
+            },
+            orientation: Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            },
+        },
+    }
+}
+
+/// Not a PoseStamped: a sample that cannot decode as one (too short).
+#[derive(serde::Serialize)]
+struct Garbage {
+    x: u8,
+}
+
+#[test]
+fn a_ros2_device_feels_the_sphere_through_the_bridge() {
+    let ros_domain = (std::process::id() % 100 + 100) as u16;
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("bridge.json");
+    let mut nodes = Nodes::new("ros");
+    nodes
+        .env
+        .push(("ROS_DOMAIN_ID".into(), ros_domain.to_string()));
+    nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+    nodes.spawn(&["haptic"]);
+    let bridge = nodes.spawn(&[
+        "bridge",
+        "--profile",
+        "generic",
+        "--summary",
+        summary.to_str().unwrap(),
+    ]);
+
+    // the device: an independent participant on the same ROS domain, loopback only
+    let mut dev = dds::node("test_device", "/", ros_domain, None).unwrap();
+    let pose_topic = dev
+        .create_topic(
+            &Name::parse("/incise/tool/pose").unwrap(),
+            MessageTypeName::new("geometry_msgs", "PoseStamped"),
+            &force_qos(true),
+        )
+        .unwrap();
+    let poses = dev
+        .create_publisher::<PoseStamped>(&pose_topic, None)
+        .unwrap();
+    let garbage = dev.create_publisher::<Garbage>(&pose_topic, None).unwrap();
+    let wrench_topic = dev
+        .create_topic(
+            &Name::parse("/incise/tool/wrench").unwrap(),
+            MessageTypeName::new("geometry_msgs", "WrenchStamped"),
+            &pose_qos(),
+        )
+        .unwrap();
+    let wrenches = dev
+        .create_subscription::<WrenchStamped>(&wrench_topic, None)
+        .unwrap();
+
+    // press 8 mm into the top of the sphere (z = 0.08) at ~500 Hz until the force is felt
+    let start = Instant::now();
+    let mut felt: Option<WrenchStamped> = None;
+    let mut received = 0;
+    while start.elapsed() < Duration::from_secs(20) {
+        let t = start.elapsed().as_secs_f64();
+        let z = (0.08 + 0.012 - 0.01 * t).max(0.08 + 0.01 - 0.008);
+        let _ = poses.publish(pose_at(z));
+        std::thread::sleep(Duration::from_millis(2));
+        while let Ok(Some((w, _))) = wrenches.take() {
+            received += 1;
+            assert!(w.wrench.force.z.is_finite());
+            if w.wrench.force.z > 0.05 {
+                felt = Some(w);
+            }
+        }
+        if felt.is_some() && t > 2.0 {
+            break;
+        }
+    }
+    let w =
+        felt.unwrap_or_else(|| panic!("no force felt over ROS 2 ({received} wrenches received)"));
+    eprintln!(
+        "felt {:.3} N upwards over ROS 2 ({received} wrenches); frame `{}`",
+        w.wrench.force.z, w.header.frame_id
+    );
+    assert_eq!(w.header.frame_id, "world");
+    assert!(w.wrench.force.z <= 3.3 + 1e-9);
+
+    // bad input: NaN poses and samples that do not decode
+    for _ in 0..5 {
+        let _ = poses.publish(pose_at(f64::NAN));
+        let _ = garbage.publish(Garbage { x: 7 });
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    // the driver goes silent: the bridge fades its force out (timeout 50 ms + fade 10 ms)
+    let silent = Instant::now();
+    let mut zero_after = None;
+    while silent.elapsed() < Duration::from_secs(2) && zero_after.is_none() {
+        std::thread::sleep(Duration::from_millis(1));
+        while let Ok(Some((w, _))) = wrenches.take() {
+            if w.wrench.force.z == 0.0 && zero_after.is_none() {
+                zero_after = Some(silent.elapsed());
+            }
+        }
+    }
+    let zero_after = zero_after.expect("the force faded to zero after the driver went silent");
+    eprintln!(
+        "force zero {:.0} ms after the last pose",
+        zero_after.as_secs_f64() * 1e3
+    );
+    assert!(zero_after < Duration::from_millis(200));
+    // still alive: poses again bring the force back
+    let again = Instant::now();
+    let mut back = false;
+    while again.elapsed() < Duration::from_secs(5) && !back {
+        let _ = poses.publish(pose_at(0.08 + 0.01 - 0.008));
+        std::thread::sleep(Duration::from_millis(2));
+        while let Ok(Some((w, _))) = wrenches.take() {
+            back |= w.wrench.force.z > 0.05;
+        }
+    }
+    assert!(
+        back,
+        "the bridge kept running: force again after poses resume"
+    );
+    nodes.terminate(bridge);
+    nodes.stop();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    eprintln!("bridge counters: {s}");
+    assert!(
+        s["bad_poses"].as_u64().unwrap() >= 1,
+        "NaN poses counted: {s}"
+    );
+    assert!(
+        s["bad_messages"].as_u64().unwrap() >= 1,
+        "undecodable samples counted: {s}"
+    );
+    assert!(s["driver_silences"].as_u64().unwrap() >= 1);
+}
