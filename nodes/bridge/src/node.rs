@@ -57,9 +57,22 @@ enum ForcePub {
     Array(Publisher<Float64MultiArray>),
 }
 
-fn topic_name(t: &str) -> Result<Name, BridgeError> {
-    Name::parse(t).map_err(|e| BridgeError::Topic {
-        topic: t.into(),
+/// A topic name resolved against `namespace` (ROS rules: a name without a leading `/` is
+/// relative). Resolved here, not by ros2-client, which makes `rt//x` of a relative name in the
+/// root namespace.
+pub fn topic_name(namespace: &str, t: &str) -> Result<Name, BridgeError> {
+    let full = if t.starts_with('/') {
+        t.to_string()
+    } else {
+        format!("{}/{t}", namespace.trim_end_matches('/'))
+    };
+    let full = if full.starts_with('/') {
+        full
+    } else {
+        format!("/{full}")
+    };
+    Name::parse(&full).map_err(|e| BridgeError::Topic {
+        topic: full.clone(),
         message: format!("not a ROS topic name ({e:?})"),
     })
 }
@@ -107,7 +120,7 @@ impl RosSide {
         };
         let pose_topic = node
             .create_topic(
-                &topic_name(&p.pose_topic)?,
+                &topic_name(&cfg.namespace, &p.pose_topic)?,
                 MessageTypeName::new("geometry_msgs", "PoseStamped"),
                 &pose_qos(),
             )
@@ -119,7 +132,7 @@ impl RosSide {
         let qos = force_qos(p.force_reliable);
         let force_topic = node
             .create_topic(
-                &topic_name(&p.force_topic)?,
+                &topic_name(&cfg.namespace, &p.force_topic)?,
                 MessageTypeName::new(pkg, ty),
                 &qos,
             )

@@ -176,3 +176,18 @@ fn bad_profiles_fail_naming_the_key() {
         Err(ProfileError::Unknown(_))
     ));
 }
+
+#[test]
+fn topic_names_resolve_against_the_namespace() {
+    use incise_bridge::node::topic_name;
+    let dds = |ns: &str, t: &str| {
+        let n = topic_name(ns, t).unwrap();
+        (n.is_absolute(), format!("{n:?}"))
+    };
+    // relative names join the namespace; absolute ones stay
+    assert!(dds("/", "phantom/pose").0);
+    assert!(format!("{:?}", topic_name("/", "phantom/pose").unwrap()).contains("phantom"));
+    assert!(format!("{:?}", topic_name("/MTMR", "measured_cp").unwrap()).contains("MTMR"));
+    assert!(!format!("{:?}", topic_name("/MTMR", "/fd/ee_pose").unwrap()).contains("MTMR"));
+    assert!(topic_name("/", "bad//name").is_err());
+}

@@ -72,7 +72,11 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+            // RustDDS reports peers' loopback-only locators and multicast it was told not to use
+            // as warnings and errors on every discovery round: ours say what matters (RUST_LOG
+            // brings them back)
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "warn,rustdds=off,ros2_client=error".into()),
         )
         .init();
     let cli = Cli::parse();

@@ -164,3 +164,60 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
     );
     assert!(s["driver_silences"].as_u64().unwrap() >= 1);
 }
+
+/// Interop with an independent DDS: Eclipse Cyclone DDS (PyPI `cyclonedds`) as the device, for
+/// each profile with that driver's exact topics and types (tests/interop/cyclone_device.py).
+#[test]
+fn cyclone_dds_devices_speak_each_profile() {
+    let have = std::process::Command::new("python3")
+        .args(["-c", "import cyclonedds"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !have {
+        eprintln!(
+            "skipped: Python `cyclonedds` is not installed (pip install cyclonedds; .ci/run does)"
+        );
+        return;
+    }
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../tests/interop/cyclone_device.py"
+    );
+    let ros_domain = (std::process::id() % 100 + 1).to_string();
+    for (profile, namespace) in [
+        ("generic", "/"),
+        ("omni", "/"),
+        ("forcedimension", "/"),
+        ("crtk", "/MTMR"),
+    ] {
+        let limit = incise_bridge::Profile::load(profile).unwrap().max_force;
+        let mut nodes = Nodes::new(&format!("cyclone-{profile}"));
+        nodes.env.push(("ROS_DOMAIN_ID".into(), ros_domain.clone()));
+        nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+        nodes.spawn(&["haptic"]);
+        nodes.spawn(&["bridge", "--profile", profile, "--namespace", namespace]);
+        let out = std::process::Command::new("python3")
+            .args([script, profile, "--namespace", namespace, "--seconds", "4"])
+            .env("ROS_DOMAIN_ID", &ros_domain)
+            .output()
+            .unwrap();
+        nodes.stop();
+        assert!(
+            out.status.success(),
+            "{profile}: the Cyclone device failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        eprintln!("{profile}: {r}");
+        assert!(
+            r["received"].as_u64().unwrap() > 100,
+            "{profile}: forces received: {r}"
+        );
+        let peak = r["peak_n"].as_f64().unwrap();
+        assert!(peak > 0.05, "{profile}: the press is felt: {r}");
+        assert!(
+            peak <= limit + 1e-9,
+            "{profile}: within the device's {limit} N: {r}"
+        );
+    }
+}

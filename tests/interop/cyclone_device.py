@@ -1,0 +1,165 @@
+#!/usr/bin/env python3
+"""A haptic device driver stand-in on Eclipse Cyclone DDS (PyPI `cyclonedds`), independent of
+RustDDS: it speaks one device profile's exact ROS 2 topics and types, presses the tool into the
+sphere scene's top, and prints what force came back (JSON on stdout).
+
+    cyclone_device.py PROFILE [--namespace NS] [--seconds S]
+
+DDS stays on loopback: CYCLONEDDS_URI is set below (no multicast, unicast discovery to
+127.0.0.1) unless the caller set one. ROS_DOMAIN_ID is honoured.
+"""
+import argparse, json, math, os, sys, time
+from dataclasses import dataclass, field
+
+os.environ.setdefault(
+    "CYCLONEDDS_URI",
+    "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface address='127.0.0.1'/>"
+    "</Interfaces><AllowMulticast>false</AllowMulticast></General><Discovery>"
+    "<ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>60</MaxAutoParticipantIndex>"
+    "<Peers><Peer address='127.0.0.1'/></Peers></Discovery></Domain></CycloneDDS>",
+)
+
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.topic import Topic
+from cyclonedds.pub import DataWriter
+from cyclonedds.sub import DataReader
+from cyclonedds.core import Qos, Policy
+from cyclonedds.idl import IdlStruct
+from cyclonedds.idl.types import float64, int32, uint32, sequence
+
+
+@dataclass
+class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+    sec: int32
+    nanosec: uint32
+
+
+@dataclass
+class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+    stamp: Time
+    frame_id: str
+
+
+@dataclass
+class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
+    x: float64
+    y: float64
+    z: float64
+
+
+@dataclass
+class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
+    x: float64
+    y: float64
+    z: float64
+
+
+@dataclass
+class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
+    x: float64
+    y: float64
+    z: float64
+    w: float64
+
+
+@dataclass
+class Pose(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
+    position: Point
+    orientation: Quaternion
+
+
+@dataclass
+class PoseStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PoseStamped_"):
+    header: Header
+    pose: Pose
+
+
+@dataclass
+class Wrench(IdlStruct, typename="geometry_msgs::msg::dds_::Wrench_"):
+    force: Vector3
+    torque: Vector3
+
+
+@dataclass
+class WrenchStamped(IdlStruct, typename="geometry_msgs::msg::dds_::WrenchStamped_"):
+    header: Header
+    wrench: Wrench
+
+
+@dataclass
+class OmniFeedback(IdlStruct, typename="omni_msgs::msg::dds_::OmniFeedback_"):
+    force: Vector3
+    position: Vector3
+
+
+@dataclass
+class MultiArrayDimension(IdlStruct, typename="std_msgs::msg::dds_::MultiArrayDimension_"):
+    label: str
+    size: uint32
+    stride: uint32
+
+
+@dataclass
+class MultiArrayLayout(IdlStruct, typename="std_msgs::msg::dds_::MultiArrayLayout_"):
+    dim: sequence[MultiArrayDimension]
+    data_offset: uint32
+
+
+@dataclass
+class Float64MultiArray(IdlStruct, typename="std_msgs::msg::dds_::Float64MultiArray_"):
+    layout: MultiArrayLayout
+    data: sequence[float64]
+
+
+# profile: pose topic, force topic, force type, device units per metre, force → (fx, fy, fz)
+PROFILES = {
+    "generic": ("incise/tool/pose", "incise/tool/wrench", WrenchStamped, 1.0,
+                lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z)),
+    "omni": ("phantom/pose", "phantom/force_feedback", OmniFeedback, 1000.0,
+             lambda m: (m.force.x, m.force.y, m.force.z)),
+    "forcedimension": ("fd/ee_pose", "fd/fd_controller/commands", Float64MultiArray, 1.0,
+                       lambda m: tuple(m.data[:3])),
+    "crtk": ("measured_cp", "servo_cf", WrenchStamped, 1.0,
+             lambda m: (m.wrench.force.x, m.wrench.force.y, m.wrench.force.z)),
+}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("profile", choices=sorted(PROFILES))
+    ap.add_argument("--namespace", default="")
+    ap.add_argument("--seconds", type=float, default=4.0)
+    a = ap.parse_args()
+    pose_topic, force_topic, force_type, units, force_of = PROFILES[a.profile]
+    ns = a.namespace.strip("/")
+    name = lambda t: "rt/" + (ns + "/" if ns else "") + t
+    dp = DomainParticipant(int(os.environ.get("ROS_DOMAIN_ID", "0")))
+    reliable = Qos(Policy.Reliability.Reliable(max_blocking_time=0), Policy.History.KeepLast(1))
+    best_effort = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(10))
+    writer = DataWriter(dp, Topic(dp, name(pose_topic), PoseStamped), qos=reliable)
+    reader = DataReader(dp, Topic(dp, name(force_topic), force_type), qos=best_effort)
+    start = time.time()
+    received, peak, last = 0, 0.0, None
+    while time.time() - start < a.seconds:
+        t = time.time() - start
+        # the ball probe from 2 mm above the sphere's top (z = 0.08 m) down to 8 mm deep
+        z = max(0.08 + 0.012 - 0.01 * t, 0.08 + 0.01 - 0.008)
+        now = time.time()
+        stamp = Time(sec=int(now), nanosec=int((now % 1) * 1e9))
+        writer.write(PoseStamped(
+            header=Header(stamp=stamp, frame_id="device"),
+            pose=Pose(position=Point(x=0.04 * units, y=0.04 * units, z=z * units),
+                      orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))))
+        for m in reader.take(N=100):
+            f = force_of(m)
+            if all(math.isfinite(c) for c in f):
+                received += 1
+                n = math.sqrt(sum(c * c for c in f))
+                peak = max(peak, n)
+                last = f
+        time.sleep(0.002)
+    print(json.dumps({"profile": a.profile, "received": received, "peak_n": peak, "last": last}))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
