@@ -39,8 +39,11 @@ pub struct BridgeConfig {
 }
 
 /// What the bridge saw, since start.
-#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+#[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct BridgeStats {
+    /// The bridge's own latency: a pose's arrival → the first force answering it sent, µs
+    /// (p50, p99, p999, max, samples).
+    pub pose_in_to_force_out_us: Option<[f64; 5]>,
     pub poses_in: u64,
     pub forces_out: u64,
     /// Non-finite, absurd or non-unit poses.
@@ -185,6 +188,12 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     let wrench_sub = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
     let mut st = BridgeStats::default();
     let mut logged = BridgeStats::default();
+    // device stamps of recent poses by sequence number: a force answering a pose carries its
+    // stamp back (WrenchStamped), so the device can measure its own round trip
+    let mut device_stamps = [(0u64, 0i64); 64];
+    let mut answered = 0u64;
+    let mut added = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)
+        .expect("static histogram bounds");
     let (mut seq, mut last_pose_ns, mut silent) = (0u64, None::<u64>, false);
     let timeout = cfg.pose_timeout.as_nanos() as u64;
     let fade = cfg.fade.as_nanos().max(1) as u64;
@@ -199,6 +208,7 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                         Some((x, q)) => {
                             seq += 1;
                             st.poses_in += 1;
+                            device_stamps[(seq % 64) as usize] = (seq, p.header.stamp.to_ns());
                             last_pose_ns = Some(now);
                             let q = q.quaternion();
                             // stamped on arrival: the device's clock is not ours
@@ -234,9 +244,19 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
             );
             logged.bad_poses = 1;
         }
-        // the newest force, faded out when the driver has gone silent
+        // the newest force, faded out when the driver has gone silent. Right after a pose went
+        // out, wait briefly (spinning) for the loop's answer: it comes within microseconds when
+        // the loop is waiting for this period's pose, and a sleep here would add ~60 µs
         let mut newest = None;
+        let waiting = last_pose_ns.is_some_and(|t| seq > answered && monotonic_ns() - t < 100_000);
         drain(&wrench_sub, |w| newest = Some(w));
+        while waiting
+            && newest.is_none_or(|w: ToolWrench| w.pose_seq <= answered)
+            && last_pose_ns.is_some_and(|t| monotonic_ns() - t < 100_000)
+        {
+            std::hint::spin_loop();
+            drain(&wrench_sub, |w| newest = Some(w));
+        }
         if let Some(w) = newest {
             let now = monotonic_ns();
             let age = last_pose_ns
@@ -260,11 +280,31 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                 (1.0 - (age - timeout) as f64 / fade as f64).clamp(0.0, 1.0)
             };
             let f = [w.force[0] * gain, w.force[1] * gain, w.force[2] * gain];
-            if ros.send(ros.profile.force_msg(&f, ros_now_ns())) {
+            let (slot_seq, device_stamp) = device_stamps[(w.pose_seq % 64) as usize];
+            let stamp = if slot_seq == w.pose_seq && w.pose_seq > 0 {
+                device_stamp
+            } else {
+                ros_now_ns()
+            };
+            if ros.send(ros.profile.force_msg(&f, stamp)) {
                 st.forces_out += 1;
+                if w.pose_seq > answered && w.pose_seq <= seq && w.pose_stamp_ns > 0 {
+                    answered = w.pose_seq;
+                    added.saturating_record(monotonic_ns().saturating_sub(w.pose_stamp_ns).max(1));
+                }
             }
         }
         std::thread::sleep(Duration::from_micros(50));
+    }
+    if !added.is_empty() {
+        let q = |x: f64| added.value_at_quantile(x) as f64 * 1e-3;
+        st.pose_in_to_force_out_us = Some([
+            q(0.5),
+            q(0.99),
+            q(0.999),
+            added.max() as f64 * 1e-3,
+            added.len() as f64,
+        ]);
     }
     Ok(st)
 }

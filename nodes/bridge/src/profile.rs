@@ -211,7 +211,8 @@ pub enum ForceMsg {
 }
 
 impl Profile {
-    /// The device's force message for a world force, stamped `ros_ns` (ROS time).
+    /// The device's force message for a world force, stamped `ros_ns` (ROS time: the stamp of
+    /// the device pose it answers, where there is a header).
     pub fn force_msg(&self, f_world: &[f64; 3], ros_ns: i64) -> ForceMsg {
         let d = self.force_to_device(f_world);
         let v = RosVector3 {
