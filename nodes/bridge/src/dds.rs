@@ -2,7 +2,7 @@
 //! domain from `ROS_DOMAIN_ID`, bound to loopback unless an interface is named (the network
 //! rule: discovery multicast never leaves the host by default).
 
-use ros2_client::dds::rustdds::DomainParticipantBuilder;
+use ros2_client::dds::rustdds::{DomainParticipant, DomainParticipantBuilder};
 use ros2_client::{Context, Node, NodeName, NodeOptions};
 use std::net::{IpAddr, Ipv4Addr};
 
@@ -34,13 +34,23 @@ pub fn node(
     domain_id: u16,
     interface: Option<IpAddr>,
 ) -> Result<Node, DdsError> {
+    Ok(node_with_participant(name, namespace, domain_id, interface)?.0)
+}
+
+/// [`node`], and its DDS participant (for discovery data: who publishes what type where).
+pub fn node_with_participant(
+    name: &str,
+    namespace: &str,
+    domain_id: u16,
+    interface: Option<IpAddr>,
+) -> Result<(Node, DomainParticipant), DdsError> {
     let ip = interface.unwrap_or(IpAddr::V4(Ipv4Addr::LOCALHOST));
     let dp = DomainParticipantBuilder::new(domain_id)
         .with_only_networks([ip])
         .same_host_loopback(true)
         .build()
         .map_err(|e| DdsError::Dds(format!("participant on domain {domain_id}: {e:?}")))?;
-    let context = Context::from_domain_participant(dp)
+    let context = Context::from_domain_participant(dp.clone())
         .map_err(|e| DdsError::Dds(format!("ROS 2 context: {e:?}")))?;
     let node_name = NodeName::new(namespace, name)
         .map_err(|e| DdsError::Dds(format!("node name {namespace}/{name}: {e:?}")))?;
@@ -56,5 +66,5 @@ pub fn node(
             let _ = futures::executor::block_on(spinner.spin());
         })
         .map_err(|e| DdsError::Dds(format!("spinner thread: {e}")))?;
-    Ok(node)
+    Ok((node, dp))
 }

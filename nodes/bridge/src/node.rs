@@ -52,6 +52,8 @@ pub struct BridgeStats {
     pub bad_messages: u64,
     /// Times the driver went silent for longer than the timeout.
     pub driver_silences: u64,
+    /// Publishers seen on the pose topic with another type (never matched by DDS).
+    pub wrong_type_publishers: u64,
 }
 
 enum ForcePub {
@@ -100,6 +102,9 @@ pub fn force_qos(reliable: bool) -> QosProfile {
 /// The bridge's ROS side: the pose subscription and the force publisher of a profile.
 pub struct RosSide {
     pub node: Node,
+    participant: ros2_client::dds::rustdds::DomainParticipant,
+    /// The pose topic's DDS name (`rt/…`).
+    pose_dds_name: String,
     poses: Subscription<PoseStamped>,
     force: ForcePub,
     pub profile: Profile,
@@ -107,7 +112,7 @@ pub struct RosSide {
 
 impl RosSide {
     pub fn new(cfg: &BridgeConfig) -> Result<Self, BridgeError> {
-        let mut node = dds::node(
+        let (mut node, participant) = dds::node_with_participant(
             "incise_bridge",
             &cfg.namespace,
             cfg.domain_id,
@@ -121,9 +126,16 @@ impl RosSide {
                 message: format!("{e:?}"),
             }
         };
+        let pose_name = topic_name(&cfg.namespace, &p.pose_topic)?;
+        // absolute, so the node's namespace does not enter
+        let pose_dds_name = pose_name.to_dds_name(
+            "rt",
+            &ros2_client::NodeName::new("/", "x").expect("static node name"),
+            "",
+        );
         let pose_topic = node
             .create_topic(
-                &topic_name(&cfg.namespace, &p.pose_topic)?,
+                &pose_name,
                 MessageTypeName::new("geometry_msgs", "PoseStamped"),
                 &pose_qos(),
             )
@@ -156,10 +168,30 @@ impl RosSide {
         };
         Ok(Self {
             node,
+            participant,
+            pose_dds_name,
             poses,
             force,
             profile: p.clone(),
         })
+    }
+
+    /// Publishers discovered on the pose topic whose type is not geometry_msgs/PoseStamped:
+    /// `(type name, count)`. DDS never matches them to our reader, so without this check their
+    /// data would vanish silently.
+    pub fn wrong_type_publishers(&self) -> Option<(String, usize)> {
+        const POSE: &str = "geometry_msgs::msg::dds_::PoseStamped_";
+        let wrong: Vec<String> = self
+            .participant
+            .discovered_writers()
+            .into_iter()
+            .filter(|w| {
+                w.publication_topic_data.topic_name == self.pose_dds_name
+                    && w.publication_topic_data.type_name != POSE
+            })
+            .map(|w| w.publication_topic_data.type_name)
+            .collect();
+        wrong.first().map(|t| (t.clone(), wrong.len()))
     }
 
     fn send(&self, m: ForceMsg) -> bool {
@@ -198,7 +230,18 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     let timeout = cfg.pose_timeout.as_nanos() as u64;
     let fade = cfg.fade.as_nanos().max(1) as u64;
     let topic = &ros.profile.pose_topic;
+    let mut last_check = 0u64;
     while !stop() {
+        // once a second: who else publishes on the pose topic, with what type
+        if monotonic_ns().saturating_sub(last_check) > 1_000_000_000 {
+            last_check = monotonic_ns();
+            if let Some((ty, n)) = ros.wrong_type_publishers() {
+                if st.wrong_type_publishers == 0 {
+                    tracing::warn!("{topic}: {n} publisher(s) of type {ty}, expected geometry_msgs/msg/PoseStamped: their data is ignored");
+                }
+                st.wrong_type_publishers = n as u64;
+            }
+        }
         // every pose that has arrived, in order (drain until None)
         loop {
             match ros.poses.take() {

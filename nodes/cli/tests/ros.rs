@@ -1,7 +1,8 @@
 //! The ROS 2 bridge in a graph: a device speaking the `generic` profile over DDS (this test, as
 //! an independent ROS 2 participant on loopback) presses the tool into the sphere and receives
-//! WrenchStamped forces; a driver that goes silent has its force faded out; NaN poses and
-//! samples that do not decode are counted while the bridge keeps running.
+//! WrenchStamped forces; a driver that goes silent has its force faded out; NaN poses, samples
+//! that do not decode and a publisher of the wrong type are reported while the bridge keeps
+//! running.
 
 mod common;
 
@@ -72,6 +73,18 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
         .create_publisher::<PoseStamped>(&pose_topic, None)
         .unwrap();
     let garbage = dev.create_publisher::<Garbage>(&pose_topic, None).unwrap();
+    // and a node publishing the wrong type on the pose topic (DDS never matches it)
+    let mut other = dds::node("wrong_type", "/", ros_domain, None).unwrap();
+    let string_topic = other
+        .create_topic(
+            &Name::parse("/incise/tool/pose").unwrap(),
+            MessageTypeName::new("std_msgs", "String"),
+            &force_qos(true),
+        )
+        .unwrap();
+    let strings = other
+        .create_publisher::<String>(&string_topic, None)
+        .unwrap();
     let wrench_topic = dev
         .create_topic(
             &Name::parse("/incise/tool/wrench").unwrap(),
@@ -91,6 +104,7 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
         let t = start.elapsed().as_secs_f64();
         let z = (0.08 + 0.012 - 0.01 * t).max(0.08 + 0.01 - 0.008);
         let _ = poses.publish(pose_at(z));
+        let _ = strings.publish("not a pose".to_string());
         std::thread::sleep(Duration::from_millis(2));
         while let Ok(Some((w, _))) = wrenches.take() {
             received += 1;
@@ -163,6 +177,10 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
         "undecodable samples counted: {s}"
     );
     assert!(s["driver_silences"].as_u64().unwrap() >= 1);
+    assert!(
+        s["wrong_type_publishers"].as_u64().unwrap() >= 1,
+        "a publisher of the wrong type on the pose topic is reported: {s}"
+    );
 }
 
 /// Interop with an independent DDS: Eclipse Cyclone DDS (PyPI `cyclonedds`) as the device, for
