@@ -140,17 +140,26 @@ def main():
     reader = DataReader(dp, Topic(dp, name(force_topic), force_type), qos=best_effort)
     start = time.time()
     received, peak, last = 0, 0.0, None
+    # WrenchStamped answering a pose carries that pose's stamp: the round trip device → bridge →
+    # haptic loop → bridge → device, once per pose
+    sent, rtts = set(), []
     while time.time() - start < a.seconds:
         t = time.time() - start
         # the ball probe from 2 mm above the sphere's top (z = 0.08 m) down to 8 mm deep
         z = max(0.08 + 0.012 - 0.01 * t, 0.08 + 0.01 - 0.008)
         now = time.time()
         stamp = Time(sec=int(now), nanosec=int((now % 1) * 1e9))
+        sent.add((stamp.sec, stamp.nanosec))
         writer.write(PoseStamped(
             header=Header(stamp=stamp, frame_id="device"),
             pose=Pose(position=Point(x=0.04 * units, y=0.04 * units, z=z * units),
                       orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))))
         for m in reader.take(N=100):
+            h = getattr(m, "header", None)
+            if h is not None and (h.stamp.sec, h.stamp.nanosec) in sent:
+                sent.discard((h.stamp.sec, h.stamp.nanosec))
+                t_now = time.time()
+                rtts.append((t_now - (h.stamp.sec + h.stamp.nanosec * 1e-9)) * 1e6)
             f = force_of(m)
             if all(math.isfinite(c) for c in f):
                 received += 1
@@ -158,7 +167,11 @@ def main():
                 peak = max(peak, n)
                 last = f
         time.sleep(0.002)
-    print(json.dumps({"profile": a.profile, "received": received, "peak_n": peak, "last": last}))
+    rtts.sort()
+    pct = lambda q: rtts[min(len(rtts) - 1, int(q * len(rtts)))] if rtts else None
+    print(json.dumps({"profile": a.profile, "received": received, "peak_n": peak, "last": last,
+                      "round_trip_us": {"p50": pct(0.5), "p99": pct(0.99), "max": rtts[-1] if rtts else None,
+                                        "samples": len(rtts)}}))
 
 
 if __name__ == "__main__":

@@ -43,6 +43,20 @@ impl Nodes {
         self.children.len() - 1
     }
 
+    /// Start `incise <args>` inside network namespace `netns` (`ip netns exec`).
+    pub fn spawn_in(&mut self, netns: &str, args: &[&str]) -> usize {
+        self.children.push(
+            Command::new("ip")
+                .args(["netns", "exec", netns, env!("CARGO_BIN_EXE_incise")])
+                .args(args)
+                .env(incise_msgs::bus::DOMAIN_VAR, &self.domain)
+                .envs(self.env.iter().map(|(k, v)| (k, v)))
+                .spawn()
+                .expect("spawn node in a network namespace"),
+        );
+        self.children.len() - 1
+    }
+
     /// SIGTERM one node (it ends its loop and writes its summary) and wait for it.
     pub fn terminate(&mut self, i: usize) {
         // SAFETY: a signal to our own child
