@@ -12,7 +12,8 @@ use std::process::{Child, Command};
 
 #[derive(Args)]
 pub struct RunArgs {
-    /// Graph TOML (`[[node]] kind = "devsim"|"haptic"|"fem"`, `args = [...]`, `restart = bool`).
+    /// Graph TOML (`[[node]] kind = "devsim"|"haptic"|"fem"|"bridge"`, `args = [...]`,
+    /// `restart = bool`).
     /// Without it: devsim + haptic + fem on the default scene.
     pub graph: Option<PathBuf>,
     #[arg(long)]
@@ -80,8 +81,11 @@ pub fn run(a: RunArgs) -> Result<()> {
         }
     };
     for n in &graph.node {
-        if !["devsim", "haptic", "fem"].contains(&n.kind.as_str()) {
-            bail!("node kind `{}`: expected devsim, haptic or fem", n.kind);
+        if !["devsim", "haptic", "fem", "bridge"].contains(&n.kind.as_str()) {
+            bail!(
+                "node kind `{}`: expected devsim, haptic, fem or bridge",
+                n.kind
+            );
         }
     }
     let bus = Bus::new("incise-run")?;

@@ -98,11 +98,22 @@ fn device_and_simulation_hosts_apart_over_ros2() {
     }
     let mut nodes = Nodes::new("netns");
     nodes.env.push(("ROS_DOMAIN_ID".into(), "7".into()));
-    nodes.spawn_in(&hosts.sim, &["fem", "sphere", "--surface-hz", "0"]);
-    nodes.spawn_in(&hosts.sim, &["haptic"]);
+    // the simulation host's graph, as a lab would write it: `incise run` with the bridge bound
+    // to the link to the device host
+    let dir = tempfile::tempdir().unwrap();
+    let graph = dir.path().join("sim-host.toml");
+    std::fs::write(
+        &graph,
+        format!(
+            "[[node]]\nkind = \"fem\"\nargs = [\"sphere\", \"--surface-hz\", \"0\"]\n\n\
+             [[node]]\nkind = \"haptic\"\n\n\
+             [[node]]\nkind = \"bridge\"\nargs = [\"--profile\", \"generic\", \"--interface\", \"{b_ip}\"]\n"
+        ),
+    )
+    .unwrap();
     nodes.spawn_in(
         &hosts.sim,
-        &["bridge", "--profile", "generic", "--interface", &b_ip],
+        &["run", graph.to_str().unwrap(), "--duration", "30"],
     );
     let uri = format!(
         "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface address='{a_ip}'/></Interfaces>\
