@@ -5,8 +5,12 @@
 use crate::dds::{self, DdsError};
 use crate::profile::{ForceMsg, ForceType, Profile};
 use incise_msgs::bus::{drain, publish, Bus, BusError};
-use incise_msgs::ros::{Float64MultiArray, OmniFeedback, PoseStamped, WrenchStamped};
-use incise_msgs::shm::{monotonic_ns, service, ToolPose, ToolWrench};
+use incise_msgs::ros::{
+    DiagnosticArray, DiagnosticStatus, Float64MultiArray, Header, KeyValue, OmniFeedback,
+    PoseStamped, TFMessage, Time, Transform, TransformStamped, Vector3 as RosVector3,
+    WrenchStamped,
+};
+use incise_msgs::shm::{monotonic_ns, service, SimStats, ToolPose, ToolWrench};
 use ros2_client::{
     qos::{History, WhenFull},
     MessageTypeName, Name, Node, Publisher, QosProfile, Subscription,
@@ -102,6 +106,10 @@ pub fn force_qos(reliable: bool) -> QosProfile {
 /// The bridge's ROS side: the pose subscription and the force publisher of a profile.
 pub struct RosSide {
     pub node: Node,
+    /// For viewers (RViz, Foxglove): the tool frame on `/tf` and the graph's health on
+    /// `/diagnostics`.
+    tf: Publisher<TFMessage>,
+    diagnostics: Publisher<DiagnosticArray>,
     participant: ros2_client::dds::rustdds::DomainParticipant,
     /// The pose topic's DDS name (`rt/…`).
     pose_dds_name: String,
@@ -166,8 +174,29 @@ impl RosSide {
                     .map_err(err(&p.force_topic))?,
             ),
         };
+        let viz_qos = force_qos(false);
+        let tf_topic = node
+            .create_topic(
+                &topic_name("/", "/tf")?,
+                MessageTypeName::new("tf2_msgs", "TFMessage"),
+                &viz_qos,
+            )
+            .map_err(err("/tf"))?;
+        let tf = node.create_publisher(&tf_topic, None).map_err(err("/tf"))?;
+        let diag_topic = node
+            .create_topic(
+                &topic_name("/", "/diagnostics")?,
+                MessageTypeName::new("diagnostic_msgs", "DiagnosticArray"),
+                &viz_qos,
+            )
+            .map_err(err("/diagnostics"))?;
+        let diagnostics = node
+            .create_publisher(&diag_topic, None)
+            .map_err(err("/diagnostics"))?;
         Ok(Self {
             node,
+            tf,
+            diagnostics,
             participant,
             pose_dds_name,
             poses,
@@ -218,6 +247,10 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     let bus = Bus::new("incise-bridge")?;
     let pose_pub = bus.publisher::<ToolPose>(service::TOOL_POSE)?;
     let wrench_sub = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
+    let stats_sub = bus.subscriber::<SimStats>(service::SIM_STATS)?;
+    let mut sim_stats: Option<SimStats> = None;
+    let mut tool_pose: Option<ToolPose> = None;
+    let (mut last_tf, mut last_diag) = (0u64, 0u64);
     let mut st = BridgeStats::default();
     let mut logged = BridgeStats::default();
     // device stamps of recent poses by sequence number: a force answering a pose carries its
@@ -255,17 +288,16 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                             last_pose_ns = Some(now);
                             let q = q.quaternion();
                             // stamped on arrival: the device's clock is not ours
-                            publish(
-                                &pose_pub,
-                                ToolPose {
-                                    seq,
-                                    stamp_ns: now,
-                                    tool_id: cfg.tool_id,
-                                    position: [x.x, x.y, x.z],
-                                    orientation: [q.i, q.j, q.k, q.w],
-                                    ..Default::default()
-                                },
-                            );
+                            let tp = ToolPose {
+                                seq,
+                                stamp_ns: now,
+                                tool_id: cfg.tool_id,
+                                position: [x.x, x.y, x.z],
+                                orientation: [q.i, q.j, q.k, q.w],
+                                ..Default::default()
+                            };
+                            publish(&pose_pub, tp);
+                            tool_pose = Some(tp);
                         }
                         None => st.bad_poses += 1,
                     }
@@ -337,6 +369,23 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                 }
             }
         }
+        // viewers: the tool frame at 30 Hz, the graph's health at 1 Hz
+        let now = monotonic_ns();
+        drain(&stats_sub, |s| sim_stats = Some(s));
+        if now.saturating_sub(last_tf) > 33_000_000 {
+            last_tf = now;
+            if let Some(p) = tool_pose {
+                let _ = ros
+                    .tf
+                    .publish(tool_tf(&p, &ros.profile.frame_id, cfg.tool_id));
+            }
+        }
+        if now.saturating_sub(last_diag) > 1_000_000_000 {
+            last_diag = now;
+            let _ = ros
+                .diagnostics
+                .publish(diagnostics(&st, sim_stats.as_ref(), silent, topic));
+        }
         std::thread::sleep(Duration::from_micros(50));
     }
     if !added.is_empty() {
@@ -350,4 +399,99 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
         ]);
     }
     Ok(st)
+}
+
+/// The tool's frame for `/tf`: `<frame_id>` → `incise_tool_<id>`.
+pub fn tool_tf(p: &ToolPose, frame_id: &str, tool_id: u32) -> TFMessage {
+    let [qx, qy, qz, qw] = p.orientation;
+    TFMessage {
+        transforms: vec![TransformStamped {
+            header: Header {
+                stamp: Time::from_ns(ros_now_ns()),
+                frame_id: frame_id.into(),
+            },
+            child_frame_id: format!("incise_tool_{tool_id}"),
+            transform: Transform {
+                translation: RosVector3 {
+                    x: p.position[0],
+                    y: p.position[1],
+                    z: p.position[2],
+                },
+                rotation: incise_msgs::ros::Quaternion {
+                    x: qx,
+                    y: qy,
+                    z: qz,
+                    w: qw,
+                },
+            },
+        }],
+    }
+}
+
+/// `/diagnostics`: the bridge's counters and the fem's step stats, WARN while the driver is
+/// silent or bad input has been seen.
+pub fn diagnostics(
+    st: &BridgeStats,
+    sim: Option<&SimStats>,
+    driver_silent: bool,
+    pose_topic: &str,
+) -> DiagnosticArray {
+    let kv = |k: &str, v: String| KeyValue {
+        key: k.into(),
+        value: v,
+    };
+    let bad = st.bad_poses + st.bad_messages + st.wrong_type_publishers;
+    let (level, message) = if driver_silent {
+        (1, format!("no pose on {pose_topic}: force faded out"))
+    } else if bad > 0 {
+        (1, format!("{bad} bad inputs on {pose_topic} (see values)"))
+    } else {
+        (0, "ok".to_string())
+    };
+    let mut status = vec![DiagnosticStatus {
+        level,
+        name: "incise: bridge".into(),
+        message,
+        hardware_id: pose_topic.into(),
+        values: vec![
+            kv("poses_in", st.poses_in.to_string()),
+            kv("forces_out", st.forces_out.to_string()),
+            kv("bad_poses", st.bad_poses.to_string()),
+            kv("bad_messages", st.bad_messages.to_string()),
+            kv(
+                "wrong_type_publishers",
+                st.wrong_type_publishers.to_string(),
+            ),
+            kv("driver_silences", st.driver_silences.to_string()),
+        ],
+    }];
+    if let Some(s) = sim {
+        let age_ms = monotonic_ns().saturating_sub(s.stamp_ns) as f64 * 1e-6;
+        status.push(DiagnosticStatus {
+            level: if age_ms > 500.0 { 3 } else { 0 },
+            name: "incise: fem".into(),
+            message: if age_ms > 500.0 {
+                format!("no step for {age_ms:.0} ms")
+            } else {
+                "stepping".into()
+            },
+            hardware_id: String::new(),
+            values: vec![
+                kv("step", s.step.to_string()),
+                kv("step_ms", format!("{:.3}", s.step_ns as f64 * 1e-6)),
+                kv("elements", s.elements.to_string()),
+                kv("dofs", s.dofs.to_string()),
+                kv("contacts", s.contacts.to_string()),
+                kv("removed_voxels", s.removed_voxels.to_string()),
+                kv("triangles", s.triangles.to_string()),
+            ],
+        });
+    }
+    DiagnosticArray {
+        header: Header {
+            stamp: Time::from_ns(ros_now_ns()),
+            frame_id: String::new(),
+        },
+        status,
+    }
 }

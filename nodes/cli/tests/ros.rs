@@ -2,14 +2,16 @@
 //! an independent ROS 2 participant on loopback) presses the tool into the sphere and receives
 //! WrenchStamped forces; a driver that goes silent has its force faded out; NaN poses, samples
 //! that do not decode and a publisher of the wrong type are reported while the bridge keeps
-//! running.
+//! running; viewers get the tool frame on /tf and the graph's health on /diagnostics.
 
 mod common;
 
 use common::Nodes;
 use incise_bridge::dds;
 use incise_bridge::node::{force_qos, pose_qos};
-use incise_msgs::ros::{Header, Pose, PoseStamped, Quaternion, Time, Vector3, WrenchStamped};
+use incise_msgs::ros::{
+    DiagnosticArray, Header, Pose, PoseStamped, Quaternion, TFMessage, Time, Vector3, WrenchStamped,
+};
 use ros2_client::{MessageTypeName, Name};
 use std::time::{Duration, Instant};
 
@@ -162,6 +164,72 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
     assert!(
         back,
         "the bridge kept running: force again after poses resume"
+    );
+    // viewers: the tool frame on /tf, the graph's health on /diagnostics
+    let tf_topic = dev
+        .create_topic(
+            &Name::parse("/tf").unwrap(),
+            MessageTypeName::new("tf2_msgs", "TFMessage"),
+            &pose_qos(),
+        )
+        .unwrap();
+    let tf = dev
+        .create_subscription::<TFMessage>(&tf_topic, None)
+        .unwrap();
+    let diag_topic = dev
+        .create_topic(
+            &Name::parse("/diagnostics").unwrap(),
+            MessageTypeName::new("diagnostic_msgs", "DiagnosticArray"),
+            &pose_qos(),
+        )
+        .unwrap();
+    let diag = dev
+        .create_subscription::<DiagnosticArray>(&diag_topic, None)
+        .unwrap();
+    let (mut frame, mut health) = (None, None);
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(4) && (frame.is_none() || health.is_none()) {
+        let _ = poses.publish(pose_at(0.08 + 0.01 - 0.008));
+        std::thread::sleep(Duration::from_millis(2));
+        while let Ok(Some((m, _))) = tf.take() {
+            frame = Some(m);
+        }
+        while let Ok(Some((m, _))) = diag.take() {
+            health = Some(m);
+        }
+    }
+    let frame: TFMessage = frame.expect("the tool frame on /tf");
+    let tr = &frame.transforms[0];
+    assert_eq!(
+        (tr.header.frame_id.as_str(), tr.child_frame_id.as_str()),
+        ("world", "incise_tool_0")
+    );
+    assert!((tr.transform.translation.z - (0.08 + 0.01 - 0.008)).abs() < 1e-9);
+    let health: DiagnosticArray = health.expect("the graph's health on /diagnostics");
+    let bridge_status = health
+        .status
+        .iter()
+        .find(|s| s.name == "incise: bridge")
+        .expect("the bridge's status");
+    let value = |k: &str| {
+        bridge_status
+            .values
+            .iter()
+            .find(|v| v.key == k)
+            .map(|v| v.value.parse::<u64>().unwrap())
+            .unwrap()
+    };
+    assert!(value("poses_in") > 100 && value("bad_poses") >= 1 && value("bad_messages") >= 1);
+    assert_eq!(
+        bridge_status.level, 1,
+        "WARN after bad input: {bridge_status:?}"
+    );
+    assert!(
+        health
+            .status
+            .iter()
+            .any(|s| s.name == "incise: fem" && s.values.iter().any(|v| v.key == "step")),
+        "the fem's stats: {health:?}"
     );
     nodes.terminate(bridge);
     nodes.stop();
