@@ -4,6 +4,7 @@
 //! profile ([`profile::Profile`], `config/devices/*.toml`).
 
 pub mod dds;
+pub mod device;
 pub mod node;
 pub mod profile;
 

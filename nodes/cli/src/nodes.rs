@@ -63,6 +63,18 @@ pub struct DevsimArgs {
     pub fifo: Option<i32>,
     #[arg(long)]
     pub cpu: Option<usize>,
+    /// Be a device driver on ROS 2 instead of on the bus: publish this profile's pose topic
+    /// (its units and axes), take its force topic, and close the loop through a hand model (the
+    /// force pushes the handle back). Run `incise bridge --profile` with the same profile.
+    #[arg(long)]
+    pub ros: Option<String>,
+    #[arg(long, default_value = "/")]
+    pub namespace: String,
+    #[arg(long)]
+    pub interface: Option<std::net::IpAddr>,
+    /// With --ros: write what the device felt (JSON) here at exit.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
 }
 
 /// `incise devsim`: a virtual device publishing scripted poses on `incise/tool/pose`.
@@ -93,6 +105,9 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
             .unwrap_or(0.01);
         ((lo + hi) * 0.5, hi.z, margin)
     };
+    if let Some(profile) = &a.ros {
+        return devsim_ros(&a, profile, path.as_ref(), centre, top, margin);
+    }
     let bus = Bus::new("incise-devsim")?;
     for w in rt::apply(&RtSetup {
         fifo_priority: a.fifo,
@@ -429,6 +444,66 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
     let st = incise_bridge::run(&cfg, &done)?;
     if let Some(p) = &a.summary {
         std::fs::write(p, serde_json::to_string_pretty(&st)?)
+            .with_context(|| format!("{}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// `incise devsim --ros PROFILE`: the device on ROS 2, its handle held by a hand model that
+/// follows the script (the hand's target) while the rendered force pushes back.
+fn devsim_ros(
+    a: &DevsimArgs,
+    profile: &str,
+    path: Option<&incise_fem::toolpath::ToolPath>,
+    centre: Vector3<f64>,
+    top: f64,
+    margin: f64,
+) -> Result<()> {
+    let profile = incise_bridge::Profile::load(profile)?;
+    let mut dev = incise_bridge::device::RosDevice::new(
+        profile,
+        &a.namespace,
+        incise_bridge::dds::domain_id_from_env()?,
+        a.interface,
+    )?;
+    let target = |t: f64| match path {
+        Some(p) => p.at(t).position,
+        None => Vector3::new(
+            centre.x,
+            centre.y,
+            (top + margin - a.speed * t).max(top - a.depth),
+        ),
+    };
+    let mut hand = incise_bridge::device::HandModel::new(target(0.0));
+    // the last 0.5 s: where the hand aimed, where the handle was, the force it felt (means)
+    let mut recent: std::collections::VecDeque<(f64, f64, f64)> =
+        std::collections::VecDeque::with_capacity(600);
+    let period = (1e9 / a.rate) as u64;
+    let mut ticker = Ticker::new(period, 150_000);
+    let t0 = monotonic_ns();
+    let done = until(a.duration);
+    while !done() {
+        let (now, _) = ticker.wait();
+        let t = (now - t0) as f64 * 1e-9;
+        dev.take_forces();
+        let aim = target(t);
+        hand.step(&aim, &dev.force, period as f64 * 1e-9);
+        dev.send_pose(&hand.x);
+        if recent.len() == 500 {
+            recent.pop_front();
+        }
+        recent.push_back((aim.z, hand.x.z, dev.force.z));
+    }
+    tracing::info!("devsim: {} forces received", dev.forces_received);
+    if let Some(p) = &a.summary {
+        let n = recent.len().max(1) as f64;
+        let mean = |f: fn(&(f64, f64, f64)) -> f64| recent.iter().map(f).sum::<f64>() / n;
+        let summary = serde_json::json!({
+            "forces_received": dev.forces_received,
+            "hand_stiffness": hand.stiffness,
+            "last_0_5_s": { "aim_z": mean(|r| r.0), "handle_z": mean(|r| r.1), "force_z": mean(|r| r.2) },
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&summary)?)
             .with_context(|| format!("{}", p.display()))?;
     }
     Ok(())

@@ -307,3 +307,57 @@ fn cyclone_dds_devices_speak_each_profile() {
         );
     }
 }
+
+/// `incise devsim --ros generic`: the virtual device as a ROS 2 driver whose handle is held by a
+/// hand model; the rendered force comes back over ROS 2 and pushes the handle back from where
+/// the hand aims, by F / k_grip at rest.
+#[test]
+fn devsim_on_ros2_closes_the_loop_through_the_hand() {
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("devsim.json");
+    let mut nodes = Nodes::new("devsim-ros");
+    // a ROS domain of its own (the other tests use pid % 100 + 1 and + 100)
+    nodes.env.push((
+        "ROS_DOMAIN_ID".into(),
+        format!("{}", 210 + std::process::id() % 20),
+    ));
+    nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+    nodes.spawn(&["haptic"]);
+    nodes.spawn(&["bridge", "--profile", "generic"]);
+    let devsim = nodes.spawn(&[
+        "devsim",
+        "--ros",
+        "generic",
+        "--scene",
+        "sphere",
+        "--depth",
+        "0.006",
+        "--duration",
+        "4",
+        "--summary",
+        summary.to_str().unwrap(),
+    ]);
+    // the press reaches its depth after ~1.6 s; the hand then holds until the end
+    let _ = nodes.children[devsim].wait();
+    nodes.stop();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("devsim summary")).unwrap();
+    eprintln!("devsim over ROS 2: {s}");
+    assert!(
+        s["forces_received"].as_u64().unwrap() > 50,
+        "forces came back: {s}"
+    );
+    let r = &s["last_0_5_s"];
+    let (aim, z, f) = (
+        r["aim_z"].as_f64().unwrap(),
+        r["handle_z"].as_f64().unwrap(),
+        r["force_z"].as_f64().unwrap(),
+    );
+    let k = s["hand_stiffness"].as_f64().unwrap();
+    assert!(f > 0.05, "the sphere pushes back ({f} N)");
+    assert!(
+        (z - aim - f / k).abs() < 0.2 * f / k,
+        "the handle rests where the grip balances the force: {z} vs {} (aim {aim})",
+        aim + f / k
+    );
+}

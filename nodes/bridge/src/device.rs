@@ -1,0 +1,188 @@
+//! A stand-in for a device driver on ROS 2 (`incise devsim --ros PROFILE`): it publishes the
+//! profile's pose topic in the device's units and axes, subscribes to its force topic, and closes
+//! the loop through a model of the hand holding the stylus, so that stability is exercised
+//! without hardware: the rendered force pushes the handle back against the hand.
+
+use crate::dds;
+use crate::node::{force_qos, pose_qos, ros_now_ns, topic_name, BridgeError};
+use crate::profile::{ForceType, Profile};
+use incise_msgs::ros::{
+    Float64MultiArray, Header, OmniFeedback, Pose, PoseStamped, Quaternion, Time,
+    Vector3 as RosVector3, WrenchStamped,
+};
+use nalgebra::Vector3;
+use ros2_client::{MessageTypeName, Subscription};
+
+/// The hand on the handle: a mass pulled towards where the hand wants to be by a grip spring
+/// and damper, pushed by the device's force. m ẍ = k (x_hand − x) − b ẋ + F.
+#[derive(Clone, Copy, Debug)]
+pub struct HandModel {
+    /// Handle plus fingers, kg.
+    pub mass: f64,
+    /// Grip stiffness, N/m.
+    pub stiffness: f64,
+    /// Grip damping, N·s/m.
+    pub damping: f64,
+    pub x: Vector3<f64>,
+    pub v: Vector3<f64>,
+}
+
+impl HandModel {
+    /// Typical values for a pen-held stylus: 0.1 kg, 300 N/m, 6 N·s/m (about critically damped).
+    pub fn new(at: Vector3<f64>) -> Self {
+        Self {
+            mass: 0.1,
+            stiffness: 300.0,
+            damping: 6.0,
+            x: at,
+            v: Vector3::zeros(),
+        }
+    }
+
+    /// Advance by dt (semi-implicit Euler: stable for dt below 2/√(k/m), ~36 ms here).
+    pub fn step(&mut self, hand: &Vector3<f64>, force: &Vector3<f64>, dt: f64) {
+        let f = (hand - self.x) * self.stiffness - self.v * self.damping + force;
+        self.v += f / self.mass * dt;
+        self.x += self.v * dt;
+    }
+
+    pub fn energy(&self, hand: &Vector3<f64>) -> f64 {
+        0.5 * self.mass * self.v.norm_squared()
+            + 0.5 * self.stiffness * (hand - self.x).norm_squared()
+    }
+}
+
+enum ForceSub {
+    Wrench(Subscription<WrenchStamped>),
+    Omni(Subscription<OmniFeedback>),
+    Array(Subscription<Float64MultiArray>),
+}
+
+/// The device's side of a profile on ROS 2.
+pub struct RosDevice {
+    _node: ros2_client::Node,
+    poses: ros2_client::Publisher<PoseStamped>,
+    forces: ForceSub,
+    pub profile: Profile,
+    /// The newest force received, world frame, N.
+    pub force: Vector3<f64>,
+    pub forces_received: u64,
+}
+
+impl RosDevice {
+    pub fn new(
+        profile: Profile,
+        namespace: &str,
+        domain_id: u16,
+        interface: Option<std::net::IpAddr>,
+    ) -> Result<Self, BridgeError> {
+        let mut node = dds::node("incise_devsim", namespace, domain_id, interface)?;
+        let err = |topic: &str| {
+            let topic = topic.to_string();
+            move |e: ros2_client::CreateError| BridgeError::Topic {
+                topic: topic.clone(),
+                message: format!("{e:?}"),
+            }
+        };
+        let pose_topic = node
+            .create_topic(
+                &topic_name(namespace, &profile.pose_topic)?,
+                MessageTypeName::new("geometry_msgs", "PoseStamped"),
+                &force_qos(true),
+            )
+            .map_err(err(&profile.pose_topic))?;
+        let poses = node
+            .create_publisher(&pose_topic, None)
+            .map_err(err(&profile.pose_topic))?;
+        let (pkg, ty) = profile.force_type.ros_type();
+        let force_topic = node
+            .create_topic(
+                &topic_name(namespace, &profile.force_topic)?,
+                MessageTypeName::new(pkg, ty),
+                &pose_qos(),
+            )
+            .map_err(err(&profile.force_topic))?;
+        let e = err(&profile.force_topic);
+        let forces = match profile.force_type {
+            ForceType::WrenchStamped => {
+                ForceSub::Wrench(node.create_subscription(&force_topic, None).map_err(e)?)
+            }
+            ForceType::OmniFeedback => {
+                ForceSub::Omni(node.create_subscription(&force_topic, None).map_err(e)?)
+            }
+            ForceType::Float64MultiArray => {
+                ForceSub::Array(node.create_subscription(&force_topic, None).map_err(e)?)
+            }
+        };
+        Ok(Self {
+            _node: node,
+            poses,
+            forces,
+            profile,
+            force: Vector3::zeros(),
+            forces_received: 0,
+        })
+    }
+
+    /// Publish the handle at world position `x` (converted to the device's units and axes).
+    pub fn send_pose(&self, x: &Vector3<f64>) -> bool {
+        let d = self.profile.rotation.transpose() * x / self.profile.position_scale;
+        self.poses
+            .publish(PoseStamped {
+                header: Header {
+                    stamp: Time::from_ns(ros_now_ns()),
+                    frame_id: "device".into(),
+                },
+                pose: Pose {
+                    position: RosVector3 {
+                        x: d.x,
+                        y: d.y,
+                        z: d.z,
+                    },
+                    orientation: Quaternion {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 0.0,
+                        w: 1.0,
+                    },
+                },
+            })
+            .is_ok()
+    }
+
+    /// Take every force that has arrived; the newest (device axes → world) becomes `force`.
+    /// Non-finite forces are ignored.
+    pub fn take_forces(&mut self) {
+        let r = self.profile.rotation;
+        let mut newest = None;
+        let mut take = |f: [f64; 3]| {
+            if f.iter().all(|c| c.is_finite()) {
+                newest = Some(r * Vector3::from(f));
+            }
+        };
+        match &self.forces {
+            ForceSub::Wrench(s) => {
+                while let Ok(Some((m, _))) = s.take() {
+                    let f = m.wrench.force;
+                    take([f.x, f.y, f.z]);
+                }
+            }
+            ForceSub::Omni(s) => {
+                while let Ok(Some((m, _))) = s.take() {
+                    take([m.force.x, m.force.y, m.force.z]);
+                }
+            }
+            ForceSub::Array(s) => {
+                while let Ok(Some((m, _))) = s.take() {
+                    if m.data.len() >= 3 {
+                        take([m.data[0], m.data[1], m.data[2]]);
+                    }
+                }
+            }
+        }
+        if let Some(f) = newest {
+            self.force = f;
+            self.forces_received += 1;
+        }
+    }
+}
