@@ -366,40 +366,32 @@ fn tool_errors_are_clear() {
 
 #[test]
 fn the_shipped_graph_parses_and_bad_graphs_fail_clearly() {
-    // run the shipped graph for a moment: every node starts and is stopped cleanly
-    let graph = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/graph-local.toml");
-    let out = incise(&["run", graph, "--duration", "1.5", "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["exits"].as_array().unwrap().len(), 3);
-    assert!(v["deaths"].as_array().unwrap().is_empty(), "{v}");
-    // the ROS 2 device graph too (no device present: the bridge waits, nothing dies), in a bus
-    // and ROS domain of its own
-    let graph = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/graph-ros-device.toml"
-    );
-    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args(["run", graph, "--duration", "1.5", "--json"])
-        .env(
-            incise_msgs::bus::DOMAIN_VAR,
-            format!("graph-ros-{}", std::process::id()),
-        )
-        .env("ROS_DOMAIN_ID", format!("{}", 230 + std::process::id() % 3))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["exits"].as_array().unwrap().len(), 3);
-    assert!(v["deaths"].as_array().unwrap().is_empty(), "{v}");
+    // run the shipped graphs for a moment: every node starts and is stopped cleanly, nothing
+    // dies (the ROS 2 device graph without a device: the bridge waits), each in a bus and ROS
+    // domain of its own
+    for (i, file) in ["graph-local.toml", "graph-ros-device.toml"]
+        .iter()
+        .enumerate()
+    {
+        let graph = format!("{}/../../config/{file}", env!("CARGO_MANIFEST_DIR"));
+        let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+            .args(["run", &graph, "--duration", "1.5", "--json"])
+            .env(
+                incise_msgs::bus::DOMAIN_VAR,
+                format!("graph-{i}-{}", std::process::id()),
+            )
+            .env("ROS_DOMAIN_ID", format!("{}", 230 + std::process::id() % 3))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{file}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["exits"].as_array().unwrap().len(), 3, "{file}");
+        assert!(v["deaths"].as_array().unwrap().is_empty(), "{file}: {v}");
+    }
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("g.toml");
     std::fs::write(&bad, "[[node]]\nkind = \"teleporter\"\n").unwrap();
