@@ -126,7 +126,7 @@ impl RosDevice {
 
     /// Publish the handle at world position `x` (converted to the device's units and axes).
     pub fn send_pose(&self, x: &Vector3<f64>) -> bool {
-        let d = self.profile.rotation.transpose() * x / self.profile.position_scale;
+        let d = self.profile.world_to_device(x);
         self.poses
             .publish(PoseStamped {
                 header: Header {

@@ -186,6 +186,12 @@ impl Profile {
         Some((position, r * device * r.inverse()))
     }
 
+    /// A world position → the device's units and axes (the inverse of [`Profile::pose_to_world`]'s
+    /// position; a stand-in driver publishes this).
+    pub fn world_to_device(&self, x: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation.transpose() * x / self.position_scale
+    }
+
     /// A world force (N) → the device's axes, clamped to its limit; non-finite → zero.
     pub fn force_to_device(&self, f: &[f64; 3]) -> Vector3<f64> {
         let f = Vector3::from(*f);

@@ -191,3 +191,20 @@ fn topic_names_resolve_against_the_namespace() {
     assert!(!format!("{:?}", topic_name("/MTMR", "/fd/ee_pose").unwrap()).contains("MTMR"));
     assert!(topic_name("/", "bad//name").is_err());
 }
+
+#[test]
+fn world_to_device_inverts_the_pose_mapping() {
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/devices/omni.toml"
+    ))
+    .unwrap()
+    .replace(r#"axes = ["x", "y", "z"]"#, r#"axes = ["y", "-x", "z"]"#);
+    let p = Profile::parse(&text, "rotated omni").unwrap();
+    let (x, _) = p.pose_to_world(&pose(12.0, -3.0, 40.0)).unwrap();
+    let d = p.world_to_device(&x);
+    assert!(
+        (d - nalgebra::Vector3::new(12.0, -3.0, 40.0)).norm() < 1e-9,
+        "{d}"
+    );
+}

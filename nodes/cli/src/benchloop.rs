@@ -36,7 +36,6 @@ pub struct BenchLoopArgs {
 pub fn run(a: BenchLoopArgs) -> Result<()> {
     crate::nodes::install_stop_handler();
     let exe = std::env::current_exe()?;
-    let _ = &exe;
     let dir = tempfile_dir()?;
     let summary = dir.join("haptic.json");
     let path = dir.join("cut.csv");

@@ -77,6 +77,30 @@ pub struct DevsimArgs {
     pub summary: Option<PathBuf>,
 }
 
+/// Where the device is at time t: the tool path, or the default press — down over the body's
+/// centre from `margin` above its top at `speed`, then hold `depth` below the top.
+struct Script {
+    path: Option<incise_fem::toolpath::ToolPath>,
+    centre: Vector3<f64>,
+    top: f64,
+    margin: f64,
+    speed: f64,
+    depth: f64,
+}
+
+impl Script {
+    fn at(&self, t: f64) -> incise_fem::tool::Pose {
+        match &self.path {
+            Some(p) => p.at(t),
+            None => incise_fem::tool::Pose::at(Vector3::new(
+                self.centre.x,
+                self.centre.y,
+                (self.top + self.margin - self.speed * t).max(self.top - self.depth),
+            )),
+        }
+    }
+}
+
 /// `incise devsim`: a virtual device publishing scripted poses on `incise/tool/pose`.
 pub fn devsim(a: DevsimArgs) -> Result<()> {
     install_stop_handler();
@@ -105,8 +129,16 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
             .unwrap_or(0.01);
         ((lo + hi) * 0.5, hi.z, margin)
     };
+    let script = Script {
+        path,
+        centre,
+        top,
+        margin,
+        speed: a.speed,
+        depth: a.depth,
+    };
     if let Some(profile) = &a.ros {
-        return devsim_ros(&a, profile, path.as_ref(), centre, top, margin);
+        return devsim_ros(&a, profile, &script);
     }
     let bus = Bus::new("incise-devsim")?;
     for w in rt::apply(&RtSetup {
@@ -126,14 +158,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
     while !done() {
         let (now, _) = ticker.wait_warm(|| warm_publisher(&publisher));
         let t = (now - t0) as f64 * 1e-9;
-        let pose = match &path {
-            Some(p) => p.at(t),
-            None => {
-                let z = (top + margin - a.speed * t)
-                    .max(top + margin - a.speed * (margin + a.depth) / a.speed);
-                incise_fem::tool::Pose::at(Vector3::new(centre.x, centre.y, z))
-            }
-        };
+        let pose = script.at(t);
         seq += 1;
         let q = pose.rotation.quaternion();
         publish(
@@ -451,14 +476,7 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
 
 /// `incise devsim --ros PROFILE`: the device on ROS 2, its handle held by a hand model that
 /// follows the script (the hand's target) while the rendered force pushes back.
-fn devsim_ros(
-    a: &DevsimArgs,
-    profile: &str,
-    path: Option<&incise_fem::toolpath::ToolPath>,
-    centre: Vector3<f64>,
-    top: f64,
-    margin: f64,
-) -> Result<()> {
+fn devsim_ros(a: &DevsimArgs, profile: &str, script: &Script) -> Result<()> {
     let profile = incise_bridge::Profile::load(profile)?;
     let mut dev = incise_bridge::device::RosDevice::new(
         profile,
@@ -466,14 +484,7 @@ fn devsim_ros(
         incise_bridge::dds::domain_id_from_env()?,
         a.interface,
     )?;
-    let target = |t: f64| match path {
-        Some(p) => p.at(t).position,
-        None => Vector3::new(
-            centre.x,
-            centre.y,
-            (top + margin - a.speed * t).max(top - a.depth),
-        ),
-    };
+    let target = |t: f64| script.at(t).position;
     let mut hand = incise_bridge::device::HandModel::new(target(0.0));
     // the last 0.5 s: where the hand aimed, where the handle was, the force it felt (means)
     let mut recent: std::collections::VecDeque<(f64, f64, f64)> =
