@@ -1,8 +1,7 @@
-//! ROS 2 message structs (serde, CDR field order) for the standard types the bridge speaks, and
-//! conversions from and to the shared-memory payloads. Stamps: ROS headers carry ROS time; our
-//! payloads carry CLOCK_MONOTONIC, so conversions take the offset `ros_ns − monotonic_ns`.
+//! ROS 2 message structs (serde, CDR field order) for the standard types the bridge speaks. The
+//! conversions to and from the shared-memory payloads live with the device profiles
+//! (incise_bridge::profile): units, axes and limits are per device.
 
-use crate::shm::{ToolPose, ToolWrench};
 use serde::{Deserialize, Serialize};
 
 /// builtin_interfaces/msg/Time
@@ -161,53 +160,6 @@ pub const MSG_TEXTS: [(&str, &str); 5] = [
     ("SimStats", include_str!("../msg/SimStats.msg")),
 ];
 
-/// PoseStamped → ToolPose (`seq` and tool id from the caller; the quaternion normalised; a zero
-/// quaternion becomes invalid so the haptic core rejects it).
-pub fn tool_pose_from_ros(
-    p: &PoseStamped,
-    seq: u64,
-    tool_id: u32,
-    ros_minus_monotonic_ns: i64,
-) -> ToolPose {
-    let q = p.pose.orientation;
-    let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
-    let orientation = if n > 0.0 && n.is_finite() {
-        [q.x / n, q.y / n, q.z / n, q.w / n]
-    } else {
-        [0.0; 4]
-    };
-    ToolPose {
-        seq,
-        stamp_ns: (p.header.stamp.to_ns() - ros_minus_monotonic_ns).max(0) as u64,
-        tool_id,
-        position: [p.pose.position.x, p.pose.position.y, p.pose.position.z],
-        orientation,
-        ..Default::default()
-    }
-}
-
-/// ToolWrench → WrenchStamped in `frame_id`.
-pub fn wrench_to_ros(w: &ToolWrench, frame_id: &str, ros_minus_monotonic_ns: i64) -> WrenchStamped {
-    WrenchStamped {
-        header: Header {
-            stamp: Time::from_ns(w.stamp_ns as i64 + ros_minus_monotonic_ns),
-            frame_id: frame_id.into(),
-        },
-        wrench: Wrench {
-            force: Vector3 {
-                x: w.force[0],
-                y: w.force[1],
-                z: w.force[2],
-            },
-            torque: Vector3 {
-                x: w.torque[0],
-                y: w.torque[1],
-                z: w.torque[2],
-            },
-        },
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -226,66 +178,6 @@ mod tests {
             assert_eq!(Time::from_ns(ns).to_ns(), ns);
             assert!(Time::from_ns(ns).nanosec < 1_000_000_000);
         }
-    }
-
-    #[test]
-    fn pose_and_wrench_conversions() {
-        let p = PoseStamped {
-            header: Header {
-                stamp: Time {
-                    sec: 100,
-                    nanosec: 5,
-                },
-                frame_id: "world".into(),
-            },
-            pose: Pose {
-                position: Vector3 {
-                    x: 0.1,
-                    y: -0.2,
-                    z: 0.3,
-                },
-                orientation: Quaternion {
-                    x: 0.0,
-                    y: 0.0,
-                    z: 0.0,
-                    w: 2.0,
-                },
-            },
-        };
-        let offset = 40_000_000_000; // ROS time runs 40 s ahead of the monotonic clock
-        let t = tool_pose_from_ros(&p, 7, 1, offset);
-        assert_eq!(t.stamp_ns, 60_000_000_005);
-        assert_eq!(t.position, [0.1, -0.2, 0.3]);
-        assert_eq!(t.orientation, [0.0, 0.0, 0.0, 1.0], "normalised");
-        assert!(t.is_valid(10.0));
-        let mut bad = p.clone();
-        bad.pose.orientation = Quaternion {
-            x: 0.0,
-            y: 0.0,
-            z: 0.0,
-            w: 0.0,
-        };
-        assert!(
-            !tool_pose_from_ros(&bad, 8, 1, offset).is_valid(10.0),
-            "a zero quaternion stays invalid"
-        );
-        let w = ToolWrench {
-            stamp_ns: 60_000_000_005,
-            force: [1.0, 2.0, 3.0],
-            torque: [0.1, 0.2, 0.3],
-            ..Default::default()
-        };
-        let r = wrench_to_ros(&w, "tool0", offset);
-        assert_eq!(
-            r.header.stamp,
-            Time {
-                sec: 100,
-                nanosec: 5
-            }
-        );
-        assert_eq!((r.wrench.force.z, r.wrench.torque.x), (3.0, 0.1));
-        let json = serde_json::to_string(&r).unwrap();
-        assert_eq!(serde_json::from_str::<WrenchStamped>(&json).unwrap(), r);
     }
 
     /// The `.msg` texts name exactly the payload fields, in order (what the recorder will embed).
