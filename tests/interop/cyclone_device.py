@@ -3,7 +3,10 @@
 RustDDS: it speaks one device profile's exact ROS 2 topics and types, presses the tool into the
 sphere scene's top, and prints what force came back (JSON on stdout).
 
-    cyclone_device.py PROFILE [--namespace NS] [--seconds S]
+    cyclone_device.py PROFILE [--namespace NS] [--seconds S] [--viewer]
+
+With --viewer it also subscribes, as RViz would, to the bridge's surface and tool markers
+(visualization_msgs, Humble-and-later layout) and reports what it decoded.
 
 DDS stays on loopback: CYCLONEDDS_URI is set below (no multicast, unicast discovery to
 127.0.0.1) unless the caller set one. ROS_DOMAIN_ID is honoured.
@@ -25,7 +28,7 @@ from cyclonedds.pub import DataWriter
 from cyclonedds.sub import DataReader
 from cyclonedds.core import Qos, Policy
 from cyclonedds.idl import IdlStruct
-from cyclonedds.idl.types import float64, int32, uint32, sequence
+from cyclonedds.idl.types import float32, float64, int32, uint8, uint32, sequence
 
 
 @dataclass
@@ -111,6 +114,68 @@ class Float64MultiArray(IdlStruct, typename="std_msgs::msg::dds_::Float64MultiAr
     data: sequence[float64]
 
 
+@dataclass
+class ColorRGBA(IdlStruct, typename="std_msgs::msg::dds_::ColorRGBA_"):
+    r: float32
+    g: float32
+    b: float32
+    a: float32
+
+
+@dataclass
+class Duration(IdlStruct, typename="builtin_interfaces::msg::dds_::Duration_"):
+    sec: int32
+    nanosec: uint32
+
+
+@dataclass
+class CompressedImage(IdlStruct, typename="sensor_msgs::msg::dds_::CompressedImage_"):
+    header: Header
+    format: str
+    data: sequence[uint8]
+
+
+@dataclass
+class UVCoordinate(IdlStruct, typename="visualization_msgs::msg::dds_::UVCoordinate_"):
+    u: float32
+    v: float32
+
+
+@dataclass
+class MeshFile(IdlStruct, typename="visualization_msgs::msg::dds_::MeshFile_"):
+    filename: str
+    data: sequence[uint8]
+
+
+# visualization_msgs/Marker as ROS 2 Humble, Jazzy and Kilted define it
+@dataclass
+class Marker(IdlStruct, typename="visualization_msgs::msg::dds_::Marker_"):
+    header: Header
+    ns: str
+    id: int32
+    type: int32
+    action: int32
+    pose: Pose
+    scale: Vector3
+    color: ColorRGBA
+    lifetime: Duration
+    frame_locked: bool
+    points: sequence[Point]
+    colors: sequence[ColorRGBA]
+    texture_resource: str
+    texture: CompressedImage
+    uv_coordinates: sequence[UVCoordinate]
+    text: str
+    mesh_resource: str
+    mesh_file: MeshFile
+    mesh_use_embedded_materials: bool
+
+
+@dataclass
+class MarkerArray(IdlStruct, typename="visualization_msgs::msg::dds_::MarkerArray_"):
+    markers: sequence[Marker]
+
+
 # profile: pose topic, force topic, force type, device units per metre, force → (fx, fy, fz)
 PROFILES = {
     "generic": ("incise/tool/pose", "incise/tool/wrench", WrenchStamped, 1.0,
@@ -129,6 +194,8 @@ def main():
     ap.add_argument("profile", choices=sorted(PROFILES))
     ap.add_argument("--namespace", default="")
     ap.add_argument("--seconds", type=float, default=4.0)
+    ap.add_argument("--viewer", action="store_true",
+                    help="also subscribe to the surface and tool markers, as RViz does")
     a = ap.parse_args()
     pose_topic, force_topic, force_type, units, force_of = PROFILES[a.profile]
     ns = a.namespace.strip("/")
@@ -138,6 +205,11 @@ def main():
     best_effort = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(10))
     writer = DataWriter(dp, Topic(dp, name(pose_topic), PoseStamped), qos=reliable)
     reader = DataReader(dp, Topic(dp, name(force_topic), force_type), qos=best_effort)
+    viewers = []
+    if a.viewer:
+        viewers = [(key, DataReader(dp, Topic(dp, "rt/incise/viz/" + key, ty), qos=reliable))
+                   for key, ty in (("surface", Marker), ("tool", MarkerArray))]
+    seen = {}
     start = time.time()
     received, peak, last = 0, 0.0, None
     # WrenchStamped answering a pose carries that pose's stamp: the round trip device → bridge →
@@ -166,12 +238,22 @@ def main():
                 n = math.sqrt(sum(c * c for c in f))
                 peak = max(peak, n)
                 last = f
+        for key, r in viewers:
+            for m in r.take(N=10):
+                seen[key] = m
         time.sleep(0.002)
     rtts.sort()
     pct = lambda q: rtts[min(len(rtts) - 1, int(q * len(rtts)))] if rtts else None
     print(json.dumps({"profile": a.profile, "received": received, "peak_n": peak, "last": last,
                       "round_trip_us": {"p50": pct(0.5), "p99": pct(0.99), "max": rtts[-1] if rtts else None,
-                                        "samples": len(rtts)}}))
+                                        "samples": len(rtts)},
+                      "viewer": {
+                          "surface": {"type": seen["surface"].type, "frame": seen["surface"].header.frame_id,
+                                      "points": len(seen["surface"].points), "colors": len(seen["surface"].colors)}
+                          if "surface" in seen else None,
+                          "tool": [{"type": m.type, "frame": m.header.frame_id, "scale": [m.scale.x, m.scale.y, m.scale.z]}
+                                   for m in seen["tool"].markers] if "tool" in seen else None,
+                      }}))
 
 
 if __name__ == "__main__":

@@ -68,3 +68,44 @@ pub fn node_with_participant(
         .map_err(|e| DdsError::Dds(format!("spinner thread: {e}")))?;
     Ok((node, dp))
 }
+
+/// Sleeps until a DDS reader has data (or a timeout). ros2-client hands samples over by `take()`;
+/// polling with short sleeps would cost a timer wake-up every few microseconds (expensive on a
+/// virtual machine: tens of µs of CPU each), so the DDS loops here (bridge, bench echo) block on
+/// their readers' notifications instead and wake once per sample.
+pub struct Waiter {
+    poll: mio::Poll,
+    events: mio::Events,
+}
+
+impl Waiter {
+    pub fn new() -> Result<Self, DdsError> {
+        Ok(Self {
+            poll: mio::Poll::new().map_err(|e| DdsError::Dds(format!("mio poll: {e}")))?,
+            events: mio::Events::with_capacity(8),
+        })
+    }
+
+    /// Wake when `reader` has data.
+    pub fn watch(&self, reader: &mut impl mio::event::Source) -> Result<(), DdsError> {
+        self.poll
+            .registry()
+            .register(reader, mio::Token(0), mio::Interest::READABLE)
+            .map_err(|e| DdsError::Dds(format!("watching a reader: {e}")))
+    }
+
+    /// Block until a watched reader has data or `timeout` passes; true on data. Spurious wake-ups
+    /// are harmless: the caller drains with `take()` until `None`.
+    pub fn wait(&mut self, timeout: std::time::Duration) -> bool {
+        match self.poll.poll(&mut self.events, Some(timeout)) {
+            Ok(()) => !self.events.is_empty(),
+            Err(_) => false,
+        }
+    }
+}
+
+/// When RustDDS received a sample (its reader stamps each one on arrival), ROS time ns. Latency
+/// measured from here does not depend on how often the taking loop polls.
+pub fn received_ns(info: &ros2_client::MessageInfo) -> Option<i64> {
+    info.received_timestamp().map(|t| t.to_nanos())
+}

@@ -67,6 +67,13 @@ pub struct RosDevice {
     /// The newest force received, world frame, N.
     pub force: Vector3<f64>,
     pub forces_received: u64,
+    pub poses_sent: u64,
+    /// Pose sent → the first force answering it received (a WrenchStamped echoes the stamp of the
+    /// pose it answers), ns: the round trip as the driver sees it.
+    pub round_trip: hdrhistogram::Histogram<u64>,
+    /// The stamps of the last poses sent, and whether an answer has been seen.
+    sent: [(i64, bool); 64],
+    sent_next: usize,
 }
 
 impl RosDevice {
@@ -121,16 +128,25 @@ impl RosDevice {
             profile,
             force: Vector3::zeros(),
             forces_received: 0,
+            poses_sent: 0,
+            round_trip: hdrhistogram::Histogram::new_with_bounds(1, 10_000_000_000, 3)
+                .expect("static histogram bounds"),
+            sent: [(0, true); 64],
+            sent_next: 0,
         })
     }
 
     /// Publish the handle at world position `x` (converted to the device's units and axes).
-    pub fn send_pose(&self, x: &Vector3<f64>) -> bool {
+    pub fn send_pose(&mut self, x: &Vector3<f64>) -> bool {
         let d = self.profile.world_to_device(x);
+        let stamp = ros_now_ns();
+        self.sent[self.sent_next] = (stamp, false);
+        self.sent_next = (self.sent_next + 1) % self.sent.len();
+        self.poses_sent += 1;
         self.poses
             .publish(PoseStamped {
                 header: Header {
-                    stamp: Time::from_ns(ros_now_ns()),
+                    stamp: Time::from_ns(stamp),
                     frame_id: "device".into(),
                 },
                 pose: Pose {
@@ -162,9 +178,17 @@ impl RosDevice {
         };
         match &self.forces {
             ForceSub::Wrench(s) => {
-                while let Ok(Some((m, _))) = s.take() {
+                while let Ok(Some((m, info))) = s.take() {
                     let f = m.wrench.force;
                     take([f.x, f.y, f.z]);
+                    let stamp = m.header.stamp.to_ns();
+                    if let Some(slot) = self.sent.iter_mut().find(|(t, seen)| *t == stamp && !seen)
+                    {
+                        slot.1 = true;
+                        let received = dds::received_ns(&info).unwrap_or_else(ros_now_ns);
+                        self.round_trip
+                            .saturating_record((received - stamp).max(1) as u64);
+                    }
                 }
             }
             ForceSub::Omni(s) => {

@@ -3,10 +3,12 @@
 //! publishes the force in the driver's own message type. What a driver speaks is a device
 //! profile ([`profile::Profile`], `config/devices/*.toml`).
 
+pub mod bench;
 pub mod dds;
 pub mod device;
 pub mod node;
 pub mod profile;
+pub mod viz;
 
 pub use node::{run, BridgeConfig, BridgeError, BridgeStats};
 pub use profile::{ForceMsg, ForceType, Profile, ProfileError};

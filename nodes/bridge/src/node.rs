@@ -40,6 +40,8 @@ pub struct BridgeConfig {
     /// No pose for this long: the device is gone; its force fades out over `fade`.
     pub pose_timeout: Duration,
     pub fade: Duration,
+    /// What viewers get (surface, tool and contact markers).
+    pub viz: crate::viz::VizConfig,
 }
 
 /// What the bridge saw, since start.
@@ -174,7 +176,7 @@ impl RosSide {
                     .map_err(err(&p.force_topic))?,
             ),
         };
-        let viz_qos = force_qos(false);
+        let viz_qos = crate::viz::viewer_qos();
         let tf_topic = node
             .create_topic(
                 &topic_name("/", "/tf")?,
@@ -241,13 +243,25 @@ pub fn ros_now_ns() -> i64 {
         .unwrap_or(0)
 }
 
+/// After a pose goes onto the bus, spin this long for the loop's answer: it comes within
+/// microseconds when the loop is waiting for this period's pose, and a sleep would add ~60 µs.
+const ANSWER_SPIN_NS: u64 = 150_000;
+/// Then look every 50 µs for this long before waiting for the next pose.
+const ANSWER_WAIT_NS: u64 = 2_000_000;
+
 /// Run the bridge until `stop()`; its counters at the end.
 pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, BridgeError> {
-    let ros = RosSide::new(cfg)?;
+    let mut ros = RosSide::new(cfg)?;
+    let mut waiter = dds::Waiter::new()?;
+    waiter.watch(&mut ros.poses)?;
+    // its short sleeps: 50 µs, not the default 50 µs of timer slack on top
+    // SAFETY: PR_SET_TIMERSLACK takes an integer argument and touches no memory.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1_000 as libc::c_ulong, 0, 0, 0) };
     let bus = Bus::new("incise-bridge")?;
     let pose_pub = bus.publisher::<ToolPose>(service::TOOL_POSE)?;
     let wrench_sub = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
     let stats_sub = bus.subscriber::<SimStats>(service::SIM_STATS)?;
+    let mut viz = crate::viz::Viz::new(&mut ros.node, &bus, cfg.viz.clone())?;
     let mut sim_stats: Option<SimStats> = None;
     let mut tool_pose: Option<ToolPose> = None;
     let (mut last_tf, mut last_diag) = (0u64, 0u64);
@@ -260,6 +274,8 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     let mut added = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)
         .expect("static histogram bounds");
     let (mut seq, mut last_pose_ns, mut silent) = (0u64, None::<u64>, false);
+    // when the newest pose went onto the bus (the loop's answer is awaited from then)
+    let mut pose_out_ns = 0u64;
     let timeout = cfg.pose_timeout.as_nanos() as u64;
     let fade = cfg.fade.as_nanos().max(1) as u64;
     let topic = &ros.profile.pose_topic;
@@ -278,8 +294,14 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
         // every pose that has arrived, in order (drain until None)
         loop {
             match ros.poses.take() {
-                Ok(Some((p, _info))) => {
-                    let now = monotonic_ns();
+                Ok(Some((p, info))) => {
+                    // arrival = when RustDDS received it, on our monotonic clock: what the pose
+                    // waited for this loop's poll counts as the bridge's latency
+                    let mono = monotonic_ns();
+                    let waited = dds::received_ns(&info)
+                        .map(|r| (ros_now_ns() - r).clamp(0, 1_000_000_000) as u64)
+                        .unwrap_or(0);
+                    let now = mono - waited;
                     match ros.profile.pose_to_world(&p) {
                         Some((x, q)) => {
                             seq += 1;
@@ -297,6 +319,7 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                                 ..Default::default()
                             };
                             publish(&pose_pub, tp);
+                            pose_out_ns = monotonic_ns();
                             tool_pose = Some(tp);
                         }
                         None => st.bad_poses += 1,
@@ -323,11 +346,11 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
         // out, wait briefly (spinning) for the loop's answer: it comes within microseconds when
         // the loop is waiting for this period's pose, and a sleep here would add ~60 µs
         let mut newest = None;
-        let waiting = last_pose_ns.is_some_and(|t| seq > answered && monotonic_ns() - t < 100_000);
+        let waiting = seq > answered && monotonic_ns() - pose_out_ns < ANSWER_SPIN_NS;
         drain(&wrench_sub, |w| newest = Some(w));
         while waiting
             && newest.is_none_or(|w: ToolWrench| w.pose_seq <= answered)
-            && last_pose_ns.is_some_and(|t| monotonic_ns() - t < 100_000)
+            && monotonic_ns() - pose_out_ns < ANSWER_SPIN_NS
         {
             std::hint::spin_loop();
             drain(&wrench_sub, |w| newest = Some(w));
@@ -369,7 +392,11 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                 }
             }
         }
-        // viewers: the tool frame at 30 Hz, the graph's health at 1 Hz
+        // viewers: markers when no pose waits for its answer (a surface takes milliseconds),
+        // the tool frame at 30 Hz, the graph's health at 1 Hz
+        if seq <= answered || monotonic_ns() - pose_out_ns > ANSWER_WAIT_NS {
+            viz.poll();
+        }
         let now = monotonic_ns();
         drain(&stats_sub, |s| sim_stats = Some(s));
         if now.saturating_sub(last_tf) > 33_000_000 {
@@ -386,7 +413,14 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                 .diagnostics
                 .publish(diagnostics(&st, sim_stats.as_ref(), silent, topic));
         }
-        std::thread::sleep(Duration::from_micros(50));
+        // sleep until the next pose; while one waits for its answer (the loop missed it in
+        // the spin above), look again soon; with the driver silent, tick on for the fade-out
+        // (mio's timeouts are whole milliseconds: the short look is a plain sleep)
+        if seq > answered && monotonic_ns() - pose_out_ns < ANSWER_WAIT_NS {
+            std::thread::sleep(Duration::from_micros(50));
+        } else {
+            waiter.wait(Duration::from_millis(1));
+        }
     }
     if !added.is_empty() {
         let q = |x: f64| added.value_at_quantile(x) as f64 * 1e-3;

@@ -2,6 +2,7 @@
 //! libraries; the work lives in `incise-fem` (and, as they land, the other node crates).
 
 mod bench;
+mod benchbridge;
 mod benchloop;
 mod commands;
 mod nodes;
@@ -66,6 +67,8 @@ enum BenchCommand {
     Sim(bench::BenchSimArgs),
     /// The haptic loop under load beside cyclictest; pose → force latency over shared memory.
     Loop(benchloop::BenchLoopArgs),
+    /// The ROS 2 bridge's added latency against a raw RustDDS round trip in the same run.
+    Bridge(benchbridge::BenchBridgeArgs),
 }
 
 fn main() -> ExitCode {
@@ -93,6 +96,9 @@ fn main() -> ExitCode {
         Command::Bench {
             command: BenchCommand::Loop(a),
         } => benchloop::run(a),
+        Command::Bench {
+            command: BenchCommand::Bridge(a),
+        } => benchbridge::run(a),
         Command::Run(a) => run::run(a),
         Command::Devsim(a) => nodes::devsim(a),
         Command::Haptic(a) => nodes::haptic(a),

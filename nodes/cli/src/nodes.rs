@@ -295,6 +295,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         "ticks": c.ticks, "missed": lp.ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
         "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,
         "models_accepted": c.models_accepted,
+        "device_phase_us": lp.device_phase_ns * 1e-3, "phase_shift_us": lp.phase_shift_ns as f64 * 1e-3,
         "pose_to_force_us": crate::stats::percentiles(&lp.pose_to_force, 1e-3),
         "wakeup_us": crate::stats::percentiles(&lp.wakeup, 1e-3),
         "wakeup_ns_histogram": crate::stats::histogram_to_json(&lp.wakeup),
@@ -451,6 +452,44 @@ pub struct BridgeArgs {
     /// Write the bridge's counters (JSON) here at exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,
+    /// Scene whose tool shapes the viewers are shown (/incise/viz/tool); none: no tool markers.
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// The most surface markers per second on /incise/viz/surface (0: none).
+    #[arg(long, default_value_t = 2.0)]
+    pub surface_hz: f64,
+    /// Decimate surface markers to at most this many triangles.
+    #[arg(long, default_value_t = 20_000)]
+    pub max_triangles: usize,
+}
+
+/// The scene tool's shapes, as the viewers draw them.
+fn tool_shapes(scene: &str) -> Result<Vec<incise_bridge::viz::ToolShape>> {
+    use incise_bridge::viz::ToolShape;
+    use incise_fem::tool::Shape;
+    let scene = incise_fem::Scene::load(scene)?;
+    let Some(tool) = scene.tool else {
+        return Ok(Vec::new());
+    };
+    let conv = |s: &Shape| match *s {
+        Shape::Sphere { centre, radius } => ToolShape::Sphere {
+            centre: centre.into(),
+            radius,
+        },
+        Shape::Capsule { a, b, radius } => ToolShape::Capsule {
+            a: a.into(),
+            b: b.into(),
+            radius,
+        },
+        Shape::Box { centre, half } => ToolShape::Box {
+            centre: centre.into(),
+            half: half.into(),
+        },
+    };
+    Ok(std::iter::once(&tool.repulsion)
+        .chain(tool.cutting.as_ref())
+        .map(conv)
+        .collect())
 }
 
 /// `incise bridge`: ROS 2 device topics ↔ the shared-memory bus (`ROS_DOMAIN_ID` honoured).
@@ -464,6 +503,16 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
         tool_id: a.tool_id,
         pose_timeout: std::time::Duration::from_millis(a.pose_timeout_ms),
         fade: std::time::Duration::from_millis(10),
+        viz: incise_bridge::viz::VizConfig {
+            frame_id: "world".into(),
+            tool_id: a.tool_id,
+            tool_shapes: match &a.scene {
+                Some(sc) => tool_shapes(sc)?,
+                None => Vec::new(),
+            },
+            surface_hz: a.surface_hz,
+            max_triangles: a.max_triangles,
+        },
     };
     let done = until(a.duration);
     let st = incise_bridge::run(&cfg, &done)?;

@@ -2,7 +2,8 @@
 //! an independent ROS 2 participant on loopback) presses the tool into the sphere and receives
 //! WrenchStamped forces; a driver that goes silent has its force faded out; NaN poses, samples
 //! that do not decode and a publisher of the wrong type are reported while the bridge keeps
-//! running; viewers get the tool frame on /tf and the graph's health on /diagnostics.
+//! running; viewers get the tool frame on /tf, the graph's health on /diagnostics and the
+//! surface, tool and contact markers.
 
 mod common;
 
@@ -10,7 +11,8 @@ use common::Nodes;
 use incise_bridge::dds;
 use incise_bridge::node::{force_qos, pose_qos};
 use incise_msgs::ros::{
-    DiagnosticArray, Header, Pose, PoseStamped, Quaternion, TFMessage, Time, Vector3, WrenchStamped,
+    DiagnosticArray, Header, Marker, MarkerArray, Pose, PoseStamped, Quaternion, TFMessage, Time,
+    Vector3, WrenchStamped,
 };
 use ros2_client::{MessageTypeName, Name};
 use std::time::{Duration, Instant};
@@ -52,12 +54,14 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
     nodes
         .env
         .push(("ROS_DOMAIN_ID".into(), ros_domain.to_string()));
-    nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+    nodes.spawn(&["fem", "sphere", "--surface-hz", "5"]);
     nodes.spawn(&["haptic"]);
     let bridge = nodes.spawn(&[
         "bridge",
         "--profile",
         "generic",
+        "--scene",
+        "sphere",
         "--summary",
         summary.to_str().unwrap(),
     ]);
@@ -186,9 +190,34 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
     let diag = dev
         .create_subscription::<DiagnosticArray>(&diag_topic, None)
         .unwrap();
+    // and markers, subscribed as RViz does (reliable)
+    let viewer = |dev: &mut ros2_client::Node, name: &str, ty: &str| {
+        dev.create_topic(
+            &Name::parse(name).unwrap(),
+            MessageTypeName::new("visualization_msgs", ty),
+            &ros2_client::QosProfile::subscription_default()
+                .reliability_reliable(ros2_client::qos::WhenFull::DEFAULT),
+        )
+        .unwrap()
+    };
+    let t = viewer(&mut dev, "/incise/viz/surface", "Marker");
+    let surface_sub = dev.create_subscription::<Marker>(&t, None).unwrap();
+    let t = viewer(&mut dev, "/incise/viz/tool", "MarkerArray");
+    let tool_sub = dev.create_subscription::<MarkerArray>(&t, None).unwrap();
+    let t = viewer(&mut dev, "/incise/viz/contacts", "MarkerArray");
+    let contacts_sub = dev.create_subscription::<MarkerArray>(&t, None).unwrap();
     let (mut frame, mut health) = (None, None);
+    let (mut surface, mut tool, mut contacts) = (None, None, None::<MarkerArray>);
     let t = Instant::now();
-    while t.elapsed() < Duration::from_secs(4) && (frame.is_none() || health.is_none()) {
+    while t.elapsed() < Duration::from_secs(8)
+        && (frame.is_none()
+            || health.is_none()
+            || surface.is_none()
+            || tool.is_none()
+            || contacts
+                .as_ref()
+                .is_none_or(|c| c.markers[0].points.is_empty()))
+    {
         let _ = poses.publish(pose_at(0.08 + 0.01 - 0.008));
         std::thread::sleep(Duration::from_millis(2));
         while let Ok(Some((m, _))) = tf.take() {
@@ -197,7 +226,54 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
         while let Ok(Some((m, _))) = diag.take() {
             health = Some(m);
         }
+        while let Ok(Some((m, _))) = surface_sub.take() {
+            surface = Some(m);
+        }
+        while let Ok(Some((m, _))) = tool_sub.take() {
+            tool = Some(m);
+        }
+        while let Ok(Some((m, _))) = contacts_sub.take() {
+            contacts = Some(m);
+        }
     }
+    // the surface: every triangle of the sphere's surface (no cut, fewer than the decimation
+    // limit), a colour per vertex, in the world frame, where the ball is
+    let surface: Marker = surface.expect("the surface marker on /incise/viz/surface");
+    let want = incise_fem::surface::Surface::extract(
+        &incise_fem::Scene::load("sphere")
+            .unwrap()
+            .build_grid(&mut |_, _| {}),
+    )
+    .triangle_count();
+    assert_eq!(surface.r#type, Marker::TRIANGLE_LIST);
+    assert_eq!(surface.header.frame_id, "world");
+    assert_eq!(surface.points.len(), 3 * want, "3 points per triangle");
+    assert_eq!(surface.colors.len(), surface.points.len());
+    assert!(surface.points.iter().all(|p| (-0.005..0.085).contains(&p.x)
+        && (-0.005..0.085).contains(&p.y)
+        && (-0.005..0.09).contains(&p.z)));
+    eprintln!("surface marker: {} triangles", surface.points.len() / 3);
+    // the tool: the sphere scene's 1 cm ball, in the tool's frame
+    let tool: MarkerArray = tool.expect("the tool markers on /incise/viz/tool");
+    assert_eq!(tool.markers.len(), 1, "{tool:?}");
+    let ball = &tool.markers[0];
+    assert_eq!(ball.r#type, Marker::SPHERE);
+    assert_eq!(ball.header.frame_id, "incise_tool_0");
+    assert!((ball.scale.x - 0.02).abs() < 1e-12 && (ball.scale.z - 0.02).abs() < 1e-12);
+    // the contacts: points on top of the ball, and a penetration line per point
+    let contacts = contacts.expect("contact markers on /incise/viz/contacts");
+    let (pts, lines) = (&contacts.markers[0], &contacts.markers[1]);
+    assert_eq!(
+        (pts.r#type, lines.r#type),
+        (Marker::SPHERE_LIST, Marker::LINE_LIST)
+    );
+    assert!(!pts.points.is_empty());
+    assert_eq!(lines.points.len(), 2 * pts.points.len());
+    assert!(
+        pts.points.iter().all(|p| p.z > 0.06 && p.z < 0.09),
+        "{pts:?}"
+    );
+    eprintln!("contact markers: {} contacts", pts.points.len());
     let frame: TFMessage = frame.expect("the tool frame on /tf");
     let tr = &frame.transforms[0];
     assert_eq!(
@@ -279,11 +355,30 @@ fn cyclone_dds_devices_speak_each_profile() {
         let limit = incise_bridge::Profile::load(profile).unwrap().max_force;
         let mut nodes = Nodes::new(&format!("cyclone-{profile}"));
         nodes.env.push(("ROS_DOMAIN_ID".into(), ros_domain.clone()));
-        nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+        // the generic run also checks the markers as an independent viewer decodes them
+        let viewer = profile == "generic";
+        nodes.spawn(&[
+            "fem",
+            "sphere",
+            "--surface-hz",
+            if viewer { "5" } else { "0" },
+        ]);
         nodes.spawn(&["haptic"]);
-        nodes.spawn(&["bridge", "--profile", profile, "--namespace", namespace]);
+        nodes.spawn(&[
+            "bridge",
+            "--profile",
+            profile,
+            "--namespace",
+            namespace,
+            "--scene",
+            "sphere",
+        ]);
+        let mut args = vec![script, profile, "--namespace", namespace, "--seconds", "4"];
+        if viewer {
+            args.push("--viewer");
+        }
         let out = std::process::Command::new("python3")
-            .args([script, profile, "--namespace", namespace, "--seconds", "4"])
+            .args(&args)
             .env("ROS_DOMAIN_ID", &ros_domain)
             .output()
             .unwrap();
@@ -305,6 +400,18 @@ fn cyclone_dds_devices_speak_each_profile() {
             peak <= limit + 1e-9,
             "{profile}: within the device's {limit} N: {r}"
         );
+        if viewer {
+            let v = &r["viewer"];
+            let sf = &v["surface"];
+            assert_eq!(sf["type"], 11, "TRIANGLE_LIST: {v}");
+            assert_eq!(sf["frame"], "world");
+            let n = sf["points"].as_u64().unwrap();
+            assert!(n > 300 && n % 3 == 0 && sf["colors"] == sf["points"], "{v}");
+            assert_eq!(
+                v["tool"],
+                serde_json::json!([{"type": 2, "frame": "incise_tool_0", "scale": [0.02, 0.02, 0.02]}])
+            );
+        }
     }
 }
 

@@ -89,6 +89,13 @@ impl Ticker {
         self.next_ns - self.period_ns
     }
 
+    /// Move the deadlines after the current one by `delta_ns` (a phase correction; the period
+    /// stays). The next deadline never moves before the last one.
+    pub fn shift(&mut self, delta_ns: i64) {
+        let floor = self.last_deadline() + 1;
+        self.next_ns = (self.next_ns as i64 + delta_ns).max(floor as i64) as u64;
+    }
+
     /// Wait for the next deadline. Returns (now, wake-up latency past the deadline), ns.
     pub fn wait(&mut self) -> (u64, u64) {
         self.wait_warm(|| {})
