@@ -409,6 +409,53 @@ fn the_shipped_graph_parses_and_bad_graphs_fail_clearly() {
 /// `incise bench loop` end to end (short): the documented JSON keys with sane values. The targets
 /// themselves are a benchmark's business (run on a quiet machine), not a test's.
 #[test]
+fn bench_bridge_reports_both_round_trips_and_the_difference() {
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["bench", "bridge", "--duration", "3", "--json"])
+        .env(
+            "ROS_DOMAIN_ID",
+            format!("{}", 150 + std::process::id() % 50),
+        )
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "bench bridge failed: {stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (b, r) = (&v["bridge_round_trip_us"], &v["raw_rustdds_round_trip_us"]);
+    for h in [b, r] {
+        let q = |k: &str| h[k].as_f64().unwrap();
+        assert!(
+            0.0 < q("p50")
+                && q("p50") <= q("p99")
+                && q("p99") <= q("p999")
+                && q("p999") <= q("max"),
+            "percentiles ordered: {v}"
+        );
+    }
+    // ~3000 poses and pings sent in 3 s. How many are answered depends on the load (this test
+    // may share 2 cores with the bench loop's hogs): assert the counts' invariants, and that
+    // both paths answered at all
+    let (sent, answered) = (
+        v["poses_sent"].as_u64().unwrap(),
+        b["samples"].as_u64().unwrap(),
+    );
+    let (pings, echoed) = (
+        v["pings_sent"].as_u64().unwrap(),
+        v["pings_echoed"].as_u64().unwrap(),
+    );
+    assert!(sent > 2000 && answered > 100 && answered <= sent, "{v}");
+    let pongs = r["samples"].as_u64().unwrap();
+    assert!(pongs > 100 && pongs <= echoed && echoed <= pings, "{v}");
+    let added = v["added_us"]["p99"].as_f64().unwrap();
+    assert!(
+        (added - (b["p99"].as_f64().unwrap() - r["p99"].as_f64().unwrap())).abs() < 1e-6,
+        "added = bridge − raw: {v}"
+    );
+    // the bridge saw the poses and answered them
+    assert!(v["bridge"]["poses_in"].as_u64().unwrap() >= answered);
+}
+
+#[test]
 fn bench_loop_reports_the_documented_keys() {
     let out = Command::new(env!("CARGO_BIN_EXE_incise"))
         .args([

@@ -406,7 +406,10 @@ fn cyclone_dds_devices_speak_each_profile() {
             assert_eq!(sf["type"], 11, "TRIANGLE_LIST: {v}");
             assert_eq!(sf["frame"], "world");
             let n = sf["points"].as_u64().unwrap();
-            assert!(n > 300 && n % 3 == 0 && sf["colors"] == sf["points"], "{v}");
+            assert!(
+                n > 300 && n.is_multiple_of(3) && sf["colors"] == sf["points"],
+                "{v}"
+            );
             assert_eq!(
                 v["tool"],
                 serde_json::json!([{"type": 2, "frame": "incise_tool_0", "scale": [0.02, 0.02, 0.02]}])
