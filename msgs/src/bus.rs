@@ -98,7 +98,7 @@ impl Bus {
             .max_publishers(4)
             .max_subscribers(8)
             .history_size(1)
-            .subscriber_max_buffer_size(16)
+            .subscriber_max_buffer_size(recording_buffer::<T>())
             .open_or_create()
             .map_err(|e| BusError(format!("service `{service}`: {e:?}")))
     }
@@ -113,15 +113,35 @@ impl Bus {
             .map_err(|e| BusError(format!("publisher on `{service}`: {e:?}")))
     }
 
+    /// A subscriber that holds up to [`recording_buffer`] samples (a recorder that drains
+    /// every millisecond or so then loses nothing even when the machine stalls it for a while).
+    pub fn recording_subscriber<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        service: &str,
+    ) -> Result<Sub<T>, BusError> {
+        self.service::<T>(service)?
+            .subscriber_builder()
+            .buffer_size(recording_buffer::<T>())
+            .create()
+            .map_err(|e| BusError(format!("subscriber on `{service}`: {e:?}")))
+    }
+
     pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
         &self,
         service: &str,
     ) -> Result<Sub<T>, BusError> {
         self.service::<T>(service)?
             .subscriber_builder()
+            .buffer_size(16)
             .create()
             .map_err(|e| BusError(format!("subscriber on `{service}`: {e:?}")))
     }
+}
+
+/// The most samples a subscriber of `T` may hold: ~1 MiB of them, 16 … 1024 (1 s of a 1 kHz
+/// stream; a ContactModel at 40 Hz gets ~200, 5 s). Other subscribers ask for 16.
+pub fn recording_buffer<T>() -> usize {
+    ((1 << 20) / std::mem::size_of::<T>().max(1)).clamp(16, 1024)
 }
 
 /// Surface publisher and subscriber: slices of triangles with a header.

@@ -273,12 +273,17 @@ pub struct MarkerArray {
 
 /// The `.msg` texts of incise's own types (`incise_msgs/msg/*.msg`), shipped so a ROS user can build
 /// the package and so recordings can embed them.
-pub const MSG_TEXTS: [(&str, &str); 5] = [
+pub const MSG_TEXTS: [(&str, &str); 7] = [
     ("ToolPose", include_str!("../msg/ToolPose.msg")),
     ("ToolWrench", include_str!("../msg/ToolWrench.msg")),
     ("ContactPoint", include_str!("../msg/ContactPoint.msg")),
     ("ContactModel", include_str!("../msg/ContactModel.msg")),
     ("SimStats", include_str!("../msg/SimStats.msg")),
+    ("Surface", include_str!("../msg/Surface.msg")),
+    (
+        "SurfaceTriangle",
+        include_str!("../msg/SurfaceTriangle.msg"),
+    ),
 ];
 
 #[cfg(test)]

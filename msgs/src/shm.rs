@@ -28,7 +28,7 @@ pub fn monotonic_ns() -> u64 {
 }
 
 /// A tool pose from a device (or devsim, or replay): `incise/tool/pose`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
 #[repr(C)]
 #[type_name("incise::ToolPose")]
 pub struct ToolPose {
@@ -83,7 +83,9 @@ pub mod wrench_flags {
 }
 
 /// The force for a device: `incise/tool/wrench`.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("incise::ToolWrench")]
 pub struct ToolWrench {
@@ -101,7 +103,9 @@ pub struct ToolWrench {
 }
 
 /// One contact of a contact model.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("incise::ContactPoint")]
 pub struct ContactPoint {
@@ -116,7 +120,7 @@ pub struct ContactPoint {
 }
 
 /// The local contact model the fem publishes for the haptic loop: `incise/sim/contact`.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
 #[repr(C)]
 #[type_name("incise::ContactModel")]
 pub struct ContactModel {
@@ -132,9 +136,12 @@ pub struct ContactModel {
     /// Force and torque on the tool (world frame, about the tool origin) at that pose.
     pub wrench: [f64; 6],
     /// −∂wrench/∂twist including the tissue's compliance, row-major 6×6, [v; ω].
+    #[serde(with = "crate::fixed")]
     pub stiffness: [f64; 36],
     /// The penalty springs alone (rigid tissue).
+    #[serde(with = "crate::fixed")]
     pub penalty_stiffness: [f64; 36],
+    #[serde(with = "crate::fixed")]
     pub contacts: [ContactPoint; MAX_CONTACTS],
 }
 
@@ -217,7 +224,9 @@ impl ContactModel {
 }
 
 /// Step statistics of the fem: `incise/sim/stats`.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("incise::SimStats")]
 pub struct SimStats {
@@ -294,7 +303,9 @@ mod tests {
 }
 
 /// Header of a surface sample on `incise/sim/surface` (iceoryx2 user header).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("incise::SurfaceHeader")]
 pub struct SurfaceHeader {
@@ -307,10 +318,21 @@ pub struct SurfaceHeader {
 
 /// One triangle of the deformed surface, world frame, m (a triangle list, as RViz's
 /// TRIANGLE_LIST and most viewers take it), with the label of its tissue.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("incise::SurfaceTriangle")]
 pub struct SurfaceTriangle {
     pub vertices: [[f32; 3]; 3],
     pub label: u32,
+}
+
+/// A surface sample as one owned value (what the recorder writes: `incise_msgs/msg/Surface`).
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Surface {
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub sim_step: u64,
+    pub triangles: Vec<SurfaceTriangle>,
 }

@@ -1,0 +1,163 @@
+//! The MCAP writer of a session: ROS 2 profile, CDR messages, `ros2msg` schemas, zstd chunks.
+
+use crate::schema;
+use mcap::records::{MessageHeader, Metadata};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum BagError {
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+    #[error(transparent)]
+    Schema(#[from] schema::UnknownType),
+    #[error("{path}: topic `{topic}` was not added")]
+    UnknownTopic { path: PathBuf, topic: String },
+}
+
+/// A channel: topic, ROS type (`package/msg/Type`) and the QoS its publisher offers.
+#[derive(Clone, Debug)]
+pub struct ChannelSpec {
+    pub topic: String,
+    pub ros_type: String,
+    /// rosbag2's `offered_qos_profiles` YAML.
+    pub qos: String,
+}
+
+/// rosbag2's YAML for one offered QoS profile (Humble+: durations as sec/nsec; the
+/// enums as numbers: history 1 keep_last, reliability 1 reliable / 2 best effort, durability 2
+/// volatile, liveliness 1 automatic).
+pub fn qos_yaml(reliable: bool, depth: u32) -> String {
+    let inf = "\n    sec: 2147483647\n    nsec: 4294967295";
+    format!(
+        "- history: 1\n  depth: {depth}\n  reliability: {}\n  durability: 2\n  deadline:{inf}\n  lifespan:{inf}\n  liveliness: 1\n  liveliness_lease_duration:{inf}\n  avoid_ros_namespace_conventions: false",
+        if reliable { 1 } else { 2 }
+    )
+}
+
+/// The writer. Chunks close at least every `flush_every_ns` of log time (and at 1 MiB), so
+/// everything but the open chunk is on disk: a killed recorder loses at most that much.
+pub struct BagWriter {
+    path: PathBuf,
+    w: mcap::Writer<BufWriter<File>>,
+    channels: BTreeMap<String, u16>,
+    sequence: BTreeMap<u16, u32>,
+    pub counts: BTreeMap<String, u64>,
+    last_flush_ns: u64,
+    pub flush_every_ns: u64,
+}
+
+impl BagWriter {
+    pub fn create(path: &Path) -> Result<Self, BagError> {
+        let io = |e: &dyn std::fmt::Display| BagError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        let f = File::create(path).map_err(|e| io(&e))?;
+        let w = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(format!("incise {}", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(1 << 20))
+            .create(BufWriter::new(f))
+            .map_err(|e| io(&e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            w,
+            channels: BTreeMap::new(),
+            sequence: BTreeMap::new(),
+            counts: BTreeMap::new(),
+            last_flush_ns: 0,
+            flush_every_ns: 1_000_000_000,
+        })
+    }
+
+    fn io(&self, e: impl std::fmt::Display) -> BagError {
+        BagError::Io {
+            path: self.path.clone(),
+            message: e.to_string(),
+        }
+    }
+
+    pub fn add_channel(&mut self, c: &ChannelSpec) -> Result<(), BagError> {
+        let data = schema::ros2msg(&c.ros_type)?;
+        let sid = self
+            .w
+            .add_schema(&c.ros_type, "ros2msg", data.as_bytes())
+            .map_err(|e| self.io(e))?;
+        let meta = BTreeMap::from([("offered_qos_profiles".to_string(), c.qos.clone())]);
+        let id = self
+            .w
+            .add_channel(sid, &c.topic, "cdr", &meta)
+            .map_err(|e| self.io(e))?;
+        self.channels.insert(c.topic.clone(), id);
+        self.counts.insert(c.topic.clone(), 0);
+        Ok(())
+    }
+
+    /// A metadata record (e.g. `incise` → scene, versions, command line).
+    pub fn metadata(
+        &mut self,
+        name: &str,
+        values: BTreeMap<String, String>,
+    ) -> Result<(), BagError> {
+        self.w
+            .write_metadata(&Metadata {
+                name: name.into(),
+                metadata: values,
+            })
+            .map_err(|e| self.io(e))
+    }
+
+    /// One message: `log_ns` when it was received, `publish_ns` its own stamp (ROS time, ns).
+    pub fn write(
+        &mut self,
+        topic: &str,
+        log_ns: u64,
+        publish_ns: u64,
+        data: &[u8],
+    ) -> Result<(), BagError> {
+        let Some(&id) = self.channels.get(topic) else {
+            return Err(BagError::UnknownTopic {
+                path: self.path.clone(),
+                topic: topic.into(),
+            });
+        };
+        let seq = self.sequence.entry(id).or_insert(0);
+        *seq = seq.wrapping_add(1);
+        let header = MessageHeader {
+            channel_id: id,
+            sequence: *seq,
+            log_time: log_ns,
+            publish_time: publish_ns,
+        };
+        self.w
+            .write_to_known_channel(&header, data)
+            .map_err(|e| self.io(e))?;
+        *self
+            .counts
+            .get_mut(topic)
+            .expect("counted with the channel") += 1;
+        if self.last_flush_ns == 0 {
+            self.last_flush_ns = log_ns;
+        }
+        if log_ns.saturating_sub(self.last_flush_ns) >= self.flush_every_ns {
+            self.flush()?;
+            self.last_flush_ns = log_ns;
+        }
+        Ok(())
+    }
+
+    /// Close the open chunk and push it to the file.
+    pub fn flush(&mut self) -> Result<(), BagError> {
+        self.w.flush().map_err(|e| self.io(e))
+    }
+
+    /// Write the summary (indexes, statistics) and close the file.
+    pub fn finish(mut self) -> Result<BTreeMap<String, u64>, BagError> {
+        self.w.finish().map_err(|e| self.io(e))?;
+        Ok(self.counts)
+    }
+}

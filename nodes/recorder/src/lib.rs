@@ -1,0 +1,22 @@
+//! incise-recorder: sessions as MCAP files with the ROS 2 profile, so `ros2 bag`, rosbags, the
+//! `mcap` tools and Foxglove open them.
+//!
+//! - [`cdr`]: messages as ROS 2 puts them on the wire (CDR, little endian, with its 4-byte
+//!   encapsulation header) — `message_encoding = "cdr"`.
+//! - [`schema`]: `ros2msg` schemas, a type's `.msg` text followed by its dependencies'
+//!   (separated as rosbag2 does), for incise's own types and the standard ones we record.
+//! - [`bag`]: the writer: zstd chunks closed at least once a second (a kill -9 loses at most the
+//!   last second), `offered_qos_profiles` on each channel, a metadata record with the session's
+//!   configuration and versions.
+//! - [`read`]: reading, tolerant of unfinished files (the complete chunks of a killed recording
+//!   are recovered), info and repair.
+//! - [`node`]: the recorder node: every incise service on the bus into a bag.
+
+pub mod bag;
+pub mod cdr;
+pub mod node;
+pub mod read;
+pub mod schema;
+
+pub use bag::{BagWriter, ChannelSpec};
+pub use read::{BagContents, ChannelInfo, ReadError};

@@ -1,0 +1,173 @@
+//! The recorder node: every incise service on the bus into a bag. Each sample is written with
+//! its receive time as log time and its own stamp (CLOCK_MONOTONIC, mapped to ROS time) as
+//! publish time.
+
+use crate::bag::{qos_yaml, BagError, BagWriter, ChannelSpec};
+use crate::cdr;
+use incise_msgs::bus::{Bus, BusError, Sub};
+use incise_msgs::shm::{
+    monotonic_ns, service, ContactModel, SimStats, Surface, ToolPose, ToolWrench,
+};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error(transparent)]
+    Bag(#[from] BagError),
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("encoding a message on {topic}: {message}")]
+    Encode { topic: String, message: String },
+}
+
+/// The bag topic of each incise service, and its ROS type.
+pub const CHANNELS: [(&str, &str, &str); 5] = [
+    (
+        service::TOOL_POSE,
+        "/incise/tool/pose",
+        "incise_msgs/msg/ToolPose",
+    ),
+    (
+        service::TOOL_WRENCH,
+        "/incise/tool/wrench",
+        "incise_msgs/msg/ToolWrench",
+    ),
+    (
+        service::SIM_CONTACT,
+        "/incise/sim/contact",
+        "incise_msgs/msg/ContactModel",
+    ),
+    (
+        service::SIM_STATS,
+        "/incise/sim/stats",
+        "incise_msgs/msg/SimStats",
+    ),
+    (
+        service::SIM_SURFACE,
+        "/incise/sim/surface",
+        "incise_msgs/msg/Surface",
+    ),
+];
+
+pub fn topic_of(service: &str) -> &'static str {
+    CHANNELS
+        .iter()
+        .find(|c| c.0 == service)
+        .map(|c| c.1)
+        .unwrap_or("")
+}
+
+/// ROS time now, ns.
+pub fn ros_now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+struct Clock {
+    /// ROS time − CLOCK_MONOTONIC, ns, taken once at start
+    offset: i128,
+}
+
+impl Clock {
+    fn new() -> Self {
+        Self {
+            offset: ros_now_ns() as i128 - monotonic_ns() as i128,
+        }
+    }
+    fn ros(&self, mono: u64) -> u64 {
+        (mono as i128 + self.offset).max(0) as u64
+    }
+}
+
+fn put<T: serde::Serialize>(
+    bag: &mut BagWriter,
+    topic: &str,
+    log: u64,
+    publish: u64,
+    v: &T,
+) -> Result<(), RecordError> {
+    let data = cdr::encode(v).map_err(|e| RecordError::Encode {
+        topic: topic.into(),
+        message: e.to_string(),
+    })?;
+    Ok(bag.write(topic, log, publish, &data)?)
+}
+
+fn drain_into<T: serde::Serialize + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+    sub: &Sub<T>,
+    bag: &mut BagWriter,
+    topic: &str,
+    clock: &Clock,
+    stamp: impl Fn(&T) -> u64,
+) -> Result<(), RecordError> {
+    while let Ok(Some(s)) = sub.receive() {
+        let v = *s.payload();
+        put(bag, topic, ros_now_ns(), clock.ros(stamp(&v)), &v)?;
+    }
+    Ok(())
+}
+
+/// Record until `stop()`; the messages written per topic. `metadata` goes into an `incise`
+/// metadata record (with the version added).
+pub fn record(
+    bus: &Bus,
+    path: &Path,
+    mut metadata: BTreeMap<String, String>,
+    stop: &dyn Fn() -> bool,
+) -> Result<BTreeMap<String, u64>, RecordError> {
+    let mut bag = BagWriter::create(path)?;
+    for (_, topic, ty) in CHANNELS {
+        bag.add_channel(&ChannelSpec {
+            topic: topic.into(),
+            ros_type: ty.into(),
+            qos: qos_yaml(true, 16),
+        })?;
+    }
+    metadata.insert("incise_version".into(), env!("CARGO_PKG_VERSION").into());
+    bag.metadata("incise", metadata)?;
+    let poses = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
+    let wrenches = bus.recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
+    let contacts = bus.recording_subscriber::<ContactModel>(service::SIM_CONTACT)?;
+    let stats = bus.recording_subscriber::<SimStats>(service::SIM_STATS)?;
+    let surfaces = bus.surface_subscriber()?;
+    let clock = Clock::new();
+    let (tp, tw, tc, ts, tsf) = (
+        topic_of(service::TOOL_POSE),
+        topic_of(service::TOOL_WRENCH),
+        topic_of(service::SIM_CONTACT),
+        topic_of(service::SIM_STATS),
+        topic_of(service::SIM_SURFACE),
+    );
+    let mut last_flush = monotonic_ns();
+    loop {
+        // one last drain after stop, so nothing received before it is lost
+        let stopping = stop();
+        drain_into(&poses, &mut bag, tp, &clock, |p| p.stamp_ns)?;
+        drain_into(&wrenches, &mut bag, tw, &clock, |w| w.stamp_ns)?;
+        drain_into(&contacts, &mut bag, tc, &clock, |m| m.stamp_ns)?;
+        drain_into(&stats, &mut bag, ts, &clock, |s| s.stamp_ns)?;
+        while let Ok(Some(s)) = surfaces.receive() {
+            let h = *s.user_header();
+            let v = Surface {
+                seq: h.seq,
+                stamp_ns: h.stamp_ns,
+                sim_step: h.sim_step,
+                triangles: s.payload().to_vec(),
+            };
+            put(&mut bag, tsf, ros_now_ns(), clock.ros(h.stamp_ns), &v)?;
+        }
+        if stopping {
+            break;
+        }
+        // a chunk closes at least once a second even when nothing arrives
+        if monotonic_ns() - last_flush >= 1_000_000_000 {
+            bag.flush()?;
+            last_flush = monotonic_ns();
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    Ok(bag.finish()?)
+}

@@ -1,0 +1,306 @@
+//! Reading bags: any MCAP file (ours or another tool's), complete or not. An unfinished file (a
+//! killed recorder) or one cut short is read up to the last complete chunk, and the result says
+//! so; a file that is not MCAP at all is an error naming it.
+
+use mcap::read::Options;
+use mcap::records::Record;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+    #[error("{path}: not an MCAP file (it does not start with the MCAP magic bytes)")]
+    NotMcap { path: PathBuf },
+    #[error("{path}: {message}")]
+    Write { path: PathBuf, message: String },
+}
+
+/// One channel as found in the file.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ChannelInfo {
+    pub topic: String,
+    /// Schema name (e.g. `incise_msgs/msg/ToolPose`), empty without a schema.
+    pub schema: String,
+    pub schema_encoding: String,
+    pub message_encoding: String,
+    pub count: u64,
+    /// Messages per second between its first and last log time.
+    pub rate_hz: f64,
+    #[serde(skip)]
+    pub first_ns: u64,
+    #[serde(skip)]
+    pub last_ns: u64,
+    pub metadata: BTreeMap<String, String>,
+    /// The schema's data (e.g. the `ros2msg` text).
+    #[serde(skip)]
+    pub schema_data: Vec<u8>,
+}
+
+/// What a bag holds (what `incise bag info` prints).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BagContents {
+    pub path: String,
+    pub profile: String,
+    pub library: String,
+    pub messages: u64,
+    pub start_ns: u64,
+    pub end_ns: u64,
+    pub duration_s: f64,
+    pub channels: Vec<ChannelInfo>,
+    /// Metadata records: name → key → value.
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// False when the file ends before its summary (unfinished or truncated).
+    pub complete: bool,
+    /// Why reading stopped early, if it did (the messages before it were read).
+    pub stopped_early: Option<String>,
+}
+
+/// One message handed to [`read_messages`]' callback.
+pub struct Msg<'a> {
+    pub channel: &'a ChannelInfo,
+    pub sequence: u32,
+    pub log_ns: u64,
+    pub publish_ns: u64,
+    pub data: &'a [u8],
+}
+
+fn load(path: &Path) -> Result<Vec<u8>, ReadError> {
+    let buf = std::fs::read(path).map_err(|e| ReadError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    if !buf.starts_with(mcap::MAGIC) {
+        return Err(ReadError::NotMcap {
+            path: path.to_path_buf(),
+        });
+    }
+    Ok(buf)
+}
+
+/// Read every message in log-time order of the file (as written), calling `f` on each; the
+/// channels' counts and rates and the file's state come back.
+pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents, ReadError> {
+    let buf = load(path)?;
+    let mut out = BagContents {
+        path: path.display().to_string(),
+        profile: String::new(),
+        library: String::new(),
+        messages: 0,
+        start_ns: u64::MAX,
+        end_ns: 0,
+        duration_s: 0.0,
+        channels: Vec::new(),
+        metadata: BTreeMap::new(),
+        complete: false,
+        stopped_early: None,
+    };
+    let mut index: BTreeMap<u16, usize> = BTreeMap::new();
+    let mut schemas: BTreeMap<u16, (String, String, Vec<u8>)> = BTreeMap::new();
+    let mut chans: BTreeMap<u16, mcap::records::Channel> = BTreeMap::new();
+    let mut on_record = |r: Record, out: &mut BagContents| match r {
+        Record::Header(h) => {
+            out.profile = h.profile;
+            out.library = h.library;
+        }
+        Record::Metadata(m) => {
+            out.metadata.insert(m.name, m.metadata);
+        }
+        Record::Footer(_) => out.complete = true,
+        Record::Schema { header, data } => {
+            schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
+        }
+        Record::Channel(c) => {
+            chans.insert(c.id, c);
+        }
+        Record::Message { header, data } => {
+            let Some(ch) = chans.get(&header.channel_id) else {
+                return;
+            };
+            let i = *index.entry(header.channel_id).or_insert_with(|| {
+                let (schema, schema_encoding, schema_data) =
+                    schemas.get(&ch.schema_id).cloned().unwrap_or_default();
+                out.channels.push(ChannelInfo {
+                    topic: ch.topic.clone(),
+                    schema,
+                    schema_encoding,
+                    message_encoding: ch.message_encoding.clone(),
+                    count: 0,
+                    rate_hz: 0.0,
+                    first_ns: header.log_time,
+                    last_ns: header.log_time,
+                    metadata: ch.metadata.clone(),
+                    schema_data,
+                });
+                out.channels.len() - 1
+            });
+            let c = &mut out.channels[i];
+            c.count += 1;
+            c.first_ns = c.first_ns.min(header.log_time);
+            c.last_ns = c.last_ns.max(header.log_time);
+            out.messages += 1;
+            out.start_ns = out.start_ns.min(header.log_time);
+            out.end_ns = out.end_ns.max(header.log_time);
+            f(&Msg {
+                channel: &out.channels[i],
+                sequence: header.sequence,
+                log_ns: header.log_time,
+                publish_ns: header.publish_time,
+                data: &data,
+            });
+        }
+        _ => {}
+    };
+    let top = mcap::read::LinearReader::new_with_options(&buf, Options::IgnoreEndMagic.into())
+        .map_err(|e| ReadError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    'file: for r in top {
+        match r {
+            Ok(Record::Chunk { header, data }) => {
+                let inner = match unchunk(&header, &data) {
+                    Ok(b) => b,
+                    Err(e) => {
+                        out.stopped_early = Some(e);
+                        break 'file;
+                    }
+                };
+                for r in mcap::read::LinearReader::sans_magic(&inner) {
+                    match r {
+                        Ok(r) => on_record(r, &mut out),
+                        Err(e) => {
+                            out.stopped_early = Some(format!("inside a chunk: {e}"));
+                            break 'file;
+                        }
+                    }
+                }
+            }
+            Ok(r) => on_record(r, &mut out),
+            Err(e) => {
+                out.stopped_early = Some(e.to_string());
+                break;
+            }
+        }
+    }
+    if out.stopped_early.is_some() {
+        out.complete = false;
+    }
+    if out.messages == 0 {
+        out.start_ns = 0;
+    }
+    out.duration_s = out.end_ns.saturating_sub(out.start_ns) as f64 * 1e-9;
+    for c in &mut out.channels {
+        let span = c.last_ns.saturating_sub(c.first_ns) as f64 * 1e-9;
+        c.rate_hz = if c.count > 1 && span > 0.0 {
+            (c.count - 1) as f64 / span
+        } else {
+            0.0
+        };
+    }
+    Ok(out)
+}
+
+/// The records of a chunk, decompressed — after checking that its sizes are plausible, so a
+/// corrupt header cannot make the reader allocate without bound — and its CRC.
+fn unchunk(h: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<u8>, String> {
+    const MAX: u64 = 1 << 30;
+    let n = h.uncompressed_size;
+    let plausible = n <= MAX && n <= (data.len() as u64).saturating_mul(1024) + (1 << 20);
+    if !plausible {
+        return Err(format!(
+            "a chunk claims {n} bytes uncompressed from {} (corrupt header)",
+            data.len()
+        ));
+    }
+    let out = match h.compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => zstd::bulk::decompress(data, n as usize)
+            .map_err(|e| format!("a zstd chunk does not decompress: {e}"))?,
+        other => {
+            return Err(format!(
+                "chunk compression `{other}` is not supported (zstd or none)"
+            ))
+        }
+    };
+    if out.len() as u64 != n {
+        return Err(format!(
+            "a chunk decompressed to {} bytes, its header says {n}",
+            out.len()
+        ));
+    }
+    if h.uncompressed_crc != 0 && crc32fast::hash(&out) != h.uncompressed_crc {
+        return Err("a chunk's CRC does not match (corrupt data)".into());
+    }
+    Ok(out)
+}
+
+/// Channels, types, counts, rates, duration.
+pub fn info(path: &Path) -> Result<BagContents, ReadError> {
+    read_messages(path, |_| {})
+}
+
+/// Rewrite what can be read of `input` (an unfinished or damaged bag) as a complete bag at
+/// `output`, with the same channels, schemas, metadata and messages. Returns what was read.
+pub fn repair(input: &Path, output: &Path) -> Result<BagContents, ReadError> {
+    let werr = |e: &dyn std::fmt::Display| ReadError::Write {
+        path: output.to_path_buf(),
+        message: e.to_string(),
+    };
+    let header = info(input)?;
+    let file = std::fs::File::create(output).map_err(|e| werr(&e))?;
+    let mut w = mcap::WriteOptions::new()
+        .profile(header.profile.clone())
+        .library(format!("incise {} (repaired)", env!("CARGO_PKG_VERSION")))
+        .compression(Some(mcap::Compression::Zstd))
+        .create(std::io::BufWriter::new(file))
+        .map_err(|e| werr(&e))?;
+    for (name, values) in &header.metadata {
+        w.write_metadata(&mcap::records::Metadata {
+            name: name.clone(),
+            metadata: values.clone(),
+        })
+        .map_err(|e| werr(&e))?;
+    }
+    let mut ids: BTreeMap<String, u16> = BTreeMap::new();
+    let mut failed: Option<String> = None;
+    let contents = read_messages(input, |m| {
+        if failed.is_some() {
+            return;
+        }
+        let c = m.channel;
+        let id = match ids.get(&c.topic) {
+            Some(&id) => id,
+            None => {
+                let added = w
+                    .add_schema(&c.schema, &c.schema_encoding, &c.schema_data)
+                    .and_then(|sid| w.add_channel(sid, &c.topic, &c.message_encoding, &c.metadata));
+                match added {
+                    Ok(id) => {
+                        ids.insert(c.topic.clone(), id);
+                        id
+                    }
+                    Err(e) => {
+                        failed = Some(e.to_string());
+                        return;
+                    }
+                }
+            }
+        };
+        let h = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: m.sequence,
+            log_time: m.log_ns,
+            publish_time: m.publish_ns,
+        };
+        if let Err(e) = w.write_to_known_channel(&h, m.data) {
+            failed = Some(e.to_string());
+        }
+    })?;
+    if let Some(e) = failed {
+        return Err(werr(&e));
+    }
+    w.finish().map_err(|e| werr(&e))?;
+    Ok(contents)
+}

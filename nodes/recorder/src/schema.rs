@@ -1,0 +1,155 @@
+//! `ros2msg` schemas as rosbag2 writes them: the type's `.msg` text, then each type it uses
+//! (recursively, once each) after a line of 80 `=` and `MSG: package/Type`.
+
+use std::collections::BTreeSet;
+
+/// Standard ROS 2 types the recorder may embed (Humble and later), by `package/Type`.
+const STANDARD: &[(&str, &str)] = &[
+    ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n"),
+    (
+        "std_msgs/Header",
+        "builtin_interfaces/Time stamp\nstring frame_id\n",
+    ),
+    ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z\n"),
+    ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
+    (
+        "geometry_msgs/Quaternion",
+        "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n",
+    ),
+    (
+        "geometry_msgs/Pose",
+        "Point position\nQuaternion orientation\n",
+    ),
+    (
+        "geometry_msgs/PoseStamped",
+        "std_msgs/Header header\nPose pose\n",
+    ),
+    ("geometry_msgs/Wrench", "Vector3 force\nVector3 torque\n"),
+    (
+        "geometry_msgs/WrenchStamped",
+        "std_msgs/Header header\nWrench wrench\n",
+    ),
+];
+
+const PRIMITIVES: &[&str] = &[
+    "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32",
+    "uint32", "int64", "uint64", "string", "wstring",
+];
+
+/// The `.msg` text of `package/Type` (incise_msgs from the shipped files, else the standard set).
+pub fn msg_text(full: &str) -> Option<&'static str> {
+    if let Some(t) = full.strip_prefix("incise_msgs/") {
+        return incise_msgs::ros::MSG_TEXTS
+            .iter()
+            .find(|(n, _)| *n == t)
+            .map(|(_, text)| *text);
+    }
+    STANDARD.iter().find(|(n, _)| *n == full).map(|(_, t)| *t)
+}
+
+/// The complex types a `.msg` text uses, as `package/Type` (a bare name is in `package`).
+fn dependencies(text: &str, package: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for line in text.lines() {
+        let line = line.split('#').next().unwrap_or("").trim();
+        let Some(ty) = line.split_whitespace().next() else {
+            continue;
+        };
+        if line.split_whitespace().count() < 2 {
+            continue;
+        }
+        // strip array suffixes and string bounds
+        let base = ty.split('[').next().unwrap_or(ty);
+        let base = base.split("<=").next().unwrap_or(base);
+        if PRIMITIVES.contains(&base) {
+            continue;
+        }
+        let full = if base.contains('/') {
+            base.replace("/msg/", "/")
+        } else if base == "Header" {
+            "std_msgs/Header".into()
+        } else {
+            format!("{package}/{base}")
+        };
+        out.push(full);
+    }
+    out
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("no .msg text for `{0}` (used by `{1}`)")]
+pub struct UnknownType(pub String, pub String);
+
+/// The schema data for `package/msg/Type` (or `package/Type`).
+pub fn ros2msg(full: &str) -> Result<String, UnknownType> {
+    let full = full.replace("/msg/", "/");
+    let text = msg_text(&full).ok_or_else(|| UnknownType(full.clone(), full.clone()))?;
+    let mut out = text.trim_end().to_string();
+    out.push('\n');
+    let mut seen = BTreeSet::new();
+    let mut stack: Vec<(String, String)> = dependencies(text, package_of(&full))
+        .into_iter()
+        .rev()
+        .map(|d| (d, full.clone()))
+        .collect();
+    while let Some((dep, user)) = stack.pop() {
+        if !seen.insert(dep.clone()) {
+            continue;
+        }
+        let t = msg_text(&dep).ok_or_else(|| UnknownType(dep.clone(), user.clone()))?;
+        out.push_str(&"=".repeat(80));
+        out.push_str(&format!("\nMSG: {dep}\n"));
+        out.push_str(t.trim_end());
+        out.push('\n');
+        for d in dependencies(t, package_of(&dep)).into_iter().rev() {
+            stack.push((d, dep.clone()));
+        }
+    }
+    Ok(out)
+}
+
+fn package_of(full: &str) -> &str {
+    full.split('/').next().unwrap_or("")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pose_stamped_embeds_each_dependency_once() {
+        let s = ros2msg("geometry_msgs/msg/PoseStamped").unwrap();
+        assert!(s.starts_with("std_msgs/Header header\nPose pose\n"));
+        for dep in [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/Pose",
+            "geometry_msgs/Point",
+            "geometry_msgs/Quaternion",
+        ] {
+            assert_eq!(
+                s.matches(&format!("MSG: {dep}\n")).count(),
+                1,
+                "{dep} in\n{s}"
+            );
+        }
+        assert_eq!(s.matches(&"=".repeat(80)).count(), 5);
+    }
+
+    #[test]
+    fn incise_types_resolve_within_the_package() {
+        let s = ros2msg("incise_msgs/msg/ContactModel").unwrap();
+        assert!(s.contains("MSG: incise_msgs/ContactPoint\n"));
+        let s = ros2msg("incise_msgs/msg/Surface").unwrap();
+        assert!(s.contains("MSG: incise_msgs/SurfaceTriangle\n"));
+        assert!(
+            ros2msg("incise_msgs/msg/ToolPose")
+                .unwrap()
+                .matches("MSG:")
+                .count()
+                == 0
+        );
+        let e = ros2msg("nope_msgs/msg/Nope").unwrap_err();
+        assert!(e.to_string().contains("nope_msgs/Nope"));
+    }
+}
