@@ -7,3 +7,5 @@ uint64 pose_seq          # the pose this force answers
 uint64 pose_stamp_ns
 float64[3] force         # N, on the hand, world frame
 float64[3] torque        # N m, about the tool origin
+uint64 offered_pose_stamp_ns   # newest pose offered when this was computed (lockstep replay)
+uint64 offered_model_stamp_ns  # newest contact model offered

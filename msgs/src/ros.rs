@@ -340,6 +340,8 @@ mod tests {
                     "pose_stamp_ns",
                     "force",
                     "torque",
+                    "offered_pose_stamp_ns",
+                    "offered_model_stamp_ns",
                 ],
             ),
             (

@@ -100,6 +100,10 @@ pub struct ToolWrench {
     pub force: [f64; 3],
     /// Torque about the tool origin, N·m.
     pub torque: [f64; 3],
+    /// The stamps of the newest pose and contact model offered to the loop when it computed
+    /// this force: what lockstep replay needs to offer the same inputs at the same tick.
+    pub offered_pose_stamp_ns: u64,
+    pub offered_model_stamp_ns: u64,
 }
 
 /// One contact of a contact model.

@@ -1,6 +1,7 @@
 //! `incise`: one command for every node and tool. This file only parses arguments and wires the
 //! libraries; the work lives in `incise-fem` (and, as they land, the other node crates).
 
+mod bag;
 mod bench;
 mod benchbridge;
 mod benchloop;
@@ -48,6 +49,15 @@ enum Command {
     Fem(nodes::FemArgs),
     /// The ROS 2 bridge: a device driver's topics (per device profile) to and from the bus.
     Bridge(nodes::BridgeArgs),
+    /// Node: record every incise service into an MCAP bag (ROS 2 profile).
+    Record(bag::RecordArgs),
+    /// Inspect or repair bags (any MCAP file).
+    Bag {
+        #[command(subcommand)]
+        command: bag::BagCommand,
+    },
+    /// Play a bag's tool poses back (shared memory or ROS 2), or re-simulate it (--lockstep).
+    Replay(bag::ReplayArgs),
     /// Benchmarks (median and tail over many runs).
     Bench {
         #[command(subcommand)]
@@ -100,6 +110,9 @@ fn main() -> ExitCode {
             command: BenchCommand::Bridge(a),
         } => benchbridge::run(a),
         Command::Run(a) => run::run(a),
+        Command::Record(a) => bag::record(a),
+        Command::Bag { command } => bag::bag(command),
+        Command::Replay(a) => bag::replay(a),
         Command::Devsim(a) => nodes::devsim(a),
         Command::Haptic(a) => nodes::haptic(a),
         Command::Fem(a) => nodes::fem(a),

@@ -33,7 +33,7 @@ pub fn stopped() -> bool {
     STOP.load(Ordering::SeqCst)
 }
 
-fn until(duration: Option<f64>) -> impl Fn() -> bool {
+pub fn until(duration: Option<f64>) -> impl Fn() -> bool {
     let end = duration.map(|d| monotonic_ns() + (d * 1e9) as u64);
     move || stopped() || end.is_some_and(|e| monotonic_ns() >= e)
 }
@@ -46,6 +46,10 @@ pub struct DevsimArgs {
     /// Scripted poses instead of the default press (`t, x, y, z[, q…]`, see config/README.md).
     #[arg(long)]
     pub tool_path: Option<PathBuf>,
+    /// The scene's scripted cut instead of the press (in at 2 cm/s, then across: what
+    /// `bench sim --cut` and `bench loop` drive).
+    #[arg(long, conflicts_with = "tool_path")]
+    pub cut: bool,
     #[arg(long, default_value_t = 1000.0)]
     pub rate: f64,
     #[arg(long)]
@@ -81,6 +85,8 @@ pub struct DevsimArgs {
 /// centre from `margin` above its top at `speed`, then hold `depth` below the top.
 struct Script {
     path: Option<incise_fem::toolpath::ToolPath>,
+    /// The scripted cut through the body's box (lo, hi).
+    cut: Option<(Vector3<f64>, Vector3<f64>)>,
     centre: Vector3<f64>,
     top: f64,
     margin: f64,
@@ -90,6 +96,9 @@ struct Script {
 
 impl Script {
     fn at(&self, t: f64) -> incise_fem::tool::Pose {
+        if let Some((lo, hi)) = self.cut {
+            return crate::tissue::scripted_cut(lo, hi, self.margin, t);
+        }
         match &self.path {
             Some(p) => p.at(t),
             None => incise_fem::tool::Pose::at(Vector3::new(
@@ -108,7 +117,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
         Some(p) => Some(incise_fem::toolpath::ToolPath::read(p)?),
         None => None,
     };
-    let (centre, top, margin) = {
+    let (lo, hi, margin) = {
         let scene = crate::commands::load_scene(&a.scene, None)?;
         let v = &scene.volume;
         let (mut lo, mut hi) = (
@@ -127,10 +136,12 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
             .as_ref()
             .map(|t| t.repulsion.bound())
             .unwrap_or(0.01);
-        ((lo + hi) * 0.5, hi.z, margin)
+        (lo, hi, margin)
     };
+    let (centre, top) = ((lo + hi) * 0.5, hi.z);
     let script = Script {
         path,
+        cut: a.cut.then_some((lo, hi)),
         centre,
         top,
         margin,
@@ -227,16 +238,9 @@ pub enum ExtrapolationArg {
 
 /// `incise haptic`: the 1 kHz loop. Inside the loop: shared-memory reads and writes, the core's
 /// arithmetic, and the sleep — no allocation, lock, logging or other system call.
-pub fn haptic(a: HapticArgs) -> Result<()> {
-    install_stop_handler();
-    let bus = Bus::new("incise-haptic")?;
-    for w in rt::apply(&RtSetup {
-        fifo_priority: a.fifo,
-        cpu: a.cpu,
-        lock_memory: true,
-    }) {
-        tracing::warn!("{w}");
-    }
+/// The haptic core's configuration from `incise haptic`'s arguments (also what lockstep replay
+/// rebuilds from a recording's `haptic_args`).
+pub fn haptic_config(a: &HapticArgs) -> Result<HapticConfig> {
     anyhow::ensure!(
         a.stale_ms.is_finite() && a.stale_ms > 0.0 && a.fade_ms.is_finite() && a.fade_ms >= 0.0,
         "--stale-ms {} / --fade-ms {}: expected a positive stale limit and a fade ≥ 0",
@@ -253,6 +257,20 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         ..HapticConfig::default()
     };
     cfg.device.max_force = a.max_force;
+    Ok(cfg)
+}
+
+pub fn haptic(a: HapticArgs) -> Result<()> {
+    install_stop_handler();
+    let bus = Bus::new("incise-haptic")?;
+    for w in rt::apply(&RtSetup {
+        fifo_priority: a.fifo,
+        cpu: a.cpu,
+        lock_memory: true,
+    }) {
+        tracing::warn!("{w}");
+    }
+    let cfg = haptic_config(&a)?;
     let mut lp = HapticLoop::new(
         &bus,
         HapticCore::new(cfg),
@@ -327,10 +345,8 @@ pub struct FemArgs {
     pub surface_hz: f64,
 }
 
-/// `incise fem`: the simulation, paced to real time (a step every dt), reading the newest pose and
-/// publishing the contact model and step stats.
-pub fn fem(a: FemArgs) -> Result<()> {
-    install_stop_handler();
+/// The fem node's scene: loaded, with `--dt` applied (also what lockstep replay rebuilds).
+pub fn fem_scene(a: &FemArgs) -> Result<incise_fem::Scene> {
     let mut scene = crate::commands::load_scene(&a.scene, None)?;
     if let Some(dt) = a.dt {
         anyhow::ensure!(
@@ -339,6 +355,14 @@ pub fn fem(a: FemArgs) -> Result<()> {
         );
         scene.solver.dt = dt;
     }
+    Ok(scene)
+}
+
+/// `incise fem`: the simulation, paced to real time (a step every dt), reading the newest pose and
+/// publishing the contact model and step stats.
+pub fn fem(a: FemArgs) -> Result<()> {
+    install_stop_handler();
+    let scene = fem_scene(&a)?;
     let mut tissue = scene.tissue(&mut |_, _| {})?;
     let bus = Bus::new("incise-fem")?;
     let poses = bus.subscriber::<ToolPose>(service::TOOL_POSE)?;

@@ -20,6 +20,10 @@ pub struct RunArgs {
     pub duration: Option<f64>,
     #[arg(long)]
     pub json: bool,
+    /// Record the session to this MCAP bag (a `record` node started first, stopped last; the
+    /// scene, the graph and the haptic node's arguments go into its metadata).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 #[derive(Deserialize, Clone)]
@@ -61,6 +65,43 @@ fn default_graph() -> Graph {
     }
 }
 
+/// The `record` node of `--record out.mcap`: the scene (the fem node's), the graph and the
+/// haptic node's arguments (lockstep replay rebuilds the loop from them) as metadata.
+fn recorder_spec(graph: &Graph, out: &std::path::Path) -> Result<NodeSpec> {
+    let mut args = vec!["-o".to_string(), out.display().to_string()];
+    if let Some(fem) = graph.node.iter().find(|n| n.kind == "fem") {
+        if let Some(scene) = fem.args.iter().find(|a| !a.starts_with('-')) {
+            args.extend(["--scene".into(), scene.clone()]);
+        }
+    }
+    if let Some(f) = graph.node.iter().find(|n| n.kind == "fem") {
+        args.extend([
+            "--meta".into(),
+            format!("fem_args={}", serde_json::to_string(&f.args)?),
+        ]);
+    }
+    if let Some(h) = graph.node.iter().find(|n| n.kind == "haptic") {
+        args.extend([
+            "--meta".into(),
+            format!("haptic_args={}", serde_json::to_string(&h.args)?),
+        ]);
+    }
+    let nodes: Vec<serde_json::Value> = graph
+        .node
+        .iter()
+        .map(|n| serde_json::json!({ "kind": n.kind, "args": n.args }))
+        .collect();
+    args.extend([
+        "--meta".into(),
+        format!("graph={}", serde_json::Value::Array(nodes)),
+    ]);
+    Ok(NodeSpec {
+        kind: "record".into(),
+        args,
+        restart: false,
+    })
+}
+
 fn spawn(spec: &NodeSpec) -> Result<Child> {
     let exe = std::env::current_exe().context("locating the incise binary")?;
     Command::new(exe)
@@ -81,12 +122,16 @@ pub fn run(a: RunArgs) -> Result<()> {
         }
     };
     for n in &graph.node {
-        if !["devsim", "haptic", "fem", "bridge"].contains(&n.kind.as_str()) {
+        if !["devsim", "haptic", "fem", "bridge", "record"].contains(&n.kind.as_str()) {
             bail!(
-                "node kind `{}`: expected devsim, haptic, fem or bridge",
+                "node kind `{}`: expected devsim, haptic, fem, bridge or record",
                 n.kind
             );
         }
+    }
+    let mut graph = graph;
+    if let Some(out) = &a.record {
+        graph.node.insert(0, recorder_spec(&graph, out)?);
     }
     let bus = Bus::new("incise-run")?;
     let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
@@ -94,6 +139,18 @@ pub fn run(a: RunArgs) -> Result<()> {
     let mut children: Vec<(NodeSpec, Child)> = Vec::new();
     for n in &graph.node {
         children.push((n.clone(), spawn(n)?));
+        if n.kind == "record" {
+            // the recorder subscribes before anything publishes: it creates its bag once its
+            // subscriptions exist
+            if let Some(i) = n.args.iter().position(|x| x == "-o") {
+                let path = PathBuf::from(&n.args[i + 1]);
+                let t = std::time::Instant::now();
+                while !path.exists() && t.elapsed() < std::time::Duration::from_secs(10) {
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+        }
     }
     let start = monotonic_ns();
     let end = a.duration.map(|d| start + (d * 1e9) as u64);
@@ -151,14 +208,21 @@ pub fn run(a: RunArgs) -> Result<()> {
             eprintln!("[{t:5.1} s] {haptic}; {fem}");
         }
     }
-    for (_, child) in children.iter_mut() {
-        // SAFETY: kill with a valid pid of our own child
-        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    }
+    // the recorders last, so that they hold everything the others sent
     let mut exits = Vec::new();
-    for (spec, mut child) in children {
-        let status = child.wait()?;
-        exits.push(serde_json::json!({ "node": spec.kind, "status": status.code() }));
+    for last in [false, true] {
+        for (spec, child) in children.iter_mut() {
+            if (spec.kind == "record") == last {
+                // SAFETY: kill with a valid pid of our own child
+                unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+            }
+        }
+        for (spec, child) in children.iter_mut() {
+            if (spec.kind == "record") == last {
+                let status = child.wait()?;
+                exits.push(serde_json::json!({ "node": spec.kind, "status": status.code() }));
+            }
+        }
     }
     let summary = serde_json::json!({
         "duration_s": (monotonic_ns() - start) as f64 * 1e-9,

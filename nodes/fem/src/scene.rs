@@ -182,6 +182,14 @@ impl Ctx<'_> {
     }
 }
 
+/// The TOML text of a scene file or built-in scene (what a recording keeps of its scene).
+pub fn source_text(spec: &str) -> Option<String> {
+    match std::fs::read_to_string(spec) {
+        Ok(t) => Some(t),
+        Err(_) => builtin(spec).map(str::to_string),
+    }
+}
+
 impl Scene {
     /// Load a scene file, or a built-in scene by name.
     pub fn load(spec: &str) -> Result<Scene, SceneError> {

@@ -79,6 +79,8 @@ pub struct HapticCore {
     last_force: Vector3<f64>,
     passivity: Passivity,
     seq: u64,
+    offered_pose_ns: u64,
+    offered_model_ns: u64,
 }
 
 impl HapticCore {
@@ -95,11 +97,14 @@ impl HapticCore {
             last_force: Vector3::zeros(),
             passivity: Passivity::default(),
             seq: 0,
+            offered_pose_ns: 0,
+            offered_model_ns: 0,
         }
     }
 
     /// Offer a new contact model (from the fem). Invalid or out-of-order models are rejected.
     pub fn offer_model(&mut self, m: &ContactModel, now_ns: u64) -> bool {
+        self.offered_model_ns = self.offered_model_ns.max(m.stamp_ns);
         // ordered by the shared monotonic stamp, not by seq: a restarted fem counts from 1 again
         let newer = self
             .current
@@ -124,6 +129,7 @@ impl HapticCore {
 
     /// Offer a new tool pose (from the device). Non-finite, absurd or non-unit poses are rejected.
     pub fn offer_pose(&mut self, p: &ToolPose) -> bool {
+        self.offered_pose_ns = self.offered_pose_ns.max(p.stamp_ns);
         if !p.is_valid(self.config.device.workspace) {
             self.counters.bad_poses += 1;
             return false;
@@ -235,6 +241,8 @@ impl HapticCore {
             pose_stamp_ns: pose_stamp,
             force: [f.x, f.y, f.z],
             torque: [tau.x, tau.y, tau.z],
+            offered_pose_stamp_ns: self.offered_pose_ns,
+            offered_model_stamp_ns: self.offered_model_ns,
         }
     }
 

@@ -118,6 +118,12 @@ pub fn record(
     mut metadata: BTreeMap<String, String>,
     stop: &dyn Fn() -> bool,
 ) -> Result<BTreeMap<String, u64>, RecordError> {
+    // subscribe first: a graph starts its publishers once the bag exists
+    let poses = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
+    let wrenches = bus.recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
+    let contacts = bus.recording_subscriber::<ContactModel>(service::SIM_CONTACT)?;
+    let stats = bus.recording_subscriber::<SimStats>(service::SIM_STATS)?;
+    let surfaces = bus.surface_subscriber()?;
     let mut bag = BagWriter::create(path)?;
     for (_, topic, ty) in CHANNELS {
         bag.add_channel(&ChannelSpec {
@@ -128,11 +134,6 @@ pub fn record(
     }
     metadata.insert("incise_version".into(), env!("CARGO_PKG_VERSION").into());
     bag.metadata("incise", metadata)?;
-    let poses = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
-    let wrenches = bus.recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
-    let contacts = bus.recording_subscriber::<ContactModel>(service::SIM_CONTACT)?;
-    let stats = bus.recording_subscriber::<SimStats>(service::SIM_STATS)?;
-    let surfaces = bus.surface_subscriber()?;
     let clock = Clock::new();
     let (tp, tw, tc, ts, tsf) = (
         topic_of(service::TOOL_POSE),

@@ -40,8 +40,10 @@ fn every_incise_type_round_trips() {
         BTreeMap::from([("scene".into(), "sphere".into())]),
     )
     .unwrap();
-    let mut m = ContactModel::default();
-    m.seq = 7;
+    let mut m = ContactModel {
+        seq: 7,
+        ..Default::default()
+    };
     m.stiffness[35] = 123.5;
     m.set_contacts(&[ContactPoint {
         point: [1.0, 2.0, 3.0],

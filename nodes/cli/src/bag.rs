@@ -1,0 +1,446 @@
+//! `incise record`, `incise bag info|repair`, `incise replay`: sessions as MCAP files.
+
+use anyhow::{anyhow, bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use incise_msgs::bus::{publish, Bus};
+use incise_msgs::shm::{monotonic_ns, service, ContactModel, ToolPose, ToolWrench};
+use incise_recorder::{cdr, read};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Args)]
+pub struct RecordArgs {
+    /// The bag to write (MCAP, ROS 2 profile).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// The scene of the session: its name and TOML go into the bag's metadata.
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// Extra metadata, `key=value` (repeatable).
+    #[arg(long = "meta")]
+    pub meta: Vec<String>,
+}
+
+/// `incise record`: every incise service on the bus into a bag, until Ctrl-C / SIGTERM or the
+/// duration. Prints the messages written per topic (JSON, on stderr) at the end.
+pub fn record(a: RecordArgs) -> Result<()> {
+    crate::nodes::install_stop_handler();
+    let mut meta = BTreeMap::new();
+    if let Some(s) = &a.scene {
+        meta.insert("scene".to_string(), s.clone());
+        let text = incise_fem::scene::source_text(s)
+            .ok_or_else(|| anyhow!("--scene {s}: no such file and not a built-in scene"))?;
+        meta.insert("scene_toml".to_string(), text);
+    }
+    for kv in &a.meta {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| anyhow!("--meta `{kv}`: expected key=value"))?;
+        meta.insert(k.to_string(), v.to_string());
+    }
+    meta.insert(
+        "command".into(),
+        std::env::args().collect::<Vec<_>>().join(" "),
+    );
+    meta.insert("machine".into(), crate::stats::machine());
+    let bus = Bus::new("incise-record")?;
+    let done = crate::nodes::until(a.duration);
+    let counts = incise_recorder::node::record(&bus, &a.output, meta, &done)
+        .with_context(|| format!("recording to {}", a.output.display()))?;
+    // stderr: in `incise run --record … --json` stdout is the run's report
+    eprintln!("recorded {}: {}", a.output.display(), serde_json::to_string(&counts)?);
+    Ok(())
+}
+
+#[derive(Subcommand)]
+pub enum BagCommand {
+    /// Channels, types, counts, rates and duration of a bag (any MCAP file).
+    Info {
+        file: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Rewrite the readable part of an unfinished or damaged bag as a complete one.
+    Repair {
+        input: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+}
+
+pub fn bag(c: BagCommand) -> Result<()> {
+    match c {
+        BagCommand::Info { file, json } => {
+            let info = read::info(&file)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&info)?);
+                return Ok(());
+            }
+            println!(
+                "{}: profile `{}`, {} messages over {:.3} s{}",
+                info.path,
+                info.profile,
+                info.messages,
+                info.duration_s,
+                if info.complete {
+                    String::new()
+                } else {
+                    format!(
+                        " — unfinished or damaged, read up to: {} (`incise bag repair` rewrites it)",
+                        info.stopped_early.as_deref().unwrap_or("the end of the data")
+                    )
+                }
+            );
+            println!(
+                "{:<28} {:<36} {:>9} {:>10}",
+                "topic", "type", "count", "rate Hz"
+            );
+            for c in &info.channels {
+                println!(
+                    "{:<28} {:<36} {:>9} {:>10.1}",
+                    c.topic, c.schema, c.count, c.rate_hz
+                );
+            }
+            for (name, kv) in &info.metadata {
+                let keys: Vec<&str> = kv.keys().map(|k| k.as_str()).collect();
+                println!("metadata `{name}`: {}", keys.join(", "));
+            }
+            Ok(())
+        }
+        BagCommand::Repair { input, output } => {
+            let r = read::repair(&input, &output)?;
+            eprintln!(
+                "{}: {} messages on {} channels rewritten to {}{}",
+                input.display(),
+                r.messages,
+                r.channels.len(),
+                output.display(),
+                r.stopped_early
+                    .map(|e| format!(" (the rest unreadable: {e})"))
+                    .unwrap_or_default()
+            );
+            Ok(())
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct ReplayArgs {
+    pub file: PathBuf,
+    /// Playback speed (2 = twice as fast).
+    #[arg(long, default_value_t = 1.0)]
+    pub rate: f64,
+    /// Start this many seconds into the recording.
+    #[arg(long, default_value_t = 0.0)]
+    pub start: f64,
+    /// Start over at the end (until Ctrl-C).
+    #[arg(long = "loop")]
+    pub repeat: bool,
+    /// Publish the poses as this ROS 2 device profile's driver instead of on shared memory.
+    #[arg(long)]
+    pub ros: Option<String>,
+    #[arg(long, default_value = "/")]
+    pub namespace: String,
+    #[arg(long)]
+    pub interface: Option<std::net::IpAddr>,
+    /// Re-simulate the session's haptic loop from the recorded inputs and compare each force with
+    /// the recorded one, bit for bit (no playback).
+    #[arg(long)]
+    pub lockstep: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The recorded messages of one topic, decoded, in file order.
+fn decode_all<T: serde::de::DeserializeOwned>(
+    file: &Path,
+    topic: &str,
+) -> Result<(Vec<T>, read::BagContents)> {
+    let mut out = Vec::new();
+    let mut bad = None;
+    let info = read::read_messages(file, |m| {
+        if m.channel.topic == topic && bad.is_none() {
+            match cdr::decode::<T>(m.data) {
+                Ok(v) => out.push(v),
+                Err(e) => {
+                    bad = Some(format!(
+                        "{}: message {} on {topic}: {e}",
+                        file.display(),
+                        m.sequence
+                    ))
+                }
+            }
+        }
+    })?;
+    if let Some(e) = bad {
+        bail!(e);
+    }
+    Ok((out, info))
+}
+
+pub fn replay(a: ReplayArgs) -> Result<()> {
+    if a.lockstep {
+        return lockstep(&a);
+    }
+    crate::nodes::install_stop_handler();
+    anyhow::ensure!(
+        a.rate.is_finite() && a.rate > 0.0,
+        "--rate {}: expected a positive speed",
+        a.rate
+    );
+    let (poses, _) = decode_all::<ToolPose>(&a.file, "/incise/tool/pose")?;
+    let Some(first) = poses.first() else {
+        bail!(
+            "{}: no tool poses (/incise/tool/pose) to replay",
+            a.file.display()
+        );
+    };
+    let t0 = first.stamp_ns;
+    let start_ns = t0 + (a.start * 1e9) as u64;
+    let poses: Vec<ToolPose> = poses
+        .into_iter()
+        .filter(|p| p.stamp_ns >= start_ns)
+        .collect();
+    anyhow::ensure!(
+        !poses.is_empty(),
+        "--start {}: the recording's poses end before that",
+        a.start
+    );
+    enum Out {
+        Shm(incise_msgs::bus::Pub<ToolPose>),
+        Ros(Box<incise_bridge::device::RosDevice>),
+    }
+    let bus = match a.ros {
+        None => Some(Bus::new("incise-replay")?),
+        Some(_) => None,
+    };
+    let out = match (&a.ros, &bus) {
+        (None, Some(bus)) => Out::Shm(bus.publisher::<ToolPose>(service::TOOL_POSE)?),
+        (None, None) => unreachable!("a bus is made when not replaying to ROS 2"),
+        (Some(profile), _) => Out::Ros(Box::new(incise_bridge::device::RosDevice::new(
+            incise_bridge::Profile::load(profile)?,
+            &a.namespace,
+            incise_bridge::dds::domain_id_from_env()?,
+            a.interface,
+        )?)),
+    };
+    let mut out = out;
+    let mut seq = 0u64;
+    let mut sent = 0u64;
+    'replay: loop {
+        let wall0 = monotonic_ns();
+        let rec0 = poses[0].stamp_ns;
+        for p in &poses {
+            if crate::nodes::stopped() {
+                break 'replay;
+            }
+            // original timing, scaled: sleep to just before, then spin (as devsim does)
+            let due = wall0 + ((p.stamp_ns - rec0) as f64 / a.rate) as u64;
+            let now = monotonic_ns();
+            if due > now + 200_000 {
+                std::thread::sleep(std::time::Duration::from_nanos(due - now - 150_000));
+            }
+            while monotonic_ns() < due {
+                std::hint::spin_loop();
+            }
+            seq += 1;
+            match &mut out {
+                Out::Shm(publisher) => {
+                    let q = ToolPose {
+                        seq,
+                        stamp_ns: monotonic_ns(),
+                        ..*p
+                    };
+                    publish(publisher, q);
+                }
+                Out::Ros(dev) => {
+                    dev.take_forces();
+                    dev.send_pose(&nalgebra::Vector3::from(p.position));
+                }
+            }
+            sent += 1;
+        }
+        if !a.repeat {
+            break;
+        }
+    }
+    let summary = serde_json::json!({ "poses_sent": sent, "rate": a.rate, "start_s": a.start });
+    if a.json {
+        println!("{summary}");
+    } else {
+        eprintln!("replayed {sent} poses from {}", a.file.display());
+    }
+    Ok(())
+}
+
+#[derive(Parser)]
+struct FemCmd {
+    #[command(flatten)]
+    args: crate::nodes::FemArgs,
+}
+
+#[derive(Parser)]
+struct HapticCmd {
+    #[command(flatten)]
+    args: crate::nodes::HapticArgs,
+}
+
+fn same_bits(a: &ToolWrench, b: &ToolWrench) -> Option<&'static str> {
+    let f = |x: &[f64], y: &[f64]| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits());
+    if a.seq != b.seq {
+        return Some("seq");
+    }
+    if a.stamp_ns != b.stamp_ns {
+        return Some("stamp_ns");
+    }
+    if a.flags != b.flags {
+        return Some("flags");
+    }
+    if (a.pose_seq, a.pose_stamp_ns) != (b.pose_seq, b.pose_stamp_ns) {
+        return Some("pose_seq");
+    }
+    if !f(&a.force, &b.force) {
+        return Some("force");
+    }
+    if !f(&a.torque, &b.torque) {
+        return Some("torque");
+    }
+    None
+}
+
+/// `incise replay --lockstep`: the haptic loop re-run on the recorded inputs. Each recorded force
+/// says which newest pose and contact model had been offered when it was computed, and when
+/// (its stamp); offering the recorded poses and models up to those at that time and ticking the
+/// core must give the same force, bit for bit, on the same binary.
+fn lockstep(a: &ReplayArgs) -> Result<()> {
+    let (wrenches, info) = decode_all::<ToolWrench>(&a.file, "/incise/tool/wrench")?;
+    let (poses, _) = decode_all::<ToolPose>(&a.file, "/incise/tool/pose")?;
+    let (models, _) = decode_all::<ContactModel>(&a.file, "/incise/sim/contact")?;
+    anyhow::ensure!(
+        !wrenches.is_empty(),
+        "{}: no forces (/incise/tool/wrench) to compare with",
+        a.file.display()
+    );
+    let recorded_args = |key: &str| -> Result<Vec<String>> {
+        match info.metadata.get("incise").and_then(|m| m.get(key)) {
+            Some(j) => serde_json::from_str(j).with_context(|| {
+                format!("{}: metadata {key} is not a JSON list", a.file.display())
+            }),
+            None => Ok(Vec::new()),
+        }
+    };
+    let args = recorded_args("haptic_args")?;
+    let cmd = HapticCmd::try_parse_from(std::iter::once("haptic".to_string()).chain(args.clone()))
+        .map_err(|e| anyhow!("{}: recorded haptic_args {args:?}: {e}", a.file.display()))?;
+    let mut core = incise_haptic::HapticCore::new(crate::nodes::haptic_config(&cmd.args)?);
+    let (mut pi, mut mi) = (0, 0);
+    let mut first_diff = None;
+    let mut compared = 0u64;
+    for w in &wrenches {
+        while pi < poses.len() && poses[pi].stamp_ns <= w.offered_pose_stamp_ns {
+            core.offer_pose(&poses[pi]);
+            pi += 1;
+        }
+        while mi < models.len() && models[mi].stamp_ns <= w.offered_model_stamp_ns {
+            core.offer_model(&models[mi], w.stamp_ns);
+            mi += 1;
+        }
+        let r = core.tick(w.stamp_ns);
+        compared += 1;
+        if let Some(field) = same_bits(&r, w) {
+            first_diff = Some(serde_json::json!({
+                "tick": compared, "seq": w.seq, "field": field,
+                "recorded": { "force": w.force, "flags": w.flags, "pose_seq": w.pose_seq },
+                "recomputed": { "force": r.force, "flags": r.flags, "pose_seq": r.pose_seq },
+            }));
+            break;
+        }
+    }
+    // the fem: every recorded step re-run at the pose its contact model was computed for
+    let fem_args = recorded_args("fem_args")?;
+    let fem = if models.is_empty() || fem_args.is_empty() {
+        serde_json::json!({ "skipped": "no contact models, or no fem_args in the metadata (record with `incise run --record`)" })
+    } else {
+        lockstep_fem(&a.file, &fem_args, &models)?
+    };
+    let fem_identical = fem["identical"].as_bool().unwrap_or(true);
+    let report = serde_json::json!({
+        "file": a.file.display().to_string(),
+        "fem": fem,
+        "forces_compared": compared,
+        "forces_recorded": wrenches.len(),
+        "identical": first_diff.is_none(),
+        "first_difference": first_diff,
+        "haptic_args": args,
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        match &first_diff {
+            None => println!(
+                "{}: {} haptic forces re-simulated, all bit-identical to the recording",
+                a.file.display(),
+                compared
+            ),
+            Some(d) => println!("{}: haptic: first difference: {d}", a.file.display()),
+        }
+        println!("{}: fem: {}", a.file.display(), report["fem"]);
+    }
+    if first_diff.is_some() || !fem_identical {
+        bail!("lockstep replay differs from the recording");
+    }
+    Ok(())
+}
+
+/// The fem re-run step by step: step k at the pose recorded in contact model k; the model it
+/// computes must equal the recorded one byte for byte (as CDR; its stamp is the recording's).
+fn lockstep_fem(
+    file: &Path,
+    fem_args: &[String],
+    models: &[ContactModel],
+) -> Result<serde_json::Value> {
+    let cmd =
+        FemCmd::try_parse_from(std::iter::once("fem".to_string()).chain(fem_args.iter().cloned()))
+            .map_err(|e| anyhow!("{}: recorded fem_args {fem_args:?}: {e}", file.display()))?;
+    let scene = crate::nodes::fem_scene(&cmd.args)?;
+    let mut tissue = scene.tissue(&mut |_, _| {})?;
+    let first = models[0].seq;
+    if first != 1 {
+        return Ok(
+            serde_json::json!({ "identical": false, "first_difference": format!("the recording starts at the fem's step {first}, not its first: steps before it are missing") }),
+        );
+    }
+    let mut steps = 0u64;
+    for (k, m) in models.iter().enumerate() {
+        if m.seq != k as u64 + 1 {
+            return Ok(
+                serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": format!("contact model {} is missing from the recording (next is {})", k + 1, m.seq) }),
+            );
+        }
+        let pose = incise_fem::tool::Pose {
+            position: nalgebra::Vector3::from(m.position),
+            rotation: nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+                m.orientation[3],
+                m.orientation[0],
+                m.orientation[1],
+                m.orientation[2],
+            )),
+        };
+        tissue.step(pose)?;
+        steps += 1;
+        let again = tissue
+            .model
+            .to_msg(m.seq, m.stamp_ns, m.tool_id, tissue.sim.steps);
+        if cdr::encode(&again)? != cdr::encode(m)? {
+            let dw: Vec<f64> = (0..6).map(|i| again.wrench[i] - m.wrench[i]).collect();
+            return Ok(
+                serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": { "step": m.seq, "sim_step": m.sim_step, "wrench_difference": dw, "contacts": [again.n_contacts, m.n_contacts] } }),
+            );
+        }
+    }
+    Ok(
+        serde_json::json!({ "identical": true, "steps_compared": steps, "voxels_cut": tissue.removed_voxels }),
+    )
+}

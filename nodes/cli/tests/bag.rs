@@ -1,0 +1,391 @@
+//! Sessions as MCAP bags: recorded counts equal published counts, independent readers open
+//! them and incise opens theirs, a killed recorder loses at most the last second, lockstep
+//! replay reproduces every bag in bags/ bit for bit and reports the first difference otherwise.
+
+mod common;
+
+use common::Nodes;
+use incise_msgs::shm::{ContactModel, SimStats, ToolPose, ToolWrench};
+use incise_recorder::{cdr, read};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+fn incise(args: &[&str], domain: &str) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(args)
+        .env(incise_msgs::bus::DOMAIN_VAR, domain)
+        .output()
+        .unwrap()
+}
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)
+}
+
+/// The `seq` of every message on `topic`, in file order.
+fn seqs<T: serde::de::DeserializeOwned>(bag: &Path, topic: &str, seq: fn(&T) -> u64) -> Vec<u64> {
+    let mut out = Vec::new();
+    read::read_messages(bag, |m| {
+        if m.channel.topic == topic {
+            out.push(seq(&cdr::decode::<T>(m.data).unwrap()));
+        }
+    })
+    .unwrap();
+    out
+}
+
+fn assert_all_from_one(name: &str, s: &[u64]) {
+    assert!(!s.is_empty(), "{name}: nothing recorded");
+    let want: Vec<u64> = (1..=s.len() as u64).collect();
+    if s != want.as_slice() {
+        let gap = s.iter().zip(&want).find(|(a, b)| a != b);
+        panic!(
+            "{name}: {} recorded, not 1…{}: first mismatch {gap:?}",
+            s.len(),
+            s.last().unwrap()
+        );
+    }
+}
+
+/// A 60 s session at 1 kHz through `incise run --record`: every message each node published is
+/// in the bag (each publisher numbers its messages from 1; the recorder starts first and stops
+/// last, so the bag must hold 1…N without a gap on every channel).
+#[test]
+fn a_60_s_session_records_every_published_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("session.mcap");
+    let out = incise(
+        &[
+            "run",
+            "--duration",
+            "60",
+            "--record",
+            bag.to_str().unwrap(),
+            "--json",
+        ],
+        &format!("bag60-{}", std::process::id()),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let run: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let poses = seqs::<ToolPose>(&bag, "/incise/tool/pose", |p| p.seq);
+    let wrenches = seqs::<ToolWrench>(&bag, "/incise/tool/wrench", |w| w.seq);
+    let models = seqs::<ContactModel>(&bag, "/incise/sim/contact", |m| m.seq);
+    let stats = seqs::<SimStats>(&bag, "/incise/sim/stats", |s| s.seq);
+    eprintln!(
+        "60 s: {} poses, {} forces, {} contact models, {} stats recorded; run saw {}",
+        poses.len(),
+        wrenches.len(),
+        models.len(),
+        stats.len(),
+        run
+    );
+    assert_all_from_one("poses", &poses);
+    assert_all_from_one("forces", &wrenches);
+    assert_all_from_one("contact models", &models);
+    assert_all_from_one("fem stats", &stats);
+    assert!(
+        wrenches.len() > 55_000,
+        "1 kHz for 60 s: {}",
+        wrenches.len()
+    );
+    assert!(wrenches.len() as u64 >= run["haptic_ticks"].as_u64().unwrap());
+    let info = read::info(&bag).unwrap();
+    assert!(info.complete && info.profile == "ros2", "{info:?}");
+    assert!(info.metadata["incise"].contains_key("scene_toml"));
+}
+
+#[test]
+fn independent_readers_open_our_bags_and_we_open_theirs() {
+    let have = Command::new("python3")
+        .args(["-c", "import mcap, mcap_ros2, rosbags"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !have {
+        eprintln!("skipped: PyPI mcap, mcap-ros2-support and rosbags are not installed (.ci/run installs them)");
+        return;
+    }
+    let script = repo("tests/interop/mcap_check.py");
+    for name in ["press", "cut"] {
+        let bag = repo(&format!("bags/{name}.mcap"));
+        let out = Command::new("python3")
+            .args([script.to_str().unwrap(), "read", bag.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let ours = read::info(&bag).unwrap();
+        for c in &ours.channels {
+            assert_eq!(
+                r["mcap"][&c.topic], c.count,
+                "{name}: mcap-ros2-support decoded {r}"
+            );
+            assert_eq!(
+                r["rosbags"][&c.topic], c.count,
+                "{name}: rosbags decoded {r}"
+            );
+        }
+        assert_eq!(r["profile"], "ros2");
+        let first = &r["first"];
+        assert_eq!(first["/incise/tool/pose"]["seq"], 1);
+        assert_eq!(first["/incise/sim/contact"]["contacts"], 64);
+        assert_eq!(first["/incise/sim/contact"]["stiffness"], 36);
+        assert_eq!(first["/incise/sim/surface"]["vertices"], 9);
+    }
+    // an MCAP written by mcap-ros2-support: incise reads and decodes it
+    let dir = tempfile::tempdir().unwrap();
+    let theirs = dir.path().join("theirs.mcap");
+    let out = Command::new("python3")
+        .args([script.to_str().unwrap(), "write", theirs.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut xs = Vec::new();
+    let info = read::read_messages(&theirs, |m| {
+        let p: incise_msgs::ros::PoseStamped = cdr::decode(m.data).unwrap();
+        assert_eq!(p.header.frame_id, "world");
+        xs.push(p.pose.position.x);
+    })
+    .unwrap();
+    assert_eq!(info.channels[0].schema, "geometry_msgs/msg/PoseStamped");
+    assert_eq!(xs.len(), 50);
+    assert!(xs
+        .iter()
+        .enumerate()
+        .all(|(i, x)| (x - 0.01 * i as f64).abs() < 1e-12));
+    let out = incise(
+        &["bag", "info", theirs.to_str().unwrap(), "--json"],
+        "bag-info",
+    );
+    assert!(out.status.success());
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["channels"][0]["topic"], "/device/pose");
+    assert_eq!(j["channels"][0]["count"], 50);
+}
+
+/// kill -9 the recorder mid-session: what it flushed (all but the last second at most) is read
+/// back, and `incise bag repair` makes a complete bag of it.
+#[test]
+fn a_killed_recorder_loses_at_most_the_last_second() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("killed.mcap");
+    let mut nodes = Nodes::new("bag-kill");
+    let rec = nodes.spawn(&["record", "-o", bag.to_str().unwrap()]);
+    while !bag.exists() {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    nodes.spawn(&["haptic"]);
+    nodes.spawn(&["devsim"]);
+    std::thread::sleep(Duration::from_secs(4));
+    let mut recorder = nodes.children.remove(rec);
+    recorder.kill().unwrap(); // SIGKILL
+    let _ = recorder.wait();
+    nodes.stop();
+    let info = read::info(&bag).unwrap();
+    assert!(!info.complete, "no summary after kill -9");
+    let poses = seqs::<ToolPose>(&bag, "/incise/tool/pose", |p| p.seq);
+    let forces = seqs::<ToolWrench>(&bag, "/incise/tool/wrench", |w| w.seq);
+    eprintln!(
+        "killed after ~4 s: {} poses, {} forces readable",
+        poses.len(),
+        forces.len()
+    );
+    assert_all_from_one("poses", &poses);
+    assert_all_from_one("forces", &forces);
+    // ~4 s of 1 kHz forces went out; at most the last second (plus start-up) may be lost
+    assert!(forces.len() > 2_000, "{} forces", forces.len());
+    let fixed = dir.path().join("fixed.mcap");
+    let out = incise(
+        &[
+            "bag",
+            "repair",
+            bag.to_str().unwrap(),
+            "-o",
+            fixed.to_str().unwrap(),
+        ],
+        "bag-repair",
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let again = read::info(&fixed).unwrap();
+    assert!(again.complete);
+    assert_eq!(again.messages, info.messages);
+    // the text report says the original is unfinished
+    let out = incise(&["bag", "info", bag.to_str().unwrap()], "bag-info");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("unfinished or damaged") && text.contains("bag repair"),
+        "{text}"
+    );
+}
+
+/// Every bag in bags/ re-simulates bit for bit: the haptic loop's forces and the fem's contact
+/// models. A bag with one force altered fails, naming that force.
+#[test]
+fn lockstep_replay_reproduces_every_bag_and_finds_a_changed_force() {
+    let mut n = 0;
+    for entry in std::fs::read_dir(repo("bags")).unwrap() {
+        let bag = entry.unwrap().path();
+        if bag.extension().is_none_or(|e| e != "mcap") {
+            continue;
+        }
+        n += 1;
+        let out = incise(
+            &["replay", "--lockstep", "--json", bag.to_str().unwrap()],
+            "lockstep",
+        );
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|_| {
+            panic!(
+                "{}: {}",
+                bag.display(),
+                String::from_utf8_lossy(&out.stderr)
+            )
+        });
+        eprintln!(
+            "{}: {} forces, fem {}",
+            bag.display(),
+            r["forces_compared"],
+            r["fem"]
+        );
+        assert!(
+            out.status.success() && r["identical"] == true,
+            "{}: {r}",
+            bag.display()
+        );
+        assert_eq!(r["forces_compared"], r["forces_recorded"]);
+        assert_eq!(r["fem"]["identical"], true, "{r}");
+        let models = seqs::<ContactModel>(&bag, "/incise/sim/contact", |m| m.seq).len();
+        assert_eq!(r["fem"]["steps_compared"], models as u64);
+    }
+    assert!(n >= 2, "bags/ holds the press and the cut");
+
+    // the press with force 1000 nudged by one bit
+    let dir = tempfile::tempdir().unwrap();
+    let src = repo("bags/press.mcap");
+    let bad = dir.path().join("altered.mcap");
+    let info = read::info(&src).unwrap();
+    let mut w = incise_recorder::BagWriter::create(&bad).unwrap();
+    for c in &info.channels {
+        w.add_channel(&incise_recorder::ChannelSpec {
+            topic: c.topic.clone(),
+            ros_type: c.schema.clone(),
+            qos: c.metadata["offered_qos_profiles"].clone(),
+        })
+        .unwrap();
+    }
+    let mut meta = info.metadata["incise"].clone();
+    meta.insert("altered".into(), "force 1000".into());
+    w.metadata("incise", meta).unwrap();
+    let mut msgs = Vec::new();
+    read::read_messages(&src, |m| {
+        msgs.push((
+            m.channel.topic.clone(),
+            m.log_ns,
+            m.publish_ns,
+            m.data.to_vec(),
+        ))
+    })
+    .unwrap();
+    for (topic, log, publish, mut data) in msgs {
+        if topic == "/incise/tool/wrench" {
+            let mut f: ToolWrench = cdr::decode(&data).unwrap();
+            if f.seq == 1000 {
+                f.force[2] = f64::from_bits(f.force[2].to_bits() ^ 1);
+                data = cdr::encode(&f).unwrap();
+            }
+        }
+        w.write(&topic, log, publish, &data).unwrap();
+    }
+    w.finish().unwrap();
+    let out = incise(
+        &["replay", "--lockstep", "--json", bad.to_str().unwrap()],
+        "lockstep",
+    );
+    assert!(!out.status.success());
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["identical"], false);
+    assert_eq!(r["first_difference"]["seq"], 1000, "{r}");
+    assert_eq!(r["first_difference"]["field"], "force");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("differs from the recording"));
+}
+
+#[test]
+fn bad_bags_and_bad_replay_arguments_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap").unwrap();
+    for args in [
+        vec!["bag", "info", junk.to_str().unwrap()],
+        vec!["replay", junk.to_str().unwrap()],
+        vec!["replay", "--lockstep", junk.to_str().unwrap()],
+    ] {
+        let out = incise(&args, "bag-bad");
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && e.contains("junk.mcap") && e.contains("not an MCAP file"),
+            "{args:?}: {e}"
+        );
+    }
+    let press = repo("bags/press.mcap");
+    let out = incise(
+        &["replay", "--rate", "0", press.to_str().unwrap()],
+        "bag-bad",
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--rate 0"));
+    let out = incise(
+        &["replay", "--start", "1000", press.to_str().unwrap()],
+        "bag-bad",
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--start 1000"));
+}
+
+/// `incise replay` plays the recorded poses back with their timing: a haptic loop listening
+/// receives them at the recorded rate, scaled by --rate.
+#[test]
+fn replay_sends_the_recorded_poses_with_their_timing() {
+    let nodes = Nodes::new("bag-replay");
+    let bus = nodes.bus();
+    let sub = bus
+        .recording_subscriber::<ToolPose>(incise_msgs::shm::service::TOOL_POSE)
+        .unwrap();
+    let press = repo("bags/press.mcap");
+    let recorded = seqs::<ToolPose>(&press, "/incise/tool/pose", |p| p.seq).len();
+    let t = std::time::Instant::now();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["replay", "--rate", "2", "--json", press.to_str().unwrap()])
+        .env(incise_msgs::bus::DOMAIN_VAR, &nodes.domain)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut got = Vec::new();
+    while child.try_wait().unwrap().is_none() {
+        while let Ok(Some(s)) = sub.receive() {
+            got.push(*s.payload());
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    while let Ok(Some(s)) = sub.receive() {
+        got.push(*s.payload());
+    }
+    let took = t.elapsed().as_secs_f64();
+    assert_eq!(got.len(), recorded, "every recorded pose replayed");
+    // the press lasted ~2.9 s; at --rate 2, ~1.45 s (plus start-up)
+    assert!((1.3..2.5).contains(&took), "took {took} s");
+    let span = (got.last().unwrap().stamp_ns - got[0].stamp_ns) as f64 * 1e-9;
+    assert!((1.3..1.6).contains(&span), "poses spread over {span} s");
+}

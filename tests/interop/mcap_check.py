@@ -1,0 +1,67 @@
+#!/usr/bin/env python3
+"""Independent readers and writers of incise's bags (PyPI `mcap` + `mcap-ros2-support`, and
+`rosbags`), for nodes/cli/tests/bag.rs.
+
+    mcap_check.py read BAG      # JSON: per topic the count each reader decoded, and fields
+    mcap_check.py write OUT     # an MCAP written by mcap-ros2-support (PoseStamped, 50 msgs)
+"""
+import json, sys
+
+
+def read(path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    out = {"mcap": {}, "rosbags": {}, "first": {}}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        header = reader.get_header()
+        out["profile"] = header.profile
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            t = channel.topic
+            out["mcap"][t] = out["mcap"].get(t, 0) + 1
+            if t not in out["first"]:
+                if t == "/incise/tool/pose":
+                    out["first"][t] = {"seq": decoded.seq, "position": list(decoded.position)}
+                elif t == "/incise/tool/wrench":
+                    out["first"][t] = {"seq": decoded.seq, "force": list(decoded.force)}
+                elif t == "/incise/sim/contact":
+                    out["first"][t] = {"seq": decoded.seq, "n_contacts": decoded.n_contacts,
+                                       "contacts": len(decoded.contacts), "stiffness": len(decoded.stiffness)}
+                elif t == "/incise/sim/surface":
+                    out["first"][t] = {"seq": decoded.seq, "triangles": len(decoded.triangles),
+                                       "vertices": len(decoded.triangles[0].vertices) if decoded.triangles else 0}
+    # rosbags: types from the bag's own ros2msg schemas
+    from pathlib import Path
+    from rosbags.highlevel import AnyReader
+    with AnyReader([Path(path)]) as r:
+        for conn, ts, raw in r.messages():
+            m = r.deserialize(raw, conn.msgtype)
+            out["rosbags"][conn.topic] = out["rosbags"].get(conn.topic, 0) + 1
+    print(json.dumps(out))
+
+
+def write(path):
+    from mcap_ros2.writer import Writer
+    schema_text = (
+        "std_msgs/Header header\ngeometry_msgs/Pose pose\n"
+        + "=" * 80 + "\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
+        + "=" * 80 + "\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
+        + "=" * 80 + "\nMSG: geometry_msgs/Pose\nPoint position\nQuaternion orientation\n"
+        + "=" * 80 + "\nMSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n"
+        + "=" * 80 + "\nMSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"
+    )
+    with open(path, "wb") as f:
+        w = Writer(f)
+        schema = w.register_msgdef("geometry_msgs/msg/PoseStamped", schema_text)
+        for i in range(50):
+            t = 1_700_000_000_000_000_000 + i * 1_000_000
+            w.write_message(topic="/device/pose", schema=schema, message={
+                "header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": "world"},
+                "pose": {"position": {"x": 0.01 * i, "y": 0.0, "z": 0.1},
+                         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}},
+                log_time=t, publish_time=t)
+        w.finish()
+
+
+if __name__ == "__main__":
+    {"read": read, "write": write}[sys.argv[1]](sys.argv[2])
