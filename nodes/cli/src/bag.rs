@@ -50,7 +50,11 @@ pub fn record(a: RecordArgs) -> Result<()> {
     let counts = incise_recorder::node::record(&bus, &a.output, meta, &done)
         .with_context(|| format!("recording to {}", a.output.display()))?;
     // stderr: in `incise run --record … --json` stdout is the run's report
-    eprintln!("recorded {}: {}", a.output.display(), serde_json::to_string(&counts)?);
+    eprintln!(
+        "recorded {}: {}",
+        a.output.display(),
+        serde_json::to_string(&counts)?
+    );
     Ok(())
 }
 
@@ -138,13 +142,8 @@ pub struct ReplayArgs {
     /// Start over at the end (until Ctrl-C).
     #[arg(long = "loop")]
     pub repeat: bool,
-    /// Publish the poses as this ROS 2 device profile's driver instead of on shared memory.
-    #[arg(long)]
-    pub ros: Option<String>,
-    #[arg(long, default_value = "/")]
-    pub namespace: String,
-    #[arg(long)]
-    pub interface: Option<std::net::IpAddr>,
+    #[command(flatten)]
+    pub ros: crate::nodes::RosDeviceArgs,
     /// Re-simulate the session's haptic loop from the recorded inputs and compare each force with
     /// the recorded one, bit for bit (no playback).
     #[arg(long)]
@@ -212,21 +211,11 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
         Shm(incise_msgs::bus::Pub<ToolPose>),
         Ros(Box<incise_bridge::device::RosDevice>),
     }
-    let bus = match a.ros {
-        None => Some(Bus::new("incise-replay")?),
-        Some(_) => None,
+    let bus = Bus::new("incise-replay")?;
+    let mut out = match a.ros.open()? {
+        Some(dev) => Out::Ros(Box::new(dev)),
+        None => Out::Shm(bus.publisher::<ToolPose>(service::TOOL_POSE)?),
     };
-    let out = match (&a.ros, &bus) {
-        (None, Some(bus)) => Out::Shm(bus.publisher::<ToolPose>(service::TOOL_POSE)?),
-        (None, None) => unreachable!("a bus is made when not replaying to ROS 2"),
-        (Some(profile), _) => Out::Ros(Box::new(incise_bridge::device::RosDevice::new(
-            incise_bridge::Profile::load(profile)?,
-            &a.namespace,
-            incise_bridge::dds::domain_id_from_env()?,
-            a.interface,
-        )?)),
-    };
-    let mut out = out;
     let mut seq = 0u64;
     let mut sent = 0u64;
     'replay: loop {

@@ -29,6 +29,10 @@ pub struct BenchLoopArgs {
     /// Turns each of cyclictest and the loop take (interleaved), splitting `duration`.
     #[arg(long, default_value_t = 10)]
     pub rounds: u32,
+    /// Also run each loop turn a second time with `incise record` writing every service to a
+    /// bag, and compare the loop's jitter with and without it.
+    #[arg(long)]
+    pub record: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -106,6 +110,8 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     let mut ours = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
     let mut ours_sleep = ours.clone();
     let mut spin_gap = ours.clone();
+    let (mut ours_rec, mut ours_rec_sleep) = (ours.clone(), ours.clone());
+    let mut recorded = 0u64;
     let mut shm = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
     let (mut ticks, mut missed) = (0u64, 0u64);
     for _ in 0..rounds {
@@ -128,48 +134,91 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
                 }
             }
         }
-        let mut haptic = spawn(&[
-            "haptic",
-            "--fifo",
-            &prio,
-            "--cpu",
-            "1",
-            "--duration",
-            &format!("{turn}"),
-            "--spin-us",
-            &a.spin_us.to_string(),
-            "--summary",
-            summary.to_str().unwrap(),
-        ])?;
-        // every wrench the loop publishes (the buffer holds 16: drain well within 16 ms); a pose
-        // is answered by the first wrench that carries it (later ticks that find no newer pose
-        // repeat it: those measure the device's gaps, not the path through shared memory)
-        let mut last_pose = 0;
-        while haptic.try_wait()?.is_none() {
-            std::thread::sleep(std::time::Duration::from_millis(2));
-            drain(&wrench, |w| {
-                if w.pose_seq != last_pose && w.pose_stamp_ns > 0 && w.stamp_ns >= w.pose_stamp_ns {
-                    shm.saturating_record((w.stamp_ns - w.pose_stamp_ns).max(1));
-                    last_pose = w.pose_seq;
+        for recording in [false, true] {
+            if recording && !a.record {
+                continue;
+            }
+            let bag = dir.join("turn.mcap");
+            let mut recorder = if recording {
+                let _ = std::fs::remove_file(&bag);
+                let r = Command::new(&exe)
+                    .args(["record", "-o", bag.to_str().unwrap_or_default()])
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::null())
+                    .spawn()?;
+                while !bag.exists() {
+                    std::thread::sleep(std::time::Duration::from_millis(5));
                 }
-            });
-        }
-        let hs: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(&summary).map_err(|e| anyhow!("haptic summary: {e}"))?,
-        )?;
-        for (h, key) in [
-            (&mut ours, "wakeup_ns_histogram"),
-            (&mut ours_sleep, "sleep_wakeup_ns_histogram"),
-            (&mut spin_gap, "spin_gap_ns_histogram"),
-        ] {
+                Some(r)
+            } else {
+                None
+            };
+            let mut haptic = spawn(&[
+                "haptic",
+                "--fifo",
+                &prio,
+                "--cpu",
+                "1",
+                "--duration",
+                &format!("{turn}"),
+                "--spin-us",
+                &a.spin_us.to_string(),
+                "--summary",
+                summary.to_str().unwrap(),
+            ])?;
+            // every wrench the loop publishes (the buffer holds 16: drain well within 16 ms); a pose
+            // is answered by the first wrench that carries it (later ticks that find no newer pose
+            // repeat it: those measure the device's gaps, not the path through shared memory)
+            let mut last_pose = 0;
+            while haptic.try_wait()?.is_none() {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+                drain(&wrench, |w| {
+                    if w.pose_seq != last_pose
+                        && w.pose_stamp_ns > 0
+                        && w.stamp_ns >= w.pose_stamp_ns
+                    {
+                        if !recording {
+                            shm.saturating_record((w.stamp_ns - w.pose_stamp_ns).max(1));
+                        }
+                        last_pose = w.pose_seq;
+                    }
+                });
+            }
+            let hs: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(&summary).map_err(|e| anyhow!("haptic summary: {e}"))?,
+            )?;
+            if let Some(mut r) = recorder.take() {
+                // SAFETY: SIGTERM to our own child; it finishes the bag
+                unsafe { libc::kill(r.id() as i32, libc::SIGTERM) };
+                let _ = r.wait();
+                recorded += incise_recorder::read::info(&bag)?.messages;
+            }
+            let (w, sl) = if recording {
+                (&mut ours_rec, &mut ours_rec_sleep)
+            } else {
+                (&mut ours, &mut ours_sleep)
+            };
+            for (h, key) in [
+                (w, "wakeup_ns_histogram"),
+                (sl, "sleep_wakeup_ns_histogram"),
+            ] {
+                anyhow::ensure!(
+                    crate::stats::histogram_add_json(h, &hs[key]),
+                    "haptic summary {}: no {key}",
+                    summary.display()
+                );
+            }
+            if recording {
+                continue;
+            }
             anyhow::ensure!(
-                crate::stats::histogram_add_json(h, &hs[key]),
-                "haptic summary {}: no {key}",
+                crate::stats::histogram_add_json(&mut spin_gap, &hs["spin_gap_ns_histogram"]),
+                "haptic summary {}: no spin_gap_ns_histogram",
                 summary.display()
             );
+            ticks += hs["ticks"].as_u64().unwrap_or(0);
+            missed += hs["missed"].as_u64().unwrap_or(0);
         }
-        ticks += hs["ticks"].as_u64().unwrap_or(0);
-        missed += hs["missed"].as_u64().unwrap_or(0);
     }
     stop.store(true, Ordering::Relaxed);
     for h in hogs {
@@ -205,6 +254,18 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         "cyclictest": { "wakeup_us": ct_v },
         "ratio_to_cyclictest": { "p99": ratio("p99"), "p999": ratio("p999") },
         "shm": { "pose_to_force_us": crate::stats::percentiles(&shm, 1e-3) },
+        "recording": if a.record {
+            let rv = crate::stats::percentiles(&ours_rec, 1e-3);
+            let r = |k: &str| Some(rv[k].as_f64()? / loop_v[k].as_f64()?.max(1e-9));
+            serde_json::json!({
+                "wakeup_us": rv,
+                "timer_wakeup_us": crate::stats::percentiles(&ours_rec_sleep, 1e-3),
+                "messages_recorded": recorded,
+                "ratio_to_without": { "p99": r("p99"), "p999": r("p999") },
+            })
+        } else {
+            serde_json::Value::Null
+        },
     });
     let _ = std::fs::remove_dir_all(&dir);
     if a.json {
@@ -240,10 +301,23 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         row("  stall while spinning", &report["loop"]["spin_gap_us"]);
         row("cyclictest wake-up", &report["cyclictest"]["wakeup_us"]);
         row("pose → force (shm)", &report["shm"]["pose_to_force_us"]);
+        if a.record {
+            row("loop wake-up, recording", &report["recording"]["wakeup_us"]);
+            println!(
+                "recording on / off: p99 {:.2}, p99.9 {:.2} ({} messages recorded)",
+                report["recording"]["ratio_to_without"]["p99"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN),
+                report["recording"]["ratio_to_without"]["p999"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN),
+                report["recording"]["messages_recorded"]
+            );
+        }
         println!(
-            "loop / cyclictest: p99 {:?}, p99.9 {:?}; missed deadlines {}; spins the machine stalled > 20 µs: {:.1} %",
-            report["ratio_to_cyclictest"]["p99"],
-            report["ratio_to_cyclictest"]["p999"],
+            "loop / cyclictest: p99 {:.2}, p99.9 {:.2}; missed deadlines {}; spins the machine stalled > 20 µs: {:.1} %",
+            report["ratio_to_cyclictest"]["p99"].as_f64().unwrap_or(f64::NAN),
+            report["ratio_to_cyclictest"]["p999"].as_f64().unwrap_or(f64::NAN),
             report["loop"]["missed"],
             100.0 * report["loop"]["spins_stalled_over_20us"].as_f64().unwrap_or(f64::NAN)
         );

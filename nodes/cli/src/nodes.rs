@@ -38,6 +38,37 @@ pub fn until(duration: Option<f64>) -> impl Fn() -> bool {
     move || stopped() || end.is_some_and(|e| monotonic_ns() >= e)
 }
 
+/// A device on ROS 2 (devsim, replay): which driver it speaks as, and where.
+#[derive(Args, Clone)]
+pub struct RosDeviceArgs {
+    /// Be this device profile's ROS 2 driver instead of a device on the shared-memory bus:
+    /// publish its pose topic (its units and axes) and take its force topic. Run
+    /// `incise bridge --profile` with the same profile.
+    #[arg(long = "ros")]
+    pub profile: Option<String>,
+    /// ROS namespace the profile's relative topics resolve in.
+    #[arg(long, default_value = "/")]
+    pub namespace: String,
+    /// Let DDS use this interface address instead of loopback only.
+    #[arg(long)]
+    pub interface: Option<std::net::IpAddr>,
+}
+
+impl RosDeviceArgs {
+    /// The driver's ROS 2 side (`ROS_DOMAIN_ID` honoured), if `--ros` was given.
+    pub fn open(&self) -> Result<Option<incise_bridge::device::RosDevice>> {
+        let Some(p) = &self.profile else {
+            return Ok(None);
+        };
+        Ok(Some(incise_bridge::device::RosDevice::new(
+            incise_bridge::Profile::load(p)?,
+            &self.namespace,
+            incise_bridge::dds::domain_id_from_env()?,
+            self.interface,
+        )?))
+    }
+}
+
 #[derive(Args, Clone)]
 pub struct DevsimArgs {
     /// Scene whose body the default press aims at.
@@ -67,15 +98,9 @@ pub struct DevsimArgs {
     pub fifo: Option<i32>,
     #[arg(long)]
     pub cpu: Option<usize>,
-    /// Be a device driver on ROS 2 instead of on the bus: publish this profile's pose topic
-    /// (its units and axes), take its force topic, and close the loop through a hand model (the
-    /// force pushes the handle back). Run `incise bridge --profile` with the same profile.
-    #[arg(long)]
-    pub ros: Option<String>,
-    #[arg(long, default_value = "/")]
-    pub namespace: String,
-    #[arg(long)]
-    pub interface: Option<std::net::IpAddr>,
+    /// On ROS 2 the loop closes through a hand model (the force pushes the handle back).
+    #[command(flatten)]
+    pub ros: RosDeviceArgs,
     /// With --ros: write what the device felt (JSON) here at exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,
@@ -148,8 +173,8 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
         speed: a.speed,
         depth: a.depth,
     };
-    if let Some(profile) = &a.ros {
-        return devsim_ros(&a, profile, &script);
+    if let Some(dev) = a.ros.open()? {
+        return devsim_ros(&a, dev, &script);
     }
     let bus = Bus::new("incise-devsim")?;
     for w in rt::apply(&RtSetup {
@@ -549,14 +574,11 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
 
 /// `incise devsim --ros PROFILE`: the device on ROS 2, its handle held by a hand model that
 /// follows the script (the hand's target) while the rendered force pushes back.
-fn devsim_ros(a: &DevsimArgs, profile: &str, script: &Script) -> Result<()> {
-    let profile = incise_bridge::Profile::load(profile)?;
-    let mut dev = incise_bridge::device::RosDevice::new(
-        profile,
-        &a.namespace,
-        incise_bridge::dds::domain_id_from_env()?,
-        a.interface,
-    )?;
+fn devsim_ros(
+    a: &DevsimArgs,
+    mut dev: incise_bridge::device::RosDevice,
+    script: &Script,
+) -> Result<()> {
     let target = |t: f64| script.at(t).position;
     let mut hand = incise_bridge::device::HandModel::new(target(0.0));
     // the last 0.5 s: where the hand aimed, where the handle was, the force it felt (means)

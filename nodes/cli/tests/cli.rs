@@ -397,7 +397,7 @@ fn the_shipped_graph_parses_and_bad_graphs_fail_clearly() {
     std::fs::write(&bad, "[[node]]\nkind = \"teleporter\"\n").unwrap();
     fails_with(
         &["run", bad.to_str().unwrap(), "--duration", "1"],
-        &["teleporter", "devsim, haptic, fem or bridge"],
+        &["teleporter", "devsim, haptic, fem, bridge or record"],
     );
     std::fs::write(&bad, "[[node]]\nkind = \"fem\"\nrestrat = true\n").unwrap();
     fails_with(
@@ -462,9 +462,10 @@ fn bench_loop_reports_the_documented_keys() {
             "bench",
             "loop",
             "--duration",
-            "2",
+            "3",
             "--rounds",
             "2",
+            "--record",
             "--json",
         ])
         .env(
@@ -486,6 +487,16 @@ fn bench_loop_reports_the_documented_keys() {
         }
     }
     assert!(v["loop"]["ticks"].as_u64().unwrap() > 1500, "{v}");
+    // --record: the same turns again with the recorder writing every service
+    let rec = &v["recording"];
+    assert!(rec["messages_recorded"].as_u64().unwrap() > 1500, "{rec}");
+    assert!(
+        rec["wakeup_us"]["samples"].as_u64().unwrap() > 1000,
+        "{rec}"
+    );
+    assert!(rec["ratio_to_without"]["p99"]
+        .as_f64()
+        .is_some_and(|r| r.is_finite() && r > 0.0));
     assert!(v["shm"]["pose_to_force_us"]["samples"].as_u64().unwrap() > 1000);
     // p50 of pose → force through shared memory is microseconds even on a busy 2-core CI box
     assert!(v["shm"]["pose_to_force_us"]["p50"].as_f64().unwrap() < 500.0);
