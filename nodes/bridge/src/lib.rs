@@ -8,6 +8,7 @@ pub mod dds;
 pub mod device;
 pub mod node;
 pub mod profile;
+pub mod tap;
 pub mod viz;
 
 pub use node::{run, BridgeConfig, BridgeError, BridgeStats};

@@ -471,3 +471,121 @@ fn devsim_on_ros2_closes_the_loop_through_the_hand() {
         aim + f / k
     );
 }
+
+/// `incise record --ros-topic`: a ROS 2 topic into the bag beside the incise services, with the
+/// standard schema, log time = reception, publish time = the message's stamp.
+#[test]
+fn the_recorder_records_ros2_topics() {
+    let ros_domain = 231u16;
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("ros.mcap");
+    let mut nodes = Nodes::new("record-ros");
+    nodes
+        .env
+        .push(("ROS_DOMAIN_ID".into(), ros_domain.to_string()));
+    let rec = nodes.spawn(&[
+        "record",
+        "-o",
+        bag.to_str().unwrap(),
+        "--ros-topic",
+        "/device/pose:geometry_msgs/msg/PoseStamped",
+    ]);
+    while !bag.exists() {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mut dev = dds::node("test_publisher", "/", ros_domain, None).unwrap();
+    let topic = dev
+        .create_topic(
+            &Name::parse("/device/pose").unwrap(),
+            MessageTypeName::new("geometry_msgs", "PoseStamped"),
+            &force_qos(true),
+        )
+        .unwrap();
+    let poses = dev.create_publisher::<PoseStamped>(&topic, None).unwrap();
+    // discovery first: publish until the recorder has matched (a reliable writer then delivers)
+    let t = Instant::now();
+    while poses.get_subscription_count(&dev) == 0 && t.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    for i in 0..200 {
+        let mut p = pose_at(0.1);
+        p.pose.position.x = i as f64;
+        let _ = poses.publish(p);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    nodes.terminate(rec);
+    nodes.stop();
+    let mut got = Vec::new();
+    let info = incise_recorder::read::read_messages(&bag, |m| {
+        if m.channel.topic == "/device/pose" {
+            let p: PoseStamped = incise_recorder::cdr::decode(m.data).unwrap();
+            assert_eq!(
+                m.publish_ns as i64,
+                p.header.stamp.to_ns(),
+                "publish time = stamp"
+            );
+            assert!(
+                m.log_ns >= m.publish_ns,
+                "log time = reception, after the stamp"
+            );
+            got.push(p.pose.position.x);
+        }
+    })
+    .unwrap();
+    let ch = info
+        .channels
+        .iter()
+        .find(|c| c.topic == "/device/pose")
+        .expect("the ROS 2 channel");
+    assert_eq!(ch.schema, "geometry_msgs/msg/PoseStamped");
+    assert!(ch.metadata["offered_qos_profiles"].contains("reliability: 2"));
+    eprintln!("recorded {} of 200 ROS 2 poses", got.len());
+    // best effort on loopback: all but a few, in order
+    assert!(got.len() >= 190, "{} of 200", got.len());
+    assert!(got.windows(2).all(|w| w[0] < w[1]), "in order");
+    // independent readers decode the standard type from the embedded schema
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../tests/interop/mcap_check.py"
+    );
+    let have = std::process::Command::new("python3")
+        .args(["-c", "import mcap, mcap_ros2, rosbags"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if have {
+        let out = std::process::Command::new("python3")
+            .args([script, "read", bag.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(r["mcap"]["/device/pose"], got.len() as u64, "{r}");
+        assert_eq!(r["rosbags"]["/device/pose"], got.len() as u64, "{r}");
+    } else {
+        eprintln!(
+            "skipped the Python readers: PyPI mcap, mcap-ros2-support, rosbags not installed"
+        );
+    }
+    // and a bad --ros-topic is a clear error
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args([
+            "record",
+            "-o",
+            "/dev/null",
+            "--ros-topic",
+            "/x:std_msgs/msg/Nope",
+        ])
+        .env("ROS_DOMAIN_ID", ros_domain.to_string())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && e.contains("std_msgs/msg/Nope") && e.contains("supported"),
+        "{e}"
+    );
+}

@@ -110,12 +110,22 @@ fn drain_into<T: serde::Serialize + Copy + std::fmt::Debug + iceoryx2::prelude::
     Ok(())
 }
 
+/// Another source of messages for the bag (the CLI plugs ROS 2 topics in through this: the
+/// recorder itself links no DDS).
+pub trait Tap {
+    /// Its channels, added with the incise ones.
+    fn channels(&self) -> Vec<ChannelSpec>;
+    /// The messages that have arrived: `f(topic, log ns, publish ns, CDR bytes)`.
+    fn drain(&mut self, f: &mut dyn FnMut(&str, u64, u64, Vec<u8>));
+}
+
 /// Record until `stop()`; the messages written per topic. `metadata` goes into an `incise`
 /// metadata record (with the version added).
 pub fn record(
     bus: &Bus,
     path: &Path,
     mut metadata: BTreeMap<String, String>,
+    mut tap: Option<&mut dyn Tap>,
     stop: &dyn Fn() -> bool,
 ) -> Result<BTreeMap<String, u64>, RecordError> {
     // subscribe first: a graph starts its publishers once the bag exists
@@ -131,6 +141,11 @@ pub fn record(
             ros_type: ty.into(),
             qos: qos_yaml(true, 16),
         })?;
+    }
+    if let Some(t) = tap.as_deref() {
+        for c in t.channels() {
+            bag.add_channel(&c)?;
+        }
     }
     metadata.insert("incise_version".into(), env!("CARGO_PKG_VERSION").into());
     bag.metadata("incise", metadata)?;
@@ -159,6 +174,17 @@ pub fn record(
                 triangles: s.payload().to_vec(),
             };
             put(&mut bag, tsf, ros_now_ns(), clock.ros(h.stamp_ns), &v)?;
+        }
+        if let Some(t) = tap.as_deref_mut() {
+            let mut failed = None;
+            t.drain(&mut |topic, log, publish, data| {
+                if failed.is_none() {
+                    failed = bag.write(topic, log, publish, &data).err();
+                }
+            });
+            if let Some(e) = failed {
+                return Err(e.into());
+            }
         }
         if stopping {
             break;

@@ -29,6 +29,43 @@ const STANDARD: &[(&str, &str)] = &[
         "geometry_msgs/WrenchStamped",
         "std_msgs/Header header\nWrench wrench\n",
     ),
+    (
+        "geometry_msgs/Transform",
+        "Vector3 translation\nQuaternion rotation\n",
+    ),
+    (
+        "geometry_msgs/TransformStamped",
+        "std_msgs/Header header\nstring child_frame_id\nTransform transform\n",
+    ),
+    (
+        "tf2_msgs/TFMessage",
+        "geometry_msgs/TransformStamped[] transforms\n",
+    ),
+    (
+        "omni_msgs/OmniFeedback",
+        "geometry_msgs/Vector3 force\ngeometry_msgs/Vector3 position\n",
+    ),
+    (
+        "std_msgs/MultiArrayDimension",
+        "string label\nuint32 size\nuint32 stride\n",
+    ),
+    (
+        "std_msgs/MultiArrayLayout",
+        "MultiArrayDimension[] dim\nuint32 data_offset\n",
+    ),
+    (
+        "std_msgs/Float64MultiArray",
+        "MultiArrayLayout layout\nfloat64[] data\n",
+    ),
+    ("diagnostic_msgs/KeyValue", "string key\nstring value\n"),
+    (
+        "diagnostic_msgs/DiagnosticStatus",
+        "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\nstring name\nstring message\nstring hardware_id\nKeyValue[] values\n",
+    ),
+    (
+        "diagnostic_msgs/DiagnosticArray",
+        "std_msgs/Header header\nDiagnosticStatus[] status\n",
+    ),
 ];
 
 const PRIMITIVES: &[&str] = &[
