@@ -47,7 +47,7 @@ impl incise_recorder::node::Tap for RosTopics {
             .collect()
     }
 
-    fn drain(&mut self, f: &mut dyn FnMut(&str, u64, u64, Vec<u8>)) {
+    fn drain(&mut self, f: &mut incise_recorder::node::TapSink) {
         use incise_bridge::tap::TapMsg;
         self.0.drain(&mut |topic, received, m| {
             let stamp = |h: &incise_msgs::ros::Header| h.stamp.to_ns().max(0) as u64;

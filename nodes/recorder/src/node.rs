@@ -116,8 +116,11 @@ pub trait Tap {
     /// Its channels, added with the incise ones.
     fn channels(&self) -> Vec<ChannelSpec>;
     /// The messages that have arrived: `f(topic, log ns, publish ns, CDR bytes)`.
-    fn drain(&mut self, f: &mut dyn FnMut(&str, u64, u64, Vec<u8>));
+    fn drain(&mut self, f: &mut TapSink);
 }
+
+/// Where a [`Tap`] hands its messages: `(topic, log ns, publish ns, CDR bytes)`.
+pub type TapSink<'a> = dyn FnMut(&str, u64, u64, Vec<u8>) + 'a;
 
 /// Record until `stop()`; the messages written per topic. `metadata` goes into an `incise`
 /// metadata record (with the version added).
