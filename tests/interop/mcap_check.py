@@ -4,6 +4,7 @@
 
     mcap_check.py read BAG      # JSON: per topic the count each reader decoded, and fields
     mcap_check.py write OUT     # an MCAP written by mcap-ros2-support (PoseStamped, 50 msgs)
+    mcap_check.py write-rosbags DIR   # a rosbag2 folder with an MCAP, by rosbags (WrenchStamped)
 """
 import json, sys
 
@@ -63,5 +64,22 @@ def write(path):
         w.finish()
 
 
+def write_rosbags(path):
+    """A rosbag2 folder (metadata.yaml + MCAP) written by rosbags: 30 WrenchStamped."""
+    from pathlib import Path
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    t = ts.types
+    W, H, T = t["geometry_msgs/msg/WrenchStamped"], t["std_msgs/msg/Header"], t["builtin_interfaces/msg/Time"]
+    Wr, V = t["geometry_msgs/msg/Wrench"], t["geometry_msgs/msg/Vector3"]
+    with Writer(Path(path), version=8, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/device/wrench", W.__msgtype__, typestore=ts)
+        for i in range(30):
+            m = W(header=H(stamp=T(sec=1, nanosec=i), frame_id="world"),
+                  wrench=Wr(force=V(x=0.1 * i, y=0.0, z=0.0), torque=V(x=0.0, y=0.0, z=0.0)))
+            w.write(c, 1_000_000_000 + i * 1_000_000, ts.serialize_cdr(m, W.__msgtype__))
+
+
 if __name__ == "__main__":
-    {"read": read, "write": write}[sys.argv[1]](sys.argv[2])
+    {"read": read, "write": write, "write-rosbags": write_rosbags}[sys.argv[1]](sys.argv[2])

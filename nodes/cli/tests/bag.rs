@@ -165,6 +165,33 @@ fn independent_readers_open_our_bags_and_we_open_theirs() {
         .iter()
         .enumerate()
         .all(|(i, x)| (x - 0.01 * i as f64).abs() < 1e-12));
+    // a rosbag2 folder written by rosbags (metadata.yaml + MCAP): incise reads the folder
+    let folder = dir.path().join("rosbags_bag");
+    let out = Command::new("python3")
+        .args([
+            script.to_str().unwrap(),
+            "write-rosbags",
+            folder.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut fx = Vec::new();
+    let info = read::read_messages(&folder, |m| {
+        let w: incise_msgs::ros::WrenchStamped = cdr::decode(m.data).unwrap();
+        fx.push(w.wrench.force.x);
+    })
+    .unwrap();
+    assert_eq!(info.channels[0].schema, "geometry_msgs/msg/WrenchStamped");
+    assert_eq!(fx.len(), 30);
+    assert!(fx
+        .iter()
+        .enumerate()
+        .all(|(i, x)| (x - 0.1 * i as f64).abs() < 1e-12));
     let out = incise(
         &["bag", "info", theirs.to_str().unwrap(), "--json"],
         "bag-info",

@@ -66,7 +66,30 @@ pub struct Msg<'a> {
     pub data: &'a [u8],
 }
 
+/// A rosbag2 folder (`metadata.yaml` + one `.mcap`) stands for its MCAP file.
+fn mcap_in(path: &Path) -> Result<PathBuf, ReadError> {
+    if !path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    let io = |message: String| ReadError::Io {
+        path: path.to_path_buf(),
+        message,
+    };
+    let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+        .map_err(|e| io(e.to_string()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    files.sort();
+    match files.len() {
+        1 => Ok(files.remove(0)),
+        0 => Err(io("a folder without an .mcap file".into())),
+        n => Err(io(format!("a folder with {n} .mcap files: name one"))),
+    }
+}
+
 fn load(path: &Path) -> Result<Vec<u8>, ReadError> {
+    let path = &mcap_in(path)?;
     let buf = std::fs::read(path).map_err(|e| ReadError::Io {
         path: path.to_path_buf(),
         message: e.to_string(),
