@@ -265,6 +265,8 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     let mut sim_stats: Option<SimStats> = None;
     let mut tool_pose: Option<ToolPose> = None;
     let (mut last_tf, mut last_diag) = (0u64, 0u64);
+    // counts at the last /diagnostics: poses in, forces out, fem step
+    let mut diag_prev = (0u64, 0u64, 0u64);
     let mut st = BridgeStats::default();
     let mut logged = BridgeStats::default();
     // device stamps of recent poses by sequence number: a force answering a pose carries its
@@ -408,10 +410,24 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
             }
         }
         if now.saturating_sub(last_diag) > 1_000_000_000 {
+            let dt = now.saturating_sub(last_diag).max(1) as f64 * 1e-9;
+            let step = sim_stats.map(|s| s.step).unwrap_or(0);
+            let q = |x: f64| added.value_at_quantile(x) as f64 * 1e-3;
+            let rates = Rates {
+                pose_hz: (st.poses_in - diag_prev.0) as f64 / dt,
+                force_hz: (st.forces_out - diag_prev.1) as f64 / dt,
+                fem_step_hz: step.saturating_sub(diag_prev.2) as f64 / dt,
+                latency_us: (!added.is_empty()).then(|| [q(0.5), q(0.99)]),
+            };
+            diag_prev = (st.poses_in, st.forces_out, step);
             last_diag = now;
-            let _ = ros
-                .diagnostics
-                .publish(diagnostics(&st, sim_stats.as_ref(), silent, topic));
+            let _ = ros.diagnostics.publish(diagnostics(
+                &st,
+                &rates,
+                sim_stats.as_ref(),
+                silent,
+                topic,
+            ));
         }
         // sleep until the next pose; while one waits for its answer (the loop missed it in
         // the spin above), look again soon; with the driver silent, tick on for the fade-out
@@ -464,8 +480,19 @@ pub fn tool_tf(p: &ToolPose, frame_id: &str, tool_id: u32) -> TFMessage {
 
 /// `/diagnostics`: the bridge's counters and the fem's step stats, WARN while the driver is
 /// silent or bad input has been seen.
+/// Rates over the last `/diagnostics` period, and the bridge's latency so far.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Rates {
+    pub pose_hz: f64,
+    pub force_hz: f64,
+    pub fem_step_hz: f64,
+    /// Pose in → force out, µs: p50, p99.
+    pub latency_us: Option<[f64; 2]>,
+}
+
 pub fn diagnostics(
     st: &BridgeStats,
+    rates: &Rates,
     sim: Option<&SimStats>,
     driver_silent: bool,
     pose_topic: &str,
@@ -497,6 +524,22 @@ pub fn diagnostics(
                 st.wrong_type_publishers.to_string(),
             ),
             kv("driver_silences", st.driver_silences.to_string()),
+            kv("pose_rate_hz", format!("{:.1}", rates.pose_hz)),
+            kv("force_rate_hz", format!("{:.1}", rates.force_hz)),
+            kv(
+                "pose_in_to_force_out_p50_us",
+                rates
+                    .latency_us
+                    .map(|l| format!("{:.1}", l[0]))
+                    .unwrap_or_default(),
+            ),
+            kv(
+                "pose_in_to_force_out_p99_us",
+                rates
+                    .latency_us
+                    .map(|l| format!("{:.1}", l[1]))
+                    .unwrap_or_default(),
+            ),
         ],
     }];
     if let Some(s) = sim {
@@ -512,6 +555,7 @@ pub fn diagnostics(
             hardware_id: String::new(),
             values: vec![
                 kv("step", s.step.to_string()),
+                kv("step_rate_hz", format!("{:.1}", rates.fem_step_hz)),
                 kv("step_ms", format!("{:.3}", s.step_ns as f64 * 1e-6)),
                 kv("elements", s.elements.to_string()),
                 kv("dofs", s.dofs.to_string()),

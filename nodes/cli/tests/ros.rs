@@ -296,6 +296,22 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
             .unwrap()
     };
     assert!(value("poses_in") > 100 && value("bad_poses") >= 1 && value("bad_messages") >= 1);
+    // rates over the last second and the bridge's latency: the device sends every 2 ms
+    let real = |k: &str| {
+        bridge_status
+            .values
+            .iter()
+            .find(|v| v.key == k)
+            .and_then(|v| v.value.parse::<f64>().ok())
+            .unwrap_or_else(|| panic!("{k} in {bridge_status:?}"))
+    };
+    assert!(
+        (100.0..1000.0).contains(&real("pose_rate_hz")),
+        "{bridge_status:?}"
+    );
+    assert!(real("force_rate_hz") > 100.0, "{bridge_status:?}");
+    assert!(real("pose_in_to_force_out_p50_us") > 0.0);
+    assert!(real("pose_in_to_force_out_p99_us") >= real("pose_in_to_force_out_p50_us"));
     assert_eq!(
         bridge_status.level, 1,
         "WARN after bad input: {bridge_status:?}"
