@@ -10,6 +10,7 @@ mod nodes;
 mod run;
 mod stats;
 mod tissue;
+mod volume;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -37,6 +38,11 @@ enum Command {
         #[command(subcommand)]
         command: SceneCommand,
     },
+    /// Label volumes from segmented scans.
+    Volume {
+        #[command(subcommand)]
+        command: VolumeCommand,
+    },
     /// Run a scene offline: dynamic steps or a static solve.
     Sim(commands::SimArgs),
     /// Launch a graph of nodes (default: devsim + haptic + fem on the default scene).
@@ -63,6 +69,13 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+}
+
+#[derive(Subcommand)]
+enum VolumeCommand {
+    /// A label map, a thresholded map or the argmax of probability maps → a clean label volume
+    /// (remap, majority downsampling, crop, largest component).
+    Import(volume::ImportArgs),
 }
 
 #[derive(Subcommand)]
@@ -100,6 +113,9 @@ fn main() -> ExitCode {
             command: SceneCommand::Info(a),
         } => commands::info(a),
         Command::Sim(a) => commands::sim(a),
+        Command::Volume {
+            command: VolumeCommand::Import(a),
+        } => volume::import(a),
         Command::Bench {
             command: BenchCommand::Sim(a),
         } => bench::sim(a),

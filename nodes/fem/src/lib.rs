@@ -10,6 +10,7 @@ pub mod cut;
 pub mod error;
 pub mod grid;
 pub mod hex;
+pub mod import;
 pub mod morton;
 pub mod nifti;
 pub mod phantom;

@@ -20,8 +20,61 @@ pub fn read(path: &Path) -> Result<LabelVolume, NiftiError> {
     parse(path, &raw)
 }
 
-/// Parse NIfTI-1 bytes (gzip-compressed or not); `path` is only used in messages.
+/// A NIfTI volume of real values (a probability map, a CT in HU, an MR intensity) on the same
+/// grid and frame conventions as a [`LabelVolume`]; what `incise volume import` starts from.
+#[derive(Clone, Debug)]
+pub struct ScalarVolume {
+    pub dims: [usize; 3],
+    pub spacing: [f64; 3],
+    pub frame: Frame,
+    /// x-fastest, after the header's scl_slope / scl_inter (f64: labels up to u32::MAX stay exact).
+    pub values: Vec<f64>,
+}
+
+impl ScalarVolume {
+    /// An empty label volume on this grid.
+    pub fn empty_labels(&self, path: &Path) -> Result<LabelVolume, NiftiError> {
+        LabelVolume::new(self.dims, self.spacing, self.frame.clone()).map_err(|source| {
+            NiftiError::Volume {
+                path: path.into(),
+                source,
+            }
+        })
+    }
+}
+
+/// Read a NIfTI-1 volume of any scalar type as real values.
+pub fn read_scalar(path: &Path) -> Result<ScalarVolume, NiftiError> {
+    let raw = std::fs::read(path).map_err(|source| NiftiError::Io {
+        path: path.into(),
+        source,
+    })?;
+    parse_scalar(path, &raw)
+}
+
+/// Parse NIfTI-1 bytes (gzip-compressed or not) as a label map; `path` is only used in messages.
 pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
+    let sv = parse_scalar(path, raw)?;
+    let mut vol = sv.empty_labels(path)?;
+    for (idx, &v) in sv.values.iter().enumerate() {
+        let r = v.round();
+        if !(v.is_finite() && v >= 0.0 && (v - r).abs() <= 1e-3 && r <= u32::MAX as f64) {
+            let [i, j, k] = vol.coords(idx);
+            return Err(NiftiError::NotALabel {
+                path: path.into(),
+                i,
+                j,
+                k,
+                value: v,
+            });
+        }
+        vol.labels[idx] = r as u32;
+    }
+    Ok(vol)
+}
+
+/// Parse NIfTI-1 bytes (gzip-compressed or not) as real values.
+pub fn parse_scalar(path: &Path, raw: &[u8]) -> Result<ScalarVolume, NiftiError> {
     let p = || PathBuf::from(path);
     let gz = raw.len() >= 2 && raw[0] == 0x1f && raw[1] == 0x8b;
     // Header first (bounded read), so the data size is known before decompressing the rest.
@@ -190,33 +243,29 @@ pub fn parse(path: &Path, raw: &[u8]) -> Result<LabelVolume, NiftiError> {
         rotation: dir,
         translation: origin * unit - dir * half,
     };
-    let mut vol = LabelVolume::new(dims, spacing, frame)
+    // checks dimensions and spacing as a label volume would
+    LabelVolume::new(dims, spacing, frame.clone())
         .map_err(|source| NiftiError::Volume { path: p(), source })?;
 
     let slope = hdr.scl_slope as f64;
     let inter = hdr.scl_inter as f64;
     let scaled =
         slope != 0.0 && slope.is_finite() && inter.is_finite() && !(slope == 1.0 && inter == 0.0);
+    let mut values = Vec::with_capacity(n);
     for idx in 0..n {
         let b = &body[idx * bytes..(idx + 1) * bytes];
         let mut v = kind.value(b, little);
         if scaled {
             v = v * slope + inter;
         }
-        let r = v.round();
-        if !(v.is_finite() && v >= 0.0 && (v - r).abs() <= 1e-3 && r <= u32::MAX as f64) {
-            let [i, j, k] = vol.coords(idx);
-            return Err(NiftiError::NotALabel {
-                path: p(),
-                i,
-                j,
-                k,
-                value: v,
-            });
-        }
-        vol.labels[idx] = r as u32;
+        values.push(v);
     }
-    Ok(vol)
+    Ok(ScalarVolume {
+        dims,
+        spacing,
+        frame,
+        values,
+    })
 }
 
 /// Size and magic of the fixed header; returns whether it is little-endian.

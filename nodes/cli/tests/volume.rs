@@ -1,0 +1,160 @@
+//! `incise volume import` against an independent reference: PyPI nibabel writes oblique
+//! probability maps, numpy computes what argmax → majority downsampling → largest component →
+//! crop must give (tests/interop/volume_check.py), and nibabel reads back what incise wrote.
+
+use std::path::Path;
+use std::process::Command;
+
+fn py(args: &[&str]) -> serde_json::Value {
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../tests/interop/volume_check.py"
+    );
+    let out = Command::new("python3")
+        .arg(script)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    if out.stdout.is_empty() {
+        serde_json::Value::Null
+    } else {
+        serde_json::from_slice(&out.stdout).unwrap()
+    }
+}
+
+fn incise(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn close(a: &serde_json::Value, b: &serde_json::Value, tol: f64) -> bool {
+    let fa: Vec<f64> = a
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+        .collect();
+    let fb: Vec<f64> = b
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+        .collect();
+    fa.len() == fb.len() && fa.iter().zip(&fb).all(|(x, y)| (x - y).abs() <= tol)
+}
+
+#[test]
+fn import_matches_an_independent_reference() {
+    let have = Command::new("python3")
+        .args(["-c", "import nibabel, numpy"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !have {
+        eprintln!("skipped: PyPI nibabel (and numpy) are not installed (.ci/run installs them)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    py(&["make", d]);
+    let p = |n: &str| Path::new(d).join(n).to_str().unwrap().to_string();
+    let out_path = p("labels.nii.gz");
+    let out = incise(&[
+        "volume",
+        "import",
+        &p("gm.nii.gz"),
+        &p("wm.nii.gz"),
+        &p("csf.nii.gz"),
+        "--argmax",
+        "--min",
+        "0.5",
+        "--downsample",
+        "2",
+        "--largest-component",
+        "--crop",
+        "--margin",
+        "1",
+        "-o",
+        &out_path,
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ours: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let want = py(&["expect", d, "0.5", "2", "1"]);
+    eprintln!("incise: {ours}\nreference: {want}");
+    assert_eq!(ours["dims"], want["dims"]);
+    assert_eq!(ours["label_counts"], want["label_counts"]);
+    assert_eq!(ours["removed_by_largest_component"], want["removed"]);
+    // the maps' headers hold their affine as float32: the two agree to ~1e-5 mm
+    assert!(
+        close(&ours["affine_mm"], &want["affine_mm"], 1e-4),
+        "affine"
+    );
+    for (s, w) in ours["spacing_m"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(want["spacing_mm"].as_array().unwrap())
+    {
+        assert!((s.as_f64().unwrap() * 1e3 - w.as_f64().unwrap()).abs() < 1e-4);
+    }
+    // the file as nibabel reads it: same grid, labels and placement (float32 in the header)
+    let h = py(&["header", &out_path]);
+    assert_eq!(h["dims"], want["dims"]);
+    assert_eq!(h["label_counts"], want["label_counts"]);
+    assert!(close(&h["affine_mm"], &want["affine_mm"], 1e-4), "{h}");
+    // merging: CSF into grey matter keeps the total
+    let merged = p("merged.nii.gz");
+    let out = incise(&[
+        "volume", "import", &out_path, "--remap", "3:1", "-o", &merged, "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let n = |v: &serde_json::Value, l: &str| v[l].as_u64().unwrap_or(0);
+    assert_eq!(
+        n(&m["label_counts"], "1"),
+        n(&want["label_counts"], "1") + n(&want["label_counts"], "3")
+    );
+    assert_eq!(n(&m["label_counts"], "3"), 0);
+}
+
+#[test]
+fn import_errors_name_what_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = dir.path().join("o.nii").to_str().unwrap().to_string();
+    let missing = dir.path().join("nope.nii.gz").to_str().unwrap().to_string();
+    for (args, want) in [
+        (vec!["volume", "import", &missing, "-o", &o], "nope.nii.gz"),
+        (
+            vec!["volume", "import", &missing, "--argmax", "-o", &o],
+            "two or more",
+        ),
+        (
+            vec!["volume", "import", &missing, &missing, "-o", &o],
+            "--argmax",
+        ),
+        (
+            vec!["volume", "import", "sphere", "--remap", "x:1", "-o", &o],
+            "--remap",
+        ),
+    ] {
+        let out = incise(&args);
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && e.contains(want), "{args:?}: {e}");
+        assert!(!e.contains("panicked"), "{e}");
+    }
+}
