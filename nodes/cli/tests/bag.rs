@@ -103,27 +103,14 @@ fn a_60_s_session_records_every_published_message() {
 
 #[test]
 fn independent_readers_open_our_bags_and_we_open_theirs() {
-    let have = Command::new("python3")
-        .args(["-c", "import mcap, mcap_ros2, rosbags"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !have {
+    if !common::python_has("mcap, mcap_ros2, rosbags") {
         eprintln!("skipped: PyPI mcap, mcap-ros2-support and rosbags are not installed (.ci/run installs them)");
         return;
     }
     let script = repo("tests/interop/mcap_check.py");
     for name in ["press", "cut"] {
         let bag = repo(&format!("bags/{name}.mcap"));
-        let out = Command::new("python3")
-            .args([script.to_str().unwrap(), "read", bag.to_str().unwrap()])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{name}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let r = common::python_json(script.to_str().unwrap(), &["read", bag.to_str().unwrap()]);
         let ours = read::info(&bag).unwrap();
         for c in &ours.channels {
             assert_eq!(
@@ -145,14 +132,9 @@ fn independent_readers_open_our_bags_and_we_open_theirs() {
     // an MCAP written by mcap-ros2-support: incise reads and decodes it
     let dir = tempfile::tempdir().unwrap();
     let theirs = dir.path().join("theirs.mcap");
-    let out = Command::new("python3")
-        .args([script.to_str().unwrap(), "write", theirs.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    common::python_json(
+        script.to_str().unwrap(),
+        &["write", theirs.to_str().unwrap()],
     );
     let mut xs = Vec::new();
     let info = read::read_messages(&theirs, |m| {
@@ -169,18 +151,9 @@ fn independent_readers_open_our_bags_and_we_open_theirs() {
         .all(|(i, x)| (x - 0.01 * i as f64).abs() < 1e-12));
     // a rosbag2 folder written by rosbags (metadata.yaml + MCAP): incise reads the folder
     let folder = dir.path().join("rosbags_bag");
-    let out = Command::new("python3")
-        .args([
-            script.to_str().unwrap(),
-            "write-rosbags",
-            folder.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    common::python_json(
+        script.to_str().unwrap(),
+        &["write-rosbags", folder.to_str().unwrap()],
     );
     let mut fx = Vec::new();
     let info = read::read_messages(&folder, |m| {

@@ -35,11 +35,7 @@ fn device_and_simulation_hosts_apart_over_ros2() {
         eprintln!("skipped: network namespaces need root (CI runs as root)");
         return;
     }
-    let have_cyclone = Command::new("python3")
-        .args(["-c", "import cyclonedds"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !have_cyclone {
+    if !common::python_has("cyclonedds") {
         eprintln!("skipped: Python `cyclonedds` is not installed (.ci/run installs it)");
         return;
     }

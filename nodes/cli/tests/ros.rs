@@ -347,11 +347,7 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
 /// each profile with that driver's exact topics and types (tests/interop/cyclone_device.py).
 #[test]
 fn cyclone_dds_devices_speak_each_profile() {
-    let have = std::process::Command::new("python3")
-        .args(["-c", "import cyclonedds"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !have {
+    if !common::python_has("cyclonedds") {
         eprintln!(
             "skipped: Python `cyclonedds` is not installed (pip install cyclonedds; .ci/run does)"
         );
@@ -565,21 +561,8 @@ fn the_recorder_records_ros2_topics() {
         env!("CARGO_MANIFEST_DIR"),
         "/../../tests/interop/mcap_check.py"
     );
-    let have = std::process::Command::new("python3")
-        .args(["-c", "import mcap, mcap_ros2, rosbags"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if have {
-        let out = std::process::Command::new("python3")
-            .args([script, "read", bag.to_str().unwrap()])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    if common::python_has("mcap, mcap_ros2, rosbags") {
+        let r = common::python_json(script, &["read", bag.to_str().unwrap()]);
         assert_eq!(r["mcap"]["/device/pose"], got.len() as u64, "{r}");
         assert_eq!(r["rosbags"]["/device/pose"], got.len() as u64, "{r}");
     } else {

@@ -2,6 +2,8 @@
 //! probability maps, numpy computes what argmax → majority downsampling → largest component →
 //! crop must give (tests/interop/volume_check.py), and nibabel reads back what incise wrote.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -10,21 +12,7 @@ fn py(args: &[&str]) -> serde_json::Value {
         env!("CARGO_MANIFEST_DIR"),
         "/../../tests/interop/volume_check.py"
     );
-    let out = Command::new("python3")
-        .arg(script)
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    if out.stdout.is_empty() {
-        serde_json::Value::Null
-    } else {
-        serde_json::from_slice(&out.stdout).unwrap()
-    }
+    common::python_json(script, args)
 }
 
 fn incise(args: &[&str]) -> std::process::Output {
@@ -52,11 +40,7 @@ fn close(a: &serde_json::Value, b: &serde_json::Value, tol: f64) -> bool {
 
 #[test]
 fn import_matches_an_independent_reference() {
-    let have = Command::new("python3")
-        .args(["-c", "import nibabel, numpy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !have {
+    if !common::python_has("nibabel, numpy") {
         eprintln!("skipped: PyPI nibabel (and numpy) are not installed (.ci/run installs them)");
         return;
     }
