@@ -23,6 +23,14 @@ impl Time {
     }
 }
 
+/// ROS time now, ns: the wall clock, as ROS 2 uses it without sim time.
+pub fn now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
+}
+
 /// std_msgs/msg/Header
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Header {

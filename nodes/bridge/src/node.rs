@@ -235,13 +235,7 @@ impl RosSide {
     }
 }
 
-/// ROS time now, ns (the wall clock, as ROS 2 uses without sim time).
-pub fn ros_now_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i64)
-        .unwrap_or(0)
-}
+pub use incise_msgs::ros::now_ns as ros_now_ns;
 
 /// After a pose goes onto the bus, spin this long for the loop's answer: it comes within
 /// microseconds when the loop is waiting for this period's pose, and a sleep would add ~60 µs.

@@ -58,12 +58,9 @@ pub fn topic_of(service: &str) -> &'static str {
         .unwrap_or("")
 }
 
-/// ROS time now, ns.
+/// ROS time now, ns (unsigned, as MCAP's times are).
 pub fn ros_now_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
+    incise_msgs::ros::now_ns().max(0) as u64
 }
 
 struct Clock {
