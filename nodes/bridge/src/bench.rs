@@ -155,3 +155,92 @@ impl RawPing {
         any
     }
 }
+
+/// The message-flood load of `incise bench latency`: its own participant publishes poses the
+/// bridge must reject (a NaN position) on the bridge's pose topic, `rate_hz` of them, in bursts
+/// each millisecond. The bridge receives, decodes and counts every one (its `bad_poses`) beside
+/// the device's poses — on the same reader, so a flood can also crowd them out.
+pub struct Flooder {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<u64>>,
+}
+
+impl Flooder {
+    pub fn start(
+        domain_id: u16,
+        interface: Option<IpAddr>,
+        pose_topic: &str,
+        rate_hz: f64,
+    ) -> Result<Self, BridgeError> {
+        let mut node = dds::node("incise_bench_flood", "/", domain_id, interface)?;
+        let topic = node
+            .create_topic(&topic_name("/", pose_topic)?, pose_type(), &force_qos(true))
+            .map_err(|e| BridgeError::Topic {
+                topic: pose_topic.into(),
+                message: format!("{e:?}"),
+            })?;
+        let publisher: Publisher<PoseStamped> =
+            node.create_publisher(&topic, None)
+                .map_err(|e| BridgeError::Topic {
+                    topic: pose_topic.into(),
+                    message: format!("{e:?}"),
+                })?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let per_ms = (rate_hz / 1000.0).max(0.0);
+        let thread = std::thread::Builder::new()
+            .name("bench-flood".into())
+            .spawn(move || {
+                let _node = node;
+                let (mut sent, mut owed) = (0u64, 0.0f64);
+                while !s.load(Ordering::Relaxed) {
+                    owed += per_ms;
+                    while owed >= 1.0 {
+                        owed -= 1.0;
+                        let m = PoseStamped {
+                            header: Header {
+                                stamp: Time::from_ns(ros_now_ns()),
+                                frame_id: "flood".into(),
+                            },
+                            pose: Pose {
+                                position: Vector3 {
+                                    x: f64::NAN,
+                                    y: 0.0,
+                                    z: 0.0,
+                                },
+                                orientation: Quaternion {
+                                    x: 0.0,
+                                    y: 0.0,
+                                    z: 0.0,
+                                    w: 1.0,
+                                },
+                            },
+                        };
+                        sent += publisher.publish(m).is_ok() as u64;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                }
+                sent
+            })
+            .map_err(|e| BridgeError::Dds(dds::DdsError::Dds(format!("flood thread: {e}"))))?;
+        Ok(Self {
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// Stop; how many poses were published.
+    pub fn finish(mut self) -> u64 {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread.take().and_then(|t| t.join().ok()).unwrap_or(0)
+    }
+}
+
+impl Drop for Flooder {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -39,11 +39,7 @@ pub fn run(a: BenchBridgeArgs) -> Result<()> {
     crate::nodes::install_stop_handler();
     let exe = std::env::current_exe()?;
     let domain = format!("bench-bridge-{}", std::process::id());
-    // ROS_DOMAIN_ID when set; else a domain of our own, so that a lab's graph is not disturbed
-    let ros_domain = match std::env::var("ROS_DOMAIN_ID") {
-        Ok(_) => dds::domain_id_from_env()?,
-        Err(_) => (std::process::id() % 100 + 100) as u16,
-    };
+    let ros_domain = private_ros_domain()?;
     let total = format!("{}", a.duration + 40.0);
     let summary = std::env::temp_dir().join(format!("{domain}-bridge.json"));
     let haptic_summary = std::env::temp_dir().join(format!("{domain}-haptic.json"));
@@ -151,12 +147,18 @@ pub fn run(a: BenchBridgeArgs) -> Result<()> {
     Ok(())
 }
 
+/// ROS_DOMAIN_ID when set; else a domain of our own, so that a lab's graph is not disturbed.
+pub fn private_ros_domain() -> Result<u16> {
+    Ok(match std::env::var("ROS_DOMAIN_ID") {
+        Ok(_) => dds::domain_id_from_env()?,
+        Err(_) => (std::process::id() % 100 + 100) as u16,
+    })
+}
+
 /// Discovery and contact first (the device presses until it feels the sphere), then
 /// `duration` of poses each millisecond and pings half a period after them.
 fn measure(a: &BenchBridgeArgs, ros_domain: u16) -> Result<(RosDevice, RawPing, u64)> {
-    let mut dev = RosDevice::new(Profile::load("generic")?, "/", ros_domain, None)?;
-    let echo = RawEcho::start(ros_domain, None)?;
-    let mut ping = RawPing::new(ros_domain, None)?;
+    let mut rig = RosRig::new(ros_domain)?;
     // the 1 cm tool descends on the sphere (top 8 cm up, sagging under gravity) at 5 mm/s
     // until it feels it, then holds 3 mm deeper than the first touch
     let start_z = 0.08 + 0.01 + 0.004;
@@ -164,56 +166,118 @@ fn measure(a: &BenchBridgeArgs, ros_domain: u16) -> Result<(RosDevice, RawPing, 
     let at = |t: f64, hold: Option<f64>| {
         Vector3::new(0.04, 0.04, hold.unwrap_or((start_z - 0.005 * t).max(0.05)))
     };
-    let period = 1_000_000;
-    let mut ticker = Ticker::new(period, 0);
-    let t0 = monotonic_ns();
-    let secs = |now: u64| (now - t0) as f64 * 1e-9;
-    let mut felt = None;
-    while felt.is_none() {
-        let (now, _) = ticker.wait();
-        ensure!(
-            secs(now) < 30.0,
-            "no force over ROS 2 within 30 s ({} forces received, newest {:?} N; {} of {} pings came back): the bridge was not discovered or the graph failed",
-            dev.forces_received, dev.force.as_slice(), ping.round_trip.len(), ping.sent
-        );
-        ensure!(!crate::nodes::stopped(), "stopped");
-        dev.take_forces();
-        ping.take_pongs();
+    rig.until(30.0, |t, dev, ping| {
         if hold_z.is_none() && dev.force.z > 0.01 {
-            hold_z = Some(at(secs(now), None).z - 0.003);
-            tracing::info!("touched at z = {:.4} m", at(secs(now), None).z);
+            hold_z = Some(at(t, None).z - 0.003);
+            tracing::info!("touched at z = {:.4} m", at(t, None).z);
         }
-        dev.send_pose(&at(secs(now), hold_z));
-        ping.ping();
-        if hold_z.is_some() && dev.force.z > 0.05 && ping.round_trip.len() > 10 {
-            felt = Some(now);
-        }
-    }
+        let done = hold_z.is_some() && dev.force.z > 0.05 && ping.round_trip.len() > 10;
+        (at(t, hold_z), done)
+    })?;
     // measure from here: what came before was discovery and start-up
-    dev.round_trip.reset();
-    ping.round_trip.reset();
-    let start = monotonic_ns();
-    let end = start + (a.duration * 1e9) as u64;
-    let mut now = start;
-    while now < end && !crate::nodes::stopped() {
-        let (deadline, _) = ticker.wait();
-        dev.send_pose(&at(secs(deadline), hold_z));
-        // the ping half a period later; the round trips are timed from RustDDS's reception
-        // stamps, so two looks a period suffice and leave the CPUs to the graph
-        sleep_until(deadline + period / 2);
-        dev.take_forces();
-        ping.take_pongs();
-        ping.ping();
-        sleep_until(deadline + period - 100_000);
-        dev.take_forces();
-        ping.take_pongs();
-        now = monotonic_ns();
-    }
-    let echoed = echo.finish();
-    Ok((dev, ping, echoed))
+    rig.dev.round_trip.reset();
+    rig.ping.round_trip.reset();
+    rig.run(a.duration, |t| at(t, hold_z));
+    Ok(rig.finish())
 }
 
-fn sleep_until(t_ns: u64) {
+/// A device on ROS 2 (the `generic` profile's driver) and the raw RustDDS baseline beside it:
+/// poses every millisecond on one ticker, pings half a period after each.
+pub struct RosRig {
+    pub dev: RosDevice,
+    echo: RawEcho,
+    pub ping: RawPing,
+    ticker: Ticker,
+    t0: u64,
+}
+
+const PERIOD_NS: u64 = 1_000_000;
+
+impl RosRig {
+    pub fn new(ros_domain: u16) -> Result<Self> {
+        Ok(Self {
+            dev: RosDevice::new(Profile::load("generic")?, "/", ros_domain, None)?,
+            echo: RawEcho::start(ros_domain, None)?,
+            ping: RawPing::new(ros_domain, None)?,
+            ticker: Ticker::new(PERIOD_NS, 0),
+            t0: monotonic_ns(),
+        })
+    }
+
+    /// Seconds since the rig was made (the device's script time).
+    pub fn secs(&self, now: u64) -> f64 {
+        now.saturating_sub(self.t0) as f64 * 1e-9
+    }
+
+    /// Poses and pings each millisecond until `step(t, device, ping)` says done (it returns the
+    /// pose to send and whether it is done); an error after `timeout_s` (discovery failed).
+    pub fn until(
+        &mut self,
+        timeout_s: f64,
+        mut step: impl FnMut(f64, &RosDevice, &RawPing) -> (Vector3<f64>, bool),
+    ) -> Result<()> {
+        let start = monotonic_ns();
+        loop {
+            let (now, _) = self.ticker.wait();
+            ensure!(
+                (now - start) as f64 * 1e-9 < timeout_s,
+                "no force over ROS 2 within {timeout_s} s ({} forces received, newest {:?} N; {} of {} pings came back): the bridge was not discovered or the graph failed",
+                self.dev.forces_received,
+                self.dev.force.as_slice(),
+                self.ping.round_trip.len(),
+                self.ping.sent
+            );
+            ensure!(!crate::nodes::stopped(), "stopped");
+            self.dev.take_forces();
+            self.ping.take_pongs();
+            let (x, done) = step(self.secs(now), &self.dev, &self.ping);
+            self.dev.send_pose(&x);
+            self.ping.ping();
+            if done {
+                return Ok(());
+            }
+        }
+    }
+
+    /// `secs` of a pose each millisecond at `at(t)` and a ping half a period later. The round
+    /// trips are timed from RustDDS's reception stamps, so two looks a period suffice and leave
+    /// the CPUs to the graph.
+    pub fn run(&mut self, secs: f64, at: impl FnMut(f64) -> Vector3<f64>) {
+        self.run_with(secs, at, || {})
+    }
+
+    /// [`RosRig::run`], calling `each` once a period (after the forces are taken).
+    pub fn run_with(
+        &mut self,
+        secs: f64,
+        mut at: impl FnMut(f64) -> Vector3<f64>,
+        mut each: impl FnMut(),
+    ) {
+        let end = monotonic_ns() + (secs * 1e9) as u64;
+        let mut now = monotonic_ns();
+        while now < end && !crate::nodes::stopped() {
+            let (deadline, _) = self.ticker.wait();
+            self.dev.send_pose(&at(self.secs(deadline)));
+            sleep_until(deadline + PERIOD_NS / 2);
+            self.dev.take_forces();
+            self.ping.take_pongs();
+            self.ping.ping();
+            sleep_until(deadline + PERIOD_NS - 100_000);
+            self.dev.take_forces();
+            self.ping.take_pongs();
+            each();
+            now = monotonic_ns();
+        }
+    }
+
+    /// Stop the echo; the device, the pinger and how many pings were echoed.
+    pub fn finish(self) -> (RosDevice, RawPing, u64) {
+        let echoed = self.echo.finish();
+        (self.dev, self.ping, echoed)
+    }
+}
+
+pub fn sleep_until(t_ns: u64) {
     let now = monotonic_ns();
     if t_ns > now {
         std::thread::sleep(std::time::Duration::from_nanos(t_ns - now));

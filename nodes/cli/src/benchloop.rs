@@ -326,7 +326,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
 }
 
 /// One cyclictest run on CPU 1 at `prio`, 1 ms period, for `secs`; its latency histogram (µs).
-fn cyclictest(prio: &str, secs: f64) -> Result<hdrhistogram::Histogram<u64>> {
+pub(crate) fn cyclictest(prio: &str, secs: f64) -> Result<hdrhistogram::Histogram<u64>> {
     let out = Command::new("cyclictest")
         .args([
             "-t1",

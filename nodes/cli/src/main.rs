@@ -4,9 +4,11 @@
 mod bag;
 mod bench;
 mod benchbridge;
+mod benchlatency;
 mod benchloop;
 mod commands;
 mod nodes;
+mod plot;
 mod run;
 mod stats;
 mod tissue;
@@ -92,6 +94,12 @@ enum BenchCommand {
     Loop(benchloop::BenchLoopArgs),
     /// The ROS 2 bridge's added latency against a raw RustDDS round trip in the same run.
     Bridge(benchbridge::BenchBridgeArgs),
+    /// End-to-end pose → force latency and loop jitter under load, over shared memory and
+    /// ROS 2, beside cyclictest, a raw iceoryx2 ping-pong and a raw RustDDS round trip.
+    Latency(benchlatency::BenchLatencyArgs),
+    /// The raw iceoryx2 echo of `bench latency` (started by it).
+    #[command(hide = true)]
+    Pong(benchlatency::PongArgs),
 }
 
 fn main() -> ExitCode {
@@ -125,6 +133,12 @@ fn main() -> ExitCode {
         Command::Bench {
             command: BenchCommand::Bridge(a),
         } => benchbridge::run(a),
+        Command::Bench {
+            command: BenchCommand::Latency(a),
+        } => benchlatency::run(a),
+        Command::Bench {
+            command: BenchCommand::Pong(a),
+        } => benchlatency::pong(a),
         Command::Run(a) => run::run(a),
         Command::Record(a) => bag::record(a),
         Command::Bag { command } => bag::bag(command),

@@ -108,7 +108,7 @@ pub struct DevsimArgs {
 
 /// Where the device is at time t: the tool path, or the default press — down over the body's
 /// centre from `margin` above its top at `speed`, then hold `depth` below the top.
-struct Script {
+pub struct Script {
     path: Option<incise_fem::toolpath::ToolPath>,
     /// The scripted cut through the body's box (lo, hi).
     cut: Option<(Vector3<f64>, Vector3<f64>)>,
@@ -120,7 +120,21 @@ struct Script {
 }
 
 impl Script {
-    fn at(&self, t: f64) -> incise_fem::tool::Pose {
+    /// The default press (`cut` false) or the scripted cut over a scene's body.
+    pub fn for_scene(scene: &str, cut: bool, speed: f64, depth: f64) -> Result<Self> {
+        let (lo, hi, margin) = scene_bounds(scene)?;
+        Ok(Script {
+            path: None,
+            cut: cut.then_some((lo, hi)),
+            centre: (lo + hi) * 0.5,
+            top: hi.z,
+            margin,
+            speed,
+            depth,
+        })
+    }
+
+    pub fn at(&self, t: f64) -> incise_fem::tool::Pose {
         if let Some((lo, hi)) = self.cut {
             return crate::tissue::scripted_cut(lo, hi, self.margin, t);
         }
@@ -136,43 +150,36 @@ impl Script {
 }
 
 /// `incise devsim`: a virtual device publishing scripted poses on `incise/tool/pose`.
+/// The scene's body (the world box of its labelled voxels) and its tool's repulsion margin (m):
+/// where a scripted device path goes.
+pub fn scene_bounds(scene: &str) -> Result<(Vector3<f64>, Vector3<f64>, f64)> {
+    let scene = crate::commands::load_scene(scene, None)?;
+    let v = &scene.volume;
+    let (mut lo, mut hi) = (
+        Vector3::repeat(f64::INFINITY),
+        Vector3::repeat(f64::NEG_INFINITY),
+    );
+    for (i, &l) in v.labels.iter().enumerate() {
+        if l != 0 {
+            let w = v.frame.to_world(&v.voxel_centre(v.coords(i)));
+            lo = lo.inf(&w);
+            hi = hi.sup(&w);
+        }
+    }
+    let margin = scene
+        .tool
+        .as_ref()
+        .map(|t| t.repulsion.bound())
+        .unwrap_or(0.01);
+    Ok((lo, hi, margin))
+}
+
 pub fn devsim(a: DevsimArgs) -> Result<()> {
     install_stop_handler();
-    let path = match &a.tool_path {
-        Some(p) => Some(incise_fem::toolpath::ToolPath::read(p)?),
-        None => None,
-    };
-    let (lo, hi, margin) = {
-        let scene = crate::commands::load_scene(&a.scene, None)?;
-        let v = &scene.volume;
-        let (mut lo, mut hi) = (
-            Vector3::repeat(f64::INFINITY),
-            Vector3::repeat(f64::NEG_INFINITY),
-        );
-        for (i, &l) in v.labels.iter().enumerate() {
-            if l != 0 {
-                let w = v.frame.to_world(&v.voxel_centre(v.coords(i)));
-                lo = lo.inf(&w);
-                hi = hi.sup(&w);
-            }
-        }
-        let margin = scene
-            .tool
-            .as_ref()
-            .map(|t| t.repulsion.bound())
-            .unwrap_or(0.01);
-        (lo, hi, margin)
-    };
-    let (centre, top) = ((lo + hi) * 0.5, hi.z);
-    let script = Script {
-        path,
-        cut: a.cut.then_some((lo, hi)),
-        centre,
-        top,
-        margin,
-        speed: a.speed,
-        depth: a.depth,
-    };
+    let mut script = Script::for_scene(&a.scene, a.cut, a.speed, a.depth)?;
+    if let Some(p) = &a.tool_path {
+        script.path = Some(incise_fem::toolpath::ToolPath::read(p)?);
+    }
     if let Some(dev) = a.ros.open()? {
         return devsim_ros(&a, dev, &script);
     }
@@ -345,6 +352,8 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         "sleep_wakeup_us": crate::stats::percentiles(&lp.timer_wakeup, 1e-3),
         "sleep_wakeup_ns_histogram": crate::stats::histogram_to_json(&lp.timer_wakeup),
         "spin_gap_ns_histogram": crate::stats::histogram_to_json(&lp.spin_gap),
+        "wakeup_window_ms": lp.wakeup_windows.window_ns as f64 * 1e-6,
+        "wakeup_max_us_per_window": lp.wakeup_windows.all().map(|v| v as f64 * 1e-3).collect::<Vec<_>>(),
     });
     if let Some(p) = &a.summary {
         std::fs::write(p, serde_json::to_string_pretty(&summary)?)

@@ -106,10 +106,10 @@ impl StepSeries {
     }
 }
 
-/// p50 / p99 / p99.9 / max (and the sample count) of a histogram, values × `scale`, as JSON.
+/// p50 / p90 / p99 / p99.9 / max (and the sample count) of a histogram, values × `scale`, as JSON.
 pub fn percentiles(h: &Histogram<u64>, scale: f64) -> serde_json::Value {
     serde_json::json!({
-        "p50": h.value_at_quantile(0.5) as f64 * scale, "p99": h.value_at_quantile(0.99) as f64 * scale,
+        "p50": h.value_at_quantile(0.5) as f64 * scale, "p90": h.value_at_quantile(0.9) as f64 * scale, "p99": h.value_at_quantile(0.99) as f64 * scale,
         "p999": h.value_at_quantile(0.999) as f64 * scale, "max": h.max() as f64 * scale, "samples": h.len(),
     })
 }

@@ -507,3 +507,146 @@ fn bench_loop_reports_the_documented_keys() {
         assert!(v["ratio_to_cyclictest"]["p99"].as_f64().is_some());
     }
 }
+
+/// `incise bench latency` end to end (short, both transports, no load): the report's counts add
+/// up, its percentiles are ordered, shared memory lost nothing, every baseline is there, and the
+/// files of `--report` exist (JSON, Markdown, PNG, the run's MCAP).
+#[test]
+fn bench_latency_report_adds_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args([
+            "bench",
+            "latency",
+            "--duration",
+            "2",
+            "--rounds",
+            "1",
+            "--load",
+            "none",
+            "--transport",
+            "both",
+            "--json",
+            "--report",
+        ])
+        .arg(dir.path())
+        .env(
+            "ROS_DOMAIN_ID",
+            format!("{}", 100 + std::process::id() % 50),
+        )
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "bench latency failed: {stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let on_disk: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        on_disk["scenarios"], v["scenarios"],
+        "report.json = what was printed"
+    );
+    let scenarios = v["scenarios"].as_array().unwrap();
+    assert_eq!(scenarios.len(), 2, "shm and ros2 under no load: {v}");
+    let ordered = |h: &serde_json::Value, what: &str| {
+        let q = |k: &str| h[k].as_f64().unwrap_or_else(|| panic!("{what}.{k} in {h}"));
+        assert!(
+            0.0 < q("p50")
+                && q("p50") <= q("p90")
+                && q("p90") <= q("p99")
+                && q("p99") <= q("p999")
+                && q("p999") <= q("max"),
+            "{what}: percentiles ordered: {h}"
+        );
+    };
+    let cyclictest = std::process::Command::new("cyclictest")
+        .arg("--help")
+        .output()
+        .is_ok();
+    for s in scenarios {
+        let t = s["transport"].as_str().unwrap();
+        ordered(&s["pose_to_force_us"], &format!("{t} pose_to_force_us"));
+        ordered(&s["baseline_us"], &format!("{t} baseline_us"));
+        ordered(&s["loop"]["wakeup_us"], &format!("{t} loop.wakeup_us"));
+        let m = &s["messages"];
+        let n = |k: &str| m[k].as_u64().unwrap_or_else(|| panic!("messages.{k}: {m}"));
+        // every pose counted is answered or not; each answer is one latency sample
+        assert_eq!(n("answered") + n("unanswered"), n("poses"), "{t}: {m}");
+        assert_eq!(
+            s["pose_to_force_us"]["samples"].as_u64().unwrap(),
+            n("answered"),
+            "{t}: a sample per answered pose"
+        );
+        // a device at 1 kHz for ~2 s
+        assert!(n("poses") > 1000 && n("answered") > 500, "{t}: {m}");
+        // the ratio is of the same run's numbers
+        let ratio = s["ratio_to_baseline"]["p99"].as_f64().unwrap();
+        let expect = s["pose_to_force_us"]["p99"].as_f64().unwrap()
+            / s["baseline_us"]["p99"].as_f64().unwrap();
+        assert!((ratio - expect).abs() < 1e-9 * expect, "{t}: {s}");
+        assert!(
+            s["baseline_us"]["samples"].as_u64().unwrap() > 500,
+            "{t}: baseline present"
+        );
+        if cyclictest && !s["cyclictest_us"].is_null() {
+            assert!(s["cyclictest_us"]["samples"].as_u64().unwrap() > 500, "{t}");
+        } else {
+            eprintln!(
+                "skipped the cyclictest baseline check: cyclictest missing or refused (needs Debian rt-tests and root): {}",
+                s["cyclictest_missing"]
+            );
+        }
+        for node in ["fem", "haptic"] {
+            let cpu = s["nodes"][node]["cpu_percent"].as_f64();
+            assert!(
+                cpu.is_some_and(|c| c > 0.0 && c < 210.0),
+                "{t}: {node} CPU measured: {}",
+                s["nodes"]
+            );
+            assert!(s["nodes"][node]["peak_rss_mib"].as_f64().unwrap() > 1.0);
+        }
+        match t {
+            "shm" => {
+                // no message lost on shared memory without load
+                assert_eq!(n("lost"), 0, "shm lost messages: {m}");
+                assert!(s["baseline"].as_str().unwrap().contains("iceoryx2"));
+                assert!(n("wrenches") >= n("answered"));
+            }
+            "ros2" => {
+                assert!(s["baseline"].as_str().unwrap().contains("RustDDS"));
+                assert!(s["bridge"]["poses_in"].as_u64().unwrap() > 0);
+            }
+            other => panic!("transport {other}"),
+        }
+    }
+    let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(
+        md.contains("| shm | none |") && md.contains("| ros2 | none |"),
+        "{md}"
+    );
+    for png in [
+        "latency-shm.png",
+        "latency-ros2.png",
+        "wakeup.png",
+        "jitter.png",
+    ] {
+        let bytes = std::fs::read(dir.path().join(png)).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"), "{png} is a PNG");
+        assert!(md.contains(png), "report.md shows {png}");
+    }
+    // the run itself was recorded, and the bag reads back
+    let bag = dir.path().join("run.mcap");
+    let info = incise(&["bag", "info", "--json", bag.to_str().unwrap()]);
+    assert!(
+        info.status.success(),
+        "{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
+    let info: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert_eq!(
+        info["messages"].as_u64(),
+        v["recording"]["messages"].as_u64(),
+        "{info}"
+    );
+    assert!(v["recording"]["messages"].as_u64().unwrap() > 2000);
+}

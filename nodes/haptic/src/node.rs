@@ -3,7 +3,7 @@
 //! and reports; [`HapticLoop::tick`] is the whole time-critical period, and allocates nothing
 //! (tests/node.rs proves it with a counting allocator).
 
-use crate::rt::Ticker;
+use crate::rt::{Ticker, WindowMax};
 use crate::HapticCore;
 use hdrhistogram::Histogram;
 use incise_msgs::bus::{drain, publish, warm_publisher, warm_subscriber, Bus, BusError, Pub, Sub};
@@ -35,6 +35,8 @@ pub struct HapticLoop {
     pub pose_to_force: Histogram<u64>,
     /// The longest stall of the running thread in each final spin (see `Ticker`).
     pub spin_gap: Histogram<u64>,
+    /// The worst wake-up lateness in each 100 ms (jitter over time; the first hour is kept).
+    pub wakeup_windows: WindowMax,
     poses: Sub<ToolPose>,
     models: Sub<ContactModel>,
     wrench: Pub<ToolWrench>,
@@ -49,8 +51,12 @@ pub struct HapticLoop {
 
 /// Where the phase lock puts the device's pose arrivals: this long after our deadline.
 pub const PHASE_TARGET_NS: i64 = 20_000;
-/// Spin this long after the deadline for the pose, then yield between looks.
+/// Spin this long after the deadline for the pose, then sleep [`LOOK_EVERY_NS`] between looks.
 pub const YIELD_AFTER_NS: u64 = 150_000;
+/// How often a delayed pose is looked for. A sleep, not `sched_yield`: under SCHED_FIFO a yield
+/// gives the CPU to no lower-priority thread, so a loop waiting for a late ROS 2 pose held its
+/// core (~90 %) and the bridge and DDS threads that carry the pose queued on the other one.
+pub const LOOK_EVERY_NS: u64 = 20_000;
 /// A pose that arrived up to this long before the deadline is this period's (early by jitter).
 pub const FRESH_GUARD_NS: u64 = 50_000;
 
@@ -67,6 +73,7 @@ impl HapticLoop {
             timer_wakeup: histogram(),
             pose_to_force: histogram(),
             spin_gap: histogram(),
+            wakeup_windows: WindowMax::new(100_000_000, 36_000),
             poses: bus.subscriber(service::TOOL_POSE)?,
             models: bus.subscriber(service::SIM_CONTACT)?,
             wrench: bus.publisher(service::TOOL_WRENCH)?,
@@ -142,10 +149,10 @@ impl HapticLoop {
                 break;
             }
             // with the phase locked the pose comes within tens of µs; one that is later than
-            // that has been delayed, and the spin then yields to other threads on this CPU
-            // (the bridge, DDS) — which may be what it is waiting for
+            // that has been delayed, and the loop then lets other threads have this CPU (the
+            // bridge, DDS) — which may be what it is waiting for
             if now > deadline + YIELD_AFTER_NS {
-                std::thread::yield_now();
+                std::thread::sleep(std::time::Duration::from_nanos(LOOK_EVERY_NS));
             } else {
                 std::hint::spin_loop();
             }
@@ -156,6 +163,7 @@ impl HapticLoop {
         };
         if monotonic_ns() >= self.record_after_ns {
             self.wakeup.saturating_record(late.max(1));
+            self.wakeup_windows.record(woke, late);
             if let Some(l) = self.ticker.last_sleep_late_ns {
                 self.timer_wakeup.saturating_record(l.max(1));
             }

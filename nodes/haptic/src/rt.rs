@@ -53,6 +53,47 @@ pub fn apply(setup: &RtSetup) -> Vec<String> {
     warnings
 }
 
+/// The largest value in each fixed window of time: the loop's jitter over time, for plots.
+/// Preallocated: recording never allocates; windows beyond the capacity are not kept.
+pub struct WindowMax {
+    pub window_ns: u64,
+    start_ns: u64,
+    current: u64,
+    /// One maximum per window, from the first recorded value on (windows with no value: 0).
+    pub values: Vec<u64>,
+}
+
+impl WindowMax {
+    pub fn new(window_ns: u64, capacity: usize) -> Self {
+        Self {
+            window_ns: window_ns.max(1),
+            start_ns: 0,
+            current: 0,
+            values: Vec::with_capacity(capacity),
+        }
+    }
+
+    pub fn record(&mut self, now_ns: u64, value: u64) {
+        if self.start_ns == 0 {
+            self.start_ns = now_ns;
+        }
+        while now_ns >= self.start_ns + self.window_ns {
+            if self.values.len() < self.values.capacity() {
+                self.values.push(self.current);
+            }
+            self.current = 0;
+            self.start_ns += self.window_ns;
+        }
+        self.current = self.current.max(value);
+    }
+
+    /// The closed windows and the one in progress.
+    pub fn all(&self) -> impl Iterator<Item = u64> + '_ {
+        let open = (self.start_ns != 0).then_some(self.current);
+        self.values.iter().copied().chain(open)
+    }
+}
+
 /// Periodic wake-ups at absolute deadlines: sleep until `spin` before the deadline, then spin.
 pub struct Ticker {
     pub period_ns: u64,
@@ -142,5 +183,25 @@ impl Ticker {
             self.missed += 1;
         }
         (now, now - deadline)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::WindowMax;
+
+    #[test]
+    fn window_max_keeps_each_windows_maximum_and_never_grows() {
+        let mut w = WindowMax::new(100, 3);
+        // window 1: 1000..1100, window 2 empty (a stall), window 3: 1200..1300, then 1300..
+        for (t, v) in [(1000, 5), (1050, 9), (1099, 2), (1250, 4), (1310, 7)] {
+            w.record(t, v);
+        }
+        assert_eq!(w.values, vec![9, 0, 4]);
+        assert_eq!(w.all().collect::<Vec<_>>(), vec![9, 0, 4, 7]);
+        // past the capacity nothing is pushed (the loop must not allocate)
+        w.record(5000, 1);
+        assert_eq!(w.values.len(), 3);
+        assert_eq!(w.values.capacity(), 3);
     }
 }

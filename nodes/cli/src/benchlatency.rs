@@ -1,0 +1,1220 @@
+//! `incise bench latency`: can this path be trusted with a device? A closed loop through the
+//! real nodes (fem on the breast scene, the haptic loop, the bridge) with a scripted device
+//! cutting the tissue, over shared memory (devsim) and over ROS 2 (this process as the device's
+//! driver), each under a load: none, CPU hogs, the fem cutting at full speed, a message flood on
+//! the bridge. Pose → force latency comes from the stamps inside the messages; beside it, in the
+//! same run and under the same load, its baselines: cyclictest at the loop's priority, a raw
+//! iceoryx2 ping-pong (shared memory), a raw RustDDS round trip (ROS 2). Every figure is reported
+//! with its baseline and the ratio to it; `--report DIR` writes JSON, a Markdown summary, PNG
+//! plots and an MCAP recording of the run.
+//!
+//! Per transport and load, `--rounds` times: the loop's turn (a fresh haptic process, its first
+//! 300 ms left out), then cyclictest's, then the transport baseline's — turns, so that the
+//! baselines and the loop meet the same load and the same drifts of a shared machine, and the
+//! busy-polling baselines do not steal the loop's CPU.
+
+use crate::benchbridge::RosRig;
+use crate::stats::percentiles;
+use anyhow::{anyhow, ensure, Context, Result};
+use clap::{Args, ValueEnum};
+use hdrhistogram::Histogram;
+use incise_haptic::rt::{self, RtSetup, Ticker};
+use incise_msgs::bus::{drain, publish, warm_publisher, warm_subscriber, Bus};
+use incise_msgs::shm::{monotonic_ns, service, SimStats, ToolPose, ToolWrench};
+use nalgebra::Vector3;
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+/// The scenes: the sphere pressed 6 mm deep (a light fem at 40 Hz: the loads are what is added
+/// to it), and for the cut load the breast scene cut by its scalpel at full speed.
+fn scene_of(load: Load) -> (&'static str, bool) {
+    match load {
+        Load::Cut => ("breast", true),
+        _ => ("sphere", false),
+    }
+}
+const PING: &str = "incise/bench/ping";
+const PONG: &str = "incise/bench/pong";
+const PERIOD_NS: u64 = 1_000_000;
+/// The raw ping-pong's bursts (see [`pong`]).
+const BURST_NS: u64 = 800_000_000;
+/// The loop's first moments after its process starts (ports, page faults) are start-up.
+const WARMUP_S: f64 = 0.3;
+/// Ratio targets (issue 06): shared memory p99 ≤ 50× raw iceoryx2, ROS 2 p99 ≤ 1.5× raw RustDDS.
+const TARGET_SHM: f64 = 50.0;
+const TARGET_ROS2: f64 = 1.5;
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Load {
+    None,
+    Cpu,
+    Cut,
+    Flood,
+    /// Each of the others in turn.
+    All,
+}
+
+impl Load {
+    fn name(self) -> &'static str {
+        match self {
+            Load::None => "none",
+            Load::Cpu => "cpu",
+            Load::Cut => "cut",
+            Load::Flood => "flood",
+            Load::All => "all",
+        }
+    }
+    fn description(self, flood_hz: f64) -> String {
+        match self {
+            Load::None => "the fem at its 40 Hz on the sphere scene, the device pressing 6 mm in".into(),
+            Load::Cpu => format!(
+                "as none, plus two CPU hogs ({})",
+                if have("stress-ng") {
+                    "stress-ng --cpu 2"
+                } else {
+                    "built in: two busy shells"
+                }
+            ),
+            Load::Cut => "the fem on the breast scene cutting at full speed (free-running, no 40 Hz pacing), the device's scalpel sweeping through it".into(),
+            Load::Flood => format!(
+                "as none, plus {flood_hz:.0} poses/s the bridge must reject, from another ROS 2 participant on its pose topic"
+            ),
+            Load::All => String::new(),
+        }
+    }
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Transport {
+    Shm,
+    Ros2,
+    Both,
+}
+
+impl Transport {
+    fn name(self) -> &'static str {
+        match self {
+            Transport::Shm => "shm",
+            Transport::Ros2 => "ros2",
+            Transport::Both => "both",
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct BenchLatencyArgs {
+    /// Seconds the loop is measured per transport and load (split over the rounds); the
+    /// baselines get half as long again each.
+    #[arg(long, default_value_t = 10.0)]
+    pub duration: f64,
+    #[arg(long, value_enum, default_value = "all")]
+    pub load: Load,
+    #[arg(long, value_enum, default_value = "both")]
+    pub transport: Transport,
+    /// SCHED_FIFO priority of the loop, cyclictest and the ping-pong echo; the devices and the
+    /// pinger one above (refused without privileges: the report says so).
+    #[arg(long, default_value_t = 80)]
+    pub priority: i32,
+    /// The loop's spin before each deadline, µs (`incise haptic --spin-us`).
+    #[arg(long, default_value_t = 400)]
+    pub spin_us: u64,
+    /// Turns of loop / cyclictest / baseline per transport and load.
+    #[arg(long, default_value_t = 2)]
+    pub rounds: u32,
+    /// Poses per second of the flood load.
+    #[arg(long, default_value_t = 5000.0)]
+    pub flood_hz: f64,
+    #[arg(long)]
+    pub json: bool,
+    /// Write report.json, report.md, PNG plots and run.mcap (the run recorded) here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+}
+
+fn have(program: &str) -> bool {
+    Command::new(program)
+        .arg("--version")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok()
+}
+
+fn histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("static histogram bounds")
+}
+
+/// The children of one run: the same bus domain and ROS domain, output silenced.
+struct Graph {
+    exe: PathBuf,
+    domain: String,
+    ros_domain: u16,
+    tmp: PathBuf,
+    /// The recorder's pid, while one records the run.
+    recorder: Option<u32>,
+}
+
+impl Graph {
+    fn spawn(&self, args: &[&str]) -> Result<Child> {
+        Command::new(&self.exe)
+            .args(args)
+            .env(incise_msgs::bus::DOMAIN_VAR, &self.domain)
+            .env("ROS_DOMAIN_ID", self.ros_domain.to_string())
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .spawn()
+            .with_context(|| format!("starting `incise {}`", args.join(" ")))
+    }
+}
+
+fn terminate(c: &mut Child) {
+    // SAFETY: SIGTERM to our own child; the nodes finish their summaries and exit
+    unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+    let _ = c.wait();
+}
+
+/// CPU seconds a process has used (user + system), from /proc.
+fn cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // the command may hold spaces and parentheses: fields start after the last ')'
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let (u, s) = (
+        f.get(11)?.parse::<f64>().ok()?,
+        f.get(12)?.parse::<f64>().ok()?,
+    );
+    // SAFETY: sysconf has no preconditions
+    let tck = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    Some((u + s) / tck)
+}
+
+/// Peak resident memory of a process, MiB (VmHWM).
+fn peak_rss_mib(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// CPU and memory of the named processes over the measured windows.
+#[derive(Default)]
+struct Usage {
+    cpu_s: BTreeMap<String, f64>,
+    peak_mib: BTreeMap<String, f64>,
+    window_s: f64,
+}
+
+impl Usage {
+    fn sample(pids: &[(String, u32)]) -> Vec<(String, u32, Option<f64>)> {
+        pids.iter()
+            .map(|(n, p)| (n.clone(), *p, cpu_seconds(*p)))
+            .collect()
+    }
+    fn add(&mut self, before: Vec<(String, u32, Option<f64>)>, window_s: f64) {
+        for (name, pid, c0) in before {
+            if let (Some(c0), Some(c1)) = (c0, cpu_seconds(pid)) {
+                *self.cpu_s.entry(name.clone()).or_default() += c1 - c0;
+            }
+            if let Some(m) = peak_rss_mib(pid) {
+                let e = self.peak_mib.entry(name).or_default();
+                *e = e.max(m);
+            }
+        }
+        self.window_s += window_s;
+    }
+    fn json(&self) -> Value {
+        let mut m = serde_json::Map::new();
+        for (name, cpu) in &self.cpu_s {
+            m.insert(
+                name.clone(),
+                json!({
+                    "cpu_percent": 100.0 * cpu / self.window_s.max(1e-9),
+                    "peak_rss_mib": self.peak_mib.get(name),
+                }),
+            );
+        }
+        Value::Object(m)
+    }
+}
+
+/// What one transport under one load measured.
+struct Scenario {
+    transport: Transport,
+    load: Load,
+    pose_to_force: Histogram<u64>,
+    baseline: Histogram<u64>,
+    cyclictest: Option<Histogram<u64>>,
+    wakeup: Histogram<u64>,
+    jitter: Vec<f64>,
+    report: Value,
+}
+
+pub fn run(a: BenchLatencyArgs) -> Result<()> {
+    crate::nodes::install_stop_handler();
+    ensure!(
+        a.duration.is_finite() && a.duration > 0.0,
+        "--duration: {} is not a positive number of seconds",
+        a.duration
+    );
+    ensure!(
+        (1..=99).contains(&a.priority),
+        "--priority: {} is not a SCHED_FIFO priority (1–99)",
+        a.priority
+    );
+    let tmp = std::env::temp_dir().join(format!("incise-bench-latency-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).with_context(|| format!("{}", tmp.display()))?;
+    let mut g = Graph {
+        exe: std::env::current_exe()?,
+        domain: format!("bench-latency-{}", std::process::id()),
+        ros_domain: crate::benchbridge::private_ros_domain()?,
+        tmp: tmp.clone(),
+        recorder: None,
+    };
+    if let Some(d) = &a.report {
+        std::fs::create_dir_all(d).with_context(|| format!("--report {}", d.display()))?;
+    }
+    let bus = Bus::in_domain("incise-bench-latency", &g.domain)?;
+    // the run recorded: every shared-memory service, all scenarios, one bag
+    let bag = a.report.as_ref().map(|d| d.join("run.mcap"));
+    let mut recorder = match &bag {
+        Some(b) => {
+            let _ = std::fs::remove_file(b);
+            let r = g.spawn(&["record", "-o", b.to_str().unwrap_or_default()])?;
+            let t0 = monotonic_ns();
+            while !b.exists() {
+                ensure!(
+                    monotonic_ns() - t0 < 10_000_000_000,
+                    "the recorder did not open {} within 10 s",
+                    b.display()
+                );
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            g.recorder = Some(r.id());
+            Some(r)
+        }
+        None => None,
+    };
+    let transports = match a.transport {
+        Transport::Both => vec![Transport::Shm, Transport::Ros2],
+        t => vec![t],
+    };
+    let loads = match a.load {
+        Load::All => vec![Load::None, Load::Cpu, Load::Cut, Load::Flood],
+        l => vec![l],
+    };
+    let mut scenarios = Vec::new();
+    let mut failure = None;
+    'all: for &t in &transports {
+        for &l in &loads {
+            if crate::nodes::stopped() {
+                break 'all;
+            }
+            eprintln!("bench latency: {} under load {} …", t.name(), l.name());
+            match scenario(&a, &g, &bus, t, l) {
+                Ok(s) => scenarios.push(s),
+                Err(e) => {
+                    failure = Some(e.context(format!("{} under load {}", t.name(), l.name())));
+                    break 'all;
+                }
+            }
+        }
+    }
+    let recording = match (recorder.as_mut(), &bag) {
+        (Some(r), Some(b)) => {
+            terminate(r);
+            let info = incise_recorder::read::info(b)?;
+            json!({ "path": b.file_name().and_then(|f| f.to_str()), "messages": info.messages })
+        }
+        _ => Value::Null,
+    };
+    let _ = std::fs::remove_dir_all(&tmp);
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let report = json!({
+        "machine": crate::stats::machine(),
+        "command": std::env::args().skip(1).collect::<Vec<_>>().join(" "),
+        "duration_s": a.duration,
+        "rounds": a.rounds.max(1),
+        "priority": a.priority,
+        "fifo": fifo_permitted(),
+        "targets": { "shm_p99_ratio_to_raw_iceoryx2": TARGET_SHM, "ros2_p99_ratio_to_raw_rustdds": TARGET_ROS2 },
+        "scenarios": scenarios.iter().map(|s| s.report.clone()).collect::<Vec<_>>(),
+        "recording": recording,
+    });
+    if let Some(d) = &a.report {
+        write_report(d, &report, &scenarios)?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", markdown_table(&report));
+        if let Some(d) = &a.report {
+            println!("report: {}", d.join("report.md").display());
+        }
+    }
+    Ok(())
+}
+
+/// Whether SCHED_FIFO is granted here (asked from a throwaway thread; the children ask the
+/// same and run at normal priority when refused).
+fn fifo_permitted() -> bool {
+    std::thread::spawn(|| {
+        rt::apply(&RtSetup {
+            fifo_priority: Some(1),
+            cpu: None,
+            lock_memory: false,
+        })
+        .is_empty()
+    })
+    .join()
+    .unwrap_or(false)
+}
+
+fn scenario(
+    a: &BenchLatencyArgs,
+    g: &Graph,
+    bus: &Bus,
+    t: Transport,
+    load: Load,
+) -> Result<Scenario> {
+    let (scene, cut) = scene_of(load);
+    let script = crate::nodes::Script::for_scene(scene, cut, 0.01, 0.006)?;
+    let rounds = a.rounds.max(1);
+    let turn = a.duration / rounds as f64;
+    // the children's own bound, should we die: they are stopped at the end
+    let total = format!("{}", 3.0 * a.duration + 120.0 * rounds as f64 + 120.0);
+    let prio = a.priority.to_string();
+    let dev_prio = (a.priority + 1).min(99).to_string();
+    let mut children: Vec<(String, Child)> = Vec::new();
+    let result = (|| -> Result<Scenario> {
+        let mut fem = vec!["fem", scene, "--surface-hz", "1", "--duration", &total];
+        if load == Load::Cut {
+            fem.push("--free-run");
+        }
+        let stats = bus.subscriber::<SimStats>(service::SIM_STATS)?;
+        children.push(("fem".into(), g.spawn(&fem)?));
+        let bridge_summary = g.tmp.join("bridge.json");
+        let _ = std::fs::remove_file(&bridge_summary);
+        let with_bridge = t == Transport::Ros2 || load == Load::Flood;
+        if with_bridge {
+            children.push((
+                "bridge".into(),
+                g.spawn(&[
+                    "bridge",
+                    "--duration",
+                    &total,
+                    "--summary",
+                    bridge_summary.to_str().unwrap_or_default(),
+                ])?,
+            ));
+        }
+        if t == Transport::Shm {
+            let mut dev = vec![
+                "devsim",
+                "--scene",
+                scene,
+                "--fifo",
+                &dev_prio,
+                "--cpu",
+                "0",
+                "--duration",
+                &total,
+            ];
+            if cut {
+                dev.push("--cut");
+            }
+            children.push(("devsim".into(), g.spawn(&dev)?));
+        }
+        let mut hogs = Vec::new();
+        if load == Load::Cpu {
+            if have("stress-ng") {
+                hogs.push(
+                    Command::new("stress-ng")
+                        .args(["--cpu", "2", "--timeout", &format!("{total}s"), "--quiet"])
+                        .stdout(Stdio::null())
+                        .spawn()?,
+                );
+            } else {
+                for _ in 0..2 {
+                    hogs.push(
+                        Command::new("sh")
+                            .args(["-c", "while :; do :; done"])
+                            .stdout(Stdio::null())
+                            .spawn()?,
+                    );
+                }
+            }
+        }
+        let flood = if load == Load::Flood {
+            let p = incise_bridge::Profile::load("generic")?;
+            Some(incise_bridge::bench::Flooder::start(
+                g.ros_domain,
+                None,
+                &p.pose_topic,
+                a.flood_hz,
+            )?)
+        } else {
+            None
+        };
+        // the fem builds its grid first (seconds); the load is on once it steps
+        let t0 = monotonic_ns();
+        loop {
+            let mut stepped = false;
+            drain(&stats, |_| stepped = true);
+            if stepped {
+                break;
+            }
+            for (name, c) in children.iter_mut() {
+                if let Some(st) = c.try_wait()? {
+                    return Err(anyhow!(
+                        "`incise {name}` exited ({st}) before the bench began"
+                    ));
+                }
+            }
+            ensure!(
+                monotonic_ns() - t0 < 120_000_000_000,
+                "the fem published no step within 120 s"
+            );
+            ensure!(!crate::nodes::stopped(), "stopped");
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        drop(stats);
+        let device_at = |t: f64| script.at(t).position;
+        let mut rig = if t == Transport::Ros2 {
+            Some(RosRig::new(g.ros_domain)?)
+        } else {
+            None
+        };
+        let mut m = Measured::default();
+        for _ in 0..rounds {
+            ensure!(!crate::nodes::stopped(), "stopped");
+            let pids: Vec<(String, u32)> = children
+                .iter()
+                .map(|(n, c)| (n.clone(), c.id()))
+                .chain(g.recorder.map(|pid| ("recorder".to_string(), pid)))
+                // this process: the ROS 2 device with the raw RustDDS pinger and echo, the flood
+                .chain(std::iter::once((
+                    "bench (device, baselines, flood)".to_string(),
+                    std::process::id(),
+                )))
+                .collect();
+            loop_turn(a, g, bus, t, rig.as_mut(), &device_at, turn, &pids, &mut m)?;
+            let bt = (turn / 2.0).max(1.0);
+            match crate::benchloop::cyclictest(&prio, bt) {
+                Ok(h) => {
+                    m.cyclictest
+                        .get_or_insert_with(|| {
+                            Histogram::new_with_bounds(1, 10_000_000, 3).expect("static bounds")
+                        })
+                        .add(&h)?;
+                }
+                Err(e) => m.cyclictest_missing = Some(format!("{e:#}")),
+            }
+            // ROS 2's baseline, the raw RustDDS round trip, ran interleaved with the loop's turn
+            // (a ping half a period after each pose); shared memory's busy-polls: a turn apart
+            if rig.is_none() {
+                let (h, sent, timeouts) = pingpong_turn(g, a.priority, bt)?;
+                m.baseline.add(&h)?;
+                m.baseline_sent += sent;
+                m.baseline_lost += timeouts;
+            }
+        }
+        let mut ros = Value::Null;
+        if let Some(r) = rig.take() {
+            // let the last poses land before the bridge counts them
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            let (dev, ping, echoed) = r.finish();
+            m.sent_total = dev.poses_sent;
+            ros = json!({ "poses_sent_total": dev.poses_sent, "pings_sent": ping.sent, "pings_echoed": echoed });
+        }
+        let flood_sent = flood.map(|f| f.finish());
+        for h in &mut hogs {
+            let _ = h.kill();
+            let _ = h.wait();
+        }
+        for (_, c) in children.iter_mut() {
+            terminate(c);
+        }
+        let bridge: Value = std::fs::read_to_string(&bridge_summary)
+            .ok()
+            .and_then(|s| serde_json::from_str(&s).ok())
+            .unwrap_or(Value::Null);
+        if with_bridge {
+            ensure!(
+                !bridge.is_null(),
+                "the bridge wrote no summary ({})",
+                bridge_summary.display()
+            );
+        }
+        Ok(m.into_scenario(a, t, load, bridge, ros, flood_sent))
+    })();
+    for (_, c) in children.iter_mut() {
+        if c.try_wait().ok().flatten().is_none() {
+            terminate(c);
+        }
+    }
+    result
+}
+
+struct Measured {
+    pose_to_force: Option<Histogram<u64>>,
+    baseline: Histogram<u64>,
+    baseline_sent: u64,
+    baseline_lost: u64,
+    cyclictest: Option<Histogram<u64>>,
+    cyclictest_missing: Option<String>,
+    wakeup: Option<Histogram<u64>>,
+    jitter: Vec<f64>,
+    ticks: u64,
+    missed: u64,
+    bad_poses: u64,
+    poses: u64,
+    answered: u64,
+    unanswered: u64,
+    wrenches: u64,
+    lost: u64,
+    sent_total: u64,
+    window_s: f64,
+    usage: Usage,
+}
+
+impl Default for Measured {
+    fn default() -> Self {
+        Self {
+            pose_to_force: None,
+            baseline: histogram(),
+            baseline_sent: 0,
+            baseline_lost: 0,
+            cyclictest: None,
+            cyclictest_missing: None,
+            wakeup: None,
+            jitter: Vec::new(),
+            ticks: 0,
+            missed: 0,
+            bad_poses: 0,
+            poses: 0,
+            answered: 0,
+            unanswered: 0,
+            wrenches: 0,
+            lost: 0,
+            sent_total: 0,
+            window_s: 0.0,
+            usage: Usage::default(),
+        }
+    }
+}
+
+impl Measured {
+    fn into_scenario(
+        self,
+        a: &BenchLatencyArgs,
+        t: Transport,
+        load: Load,
+        bridge: Value,
+        ros: Value,
+        flood_sent: Option<u64>,
+    ) -> Scenario {
+        let ours = self.pose_to_force.unwrap_or_else(histogram);
+        let wakeup = self.wakeup.unwrap_or_else(histogram);
+        let p = |h: &Histogram<u64>| percentiles(h, 1e-3);
+        let (o, b) = (p(&ours), p(&self.baseline));
+        let ratio = |k: &str| -> Option<f64> {
+            let (x, y) = (o[k].as_f64()?, b[k].as_f64()?);
+            (y > 0.0).then(|| x / y)
+        };
+        let target = match t {
+            Transport::Ros2 => TARGET_ROS2,
+            _ => TARGET_SHM,
+        };
+        let ct = self.cyclictest.as_ref().map(|h| percentiles(h, 1.0));
+        let w = p(&wakeup);
+        let ct_ratio = ct.as_ref().and_then(|c| {
+            let (x, y) = (w["p99"].as_f64()?, c["p99"].as_f64()?);
+            (y > 0.0).then(|| x / y)
+        });
+        let report = json!({
+            "transport": t.name(),
+            "load": load.name(),
+            "load_description": load.description(a.flood_hz),
+            "scene": scene_of(load).0,
+            "measured_s": self.window_s,
+            "pose_to_force_us": o,
+            "pose_to_force_ns_histogram": crate::stats::histogram_to_json(&ours),
+            "baseline": match t {
+                Transport::Ros2 => "raw RustDDS round trip (echo participant, same QoS and type)",
+                _ => "raw iceoryx2 ping-pong (busy-polling echo process, same payload sizes)",
+            },
+            "baseline_us": b,
+            "baseline_ns_histogram": crate::stats::histogram_to_json(&self.baseline),
+            "baseline_sent": self.baseline_sent,
+            "baseline_lost": self.baseline_lost,
+            "ratio_to_baseline": { "p50": ratio("p50"), "p90": ratio("p90"), "p99": ratio("p99"), "p999": ratio("p999") },
+            "target_p99_ratio": target,
+            "meets_target": ratio("p99").map(|r| r <= target),
+            "loop": {
+                "wakeup_us": w,
+                "ticks": self.ticks,
+                "missed_deadlines": self.missed,
+                "bad_poses": self.bad_poses,
+                "wakeup_max_us_per_100ms": self.jitter,
+            },
+            "cyclictest_us": ct,
+            "cyclictest_missing": self.cyclictest_missing,
+            "loop_wakeup_to_cyclictest_p99": ct_ratio,
+            "messages": {
+                "poses": self.poses,
+                "answered": self.answered,
+                "unanswered": self.unanswered,
+                "wrenches": self.wrenches,
+                "lost": self.lost,
+            },
+            "nodes": self.usage.json(),
+            "bridge": if bridge.is_null() { Value::Null } else { json!({
+                "poses_in": bridge["poses_in"], "bad_poses": bridge["bad_poses"], "forces_out": bridge["forces_out"],
+                "pose_in_to_force_out_us": bridge["pose_in_to_force_out_us"],
+            }) },
+            "ros": ros,
+            "flood_sent": flood_sent,
+        });
+        Scenario {
+            transport: t,
+            load,
+            pose_to_force: ours,
+            baseline: self.baseline,
+            cyclictest: self.cyclictest,
+            wakeup,
+            jitter: self.jitter,
+            report,
+        }
+    }
+}
+
+/// The loop's turn: a fresh haptic process; its first [`WARMUP_S`] left out, then `secs`
+/// measured from the stamps in the messages.
+#[allow(clippy::too_many_arguments)]
+fn loop_turn(
+    a: &BenchLatencyArgs,
+    g: &Graph,
+    bus: &Bus,
+    t: Transport,
+    rig: Option<&mut RosRig>,
+    device_at: &dyn Fn(f64) -> Vector3<f64>,
+    secs: f64,
+    pids: &[(String, u32)],
+    m: &mut Measured,
+) -> Result<()> {
+    let summary = g.tmp.join("haptic.json");
+    let _ = std::fs::remove_file(&summary);
+    // shared memory: the bench reads every pose and force beside the loop (large buffers)
+    let subs = match t {
+        Transport::Shm => Some((
+            bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?,
+            bus.recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)?,
+        )),
+        _ => None,
+    };
+    let mut haptic = g.spawn(&[
+        "haptic",
+        "--fifo",
+        &a.priority.to_string(),
+        "--cpu",
+        "1",
+        "--spin-us",
+        &a.spin_us.to_string(),
+        "--duration",
+        &format!("{}", secs + 60.0),
+        "--summary",
+        summary.to_str().unwrap_or_default(),
+    ])?;
+    let haptic_pid = haptic.id();
+    let mut pids = pids.to_vec();
+    pids.push(("haptic".into(), haptic_pid));
+    let result = (|| -> Result<()> {
+        let mut ours = histogram();
+        match (rig, &subs) {
+            (Some(rig), _) => {
+                // forces flowing from this loop (the first turn also waits for discovery)
+                let before = rig.dev.forces_received;
+                rig.until(30.0, |t, dev, _| {
+                    (device_at(t), dev.forces_received > before + 10)
+                })?;
+                rig.run(WARMUP_S, device_at);
+                // every pose the bridge accepts reaches shared memory: counted there, with a
+                // quiet 20 ms before and after so that none in flight crosses the window's edge
+                let arrivals = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                drain(&arrivals, |_| {});
+                let (sent0, pings0) = (rig.dev.poses_sent, rig.ping.sent);
+                rig.dev.round_trip.reset();
+                rig.ping.round_trip.reset();
+                let before = Usage::sample(&pids);
+                let w0 = monotonic_ns();
+                let mut arrived = 0u64;
+                rig.run_with(secs, device_at, || {
+                    drain(&arrivals, |_| arrived += 1);
+                });
+                let window = (monotonic_ns() - w0) as f64 * 1e-9;
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                drain(&arrivals, |_| arrived += 1);
+                m.usage.add(before, window);
+                m.window_s += window;
+                ours.add(&rig.dev.round_trip)?;
+                // the raw RustDDS round trip interleaved with the loop's turn
+                m.baseline.add(&rig.ping.round_trip)?;
+                m.baseline_sent += rig.ping.sent - pings0;
+                m.baseline_lost +=
+                    (rig.ping.sent - pings0).saturating_sub(rig.ping.round_trip.len());
+                let sent = rig.dev.poses_sent - sent0;
+                m.poses += sent;
+                m.answered += rig.dev.round_trip.len();
+                m.unanswered += sent.saturating_sub(rig.dev.round_trip.len());
+                m.lost += sent.saturating_sub(arrived);
+            }
+            (None, Some((poses, wrenches))) => {
+                let t0 = monotonic_ns();
+                let mut first = false;
+                while !first {
+                    drain(poses, |_| {});
+                    drain(wrenches, |_| first = true);
+                    ensure!(
+                        monotonic_ns() - t0 < 30_000_000_000,
+                        "no force on shared memory within 30 s of starting the haptic loop"
+                    );
+                    std::thread::sleep(std::time::Duration::from_millis(2));
+                }
+                let warm_end = monotonic_ns() + (WARMUP_S * 1e9) as u64;
+                while monotonic_ns() < warm_end {
+                    drain(poses, |_| {});
+                    drain(wrenches, |_| {});
+                    std::thread::sleep(std::time::Duration::from_millis(2));
+                }
+                let before = Usage::sample(&pids);
+                let w0 = monotonic_ns();
+                let end = w0 + (secs * 1e9) as u64;
+                let (mut last_pose, mut last_wrench, mut last_answer) = (0u64, 0u64, 0u64);
+                let (mut first_pose, mut answered, mut poses_in) = (0u64, 0u64, 0u64);
+                // the loop answers each pose with the first force that carries it; a pose it
+                // never answered was superseded (two in one period) or lost. The poses counted
+                // are those seen in the window; their answers are collected 20 ms past it.
+                let collect_end = end + 20_000_000;
+                loop {
+                    let now = monotonic_ns();
+                    if now >= collect_end || crate::nodes::stopped() {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(2));
+                    let in_window = now < end;
+                    drain(poses, |p| {
+                        if !in_window {
+                            return;
+                        }
+                        if last_pose != 0 && p.seq > last_pose + 1 {
+                            m.lost += p.seq - last_pose - 1;
+                        }
+                        if first_pose == 0 {
+                            first_pose = p.seq;
+                        }
+                        last_pose = p.seq;
+                        poses_in += 1;
+                    });
+                    drain(wrenches, |w| {
+                        if in_window {
+                            if last_wrench != 0 && w.seq > last_wrench + 1 {
+                                m.lost += w.seq - last_wrench - 1;
+                            }
+                            last_wrench = w.seq;
+                            m.wrenches += 1;
+                        }
+                        let counted =
+                            first_pose != 0 && (first_pose..=last_pose).contains(&w.pose_seq);
+                        if counted && w.pose_seq > last_answer && w.pose_stamp_ns > 0 {
+                            last_answer = w.pose_seq;
+                            answered += 1;
+                            ours.saturating_record(
+                                w.stamp_ns.saturating_sub(w.pose_stamp_ns).max(1),
+                            );
+                        }
+                    });
+                }
+                // CPU over the whole time sampled, latency over the window
+                m.usage.add(before, (monotonic_ns() - w0) as f64 * 1e-9);
+                m.window_s += (end.min(monotonic_ns()) - w0) as f64 * 1e-9;
+                m.poses += poses_in;
+                m.answered += answered;
+                m.unanswered += poses_in.saturating_sub(answered);
+            }
+            _ => unreachable!("a rig for ROS 2, subscribers for shared memory"),
+        }
+        m.pose_to_force.get_or_insert_with(histogram).add(&ours)?;
+        Ok(())
+    })();
+    terminate(&mut haptic);
+    result?;
+    let hs: Value = serde_json::from_str(
+        &std::fs::read_to_string(&summary)
+            .with_context(|| format!("the haptic loop's summary {}", summary.display()))?,
+    )
+    .with_context(|| format!("{}", summary.display()))?;
+    let wake = m.wakeup.get_or_insert_with(histogram);
+    ensure!(
+        crate::stats::histogram_add_json(wake, &hs["wakeup_ns_histogram"]),
+        "haptic summary {}: no wakeup_ns_histogram",
+        summary.display()
+    );
+    m.ticks += hs["ticks"].as_u64().unwrap_or(0);
+    m.missed += hs["missed"].as_u64().unwrap_or(0);
+    m.bad_poses += hs["bad_poses"].as_u64().unwrap_or(0);
+    if let Some(v) = hs["wakeup_max_us_per_window"].as_array() {
+        m.jitter.extend(v.iter().filter_map(|x| x.as_f64()));
+    }
+    Ok(())
+}
+
+/// The raw iceoryx2 baseline's turn: an echo process (`incise bench pong`, the loop's priority
+/// and CPU) and a pinger thread here (the devices' priority, CPU 0), a ping each millisecond
+/// half a period off the devices' ticks, each waited for by busy polling; in bursts (see
+/// [`pong`]).
+fn pingpong_turn(g: &Graph, priority: i32, secs: f64) -> Result<(Histogram<u64>, u64, u64)> {
+    let mut pong = g.spawn(&[
+        "bench",
+        "pong",
+        "--duration",
+        &format!("{}", secs + 30.0),
+        "--fifo",
+        &priority.to_string(),
+        "--cpu",
+        "1",
+    ])?;
+    let domain = g.domain.clone();
+    let dev_prio = (priority + 1).min(99);
+    let r = std::thread::spawn(move || -> Result<(Histogram<u64>, u64, u64)> {
+        for w in rt::apply(&RtSetup {
+            fifo_priority: Some(dev_prio),
+            cpu: Some(0),
+            lock_memory: false,
+        }) {
+            tracing::debug!("pinger: {w}");
+        }
+        let bus = Bus::in_domain("incise-bench-ping", &domain)?;
+        let ping = bus.publisher::<ToolPose>(PING)?;
+        let pongs = bus.subscriber::<ToolWrench>(PONG)?;
+        let send = |seq: u64| {
+            let stamp = monotonic_ns();
+            publish(
+                &ping,
+                ToolPose {
+                    seq,
+                    stamp_ns: stamp,
+                    ..Default::default()
+                },
+            );
+            stamp
+        };
+        // the echo is up once it answers
+        let t0 = monotonic_ns();
+        let mut seq = 0;
+        'up: loop {
+            seq += 1;
+            send(seq);
+            let until = monotonic_ns() + 10_000_000;
+            while monotonic_ns() < until {
+                let mut got = false;
+                drain(&pongs, |_| got = true);
+                if got {
+                    break 'up;
+                }
+                std::thread::sleep(std::time::Duration::from_micros(200));
+            }
+            ensure!(
+                monotonic_ns() - t0 < 15_000_000_000,
+                "the iceoryx2 echo (`incise bench pong`) did not answer within 15 s"
+            );
+        }
+        let mut h = histogram();
+        let (mut sent, mut lost) = (0, 0);
+        let mut ticker = Ticker::new(PERIOD_NS, 150_000);
+        ticker.shift((PERIOD_NS / 2) as i64);
+        let end = monotonic_ns() + (secs * 1e9) as u64;
+        let mut burst_end = monotonic_ns() + BURST_NS;
+        while monotonic_ns() < end && !crate::nodes::stopped() {
+            if monotonic_ns() > burst_end {
+                std::thread::sleep(std::time::Duration::from_millis(200));
+                burst_end = monotonic_ns() + BURST_NS;
+            }
+            ticker.wait_warm(|| {
+                warm_publisher(&ping);
+                warm_subscriber(&pongs);
+            });
+            seq += 1;
+            let stamp = send(seq);
+            sent += 1;
+            let give_up = stamp + 900_000;
+            let mut back = false;
+            while !back && monotonic_ns() < give_up {
+                drain(&pongs, |w| {
+                    if w.pose_seq == seq {
+                        h.saturating_record(monotonic_ns().saturating_sub(w.pose_stamp_ns).max(1));
+                        back = true;
+                    }
+                });
+                std::hint::spin_loop();
+            }
+            lost += (!back) as u64;
+        }
+        Ok((h, sent, lost))
+    })
+    .join()
+    .map_err(|_| anyhow!("the pinger thread panicked"));
+    terminate(&mut pong);
+    r?
+}
+
+#[derive(Args)]
+pub struct PongArgs {
+    #[arg(long, default_value_t = 30.0)]
+    pub duration: f64,
+    #[arg(long)]
+    pub fifo: Option<i32>,
+    #[arg(long)]
+    pub cpu: Option<usize>,
+}
+
+/// `incise bench pong`: the raw iceoryx2 echo of `bench latency`. Busy-polls for a ping and
+/// publishes it straight back. The pinger pings in bursts of 0.8 s with 0.2 s pauses, in which
+/// this sleeps: a SCHED_FIFO spin never runs into the kernel's real-time throttling (0.95 s of
+/// each second), which would stall it for 50 ms.
+pub fn pong(a: PongArgs) -> Result<()> {
+    crate::nodes::install_stop_handler();
+    for w in rt::apply(&RtSetup {
+        fifo_priority: a.fifo,
+        cpu: a.cpu,
+        lock_memory: a.fifo.is_some(),
+    }) {
+        tracing::warn!("{w}");
+    }
+    let bus = Bus::new("incise-bench-pong")?;
+    let pings = bus.subscriber::<ToolPose>(PING)?;
+    let pongs = bus.publisher::<ToolWrench>(PONG)?;
+    let done = crate::nodes::until(Some(a.duration));
+    let mut spin_since = monotonic_ns();
+    while !done() {
+        let mut got = None::<u64>;
+        drain(&pings, |p| {
+            publish(
+                &pongs,
+                ToolWrench {
+                    seq: p.seq,
+                    stamp_ns: monotonic_ns(),
+                    pose_seq: p.seq,
+                    pose_stamp_ns: p.stamp_ns,
+                    ..Default::default()
+                },
+            );
+            got = Some(monotonic_ns());
+        });
+        if got.is_some() {
+            spin_since = monotonic_ns();
+        } else if monotonic_ns() - spin_since > 3 * PERIOD_NS {
+            // no pinger (yet): don't hold the CPU
+            std::thread::sleep(std::time::Duration::from_micros(100));
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+    Ok(())
+}
+
+fn fmt(v: &Value) -> String {
+    match v.as_f64() {
+        Some(x) if x >= 100.0 => format!("{x:.0}"),
+        Some(x) => format!("{x:.1}"),
+        None => "—".into(),
+    }
+}
+
+/// The report's tables (Markdown, also what the command prints).
+fn markdown_table(r: &Value) -> String {
+    let mut s = String::new();
+    s.push_str("| transport | load | pose→force p50 | p90 | p99 | p99.9 | max | baseline p99 | p99 ratio | target | loop wake-up p99 | cyclictest p99 | missed | lost | unanswered |\n");
+    s.push_str("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    let none = Vec::new();
+    for sc in r["scenarios"].as_array().unwrap_or(&none) {
+        let o = &sc["pose_to_force_us"];
+        let ok = match sc["meets_target"].as_bool() {
+            Some(true) => "met",
+            Some(false) => "**missed**",
+            None => "—",
+        };
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | ≤ {} ({ok}) | {} | {} | {} | {} | {} |\n",
+            sc["transport"].as_str().unwrap_or("?"),
+            sc["load"].as_str().unwrap_or("?"),
+            fmt(&o["p50"]),
+            fmt(&o["p90"]),
+            fmt(&o["p99"]),
+            fmt(&o["p999"]),
+            fmt(&o["max"]),
+            fmt(&sc["baseline_us"]["p99"]),
+            sc["ratio_to_baseline"]["p99"]
+                .as_f64()
+                .map(|x| format!("{x:.2}"))
+                .unwrap_or("—".into()),
+            sc["target_p99_ratio"],
+            fmt(&sc["loop"]["wakeup_us"]["p99"]),
+            fmt(&sc["cyclictest_us"]["p99"]),
+            sc["loop"]["missed_deadlines"],
+            sc["messages"]["lost"],
+            sc["messages"]["unanswered"],
+        ));
+    }
+    s.push_str(
+        "\nµs. CPU (% of one core over the measured windows) and peak memory (MiB) per node:\n\n",
+    );
+    s.push_str("| transport | load | node | CPU % | peak RSS MiB |\n|---|---|---|---:|---:|\n");
+    for sc in r["scenarios"].as_array().unwrap_or(&none) {
+        if let Some(nodes) = sc["nodes"].as_object() {
+            for (name, v) in nodes {
+                s.push_str(&format!(
+                    "| {} | {} | {name} | {} | {} |\n",
+                    sc["transport"].as_str().unwrap_or("?"),
+                    sc["load"].as_str().unwrap_or("?"),
+                    fmt(&v["cpu_percent"]),
+                    fmt(&v["peak_rss_mib"]),
+                ));
+            }
+        }
+    }
+    s
+}
+
+fn write_report(dir: &Path, report: &Value, scenarios: &[Scenario]) -> Result<()> {
+    let w = |name: &str, text: &str| -> Result<()> {
+        std::fs::write(dir.join(name), text)
+            .with_context(|| format!("{}", dir.join(name).display()))
+    };
+    w("report.json", &serde_json::to_string_pretty(report)?)?;
+    let mut plots = Vec::new();
+    for t in [Transport::Shm, Transport::Ros2] {
+        let mine: Vec<&Scenario> = scenarios.iter().filter(|s| s.transport == t).collect();
+        if mine.is_empty() {
+            continue;
+        }
+        let mut series = Vec::new();
+        for (i, s) in mine.iter().enumerate() {
+            let colour = crate::plot::PALETTE[i % crate::plot::PALETTE.len()];
+            series.push(crate::plot::CdfSeries {
+                label: format!("pose→force, load {}", s.load.name()),
+                histogram: &s.pose_to_force,
+                colour,
+                dashed: false,
+            });
+            series.push(crate::plot::CdfSeries {
+                label: format!(
+                    "{}, load {}",
+                    match t {
+                        Transport::Ros2 => "raw RustDDS",
+                        _ => "raw iceoryx2",
+                    },
+                    s.load.name()
+                ),
+                histogram: &s.baseline,
+                colour,
+                dashed: true,
+            });
+        }
+        let name = format!("latency-{}.png", t.name());
+        crate::plot::latency_cdf(
+            &dir.join(&name),
+            &format!(
+                "pose → force over {} (solid) and its baseline (dashed)",
+                match t {
+                    Transport::Ros2 => "ROS 2",
+                    _ => "shared memory",
+                }
+            ),
+            &series,
+        )?;
+        plots.push(name);
+    }
+    // the loop's wake-up beside cyclictest's, every scenario
+    let mut series = Vec::new();
+    for (i, s) in scenarios.iter().enumerate() {
+        let colour = crate::plot::PALETTE[i % crate::plot::PALETTE.len()];
+        series.push(crate::plot::CdfSeries {
+            label: format!("loop, {} {}", s.transport.name(), s.load.name()),
+            histogram: &s.wakeup,
+            colour,
+            dashed: false,
+        });
+    }
+    let mut ct_scaled = Vec::new();
+    for s in scenarios {
+        // cyclictest reports µs: to ns like the others
+        if let Some(h) = &s.cyclictest {
+            let mut n = histogram();
+            for v in h.iter_recorded() {
+                n.saturating_record_n(v.value_iterated_to() * 1000, v.count_at_value());
+            }
+            ct_scaled.push((s, n));
+        }
+    }
+    for (i, (s, h)) in ct_scaled.iter().enumerate() {
+        series.push(crate::plot::CdfSeries {
+            label: format!("cyclictest, {} {}", s.transport.name(), s.load.name()),
+            histogram: h,
+            colour: crate::plot::PALETTE[i % crate::plot::PALETTE.len()],
+            dashed: true,
+        });
+    }
+    crate::plot::latency_cdf(
+        &dir.join("wakeup.png"),
+        "loop wake-up past its deadline (solid) and cyclictest's (dashed)",
+        &series,
+    )?;
+    plots.push("wakeup.png".into());
+    let jitter: Vec<(String, Vec<f64>)> = scenarios
+        .iter()
+        .map(|s| {
+            (
+                format!("{} {}", s.transport.name(), s.load.name()),
+                s.jitter.clone(),
+            )
+        })
+        .collect();
+    crate::plot::over_time(
+        &dir.join("jitter.png"),
+        "loop jitter over time: worst wake-up lateness per 100 ms",
+        "µs past the deadline",
+        0.1,
+        &jitter,
+    )?;
+    plots.push("jitter.png".into());
+    let mut md = format!(
+        "# incise bench latency\n\n- machine: {}\n- command: `incise {}`\n- {} s measured per transport and load in {} rounds; SCHED_FIFO {} ({})\n- run recorded: {}\n\n",
+        report["machine"].as_str().unwrap_or("?"),
+        report["command"].as_str().unwrap_or(""),
+        report["duration_s"],
+        report["rounds"],
+        report["priority"],
+        if report["fifo"].as_bool() == Some(true) { "granted" } else { "not permitted: normal priority" },
+        report["recording"]["path"].as_str().map(|p| format!("`{p}` ({} messages)", report["recording"]["messages"])).unwrap_or("no".into()),
+    );
+    md.push_str(&markdown_table(report));
+    md.push_str("\nLoads:\n\n");
+    for sc in report["scenarios"].as_array().into_iter().flatten() {
+        md.push_str(&format!(
+            "- {} / {}: {}\n",
+            sc["transport"].as_str().unwrap_or("?"),
+            sc["load"].as_str().unwrap_or("?"),
+            sc["load_description"].as_str().unwrap_or("")
+        ));
+    }
+    md.push('\n');
+    for p in plots {
+        md.push_str(&format!("![{p}]({p})\n\n"));
+    }
+    w("report.md", &md)
+}
