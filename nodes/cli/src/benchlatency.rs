@@ -158,8 +158,13 @@ struct Graph {
 
 impl Graph {
     fn spawn(&self, args: &[&str]) -> Result<Child> {
-        Command::new(&self.exe)
-            .args(args)
+        let mut c = Command::new(&self.exe);
+        // the loads make the nodes warn as they should (a flood of bad poses, a device that
+        // pauses between turns): errors only, unless asked
+        if std::env::var_os("RUST_LOG").is_none() {
+            c.env("RUST_LOG", "error");
+        }
+        c.args(args)
             .env(incise_msgs::bus::DOMAIN_VAR, &self.domain)
             .env("ROS_DOMAIN_ID", self.ros_domain.to_string())
             .stdin(Stdio::null())
