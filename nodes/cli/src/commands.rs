@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// The scene a bare `incise sim` runs.
-pub const DEFAULT_SCENE: &str = "liver";
+pub const DEFAULT_SCENE: &str = "brain";
 
 #[derive(Args)]
 pub struct InfoArgs {

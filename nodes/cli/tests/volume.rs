@@ -142,3 +142,55 @@ fn import_errors_name_what_is_wrong() {
         assert!(!e.contains("panicked"), "{e}");
     }
 }
+
+/// The committed MNI152 scene volume is what `config/brain/make.sh` makes from nilearn's maps
+/// today (needs pip to reach PyPI; skipped with the reason otherwise), and `scene info brain`
+/// reports the counts its scene file documents.
+#[test]
+fn the_brain_scene_is_rebuilt_from_nilearn_and_matches() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let committed = root.join("config/brain/mni152-gm-wm-3mm.nii.gz");
+    let info = incise(&["scene", "info", "brain", "--json"]);
+    assert!(
+        info.status.success(),
+        "{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
+    let info: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert_eq!(info["fine_voxels"], 64045, "{info}");
+    let text = std::fs::read_to_string(root.join("config/brain.toml")).unwrap();
+    assert!(text.contains("64,045 voxels (grey 40,770, white 23,275)"));
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("brain.nii.gz");
+    let made = Command::new("bash")
+        .arg(root.join("config/brain/make.sh"))
+        .arg(&out)
+        .env("INCISE", env!("CARGO_BIN_EXE_incise"))
+        .output()
+        .unwrap();
+    if !made.status.success() {
+        let err = String::from_utf8_lossy(&made.stderr);
+        if err.contains("pip") || err.contains("Could not") || err.contains("No matching") {
+            eprintln!("skipped the rebuild: pip could not fetch nilearn: {err}");
+            return;
+        }
+        panic!("make.sh failed: {err}");
+    }
+    let report: serde_json::Value = serde_json::from_slice(&made.stdout).unwrap();
+    assert_eq!(report["label_counts"]["1"], 40770, "{report}");
+    assert_eq!(report["label_counts"]["2"], 23275, "{report}");
+    let (a, b) = (
+        incise_fem::nifti::read(&committed).unwrap(),
+        incise_fem::nifti::read(&out).unwrap(),
+    );
+    assert_eq!(a.dims, b.dims);
+    assert_eq!(a.spacing, b.spacing);
+    assert!(
+        a.labels == b.labels,
+        "labels differ from the committed file"
+    );
+    assert_eq!(
+        a.spacing, [0.003; 3],
+        "3 mm (the maps' unknown units read as mm)"
+    );
+}

@@ -1,6 +1,6 @@
 //! Scene files (TOML, documented key by key in `config/README.md`): the volume, the grid levels,
 //! materials per label, fixed regions and the solver. Every error names the file, the line and the
-//! key. Built-in scenes (`liver`, `breast`, `cantilever`, `sphere`, `u-tube`) are the files in
+//! key. Built-in scenes (`liver`, `breast`, `cantilever`, `sphere`, `u-tube`, `brain`) are the files in
 //! `config/`, compiled in, so a name works wherever a path does.
 
 use crate::error::{SceneError, VolumeError};
@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use toml::Spanned;
 
 /// The scenes compiled into the binary.
-pub const BUILTIN: [(&str, &str); 5] = [
+pub const BUILTIN: [(&str, &str); 6] = [
     ("liver", include_str!("../../../config/liver.toml")),
     ("breast", include_str!("../../../config/breast.toml")),
     (
@@ -26,6 +26,7 @@ pub const BUILTIN: [(&str, &str); 5] = [
     ),
     ("sphere", include_str!("../../../config/sphere.toml")),
     ("u-tube", include_str!("../../../config/u-tube.toml")),
+    ("brain", include_str!("../../../config/brain.toml")),
 ];
 
 pub fn builtin(name: &str) -> Option<&'static str> {

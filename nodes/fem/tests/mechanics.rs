@@ -271,3 +271,79 @@ fn anisotropic_voxels_make_box_elements() {
     assert_eq!(grid.cell_size, [0.0015 * 8.0, 0.0015 * 8.0, 0.004 * 8.0]);
     assert_eq!(grid.voxel, [0.0015, 0.0015, 0.004]);
 }
+
+/// Two pillars side by side in one volume, label 1 and label 2, the same shape, fixed at their
+/// base, under the same gravity: with the paper's per-voxel materials condensed into the coarse
+/// elements (§2.2), each sags by ρ g / E of its own tissue — the ratio of the sags is the ratio
+/// of the Young's moduli (linear elasticity: the same geometry, ν and load), here the brain
+/// scene's grey (1.389 kPa) and white matter (1.895 kPa). With equal moduli they sag alike, so
+/// the difference is the tissue's, not the pillars' place in the grid.
+#[test]
+fn tissue_matters_two_labels_with_different_moduli_sag_in_their_ratio() {
+    let sag = |e1: f64, e2: f64| -> (f64, f64) {
+        let h = 0.003;
+        let mut vol = incise_fem::LabelVolume::new([12, 4, 16], [h; 3], Frame::identity()).unwrap();
+        for z in 0..16 {
+            for y in 0..4 {
+                for x in 0..12 {
+                    // pillars x 0..4 (label 1) and x 8..12 (label 2); a 4-voxel gap between
+                    let l = match x {
+                        0..=3 => 1,
+                        8..=11 => 2,
+                        _ => 0,
+                    };
+                    vol.labels[x + 12 * (y + 4 * z)] = l;
+                }
+            }
+        }
+        let m = |name: &str, e: f64| Material {
+            name: name.into(),
+            young_modulus: e,
+            poisson_ratio: 0.45,
+            density: 1040.0,
+        };
+        let mats = Materials {
+            list: vec![m("grey", e1), m("white", e2)],
+            by_label: [(1, 0), (2, 1)].into_iter().collect(),
+            default: 0,
+        };
+        let grid = BranchedGrid::build(&vol, 1, &mats, &mut |_, _| {});
+        assert_eq!(grid.components(), 2, "two separate pillars");
+        let fixed: Vec<bool> = (0..grid.nodes())
+            .map(|i| grid.node_rest(i).z < 1e-12)
+            .collect();
+        let params = SolverParams {
+            // the brain's weight in CSF (config/brain.toml): small, so linear
+            gravity: Vector3::new(0.0, 0.0, -0.31),
+            ..Default::default()
+        };
+        let mut sim = Simulation::new(grid, Frame::identity(), params, fixed);
+        sim.solve_static(30).unwrap();
+        let top = |left: bool| {
+            (0..sim.grid.nodes())
+                .filter(|&n| {
+                    let r = sim.grid.node_rest(n);
+                    (r.x < 0.018) == left && r.z > 0.048 - 1e-9
+                })
+                .map(|n| -sim.displacement(n).z)
+                .fold(0.0, f64::max)
+        };
+        (top(true), top(false))
+    };
+    let (grey, white) = sag(1389.0, 1895.0);
+    assert!(
+        grey > 1e-6 && white > 1e-6,
+        "both sag: {grey:e}, {white:e} m"
+    );
+    let ratio = grey / white;
+    assert!(
+        (ratio - 1895.0 / 1389.0).abs() < 0.01 * 1895.0 / 1389.0,
+        "sag ratio {ratio} vs E ratio {}",
+        1895.0 / 1389.0
+    );
+    let (a, b) = sag(1389.0, 1389.0);
+    assert!(
+        (a - b).abs() < 1e-9 * a,
+        "equal tissue sags alike: {a:e} vs {b:e}"
+    );
+}
