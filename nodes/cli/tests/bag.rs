@@ -55,9 +55,13 @@ fn assert_all_from_one(name: &str, s: &[u64]) {
 fn a_60_s_session_records_every_published_message() {
     let dir = tempfile::tempdir().unwrap();
     let bag = dir.path().join("session.mcap");
+    // the liver press graph (bags/press.toml): the lighter fem, as this test shares 2 cores with
+    // the lockstep re-simulations of every bag in this binary; the recorder's buffers hold 1 s
+    let graph = repo("bags/press.toml");
     let out = incise(
         &[
             "run",
+            graph.to_str().unwrap(),
             "--duration",
             "60",
             "--record",
