@@ -47,11 +47,47 @@ fn pub_sub(
     ))
 }
 
-/// The echo: its own participant and thread; stops when dropped.
-pub struct RawEcho {
+/// A named thread that runs `body(stop)` until `stop` is set; it returns a count. Stopped and
+/// joined by `finish` or on drop.
+struct Worker {
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<u64>>,
 }
+
+impl Worker {
+    fn start(
+        name: &str,
+        body: impl FnOnce(&AtomicBool) -> u64 + Send + 'static,
+    ) -> Result<Self, BridgeError> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name(name.into())
+            .spawn(move || body(&s))
+            .map_err(|e| BridgeError::Dds(dds::DdsError::Dds(format!("{name} thread: {e}"))))?;
+        Ok(Self {
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    fn finish(mut self) -> u64 {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread.take().and_then(|t| t.join().ok()).unwrap_or(0)
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The echo: its own participant and thread; stops when dropped.
+pub struct RawEcho(Worker);
 
 impl RawEcho {
     pub fn start(domain_id: u16, interface: Option<IpAddr>) -> Result<Self, BridgeError> {
@@ -59,41 +95,22 @@ impl RawEcho {
         let (pong, mut pings) = pub_sub(&mut node, PONG, PING)?;
         let mut waiter = dds::Waiter::new()?;
         waiter.watch(&mut pings)?;
-        let stop = Arc::new(AtomicBool::new(false));
-        let s = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("bench-echo".into())
-            .spawn(move || {
-                let _node = node;
-                let mut echoed = 0;
-                while !s.load(Ordering::Relaxed) {
-                    while let Ok(Some((p, _))) = pings.take() {
-                        echoed += pong.publish(p).is_ok() as u64;
-                    }
-                    waiter.wait(std::time::Duration::from_millis(1));
+        Ok(Self(Worker::start("bench-echo", move |stop| {
+            let _node = node;
+            let mut echoed = 0;
+            while !stop.load(Ordering::Relaxed) {
+                while let Ok(Some((p, _))) = pings.take() {
+                    echoed += pong.publish(p).is_ok() as u64;
                 }
-                echoed
-            })
-            .map_err(|e| BridgeError::Dds(dds::DdsError::Dds(format!("echo thread: {e}"))))?;
-        Ok(Self {
-            stop,
-            thread: Some(thread),
-        })
+                waiter.wait(std::time::Duration::from_millis(1));
+            }
+            echoed
+        })?))
     }
 
     /// Stop; how many pings were echoed.
-    pub fn finish(mut self) -> u64 {
-        self.stop.store(true, Ordering::Relaxed);
-        self.thread.take().and_then(|t| t.join().ok()).unwrap_or(0)
-    }
-}
-
-impl Drop for RawEcho {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
+    pub fn finish(self) -> u64 {
+        self.0.finish()
     }
 }
 
@@ -160,10 +177,7 @@ impl RawPing {
 /// bridge must reject (a NaN position) on the bridge's pose topic, `rate_hz` of them, in bursts
 /// each millisecond. The bridge receives, decodes and counts every one (its `bad_poses`) beside
 /// the device's poses — on the same reader, so a flood can also crowd them out.
-pub struct Flooder {
-    stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<u64>>,
-}
+pub struct Flooder(Worker);
 
 impl Flooder {
     pub fn start(
@@ -185,62 +199,43 @@ impl Flooder {
                     topic: pose_topic.into(),
                     message: format!("{e:?}"),
                 })?;
-        let stop = Arc::new(AtomicBool::new(false));
-        let s = stop.clone();
         let per_ms = (rate_hz / 1000.0).max(0.0);
-        let thread = std::thread::Builder::new()
-            .name("bench-flood".into())
-            .spawn(move || {
-                let _node = node;
-                let (mut sent, mut owed) = (0u64, 0.0f64);
-                while !s.load(Ordering::Relaxed) {
-                    owed += per_ms;
-                    while owed >= 1.0 {
-                        owed -= 1.0;
-                        let m = PoseStamped {
-                            header: Header {
-                                stamp: Time::from_ns(ros_now_ns()),
-                                frame_id: "flood".into(),
+        Ok(Self(Worker::start("bench-flood", move |stop| {
+            let _node = node;
+            let (mut sent, mut owed) = (0u64, 0.0f64);
+            while !stop.load(Ordering::Relaxed) {
+                owed += per_ms;
+                while owed >= 1.0 {
+                    owed -= 1.0;
+                    let m = PoseStamped {
+                        header: Header {
+                            stamp: Time::from_ns(ros_now_ns()),
+                            frame_id: "flood".into(),
+                        },
+                        pose: Pose {
+                            position: Vector3 {
+                                x: f64::NAN,
+                                y: 0.0,
+                                z: 0.0,
                             },
-                            pose: Pose {
-                                position: Vector3 {
-                                    x: f64::NAN,
-                                    y: 0.0,
-                                    z: 0.0,
-                                },
-                                orientation: Quaternion {
-                                    x: 0.0,
-                                    y: 0.0,
-                                    z: 0.0,
-                                    w: 1.0,
-                                },
+                            orientation: Quaternion {
+                                x: 0.0,
+                                y: 0.0,
+                                z: 0.0,
+                                w: 1.0,
                             },
-                        };
-                        sent += publisher.publish(m).is_ok() as u64;
-                    }
-                    std::thread::sleep(std::time::Duration::from_millis(1));
+                        },
+                    };
+                    sent += publisher.publish(m).is_ok() as u64;
                 }
-                sent
-            })
-            .map_err(|e| BridgeError::Dds(dds::DdsError::Dds(format!("flood thread: {e}"))))?;
-        Ok(Self {
-            stop,
-            thread: Some(thread),
-        })
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            sent
+        })?))
     }
 
     /// Stop; how many poses were published.
-    pub fn finish(mut self) -> u64 {
-        self.stop.store(true, Ordering::Relaxed);
-        self.thread.take().and_then(|t| t.join().ok()).unwrap_or(0)
-    }
-}
-
-impl Drop for Flooder {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
+    pub fn finish(self) -> u64 {
+        self.0.finish()
     }
 }

@@ -1043,8 +1043,8 @@ fn fmt(v: &Value) -> String {
 /// The report's tables (Markdown, also what the command prints).
 fn markdown_table(r: &Value) -> String {
     let mut s = String::new();
-    s.push_str("| transport | load | pose→force p50 | p90 | p99 | p99.9 | max | baseline p99 | p99 ratio | target | loop wake-up p99 | cyclictest p99 | missed | lost | unanswered |\n");
-    s.push_str("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("| transport | load | pose→force p50 | p90 | p99 | p99.9 | max | baseline p99 | p99 ratio | target | loop wake-up p99 | cyclictest p99 | missed | lost | unanswered | baseline lost |\n");
+    s.push_str("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     let none = Vec::new();
     for sc in r["scenarios"].as_array().unwrap_or(&none) {
         let o = &sc["pose_to_force_us"];
@@ -1054,7 +1054,7 @@ fn markdown_table(r: &Value) -> String {
             None => "—",
         };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | ≤ {} ({ok}) | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | ≤ {} ({ok}) | {} | {} | {} | {} | {} | {} of {} |\n",
             sc["transport"].as_str().unwrap_or("?"),
             sc["load"].as_str().unwrap_or("?"),
             fmt(&o["p50"]),
@@ -1073,6 +1073,8 @@ fn markdown_table(r: &Value) -> String {
             sc["loop"]["missed_deadlines"],
             sc["messages"]["lost"],
             sc["messages"]["unanswered"],
+            sc["baseline_lost"],
+            sc["baseline_sent"],
         ));
     }
     s.push_str(
