@@ -667,6 +667,8 @@ impl Measured {
                 "wakeup_max_us_per_100ms": self.jitter,
             },
             "cyclictest_us": ct,
+            // wake-ups a whole period late or more: the deadlines cyclictest would have missed
+            "cyclictest_missed": self.cyclictest.as_ref().map(|h| h.count_between(1000, u64::MAX)),
             "cyclictest_missing": self.cyclictest_missing,
             "loop_wakeup_to_cyclictest_p99": ct_ratio,
             "messages": {
@@ -1043,7 +1045,7 @@ fn fmt(v: &Value) -> String {
 /// The report's tables (Markdown, also what the command prints).
 fn markdown_table(r: &Value) -> String {
     let mut s = String::new();
-    s.push_str("| transport | load | pose→force p50 | p90 | p99 | p99.9 | max | baseline p99 | p99 ratio | target | loop wake-up p99 | cyclictest p99 | missed | lost | unanswered | baseline lost |\n");
+    s.push_str("| transport | load | pose→force p50 | p90 | p99 | p99.9 | max | baseline p99 | p99 ratio | target | loop wake-up p99 | cyclictest p99 | missed ‰ (loop / cyclictest) | lost | unanswered | baseline lost |\n");
     s.push_str("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     let none = Vec::new();
     for sc in r["scenarios"].as_array().unwrap_or(&none) {
@@ -1070,7 +1072,18 @@ fn markdown_table(r: &Value) -> String {
             sc["target_p99_ratio"],
             fmt(&sc["loop"]["wakeup_us"]["p99"]),
             fmt(&sc["cyclictest_us"]["p99"]),
-            sc["loop"]["missed_deadlines"],
+            {
+                // per thousand periods: cyclictest runs half as long as the loop
+                let per_mille = |n: &Value, of: &Value| match (n.as_f64(), of.as_f64()) {
+                    (Some(n), Some(of)) if of > 0.0 => format!("{:.1}", 1000.0 * n / of),
+                    _ => "—".into(),
+                };
+                format!(
+                    "{} / {}",
+                    per_mille(&sc["loop"]["missed_deadlines"], &sc["loop"]["ticks"]),
+                    per_mille(&sc["cyclictest_missed"], &sc["cyclictest_us"]["samples"])
+                )
+            },
             sc["messages"]["lost"],
             sc["messages"]["unanswered"],
             sc["baseline_lost"],
