@@ -57,6 +57,9 @@ pub const YIELD_AFTER_NS: u64 = 150_000;
 /// gives the CPU to no lower-priority thread, so a loop waiting for a late ROS 2 pose held its
 /// core (~90 %) and the bridge and DDS threads that carry the pose queued on the other one.
 pub const LOOK_EVERY_NS: u64 = 20_000;
+/// How late a short sleep may wake (a VM's timer: p99 80–310 µs): within this of the next
+/// deadline the loop spins instead.
+pub const SLEEP_MARGIN_NS: u64 = 350_000;
 /// A pose that arrived up to this long before the deadline is this period's (early by jitter).
 pub const FRESH_GUARD_NS: u64 = 50_000;
 
@@ -150,8 +153,10 @@ impl HapticLoop {
             }
             // with the phase locked the pose comes within tens of µs; one that is later than
             // that has been delayed, and the loop then lets other threads have this CPU (the
-            // bridge, DDS) — which may be what it is waiting for
-            if now > deadline + YIELD_AFTER_NS {
+            // bridge, DDS) — which may be what it is waiting for. Not close to the next
+            // deadline: a sleep can wake that late, and the deadline would be missed
+            let next = deadline + self.ticker.period_ns;
+            if now > deadline + YIELD_AFTER_NS && now + SLEEP_MARGIN_NS < next {
                 std::thread::sleep(std::time::Duration::from_nanos(LOOK_EVERY_NS));
             } else {
                 std::hint::spin_loop();
