@@ -20,6 +20,26 @@ fn pose_type() -> MessageTypeName {
     MessageTypeName::new("geometry_msgs", "PoseStamped")
 }
 
+/// A pose at (x, 0, 0), unrotated, stamped now: the ping's payload (x 0) and the flood's (x NaN,
+/// which the bridge rejects).
+fn stamped_now(frame_id: &str, x: f64) -> PoseStamped {
+    PoseStamped {
+        header: Header {
+            stamp: Time::from_ns(ros_now_ns()),
+            frame_id: frame_id.into(),
+        },
+        pose: Pose {
+            position: Vector3 { x, y: 0.0, z: 0.0 },
+            orientation: Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            },
+        },
+    }
+}
+
 fn topic_err(topic: &'static str) -> impl Fn(ros2_client::CreateError) -> BridgeError {
     move |e| BridgeError::Topic {
         topic: topic.into(),
@@ -138,26 +158,7 @@ impl RawPing {
     }
 
     pub fn ping(&mut self) {
-        let m = PoseStamped {
-            header: Header {
-                stamp: Time::from_ns(ros_now_ns()),
-                frame_id: "bench".into(),
-            },
-            pose: Pose {
-                position: Vector3 {
-                    x: 0.0,
-                    y: 0.0,
-                    z: 0.0,
-                },
-                orientation: Quaternion {
-                    x: 0.0,
-                    y: 0.0,
-                    z: 0.0,
-                    w: 1.0,
-                },
-            },
-        };
-        self.sent += self.ping.publish(m).is_ok() as u64;
+        self.sent += self.ping.publish(stamped_now("bench", 0.0)).is_ok() as u64;
     }
 
     /// Take the pongs that have arrived; true if any did.
@@ -207,26 +208,7 @@ impl Flooder {
                 owed += per_ms;
                 while owed >= 1.0 {
                     owed -= 1.0;
-                    let m = PoseStamped {
-                        header: Header {
-                            stamp: Time::from_ns(ros_now_ns()),
-                            frame_id: "flood".into(),
-                        },
-                        pose: Pose {
-                            position: Vector3 {
-                                x: f64::NAN,
-                                y: 0.0,
-                                z: 0.0,
-                            },
-                            orientation: Quaternion {
-                                x: 0.0,
-                                y: 0.0,
-                                z: 0.0,
-                                w: 1.0,
-                            },
-                        },
-                    };
-                    sent += publisher.publish(m).is_ok() as u64;
+                    sent += publisher.publish(stamped_now("flood", f64::NAN)).is_ok() as u64;
                 }
                 std::thread::sleep(std::time::Duration::from_millis(1));
             }

@@ -22,6 +22,19 @@ fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow!("{e}")
 }
 
+/// A chart with the title on top and room for the axes' labels.
+fn builder<'a, 'b, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, plotters::coord::Shift>,
+    title: &'b str,
+) -> ChartBuilder<'a, 'b, DB> {
+    let mut b = ChartBuilder::on(root);
+    b.caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(64);
+    b
+}
+
 /// The series' labels in a box at the upper right.
 fn legend<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate>(
     chart: &mut ChartContext<'a, DB, CT>,
@@ -97,11 +110,7 @@ pub fn latency_cdf(path: &Path, title: &str, series: &[CdfSeries]) -> Result<()>
     let ymin = (ymin * 0.5).clamp(1e-7, 0.1);
     let root = BitMapBackend::new(path, (900, 560)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 20))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(64)
+    let mut chart = builder(&root, title)
         .build_cartesian_2d((xmin..xmax).log_scale(), (ymin..1.0f64).log_scale())
         .map_err(err)?;
     chart
@@ -161,11 +170,7 @@ pub fn over_time(
     let (ymin, ymax) = ((ymin * 0.8).max(0.01), (ymax * 1.25).max(ymin * 10.0));
     let root = BitMapBackend::new(path, (900, 480)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 20))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(64)
+    let mut chart = builder(&root, title)
         .build_cartesian_2d(0.0..len as f64 * step_s, (ymin..ymax).log_scale())
         .map_err(err)?;
     chart
