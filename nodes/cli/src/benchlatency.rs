@@ -532,7 +532,6 @@ fn scenario(
             // let the last poses land before the bridge counts them
             std::thread::sleep(std::time::Duration::from_millis(100));
             let (dev, ping, echoed) = r.finish();
-            m.sent_total = dev.poses_sent;
             ros = json!({ "poses_sent_total": dev.poses_sent, "pings_sent": ping.sent, "pings_echoed": echoed });
         }
         let flood_sent = flood.map(|f| f.finish());
@@ -565,13 +564,13 @@ fn scenario(
 }
 
 struct Measured {
-    pose_to_force: Option<Histogram<u64>>,
+    pose_to_force: Histogram<u64>,
     baseline: Histogram<u64>,
     baseline_sent: u64,
     baseline_lost: u64,
     cyclictest: Option<Histogram<u64>>,
     cyclictest_missing: Option<String>,
-    wakeup: Option<Histogram<u64>>,
+    wakeup: Histogram<u64>,
     jitter: Vec<f64>,
     ticks: u64,
     missed: u64,
@@ -581,7 +580,6 @@ struct Measured {
     unanswered: u64,
     wrenches: u64,
     lost: u64,
-    sent_total: u64,
     window_s: f64,
     usage: Usage,
 }
@@ -589,13 +587,13 @@ struct Measured {
 impl Default for Measured {
     fn default() -> Self {
         Self {
-            pose_to_force: None,
+            pose_to_force: histogram(),
             baseline: histogram(),
             baseline_sent: 0,
             baseline_lost: 0,
             cyclictest: None,
             cyclictest_missing: None,
-            wakeup: None,
+            wakeup: histogram(),
             jitter: Vec::new(),
             ticks: 0,
             missed: 0,
@@ -605,7 +603,6 @@ impl Default for Measured {
             unanswered: 0,
             wrenches: 0,
             lost: 0,
-            sent_total: 0,
             window_s: 0.0,
             usage: Usage::default(),
         }
@@ -622,8 +619,7 @@ impl Measured {
         ros: Value,
         flood_sent: Option<u64>,
     ) -> Scenario {
-        let ours = self.pose_to_force.unwrap_or_else(histogram);
-        let wakeup = self.wakeup.unwrap_or_else(histogram);
+        let (ours, wakeup) = (self.pose_to_force, self.wakeup);
         let p = |h: &Histogram<u64>| percentiles(h, 1e-3);
         let (o, b) = (p(&ours), p(&self.baseline));
         let ratio = |k: &str| -> Option<f64> {
@@ -855,7 +851,7 @@ fn loop_turn(
             }
             _ => unreachable!("a rig for ROS 2, subscribers for shared memory"),
         }
-        m.pose_to_force.get_or_insert_with(histogram).add(&ours)?;
+        m.pose_to_force.add(&ours)?;
         Ok(())
     })();
     terminate(&mut haptic);
@@ -865,9 +861,8 @@ fn loop_turn(
             .with_context(|| format!("the haptic loop's summary {}", summary.display()))?,
     )
     .with_context(|| format!("{}", summary.display()))?;
-    let wake = m.wakeup.get_or_insert_with(histogram);
     ensure!(
-        crate::stats::histogram_add_json(wake, &hs["wakeup_ns_histogram"]),
+        crate::stats::histogram_add_json(&mut m.wakeup, &hs["wakeup_ns_histogram"]),
         "haptic summary {}: no wakeup_ns_histogram",
         summary.display()
     );
