@@ -487,7 +487,7 @@ fn lockstep_fem(
         tissue.step(pose)?;
         steps += 1;
         let again = tissue
-            .model
+            .model()
             .to_msg(m.seq, m.stamp_ns, m.tool_id, tissue.sim.steps);
         if cdr::encode(&again)? != cdr::encode(m)? {
             let dw: Vec<f64> = (0..6).map(|i| again.wrench[i] - m.wrench[i]).collect();

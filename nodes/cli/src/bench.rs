@@ -162,7 +162,7 @@ fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
 /// `--cut`: the whole cutting step on the scene's tool and a scripted trajectory.
 fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
     use crate::tissue::{body_bounds, scripted_cut, CutSeries};
-    if scene.tool.is_none() {
+    if scene.tool().is_none() {
         anyhow::bail!(
             "{}: --cut needs a [tool] in the scene",
             scene.source.display()
@@ -171,7 +171,7 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
     let mut tissue = scene.tissue(&mut |_, _| {})?;
     tissue.compliance_every = a.model_every;
     let (lo, hi) = body_bounds(&tissue);
-    let margin = tissue.tool.as_ref().unwrap().repulsion.bound();
+    let margin = tissue.tool().unwrap().repulsion.bound();
     let dt = tissue.sim.params.dt;
     let mut series = CutSeries::new();
     let warm = (a.steps / 20).clamp(5, 50);
@@ -179,7 +179,7 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
         let pose = scripted_cut(lo, hi, margin, (i + 1) as f64 * dt);
         let st = tissue.step(pose)?;
         if i >= warm {
-            series.record(&st, tissue.model.wrench.fixed_rows::<3>(0).norm());
+            series.record(&st, tissue.model().wrench.fixed_rows::<3>(0).norm());
         }
     }
     eprintln!(
@@ -233,7 +233,7 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
         dofs: tissue.sim.dofs(),
         excitation: format!(
             "{} down over the centre at 2 cm/s to 30 % of the height, then back and forth along x at 2 cm/s; gravity; contact-model compliance every {} step(s)",
-            tissue.tool.as_ref().unwrap().name,
+            tissue.tool().unwrap().name,
             a.model_every
         ),
         phases,

@@ -50,7 +50,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         let scene = incise_fem::Scene::load("breast")?;
         let t = scene.tissue(&mut |_, _| {})?;
         let (lo, hi) = crate::tissue::body_bounds(&t);
-        let margin = t.tool.as_ref().map(|t| t.repulsion.bound()).unwrap_or(0.01);
+        let margin = t.tool().map(|t| t.repulsion.bound()).unwrap_or(0.01);
         let mut text = String::from("# incise bench loop: scripted cut\n");
         for i in 0..=(load_s * 100.0) as usize {
             let tt = i as f64 * 0.01;

@@ -36,7 +36,7 @@ pub fn apply(
             return Ok(None);
         }
         (_, Some(p)) => p,
-        (_, None) => incise_fem::scene::default_collision(&scene.volume, scene.tool.as_ref()),
+        (_, None) => incise_fem::scene::default_collision(&scene.volume, scene.tool()),
     };
     let mut pc = PartCollision::new(params, Box::<CpuLdi>::default());
     match choice {
@@ -75,7 +75,7 @@ pub struct BenchCollisionArgs {
 pub fn bench(a: BenchCollisionArgs) -> Result<()> {
     use crate::tissue::{body_bounds, scripted_cut};
     let scene = crate::commands::load_scene(&a.scene, None)?;
-    if scene.tool.is_none() && scene.cuts.is_empty() {
+    if scene.tool().is_none() && scene.cuts.is_empty() {
         bail!(
             "{}: no [tool] to cut with and no [[cut]]: there are no parts to collide",
             scene.source.display()
@@ -93,7 +93,7 @@ pub fn bench(a: BenchCollisionArgs) -> Result<()> {
     let mut on_gpu = PartCollision::new(params, Box::new(incise_gpu::GpuLdi::new(gpu.clone())));
     let (lo, hi) = body_bounds(&tissue);
     // a scene without a tool is cut by its [[cut]]s and runs with nothing in the way
-    let margin = tissue.tool.as_ref().map(|t| t.repulsion.bound());
+    let margin = tissue.tool().map(|t| t.repulsion.bound());
     let dt = tissue.sim.params.dt;
     let (mut cpu_t, mut gpu_t) = (Series::new(), Series::new());
     let mut worst_volume_diff: f64 = 0.0;

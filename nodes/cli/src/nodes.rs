@@ -166,11 +166,7 @@ pub fn scene_bounds(scene: &str) -> Result<(Vector3<f64>, Vector3<f64>, f64)> {
             hi = hi.sup(&w);
         }
     }
-    let margin = scene
-        .tool
-        .as_ref()
-        .map(|t| t.repulsion.bound())
-        .unwrap_or(0.01);
+    let margin = scene.tool().map(|t| t.repulsion.bound()).unwrap_or(0.01);
     Ok((lo, hi, margin))
 }
 
@@ -452,7 +448,7 @@ pub fn fem(a: FemArgs) -> Result<()> {
         let now = monotonic_ns();
         publish(
             &contact,
-            tissue.model.to_msg(seq, now, tool_id, tissue.sim.steps),
+            tissue.model().to_msg(seq, now, tool_id, tissue.sim.steps),
         );
         // the deformed surface for viewers, at their rate, not the step's
         if now.saturating_sub(last_surface) >= surface_every_ns {
@@ -533,11 +529,11 @@ pub struct BridgeArgs {
 }
 
 /// The scene tool's shapes, as the viewers draw them.
-fn tool_shapes(scene: &str) -> Result<Vec<incise_bridge::viz::ToolShape>> {
+fn tool_shapes(scene: &str, tool_id: u32) -> Result<Vec<incise_bridge::viz::ToolShape>> {
     use incise_bridge::viz::ToolShape;
     use incise_fem::tool::Shape;
     let scene = incise_fem::Scene::load(scene)?;
-    let Some(tool) = scene.tool else {
+    let Some(tool) = scene.tools.into_iter().find(|t| t.id == tool_id) else {
         return Ok(Vec::new());
     };
     let conv = |s: &Shape| match *s {
@@ -576,7 +572,7 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
             frame_id: "world".into(),
             tool_id: a.tool_id,
             tool_shapes: match &a.scene {
-                Some(sc) => tool_shapes(sc)?,
+                Some(sc) => tool_shapes(sc, a.tool_id)?,
                 None => Vec::new(),
             },
             surface_hz: a.surface_hz,

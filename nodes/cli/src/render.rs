@@ -168,7 +168,7 @@ fn bag_frames(path: &Path, a: &RenderArgs) -> Result<Vec<Frame>> {
         .get("incise")
         .and_then(|m| m.get("scene"))
         .and_then(|s| match incise_fem::Scene::load(s) {
-            Ok(sc) => sc.tool,
+            Ok(sc) => sc.tool().cloned(),
             Err(e) => {
                 tracing::warn!("{}: the tool is not drawn: {e}", path.display());
                 None

@@ -104,7 +104,7 @@ pub fn run(scene: &incise_fem::Scene, a: &crate::commands::SimArgs) -> anyhow::R
     use anyhow::Context;
     let path = match &a.tool_path {
         Some(p) => {
-            if scene.tool.is_none() {
+            if scene.tool().is_none() {
                 anyhow::bail!(
                     "{}: --tool-path needs a [tool] in the scene",
                     scene.source.display()
@@ -138,7 +138,7 @@ pub fn run(scene: &incise_fem::Scene, a: &crate::commands::SimArgs) -> anyhow::R
         let st = tissue
             .step(pose)
             .with_context(|| format!("step {}", i + 1))?;
-        series.record(&st, tissue.model.wrench.fixed_rows::<3>(0).norm());
+        series.record(&st, tissue.model().wrench.fixed_rows::<3>(0).norm());
     }
     if let Some(out) = &a.export_surface {
         let labels = &scene.volume.labels;
@@ -155,7 +155,7 @@ pub fn run(scene: &incise_fem::Scene, a: &crate::commands::SimArgs) -> anyhow::R
     let mut b = Series::new();
     b.record(build_s);
     timings.insert("build".into(), b.timing());
-    let f = tissue.model.wrench.fixed_rows::<3>(0);
+    let f = tissue.model().wrench.fixed_rows::<3>(0);
     let report = incise_msgs::SimReport {
         scene: scene.source.display().to_string(),
         steps,

@@ -112,7 +112,7 @@ fn extrapolation_beats_zero_order_hold_against_the_fem_at_1khz() {
                 let z = press_z(i as f64 * 1e-3);
                 fem.step(incise_fem::tool::Pose::at(nalgebra::Vector3::new(X, X, z)))
                     .unwrap();
-                fem.model.wrench[2]
+                fem.model().wrench[2]
             })
             .collect()
     };

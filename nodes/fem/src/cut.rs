@@ -8,7 +8,7 @@ use crate::grid::NONE;
 use crate::hex;
 use crate::sim::{ContactSpring, Simulation, StepStats};
 use crate::surface::Surface;
-use crate::tool::{Pose, Tool};
+use crate::tool::{Pose, Shape, Tool};
 use crate::volume::{face_neighbours, linear};
 use nalgebra::{SMatrix, Vector3, Vector6};
 use std::time::Instant;
@@ -204,15 +204,73 @@ impl PartCollision {
     }
 }
 
-/// Body + surface + tool.
+/// A voxel held by a grasper's jaws: where it is held, in the tool frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Held {
+    pub voxel: u32,
+    pub anchor: Vector3<f64>,
+}
+
+/// One tool in the tissue: its description, where its device put it, its grasp, and the contact
+/// model of the last step.
+pub struct ToolState {
+    pub tool: Tool,
+    pub pose: Pose,
+    /// The device holds the grasper closed (a tool without jaws ignores it).
+    pub closed: bool,
+    was_closed: bool,
+    /// Voxels the jaws hold, sorted by voxel.
+    pub held: Vec<Held>,
+    pub model: ContactModel,
+    /// Contacts of `model` that are grasp springs (the last ones); the others are the repulsion
+    /// shape's.
+    pub grasp_contacts: usize,
+    /// Broad-phase candidates of this step (collision and propagation share them).
+    candidates: Vec<u32>,
+    /// `sim.springs[first_spring..]` belong to `model.contacts`, one each, in order.
+    first_spring: usize,
+    /// The springs of the grasp across each pull (zero force, stiffness only): their index in
+    /// `sim.springs` and their row a = [t; r × t] in the contact model's stiffness.
+    cross_springs: Vec<(usize, Vector6<f64>)>,
+}
+
+impl ToolState {
+    pub fn new(tool: Tool) -> Self {
+        let far = Pose::at(Vector3::new(1e9, 1e9, 1e9));
+        Self {
+            tool,
+            pose: far,
+            closed: false,
+            was_closed: false,
+            held: Vec::new(),
+            model: ContactModel::empty(far),
+            grasp_contacts: 0,
+            candidates: Vec::new(),
+            first_spring: 0,
+            cross_springs: Vec::new(),
+        }
+    }
+
+    /// Set the pose and the device's gripper opening (0 closed … 1 open) and buttons.
+    pub fn drive(&mut self, pose: Pose, gripper: f64, buttons: u32) {
+        self.pose = pose;
+        self.closed = self.tool.grasp.is_some_and(|g| g.closed(gripper, buttons));
+    }
+
+    /// Force on the tool (world frame), N.
+    pub fn force(&self) -> Vector3<f64> {
+        self.model.wrench.fixed_rows::<3>(0).into_owned()
+    }
+}
+
+/// Body + surface + tools.
 pub struct Tissue {
     pub sim: Simulation,
     /// The embedded surface at the state the last step left (call `Surface::deform` after
     /// changing `sim.x` by hand).
     pub surface: Surface,
-    /// `None`: no tool in the scene (the surface still deforms).
-    pub tool: Option<Tool>,
-    pub pose: Pose,
+    /// The scene's tools, one per device (none: the surface still deforms).
+    pub tools: Vec<ToolState>,
     /// Fine voxels removed so far.
     pub removed_voxels: usize,
     /// Compute the 6×6 contact stiffness with the tissue's compliance every this many steps
@@ -221,33 +279,52 @@ pub struct Tissue {
     /// Horizon T of the contact model, s: the tissue's compliance includes its inertia over T
     /// (M/T²), the time the haptic loop extrapolates one model (a ~40 Hz update: 25 ms).
     pub model_horizon: f64,
-    pub model: ContactModel,
-    /// Broad-phase candidates of this step (collision and propagation share them).
-    candidates: Vec<u32>,
-    /// Per-voxel visit stamps of the propagation.
+    /// The model of a tissue without tools (what [`Tissue::model`] answers then).
+    idle_model: ContactModel,
+    /// Per-voxel visit stamps of the propagation, and the stamp of the last search.
     visit: Vec<u32>,
+    stamp: u32,
     /// Collision between parts after cuts, and folds (scene `[collision]`); `None`: off.
     pub part_collision: Option<PartCollision>,
 }
 
 impl Tissue {
+    /// A tissue with one tool (or none).
     pub fn new(sim: Simulation, tool: impl Into<Option<Tool>>) -> Self {
-        let tool = tool.into();
+        Self::with_tools(sim, tool.into().into_iter().collect())
+    }
+
+    /// A tissue with several tools (ids as the tools say: each device's poses drive its tool).
+    pub fn with_tools(sim: Simulation, tools: Vec<Tool>) -> Self {
         let mut surface = Surface::extract(&sim.grid);
         surface.deform(&sim.x, &sim.fixed, &sim.frame);
         Self {
             sim,
             surface,
-            tool,
-            pose: Pose::at(Vector3::new(1e9, 1e9, 1e9)),
+            tools: tools.into_iter().map(ToolState::new).collect(),
             removed_voxels: 0,
             compliance_every: 1,
             model_horizon: 0.025,
-            candidates: Vec::new(),
+            idle_model: ContactModel::empty(Pose::identity()),
             visit: Vec::new(),
-            model: ContactModel::empty(Pose::identity()),
+            stamp: 0,
             part_collision: None,
         }
+    }
+
+    /// The first tool (a one-tool scene's tool).
+    pub fn tool(&self) -> Option<&Tool> {
+        self.tools.first().map(|t| &t.tool)
+    }
+
+    /// The first tool's contact model of the last step.
+    pub fn model(&self) -> &ContactModel {
+        self.tools.first().map_or(&self.idle_model, |t| &t.model)
+    }
+
+    /// The tool with this id.
+    pub fn tool_by_id(&mut self, id: u32) -> Option<&mut ToolState> {
+        self.tools.iter_mut().find(|t| t.tool.id == id)
     }
 
     /// Remove fine voxels as a cut does (grid update, state transfer, local remeshing), e.g. a
@@ -312,7 +389,8 @@ impl Tissue {
                 // on the tissue, world frame
                 push_contact(
                     sim,
-                    vert,
+                    vert.voxel,
+                    &vert.weights,
                     -g * c.pressure,
                     g / norm,
                     pc.params.stiffness * norm,
@@ -322,38 +400,58 @@ impl Tissue {
         Ok(pc.contacts.len())
     }
 
-    /// One step with the tool at `pose`.
+    /// One step with the first tool at `pose` (its grasp as it was).
     pub fn step(&mut self, pose: Pose) -> Result<CutStepStats, SimError> {
+        if let Some(t) = self.tools.first_mut() {
+            t.pose = pose;
+        } else {
+            self.idle_model.pose = pose;
+        }
+        self.step_tools()
+    }
+
+    /// One step with every tool where [`ToolState::drive`] (or `pose`/`closed`) put it.
+    pub fn step_tools(&mut self) -> Result<CutStepStats, SimError> {
         let mut st = CutStepStats::default();
-        self.pose = pose;
         // the surface already follows the state the last step left (see the end of this function)
         let t1 = Instant::now();
         self.collide();
-        st.contacts = self.model.contacts.len();
+        let in_contact = self.tools.iter().any(|t| !t.model.contacts.is_empty());
+        st.contacts = self.tools.iter().map(|t| t.model.contacts.len()).sum();
         let tp = Instant::now();
-        // after the tool's contacts: their springs come first (settle_contacts pairs them)
+        // after the tools' contacts: their springs come first (settle_contacts pairs them)
         st.part_contacts = self.collide_parts()?;
         st.part_collision = tp.elapsed().as_secs_f64();
         let t2 = Instant::now();
-        let x_before = if self.model.contacts.is_empty() {
-            Vec::new()
-        } else {
+        let x_before = if in_contact {
             self.sim.x.clone()
+        } else {
+            Vec::new()
         };
         st.fem_stats = self.sim.step()?;
-        if !x_before.is_empty() {
+        if in_contact {
             self.settle_contacts(&x_before);
         }
         let t3 = Instant::now();
-        // the contact model belongs to this step's contacts and grid: before the cut renumbers it
+        // the contact models belong to this step's contacts and grid: before the cut renumbers it
         if self.compliance_every > 0
             && self.sim.steps.is_multiple_of(self.compliance_every)
-            && !self.model.contacts.is_empty()
+            && in_contact
         {
-            self.model.stiffness = self.compliant_stiffness()?;
+            self.compliant_stiffness()?;
         }
         let t4 = Instant::now();
-        let cut = self.propagate();
+        let mut cut = Vec::new();
+        for i in 0..self.tools.len() {
+            if let Some(shape) = self.tools[i].tool.cutting {
+                let pose = self.tools[i].pose;
+                let candidates = std::mem::take(&mut self.tools[i].candidates);
+                cut.extend(self.voxels_inside(&shape, &pose, &candidates));
+                self.tools[i].candidates = candidates;
+            }
+        }
+        cut.sort_unstable();
+        cut.dedup();
         let t5 = Instant::now();
         let (mut grid_update, mut remesh) = (0.0, 0.0);
         if !cut.is_empty() {
@@ -378,13 +476,13 @@ impl Tissue {
         Ok(st)
     }
 
-    /// Live surface vertices of the cells whose deformed elements come within `radius` of the
-    /// tool origin (broad phase; vertices lie in their element's hull up to smoothing, so the
+    /// Live surface vertices of the cells whose deformed elements come within `radius` of
+    /// `centre` (broad phase; vertices lie in their element's hull up to smoothing, so the
     /// cell boxes are grown by one voxel).
-    fn candidates(&self, radius: f64) -> Vec<u32> {
+    fn candidates(&self, centre: &Vector3<f64>, radius: f64) -> Vec<u32> {
         let grid = &self.sim.grid;
         let grow = grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt();
-        let c = self.pose.position;
+        let c = *centre;
         let mut out = Vec::new();
         for (&cell, elems) in &grid.cells {
             let (mut lo, mut hi) = (
@@ -411,62 +509,158 @@ impl Tissue {
         out
     }
 
-    /// Penalty contact of the repulsion shape with the deformed surface: forces into `f_ext`,
-    /// springs into the implicit system, the wrench and penalty stiffness into the model.
+    /// The tools' contacts with the deformed surface: penalty contact of each repulsion shape,
+    /// and each closed grasper's hold — forces into `f_ext`, springs into the implicit system,
+    /// each tool's wrench and penalty stiffness into its model.
     fn collide(&mut self) {
         for f in &mut self.sim.f_ext {
             *f = Vector3::zeros();
         }
         self.sim.springs.clear();
-        let mut model = ContactModel::empty(self.pose);
-        let Some(tool) = &self.tool else {
-            self.model = model;
-            return;
-        };
-        let bound = tool.repulsion.bound();
-        // one broad phase for both shapes, grown by what the tissue can move in a step
-        let reach = bound.max(tool.cutting.map(|c| c.bound()).unwrap_or(0.0))
-            + 2.0 * self.sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
-        self.candidates = self.candidates(reach);
-        let sim = &mut self.sim;
-        for &v in &self.candidates {
-            let vert = &self.surface.vertices[v as usize];
-            let p = self.surface.positions[v as usize];
-            if (p - self.pose.position).norm() > bound {
+        let voxel = self.sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
+        for i in 0..self.tools.len() {
+            let t = &self.tools[i];
+            let bound = t.tool.repulsion.bound();
+            // one broad phase for all shapes, grown by what the tissue can move in a step
+            let reach = bound
+                .max(t.tool.cutting.map_or(0.0, |c| c.bound()))
+                .max(t.tool.grasp.map_or(0.0, |g| g.jaws.bound()))
+                + 2.0 * voxel;
+            self.tools[i].candidates = self.candidates(&t.pose.position, reach);
+            self.update_grasp(i);
+            self.collide_tool(i);
+        }
+        // the grasps' cross springs after every tool's contact springs (those pair with contacts)
+        for t in &mut self.tools {
+            t.cross_springs.clear();
+            if t.held.is_empty() {
                 continue;
             }
-            let (d, n_local) = tool.repulsion.distance(&self.pose.to_local(&p));
+            let k = t.tool.grasp.map_or(0.0, |g| g.stiffness) / t.held.len() as f64;
+            let first = t.model.contacts.len() - t.grasp_contacts;
+            for (j, c) in t.model.contacts.iter().enumerate().skip(first) {
+                let sp = self.sim.springs[t.first_spring + j];
+                let r = c.point - t.pose.position;
+                for dir in perpendiculars(&c.normal) {
+                    t.cross_springs
+                        .push((self.sim.springs.len(), contact_row(&r, &dir)));
+                    self.sim.springs.push(ContactSpring {
+                        normal: self.sim.frame.vector_to_grid(&dir),
+                        stiffness: k,
+                        ..sp
+                    });
+                }
+            }
+            for &(_, a6) in &t.cross_springs {
+                t.model.penalty_stiffness += a6 * a6.transpose() * k;
+            }
+            t.model.stiffness = t.model.penalty_stiffness;
+        }
+    }
+
+    /// Close or open tool `i`'s jaws: on closing, hold the voxels between them (the nearest to
+    /// the tool origin, at most `max_voxels`) where they are now; while closed, let go of the
+    /// held voxels a cut removed; on opening, let go of all.
+    fn update_grasp(&mut self, i: usize) {
+        let Some(grasp) = self.tools[i].tool.grasp else {
+            return;
+        };
+        let (closed, was) = (self.tools[i].closed, self.tools[i].was_closed);
+        self.tools[i].was_closed = closed;
+        if !closed {
+            self.tools[i].held.clear();
+            return;
+        }
+        if !was {
+            let pose = self.tools[i].pose;
+            let candidates = std::mem::take(&mut self.tools[i].candidates);
+            let mut inside: Vec<(f64, Held)> = self
+                .voxels_inside(&grasp.jaws, &pose, &candidates)
+                .into_iter()
+                .map(|g| {
+                    let c = self.voxel_centre_world(g as usize);
+                    (
+                        (c - pose.position).norm(),
+                        Held {
+                            voxel: g,
+                            anchor: pose.to_local(&c),
+                        },
+                    )
+                })
+                .collect();
+            self.tools[i].candidates = candidates;
+            inside.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.voxel.cmp(&b.1.voxel)));
+            inside.truncate(grasp.max_voxels);
+            let mut held: Vec<Held> = inside.into_iter().map(|(_, h)| h).collect();
+            held.sort_unstable_by_key(|h| h.voxel);
+            self.tools[i].held = held;
+        }
+        let grid = &self.sim.grid;
+        self.tools[i]
+            .held
+            .retain(|h| grid.voxel_element[h.voxel as usize] != NONE);
+    }
+
+    /// Tool `i`'s contacts: its repulsion shape against the surface vertices (not those of the
+    /// voxels it holds: they are between the jaws), then its grasp's springs.
+    fn collide_tool(&mut self, i: usize) {
+        let first_spring = self.sim.springs.len();
+        let t = &self.tools[i];
+        let (tool, pose) = (&t.tool, t.pose);
+        let mut model = ContactModel::empty(pose);
+        let bound = tool.repulsion.bound();
+        let held = &t.held;
+        let sim = &mut self.sim;
+        for &v in &t.candidates {
+            let vert = &self.surface.vertices[v as usize];
+            let p = self.surface.positions[v as usize];
+            if (p - pose.position).norm() > bound {
+                continue;
+            }
+            let (d, n_local) = tool.repulsion.distance(&pose.to_local(&p));
             if d >= 0.0 || vert.area <= 0.0 {
+                continue;
+            }
+            if held.binary_search_by_key(&vert.voxel, |h| h.voxel).is_ok() {
                 continue;
             }
             let depth = -d;
             let k = tool.contact_stiffness * vert.area;
-            let n = self.pose.rotation * n_local;
+            let n = pose.rotation * n_local;
             let f = n * (k * depth); // on the tissue
-            push_contact(sim, vert, f, n, k);
-            let r = p - self.pose.position;
-            let mut w = Vector6::zeros();
-            w.fixed_rows_mut::<3>(0).copy_from(&(-f));
-            w.fixed_rows_mut::<3>(3).copy_from(&r.cross(&(-f)));
-            model.wrench += w;
-            let a6 = contact_row(&r, &n);
-            model.penalty_stiffness += a6 * a6.transpose() * k;
-            model.contacts.push(Contact {
-                point: p,
-                normal: n,
-                depth,
-                stiffness: k,
-            });
+            push_contact(sim, vert.voxel, &vert.weights, f, n, k);
+            model.add(pose.position, p, n, depth, k);
+        }
+        // the grasp: a zero-length spring from each held voxel's deformed centre to its anchor;
+        // along the pull it is a contact like the others (depth = stretch), across it two
+        // springs of the same stiffness follow (`collide`), so the hold is isotropic
+        let k = tool.grasp.map_or(0.0, |g| g.stiffness) / held.len().max(1) as f64;
+        for h in held {
+            let (e, w) = voxel_embedding(sim, h.voxel as usize);
+            let p = voxel_world(sim, e, &w);
+            let d = pose.to_world(&h.anchor) - p;
+            let stretch = d.norm();
+            let n = if stretch > 1e-12 {
+                d / stretch
+            } else {
+                pose.rotation * Vector3::z()
+            };
+            push_contact(sim, h.voxel, &w, n * (k * stretch), n, k);
+            model.add(pose.position, p, n, stretch, k);
         }
         model.stiffness = model.penalty_stiffness;
-        let previous = std::mem::replace(&mut self.model, model);
+        let grasp_contacts = held.len();
+        let t = &mut self.tools[i];
+        t.first_spring = first_spring;
+        t.grasp_contacts = grasp_contacts;
+        let previous = std::mem::replace(&mut t.model, model);
         // between refreshes the last compliant stiffness stands (a refresh due this step replaces
         // it after the FEM step); a contact that has just begun has the penalty stiffness until then
         if self.compliance_every > 1
-            && !self.model.contacts.is_empty()
+            && !t.model.contacts.is_empty()
             && !previous.contacts.is_empty()
         {
-            self.model.stiffness = previous.stiffness;
+            t.model.stiffness = previous.stiffness;
         }
     }
 
@@ -476,41 +670,69 @@ impl Tissue {
     /// overstate it by about k·v·dt on a moving tool — at 40 Hz, a visible fraction of the press.
     fn settle_contacts(&mut self, x_before: &[Vector3<f64>]) {
         let sim = &self.sim;
-        let mut wrench = Vector6::zeros();
-        for (c, sp) in self.model.contacts.iter_mut().zip(&sim.springs) {
-            let nodes = sim.grid.elements[sp.element as usize].nodes;
-            let mut dp = Vector3::zeros();
-            for a in 0..8 {
-                let n = nodes[a] as usize;
-                dp += (sim.x[n] - x_before[n]) * sp.weights[a];
+        for t in &mut self.tools {
+            let mut wrench = Vector6::zeros();
+            for (c, sp) in t
+                .model
+                .contacts
+                .iter_mut()
+                .zip(&sim.springs[t.first_spring..])
+            {
+                let nodes = sim.grid.elements[sp.element as usize].nodes;
+                let mut dp = Vector3::zeros();
+                for a in 0..8 {
+                    let n = nodes[a] as usize;
+                    dp += (sim.x[n] - x_before[n]) * sp.weights[a];
+                }
+                let dp = sim.frame.vector_to_world(&dp);
+                c.point += dp;
+                c.depth = (c.depth - c.normal.dot(&dp)).max(0.0);
+                let f = c.normal * (c.stiffness * c.depth); // on the tissue
+                let r = c.point - t.pose.position;
+                let tq = r.cross(&(-f));
+                wrench += Vector6::new(-f.x, -f.y, -f.z, tq.x, tq.y, tq.z);
             }
-            let dp = sim.frame.vector_to_world(&dp);
-            c.point += dp;
-            c.depth = (c.depth - c.normal.dot(&dp)).max(0.0);
-            let f = c.normal * (c.stiffness * c.depth); // on the tissue
-            let r = c.point - self.pose.position;
-            let t = r.cross(&(-f));
-            wrench += Vector6::new(-f.x, -f.y, -f.z, t.x, t.y, t.z);
+            t.model.wrench = wrench;
         }
-        self.model.wrench = wrench;
     }
 
-    /// The 6×6 stiffness felt through the tissue (Woodbury form of springs in series with the
-    /// tissue): K = K_pen − Hᵀ (K_t + Σ k g gᵀ + M/T²)⁻¹ H, H = Σ k g aᵀ, where a = [n; r × n]
-    /// maps tool twist to contact-normal motion and g maps node displacements to it.
-    fn compliant_stiffness(&mut self) -> Result<SMatrix<f64, 6, 6>, SimError> {
+    /// The 6×6 stiffness each tool feels through the tissue (Woodbury form of springs in series
+    /// with the tissue): K = K_pen − Hᵀ (K_t + Σ k g gᵀ + M/T²)⁻¹ H, H = Σ k g aᵀ, where a =
+    /// [n; r × n] maps tool twist to contact-normal motion and g maps node displacements to it.
+    /// One factorization serves every tool in contact (6 right-hand sides each); each tool's
+    /// compliance sees the other tools' springs as holding the tissue (their hands stay put).
+    fn compliant_stiffness(&mut self) -> Result<(), SimError> {
         let sim = &mut self.sim;
         let n = sim.dofs();
-        let mut h: Vec<Vec<f64>> = vec![vec![0.0; n]; 6];
-        for (c, sp) in self.model.contacts.iter().zip(&sim.springs) {
-            let a6 = contact_row(&(c.point - self.pose.position), &c.normal);
-            let nodes = sim.grid.elements[sp.element as usize].nodes;
-            for a in 0..8 {
-                for comp in 0..3 {
-                    if let Some(i) = sim.dof(nodes[a] as usize, comp) {
-                        let g = sp.weights[a] * sp.normal[comp] * sp.stiffness;
-                        for (col, hc) in h.iter_mut().enumerate() {
-                            hc[i] += g * a6[col];
+        let touching: Vec<usize> = (0..self.tools.len())
+            .filter(|&i| !self.tools[i].model.contacts.is_empty())
+            .collect();
+        let mut h: Vec<Vec<f64>> = vec![vec![0.0; n]; 6 * touching.len()];
+        for (j, &i) in touching.iter().enumerate() {
+            let t = &self.tools[i];
+            let hj = &mut h[6 * j..6 * j + 6];
+            let rows = t
+                .model
+                .contacts
+                .iter()
+                .enumerate()
+                .map(|(c, ct)| {
+                    (
+                        t.first_spring + c,
+                        contact_row(&(ct.point - t.pose.position), &ct.normal),
+                    )
+                })
+                .chain(t.cross_springs.iter().copied());
+            for (s, a6) in rows {
+                let sp = &sim.springs[s];
+                let nodes = sim.grid.elements[sp.element as usize].nodes;
+                for a in 0..8 {
+                    for comp in 0..3 {
+                        if let Some(d) = sim.dof(nodes[a] as usize, comp) {
+                            let g = sp.weights[a] * sp.normal[comp] * sp.stiffness;
+                            for (col, hc) in hj.iter_mut().enumerate() {
+                                hc[d] += g * a6[col];
+                            }
                         }
                     }
                 }
@@ -518,31 +740,41 @@ impl Tissue {
         }
         let mut x = h.clone();
         sim.solve_compliance(&mut x, self.model_horizon)?;
-        let mut k = self.model.penalty_stiffness;
-        for r in 0..6 {
-            for c in 0..6 {
-                k[(r, c)] -= h[r].iter().zip(&x[c]).map(|(a, b)| a * b).sum::<f64>();
+        for (j, &i) in touching.iter().enumerate() {
+            let t = &mut self.tools[i];
+            let mut k = t.model.penalty_stiffness;
+            for r in 0..6 {
+                for c in 0..6 {
+                    k[(r, c)] -= h[6 * j + r]
+                        .iter()
+                        .zip(&x[6 * j + c])
+                        .map(|(a, b)| a * b)
+                        .sum::<f64>();
+                }
             }
+            t.model.stiffness = (k + k.transpose()) * 0.5;
         }
-        Ok((k + k.transpose()) * 0.5)
+        Ok(())
     }
 
-    /// Voxels whose deformed centres are inside the cutting shape, by propagation from the
-    /// surface vertices the cutting shape reaches (paper Fig. 9b) — never a scan of the volume.
-    fn propagate(&mut self) -> Vec<u32> {
-        let Some(cut) = self.tool.as_ref().and_then(|t| t.cutting) else {
-            return Vec::new();
-        };
+    /// Voxels whose deformed centres are inside `shape` at `pose`, by propagation from the
+    /// surface vertices (`candidates`) the shape reaches (paper Fig. 9b) — never a scan of the
+    /// volume. What the cutting shape removes, and what the jaws grasp.
+    fn voxels_inside(&mut self, shape: &Shape, pose: &Pose, candidates: &[u32]) -> Vec<u32> {
         let mut visit = std::mem::take(&mut self.visit);
+        // visit marks by search stamp: no hashing, no clearing
+        self.stamp = self.stamp.wrapping_add(1);
+        if self.stamp == 0 {
+            visit.iter_mut().for_each(|v| *v = 0);
+            self.stamp = 1;
+        }
+        let stamp = self.stamp;
         let grid = &self.sim.grid;
-        let bound = cut.bound() + grid.voxel.iter().cloned().fold(0.0, f64::max) * 2.0;
+        let bound = shape.bound() + grid.voxel.iter().cloned().fold(0.0, f64::max) * 2.0;
         let inside = |g: usize| -> bool {
             let c = self.voxel_centre_world(g);
-            (c - self.pose.position).norm() <= bound
-                && cut.distance(&self.pose.to_local(&c)).0 < 0.0
+            (c - pose.position).norm() <= bound && shape.distance(&pose.to_local(&c)).0 < 0.0
         };
-        // visit marks by step stamp: no hashing, no clearing
-        let stamp = self.sim.steps as u32 + 1;
         visit.resize(grid.voxel_element.len(), 0);
         let mut seen = |g: u32| -> bool {
             let fresh = visit[g as usize] != stamp;
@@ -552,11 +784,11 @@ impl Tissue {
         let mut stack = Vec::new();
         let mut out = Vec::new();
         let near = grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt();
-        for &v in &self.candidates {
+        for &v in candidates {
             let vert = &self.surface.vertices[v as usize];
-            // only vertices near the cutting shape can seed (their voxel centre is within a voxel)
-            if cut
-                .distance(&self.pose.to_local(&self.surface.positions[v as usize]))
+            // only vertices near the shape can seed (their voxel centre is within a voxel)
+            if shape
+                .distance(&pose.to_local(&self.surface.positions[v as usize]))
                 .0
                 > 2.0 * near
             {
@@ -582,17 +814,8 @@ impl Tissue {
 
     /// Deformed centre of a non-empty voxel (world frame), interpolated in its element.
     pub fn voxel_centre_world(&self, g: usize) -> Vector3<f64> {
-        let grid = &self.sim.grid;
-        let e = grid.voxel_element[g];
-        let el = &grid.elements[e as usize];
-        let p = grid.voxel_coords(g);
-        let s = (1usize << grid.levels) as f64;
-        let mut x = Vector3::zeros();
-        let u: [f64; 3] = std::array::from_fn(|d| (p[d] as f64 + 0.5) / s - el.cell[d] as f64);
-        for a in 0..8 {
-            x += self.sim.x[el.nodes[a] as usize] * hex::shape_value(a, u);
-        }
-        self.sim.frame.to_world(&x)
+        let (e, w) = voxel_embedding(&self.sim, g);
+        voxel_world(&self.sim, e, &w)
     }
 
     /// Total energy-like check quantity: kinetic energy of the body, J.
@@ -601,25 +824,80 @@ impl Tissue {
     }
 }
 
-/// A force `f` (N, world frame, on the tissue) at a surface vertex, mapped to its element's nodes
-/// by the embedding weights, and a spring of stiffness `k` (N/m) along the unit `normal` in the
-/// implicit system: how the tool's contacts and the parts' pressure reach the FEM.
+impl ContactModel {
+    /// One contact at world point `p` (normal `n` out of the tool, `depth`, stiffness `k`) of a
+    /// tool at `origin`: its force, torque and penalty stiffness join the model's.
+    fn add(&mut self, origin: Vector3<f64>, p: Vector3<f64>, n: Vector3<f64>, depth: f64, k: f64) {
+        let f = n * (k * depth); // on the tissue
+        let r = p - origin;
+        let mut w = Vector6::zeros();
+        w.fixed_rows_mut::<3>(0).copy_from(&(-f));
+        w.fixed_rows_mut::<3>(3).copy_from(&r.cross(&(-f)));
+        self.wrench += w;
+        let a6 = contact_row(&r, &n);
+        self.penalty_stiffness += a6 * a6.transpose() * k;
+        self.contacts.push(Contact {
+            point: p,
+            normal: n,
+            depth,
+            stiffness: k,
+        });
+    }
+}
+
+/// A non-empty voxel's element and the trilinear weights of its centre there.
+fn voxel_embedding(sim: &Simulation, g: usize) -> (u32, [f64; 8]) {
+    let grid = &sim.grid;
+    let e = grid.voxel_element[g];
+    let el = &grid.elements[e as usize];
+    let p = grid.voxel_coords(g);
+    let s = (1usize << grid.levels) as f64;
+    let u: [f64; 3] = std::array::from_fn(|d| (p[d] as f64 + 0.5) / s - el.cell[d] as f64);
+    (e, std::array::from_fn(|a| hex::shape_value(a, u)))
+}
+
+/// The deformed world point with weights `w` in element `e`.
+fn voxel_world(sim: &Simulation, e: u32, w: &[f64; 8]) -> Vector3<f64> {
+    let el = &sim.grid.elements[e as usize];
+    let mut x = Vector3::zeros();
+    for a in 0..8 {
+        x += sim.x[el.nodes[a] as usize] * w[a];
+    }
+    sim.frame.to_world(&x)
+}
+
+/// Two unit vectors across `n` (with `n`, an orthonormal basis).
+fn perpendiculars(n: &Vector3<f64>) -> [Vector3<f64>; 2] {
+    let helper = if n.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let t1 = n.cross(&helper).normalize();
+    [t1, n.cross(&t1)]
+}
+
+/// A force `f` (N, world frame, on the tissue) at a point embedded in voxel `voxel`'s element
+/// with weights `weights`, mapped to the element's nodes, and a spring of stiffness `k` (N/m)
+/// along the unit `normal` in the implicit system: how the tools' contacts, the grasps and the
+/// parts' pressure reach the FEM.
 fn push_contact(
     sim: &mut Simulation,
-    vert: &crate::surface::Vertex,
+    voxel: u32,
+    weights: &[f64; 8],
     f: Vector3<f64>,
     normal: Vector3<f64>,
     k: f64,
 ) {
-    let e = sim.grid.voxel_element[vert.voxel as usize];
+    let e = sim.grid.voxel_element[voxel as usize];
     let nodes = sim.grid.elements[e as usize].nodes;
     let fg = sim.frame.vector_to_grid(&f);
     for a in 0..8 {
-        sim.f_ext[nodes[a] as usize] += fg * vert.weights[a];
+        sim.f_ext[nodes[a] as usize] += fg * weights[a];
     }
     sim.springs.push(ContactSpring {
         element: e,
-        weights: vert.weights,
+        weights: *weights,
         normal: sim.frame.vector_to_grid(&normal),
         stiffness: k,
     });

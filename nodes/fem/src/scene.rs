@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use toml::Spanned;
 
 /// The scenes compiled into the binary.
-pub const BUILTIN: [(&str, &str); 8] = [
+pub const BUILTIN: [(&str, &str); 9] = [
     ("liver", include_str!("../../../config/liver.toml")),
     ("breast", include_str!("../../../config/breast.toml")),
     (
@@ -29,6 +29,7 @@ pub const BUILTIN: [(&str, &str); 8] = [
     ("brain", include_str!("../../../config/brain.toml")),
     ("fold", include_str!("../../../config/fold.toml")),
     ("flaps", include_str!("../../../config/flaps.toml")),
+    ("flap", include_str!("../../../config/flap.toml")),
 ];
 
 pub fn builtin(name: &str) -> Option<&'static str> {
@@ -48,7 +49,8 @@ struct SceneFile {
     fixed: Vec<FixedSection>,
     #[serde(default)]
     solver: SolverSection,
-    tool: Option<ToolSection>,
+    #[serde(default)]
+    tool: OneOrMany<ToolSection>,
     collision: Option<CollisionSection>,
     #[serde(default)]
     cut: Vec<CutSection>,
@@ -71,10 +73,56 @@ struct CollisionSection {
     max_layers: Option<Spanned<i64>>,
 }
 
+/// `[tool]` (one) or `[[tool]]` (several): a TOML table or an array of tables.
+struct OneOrMany<T>(Vec<T>);
+
+impl<T> Default for OneOrMany<T> {
+    fn default() -> Self {
+        Self(Vec::new())
+    }
+}
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for OneOrMany<T> {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V<T>(std::marker::PhantomData<T>);
+        impl<'de, T: Deserialize<'de>> serde::de::Visitor<'de> for V<T> {
+            type Value = OneOrMany<T>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a [tool] table or [[tool]] tables")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                m: A,
+            ) -> Result<Self::Value, A::Error> {
+                T::deserialize(serde::de::value::MapAccessDeserializer::new(m))
+                    .map(|t| OneOrMany(vec![t]))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                s: A,
+            ) -> Result<Self::Value, A::Error> {
+                Vec::<T>::deserialize(serde::de::value::SeqAccessDeserializer::new(s))
+                    .map(OneOrMany)
+            }
+        }
+        d.deserialize_any(V(std::marker::PhantomData))
+    }
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ToolSection {
+    id: Option<Spanned<i64>>,
+    name: Option<String>,
+    /// Device profile of its driver (generic, omni, forcedimension, crtk or a file).
+    profile: Option<String>,
+    namespace: Option<String>,
     shape: Spanned<String>,
+    jaw_half_extents: Option<Spanned<[f64; 3]>>,
+    grasp_stiffness: Option<Spanned<f64>>,
+    close_below: Option<Spanned<f64>>,
+    close_buttons: Option<Spanned<i64>>,
+    max_grasp_voxels: Option<Spanned<i64>>,
     radius: Option<Spanned<f64>>,
     cut_radius: Option<Spanned<f64>>,
     length: Option<Spanned<f64>>,
@@ -174,8 +222,8 @@ pub struct Scene {
     /// Line of each fixed region in `source` (for messages).
     pub fixed_lines: Vec<usize>,
     pub solver: SolverParams,
-    /// The `[tool]`, if the scene has one.
-    pub tool: Option<Tool>,
+    /// The `[tool]` or `[[tool]]`s, one per device (ids distinct).
+    pub tools: Vec<Tool>,
     /// `[collision]`: collision between cut parts and folds, if the scene asks for it.
     pub collision: Option<crate::collide::LdiParams>,
     /// `[[cut]]` boxes (world, m): the voxels whose centres they hold are removed at the start.
@@ -260,7 +308,7 @@ impl Scene {
             fixed: Vec::new(),
             fixed_lines: Vec::new(),
             solver: SolverParams::default(),
-            tool: None,
+            tools: Vec::new(),
             collision: None,
             cuts: Vec::new(),
         }
@@ -569,13 +617,51 @@ impl Scene {
             }
         }
 
-        let tool = match &file.tool {
-            None => None,
-            Some(t) => Some(parse_tool(&cx, t)?),
-        };
+        let mut tools: Vec<Tool> = Vec::new();
+        let many = file.tool.0.len() > 1;
+        for (i, t) in file.tool.0.iter().enumerate() {
+            let key = if many {
+                format!("tool[{i}]")
+            } else {
+                "tool".into()
+            };
+            let mut tool = parse_tool(&cx, t, &key)?;
+            tool.id = match &t.id {
+                None => i as u32,
+                Some(v) if (0..=u32::MAX as i64).contains(v.get_ref()) => *v.get_ref() as u32,
+                Some(v) => {
+                    return cx.err(
+                        v.span(),
+                        &format!("{key}.id"),
+                        format!("{}: expected 0 to {}", v.get_ref(), u32::MAX),
+                    )
+                }
+            };
+            if let Some(other) = tools.iter().position(|o| o.id == tool.id) {
+                let span = t.id.as_ref().map_or(t.shape.span(), |v| v.span());
+                return cx.err(
+                    span,
+                    &format!("{key}.id"),
+                    format!(
+                        "{}: tool[{other}] has this id already (each device drives one tool)",
+                        tool.id
+                    ),
+                );
+            }
+            if let Some(n) = &t.name {
+                tool.name = n.clone();
+            }
+            if let Some(p) = &t.profile {
+                tool.profile = p.clone();
+            }
+            if let Some(n) = &t.namespace {
+                tool.namespace = n.clone();
+            }
+            tools.push(tool);
+        }
         let collision = match &file.collision {
             None => None,
-            Some(c) => Some(parse_collision(&cx, c, &volume, tool.as_ref())?),
+            Some(c) => Some(parse_collision(&cx, c, &volume, tools.first())?),
         };
         let mut cuts = Vec::new();
         for (i, c) in file.cut.iter().enumerate() {
@@ -600,7 +686,7 @@ impl Scene {
             cuts.push((lo, hi));
         }
         Ok(Scene {
-            tool,
+            tools,
             collision,
             cuts,
             source: path.into(),
@@ -688,6 +774,11 @@ impl Scene {
         Ok(fixed)
     }
 
+    /// The first tool (a one-tool scene's `[tool]`).
+    pub fn tool(&self) -> Option<&Tool> {
+        self.tools.first()
+    }
+
     fn region_is_void(&self, f: &FixedRegion, grid: &BranchedGrid, tol: f64) -> bool {
         match f {
             FixedRegion::Label(l) => !self.volume.labels.contains(l),
@@ -703,7 +794,7 @@ impl Scene {
         &self,
         progress: &mut dyn FnMut(usize, usize),
     ) -> Result<crate::cut::Tissue, SceneError> {
-        let mut t = crate::cut::Tissue::new(self.simulation(progress)?, self.tool.clone());
+        let mut t = crate::cut::Tissue::with_tools(self.simulation(progress)?, self.tools.clone());
         for &(lo, hi) in &self.cuts {
             let voxels: Vec<u32> = cut_voxels(&self.volume, lo, hi).collect();
             t.remove_voxels(&voxels);
@@ -732,6 +823,9 @@ impl Scene {
 
 /// Default penalty stiffness per unit contact area, Pa/m: 1 N at 1 mm over 1 cm².
 pub const DEFAULT_CONTACT_STIFFNESS: f64 = 1e7;
+
+/// Default stiffness of a grasper's hold, N/m: 1 N of pull stretches it by 1 mm.
+pub const DEFAULT_GRASP_STIFFNESS: f64 = 1e3;
 
 /// Non-empty voxels whose (world) centres lie in the box [lo, hi].
 fn cut_voxels(
@@ -813,19 +907,19 @@ fn parse_collision(
     })
 }
 
-fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
+fn parse_tool(cx: &Ctx, t: &ToolSection, key0: &str) -> Result<Tool, SceneError> {
     let shape = t.shape.get_ref().as_str();
     let need = |v: &Option<Spanned<f64>>, key: &str| -> Result<f64, SceneError> {
         match v {
             None => cx.err(
                 t.shape.span(),
-                &format!("tool.{key}"),
+                &format!("{key0}.{key}"),
                 format!("a `{shape}` tool needs `{key}` (m)"),
             ),
             Some(x) if x.get_ref().is_finite() && *x.get_ref() > 0.0 => Ok(*x.get_ref()),
             Some(x) => cx.err(
                 x.span(),
-                &format!("tool.{key}"),
+                &format!("{key0}.{key}"),
                 format!("{}: expected a finite length > 0 (m)", x.get_ref()),
             ),
         }
@@ -836,7 +930,7 @@ fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
             Some(x) if x.get_ref().is_finite() && *x.get_ref() >= 0.0 => Ok(*x.get_ref()),
             Some(x) => cx.err(
                 x.span(),
-                &format!("tool.{key}"),
+                &format!("{key0}.{key}"),
                 format!("{}: expected a finite length ≥ 0 (m)", x.get_ref()),
             ),
         }
@@ -848,7 +942,7 @@ fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
         match v {
             None if required => cx.err(
                 t.shape.span(),
-                &format!("tool.{key}"),
+                &format!("{key0}.{key}"),
                 format!("a `{shape}` tool needs `{key} = [hx, hy, hz]` (m)"),
             ),
             None => Ok(None),
@@ -857,7 +951,7 @@ fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
             }
             Some(x) => cx.err(
                 x.span(),
-                &format!("tool.{key}"),
+                &format!("{key0}.{key}"),
                 "expected three finite half extents > 0 (m)",
             ),
         }
@@ -868,7 +962,7 @@ fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
         Some(x) => {
             return cx.err(
                 x.span(),
-                "tool.contact_stiffness",
+                &format!("{key0}.contact_stiffness"),
                 format!("{}: expected a finite stiffness > 0 (Pa/m)", x.get_ref()),
             )
         }
@@ -879,7 +973,7 @@ fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
                   span: std::ops::Range<usize>|
      -> Result<(), SceneError> {
         if inner >= outer {
-            return cx.err(span, &format!("tool.{key}"), format!("{inner} must be smaller than the repulsion shape ({outer}): the cutting shape is nested inside it"));
+            return cx.err(span, &format!("{key0}.{key}"), format!("{inner} must be smaller than the repulsion shape ({outer}): the cutting shape is nested inside it"));
         }
         Ok(())
     };
@@ -903,7 +997,7 @@ fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
             let c = vec3(&t.cut_half_extents, "cut_half_extents", false)?;
             if let (Some(c), Some(sp)) = (c, &t.cut_half_extents) {
                 if (0..3).any(|d| c[d] >= h[d]) {
-                    return cx.err(sp.span(), "tool.cut_half_extents", "must be smaller than half_extents on every axis: the cutting box is nested inside");
+                    return cx.err(sp.span(), &format!("{key0}.cut_half_extents"), "must be smaller than half_extents on every axis: the cutting box is nested inside");
                 }
             }
             Tool::boxed(h, c, k)
@@ -916,13 +1010,74 @@ fn parse_tool(cx: &Ctx, t: &ToolSection) -> Result<Tool, SceneError> {
             nested(e, th / 2.0, "edge_radius", span_of(&t.edge_radius))?;
             Tool::blade(l, h, th, e, k)
         }
-        other => {
-            return cx.err(
-                t.shape.span(),
-                "tool.shape",
-                format!("`{other}`: expected \"sphere\", \"capsule\", \"box\" or \"blade\""),
-            )
+        "grasper" => {
+            let r = need(&t.radius, "radius")?;
+            let l = need(&t.length, "length")?;
+            let jaws = vec3(&t.jaw_half_extents, "jaw_half_extents", true)?.unwrap();
+            let gk = match &t.grasp_stiffness {
+                None => DEFAULT_GRASP_STIFFNESS,
+                Some(x) if x.get_ref().is_finite() && *x.get_ref() > 0.0 => *x.get_ref(),
+                Some(x) => {
+                    return cx.err(
+                        x.span(),
+                        &format!("{key0}.grasp_stiffness"),
+                        format!("{}: expected a finite stiffness > 0 (N/m)", x.get_ref()),
+                    )
+                }
+            };
+            let mut tool = Tool::grasper(r, l, jaws, k, gk);
+            let g = tool.grasp.as_mut().unwrap();
+            if let Some(x) = &t.close_below {
+                if !(x.get_ref().is_finite() && (0.0..=1.0).contains(x.get_ref())) {
+                    return cx.err(
+                        x.span(),
+                        &format!("{key0}.close_below"),
+                        format!(
+                            "{}: expected a gripper opening in [0, 1] (0 closed, 1 open)",
+                            x.get_ref()
+                        ),
+                    );
+                }
+                g.close_below = *x.get_ref();
+            }
+            if let Some(x) = &t.close_buttons {
+                if !(0..=u32::MAX as i64).contains(x.get_ref()) {
+                    return cx.err(
+                        x.span(),
+                        &format!("{key0}.close_buttons"),
+                        format!(
+                            "{}: expected a button bit mask, 0 to {}",
+                            x.get_ref(),
+                            u32::MAX
+                        ),
+                    );
+                }
+                g.buttons = *x.get_ref() as u32;
+            }
+            if let Some(x) = &t.max_grasp_voxels {
+                if !(1..=incise_msgs::shm::MAX_CONTACTS as i64).contains(x.get_ref()) {
+                    return cx.err(
+                        x.span(),
+                        &format!("{key0}.max_grasp_voxels"),
+                        format!(
+                            "{}: expected 1 to {} (a contact model carries {} contacts)",
+                            x.get_ref(),
+                            incise_msgs::shm::MAX_CONTACTS,
+                            incise_msgs::shm::MAX_CONTACTS
+                        ),
+                    );
+                }
+                g.max_voxels = *x.get_ref() as usize;
+            }
+            tool
         }
+        other => return cx.err(
+            t.shape.span(),
+            &format!("{key0}.shape"),
+            format!(
+                "`{other}`: expected \"sphere\", \"capsule\", \"box\", \"blade\" or \"grasper\""
+            ),
+        ),
     })
 }
 

@@ -462,10 +462,13 @@ impl Simulation {
         self.assemble_springs(1.0);
         let n = self.system.n;
         self.compliance_solver.factor_only(&self.system)?;
-        // all columns in one multi-right-hand-side solve
+        // the columns in multi-right-hand-side solves of up to 6 (one tool's twist each)
         let mut packed: Vec<f64> = b.iter().flat_map(|c| c.iter().copied()).collect();
         debug_assert_eq!(packed.len(), n * b.len());
-        self.compliance_solver.apply_factor(&mut packed, b.len());
+        for (k, chunk) in packed.chunks_mut(6 * n.max(1)).enumerate() {
+            let cols = (b.len() - 6 * k).min(6);
+            self.compliance_solver.apply_factor(chunk, cols);
+        }
         for (i, col) in b.iter_mut().enumerate() {
             col.copy_from_slice(&packed[i * n..(i + 1) * n]);
         }

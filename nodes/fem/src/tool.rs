@@ -121,15 +121,50 @@ impl Shape {
     }
 }
 
-/// Tool description (scene `[tool]`).
+/// Tool description (scene `[tool]` or `[[tool]]`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tool {
+    /// The `tool_id` of its poses, forces and contact models (one device per tool).
+    pub id: u32,
     pub name: String,
     pub repulsion: Shape,
     /// `None`: a tool that only pushes.
     pub cutting: Option<Shape>,
     /// Penalty stiffness per unit contact area, Pa/m (N/m per m² of surface).
     pub contact_stiffness: f64,
+    /// A grasper: what it holds when closed. `None`: a tool that cannot grasp.
+    pub grasp: Option<Grasp>,
+    /// The device that drives it: a device profile (built-in name or file) and the ROS namespace
+    /// its driver's topics resolve in.
+    pub profile: String,
+    pub namespace: String,
+}
+
+/// The jaws of a grasping tool (paper §4.1: the liver scene's second instrument). Closing the
+/// grasper attaches the fine voxels whose deformed centres lie between the jaws to the tool, each
+/// by a zero-length spring to where it was in the tool frame at the closing, so the tissue
+/// follows the tool, is pulled and stretched; opening lets go. Held voxels that a cut separates
+/// from the body stay held (the fragment stays in the grasper); held voxels that are cut away
+/// are let go.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Grasp {
+    /// The region between the jaws, tool frame.
+    pub jaws: Shape,
+    /// Stiffness of the hold, N/m, shared among the held voxels (their springs in parallel).
+    pub stiffness: f64,
+    /// Closed while the device's gripper opening (0 closed … 1 open) is below this…
+    pub close_below: f64,
+    /// …or while any of these button bits is set (0: no button closes it).
+    pub buttons: u32,
+    /// The most voxels one closing holds (the nearest to the tool origin).
+    pub max_voxels: usize,
+}
+
+impl Grasp {
+    /// Whether a device state (gripper opening, buttons) closes the jaws.
+    pub fn closed(&self, gripper: f64, buttons: u32) -> bool {
+        (gripper.is_finite() && gripper < self.close_below) || buttons & self.buttons != 0
+    }
 }
 
 impl Tool {
@@ -137,6 +172,7 @@ impl Tool {
     pub fn sphere(radius: f64, cut_radius: f64, contact_stiffness: f64) -> Tool {
         let c = Vector3::zeros();
         Tool {
+            id: 0,
             name: "sphere".into(),
             repulsion: Shape::Sphere { centre: c, radius },
             cutting: (cut_radius > 0.0).then_some(Shape::Sphere {
@@ -144,6 +180,9 @@ impl Tool {
                 radius: cut_radius,
             }),
             contact_stiffness,
+            grasp: None,
+            profile: "generic".into(),
+            namespace: "/".into(),
         }
     }
     /// A capsule along the tool's z axis.
@@ -153,6 +192,7 @@ impl Tool {
             Vector3::new(0.0, 0.0, length / 2.0),
         );
         Tool {
+            id: 0,
             name: "capsule".into(),
             repulsion: Shape::Capsule { a, b, radius },
             cutting: (cut_radius > 0.0).then_some(Shape::Capsule {
@@ -161,6 +201,9 @@ impl Tool {
                 radius: cut_radius,
             }),
             contact_stiffness,
+            grasp: None,
+            profile: "generic".into(),
+            namespace: "/".into(),
         }
     }
     /// A box with an optional inner cutting box.
@@ -171,10 +214,49 @@ impl Tool {
     ) -> Tool {
         let c = Vector3::zeros();
         Tool {
+            id: 0,
             name: "box".into(),
             repulsion: Shape::Box { centre: c, half },
             cutting: cut_half.map(|h| Shape::Box { centre: c, half: h }),
             contact_stiffness,
+            grasp: None,
+            profile: "generic".into(),
+            namespace: "/".into(),
+        }
+    }
+    /// A grasper along the tool's z axis: a shaft (capsule of `radius`, `length` above the
+    /// origin) that pushes, and below it jaws of half extents `jaw_half` (a box whose top is at
+    /// the origin) that hold what is between them while closed. The open jaws push nothing: they
+    /// go around the tissue they will grasp.
+    pub fn grasper(
+        radius: f64,
+        length: f64,
+        jaw_half: Vector3<f64>,
+        contact_stiffness: f64,
+        grasp_stiffness: f64,
+    ) -> Tool {
+        Tool {
+            id: 0,
+            name: "grasper".into(),
+            repulsion: Shape::Capsule {
+                a: Vector3::new(0.0, 0.0, radius),
+                b: Vector3::new(0.0, 0.0, radius + length),
+                radius,
+            },
+            cutting: None,
+            contact_stiffness,
+            grasp: Some(Grasp {
+                jaws: Shape::Box {
+                    centre: Vector3::new(0.0, 0.0, -jaw_half.z),
+                    half: jaw_half,
+                },
+                stiffness: grasp_stiffness,
+                close_below: 0.5,
+                buttons: 1,
+                max_voxels: 48,
+            }),
+            profile: "generic".into(),
+            namespace: "/".into(),
         }
     }
     /// A blade: a thin plate (`thickness` along x, `length` along y, `height` along z) whose
@@ -190,6 +272,7 @@ impl Tool {
         let z = -height / 2.0 + edge_radius;
         let hl = length / 2.0 - edge_radius;
         Tool {
+            id: 0,
             name: "blade".into(),
             repulsion: Shape::Box {
                 centre: Vector3::zeros(),
@@ -201,6 +284,9 @@ impl Tool {
                 radius: edge_radius,
             }),
             contact_stiffness,
+            grasp: None,
+            profile: "generic".into(),
+            namespace: "/".into(),
         }
     }
 }

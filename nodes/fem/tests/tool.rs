@@ -44,7 +44,7 @@ fn press(tissue: &mut Tissue, start: Pose, target: f64, steps: usize) -> (f64, u
             pose.position.z -= 0.02 * dt;
         }
         tissue.step(pose).unwrap();
-        force = tissue.model.wrench.fixed_rows::<3>(0).norm();
+        force = tissue.model().wrench.fixed_rows::<3>(0).norm();
         most = most.max(force);
     }
     (most, tissue.removed_voxels)
@@ -152,9 +152,9 @@ fn contact_stiffness_includes_the_tissue_and_matches_a_finite_difference() {
     for _ in 0..300 {
         t.step(pose).unwrap();
     }
-    let k = t.model.stiffness;
-    let kp = t.model.penalty_stiffness;
-    let f0 = t.model.wrench[2];
+    let k = t.model().stiffness;
+    let kp = t.model().penalty_stiffness;
+    let f0 = t.model().wrench[2];
     assert!(
         k[(2, 2)] > 0.0 && k[(2, 2)] < 0.9 * kp[(2, 2)],
         "tissue compliance softens the contact: {} vs {}",
@@ -168,7 +168,7 @@ fn contact_stiffness_includes_the_tissue_and_matches_a_finite_difference() {
     for _ in 0..300 {
         t.step(p2).unwrap();
     }
-    let fd = (t.model.wrench[2] - f0) / d; // tool force grows upwards as it goes down: dFz/d(−z)
+    let fd = (t.model().wrench[2] - f0) / d; // tool force grows upwards as it goes down: dFz/d(−z)
     eprintln!(
         "k_zz: model {:.1} N/m, finite difference {:.1} N/m, penalty only {:.1} N/m",
         k[(2, 2)],
@@ -223,10 +223,10 @@ fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
             .unwrap_or_else(|e| panic!("step {i}: {e}"));
         let ke = t.kinetic_energy();
         assert!(
-            ke.is_finite() && t.model.wrench.iter().all(|w| w.is_finite()),
+            ke.is_finite() && t.model().wrench.iter().all(|w| w.is_finite()),
             "step {i}"
         );
-        assert!(t.model.stiffness.iter().all(|w| w.is_finite()));
+        assert!(t.model().stiffness.iter().all(|w| w.is_finite()));
         max_ke = max_ke.max(ke);
         assert!(ke < 1.0, "energy blow-up at step {i}: {ke} J");
         if st.removed_voxels > 0 && i % 97 == 0 {
@@ -269,11 +269,11 @@ fn between_compliance_refreshes_the_last_compliant_stiffness_stands() {
     let mut refreshed = false;
     for i in 1..=40u64 {
         t.step(pose).unwrap();
-        if t.model.contacts.is_empty() {
+        if t.model().contacts.is_empty() {
             continue;
         }
-        let k = t.model.stiffness[(2, 2)];
-        let kp = t.model.penalty_stiffness[(2, 2)];
+        let k = t.model().stiffness[(2, 2)];
+        let kp = t.model().penalty_stiffness[(2, 2)];
         if t.sim.steps.is_multiple_of(5) {
             refreshed = true;
         }
