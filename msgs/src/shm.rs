@@ -13,6 +13,9 @@ pub mod service {
     pub const SIM_SURFACE: &str = "incise/sim/surface";
 }
 
+/// The most tools (devices) one graph serves: the haptic loop holds a core for each.
+pub const MAX_TOOLS: usize = 4;
+
 /// Contacts carried by one [`ContactModel`]; more are merged (see `ContactModel::from_contacts`).
 pub const MAX_CONTACTS: usize = 64;
 
@@ -80,6 +83,9 @@ pub mod wrench_flags {
     pub const PASSIVITY: u32 = 4;
     /// A bad input (pose or model) was rejected this tick.
     pub const REJECTED_INPUT: u32 = 8;
+    /// The device's poses stopped (older than the pose watchdog's limit): its force is fading
+    /// out, whatever the model says.
+    pub const DEVICE_SILENT: u32 = 16;
 }
 
 /// The force for a device: `incise/tool/wrench`.

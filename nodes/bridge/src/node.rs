@@ -343,13 +343,19 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
         // the loop is waiting for this period's pose, and a sleep here would add ~60 µs
         let mut newest = None;
         let waiting = seq > answered && monotonic_ns() - pose_out_ns < ANSWER_SPIN_NS;
-        drain(&wrench_sub, |w| newest = Some(w));
+        // the forces of this bridge's device only (the loop serves every device on the bus)
+        let mine = |w: ToolWrench, newest: &mut Option<ToolWrench>| {
+            if w.tool_id == cfg.tool_id {
+                *newest = Some(w);
+            }
+        };
+        drain(&wrench_sub, |w| mine(w, &mut newest));
         while waiting
             && newest.is_none_or(|w: ToolWrench| w.pose_seq <= answered)
             && monotonic_ns() - pose_out_ns < ANSWER_SPIN_NS
         {
             std::hint::spin_loop();
-            drain(&wrench_sub, |w| newest = Some(w));
+            drain(&wrench_sub, |w| mine(w, &mut newest));
         }
         if let Some(w) = newest {
             let now = monotonic_ns();

@@ -308,7 +308,13 @@ impl Viz {
                 self.pending_surface = Some((seq, s.payload().to_vec()));
             }
         }
-        drain(&self.contacts, |m| self.newest_contacts = Some(m));
+        // this bridge's tool's contacts (one bridge per device)
+        let id = self.cfg.tool_id;
+        drain(&self.contacts, |m| {
+            if m.tool_id == id {
+                self.newest_contacts = Some(m)
+            }
+        });
         let surface_due = self.cfg.surface_hz > 0.0
             && now.saturating_sub(self.last_surface_ns) as f64 >= 1e9 / self.cfg.surface_hz;
         if surface_due {

@@ -5,8 +5,8 @@ use anyhow::{Context, Result};
 use clap::Args;
 use incise_haptic::node::{HapticLoop, LoopConfig};
 use incise_haptic::rt::{self, RtSetup, Ticker};
-use incise_haptic::{HapticConfig, HapticCore};
-use incise_msgs::bus::{latest, publish, publish_surface, warm_publisher, Bus};
+use incise_haptic::HapticConfig;
+use incise_msgs::bus::{drain, publish, publish_surface, warm_publisher, Bus};
 use incise_msgs::shm::{
     monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
 };
@@ -74,7 +74,8 @@ pub struct DevsimArgs {
     /// Scene whose body the default press aims at.
     #[arg(long, default_value = crate::commands::DEFAULT_SCENE)]
     pub scene: String,
-    /// Scripted poses instead of the default press (`t, x, y, z[, q…]`, see config/README.md).
+    /// Scripted poses instead of the default press (`t, x, y, z[, q…][, gripper]`, see
+    /// config/README.md); a second hand is a second devsim with its own `--tool-id`.
     #[arg(long)]
     pub tool_path: Option<PathBuf>,
     /// The scene's scripted cut instead of the press (in at 2 cm/s, then across: what
@@ -132,6 +133,11 @@ impl Script {
             speed,
             depth,
         })
+    }
+
+    /// The gripper opening at time t: the tool path's, else open.
+    pub fn gripper(&self, t: f64) -> f64 {
+        self.path.as_ref().map_or(1.0, |p| p.gripper_at(t))
     }
 
     pub fn at(&self, t: f64) -> incise_fem::tool::Pose {
@@ -208,6 +214,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
                 tool_id: a.tool_id,
                 position: [pose.position.x, pose.position.y, pose.position.z],
                 orientation: [q.i, q.j, q.k, q.w],
+                gripper: script.gripper(t),
                 ..Default::default()
             },
         );
@@ -226,9 +233,9 @@ pub struct HapticArgs {
     pub fifo: Option<i32>,
     #[arg(long)]
     pub cpu: Option<usize>,
-    /// Device force limit, N.
-    #[arg(long, default_value_t = 3.3)]
-    pub max_force: f64,
+    /// Device force limit, N (default 3.3, or each tool's profile limit with `--scene`).
+    #[arg(long)]
+    pub max_force: Option<f64>,
     /// Write a JSON summary (counters, wake-up latency) here at exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,
@@ -256,6 +263,14 @@ pub struct HapticArgs {
     pub stale_ms: f64,
     #[arg(long, default_value_t = 10.0)]
     pub fade_ms: f64,
+    /// The device watchdog: a device whose newest pose is older than this (ms) is silent and its
+    /// force fades out over `--fade-ms` (each device on its own).
+    #[arg(long, default_value_t = 50.0)]
+    pub pose_stale_ms: f64,
+    /// Serve the scene's tools, each with the force limit of its device profile (unless
+    /// `--max-force` is given). Without it every device gets `--max-force`.
+    #[arg(long)]
+    pub scene: Option<String>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -275,17 +290,50 @@ pub fn haptic_config(a: &HapticArgs) -> Result<HapticConfig> {
         a.stale_ms,
         a.fade_ms
     );
+    anyhow::ensure!(
+        a.pose_stale_ms > 0.0,
+        "--pose-stale-ms {}: expected a positive limit (ms; inf: no device watchdog)",
+        a.pose_stale_ms
+    );
+    if let Some(f) = a.max_force {
+        anyhow::ensure!(
+            f.is_finite() && f > 0.0 && f <= 100.0,
+            "--max-force {f}: expected 0 < N ≤ 100"
+        );
+    }
     let mut cfg = HapticConfig {
         stale_after: a.stale_ms * 1e-3,
         fade: a.fade_ms * 1e-3,
+        pose_stale_after: a.pose_stale_ms * 1e-3,
         extrapolation: match a.extrapolation {
             ExtrapolationArg::Model => incise_haptic::Extrapolation::Model,
             ExtrapolationArg::Hold => incise_haptic::Extrapolation::Hold,
         },
         ..HapticConfig::default()
     };
-    cfg.device.max_force = a.max_force;
+    cfg.device.max_force = a.max_force.unwrap_or(3.3);
     Ok(cfg)
+}
+
+/// Each scene tool's id and core configuration: `base` with its device profile's force limit,
+/// unless `--max-force` set one for all.
+pub fn haptic_devices(a: &HapticArgs, base: &HapticConfig) -> Result<Vec<(u32, HapticConfig)>> {
+    let Some(scene) = &a.scene else {
+        return Ok(Vec::new());
+    };
+    let scene = crate::commands::load_scene(scene, None)?;
+    let mut out = Vec::new();
+    for t in &scene.tools {
+        let mut cfg = *base;
+        if a.max_force.is_none() {
+            let p = incise_bridge::Profile::load(&t.profile).with_context(|| {
+                format!("tool {} (`{}`) of {}", t.id, t.name, scene.source.display())
+            })?;
+            cfg.device.max_force = p.max_force;
+        }
+        out.push((t.id, cfg));
+    }
+    Ok(out)
 }
 
 pub fn haptic(a: HapticArgs) -> Result<()> {
@@ -299,9 +347,10 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         tracing::warn!("{w}");
     }
     let cfg = haptic_config(&a)?;
+    let devices = haptic_devices(&a, &cfg)?;
     let mut lp = HapticLoop::new(
         &bus,
-        HapticCore::new(cfg),
+        cfg,
         LoopConfig {
             period_ns: (1e9 / a.rate) as u64,
             spin_ns: a.spin_us * 1000,
@@ -309,6 +358,14 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
             warmup_ns: a.warmup_ms * 1_000_000,
         },
     )?;
+    for (id, c) in devices {
+        anyhow::ensure!(
+            lp.add_device(id, c),
+            "{}: more than {} tools",
+            a.scene.as_deref().unwrap_or(""),
+            incise_msgs::shm::MAX_TOOLS
+        );
+    }
     let done = until(a.duration);
     incise_haptic::rt_alloc::enable_for_this_thread();
     let mut reported = incise_haptic::Counters::default();
@@ -319,7 +376,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         // once a second, outside the time-critical part: log each kind of bad input once
         if now - last_report > 1_000_000_000 {
             last_report = now;
-            let c = lp.core.counters;
+            let c = lp.counters();
             if c.bad_poses > 0 && reported.bad_poses == 0 {
                 tracing::warn!(
                     "rejected a non-finite, absurd or non-unit tool pose (counted: {})",
@@ -335,8 +392,22 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
             reported = c;
         }
     }
-    let c = lp.core.counters;
+    let c = lp.counters();
+    let devices: Vec<serde_json::Value> = lp
+        .devices
+        .iter()
+        .map(|d| {
+            let k = d.core.counters;
+            serde_json::json!({
+                "tool_id": d.tool_id, "max_force_n": d.core.config.device.max_force,
+                "ticks": k.ticks, "stale_ticks": k.stale_ticks, "silent_ticks": k.silent_ticks,
+                "limited_ticks": k.limited_ticks, "models_accepted": k.models_accepted,
+                "bad_poses": k.bad_poses, "bad_models": k.bad_models,
+            })
+        })
+        .collect();
     let summary = serde_json::json!({
+        "devices": devices, "unserved_samples": lp.unserved, "silent_ticks": c.silent_ticks,
         "system_allocations_in_loop": incise_haptic::rt_alloc::system_allocations_here(),
         "ticks": c.ticks, "missed": lp.ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
         "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,
@@ -415,7 +486,8 @@ pub fn fem(a: FemArgs) -> Result<()> {
         eprintln!("incise fem: collision between parts on {path}");
     }
     let bus = Bus::new("incise-fem")?;
-    let poses = bus.subscriber::<ToolPose>(service::TOOL_POSE)?;
+    // every device's poses at 1 kHz between two steps: room for a second of them
+    let poses = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
     let contact = bus.publisher::<ContactModel>(service::SIM_CONTACT)?;
     let stats = bus.publisher::<SimStats>(service::SIM_STATS)?;
     let surface = bus.surface_publisher(tissue.surface.triangle_count())?;
@@ -429,27 +501,48 @@ pub fn fem(a: FemArgs) -> Result<()> {
     let dt_ns = (tissue.sim.params.dt * 1e9) as u64;
     let mut ticker = Ticker::new(dt_ns, 0);
     let done = until(a.duration);
-    let mut pose = incise_fem::tool::Pose::at(Vector3::repeat(1e9));
-    let mut tool_id = 0;
+    // the id each tool's models go out with: a one-tool scene's tool follows any device (and
+    // answers with its id); with several, each device drives the tool of its id
+    let mut ids: Vec<u32> = tissue.tools.iter().map(|t| t.tool.id).collect();
+    let mut unknown_ids = 0u64;
     let mut seq = 0;
     while !done() {
         if !a.free_run {
             ticker.wait();
         }
-        if let Some(p) = latest(&poses) {
-            if p.is_valid(1e3) {
-                pose = pose_of(&p);
-                tool_id = p.tool_id;
+        drain(&poses, |p| {
+            if !p.is_valid(1e3) {
+                return;
             }
-        }
+            let slot = if ids.len() == 1 {
+                ids[0] = p.tool_id;
+                Some(0)
+            } else {
+                ids.iter().position(|&id| id == p.tool_id)
+            };
+            match slot {
+                Some(i) => tissue.tools[i].drive(pose_of(&p), p.gripper, p.buttons),
+                None => {
+                    if unknown_ids == 0 {
+                        tracing::warn!("incise/tool/pose: tool_id {} is none of the scene's tools {ids:?}: ignored (counting, logged once)", p.tool_id);
+                    }
+                    unknown_ids += 1;
+                }
+            }
+        });
         let t = monotonic_ns();
-        let st = tissue.step(pose)?;
+        let st = tissue.step_tools()?;
         seq += 1;
         let now = monotonic_ns();
-        publish(
-            &contact,
-            tissue.model().to_msg(seq, now, tool_id, tissue.sim.steps),
-        );
+        for (tool, &id) in tissue.tools.iter().zip(&ids) {
+            publish(&contact, tool.model.to_msg(seq, now, id, tissue.sim.steps));
+        }
+        if tissue.tools.is_empty() {
+            publish(
+                &contact,
+                tissue.model().to_msg(seq, now, 0, tissue.sim.steps),
+            );
+        }
         // the deformed surface for viewers, at their rate, not the step's
         if now.saturating_sub(last_surface) >= surface_every_ns {
             last_surface = now;
@@ -553,6 +646,7 @@ fn tool_shapes(scene: &str, tool_id: u32) -> Result<Vec<incise_bridge::viz::Tool
     };
     Ok(std::iter::once(&tool.repulsion)
         .chain(tool.cutting.as_ref())
+        .chain(tool.grasp.as_ref().map(|g| &g.jaws))
         .map(conv)
         .collect())
 }

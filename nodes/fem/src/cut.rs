@@ -476,31 +476,41 @@ impl Tissue {
         Ok(st)
     }
 
-    /// Live surface vertices of the cells whose deformed elements come within `radius` of
-    /// `centre` (broad phase; vertices lie in their element's hull up to smoothing, so the
-    /// cell boxes are grown by one voxel).
-    fn candidates(&self, centre: &Vector3<f64>, radius: f64) -> Vec<u32> {
+    /// The deformed box of each non-empty cell's elements, grown by one voxel diagonal
+    /// (vertices lie in their element's hull up to smoothing): the broad phase of every tool.
+    fn cell_boxes(&self) -> Vec<(u32, Vector3<f64>, Vector3<f64>)> {
         let grid = &self.sim.grid;
-        let grow = grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt();
-        let c = *centre;
-        let mut out = Vec::new();
-        for (&cell, elems) in &grid.cells {
-            let (mut lo, mut hi) = (
-                Vector3::repeat(f64::INFINITY),
-                Vector3::repeat(f64::NEG_INFINITY),
-            );
-            for &e in elems {
-                for &n in &grid.elements[e as usize].nodes {
-                    let w = self.sim.frame.to_world(&self.sim.x[n as usize]);
-                    lo = lo.inf(&w);
-                    hi = hi.sup(&w);
+        let grow = Vector3::repeat(grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt());
+        grid.cells
+            .iter()
+            .map(|(&cell, elems)| {
+                let (mut lo, mut hi) = (
+                    Vector3::repeat(f64::INFINITY),
+                    Vector3::repeat(f64::NEG_INFINITY),
+                );
+                for &e in elems {
+                    for &n in &grid.elements[e as usize].nodes {
+                        let w = self.sim.frame.to_world(&self.sim.x[n as usize]);
+                        lo = lo.inf(&w);
+                        hi = hi.sup(&w);
+                    }
                 }
-            }
-            let nearest = c
-                .sup(&(lo - Vector3::repeat(grow)))
-                .inf(&(hi + Vector3::repeat(grow)));
-            if (nearest - c).norm() <= radius {
-                if let Some(vs) = self.surface.cell_vertices.get(&(cell as u32)) {
+                (cell as u32, lo - grow, hi + grow)
+            })
+            .collect()
+    }
+
+    /// Live surface vertices of the cells whose boxes come within `radius` of `centre`.
+    fn candidates(
+        &self,
+        boxes: &[(u32, Vector3<f64>, Vector3<f64>)],
+        centre: &Vector3<f64>,
+        radius: f64,
+    ) -> Vec<u32> {
+        let mut out = Vec::new();
+        for (cell, lo, hi) in boxes {
+            if (centre.sup(lo).inf(hi) - centre).norm() <= radius {
+                if let Some(vs) = self.surface.cell_vertices.get(cell) {
                     out.extend(vs.iter().copied().filter(|&v| self.surface.is_live(v)));
                 }
             }
@@ -518,6 +528,11 @@ impl Tissue {
         }
         self.sim.springs.clear();
         let voxel = self.sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
+        let boxes = if self.tools.is_empty() {
+            Vec::new()
+        } else {
+            self.cell_boxes()
+        };
         for i in 0..self.tools.len() {
             let t = &self.tools[i];
             let bound = t.tool.repulsion.bound();
@@ -526,7 +541,7 @@ impl Tissue {
                 .max(t.tool.cutting.map_or(0.0, |c| c.bound()))
                 .max(t.tool.grasp.map_or(0.0, |g| g.jaws.bound()))
                 + 2.0 * voxel;
-            self.tools[i].candidates = self.candidates(&t.pose.position, reach);
+            self.tools[i].candidates = self.candidates(&boxes, &t.pose.position, reach);
             self.update_grasp(i);
             self.collide_tool(i);
         }

@@ -1071,13 +1071,15 @@ fn parse_tool(cx: &Ctx, t: &ToolSection, key0: &str) -> Result<Tool, SceneError>
             }
             tool
         }
-        other => return cx.err(
-            t.shape.span(),
-            &format!("{key0}.shape"),
-            format!(
+        other => {
+            return cx.err(
+                t.shape.span(),
+                &format!("{key0}.shape"),
+                format!(
                 "`{other}`: expected \"sphere\", \"capsule\", \"box\", \"blade\" or \"grasper\""
             ),
-        ),
+            )
+        }
     })
 }
 

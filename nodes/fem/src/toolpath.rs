@@ -1,9 +1,12 @@
 //! Scripted tool trajectories: timed poses in a small text format.
 //!
 //! ```text
-//! # t [s], x, y, z [m] (world frame), optionally qx, qy, qz, qw (tool → world rotation)
+//! # t [s], x, y, z [m] (world frame), optionally qx, qy, qz, qw (tool → world rotation),
+//! # optionally last the gripper opening (0 closed … 1 open; a grasper closes below its
+//! # `close_below`)
 //! 0.0,  0.05, 0.04, 0.12
 //! 1.0,  0.05, 0.04, 0.08, 0, 0, 0, 1
+//! 1.5,  0.05, 0.04, 0.08, 0
 //! ```
 //! One pose per line, commas or spaces between numbers, `#` starts a comment. Times strictly
 //! increase. Between rows the position is interpolated linearly and the rotation by slerp; before
@@ -27,7 +30,7 @@ pub enum PathError {
         line: usize,
         why: String,
     },
-    #[error("{path}: no poses (one line per pose: t, x, y, z[, qx, qy, qz, qw])")]
+    #[error("{path}: no poses (one line per pose: t, x, y, z[, qx, qy, qz, qw][, gripper])")]
     Empty { path: PathBuf },
 }
 
@@ -35,6 +38,8 @@ pub enum PathError {
 #[derive(Clone, Debug, PartialEq)]
 pub struct ToolPath {
     pub samples: Vec<(f64, Pose)>,
+    /// The gripper opening of each sample (1, open, where a line gives none).
+    pub gripper: Vec<f64>,
 }
 
 impl ToolPath {
@@ -48,6 +53,7 @@ impl ToolPath {
 
     pub fn parse(text: &str, path: &Path) -> Result<Self, PathError> {
         let mut samples: Vec<(f64, Pose)> = Vec::new();
+        let mut gripper = Vec::new();
         for (i, raw) in text.lines().enumerate() {
             let line = raw.split('#').next().unwrap_or("").trim();
             if line.is_empty() {
@@ -63,12 +69,23 @@ impl ToolPath {
                 .filter(|s| !s.is_empty())
                 .map(|s| s.parse::<f64>().map_err(|e| err(format!("`{s}`: {e}"))))
                 .collect::<Result<_, _>>()?;
-            if nums.len() != 4 && nums.len() != 8 {
+            if !(4..=9).contains(&nums.len()) || nums.len() == 6 || nums.len() == 7 {
                 return Err(err(format!(
-                    "{} numbers; expected 4 (t, x, y, z) or 8 (t, x, y, z, qx, qy, qz, qw)",
+                    "{} numbers; expected 4 (t, x, y, z) or 8 (t, x, y, z, qx, qy, qz, qw), each optionally followed by the gripper opening",
                     nums.len()
                 )));
             }
+            let grip = if nums.len() == 5 || nums.len() == 9 {
+                let g = nums[nums.len() - 1];
+                if !(0.0..=1.0).contains(&g) {
+                    return Err(err(format!(
+                        "gripper opening {g}: expected 0 (closed) to 1 (open)"
+                    )));
+                }
+                g
+            } else {
+                1.0
+            };
             if let Some(bad) = nums.iter().find(|v| !v.is_finite()) {
                 return Err(err(format!("{bad} is not a finite number")));
             }
@@ -80,7 +97,7 @@ impl ToolPath {
                     )));
                 }
             }
-            let rotation = if nums.len() == 8 {
+            let rotation = if nums.len() >= 8 {
                 let q = Quaternion::new(nums[7], nums[4], nums[5], nums[6]);
                 if (q.norm() - 1.0).abs() > 1e-3 {
                     return Err(err(format!("quaternion norm {:.6} is not 1", q.norm())));
@@ -96,11 +113,27 @@ impl ToolPath {
                     rotation,
                 },
             ));
+            gripper.push(grip);
         }
         if samples.is_empty() {
             return Err(PathError::Empty { path: path.into() });
         }
-        Ok(Self { samples })
+        Ok(Self { samples, gripper })
+    }
+
+    /// The gripper opening at time t (linear between rows, held outside them).
+    pub fn gripper_at(&self, t: f64) -> f64 {
+        let s = &self.samples;
+        if t <= s[0].0 {
+            return self.gripper[0];
+        }
+        for (i, w) in s.windows(2).enumerate() {
+            if t <= w[1].0 {
+                let f = (t - w[0].0) / (w[1].0 - w[0].0);
+                return self.gripper[i] + (self.gripper[i + 1] - self.gripper[i]) * f;
+            }
+        }
+        self.gripper[s.len() - 1]
     }
 
     /// The pose at time t.
@@ -139,6 +172,9 @@ mod tests {
         assert!((mid.rotation.angle() - std::f64::consts::FRAC_PI_4).abs() < 1e-9);
         assert_eq!(p.at(-1.0), p.samples[0].1);
         assert_eq!(p.at(9.0), p.samples[1].1);
+        assert_eq!(p.gripper_at(0.5), 1.0);
+        let g = ToolPath::parse("0, 0, 0, 1, 1\n1, 0, 0, 1, 0\n", Path::new("g.csv")).unwrap();
+        assert!((g.gripper_at(0.25) - 0.75).abs() < 1e-12 && g.gripper_at(2.0) == 0.0);
     }
 
     #[test]
@@ -149,6 +185,8 @@ mod tests {
             ("0,0,0,x\n", "p.csv:1: `x`"),
             ("0,0,0,NaN\n", "p.csv:1: NaN is not a finite"),
             ("0,0,0,0,1,1,0,0\n", "quaternion norm"),
+            ("0,0,0,0,1,1\n", "6 numbers"),
+            ("0,0,0,0,2\n", "gripper opening 2"),
             ("# nothing\n", "no poses"),
         ] {
             let e = ToolPath::parse(text, Path::new("p.csv"))

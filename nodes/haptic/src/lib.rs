@@ -31,6 +31,10 @@ pub struct HapticConfig {
     /// …linearly to zero over this time, s.
     pub fade: f64,
     pub extrapolation: Extrapolation,
+    /// The device is silent when its newest pose is older than this, s (infinite: never); its
+    /// force then fades out over `fade` like a stale model's — a device whose stream died is not
+    /// left pushed by the last force it was sent.
+    pub pose_stale_after: f64,
     /// Time-domain passivity control on or off.
     pub passivity: bool,
     /// Largest damping the passivity controller may add, N·s/m.
@@ -46,6 +50,7 @@ impl Default for HapticConfig {
             // zero ≤ 45 ms after the last model. 3.3 N over 10 ms stays inside the rate limit.
             stale_after: 0.035,
             fade: 0.010,
+            pose_stale_after: f64::INFINITY,
             extrapolation: Extrapolation::Model,
             passivity: true,
             max_damping: 40.0,
@@ -60,6 +65,8 @@ pub struct Counters {
     pub bad_poses: u64,
     pub bad_models: u64,
     pub stale_ticks: u64,
+    /// Ticks whose force faded because the device's poses had stopped.
+    pub silent_ticks: u64,
     pub limited_ticks: u64,
     pub passivity_ticks: u64,
     pub nonfinite_outputs: u64,
@@ -194,6 +201,17 @@ impl HapticCore {
                 flags |= wrench_flags::STALE;
                 self.counters.stale_ticks += 1;
             }
+        }
+        // watchdog on the device: a pose stream that stopped fades this device's force out
+        let silent_for = now_ns.saturating_sub(pose.stamp_ns) as f64 * 1e-9;
+        if silent_for > self.config.pose_stale_after {
+            let g = (1.0
+                - (silent_for - self.config.pose_stale_after) / self.config.fade.max(1e-9))
+            .clamp(0.0, 1.0);
+            f *= g;
+            tau *= g;
+            flags |= wrench_flags::DEVICE_SILENT;
+            self.counters.silent_ticks += 1;
         }
         // time-domain passivity observer / controller on the translational port
         if self.config.passivity {

@@ -4,10 +4,10 @@
 //! (tests/node.rs proves it with a counting allocator).
 
 use crate::rt::{Ticker, WindowMax};
-use crate::HapticCore;
+use crate::{Counters, HapticConfig, HapticCore};
 use hdrhistogram::Histogram;
-use incise_msgs::bus::{drain, publish, warm_publisher, warm_subscriber, Bus, BusError, Pub, Sub};
-use incise_msgs::shm::{monotonic_ns, service, ContactModel, ToolPose, ToolWrench};
+use incise_msgs::bus::{publish, warm_publisher, warm_subscriber, Bus, BusError, Pub, Sub};
+use incise_msgs::shm::{monotonic_ns, service, ContactModel, ToolPose, ToolWrench, MAX_TOOLS};
 
 /// Timing of the loop.
 #[derive(Clone, Copy, Debug)]
@@ -23,9 +23,28 @@ pub struct LoopConfig {
     pub warmup_ns: u64,
 }
 
-/// The 1 kHz loop: ports, ticker, histograms (ns; preallocated, recording never allocates).
-pub struct HapticLoop {
+/// One device the loop serves: the tool it drives and its own core (contact model, blending,
+/// passivity, watchdogs), so that a stale or dead device never disturbs another.
+pub struct Device {
+    pub tool_id: u32,
     pub core: HapticCore,
+    /// When its newest pose was answered (0: never).
+    last_pose_ns: u64,
+    /// Answered in this period already.
+    answered: bool,
+}
+
+/// The 1 kHz loop: ports, ticker, histograms (ns; preallocated, recording never allocates).
+/// It serves up to [`MAX_TOOLS`] devices, told apart by the `tool_id` of their poses (a device
+/// is taken on by its first pose or the fem's first model for its tool), and publishes one force
+/// per device each period.
+pub struct HapticLoop {
+    /// The core configuration of a device taken on without one of its own.
+    pub template: HapticConfig,
+    /// In the order they were taken on (capacity reserved: taking one on never allocates).
+    pub devices: Vec<Device>,
+    /// Poses or models of tools beyond [`MAX_TOOLS`] devices, ignored.
+    pub unserved: u64,
     pub ticker: Ticker,
     /// Lateness past each deadline, after the final spin.
     pub wakeup: Histogram<u64>,
@@ -41,7 +60,6 @@ pub struct HapticLoop {
     models: Sub<ContactModel>,
     wrench: Pub<ToolWrench>,
     window_ns: u64,
-    last_pose_ns: u64,
     /// Phase lock to the device: the filtered arrival of its poses relative to our deadline, ns.
     pub device_phase_ns: f64,
     /// Total phase correction applied so far, ns.
@@ -68,20 +86,22 @@ fn histogram() -> Histogram<u64> {
 }
 
 impl HapticLoop {
-    pub fn new(bus: &Bus, core: HapticCore, cfg: LoopConfig) -> Result<Self, BusError> {
+    pub fn new(bus: &Bus, template: HapticConfig, cfg: LoopConfig) -> Result<Self, BusError> {
         Ok(Self {
-            core,
+            template,
+            devices: Vec::with_capacity(MAX_TOOLS),
+            unserved: 0,
             ticker: Ticker::new(cfg.period_ns, cfg.spin_ns),
             wakeup: histogram(),
             timer_wakeup: histogram(),
             pose_to_force: histogram(),
             spin_gap: histogram(),
             wakeup_windows: WindowMax::new(100_000_000, 36_000),
-            poses: bus.subscriber(service::TOOL_POSE)?,
+            // two or more devices at 1 kHz: room for a few periods of each
+            poses: bus.recording_subscriber(service::TOOL_POSE)?,
             models: bus.subscriber(service::SIM_CONTACT)?,
             wrench: bus.publisher(service::TOOL_WRENCH)?,
             window_ns: cfg.pose_window_ns,
-            last_pose_ns: 0,
             device_phase_ns: 0.0,
             phase_shift_ns: 0,
             record_after_ns: monotonic_ns() + cfg.warmup_ns,
@@ -109,19 +129,76 @@ impl HapticLoop {
         self.device_phase_ns += (arrival_ns as f64 - self.device_phase_ns) * 0.01;
     }
 
-    /// One period: wait for the deadline, then answer the device's poses as they arrive, and
-    /// any new contact model, by computing the force and publishing it. Inside: shared-memory
-    /// reads and writes, the core's arithmetic and the sleep — no allocation, lock or logging.
+    /// Serve tool `tool_id` with its own core and `config` (e.g. its device's force limit);
+    /// false when [`MAX_TOOLS`] devices are served already.
+    pub fn add_device(&mut self, tool_id: u32, config: HapticConfig) -> bool {
+        if let Some(d) = self.devices.iter_mut().find(|d| d.tool_id == tool_id) {
+            d.core.config = config;
+            return true;
+        }
+        if self.devices.len() == MAX_TOOLS {
+            return false;
+        }
+        self.devices.push(Device {
+            tool_id,
+            core: HapticCore::new(config),
+            last_pose_ns: 0,
+            answered: false,
+        });
+        true
+    }
+
+    /// The device of `tool_id`, taken on now if new and there is room.
+    fn slot(&mut self, tool_id: u32) -> Option<usize> {
+        if let Some(i) = self.devices.iter().position(|d| d.tool_id == tool_id) {
+            return Some(i);
+        }
+        if self.add_device(tool_id, self.template) {
+            Some(self.devices.len() - 1)
+        } else {
+            self.unserved += 1;
+            None
+        }
+    }
+
+    pub fn device(&self, tool_id: u32) -> Option<&Device> {
+        self.devices.iter().find(|d| d.tool_id == tool_id)
+    }
+
+    /// Every device's counters, added.
+    pub fn counters(&self) -> Counters {
+        let mut c = Counters::default();
+        for d in &self.devices {
+            let k = d.core.counters;
+            c.ticks += k.ticks;
+            c.bad_poses += k.bad_poses;
+            c.bad_models += k.bad_models;
+            c.stale_ticks += k.stale_ticks;
+            c.silent_ticks += k.silent_ticks;
+            c.limited_ticks += k.limited_ticks;
+            c.passivity_ticks += k.passivity_ticks;
+            c.nonfinite_outputs += k.nonfinite_outputs;
+            c.models_accepted += k.models_accepted;
+        }
+        c
+    }
+
+    /// One period: wait for the deadline, then answer each device's poses as they arrive, and
+    /// any new contact model, by computing that device's force and publishing it. Inside:
+    /// shared-memory reads and writes, the cores' arithmetic and the sleep — no allocation,
+    /// lock or logging.
     ///
     /// While a device streams (a pose in the last 10 ms), the loop spins after the deadline
-    /// until *this period's* pose has come (one that arrived after the deadline, less
-    /// [`FRESH_GUARD_NS`]), for at most the pose window. A pose that arrived earlier — last
-    /// period's, delayed by the transport — is answered at once too, and the loop still waits
-    /// for this period's: otherwise one late pose would push every later one a period back,
-    /// the ~1 ms latency tail of a ROS 2 device whose poses jitter. So a period may publish more
-    /// than one force (the core computes each with the real elapsed time). Every waiting sample
-    /// is offered in order, so each bad one is counted and a bad newest pose does not hide a
-    /// good one before it. With no device, one force per period.
+    /// until *this period's* pose of every streaming device has come (one that arrived after
+    /// the deadline, less [`FRESH_GUARD_NS`]), for at most the pose window. A pose that arrived
+    /// earlier — last period's, delayed by the transport — is answered at once too, and the
+    /// loop still waits for this period's: otherwise one late pose would push every later one a
+    /// period back, the ~1 ms latency tail of a ROS 2 device whose poses jitter. So a period
+    /// may publish more than one force per device (the core computes each with the real elapsed
+    /// time). Every waiting sample is offered in order, so each bad one is counted and a bad
+    /// newest pose does not hide a good one before it. A device that does not stream gets one
+    /// force per period (its watchdog fades it). The deadlines lock to the phase of the first
+    /// device. Returns the first device's last force of the period.
     pub fn tick(&mut self) -> ToolWrench {
         let (poses, wrench) = (&self.poses, &self.wrench);
         let (woke, late) = self.ticker.wait_warm(|| {
@@ -130,25 +207,43 @@ impl HapticLoop {
         });
         let deadline = self.ticker.last_deadline();
         let fresh_after = deadline.saturating_sub(FRESH_GUARD_NS);
-        let streaming = woke.saturating_sub(self.last_pose_ns) < 10_000_000;
-        let mut answered = None;
+        // bit i: device i streams / has this period's pose
+        let mut streaming = 0u32;
+        for (i, d) in self.devices.iter_mut().enumerate() {
+            d.answered = false;
+            if woke.saturating_sub(d.last_pose_ns) < 10_000_000 {
+                streaming |= 1 << i;
+            }
+        }
+        let mut fresh = 0u32;
+        let mut first = None;
         loop {
-            let (mut newest, mut fresh) = (None, false);
-            let core = &mut self.core;
-            drain(&self.poses, |p| {
-                core.offer_pose(&p);
-                newest = Some(p);
-                fresh |= p.stamp_ns >= fresh_after;
-            });
-            if let Some(p) = newest {
-                self.lock_phase(p.stamp_ns as i64 - deadline as i64);
-                answered = Some(self.answer(Some(p)));
-                if fresh {
-                    break;
+            let mut newest = [None::<ToolPose>; MAX_TOOLS];
+            while let Ok(Some(sample)) = self.poses.receive() {
+                let p = *sample.payload();
+                drop(sample);
+                let Some(i) = self.slot(p.tool_id) else {
+                    continue;
+                };
+                self.devices[i].core.offer_pose(&p);
+                newest[i] = Some(p);
+                if p.stamp_ns >= fresh_after {
+                    fresh |= 1 << i;
+                }
+            }
+            for (i, p) in newest.iter().enumerate() {
+                if let Some(p) = p {
+                    if i == 0 {
+                        self.lock_phase(p.stamp_ns as i64 - deadline as i64);
+                    }
+                    let w = self.answer(i, Some(*p));
+                    if i == 0 {
+                        first = Some(w);
+                    }
                 }
             }
             let now = monotonic_ns();
-            if !streaming || now >= deadline + self.window_ns {
+            if streaming & !fresh == 0 || now >= deadline + self.window_ns {
                 break;
             }
             // with the phase locked the pose comes within tens of µs; one that is later than
@@ -162,10 +257,15 @@ impl HapticLoop {
                 std::hint::spin_loop();
             }
         }
-        let w = match answered {
-            Some(w) => w,
-            None => self.answer(None),
-        };
+        // a force for every device this period, streaming or not
+        for i in 0..self.devices.len() {
+            if !self.devices[i].answered {
+                let w = self.answer(i, None);
+                if i == 0 {
+                    first = Some(w);
+                }
+            }
+        }
         if monotonic_ns() >= self.record_after_ns {
             self.wakeup.saturating_record(late.max(1));
             self.wakeup_windows.record(woke, late);
@@ -175,20 +275,30 @@ impl HapticLoop {
             self.spin_gap
                 .saturating_record(self.ticker.last_spin_gap_ns.max(1));
         }
-        w
+        first.unwrap_or(ToolWrench {
+            stamp_ns: monotonic_ns(),
+            ..Default::default()
+        })
     }
 
-    /// Take any new contact model, compute the force now and publish it.
-    fn answer(&mut self, pose: Option<ToolPose>) -> ToolWrench {
+    /// Take any new contact models (each to its tool's device), compute device `i`'s force now
+    /// and publish it.
+    fn answer(&mut self, i: usize, pose: Option<ToolPose>) -> ToolWrench {
         let now = monotonic_ns();
-        let core = &mut self.core;
-        drain(&self.models, |m| {
-            core.offer_model(&m, now);
-        });
-        let w = core.tick(now);
+        while let Ok(Some(sample)) = self.models.receive() {
+            let m = *sample.payload();
+            drop(sample);
+            if let Some(j) = self.slot(m.tool_id) {
+                self.devices[j].core.offer_model(&m, now);
+            }
+        }
+        let d = &mut self.devices[i];
+        d.answered = true;
+        let mut w = d.core.tick(now);
+        w.tool_id = d.tool_id;
         publish(&self.wrench, w);
         if let Some(p) = pose {
-            self.last_pose_ns = now;
+            d.last_pose_ns = now;
             if now >= self.record_after_ns {
                 self.pose_to_force
                     .saturating_record(monotonic_ns().saturating_sub(p.stamp_ns).max(1));

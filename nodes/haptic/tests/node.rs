@@ -8,7 +8,7 @@ use incise_haptic::rt_alloc::{self, RtAlloc};
 static A: RtAlloc = RtAlloc;
 
 use incise_haptic::node::{HapticLoop, LoopConfig};
-use incise_haptic::{HapticConfig, HapticCore};
+use incise_haptic::HapticConfig;
 use incise_msgs::bus::{latest, publish, Bus};
 use incise_msgs::shm::{monotonic_ns, service, ContactModel, ContactPoint, ToolPose, ToolWrench};
 
@@ -21,7 +21,7 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
     let wrenches = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH).unwrap();
     let mut lp = HapticLoop::new(
         &bus,
-        HapticCore::new(HapticConfig::default()),
+        HapticConfig::default(),
         LoopConfig {
             period_ns: 1_000_000,
             spin_ns: 200_000,
@@ -83,6 +83,6 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
     assert_eq!(last.pose_seq, 600, "the newest pose answered");
     let seen = latest(&wrenches).expect("the wrench went out over shared memory");
     assert_eq!(seen.seq, last.seq);
-    assert_eq!(lp.core.counters.ticks, 600);
+    assert_eq!(lp.device(0).unwrap().core.counters.ticks, 600);
     assert!(lp.pose_to_force.len() == 600 && lp.wakeup.len() == 600);
 }
