@@ -132,8 +132,8 @@ pub struct Recorder {
 impl Recorder {
     pub fn new(bus: &Bus) -> Self {
         Self {
-            poses: bus.subscriber(service::TOOL_POSE).unwrap(),
-            wrenches: bus.subscriber(service::TOOL_WRENCH).unwrap(),
+            poses: bus.recording_subscriber(service::TOOL_POSE).unwrap(),
+            wrenches: bus.recording_subscriber(service::TOOL_WRENCH).unwrap(),
             models: bus.subscriber(service::SIM_CONTACT).unwrap(),
             stats: bus.subscriber(service::SIM_STATS).unwrap(),
             pose: Vec::new(),

@@ -1,0 +1,228 @@
+//! Two hands (paper §4.1) across real processes: the bimanual graph on the flap scene — a
+//! grasper (tool 0) pulls the flap taut, a scalpel (tool 1) cuts across it — recorded to MCAP;
+//! the grasper's force at 1 kHz shows the tension and its drop when the cut completes, bounded
+//! in rate. And killing one device's stream fades only that device's force.
+
+mod common;
+
+use common::{norm, Nodes, Recorder};
+use incise_msgs::shm::{wrench_flags, ToolWrench};
+use incise_recorder::{cdr, read};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)
+}
+
+/// The haptic loop's device force-rate limit (the default profile), N/s.
+const MAX_FORCE_RATE: f64 = 500.0;
+
+/// The two graphs would share the 2 cores of the reference machine: one at a time.
+static ONE_GRAPH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+#[test]
+fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
+    let _one = ONE_GRAPH.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("bimanual.mcap");
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["run", "config/graph-bimanual.toml", "--duration", "5.5"])
+        .args(["--record", bag.to_str().unwrap(), "--json"])
+        .current_dir(repo(""))
+        .env(
+            incise_msgs::bus::DOMAIN_VAR,
+            format!("bimanual-{}", std::process::id()),
+        )
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let run: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(run["removed_voxels"].as_u64().unwrap() > 0, "{run}");
+    // both hands' forces, as recorded
+    let mut w: [Vec<ToolWrench>; 2] = [Vec::new(), Vec::new()];
+    read::read_messages(&bag, |m| {
+        if m.channel.topic == "/incise/tool/wrench" {
+            let x: ToolWrench = cdr::decode(m.data).unwrap();
+            if (x.tool_id as usize) < 2 {
+                w[x.tool_id as usize].push(x);
+            }
+        }
+    })
+    .unwrap();
+    let t0 = w[0][0].stamp_ns;
+    let at = |s: &ToolWrench| (s.stamp_ns - t0) as f64 * 1e-9;
+    for (id, forces) in w.iter().enumerate() {
+        // one force per period: the median interval is the 1 ms period (a shared 2-core
+        // machine may make the loop miss some deadlines, not change its period)
+        let mut gaps: Vec<u64> = forces
+            .windows(2)
+            .map(|p| p[1].stamp_ns - p[0].stamp_ns)
+            .collect();
+        gaps.sort_unstable();
+        let median_ms = gaps[gaps.len() / 2] as f64 * 1e-6;
+        let span = at(forces.last().unwrap()) - at(&forces[0]);
+        assert!(
+            (median_ms - 1.0).abs() < 0.1 && forces.len() as f64 > 800.0 * span,
+            "tool {id}: {} forces over {span:.2} s, median interval {median_ms} ms: expected 1 kHz",
+            forces.len()
+        );
+    }
+    // the grasper (tool 0): taut after the pull (2.2–2.7 s: the scalpel has not touched yet)
+    let g = &w[0];
+    let window = |a: f64, b: f64| -> Vec<f64> {
+        g.iter()
+            .filter(|s| at(s) >= a && at(s) <= b)
+            .map(|s| -s.force[0])
+            .collect()
+    };
+    let taut = window(2.2, 2.7);
+    let tension = taut.iter().sum::<f64>() / taut.len() as f64;
+    // E ε A of the flap: 2e4 Pa × (1 cm / 7 cm) × 2 cm² = 0.57 N
+    assert!(
+        tension > 0.3 && tension < 1.2,
+        "tension {tension} N before the cut"
+    );
+    // the cut completes while the scalpel comes down (2.5–3.75 s, devsim's clock): the tension
+    // drops below a tenth of what it was, and stays down
+    let freed = window(4.2, 4.9);
+    let left = freed.iter().fold(0.0f64, |a, f| a.max(f.abs()));
+    assert!(
+        left < 0.1 * tension,
+        "after the cut the grasper still feels {left} N (taut: {tension} N)"
+    );
+    // the drop at 1 kHz: bounded by the device's force-rate limit, spread over several ticks
+    let mut steepest = 0.0f64;
+    for p in g.windows(2) {
+        let dt = (p[1].stamp_ns - p[0].stamp_ns) as f64 * 1e-9;
+        if dt > 0.0 {
+            let df = ((p[1].force[0] - p[0].force[0]).powi(2)
+                + (p[1].force[1] - p[0].force[1]).powi(2)
+                + (p[1].force[2] - p[0].force[2]).powi(2))
+            .sqrt();
+            steepest = steepest.max(df / dt.max(1e-3));
+        }
+    }
+    assert!(
+        steepest <= MAX_FORCE_RATE * 1.001,
+        "force rate {steepest} N/s over the limit"
+    );
+    let falling: Vec<&ToolWrench> = g
+        .iter()
+        .filter(|s| at(s) > 2.7 && at(s) < 4.2)
+        .filter(|s| -s.force[0] < 0.9 * tension && -s.force[0] > 0.1 * tension)
+        .collect();
+    assert!(
+        falling.len() >= 2,
+        "the drop is seen at 1 kHz between its levels ({} ticks)",
+        falling.len()
+    );
+    eprintln!(
+        "tension {tension:.3} N → {left:.4} N; steepest {steepest:.0} N/s; {} ticks in the drop",
+        falling.len()
+    );
+    // the scalpel (tool 1) pressed while cutting
+    assert!(w[1].iter().any(|s| norm(&s.force) > 0.1));
+}
+
+#[test]
+fn killing_one_device_fades_only_its_force() {
+    let _one = ONE_GRAPH.lock().unwrap_or_else(|e| e.into_inner());
+    let mut g = Nodes::new("bimanual-kill");
+    let bus = g.bus();
+    let mut rec = Recorder::new(&bus);
+    // both hands hold still in the flap: the grasper closed on its end, the scalpel's edge
+    // pressing 1 mm into the top near the clamp (short of its cutting depth)
+    let dir = tempfile::tempdir().unwrap();
+    let hold = |name: &str, rows: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, rows).unwrap();
+        p.to_str().unwrap().to_string()
+    };
+    let grasper = hold(
+        "g.csv",
+        "0, 0.074, 0.01, 0.012, 1\n0.3, 0.074, 0.01, 0.012, 0\n0.8, 0.082, 0.01, 0.012, 0\n",
+    );
+    let pusher = hold("p.csv", "0, 0.012, 0.01, 0.03\n0.8, 0.012, 0.01, 0.024\n");
+    g.spawn(&["fem", "flap"]);
+    g.spawn(&["haptic", "--scene", "flap"]);
+    g.spawn(&[
+        "devsim",
+        "--scene",
+        "flap",
+        "--tool-id",
+        "0",
+        "--tool-path",
+        &grasper,
+    ]);
+    let right = g.spawn(&[
+        "devsim",
+        "--scene",
+        "flap",
+        "--tool-id",
+        "1",
+        "--tool-path",
+        &pusher,
+    ]);
+    rec.record(Duration::from_secs(3));
+    let held = |rec: &Recorder, id: u32| -> Vec<ToolWrench> {
+        rec.wrench
+            .iter()
+            .filter(|w| w.tool_id == id)
+            .copied()
+            .collect()
+    };
+    let (l, r) = (held(&rec, 0), held(&rec, 1));
+    let (fl, fr) = (
+        norm(&l.last().unwrap().force),
+        norm(&r.last().unwrap().force),
+    );
+    assert!(
+        fl > 0.1 && fr > 0.05,
+        "both hands feel the tissue: {fl} N, {fr} N"
+    );
+    // the right hand's device dies
+    let killed_at = incise_msgs::shm::monotonic_ns();
+    let mut dead = g.children.remove(right);
+    let _ = dead.kill();
+    let _ = dead.wait();
+    rec.record(Duration::from_secs(1));
+    let (l, r) = (held(&rec, 0), held(&rec, 1));
+    let after = |v: &[ToolWrench], ms: u64| -> Vec<ToolWrench> {
+        v.iter()
+            .filter(|w| w.stamp_ns > killed_at + ms * 1_000_000)
+            .copied()
+            .collect()
+    };
+    // the dead device's force is zero within the watchdog (50 ms) + fade (10 ms)…
+    let r_late = after(&r, 80);
+    assert!(!r_late.is_empty(), "the loop still answers the dead device");
+    assert!(
+        r_late.iter().all(|w| norm(&w.force) == 0.0),
+        "the dead device's force fades to zero"
+    );
+    assert!(r_late
+        .iter()
+        .all(|w| w.flags & wrench_flags::DEVICE_SILENT != 0));
+    // the live device is undisturbed: its force holds, never flagged silent
+    let l_late = after(&l, 0);
+    assert!(
+        l_late.len() > 800,
+        "{} forces of the live device",
+        l_late.len()
+    );
+    assert!(l_late
+        .iter()
+        .all(|w| w.flags & wrench_flags::DEVICE_SILENT == 0));
+    let f_end = norm(&l_late.last().unwrap().force);
+    assert!(
+        (f_end - fl).abs() < 0.25 * fl,
+        "the live device's force {fl} N → {f_end} N"
+    );
+    g.stop();
+}
