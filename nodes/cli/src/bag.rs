@@ -389,27 +389,45 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     let args = recorded_args("haptic_args")?;
     let cmd = HapticCmd::try_parse_from(std::iter::once("haptic".to_string()).chain(args.clone()))
         .map_err(|e| anyhow!("{}: recorded haptic_args {args:?}: {e}", a.file.display()))?;
-    let mut core = incise_haptic::HapticCore::new(crate::nodes::haptic_config(&cmd.args)?);
-    let (mut pi, mut mi) = (0, 0);
+    let base = crate::nodes::haptic_config(&cmd.args)?;
+    let devices = crate::nodes::haptic_devices(&cmd.args, &base)?;
+    // one core per device, as the loop had: each replays its own tool's poses, models, forces
+    let mut ids: Vec<u32> = wrenches.iter().map(|w| w.tool_id).collect();
+    ids.sort_unstable();
+    ids.dedup();
     let mut first_diff = None;
     let mut compared = 0u64;
-    for w in &wrenches {
-        while pi < poses.len() && poses[pi].stamp_ns <= w.offered_pose_stamp_ns {
-            core.offer_pose(&poses[pi]);
-            pi += 1;
+    for &id in &ids {
+        let cfg = devices
+            .iter()
+            .find(|(t, _)| *t == id)
+            .map_or(base, |(_, c)| *c);
+        let mut core = incise_haptic::HapticCore::new(cfg);
+        let poses: Vec<&ToolPose> = poses.iter().filter(|p| p.tool_id == id).collect();
+        let models: Vec<&ContactModel> = models.iter().filter(|m| m.tool_id == id).collect();
+        let (mut pi, mut mi) = (0, 0);
+        for w in wrenches.iter().filter(|w| w.tool_id == id) {
+            while pi < poses.len() && poses[pi].stamp_ns <= w.offered_pose_stamp_ns {
+                core.offer_pose(poses[pi]);
+                pi += 1;
+            }
+            while mi < models.len() && models[mi].stamp_ns <= w.offered_model_stamp_ns {
+                core.offer_model(models[mi], w.stamp_ns);
+                mi += 1;
+            }
+            let mut r = core.tick(w.stamp_ns);
+            r.tool_id = id;
+            compared += 1;
+            if let Some(field) = same_bits(&r, w) {
+                first_diff = Some(serde_json::json!({
+                    "tick": compared, "tool_id": id, "seq": w.seq, "field": field,
+                    "recorded": { "force": w.force, "flags": w.flags, "pose_seq": w.pose_seq },
+                    "recomputed": { "force": r.force, "flags": r.flags, "pose_seq": r.pose_seq },
+                }));
+                break;
+            }
         }
-        while mi < models.len() && models[mi].stamp_ns <= w.offered_model_stamp_ns {
-            core.offer_model(&models[mi], w.stamp_ns);
-            mi += 1;
-        }
-        let r = core.tick(w.stamp_ns);
-        compared += 1;
-        if let Some(field) = same_bits(&r, w) {
-            first_diff = Some(serde_json::json!({
-                "tick": compared, "seq": w.seq, "field": field,
-                "recorded": { "force": w.force, "flags": w.flags, "pose_seq": w.pose_seq },
-                "recomputed": { "force": r.force, "flags": r.flags, "pose_seq": r.pose_seq },
-            }));
+        if first_diff.is_some() {
             break;
         }
     }
@@ -418,7 +436,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     let fem = if models.is_empty() || fem_args.is_empty() {
         serde_json::json!({ "skipped": "no contact models, or no fem_args in the metadata (record with `incise run --record`)" })
     } else {
-        lockstep_fem(&a.file, &fem_args, &models)?
+        lockstep_fem(&a.file, &fem_args, &models, &poses)?
     };
     let fem_identical = fem["identical"].as_bool().unwrap_or(true);
     let report = serde_json::json!({
@@ -449,12 +467,14 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     Ok(())
 }
 
-/// The fem re-run step by step: step k at the pose recorded in contact model k; the model it
-/// computes must equal the recorded one byte for byte (as CDR; its stamp is the recording's).
+/// The fem re-run step by step: step k with each tool at the pose recorded in its contact model
+/// k (and its grasper as the device's pose at that position had it); the models it computes
+/// must equal the recorded ones byte for byte (as CDR; their stamps are the recording's).
 fn lockstep_fem(
     file: &Path,
     fem_args: &[String],
     models: &[ContactModel],
+    poses: &[ToolPose],
 ) -> Result<serde_json::Value> {
     let cmd =
         FemCmd::try_parse_from(std::iter::once("fem".to_string()).chain(fem_args.iter().cloned()))
@@ -468,32 +488,54 @@ fn lockstep_fem(
             serde_json::json!({ "identical": false, "first_difference": format!("the recording starts at the fem's step {first}, not its first: steps before it are missing") }),
         );
     }
+    // the models of one step share its seq, one per tool in the scene's order
+    let per_step = tissue.tools.len().max(1);
     let mut steps = 0u64;
-    for (k, m) in models.iter().enumerate() {
-        if m.seq != k as u64 + 1 {
+    for (k, step) in models.chunks(per_step).enumerate() {
+        if step.len() != per_step || step.iter().any(|m| m.seq != k as u64 + 1) {
             return Ok(
-                serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": format!("contact model {} is missing from the recording (next is {})", k + 1, m.seq) }),
+                serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": format!("a contact model of step {} is missing from the recording", k + 1) }),
             );
         }
-        let pose = incise_fem::tool::Pose {
-            position: nalgebra::Vector3::from(m.position),
-            rotation: nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
-                m.orientation[3],
-                m.orientation[0],
-                m.orientation[1],
-                m.orientation[2],
-            )),
-        };
-        tissue.step(pose)?;
+        for (i, m) in step.iter().enumerate() {
+            let Some(t) = tissue.tools.get_mut(i) else {
+                break;
+            };
+            let pose = incise_fem::tool::Pose {
+                position: nalgebra::Vector3::from(m.position),
+                rotation: nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+                    m.orientation[3],
+                    m.orientation[0],
+                    m.orientation[1],
+                    m.orientation[2],
+                )),
+            };
+            // the grasp: the newest recorded pose of this device at exactly that position
+            let device = poses.iter().rev().find(|p| {
+                p.stamp_ns <= m.stamp_ns
+                    && (per_step == 1 || p.tool_id == m.tool_id)
+                    && p.position
+                        .iter()
+                        .zip(&m.position)
+                        .all(|(a, b)| a.to_bits() == b.to_bits())
+            });
+            let (gripper, buttons) = device.map_or((1.0, 0), |p| (p.gripper, p.buttons));
+            t.drive(pose, gripper, buttons);
+        }
+        tissue.step_tools()?;
         steps += 1;
-        let again = tissue
-            .model()
-            .to_msg(m.seq, m.stamp_ns, m.tool_id, tissue.sim.steps);
-        if cdr::encode(&again)? != cdr::encode(m)? {
-            let dw: Vec<f64> = (0..6).map(|i| again.wrench[i] - m.wrench[i]).collect();
-            return Ok(
-                serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": { "step": m.seq, "sim_step": m.sim_step, "wrench_difference": dw, "contacts": [again.n_contacts, m.n_contacts] } }),
-            );
+        for (i, m) in step.iter().enumerate() {
+            let again = tissue
+                .tools
+                .get(i)
+                .map_or(tissue.model(), |t| &t.model)
+                .to_msg(m.seq, m.stamp_ns, m.tool_id, tissue.sim.steps);
+            if cdr::encode(&again)? != cdr::encode(m)? {
+                let dw: Vec<f64> = (0..6).map(|i| again.wrench[i] - m.wrench[i]).collect();
+                return Ok(
+                    serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": { "step": m.seq, "tool_id": m.tool_id, "sim_step": m.sim_step, "wrench_difference": dw, "contacts": [again.n_contacts, m.n_contacts] } }),
+                );
+            }
         }
     }
     Ok(

@@ -3,6 +3,7 @@
 
 mod bag;
 mod bench;
+mod benchbimanual;
 mod benchbridge;
 mod benchlatency;
 mod benchloop;
@@ -105,6 +106,9 @@ enum BenchCommand {
     /// Collision between cut parts per step, the GPU path beside the CPU path on the same
     /// surfaces after cuts.
     Collision(collision::BenchCollisionArgs),
+    /// The cutting step with a second tool pressing beside the cut, against one tool, in the
+    /// same run (two hands on the breast phantom).
+    Bimanual(benchbimanual::BenchBimanualArgs),
     /// The raw iceoryx2 echo of `bench latency` (started by it).
     #[command(hide = true)]
     Pong(benchlatency::PongArgs),
@@ -148,6 +152,9 @@ fn main() -> ExitCode {
         Command::Bench {
             command: BenchCommand::Collision(a),
         } => collision::bench(a),
+        Command::Bench {
+            command: BenchCommand::Bimanual(a),
+        } => benchbimanual::run(a),
         Command::Bench {
             command: BenchCommand::Pong(a),
         } => benchlatency::pong(a),

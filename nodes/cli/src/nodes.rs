@@ -409,7 +409,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     let summary = serde_json::json!({
         "devices": devices, "unserved_samples": lp.unserved, "silent_ticks": c.silent_ticks,
         "system_allocations_in_loop": incise_haptic::rt_alloc::system_allocations_here(),
-        "ticks": c.ticks, "missed": lp.ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
+        "ticks": lp.periods, "device_ticks": c.ticks, "missed": lp.ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
         "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,
         "models_accepted": c.models_accepted,
         "device_phase_us": lp.device_phase_ns * 1e-3, "phase_shift_us": lp.phase_shift_ns as f64 * 1e-3,

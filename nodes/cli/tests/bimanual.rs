@@ -128,6 +128,19 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
     );
     // the scalpel (tool 1) pressed while cutting
     assert!(w[1].iter().any(|s| norm(&s.force) > 0.1));
+    // and the session replays bit for bit: each device's forces, each tool's contact models
+    // (the grasp's state from the recorded gripper)
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["replay", "--lockstep", "--json", bag.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&out.stderr)));
+    assert!(
+        out.status.success() && r["identical"] == true && r["fem"]["identical"] == true,
+        "{r}"
+    );
+    assert!(r["forces_compared"].as_u64().unwrap() as usize == w[0].len() + w[1].len());
 }
 
 #[test]

@@ -32,7 +32,15 @@ pub struct Device {
     last_pose_ns: u64,
     /// Answered in this period already.
     answered: bool,
+    /// Models for this device that arrived while another device was answered: offered when
+    /// this device is, at its own tick's time (so that lockstep replay, which offers each
+    /// device's models at that device's ticks, sees the same blend start).
+    pending: [ContactModel; PENDING_MODELS],
+    n_pending: usize,
 }
+
+/// Models a device may have waiting (at 40 Hz from the fem, one at most in practice).
+const PENDING_MODELS: usize = 4;
 
 /// The 1 kHz loop: ports, ticker, histograms (ns; preallocated, recording never allocates).
 /// It serves up to [`MAX_TOOLS`] devices, told apart by the `tool_id` of their poses (a device
@@ -45,6 +53,8 @@ pub struct HapticLoop {
     pub devices: Vec<Device>,
     /// Poses or models of tools beyond [`MAX_TOOLS`] devices, ignored.
     pub unserved: u64,
+    /// Periods run (each device's core counts the ticks it computed).
+    pub periods: u64,
     pub ticker: Ticker,
     /// Lateness past each deadline, after the final spin.
     pub wakeup: Histogram<u64>,
@@ -91,6 +101,7 @@ impl HapticLoop {
             template,
             devices: Vec::with_capacity(MAX_TOOLS),
             unserved: 0,
+            periods: 0,
             ticker: Ticker::new(cfg.period_ns, cfg.spin_ns),
             wakeup: histogram(),
             timer_wakeup: histogram(),
@@ -144,6 +155,8 @@ impl HapticLoop {
             core: HapticCore::new(config),
             last_pose_ns: 0,
             answered: false,
+            pending: [ContactModel::default(); PENDING_MODELS],
+            n_pending: 0,
         });
         true
     }
@@ -205,6 +218,7 @@ impl HapticLoop {
             warm_subscriber(poses);
             warm_publisher(wrench);
         });
+        self.periods += 1;
         let deadline = self.ticker.last_deadline();
         let fresh_after = deadline.saturating_sub(FRESH_GUARD_NS);
         // bit i: device i streams / has this period's pose
@@ -285,11 +299,30 @@ impl HapticLoop {
     /// and publish it.
     fn answer(&mut self, i: usize, pose: Option<ToolPose>) -> ToolWrench {
         let now = monotonic_ns();
+        let d = &mut self.devices[i];
+        for k in 0..d.n_pending {
+            let m = d.pending[k];
+            d.core.offer_model(&m, now);
+        }
+        d.n_pending = 0;
         while let Ok(Some(sample)) = self.models.receive() {
-            let m = *sample.payload();
-            drop(sample);
-            if let Some(j) = self.slot(m.tool_id) {
-                self.devices[j].core.offer_model(&m, now);
+            let Some(j) = self.slot(sample.payload().tool_id) else {
+                continue;
+            };
+            let d = &mut self.devices[j];
+            if j == i {
+                d.core.offer_model(sample.payload(), now);
+            } else {
+                if d.n_pending == PENDING_MODELS {
+                    // full (the device has not been answered for several fem steps): the oldest
+                    // goes to its core now
+                    let oldest = d.pending[0];
+                    d.core.offer_model(&oldest, now);
+                    d.pending.copy_within(1.., 0);
+                    d.n_pending -= 1;
+                }
+                d.pending[d.n_pending] = *sample.payload();
+                d.n_pending += 1;
             }
         }
         let d = &mut self.devices[i];

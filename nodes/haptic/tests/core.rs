@@ -270,8 +270,8 @@ fn extrapolation_beats_zero_order_hold_on_a_slow_press() {
         let now = i as u64 * MS;
         let pose = path(i as f64 * 1e-3);
         fem.step(pose).unwrap();
-        let truth = fem.model.wrench[2];
-        let msg = fem.model.to_msg(i as u64, now, 0, fem.sim.steps);
+        let truth = fem.model().wrench[2];
+        let msg = fem.model().to_msg(i as u64, now, 0, fem.sim.steps);
         for (k, core) in cores.iter_mut().enumerate() {
             if i % 25 == 1 {
                 core.offer_model(&msg, now);
@@ -345,7 +345,7 @@ fn force_stays_continuous_through_a_cut() {
         let z = 0.02 + 0.0151 - 0.05 * i as f64 * 1e-3; // 5 cm/s down through the bar
         let pose = Pose::at(Vector3::new(0.0501, 0.01, z));
         fem.step(pose).unwrap();
-        core.offer_model(&fem.model.to_msg(i, now, 0, fem.sim.steps), now);
+        core.offer_model(&fem.model().to_msg(i, now, 0, fem.sim.steps), now);
         core.offer_pose(&ToolPose {
             seq: i,
             stamp_ns: now,
@@ -353,7 +353,7 @@ fn force_stays_continuous_through_a_cut() {
             ..Default::default()
         });
         let out = core.tick(now).force[2];
-        let raw = fem.model.wrench[2];
+        let raw = fem.model().wrench[2];
         raw_jump = raw_jump.max((raw - last_raw).abs());
         out_jump = out_jump.max((out - last_out).abs());
         last_raw = raw;
