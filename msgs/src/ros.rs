@@ -91,6 +91,24 @@ pub struct OmniFeedback {
     pub position: Vector3,
 }
 
+/// omni_msgs/msg/OmniButtonEvent (omni_common drivers, `phantom/button`): the stylus buttons,
+/// 1 while pressed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct OmniButtonEvent {
+    pub grey_button: i32,
+    pub white_button: i32,
+}
+
+/// sensor_msgs/msg/JointState (CRTK `gripper/measured_js`, `jaw/measured_js`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct JointState {
+    pub header: Header,
+    pub name: Vec<String>,
+    pub position: Vec<f64>,
+    pub velocity: Vec<f64>,
+    pub effort: Vec<f64>,
+}
+
 /// std_msgs/msg/MultiArrayDimension
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct MultiArrayDimension {

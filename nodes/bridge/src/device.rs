@@ -58,10 +58,18 @@ enum ForceSub {
     Array(Subscription<Float64MultiArray>),
 }
 
+enum GripPub {
+    Buttons(ros2_client::Publisher<incise_msgs::ros::OmniButtonEvent>),
+    Joint(ros2_client::Publisher<incise_msgs::ros::JointState>),
+}
+
 /// The device's side of a profile on ROS 2.
 pub struct RosDevice {
     _node: ros2_client::Node,
     poses: ros2_client::Publisher<PoseStamped>,
+    grip: Option<GripPub>,
+    /// The gripper opening last sent, and when (ns).
+    grip_sent: Option<(f64, u64)>,
     forces: ForceSub,
     pub profile: Profile,
     /// The newest force received, world frame, N.
@@ -121,9 +129,33 @@ impl RosDevice {
                 ForceSub::Array(node.create_subscription(&force_topic, None).map_err(e)?)
             }
         };
+        let grip = match &profile.grip {
+            None => None,
+            Some(g) => {
+                let (pkg, ty) = g.kind.ros_type();
+                let topic = node
+                    .create_topic(
+                        &topic_name(namespace, &g.topic)?,
+                        MessageTypeName::new(pkg, ty),
+                        &force_qos(true),
+                    )
+                    .map_err(err(&g.topic))?;
+                let e = err(&g.topic);
+                Some(match g.kind {
+                    crate::profile::GripType::OmniButtons => {
+                        GripPub::Buttons(node.create_publisher(&topic, None).map_err(e)?)
+                    }
+                    crate::profile::GripType::JointState => {
+                        GripPub::Joint(node.create_publisher(&topic, None).map_err(e)?)
+                    }
+                })
+            }
+        };
         Ok(Self {
             _node: node,
             poses,
+            grip,
+            grip_sent: None,
             forces,
             profile,
             force: Vector3::zeros(),
@@ -164,6 +196,50 @@ impl RosDevice {
                 },
             })
             .is_ok()
+    }
+
+    /// Report the grasper as the driver does: the grey button held (omni) or the gripper joint
+    /// at `opening` × open (CRTK) — on a change, and again every 100 ms (a late subscriber
+    /// learns the state). A profile without a grasper topic sends nothing.
+    pub fn send_grip(&mut self, opening: f64) -> bool {
+        let Some(grip) = &self.grip else {
+            return false;
+        };
+        let opening = if opening.is_finite() {
+            opening.clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        let closed = opening < 0.5;
+        let now = ros_now_ns() as u64;
+        let due = self.grip_sent.is_none_or(|(o, t)| {
+            (o < 0.5) != closed || (o - opening).abs() > 0.01 || now.saturating_sub(t) > 100_000_000
+        });
+        if !due {
+            return true;
+        }
+        self.grip_sent = Some((opening, now));
+        let open = self.profile.grip.as_ref().map_or(1.0, |g| g.open);
+        match grip {
+            GripPub::Buttons(p) => p
+                .publish(incise_msgs::ros::OmniButtonEvent {
+                    grey_button: closed as i32,
+                    white_button: 0,
+                })
+                .is_ok(),
+            GripPub::Joint(p) => p
+                .publish(incise_msgs::ros::JointState {
+                    header: Header {
+                        stamp: Time::from_ns(now as i64),
+                        frame_id: String::new(),
+                    },
+                    name: vec!["gripper".into()],
+                    position: vec![opening * open],
+                    velocity: Vec::new(),
+                    effort: Vec::new(),
+                })
+                .is_ok(),
+        }
     }
 
     /// Take every force that has arrived; the newest (device axes → world) becomes `force`.

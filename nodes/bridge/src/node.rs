@@ -117,7 +117,14 @@ pub struct RosSide {
     pose_dds_name: String,
     poses: Subscription<PoseStamped>,
     force: ForcePub,
+    /// The driver's grasper state, where its profile names a topic for it.
+    grip: Option<GripSub>,
     pub profile: Profile,
+}
+
+enum GripSub {
+    Buttons(Subscription<incise_msgs::ros::OmniButtonEvent>),
+    Joint(Subscription<incise_msgs::ros::JointState>),
 }
 
 impl RosSide {
@@ -176,6 +183,29 @@ impl RosSide {
                     .map_err(err(&p.force_topic))?,
             ),
         };
+        let grip = match &p.grip {
+            None => None,
+            Some(g) => {
+                let (pkg, ty) = g.kind.ros_type();
+                let topic = node
+                    .create_topic(
+                        &topic_name(&cfg.namespace, &g.topic)?,
+                        MessageTypeName::new(pkg, ty),
+                        // button events come once per change: reliable, so none is lost
+                        &force_qos(true),
+                    )
+                    .map_err(err(&g.topic))?;
+                let e = err(&g.topic);
+                Some(match g.kind {
+                    crate::profile::GripType::OmniButtons => {
+                        GripSub::Buttons(node.create_subscription(&topic, None).map_err(e)?)
+                    }
+                    crate::profile::GripType::JointState => {
+                        GripSub::Joint(node.create_subscription(&topic, None).map_err(e)?)
+                    }
+                })
+            }
+        };
         let viz_qos = crate::viz::viewer_qos();
         let tf_topic = node
             .create_topic(
@@ -203,8 +233,28 @@ impl RosSide {
             pose_dds_name,
             poses,
             force,
+            grip,
             profile: p.clone(),
         })
+    }
+
+    /// Take every grasper message that has arrived into (gripper opening, buttons).
+    fn take_grip(&self, gripper: &mut f64, buttons: &mut u32) {
+        match &self.grip {
+            None => {}
+            Some(GripSub::Buttons(s)) => {
+                while let Ok(Some((m, _))) = s.take() {
+                    *buttons = Profile::buttons_of(&m);
+                }
+            }
+            Some(GripSub::Joint(s)) => {
+                while let Ok(Some((m, _))) = s.take() {
+                    if let Some(g) = self.profile.opening_of(&m) {
+                        *gripper = g;
+                    }
+                }
+            }
+        }
     }
 
     /// Publishers discovered on the pose topic whose type is not geometry_msgs/PoseStamped:
@@ -276,6 +326,8 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     let fade = cfg.fade.as_nanos().max(1) as u64;
     let topic = &ros.profile.pose_topic;
     let mut last_check = 0u64;
+    // the driver's grasper: open, no button, until it says otherwise
+    let (mut gripper, mut buttons) = (1.0f64, 0u32);
     while !stop() {
         // once a second: who else publishes on the pose topic, with what type
         if monotonic_ns().saturating_sub(last_check) > 1_000_000_000 {
@@ -287,6 +339,8 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                 st.wrong_type_publishers = n as u64;
             }
         }
+        // the grasper first: a pose carries the newest state of it
+        ros.take_grip(&mut gripper, &mut buttons);
         // every pose that has arrived, in order (drain until None)
         loop {
             match ros.poses.take() {
@@ -312,6 +366,8 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                                 tool_id: cfg.tool_id,
                                 position: [x.x, x.y, x.z],
                                 orientation: [q.i, q.j, q.k, q.w],
+                                gripper,
+                                buttons,
                                 ..Default::default()
                             };
                             publish(&pose_pub, tp);

@@ -58,9 +58,42 @@ impl ForceType {
     }
 }
 
+/// How the driver reports the grasper's state (what closes a grasping tool).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GripType {
+    /// omni_msgs/msg/OmniButtonEvent: grey button → bit 0 of `ToolPose::buttons`, white → bit 1.
+    OmniButtons,
+    /// sensor_msgs/msg/JointState: position[0] / `grip_open` → `ToolPose::gripper` (0 closed … 1
+    /// open).
+    JointState,
+}
+
+impl GripType {
+    /// ROS package and type name.
+    pub fn ros_type(self) -> (&'static str, &'static str) {
+        match self {
+            Self::OmniButtons => ("omni_msgs", "OmniButtonEvent"),
+            Self::JointState => ("sensor_msgs", "JointState"),
+        }
+    }
+}
+
+/// The driver's grasper topic.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Grip {
+    pub topic: String,
+    pub kind: GripType,
+    /// The joint position of a fully open gripper (rad or m), for `joint_state`.
+    pub open: f64,
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ProfileFile {
+    grip_topic: Option<String>,
+    grip_type: Option<GripType>,
+    grip_open: Option<f64>,
     pose_topic: String,
     force_topic: String,
     force_type: ForceType,
@@ -87,6 +120,8 @@ pub struct Profile {
     /// Reliable force publisher (best effort for drivers that subscribe best effort only).
     pub force_reliable: bool,
     pub frame_id: String,
+    /// Where the driver says whether the grasper is closed (none: the device cannot grasp).
+    pub grip: Option<Grip>,
 }
 
 impl Profile {
@@ -153,7 +188,39 @@ impl Profile {
                 )));
             }
         }
+        let grip = match (&f.grip_topic, f.grip_type) {
+            (None, None) => {
+                if f.grip_open.is_some() {
+                    return Err(invalid("grip_open without grip_topic and grip_type".into()));
+                }
+                None
+            }
+            (Some(topic), Some(kind)) => {
+                if topic.is_empty() || topic.contains(char::is_whitespace) {
+                    return Err(invalid(format!(
+                        "grip_topic = `{topic}`: expected a ROS topic name"
+                    )));
+                }
+                let open = f.grip_open.unwrap_or(1.0);
+                if !(open.is_finite() && open > 0.0) {
+                    return Err(invalid(format!(
+                        "grip_open = {open}: expected the joint position of an open gripper, > 0"
+                    )));
+                }
+                Some(Grip {
+                    topic: topic.clone(),
+                    kind,
+                    open,
+                })
+            }
+            _ => {
+                return Err(invalid(
+                    "grip_topic and grip_type go together (omni_buttons or joint_state)".into(),
+                ))
+            }
+        };
         Ok(Self {
+            grip,
             name: source_name.to_string(),
             pose_topic: f.pose_topic,
             force_topic: f.force_topic,
@@ -184,6 +251,21 @@ impl Profile {
         let r = UnitQuaternion::from_matrix(&self.rotation);
         // the tool's frame expressed in world axes: R · q_device · Rᵀ
         Some((position, r * device * r.inverse()))
+    }
+
+    /// The stylus buttons as `ToolPose::buttons` bits (grey 0, white 1).
+    pub fn buttons_of(m: &incise_msgs::ros::OmniButtonEvent) -> u32 {
+        (m.grey_button != 0) as u32 | ((m.white_button != 0) as u32) << 1
+    }
+
+    /// A gripper joint state → the opening, 0 closed … 1 open; `None` when it holds no finite
+    /// position.
+    pub fn opening_of(&self, m: &incise_msgs::ros::JointState) -> Option<f64> {
+        let open = self.grip.as_ref().map_or(1.0, |g| g.open);
+        m.position
+            .first()
+            .filter(|p| p.is_finite())
+            .map(|p| (p / open).clamp(0.0, 1.0))
     }
 
     /// A world position → the device's units and axes (the inverse of [`Profile::pose_to_world`]'s

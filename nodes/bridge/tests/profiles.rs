@@ -208,3 +208,55 @@ fn world_to_device_inverts_the_pose_mapping() {
         "{d}"
     );
 }
+
+#[test]
+fn grasper_topics_map_buttons_and_gripper_angles() {
+    use incise_bridge::profile::GripType;
+    use incise_msgs::ros::{JointState, OmniButtonEvent};
+    let omni = Profile::load("omni").unwrap();
+    let g = omni.grip.as_ref().expect("omni reports its buttons");
+    assert_eq!(
+        (g.topic.as_str(), g.kind),
+        ("phantom/button", GripType::OmniButtons)
+    );
+    let b = |grey, white| {
+        Profile::buttons_of(&OmniButtonEvent {
+            grey_button: grey,
+            white_button: white,
+        })
+    };
+    assert_eq!((b(0, 0), b(1, 0), b(0, 1), b(1, 1)), (0, 1, 2, 3));
+    let crtk = Profile::load("crtk").unwrap();
+    assert_eq!(crtk.grip.as_ref().unwrap().kind, GripType::JointState);
+    let js = |p: Vec<f64>| JointState {
+        position: p,
+        ..Default::default()
+    };
+    assert_eq!(crtk.opening_of(&js(vec![0.5])), Some(0.5));
+    assert_eq!(crtk.opening_of(&js(vec![2.0])), Some(1.0));
+    assert_eq!(crtk.opening_of(&js(vec![-0.1])), Some(0.0));
+    assert_eq!(crtk.opening_of(&js(vec![])), None);
+    assert_eq!(crtk.opening_of(&js(vec![f64::NAN])), None);
+    assert!(Profile::load("generic").unwrap().grip.is_none());
+    let base = "pose_topic = \"p\"\nforce_topic = \"f\"\nforce_type = \"wrench_stamped\"\nposition_scale = 1.0\naxes = [\"x\", \"y\", \"z\"]\nmax_force = 3.0\nforce_reliable = true\nframe_id = \"world\"\n";
+    for (extra, expect) in [
+        (
+            "grip_topic = \"g\"\n",
+            "grip_topic and grip_type go together",
+        ),
+        ("grip_open = 1.0\n", "grip_open without grip_topic"),
+        (
+            "grip_topic = \"g\"\ngrip_type = \"joint_state\"\ngrip_open = -1.0\n",
+            "grip_open = -1",
+        ),
+        ("grip_topic = \"g\"\ngrip_type = \"pedal\"\n", "pedal"),
+    ] {
+        let e = Profile::parse(&format!("{base}{extra}"), "bad.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(expect) && e.contains("bad.toml"),
+            "`{e}` should say `{expect}`"
+        );
+    }
+}

@@ -705,6 +705,7 @@ fn devsim_ros(
         let aim = target(t);
         hand.step(&aim, &dev.force, period as f64 * 1e-9);
         dev.send_pose(&hand.x);
+        dev.send_grip(script.gripper(t));
         if recent.len() == 500 {
             recent.pop_front();
         }

@@ -10,10 +10,12 @@ mod common;
 use common::Nodes;
 use incise_bridge::dds;
 use incise_bridge::node::{force_qos, pose_qos};
+use incise_msgs::bus::drain;
 use incise_msgs::ros::{
     DiagnosticArray, Header, Marker, MarkerArray, Pose, PoseStamped, Quaternion, TFMessage, Time,
     Vector3, WrenchStamped,
 };
+use incise_msgs::shm::{service, ToolPose};
 use ros2_client::{MessageTypeName, Name};
 use std::time::{Duration, Instant};
 
@@ -587,4 +589,72 @@ fn the_recorder_records_ros2_topics() {
         !out.status.success() && e.contains("std_msgs/msg/Nope") && e.contains("supported"),
         "{e}"
     );
+}
+
+/// A grasper closes from the driver: omni's stylus button (omni_msgs/OmniButtonEvent on
+/// `phantom/button`) and a CRTK gripper (sensor_msgs/JointState on `gripper/measured_js`) reach
+/// the bus as the pose's `buttons` and `gripper`.
+#[test]
+fn the_drivers_grasper_state_reaches_the_bus() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("close.csv");
+    // open for 0.6 s, then closed
+    std::fs::write(
+        &path,
+        "0, 0, 0, 0.1, 1\n0.6, 0, 0, 0.1, 1\n0.65, 0, 0, 0.1, 0\n",
+    )
+    .unwrap();
+    for (k, profile) in ["omni", "crtk"].into_iter().enumerate() {
+        let mut nodes = Nodes::new(&format!("grip-{profile}"));
+        nodes.env.push((
+            "ROS_DOMAIN_ID".into(),
+            format!("{}", 230 + (std::process::id() as usize + k) % 3),
+        ));
+        let bus = nodes.bus();
+        let poses = bus
+            .recording_subscriber::<ToolPose>(service::TOOL_POSE)
+            .unwrap();
+        nodes.spawn(&["bridge", "--profile", profile, "--tool-id", "3"]);
+        nodes.spawn(&[
+            "devsim",
+            "--ros",
+            profile,
+            "--scene",
+            "sphere",
+            "--tool-path",
+            path.to_str().unwrap(),
+        ]);
+        let mut got: Vec<ToolPose> = Vec::new();
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(8) {
+            std::thread::sleep(Duration::from_millis(2));
+            drain(&poses, |p| got.push(p));
+            if got.len() > 500
+                && got
+                    .last()
+                    .is_some_and(|p| p.buttons & 1 != 0 || p.gripper < 0.01)
+            {
+                break;
+            }
+        }
+        nodes.stop();
+        assert!(got.len() > 100, "{profile}: {} poses on the bus", got.len());
+        assert!(got.iter().all(|p| p.tool_id == 3));
+        let first = got[0];
+        let last = *got.last().unwrap();
+        match profile {
+            "omni" => {
+                assert_eq!(first.buttons & 1, 0, "{profile}: open at first");
+                assert_eq!(last.buttons & 1, 1, "{profile}: the grey button closes it");
+            }
+            _ => {
+                assert!(
+                    first.gripper > 0.99,
+                    "{profile}: open at first ({})",
+                    first.gripper
+                );
+                assert!(last.gripper < 0.01, "{profile}: closed ({})", last.gripper);
+            }
+        }
+    }
 }
