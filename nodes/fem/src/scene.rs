@@ -625,6 +625,16 @@ impl Scene {
             } else {
                 "tool".into()
             };
+            if i == incise_msgs::shm::MAX_TOOLS {
+                return cx.err(
+                    t.shape.span(),
+                    &key,
+                    format!(
+                        "at most {} tools (the haptic loop serves as many devices)",
+                        incise_msgs::shm::MAX_TOOLS
+                    ),
+                );
+            }
             let mut tool = parse_tool(&cx, t, &key)?;
             tool.id = match &t.id {
                 None => i as u32,

@@ -674,3 +674,71 @@ fn fuzz_scene_reader_never_panics() {
         start.elapsed()
     );
 }
+
+/// `[[tool]]`: several tools, each with its id (default: its index), profile and namespace; a
+/// grasper with its jaws. Errors name the tool by index and the key.
+#[test]
+fn several_tools_and_a_grasper_parse_and_their_errors_name_the_tool() {
+    let two = format!(
+        "{GOOD}\n[[tool]]\nshape = \"grasper\"\nradius = 0.003\nlength = 0.04\njaw_half_extents = [0.005, 0.01, 0.005]\nprofile = \"omni\"\nnamespace = \"/left\"\nclose_below = 0.3\nclose_buttons = 2\n\n[[tool]]\nid = 7\nname = \"scalpel\"\nshape = \"blade\"\nlength = 0.03\nheight = 0.02\nthickness = 0.004\nedge_radius = 0.001\n"
+    );
+    let s = Scene::parse(&two, Path::new("scene.toml"), Path::new(".")).unwrap();
+    assert_eq!(s.tools.len(), 2);
+    let (g, b) = (&s.tools[0], &s.tools[1]);
+    assert_eq!(
+        (g.id, g.name.as_str(), b.id, b.name.as_str()),
+        (0, "grasper", 7, "scalpel")
+    );
+    assert_eq!(
+        (g.profile.as_str(), g.namespace.as_str()),
+        ("omni", "/left")
+    );
+    let grasp = g.grasp.unwrap();
+    assert_eq!((grasp.close_below, grasp.buttons), (0.3, 2));
+    assert!(grasp.closed(0.2, 0) && grasp.closed(1.0, 2) && !grasp.closed(0.4, 1));
+    assert!(g.cutting.is_none() && b.grasp.is_none() && b.cutting.is_some());
+    // the one-tool form still reads as before
+    let one = format!("{GOOD}\n[tool]\nshape = \"sphere\"\nradius = 0.01\n");
+    let s = Scene::parse(&one, Path::new("scene.toml"), Path::new(".")).unwrap();
+    assert_eq!((s.tools.len(), s.tool().unwrap().id), (1, 0));
+    for (src, expect) in [
+        (
+            two.replace("id = 7", "id = 0"),
+            vec!["tool[1].id", "tool[0] has this id already"],
+        ),
+        (two.replace("id = 7", "id = -1"), vec!["tool[1].id", "-1"]),
+        (
+            two.replace("close_below = 0.3", "close_below = 1.5"),
+            vec!["tool[0].close_below", "[0, 1]"],
+        ),
+        (
+            two.replace("jaw_half_extents = [0.005, 0.01, 0.005]\n", ""),
+            vec!["tool[0].jaw_half_extents", "needs"],
+        ),
+        (
+            two.replace("close_buttons = 2", "max_grasp_voxels = 100"),
+            vec!["tool[0].max_grasp_voxels", "1 to 64"],
+        ),
+        (
+            two.replace("edge_radius = 0.001", "edge_radius = -1"),
+            vec!["tool[1].edge_radius"],
+        ),
+        (
+            one.replace("radius = 0.01", "radius = 0"),
+            vec!["tool.radius"],
+        ),
+        (
+            format!(
+                "{two}{}",
+                "\n[[tool]]\nshape = \"sphere\"\nradius = 0.01\n".repeat(3)
+            ),
+            vec!["tool[4]", "at most 4 tools"],
+        ),
+    ] {
+        let e = scene_err(&src);
+        for x in &expect {
+            assert!(e.contains(x), "`{e}` should contain `{x}`");
+        }
+        assert!(e.contains("scene.toml"), "{e}");
+    }
+}
