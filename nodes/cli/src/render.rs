@@ -59,7 +59,8 @@ fn parse_view(s: &str) -> std::result::Result<(f64, f64), String> {
 /// One picture's content.
 struct Frame {
     surface: Vec<Triangle>,
-    tool: Vec<Triangle>,
+    /// Each tool's triangles.
+    tool: Vec<Vec<Triangle>>,
     label: String,
 }
 
@@ -93,12 +94,13 @@ pub fn render(a: RenderArgs) -> Result<()> {
     for (k, f) in frames.iter().enumerate() {
         let mut tris = f.surface.clone();
         // a tool far from the body (parked, or not yet in view) would shrink the body to a dot
-        if !a.no_tool
-            && f.tool
+        for tool in f.tool.iter().filter(|_| !a.no_tool) {
+            if tool
                 .iter()
                 .all(|t| t.p.iter().all(|p| (p - centre).norm() < reach))
-        {
-            tris.extend(&f.tool);
+            {
+                tris.extend(tool);
+            }
         }
         let img = renderer.draw(&tris, &camera, a.width, a.height, [0.11, 0.12, 0.14])?;
         let out = if a.frames.is_some() {
@@ -126,9 +128,8 @@ fn bounds(tris: &[Triangle]) -> Option<(Vector3<f64>, Vector3<f64>)> {
     Some(it.fold((first, first), |(lo, hi), p| (lo.inf(&p), hi.sup(&p))))
 }
 
-fn tool_triangles(tool: Option<&Tool>, pose: &Pose) -> Vec<Triangle> {
-    tool.map(|t| shape_triangles(&t.repulsion, pose, TOOL_COLOR))
-        .unwrap_or_default()
+fn tool_triangles(tool: &Tool, pose: &Pose) -> Vec<Triangle> {
+    shape_triangles(&tool.repulsion, pose, TOOL_COLOR)
 }
 
 /// The frames of a bag: the surface and tool pose last recorded at or before each time.
@@ -162,34 +163,45 @@ fn bag_frames(path: &Path, a: &RenderArgs) -> Result<Vec<Frame>> {
             start + (t * 1e9).round() as u64
         })
         .collect();
-    // the scene named in the bag gives the tool's shape
-    let tool = info
+    // the scene named in the bag gives the tools' shapes
+    let tools: Vec<Tool> = info
         .metadata
         .get("incise")
         .and_then(|m| m.get("scene"))
-        .and_then(|s| match incise_fem::Scene::load(s) {
-            Ok(sc) => sc.tool().cloned(),
+        .map(|s| match incise_fem::Scene::load(s) {
+            Ok(sc) => sc.tools,
             Err(e) => {
-                tracing::warn!("{}: the tool is not drawn: {e}", path.display());
-                None
+                tracing::warn!("{}: the tools are not drawn: {e}", path.display());
+                Vec::new()
             }
-        });
+        })
+        .unwrap_or_default();
+    // the tool a pose drives: by id, or a one-tool scene's tool whatever the id (as the fem)
+    let tool_of = |id: u32| -> Option<&Tool> {
+        match tools.as_slice() {
+            [one] => Some(one),
+            all => all.iter().find(|t| t.id == id),
+        }
+    };
     let mut frames: Vec<Option<Frame>> = (0..n).map(|_| None).collect();
-    let (mut surface, mut pose): (Option<(u64, Surface)>, Option<ToolPose>) = (None, None);
+    // the newest pose of each device
+    let (mut surface, mut poses): (Option<(u64, Surface)>, Vec<ToolPose>) = (None, Vec::new());
     let mut next = 0usize;
     let mut bad = None;
     let mut fill =
-        |upto: u64, surface: &Option<(u64, Surface)>, pose: &Option<ToolPose>, next: &mut usize| {
+        |upto: u64, surface: &Option<(u64, Surface)>, poses: &[ToolPose], next: &mut usize| {
             while *next < targets.len() && targets[*next] < upto {
                 if let Some((t, s)) = surface {
-                    let p = pose
-                        .filter(|p| p.is_valid(1e3))
-                        .map(|p| crate::nodes::pose_of(&p));
                     frames[*next] = Some(Frame {
                         surface: surface_triangles(s),
-                        tool: p
-                            .map(|p| tool_triangles(tool.as_ref(), &p))
-                            .unwrap_or_default(),
+                        tool: poses
+                            .iter()
+                            .filter(|p| p.is_valid(1e3))
+                            .filter_map(|p| {
+                                tool_of(p.tool_id)
+                                    .map(|t| tool_triangles(t, &crate::nodes::pose_of(p)))
+                            })
+                            .collect(),
                         label: format!(
                             "t = {:.3} s (surface of fem step {} at {:.3} s)",
                             (targets[*next] - start) as f64 * 1e-9,
@@ -209,11 +221,16 @@ fn bag_frames(path: &Path, a: &RenderArgs) -> Result<Vec<Frame>> {
         if topic != "/incise/sim/surface" && topic != "/incise/tool/pose" {
             return;
         }
-        fill(m.log_ns, &surface, &pose, &mut next);
+        fill(m.log_ns, &surface, &poses, &mut next);
         let r = if topic == "/incise/sim/surface" {
             cdr::decode::<Surface>(m.data).map(|s| surface = Some((m.log_ns, s)))
         } else {
-            cdr::decode::<ToolPose>(m.data).map(|p| pose = Some(p))
+            cdr::decode::<ToolPose>(m.data).map(|p| {
+                match poses.iter_mut().find(|q| q.tool_id == p.tool_id) {
+                    Some(q) => *q = p,
+                    None => poses.push(p),
+                }
+            })
         };
         if let Err(e) = r {
             bad = Some(format!(
@@ -226,7 +243,7 @@ fn bag_frames(path: &Path, a: &RenderArgs) -> Result<Vec<Frame>> {
     if let Some(e) = bad {
         bail!(e);
     }
-    fill(u64::MAX, &surface, &pose, &mut next);
+    fill(u64::MAX, &surface, &poses, &mut next);
     frames
         .into_iter()
         .enumerate()
