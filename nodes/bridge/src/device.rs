@@ -132,15 +132,7 @@ impl RosDevice {
         let grip = match &profile.grip {
             None => None,
             Some(g) => {
-                let (pkg, ty) = g.kind.ros_type();
-                let topic = node
-                    .create_topic(
-                        &topic_name(namespace, &g.topic)?,
-                        MessageTypeName::new(pkg, ty),
-                        &force_qos(true),
-                    )
-                    .map_err(err(&g.topic))?;
-                let e = err(&g.topic);
+                let (topic, e) = crate::node::grip_topic(&mut node, namespace, g)?;
                 Some(match g.kind {
                     crate::profile::GripType::OmniButtons => {
                         GripPub::Buttons(node.create_publisher(&topic, None).map_err(e)?)

@@ -105,6 +105,36 @@ pub fn force_qos(reliable: bool) -> QosProfile {
     }
 }
 
+/// The grasper topic of a profile (the driver publishes it, the bridge takes it), and the error
+/// its port's creation reports. Reliable: button events come once per change, none may be lost.
+pub(crate) fn grip_topic(
+    node: &mut Node,
+    namespace: &str,
+    g: &crate::profile::Grip,
+) -> Result<
+    (
+        ros2_client::dds::rustdds::Topic,
+        impl FnOnce(ros2_client::CreateError) -> BridgeError,
+    ),
+    BridgeError,
+> {
+    let (pkg, ty) = g.kind.ros_type();
+    let name = g.topic.clone();
+    let err = move |e: ros2_client::CreateError| BridgeError::Topic {
+        topic: name,
+        message: format!("{e:?}"),
+    };
+    let topic = match node.create_topic(
+        &topic_name(namespace, &g.topic)?,
+        MessageTypeName::new(pkg, ty),
+        &force_qos(true),
+    ) {
+        Ok(t) => t,
+        Err(e) => return Err(err(e)),
+    };
+    Ok((topic, err))
+}
+
 /// The bridge's ROS side: the pose subscription and the force publisher of a profile.
 pub struct RosSide {
     pub node: Node,
@@ -186,16 +216,7 @@ impl RosSide {
         let grip = match &p.grip {
             None => None,
             Some(g) => {
-                let (pkg, ty) = g.kind.ros_type();
-                let topic = node
-                    .create_topic(
-                        &topic_name(&cfg.namespace, &g.topic)?,
-                        MessageTypeName::new(pkg, ty),
-                        // button events come once per change: reliable, so none is lost
-                        &force_qos(true),
-                    )
-                    .map_err(err(&g.topic))?;
-                let e = err(&g.topic);
+                let (topic, e) = grip_topic(&mut node, &cfg.namespace, g)?;
                 Some(match g.kind {
                     crate::profile::GripType::OmniButtons => {
                         GripSub::Buttons(node.create_subscription(&topic, None).map_err(e)?)
