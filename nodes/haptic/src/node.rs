@@ -271,7 +271,9 @@ impl HapticLoop {
                 std::hint::spin_loop();
             }
         }
-        // a force for every device this period, streaming or not
+        // a force for every device this period, streaming or not (and devices whose first
+        // model has just come)
+        self.take_models(monotonic_ns());
         for i in 0..self.devices.len() {
             if !self.devices[i].answered {
                 let w = self.answer(i, None);
@@ -295,37 +297,38 @@ impl HapticLoop {
         })
     }
 
-    /// Take any new contact models (each to its tool's device), compute device `i`'s force now
-    /// and publish it.
+    /// Queue every new contact model for its tool's device (a device is taken on by its tool's
+    /// first model, before any pose of it has come).
+    fn take_models(&mut self, now: u64) {
+        while let Ok(Some(sample)) = self.models.receive() {
+            let Some(j) = self.slot(sample.payload().tool_id) else {
+                continue;
+            };
+            let d = &mut self.devices[j];
+            if d.n_pending == PENDING_MODELS {
+                // full (the device has not been answered for several fem steps): the oldest
+                // goes to its core now
+                let oldest = d.pending[0];
+                d.core.offer_model(&oldest, now);
+                d.pending.copy_within(1.., 0);
+                d.n_pending -= 1;
+            }
+            d.pending[d.n_pending] = *sample.payload();
+            d.n_pending += 1;
+        }
+    }
+
+    /// Take any new contact models (each to its tool's device: this one's now, the others' at
+    /// their own ticks), compute device `i`'s force now and publish it.
     fn answer(&mut self, i: usize, pose: Option<ToolPose>) -> ToolWrench {
         let now = monotonic_ns();
+        self.take_models(now);
         let d = &mut self.devices[i];
         for k in 0..d.n_pending {
             let m = d.pending[k];
             d.core.offer_model(&m, now);
         }
         d.n_pending = 0;
-        while let Ok(Some(sample)) = self.models.receive() {
-            let Some(j) = self.slot(sample.payload().tool_id) else {
-                continue;
-            };
-            let d = &mut self.devices[j];
-            if j == i {
-                d.core.offer_model(sample.payload(), now);
-            } else {
-                if d.n_pending == PENDING_MODELS {
-                    // full (the device has not been answered for several fem steps): the oldest
-                    // goes to its core now
-                    let oldest = d.pending[0];
-                    d.core.offer_model(&oldest, now);
-                    d.pending.copy_within(1.., 0);
-                    d.n_pending -= 1;
-                }
-                d.pending[d.n_pending] = *sample.payload();
-                d.n_pending += 1;
-            }
-        }
-        let d = &mut self.devices[i];
         d.answered = true;
         let mut w = d.core.tick(now);
         w.tool_id = d.tool_id;

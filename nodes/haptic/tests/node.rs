@@ -86,3 +86,106 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
     assert_eq!(lp.device(0).unwrap().core.counters.ticks, 600);
     assert!(lp.pose_to_force.len() == 600 && lp.wakeup.len() == 600);
 }
+
+/// Two devices on one loop: each gets a force per period with its tool's id, from its own
+/// tool's contact model; a device is taken on by its tool's first model, before any pose; a
+/// device whose poses stop fades alone.
+#[test]
+fn the_loop_serves_each_device_from_its_own_model() {
+    let domain = format!("haptic-two-{}", std::process::id());
+    let bus = Bus::in_domain("incise-test-haptic-two", &domain).unwrap();
+    let poses = bus.publisher::<ToolPose>(service::TOOL_POSE).unwrap();
+    let models = bus.publisher::<ContactModel>(service::SIM_CONTACT).unwrap();
+    let wrenches = bus
+        .recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)
+        .unwrap();
+    let cfg = HapticConfig {
+        pose_stale_after: 0.02,
+        passivity: false,
+        ..Default::default()
+    };
+    let mut lp = HapticLoop::new(
+        &bus,
+        cfg,
+        LoopConfig {
+            period_ns: 1_000_000,
+            spin_ns: 200_000,
+            pose_window_ns: 0,
+            warmup_ns: 0,
+        },
+    )
+    .unwrap();
+    // tool 5 presses 2 mm into a 300 N/m contact (0.6 N), tool 0 1 mm into a 200 N/m one
+    let model = |tool_id: u32, depth: f64, k: f64| {
+        let mut m = ContactModel {
+            seq: 1,
+            stamp_ns: monotonic_ns(),
+            tool_id,
+            ..Default::default()
+        };
+        m.set_contacts(&[ContactPoint {
+            point: [0.0, 0.0, -0.005],
+            normal: [0.0, 0.0, -1.0],
+            depth,
+            stiffness: k,
+        }]);
+        m.wrench[2] = k * depth;
+        m.penalty_stiffness[2 * 6 + 2] = k;
+        m.stiffness[2 * 6 + 2] = k;
+        m
+    };
+    publish(&models, model(5, 0.002, 300.0));
+    lp.tick();
+    assert!(lp.device(5).is_some(), "the model took its device on");
+    publish(&models, model(0, 0.001, 200.0));
+    let mut got: Vec<ToolWrench> = Vec::new();
+    for i in 1..=200u64 {
+        // the fem's models at ~40 Hz (older than 35 ms they would go stale)
+        if i % 20 == 0 {
+            publish(&models, model(0, 0.001, 200.0));
+            publish(&models, model(5, 0.002, 300.0));
+        }
+        for id in [0u32, 5] {
+            // tool 5's device stops after 100 periods
+            if id == 0 || i <= 100 {
+                publish(
+                    &poses,
+                    ToolPose {
+                        seq: i,
+                        stamp_ns: monotonic_ns(),
+                        tool_id: id,
+                        ..Default::default()
+                    },
+                );
+            }
+        }
+        lp.tick();
+        incise_msgs::bus::drain(&wrenches, |w| got.push(w));
+    }
+    let of = |id: u32, from: usize, to: usize| -> Vec<ToolWrench> {
+        let v: Vec<ToolWrench> = got.iter().filter(|w| w.tool_id == id).copied().collect();
+        v[from.min(v.len())..to.min(v.len())].to_vec()
+    };
+    let (a, b) = (of(0, 80, 100), of(5, 80, 100));
+    assert!(
+        a.iter().all(|w| (w.force[2] - 0.2).abs() < 1e-9),
+        "{:?}",
+        a[0].force
+    );
+    assert!(
+        b.iter().all(|w| (w.force[2] - 0.6).abs() < 1e-9),
+        "{:?}",
+        b[0].force
+    );
+    // 100 periods later: tool 5's device has been silent for ~100 ms, tool 0 streams on
+    let (a, b) = (of(0, 180, 200), of(5, 180, 200));
+    assert!(a
+        .iter()
+        .all(|w| (w.force[2] - 0.2).abs() < 1e-9 && w.flags == 0));
+    assert!(
+        b.iter()
+            .all(|w| w.force[2] == 0.0
+                && w.flags & incise_msgs::shm::wrench_flags::DEVICE_SILENT != 0)
+    );
+    assert_eq!(lp.devices.len(), 2);
+}
