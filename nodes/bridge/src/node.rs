@@ -389,7 +389,6 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                                 orientation: [q.i, q.j, q.k, q.w],
                                 gripper,
                                 buttons,
-                                ..Default::default()
                             };
                             publish(&pose_pub, tp);
                             pose_out_ns = monotonic_ns();
