@@ -591,12 +591,13 @@ pub fn fem(a: FemArgs) -> Result<()> {
 #[derive(Args, Clone)]
 pub struct BridgeArgs {
     /// Device profile: generic, omni, forcedimension, crtk, or a profile TOML file
-    /// (config/devices/README.md).
-    #[arg(long, default_value = "generic")]
-    pub profile: String,
-    /// ROS namespace the profile's relative topics resolve in (e.g. /MTMR).
-    #[arg(long, default_value = "/")]
-    pub namespace: String,
+    /// (config/devices/README.md). Default: the `--scene` tool's (of `--tool-id`), else generic.
+    #[arg(long)]
+    pub profile: Option<String>,
+    /// ROS namespace the profile's relative topics resolve in (e.g. /MTMR). Default: the
+    /// `--scene` tool's, else `/`.
+    #[arg(long)]
+    pub namespace: Option<String>,
     /// Let DDS use this interface address instead of loopback only (a device on another host).
     #[arg(long)]
     pub interface: Option<std::net::IpAddr>,
@@ -654,9 +655,27 @@ fn tool_shapes(scene: &str, tool_id: u32) -> Result<Vec<incise_bridge::viz::Tool
 /// `incise bridge`: ROS 2 device topics ↔ the shared-memory bus (`ROS_DOMAIN_ID` honoured).
 pub fn bridge(a: BridgeArgs) -> Result<()> {
     install_stop_handler();
+    // the scene's tool of this device: its driver's profile and namespace
+    let tool = match &a.scene {
+        Some(sc) => crate::commands::load_scene(sc, None)?
+            .tools
+            .into_iter()
+            .find(|t| t.id == a.tool_id),
+        None => None,
+    };
+    let profile = a
+        .profile
+        .clone()
+        .or_else(|| tool.as_ref().map(|t| t.profile.clone()))
+        .unwrap_or_else(|| "generic".into());
+    let namespace = a
+        .namespace
+        .clone()
+        .or_else(|| tool.as_ref().map(|t| t.namespace.clone()))
+        .unwrap_or_else(|| "/".into());
     let cfg = incise_bridge::BridgeConfig {
-        profile: incise_bridge::Profile::load(&a.profile)?,
-        namespace: a.namespace,
+        profile: incise_bridge::Profile::load(&profile)?,
+        namespace,
         domain_id: incise_bridge::dds::domain_id_from_env()?,
         interface: a.interface,
         tool_id: a.tool_id,
