@@ -24,8 +24,8 @@ fn the_built_in_profiles_speak_their_drivers_topics_and_types() {
     let expect = [
         (
             "generic",
-            "/incise/tool/pose",
-            "/incise/tool/wrench",
+            "incise/tool/pose",
+            "incise/tool/wrench",
             ForceType::WrenchStamped,
             3.3,
         ),
@@ -190,6 +190,17 @@ fn topic_names_resolve_against_the_namespace() {
     assert!(format!("{:?}", topic_name("/MTMR", "measured_cp").unwrap()).contains("MTMR"));
     assert!(!format!("{:?}", topic_name("/MTMR", "/fd/ee_pose").unwrap()).contains("MTMR"));
     assert!(topic_name("/", "bad//name").is_err());
+    // the generic profile's topics are relative: /incise/tool/pose by default, one per device
+    // in their namespaces
+    let generic = Profile::load("generic").unwrap();
+    assert_eq!(
+        format!("{:?}", topic_name("/", &generic.pose_topic).unwrap()),
+        format!("{:?}", topic_name("/", "/incise/tool/pose").unwrap())
+    );
+    assert_eq!(
+        format!("{:?}", topic_name("/left", &generic.pose_topic).unwrap()),
+        format!("{:?}", topic_name("/", "/left/incise/tool/pose").unwrap())
+    );
 }
 
 #[test]
