@@ -545,32 +545,6 @@ impl Tissue {
             self.update_grasp(i);
             self.collide_tool(i);
         }
-        // the grasps' cross springs after every tool's contact springs (those pair with contacts)
-        for t in &mut self.tools {
-            t.cross_springs.clear();
-            if t.held.is_empty() {
-                continue;
-            }
-            let k = t.tool.grasp.map_or(0.0, |g| g.stiffness) / t.held.len() as f64;
-            let first = t.model.contacts.len() - t.grasp_contacts;
-            for (j, c) in t.model.contacts.iter().enumerate().skip(first) {
-                let sp = self.sim.springs[t.first_spring + j];
-                let r = c.point - t.pose.position;
-                for dir in perpendiculars(&c.normal) {
-                    t.cross_springs
-                        .push((self.sim.springs.len(), contact_row(&r, &dir)));
-                    self.sim.springs.push(ContactSpring {
-                        normal: self.sim.frame.vector_to_grid(&dir),
-                        stiffness: k,
-                        ..sp
-                    });
-                }
-            }
-            for &(_, a6) in &t.cross_springs {
-                t.model.penalty_stiffness += a6 * a6.transpose() * k;
-            }
-            t.model.stiffness = t.model.penalty_stiffness;
-        }
     }
 
     /// Close or open tool `i`'s jaws: on closing, hold the voxels between them (the nearest to
@@ -663,11 +637,30 @@ impl Tissue {
             push_contact(sim, h.voxel, &w, n * (k * stretch), n, k);
             model.add(pose.position, p, n, stretch, k);
         }
+        // across each pull, two springs of the hold's stiffness (no force: the anchor lies along
+        // the pull), after this tool's contact springs (those pair with its contacts)
+        let first = model.contacts.len() - held.len();
+        let mut cross = Vec::with_capacity(2 * held.len());
+        for (j, c) in model.contacts.iter().enumerate().skip(first) {
+            let sp = sim.springs[first_spring + j];
+            let r = c.point - pose.position;
+            for dir in perpendiculars(&c.normal) {
+                let a6 = contact_row(&r, &dir);
+                cross.push((sim.springs.len(), a6));
+                model.penalty_stiffness += a6 * a6.transpose() * k;
+                sim.springs.push(ContactSpring {
+                    normal: sim.frame.vector_to_grid(&dir),
+                    stiffness: k,
+                    ..sp
+                });
+            }
+        }
         model.stiffness = model.penalty_stiffness;
         let grasp_contacts = held.len();
         let t = &mut self.tools[i];
         t.first_spring = first_spring;
         t.grasp_contacts = grasp_contacts;
+        t.cross_springs = cross;
         let previous = std::mem::replace(&mut t.model, model);
         // between refreshes the last compliant stiffness stands (a refresh due this step replaces
         // it after the FEM step); a contact that has just begun has the penalty stiffness until then

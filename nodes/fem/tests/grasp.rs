@@ -52,6 +52,21 @@ fn grasp_pull_cut_the_flap_separates_and_the_tension_drops() {
         48,
         "the jaws hold the 48 voxels nearest the tool origin"
     );
+    // the hold is isotropic: along each pull and across it, Σ k = the grasp's stiffness on
+    // every axis (the shaft touches nothing), and the tissue in series makes it softer
+    let g = &t.tools[0];
+    let hold = 2000.0;
+    for a in 0..3 {
+        let kp = g.model.penalty_stiffness[(a, a)];
+        let kc = g.model.stiffness[(a, a)];
+        assert!((kp - hold).abs() < 1e-6 * hold, "axis {a}: {kp} N/m");
+        assert!(kc > 0.0 && kc < kp, "axis {a}: through the tissue {kc} N/m");
+        for b in 0..3 {
+            if a != b {
+                assert!(g.model.penalty_stiffness[(a, b)].abs() < 1e-6 * hold);
+            }
+        }
+    }
     let probe = held[0].voxel as usize;
     let before = t.voxel_centre_world(probe);
     // pull 1 cm along +x at 2 cm/s, then hold
