@@ -462,11 +462,12 @@ impl Simulation {
         self.assemble_springs(1.0);
         let n = self.system.n;
         self.compliance_solver.factor_only(&self.system)?;
-        // the columns in multi-right-hand-side solves of up to 6 (one tool's twist each)
+        // all columns (six per tool) in multi-right-hand-side solves of up to MAX_COLS
         let mut packed: Vec<f64> = b.iter().flat_map(|c| c.iter().copied()).collect();
         debug_assert_eq!(packed.len(), n * b.len());
-        for (k, chunk) in packed.chunks_mut(6 * n.max(1)).enumerate() {
-            let cols = (b.len() - 6 * k).min(6);
+        let most = crate::solver::MAX_COLS;
+        for (k, chunk) in packed.chunks_mut(most * n.max(1)).enumerate() {
+            let cols = (b.len() - most * k).min(most);
             self.compliance_solver.apply_factor(chunk, cols);
         }
         for (i, col) in b.iter_mut().enumerate() {

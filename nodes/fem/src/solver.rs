@@ -39,8 +39,9 @@ impl Factor {
         let numeric_scratch = MemBuffer::new(
             symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()),
         );
-        // enough for one right-hand side or the contact model's six
-        let solve_scratch = MemBuffer::new(symbolic.solve_in_place_scratch::<f64>(6, Par::Seq));
+        // enough for one right-hand side or the contact models' six per tool
+        let solve_scratch =
+            MemBuffer::new(symbolic.solve_in_place_scratch::<f64>(MAX_COLS, Par::Seq));
         let values = vec![0.0; symbolic.len_val()];
         Ok(Self {
             symbolic,
@@ -83,6 +84,9 @@ impl Factor {
         self.solve_cols(x, 1);
     }
 }
+
+/// The most right-hand sides one solve takes: six per tool (the contact models' twists).
+pub const MAX_COLS: usize = 6 * incise_msgs::shm::MAX_TOOLS;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -233,9 +237,9 @@ impl LinearSolver {
     }
 
     /// x ← F⁻¹ x with the current factor (after [`LinearSolver::factor_only`] or a solve).
-    /// `x` holds `cols` ≤ 6 right-hand sides column by column.
+    /// `x` holds `cols` ≤ [`MAX_COLS`] right-hand sides column by column.
     pub fn apply_factor(&mut self, x: &mut [f64], cols: usize) {
-        assert!(cols <= 6 && x.len().is_multiple_of(cols.max(1)));
+        assert!(cols <= MAX_COLS && x.len().is_multiple_of(cols.max(1)));
         if let Some(f) = self.factor.as_mut().filter(|f| f.ready) {
             f.solve_cols(x, cols);
         }
