@@ -539,6 +539,6 @@ fn lockstep_fem(
         }
     }
     Ok(
-        serde_json::json!({ "identical": true, "steps_compared": steps, "voxels_cut": tissue.removed_voxels }),
+        serde_json::json!({ "identical": true, "steps_compared": steps, "models_compared": steps * per_step as u64, "tools": per_step, "voxels_cut": tissue.removed_voxels }),
     )
 }

@@ -276,7 +276,8 @@ fn lockstep_replay_reproduces_every_bag_and_finds_a_changed_force() {
         assert_eq!(r["forces_compared"], r["forces_recorded"]);
         assert_eq!(r["fem"]["identical"], true, "{r}");
         let models = seqs::<ContactModel>(&bag, "/incise/sim/contact", |m| m.seq).len();
-        assert_eq!(r["fem"]["steps_compared"], models as u64);
+        // every contact model, one per tool per step
+        assert_eq!(r["fem"]["models_compared"], models as u64);
     }
     assert!(n >= 2, "bags/ holds the press and the cut");
 
