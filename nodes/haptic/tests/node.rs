@@ -12,6 +12,42 @@ use incise_haptic::HapticConfig;
 use incise_msgs::bus::{latest, publish, Bus};
 use incise_msgs::shm::{monotonic_ns, service, ContactModel, ContactPoint, ToolPose, ToolWrench};
 
+/// The loop's timing in these tests: poses are published before each tick, so there is
+/// nothing to wait for.
+fn test_loop(bus: &Bus, cfg: HapticConfig) -> HapticLoop {
+    HapticLoop::new(
+        bus,
+        cfg,
+        LoopConfig {
+            period_ns: 1_000_000,
+            spin_ns: 200_000,
+            pose_window_ns: 0,
+            warmup_ns: 0,
+        },
+    )
+    .unwrap()
+}
+
+/// One contact `depth` deep under tool `tool_id` at the origin, stiffness `k`: k·depth upwards.
+fn one_contact(tool_id: u32, seq: u64, depth: f64, k: f64) -> ContactModel {
+    let mut m = ContactModel {
+        seq,
+        stamp_ns: monotonic_ns(),
+        tool_id,
+        ..Default::default()
+    };
+    m.set_contacts(&[ContactPoint {
+        point: [0.0, 0.0, -0.005],
+        normal: [0.0, 0.0, -1.0],
+        depth,
+        stiffness: k,
+    }]);
+    m.wrench[2] = k * depth;
+    m.penalty_stiffness[2 * 6 + 2] = k;
+    m.stiffness[2 * 6 + 2] = k;
+    m
+}
+
 #[test]
 fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
     let domain = format!("haptic-node-{}", std::process::id());
@@ -19,36 +55,9 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
     let poses = bus.publisher::<ToolPose>(service::TOOL_POSE).unwrap();
     let models = bus.publisher::<ContactModel>(service::SIM_CONTACT).unwrap();
     let wrenches = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH).unwrap();
-    let mut lp = HapticLoop::new(
-        &bus,
-        HapticConfig::default(),
-        LoopConfig {
-            period_ns: 1_000_000,
-            spin_ns: 200_000,
-            // the pose is published before the tick here, so there is nothing to wait for
-            pose_window_ns: 0,
-            warmup_ns: 0,
-        },
-    )
-    .unwrap();
+    let mut lp = test_loop(&bus, HapticConfig::default());
     // one contact 1 mm deep under the tool at the origin, 200 N/m: 0.2 N upwards
-    let model = |seq: u64| {
-        let mut m = ContactModel {
-            seq,
-            stamp_ns: monotonic_ns(),
-            ..Default::default()
-        };
-        m.set_contacts(&[ContactPoint {
-            point: [0.0, 0.0, -0.005],
-            normal: [0.0, 0.0, -1.0],
-            depth: 0.001,
-            stiffness: 200.0,
-        }]);
-        m.wrench[2] = 0.2;
-        m.penalty_stiffness[2 * 6 + 2] = 200.0;
-        m.stiffness[2 * 6 + 2] = 200.0;
-        m
-    };
+    let model = |seq: u64| one_contact(0, seq, 0.001, 200.0);
     let mut total = 0;
     // the cache warms on its first loans
     rt_alloc::enable_for_this_thread();
@@ -104,36 +113,9 @@ fn the_loop_serves_each_device_from_its_own_model() {
         passivity: false,
         ..Default::default()
     };
-    let mut lp = HapticLoop::new(
-        &bus,
-        cfg,
-        LoopConfig {
-            period_ns: 1_000_000,
-            spin_ns: 200_000,
-            pose_window_ns: 0,
-            warmup_ns: 0,
-        },
-    )
-    .unwrap();
+    let mut lp = test_loop(&bus, cfg);
     // tool 5 presses 2 mm into a 300 N/m contact (0.6 N), tool 0 1 mm into a 200 N/m one
-    let model = |tool_id: u32, depth: f64, k: f64| {
-        let mut m = ContactModel {
-            seq: 1,
-            stamp_ns: monotonic_ns(),
-            tool_id,
-            ..Default::default()
-        };
-        m.set_contacts(&[ContactPoint {
-            point: [0.0, 0.0, -0.005],
-            normal: [0.0, 0.0, -1.0],
-            depth,
-            stiffness: k,
-        }]);
-        m.wrench[2] = k * depth;
-        m.penalty_stiffness[2 * 6 + 2] = k;
-        m.stiffness[2 * 6 + 2] = k;
-        m
-    };
+    let model = |tool_id: u32, depth: f64, k: f64| one_contact(tool_id, 1, depth, k);
     publish(&models, model(5, 0.002, 300.0));
     lp.tick();
     assert!(lp.device(5).is_some(), "the model took its device on");
