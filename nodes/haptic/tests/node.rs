@@ -9,7 +9,7 @@ static A: RtAlloc = RtAlloc;
 
 use incise_haptic::node::{HapticLoop, LoopConfig};
 use incise_haptic::HapticConfig;
-use incise_msgs::bus::{latest, publish, Bus};
+use incise_msgs::bus::{latest, publish, Bus, Pub};
 use incise_msgs::shm::{monotonic_ns, service, ContactModel, ContactPoint, ToolPose, ToolWrench};
 
 /// The loop's timing in these tests: poses are published before each tick, so there is
@@ -48,12 +48,18 @@ fn one_contact(tool_id: u32, seq: u64, depth: f64, k: f64) -> ContactModel {
     m
 }
 
-#[test]
-fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
-    let domain = format!("haptic-node-{}", std::process::id());
-    let bus = Bus::in_domain("incise-test-haptic-node", &domain).unwrap();
+/// A bus in a domain of this test's own, with the device's and the fem's publishers.
+fn ports(name: &str) -> (Bus, Pub<ToolPose>, Pub<ContactModel>) {
+    let domain = format!("haptic-{name}-{}", std::process::id());
+    let bus = Bus::in_domain(&format!("incise-test-haptic-{name}"), &domain).unwrap();
     let poses = bus.publisher::<ToolPose>(service::TOOL_POSE).unwrap();
     let models = bus.publisher::<ContactModel>(service::SIM_CONTACT).unwrap();
+    (bus, poses, models)
+}
+
+#[test]
+fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
+    let (bus, poses, models) = ports("node");
     let wrenches = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH).unwrap();
     let mut lp = test_loop(&bus, HapticConfig::default());
     // one contact 1 mm deep under the tool at the origin, 200 N/m: 0.2 N upwards
@@ -101,10 +107,7 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
 /// device whose poses stop fades alone.
 #[test]
 fn the_loop_serves_each_device_from_its_own_model() {
-    let domain = format!("haptic-two-{}", std::process::id());
-    let bus = Bus::in_domain("incise-test-haptic-two", &domain).unwrap();
-    let poses = bus.publisher::<ToolPose>(service::TOOL_POSE).unwrap();
-    let models = bus.publisher::<ContactModel>(service::SIM_CONTACT).unwrap();
+    let (bus, poses, models) = ports("two");
     let wrenches = bus
         .recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)
         .unwrap();
