@@ -623,13 +623,9 @@ pub struct BridgeArgs {
 }
 
 /// The scene tool's shapes, as the viewers draw them.
-fn tool_shapes(scene: &str, tool_id: u32) -> Result<Vec<incise_bridge::viz::ToolShape>> {
+fn tool_shapes(tool: &incise_fem::tool::Tool) -> Vec<incise_bridge::viz::ToolShape> {
     use incise_bridge::viz::ToolShape;
     use incise_fem::tool::Shape;
-    let scene = incise_fem::Scene::load(scene)?;
-    let Some(tool) = scene.tools.into_iter().find(|t| t.id == tool_id) else {
-        return Ok(Vec::new());
-    };
     let conv = |s: &Shape| match *s {
         Shape::Sphere { centre, radius } => ToolShape::Sphere {
             centre: centre.into(),
@@ -645,11 +641,11 @@ fn tool_shapes(scene: &str, tool_id: u32) -> Result<Vec<incise_bridge::viz::Tool
             half: half.into(),
         },
     };
-    Ok(std::iter::once(&tool.repulsion)
+    std::iter::once(&tool.repulsion)
         .chain(tool.cutting.as_ref())
         .chain(tool.grasp.as_ref().map(|g| &g.jaws))
         .map(conv)
-        .collect())
+        .collect()
 }
 
 /// `incise bridge`: ROS 2 device topics ↔ the shared-memory bus (`ROS_DOMAIN_ID` honoured).
@@ -684,10 +680,8 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
         viz: incise_bridge::viz::VizConfig {
             frame_id: "world".into(),
             tool_id: a.tool_id,
-            tool_shapes: match &a.scene {
-                Some(sc) => tool_shapes(sc, a.tool_id)?,
-                None => Vec::new(),
-            },
+            // the scene's tool of this device (none without --scene)
+            tool_shapes: tool.as_ref().map(tool_shapes).unwrap_or_default(),
             surface_hz: a.surface_hz,
             max_triangles: a.max_triangles,
         },
