@@ -3,7 +3,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use incise_msgs::bus::{publish, Bus};
-use incise_msgs::shm::{monotonic_ns, service, ContactModel, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, service, ContactModel, SimStats, ToolPose, ToolWrench};
 use incise_recorder::{cdr, read};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -373,6 +373,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     let (wrenches, info) = decode_all::<ToolWrench>(&a.file, "/incise/tool/wrench")?;
     let (poses, _) = decode_all::<ToolPose>(&a.file, "/incise/tool/pose")?;
     let (models, _) = decode_all::<ContactModel>(&a.file, "/incise/sim/contact")?;
+    let (stats, _) = decode_all::<SimStats>(&a.file, "/incise/sim/stats")?;
     anyhow::ensure!(
         !wrenches.is_empty(),
         "{}: no forces (/incise/tool/wrench) to compare with",
@@ -436,7 +437,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     let fem = if models.is_empty() || fem_args.is_empty() {
         serde_json::json!({ "skipped": "no contact models, or no fem_args in the metadata (record with `incise run --record`)" })
     } else {
-        lockstep_fem(&a.file, &fem_args, &models, &poses)?
+        lockstep_fem(&a.file, &fem_args, &models, &poses, &stats)?
     };
     let fem_identical = fem["identical"].as_bool().unwrap_or(true);
     let report = serde_json::json!({
@@ -475,6 +476,7 @@ fn lockstep_fem(
     fem_args: &[String],
     models: &[ContactModel],
     poses: &[ToolPose],
+    stats: &[SimStats],
 ) -> Result<serde_json::Value> {
     let cmd =
         FemCmd::try_parse_from(std::iter::once("fem".to_string()).chain(fem_args.iter().cloned()))
@@ -510,9 +512,15 @@ fn lockstep_fem(
                     m.orientation[2],
                 )),
             };
-            // the grasp: the newest recorded pose of this device at exactly that position
+            // the grasp: the newest recorded pose of this device at exactly that position that
+            // was there when the step began (its stats: stamp − step_ns), else before the model
+            let began = stats
+                .binary_search_by_key(&m.seq, |s| s.seq)
+                .map_or(m.stamp_ns, |i| {
+                    stats[i].stamp_ns.saturating_sub(stats[i].step_ns)
+                });
             let device = poses.iter().rev().find(|p| {
-                p.stamp_ns <= m.stamp_ns
+                p.stamp_ns <= began
                     && (per_step == 1 || p.tool_id == m.tool_id)
                     && p.position
                         .iter()

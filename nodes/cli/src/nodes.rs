@@ -510,6 +510,9 @@ pub fn fem(a: FemArgs) -> Result<()> {
         if !a.free_run {
             ticker.wait();
         }
+        // the step starts here: every pose it uses is stamped before this (lockstep replay
+        // finds a grasper's state from SimStats' stamp − step_ns)
+        let t = monotonic_ns();
         drain(&poses, |p| {
             if !p.is_valid(1e3) {
                 return;
@@ -530,7 +533,6 @@ pub fn fem(a: FemArgs) -> Result<()> {
                 }
             }
         });
-        let t = monotonic_ns();
         let st = tissue.step_tools()?;
         seq += 1;
         let now = monotonic_ns();
