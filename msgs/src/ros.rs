@@ -109,6 +109,19 @@ pub struct JointState {
     pub effort: Vec<f64>,
 }
 
+/// std_msgs/msg/Bool (forcedimension_ros2's `button_state`, the dVRK's
+/// `body/set_cf_orientation_absolute`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Bool {
+    pub data: bool,
+}
+
+/// rosgraph_msgs/msg/Clock: the time of a replay, for nodes with `use_sim_time`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Clock {
+    pub clock: Time,
+}
+
 /// std_msgs/msg/MultiArrayDimension
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct MultiArrayDimension {

@@ -44,6 +44,24 @@ pub fn node_with_participant(
     domain_id: u16,
     interface: Option<IpAddr>,
 ) -> Result<(Node, DomainParticipant), DdsError> {
+    node_with_options(
+        name,
+        namespace,
+        domain_id,
+        interface,
+        NodeOptions::new().enable_rosout(false),
+    )
+}
+
+/// [`node_with_participant`] with its own node options (a node a lab inspects: `/rosout`,
+/// declared parameters and the parameter services `ros2 param` calls).
+pub fn node_with_options(
+    name: &str,
+    namespace: &str,
+    domain_id: u16,
+    interface: Option<IpAddr>,
+    options: NodeOptions,
+) -> Result<(Node, DomainParticipant), DdsError> {
     let ip = interface.unwrap_or(IpAddr::V4(Ipv4Addr::LOCALHOST));
     let dp = DomainParticipantBuilder::new(domain_id)
         .with_only_networks([ip])
@@ -55,7 +73,7 @@ pub fn node_with_participant(
     let node_name = NodeName::new(namespace, name)
         .map_err(|e| DdsError::Dds(format!("node name {namespace}/{name}: {e:?}")))?;
     let mut node = context
-        .new_node(node_name, NodeOptions::new().enable_rosout(false))
+        .new_node(node_name, options)
         .map_err(|e| DdsError::Dds(format!("node {namespace}/{name}: {e:?}")))?;
     let spinner = node
         .spinner()

@@ -4,13 +4,13 @@
 //! without hardware: the rendered force pushes the handle back against the hand.
 
 use crate::dds;
-use crate::node::{force_qos, pose_qos, ros_now_ns, topic_name, BridgeError};
+use crate::node::{ros_now_ns, topic_name, BridgeError};
 use crate::profile::{ForceType, Profile};
 use incise_msgs::ros::{
-    Float64MultiArray, Header, OmniFeedback, Pose, PoseStamped, Quaternion, Time,
+    Bool, Float64MultiArray, Header, OmniFeedback, Pose, PoseStamped, Quaternion, Time,
     Vector3 as RosVector3, WrenchStamped,
 };
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 use ros2_client::{MessageTypeName, Subscription};
 
 /// The hand on the handle: a mass pulled towards where the hand wants to be by a grip spring
@@ -61,6 +61,7 @@ enum ForceSub {
 enum GripPub {
     Buttons(ros2_client::Publisher<incise_msgs::ros::OmniButtonEvent>),
     Joint(ros2_client::Publisher<incise_msgs::ros::JointState>),
+    Bool(ros2_client::Publisher<Bool>),
 }
 
 /// The device's side of a profile on ROS 2.
@@ -68,8 +69,12 @@ pub struct RosDevice {
     _node: ros2_client::Node,
     poses: ros2_client::Publisher<PoseStamped>,
     grip: Option<GripPub>,
-    /// The gripper opening last sent, and when (ns).
-    grip_sent: Option<(f64, u64)>,
+    /// The gripper opening and buttons last sent, and when (ns).
+    grip_sent: Option<(f64, u32, u64)>,
+    /// The frame its poses are stamped in (the profile's base frame in its namespace).
+    base_frame: String,
+    /// The ROS namespace it speaks in.
+    pub namespace: String,
     forces: ForceSub,
     pub profile: Profile,
     /// The newest force received, world frame, N.
@@ -103,7 +108,7 @@ impl RosDevice {
             .create_topic(
                 &topic_name(namespace, &profile.pose_topic)?,
                 MessageTypeName::new("geometry_msgs", "PoseStamped"),
-                &force_qos(true),
+                &profile.qos.pose.to_ros(),
             )
             .map_err(err(&profile.pose_topic))?;
         let poses = node
@@ -114,7 +119,7 @@ impl RosDevice {
             .create_topic(
                 &topic_name(namespace, &profile.force_topic)?,
                 MessageTypeName::new(pkg, ty),
-                &pose_qos(),
+                &profile.qos.force.to_ros(),
             )
             .map_err(err(&profile.force_topic))?;
         let e = err(&profile.force_topic);
@@ -132,13 +137,17 @@ impl RosDevice {
         let grip = match &profile.grip {
             None => None,
             Some(g) => {
-                let (topic, e) = crate::node::grip_topic(&mut node, namespace, g)?;
+                let (topic, e) =
+                    crate::node::grip_topic(&mut node, namespace, g, profile.qos.grip)?;
                 Some(match g.kind {
                     crate::profile::GripType::OmniButtons => {
                         GripPub::Buttons(node.create_publisher(&topic, None).map_err(e)?)
                     }
                     crate::profile::GripType::JointState => {
                         GripPub::Joint(node.create_publisher(&topic, None).map_err(e)?)
+                    }
+                    crate::profile::GripType::Bool => {
+                        GripPub::Bool(node.create_publisher(&topic, None).map_err(e)?)
                     }
                 })
             }
@@ -148,6 +157,8 @@ impl RosDevice {
             poses,
             grip,
             grip_sent: None,
+            base_frame: profile.base_frame_in(namespace),
+            namespace: namespace.to_string(),
             forces,
             profile,
             force: Vector3::zeros(),
@@ -162,7 +173,14 @@ impl RosDevice {
 
     /// Publish the handle at world position `x` (converted to the device's units and axes).
     pub fn send_pose(&mut self, x: &Vector3<f64>) -> bool {
+        self.send_full_pose(x, &UnitQuaternion::identity())
+    }
+
+    /// Publish the handle at world position `x` and orientation `q`, in the driver's units,
+    /// axes and frame.
+    pub fn send_full_pose(&mut self, x: &Vector3<f64>, q: &UnitQuaternion<f64>) -> bool {
         let d = self.profile.world_to_device(x);
+        let qd = self.profile.orientation_to_device(q);
         let stamp = ros_now_ns();
         self.sent[self.sent_next] = (stamp, false);
         self.sent_next = (self.sent_next + 1) % self.sent.len();
@@ -171,7 +189,7 @@ impl RosDevice {
             .publish(PoseStamped {
                 header: Header {
                     stamp: Time::from_ns(stamp),
-                    frame_id: "device".into(),
+                    frame_id: self.base_frame.clone(),
                 },
                 pose: Pose {
                     position: RosVector3 {
@@ -180,20 +198,21 @@ impl RosDevice {
                         z: d.z,
                     },
                     orientation: Quaternion {
-                        x: 0.0,
-                        y: 0.0,
-                        z: 0.0,
-                        w: 1.0,
+                        x: qd.i,
+                        y: qd.j,
+                        z: qd.k,
+                        w: qd.w,
                     },
                 },
             })
             .is_ok()
     }
 
-    /// Report the grasper as the driver does: the grey button held (omni) or the gripper joint
-    /// at `opening` × open (CRTK) — on a change, and again every 100 ms (a late subscriber
-    /// learns the state). A profile without a grasper topic sends nothing.
-    pub fn send_grip(&mut self, opening: f64) -> bool {
+    /// Report the grasper as the driver does: the buttons (omni: grey = bit 0, white = bit 1;
+    /// a Bool button = bit 0), a closed gripper (`opening` < 0.5) holding the first button, or
+    /// the gripper joint at `opening` × open (dVRK) — on a change, and again every 100 ms (a
+    /// late subscriber learns the state). A profile without a grasper topic sends nothing.
+    pub fn send_grip(&mut self, opening: f64, buttons: u32) -> bool {
         let Some(grip) = &self.grip else {
             return false;
         };
@@ -202,23 +221,27 @@ impl RosDevice {
         } else {
             1.0
         };
-        let closed = opening < 0.5;
+        let closed = opening < 0.5 || buttons & 1 != 0;
         let now = ros_now_ns() as u64;
-        let due = self.grip_sent.is_none_or(|(o, t)| {
-            (o < 0.5) != closed || (o - opening).abs() > 0.01 || now.saturating_sub(t) > 100_000_000
+        let due = self.grip_sent.is_none_or(|(o, b, t)| {
+            (o < 0.5) != (opening < 0.5)
+                || b != buttons
+                || (o - opening).abs() > 0.01
+                || now.saturating_sub(t) > 100_000_000
         });
         if !due {
             return true;
         }
-        self.grip_sent = Some((opening, now));
+        self.grip_sent = Some((opening, buttons, now));
         let open = self.profile.grip.as_ref().map_or(1.0, |g| g.open);
         match grip {
             GripPub::Buttons(p) => p
                 .publish(incise_msgs::ros::OmniButtonEvent {
                     grey_button: closed as i32,
-                    white_button: 0,
+                    white_button: (buttons & 2 != 0) as i32,
                 })
                 .is_ok(),
+            GripPub::Bool(p) => p.publish(Bool { data: closed }).is_ok(),
             GripPub::Joint(p) => p
                 .publish(incise_msgs::ros::JointState {
                     header: Header {
@@ -265,10 +288,22 @@ impl RosDevice {
                 }
             }
             ForceSub::Array(s) => {
+                // the forward controller takes exactly one value per interface
+                // (forward_controllers_base.cpp:157): read the forces where the layout puts them
+                let at = |c: crate::profile::Command| {
+                    self.profile.command_layout.iter().position(|&l| l == c)
+                };
+                let idx = [
+                    at(crate::profile::Command::Fx),
+                    at(crate::profile::Command::Fy),
+                    at(crate::profile::Command::Fz),
+                ];
                 while let Ok(Some((m, _))) = s.take() {
-                    if m.data.len() >= 3 {
-                        take([m.data[0], m.data[1], m.data[2]]);
+                    if m.data.len() != self.profile.command_layout.len() {
+                        continue;
                     }
+                    let get = |i: Option<usize>| i.map_or(0.0, |i| m.data[i]);
+                    take([get(idx[0]), get(idx[1]), get(idx[2])]);
                 }
             }
         }
@@ -276,5 +311,42 @@ impl RosDevice {
             self.force = f;
             self.forces_received += 1;
         }
+    }
+}
+
+/// `/clock` (rosgraph_msgs/Clock) for a replay: the recorded time, so ROS nodes with
+/// `use_sim_time` follow it.
+pub struct ReplayClock {
+    _node: ros2_client::Node,
+    clock: ros2_client::Publisher<incise_msgs::ros::Clock>,
+}
+
+impl ReplayClock {
+    pub fn new(domain_id: u16, interface: Option<std::net::IpAddr>) -> Result<Self, BridgeError> {
+        let mut node = dds::node("incise_replay", "/", domain_id, interface)?;
+        let err = |e: ros2_client::CreateError| BridgeError::Topic {
+            topic: "/clock".into(),
+            message: format!("{e:?}"),
+        };
+        // reliable, depth 1: matches rclcpp's ClockQoS (best effort, depth 1) and reliable
+        // readers alike
+        let topic = node
+            .create_topic(
+                &topic_name("/", "/clock")?,
+                MessageTypeName::new("rosgraph_msgs", "Clock"),
+                &crate::node::force_qos(true),
+            )
+            .map_err(err)?;
+        let clock = node.create_publisher(&topic, None).map_err(err)?;
+        Ok(Self { _node: node, clock })
+    }
+
+    /// The clock at `ros_ns` (ROS time, ns).
+    pub fn publish(&self, ros_ns: i64) -> bool {
+        self.clock
+            .publish(incise_msgs::ros::Clock {
+                clock: Time::from_ns(ros_ns),
+            })
+            .is_ok()
     }
 }

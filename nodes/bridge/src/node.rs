@@ -6,10 +6,12 @@ use crate::dds::{self, DdsError};
 use crate::profile::{ForceMsg, ForceType, Profile};
 use incise_msgs::bus::{drain, publish, Bus, BusError};
 use incise_msgs::ros::{
-    DiagnosticArray, DiagnosticStatus, Float64MultiArray, Header, KeyValue, OmniFeedback,
+    Bool, DiagnosticArray, DiagnosticStatus, Float64MultiArray, Header, KeyValue, OmniFeedback,
     PoseStamped, TFMessage, Time, Transform, TransformStamped, Vector3 as RosVector3,
     WrenchStamped,
 };
+use ros2_client::log::LogLevel;
+use ros2_client::{NodeOptions, ParameterValue, RosoutRaw};
 use incise_msgs::shm::{monotonic_ns, service, SimStats, ToolPose, ToolWrench};
 use ros2_client::{
     qos::{History, WhenFull},
@@ -60,6 +62,9 @@ pub struct BridgeStats {
     pub driver_silences: u64,
     /// Publishers seen on the pose topic with another type (never matched by DDS).
     pub wrong_type_publishers: u64,
+    /// Driver endpoints on the profile's topics whose QoS DDS will not match with the bridge's
+    /// (a reliable subscriber of a best-effort force, …).
+    pub qos_mismatches: u64,
 }
 
 enum ForcePub {
@@ -106,11 +111,13 @@ pub fn force_qos(reliable: bool) -> QosProfile {
 }
 
 /// The grasper topic of a profile (the driver publishes it, the bridge takes it), and the error
-/// its port's creation reports. Reliable: button events come once per change, none may be lost.
+/// its port's creation reports, with the QoS the driver uses (button events come once per
+/// change: their drivers publish them reliably).
 pub(crate) fn grip_topic(
     node: &mut Node,
     namespace: &str,
     g: &crate::profile::Grip,
+    qos: crate::profile::TopicQos,
 ) -> Result<
     (
         ros2_client::dds::rustdds::Topic,
@@ -127,7 +134,7 @@ pub(crate) fn grip_topic(
     let topic = match node.create_topic(
         &topic_name(namespace, &g.topic)?,
         MessageTypeName::new(pkg, ty),
-        &force_qos(true),
+        &qos.to_ros(),
     ) {
         Ok(t) => t,
         Err(e) => return Err(err(e)),
@@ -138,32 +145,110 @@ pub(crate) fn grip_topic(
 /// The bridge's ROS side: the pose subscription and the force publisher of a profile.
 pub struct RosSide {
     pub node: Node,
-    /// For viewers (RViz, Foxglove): the tool frame on `/tf` and the graph's health on
-    /// `/diagnostics`.
+    /// For viewers (RViz, Foxglove): the tool frame on `/tf`, the device's base on `/tf_static`
+    /// and the graph's health on `/diagnostics`.
     tf: Publisher<TFMessage>,
+    tf_static: Publisher<TFMessage>,
     diagnostics: Publisher<DiagnosticArray>,
     participant: ros2_client::dds::rustdds::DomainParticipant,
-    /// The pose topic's DDS name (`rt/…`).
+    /// The DDS names (`rt/…`) of the pose, force and grasper topics.
     pose_dds_name: String,
+    force_dds_name: String,
+    grip_dds_name: Option<String>,
     poses: Subscription<PoseStamped>,
     force: ForcePub,
     /// The driver's grasper state, where its profile names a topic for it.
     grip: Option<GripSub>,
+    /// The dVRK's `body/set_cf_orientation_absolute`, set true.
+    orientation_absolute: Option<Publisher<Bool>>,
+    /// The device's base frame, as its driver stamps its poses (e.g. `MTMR_base`).
+    pub base_frame: String,
     pub profile: Profile,
+    /// Mismatched endpoints already reported (by GUID).
+    reported: std::collections::HashSet<String>,
 }
 
 enum GripSub {
     Buttons(Subscription<incise_msgs::ros::OmniButtonEvent>),
     Joint(Subscription<incise_msgs::ros::JointState>),
+    Bool(Subscription<Bool>),
+}
+
+/// A topic's DDS name (`rt/…`) from its resolved ROS name.
+fn dds_name(name: &Name) -> String {
+    // absolute, so the node's namespace does not enter
+    name.to_dds_name(
+        "rt",
+        &ros2_client::NodeName::new("/", "x").expect("static node name"),
+        "",
+    )
+}
+
+/// The bridge's settings as ROS parameters (`ros2 param get /incise_bridge max_force`).
+fn parameters(cfg: &BridgeConfig) -> NodeOptions {
+    let p = &cfg.profile;
+    let s = |v: &str| ParameterValue::String(v.to_string());
+    let mut o = NodeOptions::new()
+        .enable_rosout(true)
+        .declare_parameter("profile", s(&p.name))
+        .declare_parameter("namespace", s(&cfg.namespace))
+        .declare_parameter("tool_id", ParameterValue::Integer(cfg.tool_id as i64))
+        .declare_parameter("pose_topic", s(&p.pose_topic))
+        .declare_parameter("force_topic", s(&p.force_topic))
+        .declare_parameter("base_frame", s(&p.base_frame_in(&cfg.namespace)))
+        .declare_parameter("position_scale", ParameterValue::Double(p.position_scale))
+        .declare_parameter("max_force", ParameterValue::Double(p.max_force))
+        .declare_parameter("max_torque", ParameterValue::Double(p.max_torque))
+        .declare_parameter(
+            "pose_timeout_ms",
+            ParameterValue::Integer(cfg.pose_timeout.as_millis() as i64),
+        );
+    for (topic, q) in [
+        ("pose", p.qos.pose),
+        ("force", p.qos.force),
+        ("grip", p.qos.grip),
+    ] {
+        let r = q.describe();
+        let mut parts = r.split(", ");
+        o = o
+            .declare_parameter(
+                &format!("qos.{topic}.reliability"),
+                s(parts.next().unwrap_or_default()),
+            )
+            .declare_parameter(
+                &format!("qos.{topic}.durability"),
+                s(parts.next().unwrap_or_default()),
+            )
+            .declare_parameter(
+                &format!("qos.{topic}.depth"),
+                ParameterValue::Integer(q.depth as i64),
+            );
+    }
+    if let Some(g) = &p.grip {
+        o = o.declare_parameter("grip_topic", s(&g.topic));
+    }
+    if !p.command_layout.is_empty() {
+        o = o.declare_parameter(
+            "command_layout",
+            ParameterValue::StringArray(
+                p.command_layout
+                    .iter()
+                    .map(|c| c.label().to_string())
+                    .collect(),
+            ),
+        );
+    }
+    o
 }
 
 impl RosSide {
     pub fn new(cfg: &BridgeConfig) -> Result<Self, BridgeError> {
-        let (mut node, participant) = dds::node_with_participant(
+        let (mut node, participant) = dds::node_with_options(
             "incise_bridge",
             &cfg.namespace,
             cfg.domain_id,
             cfg.interface,
+            parameters(cfg),
         )?;
         let p = &cfg.profile;
         let err = |topic: &str| {
@@ -174,30 +259,23 @@ impl RosSide {
             }
         };
         let pose_name = topic_name(&cfg.namespace, &p.pose_topic)?;
-        // absolute, so the node's namespace does not enter
-        let pose_dds_name = pose_name.to_dds_name(
-            "rt",
-            &ros2_client::NodeName::new("/", "x").expect("static node name"),
-            "",
-        );
+        let pose_dds_name = dds_name(&pose_name);
+        // each topic with the QoS its driver uses there: always a match
         let pose_topic = node
             .create_topic(
                 &pose_name,
                 MessageTypeName::new("geometry_msgs", "PoseStamped"),
-                &pose_qos(),
+                &p.qos.pose.to_ros(),
             )
             .map_err(err(&p.pose_topic))?;
         let poses = node
             .create_subscription::<PoseStamped>(&pose_topic, None)
             .map_err(err(&p.pose_topic))?;
         let (pkg, ty) = p.force_type.ros_type();
-        let qos = force_qos(p.force_reliable);
+        let force_name = topic_name(&cfg.namespace, &p.force_topic)?;
+        let force_dds_name = dds_name(&force_name);
         let force_topic = node
-            .create_topic(
-                &topic_name(&cfg.namespace, &p.force_topic)?,
-                MessageTypeName::new(pkg, ty),
-                &qos,
-            )
+            .create_topic(&force_name, MessageTypeName::new(pkg, ty), &p.qos.force.to_ros())
             .map_err(err(&p.force_topic))?;
         let force = match p.force_type {
             ForceType::WrenchStamped => ForcePub::Wrench(
@@ -213,18 +291,39 @@ impl RosSide {
                     .map_err(err(&p.force_topic))?,
             ),
         };
-        let grip = match &p.grip {
-            None => None,
+        let (grip, grip_dds_name) = match &p.grip {
+            None => (None, None),
             Some(g) => {
-                let (topic, e) = grip_topic(&mut node, &cfg.namespace, g)?;
-                Some(match g.kind {
+                let (topic, e) = grip_topic(&mut node, &cfg.namespace, g, p.qos.grip)?;
+                let sub = match g.kind {
                     crate::profile::GripType::OmniButtons => {
                         GripSub::Buttons(node.create_subscription(&topic, None).map_err(e)?)
                     }
                     crate::profile::GripType::JointState => {
                         GripSub::Joint(node.create_subscription(&topic, None).map_err(e)?)
                     }
-                })
+                    crate::profile::GripType::Bool => {
+                        GripSub::Bool(node.create_subscription(&topic, None).map_err(e)?)
+                    }
+                };
+                (
+                    Some(sub),
+                    Some(dds_name(&topic_name(&cfg.namespace, &g.topic)?)),
+                )
+            }
+        };
+        let orientation_absolute = match &p.orientation_absolute_topic {
+            None => None,
+            Some(t) => {
+                // the dVRK subscribes it with depth 1, reliable (cisst-ros mtsROSBridge.h:301)
+                let topic = node
+                    .create_topic(
+                        &topic_name(&cfg.namespace, t)?,
+                        MessageTypeName::new("std_msgs", "Bool"),
+                        &force_qos(true),
+                    )
+                    .map_err(err(t))?;
+                Some(node.create_publisher(&topic, None).map_err(err(t))?)
             }
         };
         let viz_qos = crate::viz::viewer_qos();
@@ -236,6 +335,22 @@ impl RosSide {
             )
             .map_err(err("/tf"))?;
         let tf = node.create_publisher(&tf_topic, None).map_err(err("/tf"))?;
+        // tf2's static broadcaster: reliable, transient local, depth 1 (a viewer that starts
+        // later still gets the base frame)
+        let static_qos = ros2_client::QosProfile::publisher_default()
+            .history(History::KeepLast { depth: 1 })
+            .durability(ros2_client::qos::Durability::TransientLocal)
+            .reliability_reliable(WhenFull::DEFAULT);
+        let tf_static_topic = node
+            .create_topic(
+                &topic_name("/", "/tf_static")?,
+                MessageTypeName::new("tf2_msgs", "TFMessage"),
+                &static_qos,
+            )
+            .map_err(err("/tf_static"))?;
+        let tf_static = node
+            .create_publisher(&tf_static_topic, None)
+            .map_err(err("/tf_static"))?;
         let diag_topic = node
             .create_topic(
                 &topic_name("/", "/diagnostics")?,
@@ -249,14 +364,163 @@ impl RosSide {
         Ok(Self {
             node,
             tf,
+            tf_static,
             diagnostics,
             participant,
             pose_dds_name,
+            force_dds_name,
+            grip_dds_name,
             poses,
             force,
             grip,
+            orientation_absolute,
+            base_frame: p.base_frame_in(&cfg.namespace),
             profile: p.clone(),
+            reported: Default::default(),
         })
+    }
+
+    /// Log to stderr (tracing) and to `/rosout`, as a ROS node does.
+    pub fn log(&self, level: LogLevel, msg: &str) {
+        match level {
+            LogLevel::Warn | LogLevel::Error | LogLevel::Fatal => tracing::warn!("{msg}"),
+            _ => tracing::info!("{msg}"),
+        }
+        self.node.rosout_raw(
+            ros2_client::builtin_interfaces::Time::now(),
+            level,
+            self.node.base_name(),
+            msg,
+            file!(),
+            "bridge",
+            line!(),
+        );
+    }
+
+    /// The base frame on `/tf_static` (`world` → `base_frame`) and the dVRK's absolute
+    /// orientation flag: sent at start and again now and then (both idempotent), so a driver or
+    /// viewer that starts later gets them.
+    fn announce(&self) {
+        if self.base_frame != "world" {
+            let r = self.profile.base_rotation();
+            let t = self.profile.translation;
+            let _ = self.tf_static.publish(TFMessage {
+                transforms: vec![TransformStamped {
+                    header: Header {
+                        stamp: Time::from_ns(ros_now_ns()),
+                        frame_id: "world".into(),
+                    },
+                    child_frame_id: self.base_frame.clone(),
+                    transform: Transform {
+                        translation: RosVector3 {
+                            x: t.x,
+                            y: t.y,
+                            z: t.z,
+                        },
+                        rotation: incise_msgs::ros::Quaternion {
+                            x: r.i,
+                            y: r.j,
+                            z: r.k,
+                            w: r.w,
+                        },
+                    },
+                }],
+            });
+        }
+        if let Some(p) = &self.orientation_absolute {
+            let _ = p.publish(Bool { data: true });
+        }
+    }
+
+    /// Driver endpoints on the profile's topics whose QoS DDS will not match with the bridge's,
+    /// each described once: which topic, what the driver's side asks or offers, what the
+    /// bridge's does, and what follows.
+    pub fn qos_mismatches(&mut self) -> (usize, Vec<String>) {
+        use ros2_client::dds::rustdds::policy;
+        let p = &self.profile;
+        let ours = |q: crate::profile::TopicQos| {
+            (
+                q.reliability == crate::profile::Reliability::Reliable,
+                q.durability == crate::profile::Durability::TransientLocal,
+            )
+        };
+        let theirs = |r: Option<policy::Reliability>, d: Option<policy::Durability>, writer: bool| {
+            (
+                // SEDP defaults when absent: a writer is reliable, a reader best effort
+                match r {
+                    Some(policy::Reliability::Reliable { .. }) => true,
+                    Some(policy::Reliability::BestEffort) => false,
+                    None => writer,
+                },
+                !matches!(d, None | Some(policy::Durability::Volatile)),
+            )
+        };
+        let name = |reliable: bool, durable: bool| {
+            format!(
+                "{}, {}",
+                if reliable { "reliable" } else { "best_effort" },
+                if durable { "transient_local" } else { "volatile" }
+            )
+        };
+        // DDS request-vs-offered: a reader's reliability and durability at most its writer's
+        let why = |offer: (bool, bool), ask: (bool, bool)| -> Option<&'static str> {
+            if ask.0 && !offer.0 {
+                Some("reliability")
+            } else if ask.1 && !offer.1 {
+                Some("durability")
+            } else {
+                None
+            }
+        };
+        let mut total = 0;
+        let mut new = Vec::new();
+        let mut topics = vec![("pose", &self.pose_dds_name, &p.pose_topic, p.qos.pose)];
+        if let (Some(d), Some(g)) = (&self.grip_dds_name, &p.grip) {
+            topics.push(("grip", d, &g.topic, p.qos.grip));
+        }
+        for w in self.participant.discovered_writers() {
+            let t = &w.publication_topic_data;
+            for (key, dds, topic, q) in &topics {
+                if &&t.topic_name != dds {
+                    continue;
+                }
+                let offer = theirs(t.reliability, t.durability, true);
+                if let Some(what) = why(offer, ours(*q)) {
+                    total += 1;
+                    if self.reported.insert(format!("{:?}", t.key)) {
+                        new.push(format!(
+                            "{topic}: QoS {what} does not match — the driver publishes {}, the bridge subscribes {} (profile {}): no {key} message will arrive; set the driver's QoS or --qos {key}.{what}={}",
+                            name(offer.0, offer.1),
+                            q.describe(),
+                            p.name,
+                            if what == "reliability" { "best_effort" } else { "volatile" },
+                        ));
+                    }
+                }
+            }
+        }
+        for r in self.participant.discovered_readers() {
+            let t = &r.subscription_topic_data;
+            if t.topic_name() != &self.force_dds_name {
+                continue;
+            }
+            let qos = t.qos();
+            let ask = theirs(qos.reliability(), qos.durability(), false);
+            if let Some(what) = why(ours(p.qos.force), ask) {
+                total += 1;
+                if self.reported.insert(format!("{:?}", t.key())) {
+                    new.push(format!(
+                        "{}: QoS {what} does not match — the driver subscribes {}, the bridge publishes {} (profile {}): no force will reach the device; set --qos force.{what}={}",
+                        p.force_topic,
+                        name(ask.0, ask.1),
+                        p.qos.force.describe(),
+                        p.name,
+                        if what == "reliability" { "reliable" } else { "transient_local" },
+                    ));
+                }
+            }
+        }
+        (total, new)
     }
 
     /// Take every grasper message that has arrived into (gripper opening, buttons).
@@ -273,6 +537,11 @@ impl RosSide {
                     if let Some(g) = self.profile.opening_of(&m) {
                         *gripper = g;
                     }
+                }
+            }
+            Some(GripSub::Bool(s)) => {
+                while let Ok(Some((m, _))) = s.take() {
+                    *buttons = (*buttons & !1) | m.data as u32;
                 }
             }
         }
@@ -317,6 +586,19 @@ const ANSWER_WAIT_NS: u64 = 2_000_000;
 /// Run the bridge until `stop()`; its counters at the end.
 pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, BridgeError> {
     let mut ros = RosSide::new(cfg)?;
+    ros.log(
+        LogLevel::Info,
+        &format!(
+            "profile {}: pose {} ({}), force {} ({}), base frame {}",
+            ros.profile.name,
+            ros.profile.pose_topic,
+            ros.profile.qos.pose.describe(),
+            ros.profile.force_topic,
+            ros.profile.qos.force.describe(),
+            ros.base_frame
+        ),
+    );
+    ros.announce();
     let mut waiter = dds::Waiter::new()?;
     waiter.watch(&mut ros.poses)?;
     // its short sleeps: 50 µs, not the default 50 µs of timer slack on top
@@ -345,7 +627,8 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     let mut pose_out_ns = 0u64;
     let timeout = cfg.pose_timeout.as_nanos() as u64;
     let fade = cfg.fade.as_nanos().max(1) as u64;
-    let topic = &ros.profile.pose_topic;
+    let pose_topic_name = ros.profile.pose_topic.clone();
+    let topic = &pose_topic_name;
     let mut last_check = 0u64;
     // the driver's grasper: open, no button, until it says otherwise
     let (mut gripper, mut buttons) = (1.0f64, 0u32);
@@ -355,10 +638,16 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
             last_check = monotonic_ns();
             if let Some((ty, n)) = ros.wrong_type_publishers() {
                 if st.wrong_type_publishers == 0 {
-                    tracing::warn!("{topic}: {n} publisher(s) of type {ty}, expected geometry_msgs/msg/PoseStamped: their data is ignored");
+                    ros.log(LogLevel::Warn, &format!("{topic}: {n} publisher(s) of type {ty}, expected geometry_msgs/msg/PoseStamped: their data is ignored"));
                 }
                 st.wrong_type_publishers = n as u64;
             }
+            let (n, new) = ros.qos_mismatches();
+            for m in new {
+                ros.log(LogLevel::Warn, &m);
+            }
+            st.qos_mismatches = n as u64;
+            ros.announce();
         }
         // the grasper first: a pose carries the newest state of it
         ros.take_grip(&mut gripper, &mut buttons);
@@ -401,7 +690,7 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                 Err(e) => {
                     st.bad_messages += 1;
                     if logged.bad_messages == 0 {
-                        tracing::warn!("{topic}: a sample that does not decode as geometry_msgs/PoseStamped: {e:?} (counting, logged once)");
+                        ros.log(LogLevel::Warn, &format!("{topic}: a sample that does not decode as geometry_msgs/PoseStamped: {e:?} (counting, logged once)"));
                         logged.bad_messages = 1;
                     }
                     break;
@@ -409,8 +698,9 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
             }
         }
         if st.bad_poses > 0 && logged.bad_poses == 0 {
-            tracing::warn!(
-                "{topic}: rejected a non-finite, absurd or non-unit pose (counting, logged once)"
+            ros.log(
+                LogLevel::Warn,
+                &format!("{topic}: rejected a non-finite, absurd or non-unit pose (counting, logged once)"),
             );
             logged.bad_poses = 1;
         }
@@ -441,28 +731,32 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
             let gain = if age <= timeout {
                 if silent {
                     silent = false;
-                    tracing::info!("{topic}: poses again");
+                    ros.log(LogLevel::Info, &format!("{topic}: poses again"));
                 }
                 1.0
             } else {
                 if !silent {
                     silent = true;
                     st.driver_silences += 1;
-                    tracing::warn!(
-                        "{topic}: no pose for {} ms: fading the force out",
-                        cfg.pose_timeout.as_millis()
+                    ros.log(
+                        LogLevel::Warn,
+                        &format!(
+                            "{topic}: no pose for {} ms: fading the force out",
+                            cfg.pose_timeout.as_millis()
+                        ),
                     );
                 }
                 (1.0 - (age - timeout) as f64 / fade as f64).clamp(0.0, 1.0)
             };
             let f = [w.force[0] * gain, w.force[1] * gain, w.force[2] * gain];
+            let torque = [w.torque[0] * gain, w.torque[1] * gain, w.torque[2] * gain];
             let (slot_seq, device_stamp) = device_stamps[(w.pose_seq % 64) as usize];
             let stamp = if slot_seq == w.pose_seq && w.pose_seq > 0 {
                 device_stamp
             } else {
                 ros_now_ns()
             };
-            if ros.send(ros.profile.force_msg(&f, stamp)) {
+            if ros.send(ros.profile.force_msg(&f, &torque, stamp, &ros.base_frame)) {
                 st.forces_out += 1;
                 if w.pose_seq > answered && w.pose_seq <= seq && w.pose_stamp_ns > 0 {
                     answered = w.pose_seq;
@@ -480,9 +774,7 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
         if now.saturating_sub(last_tf) > 33_000_000 {
             last_tf = now;
             if let Some(p) = tool_pose {
-                let _ = ros
-                    .tf
-                    .publish(tool_tf(&p, &ros.profile.frame_id, cfg.tool_id));
+                let _ = ros.tf.publish(tool_tf(&p, cfg.tool_id));
             }
         }
         if now.saturating_sub(last_diag) > 1_000_000_000 {
@@ -527,14 +819,15 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     Ok(st)
 }
 
-/// The tool's frame for `/tf`: `<frame_id>` → `incise_tool_<id>`.
-pub fn tool_tf(p: &ToolPose, frame_id: &str, tool_id: u32) -> TFMessage {
+/// The tool's frame for `/tf`: `world` → `incise_tool_<id>` (the pose is in the world already;
+/// the device's base hangs off `world` on `/tf_static`), stamped in ROS time.
+pub fn tool_tf(p: &ToolPose, tool_id: u32) -> TFMessage {
     let [qx, qy, qz, qw] = p.orientation;
     TFMessage {
         transforms: vec![TransformStamped {
             header: Header {
                 stamp: Time::from_ns(ros_now_ns()),
-                frame_id: frame_id.into(),
+                frame_id: "world".into(),
             },
             child_frame_id: format!("incise_tool_{tool_id}"),
             transform: Transform {
@@ -577,7 +870,7 @@ pub fn diagnostics(
         key: k.into(),
         value: v,
     };
-    let bad = st.bad_poses + st.bad_messages + st.wrong_type_publishers;
+    let bad = st.bad_poses + st.bad_messages + st.wrong_type_publishers + st.qos_mismatches;
     let (level, message) = if driver_silent {
         (1, format!("no pose on {pose_topic}: force faded out"))
     } else if bad > 0 {
@@ -599,6 +892,7 @@ pub fn diagnostics(
                 "wrong_type_publishers",
                 st.wrong_type_publishers.to_string(),
             ),
+            kv("qos_mismatches", st.qos_mismatches.to_string()),
             kv("driver_silences", st.driver_silences.to_string()),
             kv("pose_rate_hz", format!("{:.1}", rates.pose_hz)),
             kv("force_rate_hz", format!("{:.1}", rates.force_hz)),

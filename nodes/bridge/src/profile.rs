@@ -10,23 +10,42 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 use std::path::Path;
 
-/// The profiles built into the binary, by name.
-pub const BUILTIN: [(&str, &str); 4] = [
+/// The profiles built into the binary, by name: one per driver (and per variant of a driver
+/// that speaks differently), each written from that driver's source, cited beside every key.
+pub const BUILTIN: [(&str, &str); 7] = [
     (
         "generic",
         include_str!("../../../config/devices/generic.toml"),
     ),
     ("omni", include_str!("../../../config/devices/omni.toml")),
     (
+        "touch-wrench",
+        include_str!("../../../config/devices/touch-wrench.toml"),
+    ),
+    (
         "forcedimension",
         include_str!("../../../config/devices/forcedimension.toml"),
     ),
-    ("crtk", include_str!("../../../config/devices/crtk.toml")),
+    (
+        "forcedimension-omega7",
+        include_str!("../../../config/devices/forcedimension-omega7.toml"),
+    ),
+    (
+        "dvrk-mtm",
+        include_str!("../../../config/devices/dvrk-mtm.toml"),
+    ),
+    // the name earlier versions used for the dVRK's MTMs; the same driver
+    ("crtk", include_str!("../../../config/devices/dvrk-mtm.toml")),
 ];
+
+/// The built-in names, for messages.
+pub fn builtin_names() -> String {
+    BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum ProfileError {
-    #[error("device profile `{0}`: no such file and not a built-in profile (generic, omni, forcedimension, crtk)")]
+    #[error("device profile `{0}`: no such file and not a built-in profile ({names})", names = builtin_names())]
     Unknown(String),
     #[error("device profile {source_name}: {message}")]
     Invalid {
@@ -43,7 +62,7 @@ pub enum ForceType {
     WrenchStamped,
     /// omni_msgs/msg/OmniFeedback
     OmniFeedback,
-    /// std_msgs/msg/Float64MultiArray [fx, fy, fz]
+    /// std_msgs/msg/Float64MultiArray, laid out by `command_layout`
     Float64MultiArray,
 }
 
@@ -67,6 +86,8 @@ pub enum GripType {
     /// sensor_msgs/msg/JointState: position[0] / `grip_open` → `ToolPose::gripper` (0 closed … 1
     /// open).
     JointState,
+    /// std_msgs/msg/Bool: the device's button → bit 0 of `ToolPose::buttons`.
+    Bool,
 }
 
 impl GripType {
@@ -75,6 +96,7 @@ impl GripType {
         match self {
             Self::OmniButtons => ("omni_msgs", "OmniButtonEvent"),
             Self::JointState => ("sensor_msgs", "JointState"),
+            Self::Bool => ("std_msgs", "Bool"),
         }
     }
 }
@@ -88,6 +110,153 @@ pub struct Grip {
     pub open: f64,
 }
 
+/// DDS reliability of one topic.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reliability {
+    Reliable,
+    BestEffort,
+}
+
+/// DDS durability of one topic.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Durability {
+    Volatile,
+    TransientLocal,
+}
+
+/// The QoS the driver uses on one topic: its publisher's (pose, grip) or its subscription's
+/// (force). The bridge takes the same on its side, which always matches.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TopicQos {
+    #[serde(default = "reliable")]
+    pub reliability: Reliability,
+    #[serde(default = "volatile")]
+    pub durability: Durability,
+    /// KEEP_LAST history depth.
+    #[serde(default = "depth10")]
+    pub depth: u32,
+}
+
+fn reliable() -> Reliability {
+    Reliability::Reliable
+}
+fn volatile() -> Durability {
+    Durability::Volatile
+}
+fn depth10() -> u32 {
+    10
+}
+
+impl Default for TopicQos {
+    /// rclcpp's default (`rclcpp::QoS(10)`): reliable, volatile, keep last 10 — what a driver
+    /// that says nothing else gets.
+    fn default() -> Self {
+        Self {
+            reliability: Reliability::Reliable,
+            durability: Durability::Volatile,
+            depth: 10,
+        }
+    }
+}
+
+impl TopicQos {
+    /// As ros2-client takes it.
+    pub fn to_ros(self) -> ros2_client::QosProfile {
+        use ros2_client::qos::{Durability as D, History, WhenFull};
+        let q = ros2_client::QosProfile::subscription_default()
+            .history(History::KeepLast {
+                depth: self.depth.max(1) as usize,
+            })
+            .durability(match self.durability {
+                Durability::Volatile => D::Volatile,
+                Durability::TransientLocal => D::TransientLocal,
+            });
+        match self.reliability {
+            Reliability::Reliable => q.reliability_reliable(WhenFull::DEFAULT),
+            Reliability::BestEffort => q.reliability_best_effort(),
+        }
+    }
+
+    /// `reliable, volatile, depth 1`
+    pub fn describe(&self) -> String {
+        format!(
+            "{}, {}, depth {}",
+            match self.reliability {
+                Reliability::Reliable => "reliable",
+                Reliability::BestEffort => "best_effort",
+            },
+            match self.durability {
+                Durability::Volatile => "volatile",
+                Durability::TransientLocal => "transient_local",
+            },
+            self.depth
+        )
+    }
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct QosFile {
+    pose: Option<TopicQos>,
+    force: Option<TopicQos>,
+    grip: Option<TopicQos>,
+}
+
+/// The QoS of each of a profile's topics.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct ProfileQos {
+    pub pose: TopicQos,
+    pub force: TopicQos,
+    pub grip: TopicQos,
+}
+
+/// One element of a Float64MultiArray force command.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Command {
+    Fx,
+    Fy,
+    Fz,
+    Tx,
+    Ty,
+    Tz,
+    /// The gripper's (or clutch's) force: incise renders none, so 0.
+    G,
+    /// A joint the device has but incise does not drive.
+    Zero,
+}
+
+impl Command {
+    fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "fx" => Self::Fx,
+            "fy" => Self::Fy,
+            "fz" => Self::Fz,
+            "tx" => Self::Tx,
+            "ty" => Self::Ty,
+            "tz" => Self::Tz,
+            "g" => Self::G,
+            "0" => Self::Zero,
+            _ => return None,
+        })
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Fx => "fx",
+            Self::Fy => "fy",
+            Self::Fz => "fz",
+            Self::Tx => "tx",
+            Self::Ty => "ty",
+            Self::Tz => "tz",
+            Self::G => "g",
+            Self::Zero => "0",
+        }
+    }
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ProfileFile {
@@ -99,9 +268,14 @@ struct ProfileFile {
     force_type: ForceType,
     position_scale: f64,
     axes: [String; 3],
+    base_frame: String,
+    base_translation: Option<[f64; 3]>,
     max_force: f64,
-    force_reliable: bool,
-    frame_id: String,
+    max_torque: Option<f64>,
+    command_layout: Option<Vec<String>>,
+    orientation_absolute_topic: Option<String>,
+    #[serde(default)]
+    qos: QosFile,
 }
 
 /// A device profile, validated.
@@ -113,13 +287,23 @@ pub struct Profile {
     pub force_type: ForceType,
     /// Device position units → metres.
     pub position_scale: f64,
-    /// Device axes → world axes (a signed permutation: a proper rotation).
+    /// The device's base frame in the world: its axes (a signed permutation: a proper rotation)
+    /// and its origin, m. world = rotation · device · position_scale + translation.
     pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+    /// The frame the driver stamps its poses with (`{ns}` is the namespace's last part, e.g.
+    /// `MTMR`); the bridge publishes `world` → it on `/tf_static`.
+    pub base_frame: String,
     /// The device's force limit, N (the bridge clamps to it, whatever the loop sends).
     pub max_force: f64,
-    /// Reliable force publisher (best effort for drivers that subscribe best effort only).
-    pub force_reliable: bool,
-    pub frame_id: String,
+    /// The device's torque limit, N·m (0: it takes no torque; zeros are sent).
+    pub max_torque: f64,
+    /// Float64MultiArray: what each element of the command is (one per configured interface).
+    pub command_layout: Vec<Command>,
+    /// A std_msgs/Bool topic the bridge sets `true` (the dVRK's
+    /// `body/set_cf_orientation_absolute`: body forces in base-frame axes).
+    pub orientation_absolute_topic: Option<String>,
+    pub qos: ProfileQos,
     /// Where the driver says whether the grasper is closed (none: the device cannot grasp).
     pub grip: Option<Grip>,
 }
@@ -154,6 +338,12 @@ impl Profile {
                 f.max_force
             )));
         }
+        let max_torque = f.max_torque.unwrap_or(0.0);
+        if !(max_torque.is_finite() && (0.0..=10.0).contains(&max_torque)) {
+            return Err(invalid(format!(
+                "max_torque = {max_torque}: expected 0 ≤ N·m ≤ 10 (0: the device takes no torque)"
+            )));
+        }
         let mut rotation = Matrix3::<f64>::zeros();
         for (row, a) in f.axes.iter().enumerate() {
             let (sign, axis) = match a.strip_prefix('-') {
@@ -178,16 +368,61 @@ impl Profile {
                 f.axes
             )));
         }
+        let translation = Vector3::from(f.base_translation.unwrap_or([0.0; 3]));
+        if !translation.iter().all(|c| c.is_finite() && c.abs() <= 100.0) {
+            return Err(invalid(format!(
+                "base_translation = {:?}: expected finite metres (|x| ≤ 100)",
+                translation.as_slice()
+            )));
+        }
+        let name_ok = |t: &str| !t.is_empty() && !t.contains(char::is_whitespace);
         for (key, topic) in [
-            ("pose_topic", &f.pose_topic),
-            ("force_topic", &f.force_topic),
+            ("pose_topic", Some(&f.pose_topic)),
+            ("force_topic", Some(&f.force_topic)),
+            (
+                "orientation_absolute_topic",
+                f.orientation_absolute_topic.as_ref(),
+            ),
         ] {
-            if topic.is_empty() || topic.contains(char::is_whitespace) {
-                return Err(invalid(format!(
-                    "{key} = `{topic}`: expected a ROS topic name"
-                )));
+            if let Some(topic) = topic {
+                if !name_ok(topic) {
+                    return Err(invalid(format!(
+                        "{key} = `{topic}`: expected a ROS topic name"
+                    )));
+                }
             }
         }
+        if !name_ok(&f.base_frame) || f.base_frame.starts_with('/') {
+            return Err(invalid(format!(
+                "base_frame = `{}`: expected a tf2 frame id (no spaces, no leading /)",
+                f.base_frame
+            )));
+        }
+        let command_layout = match (f.force_type, &f.command_layout) {
+            (ForceType::Float64MultiArray, None) => vec![Command::Fx, Command::Fy, Command::Fz],
+            (ForceType::Float64MultiArray, Some(l)) => {
+                if l.is_empty() {
+                    return Err(invalid(
+                        "command_layout = []: expected one element per command interface".into(),
+                    ));
+                }
+                let mut out = Vec::with_capacity(l.len());
+                for (i, e) in l.iter().enumerate() {
+                    out.push(Command::parse(e).ok_or_else(|| {
+                        invalid(format!(
+                            "command_layout[{i}] = `{e}`: expected fx, fy, fz, tx, ty, tz, g or 0"
+                        ))
+                    })?);
+                }
+                out
+            }
+            (_, Some(_)) => {
+                return Err(invalid(
+                    "command_layout: only for force_type = \"float64_multi_array\"".into(),
+                ))
+            }
+            (_, None) => Vec::new(),
+        };
         let grip = match (&f.grip_topic, f.grip_type) {
             (None, None) => {
                 if f.grip_open.is_some() {
@@ -196,7 +431,7 @@ impl Profile {
                 None
             }
             (Some(topic), Some(kind)) => {
-                if topic.is_empty() || topic.contains(char::is_whitespace) {
+                if !name_ok(topic) {
                     return Err(invalid(format!(
                         "grip_topic = `{topic}`: expected a ROS topic name"
                     )));
@@ -215,10 +450,24 @@ impl Profile {
             }
             _ => {
                 return Err(invalid(
-                    "grip_topic and grip_type go together (omni_buttons or joint_state)".into(),
+                    "grip_topic and grip_type go together (omni_buttons, joint_state or bool)"
+                        .into(),
                 ))
             }
         };
+        let qos = ProfileQos {
+            pose: f.qos.pose.unwrap_or_default(),
+            force: f.qos.force.unwrap_or_default(),
+            grip: f.qos.grip.unwrap_or_default(),
+        };
+        for (key, q) in [("pose", qos.pose), ("force", qos.force), ("grip", qos.grip)] {
+            if !(1..=10_000).contains(&q.depth) {
+                return Err(invalid(format!(
+                    "qos.{key}.depth = {}: expected 1 … 10000",
+                    q.depth
+                )));
+            }
+        }
         Ok(Self {
             grip,
             name: source_name.to_string(),
@@ -227,10 +476,81 @@ impl Profile {
             force_type: f.force_type,
             position_scale: f.position_scale,
             rotation,
+            translation,
+            base_frame: f.base_frame,
             max_force: f.max_force,
-            force_reliable: f.force_reliable,
-            frame_id: f.frame_id,
+            max_torque,
+            command_layout,
+            orientation_absolute_topic: f.orientation_absolute_topic,
+            qos,
         })
+    }
+
+    /// `--qos pose.reliability=best_effort` (topic `pose`, `force` or `grip`; key `reliability`,
+    /// `durability` or `depth`): one QoS setting of the profile overridden.
+    pub fn override_qos(&mut self, setting: &str) -> Result<(), ProfileError> {
+        let invalid = |message: String| ProfileError::Invalid {
+            source_name: self.name.clone(),
+            message: format!("--qos {setting}: {message}"),
+        };
+        let Some((path, value)) = setting.split_once('=') else {
+            return Err(invalid(
+                "expected TOPIC.KEY=VALUE, e.g. force.reliability=best_effort".into(),
+            ));
+        };
+        let Some((topic, key)) = path.split_once('.') else {
+            return Err(invalid(
+                "expected TOPIC.KEY=VALUE, e.g. force.reliability=best_effort".into(),
+            ));
+        };
+        let q = match topic {
+            "pose" => &mut self.qos.pose,
+            "force" => &mut self.qos.force,
+            "grip" => &mut self.qos.grip,
+            _ => {
+                return Err(invalid(format!(
+                    "topic `{topic}`: expected pose, force or grip"
+                )))
+            }
+        };
+        match (key, value) {
+            ("reliability", "reliable") => q.reliability = Reliability::Reliable,
+            ("reliability", "best_effort") => q.reliability = Reliability::BestEffort,
+            ("durability", "volatile") => q.durability = Durability::Volatile,
+            ("durability", "transient_local") => q.durability = Durability::TransientLocal,
+            ("depth", d) => match d.parse::<u32>() {
+                Ok(d) if (1..=10_000).contains(&d) => q.depth = d,
+                _ => return Err(invalid(format!("depth `{d}`: expected 1 … 10000"))),
+            },
+            ("reliability", v) => {
+                return Err(invalid(format!(
+                    "reliability `{v}`: expected reliable or best_effort"
+                )))
+            }
+            ("durability", v) => {
+                return Err(invalid(format!(
+                    "durability `{v}`: expected volatile or transient_local"
+                )))
+            }
+            (k, _) => {
+                return Err(invalid(format!(
+                    "key `{k}`: expected reliability, durability or depth"
+                )))
+            }
+        }
+        Ok(())
+    }
+
+    /// The base frame's name in `namespace` (`{ns}` → the namespace's last part: `/MTMR` →
+    /// `MTMR`).
+    pub fn base_frame_in(&self, namespace: &str) -> String {
+        let ns = namespace.trim_matches('/').rsplit('/').next().unwrap_or("");
+        self.base_frame.replace("{ns}", ns)
+    }
+
+    /// The base frame's rotation as a quaternion (the `/tf_static` world → base transform).
+    pub fn base_rotation(&self) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_matrix(&self.rotation)
     }
 
     /// A device pose → world position and orientation; `None` for non-finite or absurd input
@@ -242,15 +562,23 @@ impl Profile {
         if !all.iter().all(|c| c.is_finite()) {
             return None;
         }
-        let position = self.rotation * Vector3::new(v.x, v.y, v.z) * self.position_scale;
+        let position =
+            self.rotation * Vector3::new(v.x, v.y, v.z) * self.position_scale + self.translation;
         let qn = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
         if !(0.5..2.0).contains(&qn) || position.norm() > 100.0 {
             return None;
         }
         let device = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
-        let r = UnitQuaternion::from_matrix(&self.rotation);
-        // the tool's frame expressed in world axes: R · q_device · Rᵀ
+        let r = self.base_rotation();
+        // the stylus frame re-expressed with world axes, R · q_device · Rᵀ: a stylus at rest
+        // holds the scene's tool as the scene draws it, whatever way the base is turned
         Some((position, r * device * r.inverse()))
+    }
+
+    /// A world orientation → the driver's (the inverse of [`Profile::pose_to_world`]'s).
+    pub fn orientation_to_device(&self, q: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
+        let r = self.base_rotation();
+        r.inverse() * q * r
     }
 
     /// The stylus buttons as `ToolPose::buttons` bits (grey 0, white 1).
@@ -271,22 +599,30 @@ impl Profile {
     /// A world position → the device's units and axes (the inverse of [`Profile::pose_to_world`]'s
     /// position; a stand-in driver publishes this).
     pub fn world_to_device(&self, x: &Vector3<f64>) -> Vector3<f64> {
-        self.rotation.transpose() * x / self.position_scale
+        self.rotation.transpose() * (x - self.translation) / self.position_scale
     }
 
     /// A world force (N) → the device's axes, clamped to its limit; non-finite → zero.
     pub fn force_to_device(&self, f: &[f64; 3]) -> Vector3<f64> {
-        let f = Vector3::from(*f);
-        if !f.iter().all(|c| c.is_finite()) {
-            return Vector3::zeros();
-        }
-        let d = self.rotation.transpose() * f;
-        let n = d.norm();
-        if n > self.max_force {
-            d * (self.max_force / n)
-        } else {
-            d
-        }
+        clamp_to(self.rotation.transpose() * Vector3::from(*f), self.max_force)
+    }
+
+    /// A world torque (N·m) → the device's axes, clamped to its limit (0: none).
+    pub fn torque_to_device(&self, t: &[f64; 3]) -> Vector3<f64> {
+        clamp_to(self.rotation.transpose() * Vector3::from(*t), self.max_torque)
+    }
+}
+
+/// `v` with its norm at most `limit`; non-finite → zero.
+fn clamp_to(v: Vector3<f64>, limit: f64) -> Vector3<f64> {
+    if !v.iter().all(|c| c.is_finite()) || limit <= 0.0 {
+        return Vector3::zeros();
+    }
+    let n = v.norm();
+    if n > limit {
+        v * (limit / n)
+    } else {
+        v
     }
 }
 
@@ -299,11 +635,12 @@ pub enum ForceMsg {
 }
 
 impl Profile {
-    /// The device's force message for a world force, stamped `ros_ns` (ROS time: the stamp of
-    /// the device pose it answers, where there is a header).
-    pub fn force_msg(&self, f_world: &[f64; 3], ros_ns: i64) -> ForceMsg {
+    /// The device's force message for a world force and torque, stamped `ros_ns` (ROS time: the
+    /// stamp of the device pose it answers, where there is a header) in `base_frame`.
+    pub fn force_msg(&self, f_world: &[f64; 3], t_world: &[f64; 3], ros_ns: i64, base_frame: &str) -> ForceMsg {
         let d = self.force_to_device(f_world);
-        let v = RosVector3 {
+        let t = self.torque_to_device(t_world);
+        let v = |d: Vector3<f64>| RosVector3 {
             x: d.x,
             y: d.y,
             z: d.z,
@@ -312,28 +649,48 @@ impl Profile {
             ForceType::WrenchStamped => ForceMsg::Wrench(WrenchStamped {
                 header: Header {
                     stamp: Time::from_ns(ros_ns),
-                    frame_id: self.frame_id.clone(),
+                    frame_id: base_frame.to_string(),
                 },
                 wrench: Wrench {
-                    force: v,
-                    torque: RosVector3::default(),
+                    force: v(d),
+                    torque: v(t),
                 },
             }),
             ForceType::OmniFeedback => ForceMsg::Omni(OmniFeedback {
-                force: v,
+                force: v(d),
                 position: RosVector3::default(),
             }),
-            ForceType::Float64MultiArray => ForceMsg::Array(Float64MultiArray {
-                layout: MultiArrayLayout {
-                    dim: vec![MultiArrayDimension {
-                        label: "force".into(),
-                        size: 3,
-                        stride: 3,
-                    }],
-                    data_offset: 0,
-                },
-                data: vec![d.x, d.y, d.z],
-            }),
+            ForceType::Float64MultiArray => {
+                let data: Vec<f64> = self
+                    .command_layout
+                    .iter()
+                    .map(|c| match c {
+                        Command::Fx => d.x,
+                        Command::Fy => d.y,
+                        Command::Fz => d.z,
+                        Command::Tx => t.x,
+                        Command::Ty => t.y,
+                        Command::Tz => t.z,
+                        Command::G | Command::Zero => 0.0,
+                    })
+                    .collect();
+                ForceMsg::Array(Float64MultiArray {
+                    layout: MultiArrayLayout {
+                        dim: vec![MultiArrayDimension {
+                            label: self
+                                .command_layout
+                                .iter()
+                                .map(|c| c.label())
+                                .collect::<Vec<_>>()
+                                .join(","),
+                            size: data.len() as u32,
+                            stride: data.len() as u32,
+                        }],
+                        data_offset: 0,
+                    },
+                    data,
+                })
+            }
         }
     }
 }

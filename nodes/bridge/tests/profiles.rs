@@ -44,13 +44,36 @@ fn the_built_in_profiles_speak_their_drivers_topics_and_types() {
             12.0,
         ),
         (
+            "touch-wrench",
+            "touch0/pose",
+            "touch/force_feedback",
+            ForceType::WrenchStamped,
+            3.3,
+        ),
+        (
+            "forcedimension-omega7",
+            "/fd/ee_pose",
+            "/fd/fd_controller/commands",
+            ForceType::Float64MultiArray,
+            12.0,
+        ),
+        (
+            "dvrk-mtm",
+            "measured_cp",
+            "body/servo_cf",
+            ForceType::WrenchStamped,
+            5.0,
+        ),
+        // the earlier name of the dVRK's profile
+        (
             "crtk",
             "measured_cp",
-            "servo_cf",
+            "body/servo_cf",
             ForceType::WrenchStamped,
             5.0,
         ),
     ];
+    assert_eq!(expect.len(), incise_bridge::profile::BUILTIN.len());
     for (name, pose_topic, force_topic, ty, limit) in expect {
         let p = Profile::load(name).unwrap();
         assert_eq!(
@@ -71,15 +94,22 @@ fn the_built_in_profiles_speak_their_drivers_topics_and_types() {
 }
 
 #[test]
-fn omni_positions_are_millimetres_and_forces_are_clamped_to_the_device() {
+fn omni_positions_are_metres_and_forces_are_clamped_to_the_device() {
+    // omni_state.cpp:246-248 publishes metres
     let p = Profile::load("omni").unwrap();
-    let (x, _) = p.pose_to_world(&pose(10.0, -20.0, 30.0)).unwrap();
+    let (x, _) = p.pose_to_world(&pose(0.01, -0.02, 0.03)).unwrap();
     assert!((x - nalgebra::Vector3::new(0.01, -0.02, 0.03)).norm() < 1e-12);
-    let ForceMsg::Omni(m) = p.force_msg(&[0.0, 0.0, 10.0], 0) else {
+    // and subscribes its force reliably, depth 1 (omni_state.cpp:126)
+    use incise_bridge::profile::{Durability, Reliability};
+    assert_eq!(
+        (p.qos.force.reliability, p.qos.force.durability, p.qos.force.depth),
+        (Reliability::Reliable, Durability::Volatile, 1)
+    );
+    let ForceMsg::Omni(m) = p.force_msg(&[0.0, 0.0, 10.0], &[0.0; 3], 0, "map") else {
         panic!("omni feedback")
     };
     assert!((m.force.z - 3.3).abs() < 1e-12, "clamped to 3.3 N: {m:?}");
-    let ForceMsg::Omni(m) = p.force_msg(&[f64::NAN, 1.0, 0.0], 0) else {
+    let ForceMsg::Omni(m) = p.force_msg(&[f64::NAN, 1.0, 0.0], &[0.0; 3], 0, "map") else {
         panic!()
     };
     assert_eq!(
@@ -90,13 +120,72 @@ fn omni_positions_are_millimetres_and_forces_are_clamped_to_the_device() {
 }
 
 #[test]
-fn forcedimension_gets_fx_fy_fz_as_a_flat_array() {
+fn forcedimension_gets_one_value_per_interface_in_its_base_frame() {
+    // fd_base is world turned by π about z (fd.launch.py:75-78)
     let p = Profile::load("forcedimension").unwrap();
-    let ForceMsg::Array(a) = p.force_msg(&[1.0, -2.0, 0.5], 0) else {
+    let ForceMsg::Array(a) = p.force_msg(&[1.0, -2.0, 0.5], &[0.1, 0.0, 0.0], 0, "fd_base")
+    else {
         panic!("array")
     };
-    assert_eq!(a.data, vec![1.0, -2.0, 0.5]);
+    assert_eq!(a.data, vec![-1.0, 2.0, 0.5]);
     assert_eq!(a.layout.dim[0].size, 3);
+    let (x, _) = p.pose_to_world(&pose(0.01, 0.02, 0.03)).unwrap();
+    assert!((x - nalgebra::Vector3::new(-0.01, -0.02, 0.03)).norm() < 1e-12);
+    // the omega.7: seven values, torques (limited to the wrist's) and the gripper's 0
+    let p = Profile::load("forcedimension-omega7").unwrap();
+    let ForceMsg::Array(a) = p.force_msg(&[1.0, -2.0, 0.5], &[1.0, 0.0, 0.0], 0, "fd_base")
+    else {
+        panic!("array")
+    };
+    assert_eq!(a.data.len(), 7);
+    assert_eq!(&a.data[..3], &[-1.0, 2.0, 0.5]);
+    assert!((a.data[3] + 0.008).abs() < 1e-12 && a.data[4] == 0.0 && a.data[6] == 0.0);
+    assert_eq!(a.layout.dim[0].label, "fx,fy,fz,tx,ty,tz,g");
+    // a bad layout names the element
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/devices/forcedimension-omega7.toml"
+    ))
+    .unwrap()
+    .replace(r#""tz", "g"]"#, r#""tz", "grip"]"#);
+    let e = Profile::parse(&text, "o7.toml").unwrap_err().to_string();
+    assert!(e.contains("command_layout[6] = `grip`"), "{e}");
+}
+
+#[test]
+fn the_dvrk_profile_sets_absolute_orientation_and_names_its_base_per_arm() {
+    let p = Profile::load("dvrk-mtm").unwrap();
+    assert_eq!(
+        p.orientation_absolute_topic.as_deref(),
+        Some("body/set_cf_orientation_absolute")
+    );
+    assert_eq!(p.base_frame_in("/MTMR"), "MTMR_base");
+    assert_eq!(p.base_frame_in("/MTML/"), "MTML_base");
+    let ForceMsg::Wrench(w) = p.force_msg(&[0.0, 0.0, 1.0], &[0.0; 3], 7, "MTMR_base") else {
+        panic!("wrench")
+    };
+    assert_eq!(w.header.frame_id, "MTMR_base");
+    assert_eq!(w.wrench.torque.x, 0.0, "no torque: max_torque 0");
+}
+
+#[test]
+fn qos_overrides_name_what_is_wrong() {
+    use incise_bridge::profile::Reliability;
+    let mut p = Profile::load("omni").unwrap();
+    p.override_qos("force.reliability=best_effort").unwrap();
+    p.override_qos("pose.depth=5").unwrap();
+    assert_eq!(p.qos.force.reliability, Reliability::BestEffort);
+    assert_eq!(p.qos.pose.depth, 5);
+    for (bad, says) in [
+        ("force.reliability=maybe", "reliability `maybe`"),
+        ("hand.depth=1", "topic `hand`"),
+        ("pose.depth=0", "depth `0`"),
+        ("pose.colour=red", "key `colour`"),
+        ("pose", "TOPIC.KEY=VALUE"),
+    ] {
+        let e = p.override_qos(bad).unwrap_err().to_string();
+        assert!(e.contains(says) && e.contains(bad), "{bad}: {e}");
+    }
 }
 
 #[test]
@@ -237,7 +326,7 @@ fn grasper_topics_map_buttons_and_gripper_angles() {
         })
     };
     assert_eq!((b(0, 0), b(1, 0), b(0, 1), b(1, 1)), (0, 1, 2, 3));
-    let crtk = Profile::load("crtk").unwrap();
+    let crtk = Profile::load("dvrk-mtm").unwrap();
     assert_eq!(crtk.grip.as_ref().unwrap().kind, GripType::JointState);
     let js = |p: Vec<f64>| JointState {
         position: p,
@@ -249,7 +338,12 @@ fn grasper_topics_map_buttons_and_gripper_angles() {
     assert_eq!(crtk.opening_of(&js(vec![])), None);
     assert_eq!(crtk.opening_of(&js(vec![f64::NAN])), None);
     assert!(Profile::load("generic").unwrap().grip.is_none());
-    let base = "pose_topic = \"p\"\nforce_topic = \"f\"\nforce_type = \"wrench_stamped\"\nposition_scale = 1.0\naxes = [\"x\", \"y\", \"z\"]\nmax_force = 3.0\nforce_reliable = true\nframe_id = \"world\"\n";
+    let fd = Profile::load("forcedimension").unwrap();
+    assert_eq!(
+        fd.grip.as_ref().map(|g| (g.topic.as_str(), g.kind)),
+        Some(("/fd/button_state", GripType::Bool))
+    );
+    let base = "pose_topic = \"p\"\nforce_topic = \"f\"\nforce_type = \"wrench_stamped\"\nposition_scale = 1.0\naxes = [\"x\", \"y\", \"z\"]\nmax_force = 3.0\nbase_frame = \"world\"\n";
     for (extra, expect) in [
         (
             "grip_topic = \"g\"\n",

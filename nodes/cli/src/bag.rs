@@ -218,17 +218,18 @@ pub struct ReplayArgs {
     pub json: bool,
 }
 
-/// The recorded messages of one topic, decoded, in file order.
-fn decode_all<T: serde::de::DeserializeOwned>(
+/// The recorded messages of one topic with their publish times (their stamps in ROS time),
+/// decoded, in file order.
+fn decode_timed<T: serde::de::DeserializeOwned>(
     file: &Path,
     topic: &str,
-) -> Result<(Vec<T>, read::BagContents)> {
+) -> Result<(Vec<(u64, T)>, read::BagContents)> {
     let mut out = Vec::new();
     let mut bad = None;
     let info = read::read_messages(file, |m| {
         if m.channel.topic == topic && bad.is_none() {
             match cdr::decode::<T>(m.data) {
-                Ok(v) => out.push(v),
+                Ok(v) => out.push((m.publish_ns, v)),
                 Err(e) => {
                     bad = Some(format!(
                         "{}: message {} on {topic}: {e}",
@@ -245,6 +246,15 @@ fn decode_all<T: serde::de::DeserializeOwned>(
     Ok((out, info))
 }
 
+/// The recorded messages of one topic, decoded, in file order.
+fn decode_all<T: serde::de::DeserializeOwned>(
+    file: &Path,
+    topic: &str,
+) -> Result<(Vec<T>, read::BagContents)> {
+    let (timed, info) = decode_timed(file, topic)?;
+    Ok((timed.into_iter().map(|(_, v)| v).collect(), info))
+}
+
 pub fn replay(a: ReplayArgs) -> Result<()> {
     if a.lockstep {
         return lockstep(&a);
@@ -255,19 +265,21 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
         "--rate {}: expected a positive speed",
         a.rate
     );
-    let (poses, _) = decode_all::<ToolPose>(&a.file, "/incise/tool/pose")?;
-    let Some(first) = poses.first() else {
+    let (timed, info) = decode_timed::<ToolPose>(&a.file, "/incise/tool/pose")?;
+    let Some((_, first)) = timed.first() else {
         bail!(
             "{}: no tool poses (/incise/tool/pose) to replay",
             a.file.display()
         );
     };
-    let t0 = first.stamp_ns;
+    let t0 = timed.iter().map(|(_, p)| p.stamp_ns).min().unwrap_or(first.stamp_ns);
     let start_ns = t0 + (a.start * 1e9) as u64;
-    let poses: Vec<ToolPose> = poses
+    // in the order they were sampled (two devices interleave)
+    let mut poses: Vec<(u64, ToolPose)> = timed
         .into_iter()
-        .filter(|p| p.stamp_ns >= start_ns)
+        .filter(|(_, p)| p.stamp_ns >= start_ns)
         .collect();
+    poses.sort_by_key(|(_, p)| p.stamp_ns);
     anyhow::ensure!(
         !poses.is_empty(),
         "--start {}: the recording's poses end before that",
@@ -275,19 +287,34 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
     );
     enum Out {
         Shm(incise_msgs::bus::Pub<ToolPose>),
-        Ros(Box<incise_bridge::device::RosDevice>),
+        /// One driver per recorded device (by tool id), and `/clock`.
+        Ros {
+            devices: Vec<(u32, incise_bridge::device::RosDevice)>,
+            clock: incise_bridge::device::ReplayClock,
+        },
     }
     let bus = Bus::new("incise-replay")?;
-    let mut out = match a.ros.open()? {
-        Some(dev) => Out::Ros(Box::new(dev)),
+    let mut out = match &a.ros.profile {
         None => Out::Shm(bus.publisher::<ToolPose>(service::TOOL_POSE)?),
+        Some(profile) => {
+            let devices = ros_drivers(&a, &info, profile, &poses)?;
+            let clock = incise_bridge::device::ReplayClock::new(
+                incise_bridge::dds::domain_id_from_env()?,
+                a.ros.interface,
+            )?;
+            Out::Ros { devices, clock }
+        }
     };
     let mut seq = 0u64;
     let mut sent = 0u64;
+    let mut clocks = 0u64;
+    // /clock at 100 Hz of recorded time (what `ros2 bag play --clock 100` gives)
+    const CLOCK_EVERY_NS: u64 = 10_000_000;
     'replay: loop {
         let wall0 = monotonic_ns();
-        let rec0 = poses[0].stamp_ns;
-        for p in &poses {
+        let rec0 = poses[0].1.stamp_ns;
+        let mut next_clock = 0u64;
+        for (ros_ns, p) in &poses {
             if crate::nodes::stopped() {
                 break 'replay;
             }
@@ -310,9 +337,22 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
                     };
                     publish(publisher, q);
                 }
-                Out::Ros(dev) => {
-                    dev.take_forces();
-                    dev.send_pose(&nalgebra::Vector3::from(p.position));
+                Out::Ros { devices, clock, .. } => {
+                    if *ros_ns >= next_clock {
+                        next_clock = ros_ns + CLOCK_EVERY_NS;
+                        clock.publish(*ros_ns as i64);
+                        clocks += 1;
+                    }
+                    if let Some((_, dev)) = devices.iter_mut().find(|(id, _)| *id == p.tool_id)
+                    {
+                        let [x, y, z, w] = p.orientation;
+                        let q = nalgebra::UnitQuaternion::from_quaternion(
+                            nalgebra::Quaternion::new(w, x, y, z),
+                        );
+                        dev.take_forces();
+                        dev.send_grip(p.gripper, p.buttons);
+                        dev.send_full_pose(&nalgebra::Vector3::from(p.position), &q);
+                    }
                 }
             }
             sent += 1;
@@ -321,13 +361,80 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
             break;
         }
     }
-    let summary = serde_json::json!({ "poses_sent": sent, "rate": a.rate, "start_s": a.start });
+    let devices: Vec<serde_json::Value> = match &out {
+        Out::Shm(_) => Vec::new(),
+        Out::Ros { devices, .. } => devices
+            .iter()
+            .map(|(id, d)| {
+                serde_json::json!({"tool_id": id, "profile": d.profile.name,
+                    "namespace": d.namespace, "poses_sent": d.poses_sent})
+            })
+            .collect(),
+    };
+    let summary = serde_json::json!({ "poses_sent": sent, "rate": a.rate, "start_s": a.start,
+        "clock_sent": clocks, "devices": devices });
     if a.json {
         println!("{summary}");
     } else {
         eprintln!("replayed {sent} poses from {}", a.file.display());
     }
     Ok(())
+}
+
+/// The drivers a ROS replay plays: one per recorded device (tool id), each with its scene tool's
+/// profile and namespace (from the bag's scene) unless `--ros PROFILE` / `--namespace` say
+/// otherwise.
+fn ros_drivers(
+    a: &ReplayArgs,
+    info: &read::BagContents,
+    profile: &str,
+    poses: &[(u64, ToolPose)],
+) -> Result<Vec<(u32, incise_bridge::device::RosDevice)>> {
+    let mut ids: Vec<u32> = poses.iter().map(|(_, p)| p.tool_id).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    let scene = info
+        .metadata
+        .get("incise")
+        .and_then(|m| m.get("scene"))
+        .map(|s| incise_fem::Scene::load(s));
+    let tools = match scene {
+        Some(Ok(sc)) => sc.tools,
+        Some(Err(e)) if profile == crate::nodes::SCENE_PROFILES => {
+            bail!("{}: --ros without a profile takes each tool's from the bag's scene, which does not load: {e}", a.file.display())
+        }
+        _ => Vec::new(),
+    };
+    let domain = incise_bridge::dds::domain_id_from_env()?;
+    let mut devices = Vec::new();
+    let mut topics = std::collections::BTreeMap::new();
+    for id in ids {
+        let tool = match tools.as_slice() {
+            [one] => Some(one),
+            all => all.iter().find(|t| t.id == id),
+        };
+        let name = if profile == crate::nodes::SCENE_PROFILES {
+            tool.map(|t| t.profile.clone()).unwrap_or_else(|| "generic".into())
+        } else {
+            profile.to_string()
+        };
+        let namespace = a
+            .ros
+            .namespace
+            .clone()
+            .or_else(|| tool.map(|t| t.namespace.clone()))
+            .unwrap_or_else(|| "/".into());
+        let p = incise_bridge::Profile::load(&name)?;
+        let pose_topic = incise_bridge::node::topic_name(&namespace, &p.pose_topic)?.to_string();
+        if let Some(other) = topics.insert(pose_topic.clone(), id) {
+            bail!("tools {other} and {id} would both publish {pose_topic}: give each device its own namespace (the scene's [[tool]] namespace, or replay one with --namespace)");
+        }
+        devices.push((
+            id,
+            incise_bridge::device::RosDevice::new(p, &namespace, domain, a.ros.interface)?,
+        ));
+    }
+    Ok(devices)
 }
 
 #[derive(Parser)]

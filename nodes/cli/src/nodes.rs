@@ -38,17 +38,22 @@ pub fn until(duration: Option<f64>) -> impl Fn() -> bool {
     move || stopped() || end.is_some_and(|e| monotonic_ns() >= e)
 }
 
+/// `--ros` with no profile named: each tool's own (replay: from the bag's scene).
+pub const SCENE_PROFILES: &str = "@scene";
+
 /// A device on ROS 2 (devsim, replay): which driver it speaks as, and where.
 #[derive(Args, Clone)]
 pub struct RosDeviceArgs {
     /// Be this device profile's ROS 2 driver instead of a device on the shared-memory bus:
     /// publish its pose topic (its units and axes) and take its force topic. Run
     /// `incise bridge --profile` with the same profile.
-    #[arg(long = "ros")]
+    /// (`incise replay --ros` with no profile: each tool's own, from the bag's scene.)
+    #[arg(long = "ros", num_args = 0..=1, default_missing_value = SCENE_PROFILES)]
     pub profile: Option<String>,
-    /// ROS namespace the profile's relative topics resolve in.
-    #[arg(long, default_value = "/")]
-    pub namespace: String,
+    /// ROS namespace the profile's relative topics resolve in (default `/`; replay: each
+    /// tool's own, from the bag's scene).
+    #[arg(long)]
+    pub namespace: Option<String>,
     /// Let DDS use this interface address instead of loopback only.
     #[arg(long)]
     pub interface: Option<std::net::IpAddr>,
@@ -60,9 +65,13 @@ impl RosDeviceArgs {
         let Some(p) = &self.profile else {
             return Ok(None);
         };
+        anyhow::ensure!(
+            p != SCENE_PROFILES,
+            "--ros: name the device profile (generic, omni, …)"
+        );
         Ok(Some(incise_bridge::device::RosDevice::new(
             incise_bridge::Profile::load(p)?,
-            &self.namespace,
+            self.namespace.as_deref().unwrap_or("/"),
             incise_bridge::dds::domain_id_from_env()?,
             self.interface,
         )?))
@@ -592,10 +601,16 @@ pub fn fem(a: FemArgs) -> Result<()> {
 
 #[derive(Args, Clone)]
 pub struct BridgeArgs {
-    /// Device profile: generic, omni, forcedimension, crtk, or a profile TOML file
-    /// (config/devices/README.md). Default: the `--scene` tool's (of `--tool-id`), else generic.
+    /// Device profile: generic, omni, touch-wrench, forcedimension, forcedimension-omega7,
+    /// dvrk-mtm (crtk), or a profile TOML file (config/devices/README.md). Default: the
+    /// `--scene` tool's (of `--tool-id`), else generic.
     #[arg(long)]
     pub profile: Option<String>,
+    /// Override one of the profile's QoS settings: TOPIC.KEY=VALUE with TOPIC pose, force or
+    /// grip, KEY reliability (reliable|best_effort), durability (volatile|transient_local) or
+    /// depth (e.g. --qos force.reliability=best_effort). Repeatable.
+    #[arg(long = "qos")]
+    pub qos: Vec<String>,
     /// ROS namespace the profile's relative topics resolve in (e.g. /MTMR). Default: the
     /// `--scene` tool's, else `/`.
     #[arg(long)]
@@ -671,8 +686,12 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
         .clone()
         .or_else(|| tool.as_ref().map(|t| t.namespace.clone()))
         .unwrap_or_else(|| "/".into());
+    let mut profile = incise_bridge::Profile::load(&profile)?;
+    for q in &a.qos {
+        profile.override_qos(q)?;
+    }
     let cfg = incise_bridge::BridgeConfig {
-        profile: incise_bridge::Profile::load(&profile)?,
+        profile,
         namespace,
         domain_id: incise_bridge::dds::domain_id_from_env()?,
         interface: a.interface,
@@ -720,7 +739,7 @@ fn devsim_ros(
         let aim = target(t);
         hand.step(&aim, &dev.force, period as f64 * 1e-9);
         dev.send_pose(&hand.x);
-        dev.send_grip(script.gripper(t));
+        dev.send_grip(script.gripper(t), 0);
         if recent.len() == 500 {
             recent.pop_front();
         }
