@@ -10,13 +10,13 @@ use incise_msgs::ros::{
     PoseStamped, TFMessage, Time, Transform, TransformStamped, Vector3 as RosVector3,
     WrenchStamped,
 };
-use ros2_client::log::LogLevel;
-use ros2_client::{NodeOptions, ParameterValue, RosoutRaw};
 use incise_msgs::shm::{monotonic_ns, service, SimStats, ToolPose, ToolWrench};
+use ros2_client::log::LogLevel;
 use ros2_client::{
     qos::{History, WhenFull},
     MessageTypeName, Name, Node, Publisher, QosProfile, Subscription,
 };
+use ros2_client::{NodeOptions, ParameterValue, RosoutRaw};
 use std::net::IpAddr;
 use std::time::Duration;
 
@@ -275,7 +275,11 @@ impl RosSide {
         let force_name = topic_name(&cfg.namespace, &p.force_topic)?;
         let force_dds_name = dds_name(&force_name);
         let force_topic = node
-            .create_topic(&force_name, MessageTypeName::new(pkg, ty), &p.qos.force.to_ros())
+            .create_topic(
+                &force_name,
+                MessageTypeName::new(pkg, ty),
+                &p.qos.force.to_ros(),
+            )
             .map_err(err(&p.force_topic))?;
         let force = match p.force_type {
             ForceType::WrenchStamped => ForcePub::Wrench(
@@ -444,22 +448,27 @@ impl RosSide {
                 q.durability == crate::profile::Durability::TransientLocal,
             )
         };
-        let theirs = |r: Option<policy::Reliability>, d: Option<policy::Durability>, writer: bool| {
-            (
-                // SEDP defaults when absent: a writer is reliable, a reader best effort
-                match r {
-                    Some(policy::Reliability::Reliable { .. }) => true,
-                    Some(policy::Reliability::BestEffort) => false,
-                    None => writer,
-                },
-                !matches!(d, None | Some(policy::Durability::Volatile)),
-            )
-        };
+        let theirs =
+            |r: Option<policy::Reliability>, d: Option<policy::Durability>, writer: bool| {
+                (
+                    // SEDP defaults when absent: a writer is reliable, a reader best effort
+                    match r {
+                        Some(policy::Reliability::Reliable { .. }) => true,
+                        Some(policy::Reliability::BestEffort) => false,
+                        None => writer,
+                    },
+                    !matches!(d, None | Some(policy::Durability::Volatile)),
+                )
+            };
         let name = |reliable: bool, durable: bool| {
             format!(
                 "{}, {}",
                 if reliable { "reliable" } else { "best_effort" },
-                if durable { "transient_local" } else { "volatile" }
+                if durable {
+                    "transient_local"
+                } else {
+                    "volatile"
+                }
             )
         };
         // DDS request-vs-offered: a reader's reliability and durability at most its writer's

@@ -35,12 +35,19 @@ pub const BUILTIN: [(&str, &str); 7] = [
         include_str!("../../../config/devices/dvrk-mtm.toml"),
     ),
     // the name earlier versions used for the dVRK's MTMs; the same driver
-    ("crtk", include_str!("../../../config/devices/dvrk-mtm.toml")),
+    (
+        "crtk",
+        include_str!("../../../config/devices/dvrk-mtm.toml"),
+    ),
 ];
 
 /// The built-in names, for messages.
 pub fn builtin_names() -> String {
-    BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+    BUILTIN
+        .iter()
+        .map(|(n, _)| *n)
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -369,7 +376,10 @@ impl Profile {
             )));
         }
         let translation = Vector3::from(f.base_translation.unwrap_or([0.0; 3]));
-        if !translation.iter().all(|c| c.is_finite() && c.abs() <= 100.0) {
+        if !translation
+            .iter()
+            .all(|c| c.is_finite() && c.abs() <= 100.0)
+        {
             return Err(invalid(format!(
                 "base_translation = {:?}: expected finite metres (|x| ≤ 100)",
                 translation.as_slice()
@@ -604,12 +614,18 @@ impl Profile {
 
     /// A world force (N) → the device's axes, clamped to its limit; non-finite → zero.
     pub fn force_to_device(&self, f: &[f64; 3]) -> Vector3<f64> {
-        clamp_to(self.rotation.transpose() * Vector3::from(*f), self.max_force)
+        clamp_to(
+            self.rotation.transpose() * Vector3::from(*f),
+            self.max_force,
+        )
     }
 
     /// A world torque (N·m) → the device's axes, clamped to its limit (0: none).
     pub fn torque_to_device(&self, t: &[f64; 3]) -> Vector3<f64> {
-        clamp_to(self.rotation.transpose() * Vector3::from(*t), self.max_torque)
+        clamp_to(
+            self.rotation.transpose() * Vector3::from(*t),
+            self.max_torque,
+        )
     }
 }
 
@@ -637,7 +653,13 @@ pub enum ForceMsg {
 impl Profile {
     /// The device's force message for a world force and torque, stamped `ros_ns` (ROS time: the
     /// stamp of the device pose it answers, where there is a header) in `base_frame`.
-    pub fn force_msg(&self, f_world: &[f64; 3], t_world: &[f64; 3], ros_ns: i64, base_frame: &str) -> ForceMsg {
+    pub fn force_msg(
+        &self,
+        f_world: &[f64; 3],
+        t_world: &[f64; 3],
+        ros_ns: i64,
+        base_frame: &str,
+    ) -> ForceMsg {
         let d = self.force_to_device(f_world);
         let t = self.torque_to_device(t_world);
         let v = |d: Vector3<f64>| RosVector3 {

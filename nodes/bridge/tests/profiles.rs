@@ -102,7 +102,11 @@ fn omni_positions_are_metres_and_forces_are_clamped_to_the_device() {
     // and subscribes its force reliably, depth 1 (omni_state.cpp:126)
     use incise_bridge::profile::{Durability, Reliability};
     assert_eq!(
-        (p.qos.force.reliability, p.qos.force.durability, p.qos.force.depth),
+        (
+            p.qos.force.reliability,
+            p.qos.force.durability,
+            p.qos.force.depth
+        ),
         (Reliability::Reliable, Durability::Volatile, 1)
     );
     let ForceMsg::Omni(m) = p.force_msg(&[0.0, 0.0, 10.0], &[0.0; 3], 0, "map") else {
@@ -123,8 +127,7 @@ fn omni_positions_are_metres_and_forces_are_clamped_to_the_device() {
 fn forcedimension_gets_one_value_per_interface_in_its_base_frame() {
     // fd_base is world turned by π about z (fd.launch.py:75-78)
     let p = Profile::load("forcedimension").unwrap();
-    let ForceMsg::Array(a) = p.force_msg(&[1.0, -2.0, 0.5], &[0.1, 0.0, 0.0], 0, "fd_base")
-    else {
+    let ForceMsg::Array(a) = p.force_msg(&[1.0, -2.0, 0.5], &[0.1, 0.0, 0.0], 0, "fd_base") else {
         panic!("array")
     };
     assert_eq!(a.data, vec![-1.0, 2.0, 0.5]);
@@ -133,8 +136,7 @@ fn forcedimension_gets_one_value_per_interface_in_its_base_frame() {
     assert!((x - nalgebra::Vector3::new(-0.01, -0.02, 0.03)).norm() < 1e-12);
     // the omega.7: seven values, torques (limited to the wrist's) and the gripper's 0
     let p = Profile::load("forcedimension-omega7").unwrap();
-    let ForceMsg::Array(a) = p.force_msg(&[1.0, -2.0, 0.5], &[1.0, 0.0, 0.0], 0, "fd_base")
-    else {
+    let ForceMsg::Array(a) = p.force_msg(&[1.0, -2.0, 0.5], &[1.0, 0.0, 0.0], 0, "fd_base") else {
         panic!("array")
     };
     assert_eq!(a.data.len(), 7);

@@ -272,7 +272,11 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
             a.file.display()
         );
     };
-    let t0 = timed.iter().map(|(_, p)| p.stamp_ns).min().unwrap_or(first.stamp_ns);
+    let t0 = timed
+        .iter()
+        .map(|(_, p)| p.stamp_ns)
+        .min()
+        .unwrap_or(first.stamp_ns);
     let start_ns = t0 + (a.start * 1e9) as u64;
     // in the order they were sampled (two devices interleave)
     let mut poses: Vec<(u64, ToolPose)> = timed
@@ -343,8 +347,7 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
                         clock.publish(*ros_ns as i64);
                         clocks += 1;
                     }
-                    if let Some((_, dev)) = devices.iter_mut().find(|(id, _)| *id == p.tool_id)
-                    {
+                    if let Some((_, dev)) = devices.iter_mut().find(|(id, _)| *id == p.tool_id) {
                         let [x, y, z, w] = p.orientation;
                         let q = nalgebra::UnitQuaternion::from_quaternion(
                             nalgebra::Quaternion::new(w, x, y, z),
@@ -414,7 +417,8 @@ fn ros_drivers(
             all => all.iter().find(|t| t.id == id),
         };
         let name = if profile == crate::nodes::SCENE_PROFILES {
-            tool.map(|t| t.profile.clone()).unwrap_or_else(|| "generic".into())
+            tool.map(|t| t.profile.clone())
+                .unwrap_or_else(|| "generic".into())
         } else {
             profile.to_string()
         };

@@ -19,6 +19,12 @@ use incise_msgs::shm::{service, ToolPose};
 use ros2_client::{MessageTypeName, Name};
 use std::time::{Duration, Instant};
 
+/// A ROS domain of this test's own (tests run in parallel; 1 … 180, clear of the devsim's
+/// 210 … 229 and the recorder's 230 …).
+fn ros_domain(slot: u32) -> String {
+    (std::process::id() % 30 + 1 + 30 * slot).to_string()
+}
+
 fn pose_at(z: f64) -> PoseStamped {
     PoseStamped {
         header: Header {
@@ -49,7 +55,7 @@ struct Garbage {
 
 #[test]
 fn a_ros2_device_feels_the_sphere_through_the_bridge() {
-    let ros_domain = (std::process::id() % 100 + 100) as u16;
+    let ros_domain: u16 = ros_domain(0).parse().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let summary = dir.path().join("bridge.json");
     let mut nodes = Nodes::new("ros");
@@ -133,6 +139,57 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
     );
     assert_eq!(w.header.frame_id, "world");
     assert!(w.wrench.force.z <= 3.3 + 1e-9);
+
+    // the bridge's settings as ROS parameters, as `ros2 param get /incise_bridge …` reads them
+    // (rcl_interfaces/srv/GetParameters; the Enhanced mapping is rmw_fastrtps', ROS 2's default)
+    let client = dev
+        .create_client::<ros2_client::rcl_interfaces::GetParametersRequest, ros2_client::rcl_interfaces::GetParametersResponse>(
+            ros2_client::ServiceMapping::Enhanced,
+            &Name::new("/incise_bridge", "get_parameters").unwrap(),
+            &ros2_client::ServiceTypeName::new("rcl_interfaces", "GetParameters"),
+            ros2_client::QosProfile::subscription_default().reliability_reliable(ros2_client::qos::WhenFull::DEFAULT),
+            ros2_client::QosProfile::subscription_default().reliability_reliable(ros2_client::qos::WhenFull::DEFAULT),
+        )
+        .unwrap();
+    let names = [
+        "profile",
+        "max_force",
+        "qos.force.reliability",
+        "qos.pose.depth",
+        "tool_id",
+    ];
+    let t = Instant::now();
+    let mut values = None;
+    while values.is_none() && t.elapsed() < Duration::from_secs(10) {
+        let _ = client.send_request(ros2_client::rcl_interfaces::GetParametersRequest {
+            names: names.iter().map(|n| n.to_string()).collect(),
+        });
+        let wait = Instant::now();
+        while values.is_none() && wait.elapsed() < Duration::from_millis(500) {
+            if let Ok(Some((_, r))) = client.receive_response() {
+                values = Some(r.values);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    let values: Vec<ros2_client::ParameterValue> = values
+        .expect("the bridge answers get_parameters")
+        .into_iter()
+        .map(Into::into)
+        .collect();
+    eprintln!("parameters: {values:?}");
+    use ros2_client::ParameterValue as P;
+    assert!(
+        matches!(&values[0], P::String(s) if s == "generic"),
+        "{values:?}"
+    );
+    assert!(matches!(values[1], P::Double(f) if f == 3.3), "{values:?}");
+    assert!(
+        matches!(&values[2], P::String(s) if s == "reliable"),
+        "{values:?}"
+    );
+    assert!(matches!(values[3], P::Integer(10)), "{values:?}");
+    assert!(matches!(values[4], P::Integer(0)), "{values:?}");
 
     // bad input: NaN poses and samples that do not decode
     for _ in 0..5 {
@@ -345,76 +402,152 @@ fn a_ros2_device_feels_the_sphere_through_the_bridge() {
     );
 }
 
-/// Interop with an independent DDS: Eclipse Cyclone DDS (PyPI `cyclonedds`) as the device, for
-/// each profile with that driver's exact topics and types (tests/interop/cyclone_device.py).
+/// One graph (fem on the sphere, haptic, a bridge with `profile`) and one replica of the real
+/// driver pressing 8 mm into the sphere's top: the replica's report and the bridge's counters.
+fn press_with(
+    profile: &str,
+    driver: &str,
+    namespace: &str,
+    ros_domain: &str,
+    extra: &[&str],
+) -> (serde_json::Value, serde_json::Value) {
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("bridge.json");
+    let mut nodes = Nodes::new(&format!("cyclone-{driver}"));
+    nodes.env.push(("ROS_DOMAIN_ID".into(), ros_domain.into()));
+    let viewer = driver == "generic";
+    nodes.spawn(&[
+        "fem",
+        "sphere",
+        "--surface-hz",
+        if viewer { "5" } else { "0" },
+    ]);
+    nodes.spawn(&["haptic"]);
+    let mut args = vec![
+        "bridge",
+        "--profile",
+        profile,
+        "--namespace",
+        namespace,
+        "--scene",
+        "sphere",
+        "--summary",
+        summary.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let bridge = nodes.spawn(&args);
+    let mut rargs = vec!["press", driver, "--namespace", namespace, "--seconds", "4"];
+    if viewer {
+        rargs.push("--viewer");
+    }
+    let r = common::wait_replica(common::replica(ros_domain, &rargs), driver);
+    assert!(
+        nodes.children[bridge].try_wait().unwrap().is_none(),
+        "{driver}: the bridge is still running"
+    );
+    nodes.terminate(bridge);
+    nodes.stop();
+    let s =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("bridge summary")).unwrap();
+    (r, s)
+}
+
+/// Interop with the real drivers, replicated on an independent DDS (Eclipse Cyclone DDS, PyPI
+/// `cyclonedds`) from each driver's source (tests/interop/cyclone_device.py): every built-in
+/// profile's driver presses the sphere and renders the force as that driver would; the press is
+/// felt, upwards, about as hard through every driver, the tool is drawn where the replica says
+/// and the device's base frame is on /tf_static. Today's earlier omni profile (millimetres, a
+/// best-effort force) must feel nothing with the omni driver.
 #[test]
-fn cyclone_dds_devices_speak_each_profile() {
-    if !common::python_has("cyclonedds") {
-        eprintln!(
-            "skipped: Python `cyclonedds` is not installed (pip install cyclonedds; .ci/run does)"
-        );
+fn replicas_of_the_real_drivers_feel_the_press_through_their_profiles() {
+    if !common::cyclone_or_skip("replicas_of_the_real_drivers") {
         return;
     }
-    let script = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../tests/interop/cyclone_device.py"
-    );
-    let ros_domain = (std::process::id() % 100 + 1).to_string();
-    for (profile, namespace) in [
+    let ros_domain = ros_domain(1);
+    let mut felt = Vec::new();
+    for (driver, namespace) in [
         ("generic", "/"),
         ("omni", "/"),
+        ("touch-wrench", "/"),
         ("forcedimension", "/"),
-        ("crtk", "/MTMR"),
+        ("forcedimension-omega7", "/"),
+        ("dvrk-mtm", "/MTMR"),
     ] {
-        let limit = incise_bridge::Profile::load(profile).unwrap().max_force;
-        let mut nodes = Nodes::new(&format!("cyclone-{profile}"));
-        nodes.env.push(("ROS_DOMAIN_ID".into(), ros_domain.clone()));
-        // the generic run also checks the markers as an independent viewer decodes them
-        let viewer = profile == "generic";
-        nodes.spawn(&[
-            "fem",
-            "sphere",
-            "--surface-hz",
-            if viewer { "5" } else { "0" },
-        ]);
-        nodes.spawn(&["haptic"]);
-        nodes.spawn(&[
-            "bridge",
-            "--profile",
-            profile,
-            "--namespace",
-            namespace,
-            "--scene",
-            "sphere",
-        ]);
-        let mut args = vec![script, profile, "--namespace", namespace, "--seconds", "4"];
-        if viewer {
-            args.push("--viewer");
-        }
-        let out = std::process::Command::new("python3")
-            .args(&args)
-            .env("ROS_DOMAIN_ID", &ros_domain)
-            .output()
-            .unwrap();
-        nodes.stop();
+        let profile = incise_bridge::Profile::load(driver).unwrap();
+        let limit = profile.max_force;
+        let (r, s) = press_with(driver, driver, namespace, &ros_domain, &[]);
+        eprintln!("{driver}: {}", {
+            let mut v = r.clone();
+            v["rosout"] = serde_json::json!(v["rosout"].as_array().map(|a| a.len()));
+            v
+        });
         assert!(
-            out.status.success(),
-            "{profile}: the Cyclone device failed: {}",
-            String::from_utf8_lossy(&out.stderr)
+            r["rendered"].as_u64().unwrap() > 100,
+            "{driver}: forces the driver rendered: {r}"
         );
-        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-        eprintln!("{profile}: {r}");
-        assert!(
-            r["received"].as_u64().unwrap() > 100,
-            "{profile}: forces received: {r}"
+        assert_eq!(
+            r["dropped"], 0,
+            "{driver}: no command the driver drops: {r}"
         );
         let peak = r["peak_n"].as_f64().unwrap();
-        assert!(peak > 0.05, "{profile}: the press is felt: {r}");
+        assert!(peak > 0.05, "{driver}: the press is felt: {r}");
         assert!(
             peak <= limit + 1e-9,
-            "{profile}: within the device's {limit} N: {r}"
+            "{driver}: within the device's {limit} N: {r}"
         );
-        if viewer {
+        // upwards in the world, whatever the device's base
+        let last: Vec<f64> = r["last"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let n = (last[0] * last[0] + last[1] * last[1] + last[2] * last[2]).sqrt();
+        assert!(last[2] > 0.9 * n, "{driver}: the force pushes up: {last:?}");
+        felt.push((driver, n));
+        // the tool is where the replica's pose says, in the world frame
+        let tf = &r["tool_tf"]["incise_tool_0"];
+        assert_eq!(tf["parent"], "world", "{driver}: {r}");
+        let (xyz, want) = (
+            tf["xyz"].as_array().unwrap(),
+            tf["expected"].as_array().unwrap(),
+        );
+        for k in 0..3 {
+            let d = (xyz[k].as_f64().unwrap() - want[k].as_f64().unwrap()).abs();
+            assert!(
+                d < 2e-3,
+                "{driver}: the tool is drawn where the hand is: {tf}"
+            );
+        }
+        // the base frame hangs off the world with the profile's rotation
+        let base = profile.base_frame_in(namespace);
+        if base != "world" {
+            let st = &r["static_tf"][&base];
+            assert_eq!(
+                st["parent"], "world",
+                "{driver}: /tf_static world → {base}: {r}"
+            );
+            let q: Vec<f64> = st["q"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let want = profile.base_rotation();
+            let dot = (q[0] * want.i + q[1] * want.j + q[2] * want.k + q[3] * want.w).abs();
+            assert!(
+                dot > 1.0 - 1e-9,
+                "{driver}: base rotation {q:?} vs {want:?}"
+            );
+        }
+        if driver == "dvrk-mtm" {
+            assert_eq!(
+                r["absolute"], true,
+                "the bridge set body/set_cf_orientation_absolute: {r}"
+            );
+        }
+        assert_eq!(s["qos_mismatches"], 0, "{driver}: {s}");
+        if driver == "generic" {
             let v = &r["viewer"];
             let sf = &v["surface"];
             assert_eq!(sf["type"], 11, "TRIANGLE_LIST: {v}");
@@ -429,6 +562,370 @@ fn cyclone_dds_devices_speak_each_profile() {
                 serde_json::json!([{"type": 2, "frame": "incise_tool_0", "scale": [0.02, 0.02, 0.02]}])
             );
         }
+    }
+    // the same press through every driver: the same force, within 25 %
+    let (lo, hi) = felt.iter().fold((f64::MAX, 0.0f64), |(lo, hi), (_, n)| {
+        (lo.min(*n), hi.max(*n))
+    });
+    assert!(
+        hi < 1.25 * lo,
+        "the same press through every driver: {felt:?}"
+    );
+    // the negative control: the omni profile as it was (mm, best-effort force) with the real
+    // driver feels nothing
+    let dir = tempfile::tempdir().unwrap();
+    let old = dir.path().join("omni-old.toml");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/devices/omni.toml"
+    ))
+    .unwrap()
+    .replace("position_scale = 1.0", "position_scale = 0.001")
+    .replace(
+        "[qos.force]  # :126 depth 1: a reliable subscription — a best-effort force never reaches it\nreliability = \"reliable\"",
+        "[qos.force]\nreliability = \"best_effort\"",
+    );
+    assert!(text.contains("best_effort") && text.contains("0.001"));
+    std::fs::write(&old, text).unwrap();
+    let (r, s) = press_with(old.to_str().unwrap(), "omni", "/", &ros_domain, &[]);
+    eprintln!(
+        "omni with the earlier profile: received {} forces, peak {} N; bridge: {s}",
+        r["received"], r["peak_n"]
+    );
+    assert_eq!(
+        r["received"], 0,
+        "a best-effort force never reaches the driver's reliable subscription: {r}"
+    );
+    assert!(
+        s["qos_mismatches"].as_u64().unwrap() >= 1,
+        "and the bridge says so: {s}"
+    );
+}
+
+/// A driver with the wrong QoS (poses published best effort where the profile's driver publishes
+/// reliably): the bridge says which topic and which QoS did not match — on stderr and /rosout,
+/// counted — and keeps running.
+#[test]
+fn a_driver_with_the_wrong_qos_is_named() {
+    if !common::cyclone_or_skip("a_driver_with_the_wrong_qos_is_named") {
+        return;
+    }
+    let ros_domain = ros_domain(2);
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("bridge.json");
+    let mut nodes = Nodes::new("wrong-qos");
+    nodes.env.push(("ROS_DOMAIN_ID".into(), ros_domain.clone()));
+    nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+    nodes.spawn(&["haptic"]);
+    let bridge = nodes.spawn(&[
+        "bridge",
+        "--profile",
+        "omni",
+        "--summary",
+        summary.to_str().unwrap(),
+    ]);
+    let r = common::wait_replica(
+        common::replica(
+            &ros_domain,
+            &[
+                "press",
+                "omni",
+                "--seconds",
+                "4",
+                "--pose-reliability",
+                "best_effort",
+            ],
+        ),
+        "omni, best-effort poses",
+    );
+    assert!(
+        nodes.children[bridge].try_wait().unwrap().is_none(),
+        "the bridge runs on"
+    );
+    nodes.terminate(bridge);
+    nodes.stop();
+    let logs = r["rosout"].as_array().unwrap();
+    let said = logs
+        .iter()
+        .find(|l| l["msg"].as_str().unwrap().contains("QoS"))
+        .unwrap_or_else(|| panic!("the bridge names the mismatch on /rosout: {logs:?}"));
+    let msg = said["msg"].as_str().unwrap();
+    eprintln!("/rosout: {msg}");
+    assert!(
+        msg.contains("phantom/pose") && msg.contains("reliability") && msg.contains("best_effort"),
+        "names the topic and the QoS: {msg}"
+    );
+    assert_eq!(said["level"], 30, "a WARN");
+    assert_eq!(said["name"], "incise_bridge");
+    assert!(
+        r["peak_n"].as_f64().unwrap() < 1e-9,
+        "no pose arrives, so nothing is felt: {r}"
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert!(s["qos_mismatches"].as_u64().unwrap() >= 1, "{s}");
+    assert_eq!(s["poses_in"], 0, "{s}");
+}
+
+/// Two replicated dVRK MTMs at once, /MTML pressing and /MTMR above the body, each through its
+/// own bridge to its own scene tool: each gets only its own force.
+#[test]
+fn two_replicated_arms_each_get_only_their_own_force() {
+    if !common::cyclone_or_skip("two_replicated_arms") {
+        return;
+    }
+    let ros_domain = ros_domain(3);
+    let dir = tempfile::tempdir().unwrap();
+    // the sphere scene with two ball probes, one per arm
+    let sphere = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/sphere.toml"
+    ))
+    .unwrap();
+    let i = sphere.find("[tool]").unwrap();
+    let mut scene = sphere[..i].to_string();
+    for (id, ns) in [(0, "/MTML"), (1, "/MTMR")] {
+        scene += &format!(
+            "[[tool]]\nid = {id}\nprofile = \"dvrk-mtm\"\nnamespace = \"{ns}\"\nshape = \"sphere\"\nradius = 0.01\ncontact_stiffness = 1.0e7\n\n"
+        );
+    }
+    let path = dir.path().join("two-arms.toml");
+    std::fs::write(&path, scene).unwrap();
+    let scene = path.to_str().unwrap();
+    let mut nodes = Nodes::new("two-arms");
+    nodes.env.push(("ROS_DOMAIN_ID".into(), ros_domain.clone()));
+    nodes.spawn(&["fem", scene, "--surface-hz", "0"]);
+    nodes.spawn(&["haptic", "--scene", scene]);
+    for id in ["0", "1"] {
+        nodes.spawn(&[
+            "bridge",
+            "--scene",
+            scene,
+            "--tool-id",
+            id,
+            "--surface-hz",
+            "0",
+        ]);
+    }
+    let left = common::replica(
+        &ros_domain,
+        &[
+            "press",
+            "dvrk-mtm",
+            "--namespace",
+            "/MTML",
+            "--seconds",
+            "5",
+            "--at",
+            "0.03,0.04",
+        ],
+    );
+    let right = common::replica(
+        &ros_domain,
+        &[
+            "press",
+            "dvrk-mtm",
+            "--namespace",
+            "/MTMR",
+            "--seconds",
+            "5",
+            "--at",
+            "0.05,0.04",
+            "--depth=-0.01",
+        ],
+    );
+    let (l, r) = (
+        common::wait_replica(left, "MTML"),
+        common::wait_replica(right, "MTMR"),
+    );
+    nodes.stop();
+    eprintln!(
+        "MTML: {} forces, peak {:.3} N; MTMR: {} forces, peak {:.4} N",
+        l["rendered"], l["peak_n"], r["rendered"], r["peak_n"]
+    );
+    assert!(l["rendered"].as_u64().unwrap() > 100 && r["rendered"].as_u64().unwrap() > 100);
+    assert!(l["peak_n"].as_f64().unwrap() > 0.05, "MTML presses: {l}");
+    assert!(
+        r["peak_n"].as_f64().unwrap() < 0.005,
+        "MTMR, above the body, feels nothing of MTML's press: {r}"
+    );
+    // each arm's tool is where that arm is
+    for (rep, id) in [(&l, 0), (&r, 1)] {
+        let tf = &rep["tool_tf"][format!("incise_tool_{id}")];
+        assert_eq!(tf["parent"], "world", "{rep}");
+        let (xyz, want) = (
+            tf["xyz"].as_array().unwrap(),
+            tf["expected"].as_array().unwrap(),
+        );
+        assert!(
+            (0..3).all(|k| (xyz[k].as_f64().unwrap() - want[k].as_f64().unwrap()).abs() < 2e-3),
+            "tool {id}: {tf}"
+        );
+    }
+    assert_eq!(
+        (l["absolute"].clone(), r["absolute"].clone()),
+        (true.into(), true.into())
+    );
+}
+
+/// `incise replay --ros dvrk-mtm bags/bimanual.mcap`: the two recorded hands as two drivers in
+/// the scene's namespaces (/left, /right): replicas of the driver's consumers get every pose
+/// (position and orientation), the gripper's states and /clock, in order, at the recorded rate.
+#[test]
+fn replay_on_ros_is_two_whole_drivers_and_a_clock() {
+    if !common::cyclone_or_skip("replay_on_ros_is_two_whole_drivers") {
+        return;
+    }
+    let bag = concat!(env!("CARGO_MANIFEST_DIR"), "/../../bags/bimanual.mcap");
+    // what was recorded, per device
+    let mut rec: std::collections::BTreeMap<u32, Vec<(u64, ToolPose)>> = Default::default();
+    incise_recorder::read::read_messages(std::path::Path::new(bag), |m| {
+        if m.channel.topic == "/incise/tool/pose" {
+            let p: ToolPose = incise_recorder::cdr::decode(m.data).unwrap();
+            rec.entry(p.tool_id).or_default().push((m.publish_ns, p));
+        }
+    })
+    .unwrap();
+    assert_eq!(rec.len(), 2, "two hands recorded");
+    let ros_domain = ros_domain(4);
+    let listeners: Vec<_> = ["/left", "/right"]
+        .iter()
+        .map(|ns| {
+            common::replica(
+                &ros_domain,
+                &[
+                    "listen",
+                    "dvrk-mtm",
+                    "--namespace",
+                    ns,
+                    "--seconds",
+                    "30",
+                    "--idle",
+                    "1.5",
+                ],
+            )
+        })
+        .collect();
+    // the listeners' readers first (a reliable writer then delivers all)
+    std::thread::sleep(Duration::from_millis(1500));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["replay", bag, "--ros", "dvrk-mtm", "--json"])
+        .env("ROS_DOMAIN_ID", &ros_domain)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!("replay: {summary}");
+    for (k, l) in listeners.into_iter().enumerate() {
+        let got = common::wait_replica(l, "listener");
+        let id = k as u32;
+        let want = &rec[&id];
+        let poses = got["poses"].as_array().unwrap();
+        let ns = got["namespace"].as_str().unwrap().to_string();
+        eprintln!(
+            "{ns}: {} of {} poses, {} grip states, {} clocks",
+            poses.len(),
+            want.len(),
+            got["grip"].as_array().unwrap().len(),
+            got["clock"].as_array().unwrap().len()
+        );
+        assert!(
+            poses.len() * 100 >= want.len() * 99,
+            "{ns}: all but 1 % of the poses: {} of {}",
+            poses.len(),
+            want.len()
+        );
+        // in order, each one a recorded pose (position and orientation, up to the quaternion's sign)
+        let mut j = 0;
+        for p in poses {
+            let v: Vec<f64> = (1..8).map(|i| p[i].as_f64().unwrap()).collect();
+            while j < want.len() && {
+                let w = &want[j].1;
+                let dx = (0..3)
+                    .map(|i| (w.position[i] - v[i]).abs())
+                    .fold(0.0, f64::max);
+                let dot = (0..4)
+                    .map(|i| w.orientation[i] * v[3 + i])
+                    .sum::<f64>()
+                    .abs();
+                dx > 1e-9 || dot < 1.0 - 1e-9
+            } {
+                j += 1;
+            }
+            assert!(
+                j < want.len(),
+                "{ns}: pose {p} is not the next recorded one"
+            );
+            assert_eq!(p[8], format!("{}_base", ns.trim_start_matches('/')));
+            j += 1;
+        }
+        // the rate: as recorded, ±5 %
+        let span_rec = (want.last().unwrap().1.stamp_ns - want[0].1.stamp_ns) as f64 * 1e-9;
+        let t = |p: &serde_json::Value| p[0].as_f64().unwrap();
+        let span_got = t(poses.last().unwrap()) - t(&poses[0]);
+        let (rate_rec, rate_got) = (want.len() as f64 / span_rec, poses.len() as f64 / span_got);
+        eprintln!("{ns}: {rate_got:.1} poses/s vs {rate_rec:.1} recorded");
+        assert!(
+            (rate_got / rate_rec - 1.0).abs() < 0.05,
+            "{ns}: {rate_got} vs {rate_rec}"
+        );
+        // the gripper: the recorded open/closed states, in order
+        let states = |v: &mut dyn Iterator<Item = bool>| {
+            let mut out: Vec<bool> = Vec::new();
+            for c in v {
+                if out.last() != Some(&c) {
+                    out.push(c);
+                }
+            }
+            out
+        };
+        let rec_states = states(
+            &mut want
+                .iter()
+                .map(|(_, p)| p.gripper < 0.5 || p.buttons & 1 != 0),
+        );
+        let grip = got["grip"].as_array().unwrap();
+        let got_states = states(&mut grip.iter().map(|g| g[1].as_f64().unwrap() < 0.5));
+        assert_eq!(
+            got_states, rec_states,
+            "{ns}: the gripper's states in order"
+        );
+        if id == 0 {
+            assert!(rec_states.contains(&true), "the grasper closes in this bag");
+        }
+        // /clock: the recorded time, in order, advancing as fast as the wall clock
+        let clock = got["clock"].as_array().unwrap();
+        assert!(clock.len() > 300, "{ns}: /clock at 100 Hz: {}", clock.len());
+        let c = |x: &serde_json::Value| x[1].as_f64().unwrap();
+        assert!(
+            clock.windows(2).all(|w| c(&w[1]) >= c(&w[0])),
+            "{ns}: /clock in order"
+        );
+        // (best effort, as rclcpp's ClockQoS: the first few may go by before discovery)
+        let (first_rec, last_rec) = (
+            want[0].0 as f64 * 1e-9,
+            want.last().unwrap().0 as f64 * 1e-9,
+        );
+        assert!(
+            (c(&clock[0]) - first_rec).abs() < 0.25,
+            "{ns}: /clock starts at the recording's time: {} vs {first_rec}",
+            c(&clock[0])
+        );
+        assert!(
+            (c(clock.last().unwrap()) - last_rec).abs() < 0.25,
+            "{ns}: /clock ends at the recording's end"
+        );
+        let ratio =
+            (c(clock.last().unwrap()) - c(&clock[0])) / (t(clock.last().unwrap()) - t(&clock[0]));
+        eprintln!("{ns}: /clock advances {ratio:.4} s per s");
+        assert!(
+            (ratio - 1.0).abs() < 0.05,
+            "{ns}: /clock at the recorded rate: {ratio}"
+        );
     }
 }
 

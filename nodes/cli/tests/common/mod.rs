@@ -203,3 +203,60 @@ pub fn python_json(script: &str, args: &[&str]) -> serde_json::Value {
         serde_json::from_slice(&out.stdout).unwrap()
     }
 }
+
+/// A test that cannot run here says why where people see it — and fails instead when
+/// `INCISE_REQUIRE_ALL` is set (CI sets it): a skip must never read as a pass there.
+pub fn skip(test: &str, why: &str) {
+    assert!(
+        std::env::var_os("INCISE_REQUIRE_ALL").is_none(),
+        "{test}: INCISE_REQUIRE_ALL is set but it cannot run: {why}"
+    );
+    eprintln!("skipped {test}: {why}");
+}
+
+/// Whether Python's Cyclone DDS is there; a skip (or, under INCISE_REQUIRE_ALL, a failure)
+/// otherwise.
+pub fn cyclone_or_skip(test: &str) -> bool {
+    if python_has("cyclonedds") {
+        return true;
+    }
+    skip(
+        test,
+        "Python `cyclonedds` is not installed (pip install cyclonedds; .ci/run does)",
+    );
+    false
+}
+
+/// The Cyclone DDS driver replicas (tests/interop/cyclone_device.py).
+pub const REPLICA: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../tests/interop/cyclone_device.py"
+);
+
+/// Start a driver replica (`press` or `listen`) on `ros_domain`; its JSON with `wait_replica`.
+pub fn replica(ros_domain: &str, args: &[&str]) -> Child {
+    Command::new("python3")
+        .arg(REPLICA)
+        .args(args)
+        .env("ROS_DOMAIN_ID", ros_domain)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("python3")
+}
+
+/// A replica's report; it must have succeeded.
+pub fn wait_replica(c: Child, what: &str) -> serde_json::Value {
+    let out = c.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{what}: the replica failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{what}: replica output: {e}: {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
