@@ -127,6 +127,7 @@ fn device_and_simulation_hosts_apart_over_ros2() {
             &hosts.device,
             "python3",
             script,
+            "press",
             "generic",
             "--seconds",
             "6",

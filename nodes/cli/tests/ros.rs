@@ -563,12 +563,13 @@ fn replicas_of_the_real_drivers_feel_the_press_through_their_profiles() {
             );
         }
     }
-    // the same press through every driver: the same force, within 25 %
+    // the same press through every driver: the same force (the generic driver's needs no
+    // conversion) within 5 % — units, axes and base frames undone as each driver does
     let (lo, hi) = felt.iter().fold((f64::MAX, 0.0f64), |(lo, hi), (_, n)| {
         (lo.min(*n), hi.max(*n))
     });
     assert!(
-        hi < 1.25 * lo,
+        hi < 1.05 * lo,
         "the same press through every driver: {felt:?}"
     );
     // the negative control: the omni profile as it was (mm, best-effort force) with the real

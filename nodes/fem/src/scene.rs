@@ -114,7 +114,8 @@ impl<'de, T: Deserialize<'de>> Deserialize<'de> for OneOrMany<T> {
 struct ToolSection {
     id: Option<Spanned<i64>>,
     name: Option<String>,
-    /// Device profile of its driver (generic, omni, forcedimension, crtk or a file).
+    /// Device profile of its driver (generic, omni, touch-wrench, forcedimension,
+    /// forcedimension-omega7, dvrk-mtm or a file).
     profile: Option<String>,
     namespace: Option<String>,
     shape: Spanned<String>,
