@@ -55,7 +55,8 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
         }
     })
     .unwrap();
-    let t0 = w[0][0].stamp_ns;
+    // the first force of either device (the second device's may come first)
+    let t0 = w[0][0].stamp_ns.min(w[1][0].stamp_ns);
     let at = |s: &ToolWrench| (s.stamp_ns - t0) as f64 * 1e-9;
     for (id, forces) in w.iter().enumerate() {
         // one force per period: the median interval is the 1 ms period (a shared 2-core
