@@ -5,7 +5,7 @@ independent of RustDDS and of incise's own profiles: each is written from its dr
 with what it receives. JSON on stdout.
 
     cyclone_device.py press DRIVER [--namespace NS] [--seconds S] [--at X,Y] [--depth D]
-                      [--viewer] [--pose-reliability best_effort]
+                      [--viewer]
     cyclone_device.py listen DRIVER [--namespace NS] [--seconds S]
 
 `press`: the driver's side of a device whose handle goes down onto the sphere scene's top
@@ -365,10 +365,7 @@ def stamp_now():
 def press(a, dp, d):
     ns = a.namespace
     name = lambda t: topic_name(ns, t)
-    pose_qos = d["pose_qos"]
-    if a.pose_reliability == "best_effort":
-        pose_qos = qos(False, 1)
-    writer = DataWriter(dp, Topic(dp, name(d["pose"]), PoseStamped), qos=pose_qos)
+    writer = DataWriter(dp, Topic(dp, name(d["pose"]), PoseStamped), qos=d["pose_qos"])
     reader = DataReader(dp, Topic(dp, name(d["force"]), d["force_type"]), qos=d["force_qos"])
     grip_writer = None
     if "grip" in d:
@@ -529,8 +526,6 @@ def main():
     ap.add_argument("--depth", type=float, default=0.008)
     ap.add_argument("--viewer", action="store_true",
                     help="also subscribe to the surface and tool markers, as RViz does")
-    ap.add_argument("--pose-reliability", choices=["driver", "best_effort"], default="driver",
-                    help="publish poses best effort instead of as the driver does (a wrong QoS)")
     a = ap.parse_args()
     dp = DomainParticipant(int(os.environ.get("ROS_DOMAIN_ID", "0")))
     d = DRIVERS[a.driver]

@@ -260,12 +260,14 @@ impl RosSide {
         };
         let pose_name = topic_name(&cfg.namespace, &p.pose_topic)?;
         let pose_dds_name = dds_name(&pose_name);
-        // each topic with the QoS its driver uses there: always a match
+        // poses best effort, depth 1: that matches the driver's publisher whatever its QoS, and
+        // a late pose is worth nothing (retransmitting it only delays the next). The force and
+        // the grasper take the QoS the driver uses there: always a match
         let pose_topic = node
             .create_topic(
                 &pose_name,
                 MessageTypeName::new("geometry_msgs", "PoseStamped"),
-                &p.qos.pose.to_ros(),
+                &pose_qos(),
             )
             .map_err(err(&p.pose_topic))?;
         let poses = node
@@ -483,7 +485,13 @@ impl RosSide {
         };
         let mut total = 0;
         let mut new = Vec::new();
-        let mut topics = vec![("pose", &self.pose_dds_name, &p.pose_topic, p.qos.pose)];
+        // the pose subscription asks best effort, volatile: no publisher mismatches it
+        let pose_sub = crate::profile::TopicQos {
+            reliability: crate::profile::Reliability::BestEffort,
+            durability: crate::profile::Durability::Volatile,
+            depth: 1,
+        };
+        let mut topics = vec![("pose", &self.pose_dds_name, &p.pose_topic, pose_sub)];
         if let (Some(d), Some(g)) = (&self.grip_dds_name, &p.grip) {
             topics.push(("grip", d, &g.topic, p.qos.grip));
         }

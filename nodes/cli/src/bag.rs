@@ -294,7 +294,7 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
         /// One driver per recorded device (by tool id), and `/clock`.
         Ros {
             devices: Vec<(u32, incise_bridge::device::RosDevice)>,
-            clock: incise_bridge::device::ReplayClock,
+            clock: Box<incise_bridge::device::ReplayClock>,
         },
     }
     let bus = Bus::new("incise-replay")?;
@@ -306,7 +306,10 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
                 incise_bridge::dds::domain_id_from_env()?,
                 a.ros.interface,
             )?;
-            Out::Ros { devices, clock }
+            Out::Ros {
+                devices,
+                clock: Box::new(clock),
+            }
         }
     };
     let mut seq = 0u64;

@@ -6,10 +6,8 @@ use clap::Args;
 use incise_haptic::node::{HapticLoop, LoopConfig};
 use incise_haptic::rt::{self, RtSetup, Ticker};
 use incise_haptic::HapticConfig;
-use incise_msgs::bus::{drain, publish, publish_surface, warm_publisher, Bus};
-use incise_msgs::shm::{
-    monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
-};
+use incise_msgs::bus::{publish, warm_publisher, Bus};
+use incise_msgs::shm::{monotonic_ns, service, ToolPose};
 use nalgebra::Vector3;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -458,19 +456,7 @@ pub struct FemArgs {
     pub collision: crate::collision::CollisionChoice,
 }
 
-/// The fem's pose of a (valid) bus pose.
-pub fn pose_of(p: &ToolPose) -> incise_fem::tool::Pose {
-    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        p.orientation[3],
-        p.orientation[0],
-        p.orientation[1],
-        p.orientation[2],
-    ));
-    incise_fem::tool::Pose {
-        position: Vector3::from(p.position),
-        rotation: q,
-    }
-}
+pub use incise_fem::node::pose_of;
 
 /// The fem node's scene: loaded, with `--dt` applied (also what lockstep replay rebuilds).
 pub fn fem_scene(a: &FemArgs) -> Result<incise_fem::Scene> {
@@ -485,8 +471,8 @@ pub fn fem_scene(a: &FemArgs) -> Result<incise_fem::Scene> {
     Ok(scene)
 }
 
-/// `incise fem`: the simulation, paced to real time (a step every dt), reading the newest pose and
-/// publishing the contact model and step stats.
+/// `incise fem`: the fem node ([`incise_fem::node::FemNode`]) paced to real time (a step every
+/// dt), or free-running.
 pub fn fem(a: FemArgs) -> Result<()> {
     install_stop_handler();
     let scene = fem_scene(&a)?;
@@ -495,106 +481,17 @@ pub fn fem(a: FemArgs) -> Result<()> {
         eprintln!("incise fem: collision between parts on {path}");
     }
     let bus = Bus::new("incise-fem")?;
-    // every device's poses at 1 kHz between two steps: room for a second of them
-    let poses = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
-    let contact = bus.publisher::<ContactModel>(service::SIM_CONTACT)?;
-    let stats = bus.publisher::<SimStats>(service::SIM_STATS)?;
-    let surface = bus.surface_publisher(tissue.surface.triangle_count())?;
-    let surface_every_ns = if a.surface_hz > 0.0 {
-        (1e9 / a.surface_hz) as u64
-    } else {
-        u64::MAX
+    let cfg = incise_fem::node::FemNodeConfig {
+        surface_hz: a.surface_hz,
     };
-    let mut last_surface = 0u64;
-    let mut tris: Vec<[u32; 3]> = Vec::new();
-    let dt_ns = (tissue.sim.params.dt * 1e9) as u64;
-    let mut ticker = Ticker::new(dt_ns, 0);
+    let mut node = incise_fem::node::FemNode::new(tissue, scene.volume.labels.clone(), &bus, &cfg)?;
+    let mut ticker = Ticker::new(node.dt_ns(), 0);
     let done = until(a.duration);
-    // the id each tool's models go out with: a one-tool scene's tool follows any device (and
-    // answers with its id); with several, each device drives the tool of its id
-    let mut ids: Vec<u32> = tissue.tools.iter().map(|t| t.tool.id).collect();
-    let mut unknown_ids = 0u64;
-    let mut seq = 0;
     while !done() {
         if !a.free_run {
             ticker.wait();
         }
-        // the step starts here: every pose it uses is stamped before this (lockstep replay
-        // finds a grasper's state from SimStats' stamp − step_ns)
-        let t = monotonic_ns();
-        drain(&poses, |p| {
-            if !p.is_valid(1e3) {
-                return;
-            }
-            let slot = if ids.len() == 1 {
-                ids[0] = p.tool_id;
-                Some(0)
-            } else {
-                ids.iter().position(|&id| id == p.tool_id)
-            };
-            match slot {
-                Some(i) => tissue.tools[i].drive(pose_of(&p), p.gripper, p.buttons),
-                None => {
-                    if unknown_ids == 0 {
-                        tracing::warn!("incise/tool/pose: tool_id {} is none of the scene's tools {ids:?}: ignored (counting, logged once)", p.tool_id);
-                    }
-                    unknown_ids += 1;
-                }
-            }
-        });
-        let st = tissue.step_tools()?;
-        seq += 1;
-        let now = monotonic_ns();
-        for (tool, &id) in tissue.tools.iter().zip(&ids) {
-            publish(&contact, tool.model.to_msg(seq, now, id, tissue.sim.steps));
-        }
-        if tissue.tools.is_empty() {
-            publish(
-                &contact,
-                tissue.model().to_msg(seq, now, 0, tissue.sim.steps),
-            );
-        }
-        // the deformed surface for viewers, at their rate, not the step's
-        if now.saturating_sub(last_surface) >= surface_every_ns {
-            last_surface = now;
-            let s = &tissue.surface;
-            tris.clear();
-            tris.extend(s.triangles().copied());
-            let labels = &scene.volume.labels;
-            let header = SurfaceHeader {
-                seq,
-                stamp_ns: now,
-                sim_step: tissue.sim.steps,
-                triangles: tris.len() as u32,
-                _pad: 0,
-            };
-            publish_surface(&surface, header, tris.len(), |i| {
-                let t = tris[i];
-                let p = |k: usize| {
-                    let v = s.positions[t[k] as usize];
-                    [v.x as f32, v.y as f32, v.z as f32]
-                };
-                SurfaceTriangle {
-                    vertices: [p(0), p(1), p(2)],
-                    label: labels[s.vertices[t[0] as usize].voxel as usize],
-                }
-            });
-        }
-        publish(
-            &stats,
-            SimStats {
-                seq,
-                stamp_ns: now,
-                step: tissue.sim.steps,
-                step_ns: now - t,
-                fem_ns: (st.fem * 1e9) as u64,
-                elements: tissue.sim.grid.elements.len() as u32,
-                dofs: tissue.sim.dofs() as u32,
-                removed_voxels: tissue.removed_voxels as u64,
-                triangles: tissue.surface.triangle_count() as u32,
-                contacts: st.contacts as u32,
-            },
-        );
+        node.step()?;
     }
     Ok(())
 }

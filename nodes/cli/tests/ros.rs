@@ -603,48 +603,23 @@ fn replicas_of_the_real_drivers_feel_the_press_through_their_profiles() {
     );
 }
 
-/// A driver with the wrong QoS (poses published best effort where the profile's driver publishes
-/// reliably): the bridge says which topic and which QoS did not match — on stderr and /rosout,
-/// counted — and keeps running.
+/// The bridge's force publisher with the wrong QoS for the driver (best effort, as the earlier
+/// omni profile had it, here from `--qos`, against the omni driver's reliable subscription): the
+/// bridge says which topic and which QoS did not match — on stderr and /rosout, as a WARN,
+/// counted — and keeps running; nothing reaches the driver.
 #[test]
 fn a_driver_with_the_wrong_qos_is_named() {
     if !common::cyclone_or_skip("a_driver_with_the_wrong_qos_is_named") {
         return;
     }
     let ros_domain = ros_domain(2);
-    let dir = tempfile::tempdir().unwrap();
-    let summary = dir.path().join("bridge.json");
-    let mut nodes = Nodes::new("wrong-qos");
-    nodes.env.push(("ROS_DOMAIN_ID".into(), ros_domain.clone()));
-    nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
-    nodes.spawn(&["haptic"]);
-    let bridge = nodes.spawn(&[
-        "bridge",
-        "--profile",
+    let (r, s) = press_with(
         "omni",
-        "--summary",
-        summary.to_str().unwrap(),
-    ]);
-    let r = common::wait_replica(
-        common::replica(
-            &ros_domain,
-            &[
-                "press",
-                "omni",
-                "--seconds",
-                "4",
-                "--pose-reliability",
-                "best_effort",
-            ],
-        ),
-        "omni, best-effort poses",
+        "omni",
+        "/",
+        &ros_domain,
+        &["--qos", "force.reliability=best_effort"],
     );
-    assert!(
-        nodes.children[bridge].try_wait().unwrap().is_none(),
-        "the bridge runs on"
-    );
-    nodes.terminate(bridge);
-    nodes.stop();
     let logs = r["rosout"].as_array().unwrap();
     let said = logs
         .iter()
@@ -653,19 +628,20 @@ fn a_driver_with_the_wrong_qos_is_named() {
     let msg = said["msg"].as_str().unwrap();
     eprintln!("/rosout: {msg}");
     assert!(
-        msg.contains("phantom/pose") && msg.contains("reliability") && msg.contains("best_effort"),
-        "names the topic and the QoS: {msg}"
+        msg.contains("phantom/force_feedback")
+            && msg.contains("reliability")
+            && msg.contains("best_effort")
+            && msg.contains("--qos force.reliability=reliable"),
+        "names the topic, both QoS and the fix: {msg}"
     );
     assert_eq!(said["level"], 30, "a WARN");
     assert_eq!(said["name"], "incise_bridge");
-    assert!(
-        r["peak_n"].as_f64().unwrap() < 1e-9,
-        "no pose arrives, so nothing is felt: {r}"
-    );
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(r["received"], 0, "nothing reaches the driver: {r}");
     assert!(s["qos_mismatches"].as_u64().unwrap() >= 1, "{s}");
-    assert_eq!(s["poses_in"], 0, "{s}");
+    assert!(
+        s["poses_in"].as_u64().unwrap() > 100,
+        "the bridge ran on: {s}"
+    );
 }
 
 /// Two replicated dVRK MTMs at once, /MTML pressing and /MTMR above the body, each through its

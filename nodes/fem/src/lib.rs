@@ -14,6 +14,7 @@ pub mod hex;
 pub mod import;
 pub mod morton;
 pub mod nifti;
+pub mod node;
 pub mod phantom;
 pub mod rotation;
 pub mod scene;

@@ -1,0 +1,195 @@
+//! The fem node: every device's poses in (each drives the scene tool of its `tool_id`), one step
+//! of the [`Tissue`], and out over shared memory the contact model of each tool (what the 1 kHz
+//! haptic loop extrapolates, paper §3.4), the deformed surface for viewers at their own rate, and
+//! the step's stats. `incise fem` is this node paced to real time; `FemNode::step` is one period.
+
+use crate::cut::Tissue;
+use crate::error::SimError;
+use crate::tool::Pose;
+use incise_msgs::bus::{drain, publish, publish_surface, Bus, BusError, Pub, Sub, SurfacePub};
+use incise_msgs::shm::{
+    monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
+};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+/// What the fem node does beyond its scene.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FemNodeConfig {
+    /// Publish the deformed surface (`incise/sim/surface`) at this rate, Hz (0: never).
+    pub surface_hz: f64,
+}
+
+impl Default for FemNodeConfig {
+    fn default() -> Self {
+        Self { surface_hz: 30.0 }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FemNodeError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error(transparent)]
+    Step(#[from] SimError),
+    #[error("surface_hz = {0}: expected a rate ≥ 0 Hz")]
+    SurfaceRate(f64),
+}
+
+/// The fem's pose of a (valid) bus pose.
+pub fn pose_of(p: &ToolPose) -> Pose {
+    let [x, y, z, w] = p.orientation;
+    Pose {
+        position: Vector3::from(p.position),
+        rotation: UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+    }
+}
+
+/// The fem node, its ports open.
+pub struct FemNode {
+    pub tissue: Tissue,
+    /// The tissue label of each fine voxel (the surface's colours).
+    labels: Vec<u32>,
+    poses: Sub<ToolPose>,
+    contact: Pub<ContactModel>,
+    stats: Pub<SimStats>,
+    surface: SurfacePub,
+    surface_every_ns: u64,
+    last_surface: u64,
+    tris: Vec<[u32; 3]>,
+    /// The id each tool's models go out with: a one-tool scene's tool follows any device (and
+    /// answers with its id); with several, each device drives the tool of its id.
+    ids: Vec<u32>,
+    unknown_ids: u64,
+    pub seq: u64,
+}
+
+impl FemNode {
+    pub fn new(
+        tissue: Tissue,
+        labels: Vec<u32>,
+        bus: &Bus,
+        cfg: &FemNodeConfig,
+    ) -> Result<Self, FemNodeError> {
+        if !(cfg.surface_hz.is_finite() && cfg.surface_hz >= 0.0) {
+            return Err(FemNodeError::SurfaceRate(cfg.surface_hz));
+        }
+        // every device's poses at 1 kHz between two steps: room for a second of them
+        let poses = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
+        let contact = bus.publisher::<ContactModel>(service::SIM_CONTACT)?;
+        let stats = bus.publisher::<SimStats>(service::SIM_STATS)?;
+        let surface = bus.surface_publisher(tissue.surface.triangle_count())?;
+        let ids = tissue.tools.iter().map(|t| t.tool.id).collect();
+        Ok(Self {
+            tissue,
+            labels,
+            poses,
+            contact,
+            stats,
+            surface,
+            surface_every_ns: if cfg.surface_hz > 0.0 {
+                (1e9 / cfg.surface_hz) as u64
+            } else {
+                u64::MAX
+            },
+            last_surface: 0,
+            tris: Vec::new(),
+            ids,
+            unknown_ids: 0,
+            seq: 0,
+        })
+    }
+
+    /// The step's period, ns (the scene's dt).
+    pub fn dt_ns(&self) -> u64 {
+        (self.tissue.sim.params.dt * 1e9) as u64
+    }
+
+    /// One period: take the poses, step, publish the models, the surface (when due) and the
+    /// stats.
+    pub fn step(&mut self) -> Result<(), FemNodeError> {
+        // the step starts here: every pose it uses is stamped before this (lockstep replay
+        // finds a grasper's state from SimStats' stamp − step_ns)
+        let t = monotonic_ns();
+        let (ids, tissue, unknown) = (&mut self.ids, &mut self.tissue, &mut self.unknown_ids);
+        drain(&self.poses, |p| {
+            if !p.is_valid(1e3) {
+                return;
+            }
+            let slot = if ids.len() == 1 {
+                ids[0] = p.tool_id;
+                Some(0)
+            } else {
+                ids.iter().position(|&id| id == p.tool_id)
+            };
+            match slot {
+                Some(i) => tissue.tools[i].drive(pose_of(&p), p.gripper, p.buttons),
+                None => {
+                    if *unknown == 0 {
+                        tracing::warn!("incise/tool/pose: tool_id {} is none of the scene's tools {ids:?}: ignored (counting, logged once)", p.tool_id);
+                    }
+                    *unknown += 1;
+                }
+            }
+        });
+        let st = self.tissue.step_tools()?;
+        self.seq += 1;
+        let (seq, now) = (self.seq, monotonic_ns());
+        let steps = self.tissue.sim.steps;
+        for (tool, &id) in self.tissue.tools.iter().zip(&self.ids) {
+            publish(&self.contact, tool.model.to_msg(seq, now, id, steps));
+        }
+        if self.tissue.tools.is_empty() {
+            publish(
+                &self.contact,
+                self.tissue.model().to_msg(seq, now, 0, steps),
+            );
+        }
+        // the deformed surface for viewers, at their rate, not the step's
+        if now.saturating_sub(self.last_surface) >= self.surface_every_ns {
+            self.last_surface = now;
+            self.publish_surface(seq, now);
+        }
+        publish(
+            &self.stats,
+            SimStats {
+                seq,
+                stamp_ns: now,
+                step: steps,
+                step_ns: now - t,
+                fem_ns: (st.fem * 1e9) as u64,
+                elements: self.tissue.sim.grid.elements.len() as u32,
+                dofs: self.tissue.sim.dofs() as u32,
+                removed_voxels: self.tissue.removed_voxels as u64,
+                triangles: self.tissue.surface.triangle_count() as u32,
+                contacts: st.contacts as u32,
+            },
+        );
+        Ok(())
+    }
+
+    fn publish_surface(&mut self, seq: u64, now: u64) {
+        let s = &self.tissue.surface;
+        self.tris.clear();
+        self.tris.extend(s.triangles().copied());
+        let (tris, labels) = (&self.tris, &self.labels);
+        let header = SurfaceHeader {
+            seq,
+            stamp_ns: now,
+            sim_step: self.tissue.sim.steps,
+            triangles: tris.len() as u32,
+            _pad: 0,
+        };
+        publish_surface(&self.surface, header, tris.len(), |i| {
+            let t = tris[i];
+            let p = |k: usize| {
+                let v = s.positions[t[k] as usize];
+                [v.x as f32, v.y as f32, v.z as f32]
+            };
+            SurfaceTriangle {
+                vertices: [p(0), p(1), p(2)],
+                label: labels[s.vertices[t[0] as usize].voxel as usize],
+            }
+        });
+    }
+}
