@@ -685,14 +685,13 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                             st.poses_in += 1;
                             device_stamps[(seq % 64) as usize] = (seq, p.header.stamp.to_ns());
                             last_pose_ns = Some(now);
-                            let q = q.quaternion();
                             // stamped on arrival: the device's clock is not ours
                             let tp = ToolPose {
                                 seq,
                                 stamp_ns: now,
                                 tool_id: cfg.tool_id,
                                 position: [x.x, x.y, x.z],
-                                orientation: [q.i, q.j, q.k, q.w],
+                                orientation: incise_msgs::quat::to_xyzw(&q),
                                 gripper,
                                 buttons,
                             };

@@ -578,7 +578,7 @@ impl Profile {
         if !(0.5..2.0).contains(&qn) || position.norm() > 100.0 {
             return None;
         }
-        let device = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+        let device = incise_msgs::quat::from_xyzw([q.x, q.y, q.z, q.w]);
         let r = self.base_rotation();
         // the stylus frame re-expressed with world axes, R · q_device · Rᵀ: a stylus at rest
         // holds the scene's tool as the scene draws it, whatever way the base is turned

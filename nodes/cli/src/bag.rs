@@ -351,10 +351,7 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
                         clocks += 1;
                     }
                     if let Some((_, dev)) = devices.iter_mut().find(|(id, _)| *id == p.tool_id) {
-                        let [x, y, z, w] = p.orientation;
-                        let q = nalgebra::UnitQuaternion::from_quaternion(
-                            nalgebra::Quaternion::new(w, x, y, z),
-                        );
+                        let q = incise_msgs::quat::from_xyzw(p.orientation);
                         dev.take_forces();
                         dev.send_grip(p.gripper, p.buttons);
                         dev.send_full_pose(&nalgebra::Vector3::from(p.position), &q);
@@ -619,12 +616,7 @@ fn lockstep_fem(
             };
             let pose = incise_fem::tool::Pose {
                 position: nalgebra::Vector3::from(m.position),
-                rotation: nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
-                    m.orientation[3],
-                    m.orientation[0],
-                    m.orientation[1],
-                    m.orientation[2],
-                )),
+                rotation: incise_msgs::quat::from_xyzw_unchecked(m.orientation),
             };
             // the grasp: the newest recorded pose of this device at exactly that position that
             // was there when the step began (its stats: stamp − step_ns), else before the model

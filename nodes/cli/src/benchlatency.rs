@@ -386,7 +386,7 @@ fn scenario(
     load: Load,
 ) -> Result<Scenario> {
     let (scene, cut) = scene_of(load);
-    let script = crate::nodes::Script::for_scene(scene, cut, 0.01, 0.006)?;
+    let script = crate::nodes::script_for(scene, cut, 0.01, 0.006)?;
     let rounds = a.rounds.max(1);
     let turn = a.duration / rounds as f64;
     // the children's own bound, should we die: they are stopped at the end

@@ -6,9 +6,8 @@ use clap::Args;
 use incise_haptic::node::{HapticLoop, LoopConfig};
 use incise_haptic::rt::{self, RtSetup, Ticker};
 use incise_haptic::HapticConfig;
-use incise_msgs::bus::{publish, warm_publisher, Bus};
-use incise_msgs::shm::{monotonic_ns, service, ToolPose};
-use nalgebra::Vector3;
+use incise_msgs::bus::Bus;
+use incise_msgs::shm::monotonic_ns;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -114,83 +113,29 @@ pub struct DevsimArgs {
     pub summary: Option<PathBuf>,
 }
 
-/// Where the device is at time t: the tool path, or the default press — down over the body's
-/// centre from `margin` above its top at `speed`, then hold `depth` below the top.
-pub struct Script {
-    path: Option<incise_fem::toolpath::ToolPath>,
-    /// The scripted cut through the body's box (lo, hi).
-    cut: Option<(Vector3<f64>, Vector3<f64>)>,
-    centre: Vector3<f64>,
-    top: f64,
-    margin: f64,
-    speed: f64,
-    depth: f64,
-}
-
-impl Script {
-    /// The default press (`cut` false) or the scripted cut over a scene's body.
-    pub fn for_scene(scene: &str, cut: bool, speed: f64, depth: f64) -> Result<Self> {
-        let (lo, hi, margin) = scene_bounds(scene)?;
-        Ok(Script {
-            path: None,
-            cut: cut.then_some((lo, hi)),
-            centre: (lo + hi) * 0.5,
-            top: hi.z,
-            margin,
-            speed,
-            depth,
-        })
-    }
-
-    /// The gripper opening at time t: the tool path's, else open.
-    pub fn gripper(&self, t: f64) -> f64 {
-        self.path.as_ref().map_or(1.0, |p| p.gripper_at(t))
-    }
-
-    pub fn at(&self, t: f64) -> incise_fem::tool::Pose {
-        if let Some((lo, hi)) = self.cut {
-            return crate::tissue::scripted_cut(lo, hi, self.margin, t);
-        }
-        match &self.path {
-            Some(p) => p.at(t),
-            None => incise_fem::tool::Pose::at(Vector3::new(
-                self.centre.x,
-                self.centre.y,
-                (self.top + self.margin - self.speed * t).max(self.top - self.depth),
-            )),
-        }
-    }
-}
-
-/// `incise devsim`: a virtual device publishing scripted poses on `incise/tool/pose`.
-/// The scene's body (the world box of its labelled voxels) and its tool's repulsion margin (m):
-/// where a scripted device path goes.
-pub fn scene_bounds(scene: &str) -> Result<(Vector3<f64>, Vector3<f64>, f64)> {
+/// The default press or the scripted cut over a scene's body (`incise devsim`'s script).
+pub fn script_for(scene: &str, cut: bool, speed: f64, depth: f64) -> Result<incise_devsim::Script> {
     let scene = crate::commands::load_scene(scene, None)?;
-    let v = &scene.volume;
-    let (mut lo, mut hi) = (
-        Vector3::repeat(f64::INFINITY),
-        Vector3::repeat(f64::NEG_INFINITY),
-    );
-    for (i, &l) in v.labels.iter().enumerate() {
-        if l != 0 {
-            let w = v.frame.to_world(&v.voxel_centre(v.coords(i)));
-            lo = lo.inf(&w);
-            hi = hi.sup(&w);
-        }
-    }
-    let margin = scene.tool().map(|t| t.repulsion.bound()).unwrap_or(0.01);
-    Ok((lo, hi, margin))
+    Ok(incise_devsim::Script::for_scene(&scene, cut, speed, depth))
 }
 
+/// `incise devsim`: the virtual device ([`incise_devsim`]) on the bus, or with `--ros` as a
+/// profile's ROS 2 driver held by a hand model.
 pub fn devsim(a: DevsimArgs) -> Result<()> {
     install_stop_handler();
-    let mut script = Script::for_scene(&a.scene, a.cut, a.speed, a.depth)?;
+    let mut script = script_for(&a.scene, a.cut, a.speed, a.depth)?;
     if let Some(p) = &a.tool_path {
-        script.path = Some(incise_fem::toolpath::ToolPath::read(p)?);
+        script = script.with_path(incise_fem::toolpath::ToolPath::read(p)?);
     }
+    let done = until(a.duration);
     if let Some(dev) = a.ros.open()? {
-        return devsim_ros(&a, dev, &script);
+        let mut d = incise_devsim::RosDevsim::new(dev, script, a.rate)?;
+        d.run(&done);
+        if let Some(p) = &a.summary {
+            std::fs::write(p, serde_json::to_string_pretty(&d.summary())?)
+                .with_context(|| format!("{}", p.display()))?;
+        }
+        return Ok(());
     }
     let bus = Bus::new("incise-devsim")?;
     for w in rt::apply(&RtSetup {
@@ -200,32 +145,11 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
     }) {
         tracing::warn!("{w}");
     }
-    let publisher = bus.publisher::<ToolPose>(service::TOOL_POSE)?;
-    // a final spin: the device publishes right at its deadline, in phase with the haptic loop
-    let mut ticker = Ticker::new((1e9 / a.rate) as u64, 150_000);
-    let t0 = monotonic_ns();
-    let done = until(a.duration);
-    incise_haptic::rt_alloc::enable_for_this_thread();
-    let mut seq = 0;
-    while !done() {
-        let (now, _) = ticker.wait_warm(|| warm_publisher(&publisher));
-        let t = (now - t0) as f64 * 1e-9;
-        let pose = script.at(t);
-        seq += 1;
-        let q = pose.rotation.quaternion();
-        publish(
-            &publisher,
-            ToolPose {
-                seq,
-                stamp_ns: monotonic_ns(),
-                tool_id: a.tool_id,
-                position: [pose.position.x, pose.position.y, pose.position.z],
-                orientation: [q.i, q.j, q.k, q.w],
-                gripper: script.gripper(t),
-                ..Default::default()
-            },
-        );
-    }
+    let cfg = incise_devsim::DevsimConfig {
+        rate: a.rate,
+        tool_id: a.tool_id,
+    };
+    incise_devsim::Devsim::new(&bus, script, cfg)?.run(&done);
     Ok(())
 }
 
@@ -608,50 +532,6 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
     let st = incise_bridge::run(&cfg, &done)?;
     if let Some(p) = &a.summary {
         std::fs::write(p, serde_json::to_string_pretty(&st)?)
-            .with_context(|| format!("{}", p.display()))?;
-    }
-    Ok(())
-}
-
-/// `incise devsim --ros PROFILE`: the device on ROS 2, its handle held by a hand model that
-/// follows the script (the hand's target) while the rendered force pushes back.
-fn devsim_ros(
-    a: &DevsimArgs,
-    mut dev: incise_bridge::device::RosDevice,
-    script: &Script,
-) -> Result<()> {
-    let target = |t: f64| script.at(t).position;
-    let mut hand = incise_bridge::device::HandModel::new(target(0.0));
-    // the last 0.5 s: where the hand aimed, where the handle was, the force it felt (means)
-    let mut recent: std::collections::VecDeque<(f64, f64, f64)> =
-        std::collections::VecDeque::with_capacity(600);
-    let period = (1e9 / a.rate) as u64;
-    let mut ticker = Ticker::new(period, 150_000);
-    let t0 = monotonic_ns();
-    let done = until(a.duration);
-    while !done() {
-        let (now, _) = ticker.wait();
-        let t = (now - t0) as f64 * 1e-9;
-        dev.take_forces();
-        let aim = target(t);
-        hand.step(&aim, &dev.force, period as f64 * 1e-9);
-        dev.send_pose(&hand.x);
-        dev.send_grip(script.gripper(t), 0);
-        if recent.len() == 500 {
-            recent.pop_front();
-        }
-        recent.push_back((aim.z, hand.x.z, dev.force.z));
-    }
-    tracing::info!("devsim: {} forces received", dev.forces_received);
-    if let Some(p) = &a.summary {
-        let n = recent.len().max(1) as f64;
-        let mean = |f: fn(&(f64, f64, f64)) -> f64| recent.iter().map(f).sum::<f64>() / n;
-        let summary = serde_json::json!({
-            "forces_received": dev.forces_received,
-            "hand_stiffness": hand.stiffness,
-            "last_0_5_s": { "aim_z": mean(|r| r.0), "handle_z": mean(|r| r.1), "force_z": mean(|r| r.2) },
-        });
-        std::fs::write(p, serde_json::to_string_pretty(&summary)?)
             .with_context(|| format!("{}", p.display()))?;
     }
     Ok(())

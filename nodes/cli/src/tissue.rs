@@ -72,32 +72,7 @@ pub fn body_bounds(t: &Tissue) -> (Vector3<f64>, Vector3<f64>) {
     (lo, hi)
 }
 
-/// The benchmark's scripted cut: the tool comes down over the centre of the body at 2 cm/s to
-/// 30 % of its height below the top, then sweeps back and forth along x over half the width at
-/// 2 cm/s, pressing and cutting all the while.
-pub fn scripted_cut(lo: Vector3<f64>, hi: Vector3<f64>, margin: f64, t: f64) -> Pose {
-    let v = 0.02;
-    let c = (lo + hi) * 0.5;
-    let start = hi.z + margin;
-    let bottom = hi.z - 0.3 * (hi.z - lo.z);
-    let descend = (start - bottom) / v;
-    if t <= descend {
-        return Pose::at(Vector3::new(c.x, c.y, start - v * t));
-    }
-    let half = 0.25 * (hi.x - lo.x);
-    // triangle wave in x around the centre
-    let s = v * (t - descend);
-    let period = 4.0 * half;
-    let ph = s % period;
-    let x = if ph < half {
-        ph
-    } else if ph < 3.0 * half {
-        2.0 * half - ph
-    } else {
-        ph - period
-    };
-    Pose::at(Vector3::new(c.x + x, c.y, bottom))
-}
+pub use incise_devsim::scripted_cut;
 
 /// `incise sim` with a tool path and/or a surface export.
 pub fn run(scene: &incise_fem::Scene, a: &crate::commands::SimArgs) -> anyhow::Result<()> {

@@ -62,8 +62,7 @@ impl ContactModel {
             self.pose.position.y,
             self.pose.position.z,
         ];
-        let q = self.pose.rotation.quaternion();
-        m.orientation = [q.i, q.j, q.k, q.w];
+        m.orientation = incise_msgs::quat::to_xyzw(&self.pose.rotation);
         m.wrench.copy_from_slice(self.wrench.as_slice());
         for r in 0..6 {
             for c in 0..6 {

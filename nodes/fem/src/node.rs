@@ -10,7 +10,7 @@ use incise_msgs::bus::{drain, publish, publish_surface, Bus, BusError, Pub, Sub,
 use incise_msgs::shm::{
     monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
 };
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 
 /// What the fem node does beyond its scene.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -38,10 +38,9 @@ pub enum FemNodeError {
 
 /// The fem's pose of a (valid) bus pose.
 pub fn pose_of(p: &ToolPose) -> Pose {
-    let [x, y, z, w] = p.orientation;
     Pose {
         position: Vector3::from(p.position),
-        rotation: UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+        rotation: incise_msgs::quat::from_xyzw(p.orientation),
     }
 }
 

@@ -17,7 +17,7 @@ pub mod safety;
 
 use incise_msgs::shm::{wrench_flags, ContactModel, ToolPose, ToolWrench};
 pub use model::{Extrapolation, Prepared};
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 pub use safety::{DeviceProfile, Passivity};
 
 /// Settings of the haptic core.
@@ -162,12 +162,7 @@ impl HapticCore {
             return self.output(now_ns, Vector3::zeros(), Vector3::zeros(), 0, 0, flags);
         };
         let x = Vector3::from(pose.position);
-        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-            pose.orientation[3],
-            pose.orientation[0],
-            pose.orientation[1],
-            pose.orientation[2],
-        ));
+        let q = incise_msgs::quat::from_xyzw(pose.orientation);
         let v = match self.last_pose_position {
             Some(p) => (x - p) / dt,
             None => Vector3::zeros(),

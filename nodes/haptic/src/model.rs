@@ -52,12 +52,7 @@ impl Prepared {
             seq: m.seq,
             stamp_ns: m.stamp_ns,
             position: Vector3::from(m.position),
-            orientation: UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                m.orientation[3],
-                m.orientation[0],
-                m.orientation[1],
-                m.orientation[2],
-            )),
+            orientation: incise_msgs::quat::from_xyzw(m.orientation),
             force,
             torque: Vector3::new(m.wrench[3], m.wrench[4], m.wrench[5]),
             compliance,

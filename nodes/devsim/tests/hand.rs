@@ -1,7 +1,7 @@
 //! The hand model that closes devsim's loop: pushed by a stiff wall it settles where the grip
 //! spring balances the wall's force, and it never gains energy from its own integration.
 
-use incise_bridge::device::HandModel;
+use incise_devsim::HandModel;
 use nalgebra::Vector3;
 
 #[test]
