@@ -3,12 +3,12 @@
 //! logger would read.
 
 use incise_msgs::bus::{drain, Bus};
-use incise_msgs::shm::{monotonic_ns, service, ContactModel};
+use incise_msgs::shm::{monotonic_ns, topic};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let secs: f64 = std::env::args().nth(1).map_or(Ok(1.0), |s| s.parse())?;
     let bus = Bus::new("example-subscriber")?;
-    let models = bus.subscriber::<ContactModel>(service::SIM_CONTACT)?;
+    let models = bus.subscriber(topic::SIM_CONTACT)?;
     let end = monotonic_ns() + (secs * 1e9) as u64;
     let mut n = 0u64;
     while monotonic_ns() < end {

@@ -12,11 +12,35 @@ pub type Sub<T> = Subscriber<ipc::Service, T, ()>;
 
 /// A service or port that could not be opened, with what and why.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct BusError(pub String);
+pub enum BusError {
+    /// `INCISE_DOMAIN` is not a domain name.
+    Domain(String),
+    /// Not an iceoryx2 node name.
+    NodeName { name: String, why: String },
+    /// The iceoryx2 node could not be created.
+    Node { name: String, why: String },
+    /// A service could not be named, opened or created.
+    Service { service: String, why: String },
+    /// A publisher or subscriber on a service.
+    Port {
+        port: &'static str,
+        service: String,
+        why: String,
+    },
+}
 
 impl std::fmt::Display for BusError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
+        match self {
+            Self::Domain(d) => write!(
+                f,
+                "{DOMAIN_VAR}=`{d}`: expected letters, digits, `-` or `_`"
+            ),
+            Self::NodeName { name, why } => write!(f, "node name `{name}`: {why}"),
+            Self::Node { name, why } => write!(f, "iceoryx2 node `{name}`: {why}"),
+            Self::Service { service, why } => write!(f, "service `{service}`: {why}"),
+            Self::Port { port, service, why } => write!(f, "{port} on `{service}`: {why}"),
+        }
     }
 }
 
@@ -46,20 +70,23 @@ impl Bus {
             .chars()
             .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
         {
-            return Err(BusError(format!(
-                "{DOMAIN_VAR}=`{domain}`: expected letters, digits, `-` or `_`"
-            )));
+            return Err(BusError::Domain(domain.to_string()));
         }
         // iceoryx2 would warn on every start that no config file exists: defaults are intended
         set_log_level(LogLevel::Error);
-        let node_name =
-            NodeName::new(name).map_err(|e| BusError(format!("node name `{name}`: {e:?}")))?;
+        let node_name = NodeName::new(name).map_err(|e| BusError::NodeName {
+            name: name.into(),
+            why: format!("{e:?}"),
+        })?;
         let node = NodeBuilder::new()
             .name(&node_name)
             // the nodes handle SIGINT/SIGTERM themselves
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(|e| BusError(format!("iceoryx2 node `{name}`: {e:?}")))?;
+            .map_err(|e| BusError::Node {
+                name: name.into(),
+                why: format!("{e:?}"),
+            })?;
         // processes killed with -9 leave their ports behind: remove them before we open ours
         let _ = Node::<ipc::Service>::list(node.config(), |state| {
             if let NodeState::Dead(dead) = state {
@@ -90,8 +117,10 @@ impl Bus {
         BusError,
     > {
         let full = self.service_name(service);
-        let name =
-            ServiceName::new(&full).map_err(|e| BusError(format!("service `{full}`: {e:?}")))?;
+        let name = ServiceName::new(&full).map_err(|e| BusError::Service {
+            service: full.clone(),
+            why: format!("{e:?}"),
+        })?;
         self.node
             .service_builder(&name)
             .publish_subscribe::<T>()
@@ -100,41 +129,59 @@ impl Bus {
             .history_size(1)
             .subscriber_max_buffer_size(recording_buffer::<T>())
             .open_or_create()
-            .map_err(|e| BusError(format!("service `{service}`: {e:?}")))
+            .map_err(|e| BusError::Service {
+                service: service.to_string(),
+                why: format!("{e:?}"),
+            })
     }
 
     pub fn publisher<T: Debug + ZeroCopySend + 'static>(
         &self,
-        service: &str,
+        topic: crate::shm::Topic<T>,
     ) -> Result<Pub<T>, BusError> {
+        let service = topic.name;
         self.service::<T>(service)?
             .publisher_builder()
             .create()
-            .map_err(|e| BusError(format!("publisher on `{service}`: {e:?}")))
+            .map_err(|e| BusError::Port {
+                port: "publisher",
+                service: service.to_string(),
+                why: format!("{e:?}"),
+            })
     }
 
     /// A subscriber that holds up to [`recording_buffer`] samples (a recorder that drains
     /// every millisecond or so then loses nothing even when the machine stalls it for a while).
     pub fn recording_subscriber<T: Debug + ZeroCopySend + 'static>(
         &self,
-        service: &str,
+        topic: crate::shm::Topic<T>,
     ) -> Result<Sub<T>, BusError> {
+        let service = topic.name;
         self.service::<T>(service)?
             .subscriber_builder()
             .buffer_size(recording_buffer::<T>())
             .create()
-            .map_err(|e| BusError(format!("subscriber on `{service}`: {e:?}")))
+            .map_err(|e| BusError::Port {
+                port: "subscriber",
+                service: service.to_string(),
+                why: format!("{e:?}"),
+            })
     }
 
     pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
         &self,
-        service: &str,
+        topic: crate::shm::Topic<T>,
     ) -> Result<Sub<T>, BusError> {
+        let service = topic.name;
         self.service::<T>(service)?
             .subscriber_builder()
             .buffer_size(16)
             .create()
-            .map_err(|e| BusError(format!("subscriber on `{service}`: {e:?}")))
+            .map_err(|e| BusError::Port {
+                port: "subscriber",
+                service: service.to_string(),
+                why: format!("{e:?}"),
+            })
     }
 }
 
@@ -162,8 +209,10 @@ impl Bus {
         BusError,
     > {
         let service = &self.service_name(crate::shm::service::SIM_SURFACE);
-        let name = ServiceName::new(service)
-            .map_err(|e| BusError(format!("service `{service}`: {e:?}")))?;
+        let name = ServiceName::new(service).map_err(|e| BusError::Service {
+            service: service.to_string(),
+            why: format!("{e:?}"),
+        })?;
         self.node
             .service_builder(&name)
             .publish_subscribe::<[crate::shm::SurfaceTriangle]>()
@@ -173,7 +222,10 @@ impl Bus {
             .history_size(1)
             .subscriber_max_buffer_size(2)
             .open_or_create()
-            .map_err(|e| BusError(format!("service `{service}`: {e:?}")))
+            .map_err(|e| BusError::Service {
+                service: service.to_string(),
+                why: format!("{e:?}"),
+            })
     }
 
     /// The surface publisher (its shared memory grows as the surface does).
@@ -183,14 +235,22 @@ impl Bus {
             .initial_max_slice_len(initial_triangles.max(1))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
-            .map_err(|e| BusError(format!("surface publisher: {e:?}")))
+            .map_err(|e| BusError::Port {
+                port: "publisher",
+                service: crate::shm::service::SIM_SURFACE.to_string(),
+                why: format!("{e:?}"),
+            })
     }
 
     pub fn surface_subscriber(&self) -> Result<SurfaceSub, BusError> {
         self.surface_service()?
             .subscriber_builder()
             .create()
-            .map_err(|e| BusError(format!("surface subscriber: {e:?}")))
+            .map_err(|e| BusError::Port {
+                port: "subscriber",
+                service: crate::shm::service::SIM_SURFACE.to_string(),
+                why: format!("{e:?}"),
+            })
     }
 }
 

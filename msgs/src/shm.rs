@@ -13,6 +13,38 @@ pub mod service {
     pub const SIM_SURFACE: &str = "incise/sim/surface";
 }
 
+/// A topic of the bus: its service name and, in its type, its payload — paired once, here, so
+/// no call site can open a service with the wrong type.
+pub struct Topic<T> {
+    pub name: &'static str,
+    payload: std::marker::PhantomData<fn() -> T>,
+}
+
+impl<T> Topic<T> {
+    pub const fn new(name: &'static str) -> Self {
+        Self {
+            name,
+            payload: std::marker::PhantomData,
+        }
+    }
+}
+
+impl<T> Clone for Topic<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Topic<T> {}
+
+/// The bus's topics.
+pub mod topic {
+    use super::{service, ContactModel, SimStats, ToolPose, ToolWrench, Topic};
+    pub const TOOL_POSE: Topic<ToolPose> = Topic::new(service::TOOL_POSE);
+    pub const TOOL_WRENCH: Topic<ToolWrench> = Topic::new(service::TOOL_WRENCH);
+    pub const SIM_CONTACT: Topic<ContactModel> = Topic::new(service::SIM_CONTACT);
+    pub const SIM_STATS: Topic<SimStats> = Topic::new(service::SIM_STATS);
+}
+
 /// The most tools (devices) one graph serves: the haptic loop holds a core for each.
 pub const MAX_TOOLS: usize = 4;
 

@@ -5,7 +5,7 @@
 //! bridge adds.
 
 use crate::dds;
-use crate::node::{force_qos, pose_qos, ros_now_ns, topic_name, BridgeError};
+use crate::names::{force_qos, pose_qos, ros_now_ns, topic_name, BridgeError};
 use hdrhistogram::Histogram;
 use incise_msgs::ros::{Header, Pose, PoseStamped, Quaternion, Time, Vector3};
 use ros2_client::{MessageTypeName, Node, Publisher, Subscription};

@@ -4,7 +4,7 @@
 //! a hand model on it.
 
 use crate::dds;
-use crate::node::{ros_now_ns, topic_name, BridgeError};
+use crate::names::{ros_now_ns, topic_name, BridgeError};
 use crate::profile::{ForceType, Profile};
 use incise_msgs::ros::{
     Bool, Float64MultiArray, Header, OmniFeedback, Pose, PoseStamped, Quaternion, Time,
@@ -99,7 +99,7 @@ impl RosDevice {
             None => None,
             Some(g) => {
                 let (topic, e) =
-                    crate::node::grip_topic(&mut node, namespace, g, profile.qos.grip)?;
+                    crate::names::grip_topic(&mut node, namespace, g, profile.qos.grip)?;
                 Some(match g.kind {
                     crate::profile::GripType::OmniButtons => {
                         GripPub::Buttons(node.create_publisher(&topic, None).map_err(e)?)
@@ -295,7 +295,7 @@ impl ReplayClock {
             .create_topic(
                 &topic_name("/", "/clock")?,
                 MessageTypeName::new("rosgraph_msgs", "Clock"),
-                &crate::node::force_qos(true),
+                &crate::names::force_qos(true),
             )
             .map_err(err)?;
         let clock = node.create_publisher(&topic, None).map_err(err)?;

@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod dds;
 pub mod device;
+pub mod names;
 pub mod node;
 pub mod profile;
 pub mod tap;

@@ -2,33 +2,25 @@
 //! `incise/tool/wrench` → the device's force message. Bad input is counted and logged once per
 //! kind; a driver that stops publishing has its force faded out.
 
-use crate::dds::{self, DdsError};
+use crate::dds;
+use crate::names::grip_topic;
+pub use crate::names::{force_qos, pose_qos, ros_now_ns, topic_name, BridgeError};
 use crate::profile::{ForceMsg, ForceType, Profile};
-use incise_msgs::bus::{drain, publish, Bus, BusError};
+use incise_msgs::bus::{drain, publish, Bus};
 use incise_msgs::ros::{
     Bool, DiagnosticArray, DiagnosticStatus, Float64MultiArray, Header, KeyValue, OmniFeedback,
     PoseStamped, TFMessage, Time, Transform, TransformStamped, Vector3 as RosVector3,
     WrenchStamped,
 };
-use incise_msgs::shm::{monotonic_ns, service, SimStats, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, topic, SimStats, ToolPose, ToolWrench};
 use ros2_client::log::LogLevel;
 use ros2_client::{
     qos::{History, WhenFull},
-    MessageTypeName, Name, Node, Publisher, QosProfile, Subscription,
+    MessageTypeName, Name, Node, Publisher, Subscription,
 };
 use ros2_client::{NodeOptions, ParameterValue, RosoutRaw};
 use std::net::IpAddr;
 use std::time::Duration;
-
-#[derive(Debug, thiserror::Error)]
-pub enum BridgeError {
-    #[error(transparent)]
-    Dds(#[from] DdsError),
-    #[error(transparent)]
-    Bus(#[from] BusError),
-    #[error("topic `{topic}`: {message}")]
-    Topic { topic: String, message: String },
-}
 
 #[derive(Clone, Debug)]
 pub struct BridgeConfig {
@@ -71,75 +63,6 @@ enum ForcePub {
     Wrench(Publisher<WrenchStamped>),
     Omni(Publisher<OmniFeedback>),
     Array(Publisher<Float64MultiArray>),
-}
-
-/// A topic name resolved against `namespace` (ROS rules: a name without a leading `/` is
-/// relative). Resolved here, not by ros2-client, which makes `rt//x` of a relative name in the
-/// root namespace.
-pub fn topic_name(namespace: &str, t: &str) -> Result<Name, BridgeError> {
-    let full = if t.starts_with('/') {
-        t.to_string()
-    } else {
-        format!("{}/{t}", namespace.trim_end_matches('/'))
-    };
-    let full = if full.starts_with('/') {
-        full
-    } else {
-        format!("/{full}")
-    };
-    Name::parse(&full).map_err(|e| BridgeError::Topic {
-        topic: full.clone(),
-        message: format!("not a ROS topic name ({e:?})"),
-    })
-}
-
-/// Pose subscriptions are best effort: that matches reliable and best-effort driver
-/// publishers alike, and a late pose is worth nothing.
-pub fn pose_qos() -> QosProfile {
-    QosProfile::subscription_default()
-        .reliability_best_effort()
-        .history(History::KeepLast { depth: 1 })
-}
-
-pub fn force_qos(reliable: bool) -> QosProfile {
-    let q = QosProfile::publisher_default().history(History::KeepLast { depth: 1 });
-    if reliable {
-        q.reliability_reliable(WhenFull::DEFAULT)
-    } else {
-        q.reliability_best_effort()
-    }
-}
-
-/// The grasper topic of a profile (the driver publishes it, the bridge takes it), and the error
-/// its port's creation reports, with the QoS the driver uses (button events come once per
-/// change: their drivers publish them reliably).
-pub(crate) fn grip_topic(
-    node: &mut Node,
-    namespace: &str,
-    g: &crate::profile::Grip,
-    qos: crate::profile::TopicQos,
-) -> Result<
-    (
-        ros2_client::dds::rustdds::Topic,
-        impl FnOnce(ros2_client::CreateError) -> BridgeError,
-    ),
-    BridgeError,
-> {
-    let (pkg, ty) = g.kind.ros_type();
-    let name = g.topic.clone();
-    let err = move |e: ros2_client::CreateError| BridgeError::Topic {
-        topic: name,
-        message: format!("{e:?}"),
-    };
-    let topic = match node.create_topic(
-        &topic_name(namespace, &g.topic)?,
-        MessageTypeName::new(pkg, ty),
-        &qos.to_ros(),
-    ) {
-        Ok(t) => t,
-        Err(e) => return Err(err(e)),
-    };
-    Ok((topic, err))
 }
 
 /// The bridge's ROS side: the pose subscription and the force publisher of a profile.
@@ -592,8 +515,6 @@ impl RosSide {
     }
 }
 
-pub use incise_msgs::ros::now_ns as ros_now_ns;
-
 /// After a pose goes onto the bus, spin this long for the loop's answer: it comes within
 /// microseconds when the loop is waiting for this period's pose, and a sleep would add ~60 µs.
 const ANSWER_SPIN_NS: u64 = 150_000;
@@ -622,9 +543,9 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
     // SAFETY: PR_SET_TIMERSLACK takes an integer argument and touches no memory.
     unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1_000 as libc::c_ulong, 0, 0, 0) };
     let bus = Bus::new("incise-bridge")?;
-    let pose_pub = bus.publisher::<ToolPose>(service::TOOL_POSE)?;
-    let wrench_sub = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
-    let stats_sub = bus.subscriber::<SimStats>(service::SIM_STATS)?;
+    let pose_pub = bus.publisher(topic::TOOL_POSE)?;
+    let wrench_sub = bus.subscriber(topic::TOOL_WRENCH)?;
+    let stats_sub = bus.subscriber(topic::SIM_STATS)?;
     let mut viz = crate::viz::Viz::new(&mut ros.node, &bus, cfg.viz.clone())?;
     let mut sim_stats: Option<SimStats> = None;
     let mut tool_pose: Option<ToolPose> = None;

@@ -4,7 +4,7 @@
 //! re-encodes them as CDR; ros2-client hands out decoded values only.
 
 use crate::dds;
-use crate::node::{ros_now_ns, topic_name, BridgeError};
+use crate::names::{ros_now_ns, topic_name, BridgeError};
 use incise_msgs::ros::{
     DiagnosticArray, Float64MultiArray, OmniFeedback, PoseStamped, TFMessage, WrenchStamped,
 };

@@ -7,12 +7,12 @@
 //! (`incise_tool_<id>`, which the bridge publishes on `/tf`), so they follow the tool without
 //! being re-sent; they are repeated once a second for viewers that join late.
 
-use crate::node::{ros_now_ns, topic_name, BridgeError};
+use crate::names::{ros_now_ns, topic_name, BridgeError};
 use incise_msgs::bus::{drain, Bus, Sub, SurfaceSub};
 use incise_msgs::ros::{
     ColorRGBA, Header, Marker, MarkerArray, Pose, Quaternion, Time, Vector3 as RosVector3,
 };
-use incise_msgs::shm::{monotonic_ns, service, ContactModel, SurfaceTriangle};
+use incise_msgs::shm::{monotonic_ns, topic, ContactModel, SurfaceTriangle};
 use nalgebra::{UnitQuaternion, Vector3};
 use ros2_client::{
     qos::{History, WhenFull},
@@ -281,7 +281,7 @@ impl Viz {
             .map_err(err(CONTACTS_TOPIC))?;
         Ok(Self {
             surfaces: bus.surface_subscriber()?,
-            contacts: bus.subscriber(service::SIM_CONTACT)?,
+            contacts: bus.subscriber(topic::SIM_CONTACT)?,
             cfg,
             surface_pub,
             tool_pub,

@@ -3,7 +3,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use incise_msgs::bus::{publish, Bus};
-use incise_msgs::shm::{monotonic_ns, service, ContactModel, SimStats, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, topic, ContactModel, SimStats, ToolPose, ToolWrench};
 use incise_recorder::{cdr, read};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -299,7 +299,7 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
     }
     let bus = Bus::new("incise-replay")?;
     let mut out = match &a.ros.profile {
-        None => Out::Shm(bus.publisher::<ToolPose>(service::TOOL_POSE)?),
+        None => Out::Shm(bus.publisher(topic::TOOL_POSE)?),
         Some(profile) => {
             let devices = ros_drivers(&a, &info, profile, &poses)?;
             let clock = incise_bridge::device::ReplayClock::new(

@@ -20,7 +20,7 @@ use clap::{Args, ValueEnum};
 use hdrhistogram::Histogram;
 use incise_haptic::rt::{self, RtSetup, Ticker};
 use incise_msgs::bus::{drain, publish, warm_publisher, warm_subscriber, Bus};
-use incise_msgs::shm::{monotonic_ns, service, SimStats, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, topic, ToolPose, ToolWrench, Topic};
 use nalgebra::Vector3;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -35,8 +35,9 @@ fn scene_of(load: Load) -> (&'static str, bool) {
         _ => ("sphere", false),
     }
 }
-const PING: &str = "incise/bench/ping";
-const PONG: &str = "incise/bench/pong";
+/// The baseline's round trip: a pose out, a wrench back, on topics of their own.
+const PING: Topic<ToolPose> = Topic::new("incise/bench/ping");
+const PONG: Topic<ToolWrench> = Topic::new("incise/bench/pong");
 const PERIOD_NS: u64 = 1_000_000;
 /// The raw ping-pong's bursts (see [`pong`]).
 const BURST_NS: u64 = 800_000_000;
@@ -399,7 +400,7 @@ fn scenario(
         if load == Load::Cut {
             fem.push("--free-run");
         }
-        let stats = bus.subscriber::<SimStats>(service::SIM_STATS)?;
+        let stats = bus.subscriber(topic::SIM_STATS)?;
         children.push(("fem".into(), g.spawn(&fem)?));
         let bridge_summary = g.tmp.join("bridge.json");
         let _ = std::fs::remove_file(&bridge_summary);
@@ -714,8 +715,8 @@ fn loop_turn(
     // shared memory: the bench reads every pose and force beside the loop (large buffers)
     let subs = match t {
         Transport::Shm => Some((
-            bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?,
-            bus.recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)?,
+            bus.recording_subscriber(topic::TOOL_POSE)?,
+            bus.recording_subscriber(topic::TOOL_WRENCH)?,
         )),
         _ => None,
     };
@@ -747,7 +748,7 @@ fn loop_turn(
                 rig.run(WARMUP_S, device_at);
                 // every pose the bridge accepts reaches shared memory: counted there, with a
                 // quiet 20 ms before and after so that none in flight crosses the window's edge
-                let arrivals = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
+                let arrivals = bus.recording_subscriber(topic::TOOL_POSE)?;
                 std::thread::sleep(std::time::Duration::from_millis(20));
                 drain(&arrivals, |_| {});
                 let (sent0, pings0) = (rig.dev.poses_sent, rig.ping.sent);
@@ -901,8 +902,8 @@ fn pingpong_turn(g: &Graph, priority: i32, secs: f64) -> Result<(Histogram<u64>,
             tracing::debug!("pinger: {w}");
         }
         let bus = Bus::in_domain("incise-bench-ping", &domain)?;
-        let ping = bus.publisher::<ToolPose>(PING)?;
-        let pongs = bus.subscriber::<ToolWrench>(PONG)?;
+        let ping = bus.publisher(PING)?;
+        let pongs = bus.subscriber(PONG)?;
         let send = |seq: u64| {
             let stamp = monotonic_ns();
             publish(
@@ -998,8 +999,8 @@ pub fn pong(a: PongArgs) -> Result<()> {
         tracing::warn!("{w}");
     }
     let bus = Bus::new("incise-bench-pong")?;
-    let pings = bus.subscriber::<ToolPose>(PING)?;
-    let pongs = bus.publisher::<ToolWrench>(PONG)?;
+    let pings = bus.subscriber(PING)?;
+    let pongs = bus.publisher(PONG)?;
     let done = crate::nodes::until(Some(a.duration));
     let mut spin_since = monotonic_ns();
     while !done() {

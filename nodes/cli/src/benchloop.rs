@@ -5,7 +5,7 @@
 use anyhow::{anyhow, Result};
 use clap::Args;
 use incise_msgs::bus::{drain, Bus};
-use incise_msgs::shm::{service, ToolWrench};
+use incise_msgs::shm::topic;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -72,7 +72,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     // two CPU hogs
     let total = format!("{load_s}");
     let bus = Bus::new("incise-bench-loop")?;
-    let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
+    let wrench = bus.subscriber(topic::TOOL_WRENCH)?;
     let mut fem = spawn(&["fem", "breast", "--free-run", "--duration", &total])?;
     let mut devsim = spawn(&[
         "devsim",

@@ -5,7 +5,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 use incise_msgs::bus::{latest, Bus};
-use incise_msgs::shm::{monotonic_ns, service, SimStats, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, topic, SimStats, ToolWrench};
 use serde::Deserialize;
 use std::path::PathBuf;
 use std::process::{Child, Command};
@@ -134,8 +134,8 @@ pub fn run(a: RunArgs) -> Result<()> {
         graph.node.insert(0, recorder_spec(&graph, out)?);
     }
     let bus = Bus::new("incise-run")?;
-    let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
-    let stats = bus.subscriber::<SimStats>(service::SIM_STATS)?;
+    let wrench = bus.subscriber(topic::TOOL_WRENCH)?;
+    let stats = bus.subscriber(topic::SIM_STATS)?;
     let mut children: Vec<(NodeSpec, Child)> = Vec::new();
     for n in &graph.node {
         children.push((n.clone(), spawn(n)?));

@@ -368,7 +368,7 @@ fn replay_sends_the_recorded_poses_with_their_timing() {
     let nodes = Nodes::new("bag-replay");
     let bus = nodes.bus();
     let sub = bus
-        .recording_subscriber::<ToolPose>(incise_msgs::shm::service::TOOL_POSE)
+        .recording_subscriber(incise_msgs::shm::topic::TOOL_POSE)
         .unwrap();
     let press = repo("bags/press.mcap");
     let recorded = seqs::<ToolPose>(&press, "/incise/tool/pose", |p| p.seq).len();

@@ -6,7 +6,7 @@ mod common;
 
 use common::{norm, wait_for_contact, Nodes};
 use incise_msgs::bus::{latest, publish};
-use incise_msgs::shm::{monotonic_ns, service, ContactModel, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose};
 use std::time::{Duration, Instant};
 
 #[test]
@@ -15,7 +15,7 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
     let summary = dir.path().join("haptic.json");
     let mut nodes = Nodes::new("graph");
     let bus = nodes.bus();
-    let wrench = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH).unwrap();
+    let wrench = bus.subscriber(topic::TOOL_WRENCH).unwrap();
     let haptic = nodes.spawn(&[
         "haptic",
         "--duration",
@@ -83,7 +83,7 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
     eprintln!("force zero {ms:.1} ms after kill -9");
 
     // bad poses from another process, while the fem is down
-    let poses = bus.publisher::<ToolPose>(service::TOOL_POSE).unwrap();
+    let poses = bus.publisher(topic::TOOL_POSE).unwrap();
     for (i, p) in [
         [f64::NAN, 0.0, 0.0],
         [f64::INFINITY, 0.0, 0.0],
@@ -105,7 +105,7 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
     }
 
     // corrupt contact models from another process: rejected and counted
-    let models = bus.publisher::<ContactModel>(service::SIM_CONTACT).unwrap();
+    let models = bus.publisher(topic::SIM_CONTACT).unwrap();
     let mut m = ContactModel {
         seq: 1,
         stamp_ns: monotonic_ns(),

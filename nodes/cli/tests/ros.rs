@@ -15,7 +15,7 @@ use incise_msgs::ros::{
     DiagnosticArray, Header, Marker, MarkerArray, Pose, PoseStamped, Quaternion, TFMessage, Time,
     Vector3, WrenchStamped,
 };
-use incise_msgs::shm::{service, ToolPose};
+use incise_msgs::shm::{topic, ToolPose};
 use ros2_client::{MessageTypeName, Name};
 use std::time::{Duration, Instant};
 
@@ -1085,9 +1085,7 @@ fn the_drivers_grasper_state_reaches_the_bus() {
             format!("{}", 230 + (std::process::id() as usize + k) % 3),
         ));
         let bus = nodes.bus();
-        let poses = bus
-            .recording_subscriber::<ToolPose>(service::TOOL_POSE)
-            .unwrap();
+        let poses = bus.recording_subscriber(topic::TOOL_POSE).unwrap();
         nodes.spawn(&["bridge", "--profile", profile, "--tool-id", "3"]);
         nodes.spawn(&[
             "devsim",

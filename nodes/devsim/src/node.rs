@@ -4,7 +4,7 @@ use crate::{HandModel, Script};
 use incise_bridge::device::RosDevice;
 use incise_haptic::rt::Ticker;
 use incise_msgs::bus::{publish, warm_publisher, Bus, BusError, Pub};
-use incise_msgs::shm::{monotonic_ns, service, ToolPose};
+use incise_msgs::shm::{monotonic_ns, topic, ToolPose};
 use nalgebra::Vector3;
 use std::collections::VecDeque;
 
@@ -55,7 +55,7 @@ impl Devsim {
     pub fn new(bus: &Bus, script: Script, cfg: DevsimConfig) -> Result<Self, DevsimError> {
         Ok(Self {
             period_ns: period_ns(cfg.rate)?,
-            publisher: bus.publisher::<ToolPose>(service::TOOL_POSE)?,
+            publisher: bus.publisher(topic::TOOL_POSE)?,
             script,
             cfg,
             seq: 0,

@@ -8,7 +8,7 @@ use crate::error::SimError;
 use crate::tool::Pose;
 use incise_msgs::bus::{drain, publish, publish_surface, Bus, BusError, Pub, Sub, SurfacePub};
 use incise_msgs::shm::{
-    monotonic_ns, service, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
+    monotonic_ns, topic, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
 };
 use nalgebra::Vector3;
 
@@ -74,9 +74,9 @@ impl FemNode {
             return Err(FemNodeError::SurfaceRate(cfg.surface_hz));
         }
         // every device's poses at 1 kHz between two steps: room for a second of them
-        let poses = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
-        let contact = bus.publisher::<ContactModel>(service::SIM_CONTACT)?;
-        let stats = bus.publisher::<SimStats>(service::SIM_STATS)?;
+        let poses = bus.recording_subscriber(topic::TOOL_POSE)?;
+        let contact = bus.publisher(topic::SIM_CONTACT)?;
+        let stats = bus.publisher(topic::SIM_STATS)?;
         let surface = bus.surface_publisher(tissue.surface.triangle_count())?;
         let ids = tissue.tools.iter().map(|t| t.tool.id).collect();
         Ok(Self {

@@ -7,7 +7,7 @@ use crate::rt::{Ticker, WindowMax};
 use crate::{Counters, HapticConfig, HapticCore};
 use hdrhistogram::Histogram;
 use incise_msgs::bus::{publish, warm_publisher, warm_subscriber, Bus, BusError, Pub, Sub};
-use incise_msgs::shm::{monotonic_ns, service, ContactModel, ToolPose, ToolWrench, MAX_TOOLS};
+use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose, ToolWrench, MAX_TOOLS};
 
 /// Timing of the loop.
 #[derive(Clone, Copy, Debug)]
@@ -109,9 +109,9 @@ impl HapticLoop {
             spin_gap: histogram(),
             wakeup_windows: WindowMax::new(100_000_000, 36_000),
             // two or more devices at 1 kHz: room for a few periods of each
-            poses: bus.recording_subscriber(service::TOOL_POSE)?,
-            models: bus.subscriber(service::SIM_CONTACT)?,
-            wrench: bus.publisher(service::TOOL_WRENCH)?,
+            poses: bus.recording_subscriber(topic::TOOL_POSE)?,
+            models: bus.subscriber(topic::SIM_CONTACT)?,
+            wrench: bus.publisher(topic::TOOL_WRENCH)?,
             window_ns: cfg.pose_window_ns,
             device_phase_ns: 0.0,
             phase_shift_ns: 0,

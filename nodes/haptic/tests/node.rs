@@ -10,7 +10,7 @@ static A: RtAlloc = RtAlloc;
 use incise_haptic::node::{HapticLoop, LoopConfig};
 use incise_haptic::HapticConfig;
 use incise_msgs::bus::{latest, publish, Bus, Pub};
-use incise_msgs::shm::{monotonic_ns, service, ContactModel, ContactPoint, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ContactPoint, ToolPose, ToolWrench};
 
 /// The loop's timing in these tests: poses are published before each tick, so there is
 /// nothing to wait for.
@@ -52,15 +52,15 @@ fn one_contact(tool_id: u32, seq: u64, depth: f64, k: f64) -> ContactModel {
 fn ports(name: &str) -> (Bus, Pub<ToolPose>, Pub<ContactModel>) {
     let domain = format!("haptic-{name}-{}", std::process::id());
     let bus = Bus::in_domain(&format!("incise-test-haptic-{name}"), &domain).unwrap();
-    let poses = bus.publisher::<ToolPose>(service::TOOL_POSE).unwrap();
-    let models = bus.publisher::<ContactModel>(service::SIM_CONTACT).unwrap();
+    let poses = bus.publisher(topic::TOOL_POSE).unwrap();
+    let models = bus.publisher(topic::SIM_CONTACT).unwrap();
     (bus, poses, models)
 }
 
 #[test]
 fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
     let (bus, poses, models) = ports("node");
-    let wrenches = bus.subscriber::<ToolWrench>(service::TOOL_WRENCH).unwrap();
+    let wrenches = bus.subscriber(topic::TOOL_WRENCH).unwrap();
     let mut lp = test_loop(&bus, HapticConfig::default());
     // one contact 1 mm deep under the tool at the origin, 200 N/m: 0.2 N upwards
     let model = |seq: u64| one_contact(0, seq, 0.001, 200.0);
@@ -108,9 +108,7 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
 #[test]
 fn the_loop_serves_each_device_from_its_own_model() {
     let (bus, poses, models) = ports("two");
-    let wrenches = bus
-        .recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)
-        .unwrap();
+    let wrenches = bus.recording_subscriber(topic::TOOL_WRENCH).unwrap();
     let cfg = HapticConfig {
         pose_stale_after: 0.02,
         passivity: false,

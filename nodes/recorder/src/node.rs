@@ -5,9 +5,7 @@
 use crate::bag::{qos_yaml, BagError, BagWriter, ChannelSpec};
 use crate::cdr;
 use incise_msgs::bus::{Bus, BusError, Sub};
-use incise_msgs::shm::{
-    monotonic_ns, service, ContactModel, SimStats, Surface, ToolPose, ToolWrench,
-};
+use incise_msgs::shm::{monotonic_ns, service, topic, Surface};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -129,10 +127,10 @@ pub fn record(
     stop: &dyn Fn() -> bool,
 ) -> Result<BTreeMap<String, u64>, RecordError> {
     // subscribe first: a graph starts its publishers once the bag exists
-    let poses = bus.recording_subscriber::<ToolPose>(service::TOOL_POSE)?;
-    let wrenches = bus.recording_subscriber::<ToolWrench>(service::TOOL_WRENCH)?;
-    let contacts = bus.recording_subscriber::<ContactModel>(service::SIM_CONTACT)?;
-    let stats = bus.recording_subscriber::<SimStats>(service::SIM_STATS)?;
+    let poses = bus.recording_subscriber(topic::TOOL_POSE)?;
+    let wrenches = bus.recording_subscriber(topic::TOOL_WRENCH)?;
+    let contacts = bus.recording_subscriber(topic::SIM_CONTACT)?;
+    let stats = bus.recording_subscriber(topic::SIM_STATS)?;
     let surfaces = bus.surface_subscriber()?;
     let mut bag = BagWriter::create(path)?;
     for (_, topic, ty) in CHANNELS {

@@ -3,7 +3,7 @@
 #![allow(dead_code)] // each test binary uses its own subset
 
 use incise_msgs::bus::{drain, latest, Bus, Sub};
-use incise_msgs::shm::{service, ContactModel, SimStats, ToolPose, ToolWrench};
+use incise_msgs::shm::{topic, ContactModel, SimStats, ToolPose, ToolWrench};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
@@ -132,10 +132,10 @@ pub struct Recorder {
 impl Recorder {
     pub fn new(bus: &Bus) -> Self {
         Self {
-            poses: bus.recording_subscriber(service::TOOL_POSE).unwrap(),
-            wrenches: bus.recording_subscriber(service::TOOL_WRENCH).unwrap(),
-            models: bus.subscriber(service::SIM_CONTACT).unwrap(),
-            stats: bus.subscriber(service::SIM_STATS).unwrap(),
+            poses: bus.recording_subscriber(topic::TOOL_POSE).unwrap(),
+            wrenches: bus.recording_subscriber(topic::TOOL_WRENCH).unwrap(),
+            models: bus.subscriber(topic::SIM_CONTACT).unwrap(),
+            stats: bus.subscriber(topic::SIM_STATS).unwrap(),
             pose: Vec::new(),
             wrench: Vec::new(),
             model: Vec::new(),
