@@ -351,30 +351,7 @@ impl Profile {
                 "max_torque = {max_torque}: expected 0 ≤ N·m ≤ 10 (0: the device takes no torque)"
             )));
         }
-        let mut rotation = Matrix3::<f64>::zeros();
-        for (row, a) in f.axes.iter().enumerate() {
-            let (sign, axis) = match a.strip_prefix('-') {
-                Some(rest) => (-1.0, rest),
-                None => (1.0, a.strip_prefix('+').unwrap_or(a)),
-            };
-            let col = match axis {
-                "x" => 0,
-                "y" => 1,
-                "z" => 2,
-                _ => {
-                    return Err(invalid(format!(
-                        "axes[{row}] = `{a}`: expected x, y or z with an optional sign"
-                    )))
-                }
-            };
-            rotation[(row, col)] = sign;
-        }
-        if (rotation.determinant() - 1.0).abs() > 1e-9 {
-            return Err(invalid(format!(
-                "axes = {:?}: not a rotation (each device axis once; an even number of sign flips for a permutation that keeps handedness)",
-                f.axes
-            )));
-        }
+        let rotation = parse_axes(&f.axes).map_err(invalid)?;
         let translation = Vector3::from(f.base_translation.unwrap_or([0.0; 3]));
         if !translation
             .iter()
@@ -385,7 +362,7 @@ impl Profile {
                 translation.as_slice()
             )));
         }
-        let name_ok = |t: &str| !t.is_empty() && !t.contains(char::is_whitespace);
+        let name_ok = is_topic_name;
         for (key, topic) in [
             ("pose_topic", Some(&f.pose_topic)),
             ("force_topic", Some(&f.force_topic)),
@@ -408,63 +385,8 @@ impl Profile {
                 f.base_frame
             )));
         }
-        let command_layout = match (f.force_type, &f.command_layout) {
-            (ForceType::Float64MultiArray, None) => vec![Command::Fx, Command::Fy, Command::Fz],
-            (ForceType::Float64MultiArray, Some(l)) => {
-                if l.is_empty() {
-                    return Err(invalid(
-                        "command_layout = []: expected one element per command interface".into(),
-                    ));
-                }
-                let mut out = Vec::with_capacity(l.len());
-                for (i, e) in l.iter().enumerate() {
-                    out.push(Command::parse(e).ok_or_else(|| {
-                        invalid(format!(
-                            "command_layout[{i}] = `{e}`: expected fx, fy, fz, tx, ty, tz, g or 0"
-                        ))
-                    })?);
-                }
-                out
-            }
-            (_, Some(_)) => {
-                return Err(invalid(
-                    "command_layout: only for force_type = \"float64_multi_array\"".into(),
-                ))
-            }
-            (_, None) => Vec::new(),
-        };
-        let grip = match (&f.grip_topic, f.grip_type) {
-            (None, None) => {
-                if f.grip_open.is_some() {
-                    return Err(invalid("grip_open without grip_topic and grip_type".into()));
-                }
-                None
-            }
-            (Some(topic), Some(kind)) => {
-                if !name_ok(topic) {
-                    return Err(invalid(format!(
-                        "grip_topic = `{topic}`: expected a ROS topic name"
-                    )));
-                }
-                let open = f.grip_open.unwrap_or(1.0);
-                if !(open.is_finite() && open > 0.0) {
-                    return Err(invalid(format!(
-                        "grip_open = {open}: expected the joint position of an open gripper, > 0"
-                    )));
-                }
-                Some(Grip {
-                    topic: topic.clone(),
-                    kind,
-                    open,
-                })
-            }
-            _ => {
-                return Err(invalid(
-                    "grip_topic and grip_type go together (omni_buttons, joint_state or bool)"
-                        .into(),
-                ))
-            }
-        };
+        let command_layout = parse_layout(f.force_type, &f.command_layout).map_err(invalid)?;
+        let grip = parse_grip(&f.grip_topic, f.grip_type, f.grip_open).map_err(invalid)?;
         let qos = ProfileQos {
             pose: f.qos.pose.unwrap_or_default(),
             force: f.qos.force.unwrap_or_default(),
@@ -627,6 +549,101 @@ impl Profile {
             self.max_torque,
         )
     }
+}
+
+/// `axes = ["y", "-x", "z"]` → the rotation (world from device); it must be proper.
+fn parse_axes(axes: &[String; 3]) -> Result<Matrix3<f64>, String> {
+    let mut rotation = Matrix3::<f64>::zeros();
+    for (row, a) in axes.iter().enumerate() {
+        let (sign, axis) = match a.strip_prefix('-') {
+            Some(rest) => (-1.0, rest),
+            None => (1.0, a.strip_prefix('+').unwrap_or(a)),
+        };
+        let col = match axis {
+            "x" => 0,
+            "y" => 1,
+            "z" => 2,
+            _ => {
+                return Err(format!(
+                    "axes[{row}] = `{a}`: expected x, y or z with an optional sign"
+                ))
+            }
+        };
+        rotation[(row, col)] = sign;
+    }
+    if (rotation.determinant() - 1.0).abs() > 1e-9 {
+        return Err(format!(
+            "axes = {axes:?}: not a rotation (each device axis once; an even number of sign flips for a permutation that keeps handedness)"
+        ));
+    }
+    Ok(rotation)
+}
+
+/// `command_layout` of a `float64_multi_array` force (default `[fx, fy, fz]`); none for the
+/// other force types.
+fn parse_layout(
+    force_type: ForceType,
+    layout: &Option<Vec<String>>,
+) -> Result<Vec<Command>, String> {
+    match (force_type, layout) {
+        (ForceType::Float64MultiArray, None) => Ok(vec![Command::Fx, Command::Fy, Command::Fz]),
+        (ForceType::Float64MultiArray, Some(l)) => {
+            if l.is_empty() {
+                return Err(
+                    "command_layout = []: expected one element per command interface".into(),
+                );
+            }
+            l.iter()
+                .enumerate()
+                .map(|(i, e)| {
+                    Command::parse(e).ok_or_else(|| {
+                        format!(
+                            "command_layout[{i}] = `{e}`: expected fx, fy, fz, tx, ty, tz, g or 0"
+                        )
+                    })
+                })
+                .collect()
+        }
+        (_, Some(_)) => Err("command_layout: only for force_type = \"float64_multi_array\"".into()),
+        (_, None) => Ok(Vec::new()),
+    }
+}
+
+/// The grasper keys: `grip_topic` and `grip_type` together, `grip_open` only with them.
+fn parse_grip(
+    topic: &Option<String>,
+    kind: Option<GripType>,
+    open: Option<f64>,
+) -> Result<Option<Grip>, String> {
+    match (topic, kind) {
+        (None, None) => {
+            if open.is_some() {
+                return Err("grip_open without grip_topic and grip_type".into());
+            }
+            Ok(None)
+        }
+        (Some(topic), Some(kind)) => {
+            if !is_topic_name(topic) {
+                return Err(format!("grip_topic = `{topic}`: expected a ROS topic name"));
+            }
+            let open = open.unwrap_or(1.0);
+            if !(open.is_finite() && open > 0.0) {
+                return Err(format!(
+                    "grip_open = {open}: expected the joint position of an open gripper, > 0"
+                ));
+            }
+            Ok(Some(Grip {
+                topic: topic.clone(),
+                kind,
+                open,
+            }))
+        }
+        _ => Err("grip_topic and grip_type go together (omni_buttons, joint_state or bool)".into()),
+    }
+}
+
+fn is_topic_name(t: &str) -> bool {
+    !t.is_empty() && !t.contains(char::is_whitespace)
 }
 
 /// `v` with its norm at most `limit`; non-finite → zero.
