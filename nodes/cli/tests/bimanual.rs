@@ -27,22 +27,16 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
     let _one = ONE_GRAPH.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let bag = dir.path().join("bimanual.mcap");
-    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args(["run", "config/graph-bimanual.toml", "--duration", "5.5"])
-        .args(["--record", bag.to_str().unwrap(), "--json"])
-        .current_dir(repo(""))
-        .env(
-            incise_msgs::bus::DOMAIN_VAR,
-            format!("bimanual-{}", std::process::id()),
-        )
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let run = common::json_of(
+        Command::new(env!("CARGO_BIN_EXE_incise"))
+            .args(["run", "config/graph-bimanual.toml", "--duration", "5.5"])
+            .args(["--record", bag.to_str().unwrap(), "--json"])
+            .current_dir(repo(""))
+            .env(
+                incise_msgs::bus::DOMAIN_VAR,
+                format!("bimanual-{}", std::process::id()),
+            ),
     );
-    let run: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(run["removed_voxels"].as_u64().unwrap() > 0, "{run}");
     // both hands' forces, as recorded
     let mut w: [Vec<ToolWrench>; 2] = [Vec::new(), Vec::new()];

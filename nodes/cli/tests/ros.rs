@@ -785,17 +785,11 @@ fn replay_on_ros_is_two_whole_drivers_and_a_clock() {
         .collect();
     // the listeners' readers first (a reliable writer then delivers all)
     std::thread::sleep(Duration::from_millis(1500));
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args(["replay", bag, "--ros", "dvrk-mtm", "--json"])
-        .env("ROS_DOMAIN_ID", &ros_domain)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let summary = common::json_of(
+        std::process::Command::new(env!("CARGO_BIN_EXE_incise"))
+            .args(["replay", bag, "--ros", "dvrk-mtm", "--json"])
+            .env("ROS_DOMAIN_ID", &ros_domain),
     );
-    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     eprintln!("replay: {summary}");
     for (k, l) in listeners.into_iter().enumerate() {
         let got = common::wait_replica(l, "listener");

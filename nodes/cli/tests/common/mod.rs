@@ -260,3 +260,20 @@ pub fn wait_replica(c: Child, what: &str) -> serde_json::Value {
         )
     })
 }
+
+/// Run `cmd` (an `incise …` command, its arguments and environment set): it must succeed; its
+/// stdout as JSON.
+pub fn json_of(cmd: &mut Command) -> serde_json::Value {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{cmd:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{cmd:?}: JSON: {e}: {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
