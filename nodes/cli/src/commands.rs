@@ -72,12 +72,7 @@ pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
 }
 
 pub fn parse_method(s: &str) -> Result<Method, String> {
-    match s {
-        "pcg-factor" => Ok(Method::PcgFactor),
-        "direct" => Ok(Method::Direct),
-        "pcg-jacobi" => Ok(Method::PcgJacobi),
-        _ => Err(format!("`{s}`: expected pcg-factor, direct or pcg-jacobi")),
-    }
+    s.parse()
 }
 
 fn is_nifti(p: &str) -> bool {

@@ -580,17 +580,9 @@ impl Scene {
             }
         }
         if let Some(m) = &s.method {
-            solver.method = match m.get_ref().as_str() {
-                "pcg-factor" => Method::PcgFactor,
-                "direct" => Method::Direct,
-                "pcg-jacobi" => Method::PcgJacobi,
-                other => {
-                    return cx.err(
-                        m.span(),
-                        "solver.method",
-                        format!("`{other}`: expected \"pcg-factor\", \"direct\" or \"pcg-jacobi\""),
-                    )
-                }
+            solver.method = match m.get_ref().parse::<Method>() {
+                Ok(method) => method,
+                Err(why) => return cx.err(m.span(), "solver.method", why),
             };
         }
         for (field, value, target) in [

@@ -97,12 +97,32 @@ pub enum Method {
 }
 
 impl Method {
+    /// Every method, in the order the messages list them.
+    pub const ALL: [Method; 3] = [Method::PcgFactor, Method::Direct, Method::PcgJacobi];
+
+    /// The one name of each method: the scene key's, the `--method` flag's, the reports'.
     pub fn name(self) -> &'static str {
         match self {
             Method::PcgFactor => "pcg-factor",
             Method::Direct => "direct",
             Method::PcgJacobi => "pcg-jacobi",
         }
+    }
+
+    /// `pcg-factor, direct or pcg-jacobi`
+    pub fn expected() -> String {
+        let n: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
+        format!("{} or {}", n[..n.len() - 1].join(", "), n[n.len() - 1])
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("`{s}`: expected {}", Self::expected()))
     }
 }
 
@@ -400,4 +420,20 @@ impl LinearSolver {
 #[inline]
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+#[cfg(test)]
+mod method_names {
+    use super::Method;
+
+    #[test]
+    fn each_name_parses_back_and_a_bad_one_lists_them() {
+        for m in Method::ALL {
+            assert_eq!(m.name().parse::<Method>(), Ok(m));
+        }
+        assert_eq!(
+            "magic".parse::<Method>(),
+            Err("`magic`: expected pcg-factor, direct or pcg-jacobi".to_string())
+        );
+    }
 }
