@@ -784,8 +784,6 @@ pub fn tool_tf(p: &ToolPose, tool_id: u32) -> TFMessage {
     }
 }
 
-/// `/diagnostics`: the bridge's counters and the fem's step stats, WARN while the driver is
-/// silent or bad input has been seen.
 /// Rates over the last `/diagnostics` period, and the bridge's latency so far.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Rates {
@@ -796,6 +794,8 @@ pub struct Rates {
     pub latency_us: Option<[f64; 2]>,
 }
 
+/// `/diagnostics`: the bridge's counters and the fem's step stats, WARN while the driver is
+/// silent or bad input has been seen.
 pub fn diagnostics(
     st: &BridgeStats,
     rates: &Rates,

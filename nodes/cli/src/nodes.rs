@@ -210,8 +210,6 @@ pub enum ExtrapolationArg {
     Hold,
 }
 
-/// `incise haptic`: the 1 kHz loop. Inside the loop: shared-memory reads and writes, the core's
-/// arithmetic, and the sleep — no allocation, lock, logging or other system call.
 /// The haptic core's configuration from `incise haptic`'s arguments (also what lockstep replay
 /// rebuilds from a recording's `haptic_args`).
 pub fn haptic_config(a: &HapticArgs) -> Result<HapticConfig> {
@@ -267,6 +265,8 @@ pub fn haptic_devices(a: &HapticArgs, base: &HapticConfig) -> Result<Vec<(u32, H
     Ok(out)
 }
 
+/// `incise haptic`: the 1 kHz loop. Inside the loop: shared-memory reads and writes, the core's
+/// arithmetic, and the sleep — no allocation, lock, logging or other system call.
 pub fn haptic(a: HapticArgs) -> Result<()> {
     install_stop_handler();
     let bus = Bus::new("incise-haptic")?;
