@@ -131,17 +131,9 @@ fn parameters(cfg: &BridgeConfig) -> NodeOptions {
         ("force", p.qos.force),
         ("grip", p.qos.grip),
     ] {
-        let r = q.describe();
-        let mut parts = r.split(", ");
         o = o
-            .declare_parameter(
-                &format!("qos.{topic}.reliability"),
-                s(parts.next().unwrap_or_default()),
-            )
-            .declare_parameter(
-                &format!("qos.{topic}.durability"),
-                s(parts.next().unwrap_or_default()),
-            )
+            .declare_parameter(&format!("qos.{topic}.reliability"), s(q.reliability.name()))
+            .declare_parameter(&format!("qos.{topic}.durability"), s(q.durability.name()))
             .declare_parameter(
                 &format!("qos.{topic}.depth"),
                 ParameterValue::Integer(q.depth as i64),
@@ -367,45 +359,25 @@ impl RosSide {
     pub fn qos_mismatches(&mut self) -> (usize, Vec<String>) {
         use ros2_client::dds::rustdds::policy;
         let p = &self.profile;
-        let ours = |q: crate::profile::TopicQos| {
-            (
-                q.reliability == crate::profile::Reliability::Reliable,
-                q.durability == crate::profile::Durability::TransientLocal,
-            )
-        };
+        use crate::profile::{unmatched, Durability, Reliability};
+        let ours = |q: crate::profile::TopicQos| (q.reliability, q.durability);
         let theirs =
             |r: Option<policy::Reliability>, d: Option<policy::Durability>, writer: bool| {
                 (
                     // SEDP defaults when absent: a writer is reliable, a reader best effort
                     match r {
-                        Some(policy::Reliability::Reliable { .. }) => true,
-                        Some(policy::Reliability::BestEffort) => false,
-                        None => writer,
+                        Some(policy::Reliability::Reliable { .. }) => Reliability::Reliable,
+                        Some(policy::Reliability::BestEffort) => Reliability::BestEffort,
+                        None if writer => Reliability::Reliable,
+                        None => Reliability::BestEffort,
                     },
-                    !matches!(d, None | Some(policy::Durability::Volatile)),
+                    match d {
+                        None | Some(policy::Durability::Volatile) => Durability::Volatile,
+                        Some(_) => Durability::TransientLocal,
+                    },
                 )
             };
-        let name = |reliable: bool, durable: bool| {
-            format!(
-                "{}, {}",
-                if reliable { "reliable" } else { "best_effort" },
-                if durable {
-                    "transient_local"
-                } else {
-                    "volatile"
-                }
-            )
-        };
-        // DDS request-vs-offered: a reader's reliability and durability at most its writer's
-        let why = |offer: (bool, bool), ask: (bool, bool)| -> Option<&'static str> {
-            if ask.0 && !offer.0 {
-                Some("reliability")
-            } else if ask.1 && !offer.1 {
-                Some("durability")
-            } else {
-                None
-            }
-        };
+        let name = |q: (Reliability, Durability)| format!("{}, {}", q.0.name(), q.1.name());
         let mut total = 0;
         let mut new = Vec::new();
         // the pose subscription asks best effort, volatile: no publisher mismatches it
@@ -425,12 +397,12 @@ impl RosSide {
                     continue;
                 }
                 let offer = theirs(t.reliability, t.durability, true);
-                if let Some(what) = why(offer, ours(*q)) {
+                if let Some(what) = unmatched(offer, ours(*q)) {
                     total += 1;
                     if self.reported.insert(format!("{:?}", t.key)) {
                         new.push(format!(
                             "{topic}: QoS {what} does not match — the driver publishes {}, the bridge subscribes {} (profile {}): no {key} message will arrive; set the driver's QoS or --qos {key}.{what}={}",
-                            name(offer.0, offer.1),
+                            name(offer),
                             q.describe(),
                             p.name,
                             if what == "reliability" { "best_effort" } else { "volatile" },
@@ -446,13 +418,13 @@ impl RosSide {
             }
             let qos = t.qos();
             let ask = theirs(qos.reliability(), qos.durability(), false);
-            if let Some(what) = why(ours(p.qos.force), ask) {
+            if let Some(what) = unmatched(ours(p.qos.force), ask) {
                 total += 1;
                 if self.reported.insert(format!("{:?}", t.key())) {
                     new.push(format!(
                         "{}: QoS {what} does not match — the driver subscribes {}, the bridge publishes {} (profile {}): no force will reach the device; set --qos force.{what}={}",
                         p.force_topic,
-                        name(ask.0, ask.1),
+                        name(ask),
                         p.qos.force.describe(),
                         p.name,
                         if what == "reliability" { "reliable" } else { "transient_local" },

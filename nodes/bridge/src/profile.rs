@@ -191,16 +191,45 @@ impl TopicQos {
     pub fn describe(&self) -> String {
         format!(
             "{}, {}, depth {}",
-            match self.reliability {
-                Reliability::Reliable => "reliable",
-                Reliability::BestEffort => "best_effort",
-            },
-            match self.durability {
-                Durability::Volatile => "volatile",
-                Durability::TransientLocal => "transient_local",
-            },
+            self.reliability.name(),
+            self.durability.name(),
             self.depth
         )
+    }
+}
+
+impl Reliability {
+    /// As the profile and `--qos` spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Reliable => "reliable",
+            Self::BestEffort => "best_effort",
+        }
+    }
+}
+
+impl Durability {
+    /// As the profile and `--qos` spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Volatile => "volatile",
+            Self::TransientLocal => "transient_local",
+        }
+    }
+}
+
+/// DDS's request-vs-offered rule: the policy (`reliability` or `durability`) a reader asking
+/// `ask` cannot get from a writer offering `offer` — DDS then never matches them — or `None`.
+pub fn unmatched(
+    offer: (Reliability, Durability),
+    ask: (Reliability, Durability),
+) -> Option<&'static str> {
+    if ask.0 == Reliability::Reliable && offer.0 == Reliability::BestEffort {
+        Some("reliability")
+    } else if ask.1 == Durability::TransientLocal && offer.1 == Durability::Volatile {
+        Some("durability")
+    } else {
+        None
     }
 }
 

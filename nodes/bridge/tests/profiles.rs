@@ -367,3 +367,24 @@ fn grasper_topics_map_buttons_and_gripper_angles() {
         );
     }
 }
+
+#[test]
+fn dds_matches_a_reader_only_with_a_writer_that_offers_at_least_what_it_asks() {
+    use incise_bridge::profile::{unmatched, Durability as D, Reliability as R};
+    // omni's reliable force subscription against a best-effort force: never matched
+    assert_eq!(
+        unmatched((R::BestEffort, D::Volatile), (R::Reliable, D::Volatile)),
+        Some("reliability")
+    );
+    assert_eq!(
+        unmatched((R::Reliable, D::Volatile), (R::Reliable, D::TransientLocal)),
+        Some("durability")
+    );
+    // a best-effort, volatile reader (the bridge's poses) matches any writer
+    for offer in [
+        (R::Reliable, D::TransientLocal),
+        (R::BestEffort, D::Volatile),
+    ] {
+        assert_eq!(unmatched(offer, (R::BestEffort, D::Volatile)), None);
+    }
+}

@@ -245,35 +245,32 @@ pub fn replica(ros_domain: &str, args: &[&str]) -> Child {
         .expect("python3")
 }
 
-/// A replica's report; it must have succeeded.
-pub fn wait_replica(c: Child, what: &str) -> serde_json::Value {
-    let out = c.wait_with_output().unwrap();
+/// A finished process's output: it must have succeeded; its stdout as JSON (`what` names it in
+/// the failure).
+fn json_out(out: std::process::Output, what: &str) -> serde_json::Value {
     assert!(
         out.status.success(),
-        "{what}: the replica failed: {}",
+        "{what} failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
         panic!(
-            "{what}: replica output: {e}: {}",
+            "{what}: its output is not JSON: {e}: {}",
             String::from_utf8_lossy(&out.stdout)
         )
     })
 }
 
+/// A replica's report; it must have succeeded.
+pub fn wait_replica(c: Child, what: &str) -> serde_json::Value {
+    json_out(
+        c.wait_with_output().unwrap(),
+        &format!("{what} (the replica)"),
+    )
+}
+
 /// Run `cmd` (an `incise …` command, its arguments and environment set): it must succeed; its
 /// stdout as JSON.
 pub fn json_of(cmd: &mut Command) -> serde_json::Value {
-    let out = cmd.output().unwrap();
-    assert!(
-        out.status.success(),
-        "{cmd:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "{cmd:?}: JSON: {e}: {}",
-            String::from_utf8_lossy(&out.stdout)
-        )
-    })
+    json_out(cmd.output().unwrap(), &format!("{cmd:?}"))
 }
