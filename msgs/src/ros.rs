@@ -391,6 +391,7 @@ mod tests {
                     "tool_id",
                     "n_contacts",
                     "sim_step",
+                    "pose_seq",
                     "position",
                     "orientation",
                     "wrench",

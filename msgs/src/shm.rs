@@ -172,6 +172,9 @@ pub struct ContactModel {
     pub n_contacts: u32,
     /// The fem step it was computed at.
     pub sim_step: u64,
+    /// The `seq` of this tool's newest device pose the step used (0: none yet): the input lockstep
+    /// replay must give the step again (a pose's stamp cannot say whether it arrived in time).
+    pub pose_seq: u64,
     /// The pose the model is valid near.
     pub position: [f64; 3],
     pub orientation: [f64; 4],
@@ -195,6 +198,7 @@ impl Default for ContactModel {
             tool_id: 0,
             n_contacts: 0,
             sim_step: 0,
+            pose_seq: 0,
             position: [0.0; 3],
             orientation: [0.0, 0.0, 0.0, 1.0],
             wrench: [0.0; 6],

@@ -3,7 +3,7 @@
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use incise_msgs::bus::{publish, Bus};
-use incise_msgs::shm::{monotonic_ns, topic, ContactModel, SimStats, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose, ToolWrench};
 use incise_recorder::{cdr, read};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -484,7 +484,6 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     let (wrenches, info) = decode_all::<ToolWrench>(&a.file, "/incise/tool/wrench")?;
     let (poses, _) = decode_all::<ToolPose>(&a.file, "/incise/tool/pose")?;
     let (models, _) = decode_all::<ContactModel>(&a.file, "/incise/sim/contact")?;
-    let (stats, _) = decode_all::<SimStats>(&a.file, "/incise/sim/stats")?;
     anyhow::ensure!(
         !wrenches.is_empty(),
         "{}: no forces (/incise/tool/wrench) to compare with",
@@ -548,7 +547,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     let fem = if models.is_empty() || fem_args.is_empty() {
         serde_json::json!({ "skipped": "no contact models, or no fem_args in the metadata (record with `incise run --record`)" })
     } else {
-        lockstep_fem(&a.file, &fem_args, &models, &poses, &stats)?
+        lockstep_fem(&a.file, &fem_args, &models, &poses)?
     };
     let fem_identical = fem["identical"].as_bool().unwrap_or(true);
     let report = serde_json::json!({
@@ -579,15 +578,15 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     Ok(())
 }
 
-/// The fem re-run step by step: step k with each tool at the pose recorded in its contact model
-/// k (and its grasper as the device's pose at that position had it); the models it computes
-/// must equal the recorded ones byte for byte (as CDR; their stamps are the recording's).
+/// The fem re-run step by step: step k with each tool driven by the device pose its contact model
+/// k names (`pose_seq`: position, orientation, gripper, buttons as the fem had them); the models
+/// it computes must equal the recorded ones byte for byte (as CDR; their stamps are the
+/// recording's).
 fn lockstep_fem(
     file: &Path,
     fem_args: &[String],
     models: &[ContactModel],
     poses: &[ToolPose],
-    stats: &[SimStats],
 ) -> Result<serde_json::Value> {
     let cmd =
         FemCmd::try_parse_from(std::iter::once("fem".to_string()).chain(fem_args.iter().cloned()))
@@ -603,6 +602,8 @@ fn lockstep_fem(
     }
     // the models of one step share its seq, one per tool in the scene's order
     let per_step = tissue.tools.len().max(1);
+    let device: std::collections::HashMap<(u32, u64), &ToolPose> =
+        poses.iter().map(|p| ((p.tool_id, p.seq), p)).collect();
     let mut steps = 0u64;
     for (k, step) in models.chunks(per_step).enumerate() {
         if step.len() != per_step || step.iter().any(|m| m.seq != k as u64 + 1) {
@@ -614,36 +615,33 @@ fn lockstep_fem(
             let Some(t) = tissue.tools.get_mut(i) else {
                 break;
             };
-            let pose = incise_fem::tool::Pose {
-                position: nalgebra::Vector3::from(m.position),
-                rotation: incise_msgs::quat::from_xyzw_unchecked(m.orientation),
-            };
-            // the grasp: the newest recorded pose of this device at exactly that position that
-            // was there when the step began (its stats: stamp − step_ns), else before the model
-            let began = stats
-                .binary_search_by_key(&m.seq, |s| s.seq)
-                .map_or(m.stamp_ns, |i| {
-                    stats[i].stamp_ns.saturating_sub(stats[i].step_ns)
-                });
-            let device = poses.iter().rev().find(|p| {
-                p.stamp_ns <= began
-                    && (per_step == 1 || p.tool_id == m.tool_id)
-                    && p.position
-                        .iter()
-                        .zip(&m.position)
-                        .all(|(a, b)| a.to_bits() == b.to_bits())
-            });
-            let (gripper, buttons) = device.map_or((1.0, 0), |p| (p.gripper, p.buttons));
-            t.drive(pose, gripper, buttons);
+            // the device pose the step used, as the fem had it (its seq is in the model); none
+            // yet: the tool stays at the pose the model records, the gripper open
+            if m.pose_seq == 0 {
+                let pose = incise_fem::tool::Pose {
+                    position: nalgebra::Vector3::from(m.position),
+                    rotation: incise_msgs::quat::from_xyzw_unchecked(m.orientation),
+                };
+                t.drive(pose, 1.0, 0);
+            } else {
+                let Some(p) = device.get(&(m.tool_id, m.pose_seq)) else {
+                    return Ok(
+                        serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": format!("step {}: pose {} of tool {} (the one the fem used) is missing from the recording", m.seq, m.pose_seq, m.tool_id) }),
+                    );
+                };
+                t.drive(incise_fem::node::pose_of(p), p.gripper, p.buttons);
+            }
         }
         tissue.step_tools()?;
         steps += 1;
         for (i, m) in step.iter().enumerate() {
-            let again = tissue
+            let mut again = tissue
                 .tools
                 .get(i)
                 .map_or(tissue.model(), |t| &t.model)
                 .to_msg(m.seq, m.stamp_ns, m.tool_id, tissue.sim.steps);
+            // the input the step was given, not something it computes
+            again.pose_seq = m.pose_seq;
             if cdr::encode(&again)? != cdr::encode(m)? {
                 let dw: Vec<f64> = (0..6).map(|i| again.wrench[i] - m.wrench[i]).collect();
                 return Ok(

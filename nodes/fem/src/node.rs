@@ -59,6 +59,8 @@ pub struct FemNode {
     /// The id each tool's models go out with: a one-tool scene's tool follows any device (and
     /// answers with its id); with several, each device drives the tool of its id.
     ids: Vec<u32>,
+    /// The seq of the newest pose that drove each tool (what its models record as `pose_seq`).
+    pose_seqs: Vec<u64>,
     unknown_ids: u64,
     pub seq: u64,
 }
@@ -78,7 +80,8 @@ impl FemNode {
         let contact = bus.publisher(topic::SIM_CONTACT)?;
         let stats = bus.publisher(topic::SIM_STATS)?;
         let surface = bus.surface_publisher(tissue.surface.triangle_count())?;
-        let ids = tissue.tools.iter().map(|t| t.tool.id).collect();
+        let ids: Vec<u32> = tissue.tools.iter().map(|t| t.tool.id).collect();
+        let pose_seqs = vec![0; ids.len()];
         Ok(Self {
             tissue,
             labels,
@@ -94,6 +97,7 @@ impl FemNode {
             last_surface: 0,
             tris: Vec::new(),
             ids,
+            pose_seqs,
             unknown_ids: 0,
             seq: 0,
         })
@@ -107,10 +111,9 @@ impl FemNode {
     /// One period: take the poses, step, publish the models, the surface (when due) and the
     /// stats.
     pub fn step(&mut self) -> Result<(), FemNodeError> {
-        // the step starts here: every pose it uses is stamped before this (lockstep replay
-        // finds a grasper's state from SimStats' stamp − step_ns)
         let t = monotonic_ns();
         let (ids, tissue, unknown) = (&mut self.ids, &mut self.tissue, &mut self.unknown_ids);
+        let pose_seqs = &mut self.pose_seqs;
         drain(&self.poses, |p| {
             if !p.is_valid(1e3) {
                 return;
@@ -122,7 +125,12 @@ impl FemNode {
                 ids.iter().position(|&id| id == p.tool_id)
             };
             match slot {
-                Some(i) => tissue.tools[i].drive(pose_of(&p), p.gripper, p.buttons),
+                Some(i) => {
+                    // the last pose drained wins (drive keeps no history): its seq is the
+                    // step's whole input from this device
+                    tissue.tools[i].drive(pose_of(&p), p.gripper, p.buttons);
+                    pose_seqs[i] = p.seq;
+                }
                 None => {
                     if *unknown == 0 {
                         tracing::warn!("incise/tool/pose: tool_id {} is none of the scene's tools {ids:?}: ignored (counting, logged once)", p.tool_id);
@@ -135,8 +143,11 @@ impl FemNode {
         self.seq += 1;
         let (seq, now) = (self.seq, monotonic_ns());
         let steps = self.tissue.sim.steps;
-        for (tool, &id) in self.tissue.tools.iter().zip(&self.ids) {
-            publish(&self.contact, tool.model.to_msg(seq, now, id, steps));
+        for ((tool, &id), &pose_seq) in self.tissue.tools.iter().zip(&self.ids).zip(&self.pose_seqs)
+        {
+            let mut m = tool.model.to_msg(seq, now, id, steps);
+            m.pose_seq = pose_seq;
+            publish(&self.contact, m);
         }
         if self.tissue.tools.is_empty() {
             publish(
