@@ -91,7 +91,7 @@ pub fn record(a: RecordArgs) -> Result<()> {
         "command".into(),
         std::env::args().collect::<Vec<_>>().join(" "),
     );
-    meta.insert("machine".into(), crate::stats::machine());
+    meta.insert("machine".into(), incise_bench::stats::machine());
     let mut topics = Vec::new();
     for t in &a.ros_topics {
         let (name, ty) = t
@@ -593,7 +593,8 @@ fn lockstep_fem(
             .map_err(|e| anyhow!("{}: recorded fem_args {fem_args:?}: {e}", file.display()))?;
     let scene = crate::nodes::fem_scene(&cmd.args)?;
     let mut tissue = scene.tissue(&mut |_, _| {})?;
-    crate::collision::apply(&mut tissue, &scene, cmd.args.collision)?;
+    incise_gpu::collision::apply(&mut tissue, &scene, cmd.args.collision)
+        .with_context(|| format!("--collision {}", cmd.args.collision))?;
     let first = models[0].seq;
     if first != 1 {
         return Ok(

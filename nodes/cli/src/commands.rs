@@ -1,16 +1,16 @@
 //! `incise scene info` and `incise sim`.
 
-use crate::stats::{Series, StepSeries};
-use crate::tissue::CutSeries;
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use incise_bench::cut_series::CutSeries;
+use incise_bench::progress::build_simulation;
+use incise_bench::stats::{Series, StepSeries};
 use incise_fem::solver::Method;
-use incise_fem::{nifti, Scene, Simulation};
+use incise_fem::{Scene, Simulation};
 use incise_msgs::{SceneInfo, SimReport};
-use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Vector3;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 /// The scene a bare `incise sim` runs.
@@ -52,7 +52,7 @@ pub struct SimArgs {
     #[arg(long)]
     pub levels: Option<u32>,
     /// Override the scene's solver method.
-    #[arg(long, value_parser = parse_method)]
+    #[arg(long)]
     pub method: Option<Method>,
     #[arg(long)]
     pub json: bool,
@@ -69,54 +69,6 @@ pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
         ));
     }
     Ok([v[0], v[1], v[2]])
-}
-
-pub fn parse_method(s: &str) -> Result<Method, String> {
-    s.parse()
-}
-
-fn is_nifti(p: &str) -> bool {
-    p.ends_with(".nii") || p.ends_with(".nii.gz")
-}
-
-/// Load a scene (file, built-in name, or bare NIfTI), applying a levels override.
-pub fn load_scene(input: &str, levels: Option<u32>) -> Result<Scene> {
-    let mut scene = if is_nifti(input) {
-        let vol = nifti::read(Path::new(input))?;
-        Scene::from_volume(vol, 3, PathBuf::from(input))
-    } else {
-        Scene::load(input)?
-    };
-    if let Some(l) = levels {
-        if l > 10 {
-            bail!("--levels {l}: expected 0 to 10");
-        }
-        scene.levels = l;
-    }
-    Ok(scene)
-}
-
-/// A progress bar on stderr (drawn only on a terminal) for grid building.
-pub fn progress_bar(label: &str) -> ProgressBar {
-    let pb = ProgressBar::new(1);
-    pb.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed}")
-            .unwrap()
-            .progress_chars("=> "),
-    );
-    pb.set_message(label.to_string());
-    pb
-}
-
-pub fn build_simulation(scene: &Scene) -> Result<(Simulation, f64)> {
-    let pb = progress_bar("building branched grid");
-    let t = Instant::now();
-    let sim = scene.simulation(&mut |done, total| {
-        pb.set_length(total as u64);
-        pb.set_position(done as u64);
-    })?;
-    pb.finish_and_clear();
-    Ok((sim, t.elapsed().as_secs_f64()))
 }
 
 pub fn scene_info(scene: &Scene, sim: &Simulation, build_s: f64) -> SceneInfo {
@@ -143,7 +95,7 @@ pub fn scene_info(scene: &Scene, sim: &Simulation, build_s: f64) -> SceneInfo {
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
-    let scene = load_scene(&a.input, a.levels)?;
+    let scene = incise_fem::scene::open(&a.input, a.levels)?;
     let (sim, build_s) = build_simulation(&scene)?;
     let info = scene_info(&scene, &sim, build_s);
     if a.json {
@@ -184,7 +136,7 @@ pub fn info(a: InfoArgs) -> Result<()> {
 }
 
 pub fn sim(a: SimArgs) -> Result<()> {
-    let mut scene = load_scene(&a.scene, a.levels)?;
+    let mut scene = incise_fem::scene::open(&a.scene, a.levels)?;
     if let Some(m) = a.method {
         scene.solver.method = m;
     }
@@ -307,7 +259,7 @@ fn sim_with_tool_path(scene: &incise_fem::Scene, a: &SimArgs) -> anyhow::Result<
         }
         None => None,
     };
-    let pb = progress_bar("building branched grid and surface");
+    let pb = incise_bench::progress::progress_bar("building branched grid and surface");
     let t0 = std::time::Instant::now();
     let mut tissue = scene.tissue(&mut |d, t| {
         pb.set_length(t as u64);

@@ -2,19 +2,10 @@
 //! libraries; the work lives in `incise-fem` (and, as they land, the other node crates).
 
 mod bag;
-mod bench;
-mod benchbimanual;
-mod benchbridge;
-mod benchlatency;
-mod benchloop;
-mod collision;
 mod commands;
 mod nodes;
-mod plot;
 mod render;
 mod run;
-mod stats;
-mod tissue;
 mod volume;
 
 use clap::{Parser, Subcommand};
@@ -31,7 +22,7 @@ static ALLOC: incise_haptic::rt_alloc::RtAlloc = incise_haptic::rt_alloc::RtAllo
     version,
     about = "Interactive cutting of deformable bodies from volumetric images (Jeřábková et al. 2010)"
 )]
-struct Cli {
+pub(crate) struct Cli {
     #[command(subcommand)]
     command: Command,
 }
@@ -95,23 +86,36 @@ enum SceneCommand {
 #[derive(Subcommand)]
 enum BenchCommand {
     /// FEM step rate and phase split on a scene; direct vs recursive condensation.
-    Sim(bench::BenchSimArgs),
+    Sim(incise_bench::sim::BenchSimArgs),
     /// The haptic loop under load beside cyclictest; pose → force latency over shared memory.
-    Loop(benchloop::BenchLoopArgs),
+    Loop(incise_bench::haptic_loop::BenchLoopArgs),
     /// The ROS 2 bridge's added latency against a raw RustDDS round trip in the same run.
-    Bridge(benchbridge::BenchBridgeArgs),
+    Bridge(incise_bench::bridge::BenchBridgeArgs),
     /// End-to-end pose → force latency and loop jitter under load, over shared memory and
     /// ROS 2, beside cyclictest, a raw iceoryx2 ping-pong and a raw RustDDS round trip.
-    Latency(benchlatency::BenchLatencyArgs),
+    Latency(incise_bench::latency::BenchLatencyArgs),
     /// Collision between cut parts per step, the GPU path beside the CPU path on the same
     /// surfaces after cuts.
-    Collision(collision::BenchCollisionArgs),
+    Collision(incise_bench::collision::BenchCollisionArgs),
     /// The cutting step with a second tool pressing beside the cut, against one tool, in the
     /// same run (two hands on the breast phantom).
-    Bimanual(benchbimanual::BenchBimanualArgs),
+    Bimanual(incise_bench::bimanual::BenchBimanualArgs),
     /// The raw iceoryx2 echo of `bench latency` (started by it).
     #[command(hide = true)]
-    Pong(benchlatency::PongArgs),
+    Pong(incise_bench::latency::PongArgs),
+}
+
+fn bench(command: BenchCommand) -> anyhow::Result<()> {
+    use incise_bench as b;
+    match command {
+        BenchCommand::Sim(a) => b::sim::sim(a),
+        BenchCommand::Loop(a) => b::haptic_loop::run(a),
+        BenchCommand::Bridge(a) => b::bridge::run(a),
+        BenchCommand::Latency(a) => b::latency::run(a),
+        BenchCommand::Collision(a) => b::collision::bench(a),
+        BenchCommand::Bimanual(a) => b::bimanual::run(a),
+        BenchCommand::Pong(a) => b::latency::pong(a),
+    }
 }
 
 fn main() -> ExitCode {
@@ -136,28 +140,8 @@ fn main() -> ExitCode {
         Command::Volume {
             command: VolumeCommand::Import(a),
         } => volume::import(a),
-        Command::Bench {
-            command: BenchCommand::Sim(a),
-        } => bench::sim(a),
-        Command::Bench {
-            command: BenchCommand::Loop(a),
-        } => benchloop::run(a),
-        Command::Bench {
-            command: BenchCommand::Bridge(a),
-        } => benchbridge::run(a),
-        Command::Bench {
-            command: BenchCommand::Latency(a),
-        } => benchlatency::run(a),
+        Command::Bench { command } => bench(command),
         Command::Render(a) => render::render(a),
-        Command::Bench {
-            command: BenchCommand::Collision(a),
-        } => collision::bench(a),
-        Command::Bench {
-            command: BenchCommand::Bimanual(a),
-        } => benchbimanual::run(a),
-        Command::Bench {
-            command: BenchCommand::Pong(a),
-        } => benchlatency::pong(a),
         Command::Run(a) => run::run(a),
         Command::Record(a) => bag::record(a),
         Command::Bag { command } => bag::bag(command),

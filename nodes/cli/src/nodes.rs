@@ -9,30 +9,17 @@ use incise_haptic::HapticConfig;
 use incise_msgs::bus::Bus;
 use incise_msgs::shm::monotonic_ns;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
 
-static STOP: AtomicBool = AtomicBool::new(false);
+use incise_gpu::collision::CollisionChoice;
+pub use incise_launch::{install_stop_handler, stopped, until};
 
-extern "C" fn on_signal(_: libc::c_int) {
-    STOP.store(true, Ordering::SeqCst);
-}
-
-/// SIGINT / SIGTERM end the node's loop cleanly.
-pub fn install_stop_handler() {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
-}
-
-pub fn stopped() -> bool {
-    STOP.load(Ordering::SeqCst)
-}
-
-pub fn until(duration: Option<f64>) -> impl Fn() -> bool {
-    let end = duration.map(|d| monotonic_ns() + (d * 1e9) as u64);
-    move || stopped() || end.is_some_and(|e| monotonic_ns() >= e)
+/// `--collision`'s parser (the choices listed in --help).
+pub fn collision_parser() -> impl clap::builder::TypedValueParser<Value = CollisionChoice> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(CollisionChoice::ALL.map(|c| c.name())).map(|s| {
+        s.parse::<CollisionChoice>()
+            .expect("one of the possible values")
+    })
 }
 
 /// `--ros` with no profile named: each tool's own (replay: from the bag's scene).
@@ -113,17 +100,11 @@ pub struct DevsimArgs {
     pub summary: Option<PathBuf>,
 }
 
-/// The default press or the scripted cut over a scene's body (`incise devsim`'s script).
-pub fn script_for(scene: &str, cut: bool, speed: f64, depth: f64) -> Result<incise_devsim::Script> {
-    let scene = crate::commands::load_scene(scene, None)?;
-    Ok(incise_devsim::Script::for_scene(&scene, cut, speed, depth))
-}
-
 /// `incise devsim`: the virtual device ([`incise_devsim`]) on the bus, or with `--ros` as a
 /// profile's ROS 2 driver held by a hand model.
 pub fn devsim(a: DevsimArgs) -> Result<()> {
     install_stop_handler();
-    let mut script = script_for(&a.scene, a.cut, a.speed, a.depth)?;
+    let mut script = incise_devsim::Script::for_scene_named(&a.scene, a.cut, a.speed, a.depth)?;
     if let Some(p) = &a.tool_path {
         script = script.with_path(incise_fem::toolpath::ToolPath::read(p)?);
     }
@@ -250,7 +231,7 @@ pub fn haptic_devices(a: &HapticArgs, base: &HapticConfig) -> Result<Vec<(u32, H
     let Some(scene) = &a.scene else {
         return Ok(Vec::new());
     };
-    let scene = crate::commands::load_scene(scene, None)?;
+    let scene = incise_fem::scene::open(scene, None)?;
     let mut out = Vec::new();
     for t in &scene.tools {
         let mut cfg = *base;
@@ -344,12 +325,12 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,
         "models_accepted": c.models_accepted,
         "device_phase_us": lp.device_phase_ns * 1e-3, "phase_shift_us": lp.phase_shift_ns as f64 * 1e-3,
-        "pose_to_force_us": crate::stats::percentiles(&lp.pose_to_force, 1e-3),
-        "wakeup_us": crate::stats::percentiles(&lp.wakeup, 1e-3),
-        "wakeup_ns_histogram": crate::stats::histogram_to_json(&lp.wakeup),
-        "sleep_wakeup_us": crate::stats::percentiles(&lp.timer_wakeup, 1e-3),
-        "sleep_wakeup_ns_histogram": crate::stats::histogram_to_json(&lp.timer_wakeup),
-        "spin_gap_ns_histogram": crate::stats::histogram_to_json(&lp.spin_gap),
+        "pose_to_force_us": incise_bench::stats::percentiles(&lp.pose_to_force, 1e-3),
+        "wakeup_us": incise_bench::stats::percentiles(&lp.wakeup, 1e-3),
+        "wakeup_ns_histogram": incise_bench::stats::histogram_to_json(&lp.wakeup),
+        "sleep_wakeup_us": incise_bench::stats::percentiles(&lp.timer_wakeup, 1e-3),
+        "sleep_wakeup_ns_histogram": incise_bench::stats::histogram_to_json(&lp.timer_wakeup),
+        "spin_gap_ns_histogram": incise_bench::stats::histogram_to_json(&lp.spin_gap),
         "wakeup_window_ms": lp.wakeup_windows.window_ns as f64 * 1e-6,
         "wakeup_max_us_per_window": lp.wakeup_windows.all().map(|v| v as f64 * 1e-3).collect::<Vec<_>>(),
     });
@@ -376,15 +357,15 @@ pub struct FemArgs {
     #[arg(long, default_value_t = 30.0)]
     pub surface_hz: f64,
     /// Collision between cut parts and folds, and on which path.
-    #[arg(long, value_enum, default_value_t = crate::collision::CollisionChoice::Scene)]
-    pub collision: crate::collision::CollisionChoice,
+    #[arg(long, value_parser = collision_parser(), default_value_t = CollisionChoice::Scene)]
+    pub collision: CollisionChoice,
 }
 
 pub use incise_fem::node::pose_of;
 
 /// The fem node's scene: loaded, with `--dt` applied (also what lockstep replay rebuilds).
 pub fn fem_scene(a: &FemArgs) -> Result<incise_fem::Scene> {
-    let mut scene = crate::commands::load_scene(&a.scene, None)?;
+    let mut scene = incise_fem::scene::open(&a.scene, None)?;
     if let Some(dt) = a.dt {
         anyhow::ensure!(
             dt.is_finite() && dt > 0.0 && dt <= 0.1,
@@ -401,7 +382,9 @@ pub fn fem(a: FemArgs) -> Result<()> {
     install_stop_handler();
     let scene = fem_scene(&a)?;
     let mut tissue = scene.tissue(&mut |_, _| {})?;
-    if let Some(path) = crate::collision::apply(&mut tissue, &scene, a.collision)? {
+    if let Some(path) = incise_gpu::collision::apply(&mut tissue, &scene, a.collision)
+        .with_context(|| format!("--collision {}", a.collision))?
+    {
         eprintln!("incise fem: collision between parts on {path}");
     }
     let bus = Bus::new("incise-fem")?;
@@ -491,7 +474,7 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
     install_stop_handler();
     // the scene's tool of this device: its driver's profile and namespace
     let tool = match &a.scene {
-        Some(sc) => crate::commands::load_scene(sc, None)?
+        Some(sc) => incise_fem::scene::open(sc, None)?
             .tools
             .into_iter()
             .find(|t| t.id == a.tool_id),

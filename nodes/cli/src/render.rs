@@ -1,10 +1,10 @@
 //! `incise render`: the deformed surface (per-tissue colours) and the tool, offscreen to PNG, from
 //! a bag's recorded surfaces and poses or from a scene simulated for a while.
 
-use crate::collision::{apply, CollisionChoice};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use incise_fem::tool::{Pose, Tool};
+use incise_gpu::collision::{apply, CollisionChoice};
 use incise_gpu::render::{label_color, shape_triangles, Camera, Renderer, Triangle, TOOL_COLOR};
 use incise_msgs::shm::{Surface, ToolPose};
 use incise_recorder::{cdr, read};
@@ -38,7 +38,7 @@ pub struct RenderArgs {
     #[arg(long)]
     pub no_tool: bool,
     /// Scene input: the collision between parts while simulating.
-    #[arg(long, value_enum, default_value_t = CollisionChoice::Scene)]
+    #[arg(long, value_parser = crate::nodes::collision_parser(), default_value_t = CollisionChoice::Scene)]
     pub collision: CollisionChoice,
 }
 
@@ -272,9 +272,11 @@ fn surface_triangles(s: &Surface) -> Vec<Triangle> {
 
 /// The frames of a scene: its surface after each simulated time (tool away).
 fn scene_frames(a: &RenderArgs) -> Result<Vec<Frame>> {
-    let scene = crate::commands::load_scene(&a.input, None)?;
+    let scene = incise_fem::scene::open(&a.input, None)?;
     let mut tissue = scene.tissue(&mut |_, _| {})?;
-    if let Some(path) = apply(&mut tissue, &scene, a.collision)? {
+    if let Some(path) = apply(&mut tissue, &scene, a.collision)
+        .with_context(|| format!("--collision {}", a.collision))?
+    {
         eprintln!("collision between parts: {path}");
     }
     let dt = tissue.sim.params.dt;

@@ -2,18 +2,18 @@
 //! node), show live rates, stop them all on Ctrl-C or at the end, report and optionally restart
 //! children that die.
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, Result};
 use clap::Args;
+use clap::Parser;
+use incise_launch::{Graph, Launcher, NodeKind, NodeSpec, Supervisor};
 use incise_msgs::bus::{latest, Bus};
 use incise_msgs::shm::{monotonic_ns, topic, SimStats, ToolWrench};
-use serde::Deserialize;
 use std::path::PathBuf;
-use std::process::{Child, Command};
 
 #[derive(Args)]
 pub struct RunArgs {
-    /// Graph TOML (`[[node]] kind = "devsim"|"haptic"|"fem"|"bridge"`, `args = [...]`,
-    /// `restart = bool`).
+    /// Graph TOML (`[[node]] kind = "devsim"|"haptic"|"fem"|"bridge"|"record"`, `args = [...]`,
+    /// `[node.options]` flags by name, `restart = bool`; see `incise_launch::graph`).
     /// Without it: devsim + haptic + fem on the default scene.
     pub graph: Option<PathBuf>,
     #[arg(long)]
@@ -26,41 +26,13 @@ pub struct RunArgs {
     pub record: Option<PathBuf>,
 }
 
-#[derive(Deserialize, Clone)]
-#[serde(deny_unknown_fields)]
-struct NodeSpec {
-    kind: String,
-    #[serde(default)]
-    args: Vec<String>,
-    #[serde(default)]
-    restart: bool,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Graph {
-    node: Vec<NodeSpec>,
-}
-
 fn default_graph() -> Graph {
-    let scene = crate::commands::DEFAULT_SCENE.to_string();
+    let scene = crate::commands::DEFAULT_SCENE;
     Graph {
         node: vec![
-            NodeSpec {
-                kind: "fem".into(),
-                args: vec![scene.clone()],
-                restart: true,
-            },
-            NodeSpec {
-                kind: "haptic".into(),
-                args: vec![],
-                restart: true,
-            },
-            NodeSpec {
-                kind: "devsim".into(),
-                args: vec!["--scene".into(), scene],
-                restart: false,
-            },
+            NodeSpec::new(NodeKind::Fem, &[scene]).restarting(),
+            NodeSpec::new(NodeKind::Haptic, &[]).restarting(),
+            NodeSpec::new(NodeKind::Devsim, &["--scene", scene]),
         ],
     }
 }
@@ -69,81 +41,75 @@ fn default_graph() -> Graph {
 /// haptic node's arguments (lockstep replay rebuilds the loop from them) as metadata.
 fn recorder_spec(graph: &Graph, out: &std::path::Path) -> Result<NodeSpec> {
     let mut args = vec!["-o".to_string(), out.display().to_string()];
-    if let Some(fem) = graph.node.iter().find(|n| n.kind == "fem") {
-        if let Some(scene) = fem.args.iter().find(|a| !a.starts_with('-')) {
-            args.extend(["--scene".into(), scene.clone()]);
+    let argv = |n: &NodeSpec| {
+        n.argv()
+            .map_err(|(key, why)| anyhow!("option `{key}`: {why}"))
+    };
+    if let Some(fem) = graph.first(NodeKind::Fem) {
+        if let Some(scene) = fem.positional().next() {
+            args.extend(["--scene".into(), scene.to_string()]);
         }
-    }
-    if let Some(f) = graph.node.iter().find(|n| n.kind == "fem") {
         args.extend([
             "--meta".into(),
-            format!("fem_args={}", serde_json::to_string(&f.args)?),
+            format!("fem_args={}", serde_json::to_string(&argv(fem)?)?),
         ]);
     }
-    if let Some(h) = graph.node.iter().find(|n| n.kind == "haptic") {
+    if let Some(h) = graph.first(NodeKind::Haptic) {
         args.extend([
             "--meta".into(),
-            format!("haptic_args={}", serde_json::to_string(&h.args)?),
+            format!("haptic_args={}", serde_json::to_string(&argv(h)?)?),
         ]);
     }
-    let nodes: Vec<serde_json::Value> = graph
+    let nodes = graph
         .node
         .iter()
-        .map(|n| serde_json::json!({ "kind": n.kind, "args": n.args }))
-        .collect();
+        .map(|n| Ok(serde_json::json!({ "kind": n.kind, "args": argv(n)? })))
+        .collect::<Result<Vec<_>>>()?;
     args.extend([
         "--meta".into(),
         format!("graph={}", serde_json::Value::Array(nodes)),
     ]);
-    Ok(NodeSpec {
-        kind: "record".into(),
-        args,
-        restart: false,
-    })
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    Ok(NodeSpec::new(NodeKind::Record, &refs))
 }
 
-fn spawn(spec: &NodeSpec) -> Result<Child> {
-    let exe = std::env::current_exe().context("locating the incise binary")?;
-    Command::new(exe)
-        .arg(&spec.kind)
-        .args(&spec.args)
-        .spawn()
-        .with_context(|| format!("starting node `{}`", spec.kind))
+/// A graph node's command line against its subcommand's own parser: the first line of what
+/// clap says is wrong.
+fn validate(kind: NodeKind, argv: &[String]) -> std::result::Result<(), String> {
+    let line = std::iter::once("incise")
+        .chain(std::iter::once(kind.name()))
+        .chain(argv.iter().map(String::as_str));
+    match crate::Cli::try_parse_from(line) {
+        Ok(_) => Ok(()),
+        Err(e) => Err(e
+            .to_string()
+            .lines()
+            .next()
+            .unwrap_or("bad arguments")
+            .trim_start_matches("error: ")
+            .to_string()),
+    }
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
-    crate::nodes::install_stop_handler();
-    let graph = match &a.graph {
+    incise_launch::install_stop_handler();
+    let mut graph = match &a.graph {
         None => default_graph(),
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("{}: cannot read", p.display()))?;
-            toml::from_str::<Graph>(&text).map_err(|e| anyhow!("{}: {e}", p.display()))?
-        }
+        Some(p) => Graph::load(p, &validate)?,
     };
-    for n in &graph.node {
-        if !["devsim", "haptic", "fem", "bridge", "record"].contains(&n.kind.as_str()) {
-            bail!(
-                "node kind `{}`: expected devsim, haptic, fem, bridge or record",
-                n.kind
-            );
-        }
-    }
-    let mut graph = graph;
     if let Some(out) = &a.record {
         graph.node.insert(0, recorder_spec(&graph, out)?);
     }
     let bus = Bus::new("incise-run")?;
     let wrench = bus.subscriber(topic::TOOL_WRENCH)?;
     let stats = bus.subscriber(topic::SIM_STATS)?;
-    let mut children: Vec<(NodeSpec, Child)> = Vec::new();
-    for n in &graph.node {
-        children.push((n.clone(), spawn(n)?));
-        if n.kind == "record" {
+    let mut nodes = Supervisor::new(Launcher::this_binary()?);
+    for (n, name) in graph.node.iter().zip(graph.names()) {
+        nodes.start(&name, n)?;
+        if n.kind == NodeKind::Record {
             // the recorder subscribes before anything publishes: it creates its bag once its
             // subscriptions exist
-            if let Some(i) = n.args.iter().position(|x| x == "-o") {
-                let path = PathBuf::from(&n.args[i + 1]);
+            if let Some(path) = n.flag("o").map(PathBuf::from) {
                 let t = std::time::Instant::now();
                 while !path.exists() && t.elapsed() < std::time::Duration::from_secs(10) {
                     std::thread::sleep(std::time::Duration::from_millis(10));
@@ -158,7 +124,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let mut deaths = Vec::new();
     let mut max_force: f64 = 0.0;
     let mut next_print = start + 1_000_000_000;
-    while !crate::nodes::stopped() && end.is_none_or(|e| monotonic_ns() < e) {
+    while !incise_launch::stopped() && end.is_none_or(|e| monotonic_ns() < e) {
         std::thread::sleep(std::time::Duration::from_millis(20));
         if let Some(w) = latest(&wrench) {
             max_force = max_force
@@ -168,19 +134,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         if let Some(s) = latest(&stats) {
             last_s = Some(s);
         }
-        for (spec, child) in children.iter_mut() {
-            if let Ok(Some(status)) = child.try_wait() {
-                eprintln!(
-                    "node `{}` exited: {status}{}",
-                    spec.kind,
-                    if spec.restart { "; restarting" } else { "" }
-                );
-                deaths.push(format!("{}: {status}", spec.kind));
-                if spec.restart {
-                    *child = spawn(spec)?;
-                }
-            }
-        }
+        deaths.extend(nodes.poll()?);
         let now = monotonic_ns();
         if !a.json && now >= next_print {
             next_print += 1_000_000_000;
@@ -209,21 +163,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         }
     }
     // the recorders last, so that they hold everything the others sent
-    let mut exits = Vec::new();
-    for last in [false, true] {
-        for (spec, child) in children.iter_mut() {
-            if (spec.kind == "record") == last {
-                // SAFETY: kill with a valid pid of our own child
-                unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-            }
-        }
-        for (spec, child) in children.iter_mut() {
-            if (spec.kind == "record") == last {
-                let status = child.wait()?;
-                exits.push(serde_json::json!({ "node": spec.kind, "status": status.code() }));
-            }
-        }
-    }
+    let exits = nodes.stop();
     let summary = serde_json::json!({
         "duration_s": (monotonic_ns() - start) as f64 * 1e-9,
         "haptic_ticks": last_w.map(|w| w.seq),

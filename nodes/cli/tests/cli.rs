@@ -389,7 +389,15 @@ fn the_shipped_graph_parses_and_bad_graphs_fail_clearly() {
             String::from_utf8_lossy(&out.stderr)
         );
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-        assert_eq!(v["exits"].as_array().unwrap().len(), 3, "{file}");
+        let exits = v["exits"].as_array().unwrap();
+        assert_eq!(exits.len(), 3, "{file}");
+        // each stopped by SIGTERM and ended cleanly, none killed
+        assert!(
+            exits
+                .iter()
+                .all(|e| e["status"] == 0 && e["killed"] == false),
+            "{file}: {v}"
+        );
         assert!(v["deaths"].as_array().unwrap().is_empty(), "{file}: {v}");
     }
     let dir = tempfile::tempdir().unwrap();
@@ -397,12 +405,39 @@ fn the_shipped_graph_parses_and_bad_graphs_fail_clearly() {
     std::fs::write(&bad, "[[node]]\nkind = \"teleporter\"\n").unwrap();
     fails_with(
         &["run", bad.to_str().unwrap(), "--duration", "1"],
-        &["teleporter", "devsim, haptic, fem, bridge or record"],
+        &[
+            "g.toml: node 0",
+            "teleporter",
+            "devsim, haptic, fem, bridge, record",
+        ],
     );
-    std::fs::write(&bad, "[[node]]\nkind = \"fem\"\nrestrat = true\n").unwrap();
+    std::fs::write(
+        &bad,
+        "[[node]]\nkind = \"fem\"\n[[node]]\nkind = \"haptic\"\nrestrat = true\n",
+    )
+    .unwrap();
     fails_with(
         &["run", bad.to_str().unwrap(), "--duration", "1"],
-        &["g.toml", "restrat"],
+        &["g.toml: node 1", "restrat"],
+    );
+    // options by name are checked by the node's own parser before anything starts
+    std::fs::write(
+        &bad,
+        "[[node]]\nkind = \"fem\"\nargs = [\"sphere\"]\n[node.options]\nsurface-hx = 30\n",
+    )
+    .unwrap();
+    fails_with(
+        &["run", bad.to_str().unwrap(), "--duration", "1"],
+        &["g.toml: node 0", "`fem`", "--surface-hx"],
+    );
+    std::fs::write(
+        &bad,
+        "[[node]]\nkind = \"fem\"\nargs = [\"sphere\"]\n[node.options]\ncollision = \"gpus\"\n",
+    )
+    .unwrap();
+    fails_with(
+        &["run", bad.to_str().unwrap(), "--duration", "1"],
+        &["g.toml: node 0", "gpus"],
     );
 }
 

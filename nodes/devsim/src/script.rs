@@ -67,6 +67,18 @@ pub struct Script {
 
 impl Script {
     /// The default press (`cut` false) or the scripted cut over a scene's body.
+    /// The default press or the scripted cut over the body of the scene named `scene` (a file,
+    /// a built-in name, a NIfTI volume): `incise devsim`'s script.
+    pub fn for_scene_named(
+        scene: &str,
+        cut: bool,
+        speed: f64,
+        depth: f64,
+    ) -> Result<Self, incise_fem::SceneError> {
+        let scene = incise_fem::scene::open(scene, None)?;
+        Ok(Self::for_scene(&scene, cut, speed, depth))
+    }
+
     pub fn for_scene(scene: &Scene, cut: bool, speed: f64, depth: f64) -> Self {
         let (lo, hi, margin) = body_box(scene);
         Script {

@@ -67,6 +67,8 @@ pub enum SceneError {
     Nifti(#[from] NiftiError),
     #[error("{path}: [volume]: {source}")]
     Volume { path: PathBuf, source: VolumeError },
+    #[error("levels {0}: expected 0 to 10")]
+    Levels(u32),
 }
 
 #[derive(Debug, Error)]

@@ -266,6 +266,24 @@ pub fn source_text(spec: &str) -> Option<String> {
     }
 }
 
+/// A scene from a TOML file, a built-in name or a bare NIfTI label volume (`.nii`, `.nii.gz`:
+/// 3 levels), at `levels` if given (what every `incise` command takes as its scene).
+pub fn open(input: &str, levels: Option<u32>) -> Result<Scene, SceneError> {
+    let mut scene = if input.ends_with(".nii") || input.ends_with(".nii.gz") {
+        let vol = nifti::read(Path::new(input))?;
+        Scene::from_volume(vol, 3, PathBuf::from(input))
+    } else {
+        Scene::load(input)?
+    };
+    if let Some(l) = levels {
+        if l > 10 {
+            return Err(SceneError::Levels(l));
+        }
+        scene.levels = l;
+    }
+    Ok(scene)
+}
+
 impl Scene {
     /// Load a scene file, or a built-in scene by name.
     pub fn load(spec: &str) -> Result<Scene, SceneError> {

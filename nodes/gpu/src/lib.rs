@@ -3,6 +3,7 @@
 //! of `incise_fem::collide::CpuLdi`. Both run headless on any adapter, a CPU one included
 //! (Mesa's lavapipe: Debian `mesa-vulkan-drivers`).
 
+pub mod collision;
 pub mod ldi;
 pub mod render;
 

@@ -30,45 +30,45 @@ impl Nodes {
         Bus::in_domain(&format!("incise-test-{}", self.domain), &self.domain).unwrap()
     }
 
+    /// How this graph's nodes start: the incise binary in the graph's domain, with `env`.
+    fn launcher(&self) -> incise_launch::Launcher {
+        let mut l = incise_launch::Launcher::new(env!("CARGO_BIN_EXE_incise"))
+            .env(incise_msgs::bus::DOMAIN_VAR, &self.domain);
+        for (k, v) in &self.env {
+            l = l.env(k, v);
+        }
+        l
+    }
+
+    fn push(&mut self, l: incise_launch::Launcher, args: &[&str]) -> usize {
+        let argv: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        self.children.push(l.spawn(&argv).expect("spawn node"));
+        self.children.len() - 1
+    }
+
     /// Start `incise <args>`; its index in `children`.
     pub fn spawn(&mut self, args: &[&str]) -> usize {
-        self.children.push(
-            Command::new(env!("CARGO_BIN_EXE_incise"))
-                .args(args)
-                .env(incise_msgs::bus::DOMAIN_VAR, &self.domain)
-                .envs(self.env.iter().map(|(k, v)| (k, v)))
-                .spawn()
-                .expect("spawn node"),
-        );
-        self.children.len() - 1
+        self.push(self.launcher(), args)
     }
 
     /// Start `incise <args>` inside network namespace `netns` (`ip netns exec`).
     pub fn spawn_in(&mut self, netns: &str, args: &[&str]) -> usize {
-        self.children.push(
-            Command::new("ip")
-                .args(["netns", "exec", netns, env!("CARGO_BIN_EXE_incise")])
-                .args(args)
-                .env(incise_msgs::bus::DOMAIN_VAR, &self.domain)
-                .envs(self.env.iter().map(|(k, v)| (k, v)))
-                .spawn()
-                .expect("spawn node in a network namespace"),
-        );
-        self.children.len() - 1
+        self.push(
+            self.launcher().wrapped_in(&["ip", "netns", "exec", netns]),
+            args,
+        )
     }
 
     /// SIGTERM one node (it ends its loop and writes its summary) and wait for it.
     pub fn terminate(&mut self, i: usize) {
-        // SAFETY: a signal to our own child
-        unsafe { libc::kill(self.children[i].id() as i32, libc::SIGTERM) };
-        let _ = self.children[i].wait();
+        incise_launch::terminate(&mut self.children[i], Duration::from_secs(20));
     }
 
     /// SIGTERM every node, then wait for them all; asserts that each ended cleanly (a node that
     /// crashed mid-run fails the test that ran it).
     pub fn stop(&mut self) {
         for c in &mut self.children {
-            // SAFETY: a signal to our own child
+            // SAFETY: a signal to our own child, not yet waited for
             unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
         }
         let statuses: Vec<_> = self.children.iter_mut().map(|c| c.wait()).collect();

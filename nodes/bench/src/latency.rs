@@ -13,7 +13,7 @@
 //! baselines and the loop meet the same load and the same drifts of a shared machine, and the
 //! busy-polling baselines do not steal the loop's CPU.
 
-use crate::benchbridge::RosRig;
+use crate::bridge::RosRig;
 use crate::stats::percentiles;
 use anyhow::{anyhow, ensure, Context, Result};
 use clap::{Args, ValueEnum};
@@ -149,7 +149,7 @@ fn histogram() -> Histogram<u64> {
 
 /// The children of one run: the same bus domain and ROS domain, output silenced.
 struct Graph {
-    exe: PathBuf,
+    launcher: incise_launch::Launcher,
     domain: String,
     ros_domain: u16,
     tmp: PathBuf,
@@ -159,26 +159,14 @@ struct Graph {
 
 impl Graph {
     fn spawn(&self, args: &[&str]) -> Result<Child> {
-        let mut c = Command::new(&self.exe);
-        // the loads make the nodes warn as they should (a flood of bad poses, a device that
-        // pauses between turns): errors only, unless asked
-        if std::env::var_os("RUST_LOG").is_none() {
-            c.env("RUST_LOG", "error");
-        }
-        c.args(args)
-            .env(incise_msgs::bus::DOMAIN_VAR, &self.domain)
-            .env("ROS_DOMAIN_ID", self.ros_domain.to_string())
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .spawn()
-            .with_context(|| format!("starting `incise {}`", args.join(" ")))
+        let argv: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        Ok(self.launcher.spawn(&argv)?)
     }
 }
 
 fn terminate(c: &mut Child) {
-    // SAFETY: SIGTERM to our own child; the nodes finish their summaries and exit
-    unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-    let _ = c.wait();
+    // the nodes finish their summaries and exit
+    incise_launch::terminate(c, std::time::Duration::from_secs(20));
 }
 
 /// CPU seconds a process has used (user + system), from /proc.
@@ -258,7 +246,7 @@ struct Scenario {
 }
 
 pub fn run(a: BenchLatencyArgs) -> Result<()> {
-    crate::nodes::install_stop_handler();
+    incise_launch::install_stop_handler();
     ensure!(
         a.duration.is_finite() && a.duration > 0.0,
         "--duration: {} is not a positive number of seconds",
@@ -271,10 +259,18 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
     );
     let tmp = std::env::temp_dir().join(format!("incise-bench-latency-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).with_context(|| format!("{}", tmp.display()))?;
+    let domain = format!("bench-latency-{}", std::process::id());
+    let ros_domain = crate::bridge::private_ros_domain()?;
+    // the loads make the nodes warn as they should (a flood of bad poses, a device that
+    // pauses between turns): errors only, unless asked
+    let launcher = incise_launch::Launcher::this_binary()?
+        .env(incise_msgs::bus::DOMAIN_VAR, &domain)
+        .env("ROS_DOMAIN_ID", ros_domain.to_string())
+        .quiet();
     let mut g = Graph {
-        exe: std::env::current_exe()?,
-        domain: format!("bench-latency-{}", std::process::id()),
-        ros_domain: crate::benchbridge::private_ros_domain()?,
+        launcher,
+        domain,
+        ros_domain,
         tmp: tmp.clone(),
         recorder: None,
     };
@@ -314,7 +310,7 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
     let mut failure = None;
     'all: for &t in &transports {
         for &l in &loads {
-            if crate::nodes::stopped() {
+            if incise_launch::stopped() {
                 break 'all;
             }
             eprintln!("bench latency: {} under load {} …", t.name(), l.name());
@@ -387,7 +383,7 @@ fn scenario(
     load: Load,
 ) -> Result<Scenario> {
     let (scene, cut) = scene_of(load);
-    let script = crate::nodes::script_for(scene, cut, 0.01, 0.006)?;
+    let script = incise_devsim::Script::for_scene_named(scene, cut, 0.01, 0.006)?;
     let rounds = a.rounds.max(1);
     let turn = a.duration / rounds as f64;
     // the children's own bound, should we die: they are stopped at the end
@@ -484,7 +480,7 @@ fn scenario(
                 monotonic_ns() - t0 < 120_000_000_000,
                 "the fem published no step within 120 s"
             );
-            ensure!(!crate::nodes::stopped(), "stopped");
+            ensure!(!incise_launch::stopped(), "stopped");
             std::thread::sleep(std::time::Duration::from_millis(20));
         }
         drop(stats);
@@ -496,7 +492,7 @@ fn scenario(
         };
         let mut m = Measured::default();
         for _ in 0..rounds {
-            ensure!(!crate::nodes::stopped(), "stopped");
+            ensure!(!incise_launch::stopped(), "stopped");
             let pids: Vec<(String, u32)> = children
                 .iter()
                 .map(|(n, c)| (n.clone(), c.id()))
@@ -509,7 +505,7 @@ fn scenario(
                 .collect();
             loop_turn(a, g, bus, t, rig.as_mut(), &device_at, turn, &pids, &mut m)?;
             let bt = (turn / 2.0).max(1.0);
-            match crate::benchloop::cyclictest(&prio, bt) {
+            match crate::haptic_loop::cyclictest(&prio, bt) {
                 Ok(h) => {
                     m.cyclictest
                         .get_or_insert_with(|| {
@@ -806,7 +802,7 @@ fn loop_turn(
                 let collect_end = end + 20_000_000;
                 loop {
                     let now = monotonic_ns();
-                    if now >= collect_end || crate::nodes::stopped() {
+                    if now >= collect_end || incise_launch::stopped() {
                         break;
                     }
                     std::thread::sleep(std::time::Duration::from_millis(2));
@@ -942,7 +938,7 @@ fn pingpong_turn(g: &Graph, priority: i32, secs: f64) -> Result<(Histogram<u64>,
         ticker.shift((PERIOD_NS / 2) as i64);
         let end = monotonic_ns() + (secs * 1e9) as u64;
         let mut burst_end = monotonic_ns() + BURST_NS;
-        while monotonic_ns() < end && !crate::nodes::stopped() {
+        while monotonic_ns() < end && !incise_launch::stopped() {
             if monotonic_ns() > burst_end {
                 std::thread::sleep(std::time::Duration::from_millis(200));
                 burst_end = monotonic_ns() + BURST_NS;
@@ -990,7 +986,7 @@ pub struct PongArgs {
 /// this sleeps: a SCHED_FIFO spin never runs into the kernel's real-time throttling (0.95 s of
 /// each second), which would stall it for 50 ms.
 pub fn pong(a: PongArgs) -> Result<()> {
-    crate::nodes::install_stop_handler();
+    incise_launch::install_stop_handler();
     for w in rt::apply(&RtSetup {
         fifo_priority: a.fifo,
         cpu: a.cpu,
@@ -1001,7 +997,7 @@ pub fn pong(a: PongArgs) -> Result<()> {
     let bus = Bus::new("incise-bench-pong")?;
     let pings = bus.subscriber(PING)?;
     let pongs = bus.publisher(PONG)?;
-    let done = crate::nodes::until(Some(a.duration));
+    let done = incise_launch::until(Some(a.duration));
     let mut spin_since = monotonic_ns();
     while !done() {
         let mut got = None::<u64>;

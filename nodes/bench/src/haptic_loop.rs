@@ -38,8 +38,7 @@ pub struct BenchLoopArgs {
 }
 
 pub fn run(a: BenchLoopArgs) -> Result<()> {
-    crate::nodes::install_stop_handler();
-    let exe = std::env::current_exe()?;
+    incise_launch::install_stop_handler();
     let dir = tempfile_dir()?;
     let summary = dir.join("haptic.json");
     let path = dir.join("cut.csv");
@@ -49,21 +48,20 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     {
         let scene = incise_fem::Scene::load("breast")?;
         let t = scene.tissue(&mut |_, _| {})?;
-        let (lo, hi) = crate::tissue::body_bounds(&t);
+        let (lo, hi) = crate::cut_series::body_bounds(&t);
         let margin = t.tool().map(|t| t.repulsion.bound()).unwrap_or(0.01);
         let mut text = String::from("# incise bench loop: scripted cut\n");
         for i in 0..=(load_s * 100.0) as usize {
             let tt = i as f64 * 0.01;
-            let p = crate::tissue::scripted_cut(lo, hi, margin, tt).position;
+            let p = crate::cut_series::scripted_cut(lo, hi, margin, tt).position;
             text.push_str(&format!("{tt}, {}, {}, {}\n", p.x, p.y, p.z));
         }
         std::fs::write(&path, text)?;
     }
+    let launcher = incise_launch::Launcher::this_binary()?.quiet();
     let spawn = |args: &[&str]| -> Result<Child> {
-        Ok(Command::new(&exe)
-            .args(args)
-            .stdout(Stdio::null())
-            .spawn()?)
+        let argv: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        Ok(launcher.spawn(&argv)?)
     };
     let prio = a.priority.to_string();
     // the device's servo loop one above the haptic loop, as a driver's would be
@@ -115,7 +113,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     let mut shm = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
     let (mut ticks, mut missed) = (0u64, 0u64);
     for _ in 0..rounds {
-        if crate::nodes::stopped() {
+        if incise_launch::stopped() {
             break;
         }
         if ct_missing.is_none() {
@@ -141,11 +139,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
             let bag = dir.join("turn.mcap");
             let mut recorder = if recording {
                 let _ = std::fs::remove_file(&bag);
-                let r = Command::new(&exe)
-                    .args(["record", "-o", bag.to_str().unwrap_or_default()])
-                    .stdout(Stdio::null())
-                    .stderr(Stdio::null())
-                    .spawn()?;
+                let r = spawn(&["record", "-o", bag.to_str().unwrap_or_default()])?;
                 while !bag.exists() {
                     std::thread::sleep(std::time::Duration::from_millis(5));
                 }
@@ -188,9 +182,8 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
                 &std::fs::read_to_string(&summary).map_err(|e| anyhow!("haptic summary: {e}"))?,
             )?;
             if let Some(mut r) = recorder.take() {
-                // SAFETY: SIGTERM to our own child; it finishes the bag
-                unsafe { libc::kill(r.id() as i32, libc::SIGTERM) };
-                let _ = r.wait();
+                // it finishes the bag
+                incise_launch::terminate(&mut r, std::time::Duration::from_secs(20));
                 recorded += incise_recorder::read::info(&bag)?.messages;
             }
             let (w, sl) = if recording {
@@ -225,9 +218,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         let _ = h.join();
     }
     for c in [&mut fem, &mut devsim] {
-        // SAFETY: SIGTERM to our own children
-        unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-        let _ = c.wait();
+        incise_launch::terminate(c, std::time::Duration::from_secs(20));
     }
     let loop_v = crate::stats::percentiles(&ours, 1e-3);
     let ct_v = ct.as_ref().map(|h| crate::stats::percentiles(h, 1.0));

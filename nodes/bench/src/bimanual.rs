@@ -3,8 +3,8 @@
 //! second tool pressing into the body beside it (the scene's second tool, or a 1 cm ball). The
 //! two tissues step alternately, so the machine's noise falls on both alike.
 
+use crate::cut_series::{body_bounds, scripted_cut};
 use crate::stats::Series;
-use crate::tissue::{body_bounds, scripted_cut};
 use anyhow::{bail, Result};
 use clap::Args;
 use incise_fem::cut::Tissue;
@@ -26,7 +26,7 @@ pub struct BenchBimanualArgs {
 }
 
 pub fn run(a: BenchBimanualArgs) -> Result<()> {
-    let scene = crate::commands::load_scene(&a.scene, None)?;
+    let scene = incise_fem::scene::open(&a.scene, None)?;
     let Some(first) = scene.tool().cloned() else {
         bail!("{}: no [tool] to cut with", scene.source.display());
     };
@@ -67,8 +67,8 @@ pub fn run(a: BenchBimanualArgs) -> Result<()> {
     };
     let (mut s1, mut s2) = (Series::new(), Series::new());
     let (mut p1, mut p2) = (
-        crate::tissue::CutSeries::new(),
-        crate::tissue::CutSeries::new(),
+        crate::cut_series::CutSeries::new(),
+        crate::cut_series::CutSeries::new(),
     );
     let warm = (a.steps / 20).clamp(5, 50);
     let (mut contacts2, mut cut1, mut cut2) = (0usize, 0usize, 0usize);

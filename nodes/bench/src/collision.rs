@@ -1,59 +1,12 @@
-//! Which path computes the collision between cut parts (`--collision`), and `incise bench
-//! collision`: the GPU and CPU paths timed side by side on the same surfaces after cuts.
+//! `incise bench collision`: the collision between cut parts, the GPU and CPU paths timed side
+//! by side on the same surfaces after cuts.
 
 use crate::stats::{machine, Series};
 use anyhow::{bail, Context, Result};
-use clap::{Args, ValueEnum};
-use incise_fem::collide::CpuLdi;
-use incise_fem::cut::{PartCollision, Tissue};
-use incise_fem::Scene;
+use clap::Args;
+use incise_fem::cut::PartCollision;
+use incise_gpu::collision::{apply, CollisionChoice};
 use std::time::Instant;
-
-/// `--collision`: the collision between cut parts and folds.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum CollisionChoice {
-    /// As the scene says ([collision] present: the GPU path if an adapter is present, else the
-    /// CPU path; absent: off).
-    Scene,
-    /// On (the scene's settings or the defaults): the GPU path if an adapter is present.
-    Auto,
-    /// On, the GPU path (an error without an adapter).
-    Gpu,
-    /// On, the CPU path.
-    Cpu,
-    Off,
-}
-
-/// Set up the tissue's collision between parts as `choice` says; the path in use, if any.
-pub fn apply(
-    tissue: &mut Tissue,
-    scene: &Scene,
-    choice: CollisionChoice,
-) -> Result<Option<String>> {
-    let params = match (choice, scene.collision) {
-        (CollisionChoice::Off, _) | (CollisionChoice::Scene, None) => {
-            tissue.part_collision = None;
-            return Ok(None);
-        }
-        (_, Some(p)) => p,
-        (_, None) => incise_fem::scene::default_collision(&scene.volume, scene.tool()),
-    };
-    let mut pc = PartCollision::new(params, Box::<CpuLdi>::default());
-    match choice {
-        CollisionChoice::Cpu => {}
-        CollisionChoice::Gpu => {
-            let gpu = incise_gpu::Gpu::new().context("--collision gpu")?;
-            pc.set_backend(Box::new(incise_gpu::GpuLdi::new(gpu)));
-        }
-        _ => match incise_gpu::Gpu::new() {
-            Ok(gpu) => pc.set_backend(Box::new(incise_gpu::GpuLdi::new(gpu))),
-            Err(e) => tracing::warn!("collision between parts on the CPU: {e}"),
-        },
-    }
-    let name = pc.backend();
-    tissue.part_collision = Some(pc);
-    Ok(Some(name))
-}
 
 #[derive(Args)]
 pub struct BenchCollisionArgs {
@@ -73,8 +26,8 @@ pub struct BenchCollisionArgs {
 
 /// `incise bench collision`.
 pub fn bench(a: BenchCollisionArgs) -> Result<()> {
-    use crate::tissue::{body_bounds, scripted_cut};
-    let scene = crate::commands::load_scene(&a.scene, None)?;
+    use crate::cut_series::{body_bounds, scripted_cut};
+    let scene = incise_fem::scene::open(&a.scene, None)?;
     if scene.tool().is_none() && scene.cuts.is_empty() {
         bail!(
             "{}: no [tool] to cut with and no [[cut]]: there are no parts to collide",

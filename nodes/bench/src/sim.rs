@@ -1,7 +1,7 @@
 //! `incise bench sim`: the FEM step on a scene, phase by phase, and direct vs recursive
 //! condensation measured in the same run. One core (faer runs sequentially).
 
-use crate::commands::{build_simulation, load_scene, parse_method};
+use crate::progress::build_simulation;
 use crate::stats::{machine, StepSeries};
 use anyhow::Result;
 use clap::Args;
@@ -20,7 +20,7 @@ pub struct BenchSimArgs {
     #[arg(long, default_value_t = 1000)]
     pub steps: u64,
     /// Override the scene's solver method.
-    #[arg(long, value_parser = parse_method)]
+    #[arg(long)]
     pub method: Option<Method>,
     #[arg(long)]
     pub levels: Option<u32>,
@@ -49,7 +49,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 pub fn sim(a: BenchSimArgs) -> Result<()> {
-    let mut scene = load_scene(&a.scene, a.levels)?;
+    let mut scene = incise_fem::scene::open(&a.scene, a.levels)?;
     if let Some(m) = a.method {
         scene.solver.method = m;
     }
@@ -161,7 +161,7 @@ fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
 
 /// `--cut`: the whole cutting step on the scene's tool and a scripted trajectory.
 fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
-    use crate::tissue::{body_bounds, scripted_cut, CutSeries};
+    use crate::cut_series::{body_bounds, scripted_cut, CutSeries};
     if scene.tool().is_none() {
         anyhow::bail!(
             "{}: --cut needs a [tool] in the scene",

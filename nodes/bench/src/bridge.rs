@@ -6,7 +6,7 @@
 //! apart: a raw RustDDS round trip through an echo participant (same QoS, type and polling).
 //! Added latency = bridge round trip − raw round trip, at each percentile.
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{ensure, Result};
 use clap::Args;
 use incise_bridge::bench::{RawEcho, RawPing};
 use incise_bridge::device::RosDevice;
@@ -14,7 +14,6 @@ use incise_bridge::{dds, Profile};
 use incise_haptic::rt::Ticker;
 use incise_msgs::shm::monotonic_ns;
 use nalgebra::Vector3;
-use std::process::{Command, Stdio};
 
 #[derive(Args)]
 pub struct BenchBridgeArgs {
@@ -36,22 +35,18 @@ pub struct BenchBridgeArgs {
 }
 
 pub fn run(a: BenchBridgeArgs) -> Result<()> {
-    crate::nodes::install_stop_handler();
-    let exe = std::env::current_exe()?;
+    incise_launch::install_stop_handler();
     let domain = format!("bench-bridge-{}", std::process::id());
     let ros_domain = private_ros_domain()?;
     let total = format!("{}", a.duration + 40.0);
     let summary = std::env::temp_dir().join(format!("{domain}-bridge.json"));
     let haptic_summary = std::env::temp_dir().join(format!("{domain}-haptic.json"));
+    let launcher = incise_launch::Launcher::this_binary()?
+        .env(incise_msgs::bus::DOMAIN_VAR, &domain)
+        .env("ROS_DOMAIN_ID", ros_domain.to_string());
     let spawn = |args: &[&str]| {
-        Command::new(&exe)
-            .args(args)
-            .env(incise_msgs::bus::DOMAIN_VAR, &domain)
-            .env("ROS_DOMAIN_ID", ros_domain.to_string())
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .spawn()
-            .with_context(|| format!("starting `incise {}`", args[0]))
+        let argv: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        launcher.spawn(&argv)
     };
     let mut haptic_args: Vec<String> = [
         "haptic",
@@ -83,12 +78,9 @@ pub fn run(a: BenchBridgeArgs) -> Result<()> {
         ])?,
     ];
     let result = measure(&a, ros_domain);
-    for c in &children {
-        // SAFETY: SIGTERM to our own children; they write their summaries and exit
-        unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-    }
     for c in &mut children {
-        let _ = c.wait();
+        // they write their summaries and exit
+        incise_launch::terminate(c, std::time::Duration::from_secs(20));
     }
     let read = |p: &std::path::Path| -> serde_json::Value {
         let v = std::fs::read_to_string(p)
@@ -227,7 +219,7 @@ impl RosRig {
                 self.ping.round_trip.len(),
                 self.ping.sent
             );
-            ensure!(!crate::nodes::stopped(), "stopped");
+            ensure!(!incise_launch::stopped(), "stopped");
             self.dev.take_forces();
             self.ping.take_pongs();
             let (x, done) = step(self.secs(now), &self.dev, &self.ping);
@@ -255,7 +247,7 @@ impl RosRig {
     ) {
         let end = monotonic_ns() + (secs * 1e9) as u64;
         let mut now = monotonic_ns();
-        while now < end && !crate::nodes::stopped() {
+        while now < end && !incise_launch::stopped() {
             let (deadline, _) = self.ticker.wait();
             self.dev.send_pose(&at(self.secs(deadline)));
             sleep_until(deadline + PERIOD_NS / 2);

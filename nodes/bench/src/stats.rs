@@ -10,6 +10,12 @@ pub struct Series {
     sum: f64,
 }
 
+impl Default for Series {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl Series {
     pub fn new() -> Self {
         Self {
@@ -69,6 +75,12 @@ pub struct StepSeries {
     step: Series,
     pub iterations: usize,
     pub refactorizations: u64,
+}
+
+impl Default for StepSeries {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 impl StepSeries {

@@ -16,6 +16,12 @@ pub struct CutSeries {
     pub topology_changes: u64,
 }
 
+impl Default for CutSeries {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl CutSeries {
     pub fn new() -> Self {
         Self {
