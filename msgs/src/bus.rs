@@ -254,27 +254,72 @@ impl Bus {
     }
 }
 
+/// Why a sample did not go out. Small and `Copy`: the 1 kHz loop counts these without
+/// allocating; the caller knows the topic and says it when it reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SendError {
+    /// No sample to loan: the publisher's samples are all held by slow subscribers.
+    Loan,
+    /// The sample was written but could not be delivered.
+    Deliver,
+}
+
+impl std::fmt::Display for SendError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Loan => "no sample to loan (every sample is held by a subscriber)",
+            Self::Deliver => "the sample could not be delivered",
+        })
+    }
+}
+
+impl std::error::Error for SendError {}
+
 /// Publish a surface: `n` triangles from `tri(i)`.
 pub fn publish_surface(
     p: &SurfacePub,
     header: crate::shm::SurfaceHeader,
     n: usize,
     tri: impl FnMut(usize) -> crate::shm::SurfaceTriangle,
-) -> bool {
-    match p.loan_slice_uninit(n) {
-        Ok(mut s) => {
-            *s.user_header_mut() = header;
-            s.write_from_fn(tri).send().is_ok()
-        }
-        Err(_) => false,
-    }
+) -> Result<(), SendError> {
+    let mut s = p.loan_slice_uninit(n).map_err(|_| SendError::Loan)?;
+    *s.user_header_mut() = header;
+    s.write_from_fn(tri)
+        .send()
+        .map(|_| ())
+        .map_err(|_| SendError::Deliver)
 }
 
 /// Send a copy of `value` (fixed-size payloads are small: one memcpy into shared memory).
-pub fn publish<T: Debug + ZeroCopySend + Copy + 'static>(p: &Pub<T>, value: T) -> bool {
-    match p.loan_uninit() {
-        Ok(s) => s.write_payload(value).send().is_ok(),
-        Err(_) => false,
+pub fn publish<T: Debug + ZeroCopySend + Copy + 'static>(
+    p: &Pub<T>,
+    value: T,
+) -> Result<(), SendError> {
+    let s = p.loan_uninit().map_err(|_| SendError::Loan)?;
+    s.write_payload(value)
+        .send()
+        .map(|_| ())
+        .map_err(|_| SendError::Deliver)
+}
+
+/// Samples that did not go out on one topic: counted, the first failure logged with its topic.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SendFailures {
+    pub count: u64,
+    pub last: Option<SendError>,
+}
+
+impl SendFailures {
+    /// Count `r`'s failure, if any; true on the first (the caller logs it, naming the topic).
+    pub fn note(&mut self, r: Result<(), SendError>) -> bool {
+        match r {
+            Ok(()) => false,
+            Err(e) => {
+                self.count += 1;
+                self.last = Some(e);
+                self.count == 1
+            }
+        }
     }
 }
 

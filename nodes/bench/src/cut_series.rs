@@ -45,7 +45,7 @@ impl CutSeries {
             ("contact_model", st.contact_model),
             ("step", st.total()),
         ] {
-            self.series.entry(k).or_insert_with(Series::new).record(v);
+            self.series.entry(k).or_default().record(v);
         }
         self.iterations += f.solve_stats.iterations;
         self.refactorizations += f.solve_stats.refactored as u64;

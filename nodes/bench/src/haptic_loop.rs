@@ -5,7 +5,7 @@
 use anyhow::{anyhow, Result};
 use clap::Args;
 use incise_msgs::bus::{drain, Bus};
-use incise_msgs::shm::topic;
+use incise_msgs::shm::{topic, ToolWrench};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -44,20 +44,7 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     let path = dir.join("cut.csv");
     // how long the load runs: it is stopped at the end, this only bounds it should we die
     let load_s = 2.0 * a.duration + 2.0 * a.rounds as f64 + 30.0;
-    // the breast scene's scripted cut as a device path
-    {
-        let scene = incise_fem::Scene::load("breast")?;
-        let t = scene.tissue(&mut |_, _| {})?;
-        let (lo, hi) = crate::cut_series::body_bounds(&t);
-        let margin = t.tool().map(|t| t.repulsion.bound()).unwrap_or(0.01);
-        let mut text = String::from("# incise bench loop: scripted cut\n");
-        for i in 0..=(load_s * 100.0) as usize {
-            let tt = i as f64 * 0.01;
-            let p = crate::cut_series::scripted_cut(lo, hi, margin, tt).position;
-            text.push_str(&format!("{tt}, {}, {}, {}\n", p.x, p.y, p.z));
-        }
-        std::fs::write(&path, text)?;
-    }
+    write_cut_path(&path, load_s)?;
     let launcher = incise_launch::Launcher::this_binary()?.quiet();
     let spawn = |args: &[&str]| -> Result<Child> {
         let argv: Vec<String> = args.iter().map(|s| s.to_string()).collect();
@@ -103,15 +90,8 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     // CPU under the same load: slow drifts of a shared or virtual machine hit both alike
     let rounds = a.rounds.max(1);
     let turn = a.duration / rounds as f64;
-    let mut ct: Option<hdrhistogram::Histogram<u64>> = None;
+    let mut m = Measured::new();
     let mut ct_missing = None;
-    let mut ours = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
-    let mut ours_sleep = ours.clone();
-    let mut spin_gap = ours.clone();
-    let (mut ours_rec, mut ours_rec_sleep) = (ours.clone(), ours.clone());
-    let mut recorded = 0u64;
-    let mut shm = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
-    let (mut ticks, mut missed) = (0u64, 0u64);
     for _ in 0..rounds {
         if incise_launch::stopped() {
             break;
@@ -119,8 +99,9 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         if ct_missing.is_none() {
             match cyclictest(&prio, turn) {
                 Ok(h) => {
-                    ct.get_or_insert_with(|| {
-                        hdrhistogram::Histogram::new_with_bounds(1, 10_000_000, 3).unwrap()
+                    m.ct.get_or_insert_with(|| {
+                        hdrhistogram::Histogram::new_with_bounds(1, 10_000_000, 3)
+                            .expect("static histogram bounds")
                     })
                     .add(&h)?;
                 }
@@ -136,81 +117,16 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
             if recording && !a.record {
                 continue;
             }
-            let bag = dir.join("turn.mcap");
-            let mut recorder = if recording {
-                let _ = std::fs::remove_file(&bag);
-                let r = spawn(&["record", "-o", bag.to_str().unwrap_or_default()])?;
-                while !bag.exists() {
-                    std::thread::sleep(std::time::Duration::from_millis(5));
-                }
-                Some(r)
-            } else {
-                None
+            let turn = Turn {
+                spawn: &spawn,
+                prio: &prio,
+                secs: turn,
+                spin_us: a.spin_us,
+                summary: &summary,
+                bag: &dir.join("turn.mcap"),
+                recording,
             };
-            let mut haptic = spawn(&[
-                "haptic",
-                "--fifo",
-                &prio,
-                "--cpu",
-                "1",
-                "--duration",
-                &format!("{turn}"),
-                "--spin-us",
-                &a.spin_us.to_string(),
-                "--summary",
-                summary.to_str().unwrap(),
-            ])?;
-            // every wrench the loop publishes (the buffer holds 16: drain well within 16 ms); a pose
-            // is answered by the first wrench that carries it (later ticks that find no newer pose
-            // repeat it: those measure the device's gaps, not the path through shared memory)
-            let mut last_pose = 0;
-            while haptic.try_wait()?.is_none() {
-                std::thread::sleep(std::time::Duration::from_millis(2));
-                drain(&wrench, |w| {
-                    if w.pose_seq != last_pose
-                        && w.pose_stamp_ns > 0
-                        && w.stamp_ns >= w.pose_stamp_ns
-                    {
-                        if !recording {
-                            shm.saturating_record((w.stamp_ns - w.pose_stamp_ns).max(1));
-                        }
-                        last_pose = w.pose_seq;
-                    }
-                });
-            }
-            let hs: serde_json::Value = serde_json::from_str(
-                &std::fs::read_to_string(&summary).map_err(|e| anyhow!("haptic summary: {e}"))?,
-            )?;
-            if let Some(mut r) = recorder.take() {
-                // it finishes the bag
-                incise_launch::terminate(&mut r, std::time::Duration::from_secs(20));
-                recorded += incise_recorder::read::info(&bag)?.messages;
-            }
-            let (w, sl) = if recording {
-                (&mut ours_rec, &mut ours_rec_sleep)
-            } else {
-                (&mut ours, &mut ours_sleep)
-            };
-            for (h, key) in [
-                (w, "wakeup_ns_histogram"),
-                (sl, "sleep_wakeup_ns_histogram"),
-            ] {
-                anyhow::ensure!(
-                    crate::stats::histogram_add_json(h, &hs[key]),
-                    "haptic summary {}: no {key}",
-                    summary.display()
-                );
-            }
-            if recording {
-                continue;
-            }
-            anyhow::ensure!(
-                crate::stats::histogram_add_json(&mut spin_gap, &hs["spin_gap_ns_histogram"]),
-                "haptic summary {}: no spin_gap_ns_histogram",
-                summary.display()
-            );
-            ticks += hs["ticks"].as_u64().unwrap_or(0);
-            missed += hs["missed"].as_u64().unwrap_or(0);
+            m.loop_turn(&turn, &wrench)?;
         }
     }
     stop.store(true, Ordering::Relaxed);
@@ -220,8 +136,8 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     for c in [&mut fem, &mut devsim] {
         incise_launch::terminate(c, std::time::Duration::from_secs(20));
     }
-    let loop_v = crate::stats::percentiles(&ours, 1e-3);
-    let ct_v = ct.as_ref().map(|h| crate::stats::percentiles(h, 1.0));
+    let loop_v = crate::stats::percentiles(&m.ours, 1e-3);
+    let ct_v = m.ct.as_ref().map(|h| crate::stats::percentiles(h, 1.0));
     let ratio = |k: &str| {
         ct_v.as_ref()
             .and_then(|c| Some(loop_v[k].as_f64()? / c[k].as_f64()?.max(1e-9)))
@@ -234,24 +150,24 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
         "rounds": rounds,
         "loop": {
             "wakeup_us": loop_v,
-            "timer_wakeup_us": crate::stats::percentiles(&ours_sleep, 1e-3),
+            "timer_wakeup_us": crate::stats::percentiles(&m.ours_sleep, 1e-3),
             // the machine's own stalls of a running SCHED_FIFO thread, per final spin
-            "spin_gap_us": crate::stats::percentiles(&spin_gap, 1e-3),
-            "spins_stalled_over_20us": 1.0 - spin_gap.quantile_below(20_000),
-            "missed": missed,
-            "ticks": ticks,
+            "spin_gap_us": crate::stats::percentiles(&m.spin_gap, 1e-3),
+            "spins_stalled_over_20us": 1.0 - m.spin_gap.quantile_below(20_000),
+            "missed": m.missed,
+            "ticks": m.ticks,
             "spin_us": a.spin_us,
         },
         "cyclictest": { "wakeup_us": ct_v },
         "ratio_to_cyclictest": { "p99": ratio("p99"), "p999": ratio("p999") },
-        "shm": { "pose_to_force_us": crate::stats::percentiles(&shm, 1e-3) },
+        "shm": { "pose_to_force_us": crate::stats::percentiles(&m.shm, 1e-3) },
         "recording": if a.record {
-            let rv = crate::stats::percentiles(&ours_rec, 1e-3);
+            let rv = crate::stats::percentiles(&m.ours_rec, 1e-3);
             let r = |k: &str| Some(rv[k].as_f64()? / loop_v[k].as_f64()?.max(1e-9));
             serde_json::json!({
                 "wakeup_us": rv,
-                "timer_wakeup_us": crate::stats::percentiles(&ours_rec_sleep, 1e-3),
-                "messages_recorded": recorded,
+                "timer_wakeup_us": crate::stats::percentiles(&m.ours_rec_sleep, 1e-3),
+                "messages_recorded": m.recorded,
                 "ratio_to_without": { "p99": r("p99"), "p999": r("p999") },
             })
         } else {
@@ -262,58 +178,202 @@ pub fn run(a: BenchLoopArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        let row = |name: &str, v: &serde_json::Value| {
-            let g = |k: &str| {
-                v[k].as_f64()
-                    .map(|x| format!("{x:10.1}"))
-                    .unwrap_or_else(|| format!("{:>10}", "—"))
-            };
-            println!(
-                "{name:<28} {} {} {} {}",
-                g("p50"),
-                g("p99"),
-                g("p999"),
-                g("max")
-            );
-        };
-        println!(
-            "machine {}; SCHED_FIFO {}; load: {}",
-            report["machine"], a.priority, report["load"]
-        );
-        println!(
-            "{:<28} {:>10} {:>10} {:>10} {:>10}",
-            "µs", "p50", "p99", "p99.9", "max"
-        );
-        row("loop wake-up", &report["loop"]["wakeup_us"]);
-        row(
-            "  its timer (before spin)",
-            &report["loop"]["timer_wakeup_us"],
-        );
-        row("  stall while spinning", &report["loop"]["spin_gap_us"]);
-        row("cyclictest wake-up", &report["cyclictest"]["wakeup_us"]);
-        row("pose → force (shm)", &report["shm"]["pose_to_force_us"]);
-        if a.record {
-            row("loop wake-up, recording", &report["recording"]["wakeup_us"]);
-            println!(
-                "recording on / off: p99 {:.2}, p99.9 {:.2} ({} messages recorded)",
-                report["recording"]["ratio_to_without"]["p99"]
-                    .as_f64()
-                    .unwrap_or(f64::NAN),
-                report["recording"]["ratio_to_without"]["p999"]
-                    .as_f64()
-                    .unwrap_or(f64::NAN),
-                report["recording"]["messages_recorded"]
-            );
-        }
-        println!(
-            "loop / cyclictest: p99 {:.2}, p99.9 {:.2}; missed deadlines {}; spins the machine stalled > 20 µs: {:.1} %",
-            report["ratio_to_cyclictest"]["p99"].as_f64().unwrap_or(f64::NAN),
-            report["ratio_to_cyclictest"]["p999"].as_f64().unwrap_or(f64::NAN),
-            report["loop"]["missed"],
-            100.0 * report["loop"]["spins_stalled_over_20us"].as_f64().unwrap_or(f64::NAN)
-        );
+        print_table(&report, &a);
     }
     Ok(())
+}
+
+/// One turn of the haptic loop (or of it with a recorder beside it).
+struct Turn<'a> {
+    spawn: &'a dyn Fn(&[&str]) -> Result<Child>,
+    prio: &'a str,
+    secs: f64,
+    spin_us: u64,
+    summary: &'a std::path::Path,
+    bag: &'a std::path::Path,
+    recording: bool,
+}
+
+/// What the turns measured, summed over rounds.
+struct Measured {
+    ct: Option<hdrhistogram::Histogram<u64>>,
+    ours: hdrhistogram::Histogram<u64>,
+    ours_sleep: hdrhistogram::Histogram<u64>,
+    spin_gap: hdrhistogram::Histogram<u64>,
+    ours_rec: hdrhistogram::Histogram<u64>,
+    ours_rec_sleep: hdrhistogram::Histogram<u64>,
+    recorded: u64,
+    shm: hdrhistogram::Histogram<u64>,
+    ticks: u64,
+    missed: u64,
+}
+
+impl Measured {
+    fn new() -> Self {
+        let h = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)
+            .expect("static histogram bounds");
+        Self {
+            ct: None,
+            ours: h.clone(),
+            ours_sleep: h.clone(),
+            spin_gap: h.clone(),
+            ours_rec: h.clone(),
+            ours_rec_sleep: h.clone(),
+            recorded: 0,
+            shm: h,
+            ticks: 0,
+            missed: 0,
+        }
+    }
+
+    /// Run the loop for one turn under the load; add its wake-ups (from its summary) and the
+    /// pose → force latencies seen on the bus.
+    fn loop_turn(&mut self, t: &Turn, wrench: &incise_msgs::bus::Sub<ToolWrench>) -> Result<()> {
+        let (bag, summary, recording) = (t.bag, t.summary, t.recording);
+        let mut recorder = if recording {
+            let _ = std::fs::remove_file(bag);
+            let r = (t.spawn)(&["record", "-o", bag.to_str().unwrap_or_default()])?;
+            while !bag.exists() {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            Some(r)
+        } else {
+            None
+        };
+        let mut haptic = (t.spawn)(&[
+            "haptic",
+            "--fifo",
+            t.prio,
+            "--cpu",
+            "1",
+            "--duration",
+            &format!("{}", t.secs),
+            "--spin-us",
+            &t.spin_us.to_string(),
+            "--summary",
+            summary.to_str().unwrap(),
+        ])?;
+        // every wrench the loop publishes (the buffer holds 16: drain well within 16 ms); a pose
+        // is answered by the first wrench that carries it (later ticks that find no newer pose
+        // repeat it: those measure the device's gaps, not the path through shared memory)
+        let mut last_pose = 0;
+        while haptic.try_wait()?.is_none() {
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            drain(wrench, |w| {
+                if w.pose_seq != last_pose && w.pose_stamp_ns > 0 && w.stamp_ns >= w.pose_stamp_ns {
+                    if !recording {
+                        self.shm
+                            .saturating_record((w.stamp_ns - w.pose_stamp_ns).max(1));
+                    }
+                    last_pose = w.pose_seq;
+                }
+            });
+        }
+        let hs: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(summary).map_err(|e| anyhow!("haptic summary: {e}"))?,
+        )?;
+        if let Some(mut r) = recorder.take() {
+            // it finishes the bag
+            incise_launch::terminate(&mut r, std::time::Duration::from_secs(20));
+            self.recorded += incise_recorder::read::info(bag)?.messages;
+        }
+        let (w, sl) = if recording {
+            (&mut self.ours_rec, &mut self.ours_rec_sleep)
+        } else {
+            (&mut self.ours, &mut self.ours_sleep)
+        };
+        for (h, key) in [
+            (w, "wakeup_ns_histogram"),
+            (sl, "sleep_wakeup_ns_histogram"),
+        ] {
+            anyhow::ensure!(
+                crate::stats::histogram_add_json(h, &hs[key]),
+                "haptic summary {}: no {key}",
+                summary.display()
+            );
+        }
+        if recording {
+            return Ok(());
+        }
+        anyhow::ensure!(
+            crate::stats::histogram_add_json(&mut self.spin_gap, &hs["spin_gap_ns_histogram"]),
+            "haptic summary {}: no spin_gap_ns_histogram",
+            summary.display()
+        );
+        self.ticks += hs["ticks"].as_u64().unwrap_or(0);
+        self.missed += hs["missed"].as_u64().unwrap_or(0);
+        Ok(())
+    }
+}
+
+/// The breast scene's scripted cut as a device path (CSV at 100 Hz for `load_s` seconds).
+fn write_cut_path(path: &std::path::Path, load_s: f64) -> Result<()> {
+    let scene = incise_fem::Scene::load("breast")?;
+    let t = scene.tissue(&mut |_, _| {})?;
+    let (lo, hi) = crate::cut_series::body_bounds(&t);
+    let margin = t.tool().map(|t| t.repulsion.bound()).unwrap_or(0.01);
+    let mut text = String::from("# incise bench loop: scripted cut\n");
+    for i in 0..=(load_s * 100.0) as usize {
+        let tt = i as f64 * 0.01;
+        let p = crate::cut_series::scripted_cut(lo, hi, margin, tt).position;
+        text.push_str(&format!("{tt}, {}, {}, {}\n", p.x, p.y, p.z));
+    }
+    std::fs::write(path, text)?;
+    Ok(())
+}
+
+/// The report as a table.
+fn print_table(report: &serde_json::Value, a: &BenchLoopArgs) {
+    let row = |name: &str, v: &serde_json::Value| {
+        let g = |k: &str| {
+            v[k].as_f64()
+                .map(|x| format!("{x:10.1}"))
+                .unwrap_or_else(|| format!("{:>10}", "—"))
+        };
+        println!(
+            "{name:<28} {} {} {} {}",
+            g("p50"),
+            g("p99"),
+            g("p999"),
+            g("max")
+        );
+    };
+    println!(
+        "machine {}; SCHED_FIFO {}; load: {}",
+        report["machine"], a.priority, report["load"]
+    );
+    println!(
+        "{:<28} {:>10} {:>10} {:>10} {:>10}",
+        "µs", "p50", "p99", "p99.9", "max"
+    );
+    row("loop wake-up", &report["loop"]["wakeup_us"]);
+    row(
+        "  its timer (before spin)",
+        &report["loop"]["timer_wakeup_us"],
+    );
+    row("  stall while spinning", &report["loop"]["spin_gap_us"]);
+    row("cyclictest wake-up", &report["cyclictest"]["wakeup_us"]);
+    row("pose → force (shm)", &report["shm"]["pose_to_force_us"]);
+    if a.record {
+        row("loop wake-up, recording", &report["recording"]["wakeup_us"]);
+        println!(
+            "recording on / off: p99 {:.2}, p99.9 {:.2} ({} messages recorded)",
+            report["recording"]["ratio_to_without"]["p99"]
+                .as_f64()
+                .unwrap_or(f64::NAN),
+            report["recording"]["ratio_to_without"]["p999"]
+                .as_f64()
+                .unwrap_or(f64::NAN),
+            report["recording"]["messages_recorded"]
+        );
+    }
+    println!(
+        "loop / cyclictest: p99 {:.2}, p99.9 {:.2}; missed deadlines {}; spins the machine stalled > 20 µs: {:.1} %",
+        report["ratio_to_cyclictest"]["p99"].as_f64().unwrap_or(f64::NAN),
+        report["ratio_to_cyclictest"]["p999"].as_f64().unwrap_or(f64::NAN),
+        report["loop"]["missed"],
+        100.0 * report["loop"]["spins_stalled_over_20us"].as_f64().unwrap_or(f64::NAN)
+    );
 }
 
 /// One cyclictest run on CPU 1 at `prio`, 1 ms period, for `secs`; its latency histogram (µs).

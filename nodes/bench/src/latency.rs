@@ -430,26 +430,7 @@ fn scenario(
             }
             children.push(("devsim".into(), g.spawn(&dev)?));
         }
-        let mut hogs = Vec::new();
-        if load == Load::Cpu {
-            if have("stress-ng") {
-                hogs.push(
-                    Command::new("stress-ng")
-                        .args(["--cpu", "2", "--timeout", &format!("{total}s"), "--quiet"])
-                        .stdout(Stdio::null())
-                        .spawn()?,
-                );
-            } else {
-                for _ in 0..2 {
-                    hogs.push(
-                        Command::new("sh")
-                            .args(["-c", "while :; do :; done"])
-                            .stdout(Stdio::null())
-                            .spawn()?,
-                    );
-                }
-            }
-        }
+        let mut hogs = start_hogs(load, &total)?;
         let flood = if load == Load::Flood {
             let p = incise_bridge::Profile::load("generic")?;
             Some(incise_bridge::bench::Flooder::start(
@@ -462,27 +443,7 @@ fn scenario(
             None
         };
         // the fem builds its grid first (seconds); the load is on once it steps
-        let t0 = monotonic_ns();
-        loop {
-            let mut stepped = false;
-            drain(&stats, |_| stepped = true);
-            if stepped {
-                break;
-            }
-            for (name, c) in children.iter_mut() {
-                if let Some(st) = c.try_wait()? {
-                    return Err(anyhow!(
-                        "`incise {name}` exited ({st}) before the bench began"
-                    ));
-                }
-            }
-            ensure!(
-                monotonic_ns() - t0 < 120_000_000_000,
-                "the fem published no step within 120 s"
-            );
-            ensure!(!incise_launch::stopped(), "stopped");
-            std::thread::sleep(std::time::Duration::from_millis(20));
-        }
+        wait_for_first_step(&stats, &mut children)?;
         drop(stats);
         let device_at = |t: f64| script.at(t).position;
         let mut rig = if t == Transport::Ros2 {
@@ -558,6 +519,61 @@ fn scenario(
         }
     }
     result
+}
+
+/// The CPU load's hogs: stress-ng on both cores, else two shell busy loops.
+fn start_hogs(load: Load, total: &str) -> Result<Vec<Child>> {
+    let mut hogs = Vec::new();
+    if load == Load::Cpu {
+        if have("stress-ng") {
+            hogs.push(
+                Command::new("stress-ng")
+                    .args(["--cpu", "2", "--timeout", &format!("{total}s"), "--quiet"])
+                    .stdout(Stdio::null())
+                    .spawn()?,
+            );
+        } else {
+            for _ in 0..2 {
+                hogs.push(
+                    Command::new("sh")
+                        .args(["-c", "while :; do :; done"])
+                        .stdout(Stdio::null())
+                        .spawn()?,
+                );
+            }
+        }
+    }
+    Ok(hogs)
+}
+
+/// Wait for the fem's first step (it builds its grid first); a node that exits meanwhile is
+/// an error naming it.
+fn wait_for_first_step(
+    stats: &incise_msgs::bus::Sub<incise_msgs::shm::SimStats>,
+    children: &mut [(String, Child)],
+) -> Result<()> {
+    let t0 = monotonic_ns();
+    loop {
+        let mut stepped = false;
+        drain(stats, |_| stepped = true);
+        if stepped {
+            break;
+        }
+        for (name, c) in children.iter_mut() {
+            if let Some(st) = c.try_wait()? {
+                return Err(anyhow!(
+                    "`incise {name}` exited ({st}) before the bench began"
+                ));
+            }
+        }
+        ensure!(
+            monotonic_ns() - t0 < 120_000_000_000,
+            "the fem published no step within 120 s"
+        );
+        ensure!(!incise_launch::stopped(), "stopped");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    Ok(())
 }
 
 struct Measured {
@@ -735,116 +751,9 @@ fn loop_turn(
     let result = (|| -> Result<()> {
         let mut ours = histogram();
         match (rig, &subs) {
-            (Some(rig), _) => {
-                // forces flowing from this loop (the first turn also waits for discovery)
-                let before = rig.dev.forces_received;
-                rig.until(30.0, |t, dev, _| {
-                    (device_at(t), dev.forces_received > before + 10)
-                })?;
-                rig.run(WARMUP_S, device_at);
-                // every pose the bridge accepts reaches shared memory: counted there, with a
-                // quiet 20 ms before and after so that none in flight crosses the window's edge
-                let arrivals = bus.recording_subscriber(topic::TOOL_POSE)?;
-                std::thread::sleep(std::time::Duration::from_millis(20));
-                drain(&arrivals, |_| {});
-                let (sent0, pings0) = (rig.dev.poses_sent, rig.ping.sent);
-                rig.dev.round_trip.reset();
-                rig.ping.round_trip.reset();
-                let before = Usage::sample(&pids);
-                let w0 = monotonic_ns();
-                let mut arrived = 0u64;
-                rig.run_with(secs, device_at, || {
-                    drain(&arrivals, |_| arrived += 1);
-                });
-                let window = (monotonic_ns() - w0) as f64 * 1e-9;
-                std::thread::sleep(std::time::Duration::from_millis(20));
-                drain(&arrivals, |_| arrived += 1);
-                m.usage.add(before, window);
-                m.window_s += window;
-                ours.add(&rig.dev.round_trip)?;
-                // the raw RustDDS round trip interleaved with the loop's turn
-                m.baseline.add(&rig.ping.round_trip)?;
-                m.baseline_sent += rig.ping.sent - pings0;
-                m.baseline_lost +=
-                    (rig.ping.sent - pings0).saturating_sub(rig.ping.round_trip.len());
-                let sent = rig.dev.poses_sent - sent0;
-                m.poses += sent;
-                m.answered += rig.dev.round_trip.len();
-                m.unanswered += sent.saturating_sub(rig.dev.round_trip.len());
-                m.lost += sent.saturating_sub(arrived);
-            }
+            (Some(rig), _) => ros_window(rig, bus, device_at, secs, &pids, m, &mut ours)?,
             (None, Some((poses, wrenches))) => {
-                let t0 = monotonic_ns();
-                let mut first = false;
-                while !first {
-                    drain(poses, |_| {});
-                    drain(wrenches, |_| first = true);
-                    ensure!(
-                        monotonic_ns() - t0 < 30_000_000_000,
-                        "no force on shared memory within 30 s of starting the haptic loop"
-                    );
-                    std::thread::sleep(std::time::Duration::from_millis(2));
-                }
-                let warm_end = monotonic_ns() + (WARMUP_S * 1e9) as u64;
-                while monotonic_ns() < warm_end {
-                    drain(poses, |_| {});
-                    drain(wrenches, |_| {});
-                    std::thread::sleep(std::time::Duration::from_millis(2));
-                }
-                let before = Usage::sample(&pids);
-                let w0 = monotonic_ns();
-                let end = w0 + (secs * 1e9) as u64;
-                let (mut last_pose, mut last_wrench, mut last_answer) = (0u64, 0u64, 0u64);
-                let (mut first_pose, mut answered, mut poses_in) = (0u64, 0u64, 0u64);
-                // the loop answers each pose with the first force that carries it; a pose it
-                // never answered was superseded (two in one period) or lost. The poses counted
-                // are those seen in the window; their answers are collected 20 ms past it.
-                let collect_end = end + 20_000_000;
-                loop {
-                    let now = monotonic_ns();
-                    if now >= collect_end || incise_launch::stopped() {
-                        break;
-                    }
-                    std::thread::sleep(std::time::Duration::from_millis(2));
-                    let in_window = now < end;
-                    drain(poses, |p| {
-                        if !in_window {
-                            return;
-                        }
-                        if last_pose != 0 && p.seq > last_pose + 1 {
-                            m.lost += p.seq - last_pose - 1;
-                        }
-                        if first_pose == 0 {
-                            first_pose = p.seq;
-                        }
-                        last_pose = p.seq;
-                        poses_in += 1;
-                    });
-                    drain(wrenches, |w| {
-                        if in_window {
-                            if last_wrench != 0 && w.seq > last_wrench + 1 {
-                                m.lost += w.seq - last_wrench - 1;
-                            }
-                            last_wrench = w.seq;
-                            m.wrenches += 1;
-                        }
-                        let counted =
-                            first_pose != 0 && (first_pose..=last_pose).contains(&w.pose_seq);
-                        if counted && w.pose_seq > last_answer && w.pose_stamp_ns > 0 {
-                            last_answer = w.pose_seq;
-                            answered += 1;
-                            ours.saturating_record(
-                                w.stamp_ns.saturating_sub(w.pose_stamp_ns).max(1),
-                            );
-                        }
-                    });
-                }
-                // CPU over the whole time sampled, latency over the window
-                m.usage.add(before, (monotonic_ns() - w0) as f64 * 1e-9);
-                m.window_s += (end.min(monotonic_ns()) - w0) as f64 * 1e-9;
-                m.poses += poses_in;
-                m.answered += answered;
-                m.unanswered += poses_in.saturating_sub(answered);
+                shm_window(poses, wrenches, secs, &pids, m, &mut ours)?
             }
             _ => unreachable!("a rig for ROS 2, subscribers for shared memory"),
         }
@@ -869,6 +778,136 @@ fn loop_turn(
     if let Some(v) = hs["wakeup_max_us_per_window"].as_array() {
         m.jitter.extend(v.iter().filter_map(|x| x.as_f64()));
     }
+    Ok(())
+}
+
+/// A ROS 2 turn's measured window: the device's round trips through the bridge and the loop,
+/// the raw RustDDS baseline interleaved, the poses the bridge let through.
+fn ros_window(
+    rig: &mut RosRig,
+    bus: &Bus,
+    device_at: &dyn Fn(f64) -> Vector3<f64>,
+    secs: f64,
+    pids: &[(String, u32)],
+    m: &mut Measured,
+    ours: &mut Histogram<u64>,
+) -> Result<()> {
+    // forces flowing from this loop (the first turn also waits for discovery)
+    let before = rig.dev.forces_received;
+    rig.until(30.0, |t, dev, _| {
+        (device_at(t), dev.forces_received > before + 10)
+    })?;
+    rig.run(WARMUP_S, device_at);
+    // every pose the bridge accepts reaches shared memory: counted there, with a
+    // quiet 20 ms before and after so that none in flight crosses the window's edge
+    let arrivals = bus.recording_subscriber(topic::TOOL_POSE)?;
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    drain(&arrivals, |_| {});
+    let (sent0, pings0) = (rig.dev.poses_sent, rig.ping.sent);
+    rig.dev.round_trip.reset();
+    rig.ping.round_trip.reset();
+    let before = Usage::sample(pids);
+    let w0 = monotonic_ns();
+    let mut arrived = 0u64;
+    rig.run_with(secs, device_at, || {
+        drain(&arrivals, |_| arrived += 1);
+    });
+    let window = (monotonic_ns() - w0) as f64 * 1e-9;
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    drain(&arrivals, |_| arrived += 1);
+    m.usage.add(before, window);
+    m.window_s += window;
+    ours.add(&rig.dev.round_trip)?;
+    // the raw RustDDS round trip interleaved with the loop's turn
+    m.baseline.add(&rig.ping.round_trip)?;
+    m.baseline_sent += rig.ping.sent - pings0;
+    m.baseline_lost += (rig.ping.sent - pings0).saturating_sub(rig.ping.round_trip.len());
+    let sent = rig.dev.poses_sent - sent0;
+    m.poses += sent;
+    m.answered += rig.dev.round_trip.len();
+    m.unanswered += sent.saturating_sub(rig.dev.round_trip.len());
+    m.lost += sent.saturating_sub(arrived);
+    Ok(())
+}
+
+/// A shared-memory turn's measured window: every pose and force beside the loop, each pose's
+/// first answer timed.
+fn shm_window(
+    poses: &incise_msgs::bus::Sub<ToolPose>,
+    wrenches: &incise_msgs::bus::Sub<ToolWrench>,
+    secs: f64,
+    pids: &[(String, u32)],
+    m: &mut Measured,
+    ours: &mut Histogram<u64>,
+) -> Result<()> {
+    let t0 = monotonic_ns();
+    let mut first = false;
+    while !first {
+        drain(poses, |_| {});
+        drain(wrenches, |_| first = true);
+        ensure!(
+            monotonic_ns() - t0 < 30_000_000_000,
+            "no force on shared memory within 30 s of starting the haptic loop"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let warm_end = monotonic_ns() + (WARMUP_S * 1e9) as u64;
+    while monotonic_ns() < warm_end {
+        drain(poses, |_| {});
+        drain(wrenches, |_| {});
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let before = Usage::sample(pids);
+    let w0 = monotonic_ns();
+    let end = w0 + (secs * 1e9) as u64;
+    let (mut last_pose, mut last_wrench, mut last_answer) = (0u64, 0u64, 0u64);
+    let (mut first_pose, mut answered, mut poses_in) = (0u64, 0u64, 0u64);
+    // the loop answers each pose with the first force that carries it; a pose it
+    // never answered was superseded (two in one period) or lost. The poses counted
+    // are those seen in the window; their answers are collected 20 ms past it.
+    let collect_end = end + 20_000_000;
+    loop {
+        let now = monotonic_ns();
+        if now >= collect_end || incise_launch::stopped() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+        let in_window = now < end;
+        drain(poses, |p| {
+            if !in_window {
+                return;
+            }
+            if last_pose != 0 && p.seq > last_pose + 1 {
+                m.lost += p.seq - last_pose - 1;
+            }
+            if first_pose == 0 {
+                first_pose = p.seq;
+            }
+            last_pose = p.seq;
+            poses_in += 1;
+        });
+        drain(wrenches, |w| {
+            if in_window {
+                if last_wrench != 0 && w.seq > last_wrench + 1 {
+                    m.lost += w.seq - last_wrench - 1;
+                }
+                last_wrench = w.seq;
+                m.wrenches += 1;
+            }
+            let counted = first_pose != 0 && (first_pose..=last_pose).contains(&w.pose_seq);
+            if counted && w.pose_seq > last_answer && w.pose_stamp_ns > 0 {
+                last_answer = w.pose_seq;
+                answered += 1;
+                ours.saturating_record(w.stamp_ns.saturating_sub(w.pose_stamp_ns).max(1));
+            }
+        });
+    }
+    // CPU over the whole time sampled, latency over the window
+    m.usage.add(before, (monotonic_ns() - w0) as f64 * 1e-9);
+    m.window_s += (end.min(monotonic_ns()) - w0) as f64 * 1e-9;
+    m.poses += poses_in;
+    m.answered += answered;
+    m.unanswered += poses_in.saturating_sub(answered);
     Ok(())
 }
 
@@ -902,14 +941,17 @@ fn pingpong_turn(g: &Graph, priority: i32, secs: f64) -> Result<(Histogram<u64>,
         let pongs = bus.subscriber(PONG)?;
         let send = |seq: u64| {
             let stamp = monotonic_ns();
-            publish(
+            // a ping that did not go out is never answered: the pinger counts it lost
+            if let Err(e) = publish(
                 &ping,
                 ToolPose {
                     seq,
                     stamp_ns: stamp,
                     ..Default::default()
                 },
-            );
+            ) {
+                tracing::debug!("ping {seq} not sent: {e}");
+            }
             stamp
         };
         // the echo is up once it answers
@@ -1002,7 +1044,8 @@ pub fn pong(a: PongArgs) -> Result<()> {
     while !done() {
         let mut got = None::<u64>;
         drain(&pings, |p| {
-            publish(
+            // an echo that did not go out leaves its ping unanswered: the pinger counts it lost
+            if let Err(e) = publish(
                 &pongs,
                 ToolWrench {
                     seq: p.seq,
@@ -1011,7 +1054,9 @@ pub fn pong(a: PongArgs) -> Result<()> {
                     pose_stamp_ns: p.stamp_ns,
                     ..Default::default()
                 },
-            );
+            ) {
+                tracing::debug!("echo of ping {} not sent: {e}", p.seq);
+            }
             got = Some(monotonic_ns());
         });
         if got.is_some() {

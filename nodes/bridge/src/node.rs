@@ -57,6 +57,8 @@ pub struct BridgeStats {
     /// Driver endpoints on the profile's topics whose QoS DDS will not match with the bridge's
     /// (a reliable subscriber of a best-effort force, …).
     pub qos_mismatches: u64,
+    /// Poses taken from the driver that did not go onto the bus.
+    pub poses_not_forwarded: u64,
 }
 
 enum ForcePub {
@@ -495,75 +497,154 @@ const ANSWER_WAIT_NS: u64 = 2_000_000;
 
 /// Run the bridge until `stop()`; its counters at the end.
 pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, BridgeError> {
-    let mut ros = RosSide::new(cfg)?;
-    ros.log(
-        LogLevel::Info,
-        &format!(
-            "profile {}: pose {} ({}), force {} ({}), base frame {}",
-            ros.profile.name,
-            ros.profile.pose_topic,
-            ros.profile.qos.pose.describe(),
-            ros.profile.force_topic,
-            ros.profile.qos.force.describe(),
-            ros.base_frame
-        ),
-    );
-    ros.announce();
-    let mut waiter = dds::Waiter::new()?;
-    waiter.watch(&mut ros.poses)?;
-    // its short sleeps: 50 µs, not the default 50 µs of timer slack on top
-    // SAFETY: PR_SET_TIMERSLACK takes an integer argument and touches no memory.
-    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1_000 as libc::c_ulong, 0, 0, 0) };
-    let bus = Bus::new("incise-bridge")?;
-    let pose_pub = bus.publisher(topic::TOOL_POSE)?;
-    let wrench_sub = bus.subscriber(topic::TOOL_WRENCH)?;
-    let stats_sub = bus.subscriber(topic::SIM_STATS)?;
-    let mut viz = crate::viz::Viz::new(&mut ros.node, &bus, cfg.viz.clone())?;
-    let mut sim_stats: Option<SimStats> = None;
-    let mut tool_pose: Option<ToolPose> = None;
-    let (mut last_tf, mut last_diag) = (0u64, 0u64);
-    // counts at the last /diagnostics: poses in, forces out, fem step
-    let mut diag_prev = (0u64, 0u64, 0u64);
-    let mut st = BridgeStats::default();
-    let mut logged = BridgeStats::default();
-    // device stamps of recent poses by sequence number: a force answering a pose carries its
-    // stamp back (WrenchStamped), so the device can measure its own round trip
-    let mut device_stamps = [(0u64, 0i64); 64];
-    let mut answered = 0u64;
-    let mut added = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)
-        .expect("static histogram bounds");
-    let (mut seq, mut last_pose_ns, mut silent) = (0u64, None::<u64>, false);
-    // when the newest pose went onto the bus (the loop's answer is awaited from then)
-    let mut pose_out_ns = 0u64;
-    let timeout = cfg.pose_timeout.as_nanos() as u64;
-    let fade = cfg.fade.as_nanos().max(1) as u64;
-    let pose_topic_name = ros.profile.pose_topic.clone();
-    let topic = &pose_topic_name;
-    let mut last_check = 0u64;
-    // the driver's grasper: open, no button, until it says otherwise
-    let (mut gripper, mut buttons) = (1.0f64, 0u32);
+    let mut b = BridgeLoop::new(cfg)?;
     while !stop() {
+        b.turn();
+    }
+    Ok(b.finish())
+}
+
+/// The bridge's state between two turns of its loop.
+struct BridgeLoop<'a> {
+    cfg: &'a BridgeConfig,
+    ros: RosSide,
+    waiter: dds::Waiter,
+    pose_pub: incise_msgs::bus::Pub<ToolPose>,
+    wrench_sub: incise_msgs::bus::Sub<ToolWrench>,
+    stats_sub: incise_msgs::bus::Sub<SimStats>,
+    viz: crate::viz::Viz,
+    sim_stats: Option<SimStats>,
+    tool_pose: Option<ToolPose>,
+    last_tf: u64,
+    last_diag: u64,
+    /// Counts at the last /diagnostics: poses in, forces out, fem step.
+    diag_prev: (u64, u64, u64),
+    st: BridgeStats,
+    /// What has been logged once already (non-zero: logged).
+    logged: BridgeStats,
+    /// Device stamps of recent poses by sequence number: a force answering a pose carries its
+    /// stamp back (WrenchStamped), so the device can measure its own round trip.
+    device_stamps: [(u64, i64); 64],
+    answered: u64,
+    added: hdrhistogram::Histogram<u64>,
+    seq: u64,
+    last_pose_ns: Option<u64>,
+    silent: bool,
+    /// When the newest pose went onto the bus (the loop's answer is awaited from then).
+    pose_out_ns: u64,
+    timeout: u64,
+    fade: u64,
+    topic: String,
+    last_check: u64,
+    /// The driver's grasper: open, no button, until it says otherwise.
+    gripper: f64,
+    buttons: u32,
+}
+
+impl<'a> BridgeLoop<'a> {
+    fn new(cfg: &'a BridgeConfig) -> Result<Self, BridgeError> {
+        let mut ros = RosSide::new(cfg)?;
+        ros.log(
+            LogLevel::Info,
+            &format!(
+                "profile {}: pose {} ({}), force {} ({}), base frame {}",
+                ros.profile.name,
+                ros.profile.pose_topic,
+                ros.profile.qos.pose.describe(),
+                ros.profile.force_topic,
+                ros.profile.qos.force.describe(),
+                ros.base_frame
+            ),
+        );
+        ros.announce();
+        let waiter = dds::Waiter::new()?;
+        waiter.watch(&mut ros.poses)?;
+        // its short sleeps: 50 µs, not the default 50 µs of timer slack on top
+        // SAFETY: PR_SET_TIMERSLACK takes an integer argument and touches no memory.
+        unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1_000 as libc::c_ulong, 0, 0, 0) };
+        let bus = Bus::new("incise-bridge")?;
+        let pose_pub = bus.publisher(topic::TOOL_POSE)?;
+        let wrench_sub = bus.subscriber(topic::TOOL_WRENCH)?;
+        let stats_sub = bus.subscriber(topic::SIM_STATS)?;
+        let viz = crate::viz::Viz::new(&mut ros.node, &bus, cfg.viz.clone())?;
+        let topic = ros.profile.pose_topic.clone();
+        Ok(Self {
+            cfg,
+            ros,
+            waiter,
+            pose_pub,
+            wrench_sub,
+            stats_sub,
+            viz,
+            sim_stats: None,
+            tool_pose: None,
+            last_tf: 0,
+            last_diag: 0,
+            diag_prev: (0, 0, 0),
+            st: BridgeStats::default(),
+            logged: BridgeStats::default(),
+            device_stamps: [(0, 0); 64],
+            answered: 0,
+            added: hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)
+                .expect("static histogram bounds"),
+            seq: 0,
+            last_pose_ns: None,
+            silent: false,
+            pose_out_ns: 0,
+            timeout: cfg.pose_timeout.as_nanos() as u64,
+            fade: cfg.fade.as_nanos().max(1) as u64,
+            topic,
+            last_check: 0,
+            gripper: 1.0,
+            buttons: 0,
+        })
+    }
+
+    /// One turn: the driver's poses onto the bus, the loop's answer back, viewers, health, and
+    /// a wait for the next pose.
+    fn turn(&mut self) {
         // once a second: who else publishes on the pose topic, with what type
-        if monotonic_ns().saturating_sub(last_check) > 1_000_000_000 {
-            last_check = monotonic_ns();
-            if let Some((ty, n)) = ros.wrong_type_publishers() {
-                if st.wrong_type_publishers == 0 {
-                    ros.log(LogLevel::Warn, &format!("{topic}: {n} publisher(s) of type {ty}, expected geometry_msgs/msg/PoseStamped: their data is ignored"));
-                }
-                st.wrong_type_publishers = n as u64;
-            }
-            let (n, new) = ros.qos_mismatches();
-            for m in new {
-                ros.log(LogLevel::Warn, &m);
-            }
-            st.qos_mismatches = n as u64;
-            ros.announce();
+        if monotonic_ns().saturating_sub(self.last_check) > 1_000_000_000 {
+            self.last_check = monotonic_ns();
+            self.check_peers();
         }
         // the grasper first: a pose carries the newest state of it
-        ros.take_grip(&mut gripper, &mut buttons);
-        // every pose that has arrived, in order (drain until None)
+        self.ros.take_grip(&mut self.gripper, &mut self.buttons);
+        self.take_poses();
+        self.answer();
+        self.viewers_and_health();
+        // sleep until the next pose; while one waits for its answer (the loop missed it in
+        // the spin above), look again soon; with the driver silent, tick on for the fade-out
+        // (mio's timeouts are whole milliseconds: the short look is a plain sleep)
+        if self.seq > self.answered && monotonic_ns() - self.pose_out_ns < ANSWER_WAIT_NS {
+            std::thread::sleep(Duration::from_micros(50));
+        } else {
+            self.waiter.wait(Duration::from_millis(1));
+        }
+    }
+
+    /// Publishers of another type on the pose topic, endpoints whose QoS will not match.
+    fn check_peers(&mut self) {
+        let (ros, st, topic) = (&mut self.ros, &mut self.st, &self.topic);
+        if let Some((ty, n)) = ros.wrong_type_publishers() {
+            if st.wrong_type_publishers == 0 {
+                ros.log(LogLevel::Warn, &format!("{topic}: {n} publisher(s) of type {ty}, expected geometry_msgs/msg/PoseStamped: their data is ignored"));
+            }
+            st.wrong_type_publishers = n as u64;
+        }
+        let (n, new) = ros.qos_mismatches();
+        for m in new {
+            ros.log(LogLevel::Warn, &m);
+        }
+        st.qos_mismatches = n as u64;
+        ros.announce();
+    }
+
+    /// Every pose that has arrived, in order, onto the bus (drain until None).
+    fn take_poses(&mut self) {
+        let cfg = self.cfg;
         loop {
-            match ros.poses.take() {
+            match self.ros.poses.take() {
                 Ok(Some((p, info))) => {
                     // arrival = when RustDDS received it, on our monotonic clock: what the pose
                     // waited for this loop's poll counts as the bridge's latency
@@ -572,12 +653,13 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                         .map(|r| (ros_now_ns() - r).clamp(0, 1_000_000_000) as u64)
                         .unwrap_or(0);
                     let now = mono - waited;
-                    match ros.profile.pose_to_world(&p) {
+                    match self.ros.profile.pose_to_world(&p) {
                         Some((x, q)) => {
-                            seq += 1;
-                            st.poses_in += 1;
-                            device_stamps[(seq % 64) as usize] = (seq, p.header.stamp.to_ns());
-                            last_pose_ns = Some(now);
+                            self.seq += 1;
+                            let seq = self.seq;
+                            self.st.poses_in += 1;
+                            self.device_stamps[(seq % 64) as usize] = (seq, p.header.stamp.to_ns());
+                            self.last_pose_ns = Some(now);
                             // stamped on arrival: the device's clock is not ours
                             let tp = ToolPose {
                                 seq,
@@ -585,147 +667,176 @@ pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, B
                                 tool_id: cfg.tool_id,
                                 position: [x.x, x.y, x.z],
                                 orientation: incise_msgs::quat::to_xyzw(&q),
-                                gripper,
-                                buttons,
+                                gripper: self.gripper,
+                                buttons: self.buttons,
                             };
-                            publish(&pose_pub, tp);
-                            pose_out_ns = monotonic_ns();
-                            tool_pose = Some(tp);
+                            if let Err(e) = publish(&self.pose_pub, tp) {
+                                self.st.poses_not_forwarded += 1;
+                                if self.logged.poses_not_forwarded == 0 {
+                                    self.ros.log(LogLevel::Warn, &format!("{}: a pose did not go onto the bus: {e} (counting, logged once)", topic::TOOL_POSE.name));
+                                    self.logged.poses_not_forwarded = 1;
+                                }
+                            }
+                            self.pose_out_ns = monotonic_ns();
+                            self.tool_pose = Some(tp);
                         }
-                        None => st.bad_poses += 1,
+                        None => self.st.bad_poses += 1,
                     }
                 }
                 Ok(None) => break,
                 Err(e) => {
-                    st.bad_messages += 1;
-                    if logged.bad_messages == 0 {
-                        ros.log(LogLevel::Warn, &format!("{topic}: a sample that does not decode as geometry_msgs/PoseStamped: {e:?} (counting, logged once)"));
-                        logged.bad_messages = 1;
+                    self.st.bad_messages += 1;
+                    if self.logged.bad_messages == 0 {
+                        self.ros.log(LogLevel::Warn, &format!("{}: a sample that does not decode as geometry_msgs/PoseStamped: {e:?} (counting, logged once)", self.topic));
+                        self.logged.bad_messages = 1;
                     }
                     break;
                 }
             }
         }
-        if st.bad_poses > 0 && logged.bad_poses == 0 {
-            ros.log(
+        if self.st.bad_poses > 0 && self.logged.bad_poses == 0 {
+            self.ros.log(
                 LogLevel::Warn,
-                &format!("{topic}: rejected a non-finite, absurd or non-unit pose (counting, logged once)"),
+                &format!(
+                    "{}: rejected a non-finite, absurd or non-unit pose (counting, logged once)",
+                    self.topic
+                ),
             );
-            logged.bad_poses = 1;
+            self.logged.bad_poses = 1;
         }
-        // the newest force, faded out when the driver has gone silent. Right after a pose went
-        // out, wait briefly (spinning) for the loop's answer: it comes within microseconds when
-        // the loop is waiting for this period's pose, and a sleep here would add ~60 µs
+    }
+
+    /// The newest force, faded out when the driver has gone silent. Right after a pose went
+    /// out, wait briefly (spinning) for the loop's answer: it comes within microseconds when
+    /// the loop is waiting for this period's pose, and a sleep here would add ~60 µs.
+    fn answer(&mut self) {
+        let cfg = self.cfg;
+        let (answered, pose_out_ns) = (self.answered, self.pose_out_ns);
         let mut newest = None;
-        let waiting = seq > answered && monotonic_ns() - pose_out_ns < ANSWER_SPIN_NS;
+        let waiting = self.seq > answered && monotonic_ns() - pose_out_ns < ANSWER_SPIN_NS;
         // the forces of this bridge's device only (the loop serves every device on the bus)
         let mine = |w: ToolWrench, newest: &mut Option<ToolWrench>| {
             if w.tool_id == cfg.tool_id {
                 *newest = Some(w);
             }
         };
-        drain(&wrench_sub, |w| mine(w, &mut newest));
+        drain(&self.wrench_sub, |w| mine(w, &mut newest));
         while waiting
             && newest.is_none_or(|w: ToolWrench| w.pose_seq <= answered)
             && monotonic_ns() - pose_out_ns < ANSWER_SPIN_NS
         {
             std::hint::spin_loop();
-            drain(&wrench_sub, |w| mine(w, &mut newest));
+            drain(&self.wrench_sub, |w| mine(w, &mut newest));
         }
-        if let Some(w) = newest {
-            let now = monotonic_ns();
-            let age = last_pose_ns
-                .map(|t| now.saturating_sub(t))
-                .unwrap_or(u64::MAX);
-            let gain = if age <= timeout {
-                if silent {
-                    silent = false;
-                    ros.log(LogLevel::Info, &format!("{topic}: poses again"));
-                }
-                1.0
-            } else {
-                if !silent {
-                    silent = true;
-                    st.driver_silences += 1;
-                    ros.log(
-                        LogLevel::Warn,
-                        &format!(
-                            "{topic}: no pose for {} ms: fading the force out",
-                            cfg.pose_timeout.as_millis()
-                        ),
-                    );
-                }
-                (1.0 - (age - timeout) as f64 / fade as f64).clamp(0.0, 1.0)
-            };
-            let f = [w.force[0] * gain, w.force[1] * gain, w.force[2] * gain];
-            let torque = [w.torque[0] * gain, w.torque[1] * gain, w.torque[2] * gain];
-            let (slot_seq, device_stamp) = device_stamps[(w.pose_seq % 64) as usize];
-            let stamp = if slot_seq == w.pose_seq && w.pose_seq > 0 {
-                device_stamp
-            } else {
-                ros_now_ns()
-            };
-            if ros.send(ros.profile.force_msg(&f, &torque, stamp, &ros.base_frame)) {
-                st.forces_out += 1;
-                if w.pose_seq > answered && w.pose_seq <= seq && w.pose_stamp_ns > 0 {
-                    answered = w.pose_seq;
-                    added.saturating_record(monotonic_ns().saturating_sub(w.pose_stamp_ns).max(1));
-                }
+        let Some(w) = newest else {
+            return;
+        };
+        let now = monotonic_ns();
+        let age = self
+            .last_pose_ns
+            .map(|t| now.saturating_sub(t))
+            .unwrap_or(u64::MAX);
+        let gain = self.gain(age);
+        let f = [w.force[0] * gain, w.force[1] * gain, w.force[2] * gain];
+        let torque = [w.torque[0] * gain, w.torque[1] * gain, w.torque[2] * gain];
+        let (slot_seq, device_stamp) = self.device_stamps[(w.pose_seq % 64) as usize];
+        let stamp = if slot_seq == w.pose_seq && w.pose_seq > 0 {
+            device_stamp
+        } else {
+            ros_now_ns()
+        };
+        let ros = &self.ros;
+        if ros.send(ros.profile.force_msg(&f, &torque, stamp, &ros.base_frame)) {
+            self.st.forces_out += 1;
+            if w.pose_seq > self.answered && w.pose_seq <= self.seq && w.pose_stamp_ns > 0 {
+                self.answered = w.pose_seq;
+                self.added
+                    .saturating_record(monotonic_ns().saturating_sub(w.pose_stamp_ns).max(1));
             }
         }
-        // viewers: markers when no pose waits for its answer (a surface takes milliseconds),
-        // the tool frame at 30 Hz, the graph's health at 1 Hz
-        if seq <= answered || monotonic_ns() - pose_out_ns > ANSWER_WAIT_NS {
-            viz.poll();
+    }
+
+    /// The force's gain for a newest pose `age` ns old: 1 while the driver talks, fading to 0
+    /// over `fade` once it has been silent for `timeout` (logged as it goes and comes back).
+    fn gain(&mut self, age: u64) -> f64 {
+        let topic = &self.topic;
+        if age <= self.timeout {
+            if self.silent {
+                self.silent = false;
+                self.ros
+                    .log(LogLevel::Info, &format!("{topic}: poses again"));
+            }
+            1.0
+        } else {
+            if !self.silent {
+                self.silent = true;
+                self.st.driver_silences += 1;
+                self.ros.log(
+                    LogLevel::Warn,
+                    &format!(
+                        "{topic}: no pose for {} ms: fading the force out",
+                        self.cfg.pose_timeout.as_millis()
+                    ),
+                );
+            }
+            (1.0 - (age - self.timeout) as f64 / self.fade as f64).clamp(0.0, 1.0)
+        }
+    }
+
+    /// Viewers: markers when no pose waits for its answer (a surface takes milliseconds), the
+    /// tool frame at 30 Hz, the graph's health at 1 Hz.
+    fn viewers_and_health(&mut self) {
+        if self.seq <= self.answered || monotonic_ns() - self.pose_out_ns > ANSWER_WAIT_NS {
+            self.viz.poll();
         }
         let now = monotonic_ns();
-        drain(&stats_sub, |s| sim_stats = Some(s));
-        if now.saturating_sub(last_tf) > 33_000_000 {
-            last_tf = now;
-            if let Some(p) = tool_pose {
-                let _ = ros.tf.publish(tool_tf(&p, cfg.tool_id));
+        let sim_stats = &mut self.sim_stats;
+        drain(&self.stats_sub, |s| *sim_stats = Some(s));
+        if now.saturating_sub(self.last_tf) > 33_000_000 {
+            self.last_tf = now;
+            if let Some(p) = self.tool_pose {
+                let _ = self.ros.tf.publish(tool_tf(&p, self.cfg.tool_id));
             }
         }
-        if now.saturating_sub(last_diag) > 1_000_000_000 {
-            let dt = now.saturating_sub(last_diag).max(1) as f64 * 1e-9;
-            let step = sim_stats.map(|s| s.step).unwrap_or(0);
+        if now.saturating_sub(self.last_diag) > 1_000_000_000 {
+            let dt = now.saturating_sub(self.last_diag).max(1) as f64 * 1e-9;
+            let step = self.sim_stats.map(|s| s.step).unwrap_or(0);
+            let added = &self.added;
             let q = |x: f64| added.value_at_quantile(x) as f64 * 1e-3;
+            let (st, prev) = (&self.st, self.diag_prev);
             let rates = Rates {
-                pose_hz: (st.poses_in - diag_prev.0) as f64 / dt,
-                force_hz: (st.forces_out - diag_prev.1) as f64 / dt,
-                fem_step_hz: step.saturating_sub(diag_prev.2) as f64 / dt,
+                pose_hz: (st.poses_in - prev.0) as f64 / dt,
+                force_hz: (st.forces_out - prev.1) as f64 / dt,
+                fem_step_hz: step.saturating_sub(prev.2) as f64 / dt,
                 latency_us: (!added.is_empty()).then(|| [q(0.5), q(0.99)]),
             };
-            diag_prev = (st.poses_in, st.forces_out, step);
-            last_diag = now;
-            let _ = ros.diagnostics.publish(diagnostics(
-                &st,
+            self.diag_prev = (st.poses_in, st.forces_out, step);
+            self.last_diag = now;
+            let _ = self.ros.diagnostics.publish(diagnostics(
+                st,
                 &rates,
-                sim_stats.as_ref(),
-                silent,
-                topic,
+                self.sim_stats.as_ref(),
+                self.silent,
+                &self.topic,
             ));
         }
-        // sleep until the next pose; while one waits for its answer (the loop missed it in
-        // the spin above), look again soon; with the driver silent, tick on for the fade-out
-        // (mio's timeouts are whole milliseconds: the short look is a plain sleep)
-        if seq > answered && monotonic_ns() - pose_out_ns < ANSWER_WAIT_NS {
-            std::thread::sleep(Duration::from_micros(50));
-        } else {
-            waiter.wait(Duration::from_millis(1));
+    }
+
+    /// The counters, with the bridge's own latency.
+    fn finish(mut self) -> BridgeStats {
+        let added = &self.added;
+        if !added.is_empty() {
+            let q = |x: f64| added.value_at_quantile(x) as f64 * 1e-3;
+            self.st.pose_in_to_force_out_us = Some([
+                q(0.5),
+                q(0.99),
+                q(0.999),
+                added.max() as f64 * 1e-3,
+                added.len() as f64,
+            ]);
         }
+        self.st
     }
-    if !added.is_empty() {
-        let q = |x: f64| added.value_at_quantile(x) as f64 * 1e-3;
-        st.pose_in_to_force_out_us = Some([
-            q(0.5),
-            q(0.99),
-            q(0.999),
-            added.max() as f64 * 1e-3,
-            added.len() as f64,
-        ]);
-    }
-    Ok(st)
 }
 
 /// The tool's frame for `/tf`: `world` → `incise_tool_<id>` (the pose is in the world already;
@@ -803,6 +914,7 @@ pub fn diagnostics(
             ),
             kv("qos_mismatches", st.qos_mismatches.to_string()),
             kv("driver_silences", st.driver_silences.to_string()),
+            kv("poses_not_forwarded", st.poses_not_forwarded.to_string()),
             kv("pose_rate_hz", format!("{:.1}", rates.pose_hz)),
             kv("force_rate_hz", format!("{:.1}", rates.force_hz)),
             kv(

@@ -314,6 +314,7 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
     };
     let mut seq = 0u64;
     let mut sent = 0u64;
+    let mut failed = incise_msgs::bus::SendFailures::default();
     let mut clocks = 0u64;
     // /clock at 100 Hz of recorded time (what `ros2 bag play --clock 100` gives)
     const CLOCK_EVERY_NS: u64 = 10_000_000;
@@ -342,7 +343,13 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
                         stamp_ns: monotonic_ns(),
                         ..*p
                     };
-                    publish(publisher, q);
+                    if failed.note(publish(publisher, q)) {
+                        tracing::warn!(
+                            "{}: a pose did not go out: {} (counting, logged once)",
+                            topic::TOOL_POSE.name,
+                            failed.last.map_or(String::new(), |e| e.to_string())
+                        );
+                    }
                 }
                 Out::Ros { devices, clock, .. } => {
                     if *ros_ns >= next_clock {
@@ -374,7 +381,9 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
             })
             .collect(),
     };
-    let summary = serde_json::json!({ "poses_sent": sent, "rate": a.rate, "start_s": a.start,
+    let sent = sent - failed.count;
+    let summary = serde_json::json!({ "poses_sent": sent, "poses_not_sent": failed.count,
+        "rate": a.rate, "start_s": a.start,
         "clock_sent": clocks, "devices": devices });
     if a.json {
         println!("{summary}");

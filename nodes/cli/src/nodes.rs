@@ -281,6 +281,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     let done = until(a.duration);
     incise_haptic::rt_alloc::enable_for_this_thread();
     let mut reported = incise_haptic::Counters::default();
+    let mut reported_send_failures = 0;
     let mut last_report = monotonic_ns();
     while !done() {
         let w = lp.tick();
@@ -289,6 +290,16 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         if now - last_report > 1_000_000_000 {
             last_report = now;
             let c = lp.counters();
+            let f = lp.send_failures;
+            if f.count > 0 && reported_send_failures == 0 {
+                tracing::warn!(
+                    "{}: forces did not go out: {} (counted: {})",
+                    incise_msgs::shm::topic::TOOL_WRENCH.name,
+                    f.last.map_or(String::new(), |e| e.to_string()),
+                    f.count
+                );
+                reported_send_failures = f.count;
+            }
             if c.bad_poses > 0 && reported.bad_poses == 0 {
                 tracing::warn!(
                     "rejected a non-finite, absurd or non-unit tool pose (counted: {})",
@@ -320,6 +331,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         .collect();
     let summary = serde_json::json!({
         "devices": devices, "unserved_samples": lp.unserved, "silent_ticks": c.silent_ticks,
+        "wrench_send_failures": lp.send_failures.count,
         "system_allocations_in_loop": incise_haptic::rt_alloc::system_allocations_here(),
         "ticks": lp.periods, "device_ticks": c.ticks, "missed": lp.ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,
         "stale_ticks": c.stale_ticks, "limited_ticks": c.limited_ticks, "passivity_ticks": c.passivity_ticks,

@@ -40,7 +40,7 @@ fn default_graph() -> Graph {
 /// The `record` node of `--record out.mcap`: the scene (the fem node's), the graph and the
 /// haptic node's arguments (lockstep replay rebuilds the loop from them) as metadata.
 fn recorder_spec(graph: &Graph, out: &std::path::Path) -> Result<NodeSpec> {
-    let mut args = vec!["-o".to_string(), out.display().to_string()];
+    let mut args = vec!["--output".to_string(), out.display().to_string()];
     let argv = |n: &NodeSpec| {
         n.argv()
             .map_err(|(key, why)| anyhow!("option `{key}`: {why}"))
@@ -105,17 +105,24 @@ pub fn run(a: RunArgs) -> Result<()> {
     let stats = bus.subscriber(topic::SIM_STATS)?;
     let mut nodes = Supervisor::new(Launcher::this_binary()?);
     for (n, name) in graph.node.iter().zip(graph.names()) {
-        nodes.start(&name, n)?;
+        let i = nodes.start(&name, n)?;
         if n.kind == NodeKind::Record {
             // the recorder subscribes before anything publishes: it creates its bag once its
             // subscriptions exist
-            if let Some(path) = n.flag("o").map(PathBuf::from) {
-                let t = std::time::Instant::now();
-                while !path.exists() && t.elapsed() < std::time::Duration::from_secs(10) {
-                    std::thread::sleep(std::time::Duration::from_millis(10));
-                }
-                std::thread::sleep(std::time::Duration::from_millis(100));
+            let path = n.flag("output").or(n.flag("o")).map(PathBuf::from);
+            let Some(path) = path else {
+                anyhow::bail!("node `{name}`: a recorder needs --output");
+            };
+            let t = std::time::Instant::now();
+            while !path.exists() {
+                anyhow::ensure!(
+                    t.elapsed() < std::time::Duration::from_secs(10) && nodes.alive(i),
+                    "node `{name}`: the recorder did not open {} within 10 s",
+                    path.display()
+                );
+                std::thread::sleep(std::time::Duration::from_millis(10));
             }
+            std::thread::sleep(std::time::Duration::from_millis(100));
         }
     }
     let start = monotonic_ns();

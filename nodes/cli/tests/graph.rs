@@ -100,7 +100,8 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
                 position: *p,
                 ..Default::default()
             },
-        );
+        )
+        .unwrap();
         std::thread::sleep(Duration::from_millis(5));
     }
 
@@ -112,12 +113,12 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         n_contacts: 9999,
         ..Default::default()
     };
-    publish(&models, m);
+    publish(&models, m).unwrap();
     std::thread::sleep(Duration::from_millis(5));
     m.n_contacts = 1;
     m.stamp_ns = monotonic_ns();
     m.stiffness[0] = f64::NAN;
-    publish(&models, m);
+    publish(&models, m).unwrap();
     std::thread::sleep(Duration::from_millis(5));
 
     // restart: the new fem opens the same services (stale resources of the killed one are cleaned)

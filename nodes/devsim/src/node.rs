@@ -3,7 +3,7 @@
 use crate::{HandModel, Script};
 use incise_bridge::device::RosDevice;
 use incise_haptic::rt::Ticker;
-use incise_msgs::bus::{publish, warm_publisher, Bus, BusError, Pub};
+use incise_msgs::bus::{publish, warm_publisher, Bus, BusError, Pub, SendFailures};
 use incise_msgs::shm::{monotonic_ns, topic, ToolPose};
 use nalgebra::Vector3;
 use std::collections::VecDeque;
@@ -49,6 +49,8 @@ pub struct Devsim {
     cfg: DevsimConfig,
     period_ns: u64,
     seq: u64,
+    /// Poses that did not go out (a subscriber holding every sample).
+    pub send_failures: SendFailures,
 }
 
 impl Devsim {
@@ -59,6 +61,7 @@ impl Devsim {
             script,
             cfg,
             seq: 0,
+            send_failures: SendFailures::default(),
         })
     }
 
@@ -66,7 +69,7 @@ impl Devsim {
     pub fn publish_at(&mut self, t: f64) {
         let pose = self.script.at(t);
         self.seq += 1;
-        publish(
+        let sent = publish(
             &self.publisher,
             ToolPose {
                 seq: self.seq,
@@ -78,6 +81,15 @@ impl Devsim {
                 ..Default::default()
             },
         );
+        if self.send_failures.note(sent) {
+            tracing::warn!(
+                "{}: a pose did not go out: {} (counting, logged once)",
+                topic::TOOL_POSE.name,
+                self.send_failures
+                    .last
+                    .map_or(String::new(), |e| e.to_string())
+            );
+        }
     }
 
     /// Publish once a period until `done()` (on this thread, which should be the real-time one).

@@ -101,6 +101,65 @@ pub struct BranchedGrid {
     pub fine: Vec<FineMatrices>,
 }
 
+/// The nodes of the grid: the corners of elements that share a face across a cell boundary
+/// are one node (union-find over 8 corners per element); each element's `nodes` renumbered to
+/// them, and each node's lattice corner.
+fn share_nodes(
+    vol: &LabelVolume,
+    s: usize,
+    voxel_element: &[u32],
+    elements: &mut [Element],
+) -> Vec<[u32; 3]> {
+    let dims = vol.dims;
+    let mut uf = UnionFind::new(8 * elements.len());
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                let a = vol.index(i, j, k);
+                let ea = voxel_element[a];
+                if ea == NONE {
+                    continue;
+                }
+                let p = [i, j, k];
+                for d in 0..3 {
+                    if (p[d] + 1) % s != 0 || p[d] + 1 >= dims[d] {
+                        continue;
+                    }
+                    let mut q = p;
+                    q[d] += 1;
+                    let eb = voxel_element[vol.index(q[0], q[1], q[2])];
+                    if eb == NONE {
+                        continue;
+                    }
+                    for c in 0..8usize {
+                        if (c >> d) & 1 == 1 {
+                            uf.union(8 * ea as usize + c, 8 * eb as usize + (c & !(1 << d)));
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let mut compact = HashMap::new();
+    let mut node_corner = Vec::new();
+    for (e, el) in elements.iter_mut().enumerate() {
+        for a in 0..8 {
+            let root = uf.find(8 * e + a);
+            let id = *compact.entry(root).or_insert_with(|| {
+                let cb = crate::hex::corner(a);
+                node_corner.push([
+                    el.cell[0] + cb[0] as u32,
+                    el.cell[1] + cb[1] as u32,
+                    el.cell[2] + cb[2] as u32,
+                ]);
+                (node_corner.len() - 1) as u32
+            });
+            el.nodes[a] = id;
+        }
+    }
+    node_corner
+}
+
 impl BranchedGrid {
     /// Build the grid. `progress(done, total)` is called as cells are processed.
     pub fn build(
@@ -195,52 +254,7 @@ impl BranchedGrid {
             progress(done / 2, total);
         }
         // 2. nodes: union the corners of face-connected elements
-        let mut uf = UnionFind::new(8 * elements.len());
-        for k in 0..dims[2] {
-            for j in 0..dims[1] {
-                for i in 0..dims[0] {
-                    let a = vol.index(i, j, k);
-                    let ea = voxel_element[a];
-                    if ea == NONE {
-                        continue;
-                    }
-                    let p = [i, j, k];
-                    for d in 0..3 {
-                        if (p[d] + 1) % s != 0 || p[d] + 1 >= dims[d] {
-                            continue;
-                        }
-                        let mut q = p;
-                        q[d] += 1;
-                        let eb = voxel_element[vol.index(q[0], q[1], q[2])];
-                        if eb == NONE {
-                            continue;
-                        }
-                        for c in 0..8usize {
-                            if (c >> d) & 1 == 1 {
-                                uf.union(8 * ea as usize + c, 8 * eb as usize + (c & !(1 << d)));
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        let mut compact = HashMap::new();
-        let mut node_corner = Vec::new();
-        for (e, el) in elements.iter_mut().enumerate() {
-            for a in 0..8 {
-                let root = uf.find(8 * e + a);
-                let id = *compact.entry(root).or_insert_with(|| {
-                    let cb = crate::hex::corner(a);
-                    node_corner.push([
-                        el.cell[0] + cb[0] as u32,
-                        el.cell[1] + cb[1] as u32,
-                        el.cell[2] + cb[2] as u32,
-                    ]);
-                    (node_corner.len() - 1) as u32
-                });
-                el.nodes[a] = id;
-            }
-        }
+        let node_corner = share_nodes(vol, s, &voxel_element, &mut elements);
         let mut grid = BranchedGrid {
             levels,
             dims,

@@ -111,66 +111,10 @@ pub fn parse_scalar(path: &Path, raw: &[u8]) -> Result<ScalarVolume, NiftiError>
         why,
     };
 
-    // dim (the crate stores NIfTI's i16 as u16: a negative dimension shows as > 32767)
-    let nd = hdr.dim[0] as usize;
-    if !(1..=7).contains(&nd) {
-        return Err(field(
-            "dim[0]",
-            format!("{} dimensions; expected 1 to 7", hdr.dim[0] as i16),
-        ));
-    }
-    let mut dims = [1usize; 3];
-    for d in 0..nd {
-        let v = hdr.dim[d + 1] as i16;
-        if v <= 0 {
-            return Err(field(
-                "dim",
-                format!("dim[{}] = {v}: every dimension must be ≥ 1", d + 1),
-            ));
-        }
-        if d < 3 {
-            dims[d] = v as usize;
-        } else if v != 1 {
-            return Err(field(
-                "dim",
-                format!(
-                    "dim[{}] = {v}: a label map has one 3-D volume, this file has more",
-                    d + 1
-                ),
-            ));
-        }
-    }
+    let dims = header_dims(&hdr, &field)?;
     check_dims(dims).map_err(|source| NiftiError::Volume { path: p(), source })?;
 
-    let (bytes, kind) = match hdr.datatype {
-        2 => (1, Kind::U8),
-        256 => (1, Kind::I8),
-        4 => (2, Kind::I16),
-        512 => (2, Kind::U16),
-        8 => (4, Kind::I32),
-        768 => (4, Kind::U32),
-        1024 => (8, Kind::I64),
-        1280 => (8, Kind::U64),
-        16 => (4, Kind::F32),
-        64 => (8, Kind::F64),
-        other => {
-            return Err(field(
-                "datatype",
-                format!("{other} is not a scalar integer or float type a label map can have"),
-            ))
-        }
-    };
-    if hdr.bitpix as usize != 8 * bytes {
-        return Err(field(
-            "bitpix",
-            format!(
-                "{} does not match datatype {} ({} bits)",
-                hdr.bitpix,
-                hdr.datatype,
-                8 * bytes
-            ),
-        ));
-    }
+    let (bytes, kind) = data_type(&hdr, &field)?;
     let vox_offset = hdr.vox_offset;
     if !(348.0..1e9).contains(&vox_offset) {
         return Err(field(
@@ -207,42 +151,7 @@ pub fn parse_scalar(path: &Path, raw: &[u8]) -> Result<ScalarVolume, NiftiError>
     }
     let body = &data[offset..want];
 
-    // spacing and units
-    let unit = match hdr.xyzt_units & 7 {
-        1 => 1.0,
-        2 | 0 => 1e-3,
-        3 => 1e-6,
-        u => {
-            return Err(field(
-                "xyzt_units",
-                format!("spatial unit code {u} is not m (1), mm (2) or µm (3)"),
-            ))
-        }
-    };
-    for d in 0..3 {
-        let s = hdr.pixdim[d + 1];
-        if !(s.is_finite() && s > 0.0) {
-            return Err(field(
-                "pixdim",
-                format!(
-                    "pixdim[{}] = {s}: voxel sizes must be finite and > 0",
-                    d + 1
-                ),
-            ));
-        }
-    }
-    let (dir, origin, spacing_mm) = orientation(&hdr).map_err(|(f, why)| field(f, why))?;
-    let spacing = [
-        spacing_mm[0] * unit,
-        spacing_mm[1] * unit,
-        spacing_mm[2] * unit,
-    ];
-    // The affine maps voxel *centres*; our grid frame starts at the outer corner of voxel 0.
-    let half = Vector3::new(spacing[0], spacing[1], spacing[2]) * 0.5;
-    let frame = Frame {
-        rotation: dir,
-        translation: origin * unit - dir * half,
-    };
+    let (spacing, frame) = spatial_frame(&hdr, &field)?;
     // checks dimensions and spacing as a label volume would
     LabelVolume::new(dims, spacing, frame.clone())
         .map_err(|source| NiftiError::Volume { path: p(), source })?;
@@ -266,6 +175,120 @@ pub fn parse_scalar(path: &Path, raw: &[u8]) -> Result<ScalarVolume, NiftiError>
         frame,
         values,
     })
+}
+
+/// A header field's error (the path filled in by the caller).
+type FieldError<'a> = &'a dyn Fn(&'static str, String) -> NiftiError;
+
+/// `dim`: up to three spatial dimensions, each ≥ 1 (any further ones must be 1).
+fn header_dims(hdr: &nifti::NiftiHeader, field: FieldError) -> Result<[usize; 3], NiftiError> {
+    // dim (the crate stores NIfTI's i16 as u16: a negative dimension shows as > 32767)
+    let nd = hdr.dim[0] as usize;
+    if !(1..=7).contains(&nd) {
+        return Err(field(
+            "dim[0]",
+            format!("{} dimensions; expected 1 to 7", hdr.dim[0] as i16),
+        ));
+    }
+    let mut dims = [1usize; 3];
+    for d in 0..nd {
+        let v = hdr.dim[d + 1] as i16;
+        if v <= 0 {
+            return Err(field(
+                "dim",
+                format!("dim[{}] = {v}: every dimension must be ≥ 1", d + 1),
+            ));
+        }
+        if d < 3 {
+            dims[d] = v as usize;
+        } else if v != 1 {
+            return Err(field(
+                "dim",
+                format!(
+                    "dim[{}] = {v}: a label map has one 3-D volume, this file has more",
+                    d + 1
+                ),
+            ));
+        }
+    }
+    Ok(dims)
+}
+
+/// `datatype` and `bitpix`: the scalar type's size in bytes and how to read it.
+fn data_type(hdr: &nifti::NiftiHeader, field: FieldError) -> Result<(usize, Kind), NiftiError> {
+    let (bytes, kind) = match hdr.datatype {
+        2 => (1, Kind::U8),
+        256 => (1, Kind::I8),
+        4 => (2, Kind::I16),
+        512 => (2, Kind::U16),
+        8 => (4, Kind::I32),
+        768 => (4, Kind::U32),
+        1024 => (8, Kind::I64),
+        1280 => (8, Kind::U64),
+        16 => (4, Kind::F32),
+        64 => (8, Kind::F64),
+        other => {
+            return Err(field(
+                "datatype",
+                format!("{other} is not a scalar integer or float type a label map can have"),
+            ))
+        }
+    };
+    if hdr.bitpix as usize != 8 * bytes {
+        return Err(field(
+            "bitpix",
+            format!(
+                "{} does not match datatype {} ({} bits)",
+                hdr.bitpix,
+                hdr.datatype,
+                8 * bytes
+            ),
+        ));
+    }
+    Ok((bytes, kind))
+}
+
+/// `xyzt_units`, `pixdim` and the orientation: the voxel spacing (m) and the grid's frame.
+fn spatial_frame(
+    hdr: &nifti::NiftiHeader,
+    field: FieldError,
+) -> Result<([f64; 3], Frame), NiftiError> {
+    let unit = match hdr.xyzt_units & 7 {
+        1 => 1.0,
+        2 | 0 => 1e-3,
+        3 => 1e-6,
+        u => {
+            return Err(field(
+                "xyzt_units",
+                format!("spatial unit code {u} is not m (1), mm (2) or µm (3)"),
+            ))
+        }
+    };
+    for d in 0..3 {
+        let s = hdr.pixdim[d + 1];
+        if !(s.is_finite() && s > 0.0) {
+            return Err(field(
+                "pixdim",
+                format!(
+                    "pixdim[{}] = {s}: voxel sizes must be finite and > 0",
+                    d + 1
+                ),
+            ));
+        }
+    }
+    let (dir, origin, spacing_mm) = orientation(hdr).map_err(|(f, why)| field(f, why))?;
+    let spacing = [
+        spacing_mm[0] * unit,
+        spacing_mm[1] * unit,
+        spacing_mm[2] * unit,
+    ];
+    // The affine maps voxel *centres*; our grid frame starts at the outer corner of voxel 0.
+    let half = Vector3::new(spacing[0], spacing[1], spacing[2]) * 0.5;
+    let frame = Frame {
+        rotation: dir,
+        translation: origin * unit - dir * half,
+    };
+    Ok((spacing, frame))
 }
 
 /// Size and magic of the fixed header; returns whether it is little-endian.

@@ -6,7 +6,9 @@
 use crate::cut::Tissue;
 use crate::error::SimError;
 use crate::tool::Pose;
-use incise_msgs::bus::{drain, publish, publish_surface, Bus, BusError, Pub, Sub, SurfacePub};
+use incise_msgs::bus::{
+    drain, publish, publish_surface, Bus, BusError, Pub, SendError, SendFailures, Sub, SurfacePub,
+};
 use incise_msgs::shm::{
     monotonic_ns, topic, ContactModel, SimStats, SurfaceHeader, SurfaceTriangle, ToolPose,
 };
@@ -63,6 +65,8 @@ pub struct FemNode {
     pose_seqs: Vec<u64>,
     unknown_ids: u64,
     pub seq: u64,
+    /// Samples that did not go out, on any of its topics (the first is logged with its topic).
+    pub send_failures: SendFailures,
 }
 
 impl FemNode {
@@ -100,6 +104,7 @@ impl FemNode {
             pose_seqs,
             unknown_ids: 0,
             seq: 0,
+            send_failures: SendFailures::default(),
         })
     }
 
@@ -147,20 +152,22 @@ impl FemNode {
         {
             let mut m = tool.model.to_msg(seq, now, id, steps);
             m.pose_seq = pose_seq;
-            publish(&self.contact, m);
+            let sent = publish(&self.contact, m);
+            note(&mut self.send_failures, sent, topic::SIM_CONTACT.name);
         }
         if self.tissue.tools.is_empty() {
-            publish(
+            let sent = publish(
                 &self.contact,
                 self.tissue.model().to_msg(seq, now, 0, steps),
             );
+            note(&mut self.send_failures, sent, topic::SIM_CONTACT.name);
         }
         // the deformed surface for viewers, at their rate, not the step's
         if now.saturating_sub(self.last_surface) >= self.surface_every_ns {
             self.last_surface = now;
             self.publish_surface(seq, now);
         }
-        publish(
+        let sent = publish(
             &self.stats,
             SimStats {
                 seq,
@@ -175,6 +182,7 @@ impl FemNode {
                 contacts: st.contacts as u32,
             },
         );
+        note(&mut self.send_failures, sent, topic::SIM_STATS.name);
         Ok(())
     }
 
@@ -190,7 +198,7 @@ impl FemNode {
             triangles: tris.len() as u32,
             _pad: 0,
         };
-        publish_surface(&self.surface, header, tris.len(), |i| {
+        let sent = publish_surface(&self.surface, header, tris.len(), |i| {
             let t = tris[i];
             let p = |k: usize| {
                 let v = s.positions[t[k] as usize];
@@ -201,5 +209,21 @@ impl FemNode {
                 label: labels[s.vertices[t[0] as usize].voxel as usize],
             }
         });
+        note(
+            &mut self.send_failures,
+            sent,
+            incise_msgs::shm::service::SIM_SURFACE,
+        );
+    }
+}
+
+/// Count a sample that did not go out; log the first, naming its topic (the step goes on: a
+/// viewer or the haptic loop falling behind must not stop the simulation).
+fn note(f: &mut SendFailures, sent: Result<(), SendError>, topic: &str) {
+    if f.note(sent) {
+        tracing::warn!(
+            "{topic}: a sample did not go out: {} (counting, logged once)",
+            f.last.map_or(String::new(), |e| e.to_string())
+        );
     }
 }

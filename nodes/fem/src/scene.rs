@@ -340,372 +340,17 @@ impl Scene {
             path: path.into(),
             message: e.to_string(),
         })?;
-
-        // [volume]
-        let v = &file.volume;
-        let volume = match (&v.nifti, &v.phantom) {
-            (Some(_), Some(p)) => return cx.err(p.span(), "volume.phantom", "give either `nifti` or `phantom`, not both"),
-            (None, None) => {
-                return Err(SceneError::Field {
-                    path: path.into(),
-                    line: cx.line(src.find("[volume]").map(|s| s..s).unwrap_or(0..0)),
-                    field: "volume".into(),
-                    why: "needs `nifti = \"file.nii.gz\"` or `phantom = \"box\"|\"sphere\"|\"u-tube\"|\"liver\"|\"breast\"`".into(),
-                })
-            }
-            (Some(n), None) => {
-                for (name, span) in [("size", v.size.as_ref().map(|s| s.span())), ("voxel_size", v.voxel_size.as_ref().map(|s| s.span()))] {
-                    if let Some(span) = span {
-                        return cx.err(span, &format!("volume.{name}"), "applies to phantoms only: a NIfTI file brings its own (never resampled silently)");
-                    }
-                }
-                let p = base.join(n.get_ref());
-                nifti::read(&p)?
-            }
-            (None, Some(ph)) => {
-                let name = ph.get_ref().as_str();
-                let Some((dsize, dvox)) = phantom::defaults(name) else {
-                    return cx.err(ph.span(), "volume.phantom", VolumeError::UnknownPhantom(name.into()).to_string());
-                };
-                let size = match &v.size {
-                    None => dsize,
-                    Some(s) => {
-                        let a = s.get_ref();
-                        if a.len() != 3 || a.iter().any(|&d| d < 1) {
-                            return cx.err(s.span(), "volume.size", format!("{a:?}: expected [nx, ny, nz] with every entry ≥ 1 (voxels)"));
-                        }
-                        [a[0] as usize, a[1] as usize, a[2] as usize]
-                    }
-                };
-                let voxel = match &v.voxel_size {
-                    None => dvox,
-                    Some(s) => match vec3_or_scalar(s.get_ref()) {
-                        Some(x) if x.iter().all(|c| c.is_finite() && *c > 0.0) => x,
-                        _ => return cx.err(s.span(), "volume.voxel_size", format!("{}: expected a length > 0 in metres, or [dx, dy, dz]", s.get_ref())),
-                    },
-                };
-                let span = v.size.as_ref().map(|s| s.span()).unwrap_or(ph.span());
-                match phantom::build(name, size, voxel) {
-                    Ok(vol) => vol,
-                    Err(e) => return cx.err(span, "volume.size", e.to_string()),
-                }
-            }
-        };
-
-        // [grid]
-        let levels = match &file.grid.levels {
-            None => 3,
-            Some(l) => {
-                let n = *l.get_ref();
-                if !(0..=10).contains(&n) {
-                    return cx.err(l.span(), "grid.levels", format!("{n}: expected 0 to 10"));
-                }
-                n as u32
-            }
-        };
-
-        // [[material]], [default_material]
-        let mut materials = Materials {
-            list: Vec::new(),
-            by_label: BTreeMap::new(),
-            default: 0,
-        };
-        let check_material = |idx: &str,
-                              e: &Spanned<f64>,
-                              nu: &Spanned<f64>,
-                              rho: &Spanned<f64>|
-         -> Result<(), SceneError> {
-            let (ev, nuv, rhov) = (*e.get_ref(), *nu.get_ref(), *rho.get_ref());
-            if !(ev.is_finite() && ev > 0.0) {
-                return cx.err(
-                    e.span(),
-                    &format!("{idx}.young_modulus"),
-                    format!("{ev}: expected a finite modulus > 0 (Pa)"),
-                );
-            }
-            if !(nuv.is_finite() && nuv > -1.0 && nuv < 0.5) {
-                return cx.err(
-                    nu.span(),
-                    &format!("{idx}.poisson_ratio"),
-                    format!("{nuv}: expected a value in (−1, 0.5)"),
-                );
-            }
-            if !(rhov.is_finite() && rhov > 0.0) {
-                return cx.err(
-                    rho.span(),
-                    &format!("{idx}.density"),
-                    format!("{rhov}: expected a finite density > 0 (kg/m³)"),
-                );
-            }
-            Ok(())
-        };
-        match &file.default_material {
-            Some(d) => {
-                check_material(
-                    "default_material",
-                    &d.young_modulus,
-                    &d.poisson_ratio,
-                    &d.density,
-                )?;
-                materials.list.push(Material {
-                    name: d.name.clone().unwrap_or_else(|| "default".into()),
-                    young_modulus: *d.young_modulus.get_ref(),
-                    poisson_ratio: *d.poisson_ratio.get_ref(),
-                    density: *d.density.get_ref(),
-                });
-            }
-            None => materials.list.push(Material::default_tissue()),
-        }
-        for (i, m) in file.material.iter().enumerate() {
-            let idx = format!("material[{i}]");
-            let label = *m.label.get_ref();
-            if !(1..=u32::MAX as i64).contains(&label) {
-                return cx.err(
-                    m.label.span(),
-                    &format!("{idx}.label"),
-                    format!("{label}: labels are integers ≥ 1 (0 is empty space)"),
-                );
-            }
-            if materials.by_label.contains_key(&(label as u32)) {
-                return cx.err(
-                    m.label.span(),
-                    &format!("{idx}.label"),
-                    format!("label {label} is given a material twice"),
-                );
-            }
-            check_material(&idx, &m.young_modulus, &m.poisson_ratio, &m.density)?;
-            materials.list.push(Material {
-                name: m.name.clone().unwrap_or_else(|| format!("label {label}")),
-                young_modulus: *m.young_modulus.get_ref(),
-                poisson_ratio: *m.poisson_ratio.get_ref(),
-                density: *m.density.get_ref(),
-            });
-            materials
-                .by_label
-                .insert(label as u32, (materials.list.len() - 1) as u16);
-        }
-
-        // [[fixed]]
-        let mut fixed = Vec::new();
-        for (i, f) in file.fixed.iter().enumerate() {
-            let idx = format!("fixed[{i}]");
-            match (&f.bbox, &f.label) {
-                (Some(b), None) => {
-                    let bs = b.get_ref();
-                    let ok = bs.min.iter().chain(&bs.max).all(|c| c.is_finite())
-                        && (0..3).all(|d| bs.min[d] <= bs.max[d]);
-                    if !ok {
-                        return cx.err(
-                            b.span(),
-                            &format!("{idx}.box"),
-                            "expected finite min ≤ max on every axis (m)",
-                        );
-                    }
-                    fixed.push((
-                        FixedRegion::Box {
-                            min: Vector3::from(bs.min),
-                            max: Vector3::from(bs.max),
-                        },
-                        b.span(),
-                    ));
-                }
-                (None, Some(l)) => {
-                    let n = *l.get_ref();
-                    if !(1..=u32::MAX as i64).contains(&n) {
-                        return cx.err(
-                            l.span(),
-                            &format!("{idx}.label"),
-                            format!("{n}: labels are integers ≥ 1"),
-                        );
-                    }
-                    fixed.push((FixedRegion::Label(n as u32), l.span()));
-                }
-                _ => {
-                    let span = f
-                        .bbox
-                        .as_ref()
-                        .map(|b| b.span())
-                        .or(f.label.as_ref().map(|l| l.span()))
-                        .unwrap_or(0..0);
-                    return cx.err(
-                        span,
-                        &idx,
-                        "give exactly one of `box = { min = [..], max = [..] }` or `label = n`",
-                    );
-                }
-            }
-        }
-
-        // [solver]
-        let s = &file.solver;
-        let mut solver = SolverParams::default();
-        let pos = |x: &Option<Spanned<f64>>,
-                   name: &str,
-                   allow_zero: bool|
-         -> Result<Option<f64>, SceneError> {
-            match x {
-                None => Ok(None),
-                Some(v) => {
-                    let f = *v.get_ref();
-                    if f.is_finite() && (f > 0.0 || (allow_zero && f == 0.0)) {
-                        Ok(Some(f))
-                    } else {
-                        cx.err(
-                            v.span(),
-                            &format!("solver.{name}"),
-                            format!(
-                                "{f}: expected a finite value {}",
-                                if allow_zero { "≥ 0" } else { "> 0" }
-                            ),
-                        )
-                    }
-                }
-            }
-        };
-        if let Some(dt) = pos(&s.dt, "dt", false)? {
-            solver.dt = dt;
-        }
-        if let Some(a) = pos(&s.rayleigh_mass, "rayleigh_mass", true)? {
-            solver.rayleigh_mass = a;
-        }
-        if let Some(b) = pos(&s.rayleigh_stiffness, "rayleigh_stiffness", true)? {
-            solver.rayleigh_stiffness = b;
-        }
-        if let Some(t) = pos(&s.tolerance, "tolerance", false)? {
-            solver.tolerance = t;
-        }
-        if let Some(g) = &s.gravity {
-            match g.get_ref() {
-                toml::Value::Float(_) | toml::Value::Integer(_) => {
-                    let m = vec3_or_scalar(g.get_ref()).unwrap()[0];
-                    if !m.is_finite() {
-                        return cx.err(g.span(), "solver.gravity", "must be finite");
-                    }
-                    solver.gravity = Vector3::new(0.0, 0.0, -m.abs());
-                }
-                other => match vec3_or_scalar(other) {
-                    Some(v) if v.iter().all(|c| c.is_finite()) => solver.gravity = Vector3::from(v),
-                    _ => {
-                        return cx.err(
-                            g.span(),
-                            "solver.gravity",
-                            format!(
-                                "{other}: expected [gx, gy, gz] (m/s²) or a magnitude along −z"
-                            ),
-                        )
-                    }
-                },
-            }
-        }
-        if let Some(m) = &s.method {
-            solver.method = match m.get_ref().parse::<Method>() {
-                Ok(method) => method,
-                Err(why) => return cx.err(m.span(), "solver.method", why),
-            };
-        }
-        for (field, value, target) in [
-            (
-                "max_iterations",
-                &s.max_iterations,
-                &mut solver.max_iterations,
-            ),
-            (
-                "refactor_iterations",
-                &s.refactor_iterations,
-                &mut solver.refactor_iterations,
-            ),
-        ] {
-            if let Some(v) = value {
-                let n = *v.get_ref();
-                if !(1..=1_000_000).contains(&n) {
-                    return cx.err(
-                        v.span(),
-                        &format!("solver.{field}"),
-                        format!("{n}: expected 1 to 1000000"),
-                    );
-                }
-                *target = n as usize;
-            }
-        }
-
-        let mut tools: Vec<Tool> = Vec::new();
-        let many = file.tool.0.len() > 1;
-        for (i, t) in file.tool.0.iter().enumerate() {
-            let key = if many {
-                format!("tool[{i}]")
-            } else {
-                "tool".into()
-            };
-            if i == incise_msgs::shm::MAX_TOOLS {
-                return cx.err(
-                    t.shape.span(),
-                    &key,
-                    format!(
-                        "at most {} tools (the haptic loop serves as many devices)",
-                        incise_msgs::shm::MAX_TOOLS
-                    ),
-                );
-            }
-            let mut tool = parse_tool(&cx, t, &key)?;
-            tool.id = match &t.id {
-                None => i as u32,
-                Some(v) if (0..=u32::MAX as i64).contains(v.get_ref()) => *v.get_ref() as u32,
-                Some(v) => {
-                    return cx.err(
-                        v.span(),
-                        &format!("{key}.id"),
-                        format!("{}: expected 0 to {}", v.get_ref(), u32::MAX),
-                    )
-                }
-            };
-            if let Some(other) = tools.iter().position(|o| o.id == tool.id) {
-                let span = t.id.as_ref().map_or(t.shape.span(), |v| v.span());
-                return cx.err(
-                    span,
-                    &format!("{key}.id"),
-                    format!(
-                        "{}: tool[{other}] has this id already (each device drives one tool)",
-                        tool.id
-                    ),
-                );
-            }
-            if let Some(n) = &t.name {
-                tool.name = n.clone();
-            }
-            if let Some(p) = &t.profile {
-                tool.profile = p.clone();
-            }
-            if let Some(n) = &t.namespace {
-                tool.namespace = n.clone();
-            }
-            tools.push(tool);
-        }
+        let volume = parse_volume(&cx, &file.volume, base)?;
+        let levels = parse_levels(&cx, &file.grid)?;
+        let materials = parse_materials(&cx, &file)?;
+        let fixed = parse_fixed(&cx, &file.fixed)?;
+        let solver = parse_solver(&cx, &file.solver)?;
+        let tools = parse_tools(&cx, &file.tool.0)?;
         let collision = match &file.collision {
             None => None,
             Some(c) => Some(parse_collision(&cx, c, &volume, tools.first())?),
         };
-        let mut cuts = Vec::new();
-        for (i, c) in file.cut.iter().enumerate() {
-            let bs = c.bbox.get_ref();
-            let ok = bs.min.iter().chain(&bs.max).all(|c| c.is_finite())
-                && (0..3).all(|d| bs.min[d] <= bs.max[d]);
-            let (lo, hi) = (Vector3::from(bs.min), Vector3::from(bs.max));
-            if !ok {
-                return cx.err(
-                    c.bbox.span(),
-                    &format!("cut[{i}].box"),
-                    "expected finite min ≤ max on every axis (m)",
-                );
-            }
-            if cut_voxels(&volume, lo, hi).next().is_none() {
-                return cx.err(
-                    c.bbox.span(),
-                    &format!("cut[{i}].box"),
-                    "holds no voxel centre of the material: it would cut nothing",
-                );
-            }
-            cuts.push((lo, hi));
-        }
+        let cuts = parse_cuts(&cx, &file.cut, &volume)?;
         Ok(Scene {
             tools,
             collision,
@@ -869,6 +514,404 @@ fn cut_voxels(
 
 /// Layers a ray may hold by default (a cut, folded body crosses a ray a few times).
 pub const DEFAULT_MAX_LAYERS: u32 = 32;
+
+/// `[volume]`: a NIfTI file (relative to `base`) or a phantom with its size and voxel size.
+fn parse_volume(cx: &Ctx, v: &VolumeSection, base: &Path) -> Result<LabelVolume, SceneError> {
+    let (path, src) = (cx.path, cx.src);
+    let volume = match (&v.nifti, &v.phantom) {
+        (Some(_), Some(p)) => return cx.err(p.span(), "volume.phantom", "give either `nifti` or `phantom`, not both"),
+        (None, None) => {
+            return Err(SceneError::Field {
+                path: path.into(),
+                line: cx.line(src.find("[volume]").map(|s| s..s).unwrap_or(0..0)),
+                field: "volume".into(),
+                why: "needs `nifti = \"file.nii.gz\"` or `phantom = \"box\"|\"sphere\"|\"u-tube\"|\"liver\"|\"breast\"`".into(),
+            })
+        }
+        (Some(n), None) => {
+            for (name, span) in [("size", v.size.as_ref().map(|s| s.span())), ("voxel_size", v.voxel_size.as_ref().map(|s| s.span()))] {
+                if let Some(span) = span {
+                    return cx.err(span, &format!("volume.{name}"), "applies to phantoms only: a NIfTI file brings its own (never resampled silently)");
+                }
+            }
+            let p = base.join(n.get_ref());
+            nifti::read(&p)?
+        }
+        (None, Some(ph)) => {
+            let name = ph.get_ref().as_str();
+            let Some((dsize, dvox)) = phantom::defaults(name) else {
+                return cx.err(ph.span(), "volume.phantom", VolumeError::UnknownPhantom(name.into()).to_string());
+            };
+            let size = match &v.size {
+                None => dsize,
+                Some(s) => {
+                    let a = s.get_ref();
+                    if a.len() != 3 || a.iter().any(|&d| d < 1) {
+                        return cx.err(s.span(), "volume.size", format!("{a:?}: expected [nx, ny, nz] with every entry ≥ 1 (voxels)"));
+                    }
+                    [a[0] as usize, a[1] as usize, a[2] as usize]
+                }
+            };
+            let voxel = match &v.voxel_size {
+                None => dvox,
+                Some(s) => match vec3_or_scalar(s.get_ref()) {
+                    Some(x) if x.iter().all(|c| c.is_finite() && *c > 0.0) => x,
+                    _ => return cx.err(s.span(), "volume.voxel_size", format!("{}: expected a length > 0 in metres, or [dx, dy, dz]", s.get_ref())),
+                },
+            };
+            let span = v.size.as_ref().map(|s| s.span()).unwrap_or(ph.span());
+            match phantom::build(name, size, voxel) {
+                Ok(vol) => vol,
+                Err(e) => return cx.err(span, "volume.size", e.to_string()),
+            }
+        }
+    };
+
+    Ok(volume)
+}
+
+/// `[grid]`: the number of levels of the branched grid.
+fn parse_levels(cx: &Ctx, g: &GridSection) -> Result<u32, SceneError> {
+    let levels = match &g.levels {
+        None => 3,
+        Some(l) => {
+            let n = *l.get_ref();
+            if !(0..=10).contains(&n) {
+                return cx.err(l.span(), "grid.levels", format!("{n}: expected 0 to 10"));
+            }
+            n as u32
+        }
+    };
+
+    Ok(levels)
+}
+
+/// `[default_material]` and `[[material]]`: each label's elasticity and density.
+fn parse_materials(cx: &Ctx, file: &SceneFile) -> Result<Materials, SceneError> {
+    let mut materials = Materials {
+        list: Vec::new(),
+        by_label: BTreeMap::new(),
+        default: 0,
+    };
+    let check_material = |idx: &str,
+                          e: &Spanned<f64>,
+                          nu: &Spanned<f64>,
+                          rho: &Spanned<f64>|
+     -> Result<(), SceneError> {
+        let (ev, nuv, rhov) = (*e.get_ref(), *nu.get_ref(), *rho.get_ref());
+        if !(ev.is_finite() && ev > 0.0) {
+            return cx.err(
+                e.span(),
+                &format!("{idx}.young_modulus"),
+                format!("{ev}: expected a finite modulus > 0 (Pa)"),
+            );
+        }
+        if !(nuv.is_finite() && nuv > -1.0 && nuv < 0.5) {
+            return cx.err(
+                nu.span(),
+                &format!("{idx}.poisson_ratio"),
+                format!("{nuv}: expected a value in (−1, 0.5)"),
+            );
+        }
+        if !(rhov.is_finite() && rhov > 0.0) {
+            return cx.err(
+                rho.span(),
+                &format!("{idx}.density"),
+                format!("{rhov}: expected a finite density > 0 (kg/m³)"),
+            );
+        }
+        Ok(())
+    };
+    match &file.default_material {
+        Some(d) => {
+            check_material(
+                "default_material",
+                &d.young_modulus,
+                &d.poisson_ratio,
+                &d.density,
+            )?;
+            materials.list.push(Material {
+                name: d.name.clone().unwrap_or_else(|| "default".into()),
+                young_modulus: *d.young_modulus.get_ref(),
+                poisson_ratio: *d.poisson_ratio.get_ref(),
+                density: *d.density.get_ref(),
+            });
+        }
+        None => materials.list.push(Material::default_tissue()),
+    }
+    for (i, m) in file.material.iter().enumerate() {
+        let idx = format!("material[{i}]");
+        let label = *m.label.get_ref();
+        if !(1..=u32::MAX as i64).contains(&label) {
+            return cx.err(
+                m.label.span(),
+                &format!("{idx}.label"),
+                format!("{label}: labels are integers ≥ 1 (0 is empty space)"),
+            );
+        }
+        if materials.by_label.contains_key(&(label as u32)) {
+            return cx.err(
+                m.label.span(),
+                &format!("{idx}.label"),
+                format!("label {label} is given a material twice"),
+            );
+        }
+        check_material(&idx, &m.young_modulus, &m.poisson_ratio, &m.density)?;
+        materials.list.push(Material {
+            name: m.name.clone().unwrap_or_else(|| format!("label {label}")),
+            young_modulus: *m.young_modulus.get_ref(),
+            poisson_ratio: *m.poisson_ratio.get_ref(),
+            density: *m.density.get_ref(),
+        });
+        materials
+            .by_label
+            .insert(label as u32, (materials.list.len() - 1) as u16);
+    }
+
+    Ok(materials)
+}
+
+/// `[[fixed]]`: clamped regions (a box or a label), each with its span for line numbers.
+fn parse_fixed(
+    cx: &Ctx,
+    sections: &[FixedSection],
+) -> Result<Vec<(FixedRegion, std::ops::Range<usize>)>, SceneError> {
+    let mut fixed = Vec::new();
+    for (i, f) in sections.iter().enumerate() {
+        let idx = format!("fixed[{i}]");
+        match (&f.bbox, &f.label) {
+            (Some(b), None) => {
+                let bs = b.get_ref();
+                let ok = bs.min.iter().chain(&bs.max).all(|c| c.is_finite())
+                    && (0..3).all(|d| bs.min[d] <= bs.max[d]);
+                if !ok {
+                    return cx.err(
+                        b.span(),
+                        &format!("{idx}.box"),
+                        "expected finite min ≤ max on every axis (m)",
+                    );
+                }
+                fixed.push((
+                    FixedRegion::Box {
+                        min: Vector3::from(bs.min),
+                        max: Vector3::from(bs.max),
+                    },
+                    b.span(),
+                ));
+            }
+            (None, Some(l)) => {
+                let n = *l.get_ref();
+                if !(1..=u32::MAX as i64).contains(&n) {
+                    return cx.err(
+                        l.span(),
+                        &format!("{idx}.label"),
+                        format!("{n}: labels are integers ≥ 1"),
+                    );
+                }
+                fixed.push((FixedRegion::Label(n as u32), l.span()));
+            }
+            _ => {
+                let span = f
+                    .bbox
+                    .as_ref()
+                    .map(|b| b.span())
+                    .or(f.label.as_ref().map(|l| l.span()))
+                    .unwrap_or(0..0);
+                return cx.err(
+                    span,
+                    &idx,
+                    "give exactly one of `box = { min = [..], max = [..] }` or `label = n`",
+                );
+            }
+        }
+    }
+
+    Ok(fixed)
+}
+
+/// `[solver]`: the time step, damping, tolerance, gravity, method and iteration limits.
+fn parse_solver(cx: &Ctx, s: &SolverSection) -> Result<SolverParams, SceneError> {
+    let mut solver = SolverParams::default();
+    let pos = |x: &Option<Spanned<f64>>,
+               name: &str,
+               allow_zero: bool|
+     -> Result<Option<f64>, SceneError> {
+        match x {
+            None => Ok(None),
+            Some(v) => {
+                let f = *v.get_ref();
+                if f.is_finite() && (f > 0.0 || (allow_zero && f == 0.0)) {
+                    Ok(Some(f))
+                } else {
+                    cx.err(
+                        v.span(),
+                        &format!("solver.{name}"),
+                        format!(
+                            "{f}: expected a finite value {}",
+                            if allow_zero { "≥ 0" } else { "> 0" }
+                        ),
+                    )
+                }
+            }
+        }
+    };
+    if let Some(dt) = pos(&s.dt, "dt", false)? {
+        solver.dt = dt;
+    }
+    if let Some(a) = pos(&s.rayleigh_mass, "rayleigh_mass", true)? {
+        solver.rayleigh_mass = a;
+    }
+    if let Some(b) = pos(&s.rayleigh_stiffness, "rayleigh_stiffness", true)? {
+        solver.rayleigh_stiffness = b;
+    }
+    if let Some(t) = pos(&s.tolerance, "tolerance", false)? {
+        solver.tolerance = t;
+    }
+    if let Some(g) = &s.gravity {
+        match g.get_ref() {
+            toml::Value::Float(_) | toml::Value::Integer(_) => {
+                let m = vec3_or_scalar(g.get_ref()).unwrap()[0];
+                if !m.is_finite() {
+                    return cx.err(g.span(), "solver.gravity", "must be finite");
+                }
+                solver.gravity = Vector3::new(0.0, 0.0, -m.abs());
+            }
+            other => match vec3_or_scalar(other) {
+                Some(v) if v.iter().all(|c| c.is_finite()) => solver.gravity = Vector3::from(v),
+                _ => {
+                    return cx.err(
+                        g.span(),
+                        "solver.gravity",
+                        format!("{other}: expected [gx, gy, gz] (m/s²) or a magnitude along −z"),
+                    )
+                }
+            },
+        }
+    }
+    if let Some(m) = &s.method {
+        solver.method = match m.get_ref().parse::<Method>() {
+            Ok(method) => method,
+            Err(why) => return cx.err(m.span(), "solver.method", why),
+        };
+    }
+    for (field, value, target) in [
+        (
+            "max_iterations",
+            &s.max_iterations,
+            &mut solver.max_iterations,
+        ),
+        (
+            "refactor_iterations",
+            &s.refactor_iterations,
+            &mut solver.refactor_iterations,
+        ),
+    ] {
+        if let Some(v) = value {
+            let n = *v.get_ref();
+            if !(1..=1_000_000).contains(&n) {
+                return cx.err(
+                    v.span(),
+                    &format!("solver.{field}"),
+                    format!("{n}: expected 1 to 1000000"),
+                );
+            }
+            *target = n as usize;
+        }
+    }
+
+    Ok(solver)
+}
+
+/// `[tool]` or `[[tool]]`: one tool per device, ids unique.
+fn parse_tools(cx: &Ctx, list: &[ToolSection]) -> Result<Vec<Tool>, SceneError> {
+    let mut tools: Vec<Tool> = Vec::new();
+    let many = list.len() > 1;
+    for (i, t) in list.iter().enumerate() {
+        let key = if many {
+            format!("tool[{i}]")
+        } else {
+            "tool".into()
+        };
+        if i == incise_msgs::shm::MAX_TOOLS {
+            return cx.err(
+                t.shape.span(),
+                &key,
+                format!(
+                    "at most {} tools (the haptic loop serves as many devices)",
+                    incise_msgs::shm::MAX_TOOLS
+                ),
+            );
+        }
+        let mut tool = parse_tool(cx, t, &key)?;
+        tool.id = match &t.id {
+            None => i as u32,
+            Some(v) if (0..=u32::MAX as i64).contains(v.get_ref()) => *v.get_ref() as u32,
+            Some(v) => {
+                return cx.err(
+                    v.span(),
+                    &format!("{key}.id"),
+                    format!("{}: expected 0 to {}", v.get_ref(), u32::MAX),
+                )
+            }
+        };
+        if let Some(other) = tools.iter().position(|o| o.id == tool.id) {
+            let span = t.id.as_ref().map_or(t.shape.span(), |v| v.span());
+            return cx.err(
+                span,
+                &format!("{key}.id"),
+                format!(
+                    "{}: tool[{other}] has this id already (each device drives one tool)",
+                    tool.id
+                ),
+            );
+        }
+        if let Some(n) = &t.name {
+            tool.name = n.clone();
+        }
+        if let Some(p) = &t.profile {
+            tool.profile = p.clone();
+        }
+        if let Some(n) = &t.namespace {
+            tool.namespace = n.clone();
+        }
+        tools.push(tool);
+    }
+    Ok(tools)
+}
+
+/// A `[[cut]]` box: its world corners (min, max), m.
+type CutBox = (Vector3<f64>, Vector3<f64>);
+
+/// `[[cut]]`: boxes of voxels removed before the first step (each must hold material).
+fn parse_cuts(
+    cx: &Ctx,
+    sections: &[CutSection],
+    volume: &LabelVolume,
+) -> Result<Vec<CutBox>, SceneError> {
+    let mut cuts = Vec::new();
+    for (i, c) in sections.iter().enumerate() {
+        let bs = c.bbox.get_ref();
+        let ok = bs.min.iter().chain(&bs.max).all(|c| c.is_finite())
+            && (0..3).all(|d| bs.min[d] <= bs.max[d]);
+        let (lo, hi) = (Vector3::from(bs.min), Vector3::from(bs.max));
+        if !ok {
+            return cx.err(
+                c.bbox.span(),
+                &format!("cut[{i}].box"),
+                "expected finite min ≤ max on every axis (m)",
+            );
+        }
+        if cut_voxels(volume, lo, hi).next().is_none() {
+            return cx.err(
+                c.bbox.span(),
+                &format!("cut[{i}].box"),
+                "holds no voxel centre of the material: it would cut nothing",
+            );
+        }
+        cuts.push((lo, hi));
+    }
+    Ok(cuts)
+}
 
 /// `[collision]`'s defaults: a pixel of the finest voxel spacing (it resolves what the surface
 /// resolves) and the tool's penalty stiffness.
@@ -1047,49 +1090,7 @@ fn parse_tool(cx: &Ctx, t: &ToolSection, key0: &str) -> Result<Tool, SceneError>
                 }
             };
             let mut tool = Tool::grasper(r, l, jaws, k, gk);
-            let g = tool.grasp.as_mut().unwrap();
-            if let Some(x) = &t.close_below {
-                if !(x.get_ref().is_finite() && (0.0..=1.0).contains(x.get_ref())) {
-                    return cx.err(
-                        x.span(),
-                        &format!("{key0}.close_below"),
-                        format!(
-                            "{}: expected a gripper opening in [0, 1] (0 closed, 1 open)",
-                            x.get_ref()
-                        ),
-                    );
-                }
-                g.close_below = *x.get_ref();
-            }
-            if let Some(x) = &t.close_buttons {
-                if !(0..=u32::MAX as i64).contains(x.get_ref()) {
-                    return cx.err(
-                        x.span(),
-                        &format!("{key0}.close_buttons"),
-                        format!(
-                            "{}: expected a button bit mask, 0 to {}",
-                            x.get_ref(),
-                            u32::MAX
-                        ),
-                    );
-                }
-                g.buttons = *x.get_ref() as u32;
-            }
-            if let Some(x) = &t.max_grasp_voxels {
-                if !(1..=incise_msgs::shm::MAX_CONTACTS as i64).contains(x.get_ref()) {
-                    return cx.err(
-                        x.span(),
-                        &format!("{key0}.max_grasp_voxels"),
-                        format!(
-                            "{}: expected 1 to {} (a contact model carries {} contacts)",
-                            x.get_ref(),
-                            incise_msgs::shm::MAX_CONTACTS,
-                            incise_msgs::shm::MAX_CONTACTS
-                        ),
-                    );
-                }
-                g.max_voxels = *x.get_ref() as usize;
-            }
+            grasp_settings(cx, t, key0, tool.grasp.as_mut().expect("a grasper grasps"))?;
             tool
         }
         other => {
@@ -1102,6 +1103,58 @@ fn parse_tool(cx: &Ctx, t: &ToolSection, key0: &str) -> Result<Tool, SceneError>
             )
         }
     })
+}
+
+/// A grasper's `close_below`, `close_buttons` and `max_grasp_voxels`.
+fn grasp_settings(
+    cx: &Ctx,
+    t: &ToolSection,
+    key0: &str,
+    g: &mut crate::tool::Grasp,
+) -> Result<(), SceneError> {
+    if let Some(x) = &t.close_below {
+        if !(x.get_ref().is_finite() && (0.0..=1.0).contains(x.get_ref())) {
+            return cx.err(
+                x.span(),
+                &format!("{key0}.close_below"),
+                format!(
+                    "{}: expected a gripper opening in [0, 1] (0 closed, 1 open)",
+                    x.get_ref()
+                ),
+            );
+        }
+        g.close_below = *x.get_ref();
+    }
+    if let Some(x) = &t.close_buttons {
+        if !(0..=u32::MAX as i64).contains(x.get_ref()) {
+            return cx.err(
+                x.span(),
+                &format!("{key0}.close_buttons"),
+                format!(
+                    "{}: expected a button bit mask, 0 to {}",
+                    x.get_ref(),
+                    u32::MAX
+                ),
+            );
+        }
+        g.buttons = *x.get_ref() as u32;
+    }
+    if let Some(x) = &t.max_grasp_voxels {
+        if !(1..=incise_msgs::shm::MAX_CONTACTS as i64).contains(x.get_ref()) {
+            return cx.err(
+                x.span(),
+                &format!("{key0}.max_grasp_voxels"),
+                format!(
+                    "{}: expected 1 to {} (a contact model carries {} contacts)",
+                    x.get_ref(),
+                    incise_msgs::shm::MAX_CONTACTS,
+                    incise_msgs::shm::MAX_CONTACTS
+                ),
+            );
+        }
+        g.max_voxels = *x.get_ref() as usize;
+    }
+    Ok(())
 }
 
 fn vec3_or_scalar(v: &toml::Value) -> Option<[f64; 3]> {

@@ -161,7 +161,38 @@ impl BranchedGrid {
         }
         upd.new_nodes = node_source.len() - old_nodes as usize;
 
-        // compact elements
+        let src = self.compact_elements(&dead, &element_source, upd.new_elements > 0);
+        let (nsrc, nodes_dropped) = self.compact_nodes(&node_source, old_nodes);
+
+        upd.cells_removed = dead.len();
+        upd.splits = split_set.len();
+        // disconnected: pre-existing elements, neither removed nor split, whose nodes changed
+        let disconnected = |e: &u32| {
+            (*e as usize) < old_elements
+                && !dead.contains(e)
+                && !split_set.contains(e)
+                && renamed.contains(e)
+        };
+        upd.disconnects = renamed.iter().filter(|e| disconnected(e)).count();
+        upd.unchanged = touched
+            .iter()
+            .filter(|e| !dead.contains(e) && !split_set.contains(e) && !renamed.contains(e))
+            .count();
+        upd.topology_changed =
+            upd.cells_removed > 0 || upd.new_elements > 0 || upd.new_nodes > 0 || nodes_dropped;
+        upd.element_source = src;
+        upd.node_source = nsrc;
+        upd
+    }
+
+    /// Drop the dead elements and renumber the rest (voxels, cells follow); each kept
+    /// element's source (the element whose state it inherits).
+    fn compact_elements(
+        &mut self,
+        dead: &HashSet<u32>,
+        element_source: &[u32],
+        added: bool,
+    ) -> Vec<u32> {
         let mut emap = vec![NONE; self.elements.len()];
         let mut kept = Vec::with_capacity(self.elements.len());
         let mut src = Vec::with_capacity(self.elements.len());
@@ -174,7 +205,7 @@ impl BranchedGrid {
             src.push(element_source[e]);
         }
         self.elements = kept;
-        if !dead.is_empty() || upd.new_elements > 0 {
+        if !dead.is_empty() || added {
             for v in self.voxel_element.iter_mut() {
                 if *v != NONE {
                     *v = emap[*v as usize];
@@ -187,7 +218,12 @@ impl BranchedGrid {
             }
             self.cells.retain(|_, l| !l.is_empty());
         }
-        // compact nodes
+        src
+    }
+
+    /// Drop the nodes no element uses any more and renumber the rest; each kept node's source
+    /// (a node that existed before the update), and whether any old node went.
+    fn compact_nodes(&mut self, node_source: &[u32], old_nodes: u32) -> (Vec<u32>, bool) {
         let total_nodes = node_source.len();
         let mut used = vec![false; total_nodes];
         for el in &self.elements {
@@ -217,26 +253,7 @@ impl BranchedGrid {
             }
         }
         self.node_corner = corners;
-
-        upd.cells_removed = dead.len();
-        upd.splits = split_set.len();
-        // disconnected: pre-existing elements, neither removed nor split, whose nodes changed
-        let disconnected = |e: &u32| {
-            (*e as usize) < old_elements
-                && !dead.contains(e)
-                && !split_set.contains(e)
-                && renamed.contains(e)
-        };
-        upd.disconnects = renamed.iter().filter(|e| disconnected(e)).count();
-        upd.unchanged = touched
-            .iter()
-            .filter(|e| !dead.contains(e) && !split_set.contains(e) && !renamed.contains(e))
-            .count();
-        upd.topology_changed =
-            upd.cells_removed > 0 || upd.new_elements > 0 || upd.new_nodes > 0 || nodes_dropped;
-        upd.element_source = src;
-        upd.node_source = nsrc;
-        upd
+        (nsrc, nodes_dropped)
     }
 
     /// 6-connected components of `voxels` (all in element e's cell).

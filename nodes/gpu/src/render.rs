@@ -322,23 +322,7 @@ impl Renderer {
         }
         let device = &self.gpu.device;
         let queue = &self.gpu.queue;
-        let verts: Vec<Vertex> = triangles
-            .iter()
-            .filter(|t| t.p.iter().all(|p| p.iter().all(|c| c.is_finite())))
-            .flat_map(|t| {
-                let n = (t.p[1] - t.p[0]).cross(&(t.p[2] - t.p[0]));
-                let n = if n.norm() > 0.0 {
-                    n.normalize()
-                } else {
-                    Vector3::z()
-                };
-                t.p.map(|p| Vertex {
-                    position: [p.x as f32, p.y as f32, p.z as f32],
-                    normal: [n.x as f32, n.y as f32, n.z as f32],
-                    color: t.color,
-                })
-            })
-            .collect();
+        let verts = vertices(triangles);
         let vbuf = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("triangles"),
             size: (std::mem::size_of_val(verts.as_slice()) as u64).max(64),
@@ -346,34 +330,7 @@ impl Renderer {
             mapped_at_creation: false,
         });
         queue.write_buffer(&vbuf, 0, bytemuck::cast_slice(&verts));
-        let vp = camera.view_proj(width as f64 / height as f64).cast::<f32>();
-        let fwd = (camera.target - camera.eye).normalize();
-        let right = fwd.cross(&camera.up).normalize();
-        // key light over the viewer's right shoulder, fill from the left below
-        let key = -fwd + camera.up * 0.8 + right * 0.5;
-        let fill = -fwd - camera.up * 0.3 - right * 0.8;
-        let f4 = |v: Vector3<f64>| [v.x as f32, v.y as f32, v.z as f32, 0.0];
-        let uniform = ViewUniform {
-            view_proj: vp.into(),
-            eye: f4(camera.eye),
-            key_light: f4(key),
-            fill_light: f4(fill),
-        };
-        let ubuf = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("view"),
-            size: std::mem::size_of::<ViewUniform>() as u64,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&uniform));
-        let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("view"),
-            layout: &self.layout,
-            entries: &[wgpu::BindGroupEntry {
-                binding: 0,
-                resource: ubuf.as_entire_binding(),
-            }],
-        });
+        let (_ubuf, bind) = self.view(camera, width as f64 / height as f64);
         let size = wgpu::Extent3d {
             width,
             height,
@@ -476,6 +433,58 @@ impl Renderer {
             size,
         );
         queue.submit([enc.finish()]);
+        let rgba = self.read_back(&out, row, width, height)?;
+        Ok(Image {
+            width,
+            height,
+            rgba,
+        })
+    }
+
+    /// The view's uniform (projection, eye, lights) and its bind group.
+    fn view(&self, camera: &Camera, aspect: f64) -> (wgpu::Buffer, wgpu::BindGroup) {
+        let (device, queue) = (&self.gpu.device, &self.gpu.queue);
+        let vp = camera.view_proj(aspect).cast::<f32>();
+        let fwd = (camera.target - camera.eye).normalize();
+        let right = fwd.cross(&camera.up).normalize();
+        // key light over the viewer's right shoulder, fill from the left below
+        let key = -fwd + camera.up * 0.8 + right * 0.5;
+        let fill = -fwd - camera.up * 0.3 - right * 0.8;
+        let f4 = |v: Vector3<f64>| [v.x as f32, v.y as f32, v.z as f32, 0.0];
+        let uniform = ViewUniform {
+            view_proj: vp.into(),
+            eye: f4(camera.eye),
+            key_light: f4(key),
+            fill_light: f4(fill),
+        };
+        let ubuf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("view"),
+            size: std::mem::size_of::<ViewUniform>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        queue.write_buffer(&ubuf, 0, bytemuck::bytes_of(&uniform));
+        let bind = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("view"),
+            layout: &self.layout,
+            entries: &[wgpu::BindGroupEntry {
+                binding: 0,
+                resource: ubuf.as_entire_binding(),
+            }],
+        });
+        (ubuf, bind)
+    }
+
+    /// Map the read-back buffer and take the image's rows out of it (rows are padded to
+    /// wgpu's copy alignment).
+    fn read_back(
+        &self,
+        out: &wgpu::Buffer,
+        row: u32,
+        width: u32,
+        height: u32,
+    ) -> Result<Vec<u8>, GpuError> {
+        let device = &self.gpu.device;
         let slice = out.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -497,10 +506,27 @@ impl Renderer {
         }
         drop(data);
         out.unmap();
-        Ok(Image {
-            width,
-            height,
-            rgba,
-        })
+        Ok(rgba)
     }
+}
+
+/// The triangles as vertices with their flat normals (non-finite triangles dropped).
+fn vertices(triangles: &[Triangle]) -> Vec<Vertex> {
+    triangles
+        .iter()
+        .filter(|t| t.p.iter().all(|p| p.iter().all(|c| c.is_finite())))
+        .flat_map(|t| {
+            let n = (t.p[1] - t.p[0]).cross(&(t.p[2] - t.p[0]));
+            let n = if n.norm() > 0.0 {
+                n.normalize()
+            } else {
+                Vector3::z()
+            };
+            t.p.map(|p| Vertex {
+                position: [p.x as f32, p.y as f32, p.z as f32],
+                normal: [n.x as f32, n.y as f32, n.z as f32],
+                color: t.color,
+            })
+        })
+        .collect()
 }

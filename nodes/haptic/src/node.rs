@@ -6,7 +6,9 @@
 use crate::rt::{Ticker, WindowMax};
 use crate::{Counters, HapticConfig, HapticCore};
 use hdrhistogram::Histogram;
-use incise_msgs::bus::{publish, warm_publisher, warm_subscriber, Bus, BusError, Pub, Sub};
+use incise_msgs::bus::{
+    publish, warm_publisher, warm_subscriber, Bus, BusError, Pub, SendFailures, Sub,
+};
 use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose, ToolWrench, MAX_TOOLS};
 
 /// Timing of the loop.
@@ -53,6 +55,8 @@ pub struct HapticLoop {
     pub devices: Vec<Device>,
     /// Poses or models of tools beyond [`MAX_TOOLS`] devices, ignored.
     pub unserved: u64,
+    /// Forces that did not go out (counted, never logged from the loop: its caller reports).
+    pub send_failures: SendFailures,
     /// Periods run (each device's core counts the ticks it computed).
     pub periods: u64,
     pub ticker: Ticker,
@@ -101,6 +105,7 @@ impl HapticLoop {
             template,
             devices: Vec::with_capacity(MAX_TOOLS),
             unserved: 0,
+            send_failures: SendFailures::default(),
             periods: 0,
             ticker: Ticker::new(cfg.period_ns, cfg.spin_ns),
             wakeup: histogram(),
@@ -332,7 +337,7 @@ impl HapticLoop {
         d.answered = true;
         let mut w = d.core.tick(now);
         w.tool_id = d.tool_id;
-        publish(&self.wrench, w);
+        self.send_failures.note(publish(&self.wrench, w));
         if let Some(p) = pose {
             d.last_pose_ns = now;
             if now >= self.record_after_ns {

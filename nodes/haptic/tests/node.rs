@@ -76,9 +76,10 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
                 stamp_ns: monotonic_ns(),
                 ..Default::default()
             },
-        );
+        )
+        .unwrap();
         if i % 25 == 1 {
-            publish(&models, model(i));
+            publish(&models, model(i)).unwrap();
         }
         let before = rt_alloc::system_allocations_here();
         last = lp.tick();
@@ -117,16 +118,16 @@ fn the_loop_serves_each_device_from_its_own_model() {
     let mut lp = test_loop(&bus, cfg);
     // tool 5 presses 2 mm into a 300 N/m contact (0.6 N), tool 0 1 mm into a 200 N/m one
     let model = |tool_id: u32, depth: f64, k: f64| one_contact(tool_id, 1, depth, k);
-    publish(&models, model(5, 0.002, 300.0));
+    publish(&models, model(5, 0.002, 300.0)).unwrap();
     lp.tick();
     assert!(lp.device(5).is_some(), "the model took its device on");
-    publish(&models, model(0, 0.001, 200.0));
+    publish(&models, model(0, 0.001, 200.0)).unwrap();
     let mut got: Vec<ToolWrench> = Vec::new();
     for i in 1..=200u64 {
         // the fem's models at ~40 Hz (older than 35 ms they would go stale)
         if i % 20 == 0 {
-            publish(&models, model(0, 0.001, 200.0));
-            publish(&models, model(5, 0.002, 300.0));
+            publish(&models, model(0, 0.001, 200.0)).unwrap();
+            publish(&models, model(5, 0.002, 300.0)).unwrap();
         }
         for id in [0u32, 5] {
             // tool 5's device stops after 100 periods
@@ -139,7 +140,8 @@ fn the_loop_serves_each_device_from_its_own_model() {
                         tool_id: id,
                         ..Default::default()
                     },
-                );
+                )
+                .unwrap();
             }
         }
         lp.tick();
