@@ -3,11 +3,11 @@
 //! second tool pressing into the body beside it (the scene's second tool, or a 1 cm ball). The
 //! two tissues step alternately, so the machine's noise falls on both alike.
 
-use crate::cut_series::{body_bounds, scripted_cut};
 use crate::stats::Series;
 use anyhow::{bail, Result};
 use clap::Args;
-use incise_fem::cut::Tissue;
+use incise_devsim::scripted_cut;
+use incise_fem::tissue::Tissue;
 use incise_fem::tool::{Pose, Tool};
 use nalgebra::Vector3;
 
@@ -44,7 +44,7 @@ pub fn run(a: BenchBimanualArgs) -> Result<()> {
         scene.simulation(&mut |_, _| {})?,
         vec![first.clone(), second.clone()],
     );
-    let (lo, hi) = body_bounds(&one);
+    let (lo, hi, _) = incise_devsim::body_box(&scene);
     let margin = first.repulsion.bound();
     let dt = one.sim.params.dt;
     // the second hand presses down beside the cut: a quarter of the width off its line, coming

@@ -4,7 +4,7 @@
 use crate::stats::{machine, Series};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use incise_fem::cut::PartCollision;
+use incise_fem::tissue::PartCollision;
 use incise_gpu::collision::{apply, CollisionChoice};
 use std::time::Instant;
 
@@ -26,7 +26,7 @@ pub struct BenchCollisionArgs {
 
 /// `incise bench collision`.
 pub fn bench(a: BenchCollisionArgs) -> Result<()> {
-    use crate::cut_series::{body_bounds, scripted_cut};
+    use incise_devsim::scripted_cut;
     let scene = incise_fem::scene::open(&a.scene, None)?;
     if scene.tool().is_none() && scene.cuts.is_empty() {
         bail!(
@@ -44,7 +44,7 @@ pub fn bench(a: BenchCollisionArgs) -> Result<()> {
     apply(&mut tissue, &scene, CollisionChoice::Cpu)?;
     let params = tissue.part_collision.as_ref().unwrap().params;
     let mut on_gpu = PartCollision::new(params, Box::new(incise_gpu::GpuLdi::new(gpu.clone())));
-    let (lo, hi) = body_bounds(&tissue);
+    let (lo, hi, _) = incise_devsim::body_box(&scene);
     // a scene without a tool is cut by its [[cut]]s and runs with nothing in the way
     let margin = tissue.tool().map(|t| t.repulsion.bound());
     let dt = tissue.sim.params.dt;

@@ -2,9 +2,8 @@
 //! `incise bench sim --cut`.
 
 use crate::stats::Series;
-use incise_fem::cut::{CutStepStats, Tissue};
+use incise_fem::tissue::CutStepStats;
 use incise_msgs::Timing;
-use nalgebra::Vector3;
 use std::collections::BTreeMap;
 
 /// Per-phase series of cutting steps.
@@ -59,22 +58,3 @@ impl CutSeries {
             .collect()
     }
 }
-
-/// World-frame bounding box of the body's non-empty voxel centres.
-pub fn body_bounds(t: &Tissue) -> (Vector3<f64>, Vector3<f64>) {
-    let g = &t.sim.grid;
-    let (mut lo, mut hi) = (
-        Vector3::repeat(f64::INFINITY),
-        Vector3::repeat(f64::NEG_INFINITY),
-    );
-    for (i, &e) in g.voxel_element.iter().enumerate() {
-        if e != incise_fem::grid::NONE {
-            let w = t.voxel_centre_world(i);
-            lo = lo.inf(&w);
-            hi = hi.sup(&w);
-        }
-    }
-    (lo, hi)
-}
-
-pub use incise_devsim::scripted_cut;

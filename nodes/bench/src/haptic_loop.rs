@@ -309,13 +309,11 @@ impl Measured {
 /// The breast scene's scripted cut as a device path (CSV at 100 Hz for `load_s` seconds).
 fn write_cut_path(path: &std::path::Path, load_s: f64) -> Result<()> {
     let scene = incise_fem::Scene::load("breast")?;
-    let t = scene.tissue(&mut |_, _| {})?;
-    let (lo, hi) = crate::cut_series::body_bounds(&t);
-    let margin = t.tool().map(|t| t.repulsion.bound()).unwrap_or(0.01);
+    let (lo, hi, margin) = incise_devsim::body_box(&scene);
     let mut text = String::from("# incise bench loop: scripted cut\n");
     for i in 0..=(load_s * 100.0) as usize {
         let tt = i as f64 * 0.01;
-        let p = crate::cut_series::scripted_cut(lo, hi, margin, tt).position;
+        let p = incise_devsim::scripted_cut(lo, hi, margin, tt).position;
         text.push_str(&format!("{tt}, {}, {}, {}\n", p.x, p.y, p.z));
     }
     std::fs::write(path, text)?;

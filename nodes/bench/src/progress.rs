@@ -1,7 +1,16 @@
-//! Grid building with a progress bar (on stderr, drawn only on a terminal): what `incise sim`,
+//! A command's scene, and grid building with a progress bar (on stderr, drawn only on a terminal): what `incise sim`,
 //! `incise scene info` and the benches show while a large scene builds.
 
 use incise_fem::{Scene, SceneError, Simulation};
+
+/// A command's scene (file, built-in name, NIfTI) at its `--levels`, the flag named if that is
+/// out of range (the library's error says `levels`).
+pub fn open_scene(input: &str, levels: Option<u32>) -> anyhow::Result<Scene> {
+    incise_fem::scene::open(input, levels).map_err(|e| match e {
+        SceneError::Levels(l) => anyhow::anyhow!("--levels {l}: expected 0 to 10"),
+        e => e.into(),
+    })
+}
 use indicatif::{ProgressBar, ProgressStyle};
 use std::time::Instant;
 

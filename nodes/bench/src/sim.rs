@@ -49,7 +49,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 pub fn sim(a: BenchSimArgs) -> Result<()> {
-    let mut scene = incise_fem::scene::open(&a.scene, a.levels)?;
+    let mut scene = crate::progress::open_scene(&a.scene, a.levels)?;
     if let Some(m) = a.method {
         scene.solver.method = m;
     }
@@ -161,7 +161,8 @@ fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
 
 /// `--cut`: the whole cutting step on the scene's tool and a scripted trajectory.
 fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
-    use crate::cut_series::{body_bounds, scripted_cut, CutSeries};
+    use crate::cut_series::CutSeries;
+    use incise_devsim::scripted_cut;
     if scene.tool().is_none() {
         anyhow::bail!(
             "{}: --cut needs a [tool] in the scene",
@@ -170,7 +171,7 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
     }
     let mut tissue = scene.tissue(&mut |_, _| {})?;
     tissue.compliance_every = a.model_every;
-    let (lo, hi) = body_bounds(&tissue);
+    let (lo, hi, _) = incise_devsim::body_box(scene);
     let margin = tissue.tool().unwrap().repulsion.bound();
     let dt = tissue.sim.params.dt;
     let mut series = CutSeries::new();

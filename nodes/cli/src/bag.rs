@@ -1,7 +1,7 @@
 //! `incise record`, `incise bag info|repair`, `incise replay`: sessions as MCAP files.
 
 use anyhow::{anyhow, bail, Context, Result};
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, Subcommand};
 use incise_msgs::bus::{publish, Bus};
 use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose, ToolWrench};
 use incise_recorder::{cdr, read};
@@ -450,18 +450,6 @@ fn ros_drivers(
     Ok(devices)
 }
 
-#[derive(Parser)]
-struct FemCmd {
-    #[command(flatten)]
-    args: crate::nodes::FemArgs,
-}
-
-#[derive(Parser)]
-struct HapticCmd {
-    #[command(flatten)]
-    args: crate::nodes::HapticArgs,
-}
-
 fn same_bits(a: &ToolWrench, b: &ToolWrench) -> Option<&'static str> {
     let f = |x: &[f64], y: &[f64]| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits());
     if a.seq != b.seq {
@@ -498,6 +486,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
         "{}: no forces (/incise/tool/wrench) to compare with",
         a.file.display()
     );
+    let recorded_json = |key: &str| info.metadata.get("incise").and_then(|m| m.get(key));
     let recorded_args = |key: &str| -> Result<Vec<String>> {
         match info.metadata.get("incise").and_then(|m| m.get(key)) {
             Some(j) => serde_json::from_str(j).with_context(|| {
@@ -506,11 +495,20 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
             None => Ok(Vec::new()),
         }
     };
+    // the loop's cores as recorded (typed), or as an older recording's argv rebuilds them
     let args = recorded_args("haptic_args")?;
-    let cmd = HapticCmd::try_parse_from(std::iter::once("haptic".to_string()).chain(args.clone()))
-        .map_err(|e| anyhow!("{}: recorded haptic_args {args:?}: {e}", a.file.display()))?;
-    let base = crate::nodes::haptic_config(&cmd.args)?;
-    let devices = crate::nodes::haptic_devices(&cmd.args, &base)?;
+    let (setup, configured_from) = match recorded_json("haptic_config") {
+        Some(j) => (
+            serde_json::from_str::<incise_haptic::HapticSetup>(j)
+                .with_context(|| format!("{}: metadata haptic_config", a.file.display()))?,
+            "haptic_config",
+        ),
+        None => {
+            let h = crate::nodes::haptic_args_of(&args)
+                .with_context(|| format!("{}: recorded haptic_args", a.file.display()))?;
+            (crate::nodes::haptic_setup(&h)?, "haptic_args")
+        }
+    };
     // one core per device, as the loop had: each replays its own tool's poses, models, forces
     let mut ids: Vec<u32> = wrenches.iter().map(|w| w.tool_id).collect();
     ids.sort_unstable();
@@ -518,11 +516,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     let mut first_diff = None;
     let mut compared = 0u64;
     for &id in &ids {
-        let cfg = devices
-            .iter()
-            .find(|(t, _)| *t == id)
-            .map_or(base, |(_, c)| *c);
-        let mut core = incise_haptic::HapticCore::new(cfg);
+        let mut core = incise_haptic::HapticCore::new(setup.for_tool(id));
         let poses: Vec<&ToolPose> = poses.iter().filter(|p| p.tool_id == id).collect();
         let models: Vec<&ContactModel> = models.iter().filter(|m| m.tool_id == id).collect();
         let (mut pi, mut mi) = (0, 0);
@@ -552,11 +546,32 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
         }
     }
     // the fem: every recorded step re-run at the pose its contact model was computed for
-    let fem_args = recorded_args("fem_args")?;
-    let fem = if models.is_empty() || fem_args.is_empty() {
-        serde_json::json!({ "skipped": "no contact models, or no fem_args in the metadata (record with `incise run --record`)" })
-    } else {
-        lockstep_fem(&a.file, &fem_args, &models, &poses)?
+    let fem_setup = match recorded_json("fem_config") {
+        Some(j) => Some((
+            serde_json::from_str::<crate::nodes::FemSetup>(j)
+                .with_context(|| format!("{}: metadata fem_config", a.file.display()))?,
+            "fem_config",
+        )),
+        None => {
+            let fem_args = recorded_args("fem_args")?;
+            if fem_args.is_empty() {
+                None
+            } else {
+                let f = crate::nodes::fem_args_of(&fem_args)
+                    .with_context(|| format!("{}: recorded fem_args", a.file.display()))?;
+                Some((crate::nodes::FemSetup::of(&f), "fem_args"))
+            }
+        }
+    };
+    let fem = match &fem_setup {
+        Some((setup, from)) if !models.is_empty() => {
+            let mut r = lockstep_fem(setup, &models, &poses)?;
+            r["configured_from"] = (*from).into();
+            r
+        }
+        _ => {
+            serde_json::json!({ "skipped": "no contact models, or no fem_config / fem_args in the metadata (record with `incise run --record`)" })
+        }
     };
     let fem_identical = fem["identical"].as_bool().unwrap_or(true);
     let report = serde_json::json!({
@@ -567,6 +582,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
         "identical": first_diff.is_none(),
         "first_difference": first_diff,
         "haptic_args": args,
+        "configured_from": configured_from,
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -592,18 +608,11 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
 /// it computes must equal the recorded ones byte for byte (as CDR; their stamps are the
 /// recording's).
 fn lockstep_fem(
-    file: &Path,
-    fem_args: &[String],
+    setup: &crate::nodes::FemSetup,
     models: &[ContactModel],
     poses: &[ToolPose],
 ) -> Result<serde_json::Value> {
-    let cmd =
-        FemCmd::try_parse_from(std::iter::once("fem".to_string()).chain(fem_args.iter().cloned()))
-            .map_err(|e| anyhow!("{}: recorded fem_args {fem_args:?}: {e}", file.display()))?;
-    let scene = crate::nodes::fem_scene(&cmd.args)?;
-    let mut tissue = scene.tissue(&mut |_, _| {})?;
-    incise_gpu::collision::apply(&mut tissue, &scene, cmd.args.collision)
-        .with_context(|| format!("--collision {}", cmd.args.collision))?;
+    let (_, mut tissue, _) = setup.build()?;
     let first = models[0].seq;
     if first != 1 {
         return Ok(

@@ -95,7 +95,7 @@ pub fn scene_info(scene: &Scene, sim: &Simulation, build_s: f64) -> SceneInfo {
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
-    let scene = incise_fem::scene::open(&a.input, a.levels)?;
+    let scene = incise_bench::progress::open_scene(&a.input, a.levels)?;
     let (sim, build_s) = build_simulation(&scene)?;
     let info = scene_info(&scene, &sim, build_s);
     if a.json {
@@ -136,7 +136,7 @@ pub fn info(a: InfoArgs) -> Result<()> {
 }
 
 pub fn sim(a: SimArgs) -> Result<()> {
-    let mut scene = incise_fem::scene::open(&a.scene, a.levels)?;
+    let mut scene = incise_bench::progress::open_scene(&a.scene, a.levels)?;
     if let Some(m) = a.method {
         scene.solver.method = m;
     }

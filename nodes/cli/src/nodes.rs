@@ -258,11 +258,10 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
     }) {
         tracing::warn!("{w}");
     }
-    let cfg = haptic_config(&a)?;
-    let devices = haptic_devices(&a, &cfg)?;
+    let setup = haptic_setup(&a)?;
     let mut lp = HapticLoop::new(
         &bus,
-        cfg,
+        setup.base,
         LoopConfig {
             period_ns: (1e9 / a.rate) as u64,
             spin_ns: a.spin_us * 1000,
@@ -270,7 +269,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
             warmup_ns: a.warmup_ms * 1_000_000,
         },
     )?;
-    for (id, c) in devices {
+    for (id, c) in setup.devices {
         anyhow::ensure!(
             lp.add_device(id, c),
             "{}: more than {} tools",
@@ -375,8 +374,81 @@ pub struct FemArgs {
 
 pub use incise_fem::node::pose_of;
 
+/// What of the fem node's configuration decides its results: a recording keeps it (metadata
+/// `fem_config`) and lockstep replay builds the tissue from it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FemSetup {
+    /// Scene file or built-in name.
+    pub scene: String,
+    /// The time step, s, if not the scene's.
+    pub dt: Option<f64>,
+    pub collision: CollisionChoice,
+}
+
+impl FemSetup {
+    pub fn of(a: &FemArgs) -> Self {
+        Self {
+            scene: a.scene.clone(),
+            dt: a.dt,
+            collision: a.collision,
+        }
+    }
+
+    /// The scene and its tissue with the collision between parts set up; that collision's
+    /// path, if on (the fem node and lockstep replay build the same tissue here).
+    pub fn build(
+        &self,
+    ) -> Result<(
+        incise_fem::Scene,
+        incise_fem::tissue::Tissue,
+        Option<String>,
+    )> {
+        let scene = fem_scene(self)?;
+        let mut tissue = scene.tissue(&mut |_, _| {})?;
+        let path = incise_gpu::collision::apply(&mut tissue, &scene, self.collision)
+            .with_context(|| format!("--collision {}", self.collision))?;
+        Ok((scene, tissue, path))
+    }
+}
+
+#[derive(clap::Parser)]
+struct FemCmd {
+    #[command(flatten)]
+    args: FemArgs,
+}
+
+#[derive(clap::Parser)]
+struct HapticCmd {
+    #[command(flatten)]
+    args: HapticArgs,
+}
+
+/// A fem node's command line (after `incise fem`) as its arguments.
+pub fn fem_args_of(argv: &[String]) -> Result<FemArgs> {
+    use clap::Parser;
+    FemCmd::try_parse_from(std::iter::once("fem").chain(argv.iter().map(String::as_str)))
+        .map(|c| c.args)
+        .map_err(|e| anyhow::anyhow!("fem {argv:?}: {e}"))
+}
+
+/// A haptic node's command line (after `incise haptic`) as its arguments.
+pub fn haptic_args_of(argv: &[String]) -> Result<HapticArgs> {
+    use clap::Parser;
+    HapticCmd::try_parse_from(std::iter::once("haptic").chain(argv.iter().map(String::as_str)))
+        .map(|c| c.args)
+        .map_err(|e| anyhow::anyhow!("haptic {argv:?}: {e}"))
+}
+
+/// The haptic node's resolved configuration: the core settings, per scene device too.
+pub fn haptic_setup(a: &HapticArgs) -> Result<incise_haptic::HapticSetup> {
+    let base = haptic_config(a)?;
+    let devices = haptic_devices(a, &base)?;
+    Ok(incise_haptic::HapticSetup { base, devices })
+}
+
 /// The fem node's scene: loaded, with `--dt` applied (also what lockstep replay rebuilds).
-pub fn fem_scene(a: &FemArgs) -> Result<incise_fem::Scene> {
+pub fn fem_scene(a: &FemSetup) -> Result<incise_fem::Scene> {
     let mut scene = incise_fem::scene::open(&a.scene, None)?;
     if let Some(dt) = a.dt {
         anyhow::ensure!(
@@ -392,11 +464,8 @@ pub fn fem_scene(a: &FemArgs) -> Result<incise_fem::Scene> {
 /// dt), or free-running.
 pub fn fem(a: FemArgs) -> Result<()> {
     install_stop_handler();
-    let scene = fem_scene(&a)?;
-    let mut tissue = scene.tissue(&mut |_, _| {})?;
-    if let Some(path) = incise_gpu::collision::apply(&mut tissue, &scene, a.collision)
-        .with_context(|| format!("--collision {}", a.collision))?
-    {
+    let (scene, tissue, collision) = FemSetup::of(&a).build()?;
+    if let Some(path) = collision {
         eprintln!("incise fem: collision between parts on {path}");
     }
     let bus = Bus::new("incise-fem")?;

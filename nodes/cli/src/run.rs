@@ -49,15 +49,25 @@ fn recorder_spec(graph: &Graph, out: &std::path::Path) -> Result<NodeSpec> {
         if let Some(scene) = fem.positional().next() {
             args.extend(["--scene".into(), scene.to_string()]);
         }
+        // the typed configuration lockstep replay builds the node from, and the argv (what
+        // older recordings hold)
+        let fem_args = argv(fem)?;
+        let setup = crate::nodes::FemSetup::of(&crate::nodes::fem_args_of(&fem_args)?);
         args.extend([
             "--meta".into(),
-            format!("fem_args={}", serde_json::to_string(&argv(fem)?)?),
+            format!("fem_config={}", serde_json::to_string(&setup)?),
+            "--meta".into(),
+            format!("fem_args={}", serde_json::to_string(&fem_args)?),
         ]);
     }
     if let Some(h) = graph.first(NodeKind::Haptic) {
+        let haptic_args = argv(h)?;
+        let setup = crate::nodes::haptic_setup(&crate::nodes::haptic_args_of(&haptic_args)?)?;
         args.extend([
             "--meta".into(),
-            format!("haptic_args={}", serde_json::to_string(&argv(h)?)?),
+            format!("haptic_config={}", serde_json::to_string(&setup)?),
+            "--meta".into(),
+            format!("haptic_args={}", serde_json::to_string(&haptic_args)?),
         ]);
     }
     let nodes = graph

@@ -275,6 +275,16 @@ fn lockstep_replay_reproduces_every_bag_and_finds_a_changed_force() {
         );
         assert_eq!(r["forces_compared"], r["forces_recorded"]);
         assert_eq!(r["fem"]["identical"], true, "{r}");
+        // the nodes are rebuilt from the typed configurations a recording keeps, or from the
+        // argv of a recording made before them (the bags here predate them: both work)
+        let meta = &read::info(&bag).unwrap().metadata["incise"];
+        let (haptic, fem) = if meta.contains_key("haptic_config") {
+            ("haptic_config", "fem_config")
+        } else {
+            ("haptic_args", "fem_args")
+        };
+        assert_eq!(r["configured_from"], haptic, "{}: {r}", bag.display());
+        assert_eq!(r["fem"]["configured_from"], fem, "{}: {r}", bag.display());
         let models = seqs::<ContactModel>(&bag, "/incise/sim/contact", |m| m.seq).len();
         // every contact model, one per tool per step
         assert_eq!(r["fem"]["models_compared"], models as u64);

@@ -135,6 +135,13 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
         out.status.success() && r["identical"] == true && r["fem"]["identical"] == true,
         "{r}"
     );
+    // built from the typed configurations the recording keeps (each device's own limits)
+    assert_eq!(r["configured_from"], "haptic_config", "{r}");
+    assert_eq!(r["fem"]["configured_from"], "fem_config", "{r}");
+    let info = read::info(&bag).unwrap();
+    let setup: incise_haptic::HapticSetup =
+        serde_json::from_str(&info.metadata["incise"]["haptic_config"]).unwrap();
+    assert_eq!(setup.devices.len(), 2, "{setup:?}");
     assert!(r["forces_compared"].as_u64().unwrap() as usize == w[0].len() + w[1].len());
 }
 

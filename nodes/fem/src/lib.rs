@@ -7,6 +7,7 @@
 
 pub mod collide;
 pub mod condense;
+pub mod contact;
 pub mod cut;
 pub mod error;
 pub mod grid;
@@ -21,6 +22,7 @@ pub mod scene;
 pub mod sim;
 pub mod solver;
 pub mod surface;
+pub mod tissue;
 pub mod tool;
 pub mod toolpath;
 pub mod topology;

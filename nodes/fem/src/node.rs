@@ -3,8 +3,8 @@
 //! haptic loop extrapolates, paper §3.4), the deformed surface for viewers at their own rate, and
 //! the step's stats. `incise fem` is this node paced to real time; `FemNode::step` is one period.
 
-use crate::cut::Tissue;
 use crate::error::SimError;
+use crate::tissue::Tissue;
 use crate::tool::Pose;
 use incise_msgs::bus::{
     drain, publish, publish_surface, Bus, BusError, Pub, SendError, SendFailures, Sub, SurfacePub,

@@ -459,15 +459,16 @@ impl Scene {
     pub fn tissue(
         &self,
         progress: &mut dyn FnMut(usize, usize),
-    ) -> Result<crate::cut::Tissue, SceneError> {
-        let mut t = crate::cut::Tissue::with_tools(self.simulation(progress)?, self.tools.clone());
+    ) -> Result<crate::tissue::Tissue, SceneError> {
+        let mut t =
+            crate::tissue::Tissue::with_tools(self.simulation(progress)?, self.tools.clone());
         for &(lo, hi) in &self.cuts {
             let voxels: Vec<u32> = cut_voxels(&self.volume, lo, hi).collect();
             t.remove_voxels(&voxels);
         }
-        t.part_collision = self
-            .collision
-            .map(|p| crate::cut::PartCollision::new(p, Box::<crate::collide::CpuLdi>::default()));
+        t.part_collision = self.collision.map(|p| {
+            crate::tissue::PartCollision::new(p, Box::<crate::collide::CpuLdi>::default())
+        });
         Ok(t)
     }
 

@@ -2,7 +2,7 @@
 //! this one): nothing collides at rest, a fold and two flaps pressed together are found as the
 //! right pairs, and the fem's response keeps the intersection small.
 
-use incise_fem::cut::Tissue;
+use incise_fem::tissue::Tissue;
 use incise_fem::tool::Pose;
 use incise_fem::Scene;
 use nalgebra::Vector3;
@@ -37,7 +37,7 @@ fn nothing_collides_at_rest() {
     for scene in ["fold", "flaps", "u-tube", "liver"] {
         let mut t = tissue(scene);
         let mut pc = t.part_collision.take().unwrap_or_else(|| {
-            incise_fem::cut::PartCollision::new(
+            incise_fem::tissue::PartCollision::new(
                 incise_fem::collide::LdiParams {
                     pixel: t
                         .sim

@@ -2,7 +2,7 @@
 //! tissue's tension; a scalpel cuts across; the pulled part separates, stays in the grasper
 //! and follows it, and the tension drops.
 
-use incise_fem::cut::Tissue;
+use incise_fem::tissue::Tissue;
 use incise_fem::tool::Pose;
 use incise_fem::Scene;
 use nalgebra::Vector3;

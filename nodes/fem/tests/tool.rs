@@ -2,8 +2,8 @@
 //! cuts), a bar sliced through whose free part falls, the contact model's stiffness against a
 //! finite difference, and a long random session that stays finite, closed and mass-consistent.
 
-use incise_fem::cut::Tissue;
 use incise_fem::grid::{voxel_components, BranchedGrid, Material, Materials};
+use incise_fem::tissue::Tissue;
 use incise_fem::tool::{Pose, Tool};
 use incise_fem::{phantom, Frame, Simulation, SolverParams};
 use nalgebra::{UnitQuaternion, Vector3};

@@ -4,7 +4,7 @@
 
 use crate::{Gpu, GpuError, GpuLdi};
 use incise_fem::collide::CpuLdi;
-use incise_fem::cut::{PartCollision, Tissue};
+use incise_fem::tissue::{PartCollision, Tissue};
 use incise_fem::Scene;
 
 /// `--collision`: the collision between cut parts and folds.

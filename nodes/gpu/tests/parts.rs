@@ -5,7 +5,7 @@
 mod common;
 
 use incise_fem::collide::PartContact;
-use incise_fem::cut::{PartCollision, Tissue};
+use incise_fem::tissue::{PartCollision, Tissue};
 use incise_fem::tool::Pose;
 use incise_fem::Scene;
 use incise_gpu::{Gpu, GpuLdi};

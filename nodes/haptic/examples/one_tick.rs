@@ -3,7 +3,7 @@
 //! §3.4); the 1 kHz core then renders a tool 1 mm deeper than that model's pose by extrapolating
 //! it — more force than the model's, within the device's limit and rate.
 
-use incise_fem::cut::Tissue;
+use incise_fem::tissue::Tissue;
 use incise_fem::tool::{Pose, Tool};
 use incise_haptic::{HapticConfig, HapticCore};
 use incise_msgs::shm::ToolPose;

@@ -21,7 +21,8 @@ use nalgebra::Vector3;
 pub use safety::{DeviceProfile, Passivity};
 
 /// Settings of the haptic core.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct HapticConfig {
     pub device: DeviceProfile,
     /// Blend from the previous model to a new one over this time, s.
@@ -34,6 +35,7 @@ pub struct HapticConfig {
     /// The device is silent when its newest pose is older than this, s (infinite: never); its
     /// force then fades out over `fade` like a stale model's — a device whose stream died is not
     /// left pushed by the last force it was sent.
+    #[serde(with = "seconds_or_never")]
     pub pose_stale_after: f64,
     /// Time-domain passivity control on or off.
     pub passivity: bool,
@@ -55,6 +57,40 @@ impl Default for HapticConfig {
             passivity: true,
             max_damping: 40.0,
         }
+    }
+}
+
+/// `inf` (never) as `null`: JSON has no infinity.
+mod seconds_or_never {
+    pub fn serialize<S: serde::Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_infinite() {
+            s.serialize_none()
+        } else {
+            s.serialize_some(v)
+        }
+    }
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::INFINITY))
+    }
+}
+
+/// The haptic node's resolved configuration: the core's settings for each device the scene
+/// names (by tool id, its profile's limits) and for any other. What a recording keeps, so that
+/// lockstep replay builds the very cores the loop ran.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HapticSetup {
+    pub base: HapticConfig,
+    pub devices: Vec<(u32, HapticConfig)>,
+}
+
+impl HapticSetup {
+    /// The core settings of device `tool_id`.
+    pub fn for_tool(&self, tool_id: u32) -> HapticConfig {
+        self.devices
+            .iter()
+            .find(|(t, _)| *t == tool_id)
+            .map_or(self.base, |(_, c)| *c)
     }
 }
 

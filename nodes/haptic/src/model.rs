@@ -4,7 +4,8 @@ use incise_msgs::shm::{ContactModel, ContactPoint, MAX_CONTACTS};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// How the 1 kHz loop uses a model between updates.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Extrapolation {
     /// Evaluate the contacts at the current pose (unilateral), with the model's stiffness.
     Model,

@@ -3,7 +3,8 @@
 use nalgebra::Vector3;
 
 /// What a device can take (ROS device profiles in issue 04 fill these from config).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DeviceProfile {
     /// Largest force magnitude, N (Geomagic Touch: 3.3 N peak).
     pub max_force: f64,

@@ -230,7 +230,7 @@ fn bad_input_is_rejected_counted_and_the_output_stays_safe() {
 /// run feeds both, so the difference is the extrapolation alone.
 #[test]
 fn extrapolation_beats_zero_order_hold_on_a_slow_press() {
-    use incise_fem::cut::Tissue;
+    use incise_fem::tissue::Tissue;
     use incise_fem::tool::{Pose, Tool};
     use nalgebra::Vector3;
     let mut scene = incise_fem::Scene::load("sphere").unwrap();
@@ -308,8 +308,8 @@ fn extrapolation_beats_zero_order_hold_on_a_slow_press() {
 /// separates, the haptic output may change by at most the rate limit per ms.
 #[test]
 fn force_stays_continuous_through_a_cut() {
-    use incise_fem::cut::Tissue;
     use incise_fem::grid::{BranchedGrid, Material, Materials};
+    use incise_fem::tissue::Tissue;
     use incise_fem::tool::{Pose, Tool};
     use incise_fem::{phantom, Frame, Simulation, SolverParams};
     use nalgebra::Vector3;

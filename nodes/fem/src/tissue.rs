@@ -1,0 +1,690 @@
+//! A deformable body with its surface and its tools: penalty contact and grasping, the
+//! collision between cut parts, the contact model for the haptic loop ([`crate::contact`]) and
+//! cutting ([`crate::cut`]). One [`Tissue::step`] runs the paper's phases (§3): collision,
+//! PDE/FEM/integration, propagation, branched-grid update, remeshing.
+
+use crate::collide::{self, Intersections, LdiBackend, LdiParams, PartContact};
+use crate::contact::{contact_row, perpendiculars, ContactModel};
+use crate::error::SimError;
+use crate::grid::NONE;
+use crate::hex;
+use crate::sim::{ContactSpring, Simulation, StepStats};
+use crate::surface::Surface;
+use crate::tool::{Pose, Tool};
+use nalgebra::{Vector3, Vector6};
+use std::time::Instant;
+
+/// Time of each phase of a cutting step, seconds; the paper's split (§4.1) is PDE/FEM/integration
+/// 60 %, collision 15 %, propagation 2 %, grid update 10 %, remeshing 2 %.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CutStepStats {
+    /// Deforming the embedded surface.
+    pub embed: f64,
+    /// Contact detection and penalty forces.
+    pub collision: f64,
+    /// FEM step (see `fem_stats` for its own split).
+    pub fem: f64,
+    /// Finding the voxels inside the cutting shape.
+    pub propagation: f64,
+    /// Branched-grid update and state transfer.
+    pub grid_update: f64,
+    /// Local surface re-extraction.
+    pub remesh: f64,
+    /// Contact model (6×6 with tissue compliance).
+    pub contact_model: f64,
+    pub fem_stats: StepStats,
+    pub removed_voxels: usize,
+    pub contacts: usize,
+    /// Collision between parts and folds (layered depth images), seconds.
+    pub part_collision: f64,
+    /// Pairs of parts (or folds) in contact.
+    pub part_contacts: usize,
+    /// The cut changed the grid's topology (new pattern, new symbolic analysis).
+    pub topology_changed: bool,
+}
+
+impl CutStepStats {
+    pub fn total(&self) -> f64 {
+        self.embed
+            + self.collision
+            + self.fem
+            + self.propagation
+            + self.grid_update
+            + self.remesh
+            + self.contact_model
+            + self.part_collision
+    }
+}
+
+/// Collision between the parts of the body and of a part with itself ([`crate::collide`]): the
+/// backend (CPU, or wgpu from `incise-gpu`), its settings, and what the last step found.
+pub struct PartCollision {
+    pub params: LdiParams,
+    backend: Box<dyn LdiBackend>,
+    /// The surface's triangles and their parts, as of `generation`.
+    triangles: Vec<[u32; 3]>,
+    part: Vec<u32>,
+    generation: Option<u64>,
+    /// The last step's contacts, and the backend's counts.
+    pub contacts: Vec<PartContact>,
+    pub found: Intersections,
+}
+
+impl PartCollision {
+    pub fn new(params: LdiParams, backend: Box<dyn LdiBackend>) -> Self {
+        Self {
+            params,
+            backend,
+            triangles: Vec::new(),
+            part: Vec::new(),
+            generation: None,
+            contacts: Vec::new(),
+            found: Intersections::default(),
+        }
+    }
+
+    /// What computes: "cpu" or the GPU adapter's name.
+    pub fn backend(&self) -> String {
+        self.backend.name()
+    }
+
+    pub fn set_backend(&mut self, backend: Box<dyn LdiBackend>) {
+        self.backend = backend;
+    }
+
+    /// Find the contacts of the deformed surface (`contacts`, `found`).
+    pub fn detect(&mut self, surface: &Surface) -> Result<(), SimError> {
+        if self.generation != Some(surface.generation) {
+            self.triangles = surface.triangles().copied().collect();
+            self.part = collide::parts(&self.triangles, surface.vertices.len());
+            self.generation = Some(surface.generation);
+        }
+        let mesh = collide::Mesh {
+            positions: &surface.positions,
+            triangles: &self.triangles,
+            part: &self.part,
+        };
+        match collide::detect(self.backend.as_mut(), &mesh, &self.params) {
+            Ok(r) => (self.found, self.contacts) = r,
+            Err(why) => {
+                return Err(SimError::Collision {
+                    backend: self.backend.name(),
+                    why,
+                })
+            }
+        }
+        Ok(())
+    }
+
+    /// Sum of the pairs' intersection volumes, m³.
+    pub fn volume(&self) -> f64 {
+        self.contacts.iter().map(|c| c.volume).sum()
+    }
+}
+
+/// A voxel held by a grasper's jaws: where it is held, in the tool frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Held {
+    pub voxel: u32,
+    pub anchor: Vector3<f64>,
+}
+
+/// One tool in the tissue: its description, where its device put it, its grasp, and the contact
+/// model of the last step.
+pub struct ToolState {
+    pub tool: Tool,
+    pub pose: Pose,
+    /// The device holds the grasper closed (a tool without jaws ignores it).
+    pub closed: bool,
+    was_closed: bool,
+    /// Voxels the jaws hold, sorted by voxel.
+    pub held: Vec<Held>,
+    pub model: ContactModel,
+    /// Contacts of `model` that are grasp springs (the last ones); the others are the repulsion
+    /// shape's.
+    pub grasp_contacts: usize,
+    /// Broad-phase candidates of this step (collision and propagation share them).
+    pub(crate) candidates: Vec<u32>,
+    /// `sim.springs[first_spring..]` belong to `model.contacts`, one each, in order.
+    first_spring: usize,
+    /// The springs of the grasp across each pull (zero force, stiffness only): their index in
+    /// `sim.springs` and their row a = [t; r × t] in the contact model's stiffness.
+    cross_springs: Vec<(usize, Vector6<f64>)>,
+}
+
+impl ToolState {
+    pub fn new(tool: Tool) -> Self {
+        let far = Pose::at(Vector3::new(1e9, 1e9, 1e9));
+        Self {
+            tool,
+            pose: far,
+            closed: false,
+            was_closed: false,
+            held: Vec::new(),
+            model: ContactModel::empty(far),
+            grasp_contacts: 0,
+            candidates: Vec::new(),
+            first_spring: 0,
+            cross_springs: Vec::new(),
+        }
+    }
+
+    /// Set the pose and the device's gripper opening (0 closed … 1 open) and buttons.
+    pub fn drive(&mut self, pose: Pose, gripper: f64, buttons: u32) {
+        self.pose = pose;
+        self.closed = self.tool.grasp.is_some_and(|g| g.closed(gripper, buttons));
+    }
+
+    /// Force on the tool (world frame), N.
+    pub fn force(&self) -> Vector3<f64> {
+        self.model.wrench.fixed_rows::<3>(0).into_owned()
+    }
+}
+
+/// Body + surface + tools.
+pub struct Tissue {
+    pub sim: Simulation,
+    /// The embedded surface at the state the last step left (call `Surface::deform` after
+    /// changing `sim.x` by hand).
+    pub surface: Surface,
+    /// The scene's tools, one per device (none: the surface still deforms).
+    pub tools: Vec<ToolState>,
+    /// Fine voxels removed so far.
+    pub removed_voxels: usize,
+    /// Compute the 6×6 contact stiffness with the tissue's compliance every this many steps
+    /// (0 = never; the penalty part is always computed).
+    pub compliance_every: u64,
+    /// Horizon T of the contact model, s: the tissue's compliance includes its inertia over T
+    /// (M/T²), the time the haptic loop extrapolates one model (a ~40 Hz update: 25 ms).
+    pub model_horizon: f64,
+    /// The model of a tissue without tools (what [`Tissue::model`] answers then).
+    idle_model: ContactModel,
+    /// Per-voxel visit stamps of the propagation, and the stamp of the last search.
+    pub(crate) visit: Vec<u32>,
+    pub(crate) stamp: u32,
+    /// Collision between parts after cuts, and folds (scene `[collision]`); `None`: off.
+    pub part_collision: Option<PartCollision>,
+}
+
+impl Tissue {
+    /// A tissue with one tool (or none).
+    pub fn new(sim: Simulation, tool: impl Into<Option<Tool>>) -> Self {
+        Self::with_tools(sim, tool.into().into_iter().collect())
+    }
+
+    /// A tissue with several tools (ids as the tools say: each device's poses drive its tool).
+    pub fn with_tools(sim: Simulation, tools: Vec<Tool>) -> Self {
+        let mut surface = Surface::extract(&sim.grid);
+        surface.deform(&sim.x, &sim.fixed, &sim.frame);
+        Self {
+            sim,
+            surface,
+            tools: tools.into_iter().map(ToolState::new).collect(),
+            removed_voxels: 0,
+            compliance_every: 1,
+            model_horizon: 0.025,
+            idle_model: ContactModel::empty(Pose::identity()),
+            visit: Vec::new(),
+            stamp: 0,
+            part_collision: None,
+        }
+    }
+
+    /// The first tool (a one-tool scene's tool).
+    pub fn tool(&self) -> Option<&Tool> {
+        self.tools.first().map(|t| &t.tool)
+    }
+
+    /// The first tool's contact model of the last step.
+    pub fn model(&self) -> &ContactModel {
+        self.tools.first().map_or(&self.idle_model, |t| &t.model)
+    }
+
+    /// The tool with this id.
+    pub fn tool_by_id(&mut self, id: u32) -> Option<&mut ToolState> {
+        self.tools.iter_mut().find(|t| t.tool.id == id)
+    }
+
+    /// Collision between parts (and folds): pressure forces into `f_ext`, and springs of
+    /// stiffness κ |∂V/∂x_v| along the gradient into the implicit system (as the tool's
+    /// contacts), so that a stiff κ stays stable.
+    fn collide_parts(&mut self) -> Result<usize, SimError> {
+        let Some(pc) = &mut self.part_collision else {
+            return Ok(0);
+        };
+        pc.detect(&self.surface)?;
+        let sim = &mut self.sim;
+        for c in &pc.contacts {
+            for (v, g) in &c.gradient {
+                let vert = &self.surface.vertices[*v as usize];
+                let norm = g.norm();
+                if norm == 0.0 {
+                    continue;
+                }
+                // on the tissue, world frame
+                push_contact(
+                    sim,
+                    vert.voxel,
+                    &vert.weights,
+                    -g * c.pressure,
+                    g / norm,
+                    pc.params.stiffness * norm,
+                );
+            }
+        }
+        Ok(pc.contacts.len())
+    }
+
+    /// One step with the first tool at `pose` (its grasp as it was).
+    pub fn step(&mut self, pose: Pose) -> Result<CutStepStats, SimError> {
+        if let Some(t) = self.tools.first_mut() {
+            t.pose = pose;
+        } else {
+            self.idle_model.pose = pose;
+        }
+        self.step_tools()
+    }
+
+    /// One step with every tool where [`ToolState::drive`] (or `pose`/`closed`) put it.
+    pub fn step_tools(&mut self) -> Result<CutStepStats, SimError> {
+        let mut st = CutStepStats::default();
+        // the surface already follows the state the last step left (see the end of this function)
+        let t1 = Instant::now();
+        self.collide();
+        let in_contact = self.tools.iter().any(|t| !t.model.contacts.is_empty());
+        st.contacts = self.tools.iter().map(|t| t.model.contacts.len()).sum();
+        let tp = Instant::now();
+        // after the tools' contacts: their springs come first (settle_contacts pairs them)
+        st.part_contacts = self.collide_parts()?;
+        st.part_collision = tp.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let x_before = if in_contact {
+            self.sim.x.clone()
+        } else {
+            Vec::new()
+        };
+        st.fem_stats = self.sim.step()?;
+        if in_contact {
+            self.settle_contacts(&x_before);
+        }
+        let t3 = Instant::now();
+        // the contact models belong to this step's contacts and grid: before the cut renumbers it
+        if self.compliance_every > 0
+            && self.sim.steps.is_multiple_of(self.compliance_every)
+            && in_contact
+        {
+            self.compliant_stiffness()?;
+        }
+        let t4 = Instant::now();
+        let cut = self.propagate();
+        let t5 = Instant::now();
+        let (mut grid_update, mut remesh) = (0.0, 0.0);
+        if !cut.is_empty() {
+            let c = self.apply_cut(&cut);
+            (grid_update, remesh) = (c.grid_update, c.remesh);
+            st.removed_voxels = c.removed;
+            st.topology_changed = c.topology_changed;
+        }
+        let t7 = Instant::now();
+        // embed: the surface follows the new state (new vertices of a cut included), so that
+        // the next collision, viewers and exports all see the step's result
+        self.surface
+            .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
+        let t8 = Instant::now();
+        st.embed = (t8 - t7).as_secs_f64();
+        st.collision = (t2 - t1).as_secs_f64() - st.part_collision;
+        st.fem = (t3 - t2).as_secs_f64();
+        st.contact_model = (t4 - t3).as_secs_f64();
+        st.propagation = (t5 - t4).as_secs_f64();
+        st.grid_update = grid_update;
+        st.remesh = remesh;
+        Ok(st)
+    }
+
+    /// The deformed box of each non-empty cell's elements, grown by one voxel diagonal
+    /// (vertices lie in their element's hull up to smoothing): the broad phase of every tool.
+    fn cell_boxes(&self) -> Vec<(u32, Vector3<f64>, Vector3<f64>)> {
+        let grid = &self.sim.grid;
+        let grow = Vector3::repeat(grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt());
+        grid.cells
+            .iter()
+            .map(|(&cell, elems)| {
+                let (mut lo, mut hi) = (
+                    Vector3::repeat(f64::INFINITY),
+                    Vector3::repeat(f64::NEG_INFINITY),
+                );
+                for &e in elems {
+                    for &n in &grid.elements[e as usize].nodes {
+                        let w = self.sim.frame.to_world(&self.sim.x[n as usize]);
+                        lo = lo.inf(&w);
+                        hi = hi.sup(&w);
+                    }
+                }
+                (cell as u32, lo - grow, hi + grow)
+            })
+            .collect()
+    }
+
+    /// Live surface vertices of the cells whose boxes come within `radius` of `centre`.
+    fn candidates(
+        &self,
+        boxes: &[(u32, Vector3<f64>, Vector3<f64>)],
+        centre: &Vector3<f64>,
+        radius: f64,
+    ) -> Vec<u32> {
+        let mut out = Vec::new();
+        for (cell, lo, hi) in boxes {
+            if (centre.sup(lo).inf(hi) - centre).norm() <= radius {
+                if let Some(vs) = self.surface.cell_vertices.get(cell) {
+                    out.extend(vs.iter().copied().filter(|&v| self.surface.is_live(v)));
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+
+    /// The tools' contacts with the deformed surface: penalty contact of each repulsion shape,
+    /// and each closed grasper's hold — forces into `f_ext`, springs into the implicit system,
+    /// each tool's wrench and penalty stiffness into its model.
+    fn collide(&mut self) {
+        for f in &mut self.sim.f_ext {
+            *f = Vector3::zeros();
+        }
+        self.sim.springs.clear();
+        let voxel = self.sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
+        let boxes = if self.tools.is_empty() {
+            Vec::new()
+        } else {
+            self.cell_boxes()
+        };
+        for i in 0..self.tools.len() {
+            let t = &self.tools[i];
+            let bound = t.tool.repulsion.bound();
+            // one broad phase for all shapes, grown by what the tissue can move in a step
+            let reach = bound
+                .max(t.tool.cutting.map_or(0.0, |c| c.bound()))
+                .max(t.tool.grasp.map_or(0.0, |g| g.jaws.bound()))
+                + 2.0 * voxel;
+            self.tools[i].candidates = self.candidates(&boxes, &t.pose.position, reach);
+            self.update_grasp(i);
+            self.collide_tool(i);
+        }
+    }
+
+    /// Close or open tool `i`'s jaws: on closing, hold the voxels between them (the nearest to
+    /// the tool origin, at most `max_voxels`) where they are now; while closed, let go of the
+    /// held voxels a cut removed; on opening, let go of all.
+    fn update_grasp(&mut self, i: usize) {
+        let Some(grasp) = self.tools[i].tool.grasp else {
+            return;
+        };
+        let (closed, was) = (self.tools[i].closed, self.tools[i].was_closed);
+        self.tools[i].was_closed = closed;
+        if !closed {
+            self.tools[i].held.clear();
+            return;
+        }
+        if !was {
+            let pose = self.tools[i].pose;
+            let candidates = std::mem::take(&mut self.tools[i].candidates);
+            let mut inside: Vec<(f64, Held)> = self
+                .voxels_inside(&grasp.jaws, &pose, &candidates)
+                .into_iter()
+                .map(|g| {
+                    let c = self.voxel_centre_world(g as usize);
+                    (
+                        (c - pose.position).norm(),
+                        Held {
+                            voxel: g,
+                            anchor: pose.to_local(&c),
+                        },
+                    )
+                })
+                .collect();
+            self.tools[i].candidates = candidates;
+            inside.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.voxel.cmp(&b.1.voxel)));
+            inside.truncate(grasp.max_voxels);
+            let mut held: Vec<Held> = inside.into_iter().map(|(_, h)| h).collect();
+            held.sort_unstable_by_key(|h| h.voxel);
+            self.tools[i].held = held;
+        }
+        let grid = &self.sim.grid;
+        self.tools[i]
+            .held
+            .retain(|h| grid.voxel_element[h.voxel as usize] != NONE);
+    }
+
+    /// Tool `i`'s contacts: its repulsion shape against the surface vertices (not those of the
+    /// voxels it holds: they are between the jaws), then its grasp's springs.
+    fn collide_tool(&mut self, i: usize) {
+        let first_spring = self.sim.springs.len();
+        let t = &self.tools[i];
+        let (tool, pose) = (&t.tool, t.pose);
+        let mut model = ContactModel::empty(pose);
+        let bound = tool.repulsion.bound();
+        let held = &t.held;
+        let sim = &mut self.sim;
+        for &v in &t.candidates {
+            let vert = &self.surface.vertices[v as usize];
+            let p = self.surface.positions[v as usize];
+            if (p - pose.position).norm() > bound {
+                continue;
+            }
+            let (d, n_local) = tool.repulsion.distance(&pose.to_local(&p));
+            if d >= 0.0 || vert.area <= 0.0 {
+                continue;
+            }
+            if held.binary_search_by_key(&vert.voxel, |h| h.voxel).is_ok() {
+                continue;
+            }
+            let depth = -d;
+            let k = tool.contact_stiffness * vert.area;
+            let n = pose.rotation * n_local;
+            let f = n * (k * depth); // on the tissue
+            push_contact(sim, vert.voxel, &vert.weights, f, n, k);
+            model.add(pose.position, p, n, depth, k);
+        }
+        // the grasp: a zero-length spring from each held voxel's deformed centre to its anchor;
+        // along the pull it is a contact like the others (depth = stretch), across it two
+        // springs of the same stiffness follow (`collide`), so the hold is isotropic
+        let k = tool.grasp.map_or(0.0, |g| g.stiffness) / held.len().max(1) as f64;
+        for h in held {
+            let (e, w) = voxel_embedding(sim, h.voxel as usize);
+            let p = voxel_world(sim, e, &w);
+            let d = pose.to_world(&h.anchor) - p;
+            let stretch = d.norm();
+            let n = if stretch > 1e-12 {
+                d / stretch
+            } else {
+                pose.rotation * Vector3::z()
+            };
+            push_contact(sim, h.voxel, &w, n * (k * stretch), n, k);
+            model.add(pose.position, p, n, stretch, k);
+        }
+        // across each pull, two springs of the hold's stiffness (no force: the anchor lies along
+        // the pull), after this tool's contact springs (those pair with its contacts)
+        let first = model.contacts.len() - held.len();
+        let mut cross = Vec::with_capacity(2 * held.len());
+        for (j, c) in model.contacts.iter().enumerate().skip(first) {
+            let sp = sim.springs[first_spring + j];
+            let r = c.point - pose.position;
+            for dir in perpendiculars(&c.normal) {
+                let a6 = contact_row(&r, &dir);
+                cross.push((sim.springs.len(), a6));
+                model.penalty_stiffness += a6 * a6.transpose() * k;
+                sim.springs.push(ContactSpring {
+                    normal: sim.frame.vector_to_grid(&dir),
+                    stiffness: k,
+                    ..sp
+                });
+            }
+        }
+        model.stiffness = model.penalty_stiffness;
+        let grasp_contacts = held.len();
+        let t = &mut self.tools[i];
+        t.first_spring = first_spring;
+        t.grasp_contacts = grasp_contacts;
+        t.cross_springs = cross;
+        let previous = std::mem::replace(&mut t.model, model);
+        // between refreshes the last compliant stiffness stands (a refresh due this step replaces
+        // it after the FEM step); a contact that has just begun has the penalty stiffness until then
+        if self.compliance_every > 1
+            && !t.model.contacts.is_empty()
+            && !previous.contacts.is_empty()
+        {
+            t.model.stiffness = previous.stiffness;
+        }
+    }
+
+    /// The contacts as the implicit step left them: the springs were linearised at the surface
+    /// before the step, and the tissue has since given way by Δp at each contact point, so the
+    /// force the step applied is k·(d − n·Δp), not k·d. Publishing the pre-step force would
+    /// overstate it by about k·v·dt on a moving tool — at 40 Hz, a visible fraction of the press.
+    fn settle_contacts(&mut self, x_before: &[Vector3<f64>]) {
+        let sim = &self.sim;
+        for t in &mut self.tools {
+            let mut wrench = Vector6::zeros();
+            for (c, sp) in t
+                .model
+                .contacts
+                .iter_mut()
+                .zip(&sim.springs[t.first_spring..])
+            {
+                let nodes = sim.grid.elements[sp.element as usize].nodes;
+                let mut dp = Vector3::zeros();
+                for a in 0..8 {
+                    let n = nodes[a] as usize;
+                    dp += (sim.x[n] - x_before[n]) * sp.weights[a];
+                }
+                let dp = sim.frame.vector_to_world(&dp);
+                c.point += dp;
+                c.depth = (c.depth - c.normal.dot(&dp)).max(0.0);
+                let f = c.normal * (c.stiffness * c.depth); // on the tissue
+                let r = c.point - t.pose.position;
+                let tq = r.cross(&(-f));
+                wrench += Vector6::new(-f.x, -f.y, -f.z, tq.x, tq.y, tq.z);
+            }
+            t.model.wrench = wrench;
+        }
+    }
+
+    /// The 6×6 stiffness each tool feels through the tissue (Woodbury form of springs in series
+    /// with the tissue): K = K_pen − Hᵀ (K_t + Σ k g gᵀ + M/T²)⁻¹ H, H = Σ k g aᵀ, where a =
+    /// [n; r × n] maps tool twist to contact-normal motion and g maps node displacements to it.
+    /// One factorization serves every tool in contact (6 right-hand sides each); each tool's
+    /// compliance sees the other tools' springs as holding the tissue (their hands stay put).
+    fn compliant_stiffness(&mut self) -> Result<(), SimError> {
+        let sim = &mut self.sim;
+        let n = sim.dofs();
+        let touching: Vec<usize> = (0..self.tools.len())
+            .filter(|&i| !self.tools[i].model.contacts.is_empty())
+            .collect();
+        let mut h: Vec<Vec<f64>> = vec![vec![0.0; n]; 6 * touching.len()];
+        for (j, &i) in touching.iter().enumerate() {
+            let t = &self.tools[i];
+            let hj = &mut h[6 * j..6 * j + 6];
+            let rows = t
+                .model
+                .contacts
+                .iter()
+                .enumerate()
+                .map(|(c, ct)| {
+                    (
+                        t.first_spring + c,
+                        contact_row(&(ct.point - t.pose.position), &ct.normal),
+                    )
+                })
+                .chain(t.cross_springs.iter().copied());
+            for (s, a6) in rows {
+                let sp = &sim.springs[s];
+                let nodes = sim.grid.elements[sp.element as usize].nodes;
+                for a in 0..8 {
+                    for comp in 0..3 {
+                        if let Some(d) = sim.dof(nodes[a] as usize, comp) {
+                            let g = sp.weights[a] * sp.normal[comp] * sp.stiffness;
+                            for (col, hc) in hj.iter_mut().enumerate() {
+                                hc[d] += g * a6[col];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let mut x = h.clone();
+        sim.solve_compliance(&mut x, self.model_horizon)?;
+        for (j, &i) in touching.iter().enumerate() {
+            let t = &mut self.tools[i];
+            let mut k = t.model.penalty_stiffness;
+            for r in 0..6 {
+                for c in 0..6 {
+                    k[(r, c)] -= h[6 * j + r]
+                        .iter()
+                        .zip(&x[6 * j + c])
+                        .map(|(a, b)| a * b)
+                        .sum::<f64>();
+                }
+            }
+            t.model.stiffness = (k + k.transpose()) * 0.5;
+        }
+        Ok(())
+    }
+
+    /// Deformed centre of a non-empty voxel (world frame), interpolated in its element.
+    pub fn voxel_centre_world(&self, g: usize) -> Vector3<f64> {
+        let (e, w) = voxel_embedding(&self.sim, g);
+        voxel_world(&self.sim, e, &w)
+    }
+
+    /// Total energy-like check quantity: kinetic energy of the body, J.
+    pub fn kinetic_energy(&self) -> f64 {
+        self.sim.kinetic_energy()
+    }
+}
+
+/// A non-empty voxel's element and the trilinear weights of its centre there.
+fn voxel_embedding(sim: &Simulation, g: usize) -> (u32, [f64; 8]) {
+    let grid = &sim.grid;
+    let e = grid.voxel_element[g];
+    let el = &grid.elements[e as usize];
+    let p = grid.voxel_coords(g);
+    let s = (1usize << grid.levels) as f64;
+    let u: [f64; 3] = std::array::from_fn(|d| (p[d] as f64 + 0.5) / s - el.cell[d] as f64);
+    (e, std::array::from_fn(|a| hex::shape_value(a, u)))
+}
+
+/// The deformed world point with weights `w` in element `e`.
+fn voxel_world(sim: &Simulation, e: u32, w: &[f64; 8]) -> Vector3<f64> {
+    let el = &sim.grid.elements[e as usize];
+    let mut x = Vector3::zeros();
+    for a in 0..8 {
+        x += sim.x[el.nodes[a] as usize] * w[a];
+    }
+    sim.frame.to_world(&x)
+}
+
+/// A force `f` (N, world frame, on the tissue) at a point embedded in voxel `voxel`'s element
+/// with weights `weights`, mapped to the element's nodes, and a spring of stiffness `k` (N/m)
+/// along the unit `normal` in the implicit system: how the tools' contacts, the grasps and the
+/// parts' pressure reach the FEM.
+fn push_contact(
+    sim: &mut Simulation,
+    voxel: u32,
+    weights: &[f64; 8],
+    f: Vector3<f64>,
+    normal: Vector3<f64>,
+    k: f64,
+) {
+    let e = sim.grid.voxel_element[voxel as usize];
+    let nodes = sim.grid.elements[e as usize].nodes;
+    let fg = sim.frame.vector_to_grid(&f);
+    for a in 0..8 {
+        sim.f_ext[nodes[a] as usize] += fg * weights[a];
+    }
+    sim.springs.push(ContactSpring {
+        element: e,
+        weights: *weights,
+        normal: sim.frame.vector_to_grid(&normal),
+        stiffness: k,
+    });
+}
