@@ -497,15 +497,16 @@ const ANSWER_WAIT_NS: u64 = 2_000_000;
 
 /// Run the bridge until `stop()`; its counters at the end.
 pub fn run(cfg: &BridgeConfig, stop: &dyn Fn() -> bool) -> Result<BridgeStats, BridgeError> {
-    let mut b = BridgeLoop::new(cfg)?;
+    let mut b = Bridge::new(cfg)?;
     while !stop() {
         b.turn();
     }
     Ok(b.finish())
 }
 
-/// The bridge's state between two turns of its loop.
-struct BridgeLoop<'a> {
+/// The bridge node: a device profile's ROS 2 side and the shared-memory bus, with the state
+/// between two turns of its loop (`new`, then `turn` until done, then `finish` for the counters).
+pub struct Bridge<'a> {
     cfg: &'a BridgeConfig,
     ros: RosSide,
     waiter: dds::Waiter,
@@ -541,8 +542,8 @@ struct BridgeLoop<'a> {
     buttons: u32,
 }
 
-impl<'a> BridgeLoop<'a> {
-    fn new(cfg: &'a BridgeConfig) -> Result<Self, BridgeError> {
+impl<'a> Bridge<'a> {
+    pub fn new(cfg: &'a BridgeConfig) -> Result<Self, BridgeError> {
         let mut ros = RosSide::new(cfg)?;
         ros.log(
             LogLevel::Info,
@@ -602,7 +603,7 @@ impl<'a> BridgeLoop<'a> {
 
     /// One turn: the driver's poses onto the bus, the loop's answer back, viewers, health, and
     /// a wait for the next pose.
-    fn turn(&mut self) {
+    pub fn turn(&mut self) {
         // once a second: who else publishes on the pose topic, with what type
         if monotonic_ns().saturating_sub(self.last_check) > 1_000_000_000 {
             self.last_check = monotonic_ns();
@@ -823,7 +824,7 @@ impl<'a> BridgeLoop<'a> {
     }
 
     /// The counters, with the bridge's own latency.
-    fn finish(mut self) -> BridgeStats {
+    pub fn finish(mut self) -> BridgeStats {
         let added = &self.added;
         if !added.is_empty() {
             let q = |x: f64| added.value_at_quantile(x) as f64 * 1e-3;

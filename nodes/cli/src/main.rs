@@ -22,7 +22,7 @@ static ALLOC: incise_haptic::rt_alloc::RtAlloc = incise_haptic::rt_alloc::RtAllo
     version,
     about = "Interactive cutting of deformable bodies from volumetric images (Jeřábková et al. 2010)"
 )]
-pub(crate) struct Cli {
+struct Cli {
     #[command(subcommand)]
     command: Command,
 }
@@ -105,6 +105,24 @@ enum BenchCommand {
     Pong(incise_bench::latency::PongArgs),
 }
 
+/// A graph node's command line against its subcommand's own parser: the first line of what
+/// clap says is wrong.
+fn validate_node(kind: incise_launch::NodeKind, argv: &[String]) -> Result<(), String> {
+    let line = std::iter::once("incise")
+        .chain(std::iter::once(kind.name()))
+        .chain(argv.iter().map(String::as_str));
+    match Cli::try_parse_from(line) {
+        Ok(_) => Ok(()),
+        Err(e) => Err(e
+            .to_string()
+            .lines()
+            .next()
+            .unwrap_or("bad arguments")
+            .trim_start_matches("error: ")
+            .to_string()),
+    }
+}
+
 fn bench(command: BenchCommand) -> anyhow::Result<()> {
     use incise_bench as b;
     match command {
@@ -142,7 +160,7 @@ fn main() -> ExitCode {
         } => volume::import(a),
         Command::Bench { command } => bench(command),
         Command::Render(a) => render::render(a),
-        Command::Run(a) => run::run(a),
+        Command::Run(a) => run::run(a, &validate_node),
         Command::Record(a) => bag::record(a),
         Command::Bag { command } => bag::bag(command),
         Command::Replay(a) => bag::replay(a),

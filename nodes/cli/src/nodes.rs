@@ -95,7 +95,11 @@ pub struct DevsimArgs {
     /// On ROS 2 the loop closes through a hand model (the force pushes the handle back).
     #[command(flatten)]
     pub ros: RosDeviceArgs,
-    /// With --ros: write what the device felt (JSON) here at exit.
+    /// On shared memory too: a hand holds the handle and follows the script while the haptic
+    /// loop's force pushes it back (without it the device goes where the script says).
+    #[arg(long)]
+    pub hand: bool,
+    /// With a hand (--hand, --ros): write what the device felt (JSON) here at exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,
 }
@@ -104,6 +108,10 @@ pub struct DevsimArgs {
 /// profile's ROS 2 driver held by a hand model.
 pub fn devsim(a: DevsimArgs) -> Result<()> {
     install_stop_handler();
+    anyhow::ensure!(
+        a.summary.is_none() || a.hand || a.ros.profile.is_some(),
+        "--summary: only a held device (--hand, or --ros) has one to write"
+    );
     let mut script = incise_devsim::Script::for_scene_named(&a.scene, a.cut, a.speed, a.depth)?;
     if let Some(p) = &a.tool_path {
         script = script.with_path(incise_fem::toolpath::ToolPath::read(p)?);
@@ -130,7 +138,16 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
         rate: a.rate,
         tool_id: a.tool_id,
     };
-    incise_devsim::Devsim::new(&bus, script, cfg)?.run(&done);
+    let mut d = if a.hand {
+        incise_devsim::Devsim::held(&bus, script, cfg)?
+    } else {
+        incise_devsim::Devsim::new(&bus, script, cfg)?
+    };
+    d.run(&done);
+    if let (Some(p), Some(s)) = (&a.summary, d.summary()) {
+        std::fs::write(p, serde_json::to_string_pretty(&s)?)
+            .with_context(|| format!("{}", p.display()))?;
+    }
     Ok(())
 }
 

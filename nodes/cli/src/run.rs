@@ -4,7 +4,6 @@
 
 use anyhow::{anyhow, Result};
 use clap::Args;
-use clap::Parser;
 use incise_launch::{Graph, Launcher, NodeKind, NodeSpec, Supervisor};
 use incise_msgs::bus::{latest, Bus};
 use incise_msgs::shm::{monotonic_ns, topic, SimStats, ToolWrench};
@@ -83,29 +82,13 @@ fn recorder_spec(graph: &Graph, out: &std::path::Path) -> Result<NodeSpec> {
     Ok(NodeSpec::new(NodeKind::Record, &refs))
 }
 
-/// A graph node's command line against its subcommand's own parser: the first line of what
-/// clap says is wrong.
-fn validate(kind: NodeKind, argv: &[String]) -> std::result::Result<(), String> {
-    let line = std::iter::once("incise")
-        .chain(std::iter::once(kind.name()))
-        .chain(argv.iter().map(String::as_str));
-    match crate::Cli::try_parse_from(line) {
-        Ok(_) => Ok(()),
-        Err(e) => Err(e
-            .to_string()
-            .lines()
-            .next()
-            .unwrap_or("bad arguments")
-            .trim_start_matches("error: ")
-            .to_string()),
-    }
-}
-
-pub fn run(a: RunArgs) -> Result<()> {
+/// `incise run`; `validate` checks a graph node's command line against its subcommand (the
+/// binary's own parser, which this module cannot name without a cycle).
+pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<()> {
     incise_launch::install_stop_handler();
     let mut graph = match &a.graph {
         None => default_graph(),
-        Some(p) => Graph::load(p, &validate)?,
+        Some(p) => Graph::load(p, validate)?,
     };
     if let Some(out) = &a.record {
         graph.node.insert(0, recorder_spec(&graph, out)?);

@@ -11,6 +11,8 @@
 //!   content above ~75 Hz to excite the arm's structural modes or to kick the hand, while a
 //!   real cut-through (tissue giving way) still reads as sudden; it holds whatever the fem
 //!   sends, because the limiter is the last stage before the finite guard.
+//! * The loop closes through a hand over shared memory as over ROS 2: `devsim --hand` holds its
+//!   handle with a grip spring, and the rendered force pushes it back to aim + F / k_grip.
 
 mod common;
 
@@ -348,4 +350,32 @@ fn the_device_force_stays_within_the_rate_limit_through_a_cut() {
         rec.lost_wrenches() < rec.wrench.len() as u64 / 20,
         "the recorder saw nearly every tick"
     );
+}
+
+/// `incise devsim --hand`: the virtual device on shared memory with a hand on its handle; the
+/// haptic loop's force pushes the handle back from where the hand aims, by F / k_grip at rest
+/// (the same relation the ROS 2 devsim's test checks).
+#[test]
+fn devsim_on_shared_memory_closes_the_loop_through_the_hand() {
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("devsim.json");
+    let mut nodes = Nodes::new("devsim-hand");
+    nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+    nodes.spawn(&["haptic"]);
+    let devsim = nodes.spawn(&[
+        "devsim",
+        "--hand",
+        "--scene",
+        "sphere",
+        "--depth",
+        "0.006",
+        "--duration",
+        "4",
+        "--summary",
+        summary.to_str().unwrap(),
+    ]);
+    // the press reaches its depth after ~1.6 s; the hand then holds until the end
+    let _ = nodes.children[devsim].wait();
+    nodes.stop();
+    common::assert_hand_at_rest(&summary, "devsim --hand over shared memory");
 }

@@ -932,26 +932,7 @@ fn devsim_on_ros2_closes_the_loop_through_the_hand() {
     // the press reaches its depth after ~1.6 s; the hand then holds until the end
     let _ = nodes.children[devsim].wait();
     nodes.stop();
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("devsim summary")).unwrap();
-    eprintln!("devsim over ROS 2: {s}");
-    assert!(
-        s["forces_received"].as_u64().unwrap() > 50,
-        "forces came back: {s}"
-    );
-    let r = &s["last_0_5_s"];
-    let (aim, z, f) = (
-        r["aim_z"].as_f64().unwrap(),
-        r["handle_z"].as_f64().unwrap(),
-        r["force_z"].as_f64().unwrap(),
-    );
-    let k = s["hand_stiffness"].as_f64().unwrap();
-    assert!(f > 0.05, "the sphere pushes back ({f} N)");
-    assert!(
-        (z - aim - f / k).abs() < 0.2 * f / k,
-        "the handle rests where the grip balances the force: {z} vs {} (aim {aim})",
-        aim + f / k
-    );
+    common::assert_hand_at_rest(&summary, "devsim over ROS 2");
 }
 
 /// `incise record --ros-topic`: a ROS 2 topic into the bag beside the incise services, with the

@@ -1,12 +1,12 @@
 //! The device on the shared-memory bus ([`Devsim`]) or as a ROS 2 driver ([`RosDevsim`]).
 
-use crate::{HandModel, Script};
+use crate::hand::{HandSummary, HeldHandle};
+use crate::Script;
 use incise_bridge::device::RosDevice;
 use incise_haptic::rt::Ticker;
-use incise_msgs::bus::{publish, warm_publisher, Bus, BusError, Pub, SendFailures};
-use incise_msgs::shm::{monotonic_ns, topic, ToolPose};
+use incise_msgs::bus::{drain, publish, warm_publisher, Bus, BusError, Pub, SendFailures, Sub};
+use incise_msgs::shm::{monotonic_ns, topic, ToolPose, ToolWrench};
 use nalgebra::Vector3;
-use std::collections::VecDeque;
 
 /// What the virtual device does beyond its script.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -49,6 +49,9 @@ pub struct Devsim {
     cfg: DevsimConfig,
     period_ns: u64,
     seq: u64,
+    /// With a hand on the handle: the forces of this device from the loop, and the hand.
+    held: Option<(Sub<ToolWrench>, HeldHandle, Vector3<f64>)>,
+    forces_received: u64,
     /// Poses that did not go out (a subscriber holding every sample).
     pub send_failures: SendFailures,
 }
@@ -61,13 +64,46 @@ impl Devsim {
             script,
             cfg,
             seq: 0,
+            held: None,
+            forces_received: 0,
             send_failures: SendFailures::default(),
         })
     }
 
+    /// Its handle held by a hand that follows the script while the loop's force (on
+    /// `incise/tool/wrench`, this device's `tool_id`) pushes it back: the loop closed over
+    /// shared memory as a real device closes it through the user's hand.
+    pub fn held(bus: &Bus, script: Script, cfg: DevsimConfig) -> Result<Self, DevsimError> {
+        let wrenches = bus.subscriber(topic::TOOL_WRENCH)?;
+        let handle = HeldHandle::new(script.at(0.0).position);
+        let mut d = Self::new(bus, script, cfg)?;
+        d.held = Some((wrenches, handle, Vector3::zeros()));
+        Ok(d)
+    }
+
+    /// What the hand felt (none without one).
+    pub fn summary(&self) -> Option<HandSummary> {
+        self.held
+            .as_ref()
+            .map(|(_, h, _)| h.summary(self.forces_received))
+    }
+
     /// Publish the script's pose at `t` s.
     pub fn publish_at(&mut self, t: f64) {
-        let pose = self.script.at(t);
+        let mut pose = self.script.at(t);
+        if let Some((wrenches, handle, force)) = &mut self.held {
+            // the newest force for this device, then the hand a period on
+            let id = self.cfg.tool_id;
+            let mut got = 0;
+            drain(wrenches, |w| {
+                if w.tool_id == id {
+                    *force = Vector3::from(w.force);
+                    got += 1;
+                }
+            });
+            self.forces_received += got;
+            pose.position = handle.step(&pose.position, force, self.period_ns as f64 * 1e-9);
+        }
         self.seq += 1;
         let sent = publish(
             &self.publisher,
@@ -106,41 +142,22 @@ impl Devsim {
     }
 }
 
-/// What the ROS 2 devsim felt: the forces it received and, over its last 0.5 s, where the hand
-/// aimed, where the handle was and the force on it (means, z).
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct RosSummary {
-    pub forces_received: u64,
-    pub hand_stiffness: f64,
-    pub last_0_5_s: LastHalfSecond,
-}
-
-#[derive(Clone, Copy, Debug, serde::Serialize)]
-pub struct LastHalfSecond {
-    pub aim_z: f64,
-    pub handle_z: f64,
-    pub force_z: f64,
-}
-
 /// The virtual device as a profile's ROS 2 driver, its handle held by a hand that follows the
 /// script (the hand's target) while the rendered force pushes back.
 pub struct RosDevsim {
     pub dev: RosDevice,
-    pub hand: HandModel,
+    pub held: HeldHandle,
     script: Script,
     period_ns: u64,
-    /// The last 0.5 s at 1 kHz: (aim z, handle z, force z).
-    recent: VecDeque<(f64, f64, f64)>,
 }
 
 impl RosDevsim {
     pub fn new(dev: RosDevice, script: Script, rate: f64) -> Result<Self, DevsimError> {
         Ok(Self {
             dev,
-            hand: HandModel::new(script.at(0.0).position),
+            held: HeldHandle::new(script.at(0.0).position),
             script,
             period_ns: period_ns(rate)?,
-            recent: VecDeque::with_capacity(600),
         })
     }
 
@@ -149,15 +166,11 @@ impl RosDevsim {
     pub fn tick(&mut self, t: f64) {
         self.dev.take_forces();
         let aim: Vector3<f64> = self.script.at(t).position;
-        self.hand
+        let x = self
+            .held
             .step(&aim, &self.dev.force, self.period_ns as f64 * 1e-9);
-        self.dev.send_pose(&self.hand.x);
+        self.dev.send_pose(&x);
         self.dev.send_grip(self.script.gripper(t), 0);
-        if self.recent.len() == 500 {
-            self.recent.pop_front();
-        }
-        self.recent
-            .push_back((aim.z, self.hand.x.z, self.dev.force.z));
     }
 
     pub fn run(&mut self, done: &dyn Fn() -> bool) {
@@ -170,17 +183,7 @@ impl RosDevsim {
         tracing::info!("devsim: {} forces received", self.dev.forces_received);
     }
 
-    pub fn summary(&self) -> RosSummary {
-        let n = self.recent.len().max(1) as f64;
-        let mean = |f: fn(&(f64, f64, f64)) -> f64| self.recent.iter().map(f).sum::<f64>() / n;
-        RosSummary {
-            forces_received: self.dev.forces_received,
-            hand_stiffness: self.hand.stiffness,
-            last_0_5_s: LastHalfSecond {
-                aim_z: mean(|r| r.0),
-                handle_z: mean(|r| r.1),
-                force_z: mean(|r| r.2),
-            },
-        }
+    pub fn summary(&self) -> HandSummary {
+        self.held.summary(self.dev.forces_received)
     }
 }

@@ -143,9 +143,9 @@ pub struct RayGrid {
 
 impl RayGrid {
     /// The grid over the box [lo, hi], or why not (a box too large for the pixel).
-    pub fn new(lo: Vector3<f64>, hi: Vector3<f64>, pixel: f64) -> Result<Self, String> {
+    pub fn new(lo: Vector3<f64>, hi: Vector3<f64>, pixel: f64) -> Result<Self, LdiError> {
         if !(pixel > 0.0) || !pixel.is_finite() {
-            return Err(format!("pixel {pixel} m: expected a finite size > 0"));
+            return Err(LdiError::Pixel(pixel));
         }
         let mut origin = [0.0; 3];
         let mut counts = [0u32; 3];
@@ -153,9 +153,11 @@ impl RayGrid {
             let extent = hi[d] - lo[d];
             let n = (extent / pixel).ceil() + 2.0;
             if !(n < 1e6) {
-                return Err(format!(
-                    "a box of {extent} m along axis {d} is over a million pixels of {pixel} m"
-                ));
+                return Err(LdiError::BoxTooLarge {
+                    extent,
+                    axis: d,
+                    pixel,
+                });
             }
             counts[d] = n as u32;
             origin[d] = lo[d] - pixel * (1.0 - GRID_OFFSET);
@@ -166,11 +168,10 @@ impl RayGrid {
             counts,
         };
         if g.total_rays() > MAX_RAYS {
-            return Err(format!(
-                "{} rays over the box ({} m); the most is {MAX_RAYS}: raise the pixel size",
-                g.total_rays(),
-                (hi - lo).norm()
-            ));
+            return Err(LdiError::TooManyRays {
+                rays: g.total_rays(),
+                diagonal: (hi - lo).norm(),
+            });
         }
         Ok(g)
     }
@@ -241,7 +242,30 @@ pub trait LdiBackend: Send {
         mesh: &Mesh,
         grid: &RayGrid,
         max_layers: u32,
-    ) -> Result<Intersections, String>;
+    ) -> Result<Intersections, LdiError>;
+}
+
+/// Why a detection could not run.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum LdiError {
+    #[error("pixel {0} m: expected a finite size > 0")]
+    Pixel(f64),
+    #[error("a box of {extent} m along axis {axis} is over a million pixels of {pixel} m")]
+    BoxTooLarge {
+        extent: f64,
+        axis: usize,
+        pixel: f64,
+    },
+    #[error(
+        "{rays} rays over the box ({diagonal} m); the most is {MAX_RAYS}: raise the pixel size"
+    )]
+    TooManyRays { rays: u64, diagonal: f64 },
+    /// Over a backend's own limit (the GPU path's layers per ray, triangles per dispatch).
+    #[error("{0}")]
+    Limit(String),
+    /// The device failed (wgpu's message).
+    #[error("{0}")]
+    Device(String),
 }
 
 /// One crossing of a ray (what both backends sort).
@@ -439,7 +463,7 @@ impl LdiBackend for CpuLdi {
         mesh: &Mesh,
         grid: &RayGrid,
         max_layers: u32,
-    ) -> Result<Intersections, String> {
+    ) -> Result<Intersections, LdiError> {
         let mut st = Intersections::default();
         let area = grid.pixel * grid.pixel;
         for axis in 0..3 {
@@ -548,7 +572,7 @@ pub fn detect(
     backend: &mut dyn LdiBackend,
     mesh: &Mesh,
     params: &LdiParams,
-) -> Result<(Intersections, Vec<PartContact>), String> {
+) -> Result<(Intersections, Vec<PartContact>), LdiError> {
     let Some((lo, hi)) = mesh.bounds() else {
         return Ok((Intersections::default(), Vec::new()));
     };
@@ -561,6 +585,21 @@ pub fn detect(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_ray_grid_that_cannot_be_says_why() {
+        let (lo, hi) = (Vector3::zeros(), Vector3::repeat(0.1));
+        assert_eq!(RayGrid::new(lo, hi, 0.0).unwrap_err(), LdiError::Pixel(0.0));
+        assert!(matches!(
+            RayGrid::new(lo, hi, f64::NAN).unwrap_err(),
+            LdiError::Pixel(p) if p.is_nan()
+        ));
+        let e = RayGrid::new(lo, Vector3::new(1e4, 0.1, 0.1), 1e-3).unwrap_err();
+        assert!(matches!(e, LdiError::BoxTooLarge { axis: 0, .. }), "{e}");
+        let e = RayGrid::new(lo, Vector3::repeat(10.0), 1e-3).unwrap_err();
+        assert!(matches!(e, LdiError::TooManyRays { .. }), "{e}");
+        assert!(e.to_string().contains("raise the pixel size"), "{e}");
+    }
 
     fn cube(lo: Vector3<f64>, hi: Vector3<f64>, base: u32) -> (Vec<Vector3<f64>>, Vec<[u32; 3]>) {
         box_mesh(lo, hi, base)

@@ -83,6 +83,9 @@ pub enum SimError {
     ProbeOutside { x: f64, y: f64, z: f64 },
     #[error("sparse solver: {0}")]
     Solver(String),
-    #[error("collision between parts ({backend}): {why}")]
-    Collision { backend: String, why: String },
+    #[error("collision between parts ({backend}): {source}")]
+    Collision {
+        backend: String,
+        source: crate::collide::LdiError,
+    },
 }

@@ -106,10 +106,10 @@ impl PartCollision {
         };
         match collide::detect(self.backend.as_mut(), &mesh, &self.params) {
             Ok(r) => (self.found, self.contacts) = r,
-            Err(why) => {
+            Err(source) => {
                 return Err(SimError::Collision {
                     backend: self.backend.name(),
-                    why,
+                    source,
                 })
             }
         }

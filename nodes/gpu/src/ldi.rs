@@ -2,7 +2,7 @@
 //! crossings as [`incise_fem::collide::CpuLdi`], computed in f32 by compute shaders.
 
 use crate::Gpu;
-use incise_fem::collide::{Boundary, Intersections, LdiBackend, Mesh, RayGrid};
+use incise_fem::collide::{Boundary, Intersections, LdiBackend, LdiError, Mesh, RayGrid};
 
 /// Most layers a ray may hold on the GPU (the shader's private arrays).
 pub const MAX_LAYERS: u32 = 64;
@@ -201,7 +201,7 @@ impl GpuLdi {
         self.tris_on_gpu = false;
     }
 
-    fn read(&self, bytes: u64) -> Result<Vec<u8>, String> {
+    fn read(&self, bytes: u64) -> Result<Vec<u8>, LdiError> {
         let b = self.buf.as_ref().expect("buffers");
         let slice = b.readback.slice(..bytes);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -211,13 +211,17 @@ impl GpuLdi {
         self.gpu
             .device
             .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| format!("{}: waiting for the GPU: {e}", self.gpu.name))?;
+            .map_err(|e| {
+                LdiError::Device(format!("{}: waiting for the GPU: {e}", self.gpu.name))
+            })?;
         rx.recv()
-            .map_err(|e| e.to_string())?
-            .map_err(|e| format!("{}: mapping the results: {e}", self.gpu.name))?;
+            .map_err(|e| LdiError::Device(e.to_string()))?
+            .map_err(|e| {
+                LdiError::Device(format!("{}: mapping the results: {e}", self.gpu.name))
+            })?;
         let out = slice
             .get_mapped_range()
-            .map_err(|e| format!("{}: mapping the results: {e}", self.gpu.name))?
+            .map_err(|e| LdiError::Device(format!("{}: mapping the results: {e}", self.gpu.name)))?
             .to_vec();
         b.readback.unmap();
         Ok(out)
@@ -229,7 +233,7 @@ impl GpuLdi {
         grid: &RayGrid,
         n_tri: u32,
         max_layers: u32,
-    ) -> Result<[u32; COUNTERS], String> {
+    ) -> Result<[u32; COUNTERS], LdiError> {
         let b = self.buf.as_ref().expect("buffers");
         let device = &self.gpu.device;
         let queue = &self.gpu.queue;
@@ -309,21 +313,21 @@ impl LdiBackend for GpuLdi {
         mesh: &Mesh,
         grid: &RayGrid,
         max_layers: u32,
-    ) -> Result<Intersections, String> {
+    ) -> Result<Intersections, LdiError> {
         if max_layers > MAX_LAYERS {
-            return Err(format!(
+            return Err(LdiError::Limit(format!(
                 "max_layers {max_layers}: the GPU path holds at most {MAX_LAYERS} per ray"
-            ));
+            )));
         }
         let n_tri = mesh.triangles.len() as u64;
         if n_tri == 0 {
             return Ok(Intersections::default());
         }
         if 3 * n_tri > ROW as u64 * 65535 || grid.total_rays() > u32::MAX as u64 / 2 {
-            return Err(format!(
+            return Err(LdiError::Limit(format!(
                 "{n_tri} triangles, {} rays: too many for one dispatch",
                 grid.total_rays()
-            ));
+            )));
         }
         // positions in pixel units from the grid origin (small numbers: f32 keeps them exact
         // to ~1e-7 of the box)
@@ -361,7 +365,7 @@ impl GpuLdi {
         grid: &RayGrid,
         n_tri: u64,
         max_layers: u32,
-    ) -> Result<Intersections, String> {
+    ) -> Result<Intersections, LdiError> {
         // first guess of the list sizes: the last ones, or a few per triangle
         let (mut nodes, mut records) = self
             .buf
@@ -419,10 +423,10 @@ impl GpuLdi {
                 rays_broken: c[3] as u64,
             });
         }
-        Err(format!(
+        Err(LdiError::Limit(format!(
             "{}: the crossing lists kept overflowing",
             self.gpu.name
-        ))
+        )))
     }
 }
 

@@ -274,3 +274,28 @@ pub fn wait_replica(c: Child, what: &str) -> serde_json::Value {
 pub fn json_of(cmd: &mut Command) -> serde_json::Value {
     json_out(cmd.output().unwrap(), &format!("{cmd:?}"))
 }
+
+/// A held devsim's summary (`--summary`): forces came back, and over its last half second the
+/// handle rested where the grip balances the force, aim + F / k_grip (to 20 %).
+pub fn assert_hand_at_rest(summary: &std::path::Path, what: &str) {
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(summary).expect("devsim summary")).unwrap();
+    eprintln!("{what}: {s}");
+    assert!(
+        s["forces_received"].as_u64().unwrap() > 50,
+        "{what}: forces came back: {s}"
+    );
+    let r = &s["last_0_5_s"];
+    let (aim, z, f) = (
+        r["aim_z"].as_f64().unwrap(),
+        r["handle_z"].as_f64().unwrap(),
+        r["force_z"].as_f64().unwrap(),
+    );
+    let k = s["hand_stiffness"].as_f64().unwrap();
+    assert!(f > 0.05, "{what}: the sphere pushes back ({f} N)");
+    assert!(
+        (z - aim - f / k).abs() < 0.2 * f / k,
+        "{what}: the handle rests where the grip balances the force: {z} vs {} (aim {aim})",
+        aim + f / k
+    );
+}
