@@ -2,11 +2,12 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Subcommand};
-use incise_msgs::bus::{publish, Bus};
-use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose, ToolWrench};
+use incise_msgs::bus::Bus;
+use incise_msgs::shm::{topic, ContactModel, ToolPose, ToolWrench};
+use incise_recorder::replay::{self, decode_all, decode_timed};
 use incise_recorder::{cdr, read};
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct RecordArgs {
@@ -218,43 +219,6 @@ pub struct ReplayArgs {
     pub json: bool,
 }
 
-/// The recorded messages of one topic with their publish times (their stamps in ROS time),
-/// decoded, in file order.
-fn decode_timed<T: serde::de::DeserializeOwned>(
-    file: &Path,
-    topic: &str,
-) -> Result<(Vec<(u64, T)>, read::BagContents)> {
-    let mut out = Vec::new();
-    let mut bad = None;
-    let info = read::read_messages(file, |m| {
-        if m.channel.topic == topic && bad.is_none() {
-            match cdr::decode::<T>(m.data) {
-                Ok(v) => out.push((m.publish_ns, v)),
-                Err(e) => {
-                    bad = Some(format!(
-                        "{}: message {} on {topic}: {e}",
-                        file.display(),
-                        m.sequence
-                    ))
-                }
-            }
-        }
-    })?;
-    if let Some(e) = bad {
-        bail!(e);
-    }
-    Ok((out, info))
-}
-
-/// The recorded messages of one topic, decoded, in file order.
-fn decode_all<T: serde::de::DeserializeOwned>(
-    file: &Path,
-    topic: &str,
-) -> Result<(Vec<T>, read::BagContents)> {
-    let (timed, info) = decode_timed(file, topic)?;
-    Ok((timed.into_iter().map(|(_, v)| v).collect(), info))
-}
-
 pub fn replay(a: ReplayArgs) -> Result<()> {
     if a.lockstep {
         return lockstep(&a);
@@ -289,108 +253,79 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
         "--start {}: the recording's poses end before that",
         a.start
     );
-    enum Out {
-        Shm(incise_msgs::bus::Pub<ToolPose>),
-        /// One driver per recorded device (by tool id), and `/clock`.
-        Ros {
-            devices: Vec<(u32, incise_bridge::device::RosDevice)>,
-            clock: Box<incise_bridge::device::ReplayClock>,
-        },
-    }
     let bus = Bus::new("incise-replay")?;
-    let mut out = match &a.ros.profile {
-        None => Out::Shm(bus.publisher(topic::TOOL_POSE)?),
+    let stop = crate::nodes::stopped;
+    let (played, ros) = match &a.ros.profile {
+        None => {
+            let mut sink = replay::BusSink::new(bus.publisher(topic::TOOL_POSE)?);
+            (
+                replay::timed(&poses, a.rate, a.repeat, &mut sink, &stop),
+                None,
+            )
+        }
         Some(profile) => {
-            let devices = ros_drivers(&a, &info, profile, &poses)?;
-            let clock = incise_bridge::device::ReplayClock::new(
-                incise_bridge::dds::domain_id_from_env()?,
-                a.ros.interface,
-            )?;
-            Out::Ros {
-                devices,
-                clock: Box::new(clock),
-            }
+            let mut sink = RosSink {
+                devices: ros_drivers(&a, &info, profile, &poses)?,
+                clock: incise_bridge::device::ReplayClock::new(
+                    incise_bridge::dds::domain_id_from_env()?,
+                    a.ros.interface,
+                )?,
+                next_clock: 0,
+                clocks: 0,
+            };
+            let played = replay::timed(&poses, a.rate, a.repeat, &mut sink, &stop);
+            (played, Some(sink))
         }
     };
-    let mut seq = 0u64;
-    let mut sent = 0u64;
-    let mut failed = incise_msgs::bus::SendFailures::default();
-    let mut clocks = 0u64;
-    // /clock at 100 Hz of recorded time (what `ros2 bag play --clock 100` gives)
-    const CLOCK_EVERY_NS: u64 = 10_000_000;
-    'replay: loop {
-        let wall0 = monotonic_ns();
-        let rec0 = poses[0].1.stamp_ns;
-        let mut next_clock = 0u64;
-        for (ros_ns, p) in &poses {
-            if crate::nodes::stopped() {
-                break 'replay;
-            }
-            // original timing, scaled: sleep to just before, then spin (as devsim does)
-            let due = wall0 + ((p.stamp_ns - rec0) as f64 / a.rate) as u64;
-            let now = monotonic_ns();
-            if due > now + 200_000 {
-                std::thread::sleep(std::time::Duration::from_nanos(due - now - 150_000));
-            }
-            while monotonic_ns() < due {
-                std::hint::spin_loop();
-            }
-            seq += 1;
-            match &mut out {
-                Out::Shm(publisher) => {
-                    let q = ToolPose {
-                        seq,
-                        stamp_ns: monotonic_ns(),
-                        ..*p
-                    };
-                    if failed.note(publish(publisher, q)) {
-                        tracing::warn!(
-                            "{}: a pose did not go out: {} (counting, logged once)",
-                            topic::TOOL_POSE.name,
-                            failed.last.map_or(String::new(), |e| e.to_string())
-                        );
-                    }
-                }
-                Out::Ros { devices, clock, .. } => {
-                    if *ros_ns >= next_clock {
-                        next_clock = ros_ns + CLOCK_EVERY_NS;
-                        clock.publish(*ros_ns as i64);
-                        clocks += 1;
-                    }
-                    if let Some((_, dev)) = devices.iter_mut().find(|(id, _)| *id == p.tool_id) {
-                        let q = incise_msgs::quat::from_xyzw(p.orientation);
-                        dev.take_forces();
-                        dev.send_grip(p.gripper, p.buttons);
-                        dev.send_full_pose(&nalgebra::Vector3::from(p.position), &q);
-                    }
-                }
-            }
-            sent += 1;
-        }
-        if !a.repeat {
-            break;
-        }
-    }
-    let devices: Vec<serde_json::Value> = match &out {
-        Out::Shm(_) => Vec::new(),
-        Out::Ros { devices, .. } => devices
+    let devices: Vec<serde_json::Value> = ros.as_ref().map_or(Vec::new(), |r| {
+        r.devices
             .iter()
             .map(|(id, d)| {
                 serde_json::json!({"tool_id": id, "profile": d.profile.name,
                     "namespace": d.namespace, "poses_sent": d.poses_sent})
             })
-            .collect(),
-    };
-    let sent = sent - failed.count;
-    let summary = serde_json::json!({ "poses_sent": sent, "poses_not_sent": failed.count,
-        "rate": a.rate, "start_s": a.start,
-        "clock_sent": clocks, "devices": devices });
+            .collect()
+    });
+    let summary = serde_json::json!({ "poses_sent": played.poses_sent,
+        "poses_not_sent": played.poses_not_sent, "rate": a.rate, "start_s": a.start,
+        "clock_sent": ros.as_ref().map_or(0, |r| r.clocks), "devices": devices });
     if a.json {
         println!("{summary}");
     } else {
-        eprintln!("replayed {sent} poses from {}", a.file.display());
+        eprintln!(
+            "replayed {} poses from {}",
+            played.poses_sent,
+            a.file.display()
+        );
     }
     Ok(())
+}
+
+/// A ROS 2 replay: one driver per recorded device (by tool id), and `/clock` at 100 Hz of
+/// recorded time (what `ros2 bag play --clock 100` gives).
+struct RosSink {
+    devices: Vec<(u32, incise_bridge::device::RosDevice)>,
+    clock: incise_bridge::device::ReplayClock,
+    next_clock: u64,
+    clocks: u64,
+}
+
+impl replay::PoseSink for RosSink {
+    fn send(&mut self, ros_ns: u64, p: &ToolPose) -> Result<(), incise_msgs::bus::SendError> {
+        const CLOCK_EVERY_NS: u64 = 10_000_000;
+        if ros_ns >= self.next_clock {
+            self.next_clock = ros_ns + CLOCK_EVERY_NS;
+            self.clock.publish(ros_ns as i64);
+            self.clocks += 1;
+        }
+        if let Some((_, dev)) = self.devices.iter_mut().find(|(id, _)| *id == p.tool_id) {
+            let q = incise_msgs::quat::from_xyzw(p.orientation);
+            dev.take_forces();
+            dev.send_grip(p.gripper, p.buttons);
+            dev.send_full_pose(&nalgebra::Vector3::from(p.position), &q);
+        }
+        Ok(())
+    }
 }
 
 /// The drivers a ROS replay plays: one per recorded device (tool id), each with its scene tool's
@@ -450,29 +385,6 @@ fn ros_drivers(
     Ok(devices)
 }
 
-fn same_bits(a: &ToolWrench, b: &ToolWrench) -> Option<&'static str> {
-    let f = |x: &[f64], y: &[f64]| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits());
-    if a.seq != b.seq {
-        return Some("seq");
-    }
-    if a.stamp_ns != b.stamp_ns {
-        return Some("stamp_ns");
-    }
-    if a.flags != b.flags {
-        return Some("flags");
-    }
-    if (a.pose_seq, a.pose_stamp_ns) != (b.pose_seq, b.pose_stamp_ns) {
-        return Some("pose_seq");
-    }
-    if !f(&a.force, &b.force) {
-        return Some("force");
-    }
-    if !f(&a.torque, &b.torque) {
-        return Some("torque");
-    }
-    None
-}
-
 /// `incise replay --lockstep`: the haptic loop re-run on the recorded inputs. Each recorded force
 /// says which newest pose and contact model had been offered when it was computed, and when
 /// (its stamp); offering the recorded poses and models up to those at that time and ticking the
@@ -509,42 +421,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
             (crate::nodes::haptic_setup(&h)?, "haptic_args")
         }
     };
-    // one core per device, as the loop had: each replays its own tool's poses, models, forces
-    let mut ids: Vec<u32> = wrenches.iter().map(|w| w.tool_id).collect();
-    ids.sort_unstable();
-    ids.dedup();
-    let mut first_diff = None;
-    let mut compared = 0u64;
-    for &id in &ids {
-        let mut core = incise_haptic::HapticCore::new(setup.for_tool(id));
-        let poses: Vec<&ToolPose> = poses.iter().filter(|p| p.tool_id == id).collect();
-        let models: Vec<&ContactModel> = models.iter().filter(|m| m.tool_id == id).collect();
-        let (mut pi, mut mi) = (0, 0);
-        for w in wrenches.iter().filter(|w| w.tool_id == id) {
-            while pi < poses.len() && poses[pi].stamp_ns <= w.offered_pose_stamp_ns {
-                core.offer_pose(poses[pi]);
-                pi += 1;
-            }
-            while mi < models.len() && models[mi].stamp_ns <= w.offered_model_stamp_ns {
-                core.offer_model(models[mi], w.stamp_ns);
-                mi += 1;
-            }
-            let mut r = core.tick(w.stamp_ns);
-            r.tool_id = id;
-            compared += 1;
-            if let Some(field) = same_bits(&r, w) {
-                first_diff = Some(serde_json::json!({
-                    "tick": compared, "tool_id": id, "seq": w.seq, "field": field,
-                    "recorded": { "force": w.force, "flags": w.flags, "pose_seq": w.pose_seq },
-                    "recomputed": { "force": r.force, "flags": r.flags, "pose_seq": r.pose_seq },
-                }));
-                break;
-            }
-        }
-        if first_diff.is_some() {
-            break;
-        }
-    }
+    let haptic = replay::lockstep_haptic(&wrenches, &poses, &models, &setup);
     // the fem: every recorded step re-run at the pose its contact model was computed for
     let fem_setup = match recorded_json("fem_config") {
         Some(j) => Some((
@@ -574,6 +451,8 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
         }
     };
     let fem_identical = fem["identical"].as_bool().unwrap_or(true);
+    let first_diff = haptic.first_difference;
+    let compared = haptic.forces_compared;
     let report = serde_json::json!({
         "file": a.file.display().to_string(),
         "fem": fem,
@@ -593,7 +472,11 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
                 a.file.display(),
                 compared
             ),
-            Some(d) => println!("{}: haptic: first difference: {d}", a.file.display()),
+            Some(d) => println!(
+                "{}: haptic: first difference: {}",
+                a.file.display(),
+                serde_json::to_string(d)?
+            ),
         }
         println!("{}: fem: {}", a.file.display(), report["fem"]);
     }
@@ -603,73 +486,52 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
     Ok(())
 }
 
-/// The fem re-run step by step: step k with each tool driven by the device pose its contact model
-/// k names (`pose_seq`: position, orientation, gripper, buttons as the fem had them); the models
-/// it computes must equal the recorded ones byte for byte (as CDR; their stamps are the
-/// recording's).
+/// The fem re-run step by step ([`replay::lockstep_fem`]) on the tissue `setup` builds, each
+/// tool driven as the fem drove it; the report, with the voxels the re-run cut.
 fn lockstep_fem(
     setup: &crate::nodes::FemSetup,
     models: &[ContactModel],
     poses: &[ToolPose],
 ) -> Result<serde_json::Value> {
     let (_, mut tissue, _) = setup.build()?;
-    let first = models[0].seq;
-    if first != 1 {
-        return Ok(
-            serde_json::json!({ "identical": false, "first_difference": format!("the recording starts at the fem's step {first}, not its first: steps before it are missing") }),
-        );
-    }
-    // the models of one step share its seq, one per tool in the scene's order
-    let per_step = tissue.tools.len().max(1);
-    let device: std::collections::HashMap<(u32, u64), &ToolPose> =
-        poses.iter().map(|p| ((p.tool_id, p.seq), p)).collect();
-    let mut steps = 0u64;
-    for (k, step) in models.chunks(per_step).enumerate() {
-        if step.len() != per_step || step.iter().any(|m| m.seq != k as u64 + 1) {
-            return Ok(
-                serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": format!("a contact model of step {} is missing from the recording", k + 1) }),
-            );
-        }
-        for (i, m) in step.iter().enumerate() {
-            let Some(t) = tissue.tools.get_mut(i) else {
-                break;
-            };
-            // the device pose the step used, as the fem had it (its seq is in the model); none
-            // yet: the tool stays at the pose the model records, the gripper open
-            if m.pose_seq == 0 {
-                let pose = incise_fem::tool::Pose {
-                    position: nalgebra::Vector3::from(m.position),
-                    rotation: incise_msgs::quat::from_xyzw_unchecked(m.orientation),
-                };
-                t.drive(pose, 1.0, 0);
-            } else {
-                let Some(p) = device.get(&(m.tool_id, m.pose_seq)) else {
-                    return Ok(
-                        serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": format!("step {}: pose {} of tool {} (the one the fem used) is missing from the recording", m.seq, m.pose_seq, m.tool_id) }),
-                    );
-                };
-                t.drive(incise_fem::node::pose_of(p), p.gripper, p.buttons);
+    let tools = tissue.tools.len();
+    let r = replay::lockstep_fem(models, poses, tools, &mut |drives, recorded| {
+        for (t, d) in tissue.tools.iter_mut().zip(drives) {
+            match d {
+                replay::Drive::Device(p) => {
+                    t.drive(incise_fem::node::pose_of(p), p.gripper, p.buttons)
+                }
+                replay::Drive::Stay(m) => t.drive(
+                    incise_fem::tool::Pose {
+                        position: nalgebra::Vector3::from(m.position),
+                        rotation: incise_msgs::quat::from_xyzw_unchecked(m.orientation),
+                    },
+                    1.0,
+                    0,
+                ),
             }
         }
         tissue.step_tools()?;
-        steps += 1;
-        for (i, m) in step.iter().enumerate() {
-            let mut again = tissue
-                .tools
-                .get(i)
-                .map_or(tissue.model(), |t| &t.model)
-                .to_msg(m.seq, m.stamp_ns, m.tool_id, tissue.sim.steps);
-            // the input the step was given, not something it computes
-            again.pose_seq = m.pose_seq;
-            if cdr::encode(&again)? != cdr::encode(m)? {
-                let dw: Vec<f64> = (0..6).map(|i| again.wrench[i] - m.wrench[i]).collect();
-                return Ok(
-                    serde_json::json!({ "identical": false, "steps_compared": steps, "first_difference": { "step": m.seq, "tool_id": m.tool_id, "sim_step": m.sim_step, "wrench_difference": dw, "contacts": [again.n_contacts, m.n_contacts] } }),
-                );
-            }
-        }
+        Ok::<_, anyhow::Error>(
+            recorded
+                .iter()
+                .enumerate()
+                .map(|(i, m)| {
+                    let mut again = tissue
+                        .tools
+                        .get(i)
+                        .map_or(tissue.model(), |t| &t.model)
+                        .to_msg(m.seq, m.stamp_ns, m.tool_id, tissue.sim.steps);
+                    // the input the step was given, not something it computes
+                    again.pose_seq = m.pose_seq;
+                    again
+                })
+                .collect(),
+        )
+    })?;
+    let mut v = serde_json::to_value(&r)?;
+    if r.identical {
+        v["voxels_cut"] = tissue.removed_voxels.into();
     }
-    Ok(
-        serde_json::json!({ "identical": true, "steps_compared": steps, "models_compared": steps * per_step as u64, "tools": per_step, "voxels_cut": tissue.removed_voxels }),
-    )
+    Ok(v)
 }

@@ -11,11 +11,14 @@
 //! - [`read`]: reading, tolerant of unfinished files (the complete chunks of a killed recording
 //!   are recovered), info and repair.
 //! - [`node`]: the recorder node: every incise service on the bus into a bag.
+//! - [`replay`]: a bag played again with its timing, or its nodes re-run on the recorded
+//!   inputs and compared bit for bit (lockstep).
 
 pub mod bag;
 pub mod cdr;
 pub mod node;
 pub mod read;
+pub mod replay;
 pub mod schema;
 
 pub use bag::{BagWriter, ChannelSpec};
