@@ -4,8 +4,10 @@
 
 use crate::bag::{qos_yaml, BagError, BagWriter, ChannelSpec};
 use crate::cdr;
-use incise_msgs::bus::{Bus, BusError, Sub};
-use incise_msgs::shm::{monotonic_ns, service, topic, Surface};
+use incise_msgs::bus::{Bus, BusError, Sub, SurfaceSub};
+use incise_msgs::shm::{
+    monotonic_ns, service, topic, ContactModel, SimStats, Surface, ToolPose, ToolWrench,
+};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -122,48 +124,102 @@ pub type TapSink<'a> = dyn FnMut(&str, u64, u64, Vec<u8>) + 'a;
 pub fn record(
     bus: &Bus,
     path: &Path,
-    mut metadata: BTreeMap<String, String>,
+    metadata: BTreeMap<String, String>,
     mut tap: Option<&mut dyn Tap>,
     stop: &dyn Fn() -> bool,
 ) -> Result<BTreeMap<String, u64>, RecordError> {
-    // subscribe first: a graph starts its publishers once the bag exists
-    let poses = bus.recording_subscriber(topic::TOOL_POSE)?;
-    let wrenches = bus.recording_subscriber(topic::TOOL_WRENCH)?;
-    let contacts = bus.recording_subscriber(topic::SIM_CONTACT)?;
-    let stats = bus.recording_subscriber(topic::SIM_STATS)?;
-    let surfaces = bus.surface_subscriber()?;
-    let mut bag = BagWriter::create(path)?;
-    for (_, topic, ty) in CHANNELS {
-        bag.add_channel(&ChannelSpec {
-            topic: topic.into(),
-            ros_type: ty.into(),
-            qos: qos_yaml(true, 16),
-        })?;
-    }
-    if let Some(t) = tap.as_deref() {
-        for c in t.channels() {
-            bag.add_channel(&c)?;
-        }
-    }
-    metadata.insert("incise_version".into(), env!("CARGO_PKG_VERSION").into());
-    bag.metadata("incise", metadata)?;
-    let clock = Clock::new();
-    let (tp, tw, tc, ts, tsf) = (
-        topic_of(service::TOOL_POSE),
-        topic_of(service::TOOL_WRENCH),
-        topic_of(service::SIM_CONTACT),
-        topic_of(service::SIM_STATS),
-        topic_of(service::SIM_SURFACE),
-    );
-    let mut last_flush = monotonic_ns();
+    let mut r = Recorder::new(bus, path, metadata, tap.as_deref())?;
     loop {
         // one last drain after stop, so nothing received before it is lost
         let stopping = stop();
-        drain_into(&poses, &mut bag, tp, &clock, |p| p.stamp_ns)?;
-        drain_into(&wrenches, &mut bag, tw, &clock, |w| w.stamp_ns)?;
-        drain_into(&contacts, &mut bag, tc, &clock, |m| m.stamp_ns)?;
-        drain_into(&stats, &mut bag, ts, &clock, |s| s.stamp_ns)?;
-        while let Ok(Some(s)) = surfaces.receive() {
+        r.step(tap.as_deref_mut())?;
+        if stopping {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    r.finish()
+}
+
+/// The recorder node: its subscriptions to every incise service and the bag they go into
+/// (`new`, `step` every millisecond or so, `finish`).
+pub struct Recorder {
+    poses: Sub<ToolPose>,
+    wrenches: Sub<ToolWrench>,
+    contacts: Sub<ContactModel>,
+    stats: Sub<SimStats>,
+    surfaces: SurfaceSub,
+    bag: BagWriter,
+    clock: Clock,
+    last_flush: u64,
+}
+
+impl Recorder {
+    /// Subscribe, then create the bag (a graph starts its publishers once the bag exists) with
+    /// the incise channels, the tap's, and `metadata` (the version added).
+    pub fn new(
+        bus: &Bus,
+        path: &Path,
+        mut metadata: BTreeMap<String, String>,
+        tap: Option<&dyn Tap>,
+    ) -> Result<Self, RecordError> {
+        let poses = bus.recording_subscriber(topic::TOOL_POSE)?;
+        let wrenches = bus.recording_subscriber(topic::TOOL_WRENCH)?;
+        let contacts = bus.recording_subscriber(topic::SIM_CONTACT)?;
+        let stats = bus.recording_subscriber(topic::SIM_STATS)?;
+        let surfaces = bus.surface_subscriber()?;
+        let mut bag = BagWriter::create(path)?;
+        for (_, topic, ty) in CHANNELS {
+            bag.add_channel(&ChannelSpec {
+                topic: topic.into(),
+                ros_type: ty.into(),
+                qos: qos_yaml(true, 16),
+            })?;
+        }
+        if let Some(t) = tap {
+            for c in t.channels() {
+                bag.add_channel(&c)?;
+            }
+        }
+        metadata.insert("incise_version".into(), env!("CARGO_PKG_VERSION").into());
+        bag.metadata("incise", metadata)?;
+        Ok(Self {
+            poses,
+            wrenches,
+            contacts,
+            stats,
+            surfaces,
+            bag,
+            clock: Clock::new(),
+            last_flush: monotonic_ns(),
+        })
+    }
+
+    /// Everything that has arrived into the bag (and the tap's messages); a chunk closes at
+    /// least once a second even when nothing arrives.
+    pub fn step(&mut self, tap: Option<&mut (dyn Tap + '_)>) -> Result<(), RecordError> {
+        let (bag, clock) = (&mut self.bag, &self.clock);
+        drain_into(&self.poses, bag, topic_of(service::TOOL_POSE), clock, |p| {
+            p.stamp_ns
+        })?;
+        drain_into(
+            &self.wrenches,
+            bag,
+            topic_of(service::TOOL_WRENCH),
+            clock,
+            |w| w.stamp_ns,
+        )?;
+        drain_into(
+            &self.contacts,
+            bag,
+            topic_of(service::SIM_CONTACT),
+            clock,
+            |m| m.stamp_ns,
+        )?;
+        drain_into(&self.stats, bag, topic_of(service::SIM_STATS), clock, |s| {
+            s.stamp_ns
+        })?;
+        while let Ok(Some(s)) = self.surfaces.receive() {
             let h = *s.user_header();
             let v = Surface {
                 seq: h.seq,
@@ -171,9 +227,15 @@ pub fn record(
                 sim_step: h.sim_step,
                 triangles: s.payload().to_vec(),
             };
-            put(&mut bag, tsf, ros_now_ns(), clock.ros(h.stamp_ns), &v)?;
+            put(
+                bag,
+                topic_of(service::SIM_SURFACE),
+                ros_now_ns(),
+                clock.ros(h.stamp_ns),
+                &v,
+            )?;
         }
-        if let Some(t) = tap.as_deref_mut() {
+        if let Some(t) = tap {
             let mut failed = None;
             t.drain(&mut |topic, log, publish, data| {
                 if failed.is_none() {
@@ -184,15 +246,15 @@ pub fn record(
                 return Err(e.into());
             }
         }
-        if stopping {
-            break;
+        if monotonic_ns() - self.last_flush >= 1_000_000_000 {
+            self.bag.flush()?;
+            self.last_flush = monotonic_ns();
         }
-        // a chunk closes at least once a second even when nothing arrives
-        if monotonic_ns() - last_flush >= 1_000_000_000 {
-            bag.flush()?;
-            last_flush = monotonic_ns();
-        }
-        std::thread::sleep(std::time::Duration::from_millis(1));
+        Ok(())
     }
-    Ok(bag.finish()?)
+
+    /// Close the bag; the messages written per topic.
+    pub fn finish(self) -> Result<BTreeMap<String, u64>, RecordError> {
+        Ok(self.bag.finish()?)
+    }
 }
