@@ -357,25 +357,8 @@ fn the_device_force_stays_within_the_rate_limit_through_a_cut() {
 /// (the same relation the ROS 2 devsim's test checks).
 #[test]
 fn devsim_on_shared_memory_closes_the_loop_through_the_hand() {
-    let dir = tempfile::tempdir().unwrap();
-    let summary = dir.path().join("devsim.json");
     let mut nodes = Nodes::new("devsim-hand");
     nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
     nodes.spawn(&["haptic"]);
-    let devsim = nodes.spawn(&[
-        "devsim",
-        "--hand",
-        "--scene",
-        "sphere",
-        "--depth",
-        "0.006",
-        "--duration",
-        "4",
-        "--summary",
-        summary.to_str().unwrap(),
-    ]);
-    // the press reaches its depth after ~1.6 s; the hand then holds until the end
-    let _ = nodes.children[devsim].wait();
-    nodes.stop();
-    common::assert_hand_at_rest(&summary, "devsim --hand over shared memory");
+    common::held_press(&mut nodes, &["--hand"], "devsim --hand over shared memory");
 }

@@ -905,8 +905,6 @@ fn replay_on_ros_is_two_whole_drivers_and_a_clock() {
 /// the hand aims, by F / k_grip at rest.
 #[test]
 fn devsim_on_ros2_closes_the_loop_through_the_hand() {
-    let dir = tempfile::tempdir().unwrap();
-    let summary = dir.path().join("devsim.json");
     let mut nodes = Nodes::new("devsim-ros");
     // a ROS domain of its own (the other tests use pid % 100 + 1 and + 100)
     nodes.env.push((
@@ -916,23 +914,7 @@ fn devsim_on_ros2_closes_the_loop_through_the_hand() {
     nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
     nodes.spawn(&["haptic"]);
     nodes.spawn(&["bridge", "--profile", "generic"]);
-    let devsim = nodes.spawn(&[
-        "devsim",
-        "--ros",
-        "generic",
-        "--scene",
-        "sphere",
-        "--depth",
-        "0.006",
-        "--duration",
-        "4",
-        "--summary",
-        summary.to_str().unwrap(),
-    ]);
-    // the press reaches its depth after ~1.6 s; the hand then holds until the end
-    let _ = nodes.children[devsim].wait();
-    nodes.stop();
-    common::assert_hand_at_rest(&summary, "devsim over ROS 2");
+    common::held_press(&mut nodes, &["--ros", "generic"], "devsim over ROS 2");
 }
 
 /// `incise record --ros-topic`: a ROS 2 topic into the bag beside the incise services, with the

@@ -275,6 +275,23 @@ pub fn json_of(cmd: &mut Command) -> serde_json::Value {
     json_out(cmd.output().unwrap(), &format!("{cmd:?}"))
 }
 
+/// A held devsim (`how`: `--hand`, or `--ros PROFILE`) pressing 6 mm into the sphere for 4 s
+/// beside the graph's running nodes; then every node stopped and its summary checked
+/// ([`assert_hand_at_rest`]).
+pub fn held_press(nodes: &mut Nodes, how: &[&str], what: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("devsim.json");
+    let mut args = vec!["devsim"];
+    args.extend_from_slice(how);
+    args.extend_from_slice(&["--scene", "sphere", "--depth", "0.006", "--duration", "4"]);
+    args.extend_from_slice(&["--summary", summary.to_str().unwrap()]);
+    let devsim = nodes.spawn(&args);
+    // the press reaches its depth after ~1.6 s; the hand then holds until the end
+    let _ = nodes.children[devsim].wait();
+    nodes.stop();
+    assert_hand_at_rest(&summary, what);
+}
+
 /// A held devsim's summary (`--summary`): forces came back, and over its last half second the
 /// handle rested where the grip balances the force, aim + F / k_grip (to 20 %).
 pub fn assert_hand_at_rest(summary: &std::path::Path, what: &str) {
