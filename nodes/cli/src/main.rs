@@ -1,10 +1,17 @@
-//! `incise`: one command for every node and tool. This file only parses arguments and wires the
-//! libraries; the work lives in `incise-fem` (and, as they land, the other node crates).
+//! `incise`: one command for every node and tool. Each subcommand is one small file —
+//! arguments → configuration → a library call (the nodes in `nodes/*`, the launcher in
+//! `incise-launch`, the benches in `incise-bench`); this file only dispatches.
 
 mod bag;
+mod bridge;
 mod commands;
-mod nodes;
+mod devsim;
+mod fem;
+mod haptic;
+mod record;
 mod render;
+mod replay;
+mod ros_device;
 mod run;
 mod volume;
 
@@ -44,22 +51,22 @@ enum Command {
     /// Launch a graph of nodes (default: devsim + haptic + fem on the default scene).
     Run(run::RunArgs),
     /// Node: a virtual haptic device publishing scripted poses (1 kHz).
-    Devsim(nodes::DevsimArgs),
+    Devsim(devsim::DevsimArgs),
     /// Node: the 1 kHz haptic loop (contact model → safe force).
-    Haptic(nodes::HapticArgs),
+    Haptic(haptic::HapticArgs),
     /// Node: the simulation, publishing contact models and stats.
-    Fem(nodes::FemArgs),
+    Fem(fem::FemArgs),
     /// The ROS 2 bridge: a device driver's topics (per device profile) to and from the bus.
-    Bridge(nodes::BridgeArgs),
+    Bridge(bridge::BridgeArgs),
     /// Node: record every incise service into an MCAP bag (ROS 2 profile).
-    Record(bag::RecordArgs),
+    Record(record::RecordArgs),
     /// Inspect or repair bags (any MCAP file).
     Bag {
         #[command(subcommand)]
         command: bag::BagCommand,
     },
     /// Play a bag's tool poses back (shared memory or ROS 2), or re-simulate it (--lockstep).
-    Replay(bag::ReplayArgs),
+    Replay(replay::ReplayArgs),
     /// Draw the deformed surface and the tool offscreen to PNG, from a bag or a scene (wgpu,
     /// any adapter: a CPU one with Mesa's lavapipe).
     Render(render::RenderArgs),
@@ -161,13 +168,13 @@ fn main() -> ExitCode {
         Command::Bench { command } => bench(command),
         Command::Render(a) => render::render(a),
         Command::Run(a) => run::run(a, &validate_node),
-        Command::Record(a) => bag::record(a),
+        Command::Record(a) => record::record(a),
         Command::Bag { command } => bag::bag(command),
-        Command::Replay(a) => bag::replay(a),
-        Command::Devsim(a) => nodes::devsim(a),
-        Command::Haptic(a) => nodes::haptic(a),
-        Command::Fem(a) => nodes::fem(a),
-        Command::Bridge(a) => nodes::bridge(a),
+        Command::Replay(a) => replay::replay(a),
+        Command::Devsim(a) => devsim::devsim(a),
+        Command::Haptic(a) => haptic::haptic(a),
+        Command::Fem(a) => fem::fem(a),
+        Command::Bridge(a) => bridge::bridge(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -38,7 +38,7 @@ pub struct RenderArgs {
     #[arg(long)]
     pub no_tool: bool,
     /// Scene input: the collision between parts while simulating.
-    #[arg(long, value_parser = crate::nodes::collision_parser(), default_value_t = CollisionChoice::Scene)]
+    #[arg(long, value_parser = crate::fem::collision_parser(), default_value_t = CollisionChoice::Scene)]
     pub collision: CollisionChoice,
 }
 
@@ -199,7 +199,7 @@ fn bag_frames(path: &Path, a: &RenderArgs) -> Result<Vec<Frame>> {
                             .filter(|p| p.is_valid(1e3))
                             .filter_map(|p| {
                                 tool_of(p.tool_id)
-                                    .map(|t| tool_triangles(t, &crate::nodes::pose_of(p)))
+                                    .map(|t| tool_triangles(t, &incise_fem::node::pose_of(p)))
                             })
                             .collect(),
                         label: format!(

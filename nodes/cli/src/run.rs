@@ -51,7 +51,7 @@ fn recorder_spec(graph: &Graph, out: &std::path::Path) -> Result<NodeSpec> {
         // the typed configuration lockstep replay builds the node from, and the argv (what
         // older recordings hold)
         let fem_args = argv(fem)?;
-        let setup = crate::nodes::FemSetup::of(&crate::nodes::fem_args_of(&fem_args)?);
+        let setup = crate::fem::FemSetup::of(&crate::fem::fem_args_of(&fem_args)?);
         args.extend([
             "--meta".into(),
             format!("fem_config={}", serde_json::to_string(&setup)?),
@@ -61,7 +61,7 @@ fn recorder_spec(graph: &Graph, out: &std::path::Path) -> Result<NodeSpec> {
     }
     if let Some(h) = graph.first(NodeKind::Haptic) {
         let haptic_args = argv(h)?;
-        let setup = crate::nodes::haptic_setup(&crate::nodes::haptic_args_of(&haptic_args)?)?;
+        let setup = crate::haptic::haptic_setup(&crate::haptic::haptic_args_of(&haptic_args)?)?;
         args.extend([
             "--meta".into(),
             format!("haptic_config={}", serde_json::to_string(&setup)?),
