@@ -12,5 +12,5 @@ pub mod profile;
 pub mod tap;
 pub mod viz;
 
-pub use node::{run, Bridge, BridgeConfig, BridgeError, BridgeStats};
+pub use node::{run, Bridge, BridgeConfig, BridgeError, BridgeSetup, BridgeStats};
 pub use profile::{ForceMsg, ForceType, Profile, ProfileError};

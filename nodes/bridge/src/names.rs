@@ -18,6 +18,8 @@ pub enum BridgeError {
     Bus(#[from] BusError),
     #[error("topic `{topic}`: {message}")]
     Topic { topic: String, message: String },
+    #[error(transparent)]
+    Profile(#[from] crate::profile::ProfileError),
 }
 
 /// A topic name resolved against `namespace` (ROS rules: a name without a leading `/` is

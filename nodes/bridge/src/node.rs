@@ -38,6 +38,46 @@ pub struct BridgeConfig {
     pub viz: crate::viz::VizConfig,
 }
 
+/// The bridge's configuration as it is written down (a graph, a recording): the profile by name
+/// or file with its `--qos` overrides, the rest as [`BridgeConfig`] has it. [`BridgeSetup::config`]
+/// loads and validates the profile.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BridgeSetup {
+    /// A built-in profile's name or a profile file.
+    pub profile: String,
+    /// QoS overrides, `TOPIC.KEY=VALUE` (`force.reliability=best_effort`).
+    #[serde(default)]
+    pub qos: Vec<String>,
+    pub namespace: String,
+    pub domain_id: u16,
+    pub interface: Option<IpAddr>,
+    pub tool_id: u32,
+    pub pose_timeout: Duration,
+    pub fade: Duration,
+    pub viz: crate::viz::VizConfig,
+}
+
+impl BridgeSetup {
+    /// The profile loaded and overridden: the configuration the bridge runs.
+    pub fn config(&self) -> Result<BridgeConfig, BridgeError> {
+        let mut profile = Profile::load(&self.profile)?;
+        for q in &self.qos {
+            profile.override_qos(q)?;
+        }
+        Ok(BridgeConfig {
+            profile,
+            namespace: self.namespace.clone(),
+            domain_id: self.domain_id,
+            interface: self.interface,
+            tool_id: self.tool_id,
+            pose_timeout: self.pose_timeout,
+            fade: self.fade,
+            viz: self.viz.clone(),
+        })
+    }
+}
+
 /// What the bridge saw, since start.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct BridgeStats {

@@ -24,7 +24,8 @@ pub const TOOL_TOPIC: &str = "/incise/viz/tool";
 pub const CONTACTS_TOPIC: &str = "/incise/viz/contacts";
 
 /// A tool shape in the tool's frame (m), as the scene defines it.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ToolShape {
     Sphere {
         centre: [f64; 3],
@@ -41,7 +42,8 @@ pub enum ToolShape {
     },
 }
 
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VizConfig {
     /// The world frame (REP 103: x forward, y left, z up).
     pub frame_id: String,

@@ -388,3 +388,49 @@ fn dds_matches_a_reader_only_with_a_writer_that_offers_at_least_what_it_asks() {
         assert_eq!(unmatched(offer, (R::BestEffort, D::Volatile)), None);
     }
 }
+
+/// The bridge's configuration as a graph or a recording writes it: back from JSON the same, and
+/// built into the running configuration with its profile loaded and its overrides applied; a
+/// profile that does not exist is named.
+#[test]
+fn a_bridge_setup_round_trips_and_builds_its_profile() {
+    use incise_bridge::profile::Reliability;
+    use incise_bridge::viz::{ToolShape, VizConfig};
+    use incise_bridge::BridgeSetup;
+    let setup = BridgeSetup {
+        profile: "omni".into(),
+        qos: vec!["force.reliability=best_effort".into()],
+        namespace: "/left".into(),
+        domain_id: 7,
+        interface: None,
+        tool_id: 1,
+        pose_timeout: std::time::Duration::from_millis(50),
+        fade: std::time::Duration::from_millis(10),
+        viz: VizConfig {
+            tool_shapes: vec![ToolShape::Sphere {
+                centre: [0.0, 0.0, 0.01],
+                radius: 0.004,
+            }],
+            ..VizConfig::default()
+        },
+    };
+    let text = serde_json::to_string(&setup).unwrap();
+    let back: BridgeSetup = serde_json::from_str(&text).unwrap();
+    assert_eq!(back, setup);
+    let cfg = back.config().unwrap();
+    assert_eq!(cfg.profile, {
+        let mut p = Profile::load("omni").unwrap();
+        p.override_qos("force.reliability=best_effort").unwrap();
+        p
+    });
+    assert_eq!(cfg.profile.qos.force.reliability, Reliability::BestEffort);
+    assert_eq!((cfg.namespace.as_str(), cfg.tool_id), ("/left", 1));
+    let e = BridgeSetup {
+        profile: "phantom-omni-9".into(),
+        ..setup
+    }
+    .config()
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("phantom-omni-9"), "{e}");
+}

@@ -93,12 +93,9 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
         .clone()
         .or_else(|| tool.as_ref().map(|t| t.namespace.clone()))
         .unwrap_or_else(|| "/".into());
-    let mut profile = incise_bridge::Profile::load(&profile)?;
-    for q in &a.qos {
-        profile.override_qos(q)?;
-    }
-    let cfg = incise_bridge::BridgeConfig {
+    let setup = incise_bridge::BridgeSetup {
         profile,
+        qos: a.qos.clone(),
         namespace,
         domain_id: incise_bridge::dds::domain_id_from_env()?,
         interface: a.interface,
@@ -114,6 +111,7 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
             max_triangles: a.max_triangles,
         },
     };
+    let cfg = setup.config()?;
     let done = until(a.duration);
     let st = incise_bridge::run(&cfg, &done)?;
     if let Some(p) = &a.summary {

@@ -113,7 +113,11 @@ pub fn record(a: RecordArgs) -> Result<()> {
     let tap_ref = tap
         .as_mut()
         .map(|t| t as &mut dyn incise_recorder::node::Tap);
-    let counts = incise_recorder::node::record(&bus, &a.output, meta, tap_ref, &done)
+    let cfg = incise_recorder::node::RecorderConfig {
+        output: a.output.clone(),
+        metadata: meta,
+    };
+    let counts = incise_recorder::node::record(&bus, &cfg, tap_ref, &done)
         .with_context(|| format!("recording to {}", a.output.display()))?;
     // stderr: in `incise run --record … --json` stdout is the run's report
     eprintln!(

@@ -12,7 +12,8 @@ use incise_msgs::bus::{
 use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose, ToolWrench, MAX_TOOLS};
 
 /// Timing of the loop.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LoopConfig {
     pub period_ns: u64,
     /// Sleep until this long before each deadline, then spin.

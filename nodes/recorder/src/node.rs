@@ -9,7 +9,6 @@ use incise_msgs::shm::{
     monotonic_ns, service, topic, ContactModel, SimStats, Surface, ToolPose, ToolWrench,
 };
 use std::collections::BTreeMap;
-use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
@@ -119,16 +118,23 @@ pub trait Tap {
 /// Where a [`Tap`] hands its messages: `(topic, log ns, publish ns, CDR bytes)`.
 pub type TapSink<'a> = dyn FnMut(&str, u64, u64, Vec<u8>) + 'a;
 
-/// Record until `stop()`; the messages written per topic. `metadata` goes into an `incise`
-/// metadata record (with the version added).
+/// The recorder's configuration: the bag to write and what its `incise` metadata record holds
+/// (the session's scene, graph and nodes' configurations; the version is added).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecorderConfig {
+    pub output: std::path::PathBuf,
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// Record until `stop()`; the messages written per topic.
 pub fn record(
     bus: &Bus,
-    path: &Path,
-    metadata: BTreeMap<String, String>,
+    cfg: &RecorderConfig,
     mut tap: Option<&mut dyn Tap>,
     stop: &dyn Fn() -> bool,
 ) -> Result<BTreeMap<String, u64>, RecordError> {
-    let mut r = Recorder::new(bus, path, metadata, tap.as_deref())?;
+    let mut r = Recorder::new(bus, cfg, tap.as_deref())?;
     loop {
         // one last drain after stop, so nothing received before it is lost
         let stopping = stop();
@@ -159,10 +165,10 @@ impl Recorder {
     /// the incise channels, the tap's, and `metadata` (the version added).
     pub fn new(
         bus: &Bus,
-        path: &Path,
-        mut metadata: BTreeMap<String, String>,
+        cfg: &RecorderConfig,
         tap: Option<&dyn Tap>,
     ) -> Result<Self, RecordError> {
+        let (path, mut metadata) = (cfg.output.as_path(), cfg.metadata.clone());
         let poses = bus.recording_subscriber(topic::TOOL_POSE)?;
         let wrenches = bus.recording_subscriber(topic::TOOL_WRENCH)?;
         let contacts = bus.recording_subscriber(topic::SIM_CONTACT)?;
