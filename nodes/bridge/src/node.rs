@@ -92,10 +92,12 @@ pub struct BridgeStats {
     pub bad_messages: u64,
     /// Times the driver went silent for longer than the timeout.
     pub driver_silences: u64,
-    /// Publishers seen on the pose topic with another type (never matched by DDS).
+    /// Publishers seen on the pose topic with another type (never matched by DDS): the most
+    /// seen at once.
     pub wrong_type_publishers: u64,
     /// Driver endpoints on the profile's topics whose QoS DDS will not match with the bridge's
-    /// (a reliable subscriber of a best-effort force, …).
+    /// (a reliable subscriber of a best-effort force, …): the most seen at once (a driver that
+    /// has gone by the end still counts).
     pub qos_mismatches: u64,
     /// Poses taken from the driver that did not go onto the bus.
     pub poses_not_forwarded: u64,
@@ -671,13 +673,14 @@ impl<'a> Bridge<'a> {
             if st.wrong_type_publishers == 0 {
                 ros.log(LogLevel::Warn, &format!("{topic}: {n} publisher(s) of type {ty}, expected geometry_msgs/msg/PoseStamped: their data is ignored"));
             }
-            st.wrong_type_publishers = n as u64;
+            st.wrong_type_publishers = st.wrong_type_publishers.max(n as u64);
         }
         let (n, new) = ros.qos_mismatches();
         for m in new {
             ros.log(LogLevel::Warn, &m);
         }
-        st.qos_mismatches = n as u64;
+        // since start, as every counter here: a driver that has gone still mismatched
+        st.qos_mismatches = st.qos_mismatches.max(n as u64);
         ros.announce();
     }
 
