@@ -804,9 +804,12 @@ fn replay_on_ros_is_two_whole_drivers_and_a_clock() {
             got["grip"].as_array().unwrap().len(),
             got["clock"].as_array().unwrap().len()
         );
+        // the dVRK publishes reliable KeepLast(100) (mtsROSBridge.h:812): a reader that falls
+        // more than 100 samples behind loses the oldest — a Python listener on 2 shared cores
+        // does, now and then (99.0–99.9 % here): all but 2 %
         assert!(
-            poses.len() * 100 >= want.len() * 99,
-            "{ns}: all but 1 % of the poses: {} of {}",
+            poses.len() * 100 >= want.len() * 98,
+            "{ns}: all but 2 % of the poses: {} of {}",
             poses.len(),
             want.len()
         );
