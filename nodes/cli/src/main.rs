@@ -143,6 +143,23 @@ fn bench(command: BenchCommand) -> anyhow::Result<()> {
     }
 }
 
+/// An error and its causes, as `{:#}` prints them but without a cause its message already
+/// holds (a typed error that shows its `source` in its own text would otherwise say it twice).
+fn chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -155,6 +172,17 @@ fn main() -> ExitCode {
         )
         .init();
     let cli = Cli::parse();
+    // The reporting commands behave as Unix tools in a pipe: `incise bag info … | head -1`
+    // ends them quietly when the reader goes (Rust ignores SIGPIPE, and println! then panics
+    // on the broken pipe). The nodes keep ignoring it: a socket's peer going away is an error
+    // they handle, not a reason to die.
+    if matches!(
+        cli.command,
+        Command::Scene { .. } | Command::Bag { .. } | Command::Sim(_) | Command::Volume { .. }
+    ) {
+        // SAFETY: restoring a signal's default disposition; no handler runs.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    }
     // One core, and the same arithmetic order every run (replay compares bit for bit).
     faer::set_global_parallelism(faer::Par::Seq);
     let result = match cli.command {
@@ -179,7 +207,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", chain(&e));
             ExitCode::FAILURE
         }
     }

@@ -14,7 +14,7 @@ use std::path::PathBuf;
 pub struct ReplayArgs {
     pub file: PathBuf,
     /// Playback speed (2 = twice as fast).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = incise_bench::flags::speed, allow_hyphen_values = true)]
     pub rate: f64,
     /// Start this many seconds into the recording.
     #[arg(long, default_value_t = 0.0)]
@@ -37,11 +37,6 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
         return lockstep(&a);
     }
     incise_launch::install_stop_handler();
-    anyhow::ensure!(
-        a.rate.is_finite() && a.rate > 0.0,
-        "--rate {}: expected a positive speed",
-        a.rate
-    );
     let (timed, info) = decode_timed::<ToolPose>(&a.file, "/incise/tool/pose")?;
     let Some((_, first)) = timed.first() else {
         bail!(

@@ -406,3 +406,53 @@ fn replay_sends_the_recorded_poses_with_their_timing() {
     let span = (got.last().unwrap().stamp_ns - got[0].stamp_ns) as f64 * 1e-9;
     assert!((1.3..1.6).contains(&span), "poses spread over {span} s");
 }
+
+/// Issue 12, item 1: `incise bag repair X -o X` (or through a link to X) destroyed X. It is
+/// refused now, X untouched; a repair to another file is written whole (no temporary left).
+#[test]
+fn repair_never_destroys_its_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let x = dir.path().join("x.mcap");
+    std::fs::copy(repo("bags/press.mcap"), &x).unwrap();
+    let before = std::fs::read(&x).unwrap();
+    let link = dir.path().join("link.mcap");
+    std::os::unix::fs::symlink(&x, &link).unwrap();
+    for out in [&x, &link] {
+        let o = incise(
+            &[
+                "bag",
+                "repair",
+                x.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+            ],
+            "repair",
+        );
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{}: {err}", out.display());
+        assert!(err.contains("itself") && err.contains("x.mcap"), "{err}");
+        assert_eq!(std::fs::read(&x).unwrap(), before, "the input is untouched");
+    }
+    let y = dir.path().join("y.mcap");
+    let o = incise(
+        &[
+            "bag",
+            "repair",
+            x.to_str().unwrap(),
+            "-o",
+            y.to_str().unwrap(),
+        ],
+        "repair",
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        read::info(&y).unwrap().messages,
+        read::info(&x).unwrap().messages
+    );
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".part-"))
+        .collect();
+    assert!(left.is_empty(), "temporaries left: {left:?}");
+}

@@ -685,3 +685,148 @@ fn bench_latency_report_adds_up() {
     );
     assert!(v["recording"]["messages"].as_u64().unwrap() > 2000);
 }
+
+/// Issue 12, item 2: `--rate 0` spun the haptic loop at 100 % CPU past `--duration` and SIGTERM,
+/// `--rate nan|inf|-5` panicked (a division by zero in the ticker). Every such value is refused
+/// when the command line is read, naming the flag and the range, and nothing starts.
+#[test]
+fn no_rate_or_duration_can_hang_or_panic_a_node() {
+    for (node, flag, value, range) in [
+        ("haptic", "--rate", "0", "1 to 10000 Hz"),
+        ("haptic", "--rate", "nan", "1 to 10000 Hz"),
+        ("haptic", "--rate", "inf", "1 to 10000 Hz"),
+        ("haptic", "--rate", "-5", "1 to 10000 Hz"),
+        ("devsim", "--rate", "0", "1 to 10000 Hz"),
+        ("haptic", "--duration", "nan", "0 to"),
+        ("fem", "--duration", "-1", "0 to"),
+        ("replay", "--rate", "0", "0.01 to 100"),
+    ] {
+        let mut args = vec![node, flag, value];
+        if node == "replay" {
+            args.insert(1, "bags/press.mcap");
+        }
+        let mut child = Command::new(env!("CARGO_BIN_EXE_incise"))
+            .args(&args)
+            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+            .env(
+                incise_msgs::bus::DOMAIN_VAR,
+                format!("flags-{}", std::process::id()),
+            )
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let t = std::time::Instant::now();
+        let status = loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                break s;
+            }
+            if t.elapsed() > std::time::Duration::from_secs(20) {
+                let _ = child.kill();
+                panic!("incise {args:?} still runs after 20 s");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        };
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+        assert!(!status.success(), "incise {args:?} should refuse: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(
+            err.contains(flag) && err.contains(value) && err.contains(range),
+            "incise {args:?}: `{err}` should name {flag} {value} and {range}"
+        );
+    }
+}
+
+/// Issue 12, item 9: `incise bag info … | head -1` panicked on the broken pipe (exit 101), and
+/// an unknown scene's error said its reason twice. Now a reporting command whose reader has gone
+/// ends quietly (SIGPIPE, as Unix tools do), and the reason is said once.
+#[test]
+fn a_closed_pipe_ends_a_report_quietly_and_errors_say_it_once() {
+    use std::os::unix::process::ExitStatusExt;
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+    for args in [
+        &["bag", "info", "bags/bimanual.mcap"][..],
+        &["scene", "info", "liver"][..],
+    ] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_incise"))
+            .args(args)
+            .current_dir(root)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // the reader goes before anything is written
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "incise {args:?}: {err}");
+        assert!(
+            out.status.success() || out.status.signal() == Some(libc::SIGPIPE),
+            "incise {args:?} ended with {}: {err}",
+            out.status
+        );
+    }
+    let out = incise(&["scene", "info", "no-such-scene"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        err.matches("not a built-in scene").count(),
+        1,
+        "said once: {err}"
+    );
+}
+
+/// Issue 12, item 3: `kill -9` of `incise run` orphaned the graph (the haptic loop went on
+/// commanding the device, the recorder on writing). Each node now dies with its supervisor.
+#[test]
+fn killing_the_supervisor_ends_every_node() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("s.mcap");
+    let mut run = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["run", "--record", bag.to_str().unwrap()])
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+        .env(
+            incise_msgs::bus::DOMAIN_VAR,
+            format!("kill9-{}", std::process::id()),
+        )
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // the graph is up once the recorder has its bag
+    let t = std::time::Instant::now();
+    while !bag.exists() && t.elapsed() < std::time::Duration::from_secs(30) {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    // the supervisor's children, from /proc
+    let children = |pid: u32| -> Vec<u32> {
+        std::fs::read_dir("/proc")
+            .unwrap()
+            .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+            .filter(|p| {
+                std::fs::read_to_string(format!("/proc/{p}/stat"))
+                    .ok()
+                    .and_then(|s| {
+                        let rest = &s[s.rfind(')')? + 2..];
+                        rest.split_whitespace().nth(1)?.parse::<u32>().ok()
+                    })
+                    == Some(pid)
+            })
+            .collect()
+    };
+    let nodes = children(run.id());
+    assert!(nodes.len() >= 4, "record, fem, haptic, devsim: {nodes:?}");
+    run.kill().unwrap();
+    run.wait().unwrap();
+    let gone = |p: &u32| {
+        std::fs::read_to_string(format!("/proc/{p}/stat"))
+            .map_or(true, |s| s[s.rfind(')').unwrap() + 2..].starts_with('Z'))
+    };
+    let t = std::time::Instant::now();
+    while !nodes.iter().all(gone) && t.elapsed() < std::time::Duration::from_secs(20) {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let left: Vec<&u32> = nodes.iter().filter(|p| !gone(p)).collect();
+    assert!(left.is_empty(), "nodes outlived their supervisor: {left:?}");
+}

@@ -114,6 +114,8 @@ impl Ticker {
     /// Deadlines fall on multiples of the period of CLOCK_MONOTONIC, so loops of the same period in
     /// different processes (device and haptic loop) tick in phase.
     pub fn new(period_ns: u64, spin_ns: u64) -> Self {
+        // a zero period would divide by zero below and spin without end
+        let period_ns = period_ns.max(1);
         let now = monotonic_ns();
         Self {
             period_ns,

@@ -266,12 +266,63 @@ pub fn info(path: &Path) -> Result<BagContents, ReadError> {
 
 /// Rewrite what can be read of `input` (an unfinished or damaged bag) as a complete bag at
 /// `output`, with the same channels, schemas, metadata and messages. Returns what was read.
+///
+/// The output is written whole or not at all (a temporary file beside it, renamed over it when
+/// complete), and an output that is the input itself (the same file under another name, a link
+/// to it) is refused: writing it would destroy what is being read.
 pub fn repair(input: &Path, output: &Path) -> Result<BagContents, ReadError> {
     let werr = |e: &dyn std::fmt::Display| ReadError::Write {
         path: output.to_path_buf(),
         message: e.to_string(),
     };
+    if same_file(input, output) {
+        return Err(werr(&format!(
+            "is the input {} itself: write the repaired bag to another file",
+            input.display()
+        )));
+    }
     let header = info(input)?;
+    let tmp = part_path(output);
+    let written = write_repaired(input, &tmp, &header, &werr);
+    match written.and_then(|c| {
+        std::fs::rename(&tmp, output)
+            .map(|_| c)
+            .map_err(|e| werr(&e))
+    }) {
+        Ok(c) => Ok(c),
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// Whether two paths name one file (same device and inode; a path that does not exist is no
+/// file).
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (std::fs::metadata(a), std::fs::metadata(b)) {
+        (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
+        _ => false,
+    }
+}
+
+/// The temporary file an output is written to before it is renamed over the output: beside it
+/// (same file system), hidden, named for this process.
+pub fn part_path(output: &Path) -> std::path::PathBuf {
+    let name = output
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    output.with_file_name(format!(".{name}.part-{}", std::process::id()))
+}
+
+fn write_repaired(
+    input: &Path,
+    output: &Path,
+    header: &BagContents,
+    werr: &dyn Fn(&dyn std::fmt::Display) -> ReadError,
+) -> Result<BagContents, ReadError> {
     let file = std::fs::File::create(output).map_err(|e| werr(&e))?;
     let mut w = mcap::WriteOptions::new()
         .profile(header.profile.clone())
@@ -325,5 +376,8 @@ pub fn repair(input: &Path, output: &Path) -> Result<BagContents, ReadError> {
         return Err(werr(&e));
     }
     w.finish().map_err(|e| werr(&e))?;
+    // on disk before it is renamed over the output
+    let file = w.into_inner().into_inner().map_err(|e| werr(&e))?;
+    file.sync_all().map_err(|e| werr(&e))?;
     Ok(contents)
 }

@@ -1,0 +1,64 @@
+//! Parsers of the numeric flags every `incise` command shares, so that no value can hang or
+//! panic a node: each is checked when the command line is read (`--rate 0` once spun a loop at
+//! 100 % CPU, `--rate nan` divided by zero), in the style of the scene keys' errors.
+
+/// Longest run a `--duration` may ask for, s (11.6 days).
+pub const MAX_SECONDS: f64 = 1e6;
+
+fn number(s: &str) -> Result<f64, String> {
+    s.trim()
+        .parse::<f64>()
+        .map_err(|_| format!("`{s}`: expected a number"))
+}
+
+/// `--duration`: finite seconds, 0 to [`MAX_SECONDS`].
+pub fn seconds(s: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    if v.is_finite() && (0.0..=MAX_SECONDS).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v}: expected 0 to {MAX_SECONDS} s"))
+    }
+}
+
+/// A loop's `--rate`: 1 to 10,000 periods per second (what the RT ticker can keep).
+pub fn rate_hz(s: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    if v.is_finite() && (1.0..=10_000.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v}: expected 1 to 10000 Hz"))
+    }
+}
+
+/// A replay's `--rate`: a speed factor, 0.01 to 100 (1 = as recorded).
+pub fn speed(s: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    if v.is_finite() && (0.01..=100.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!(
+            "{v}: expected a speed of 0.01 to 100 (1 = as recorded)"
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_numbers_are_refused_with_the_range() {
+        for bad in ["0", "-5", "nan", "inf", "1e9", "x"] {
+            let e = rate_hz(bad).unwrap_err();
+            assert!(e.contains("expected"), "{bad}: {e}");
+        }
+        assert_eq!(rate_hz("1000"), Ok(1000.0));
+        for bad in ["-1", "nan", "inf", "1e12"] {
+            assert!(seconds(bad).unwrap_err().contains("0 to"), "{bad}");
+        }
+        assert_eq!(seconds("0"), Ok(0.0));
+        assert!(speed("0").is_err() && speed("nan").is_err());
+        assert_eq!(speed("0.5"), Ok(0.5));
+    }
+}
