@@ -121,6 +121,8 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
     let start = monotonic_ns();
     let end = a.duration.map(|d| start + (d * 1e9) as u64);
     let (mut last_w, mut last_s) = (None::<ToolWrench>, None::<SimStats>);
+    // counts summed over restarts: a restarted node counts from 0 again
+    let (mut ticks_before, mut steps_before) = (0u64, 0u64);
     let mut deaths = Vec::new();
     let mut max_force: f64 = 0.0;
     let mut next_print = start + 1_000_000_000;
@@ -129,12 +131,21 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
         if let Some(w) = latest(&wrench) {
             max_force = max_force
                 .max((w.force[0].powi(2) + w.force[1].powi(2) + w.force[2].powi(2)).sqrt());
+            if let Some(prev) = last_w.filter(|p| w.seq < p.seq) {
+                ticks_before += prev.seq;
+            }
             last_w = Some(w);
         }
         if let Some(s) = latest(&stats) {
+            if let Some(prev) = last_s.filter(|p| s.step < p.step) {
+                steps_before += prev.step;
+            }
             last_s = Some(s);
         }
         deaths.extend(nodes.poll()?);
+        if !nodes.given_up().is_empty() {
+            break;
+        }
         let now = monotonic_ns();
         if !a.json && now >= next_print {
             next_print += 1_000_000_000;
@@ -162,12 +173,14 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
             eprintln!("[{t:5.1} s] {haptic}; {fem}");
         }
     }
+    let given_up: Vec<String> = nodes.given_up().iter().map(|s| s.to_string()).collect();
     // the recorders last, so that they hold everything the others sent
     let exits = nodes.stop();
     let summary = serde_json::json!({
         "duration_s": (monotonic_ns() - start) as f64 * 1e-9,
-        "haptic_ticks": last_w.map(|w| w.seq),
-        "fem_steps": last_s.map(|s| s.step),
+        "haptic_ticks": last_w.map(|w| ticks_before + w.seq),
+        "fem_steps": last_s.map(|s| steps_before + s.step),
+        "given_up": given_up,
         "max_force_n": max_force,
         "removed_voxels": last_s.map(|s| s.removed_voxels),
         "deaths": deaths,
@@ -178,5 +191,12 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
     } else {
         eprintln!("{}", serde_json::to_string_pretty(&summary)?);
     }
+    anyhow::ensure!(
+        given_up.is_empty(),
+        "node(s) {} kept dying ({} restarts within {:?}): gave up and stopped the graph",
+        given_up.join(", "),
+        nodes.policy.limit,
+        nodes.policy.window
+    );
     Ok(())
 }

@@ -363,7 +363,11 @@ fn bad_bags_and_bad_replay_arguments_are_clear_errors() {
         &["replay", "--rate", "0", press.to_str().unwrap()],
         "bag-bad",
     );
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--rate 0"));
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        e.contains("--rate") && e.contains("'0'") && e.contains("0.01 to 100"),
+        "{e}"
+    );
     let out = incise(
         &["replay", "--start", "1000", press.to_str().unwrap()],
         "bag-bad",

@@ -830,3 +830,48 @@ fn killing_the_supervisor_ends_every_node() {
     let left: Vec<&u32> = nodes.iter().filter(|p| !gone(p)).collect();
     assert!(left.is_empty(), "nodes outlived their supervisor: {left:?}");
 }
+
+/// Issue 12, item 6: a node that fails at once was restarted 185 times in 4 s, `incise run`
+/// exited 0, and a dead node was reported on every poll. Now restarts back off (0.1 s, doubling),
+/// the supervisor gives up after 5 within a minute, stops the graph and exits non-zero; each
+/// death is reported once.
+#[test]
+fn a_node_that_keeps_dying_is_given_up_and_the_run_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = dir.path().join("g.toml");
+    std::fs::write(
+        &g,
+        "[[node]]\nkind = \"fem\"\nargs = [\"no-such-scene\"]\nrestart = true\n\n[[node]]\nkind = \"haptic\"\n",
+    )
+    .unwrap();
+    let t = std::time::Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["run", g.to_str().unwrap(), "--duration", "60", "--json"])
+        .env(
+            incise_msgs::bus::DOMAIN_VAR,
+            format!("giveup-{}", std::process::id()),
+        )
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        t.elapsed() < std::time::Duration::from_secs(30),
+        "gave up long before --duration: {:?}",
+        t.elapsed()
+    );
+    assert!(err.contains("fem") && err.contains("gave up"), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["given_up"], serde_json::json!(["fem"]), "{v}");
+    let deaths = v["deaths"].as_array().unwrap();
+    // five restarts and the last death, each once
+    assert_eq!(deaths.len(), 6, "{v}");
+    assert_eq!(deaths.iter().filter(|d| d["restarted"] == true).count(), 5);
+    assert_eq!(deaths.last().unwrap()["gave_up"], true);
+    // the haptic loop was stopped cleanly with the graph
+    assert!(v["exits"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|e| e["node"] == "haptic" && e["status"] == 0));
+}

@@ -9,7 +9,7 @@ pub mod supervisor;
 
 pub use graph::{Graph, NodeKind, NodeSpec, OptionValue};
 pub use signal::{install_stop_handler, stopped, until};
-pub use supervisor::{terminate, Death, Exit, Launcher, Running, Supervisor};
+pub use supervisor::{terminate, Death, Exit, Launcher, RestartPolicy, Running, Supervisor};
 
 use std::path::PathBuf;
 

@@ -112,8 +112,36 @@ pub struct Running {
     pub restart: bool,
     pub restarts: u32,
     pub child: Child,
-    /// How it ended, if it did and was not restarted.
+    /// How it ended, if it did and was not (or no longer) restarted.
     pub ended: Option<ExitStatus>,
+    /// Dead, to be started again at this time (the backoff), and how it died.
+    waiting: Option<(Instant, ExitStatus)>,
+    /// When it was last restarted: the ones within the policy's window count towards giving up.
+    recent: std::collections::VecDeque<Instant>,
+    /// It kept dying: the supervisor gave up on it.
+    pub gave_up: bool,
+}
+
+/// How a node that should come back is restarted: after a delay that doubles with each
+/// restart in the window (from `first` up to `max`), and not after `limit` restarts within it.
+#[derive(Clone, Copy, Debug)]
+pub struct RestartPolicy {
+    pub first: Duration,
+    pub max: Duration,
+    pub limit: usize,
+    pub window: Duration,
+}
+
+impl Default for RestartPolicy {
+    /// 0.1 s, 0.2 s, … up to 5 s; given up after 5 restarts within a minute.
+    fn default() -> Self {
+        Self {
+            first: Duration::from_millis(100),
+            max: Duration::from_secs(5),
+            limit: 5,
+            window: Duration::from_secs(60),
+        }
+    }
 }
 
 /// A node that ended while supervised.
@@ -121,7 +149,10 @@ pub struct Running {
 pub struct Death {
     pub node: String,
     pub status: String,
+    /// It will be started again (after the backoff).
     pub restarted: bool,
+    /// It died too often within the policy's window: not started again.
+    pub gave_up: bool,
 }
 
 /// How a node ended when the supervisor stopped it.
@@ -138,6 +169,7 @@ pub struct Exit {
 pub struct Supervisor {
     launcher: Launcher,
     pub nodes: Vec<Running>,
+    pub policy: RestartPolicy,
 }
 
 impl Supervisor {
@@ -145,6 +177,7 @@ impl Supervisor {
         Self {
             launcher,
             nodes: Vec::new(),
+            policy: RestartPolicy::default(),
         }
     }
 
@@ -186,6 +219,9 @@ impl Supervisor {
             restarts: 0,
             child,
             ended: None,
+            waiting: None,
+            recent: std::collections::VecDeque::new(),
+            gave_up: false,
         });
         Ok(self.nodes.len() - 1)
     }
@@ -194,35 +230,79 @@ impl Supervisor {
         self.nodes[i].child.id()
     }
 
-    /// The nodes that ended since the last poll; those marked `restart` are started again.
+    /// The nodes that ended since the last poll, each reported once; those marked `restart`
+    /// are started again after the policy's backoff, until they die too often.
     pub fn poll(&mut self) -> Result<Vec<Death>, LaunchError> {
+        let now = Instant::now();
+        let policy = self.policy;
         let mut deaths = Vec::new();
         for n in self.nodes.iter_mut().filter(|n| n.ended.is_none()) {
-            if let Ok(Some(status)) = n.child.try_wait() {
-                tracing::warn!(
-                    "node `{}` exited: {status}{}",
-                    n.name,
-                    if n.restart { "; restarting" } else { "" }
-                );
-                deaths.push(Death {
-                    node: n.name.clone(),
-                    status: status.to_string(),
-                    restarted: n.restart,
-                });
-                if n.restart {
+            if let Some((at, _)) = n.waiting {
+                if now >= at {
                     n.child = self.launcher.spawn(&n.argv)?;
+                    n.waiting = None;
                     n.restarts += 1;
+                    n.recent.push_back(now);
+                }
+                continue;
+            }
+            let Ok(Some(status)) = n.child.try_wait() else {
+                continue;
+            };
+            while n.recent.front().is_some_and(|t| now - *t > policy.window) {
+                n.recent.pop_front();
+            }
+            let gave_up = n.restart && n.recent.len() >= policy.limit;
+            let restarted = n.restart && !gave_up;
+            if restarted {
+                let delay = policy
+                    .first
+                    .saturating_mul(1 << n.recent.len().min(16))
+                    .min(policy.max);
+                n.waiting = Some((now + delay, status));
+                tracing::warn!(
+                    "node `{}` exited: {status}; restarting in {delay:?}",
+                    n.name
+                );
+            } else {
+                n.ended = Some(status);
+                n.gave_up = gave_up;
+                if gave_up {
+                    tracing::error!(
+                        "node `{}` exited: {status}, its {} restart(s) within {:?} too: given up",
+                        n.name,
+                        n.recent.len(),
+                        policy.window
+                    );
                 } else {
-                    n.ended = Some(status);
+                    tracing::warn!("node `{}` exited: {status}", n.name);
                 }
             }
+            deaths.push(Death {
+                node: n.name.clone(),
+                status: status.to_string(),
+                restarted,
+                gave_up,
+            });
         }
         Ok(deaths)
+    }
+
+    /// The nodes the supervisor gave up on.
+    pub fn given_up(&self) -> Vec<&str> {
+        self.nodes
+            .iter()
+            .filter(|n| n.gave_up)
+            .map(|n| n.name.as_str())
+            .collect()
     }
 
     /// Whether node `i` still runs.
     pub fn alive(&mut self, i: usize) -> bool {
         let n = &mut self.nodes[i];
+        if n.waiting.is_some() {
+            return false;
+        }
         if n.ended.is_none() {
             if let Ok(Some(s)) = n.child.try_wait() {
                 n.ended = Some(s);
@@ -259,16 +339,16 @@ impl Supervisor {
 
 fn signal(n: &Running, sig: libc::c_int) {
     // a reaped child's pid may belong to another process by now
-    if n.ended.is_none() {
+    if n.ended.is_none() && n.waiting.is_none() {
         // SAFETY: a signal to our own child, not yet reaped
         unsafe { libc::kill(n.child.id() as i32, sig) };
     }
 }
 
 fn finish(n: &mut Running, grace: Duration) -> Exit {
-    let (status, killed) = match n.ended {
-        Some(s) => (Some(s), false),
-        None => wait_or_kill(&mut n.child, grace, &n.name),
+    let (status, killed) = match (n.ended, n.waiting) {
+        (Some(s), _) | (None, Some((_, s))) => (Some(s), false),
+        (None, None) => wait_or_kill(&mut n.child, grace, &n.name),
     };
     Exit {
         node: n.name.clone(),

@@ -111,3 +111,41 @@ fn a_node_dies_with_the_thread_that_started_it_even_without_a_clean_stop() {
         state()
     );
 }
+
+#[test]
+fn a_node_that_keeps_dying_is_restarted_with_backoff_then_given_up() {
+    let mut s = Supervisor::new(sh());
+    s.policy = incise_launch::RestartPolicy {
+        first: Duration::from_millis(50),
+        max: Duration::from_secs(1),
+        limit: 3,
+        window: Duration::from_secs(60),
+    };
+    let mut fem = NodeSpec::new(NodeKind::Fem, &[]);
+    fem.restart = true;
+    // `sh fem` fails at once, every time
+    s.start("fem", &fem).unwrap();
+    let t = Instant::now();
+    let mut deaths = Vec::new();
+    assert!(wait_until(|| {
+        deaths.extend(s.poll().unwrap());
+        deaths.iter().any(|d| d.gave_up)
+    }));
+    // three restarts (after 50, 100, 200 ms), then the fourth death gives up
+    assert_eq!(deaths.len(), 4, "{deaths:?}");
+    assert!(
+        deaths[..3].iter().all(|d| d.restarted && !d.gave_up),
+        "{deaths:?}"
+    );
+    assert!(!deaths[3].restarted, "{deaths:?}");
+    assert!(
+        t.elapsed() >= Duration::from_millis(350),
+        "backoff: {:?}",
+        t.elapsed()
+    );
+    assert_eq!(s.given_up(), ["fem"]);
+    assert_eq!(s.nodes[0].restarts, 3);
+    // and nothing more is reported
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(s.poll().unwrap().is_empty());
+}
