@@ -108,7 +108,10 @@ fn a_60_s_session_records_every_published_message() {
 #[test]
 fn independent_readers_open_our_bags_and_we_open_theirs() {
     if !common::python_has("mcap, mcap_ros2, rosbags") {
-        eprintln!("skipped: PyPI mcap, mcap-ros2-support and rosbags are not installed (.ci/run installs them)");
+        common::skip(
+            "independent_readers_open_our_bags_and_we_open_theirs",
+            "PyPI mcap, mcap-ros2-support and rosbags are not installed (tests/run.sh installs them)",
+        );
         return;
     }
     let script = repo("tests/interop/mcap_check.py");

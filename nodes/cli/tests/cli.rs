@@ -1,5 +1,6 @@
 //! The `incise` command as users run it: JSON keys, numbers against the library and against
 //! independent counts, and clear errors on bad input (exit status 1, message naming the file).
+mod common;
 
 use incise_fem::nifti::{self, LabelType};
 use incise_fem::{Frame, LabelVolume};
@@ -536,7 +537,10 @@ fn bench_loop_reports_the_documented_keys() {
     // p50 of pose → force through shared memory is microseconds even on a busy 2-core CI box
     assert!(v["shm"]["pose_to_force_us"]["p50"].as_f64().unwrap() < 500.0);
     if v["cyclictest"]["wakeup_us"].is_null() {
-        eprintln!("skipped the cyclictest half: cyclictest missing or refused (needs rt-tests and root): {stderr}");
+        common::skip(
+            "bench_loop (its cyclictest half)",
+            &format!("cyclictest missing or refused (needs rt-tests and root): {stderr}"),
+        );
     } else {
         assert!(v["cyclictest"]["wakeup_us"]["samples"].as_u64().unwrap() > 500);
         assert!(v["ratio_to_cyclictest"]["p99"].as_f64().is_some());
@@ -626,9 +630,12 @@ fn bench_latency_report_adds_up() {
         if cyclictest && !s["cyclictest_us"].is_null() {
             assert!(s["cyclictest_us"]["samples"].as_u64().unwrap() > 500, "{t}");
         } else {
-            eprintln!(
-                "skipped the cyclictest baseline check: cyclictest missing or refused (needs Debian rt-tests and root): {}",
-                s["cyclictest_missing"]
+            common::skip(
+                "bench_latency_report_adds_up (its cyclictest baseline)",
+                &format!(
+                    "cyclictest missing or refused (needs Debian rt-tests and root): {}",
+                    s["cyclictest_missing"]
+                ),
             );
         }
         for node in ["fem", "haptic"] {
@@ -874,4 +881,52 @@ fn a_node_that_keeps_dying_is_given_up_and_the_run_fails() {
         .unwrap()
         .iter()
         .any(|e| e["node"] == "haptic" && e["status"] == 0));
+}
+
+/// Called by `a_skip_is_listed_and_fails_under_require_all` in a child test process (it does
+/// nothing in a normal run).
+#[test]
+fn skip_probe() {
+    if std::env::var_os("INCISE_SKIP_PROBE").is_some() {
+        common::skip("skip_probe", "a probe of the skip mechanism");
+    }
+}
+
+/// Issue 12, item 10: a test whose requirement was missing printed its skip on stderr, which
+/// `cargo test` hides for passing tests. A skip is now logged for the test command to list at the
+/// end (tests/run.sh), and fails the test under INCISE_REQUIRE_ALL (CI).
+#[test]
+fn a_skip_is_listed_and_fails_under_require_all() {
+    // the probe's own log: the real one is what tests/run.sh lists
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("skipped.txt");
+    let me = std::env::current_exe().unwrap();
+    let probe = |require: bool| {
+        let mut c = Command::new(&me);
+        c.args(["skip_probe", "--exact", "--test-threads", "1"])
+            .env("INCISE_SKIP_PROBE", "1")
+            .env("INCISE_SKIP_LOG", &log)
+            .env_remove("INCISE_REQUIRE_ALL");
+        if require {
+            c.env("INCISE_REQUIRE_ALL", "1");
+        }
+        c.output().unwrap()
+    };
+    let free = probe(false);
+    assert!(
+        free.status.success(),
+        "{}",
+        String::from_utf8_lossy(&free.stdout)
+    );
+    let listed = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(
+        listed.contains("skip_probe: a probe of the skip mechanism"),
+        "the skip is logged for the test command to list: {listed:?}"
+    );
+    let strict = probe(true);
+    let out = String::from_utf8_lossy(&strict.stdout);
+    assert!(
+        !strict.status.success() && out.contains("INCISE_REQUIRE_ALL is set but it cannot run"),
+        "{out}"
+    );
 }

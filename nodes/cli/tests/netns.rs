@@ -32,11 +32,17 @@ impl Drop for TwoHosts {
 fn device_and_simulation_hosts_apart_over_ros2() {
     // SAFETY: geteuid has no preconditions
     if unsafe { libc::geteuid() } != 0 {
-        eprintln!("skipped: network namespaces need root (CI runs as root)");
+        common::skip(
+            "device_and_simulation_hosts_apart_over_ros2",
+            "network namespaces need root (CI runs as root)",
+        );
         return;
     }
     if !common::python_has("cyclonedds") {
-        eprintln!("skipped: Python `cyclonedds` is not installed (.ci/run installs it)");
+        common::skip(
+            "device_and_simulation_hosts_apart_over_ros2",
+            "Python `cyclonedds` is not installed (tests/run.sh installs it)",
+        );
         return;
     }
     let id = std::process::id() % 100_000;

@@ -1002,8 +1002,9 @@ fn the_recorder_records_ros2_topics() {
         assert_eq!(r["mcap"]["/device/pose"], got.len() as u64, "{r}");
         assert_eq!(r["rosbags"]["/device/pose"], got.len() as u64, "{r}");
     } else {
-        eprintln!(
-            "skipped the Python readers: PyPI mcap, mcap-ros2-support, rosbags not installed"
+        common::skip(
+            "the_recorder_records_ros2_topics (its Python readers)",
+            "PyPI mcap, mcap-ros2-support, rosbags not installed",
         );
     }
     // and a bad --ros-topic is a clear error

@@ -41,7 +41,10 @@ fn close(a: &serde_json::Value, b: &serde_json::Value, tol: f64) -> bool {
 #[test]
 fn import_matches_an_independent_reference() {
     if !common::python_has("nibabel, numpy") {
-        eprintln!("skipped: PyPI nibabel (and numpy) are not installed (.ci/run installs them)");
+        common::skip(
+            "import_matches_an_independent_reference",
+            "PyPI nibabel (and numpy) are not installed (tests/run.sh installs them)",
+        );
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -171,7 +174,10 @@ fn the_brain_scene_is_rebuilt_from_nilearn_and_matches() {
     if !made.status.success() {
         let err = String::from_utf8_lossy(&made.stderr);
         if err.contains("pip") || err.contains("Could not") || err.contains("No matching") {
-            eprintln!("skipped the rebuild: pip could not fetch nilearn: {err}");
+            common::skip(
+                "the brain scene's rebuild",
+                &format!("pip could not fetch nilearn: {err}"),
+            );
             return;
         }
         panic!("make.sh failed: {err}");

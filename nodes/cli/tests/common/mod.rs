@@ -212,6 +212,18 @@ pub fn skip(test: &str, why: &str) {
         "{test}: INCISE_REQUIRE_ALL is set but it cannot run: {why}"
     );
     eprintln!("skipped {test}: {why}");
+    // cargo test hides a passing test's stderr: the test command (tests/run.sh) lists these
+    // at the end, so that a skip never reads as "ok"
+    let log = std::env::var_os("INCISE_SKIP_LOG")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| concat!(env!("CARGO_TARGET_TMPDIR"), "/incise-skipped.txt").into());
+    if let Ok(mut f) = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)
+    {
+        let _ = std::io::Write::write_all(&mut f, format!("{test}: {why}\n").as_bytes());
+    }
 }
 
 /// Whether Python's Cyclone DDS is there; a skip (or, under INCISE_REQUIRE_ALL, a failure)
