@@ -116,6 +116,11 @@ pub struct HapticCore {
     current: Option<Prepared>,
     previous: Option<Prepared>,
     switch_ns: u64,
+    /// The stale watchdog's gain on the last tick, and on the tick before the last switch: the
+    /// blend starts from the force as it was sent (faded out after a stale period: the new
+    /// model's force then fades in over the blend time instead of stepping).
+    last_stale_gain: f64,
+    switch_gain: f64,
     pose: Option<ToolPose>,
     last_pose_position: Option<Vector3<f64>>,
     last_tick_ns: Option<u64>,
@@ -134,6 +139,8 @@ impl HapticCore {
             current: None,
             previous: None,
             switch_ns: 0,
+            last_stale_gain: 1.0,
+            switch_gain: 1.0,
             pose: None,
             last_pose_position: None,
             last_tick_ns: None,
@@ -166,6 +173,7 @@ impl HapticCore {
         self.previous = self.current.take();
         self.current = Some(Prepared::new(m));
         self.switch_ns = now_ns;
+        self.switch_gain = self.last_stale_gain;
         self.counters.models_accepted += 1;
         true
     }
@@ -216,12 +224,15 @@ impl HapticCore {
                 / self.config.blend.max(1e-9))
             .clamp(0.0, 1.0);
             if s < 1.0 {
+                // the previous model as it was being sent: faded by the stale watchdog if it was
                 let (fp, tp) = prev.evaluate(&x, &q, mode);
-                f = fp * (1.0 - s) + f * s;
-                tau = tp * (1.0 - s) + tau * s;
+                let w = (1.0 - s) * self.switch_gain;
+                f = fp * w + f * s;
+                tau = tp * w + tau * s;
             }
         }
         // watchdog: fade out a stale model
+        self.last_stale_gain = 1.0;
         if let Some(cur) = &self.current {
             let age = now_ns.saturating_sub(cur.stamp_ns) as f64 * 1e-9;
             if age > self.config.stale_after {
@@ -231,6 +242,7 @@ impl HapticCore {
                 tau *= g;
                 flags |= wrench_flags::STALE;
                 self.counters.stale_ticks += 1;
+                self.last_stale_gain = g;
             }
         }
         // watchdog on the device: a pose stream that stopped fades this device's force out

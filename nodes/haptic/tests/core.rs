@@ -156,6 +156,43 @@ fn a_stale_model_fades_to_zero_within_50_ms() {
     assert!(h.counters.stale_ticks > 0);
 }
 
+/// Issue 12, item 5: after a stale period (the fem stopped, e.g. kill -STOP) the force stepped
+/// from 0 to its full value when the fem came back. The blend starts from the force as it was
+/// being sent — faded to zero — so the new model's force fades in over the blend time.
+#[test]
+fn after_a_stale_period_the_force_fades_back_in() {
+    let cfg = HapticConfig {
+        passivity: false,
+        ..Default::default()
+    };
+    let mut h = HapticCore::new(cfg);
+    h.offer_model(&plane_model(1, 0, 0.005, 100.0, 1.0), 0);
+    let mut last = 0.0;
+    for i in 1..=100u64 {
+        h.offer_pose(&pose(i, 0.0));
+        last = h.tick(i * MS).force[2];
+    }
+    assert_eq!(last, 0.0, "stale: faded out");
+    // the fem is back at 100 ms with the same contact
+    let blend_ms = (cfg.blend * 1e3).round() as u64;
+    h.offer_model(&plane_model(2, 100 * MS, 0.005, 100.0, 1.0), 100 * MS);
+    let mut forces = Vec::new();
+    for i in 101..=100 + 2 * blend_ms {
+        h.offer_pose(&pose(i, 0.0));
+        forces.push(h.tick(i * MS).force[2]);
+    }
+    let full = 4.0 * 100.0 * 0.005;
+    // rising over the blend time, not at the rate limit: each tick adds about full / blend
+    for (k, f) in forces.iter().enumerate().take(blend_ms as usize) {
+        let expect = full * (k + 1) as f64 / blend_ms as f64;
+        assert!(
+            (f - expect).abs() < 0.05 * full,
+            "tick {k}: {f} N, expected {expect} N"
+        );
+    }
+    assert!((forces.last().unwrap() - full).abs() < 1e-9, "{forces:?}");
+}
+
 #[test]
 fn passivity_removes_energy_an_active_model_would_inject() {
     // an "active" environment: the force follows the tool outwards (a model stamped fresh every
