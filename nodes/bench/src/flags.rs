@@ -21,6 +21,17 @@ pub fn seconds(s: &str) -> Result<f64, String> {
     }
 }
 
+/// A value that must be a finite number (`--threshold`, `--min`): `nan` or `inf` would match
+/// no voxel, or all, silently.
+pub fn finite(s: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(format!("{v}: expected a finite number"))
+    }
+}
+
 /// A loop's `--rate`: 1 to 10,000 periods per second (what the RT ticker can keep).
 pub fn rate_hz(s: &str) -> Result<f64, String> {
     let v = number(s)?;

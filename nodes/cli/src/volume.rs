@@ -20,19 +20,19 @@ pub struct ImportArgs {
     #[arg(short, long)]
     pub output: PathBuf,
     /// One input: voxels with value ≥ T get --label (a probability map, a CT in HU).
-    #[arg(long, conflicts_with = "argmax")]
+    #[arg(long, conflicts_with = "argmax", value_parser = incise_bench::flags::finite, allow_hyphen_values = true)]
     pub threshold: Option<f64>,
-    /// The label --threshold gives.
-    #[arg(long, default_value_t = 1)]
+    /// The label --threshold gives (≥ 1: 0 is empty space).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub label: u32,
     /// Several inputs (probability maps): each voxel takes the label of the largest map there.
     #[arg(long)]
     pub argmax: bool,
     /// With --argmax: the label of each input, in order (default 1, 2, 3, …).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..))]
     pub labels: Vec<u32>,
     /// With --argmax: voxels where every map is below this stay empty.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = incise_bench::flags::finite, allow_hyphen_values = true)]
     pub min: f64,
     /// Replace labels: `from:to,…` (to 0 removes; several froms to one to merge).
     #[arg(long, value_delimiter = ',')]
@@ -149,6 +149,11 @@ pub fn import(a: ImportArgs) -> Result<()> {
     } else {
         0
     };
+    anyhow::ensure!(
+        vol.labels.iter().any(|&l| l != 0),
+        "no voxel got a label (a --threshold above every value, a --remap to 0?): nothing to write to {}",
+        a.output.display()
+    );
     bar.inc(1);
     bar.set_message("cropping");
     if a.crop {

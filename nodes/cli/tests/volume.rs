@@ -124,6 +124,15 @@ fn import_errors_name_what_is_wrong() {
     let dir = tempfile::tempdir().unwrap();
     let o = dir.path().join("o.nii").to_str().unwrap().to_string();
     let missing = dir.path().join("nope.nii.gz").to_str().unwrap().to_string();
+    // a small label map: half its voxels label 1
+    let input = dir.path().join("in.nii");
+    let mut vol =
+        incise_fem::LabelVolume::new([4, 4, 4], [1e-3; 3], incise_fem::Frame::identity()).unwrap();
+    for (i, l) in vol.labels.iter_mut().enumerate() {
+        *l = (i % 2) as u32;
+    }
+    incise_fem::nifti::write(&input, &vol, incise_fem::nifti::LabelType::U8).unwrap();
+    let input = input.to_str().unwrap().to_string();
     for (args, want) in [
         (vec!["volume", "import", &missing, "-o", &o], "nope.nii.gz"),
         (
@@ -138,11 +147,38 @@ fn import_errors_name_what_is_wrong() {
             vec!["volume", "import", "sphere", "--remap", "x:1", "-o", &o],
             "--remap",
         ),
+        // issue 12, item 8: these wrote an empty map with exit 0
+        (
+            vec!["volume", "import", &input, "--threshold", "nan", "-o", &o],
+            "--threshold",
+        ),
+        (
+            vec![
+                "volume",
+                "import",
+                "sphere",
+                "--threshold",
+                "0.5",
+                "--label",
+                "0",
+                "-o",
+                &o,
+            ],
+            "--label",
+        ),
+        (
+            vec!["volume", "import", &input, "--threshold", "5", "-o", &o],
+            "no voxel got a label",
+        ),
     ] {
         let out = incise(&args);
         let e = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success() && e.contains(want), "{args:?}: {e}");
         assert!(!e.contains("panicked"), "{e}");
+        assert!(
+            !std::path::Path::new(&o).exists(),
+            "{args:?}: nothing written"
+        );
     }
 }
 
