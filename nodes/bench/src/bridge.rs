@@ -18,7 +18,7 @@ use nalgebra::Vector3;
 #[derive(Args)]
 pub struct BenchBridgeArgs {
     /// Seconds of measurement (after discovery and contact).
-    #[arg(long, default_value_t = 10.0, value_parser = crate::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 10.0, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: f64,
     /// The haptic loop's spin before each deadline, µs (`incise haptic --spin-us`).
     #[arg(long, default_value_t = 400)]

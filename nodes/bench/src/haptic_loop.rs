@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 #[derive(Args)]
 pub struct BenchLoopArgs {
-    #[arg(long, default_value_t = 20.0, value_parser = crate::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 20.0, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: f64,
     /// SCHED_FIFO priority for the loop and cyclictest (refused without privileges: both then
     /// run at normal priority and the report says so).

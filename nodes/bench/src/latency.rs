@@ -108,7 +108,7 @@ impl Transport {
 pub struct BenchLatencyArgs {
     /// Seconds the loop is measured per transport and load (split over the rounds); the
     /// baselines get half as long again each.
-    #[arg(long, default_value_t = 10.0, value_parser = crate::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 10.0, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: f64,
     #[arg(long, value_enum, default_value = "all")]
     pub load: Load,
@@ -1015,7 +1015,7 @@ fn pingpong_turn(g: &Graph, priority: i32, secs: f64) -> Result<(Histogram<u64>,
 
 #[derive(Args)]
 pub struct PongArgs {
-    #[arg(long, default_value_t = 30.0, value_parser = crate::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 30.0, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: f64,
     #[arg(long)]
     pub fifo: Option<i32>,

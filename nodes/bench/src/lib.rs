@@ -18,7 +18,6 @@ pub mod bimanual;
 pub mod bridge;
 pub mod collision;
 pub mod cut_series;
-pub mod flags;
 pub mod haptic_loop;
 pub mod latency;
 pub mod plot;

@@ -30,7 +30,7 @@ pub struct BridgeArgs {
     /// No pose for this long (ms): the driver is gone and its force fades out.
     #[arg(long, default_value_t = 50)]
     pub pose_timeout_ms: u64,
-    #[arg(long, value_parser = incise_bench::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: Option<f64>,
     /// Write the bridge's counters (JSON) here at exit.
     #[arg(long)]

@@ -22,9 +22,9 @@ pub struct DevsimArgs {
     /// `bench sim --cut` and `bench loop` drive).
     #[arg(long, conflicts_with = "tool_path")]
     pub cut: bool,
-    #[arg(long, default_value_t = 1000.0, value_parser = incise_bench::flags::rate_hz, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 1000.0, value_parser = incise_launch::flags::rate_hz, allow_hyphen_values = true)]
     pub rate: f64,
-    #[arg(long, value_parser = incise_bench::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: Option<f64>,
     #[arg(long, default_value_t = 0)]
     pub tool_id: u32,

@@ -21,7 +21,7 @@ pub fn collision_parser() -> impl clap::builder::TypedValueParser<Value = Collis
 pub struct FemArgs {
     #[arg(default_value = crate::commands::DEFAULT_SCENE)]
     pub scene: String,
-    #[arg(long, value_parser = incise_bench::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: Option<f64>,
     /// Override the scene's time step (s); the node steps at 1/dt in real time.
     #[arg(long)]

@@ -13,9 +13,9 @@ use std::path::PathBuf;
 
 #[derive(Args, Clone)]
 pub struct HapticArgs {
-    #[arg(long, value_parser = incise_bench::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: Option<f64>,
-    #[arg(long, default_value_t = 1000.0, value_parser = incise_bench::flags::rate_hz, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 1000.0, value_parser = incise_launch::flags::rate_hz, allow_hyphen_values = true)]
     pub rate: f64,
     /// SCHED_FIFO priority (needs root or CAP_SYS_NICE; refused → a warning, normal priority).
     #[arg(long)]

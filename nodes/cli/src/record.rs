@@ -13,7 +13,7 @@ pub struct RecordArgs {
     /// The bag to write (MCAP, ROS 2 profile).
     #[arg(short, long)]
     pub output: PathBuf,
-    #[arg(long, value_parser = incise_bench::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: Option<f64>,
     /// The scene of the session: its name and TOML go into the bag's metadata.
     #[arg(long)]

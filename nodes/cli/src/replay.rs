@@ -14,7 +14,7 @@ use std::path::PathBuf;
 pub struct ReplayArgs {
     pub file: PathBuf,
     /// Playback speed (2 = twice as fast).
-    #[arg(long, default_value_t = 1.0, value_parser = incise_bench::flags::speed, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 1.0, value_parser = incise_launch::flags::speed, allow_hyphen_values = true)]
     pub rate: f64,
     /// Start this many seconds into the recording.
     #[arg(long, default_value_t = 0.0)]

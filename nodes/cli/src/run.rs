@@ -15,7 +15,7 @@ pub struct RunArgs {
     /// `[node.options]` flags by name, `restart = bool`; see `incise_launch::graph`).
     /// Without it: devsim + haptic + fem on the default scene.
     pub graph: Option<PathBuf>,
-    #[arg(long, value_parser = incise_bench::flags::seconds, allow_hyphen_values = true)]
+    #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: Option<f64>,
     #[arg(long)]
     pub json: bool,

@@ -20,7 +20,7 @@ pub struct ImportArgs {
     #[arg(short, long)]
     pub output: PathBuf,
     /// One input: voxels with value ≥ T get --label (a probability map, a CT in HU).
-    #[arg(long, conflicts_with = "argmax", value_parser = incise_bench::flags::finite, allow_hyphen_values = true)]
+    #[arg(long, conflicts_with = "argmax", value_parser = incise_launch::flags::finite, allow_hyphen_values = true)]
     pub threshold: Option<f64>,
     /// The label --threshold gives (≥ 1: 0 is empty space).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
@@ -32,7 +32,7 @@ pub struct ImportArgs {
     #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..))]
     pub labels: Vec<u32>,
     /// With --argmax: voxels where every map is below this stay empty.
-    #[arg(long, default_value_t = 0.5, value_parser = incise_bench::flags::finite, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 0.5, value_parser = incise_launch::flags::finite, allow_hyphen_values = true)]
     pub min: f64,
     /// Replace labels: `from:to,…` (to 0 removes; several froms to one to merge).
     #[arg(long, value_delimiter = ',')]

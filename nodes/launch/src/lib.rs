@@ -3,6 +3,7 @@
 //! one `incise` binary, supervised, restarted and stopped in order ([`supervisor`]), and the
 //! stop signal every node's loop polls ([`signal`]).
 
+pub mod flags;
 pub mod graph;
 pub mod signal;
 pub mod supervisor;

@@ -1,4 +1,4 @@
-//! Parsers of the numeric flags every `incise` command shares, so that no value can hang or
+//! Parsers of the numeric flags every `incise` command shares (the nodes, the benches, replay), so that no value can hang or
 //! panic a node: each is checked when the command line is read (`--rate 0` once spun a loop at
 //! 100 % CPU, `--rate nan` divided by zero), in the style of the scene keys' errors.
 
