@@ -36,13 +36,17 @@ pub fn bag(c: BagCommand) -> Result<()> {
                 info.profile,
                 info.messages,
                 info.duration_s,
-                if info.complete {
-                    String::new()
-                } else {
-                    format!(
-                        " — unfinished or damaged, read up to: {} (`incise bag repair` rewrites it)",
-                        info.stopped_early.as_deref().unwrap_or("the end of the data")
-                    )
+                match (info.damaged.is_empty() && info.orphaned == 0, info.complete) {
+                    (true, true) => String::new(),
+                    (whole, _) => format!(
+                        " — {}{} (`incise bag repair` rewrites what can be read)",
+                        if whole {
+                            "unfinished (no summary)"
+                        } else {
+                            "damaged"
+                        },
+                        info.lost().map(|l| format!(", {l}")).unwrap_or_default()
+                    ),
                 }
             );
             println!(
@@ -69,8 +73,8 @@ pub fn bag(c: BagCommand) -> Result<()> {
                 r.messages,
                 r.channels.len(),
                 output.display(),
-                r.stopped_early
-                    .map(|e| format!(" (the rest unreadable: {e})"))
+                r.lost()
+                    .map(|e| format!(" — not rewritten, {e}"))
                     .unwrap_or_default()
             );
             Ok(())

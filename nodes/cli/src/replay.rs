@@ -28,6 +28,10 @@ pub struct ReplayArgs {
     /// the recorded one, bit for bit (no playback).
     #[arg(long)]
     pub lockstep: bool,
+    /// Lockstep on a damaged or cut bag: compare what could be read (without it, a bag with an
+    /// unreadable part is an error: a re-run past a gap does not see what was lost).
+    #[arg(long, requires = "lockstep")]
+    pub allow_partial: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -199,6 +203,15 @@ fn ros_drivers(
 /// core must give the same force, bit for bit, on the same binary.
 fn lockstep(a: &ReplayArgs) -> Result<()> {
     let (wrenches, info) = decode_all::<ToolWrench>(&a.file, "/incise/tool/wrench")?;
+    let lost = info.lost();
+    if let (Some(lost), false) = (&lost, a.allow_partial) {
+        bail!(
+            "{}: the bag is damaged — {lost}; lockstep would compare only what could be read, and \
+             a re-run past a gap does not see what was lost (`incise bag info` shows the damage; \
+             --allow-partial compares what could be read)",
+            a.file.display()
+        );
+    }
     let (poses, _) = decode_all::<ToolPose>(&a.file, "/incise/tool/pose")?;
     let (models, _) = decode_all::<ContactModel>(&a.file, "/incise/sim/contact")?;
     anyhow::ensure!(
@@ -270,6 +283,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
         "first_difference": first_diff,
         "haptic_args": args,
         "configured_from": configured_from,
+        "partial": lost,
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -287,6 +301,9 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
             ),
         }
         println!("{}: fem: {}", a.file.display(), report["fem"]);
+    }
+    if let Some(lost) = &lost {
+        eprintln!("{}: partial: {lost}", a.file.display());
     }
     if first_diff.is_some() || !fem_identical {
         bail!("lockstep replay differs from the recording");

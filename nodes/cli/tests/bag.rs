@@ -238,7 +238,7 @@ fn a_killed_recorder_loses_at_most_the_last_second() {
     let out = incise(&["bag", "info", bag.to_str().unwrap()], "bag-info");
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
-        text.contains("unfinished or damaged") && text.contains("bag repair"),
+        text.contains("unfinished") && text.contains("bag repair"),
         "{text}"
     );
 }
@@ -462,4 +462,98 @@ fn repair_never_destroys_its_input() {
         .filter(|n| n.contains(".part-"))
         .collect();
     assert!(left.is_empty(), "temporaries left: {left:?}");
+}
+
+/// The byte offsets of a bag's chunks (walking its records from the magic).
+fn chunk_offsets(bytes: &[u8]) -> Vec<usize> {
+    let mut chunks = Vec::new();
+    let mut pos = 8;
+    while pos + 9 <= bytes.len() {
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        match bytes[pos] {
+            0x06 => chunks.push(pos),
+            0x0f => break,
+            _ => {}
+        }
+        pos += 9 + len;
+    }
+    chunks
+}
+
+/// One flipped bit in a chunk of a recorded session: `bag info` names the damage and what was
+/// lost, `bag repair` keeps every other chunk, and lockstep refuses the damaged bag unless told
+/// `--allow-partial` (the last chunk damaged: what comes before it re-runs bit for bit).
+#[test]
+fn a_damaged_bag_is_named_and_lockstep_needs_allow_partial() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = repo("bags/press.mcap");
+    let whole = read::info(&src).unwrap();
+    let bytes = std::fs::read(&src).unwrap();
+    let chunks = chunk_offsets(&bytes);
+    assert!(chunks.len() >= 5, "{chunks:?}");
+    for (which, at) in [("second", chunks[1]), ("last", *chunks.last().unwrap())] {
+        let bad = dir.path().join(format!("{which}.mcap"));
+        // a bit in the middle of the chunk's compressed records (after its 9-byte record head
+        // and 44-byte chunk header)
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        let mut b = bytes.clone();
+        b[at + 9 + 44 + (len - 44) / 2] ^= 0x04;
+        std::fs::write(&bad, &b).unwrap();
+        let info = read::info(&bad).unwrap();
+        assert_eq!(info.damaged.len(), 1, "{which}: {:?}", info.damaged);
+        assert!(info.messages < whole.messages && info.messages > whole.messages / 2);
+        let out = incise(&["bag", "info", bad.to_str().unwrap()], "bag-damaged");
+        let text = String::from_utf8_lossy(&out.stdout);
+        let lost = whole.messages - info.messages;
+        assert!(
+            out.status.success()
+                && text.contains("damaged")
+                && text.contains(&format!("bytes {at}–"))
+                && text.contains(&format!("{lost} of the {} messages", whole.messages)),
+            "{which}: {text}"
+        );
+        let fixed = dir.path().join(format!("{which}-fixed.mcap"));
+        let out = incise(
+            &[
+                "bag",
+                "repair",
+                bad.to_str().unwrap(),
+                "-o",
+                fixed.to_str().unwrap(),
+            ],
+            "bag-damaged",
+        );
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success() && e.contains("not rewritten"), "{e}");
+        assert_eq!(read::info(&fixed).unwrap().messages, info.messages);
+        // lockstep: refused, naming the damage and the flag
+        let out = incise(
+            &["replay", "--lockstep", bad.to_str().unwrap()],
+            "bag-damaged",
+        );
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success()
+                && e.contains(&format!("{which}.mcap: the bag is damaged"))
+                && e.contains("--allow-partial"),
+            "{which}: {e}"
+        );
+        let out = incise(
+            &[
+                "replay",
+                "--lockstep",
+                "--allow-partial",
+                "--json",
+                bad.to_str().unwrap(),
+            ],
+            "bag-damaged",
+        );
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout)
+            .unwrap_or_else(|_| panic!("{}", String::from_utf8_lossy(&out.stderr)));
+        assert!(r["partial"].as_str().unwrap().contains("unreadable"), "{r}");
+        if which == "last" {
+            assert!(out.status.success() && r["identical"] == true, "{r}");
+            assert!(r["forces_compared"].as_u64().unwrap() > 1000, "{r}");
+        }
+    }
 }

@@ -2,7 +2,6 @@
 //! killed recorder) or one cut short is read up to the last complete chunk, and the result says
 //! so; a file that is not MCAP at all is an error naming it.
 
-use mcap::read::Options;
 use mcap::records::Record;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -55,6 +54,66 @@ pub struct BagContents {
     pub complete: bool,
     /// Why reading stopped early, if it did (the messages before it were read).
     pub stopped_early: Option<String>,
+    /// The parts of the file that could not be read (reading went on after each).
+    pub damaged: Vec<Damage>,
+    /// How many messages the file's summary says it holds (when it has a readable one).
+    pub messages_in_summary: Option<u64>,
+    /// Messages read whose channel is unknown (defined in a part that could not be read).
+    pub orphaned: u64,
+}
+
+/// A part of a bag that could not be read: its bytes, why, and the log times it covered
+/// (from the summary's chunk index, where it has one).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Damage {
+    pub offset: u64,
+    pub bytes: u64,
+    pub what: String,
+    pub start_ns: Option<u64>,
+    pub end_ns: Option<u64>,
+}
+
+impl BagContents {
+    /// What of the bag was not read, in a line (`None` when it was read whole).
+    pub fn lost(&self) -> Option<String> {
+        if self.damaged.is_empty() && self.stopped_early.is_none() && self.orphaned == 0 {
+            return None;
+        }
+        let mut parts = Vec::new();
+        for d in &self.damaged {
+            let when = match (d.start_ns, d.end_ns) {
+                (Some(a), Some(b)) => format!(
+                    ", log time {:.3}–{:.3} s",
+                    a.saturating_sub(self.start_ns) as f64 * 1e-9,
+                    b.saturating_sub(self.start_ns) as f64 * 1e-9
+                ),
+                _ => String::new(),
+            };
+            parts.push(format!(
+                "bytes {}–{} ({}{when})",
+                d.offset,
+                d.offset + d.bytes,
+                d.what
+            ));
+        }
+        if let Some(e) = &self.stopped_early {
+            parts.push(format!("the rest, from {e}"));
+        }
+        if self.orphaned > 0 {
+            parts.push(format!(
+                "{} messages whose channel was defined in an unreadable part",
+                self.orphaned
+            ));
+        }
+        let count = match self.messages_in_summary {
+            Some(n) if n > self.messages => format!(
+                "; {} of the {n} messages the summary lists are lost",
+                n - self.messages
+            ),
+            _ => String::new(),
+        };
+        Some(format!("unreadable: {}{count}", parts.join("; ")))
+    }
 }
 
 /// One message handed to [`read_messages`]' callback.
@@ -118,6 +177,9 @@ pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents
         metadata: BTreeMap::new(),
         complete: false,
         stopped_early: None,
+        damaged: Vec::new(),
+        messages_in_summary: None,
+        orphaned: 0,
     };
     let mut index: BTreeMap<u16, usize> = BTreeMap::new();
     let mut schemas: BTreeMap<u16, (String, String, Vec<u8>)> = BTreeMap::new();
@@ -139,6 +201,8 @@ pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents
         }
         Record::Message { header, data } => {
             let Some(ch) = chans.get(&header.channel_id) else {
+                // its channel was defined in a part that could not be read
+                out.orphaned += 1;
                 return;
             };
             let i = *index.entry(header.channel_id).or_insert_with(|| {
@@ -175,37 +239,67 @@ pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents
         }
         _ => {}
     };
-    let top = mcap::read::LinearReader::new_with_options(&buf, Options::IgnoreEndMagic.into())
-        .map_err(|e| ReadError::Io {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-    'file: for r in top {
-        match r {
-            Ok(Record::Chunk { header, data }) => {
-                let inner = match unchunk(&header, &data) {
-                    Ok(b) => b,
-                    Err(e) => {
-                        out.stopped_early = Some(e);
-                        break 'file;
-                    }
-                };
-                for r in mcap::read::LinearReader::sans_magic(&inner) {
-                    match r {
-                        Ok(r) => on_record(r, &mut out),
-                        Err(e) => {
-                            out.stopped_early = Some(format!("inside a chunk: {e}"));
-                            break 'file;
+    // The summary (when the footer is readable) gives every chunk's offset and every channel,
+    // so a damaged chunk loses only its own messages: reading resumes at the next chunk, and the
+    // channels defined in the lost chunk are still known.
+    let mut summary = summary_of(&buf);
+    for r in summary.records.drain(..) {
+        on_record(r, &mut out);
+    }
+    out.messages_in_summary = summary.message_count;
+    let mut pos = mcap::MAGIC.len();
+    while pos < buf.len() {
+        let Some((op, body, next)) = frame(&buf, pos) else {
+            // the length runs past the end: the tail is cut, or the framing is damaged
+            match resync(&buf, pos, &summary) {
+                Some(to) => {
+                    out.damaged
+                        .push(damage(pos, to, "unreadable record framing", &summary));
+                    pos = to;
+                    continue;
+                }
+                None => {
+                    out.stopped_early =
+                        Some(format!("the file ends inside a record at byte {pos}"));
+                    break;
+                }
+            }
+        };
+        match mcap::parse_record(op, body) {
+            Ok(Record::Chunk { header, data }) => match unchunk(&header, &data) {
+                Ok(inner) => {
+                    for r in mcap::read::LinearReader::sans_magic(&inner) {
+                        match r {
+                            Ok(r) => on_record(r, &mut out),
+                            Err(e) => {
+                                let what = format!("inside a chunk: {e}");
+                                out.damaged.push(damage(pos, next, &what, &summary));
+                                break;
+                            }
                         }
                     }
                 }
-            }
-            Ok(r) => on_record(r, &mut out),
-            Err(e) => {
-                out.stopped_early = Some(e.to_string());
+                Err(e) => out.damaged.push(damage(pos, next, &e, &summary)),
+            },
+            Ok(Record::Footer(_)) => {
+                out.complete = true;
                 break;
             }
+            Ok(r) => on_record(r, &mut out),
+            Err(e) => match resync(&buf, pos, &summary) {
+                Some(to) => {
+                    let what = format!("a record (opcode {op:#04x}) does not parse: {e}");
+                    out.damaged.push(damage(pos, to, &what, &summary));
+                    pos = to;
+                    continue;
+                }
+                None => {
+                    out.stopped_early = Some(format!("at byte {pos}: {e}"));
+                    break;
+                }
+            },
         }
+        pos = next;
     }
     if out.stopped_early.is_some() {
         out.complete = false;
@@ -223,6 +317,104 @@ pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents
         };
     }
     Ok(out)
+}
+
+/// One top-level record at `pos`: its opcode, its body and the offset after it; `None` where the
+/// bytes cannot be a record (too short, or a length that runs past the end of the file).
+fn frame(buf: &[u8], pos: usize) -> Option<(u8, &[u8], usize)> {
+    let head = buf.get(pos..pos.checked_add(9)?)?;
+    let len = u64::from_le_bytes(head[1..9].try_into().ok()?);
+    let end = (pos as u64 + 9).checked_add(len)?;
+    if end > buf.len() as u64 {
+        return None;
+    }
+    Some((head[0], &buf[pos + 9..end as usize], end as usize))
+}
+
+/// What the summary section gives a reader that meets damage: the channels and schemas (to
+/// feed first), each chunk's offset and time span, where the summary starts, the message count.
+#[derive(Default)]
+struct SummaryInfo<'a> {
+    records: Vec<Record<'a>>,
+    chunks: Vec<mcap::records::ChunkIndex>,
+    start: Option<usize>,
+    message_count: Option<u64>,
+}
+
+/// The summary of a file whose footer is readable, records that do not parse skipped (a damaged
+/// summary gives what it can; the data section is still read linearly).
+fn summary_of(buf: &[u8]) -> SummaryInfo<'_> {
+    let mut s = SummaryInfo::default();
+    let Ok(footer) = mcap::read::footer(buf) else {
+        return s;
+    };
+    let footer_at = buf.len() - mcap::MAGIC.len() - 29;
+    let start = footer.summary_start as usize;
+    if footer.summary_start == 0 || start >= footer_at {
+        return s;
+    }
+    s.start = Some(start);
+    let mut pos = start;
+    while pos < footer_at {
+        let Some((op, body, next)) = frame(buf, pos) else {
+            break;
+        };
+        match mcap::parse_record(op, body) {
+            Ok(Record::ChunkIndex(c)) => s.chunks.push(c),
+            Ok(Record::Statistics(st)) => s.message_count = Some(st.message_count),
+            Ok(r @ (Record::Schema { .. } | Record::Channel(_))) => s.records.push(r),
+            _ => {}
+        }
+        pos = next;
+    }
+    s.chunks.sort_by_key(|c| c.chunk_start_offset);
+    s
+}
+
+/// Where to go on reading after damage at `from`: the next chunk the summary's index names, the
+/// summary itself, or (without a summary) the next bytes that frame a chunk whose contents check
+/// out (its sizes, decompression and CRC). `None`: nothing readable follows.
+fn resync(buf: &[u8], from: usize, summary: &SummaryInfo) -> Option<usize> {
+    let is_chunk = |p: usize| {
+        frame(buf, p).is_some_and(|(op, body, _)| {
+            op == mcap::records::op::CHUNK
+                && matches!(mcap::parse_record(op, body),
+                    Ok(Record::Chunk { header, data }) if unchunk(&header, &data).is_ok())
+        })
+    };
+    let indexed = summary
+        .chunks
+        .iter()
+        .map(|c| c.chunk_start_offset)
+        .chain(summary.start.map(|s| s as u64))
+        .filter(|&p| p > from as u64 && p < buf.len() as u64)
+        .map(|p| p as usize)
+        .find(|&p| Some(p) == summary.start || is_chunk(p));
+    if indexed.is_some() {
+        return indexed;
+    }
+    let end = summary.start.unwrap_or(buf.len());
+    (from + 1..end).find(|&p| buf[p] == mcap::records::op::CHUNK && is_chunk(p))
+}
+
+/// The damage from `from` to `to`, with the log times of the chunks it covered.
+fn damage(from: usize, to: usize, what: &str, summary: &SummaryInfo) -> Damage {
+    let lost = summary.chunks.iter().filter(|c| {
+        let at = c.chunk_start_offset;
+        at >= from as u64 && at < to as u64
+    });
+    let (mut start_ns, mut end_ns) = (None::<u64>, None::<u64>);
+    for c in lost {
+        start_ns = Some(start_ns.map_or(c.message_start_time, |s| s.min(c.message_start_time)));
+        end_ns = Some(end_ns.map_or(c.message_end_time, |e| e.max(c.message_end_time)));
+    }
+    Damage {
+        offset: from as u64,
+        bytes: (to - from) as u64,
+        what: what.to_string(),
+        start_ns,
+        end_ns,
+    }
 }
 
 /// The records of a chunk, decompressed — after checking that its sizes are plausible, so a

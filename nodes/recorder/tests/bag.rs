@@ -234,3 +234,107 @@ fn corrupt_and_foreign_files_are_clear_errors_or_partial_reads() {
         .to_string();
     assert!(e.contains("missing.mcap"), "{e}");
 }
+
+/// A bag of 10 chunks of 100 poses each; the byte offsets of its chunks.
+fn ten_chunks(path: &std::path::Path, finish: bool) -> (Vec<u8>, Vec<usize>) {
+    let mut w = writer(path);
+    for i in 1..=1000 {
+        w.write("/incise/tool/pose", i, i, &cdr::encode(&pose(i)).unwrap())
+            .unwrap();
+        if i % 100 == 0 {
+            w.flush().unwrap();
+        }
+    }
+    if finish {
+        w.finish().unwrap();
+    } else {
+        std::mem::forget(w);
+    }
+    let bytes = std::fs::read(path).unwrap();
+    // the chunks, found by walking the records (opcode, u64 length, body) from the magic
+    let mut chunks = Vec::new();
+    let mut pos = 8;
+    while pos + 9 <= bytes.len() {
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        if bytes[pos] == 0x06 {
+            chunks.push(pos);
+        }
+        if bytes[pos] == 0x0f || pos + 9 + len > bytes.len() {
+            break;
+        }
+        pos += 9 + len;
+    }
+    assert_eq!(chunks.len(), 10, "one chunk per flush");
+    (bytes, chunks)
+}
+
+fn seqs_of(path: &std::path::Path) -> (Vec<u64>, read::BagContents) {
+    let mut seqs = Vec::new();
+    let info = read::read_messages(path, |m| {
+        seqs.push(cdr::decode::<ToolPose>(m.data).unwrap().seq)
+    })
+    .unwrap();
+    (seqs, info)
+}
+
+/// One flipped bit in chunk 2 of 10 loses chunk 2 only: the reader goes on at chunk 3 (by the
+/// summary's chunk index, or without a summary by finding the next chunk whose contents check
+/// out), and says what was lost — the bytes, why, the time span and the count.
+#[test]
+fn a_damaged_chunk_loses_only_itself() {
+    let dir = tempfile::tempdir().unwrap();
+    let want: Vec<u64> = (1..=100).chain(201..=1000).collect();
+    for (finish, at, what) in [
+        // a bit of the compressed data: the CRC or zstd says so
+        (true, 60, "data"),
+        // a bit of the chunk's record length: its framing is gone
+        (true, 3, "framing"),
+        (false, 60, "data"),
+        (false, 3, "framing"),
+    ] {
+        let path = dir.path().join(format!("ten-{finish}-{at}.mcap"));
+        let (mut bytes, chunks) = ten_chunks(&path, finish);
+        bytes[chunks[1] + at] ^= 0x10;
+        std::fs::write(&path, &bytes).unwrap();
+        let (seqs, info) = seqs_of(&path);
+        let case = format!("{what}, {}", if finish { "finished" } else { "unfinished" });
+        assert_eq!(seqs, want, "{case}: every other chunk read, in order");
+        assert_eq!(info.messages, 900, "{case}");
+        assert_eq!(info.damaged.len(), 1, "{case}: {:?}", info.damaged);
+        let d = &info.damaged[0];
+        assert_eq!(d.offset as usize, chunks[1], "{case}: {d:?}");
+        // the chunk's record (its message indexes follow it) or, its framing gone, all up to
+        // chunk 3
+        let end = (d.offset + d.bytes) as usize;
+        assert!(end > chunks[1] + 9 && end <= chunks[2], "{case}: {d:?}");
+        assert_eq!(info.complete, finish, "{case}");
+        let lost = info.lost().expect("the damage is reported");
+        eprintln!("{case}: {lost}");
+        assert!(
+            lost.contains(&format!("bytes {}–{end}", chunks[1])),
+            "{lost}"
+        );
+        if finish {
+            assert_eq!(info.messages_in_summary, Some(1000));
+            assert!(lost.contains("100 of the 1000 messages"), "{lost}");
+            // the summary's index gives the lost chunk's log times (101 … 200 ns)
+            assert_eq!((d.start_ns, d.end_ns), (Some(101), Some(200)), "{d:?}");
+        }
+        // repair keeps every readable chunk
+        let fixed = dir.path().join(format!("fixed-{finish}-{at}.mcap"));
+        let r = read::repair(&path, &fixed).unwrap();
+        assert_eq!(r.messages, 900);
+        let (again, info) = seqs_of(&fixed);
+        assert_eq!(again, want);
+        assert!(info.complete && info.lost().is_none(), "{:?}", info.lost());
+    }
+    // the first chunk (which defines the channels) damaged: with a summary its channels are
+    // still known; without, the messages that need them are counted as lost
+    let path = dir.path().join("first.mcap");
+    let (mut bytes, chunks) = ten_chunks(&path, true);
+    bytes[chunks[0] + 60] ^= 0x10;
+    std::fs::write(&path, &bytes).unwrap();
+    let (seqs, info) = seqs_of(&path);
+    assert_eq!(seqs, (101..=1000).collect::<Vec<_>>());
+    assert_eq!(info.orphaned, 0);
+}
