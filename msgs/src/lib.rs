@@ -6,6 +6,7 @@
 //! doubt (`_m`, `_kg`, `_ms`).
 
 pub mod bus;
+pub mod limits;
 pub mod quat;
 pub mod ros;
 pub mod shm;

@@ -351,7 +351,7 @@ impl Profile {
             return Self::parse(text, name);
         }
         let path = Path::new(name_or_path);
-        let text = std::fs::read_to_string(path)
+        let text = incise_msgs::limits::read_text(path)
             .map_err(|_| ProfileError::Unknown(name_or_path.to_string()))?;
         Self::parse(&text, name_or_path)
     }

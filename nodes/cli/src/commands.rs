@@ -164,6 +164,7 @@ pub fn sim(a: SimArgs) -> Result<()> {
         steps = 0;
     } else {
         steps = a.steps.unwrap_or(100);
+        check_steps(steps, "--steps")?;
         for _ in 0..steps {
             series.record(&sim.step()?);
         }
@@ -244,6 +245,14 @@ pub fn print_sim_report(report: &SimReport, json: bool) -> Result<()> {
     Ok(())
 }
 
+/// `steps` within the step count bound, or an error saying what asked for them.
+fn check_steps(steps: u64, what: &str) -> anyhow::Result<u64> {
+    incise_msgs::limits::STEPS
+        .check(steps)
+        .map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
+    Ok(steps)
+}
+
 /// `incise sim` with a tool path and/or a surface export.
 fn sim_with_tool_path(scene: &incise_fem::Scene, a: &SimArgs) -> anyhow::Result<()> {
     use anyhow::Context;
@@ -268,11 +277,20 @@ fn sim_with_tool_path(scene: &incise_fem::Scene, a: &SimArgs) -> anyhow::Result<
     pb.finish_and_clear();
     let build_s = t0.elapsed().as_secs_f64();
     let dt = tissue.sim.params.dt;
-    let steps = a.steps.unwrap_or_else(|| {
-        path.as_ref()
-            .map(|p| (p.duration() / dt).ceil() as u64)
-            .unwrap_or(100)
-    });
+    let steps = match (a.steps, &path) {
+        (Some(n), _) => check_steps(n, "--steps")?,
+        (None, Some(p)) => {
+            let n = (p.duration() / dt).ceil();
+            let what = format!(
+                "{}: the path ends at {} s, {n} steps of dt = {dt} s",
+                a.tool_path.as_ref().unwrap().display(),
+                p.duration()
+            );
+            // a float past u64 saturates: still over the bound
+            check_steps(n as u64, &what)?
+        }
+        (None, None) => 100,
+    };
     let mut series = CutSeries::new();
     let far = incise_fem::tool::Pose::at(Vector3::repeat(1e9));
     for i in 0..steps {

@@ -930,3 +930,90 @@ fn a_skip_is_listed_and_fails_under_require_all() {
         "{out}"
     );
 }
+
+/// Inputs are bounded by bytes and steps as well as voxels, each error naming the bound and the
+/// variable that raises it: a small .nii.gz whose header claims 640³ f64 voxels (2.1 GB, under
+/// the voxel guard) allocates nothing; `/dev/zero` as a tool path or scene stops at the text
+/// bound; a tool path ending at t = 1e12 s, or `--steps` past the bound, is refused up front.
+#[test]
+fn inputs_are_bounded_by_bytes_and_steps() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let mut small = LabelVolume::new([2, 2, 2], [1e-3; 3], Frame::identity()).unwrap();
+    small.labels.fill(1);
+    let mut b = nifti::to_bytes(&small, LabelType::F64);
+    for at in [42usize, 44, 46] {
+        b[at..at + 2].copy_from_slice(&640i16.to_le_bytes());
+    }
+    // and 9 MB of (compressible) voxel data after the header
+    b.resize(b.len() + (9 << 20), 0);
+    let nii = dir.path().join("bomb.nii.gz");
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    gz.write_all(&b).unwrap();
+    std::fs::write(&nii, gz.finish().unwrap()).unwrap();
+    let t = std::time::Instant::now();
+    fails_with(
+        &["scene", "info", nii.to_str().unwrap()],
+        &[
+            "bomb.nii.gz",
+            "640×640×640",
+            "2097152352 bytes is more than 1073741824 bytes",
+            "INCISE_MAX_VOLUME_BYTES",
+        ],
+    );
+    assert!(
+        t.elapsed().as_secs() < 10,
+        "refused before reading the data"
+    );
+    // endless text inputs
+    fails_with(
+        &["sim", "sphere", "--tool-path", "/dev/zero"],
+        &[
+            "/dev/zero",
+            "67108865 bytes is more than",
+            "INCISE_MAX_TEXT_BYTES",
+        ],
+    );
+    fails_with(
+        &["scene", "info", "/dev/zero"],
+        &["/dev/zero", "INCISE_MAX_TEXT_BYTES"],
+    );
+    // a path that ends in 30,000 years
+    let path = dir.path().join("long.csv");
+    std::fs::write(&path, "0, 0.05, 0.05, 0.2\n1e12, 0.05, 0.05, 0.2\n").unwrap();
+    fails_with(
+        &["sim", "sphere", "--tool-path", path.to_str().unwrap()],
+        &[
+            "long.csv: the path ends at 1000000000000 s",
+            "more than 10000000 steps",
+            "INCISE_MAX_STEPS",
+        ],
+    );
+    fails_with(
+        &["sim", "sphere", "--steps", "100000000000"],
+        &[
+            "--steps: 100000000000 steps is more than",
+            "INCISE_MAX_STEPS",
+        ],
+    );
+    // the bound is the variable's
+    let with_bound = |steps: &str| {
+        Command::new(env!("CARGO_BIN_EXE_incise"))
+            .args(["sim", "sphere", "--steps", steps])
+            .env("INCISE_MAX_STEPS", "3")
+            .output()
+            .unwrap()
+    };
+    let out = with_bound("3");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = with_bound("4");
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && e.contains("4 steps is more than 3 steps"),
+        "{e}"
+    );
+}

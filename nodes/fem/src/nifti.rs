@@ -13,11 +13,16 @@ const HEADER: usize = 348;
 
 /// Read a NIfTI-1 label map. Any integer or float voxel type; float values must be integral.
 pub fn read(path: &Path) -> Result<LabelVolume, NiftiError> {
-    let raw = std::fs::read(path).map_err(|source| NiftiError::Io {
+    let raw = read_raw(path).map_err(|source| NiftiError::Io {
         path: path.into(),
         source,
     })?;
     parse(path, &raw)
+}
+
+/// The file's bytes, within the volume byte bound (a file that is larger is not read past it).
+fn read_raw(path: &Path) -> std::io::Result<Vec<u8>> {
+    incise_msgs::limits::read_bounded(path, incise_msgs::limits::VOLUME_BYTES)
 }
 
 /// A NIfTI volume of real values (a probability map, a CT in HU, an MR intensity) on the same
@@ -45,7 +50,7 @@ impl ScalarVolume {
 
 /// Read a NIfTI-1 volume of any scalar type as real values.
 pub fn read_scalar(path: &Path) -> Result<ScalarVolume, NiftiError> {
-    let raw = std::fs::read(path).map_err(|source| NiftiError::Io {
+    let raw = read_raw(path).map_err(|source| NiftiError::Io {
         path: path.into(),
         source,
     })?;
@@ -126,6 +131,19 @@ pub fn parse_scalar(path: &Path, raw: &[u8]) -> Result<ScalarVolume, NiftiError>
     let n = dims[0] * dims[1] * dims[2];
     let expected = n * bytes;
 
+    // Decompressed, the voxel data must be within the byte bound: checked from the header before
+    // any of it is read, so a small .nii.gz that claims gigabytes allocates nothing.
+    incise_msgs::limits::VOLUME_BYTES
+        .check((offset as u64).saturating_add(expected as u64))
+        .map_err(|why| {
+            field(
+                "dim",
+                format!(
+                    "the voxel data ({}, {bytes} bytes each) is too large: {why}",
+                    format!("{}×{}×{}", dims[0], dims[1], dims[2])
+                ),
+            )
+        })?;
     // Whole file, bounded: never more than the header promises (guards against gzip bombs).
     let mut data = head[..got].to_vec();
     let want = offset + expected;

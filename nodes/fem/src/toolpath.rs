@@ -34,6 +34,12 @@ pub enum PathError {
     Empty { path: PathBuf },
 }
 
+enum Segment {
+    Before,
+    Between(usize, f64),
+    After,
+}
+
 /// A timed pose sequence.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ToolPath {
@@ -44,7 +50,7 @@ pub struct ToolPath {
 
 impl ToolPath {
     pub fn read(path: &Path) -> Result<Self, PathError> {
-        let text = std::fs::read_to_string(path).map_err(|source| PathError::Io {
+        let text = incise_msgs::limits::read_text(path).map_err(|source| PathError::Io {
             path: path.into(),
             source,
         })?;
@@ -123,32 +129,37 @@ impl ToolPath {
 
     /// The gripper opening at time t (linear between rows, held outside them).
     pub fn gripper_at(&self, t: f64) -> f64 {
+        match self.segment(t) {
+            Segment::Before => self.gripper[0],
+            Segment::Between(i, f) => self.gripper[i] + (self.gripper[i + 1] - self.gripper[i]) * f,
+            Segment::After => self.gripper[self.gripper.len() - 1],
+        }
+    }
+
+    /// Where `t` falls: before the first row, between rows `i` and `i + 1` at fraction `f`, or
+    /// after the last (a binary search: a long path costs log n per sample).
+    fn segment(&self, t: f64) -> Segment {
         let s = &self.samples;
         if t <= s[0].0 {
-            return self.gripper[0];
+            return Segment::Before;
         }
-        for (i, w) in s.windows(2).enumerate() {
-            if t <= w[1].0 {
-                let f = (t - w[0].0) / (w[1].0 - w[0].0);
-                return self.gripper[i] + (self.gripper[i + 1] - self.gripper[i]) * f;
-            }
+        // the first row at or after t
+        let j = s.partition_point(|(ts, _)| *ts < t);
+        if j >= s.len() {
+            return Segment::After;
         }
-        self.gripper[s.len() - 1]
+        let (a, b) = (s[j - 1].0, s[j].0);
+        Segment::Between(j - 1, (t - a) / (b - a))
     }
 
     /// The pose at time t.
     pub fn at(&self, t: f64) -> Pose {
         let s = &self.samples;
-        if t <= s[0].0 {
-            return s[0].1;
+        match self.segment(t) {
+            Segment::Before => s[0].1,
+            Segment::Between(i, f) => s[i].1.lerp(&s[i + 1].1, f),
+            Segment::After => s[s.len() - 1].1,
         }
-        for w in s.windows(2) {
-            if t <= w[1].0 {
-                let f = (t - w[0].0) / (w[1].0 - w[0].0);
-                return w[0].1.lerp(&w[1].1, f);
-            }
-        }
-        s[s.len() - 1].1
     }
 
     pub fn duration(&self) -> f64 {

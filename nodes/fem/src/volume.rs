@@ -43,10 +43,7 @@ impl Frame {
 
 /// Upper bound on voxels a volume may have (memory guard). `INCISE_MAX_VOXELS` overrides it.
 pub fn max_voxels() -> usize {
-    std::env::var("INCISE_MAX_VOXELS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1 << 28)
+    incise_msgs::limits::VOXELS.get() as usize
 }
 
 /// A label volume. `labels` is x-fastest: index = i + nx·(j + ny·k).

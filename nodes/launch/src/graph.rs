@@ -169,7 +169,7 @@ pub type Validate<'a> = &'a dyn Fn(NodeKind, &[String]) -> Result<(), String>;
 impl Graph {
     /// Read a graph file; a bad key names the file, the node (its index and kind) and the key.
     pub fn load(path: &Path, validate: Validate<'_>) -> Result<Graph, LaunchError> {
-        let text = std::fs::read_to_string(path).map_err(|source| LaunchError::Read {
+        let text = incise_msgs::limits::read_text(path).map_err(|source| LaunchError::Read {
             path: path.into(),
             source,
         })?;

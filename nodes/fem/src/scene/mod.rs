@@ -83,7 +83,7 @@ pub struct Scene {
 
 /// The TOML text of a scene file or built-in scene (what a recording keeps of its scene).
 pub fn source_text(spec: &str) -> Option<String> {
-    match std::fs::read_to_string(spec) {
+    match incise_msgs::limits::read_text(Path::new(spec)) {
         Ok(t) => Some(t),
         Err(_) => builtin(spec).map(str::to_string),
     }
@@ -112,7 +112,7 @@ impl Scene {
     pub fn load(spec: &str) -> Result<Scene, SceneError> {
         let path = Path::new(spec);
         if path.exists() {
-            let src = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            let src = incise_msgs::limits::read_text(path).map_err(|source| SceneError::Io {
                 path: path.into(),
                 source,
             })?;
