@@ -11,6 +11,8 @@ pub enum VolumeError {
     Spacing { axis: usize, value: f64 },
     #[error("unknown phantom `{0}` (expected one of: box, sphere, u-tube, liver, breast)")]
     UnknownPhantom(String),
+    #[error("no voxel holds a label (all {0} are 0): there is no tissue to simulate")]
+    NoTissue(usize),
 }
 
 #[derive(Debug, Error)]

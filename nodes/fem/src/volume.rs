@@ -57,6 +57,16 @@ pub struct LabelVolume {
 }
 
 impl LabelVolume {
+    /// `Ok` when some voxel holds a label: an all-zero map has no tissue, and simulating it would
+    /// "succeed" with no elements and a mass of zero.
+    pub fn has_tissue(&self) -> Result<(), VolumeError> {
+        if self.labels.iter().any(|&l| l != 0) {
+            Ok(())
+        } else {
+            Err(VolumeError::NoTissue(self.labels.len()))
+        }
+    }
+
     /// An empty volume, after checking dimensions and spacing.
     pub fn new(dims: [usize; 3], spacing: [f64; 3], frame: Frame) -> Result<Self, VolumeError> {
         check_dims(dims)?;

@@ -537,6 +537,28 @@ fn scene_errors_name_the_file_line_and_key() {
             GOOD.replace("gravity = [0, 0, -9.81]", "gravity = [0, 0]"),
             &["solver.gravity"],
         ),
+        // physical bounds (issue 20, item 8): each was a silent zero or a misleading solver error
+        (
+            GOOD.replace("gravity = [0, 0, -9.81]", "gravity = [0, 0, -1e160]"),
+            &["scene.toml:", "solver.gravity", "1e160", "≤ 1e3 m/s²"],
+        ),
+        (
+            GOOD.replace("gravity = [0, 0, -9.81]", "gravity = 2000.0"),
+            &["solver.gravity", "2000", "≤ 1e3 m/s²"],
+        ),
+        (
+            GOOD.replace("young_modulus = 1e4", "young_modulus = 1e308"),
+            &[
+                "scene.toml:12",
+                "material[0].young_modulus",
+                "1e308",
+                "≤ 1e13 Pa",
+            ],
+        ),
+        (
+            GOOD.replace("density = 1000", "density = 1e9"),
+            &["material[0].density", "≤ 1e5 kg/m³"],
+        ),
         (
             GOOD.replace("levels = 1", "levels = 40"),
             &["grid.levels", "40"],
@@ -627,6 +649,32 @@ fn scene_with_a_nifti_volume_resolves_relative_paths() {
     assert_eq!(s.volume.labels, v.labels);
     let sim = s.simulation(&mut |_, _| {}).unwrap();
     assert!(sim.fixed.iter().any(|&f| f));
+}
+
+/// An all-zero label map is no tissue: an error naming the file, as a scene's volume and as a
+/// bare NIfTI scene (it used to simulate "successfully" with a mass of −0 kg).
+#[test]
+fn a_volume_without_tissue_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut v = sample_volume();
+    v.labels.fill(0);
+    let nii = dir.path().join("zeros.nii.gz");
+    nifti::write(&nii, &v, LabelType::U8).unwrap();
+    let p = dir.path().join("s.toml");
+    std::fs::write(&p, "[volume]\nnifti = \"zeros.nii.gz\"\n").unwrap();
+    for e in [
+        Scene::load(p.to_str().unwrap()).unwrap_err().to_string(),
+        incise_fem::scene::open(nii.to_str().unwrap(), None)
+            .unwrap_err()
+            .to_string(),
+    ] {
+        assert!(
+            e.contains("zeros.nii.gz")
+                && e.contains("no voxel holds a label")
+                && e.contains("no tissue"),
+            "{e}"
+        );
+    }
 }
 
 #[test]

@@ -94,6 +94,10 @@ pub fn source_text(spec: &str) -> Option<String> {
 pub fn open(input: &str, levels: Option<u32>) -> Result<Scene, SceneError> {
     let mut scene = if input.ends_with(".nii") || input.ends_with(".nii.gz") {
         let vol = nifti::read(Path::new(input))?;
+        vol.has_tissue().map_err(|source| SceneError::Volume {
+            path: input.into(),
+            source,
+        })?;
         Scene::from_volume(vol, 3, PathBuf::from(input))
     } else {
         Scene::load(input)?

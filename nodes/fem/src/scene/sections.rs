@@ -29,7 +29,10 @@ pub(super) fn parse_volume(
                 }
             }
             let p = base.join(n.get_ref());
-            nifti::read(&p)?
+            let vol = nifti::read(&p)?;
+            vol.has_tissue()
+                .map_err(|source| SceneError::Volume { path: p.clone(), source })?;
+            vol
         }
         (None, Some(ph)) => {
             let name = ph.get_ref().as_str();
@@ -80,6 +83,13 @@ pub(super) fn parse_levels(cx: &Ctx, g: &GridSection) -> Result<u32, SceneError>
     Ok(levels)
 }
 
+/// The largest Young's modulus a material may have, Pa (diamond is 1.2e12).
+pub const MAX_YOUNG_MODULUS: f64 = 1e13;
+/// The largest density, kg/m³ (osmium is 22,590).
+pub const MAX_DENSITY: f64 = 1e5;
+/// The largest gravity magnitude, m/s² (100 g: a centrifuge is the most a tissue model meets).
+pub const MAX_GRAVITY: f64 = 1e3;
+
 /// `[default_material]` and `[[material]]`: each label's elasticity and density.
 pub(super) fn parse_materials(cx: &Ctx, file: &SceneFile) -> Result<Materials, SceneError> {
     let mut materials = Materials {
@@ -93,11 +103,13 @@ pub(super) fn parse_materials(cx: &Ctx, file: &SceneFile) -> Result<Materials, S
                           rho: &Spanned<f64>|
      -> Result<(), SceneError> {
         let (ev, nuv, rhov) = (*e.get_ref(), *nu.get_ref(), *rho.get_ref());
-        if !(ev.is_finite() && ev > 0.0) {
+        // Bounds that keep the stiffness matrices finite and mean a material: brain is ~1 kPa,
+        // bone ~20 GPa, diamond ~1.2 TPa; the densest element is 22,590 kg/m³.
+        if !(ev.is_finite() && ev > 0.0 && ev <= MAX_YOUNG_MODULUS) {
             return cx.err(
                 e.span(),
                 &format!("{idx}.young_modulus"),
-                format!("{ev}: expected a finite modulus > 0 (Pa)"),
+                format!("{ev:?}: expected a modulus > 0 and ≤ {MAX_YOUNG_MODULUS:e} Pa"),
             );
         }
         if !(nuv.is_finite() && nuv > -1.0 && nuv < 0.5) {
@@ -107,11 +119,11 @@ pub(super) fn parse_materials(cx: &Ctx, file: &SceneFile) -> Result<Materials, S
                 format!("{nuv}: expected a value in (−1, 0.5)"),
             );
         }
-        if !(rhov.is_finite() && rhov > 0.0) {
+        if !(rhov.is_finite() && rhov > 0.0 && rhov <= MAX_DENSITY) {
             return cx.err(
                 rho.span(),
                 &format!("{idx}.density"),
-                format!("{rhov}: expected a finite density > 0 (kg/m³)"),
+                format!("{rhov:?}: expected a density > 0 and ≤ {MAX_DENSITY:e} kg/m³"),
             );
         }
         Ok(())
@@ -265,13 +277,28 @@ pub(super) fn parse_solver(cx: &Ctx, s: &SolverSection) -> Result<SolverParams, 
         match g.get_ref() {
             toml::Value::Float(_) | toml::Value::Integer(_) => {
                 let m = vec3_or_scalar(g.get_ref()).unwrap()[0];
-                if !m.is_finite() {
-                    return cx.err(g.span(), "solver.gravity", "must be finite");
+                if !(m.is_finite() && m.abs() <= MAX_GRAVITY) {
+                    return cx.err(
+                        g.span(),
+                        "solver.gravity",
+                        format!("{m:?}: expected a magnitude ≤ {MAX_GRAVITY:e} m/s² (100 g)"),
+                    );
                 }
                 solver.gravity = Vector3::new(0.0, 0.0, -m.abs());
             }
             other => match vec3_or_scalar(other) {
-                Some(v) if v.iter().all(|c| c.is_finite()) => solver.gravity = Vector3::from(v),
+                Some(v) if v.iter().all(|c| c.is_finite()) => {
+                    let g3 = Vector3::from(v);
+                    // (a component over the bound first: the norm of 1e160 overflows)
+                    if g3.amax() > MAX_GRAVITY || g3.norm() > MAX_GRAVITY {
+                        return cx.err(
+                            g.span(),
+                            "solver.gravity",
+                            format!("{v:?} m/s²: expected |g| ≤ {MAX_GRAVITY:e} m/s² (100 g)"),
+                        );
+                    }
+                    solver.gravity = g3
+                }
                 _ => {
                     return cx.err(
                         g.span(),
