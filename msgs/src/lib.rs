@@ -45,6 +45,11 @@ pub struct SceneInfo {
     /// Coarse element size per axis.
     pub element_size_m: [f64; 3],
     pub build_s: f64,
+    /// Fine voxels the scene's `[[cut]]` boxes removed before the first step. Every other count
+    /// here (voxels, labels, elements, nodes, mass, volume) is of the body *after* them: the body
+    /// `incise sim` and the nodes simulate.
+    #[serde(default)]
+    pub cut_voxels: usize,
 }
 
 /// Summary statistics of a timing series, milliseconds.
@@ -172,6 +177,7 @@ mod tests {
             spacing_m: [0.1; 3],
             element_size_m: [0.1; 3],
             build_s: 0.0,
+            cut_voxels: 0,
         };
         let v: serde_json::Value = serde_json::to_value(&info).unwrap();
         for k in [

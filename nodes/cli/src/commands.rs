@@ -71,13 +71,21 @@ pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
     Ok([v[0], v[1], v[2]])
 }
 
-pub fn scene_info(scene: &Scene, sim: &Simulation, build_s: f64) -> SceneInfo {
+pub fn scene_info(scene: &Scene, sim: &Simulation, build_s: f64, cut_voxels: usize) -> SceneInfo {
     let g = &sim.grid;
+    // the voxels still in the body (a `[[cut]]` leaves them in the volume, out of the grid)
+    let mut labels: BTreeMap<u32, usize> = BTreeMap::new();
+    for (l, e) in scene.volume.labels.iter().zip(&g.voxel_element) {
+        if *l != 0 && *e != incise_fem::grid::NONE {
+            *labels.entry(*l).or_default() += 1;
+        }
+    }
+    let fine_voxels = labels.values().sum::<usize>();
     SceneInfo {
         source: scene.source.display().to_string(),
         dims: scene.volume.dims,
-        fine_voxels: scene.volume.non_empty(),
-        labels: scene.volume.label_counts().into_iter().collect(),
+        fine_voxels,
+        labels,
         levels: g.levels,
         cells: g.cells.len(),
         elements: g.elements.len(),
@@ -87,17 +95,36 @@ pub fn scene_info(scene: &Scene, sim: &Simulation, build_s: f64) -> SceneInfo {
         dofs: sim.dofs(),
         components: g.components(),
         mass_kg: g.mass(),
-        volume_m3: scene.volume.non_empty() as f64 * scene.volume.voxel_volume(),
+        volume_m3: fine_voxels as f64 * scene.volume.voxel_volume(),
         spacing_m: scene.volume.spacing,
         element_size_m: g.cell_size,
         build_s,
+        cut_voxels,
     }
+}
+
+/// The scene's simulation as its nodes run it: built, and its `[[cut]]` boxes removed (as a cut
+/// removes them); the build time and the voxels the boxes removed.
+pub fn build_cut_simulation(scene: &Scene) -> Result<(Simulation, f64, usize)> {
+    if scene.cuts.is_empty() {
+        let (sim, s) = build_simulation(scene)?;
+        return Ok((sim, s, 0));
+    }
+    let pb = incise_bench::progress::progress_bar("building branched grid, cutting [[cut]]");
+    let t = std::time::Instant::now();
+    let tissue = scene.tissue(&mut |d, n| {
+        pb.set_length(n as u64);
+        pb.set_position(d as u64);
+    })?;
+    pb.finish_and_clear();
+    let removed = tissue.removed_voxels;
+    Ok((tissue.sim, t.elapsed().as_secs_f64(), removed))
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
     let scene = incise_bench::progress::open_scene(&a.input, a.levels)?;
-    let (sim, build_s) = build_simulation(&scene)?;
-    let info = scene_info(&scene, &sim, build_s);
+    let (sim, build_s, cut) = build_cut_simulation(&scene)?;
+    let info = scene_info(&scene, &sim, build_s, cut);
     if a.json {
         println!("{}", serde_json::to_string_pretty(&info)?);
     } else {
@@ -111,7 +138,14 @@ pub fn info(a: InfoArgs) -> Result<()> {
             info.spacing_m[1],
             info.spacing_m[2]
         );
-        println!("fine voxels        {}", info.fine_voxels);
+        if info.cut_voxels > 0 {
+            println!(
+                "fine voxels        {} (after [[cut]], which removed {})",
+                info.fine_voxels, info.cut_voxels
+            );
+        } else {
+            println!("fine voxels        {}", info.fine_voxels);
+        }
         for (l, n) in &info.labels {
             println!("  label {l:<10} {n}");
         }
@@ -146,7 +180,7 @@ pub fn sim(a: SimArgs) -> Result<()> {
         }
         return sim_with_tool_path(&scene, &a);
     }
-    let (mut sim, build_s) = build_simulation(&scene)?;
+    let (mut sim, build_s, cut) = build_cut_simulation(&scene)?;
     let mut timings = BTreeMap::new();
     let mut build = Series::new();
     build.record(build_s);
@@ -194,7 +228,7 @@ pub fn sim(a: SimArgs) -> Result<()> {
         iterations_mean,
         refactorizations: series.refactorizations,
         timings,
-        removed_voxels: None,
+        removed_voxels: (cut > 0).then_some(cut),
         triangles: None,
         tool_force_n: None,
         tool_force_max_n: None,

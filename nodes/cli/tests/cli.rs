@@ -1017,3 +1017,63 @@ fn inputs_are_bounded_by_bytes_and_steps() {
         "{e}"
     );
 }
+
+/// `[[cut]]` is part of the scene whatever the command: `scene info` counts the body after it
+/// (and says how many voxels it removed), `sim` (dynamic or `--static`) simulates the cut body,
+/// as `sim --tool-path` does — they used to report the uncut body (issue 20, item 9).
+#[test]
+fn every_command_simulates_the_scene_after_its_cuts() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/flaps.toml"
+    ))
+    .unwrap();
+    let cut = dir.path().join("flaps.toml");
+    std::fs::write(&cut, &text).unwrap();
+    let whole = dir.path().join("whole.toml");
+    let slot = "[[cut]]\nbox = { min = [0.021, -0.001, -0.001], max = [0.024, 0.031, 0.081] }\n";
+    assert!(text.contains(slot));
+    std::fs::write(&whole, text.replace(slot, "")).unwrap();
+    let (cut, whole) = (cut.to_str().unwrap(), whole.to_str().unwrap());
+    let (a, _): (SceneInfo, _) = ok_json(&["scene", "info", whole, "--json"]);
+    let (b, _): (SceneInfo, _) = ok_json(&["scene", "info", cut, "--json"]);
+    // the slot is one voxel column, 6 × 16 voxels, through the whole block
+    assert_eq!((a.cut_voxels, b.cut_voxels), (0, 96));
+    assert_eq!(b.fine_voxels, a.fine_voxels - 96);
+    assert_eq!(b.labels[&1], a.labels[&1] - 96);
+    assert!(
+        (b.mass_kg - a.mass_kg * (a.fine_voxels - 96) as f64 / a.fine_voxels as f64).abs() < 1e-9
+    );
+    assert!(b.components == 2 && a.components == 1, "two flaps: {b:?}");
+    let text = String::from_utf8(incise(&["scene", "info", cut]).stdout).unwrap();
+    assert!(text.contains("after [[cut]], which removed 96"), "{text}");
+    // sim: dynamic, static and the tissue path (a surface export) agree on the body
+    let ply = dir.path().join("flaps.ply");
+    let runs: Vec<SimReport> = [
+        vec!["sim", cut, "--steps", "5", "--json"],
+        vec!["sim", cut, "--static", "--json"],
+        vec![
+            "sim",
+            cut,
+            "--steps",
+            "5",
+            "--export-surface",
+            ply.to_str().unwrap(),
+            "--json",
+        ],
+    ]
+    .iter()
+    .map(|args| ok_json::<SimReport>(args).0)
+    .collect();
+    for r in &runs {
+        assert_eq!(r.elements, b.elements, "{r:?}");
+        assert_eq!(r.dofs, b.dofs, "{r:?}");
+    }
+    assert_eq!(runs[0].removed_voxels, Some(96));
+    assert_eq!(runs[1].removed_voxels, Some(96));
+    let (w, _): (SimReport, _) = ok_json(&["sim", whole, "--steps", "5", "--json"]);
+    // (the slot runs along cell faces: as many elements, but the faces' nodes are split)
+    assert!(w.dofs < runs[0].dofs, "the uncut block is one part: {w:?}");
+    assert_ne!(w.max_displacement_m, runs[0].max_displacement_m);
+}
