@@ -118,6 +118,9 @@ pub mod wrench_flags {
     /// The device's poses stopped (older than the pose watchdog's limit): its force is fading
     /// out, whatever the model says.
     pub const DEVICE_SILENT: u32 = 16;
+    /// The node is stopping: the force is the core's, scaled down linearly to zero over the
+    /// device's fade time (a device is never left with the last force when the node exits).
+    pub const STOPPING: u32 = 32;
 }
 
 /// The force for a device: `incise/tool/wrench`.

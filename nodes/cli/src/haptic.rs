@@ -191,6 +191,8 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
             reported = c;
         }
     }
+    // SIGTERM, SIGINT, the supervisor's death or the duration: the force fades out first
+    let fade_periods = lp.fade_out();
     let c = lp.counters();
     let devices: Vec<serde_json::Value> = lp
         .devices
@@ -206,7 +208,7 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         })
         .collect();
     let summary = serde_json::json!({
-        "devices": devices, "unserved_samples": lp.unserved, "silent_ticks": c.silent_ticks,
+        "devices": devices, "unserved_samples": lp.unserved, "fade_out_periods": fade_periods, "silent_ticks": c.silent_ticks,
         "wrench_send_failures": lp.send_failures.count,
         "system_allocations_in_loop": incise_haptic::rt_alloc::system_allocations_here(),
         "ticks": lp.periods, "device_ticks": c.ticks, "missed": lp.ticker.missed, "bad_poses": c.bad_poses, "bad_models": c.bad_models,

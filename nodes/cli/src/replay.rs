@@ -278,6 +278,7 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
         "file": a.file.display().to_string(),
         "fem": fem,
         "forces_compared": compared,
+        "forces_faded": haptic.forces_faded,
         "forces_recorded": wrenches.len(),
         "identical": first_diff.is_none(),
         "first_difference": first_diff,

@@ -143,6 +143,8 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
         serde_json::from_str(&info.metadata["incise"]["haptic_config"]).unwrap();
     assert_eq!(setup.devices.len(), 2, "{setup:?}");
     assert!(r["forces_compared"].as_u64().unwrap() as usize == w[0].len() + w[1].len());
+    // the haptic node's stop (its fade-out) is in the bag and replays too
+    assert!(r["forces_faded"].as_u64().unwrap() >= 2 * 8, "{r}");
 }
 
 #[test]

@@ -362,3 +362,88 @@ fn devsim_on_shared_memory_closes_the_loop_through_the_hand() {
     nodes.spawn(&["haptic"]);
     common::held_press(&mut nodes, &["--hand"], "devsim --hand over shared memory");
 }
+
+/// SIGTERM to the haptic node mid-press (what `incise run` and a dying supervisor send): the
+/// force is not dropped from where it was, nor left on the device — it ramps to zero over the
+/// device's fade time (10 ms), each step a fraction of it, flagged STOPPING, the last exactly 0.
+#[test]
+fn a_stopped_haptic_node_fades_the_force_out_first() {
+    let mut nodes = Nodes::new("haptic-stop");
+    let bus = nodes.bus();
+    let mut rec = Recorder::new(&bus);
+    nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+    let haptic = nodes.spawn(&["haptic"]);
+    nodes.spawn(&[
+        "devsim",
+        "--hand",
+        "--scene",
+        "sphere",
+        "--depth",
+        "0.006",
+        "--duration",
+        "8",
+    ]);
+    // pressing: the force has been above 0.1 N for a while
+    let start = std::time::Instant::now();
+    loop {
+        rec.record(Duration::from_millis(50));
+        let pressed = rec
+            .wrench
+            .iter()
+            .rev()
+            .take(200)
+            .filter(|w| norm(&w.force) > 0.1)
+            .count();
+        if pressed == 200 {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(15),
+            "the press is felt"
+        );
+    }
+    // SAFETY: a signal to our own child, not yet waited for
+    unsafe { libc::kill(nodes.children[haptic].id() as i32, libc::SIGTERM) };
+    rec.record(Duration::from_millis(400));
+    nodes.terminate(haptic);
+    nodes.stop();
+    let w: Vec<_> = rec.wrench.iter().filter(|w| w.tool_id == 0).collect();
+    let first = w
+        .iter()
+        .position(|w| w.flags & wrench_flags::STOPPING != 0)
+        .expect("forces flagged STOPPING after SIGTERM");
+    let fade = &w[first..];
+    let before = norm(&w[first - 1].force);
+    let last = w.last().unwrap();
+    eprintln!(
+        "before {before:.3} N; fade over {} forces, {:.1} ms: {:?}",
+        fade.len(),
+        (last.stamp_ns - fade[0].stamp_ns) as f64 * 1e-6,
+        fade.iter().map(|w| norm(&w.force)).collect::<Vec<_>>()
+    );
+    assert!(before > 0.1, "pressed when stopped: {before} N");
+    assert!(
+        fade.iter().all(|w| w.flags & wrench_flags::STOPPING != 0),
+        "every force after the stop is flagged"
+    );
+    assert_eq!(last.force, [0.0; 3], "the last force is zero");
+    assert_eq!(last.torque, [0.0; 3]);
+    assert!(
+        fade.len() >= 8,
+        "a ramp over ~10 ms at 1 kHz: {} forces",
+        fade.len()
+    );
+    assert!(
+        last.stamp_ns - fade[0].stamp_ns >= 8_000_000,
+        "over the fade time"
+    );
+    let mut prev = before;
+    for f in fade {
+        let n = norm(&f.force);
+        assert!(
+            (prev - n).abs() <= 0.25 * before,
+            "no step: {prev} → {n} N (before {before} N)"
+        );
+        prev = n;
+    }
+}

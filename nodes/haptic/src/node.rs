@@ -80,6 +80,8 @@ pub struct HapticLoop {
     /// Total phase correction applied so far, ns.
     pub phase_shift_ns: i64,
     record_after_ns: u64,
+    /// Set by [`HapticLoop::fade_out`]: when stopping began.
+    stopping_since_ns: Option<u64>,
 }
 
 /// Where the phase lock puts the device's pose arrivals: this long after our deadline.
@@ -122,6 +124,7 @@ impl HapticLoop {
             device_phase_ns: 0.0,
             phase_shift_ns: 0,
             record_after_ns: monotonic_ns() + cfg.warmup_ns,
+            stopping_since_ns: None,
         })
     }
 
@@ -303,6 +306,26 @@ impl HapticLoop {
         })
     }
 
+    /// Stop as a device should be stopped: keep serving every device for its fade time (its
+    /// `fade`, 10 ms by default) while its force ramps linearly to zero, then one period more at
+    /// zero — never an exit that leaves the last force on the device. Returns the periods run.
+    pub fn fade_out(&mut self) -> u64 {
+        let t0 = monotonic_ns();
+        self.stopping_since_ns = Some(t0);
+        let longest = self
+            .devices
+            .iter()
+            .map(|d| d.core.config.fade.max(0.0))
+            .fold(0.0, f64::max);
+        let end = t0 + (longest * 1e9) as u64 + self.ticker.period_ns;
+        let mut periods = 0;
+        while monotonic_ns() < end || periods == 0 {
+            self.tick();
+            periods += 1;
+        }
+        periods
+    }
+
     /// Queue every new contact model for its tool's device (a device is taken on by its tool's
     /// first model, before any pose of it has come).
     fn take_models(&mut self, now: u64) {
@@ -338,6 +361,17 @@ impl HapticLoop {
         d.answered = true;
         let mut w = d.core.tick(now);
         w.tool_id = d.tool_id;
+        if let Some(t0) = self.stopping_since_ns {
+            // after the core (its state is the same as without the stop, which is what lockstep
+            // replay re-runs): only the output is scaled, so it can only get smaller
+            let fade = d.core.config.fade.max(1e-9) * 1e9;
+            let g = (1.0 - now.saturating_sub(t0) as f64 / fade).clamp(0.0, 1.0);
+            for k in 0..3 {
+                w.force[k] *= g;
+                w.torque[k] *= g;
+            }
+            w.flags |= incise_msgs::shm::wrench_flags::STOPPING;
+        }
         self.send_failures.note(publish(&self.wrench, w));
         if let Some(p) = pose {
             d.last_pose_ns = now;

@@ -7,7 +7,7 @@ use crate::cdr;
 use crate::read::{self, BagContents, ReadError};
 use incise_haptic::{HapticCore, HapticSetup};
 use incise_msgs::bus::{publish, Pub, SendError, SendFailures};
-use incise_msgs::shm::{monotonic_ns, ContactModel, ToolPose, ToolWrench};
+use incise_msgs::shm::{monotonic_ns, wrench_flags, ContactModel, ToolPose, ToolWrench};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -169,6 +169,38 @@ pub fn same_bits(a: &ToolWrench, b: &ToolWrench) -> Option<&'static str> {
     None
 }
 
+/// A force of the node's stop (`b`, flag `STOPPING`) against the core's force `a`: `b` must be
+/// `a` with the flag, its force and torque `a`'s times one factor g in [0, 1], bit for bit. The
+/// factor is found from the largest component and tried within a few ulps (the loop computed
+/// it from the time, which the recording does not keep).
+pub fn faded_from(a: &ToolWrench, b: &ToolWrench) -> Option<&'static str> {
+    let mut plain = *b;
+    plain.flags &= !wrench_flags::STOPPING;
+    plain.force = a.force;
+    plain.torque = a.torque;
+    if let Some(field) = same_bits(a, &plain) {
+        return Some(field);
+    }
+    let (ra, rb): (Vec<f64>, Vec<f64>) = (
+        a.force.iter().chain(&a.torque).copied().collect(),
+        b.force.iter().chain(&b.torque).copied().collect(),
+    );
+    let m = (0..6)
+        .max_by(|&i, &j| ra[i].abs().total_cmp(&ra[j].abs()))
+        .unwrap_or(0);
+    let g0 = if ra[m] == 0.0 { 1.0 } else { rb[m] / ra[m] };
+    let scaled = |g: f64| (0..6).all(|k| (ra[k] * g).to_bits() == rb[k].to_bits());
+    // g0 ± 4 ulps (g ≥ 0: neighbouring bit patterns are neighbouring values)
+    let bits = g0.abs().to_bits();
+    for d in -4i64..=4 {
+        let g = f64::from_bits(bits.saturating_add_signed(d));
+        if (0.0..=1.0).contains(&g) && scaled(g) {
+            return None;
+        }
+    }
+    Some("stopping fade (not the recomputed force times one factor in [0, 1])")
+}
+
 /// A force as a report shows it.
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct ForceSeen {
@@ -203,6 +235,9 @@ pub struct ForceDifference {
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct HapticReplay {
     pub forces_compared: u64,
+    /// Of those, the forces of the node's stop (flag `STOPPING`): each must be the recomputed
+    /// force times one factor in [0, 1], bit for bit (the factor is the fade's, from the time).
+    pub forces_faded: u64,
     pub first_difference: Option<ForceDifference>,
 }
 
@@ -219,7 +254,7 @@ pub fn lockstep_haptic(
     let mut ids: Vec<u32> = wrenches.iter().map(|w| w.tool_id).collect();
     ids.sort_unstable();
     ids.dedup();
-    let mut compared = 0u64;
+    let (mut compared, mut faded) = (0u64, 0u64);
     for &id in &ids {
         let mut core = HapticCore::new(setup.for_tool(id));
         let poses: Vec<&ToolPose> = poses.iter().filter(|p| p.tool_id == id).collect();
@@ -237,9 +272,16 @@ pub fn lockstep_haptic(
             let mut r = core.tick(w.stamp_ns);
             r.tool_id = id;
             compared += 1;
-            if let Some(field) = same_bits(&r, w) {
+            let differs = if w.flags & wrench_flags::STOPPING != 0 {
+                faded += 1;
+                faded_from(&r, w)
+            } else {
+                same_bits(&r, w)
+            };
+            if let Some(field) = differs {
                 return HapticReplay {
                     forces_compared: compared,
+                    forces_faded: faded,
                     first_difference: Some(ForceDifference {
                         tick: compared,
                         tool_id: id,
@@ -254,6 +296,7 @@ pub fn lockstep_haptic(
     }
     HapticReplay {
         forces_compared: compared,
+        forces_faded: faded,
         first_difference: None,
     }
 }
@@ -382,4 +425,40 @@ pub fn lockstep_fem<E>(
     }
     r.identical = true;
     Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_faded_force_is_the_recomputed_one_times_one_factor() {
+        let a = ToolWrench {
+            seq: 7,
+            stamp_ns: 1_000,
+            force: [0.31, -1.7, 2.9],
+            torque: [1e-3, 0.0, -2e-4],
+            ..Default::default()
+        };
+        let scaled = |g: f64| {
+            let mut b = a;
+            b.flags |= wrench_flags::STOPPING;
+            for k in 0..3 {
+                b.force[k] *= g;
+                b.torque[k] *= g;
+            }
+            b
+        };
+        for g in [1.0, 0.8374, 0.1, 1e-9, 0.0] {
+            assert_eq!(faded_from(&a, &scaled(g)), None, "g = {g}");
+        }
+        // more than the force, one component off, another seq
+        assert!(faded_from(&a, &scaled(1.2)).is_some());
+        let mut b = scaled(0.5);
+        b.force[1] = f64::from_bits(b.force[1].to_bits() ^ 1);
+        assert!(faded_from(&a, &b).is_some());
+        let mut b = scaled(0.5);
+        b.seq = 8;
+        assert_eq!(faded_from(&a, &b), Some("seq"));
+    }
 }
