@@ -69,6 +69,8 @@ impl FemSetup {
     )> {
         let scene = fem_scene(self)?;
         let mut tissue = scene.tissue(&mut |_, _| {})?;
+        // a fem node (and its lockstep replay) may start with a device already in the body
+        tissue.guard_entry();
         let path = incise_gpu::collision::apply(&mut tissue, &scene, self.collision)
             .with_context(|| format!("--collision {}", self.collision))?;
         Ok((scene, tissue, path))

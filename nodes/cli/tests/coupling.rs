@@ -447,3 +447,87 @@ fn a_stopped_haptic_node_fades_the_force_out_first() {
         prev = n;
     }
 }
+
+/// A fem node killed (kill -9) mid-press and started again, as `incise run` restarts it, with
+/// the blade still in the breast: the new fem starts at rest around a tool it never saw come in,
+/// so it holds the tool out (no contact, no cut) and says so — where it used to push with about
+/// twice the force and cut voxels nobody cut. The device's force fades out instead of jumping.
+#[test]
+fn a_restarted_fem_does_not_cut_or_push_with_a_tool_it_did_not_see_come_in() {
+    let mut nodes = Nodes::new("fem-restart");
+    let bus = nodes.bus();
+    let mut rec = Recorder::new(&bus);
+    let fem = nodes.spawn(&["fem", "breast", "--surface-hz", "0"]);
+    nodes.spawn(&["haptic"]);
+    nodes.spawn(&[
+        "devsim",
+        "--scene",
+        "breast",
+        "--depth",
+        "0.004",
+        "--duration",
+        "30",
+    ]);
+    // pressing: a second of steps in contact
+    let start = std::time::Instant::now();
+    loop {
+        rec.record(Duration::from_millis(50));
+        let touching = rec
+            .stat
+            .iter()
+            .rev()
+            .take(40)
+            .filter(|s| s.contacts > 0)
+            .count();
+        if touching == 40 {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(25),
+            "the blade is in the breast"
+        );
+    }
+    let before = rec
+        .wrench
+        .iter()
+        .map(|w| norm(&w.force))
+        .fold(0.0, f64::max);
+    let mut old = nodes.children.remove(fem);
+    old.kill().unwrap(); // SIGKILL
+    let _ = old.wait();
+    rec = Recorder::new(&bus);
+    nodes.spawn(&["fem", "breast", "--surface-hz", "0"]);
+    // the new fem's first 2 s of steps (its seq starts again from 1)
+    let start = std::time::Instant::now();
+    while rec.stat.len() < 60 {
+        rec.record(Duration::from_millis(50));
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the new fem steps"
+        );
+    }
+    nodes.stop();
+    let touched = rec.stat.iter().filter(|s| s.contacts > 0).count();
+    let cut = rec.stat.iter().map(|s| s.removed_voxels).max().unwrap();
+    // the device's forces once the new fem steps (before it, the haptic loop extrapolated the
+    // last model, then faded it out as stale)
+    let t_new = rec.stat[0].stamp_ns;
+    let after = rec
+        .wrench
+        .iter()
+        .filter(|w| w.stamp_ns >= t_new)
+        .map(|w| norm(&w.force))
+        .fold(0.0, f64::max);
+    eprintln!(
+        "before: up to {before:.3} N; the restarted fem: {} steps, {touched} in contact, {cut} voxels cut; forces after: up to {after:.3} N",
+        rec.stat.len()
+    );
+    assert!(before > 0.1, "the press was felt: {before} N");
+    assert_eq!(rec.stat[0].seq, 1, "a new fem");
+    assert_eq!(touched, 0, "no contact with a tool it did not see come in");
+    assert_eq!(cut, 0, "nothing cut that nobody cut");
+    assert!(
+        after < 0.01 * before,
+        "no force from the new fem while the tool is held out: {after} N (press {before} N)"
+    );
+}

@@ -69,6 +69,9 @@ impl Tissue {
     pub(crate) fn propagate(&mut self) -> Vec<u32> {
         let mut cut = Vec::new();
         for i in 0..self.tools.len() {
+            if self.tools[i].entry == crate::tissue::Entry::HeldOut {
+                continue;
+            }
             if let Some(shape) = self.tools[i].tool.cutting {
                 let pose = self.tools[i].pose;
                 let candidates = std::mem::take(&mut self.tools[i].candidates);

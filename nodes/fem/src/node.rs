@@ -4,7 +4,7 @@
 //! the step's stats. `incise fem` is this node paced to real time; `FemNode::step` is one period.
 
 use crate::error::SimError;
-use crate::tissue::Tissue;
+use crate::tissue::{Entry, Tissue};
 use crate::tool::Pose;
 use incise_msgs::bus::{
     drain, publish, publish_surface, Bus, BusError, Pub, SendError, SendFailures, Sub, SurfacePub,
@@ -70,12 +70,16 @@ pub struct FemNode {
 }
 
 impl FemNode {
+    /// The node holds out a tool that is already in the body when it starts (see
+    /// [`crate::tissue::Entry`]; `tissue` comes from the caller, who has usually called
+    /// `guard_entry` so that lockstep replay re-runs the same).
     pub fn new(
-        tissue: Tissue,
+        mut tissue: Tissue,
         labels: Vec<u32>,
         bus: &Bus,
         cfg: &FemNodeConfig,
     ) -> Result<Self, FemNodeError> {
+        tissue.guard_entry();
         if !(cfg.surface_hz.is_finite() && cfg.surface_hz >= 0.0) {
             return Err(FemNodeError::SurfaceRate(cfg.surface_hz));
         }
@@ -144,7 +148,23 @@ impl FemNode {
                 }
             }
         });
+        let before: Vec<Entry> = self.tissue.tools.iter().map(|t| t.entry).collect();
         let st = self.tissue.step_tools()?;
+        for (i, (t, was)) in self.tissue.tools.iter().zip(before).enumerate() {
+            match (was, t.entry) {
+                (Entry::Unchecked, Entry::HeldOut) => tracing::warn!(
+                    "tool {} ({}) is inside the tissue as the fem starts: no contact, cutting or grasp until it leaves the body",
+                    self.ids[i],
+                    t.tool.name
+                ),
+                (Entry::HeldOut, Entry::Free) => tracing::info!(
+                    "tool {} ({}) has left the body: it touches and cuts again",
+                    self.ids[i],
+                    t.tool.name
+                ),
+                _ => {}
+            }
+        }
         self.seq += 1;
         let (seq, now) = (self.seq, monotonic_ns());
         let steps = self.tissue.sim.steps;

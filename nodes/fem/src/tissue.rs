@@ -147,6 +147,8 @@ pub struct ToolState {
     pub(crate) candidates: Vec<u32>,
     /// `sim.springs[first_spring..]` belong to `model.contacts`, one each, in order.
     first_spring: usize,
+    /// Whether the tool may touch, cut and grasp yet (see [`Entry`]).
+    pub entry: Entry,
     /// The springs of the grasp across each pull (zero force, stiffness only): their index in
     /// `sim.springs` and their row a = [t; r × t] in the contact model's stiffness.
     cross_springs: Vec<(usize, Vector6<f64>)>,
@@ -166,6 +168,7 @@ impl ToolState {
             candidates: Vec::new(),
             first_spring: 0,
             cross_springs: Vec::new(),
+            entry: Entry::Free,
         }
     }
 
@@ -179,6 +182,22 @@ impl ToolState {
     pub fn force(&self) -> Vector3<f64> {
         self.model.wrench.fixed_rows::<3>(0).into_owned()
     }
+}
+
+/// A tool's entry into the body, for a tissue that did not see the tool come in — a node that
+/// starts (or is restarted) while the device is already inside the tissue. The tissue is then at
+/// rest around a tool deep in it: its contacts would push with a force the hand never felt build
+/// up (twice the force before a restart), and its blade would cut what nobody cut. So such a
+/// tool is held out — no contact, no cut, no grasp — until it has left the body, and only then
+/// takes part (what a surgeon does after an interruption: withdraw, then go in again).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Entry {
+    /// The tool takes part (a tool the tissue saw come in, or one that has left the body).
+    Free,
+    /// Not yet near the body since the tissue started: the first step near it decides.
+    Unchecked,
+    /// It was inside the body when first near it, and has not left since.
+    HeldOut,
 }
 
 /// Body + surface + tools.
@@ -407,9 +426,59 @@ impl Tissue {
                 .max(t.tool.grasp.map_or(0.0, |g| g.jaws.bound()))
                 + 2.0 * voxel;
             self.tools[i].candidates = self.candidates(&boxes, &t.pose.position, reach);
+            let guarded = self.tools[i].entry != Entry::Free;
+            if guarded && self.tools[i].candidates.is_empty() {
+                // far from the body: not in it, and nothing to decide yet (an unchecked tool
+                // stays unchecked, so a tool parked far away is checked when it comes near)
+                if self.tools[i].entry == Entry::HeldOut {
+                    self.tools[i].entry = Entry::Free;
+                }
+            }
+            let saved = (guarded && !self.tools[i].candidates.is_empty())
+                .then(|| (self.sim.springs.len(), self.sim.f_ext.clone()));
             self.update_grasp(i);
             self.collide_tool(i);
+            if let Some((springs, f_ext)) = saved {
+                if self.tool_inside(i) {
+                    // held out: this step, the tool is not there for the tissue
+                    self.sim.springs.truncate(springs);
+                    self.sim.f_ext = f_ext;
+                    let t = &mut self.tools[i];
+                    t.model = ContactModel::empty(t.pose);
+                    t.held.clear();
+                    t.grasp_contacts = 0;
+                    t.cross_springs.clear();
+                    t.entry = Entry::HeldOut;
+                } else {
+                    self.tools[i].entry = Entry::Free;
+                }
+            }
         }
+    }
+
+    /// Hold out every tool until it is seen outside the body ([`Entry`]): for a tissue that
+    /// starts while a device may already be in it (the fem node, and its lockstep replay).
+    pub fn guard_entry(&mut self) {
+        for t in &mut self.tools {
+            t.entry = Entry::Unchecked;
+        }
+    }
+
+    /// Whether tool `i`, as this step's collision left it, is in the body: it touches the
+    /// surface, holds voxels, or its blade holds a voxel's centre.
+    fn tool_inside(&mut self, i: usize) -> bool {
+        let t = &self.tools[i];
+        if !t.model.contacts.is_empty() || !t.held.is_empty() {
+            return true;
+        }
+        let Some(shape) = t.tool.cutting else {
+            return false;
+        };
+        let pose = t.pose;
+        let candidates = std::mem::take(&mut self.tools[i].candidates);
+        let inside = !self.voxels_inside(&shape, &pose, &candidates).is_empty();
+        self.tools[i].candidates = candidates;
+        inside
     }
 
     /// Close or open tool `i`'s jaws: on closing, hold the voxels between them (the nearest to

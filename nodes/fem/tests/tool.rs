@@ -286,3 +286,48 @@ fn between_compliance_refreshes_the_last_compliant_stiffness_stands() {
     }
     assert!(refreshed);
 }
+
+/// A tissue that starts with the blade already 4 mm in it (a fem node restarted mid-cut) holds
+/// the tool out — no contact force, no cut — until the tool has left the body; it then pushes
+/// and cuts as any tool. Without the guard the same start cuts at once what nobody cut.
+#[test]
+fn a_tool_in_the_body_at_the_start_is_held_out_until_it_leaves() {
+    use incise_fem::tissue::Entry;
+    let make = || block([16, 16, 8], 0.0025, 1, 2e4, 0.0, |p| p.z < 1e-9);
+    let blade = Tool::blade(0.03, 0.02, 0.006, 0.002, 1e7);
+    let top = 0.02;
+    // identity orientation: the edge is 10 mm below the tool origin
+    let at_depth = |d: f64| Pose::at(Vector3::new(0.02, 0.02, top + 0.01 - d));
+    let mut plain = Tissue::new(make(), blade.clone());
+    for _ in 0..5 {
+        plain.step(at_depth(0.004)).unwrap();
+    }
+    assert!(
+        plain.removed_voxels > 0 && plain.tools[0].force().norm() > 0.1,
+        "unguarded, a tool that starts inside cuts and pushes at once: {} voxels, {} N",
+        plain.removed_voxels,
+        plain.tools[0].force().norm()
+    );
+
+    let mut t = Tissue::new(make(), blade);
+    t.guard_entry();
+    // parked far away: nothing to decide yet
+    t.step(Pose::at(Vector3::repeat(1e3))).unwrap();
+    assert_eq!(t.tools[0].entry, Entry::Unchecked);
+    for _ in 0..20 {
+        let st = t.step(at_depth(0.004)).unwrap();
+        assert_eq!((st.contacts, st.removed_voxels), (0, 0));
+    }
+    assert_eq!(t.tools[0].entry, Entry::HeldOut);
+    assert_eq!(t.removed_voxels, 0, "nothing cut while held out");
+    assert_eq!(t.tools[0].force().norm(), 0.0, "no force while held out");
+    assert!(t.sim.max_displacement() < 1e-12, "the tissue stays at rest");
+    // withdrawn to 3 mm above the surface: out of the body, free
+    let above = at_depth(-0.003);
+    t.step(above).unwrap();
+    assert_eq!(t.tools[0].entry, Entry::Free);
+    // and in again: it pushes and cuts as any tool
+    let (most, cut) = press(&mut t, above, 3.0, 200);
+    eprintln!("after re-entry: |F| up to {most:.3} N, {cut} voxels cut");
+    assert!(most > 0.5 && cut > 0, "{most} N, {cut} voxels");
+}
