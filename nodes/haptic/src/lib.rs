@@ -121,6 +121,10 @@ pub struct HapticCore {
     /// model's force then fades in over the blend time instead of stepping).
     last_stale_gain: f64,
     switch_gain: f64,
+    /// The device watchdog's gain on the last tick, and the fade-in after a silence: when the
+    /// poses came back and from which gain (the force as it was sent).
+    last_silent_gain: f64,
+    resumed: Option<(u64, f64)>,
     pose: Option<ToolPose>,
     last_pose_position: Option<Vector3<f64>>,
     last_tick_ns: Option<u64>,
@@ -141,6 +145,8 @@ impl HapticCore {
             switch_ns: 0,
             last_stale_gain: 1.0,
             switch_gain: 1.0,
+            last_silent_gain: 1.0,
+            resumed: None,
             pose: None,
             last_pose_position: None,
             last_tick_ns: None,
@@ -247,14 +253,34 @@ impl HapticCore {
         }
         // watchdog on the device: a pose stream that stopped fades this device's force out
         let silent_for = now_ns.saturating_sub(pose.stamp_ns) as f64 * 1e-9;
-        if silent_for > self.config.pose_stale_after {
-            let g = (1.0
-                - (silent_for - self.config.pose_stale_after) / self.config.fade.max(1e-9))
-            .clamp(0.0, 1.0);
-            f *= g;
-            tau *= g;
+        let g = if silent_for > self.config.pose_stale_after {
+            self.resumed = None;
             flags |= wrench_flags::DEVICE_SILENT;
             self.counters.silent_ticks += 1;
+            (1.0 - (silent_for - self.config.pose_stale_after) / self.config.fade.max(1e-9))
+                .clamp(0.0, 1.0)
+        } else {
+            // the poses are back: from the force as it was sent, fade in over the blend time
+            // (a step would reach the hand at the rate limit)
+            if self.last_silent_gain < 1.0 && self.resumed.is_none() {
+                self.resumed = Some((now_ns, self.last_silent_gain));
+            }
+            match self.resumed {
+                Some((t0, g0)) => {
+                    let s = (now_ns.saturating_sub(t0) as f64 * 1e-9 / self.config.blend.max(1e-9))
+                        .clamp(0.0, 1.0);
+                    if s >= 1.0 {
+                        self.resumed = None;
+                    }
+                    g0 + (1.0 - g0) * s
+                }
+                None => 1.0,
+            }
+        };
+        self.last_silent_gain = g;
+        if g < 1.0 {
+            f *= g;
+            tau *= g;
         }
         // time-domain passivity observer / controller on the translational port
         if self.config.passivity {

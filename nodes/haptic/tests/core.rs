@@ -404,3 +404,49 @@ fn force_stays_continuous_through_a_cut() {
         "output step {out_jump} N in 1 ms"
     );
 }
+
+/// The device watchdog's fade-in: a device whose poses stopped (its force faded out) and came
+/// back gets the force back over the blend time, from zero — not a step taken at the force-rate
+/// limit (0.5 N per tick here, against 0.15 N per tick of a 20 ms blend).
+#[test]
+fn after_a_device_silence_the_force_fades_back_in() {
+    let cfg = HapticConfig {
+        passivity: false,
+        pose_stale_after: 0.02,
+        blend: 0.020,
+        ..Default::default()
+    };
+    let mut h = HapticCore::new(cfg);
+    let full = 4.0 * 150.0 * 0.005;
+    let tick = |h: &mut HapticCore, i: u64, with_pose: bool| {
+        if with_pose {
+            h.offer_pose(&pose(i, 0.0));
+        }
+        // the fem is alive throughout: a fresh model every tick
+        h.offer_model(&plane_model(i, i * MS, 0.005, 150.0, 1.0), i * MS);
+        h.tick(i * MS)
+    };
+    let mut last = 0.0;
+    for i in 1..=100u64 {
+        last = tick(&mut h, i, true).force[2];
+    }
+    assert!((last - full).abs() < 1e-9, "pressing: {last} N");
+    // the device goes quiet for 60 ms: the force fades out (20 ms + the 10 ms fade)
+    for i in 101..=160u64 {
+        let w = tick(&mut h, i, false);
+        last = w.force[2];
+    }
+    assert_eq!(last, 0.0, "silent: faded out");
+    let blend_ms = 20;
+    let forces: Vec<f64> = (161..=160 + 2 * blend_ms)
+        .map(|i| tick(&mut h, i, true).force[2])
+        .collect();
+    for (k, f) in forces.iter().enumerate().take(blend_ms as usize) {
+        let expect = full * k as f64 / blend_ms as f64;
+        assert!(
+            (f - expect).abs() < 0.02 * full,
+            "tick {k}: {f} N, expected {expect} N (over the blend, not a step): {forces:?}"
+        );
+    }
+    assert!((forces.last().unwrap() - full).abs() < 1e-9, "{forces:?}");
+}
