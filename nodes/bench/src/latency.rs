@@ -125,7 +125,7 @@ pub struct BenchLatencyArgs {
     #[arg(long, default_value_t = 2)]
     pub rounds: u32,
     /// Poses per second of the flood load.
-    #[arg(long, default_value_t = 5000.0)]
+    #[arg(long, default_value_t = 5000.0, value_parser = incise_launch::flags::above(0.0, 1e6, "Hz"), allow_hyphen_values = true)]
     pub flood_hz: f64,
     #[arg(long)]
     pub json: bool,

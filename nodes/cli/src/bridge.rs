@@ -28,7 +28,7 @@ pub struct BridgeArgs {
     #[arg(long, default_value_t = 0)]
     pub tool_id: u32,
     /// No pose for this long (ms): the driver is gone and its force fades out.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=60_000))]
     pub pose_timeout_ms: u64,
     #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: Option<f64>,
@@ -39,7 +39,7 @@ pub struct BridgeArgs {
     #[arg(long)]
     pub scene: Option<String>,
     /// The most surface markers per second on /incise/viz/surface (0: none).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, value_parser = incise_launch::flags::within(0.0, 1000.0, "Hz"), allow_hyphen_values = true)]
     pub surface_hz: f64,
     /// Decimate surface markers to at most this many triangles.
     #[arg(long, default_value_t = 20_000)]

@@ -29,10 +29,10 @@ pub struct DevsimArgs {
     #[arg(long, default_value_t = 0)]
     pub tool_id: u32,
     /// Default press speed, m/s (down over the body's centre, then hold at `depth`).
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = 0.01, value_parser = incise_launch::flags::above(0.0, 10.0, "m/s"), allow_hyphen_values = true)]
     pub speed: f64,
     /// Default press depth below the top of the body, m.
-    #[arg(long, default_value_t = 0.006)]
+    #[arg(long, default_value_t = 0.006, value_parser = incise_launch::flags::within(0.0, 1.0, "m"), allow_hyphen_values = true)]
     pub depth: f64,
     /// SCHED_FIFO priority (a device driver's servo loop is real-time too).
     #[arg(long)]

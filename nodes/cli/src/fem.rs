@@ -24,13 +24,13 @@ pub struct FemArgs {
     #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: Option<f64>,
     /// Override the scene's time step (s); the node steps at 1/dt in real time.
-    #[arg(long)]
+    #[arg(long, value_parser = incise_launch::flags::above(0.0, 1.0, "s"), allow_hyphen_values = true)]
     pub dt: Option<f64>,
     /// Step as fast as possible instead of in real time (load for benchmarks).
     #[arg(long)]
     pub free_run: bool,
     /// Publish the deformed surface (`incise/sim/surface`) at this rate, Hz (0: never).
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = incise_launch::flags::within(0.0, 1000.0, "Hz"), allow_hyphen_values = true)]
     pub surface_hz: f64,
     /// Collision between cut parts and folds, and on which path.
     #[arg(long, value_parser = collision_parser(), default_value_t = CollisionChoice::Scene)]

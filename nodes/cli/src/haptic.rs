@@ -23,7 +23,7 @@ pub struct HapticArgs {
     #[arg(long)]
     pub cpu: Option<usize>,
     /// Device force limit, N (default 3.3, or each tool's profile limit with `--scene`).
-    #[arg(long)]
+    #[arg(long, value_parser = incise_launch::flags::above(0.0, 1000.0, "N"), allow_hyphen_values = true)]
     pub max_force: Option<f64>,
     /// Write a JSON summary (counters, wake-up latency) here at exit.
     #[arg(long)]
@@ -31,16 +31,16 @@ pub struct HapticArgs {
     /// After each deadline, wait up to this long (µs, spinning) for the device's pose of this
     /// period, so that the force answers it at once (device and loop tick in phase; a late device
     /// is still answered within its period).
-    #[arg(long, default_value_t = 900)]
+    #[arg(long, default_value_t = 900, value_parser = clap::value_parser!(u64).range(..=1_000_000))]
     pub pose_window_us: u64,
     /// Sleep until this long (µs) before each deadline, then spin: wake-ups later than this
     /// reach the loop as latency. On the reference VM timer wake-ups are p99 80–310 µs late
     /// (idle is worse than loaded); 400 µs spends ~40 % of the loop's core spinning and met
     /// pose → force p99 ≤ 20 µs there. On bare metal with an RT kernel ~100 µs suffices.
-    #[arg(long, default_value_t = 400)]
+    #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(..=1_000_000))]
     pub spin_us: u64,
     /// Leave the first ms out of the latency histograms (start-up: ports, page faults, caches).
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     pub warmup_ms: u64,
     /// Between contact models: `model` evaluates the newest model at the current pose (with the
     /// tissue's compliance); `hold` keeps its force (zero-order hold, the baseline).
@@ -48,13 +48,13 @@ pub struct HapticArgs {
     pub extrapolation: ExtrapolationArg,
     /// The watchdog: a model older than this (ms) is stale and its force fades out over
     /// `--fade-ms`. Keep it above the fem's step period (25 ms at 40 Hz).
-    #[arg(long, default_value_t = 35.0)]
+    #[arg(long, default_value_t = 35.0, value_parser = incise_launch::flags::above(0.0, 1e6, "ms"), allow_hyphen_values = true)]
     pub stale_ms: f64,
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = incise_launch::flags::within(0.0, 1e4, "ms"), allow_hyphen_values = true)]
     pub fade_ms: f64,
     /// The device watchdog: a device whose newest pose is older than this (ms) is silent and its
     /// force fades out over `--fade-ms` (each device on its own).
-    #[arg(long, default_value_t = 50.0)]
+    #[arg(long, default_value_t = 50.0, value_parser = incise_launch::flags::above(0.0, 1e6, "ms"), allow_hyphen_values = true)]
     pub pose_stale_ms: f64,
     /// Serve the scene's tools, each with the force limit of its device profile (unless
     /// `--max-force` is given). Without it every device gets `--max-force`.

@@ -18,18 +18,18 @@ pub struct RenderArgs {
     pub input: String,
     /// Bag: the time to show, s from its start (default: its end). Scene: seconds simulated
     /// first (default 0: the rest state), tool away.
-    #[arg(long)]
+    #[arg(long, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub at: Option<f64>,
     /// This many frames evenly over the bag (or over --at of a scene), into the folder -o names
     /// (frame-0000.png …).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     pub frames: Option<u32>,
     /// The PNG to write (a folder with --frames).
     #[arg(short, long)]
     pub output: PathBuf,
-    #[arg(long, default_value_t = 1280)]
+    #[arg(long, default_value_t = 1280, value_parser = clap::value_parser!(u32).range(1..=16_384))]
     pub width: u32,
-    #[arg(long, default_value_t = 960)]
+    #[arg(long, default_value_t = 960, value_parser = clap::value_parser!(u32).range(1..=16_384))]
     pub height: u32,
     /// Camera azimuth and elevation, degrees (azimuth from +x about +z, z up as in ROS).
     #[arg(long, default_value = "-60,35", value_parser = parse_view, allow_hyphen_values = true)]

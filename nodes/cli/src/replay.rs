@@ -17,7 +17,7 @@ pub struct ReplayArgs {
     #[arg(long, default_value_t = 1.0, value_parser = incise_launch::flags::speed, allow_hyphen_values = true)]
     pub rate: f64,
     /// Start this many seconds into the recording.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub start: f64,
     /// Start over at the end (until Ctrl-C).
     #[arg(long = "loop")]

@@ -707,10 +707,34 @@ fn no_rate_or_duration_can_hang_or_panic_a_node() {
         ("haptic", "--duration", "nan", "0 to"),
         ("fem", "--duration", "-1", "0 to"),
         ("replay", "--rate", "0", "0.01 to 100"),
+        // every other numeric flag of the nodes (issue 20: "other numeric flags")
+        ("fem", "--dt", "0", "more than 0 and at most 1 s"),
+        ("fem", "--dt", "nan", "more than 0 and at most 1 s"),
+        ("fem", "--surface-hz", "-1", "0 to 1000 Hz"),
+        ("devsim", "--speed", "0", "more than 0 and at most 10 m/s"),
+        ("devsim", "--depth", "inf", "0 to 1 m"),
+        ("bridge", "--surface-hz", "nan", "0 to 1000 Hz"),
+        ("bridge", "--pose-timeout-ms", "0", "1..=60000"),
+        (
+            "haptic",
+            "--max-force",
+            "-3",
+            "more than 0 and at most 1000 N",
+        ),
+        ("haptic", "--stale-ms", "0", "more than 0"),
+        ("haptic", "--fade-ms", "nan", "0 to 10000 ms"),
+        ("haptic", "--pose-stale-ms", "inf", "more than 0"),
+        ("haptic", "--spin-us", "18446744073709551615", "0..=1000000"),
+        ("haptic", "--pose-window-us", "99999999999", "0..=1000000"),
+        ("replay", "--start", "-1", "0 to"),
+        ("render", "--width", "0", "1..=16384"),
     ] {
         let mut args = vec![node, flag, value];
-        if node == "replay" {
+        if node == "replay" || node == "render" {
             args.insert(1, "bags/press.mcap");
+        }
+        if node == "render" {
+            args.extend(["-o", "/dev/null"]);
         }
         let mut child = Command::new(env!("CARGO_BIN_EXE_incise"))
             .args(&args)

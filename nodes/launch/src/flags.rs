@@ -54,6 +54,40 @@ pub fn speed(s: &str) -> Result<f64, String> {
     }
 }
 
+/// A parser of a finite value in [lo, hi] `unit`, for `value_parser = within(…)`.
+pub fn within(
+    lo: f64,
+    hi: f64,
+    unit: &'static str,
+) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    move |s| {
+        let v = number(s)?;
+        if v.is_finite() && (lo..=hi).contains(&v) {
+            Ok(v)
+        } else {
+            Err(format!("{v}: expected {lo} to {hi} {unit}"))
+        }
+    }
+}
+
+/// A parser of a finite value in (lo, hi] `unit` (a period, a speed, a limit: > 0).
+pub fn above(
+    lo: f64,
+    hi: f64,
+    unit: &'static str,
+) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    move |s| {
+        let v = number(s)?;
+        if v.is_finite() && v > lo && v <= hi {
+            Ok(v)
+        } else {
+            Err(format!(
+                "{v}: expected more than {lo} and at most {hi} {unit}"
+            ))
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -71,5 +105,11 @@ mod tests {
         assert_eq!(seconds("0"), Ok(0.0));
         assert!(speed("0").is_err() && speed("nan").is_err());
         assert_eq!(speed("0.5"), Ok(0.5));
+        let hz = within(0.0, 1000.0, "Hz");
+        assert_eq!(hz("0"), Ok(0.0));
+        assert_eq!(hz("nan").unwrap_err(), "NaN: expected 0 to 1000 Hz");
+        let dt = above(0.0, 1.0, "s");
+        assert!(dt("0").unwrap_err().contains("more than 0 and at most 1 s"));
+        assert_eq!(dt("0.025"), Ok(0.025));
     }
 }
