@@ -139,8 +139,8 @@ pub fn parse_scalar(path: &Path, raw: &[u8]) -> Result<ScalarVolume, NiftiError>
             field(
                 "dim",
                 format!(
-                    "the voxel data ({}, {bytes} bytes each) is too large: {why}",
-                    format!("{}×{}×{}", dims[0], dims[1], dims[2])
+                    "the voxel data ({}×{}×{}, {bytes} bytes each) is too large: {why}",
+                    dims[0], dims[1], dims[2]
                 ),
             )
         })?;

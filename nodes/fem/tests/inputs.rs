@@ -1,13 +1,11 @@
 //! Reading what users bring: NIfTI label maps (types, orientation, units, anisotropy) and scene
 //! TOML; bad input of every kind gets one clear error naming the file and the field, never a
-//! panic. The readers are fuzzed by mutation for a bounded time (INCISE_FUZZ_SECS, default 5 s each).
+//! panic. The readers' fuzz campaigns are in `nodes/fuzz` (incise-fuzz).
 
 use incise_fem::nifti::{self, LabelType};
 use incise_fem::{Frame, LabelVolume, Scene};
 use nalgebra::{Matrix3, Rotation3, Vector3};
-use rand::{Rng, SeedableRng};
 use std::path::Path;
-use std::time::{Duration, Instant};
 
 fn sample_volume() -> LabelVolume {
     let r = Rotation3::from_euler_angles(0.3, -0.2, 1.1).into_inner();
@@ -332,96 +330,6 @@ fn nifti_bad_input_gets_a_clear_error() {
     );
 }
 
-fn fuzz_budget() -> Duration {
-    Duration::from_secs_f64(
-        std::env::var("INCISE_FUZZ_SECS")
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(5.0),
-    )
-}
-
-fn mutate(rng: &mut rand_chacha::ChaCha8Rng, base: &[u8], header_bias: usize) -> Vec<u8> {
-    let mut b = base.to_vec();
-    for _ in 0..rng.gen_range(1..6) {
-        match rng.gen_range(0..6) {
-            0 if !b.is_empty() => {
-                let i = rng.gen_range(0..b.len().min(header_bias.max(1)));
-                b[i] ^= 1 << rng.gen_range(0..8);
-            }
-            1 if !b.is_empty() => {
-                let i = rng.gen_range(0..b.len());
-                b[i] = rng.gen();
-            }
-            2 => {
-                let n = rng.gen_range(0..=b.len());
-                b.truncate(n);
-            }
-            3 if b.len() > 4 => {
-                // interesting values into a header field
-                let i = rng.gen_range(0..b.len().min(header_bias.max(1)) - 3);
-                let vals: [[u8; 4]; 6] = [
-                    0i32.to_le_bytes(),
-                    (-1i32).to_le_bytes(),
-                    i32::MAX.to_le_bytes(),
-                    f32::NAN.to_le_bytes(),
-                    f32::INFINITY.to_le_bytes(),
-                    32767i32.to_le_bytes(),
-                ];
-                b[i..i + 4].copy_from_slice(&vals[rng.gen_range(0..vals.len())]);
-            }
-            4 => {
-                let i = rng.gen_range(0..=b.len());
-                let extra: Vec<u8> = (0..rng.gen_range(1..16)).map(|_| rng.gen()).collect();
-                b.splice(i..i, extra);
-            }
-            _ => {}
-        }
-    }
-    b
-}
-
-#[test]
-fn fuzz_nifti_reader_never_panics() {
-    let v = sample_volume();
-    let mut seeds = vec![
-        nifti::to_bytes(&v, LabelType::I16),
-        nifti::to_bytes(&v, LabelType::F32),
-    ];
-    let mut gz = Vec::new();
-    {
-        use std::io::Write;
-        let mut enc = flate2::write::GzEncoder::new(&mut gz, flate2::Compression::fast());
-        enc.write_all(&seeds[0]).unwrap();
-        enc.finish().unwrap();
-    }
-    seeds.push(gz);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x1c15e);
-    let start = Instant::now();
-    let mut runs = 0u64;
-    let mut oks = 0u64;
-    while start.elapsed() < fuzz_budget() || runs < 2000 {
-        let base = &seeds[(runs % seeds.len() as u64) as usize];
-        let input = mutate(&mut rng, base, 352);
-        let r = std::panic::catch_unwind(|| {
-            nifti::parse(Path::new("fuzz.nii"), &input).map(|v| v.labels.len())
-        });
-        match r {
-            Err(_) => panic!(
-                "reader panicked on input {:?}",
-                &input[..input.len().min(400)]
-            ),
-            Ok(Ok(_)) => oks += 1,
-            Ok(Err(e)) => assert!(e.to_string().contains("fuzz.nii"), "{e}"),
-        }
-        runs += 1;
-    }
-    eprintln!(
-        "nifti fuzz: {runs} inputs, {oks} accepted, in {:?}",
-        start.elapsed()
-    );
-}
-
 // ---------------------------------------------------------------------------------------------
 // scene TOML
 
@@ -675,52 +583,6 @@ fn a_volume_without_tissue_is_an_error() {
             "{e}"
         );
     }
-}
-
-#[test]
-fn fuzz_scene_reader_never_panics() {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x70e1);
-    let alphabet: Vec<char> = "[]{}=,.\"'#\n -+0123456789eEnaifINFboxlevelsizemateriallabelfixed_"
-        .chars()
-        .collect();
-    let start = Instant::now();
-    let mut runs = 0u64;
-    let mut oks = 0u64;
-    while start.elapsed() < fuzz_budget() || runs < 2000 {
-        let mut s: Vec<char> = GOOD.chars().collect();
-        for _ in 0..rng.gen_range(1..5) {
-            let i = rng.gen_range(0..s.len());
-            match rng.gen_range(0..3) {
-                0 => s[i] = alphabet[rng.gen_range(0..alphabet.len())],
-                1 => {
-                    s.remove(i);
-                }
-                _ => s.insert(i, alphabet[rng.gen_range(0..alphabet.len())]),
-            }
-        }
-        let src: String = s.into_iter().collect();
-        let r = std::panic::catch_unwind(|| {
-            Scene::parse(&src, Path::new("fuzz.toml"), Path::new("/nonexistent")).map(|sc| {
-                // keep building cheap: only small volumes
-                if sc.volume.labels.len() <= 4096 {
-                    let _ = sc.simulation(&mut |_, _| {});
-                }
-            })
-        });
-        match r {
-            Err(_) => panic!("scene reader panicked on:\n{src}"),
-            Ok(Ok(())) => oks += 1,
-            Ok(Err(e)) => assert!(
-                e.to_string().contains("fuzz.toml") || e.to_string().contains("/nonexistent"),
-                "{e}"
-            ),
-        }
-        runs += 1;
-    }
-    eprintln!(
-        "scene fuzz: {runs} inputs, {oks} accepted, in {:?}",
-        start.elapsed()
-    );
 }
 
 /// `[[tool]]`: several tools, each with its id (default: its index), profile and namespace; a

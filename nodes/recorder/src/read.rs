@@ -163,8 +163,22 @@ fn load(path: &Path) -> Result<Vec<u8>, ReadError> {
 
 /// Read every message in log-time order of the file (as written), calling `f` on each; the
 /// channels' counts and rates and the file's state come back.
-pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents, ReadError> {
+pub fn read_messages(path: &Path, f: impl FnMut(&Msg)) -> Result<BagContents, ReadError> {
     let buf = load(path)?;
+    read_bytes(&buf, path, f)
+}
+
+/// [`read_messages`] of a bag already in memory (`path` names it in the result and errors).
+pub fn read_bytes(
+    buf: &[u8],
+    path: &Path,
+    mut f: impl FnMut(&Msg),
+) -> Result<BagContents, ReadError> {
+    if !buf.starts_with(mcap::MAGIC) {
+        return Err(ReadError::NotMcap {
+            path: path.to_path_buf(),
+        });
+    }
     let mut out = BagContents {
         path: path.display().to_string(),
         profile: String::new(),
@@ -242,16 +256,16 @@ pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents
     // The summary (when the footer is readable) gives every chunk's offset and every channel,
     // so a damaged chunk loses only its own messages: reading resumes at the next chunk, and the
     // channels defined in the lost chunk are still known.
-    let mut summary = summary_of(&buf);
+    let mut summary = summary_of(buf);
     for r in summary.records.drain(..) {
         on_record(r, &mut out);
     }
     out.messages_in_summary = summary.message_count;
     let mut pos = mcap::MAGIC.len();
     while pos < buf.len() {
-        let Some((op, body, next)) = frame(&buf, pos) else {
+        let Some((op, body, next)) = frame(buf, pos) else {
             // the length runs past the end: the tail is cut, or the framing is damaged
-            match resync(&buf, pos, &summary) {
+            match resync(buf, pos, &summary) {
                 Some(to) => {
                     out.damaged
                         .push(damage(pos, to, "unreadable record framing", &summary));
@@ -265,10 +279,10 @@ pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents
                 }
             }
         };
-        match mcap::parse_record(op, body) {
+        match parse(op, body) {
             Ok(Record::Chunk { header, data }) => match unchunk(&header, &data) {
                 Ok(inner) => {
-                    for r in mcap::read::LinearReader::sans_magic(&inner) {
+                    for r in chunk_records(&inner) {
                         match r {
                             Ok(r) => on_record(r, &mut out),
                             Err(e) => {
@@ -286,7 +300,7 @@ pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents
                 break;
             }
             Ok(r) => on_record(r, &mut out),
-            Err(e) => match resync(&buf, pos, &summary) {
+            Err(e) => match resync(buf, pos, &summary) {
                 Some(to) => {
                     let what = format!("a record (opcode {op:#04x}) does not parse: {e}");
                     out.damaged.push(damage(pos, to, &what, &summary));
@@ -317,6 +331,177 @@ pub fn read_messages(path: &Path, mut f: impl FnMut(&Msg)) -> Result<BagContents
         };
     }
     Ok(out)
+}
+
+/// A record parsed by the `mcap` crate, after [`plausible`] checked its length fields: the crate
+/// reserves a string's claimed length before reading it (one flipped bit in a 4 kB file asked
+/// for 3.8 GB), and slices an attachment's body unchecked.
+fn parse(op: u8, body: &[u8]) -> Result<Record<'_>, String> {
+    plausible(op, body)?;
+    mcap::parse_record(op, body).map_err(|e| e.to_string())
+}
+
+/// Every length-prefixed field of a record fits in its body (the layouts of the MCAP spec,
+/// mcap.dev/spec, "Records"): strings (u32 length), string maps (u32 byte length, then
+/// string pairs), integer maps and arrays (u32 byte length), byte fields (u32 or u64 length).
+fn plausible(op: u8, body: &[u8]) -> Result<(), String> {
+    struct Walk<'a> {
+        b: &'a [u8],
+        at: usize,
+        end: usize,
+    }
+    impl Walk<'_> {
+        fn fixed(&mut self, n: usize) -> Result<(), String> {
+            if self.end - self.at < n {
+                return Err(format!(
+                    "a record ends inside a field ({n} bytes at {})",
+                    self.at
+                ));
+            }
+            self.at += n;
+            Ok(())
+        }
+        fn len(&mut self, width: usize) -> Result<u64, String> {
+            let at = self.at;
+            self.fixed(width)?;
+            let mut v = [0u8; 8];
+            v[..width].copy_from_slice(&self.b[at..at + width]);
+            Ok(u64::from_le_bytes(v))
+        }
+        /// A u32- or u64-length-prefixed byte field.
+        fn bytes(&mut self, width: usize) -> Result<usize, String> {
+            let n = self.len(width)?;
+            if n > (self.end - self.at) as u64 {
+                return Err(format!(
+                    "a field claims {n} bytes, the record has {} left",
+                    self.end - self.at
+                ));
+            }
+            self.at += n as usize;
+            Ok(n as usize)
+        }
+        fn string(&mut self) -> Result<(), String> {
+            self.bytes(4).map(|_| ())
+        }
+        /// A u32-byte-length map or array whose entries (`entry`: one entry's walk) must fill it
+        /// exactly — the crate reads entries while it has read fewer bytes than the length, so
+        /// entries that overrun it would shift every field after it.
+        fn entries(
+            &mut self,
+            entry: &dyn Fn(&mut Self) -> Result<(), String>,
+        ) -> Result<(), String> {
+            let n = self.len(4)? as usize;
+            let start = self.at;
+            if n > self.end - start {
+                return Err(format!(
+                    "a map claims {n} bytes, the record has {} left",
+                    self.end - start
+                ));
+            }
+            let end = std::mem::replace(&mut self.end, start + n);
+            while self.at < start + n {
+                entry(self)?;
+            }
+            self.end = end;
+            Ok(())
+        }
+        fn string_map(&mut self) -> Result<(), String> {
+            self.entries(&|w| {
+                w.string()?;
+                w.string()
+            })
+        }
+        fn int_map(&mut self, entry: usize) -> Result<(), String> {
+            self.entries(&|w| w.fixed(entry))
+        }
+    }
+    use mcap::records::op;
+    let mut w = Walk {
+        b: body,
+        at: 0,
+        end: body.len(),
+    };
+    match op {
+        op::HEADER => {
+            w.string()?;
+            w.string()
+        }
+        op::SCHEMA => {
+            w.fixed(2)?;
+            w.string()?;
+            w.string()?;
+            w.bytes(4).map(|_| ())
+        }
+        op::CHANNEL => {
+            w.fixed(4)?;
+            w.string()?;
+            w.string()?;
+            w.string_map()
+        }
+        op::CHUNK => {
+            w.fixed(28)?;
+            w.string()?;
+            w.bytes(8).map(|_| ())
+        }
+        op::MESSAGE_INDEX => {
+            w.fixed(2)?;
+            w.int_map(16)
+        }
+        op::CHUNK_INDEX => {
+            w.fixed(32)?;
+            w.int_map(10)?;
+            w.fixed(8)?;
+            w.string()?;
+            w.fixed(16)
+        }
+        op::ATTACHMENT => {
+            w.fixed(16)?;
+            w.string()?;
+            w.string()?;
+            w.bytes(8)?;
+            w.fixed(4)
+        }
+        op::ATTACHMENT_INDEX => {
+            w.fixed(40)?;
+            w.string()?;
+            w.string()
+        }
+        op::STATISTICS => {
+            w.fixed(42)?;
+            w.int_map(10)
+        }
+        op::METADATA => {
+            w.string()?;
+            w.string_map()
+        }
+        op::METADATA_INDEX => {
+            w.fixed(16)?;
+            w.string()
+        }
+        // fixed layouts (footer, message, summary offset, data end) and unknown opcodes: the
+        // crate checks their sizes without allocating
+        _ => Ok(()),
+    }
+}
+
+/// The records of a chunk's decompressed bytes, framed and checked as the top level's are.
+fn chunk_records(inner: &[u8]) -> impl Iterator<Item = Result<Record<'_>, String>> {
+    let mut pos = 0;
+    std::iter::from_fn(move || {
+        if pos >= inner.len() {
+            return None;
+        }
+        match frame(inner, pos) {
+            Some((op, body, next)) => {
+                pos = next;
+                Some(parse(op, body))
+            }
+            None => {
+                pos = inner.len();
+                Some(Err("a record runs past the end of its chunk".into()))
+            }
+        }
+    })
 }
 
 /// One top-level record at `pos`: its opcode, its body and the offset after it; `None` where the
@@ -359,7 +544,7 @@ fn summary_of(buf: &[u8]) -> SummaryInfo<'_> {
         let Some((op, body, next)) = frame(buf, pos) else {
             break;
         };
-        match mcap::parse_record(op, body) {
+        match parse(op, body) {
             Ok(Record::ChunkIndex(c)) => s.chunks.push(c),
             Ok(Record::Statistics(st)) => s.message_count = Some(st.message_count),
             Ok(r @ (Record::Schema { .. } | Record::Channel(_))) => s.records.push(r),
@@ -378,7 +563,7 @@ fn resync(buf: &[u8], from: usize, summary: &SummaryInfo) -> Option<usize> {
     let is_chunk = |p: usize| {
         frame(buf, p).is_some_and(|(op, body, _)| {
             op == mcap::records::op::CHUNK
-                && matches!(mcap::parse_record(op, body),
+                && matches!(parse(op, body),
                     Ok(Record::Chunk { header, data }) if unchunk(&header, &data).is_ok())
         })
     };
