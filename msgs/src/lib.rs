@@ -7,6 +7,7 @@
 
 pub mod bus;
 pub mod limits;
+pub mod output;
 pub mod quat;
 pub mod ros;
 pub mod shm;

@@ -316,7 +316,7 @@ fn write_cut_path(path: &std::path::Path, load_s: f64) -> Result<()> {
         let p = incise_devsim::scripted_cut(lo, hi, margin, tt).position;
         text.push_str(&format!("{tt}, {}, {}, {}\n", p.x, p.y, p.z));
     }
-    std::fs::write(path, text)?;
+    incise_msgs::output::write_bytes(path, &[], text.as_bytes())?;
     Ok(())
 }
 

@@ -1149,7 +1149,7 @@ fn markdown_table(r: &Value) -> String {
 
 fn write_report(dir: &Path, report: &Value, scenarios: &[Scenario]) -> Result<()> {
     let w = |name: &str, text: &str| -> Result<()> {
-        std::fs::write(dir.join(name), text)
+        incise_msgs::output::write_bytes(&dir.join(name), &[], text.as_bytes())
             .with_context(|| format!("{}", dir.join(name).display()))
     };
     w("report.json", &serde_json::to_string_pretty(report)?)?;

@@ -75,6 +75,14 @@ pub struct CdfSeries<'a> {
 /// The latency distribution as a tail plot: x the latency (µs, log), y the fraction of samples
 /// slower than x (log), so p50, p99, p99.9 sit at 0.5, 0.01, 0.001 and the tail is readable.
 pub fn latency_cdf(path: &Path, title: &str, series: &[CdfSeries]) -> Result<()> {
+    // whole or not at all: drawn to a temporary file (same extension: plotters picks the
+    // format by it), renamed when complete
+    incise_msgs::output::write_via(path, &[], anyhow::Error::from, |tmp| {
+        draw_latency_cdf(tmp, title, series)
+    })
+}
+
+fn draw_latency_cdf(path: &Path, title: &str, series: &[CdfSeries]) -> Result<()> {
     register_font();
     let curves: Vec<(&CdfSeries, Vec<(f64, f64)>)> = series
         .iter()
@@ -144,6 +152,18 @@ pub fn latency_cdf(path: &Path, title: &str, series: &[CdfSeries]) -> Result<()>
 
 /// Values over time (one point per `step_s`), one line per series; log y.
 pub fn over_time(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    step_s: f64,
+    series: &[(String, Vec<f64>)],
+) -> Result<()> {
+    incise_msgs::output::write_via(path, &[], anyhow::Error::from, |tmp| {
+        draw_over_time(tmp, title, y_desc, step_s, series)
+    })
+}
+
+fn draw_over_time(
     path: &Path,
     title: &str,
     y_desc: &str,

@@ -115,7 +115,7 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
     let done = until(a.duration);
     let st = incise_bridge::run(&cfg, &done)?;
     if let Some(p) = &a.summary {
-        std::fs::write(p, serde_json::to_string_pretty(&st)?)
+        incise_msgs::output::write_bytes(p, &[], serde_json::to_string_pretty(&st)?.as_bytes())
             .with_context(|| format!("{}", p.display()))?;
     }
     Ok(())

@@ -68,8 +68,12 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
         let mut d = incise_devsim::RosDevsim::new(dev, script, a.rate)?;
         d.run(&done);
         if let Some(p) = &a.summary {
-            std::fs::write(p, serde_json::to_string_pretty(&d.summary())?)
-                .with_context(|| format!("{}", p.display()))?;
+            incise_msgs::output::write_bytes(
+                p,
+                &[],
+                serde_json::to_string_pretty(&d.summary())?.as_bytes(),
+            )
+            .with_context(|| format!("{}", p.display()))?;
         }
         return Ok(());
     }
@@ -92,7 +96,7 @@ pub fn devsim(a: DevsimArgs) -> Result<()> {
     };
     d.run(&done);
     if let (Some(p), Some(s)) = (&a.summary, d.summary()) {
-        std::fs::write(p, serde_json::to_string_pretty(&s)?)
+        incise_msgs::output::write_bytes(p, &[], serde_json::to_string_pretty(&s)?.as_bytes())
             .with_context(|| format!("{}", p.display()))?;
     }
     Ok(())

@@ -225,8 +225,12 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         "wakeup_max_us_per_window": lp.wakeup_windows.all().map(|v| v as f64 * 1e-3).collect::<Vec<_>>(),
     });
     if let Some(p) = &a.summary {
-        std::fs::write(p, serde_json::to_string_pretty(&summary)?)
-            .with_context(|| format!("{}", p.display()))?;
+        incise_msgs::output::write_bytes(
+            p,
+            &[],
+            serde_json::to_string_pretty(&summary)?.as_bytes(),
+        )
+        .with_context(|| format!("{}", p.display()))?;
     }
     Ok(())
 }

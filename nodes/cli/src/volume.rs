@@ -169,7 +169,10 @@ pub fn import(a: ImportArgs) -> Result<()> {
     } else {
         LabelType::I32
     };
-    nifti::write(&a.output, &vol, ty).with_context(|| format!("{}", a.output.display()))?;
+    // whole or not at all, and never over one of the inputs
+    let inputs: Vec<&std::path::Path> = a.inputs.iter().map(PathBuf::as_path).collect();
+    nifti::write_refusing(&a.output, &inputs, &vol, ty)
+        .with_context(|| format!("{}", a.output.display()))?;
     bar.finish_and_clear();
     let report = serde_json::json!({
         "output": a.output.display().to_string(),

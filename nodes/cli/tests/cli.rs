@@ -1101,3 +1101,66 @@ fn every_command_simulates_the_scene_after_its_cuts() {
     assert!(w.dofs < runs[0].dofs, "the uncut block is one part: {w:?}");
     assert_ne!(w.max_displacement_m, runs[0].max_displacement_m);
 }
+
+/// Every output is written whole beside its target and renamed over it, and an output that is an
+/// input is refused — `volume import X -o X` (or through a link) used to be the repair bug's
+/// twin. No temporary file is left either way.
+#[test]
+fn an_output_that_is_an_input_is_refused_and_outputs_are_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut v = LabelVolume::new([8, 6, 4], [0.001; 3], Frame::identity()).unwrap();
+    v.labels.fill(1);
+    let input = dir.path().join("in.nii.gz");
+    nifti::write(&input, &v, LabelType::U8).unwrap();
+    let before = std::fs::read(&input).unwrap();
+    let link = dir.path().join("link.nii.gz");
+    std::os::unix::fs::symlink(&input, &link).unwrap();
+    for out in [&input, &link] {
+        fails_with(
+            &[
+                "volume",
+                "import",
+                input.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+            ],
+            &["is the input", "in.nii.gz", "itself"],
+        );
+        assert_eq!(
+            std::fs::read(&input).unwrap(),
+            before,
+            "the input is untouched"
+        );
+    }
+    // to another file: written, and only it
+    let out = dir.path().join("out.nii.gz");
+    let o = incise(&[
+        "volume",
+        "import",
+        input.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ply = dir.path().join("s.ply");
+    let o = incise(&[
+        "sim",
+        "sphere",
+        "--steps",
+        "0",
+        "--export-surface",
+        ply.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::read_to_string(&ply).unwrap().starts_with("ply\n"));
+    let mut names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        ["in.nii.gz", "link.nii.gz", "out.nii.gz", "s.ply"],
+        "no temporaries"
+    );
+}

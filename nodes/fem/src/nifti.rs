@@ -554,15 +554,25 @@ pub fn to_bytes(vol: &LabelVolume, ty: LabelType) -> Vec<u8> {
 
 /// Write a label volume; gzip-compressed when the path ends in `.gz`.
 pub fn write(path: &Path, vol: &LabelVolume, ty: LabelType) -> std::io::Result<()> {
+    write_refusing(path, &[], vol, ty)
+}
+
+/// [`write`], whole or not at all, refusing an output that is one of `inputs`.
+pub fn write_refusing(
+    path: &Path,
+    inputs: &[&Path],
+    vol: &LabelVolume,
+    ty: LabelType,
+) -> std::io::Result<()> {
     let bytes = to_bytes(vol, ty);
-    if path.extension().is_some_and(|e| e == "gz") {
-        use std::io::Write;
-        let f = std::fs::File::create(path)?;
-        let mut enc = flate2::write::GzEncoder::new(f, flate2::Compression::default());
-        enc.write_all(&bytes)?;
-        enc.finish()?;
-        Ok(())
-    } else {
-        std::fs::write(path, bytes)
-    }
+    let gz = path.extension().is_some_and(|e| e == "gz");
+    incise_msgs::output::write_whole(path, inputs, |w| {
+        if gz {
+            let mut enc = flate2::write::GzEncoder::new(w, flate2::Compression::default());
+            std::io::Write::write_all(&mut enc, &bytes)?;
+            enc.finish().map(|_| ())
+        } else {
+            w.write_all(&bytes)
+        }
+    })
 }

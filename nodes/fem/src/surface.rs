@@ -524,13 +524,12 @@ impl Surface {
     }
 
     /// Write the current deformed surface as PLY (ASCII) or OBJ, by extension; vertices carry the
-    /// label of their voxel in PLY.
+    /// label of their voxel in PLY. Written whole or not at all.
     pub fn export(
         &self,
         path: &std::path::Path,
         labels: &dyn Fn(u32) -> u32,
     ) -> std::io::Result<()> {
-        use std::io::Write;
         let live: Vec<u32> = (0..self.vertices.len() as u32)
             .filter(|&v| self.is_live(v))
             .collect();
@@ -538,58 +537,59 @@ impl Surface {
         for (i, &v) in live.iter().enumerate() {
             index[v as usize] = i as u32;
         }
-        let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
-        let obj = path
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("obj"));
-        if obj {
-            writeln!(
-                w,
-                "# incise surface: {} vertices, {} triangles, metres",
-                live.len(),
-                self.triangle_count()
-            )?;
-            for &v in &live {
-                let p = self.positions[v as usize];
-                writeln!(w, "v {} {} {}", p.x, p.y, p.z)?;
-            }
-            for t in self.triangles() {
+        incise_msgs::output::write_whole(path, &[], |w| {
+            let obj = path
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("obj"));
+            if obj {
                 writeln!(
                     w,
-                    "f {} {} {}",
-                    index[t[0] as usize] + 1,
-                    index[t[1] as usize] + 1,
-                    index[t[2] as usize] + 1
+                    "# incise surface: {} vertices, {} triangles, metres",
+                    live.len(),
+                    self.triangle_count()
                 )?;
-            }
-        } else {
-            writeln!(w, "ply\nformat ascii 1.0\ncomment incise surface, metres")?;
-            writeln!(w, "element vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uint label", live.len())?;
-            writeln!(
-                w,
-                "element face {}\nproperty list uchar uint vertex_indices\nend_header",
-                self.triangle_count()
-            )?;
-            for &v in &live {
-                let p = self.positions[v as usize];
+                for &v in &live {
+                    let p = self.positions[v as usize];
+                    writeln!(w, "v {} {} {}", p.x, p.y, p.z)?;
+                }
+                for t in self.triangles() {
+                    writeln!(
+                        w,
+                        "f {} {} {}",
+                        index[t[0] as usize] + 1,
+                        index[t[1] as usize] + 1,
+                        index[t[2] as usize] + 1
+                    )?;
+                }
+            } else {
+                writeln!(w, "ply\nformat ascii 1.0\ncomment incise surface, metres")?;
+                writeln!(w, "element vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uint label", live.len())?;
                 writeln!(
                     w,
-                    "{} {} {} {}",
-                    p.x,
-                    p.y,
-                    p.z,
-                    labels(self.vertices[v as usize].voxel)
+                    "element face {}\nproperty list uchar uint vertex_indices\nend_header",
+                    self.triangle_count()
                 )?;
+                for &v in &live {
+                    let p = self.positions[v as usize];
+                    writeln!(
+                        w,
+                        "{} {} {} {}",
+                        p.x,
+                        p.y,
+                        p.z,
+                        labels(self.vertices[v as usize].voxel)
+                    )?;
+                }
+                for t in self.triangles() {
+                    writeln!(
+                        w,
+                        "3 {} {} {}",
+                        index[t[0] as usize], index[t[1] as usize], index[t[2] as usize]
+                    )?;
+                }
             }
-            for t in self.triangles() {
-                writeln!(
-                    w,
-                    "3 {} {} {}",
-                    index[t[0] as usize], index[t[1] as usize], index[t[2] as usize]
-                )?;
-            }
-        }
-        w.flush()
+            Ok(())
+        })
     }
 }
 

@@ -91,15 +91,18 @@ impl Image {
 
     pub fn save_png(&self, path: &Path) -> Result<(), GpuError> {
         let err = |e: String| GpuError::Other(format!("{}: {e}", path.display()));
-        let file = std::fs::File::create(path).map_err(|e| err(e.to_string()))?;
-        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), self.width, self.height);
-        enc.set_color(png::ColorType::Rgba);
-        enc.set_depth(png::BitDepth::Eight);
-        enc.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
-        let mut w = enc.write_header().map_err(|e| err(e.to_string()))?;
-        w.write_image_data(&self.rgba)
-            .map_err(|e| err(e.to_string()))?;
-        w.finish().map_err(|e| err(e.to_string()))
+        // whole or not at all
+        incise_msgs::output::write_whole(path, &[], |out| {
+            let mut enc = png::Encoder::new(out, self.width, self.height);
+            enc.set_color(png::ColorType::Rgba);
+            enc.set_depth(png::BitDepth::Eight);
+            enc.set_source_srgb(png::SrgbRenderingIntent::Perceptual);
+            let mut w = enc.write_header().map_err(std::io::Error::other)?;
+            w.write_image_data(&self.rgba)
+                .map_err(std::io::Error::other)?;
+            w.finish().map_err(std::io::Error::other)
+        })
+        .map_err(|e| err(e.to_string()))
     }
 }
 

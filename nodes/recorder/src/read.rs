@@ -652,47 +652,17 @@ pub fn repair(input: &Path, output: &Path) -> Result<BagContents, ReadError> {
         path: output.to_path_buf(),
         message: e.to_string(),
     };
-    if same_file(input, output) {
-        return Err(werr(&format!(
-            "is the input {} itself: write the repaired bag to another file",
-            input.display()
-        )));
-    }
+    incise_msgs::output::refuse_input(output, &[input]).map_err(|e| werr(&e))?;
     let header = info(input)?;
-    let tmp = part_path(output);
-    let written = write_repaired(input, &tmp, &header, &werr);
-    match written.and_then(|c| {
-        std::fs::rename(&tmp, output)
-            .map(|_| c)
-            .map_err(|e| werr(&e))
-    }) {
-        Ok(c) => Ok(c),
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
+    incise_msgs::output::write_via(
+        output,
+        &[],
+        |e| werr(&e),
+        |tmp| write_repaired(input, tmp, &header, &werr),
+    )
 }
 
-/// Whether two paths name one file (same device and inode; a path that does not exist is no
-/// file).
-pub fn same_file(a: &Path, b: &Path) -> bool {
-    use std::os::unix::fs::MetadataExt;
-    match (std::fs::metadata(a), std::fs::metadata(b)) {
-        (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
-        _ => false,
-    }
-}
-
-/// The temporary file an output is written to before it is renamed over the output: beside it
-/// (same file system), hidden, named for this process.
-pub fn part_path(output: &Path) -> std::path::PathBuf {
-    let name = output
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    output.with_file_name(format!(".{name}.part-{}", std::process::id()))
-}
+pub use incise_msgs::output::{part_path, same_file};
 
 fn write_repaired(
     input: &Path,
