@@ -11,16 +11,6 @@ fn number(s: &str) -> Result<f64, String> {
         .map_err(|_| format!("`{s}`: expected a number"))
 }
 
-/// `--duration`: finite seconds, 0 to [`MAX_SECONDS`].
-pub fn seconds(s: &str) -> Result<f64, String> {
-    let v = number(s)?;
-    if v.is_finite() && (0.0..=MAX_SECONDS).contains(&v) {
-        Ok(v)
-    } else {
-        Err(format!("{v}: expected 0 to {MAX_SECONDS} s"))
-    }
-}
-
 /// A value that must be a finite number (`--threshold`, `--min`): `nan` or `inf` would match
 /// no voxel, or all, silently.
 pub fn finite(s: &str) -> Result<f64, String> {
@@ -29,16 +19,6 @@ pub fn finite(s: &str) -> Result<f64, String> {
         Ok(v)
     } else {
         Err(format!("{v}: expected a finite number"))
-    }
-}
-
-/// A loop's `--rate`: 1 to 10,000 periods per second (what the RT ticker can keep).
-pub fn rate_hz(s: &str) -> Result<f64, String> {
-    let v = number(s)?;
-    if v.is_finite() && (1.0..=10_000.0).contains(&v) {
-        Ok(v)
-    } else {
-        Err(format!("{v}: expected 1 to 10000 Hz"))
     }
 }
 
@@ -60,14 +40,7 @@ pub fn within(
     hi: f64,
     unit: &'static str,
 ) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
-    move |s| {
-        let v = number(s)?;
-        if v.is_finite() && (lo..=hi).contains(&v) {
-            Ok(v)
-        } else {
-            Err(format!("{v}: expected {lo} to {hi} {unit}"))
-        }
-    }
+    move |s| in_range(s, lo, false, hi, unit)
 }
 
 /// A parser of a finite value in (lo, hi] `unit` (a period, a speed, a limit: > 0).
@@ -76,16 +49,31 @@ pub fn above(
     hi: f64,
     unit: &'static str,
 ) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
-    move |s| {
-        let v = number(s)?;
-        if v.is_finite() && v > lo && v <= hi {
-            Ok(v)
-        } else {
-            Err(format!(
-                "{v}: expected more than {lo} and at most {hi} {unit}"
-            ))
-        }
+    move |s| in_range(s, lo, true, hi, unit)
+}
+
+fn in_range(s: &str, lo: f64, lo_open: bool, hi: f64, unit: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    let low_ok = if lo_open { v > lo } else { v >= lo };
+    if v.is_finite() && low_ok && v <= hi {
+        Ok(v)
+    } else if lo_open {
+        Err(format!(
+            "{v}: expected more than {lo} and at most {hi} {unit}"
+        ))
+    } else {
+        Err(format!("{v}: expected {lo} to {hi} {unit}"))
     }
+}
+
+/// `--duration`: finite seconds, 0 to [`MAX_SECONDS`].
+pub fn seconds(s: &str) -> Result<f64, String> {
+    in_range(s, 0.0, false, MAX_SECONDS, "s")
+}
+
+/// A loop's `--rate`: 1 to 10,000 periods per second (what the RT ticker can keep).
+pub fn rate_hz(s: &str) -> Result<f64, String> {
+    in_range(s, 1.0, false, 10_000.0, "Hz")
 }
 
 #[cfg(test)]
