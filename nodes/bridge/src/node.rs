@@ -101,6 +101,8 @@ pub struct BridgeStats {
     pub qos_mismatches: u64,
     /// Poses taken from the driver that did not go onto the bus.
     pub poses_not_forwarded: u64,
+    /// Commands of the stop's ramp to zero (the last is zero).
+    pub release_commands: u64,
 }
 
 enum ForcePub {
@@ -577,6 +579,8 @@ pub struct Bridge<'a> {
     pose_out_ns: u64,
     timeout: u64,
     fade: u64,
+    /// The last force and torque sent to the driver (what it renders until told otherwise).
+    last_sent: Option<([f64; 3], [f64; 3])>,
     topic: String,
     last_check: u64,
     /// The driver's grasper: open, no button, until it says otherwise.
@@ -636,6 +640,7 @@ impl<'a> Bridge<'a> {
             pose_out_ns: 0,
             timeout: cfg.pose_timeout.as_nanos() as u64,
             fade: cfg.fade.as_nanos().max(1) as u64,
+            last_sent: None,
             topic,
             last_check: 0,
             gripper: 1.0,
@@ -791,6 +796,7 @@ impl<'a> Bridge<'a> {
         };
         let ros = &self.ros;
         if ros.send(ros.profile.force_msg(&f, &torque, stamp, &ros.base_frame)) {
+            self.last_sent = Some((f, torque));
             self.st.forces_out += 1;
             if w.pose_seq > self.answered && w.pose_seq <= self.seq && w.pose_stamp_ns > 0 {
                 self.answered = w.pose_seq;
@@ -866,8 +872,40 @@ impl<'a> Bridge<'a> {
         }
     }
 
-    /// The counters, with the bridge's own latency.
+    /// Stop as a device should be stopped: a driver renders the last command it got until told
+    /// otherwise (omni_state holds its `force_feedback`, a forward controller its last command),
+    /// so the last force sent ramps down to zero over the fade time, 1 ms apart, and a zero goes
+    /// last. Returns the commands sent.
+    fn release(&mut self) -> u64 {
+        let Some((f, t)) = self.last_sent else {
+            return 0;
+        };
+        let start = monotonic_ns();
+        let mut sent = 0;
+        loop {
+            let g = (1.0 - monotonic_ns().saturating_sub(start) as f64 / self.fade as f64).max(0.0);
+            let (fg, tg) = (f.map(|c| c * g), t.map(|c| c * g));
+            let ros = &self.ros;
+            if ros.send(
+                ros.profile
+                    .force_msg(&fg, &tg, ros_now_ns(), &ros.base_frame),
+            ) {
+                sent += 1;
+                self.st.forces_out += 1;
+            }
+            if g == 0.0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        self.last_sent = Some(([0.0; 3], [0.0; 3]));
+        sent
+    }
+
+    /// The counters, with the bridge's own latency; the driver's force released first
+    /// ([`Bridge::release`]).
     pub fn finish(mut self) -> BridgeStats {
+        self.st.release_commands = self.release();
         let added = &self.added;
         if !added.is_empty() {
             let q = |x: f64| added.value_at_quantile(x) as f64 * 1e-3;

@@ -1091,3 +1091,51 @@ fn the_drivers_grasper_state_reaches_the_bus() {
         }
     }
 }
+
+/// SIGTERM to the bridge mid-press: the real driver renders the last command it got until told
+/// otherwise, so the bridge ramps the force down and sends zero before it exits — the omni
+/// replica's last force is exactly zero, not the press's.
+#[test]
+fn a_stopped_bridge_leaves_the_device_at_zero_force() {
+    if !common::cyclone_or_skip("a_stopped_bridge_leaves_the_device_at_zero_force") {
+        return;
+    }
+    let ros_domain = ros_domain(6);
+    let dir = tempfile::tempdir().unwrap();
+    let summary = dir.path().join("bridge.json");
+    let mut nodes = Nodes::new("cyclone-release");
+    nodes.env.push(("ROS_DOMAIN_ID".into(), ros_domain.clone()));
+    nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
+    nodes.spawn(&["haptic"]);
+    let bridge = nodes.spawn(&[
+        "bridge",
+        "--profile",
+        "omni",
+        "--summary",
+        summary.to_str().unwrap(),
+    ]);
+    let replica = common::replica(&ros_domain, &["press", "omni", "--seconds", "7"]);
+    std::thread::sleep(Duration::from_secs(5));
+    nodes.terminate(bridge);
+    let r = common::wait_replica(replica, "omni");
+    nodes.stop();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    eprintln!(
+        "omni after the bridge stopped: last {} (peak {} N); bridge released with {} commands",
+        r["last"], r["peak_n"], s["release_commands"]
+    );
+    assert!(
+        r["peak_n"].as_f64().unwrap() > 0.05,
+        "the press was felt: {r}"
+    );
+    assert_eq!(
+        r["last"],
+        serde_json::json!([0.0, 0.0, 0.0]),
+        "the driver is left at zero: {r}"
+    );
+    assert!(
+        s["release_commands"].as_u64().unwrap() >= 3,
+        "a ramp, not a step: {s}"
+    );
+}
