@@ -65,18 +65,39 @@ impl Tissue {
         }
     }
 
-    /// The voxels inside every tool's cutting shape (sorted, once each): what this step cuts.
+    /// The voxels every tool's cutting shape swept since the last step (sorted, once each): what
+    /// this step cuts. The shape's motion from its last pose is sampled finely enough that no
+    /// voxel centre it passed over is skipped ([`sweep`]): a blade moving faster than its own
+    /// width per step leaves no uncut bridge. A held-out tool cuts nothing and starts afresh.
     pub(crate) fn propagate(&mut self) -> Vec<u32> {
         let mut cut = Vec::new();
+        let mut boxes = None;
         for i in 0..self.tools.len() {
-            if self.tools[i].entry == crate::tissue::Entry::HeldOut {
+            let pose = self.tools[i].pose;
+            if self.tools[i].entry != crate::tissue::Entry::Free {
+                self.tools[i].swept_from = None;
                 continue;
             }
-            if let Some(shape) = self.tools[i].tool.cutting {
-                let pose = self.tools[i].pose;
-                let candidates = std::mem::take(&mut self.tools[i].candidates);
-                cut.extend(self.voxels_inside(&shape, &pose, &candidates));
-                self.tools[i].candidates = candidates;
+            let from = self.tools[i].swept_from.replace(pose);
+            let Some(shape) = self.tools[i].tool.cutting else {
+                continue;
+            };
+            let candidates = std::mem::take(&mut self.tools[i].candidates);
+            cut.extend(self.voxels_inside(&shape, &pose, &candidates));
+            self.tools[i].candidates = candidates;
+            let Some(from) = from else {
+                continue;
+            };
+            let samples = sweep(&shape, &from, &pose);
+            if samples.len() > 1 {
+                let boxes = boxes.get_or_insert_with(|| self.cell_boxes());
+                let reach =
+                    shape.bound() + 2.0 * self.sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
+                // the end pose is done above
+                for p in &samples[..samples.len() - 1] {
+                    let near = self.candidates(boxes, &p.position, reach);
+                    cut.extend(self.voxels_inside(&shape, p, &near));
+                }
             }
         }
         cut.sort_unstable();
@@ -144,3 +165,27 @@ impl Tissue {
         out
     }
 }
+
+/// The poses at which `shape` is sampled along its motion from `from` to `to` (the last is
+/// `to`): spaced a quarter of the shape's thinnest extent at its farthest point (translation
+/// plus rotation × its reach), so the union of the samples covers the swept volume to within
+/// 3 % of that extent. A motion longer than [`MAX_SWEEP_M`] is a jump (a device glitch, a tool
+/// taken on far away), not a cut: the end pose only. At most [`MAX_SWEEP_SAMPLES`] samples.
+pub fn sweep(shape: &crate::tool::Shape, from: &Pose, to: &Pose) -> Vec<Pose> {
+    let moved = (to.position - from.position).norm();
+    let turned = from.rotation.angle_to(&to.rotation) * shape.bound();
+    let travel = moved + turned;
+    if travel > MAX_SWEEP_M || !travel.is_finite() {
+        return vec![*to];
+    }
+    let spacing = shape.thinnest() / 4.0;
+    let n = ((travel / spacing).ceil() as usize).clamp(1, MAX_SWEEP_SAMPLES);
+    (1..=n)
+        .map(|k| from.lerp(to, k as f64 / n as f64))
+        .collect()
+}
+
+/// A cutting shape that moved farther than this in one step jumped (m).
+pub const MAX_SWEEP_M: f64 = 0.2;
+/// The most samples of one step's sweep.
+pub const MAX_SWEEP_SAMPLES: usize = 512;

@@ -149,6 +149,9 @@ pub struct ToolState {
     first_spring: usize,
     /// Whether the tool may touch, cut and grasp yet (see [`Entry`]).
     pub entry: Entry,
+    /// The pose its cutting shape was at after the last step: this step cuts what the shape
+    /// sweeps from there to its pose now (`None`: the end pose only).
+    pub swept_from: Option<Pose>,
     /// The springs of the grasp across each pull (zero force, stiffness only): their index in
     /// `sim.springs` and their row a = [t; r × t] in the contact model's stiffness.
     cross_springs: Vec<(usize, Vector6<f64>)>,
@@ -169,6 +172,7 @@ impl ToolState {
             first_spring: 0,
             cross_springs: Vec::new(),
             entry: Entry::Free,
+            swept_from: None,
         }
     }
 
@@ -362,7 +366,7 @@ impl Tissue {
 
     /// The deformed box of each non-empty cell's elements, grown by one voxel diagonal
     /// (vertices lie in their element's hull up to smoothing): the broad phase of every tool.
-    fn cell_boxes(&self) -> Vec<(u32, Vector3<f64>, Vector3<f64>)> {
+    pub(crate) fn cell_boxes(&self) -> Vec<(u32, Vector3<f64>, Vector3<f64>)> {
         let grid = &self.sim.grid;
         let grow = Vector3::repeat(grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt());
         grid.cells
@@ -385,7 +389,7 @@ impl Tissue {
     }
 
     /// Live surface vertices of the cells whose boxes come within `radius` of `centre`.
-    fn candidates(
+    pub(crate) fn candidates(
         &self,
         boxes: &[(u32, Vector3<f64>, Vector3<f64>)],
         centre: &Vector3<f64>,

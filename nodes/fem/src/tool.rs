@@ -112,6 +112,14 @@ impl Shape {
     }
 
     /// Radius of a ball about the tool origin that contains the shape.
+    /// The shape's smallest extent (m): a ball's or capsule's diameter, a box's thinnest side.
+    pub fn thinnest(&self) -> f64 {
+        match *self {
+            Shape::Sphere { radius, .. } | Shape::Capsule { radius, .. } => 2.0 * radius,
+            Shape::Box { half, .. } => 2.0 * half.min(),
+        }
+    }
+
     pub fn bound(&self) -> f64 {
         match *self {
             Shape::Sphere { centre, radius } => centre.norm() + radius,

@@ -331,3 +331,62 @@ fn a_tool_in_the_body_at_the_start_is_held_out_until_it_leaves() {
     eprintln!("after re-entry: |F| up to {most:.3} N, {cut} voxels cut");
     assert!(most > 0.5 && cut > 0, "{most} N, {cut} voxels");
 }
+
+/// A blade moving 10× its own thickness in one step (here 20 mm down through a 20 mm block,
+/// edge first) cuts everything its edge swept — the block parts in two — where cutting at the
+/// step's end pose only left it whole (an uncut bridge the height of the block).
+#[test]
+fn a_blade_faster_than_its_width_per_step_leaves_no_uncut_bridge() {
+    let make = || block([16, 16, 8], 0.0025, 1, 2e4, 0.0, |p| p.z < 1e-9);
+    // 2 mm thick, edge radius 1 mm, longer than the block is wide; its plane on the voxel
+    // centres of column i = 8 (x = 21.25 mm)
+    let blade = Tool::blade(0.06, 0.02, 0.002, 0.001, 1e7);
+    let (x, y) = (0.02125, 0.02);
+    // the edge is height/2 = 10 mm below the tool origin
+    let edge_at = |z: f64| Pose::at(Vector3::new(x, y, z + 0.01));
+    let cut = |sweeping: bool| {
+        let mut t = Tissue::new(make(), blade.clone());
+        t.step(edge_at(0.019)).unwrap();
+        if !sweeping {
+            // the end pose only: what the cut was before the sweep
+            t.tools[0].swept_from = None;
+        }
+        t.step(edge_at(-0.002)).unwrap();
+        t.step(edge_at(-0.002)).unwrap();
+        (t.removed_voxels, t.sim.grid.components())
+    };
+    let (swept, parts) = cut(true);
+    let (end_only, whole) = cut(false);
+    eprintln!("swept: {swept} voxels cut, {parts} parts; end pose only: {end_only} voxels, {whole} part(s)");
+    // the whole column under the edge: 16 (y) × 8 (z) voxels
+    assert_eq!(swept, 16 * 8, "every voxel centre the edge passed over");
+    assert_eq!(parts, 2, "the block is cut through");
+    assert_eq!(
+        whole, 1,
+        "cutting at the end pose only leaves the block whole"
+    );
+    assert!(end_only < swept);
+}
+
+/// The sweep's samples: none for a still tool, spaced a quarter of the shape's thinnest extent,
+/// rotation counted at the shape's reach, a jump cut at its end only.
+#[test]
+fn the_sweep_is_sampled_at_a_quarter_of_the_shape() {
+    use incise_fem::cut::{sweep, MAX_SWEEP_M};
+    let edge = Tool::blade(0.04, 0.02, 0.006, 0.002, 1e7).cutting.unwrap();
+    let a = Pose::at(Vector3::zeros());
+    assert_eq!(sweep(&edge, &a, &a).len(), 1);
+    let b = Pose::at(Vector3::new(0.0, 0.0, -0.01));
+    // 10 mm over 4 mm / 4
+    assert_eq!(sweep(&edge, &a, &b).len(), 10);
+    assert_eq!(sweep(&edge, &a, &b).last().unwrap().position, b.position);
+    let far = Pose::at(Vector3::new(0.0, 0.0, -2.0 * MAX_SWEEP_M));
+    assert_eq!(sweep(&edge, &a, &far).len(), 1, "a jump");
+    let turned = Pose {
+        position: Vector3::zeros(),
+        rotation: UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.1),
+    };
+    let n = sweep(&edge, &a, &turned).len();
+    let reach = edge.bound();
+    assert_eq!(n, (0.1 * reach / 0.001).ceil() as usize, "{n}");
+}
