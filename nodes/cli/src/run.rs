@@ -31,7 +31,8 @@ fn default_graph() -> Graph {
         node: vec![
             NodeSpec::new(NodeKind::Fem, &[scene]).restarting(),
             NodeSpec::new(NodeKind::Haptic, &[]).restarting(),
-            NodeSpec::new(NodeKind::Devsim, &["--scene", scene]),
+            // the main command shows the method: the scalpel presses in, then cuts across
+            NodeSpec::new(NodeKind::Devsim, &["--scene", scene, "--cut"]),
         ],
     }
 }

@@ -1164,3 +1164,29 @@ fn an_output_that_is_an_input_is_refused_and_outputs_are_whole() {
         "no temporaries"
     );
 }
+
+/// The main command shows the method: `incise run` on the default graph presses the scalpel into
+/// the brain and then cuts — voxels are removed within seconds, and the force is felt.
+#[test]
+fn the_default_run_presses_and_cuts() {
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["run", "--duration", "6", "--json"])
+        .env(
+            incise_msgs::bus::DOMAIN_VAR,
+            format!("default-run-{}", std::process::id()),
+        )
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!(
+        "default run: {} voxels cut, force up to {} N in {} fem steps",
+        v["removed_voxels"], v["max_force_n"], v["fem_steps"]
+    );
+    assert!(v["removed_voxels"].as_u64().unwrap() > 0, "it cuts: {v}");
+    assert!(v["max_force_n"].as_f64().unwrap() > 0.1, "it presses: {v}");
+}
