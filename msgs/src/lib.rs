@@ -91,6 +91,12 @@ pub struct SimReport {
     /// With a tool path: fine voxels cut in the session.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub removed_voxels: Option<usize>,
+    /// The body's mass at the first step and at the end, kg (Σ of the elements' condensed mass:
+    /// a cut that removes voxels removes exactly their share).
+    #[serde(default)]
+    pub mass_before_kg: f64,
+    #[serde(default)]
+    pub mass_after_kg: f64,
     /// Surface triangles at the end.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub triangles: Option<usize>,

@@ -229,6 +229,8 @@ pub fn sim(a: SimArgs) -> Result<()> {
         refactorizations: series.refactorizations,
         timings,
         removed_voxels: (cut > 0).then_some(cut),
+        mass_before_kg: sim.grid.mass(),
+        mass_after_kg: sim.grid.mass(),
         triangles: None,
         tool_force_n: None,
         tool_force_max_n: None,
@@ -256,6 +258,10 @@ pub fn print_sim_report(report: &SimReport, json: bool) -> Result<()> {
         println!("max displacement  {:.6e} m", report.max_displacement_m);
         if let (Some(r), Some(t)) = (report.removed_voxels, report.triangles) {
             println!("cut               {r} voxels removed, {t} surface triangles");
+            println!(
+                "mass              {:.6} kg → {:.6} kg",
+                report.mass_before_kg, report.mass_after_kg
+            );
         }
         if let (Some(f), Some(m)) = (report.tool_force_n, report.tool_force_max_n) {
             println!(
@@ -326,6 +332,7 @@ fn sim_with_tool_path(scene: &incise_fem::Scene, a: &SimArgs) -> anyhow::Result<
         (None, None) => 100,
     };
     let mut series = CutSeries::new();
+    let mass_before = tissue.sim.grid.mass();
     let far = incise_fem::tool::Pose::at(Vector3::repeat(1e9));
     for i in 0..steps {
         let pose = path
@@ -368,6 +375,8 @@ fn sim_with_tool_path(scene: &incise_fem::Scene, a: &SimArgs) -> anyhow::Result<
         refactorizations: series.refactorizations,
         timings,
         removed_voxels: Some(tissue.removed_voxels),
+        mass_before_kg: mass_before,
+        mass_after_kg: tissue.sim.grid.mass(),
         triangles: Some(tissue.surface.triangle_count()),
         tool_force_n: Some([f[0], f[1], f[2]]),
         tool_force_max_n: Some(series.max_force),

@@ -240,6 +240,17 @@ fn sim_with_a_tool_path_cuts_and_exports_the_surface() {
     ]);
     assert_eq!(r.steps, 120, "the path's duration / dt");
     assert!(r.removed_voxels.unwrap() > 0, "the blade cut");
+    // removing voxels removes exactly their share of the mass (one material: ρ h³ each)
+    let n = 32.0 * 8.0 * 8.0;
+    let share = (n - r.removed_voxels.unwrap() as f64) / n;
+    assert!(
+        (r.mass_before_kg - 1000.0 * n * 0.0025f64.powi(3)).abs() < 1e-12
+            && (r.mass_after_kg - r.mass_before_kg * share).abs() < 1e-12,
+        "mass {} → {} kg, {} voxels cut",
+        r.mass_before_kg,
+        r.mass_after_kg,
+        r.removed_voxels.unwrap()
+    );
     for k in ["removed_voxels", "elements", "triangles"] {
         assert!(v.get(k).is_some(), "missing {k}");
     }
