@@ -627,8 +627,10 @@ fn bench_latency_report_adds_up() {
             n("answered"),
             "{t}: a sample per answered pose"
         );
-        // a device at 1 kHz for ~2 s
-        assert!(n("poses") > 1000 && n("answered") > 500, "{t}: {m}");
+        // a device at 1 kHz for ~2 s: well over half a second's worth even when the rest of the
+        // test suite starves this 2-core machine (969 poses over ROS 2 once, with every other
+        // test binary running beside it; the counts adding up is what this test is for)
+        assert!(n("poses") > 600 && n("answered") > 300, "{t}: {m}");
         // the ratio is of the same run's numbers
         let ratio = s["ratio_to_baseline"]["p99"].as_f64().unwrap();
         let expect = s["pose_to_force_us"]["p99"].as_f64().unwrap()
