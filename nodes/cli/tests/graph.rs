@@ -1,6 +1,8 @@
 //! Several incise processes over real shared memory: kill -9 the fem mid-contact and the force
-//! fades out within 50 ms; restart it and contact resumes with no manual clean-up; bad poses from
-//! another process are rejected while the output stays finite and within the device limit.
+//! fades out within 50 ms; restart it and, once the device has withdrawn and pressed again (a
+//! restarted fem holds out a tool that is already in the body), contact resumes with no manual
+//! clean-up; bad poses from another process are rejected while the output stays finite and
+//! within the device limit.
 
 mod common;
 
@@ -23,7 +25,7 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         "--summary",
         summary.to_str().unwrap(),
     ]);
-    nodes.spawn(&[
+    let devsim_args = [
         "devsim",
         "--scene",
         "sphere",
@@ -31,7 +33,8 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         "20",
         "--depth",
         "0.008",
-    ]);
+    ];
+    let devsim = nodes.spawn(&devsim_args);
     let fem = nodes.spawn(&["fem", "sphere", "--duration", "20"]);
     let w = wait_for_contact(&wrench, 0.05, Duration::from_secs(8))
         .expect("a contact force within 8 s");
@@ -121,9 +124,14 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
     publish(&models, m).unwrap();
     std::thread::sleep(Duration::from_millis(5));
 
-    // restart: the new fem opens the same services (stale resources of the killed one are cleaned)
+    // restart: the new fem opens the same services (stale resources of the killed one are
+    // cleaned). It holds out the tool that is still in the body (issue 20, item 5), so the
+    // device withdraws and presses again: a new devsim, whose press starts above the body
     nodes.spawn(&["fem", "sphere", "--duration", "20"]);
     let t_restart = Instant::now();
+    nodes.terminate(devsim);
+    let _ = nodes.children.remove(devsim);
+    nodes.spawn(&devsim_args);
     let resumed = wait_for_contact(&wrench, 0.05, Duration::from_secs(8));
     eprintln!(
         "contact resumed {:.2} s after the restart",
