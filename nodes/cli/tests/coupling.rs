@@ -365,7 +365,7 @@ fn devsim_on_shared_memory_closes_the_loop_through_the_hand() {
 
 /// SIGTERM to the haptic node mid-press (what `incise run` and a dying supervisor send): the
 /// force is not dropped from where it was, nor left on the device — it ramps to zero over the
-/// device's fade time (10 ms), each step a fraction of it, flagged STOPPING, the last exactly 0.
+/// device's fade time (10 ms), linearly in time, flagged STOPPING, the last exactly 0.
 #[test]
 fn a_stopped_haptic_node_fades_the_force_out_first() {
     let mut nodes = Nodes::new("haptic-stop");
@@ -437,14 +437,20 @@ fn a_stopped_haptic_node_fades_the_force_out_first() {
         last.stamp_ns - fade[0].stamp_ns >= 8_000_000,
         "over the fade time"
     );
-    let mut prev = before;
+    // a ramp in time: each step at most the fade's slope over the time since the last force
+    // (a tick that is late under load takes a bigger step, as it should), plus a little for the
+    // core's own change
+    let fade_ns = 10e6;
+    let (mut prev, mut prev_ns) = (before, w[first - 1].stamp_ns);
     for f in fade {
         let n = norm(&f.force);
+        let allowed = before * (f.stamp_ns - prev_ns) as f64 / fade_ns + 0.1 * before;
         assert!(
-            (prev - n).abs() <= 0.25 * before,
-            "no step: {prev} → {n} N (before {before} N)"
+            (prev - n).abs() <= allowed,
+            "no step: {prev} → {n} N in {:.2} ms (before {before} N)",
+            (f.stamp_ns - prev_ns) as f64 * 1e-6
         );
-        prev = n;
+        (prev, prev_ns) = (n, f.stamp_ns);
     }
 }
 
