@@ -166,14 +166,17 @@ fn render_errors_name_what_is_wrong() {
             vec!["render", "bags/brain-cut.mcap", "--at", "99", "-o", o],
             vec!["bags/brain-cut.mcap", "lasts"],
         ),
-        (vec!["render", "fold", "--at=-1", "-o", o], vec!["--at -1"]),
+        (
+            vec!["render", "fold", "--at=-1", "-o", o],
+            vec!["--at", "-1", "expected 0 to"],
+        ),
         (
             vec!["render", "fold", "--view", "10,100", "-o", o],
             vec!["elevation"],
         ),
         (
             vec!["render", "fold", "--frames", "0", "-o", o],
-            vec!["--frames 0"],
+            vec!["--frames", "0", "1..=100000"],
         ),
         (
             vec!["render", "no-such-scene", "-o", o],
@@ -181,7 +184,7 @@ fn render_errors_name_what_is_wrong() {
         ),
         (
             vec!["render", "fold", "--width", "0", "-o", o],
-            vec!["0×960"],
+            vec!["--width", "0", "1..=16384"],
         ),
     ] {
         let out = incise(&args);
