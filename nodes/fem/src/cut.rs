@@ -71,7 +71,8 @@ impl Tissue {
     /// width per step leaves no uncut bridge. A held-out tool cuts nothing and starts afresh.
     pub(crate) fn propagate(&mut self) -> Vec<u32> {
         let mut cut = Vec::new();
-        let mut boxes = None;
+        // the step's broad phase (collision computed it; the sweep's candidates come from it)
+        let boxes = std::mem::take(&mut self.boxes);
         for i in 0..self.tools.len() {
             let pose = self.tools[i].pose;
             if self.tools[i].entry != crate::tissue::Entry::Free {
@@ -90,16 +91,16 @@ impl Tissue {
             };
             let samples = sweep(&shape, &from, &pose);
             if samples.len() > 1 {
-                let boxes = boxes.get_or_insert_with(|| self.cell_boxes());
                 let reach =
                     shape.bound() + 2.0 * self.sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
                 // the end pose is done above
                 for p in &samples[..samples.len() - 1] {
-                    let near = self.candidates(boxes, &p.position, reach);
+                    let near = self.candidates(&boxes, &p.position, reach);
                     cut.extend(self.voxels_inside(&shape, p, &near));
                 }
             }
         }
+        self.boxes = boxes;
         cut.sort_unstable();
         cut.dedup();
         cut

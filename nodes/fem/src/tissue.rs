@@ -206,6 +206,8 @@ pub enum Entry {
 
 /// Body + surface + tools.
 pub struct Tissue {
+    /// This step's broad phase (each cell's deformed box), kept for the cut's sweep.
+    pub(crate) boxes: Vec<(u32, Vector3<f64>, Vector3<f64>)>,
     pub sim: Simulation,
     /// The embedded surface at the state the last step left (call `Surface::deform` after
     /// changing `sim.x` by hand).
@@ -250,6 +252,7 @@ impl Tissue {
             visit: Vec::new(),
             stamp: 0,
             part_collision: None,
+            boxes: Vec::new(),
         }
     }
 
@@ -458,6 +461,7 @@ impl Tissue {
                 }
             }
         }
+        self.boxes = boxes;
     }
 
     /// Hold out every tool until it is seen outside the body ([`Entry`]): for a tissue that
