@@ -11,6 +11,7 @@ pub mod output;
 pub mod quat;
 pub mod ros;
 pub mod shm;
+pub mod viz;
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;

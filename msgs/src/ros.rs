@@ -31,6 +31,32 @@ pub fn now_ns() -> i64 {
         .unwrap_or(0)
 }
 
+/// CLOCK_MONOTONIC (the bus's stamps) to ROS time: the offset between the two, taken once, so
+/// that stamps keep their spacing (a wall-clock step during a session does not reorder them).
+#[derive(Clone, Copy, Debug)]
+pub struct RosClock {
+    /// ROS time − CLOCK_MONOTONIC, ns
+    offset: i128,
+}
+
+impl RosClock {
+    pub fn new() -> Self {
+        Self {
+            offset: now_ns() as i128 - crate::shm::monotonic_ns() as i128,
+        }
+    }
+    /// The ROS time of a monotonic stamp, ns (0 before the epoch).
+    pub fn ros(&self, mono_ns: u64) -> u64 {
+        (mono_ns as i128 + self.offset).max(0) as u64
+    }
+}
+
+impl Default for RosClock {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 /// std_msgs/msg/Header
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Header {

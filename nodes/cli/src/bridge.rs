@@ -46,32 +46,6 @@ pub struct BridgeArgs {
     pub max_triangles: usize,
 }
 
-/// The scene tool's shapes, as the viewers draw them.
-fn tool_shapes(tool: &incise_fem::tool::Tool) -> Vec<incise_bridge::viz::ToolShape> {
-    use incise_bridge::viz::ToolShape;
-    use incise_fem::tool::Shape;
-    let conv = |s: &Shape| match *s {
-        Shape::Sphere { centre, radius } => ToolShape::Sphere {
-            centre: centre.into(),
-            radius,
-        },
-        Shape::Capsule { a, b, radius } => ToolShape::Capsule {
-            a: a.into(),
-            b: b.into(),
-            radius,
-        },
-        Shape::Box { centre, half } => ToolShape::Box {
-            centre: centre.into(),
-            half: half.into(),
-        },
-    };
-    std::iter::once(&tool.repulsion)
-        .chain(tool.cutting.as_ref())
-        .chain(tool.grasp.as_ref().map(|g| &g.jaws))
-        .map(conv)
-        .collect()
-}
-
 /// `incise bridge`: ROS 2 device topics ↔ the shared-memory bus (`ROS_DOMAIN_ID` honoured).
 pub fn bridge(a: BridgeArgs) -> Result<()> {
     install_stop_handler();
@@ -106,7 +80,7 @@ pub fn bridge(a: BridgeArgs) -> Result<()> {
             frame_id: "world".into(),
             tool_id: a.tool_id,
             // the scene's tool of this device (none without --scene)
-            tool_shapes: tool.as_ref().map(tool_shapes).unwrap_or_default(),
+            tool_shapes: tool.as_ref().map(|t| t.viz_shapes()).unwrap_or_default(),
             surface_hz: a.surface_hz,
             max_triangles: a.max_triangles,
         },

@@ -13,6 +13,7 @@ mod render;
 mod replay;
 mod ros_device;
 mod run;
+mod view;
 mod volume;
 
 use clap::{Parser, Subcommand};
@@ -60,6 +61,9 @@ enum Command {
     Bridge(bridge::BridgeArgs),
     /// Node: record every incise service into an MCAP bag (ROS 2 profile).
     Record(record::RecordArgs),
+    /// Node: the live view, a Foxglove WebSocket server (default ws://127.0.0.1:8765) and a page
+    /// of our own beside it (http://127.0.0.1:8766/).
+    View(view::ViewArgs),
     /// Inspect or repair bags (any MCAP file).
     Bag {
         #[command(subcommand)]
@@ -197,6 +201,7 @@ fn main() -> ExitCode {
         Command::Render(a) => render::render(a),
         Command::Run(a) => run::run(a, &validate_node),
         Command::Record(a) => record::record(a),
+        Command::View(a) => view::view(a),
         Command::Bag { command } => bag::bag(command),
         Command::Replay(a) => replay::replay(a),
         Command::Devsim(a) => devsim::devsim(a),

@@ -23,6 +23,30 @@ pub struct RunArgs {
     /// scene, the graph and the haptic node's arguments go into its metadata).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// Watch the session live: a `view` node serving the Foxglove WebSocket protocol at this
+    /// address (default 127.0.0.1:8765: open it in Foxglove) and a page of our own on the port
+    /// after it (http://127.0.0.1:8766/ in any browser).
+    #[arg(long, num_args = 0..=1, default_missing_value = incise_view::DEFAULT_ADDR, value_name = "ADDR:PORT")]
+    pub view: Option<std::net::SocketAddr>,
+    /// The view's surface rate (with --view).
+    #[arg(long, requires = "view", value_parser = incise_launch::flags::within(0.0, 1000.0, "Hz"), allow_hyphen_values = true)]
+    pub surface_hz: Option<f64>,
+}
+
+/// The `view` node of `--view ADDR`: the fem's scene (for the tools' shapes).
+fn view_spec(graph: &Graph, addr: std::net::SocketAddr, surface_hz: Option<f64>) -> NodeSpec {
+    let mut args = vec!["--addr".to_string(), addr.to_string()];
+    if let Some(scene) = graph
+        .first(NodeKind::Fem)
+        .and_then(|f| f.positional().next())
+    {
+        args.extend(["--scene".into(), scene.to_string()]);
+    }
+    if let Some(hz) = surface_hz {
+        args.extend(["--surface-hz".into(), hz.to_string()]);
+    }
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    NodeSpec::new(NodeKind::View, &refs).restarting()
 }
 
 fn default_graph() -> Graph {
@@ -91,6 +115,10 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
         None => default_graph(),
         Some(p) => Graph::load(p, validate)?,
     };
+    if let Some(addr) = a.view {
+        let spec = view_spec(&graph, addr, a.surface_hz);
+        graph.node.push(spec);
+    }
     if let Some(out) = &a.record {
         graph.node.insert(0, recorder_spec(&graph, out)?);
     }

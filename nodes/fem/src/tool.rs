@@ -151,6 +151,34 @@ pub struct Tool {
     pub namespace: String,
 }
 
+impl Tool {
+    /// Its shapes as viewers draw them (tool frame): the repulsion shape, then the cutting
+    /// shape and the grasper's jaws where it has them.
+    pub fn viz_shapes(&self) -> Vec<incise_msgs::viz::ToolShape> {
+        use incise_msgs::viz::ToolShape;
+        let conv = |s: &Shape| match *s {
+            Shape::Sphere { centre, radius } => ToolShape::Sphere {
+                centre: centre.into(),
+                radius,
+            },
+            Shape::Capsule { a, b, radius } => ToolShape::Capsule {
+                a: a.into(),
+                b: b.into(),
+                radius,
+            },
+            Shape::Box { centre, half } => ToolShape::Box {
+                centre: centre.into(),
+                half: half.into(),
+            },
+        };
+        std::iter::once(&self.repulsion)
+            .chain(self.cutting.as_ref())
+            .chain(self.grasp.as_ref().map(|g| &g.jaws))
+            .map(conv)
+            .collect()
+    }
+}
+
 /// The jaws of a grasping tool (paper §4.1: the liver scene's second instrument). Closing the
 /// grasper attaches the fine voxels whose deformed centres lie between the jaws to the tool, each
 /// by a zero-length spring to where it was in the tool frame at the closing, so the tissue

@@ -26,15 +26,17 @@ pub enum NodeKind {
     Fem,
     Bridge,
     Record,
+    View,
 }
 
 impl NodeKind {
-    pub const ALL: [NodeKind; 5] = [
+    pub const ALL: [NodeKind; 6] = [
         NodeKind::Devsim,
         NodeKind::Haptic,
         NodeKind::Fem,
         NodeKind::Bridge,
         NodeKind::Record,
+        NodeKind::View,
     ];
 
     /// The subcommand that runs it.
@@ -45,6 +47,7 @@ impl NodeKind {
             NodeKind::Fem => "fem",
             NodeKind::Bridge => "bridge",
             NodeKind::Record => "record",
+            NodeKind::View => "view",
         }
     }
 }

@@ -5,6 +5,7 @@
 use crate::bag::{qos_yaml, BagError, BagWriter, ChannelSpec};
 use crate::cdr;
 use incise_msgs::bus::{Bus, BusError, Sub, SurfaceSub};
+use incise_msgs::ros::RosClock;
 use incise_msgs::shm::{
     monotonic_ns, service, topic, ContactModel, SimStats, Surface, ToolPose, ToolWrench,
 };
@@ -62,22 +63,6 @@ pub fn ros_now_ns() -> u64 {
     incise_msgs::ros::now_ns().max(0) as u64
 }
 
-struct Clock {
-    /// ROS time − CLOCK_MONOTONIC, ns, taken once at start
-    offset: i128,
-}
-
-impl Clock {
-    fn new() -> Self {
-        Self {
-            offset: ros_now_ns() as i128 - monotonic_ns() as i128,
-        }
-    }
-    fn ros(&self, mono: u64) -> u64 {
-        (mono as i128 + self.offset).max(0) as u64
-    }
-}
-
 fn put<T: serde::Serialize>(
     bag: &mut BagWriter,
     topic: &str,
@@ -96,7 +81,7 @@ fn drain_into<T: serde::Serialize + Copy + std::fmt::Debug + iceoryx2::prelude::
     sub: &Sub<T>,
     bag: &mut BagWriter,
     topic: &str,
-    clock: &Clock,
+    clock: &RosClock,
     stamp: impl Fn(&T) -> u64,
 ) -> Result<(), RecordError> {
     while let Ok(Some(s)) = sub.receive() {
@@ -156,7 +141,7 @@ pub struct Recorder {
     stats: Sub<SimStats>,
     surfaces: SurfaceSub,
     bag: BagWriter,
-    clock: Clock,
+    clock: RosClock,
     last_flush: u64,
 }
 
@@ -196,7 +181,7 @@ impl Recorder {
             stats,
             surfaces,
             bag,
-            clock: Clock::new(),
+            clock: RosClock::new(),
             last_flush: monotonic_ns(),
         })
     }
