@@ -9,6 +9,13 @@ use crate::ros::{
 use crate::shm::{ContactModel, SurfaceTriangle};
 use nalgebra::{UnitQuaternion, Vector3};
 
+/// The ROS topics of what viewers show (the bridge publishes them live, the recorder writes
+/// them into bags): the surface (`visualization_msgs/Marker`), each tool's shapes and the
+/// contacts (`visualization_msgs/MarkerArray`).
+pub const SURFACE_TOPIC: &str = "/incise/viz/surface";
+pub const TOOL_TOPIC: &str = "/incise/viz/tool";
+pub const CONTACTS_TOPIC: &str = "/incise/viz/contacts";
+
 /// The tf frame of tool `id` (its shapes are drawn in it; `world` → it on `/tf`).
 pub fn tool_frame(id: u32) -> String {
     format!("incise_tool_{id}")

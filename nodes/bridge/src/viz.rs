@@ -17,9 +17,7 @@ use ros2_client::{
     MessageTypeName, Node, Publisher, QosProfile,
 };
 
-pub const SURFACE_TOPIC: &str = "/incise/viz/surface";
-pub const TOOL_TOPIC: &str = "/incise/viz/tool";
-pub const CONTACTS_TOPIC: &str = "/incise/viz/contacts";
+pub use incise_msgs::viz::{CONTACTS_TOPIC, SURFACE_TOPIC, TOOL_TOPIC};
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -28,6 +28,10 @@ pub struct RecordArgs {
     /// Let DDS use this interface address instead of loopback only (with --ros-topic).
     #[arg(long)]
     pub interface: Option<std::net::IpAddr>,
+    /// Surface markers (`/incise/viz/surface`, what RViz and Foxglove draw) a second of session
+    /// time; 0: none (`/tf`, the tool and contact markers and the forces are always written).
+    #[arg(long, default_value_t = 1.0, value_parser = incise_launch::flags::within(0.0, 1000.0, "Hz"), allow_hyphen_values = true)]
+    pub viz_surface_hz: f64,
 }
 
 /// ROS 2 topics into the bag: the bridge's tap, its messages re-encoded as CDR.
@@ -113,9 +117,22 @@ pub fn record(a: RecordArgs) -> Result<()> {
     let tap_ref = tap
         .as_mut()
         .map(|t| t as &mut dyn incise_recorder::node::Tap);
+    let tools = match &a.scene {
+        Some(sc) => incise_fem::scene::open(sc, None)?
+            .tools
+            .iter()
+            .map(|t| (t.id, t.viz_shapes()))
+            .collect(),
+        None => Vec::new(),
+    };
     let cfg = incise_recorder::node::RecorderConfig {
         output: a.output.clone(),
         metadata: meta,
+        viz: Some(incise_recorder::viz::VizConfig {
+            tools,
+            surface_hz: a.viz_surface_hz,
+            ..Default::default()
+        }),
     };
     let counts = incise_recorder::node::record(&bus, &cfg, tap_ref, &done)
         .with_context(|| format!("recording to {}", a.output.display()))?;

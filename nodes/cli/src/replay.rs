@@ -152,11 +152,7 @@ fn ros_drivers(
     let mut ids: Vec<u32> = poses.iter().map(|(_, p)| p.tool_id).collect();
     ids.sort_unstable();
     ids.dedup();
-    let scene = info
-        .metadata
-        .get("incise")
-        .and_then(|m| m.get("scene"))
-        .map(|s| incise_fem::Scene::load(s));
+    let scene = crate::bag::bag_scene(info);
     let tools = match scene {
         Some(Ok(sc)) => sc.tools,
         Some(Err(e)) if profile == crate::ros_device::SCENE_PROFILES => {

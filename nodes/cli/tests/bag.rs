@@ -557,3 +557,237 @@ fn a_damaged_bag_is_named_and_lockstep_needs_allow_partial() {
         }
     }
 }
+
+/// The shipped bags as Foxglove and RViz users open them: mcap-ros2-support (the bag's own
+/// schemas) and rosbags (its own ROS 2 Humble types) decode every viewer channel, the tf tree
+/// joins `world` to every tool's frame, header stamps are ROS time, increase, and sit beside
+/// their log times, and the counts are those of the incise messages they came from.
+#[test]
+fn shipped_bags_show_in_foxglove_and_rviz() {
+    if !common::python_has("mcap, mcap_ros2, rosbags") {
+        common::skip(
+            "shipped_bags_show_in_foxglove_and_rviz",
+            "PyPI mcap, mcap-ros2-support and rosbags are not installed (tests/run.sh installs them)",
+        );
+        return;
+    }
+    let script = repo("tests/interop/mcap_check.py");
+    for name in ["press", "cut", "bimanual", "brain-cut"] {
+        let bag = repo(&format!("bags/{name}.mcap"));
+        let r = common::python_json(script.to_str().unwrap(), &["viz", bag.to_str().unwrap()]);
+        let ours = read::info(&bag).unwrap();
+        let count = |t: &str| ours.channels.iter().find(|c| c.topic == t).map(|c| c.count);
+        let poses: Vec<ToolPose> = {
+            let mut v = Vec::new();
+            read::read_messages(&bag, |m| {
+                if m.channel.topic == "/incise/tool/pose" {
+                    v.push(cdr::decode::<ToolPose>(m.data).unwrap());
+                }
+            })
+            .unwrap();
+            v
+        };
+        let mut ids: Vec<u32> = poses.iter().map(|p| p.tool_id).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        assert_eq!(
+            r["mcap"]["/tf"].as_u64(),
+            count("/incise/tool/pose"),
+            "{name}: {r}"
+        );
+        for topic in r["mcap"].as_object().unwrap().keys() {
+            assert_eq!(r["mcap"][topic], r["rosbags"][topic], "{name} {topic}: {r}");
+            assert_eq!(r["mcap"][topic].as_u64(), count(topic), "{name} {topic}");
+            assert_eq!(
+                r["monotonic"][topic], true,
+                "{name} {topic}: stamps go back"
+            );
+            let lag = r["max_stamp_lag_ns"][topic].as_f64().unwrap();
+            assert!(
+                lag < 1e9,
+                "{name} {topic}: a stamp {lag} ns from its log time"
+            );
+        }
+        // ROS time (the wall clock), not CLOCK_MONOTONIC: after 2020
+        assert!(
+            r["min_stamp_ns"].as_f64().unwrap() > 1.577e18,
+            "{name}: {}",
+            r["min_stamp_ns"]
+        );
+        let edges = r["edges"].as_array().unwrap();
+        for id in &ids {
+            let child = format!("incise_tool_{id}");
+            assert!(
+                edges.iter().any(|e| e[0] == "world" && e[1] == child),
+                "{name}: no world → {child} in {edges:?}"
+            );
+            // each tool's force, in the world frame
+            assert!(
+                r["mcap"][format!("/incise/tool_{id}/wrench")]
+                    .as_u64()
+                    .unwrap()
+                    > 0
+            );
+        }
+        assert!(
+            edges.iter().all(|e| e[0] == "world"),
+            "{name}: a frame not under world: {edges:?}"
+        );
+        assert_eq!(r["wrench_frames"], serde_json::json!(["world"]));
+        let surface = &r["markers"]["/incise/viz/surface"];
+        assert_eq!(
+            surface["types"],
+            serde_json::json!([11]),
+            "{name}: a TRIANGLE_LIST"
+        );
+        assert!(
+            surface["points"].as_u64().unwrap() > 3000,
+            "{name}: {surface}"
+        );
+        let tool_frames: Vec<String> = ids.iter().map(|i| format!("incise_tool_{i}")).collect();
+        assert_eq!(
+            r["markers"]["/incise/viz/tool"]["frames"],
+            serde_json::json!(tool_frames)
+        );
+        assert_eq!(r["metadata"]["rosbag2"]["ROS_DISTRO"], "humble");
+    }
+}
+
+/// `incise bag upgrade`: a bag without the viewer channels (one of ours, stripped of them) gains
+/// them, its incise messages copied bit for bit (topic, sequence, log and publish times, bytes);
+/// an upgraded bag is refused, and so is an output that is the input.
+#[test]
+fn bag_upgrade_adds_the_viewer_channels_and_changes_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let old = dir.path().join("old.mcap");
+    let shipped = repo("bags/press.mcap");
+    let incise_topics = [
+        "/incise/tool/pose",
+        "/incise/tool/wrench",
+        "/incise/sim/contact",
+        "/incise/sim/stats",
+        "/incise/sim/surface",
+    ];
+    type Copied = (String, u32, u64, u64, Vec<u8>);
+    let mut before: Vec<Copied> = Vec::new();
+    {
+        let info = read::info(&shipped).unwrap();
+        let mut w = incise_recorder::BagWriter::create_as(
+            &old,
+            "ros2",
+            "incise (before the viewer channels)",
+        )
+        .unwrap();
+        w.metadata("incise", info.metadata["incise"].clone())
+            .unwrap();
+        read::read_messages(&shipped, |m| {
+            let c = m.channel;
+            if !incise_topics.contains(&c.topic.as_str()) {
+                return;
+            }
+            if !w.has_channel(&c.topic) {
+                w.add_raw_channel(
+                    &c.topic,
+                    &c.schema,
+                    &c.schema_encoding,
+                    &c.schema_data,
+                    &c.message_encoding,
+                    &c.metadata,
+                )
+                .unwrap();
+            }
+            w.write_numbered(&c.topic, Some(m.sequence), m.log_ns, m.publish_ns, m.data)
+                .unwrap();
+            before.push((
+                c.topic.clone(),
+                m.sequence,
+                m.log_ns,
+                m.publish_ns,
+                m.data.to_vec(),
+            ));
+        })
+        .unwrap();
+        w.finish().unwrap();
+    }
+    let new = dir.path().join("new.mcap");
+    let out = incise(
+        &[
+            "bag",
+            "upgrade",
+            old.to_str().unwrap(),
+            "-o",
+            new.to_str().unwrap(),
+        ],
+        "bag-upgrade",
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut after: Vec<Copied> = Vec::new();
+    let mut derived = std::collections::BTreeMap::<String, u64>::new();
+    let info = read::read_messages(&new, |m| {
+        if incise_topics.contains(&m.channel.topic.as_str()) {
+            after.push((
+                m.channel.topic.clone(),
+                m.sequence,
+                m.log_ns,
+                m.publish_ns,
+                m.data.to_vec(),
+            ));
+        } else {
+            *derived.entry(m.channel.topic.clone()).or_default() += 1;
+        }
+    })
+    .unwrap();
+    assert!(
+        before == after,
+        "the incise messages changed in the upgrade"
+    );
+    let poses = before.iter().filter(|c| c.0 == "/incise/tool/pose").count() as u64;
+    let wrenches = before
+        .iter()
+        .filter(|c| c.0 == "/incise/tool/wrench")
+        .count() as u64;
+    assert_eq!(derived["/tf"], poses);
+    assert_eq!(derived["/incise/tool_0/wrench"], wrenches);
+    assert!(derived["/incise/viz/surface"] >= 1 && derived["/incise/viz/tool"] >= 1);
+    // the scene's tool from the bag's own metadata: the liver's probe, a sphere
+    assert_eq!(info.metadata["rosbag2"]["ROS_DISTRO"], "humble");
+    assert_eq!(info.metadata["incise"]["scene"], "liver");
+    // upgrading it again: nothing to do, said so; no output written
+    let again = dir.path().join("again.mcap");
+    let out = incise(
+        &[
+            "bag",
+            "upgrade",
+            new.to_str().unwrap(),
+            "-o",
+            again.to_str().unwrap(),
+        ],
+        "bag-upgrade",
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("`/tf` already"),
+        "{err}"
+    );
+    assert!(!again.exists());
+    let out = incise(
+        &[
+            "bag",
+            "upgrade",
+            old.to_str().unwrap(),
+            "-o",
+            old.to_str().unwrap(),
+        ],
+        "bag-upgrade",
+    );
+    assert!(!out.status.success());
+    assert_eq!(
+        read::info(&old).unwrap().messages,
+        before.len() as u64,
+        "the input was damaged"
+    );
+}

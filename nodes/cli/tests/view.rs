@@ -197,6 +197,29 @@ fn a_foxglove_client_decodes_what_the_fem_published() {
     })
     .unwrap();
 
+    // the session's bag holds what viewers show too, as the recorder derived it
+    let info = read::info(&bag).unwrap();
+    for topic in [
+        "/tf",
+        "/incise/tool_0/wrench",
+        "/incise/viz/surface",
+        "/incise/viz/tool",
+        "/incise/viz/contacts",
+    ] {
+        let c = info.channels.iter().find(|c| c.topic == topic);
+        assert!(
+            c.is_some_and(|c| c.count > 0),
+            "{topic} in the recorded bag: {c:?}"
+        );
+    }
+    let tf = info
+        .channels
+        .iter()
+        .find(|c| c.topic == "/tf")
+        .unwrap()
+        .count;
+    assert_eq!(tf, poses.len() as u64, "a transform per pose");
+
     // the surface: the fem's triangle count for that very surface, in the tissue colours
     let surf = got["surfaces"].as_array().unwrap();
     assert!(surf.len() >= 10, "{} surfaces in 4 s at 10 Hz", surf.len());

@@ -13,6 +13,8 @@ pub enum BagError {
     Io { path: PathBuf, message: String },
     #[error(transparent)]
     Schema(#[from] schema::UnknownType),
+    #[error("{topic}: {message}")]
+    Message { topic: String, message: String },
     #[error("{path}: topic `{topic}` was not added")]
     UnknownTopic { path: PathBuf, topic: String },
 }
@@ -51,14 +53,31 @@ pub struct BagWriter {
 
 impl BagWriter {
     pub fn create(path: &Path) -> Result<Self, BagError> {
+        let mut w = Self::create_as(
+            path,
+            "ros2",
+            &format!("incise {}", env!("CARGO_PKG_VERSION")),
+        )?;
+        // what rosbag2's MCAP storage plugin writes (rosbag2_storage_mcap/src/mcap_storage.cpp,
+        // update_metadata): the distribution whose message layouts the bag uses — Humble's
+        // and later's (visualization_msgs/Marker has their texture and mesh-file fields)
+        w.metadata(
+            "rosbag2",
+            BTreeMap::from([("ROS_DISTRO".to_string(), "humble".to_string())]),
+        )?;
+        Ok(w)
+    }
+
+    /// A bag with another profile and library (a rewrite keeps its input's profile).
+    pub fn create_as(path: &Path, profile: &str, library: &str) -> Result<Self, BagError> {
         let io = |e: &dyn std::fmt::Display| BagError::Io {
             path: path.to_path_buf(),
             message: e.to_string(),
         };
         let f = File::create(path).map_err(|e| io(&e))?;
         let w = mcap::WriteOptions::new()
-            .profile("ros2")
-            .library(format!("incise {}", env!("CARGO_PKG_VERSION")))
+            .profile(profile)
+            .library(library)
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(1 << 20))
             .create(BufWriter::new(f))
@@ -83,18 +102,43 @@ impl BagWriter {
 
     pub fn add_channel(&mut self, c: &ChannelSpec) -> Result<(), BagError> {
         let data = schema::ros2msg(&c.ros_type)?;
+        let meta = BTreeMap::from([("offered_qos_profiles".to_string(), c.qos.clone())]);
+        self.add_raw_channel(
+            &c.topic,
+            &c.ros_type,
+            "ros2msg",
+            data.as_bytes(),
+            "cdr",
+            &meta,
+        )
+    }
+
+    /// A channel with its schema as another file has it (a rewrite copies them as they are).
+    pub fn add_raw_channel(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        schema_encoding: &str,
+        schema_data: &[u8],
+        message_encoding: &str,
+        metadata: &BTreeMap<String, String>,
+    ) -> Result<(), BagError> {
         let sid = self
             .w
-            .add_schema(&c.ros_type, "ros2msg", data.as_bytes())
+            .add_schema(schema_name, schema_encoding, schema_data)
             .map_err(|e| self.io(e))?;
-        let meta = BTreeMap::from([("offered_qos_profiles".to_string(), c.qos.clone())]);
         let id = self
             .w
-            .add_channel(sid, &c.topic, "cdr", &meta)
+            .add_channel(sid, topic, message_encoding, metadata)
             .map_err(|e| self.io(e))?;
-        self.channels.insert(c.topic.clone(), id);
-        self.counts.insert(c.topic.clone(), 0);
+        self.channels.insert(topic.to_string(), id);
+        self.counts.insert(topic.to_string(), 0);
         Ok(())
+    }
+
+    /// Whether `topic` has a channel.
+    pub fn has_channel(&self, topic: &str) -> bool {
+        self.channels.contains_key(topic)
     }
 
     /// A metadata record (e.g. `incise` → scene, versions, command line).
@@ -119,6 +163,19 @@ impl BagWriter {
         publish_ns: u64,
         data: &[u8],
     ) -> Result<(), BagError> {
+        self.write_numbered(topic, None, log_ns, publish_ns, data)
+    }
+
+    /// [`write`](Self::write) with the message's own sequence number (a rewrite keeps it);
+    /// `None`: the channel's next.
+    pub fn write_numbered(
+        &mut self,
+        topic: &str,
+        sequence: Option<u32>,
+        log_ns: u64,
+        publish_ns: u64,
+        data: &[u8],
+    ) -> Result<(), BagError> {
         let Some(&id) = self.channels.get(topic) else {
             return Err(BagError::UnknownTopic {
                 path: self.path.clone(),
@@ -126,7 +183,7 @@ impl BagWriter {
             });
         };
         let seq = self.sequence.entry(id).or_insert(0);
-        *seq = seq.wrapping_add(1);
+        *seq = sequence.unwrap_or(seq.wrapping_add(1));
         let header = MessageHeader {
             channel_id: id,
             sequence: *seq,
@@ -155,9 +212,17 @@ impl BagWriter {
         self.w.flush().map_err(|e| self.io(e))
     }
 
-    /// Write the summary (indexes, statistics) and close the file.
+    /// Write the summary (indexes, statistics) and close the file, on disk before this returns
+    /// (a rewrite renames it over its output next).
     pub fn finish(mut self) -> Result<BTreeMap<String, u64>, BagError> {
         self.w.finish().map_err(|e| self.io(e))?;
+        let path = self.path.clone();
+        let io = |e: &dyn std::fmt::Display| BagError::Io {
+            path: path.clone(),
+            message: e.to_string(),
+        };
+        let file = self.w.into_inner().into_inner().map_err(|e| io(&e))?;
+        file.sync_all().map_err(|e| io(&e))?;
         Ok(self.counts)
     }
 }

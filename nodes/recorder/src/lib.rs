@@ -10,6 +10,8 @@
 //!   configuration and versions.
 //! - [`read`]: reading, tolerant of unfinished files (the complete chunks of a killed recording
 //!   are recovered), info and repair.
+//! - [`viz`]: what viewers show, as standard types derived from incise's own (`/tf`, markers,
+//!   WrenchStamped), written beside them; `incise bag upgrade` adds them to older bags.
 //! - [`node`]: the recorder node: every incise service on the bus into a bag.
 //! - [`replay`]: a bag played again with its timing, or its nodes re-run on the recorded
 //!   inputs and compared bit for bit (lockstep).
@@ -20,6 +22,7 @@ pub mod node;
 pub mod read;
 pub mod replay;
 pub mod schema;
+pub mod viz;
 
 pub use bag::{BagWriter, ChannelSpec};
 pub use read::{BagContents, ChannelInfo, ReadError};

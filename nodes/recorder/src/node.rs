@@ -77,16 +77,26 @@ fn put<T: serde::Serialize>(
     Ok(bag.write(topic, log, publish, &data)?)
 }
 
+/// A viewer message derived from a sample: `(viz, bag, log ns, stamp ns, sample)`.
+type Derive<T> = fn(&mut crate::viz::Viz, &mut BagWriter, u64, u64, &T) -> Result<(), BagError>;
+
+#[allow(clippy::too_many_arguments)]
 fn drain_into<T: serde::Serialize + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
     sub: &Sub<T>,
     bag: &mut BagWriter,
+    viz: &mut Option<crate::viz::Viz>,
+    derive: Derive<T>,
     topic: &str,
     clock: &RosClock,
     stamp: impl Fn(&T) -> u64,
 ) -> Result<(), RecordError> {
     while let Ok(Some(s)) = sub.receive() {
         let v = *s.payload();
-        put(bag, topic, ros_now_ns(), clock.ros(stamp(&v)), &v)?;
+        let (log, publish) = (ros_now_ns(), clock.ros(stamp(&v)));
+        put(bag, topic, log, publish, &v)?;
+        if let Some(viz) = viz.as_mut() {
+            derive(viz, bag, log, publish, &v)?;
+        }
     }
     Ok(())
 }
@@ -110,6 +120,9 @@ pub type TapSink<'a> = dyn FnMut(&str, u64, u64, Vec<u8>) + 'a;
 pub struct RecorderConfig {
     pub output: std::path::PathBuf,
     pub metadata: BTreeMap<String, String>,
+    /// The viewers' channels derived as it records (`None`: only incise's own).
+    #[serde(default)]
+    pub viz: Option<crate::viz::VizConfig>,
 }
 
 /// Record until `stop()`; the messages written per topic.
@@ -141,6 +154,7 @@ pub struct Recorder {
     stats: Sub<SimStats>,
     surfaces: SurfaceSub,
     bag: BagWriter,
+    viz: Option<crate::viz::Viz>,
     clock: RosClock,
     last_flush: u64,
 }
@@ -172,6 +186,12 @@ impl Recorder {
                 bag.add_channel(&c)?;
             }
         }
+        let viz = cfg.viz.clone().map(crate::viz::Viz::new);
+        if let Some(v) = &viz {
+            for c in v.channels() {
+                bag.add_channel(&c)?;
+            }
+        }
         metadata.insert("incise_version".into(), env!("CARGO_PKG_VERSION").into());
         bag.metadata("incise", metadata)?;
         Ok(Self {
@@ -181,6 +201,7 @@ impl Recorder {
             stats,
             surfaces,
             bag,
+            viz,
             clock: RosClock::new(),
             last_flush: monotonic_ns(),
         })
@@ -189,13 +210,22 @@ impl Recorder {
     /// Everything that has arrived into the bag (and the tap's messages); a chunk closes at
     /// least once a second even when nothing arrives.
     pub fn step(&mut self, tap: Option<&mut (dyn Tap + '_)>) -> Result<(), RecordError> {
-        let (bag, clock) = (&mut self.bag, &self.clock);
-        drain_into(&self.poses, bag, topic_of(service::TOOL_POSE), clock, |p| {
-            p.stamp_ns
-        })?;
+        use crate::viz::Viz;
+        let (bag, clock, viz) = (&mut self.bag, &self.clock, &mut self.viz);
+        drain_into(
+            &self.poses,
+            bag,
+            viz,
+            Viz::pose,
+            topic_of(service::TOOL_POSE),
+            clock,
+            |p| p.stamp_ns,
+        )?;
         drain_into(
             &self.wrenches,
             bag,
+            viz,
+            Viz::wrench,
             topic_of(service::TOOL_WRENCH),
             clock,
             |w| w.stamp_ns,
@@ -203,13 +233,21 @@ impl Recorder {
         drain_into(
             &self.contacts,
             bag,
+            viz,
+            Viz::contacts,
             topic_of(service::SIM_CONTACT),
             clock,
             |m| m.stamp_ns,
         )?;
-        drain_into(&self.stats, bag, topic_of(service::SIM_STATS), clock, |s| {
-            s.stamp_ns
-        })?;
+        drain_into(
+            &self.stats,
+            bag,
+            viz,
+            |_, _, _, _, _| Ok(()),
+            topic_of(service::SIM_STATS),
+            clock,
+            |s| s.stamp_ns,
+        )?;
         while let Ok(Some(s)) = self.surfaces.receive() {
             let h = *s.user_header();
             let v = Surface {
@@ -218,13 +256,11 @@ impl Recorder {
                 sim_step: h.sim_step,
                 triangles: s.payload().to_vec(),
             };
-            put(
-                bag,
-                topic_of(service::SIM_SURFACE),
-                ros_now_ns(),
-                clock.ros(h.stamp_ns),
-                &v,
-            )?;
+            let (log, publish) = (ros_now_ns(), clock.ros(h.stamp_ns));
+            put(bag, topic_of(service::SIM_SURFACE), log, publish, &v)?;
+            if let Some(viz) = viz.as_mut() {
+                viz.surface(bag, log, publish, &v)?;
+            }
         }
         if let Some(t) = tap {
             let mut failed = None;

@@ -658,64 +658,101 @@ pub fn repair(input: &Path, output: &Path) -> Result<BagContents, ReadError> {
         output,
         &[],
         |e| werr(&e),
-        |tmp| write_repaired(input, tmp, &header, &werr),
+        |tmp| {
+            let library = format!("incise {} (repaired)", env!("CARGO_PKG_VERSION"));
+            rewrite(input, tmp, &header, &library, None, &werr)
+        },
     )
 }
 
 pub use incise_msgs::output::{part_path, same_file};
 
-fn write_repaired(
+/// Add the viewers' channels (`/tf`, markers, WrenchStamped: [`crate::viz`]) to a bag recorded
+/// before the recorder wrote them, derived from its incise messages; everything else is copied
+/// as it is (channels, schemas, metadata, messages, their times and sequence numbers), so
+/// lockstep replay of the result is that of the input. Written whole or not at all; an output
+/// that is the input is refused, and so is a bag that has them already.
+pub fn upgrade(
+    input: &Path,
+    output: &Path,
+    viz: crate::viz::VizConfig,
+) -> Result<BagContents, ReadError> {
+    let werr = |e: &dyn std::fmt::Display| ReadError::Write {
+        path: output.to_path_buf(),
+        message: e.to_string(),
+    };
+    incise_msgs::output::refuse_input(output, &[input]).map_err(|e| werr(&e))?;
+    let header = info(input)?;
+    let mut viz = crate::viz::Viz::new(viz);
+    if let Some(c) = viz
+        .channels()
+        .iter()
+        .find(|c| header.channels.iter().any(|h| h.topic == c.topic))
+    {
+        return Err(ReadError::Write {
+            path: input.to_path_buf(),
+            message: format!("it has `{}` already: nothing to upgrade", c.topic),
+        });
+    }
+    let library = format!("incise {} (upgraded)", env!("CARGO_PKG_VERSION"));
+    incise_msgs::output::write_via(
+        output,
+        &[],
+        |e| werr(&e),
+        |tmp| rewrite(input, tmp, &header, &library, Some(&mut viz), &werr),
+    )
+}
+
+/// Copy `input` into a new bag at `output` (the temporary file of a whole-or-nothing write):
+/// its metadata, then each message on the channel it came on (added when first seen), and
+/// what `viz` derives from it.
+fn rewrite(
     input: &Path,
     output: &Path,
     header: &BagContents,
+    library: &str,
+    mut viz: Option<&mut crate::viz::Viz>,
     werr: &dyn Fn(&dyn std::fmt::Display) -> ReadError,
 ) -> Result<BagContents, ReadError> {
-    let file = std::fs::File::create(output).map_err(|e| werr(&e))?;
-    let mut w = mcap::WriteOptions::new()
-        .profile(header.profile.clone())
-        .library(format!("incise {} (repaired)", env!("CARGO_PKG_VERSION")))
-        .compression(Some(mcap::Compression::Zstd))
-        .create(std::io::BufWriter::new(file))
-        .map_err(|e| werr(&e))?;
+    let mut w =
+        crate::bag::BagWriter::create_as(output, &header.profile, library).map_err(|e| werr(&e))?;
     for (name, values) in &header.metadata {
-        w.write_metadata(&mcap::records::Metadata {
-            name: name.clone(),
-            metadata: values.clone(),
-        })
-        .map_err(|e| werr(&e))?;
+        w.metadata(name, values.clone()).map_err(|e| werr(&e))?;
     }
-    let mut ids: BTreeMap<String, u16> = BTreeMap::new();
+    if let Some(v) = viz.as_deref() {
+        if !header.metadata.contains_key("rosbag2") {
+            // as the recorder writes it now (crate::bag::BagWriter::create)
+            let distro = BTreeMap::from([("ROS_DISTRO".to_string(), "humble".to_string())]);
+            w.metadata("rosbag2", distro).map_err(|e| werr(&e))?;
+        }
+        for c in v.channels() {
+            w.add_channel(&c).map_err(|e| werr(&e))?;
+        }
+    }
     let mut failed: Option<String> = None;
     let contents = read_messages(input, |m| {
         if failed.is_some() {
             return;
         }
         let c = m.channel;
-        let id = match ids.get(&c.topic) {
-            Some(&id) => id,
-            None => {
-                let added = w
-                    .add_schema(&c.schema, &c.schema_encoding, &c.schema_data)
-                    .and_then(|sid| w.add_channel(sid, &c.topic, &c.message_encoding, &c.metadata));
-                match added {
-                    Ok(id) => {
-                        ids.insert(c.topic.clone(), id);
-                        id
-                    }
-                    Err(e) => {
-                        failed = Some(e.to_string());
-                        return;
-                    }
-                }
+        let mut step = || -> Result<(), crate::bag::BagError> {
+            if !w.has_channel(&c.topic) {
+                w.add_raw_channel(
+                    &c.topic,
+                    &c.schema,
+                    &c.schema_encoding,
+                    &c.schema_data,
+                    &c.message_encoding,
+                    &c.metadata,
+                )?;
             }
+            w.write_numbered(&c.topic, Some(m.sequence), m.log_ns, m.publish_ns, m.data)?;
+            if let Some(v) = viz.as_deref_mut() {
+                v.derive(&mut w, &c.topic, m.log_ns, m.publish_ns, m.data)?;
+            }
+            Ok(())
         };
-        let h = mcap::records::MessageHeader {
-            channel_id: id,
-            sequence: m.sequence,
-            log_time: m.log_ns,
-            publish_time: m.publish_ns,
-        };
-        if let Err(e) = w.write_to_known_channel(&h, m.data) {
+        if let Err(e) = step() {
             failed = Some(e.to_string());
         }
     })?;
@@ -723,8 +760,5 @@ fn write_repaired(
         return Err(werr(&e));
     }
     w.finish().map_err(|e| werr(&e))?;
-    // on disk before it is renamed over the output
-    let file = w.into_inner().into_inner().map_err(|e| werr(&e))?;
-    file.sync_all().map_err(|e| werr(&e))?;
     Ok(contents)
 }
