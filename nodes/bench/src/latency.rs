@@ -15,7 +15,7 @@
 
 use crate::bridge::RosRig;
 use crate::stats::percentiles;
-use anyhow::{anyhow, ensure, Context, Result};
+use anyhow::{anyhow, bail, ensure, Context, Result};
 use clap::{Args, ValueEnum};
 use hdrhistogram::Histogram;
 use incise_haptic::rt::{self, RtSetup, Ticker};
@@ -132,6 +132,11 @@ pub struct BenchLatencyArgs {
     /// Write report.json, report.md, PNG plots and run.mcap (the run recorded) here.
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// Measure each transport and load twice in the run: without the live view, then with a
+    /// `view` node and a viewer connected to it, subscribed to every channel (the report's
+    /// `view_cost`: pose → force p99 with it over without).
+    #[arg(long)]
+    pub view: bool,
 }
 
 fn have(program: &str) -> bool {
@@ -313,12 +318,24 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
             if incise_launch::stopped() {
                 break 'all;
             }
-            eprintln!("bench latency: {} under load {} …", t.name(), l.name());
-            match scenario(&a, &g, &bus, t, l) {
-                Ok(s) => scenarios.push(s),
-                Err(e) => {
-                    failure = Some(e.context(format!("{} under load {}", t.name(), l.name())));
-                    break 'all;
+            for view in if a.view {
+                vec![false, true]
+            } else {
+                vec![false]
+            } {
+                let with = if view { " with the view" } else { "" };
+                eprintln!(
+                    "bench latency: {} under load {}{with} …",
+                    t.name(),
+                    l.name()
+                );
+                match scenario(&a, &g, &bus, t, l, view) {
+                    Ok(s) => scenarios.push(s),
+                    Err(e) => {
+                        failure =
+                            Some(e.context(format!("{} under load {}{with}", t.name(), l.name())));
+                        break 'all;
+                    }
                 }
             }
         }
@@ -344,6 +361,7 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
         "fifo": fifo_permitted(),
         "targets": { "shm_p99_ratio_to_raw_iceoryx2": TARGET_SHM, "ros2_p99_ratio_to_raw_rustdds": TARGET_ROS2 },
         "scenarios": scenarios.iter().map(|s| s.report.clone()).collect::<Vec<_>>(),
+        "view_cost": view_cost(&scenarios),
         "recording": recording,
     });
     if let Some(d) = &a.report {
@@ -375,12 +393,43 @@ fn fifo_permitted() -> bool {
     .unwrap_or(false)
 }
 
+/// Pose → force p99 with the view over without, per transport and load (both measured in this
+/// run, one after the other).
+fn view_cost(scenarios: &[Scenario]) -> Value {
+    let mut out = Vec::new();
+    for on in scenarios.iter().filter(|s| s.report["view"]["on"] == true) {
+        let off = scenarios.iter().find(|s| {
+            s.transport == on.transport && s.load == on.load && s.report["view"]["on"] == false
+        });
+        if let Some(off) = off {
+            let (p_on, p_off) = (
+                on.report["pose_to_force_us"]["p99"].as_f64(),
+                off.report["pose_to_force_us"]["p99"].as_f64(),
+            );
+            out.push(json!({
+                "transport": on.transport.name(),
+                "load": on.load.name(),
+                "p99_off_us": p_off,
+                "p99_on_us": p_on,
+                "ratio": match (p_on, p_off) { (Some(a), Some(b)) if b > 0.0 => Some(a / b), _ => None },
+                "target": VIEW_TARGET,
+                "viewer": on.report["view"].clone(),
+            }));
+        }
+    }
+    Value::Array(out)
+}
+
+/// The most the live view may cost the loop's pose → force p99 (issue #14).
+const VIEW_TARGET: f64 = 1.2;
+
 fn scenario(
     a: &BenchLatencyArgs,
     g: &Graph,
     bus: &Bus,
     t: Transport,
     load: Load,
+    view: bool,
 ) -> Result<Scenario> {
     let (scene, cut) = scene_of(load);
     let script = incise_devsim::Script::for_scene_named(scene, cut, 0.01, 0.006)?;
@@ -442,9 +491,49 @@ fn scenario(
         } else {
             None
         };
+        let view_addr = if view {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")?
+                .local_addr()?
+                .port();
+            let addr = std::net::SocketAddr::from(([127, 0, 0, 1], port));
+            let a = addr.to_string();
+            children.push((
+                "view".into(),
+                g.spawn(&[
+                    "view",
+                    "--addr",
+                    &a,
+                    "--page",
+                    "off",
+                    "--scene",
+                    scene,
+                    "--duration",
+                    &total,
+                ])?,
+            ));
+            Some(addr)
+        } else {
+            None
+        };
         // the fem builds its grid first (seconds); the load is on once it steps
         wait_for_first_step(&stats, &mut children)?;
         drop(stats);
+        // a viewer connected and subscribed to everything while the loop is measured
+        let watcher = match view_addr {
+            Some(addr) => {
+                let t0 = monotonic_ns();
+                loop {
+                    match incise_view::client::Watcher::connect(addr) {
+                        Ok(w) => break Some(w),
+                        Err(e) if monotonic_ns() - t0 > 20_000_000_000 => {
+                            bail!("the view at {addr} did not take a viewer within 20 s: {e}")
+                        }
+                        Err(_) => std::thread::sleep(std::time::Duration::from_millis(100)),
+                    }
+                }
+            }
+            None => None,
+        };
         let device_at = |t: f64| script.at(t).position;
         let mut rig = if t == Transport::Ros2 {
             Some(RosRig::new(g.ros_domain)?)
@@ -493,6 +582,20 @@ fn scenario(
             ros = json!({ "poses_sent_total": dev.poses_sent, "pings_sent": ping.sent, "pings_echoed": echoed });
         }
         let flood_sent = flood.map(|f| f.finish());
+        let viewer = match watcher {
+            Some(w) => {
+                let (messages, bytes, channels) = (
+                    w.messages.load(std::sync::atomic::Ordering::Relaxed),
+                    w.bytes.load(std::sync::atomic::Ordering::Relaxed),
+                    w.channels.load(std::sync::atomic::Ordering::Relaxed),
+                );
+                w.finish()
+                    .map_err(|e| anyhow!("the viewer's connection: {e}"))?;
+                ensure!(messages > 0, "the viewer received nothing from the view");
+                json!({ "on": true, "channels": channels, "messages": messages, "bytes": bytes })
+            }
+            None => json!({ "on": false }),
+        };
         for h in &mut hogs {
             let _ = h.kill();
             let _ = h.wait();
@@ -511,7 +614,9 @@ fn scenario(
                 bridge_summary.display()
             );
         }
-        Ok(m.into_scenario(a, t, load, bridge, ros, flood_sent))
+        let mut s = m.into_scenario(a, t, load, bridge, ros, flood_sent);
+        s.report["view"] = viewer;
+        Ok(s)
     })();
     for (_, c) in children.iter_mut() {
         if c.try_wait().ok().flatten().is_none() {
@@ -1126,6 +1231,25 @@ fn markdown_table(r: &Value) -> String {
             sc["baseline_lost"],
             sc["baseline_sent"],
         ));
+    }
+    if let Some(v) = r["view_cost"].as_array().filter(|v| !v.is_empty()) {
+        s.push_str("\nThe live view's cost: pose → force p99 with a `view` node and a viewer subscribed to every channel, over without (same run):\n\n| transport | load | p99 without | p99 with | ratio | target | viewer got |\n|---|---|---:|---:|---:|---:|---:|\n");
+        for c in v {
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} | ≤ {} | {} msgs, {:.1} MB |\n",
+                c["transport"].as_str().unwrap_or("?"),
+                c["load"].as_str().unwrap_or("?"),
+                fmt(&c["p99_off_us"]),
+                fmt(&c["p99_on_us"]),
+                c["ratio"]
+                    .as_f64()
+                    .map(|x| format!("{x:.2}"))
+                    .unwrap_or("—".into()),
+                c["target"],
+                c["viewer"]["messages"],
+                c["viewer"]["bytes"].as_f64().unwrap_or(0.0) / 1e6,
+            ));
+        }
     }
     s.push_str(
         "\nµs. CPU (% of one core over the measured windows) and peak memory (MiB) per node:\n\n",

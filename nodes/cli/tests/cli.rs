@@ -1234,3 +1234,55 @@ fn the_default_run_presses_and_cuts() {
     assert_eq!(v["removed_voxels"], 0, "it loses no tissue: {v}");
     assert!(v["max_force_n"].as_f64().unwrap() > 0.1, "it presses: {v}");
 }
+
+/// `incise bench latency --view`: each cell twice in the same run, without and with the live
+/// view and a viewer subscribed to every channel; `view_cost` is the p99 of the one over the
+/// other's (a ratio of this run's numbers, not a timing asserted here: the bench reports it).
+#[test]
+fn bench_latency_measures_the_view_on_and_off() {
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args([
+            "bench",
+            "latency",
+            "--duration",
+            "2",
+            "--rounds",
+            "1",
+            "--load",
+            "none",
+            "--transport",
+            "shm",
+            "--view",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "bench latency --view failed: {stderr}"
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let s = v["scenarios"].as_array().unwrap();
+    assert_eq!(s.len(), 2, "{v}");
+    assert_eq!(
+        (s[0]["view"]["on"].as_bool(), s[1]["view"]["on"].as_bool()),
+        (Some(false), Some(true))
+    );
+    // the viewer was subscribed to the view's channels and got messages on them
+    let viewer = &s[1]["view"];
+    assert!(viewer["channels"].as_u64().unwrap() >= 7, "{viewer}");
+    assert!(viewer["messages"].as_u64().unwrap() > 50, "{viewer}");
+    assert!(
+        s[1]["nodes"]["view"]["cpu_percent"].as_f64().is_some(),
+        "{}",
+        s[1]["nodes"]
+    );
+    let c = &v["view_cost"][0];
+    let p = |i: usize| s[i]["pose_to_force_us"]["p99"].as_f64().unwrap();
+    assert!(
+        (c["ratio"].as_f64().unwrap() - p(1) / p(0)).abs() < 1e-9 * p(1) / p(0),
+        "{c}"
+    );
+    assert_eq!(c["target"], 1.2);
+}

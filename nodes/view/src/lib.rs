@@ -12,6 +12,7 @@
 //! reads the bus like any subscriber and never blocks a publisher, so a viewer costs the 1 kHz
 //! loop nothing but a share of the other core.
 
+pub mod client;
 pub mod node;
 pub mod page;
 pub mod scene;

@@ -216,7 +216,10 @@ function draw() {
 function drawPlot() {
   const c = document.getElementById("plot"), g = c.getContext("2d"), W = c.width, H = c.height;
   g.fillStyle = "#14171c"; g.fillRect(0, 0, W, H);
-  const span = 10, now = performance.now() / 1000;
+  // session time: the samples' own stamps, up to the newest one
+  const span = 10;
+  let now = -Infinity;
+  for (const s of force.values()) if (s.length) now = Math.max(now, s[s.length - 1].t);
   let top = 0.5;
   for (const s of force.values()) for (const p of s) top = Math.max(top, p.norm);
   top = Math.ceil(top * 1.2 * 2) / 2;
@@ -259,11 +262,13 @@ function onData(topic, dv) {
     const m = JSON.parse(new TextDecoder().decode(dv));
     if (topic === "/incise/force") {
       view.forces++;
-      const now = performance.now() / 1000;
+      // times are the loop's own stamps (ROS time, s): a page that falls behind plots and
+      // counts what happened, not when it arrived
+      const now = m.stamp_ns / 1e9;
       const s = force.get(m.tool_id) || []; s.push({ t: now, norm: m.norm }); force.set(m.tool_id, s);
       while (s.length && s[0].t < now - 10) s.shift();
       document.getElementById("force_now").textContent = m.norm.toFixed(2);
-      if (hapticRate.seq !== null && now - hapticRate.t >= 1) {
+      if (hapticRate.seq !== null && m.seq >= hapticRate.seq && now - hapticRate.t >= 1) {
         hapticRate.hz = (m.seq - hapticRate.seq) / (now - hapticRate.t); hapticRate = { seq: m.seq, t: now, hz: hapticRate.hz };
         document.getElementById("haptic_rate").textContent = hapticRate.hz.toFixed(0);
       } else if (hapticRate.seq === null || m.seq < hapticRate.seq) hapticRate = { seq: m.seq, t: now, hz: null };
@@ -305,9 +310,17 @@ async function connect() {
   };
 }
 
-let lastDraw = 0;
+// the 3D view is redrawn at most every three times its own drawing time (a software canvas
+// takes tens of ms for 40k triangles): the rest of the time is the messages', so the page
+// never falls behind the session
+let lastDraw = 0, drawMs = 20;
 function frame(t) {
-  if (dirty && t - lastDraw > 60) { dirty = false; lastDraw = t; try { draw(); } catch (e) { console.error(e); } }
+  if (dirty && t - lastDraw > Math.max(60, 3 * drawMs)) {
+    dirty = false; lastDraw = t;
+    const t0 = performance.now();
+    try { draw(); } catch (e) { console.error(e); }
+    drawMs = performance.now() - t0; view.drawMs = drawMs;
+  }
   drawPlot();
   requestAnimationFrame(frame);
 }
