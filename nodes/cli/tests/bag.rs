@@ -685,19 +685,7 @@ fn bag_upgrade_adds_the_viewer_channels_and_changes_nothing_else() {
             if !incise_topics.contains(&c.topic.as_str()) {
                 return;
             }
-            if !w.has_channel(&c.topic) {
-                w.add_raw_channel(
-                    &c.topic,
-                    &c.schema,
-                    &c.schema_encoding,
-                    &c.schema_data,
-                    &c.message_encoding,
-                    &c.metadata,
-                )
-                .unwrap();
-            }
-            w.write_numbered(&c.topic, Some(m.sequence), m.log_ns, m.publish_ns, m.data)
-                .unwrap();
+            w.copy(m).unwrap();
             before.push((
                 c.topic.clone(),
                 m.sequence,

@@ -207,6 +207,23 @@ impl BagWriter {
         Ok(())
     }
 
+    /// A message of another bag, as it is: on a channel like its own (added when first seen),
+    /// with its sequence number, log and publish times and bytes.
+    pub fn copy(&mut self, m: &crate::read::Msg) -> Result<(), BagError> {
+        let c = m.channel;
+        if !self.has_channel(&c.topic) {
+            self.add_raw_channel(
+                &c.topic,
+                &c.schema,
+                &c.schema_encoding,
+                &c.schema_data,
+                &c.message_encoding,
+                &c.metadata,
+            )?;
+        }
+        self.write_numbered(&c.topic, Some(m.sequence), m.log_ns, m.publish_ns, m.data)
+    }
+
     /// Close the open chunk and push it to the file.
     pub fn flush(&mut self) -> Result<(), BagError> {
         self.w.flush().map_err(|e| self.io(e))

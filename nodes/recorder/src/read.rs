@@ -734,21 +734,10 @@ fn rewrite(
         if failed.is_some() {
             return;
         }
-        let c = m.channel;
         let mut step = || -> Result<(), crate::bag::BagError> {
-            if !w.has_channel(&c.topic) {
-                w.add_raw_channel(
-                    &c.topic,
-                    &c.schema,
-                    &c.schema_encoding,
-                    &c.schema_data,
-                    &c.message_encoding,
-                    &c.metadata,
-                )?;
-            }
-            w.write_numbered(&c.topic, Some(m.sequence), m.log_ns, m.publish_ns, m.data)?;
+            w.copy(m)?;
             if let Some(v) = viz.as_deref_mut() {
-                v.derive(&mut w, &c.topic, m.log_ns, m.publish_ns, m.data)?;
+                v.derive(&mut w, &m.channel.topic, m.log_ns, m.publish_ns, m.data)?;
             }
             Ok(())
         };

@@ -378,27 +378,26 @@ pub fn events(prev: &SimStats, now: &SimStats) -> Vec<(i32, String)> {
         ));
         return out;
     }
-    if now.severed_faces > prev.severed_faces {
-        out.push((
-            INFO,
-            format!(
-                "cut: {} faces severed at step {} ({} in all)",
-                now.severed_faces - prev.severed_faces,
-                now.step,
-                now.severed_faces
-            ),
-        ));
-    }
-    if now.removed_voxels > prev.removed_voxels {
-        out.push((
-            INFO,
-            format!(
-                "removed: {} voxels at step {} ({} in all)",
-                now.removed_voxels - prev.removed_voxels,
-                now.step,
-                now.removed_voxels
-            ),
-        ));
+    // summed since the last lines (the view writes them once a second)
+    for (what, unit, before, after) in [
+        (
+            "cut",
+            "faces severed",
+            prev.severed_faces,
+            now.severed_faces,
+        ),
+        ("removed", "voxels", prev.removed_voxels, now.removed_voxels),
+    ] {
+        if after > before {
+            out.push((
+                INFO,
+                format!(
+                    "{what}: {} {unit} by step {} ({after} in all)",
+                    after - before,
+                    now.step
+                ),
+            ));
+        }
     }
     if now.elements != prev.elements {
         out.push((
