@@ -498,7 +498,7 @@ impl BranchedGrid {
             for d in 0..3 {
                 let base = p[d] / big;
                 let v = if (a >> d) & 1 == 1 {
-                    if p[d] % big != 0 || base == 0 {
+                    if !p[d].is_multiple_of(big) || base == 0 {
                         ok = false;
                         break;
                     }

@@ -91,8 +91,9 @@ pub fn surface_update(
     stamp_ros_ns: u64,
     frame_id: &str,
 ) -> SceneUpdate {
-    let mut by_label: BTreeMap<u32, (Vec<Point3>, Vec<u32>, HashMap<[u32; 3], u32>)> =
-        BTreeMap::new();
+    // per label: its points, its indices, and where each vertex (by its bits) went
+    type Lists = (Vec<Point3>, Vec<u32>, HashMap<[u32; 3], u32>);
+    let mut by_label: BTreeMap<u32, Lists> = BTreeMap::new();
     for t in tris {
         let (points, indices, seen) = by_label.entry(t.label).or_default();
         for v in t.vertices {
@@ -181,13 +182,13 @@ pub fn tools_update(tools: &[(u32, Vec<ToolShape>)], stamp_ros_ns: u64) -> Scene
                             size: Some(vec3([d, d, len])),
                             bottom_scale: 1.0,
                             top_scale: 1.0,
-                            color: Some(c.clone()),
+                            color: Some(c),
                         });
                         for end in [a, b] {
                             e.spheres.push(SpherePrimitive {
                                 pose: Some(pose(end, id_q)),
                                 size: Some(vec3([d; 3])),
-                                color: Some(c.clone()),
+                                color: Some(c),
                             });
                         }
                     }
