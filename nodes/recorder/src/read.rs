@@ -296,7 +296,14 @@ pub fn read_bytes(
                 Err(e) => out.damaged.push(damage(pos, next, &e, &summary)),
             },
             Ok(Record::Footer(_)) => {
-                out.complete = true;
+                // complete only with the closing magic after it (a file cut inside those last
+                // bytes is a cut file)
+                out.complete = buf.get(next..) == Some(mcap::MAGIC);
+                if !out.complete {
+                    out.stopped_early = Some(format!(
+                        "at byte {next}: the footer is not followed by the closing magic bytes"
+                    ));
+                }
                 break;
             }
             Ok(r) => on_record(r, &mut out),

@@ -174,7 +174,11 @@ fn unfinished_and_truncated_bags_give_their_complete_chunks() {
             "prefixes grow"
         );
         last = last.max(seqs.len() as u64);
-        assert!(!info.complete);
+        assert!(
+            !info.complete,
+            "a cut at {len} of {} bytes reads as complete: {info:?}",
+            bytes.len()
+        );
     }
     assert!(
         last >= 250,
