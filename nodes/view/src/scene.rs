@@ -507,7 +507,7 @@ mod tests {
         };
         let e = events(&a, &b);
         assert!(
-            e[0].1.starts_with("cut: 40 faces severed at step 11"),
+            e[0].1.starts_with("cut: 40 faces severed by step 11"),
             "{e:?}"
         );
         assert!(e[1].1.contains("5 → 6 elements"), "{e:?}");
