@@ -105,9 +105,10 @@ pub fn bag(c: BagCommand) -> Result<()> {
             scene,
             viz_surface_hz,
         } => {
+            let header = read::info(&input)?;
             let scene = match scene {
                 Some(s) => Some(incise_fem::scene::open(&s, None)?),
-                None => bag_scene(&read::info(&input)?).transpose()?,
+                None => bag_scene(&header).transpose()?,
             };
             let tools = scene
                 .map(|s| s.tools.iter().map(|t| (t.id, t.viz_shapes())).collect())
@@ -117,7 +118,7 @@ pub fn bag(c: BagCommand) -> Result<()> {
                 surface_hz: viz_surface_hz,
                 ..Default::default()
             };
-            let r = read::upgrade(&input, &output, viz)?;
+            let r = read::upgrade(&input, &output, &header, viz)?;
             eprintln!(
                 "{}: {} messages copied to {} with the viewers' channels (/tf, markers, WrenchStamped){}",
                 input.display(),

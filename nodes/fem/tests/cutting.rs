@@ -429,14 +429,9 @@ fn scripted_cuts_follow_the_cutting_mode() {
     // the same box in remove mode holds no voxel centre: an error that says so
     let text = "[volume]\nphantom = \"box\"\nsize = [8, 4, 4]\nvoxel_size = 0.01\n[cutting]\nmode = \"remove\"\n\
                 [[cut]]\nbox = { min = [0.036, -1, -1], max = [0.036, 1, 1] }\n";
-    let e = incise_fem::Scene::parse(
-        text,
-        std::path::Path::new("mem.toml"),
-        std::path::Path::new("."),
-    )
-    .unwrap_err();
+    let e = parse_error(text);
     assert!(
-        e.to_string().contains("cut[0].box") && e.to_string().contains("no voxel centre"),
+        e.contains("cut[0].box") && e.contains("no voxel centre"),
         "{e}"
     );
     // remove mode: the column of centres at x = 35 mm
@@ -444,14 +439,20 @@ fn scripted_cuts_follow_the_cutting_mode() {
     assert_eq!((t.severed_faces, t.removed_voxels), (0, 4 * 4));
     // a mode that is not one: the key and the choices
     let text = "[volume]\nphantom = \"box\"\nsize = [8, 4, 4]\nvoxel_size = 0.01\n[cutting]\nmode = \"slice\"\n";
-    let e = incise_fem::Scene::parse(
+    let e = parse_error(text);
+    assert!(
+        e.contains("cutting.mode") && e.contains("\"separate\""),
+        "{e}"
+    );
+}
+
+/// The error a scene text gives (it must give one).
+fn parse_error(text: &str) -> String {
+    incise_fem::Scene::parse(
         text,
         std::path::Path::new("mem.toml"),
         std::path::Path::new("."),
     )
-    .unwrap_err();
-    assert!(
-        e.to_string().contains("cutting.mode") && e.to_string().contains("\"separate\""),
-        "{e}"
-    );
+    .unwrap_err()
+    .to_string()
 }

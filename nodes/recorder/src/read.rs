@@ -679,9 +679,13 @@ pub use incise_msgs::output::{part_path, same_file};
 /// as it is (channels, schemas, metadata, messages, their times and sequence numbers), so
 /// lockstep replay of the result is that of the input. Written whole or not at all; an output
 /// that is the input is refused, and so is a bag that has them already.
+///
+/// `header` is what [`info`] read of `input` (the caller has it already: it took the scene's
+/// tools from its metadata).
 pub fn upgrade(
     input: &Path,
     output: &Path,
+    header: &BagContents,
     viz: crate::viz::VizConfig,
 ) -> Result<BagContents, ReadError> {
     let werr = |e: &dyn std::fmt::Display| ReadError::Write {
@@ -689,7 +693,6 @@ pub fn upgrade(
         message: e.to_string(),
     };
     incise_msgs::output::refuse_input(output, &[input]).map_err(|e| werr(&e))?;
-    let header = info(input)?;
     let mut viz = crate::viz::Viz::new(viz);
     if let Some(c) = viz
         .channels()
@@ -706,7 +709,7 @@ pub fn upgrade(
         output,
         &[],
         |e| werr(&e),
-        |tmp| rewrite(input, tmp, &header, &library, Some(&mut viz), &werr),
+        |tmp| rewrite(input, tmp, header, &library, Some(&mut viz), &werr),
     )
 }
 

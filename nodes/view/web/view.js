@@ -261,6 +261,8 @@ function onData(topic, dv) {
   } else {
     const m = JSON.parse(new TextDecoder().decode(dv));
     if (topic === "/incise/force") {
+      // a sample the page cannot plot (a non-finite value reaches JSON as null) is skipped
+      if (!Number.isFinite(m.norm) || !Number.isFinite(m.stamp_ns)) return;
       view.forces++;
       // times are the loop's own stamps (ROS time, s): a page that falls behind plots and
       // counts what happened, not when it arrived
