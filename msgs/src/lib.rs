@@ -78,6 +78,12 @@ pub struct SimReport {
     pub steps: u64,
     #[serde(rename = "static")]
     pub static_solve: bool,
+    /// A static solve's out-of-balance force left, relative to the load (`--static`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_residual: Option<f64>,
+    /// The load steps it needed (1: the full load at once).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_load_steps: Option<usize>,
     pub method: String,
     pub elements: usize,
     pub dofs: usize,

@@ -191,10 +191,7 @@ fn cpu_seconds(pid: u32) -> Option<f64> {
 
 /// Peak resident memory of a process, MiB (VmHWM).
 fn peak_rss_mib(pid: u32) -> Option<f64> {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
+    crate::stats::proc_status_mib(pid, "VmHWM")
 }
 
 /// CPU and memory of the named processes over the measured windows.

@@ -10,6 +10,7 @@
 //! | [`latency`] | `latency` | end-to-end pose → force latency and loop jitter under load, shared memory and ROS 2 |
 //! | [`collision`] | `collision` | collision between cut parts, the GPU path beside the CPU path |
 //! | [`bimanual`] | `bimanual` | the cutting step with a second tool pressing beside the cut |
+//! | [`soak`] | `soak` | the fem for 10 minutes of press, cut, pull, squeeze: rate, memory, recoveries |
 //!
 //! [`stats`] and [`plot`] are what they share: series, percentiles, histograms, CDF plots.
 //! [`progress`] builds a scene's grid with a progress bar (also `incise sim`'s).
@@ -23,4 +24,5 @@ pub mod latency;
 pub mod plot;
 pub mod progress;
 pub mod sim;
+pub mod soak;
 pub mod stats;

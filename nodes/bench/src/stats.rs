@@ -150,3 +150,13 @@ pub fn histogram_add_json(h: &mut Histogram<u64>, v: &serde_json::Value) -> bool
     }
     true
 }
+
+/// A memory line of `/proc/PID/status` (`VmRSS`, `VmHWM`, …), MiB.
+pub fn proc_status_mib(pid: u32, key: &str) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status
+        .lines()
+        .find(|l| l.strip_prefix(key).is_some_and(|r| r.starts_with(':')))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}

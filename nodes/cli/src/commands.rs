@@ -212,9 +212,12 @@ pub fn sim(a: SimArgs) -> Result<()> {
     let mut series = StepSeries::new();
     let steps;
     let iterations_mean;
+    let mut static_solved = None;
     if a.static_solve {
         let t = Instant::now();
-        let it = sim.solve_static(30).context("static solve")?;
+        let solved = sim.solve_static(30).context("static solve")?;
+        static_solved = Some(solved);
+        let it = solved.iterations;
         let mut st = Series::new();
         st.record(t.elapsed().as_secs_f64());
         timings.insert("static".to_string(), st.timing());
@@ -238,6 +241,8 @@ pub fn sim(a: SimArgs) -> Result<()> {
         scene: scene.source.display().to_string(),
         steps,
         static_solve: a.static_solve,
+        static_residual: static_solved.map(|s: incise_fem::StaticSolve| s.residual),
+        static_load_steps: static_solved.map(|s| s.load_steps),
         method: if a.static_solve {
             "direct (static)".into()
         } else {
@@ -272,8 +277,10 @@ pub fn print_sim_report(report: &SimReport, json: bool) -> Result<()> {
         println!("elements / dofs   {} / {}", report.elements, report.dofs);
         if report.static_solve {
             println!(
-                "static solve      {} corotational iterations",
-                report.iterations_mean
+                "static solve      {} corotational iterations, {} load step(s), residual {:.1e} of the load",
+                report.iterations_mean,
+                report.static_load_steps.unwrap_or(1),
+                report.static_residual.unwrap_or(f64::NAN)
             );
         } else {
             println!(
@@ -394,6 +401,8 @@ fn sim_with_tool_path(scene: &incise_fem::Scene, a: &SimArgs) -> anyhow::Result<
         scene: scene.source.display().to_string(),
         steps,
         static_solve: false,
+        static_residual: None,
+        static_load_steps: None,
         method: scene.solver.method.name().into(),
         elements: tissue.sim.grid.elements.len(),
         dofs: tissue.sim.dofs(),

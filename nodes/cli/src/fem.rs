@@ -38,6 +38,18 @@ pub struct FemArgs {
     /// Override the scene's `[cutting] mode`: `separate` or `remove`.
     #[arg(long)]
     pub cut_mode: Option<incise_fem::cut::CutMode>,
+    /// Inject a fault (a drill): KIND@STEP[xTRIES], KIND nan-contact, solver-stall or dt100, at
+    /// the fem's step STEP, in its first TRIES tries (default 1). Repeatable. Recorded with the
+    /// session, so lockstep replay injects it too.
+    #[arg(long = "fault", value_name = "KIND@STEP[xTRIES]")]
+    pub faults: Vec<incise_fem::recover::Fault>,
+    /// Keep a checkpoint of the tissue in this file, and resume from it at start if it holds
+    /// this configuration's tissue (`incise run` gives each restarting fem one).
+    #[arg(long, value_name = "FILE")]
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// With --checkpoint: write it after every step that cuts and at least this often (s).
+    #[arg(long, default_value_t = 1.0, value_parser = incise_launch::flags::within(0.01, 3600.0, "s"), allow_hyphen_values = true)]
+    pub checkpoint_every: f64,
 }
 
 /// What of the fem node's configuration decides its results: a recording keeps it (metadata
@@ -54,6 +66,9 @@ pub struct FemSetup {
     /// such key: it cut by removal, and is replayed so.
     #[serde(default = "removal_before_modes")]
     pub cut_mode: Option<incise_fem::cut::CutMode>,
+    /// Faults injected on purpose (none in a recording made before there were any).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub faults: Vec<incise_fem::recover::Fault>,
 }
 
 /// The cutting mode of a recording whose configuration predates `[cutting] mode`.
@@ -68,6 +83,7 @@ impl FemSetup {
             dt: a.dt,
             collision: a.collision,
             cut_mode: a.cut_mode,
+            faults: a.faults.clone(),
         }
     }
 
@@ -84,6 +100,7 @@ impl FemSetup {
         let mut tissue = scene.tissue(&mut |_, _| {})?;
         // a fem node (and its lockstep replay) may start with a device already in the body
         tissue.guard_entry();
+        tissue.faults = self.faults.clone();
         let path = incise_gpu::collision::apply(&mut tissue, &scene, self.collision)
             .with_context(|| format!("--collision {}", self.collision))?;
         Ok((scene, tissue, path))
@@ -124,13 +141,27 @@ pub fn fem_scene(a: &FemSetup) -> Result<incise_fem::Scene> {
 /// dt), or free-running.
 pub fn fem(a: FemArgs) -> Result<()> {
     install_stop_handler();
-    let (scene, tissue, collision) = FemSetup::of(&a).build()?;
+    let setup = FemSetup::of(&a);
+    let (scene, mut tissue, collision) = setup.build()?;
     if let Some(path) = collision {
         eprintln!("incise fem: collision between parts on {path}");
     }
+    let checkpoint = match &a.checkpoint {
+        None => None,
+        Some(path) => {
+            let fingerprint = serde_json::to_string(&setup)?;
+            tissue = resume(&setup, tissue, path, &fingerprint)?;
+            Some(incise_fem::node::CheckpointConfig {
+                path: path.clone(),
+                setup: fingerprint,
+                every_s: a.checkpoint_every,
+            })
+        }
+    };
     let bus = Bus::new("incise-fem")?;
     let cfg = incise_fem::node::FemNodeConfig {
         surface_hz: a.surface_hz,
+        checkpoint,
     };
     let mut node = incise_fem::node::FemNode::new(tissue, scene.volume.labels.clone(), &bus, &cfg)?;
     let mut ticker = Ticker::new(node.dt_ns(), 0);
@@ -142,4 +173,50 @@ pub fn fem(a: FemArgs) -> Result<()> {
         node.step()?;
     }
     Ok(())
+}
+
+/// The tissue resumed from the checkpoint at `path` if there is one of this configuration
+/// (`fingerprint`); otherwise, and when it cannot be used (said on stderr: a node that is
+/// restarted must come back, from rest if need be), the fresh tissue.
+fn resume(
+    setup: &FemSetup,
+    mut tissue: incise_fem::tissue::Tissue,
+    path: &std::path::Path,
+    fingerprint: &str,
+) -> Result<incise_fem::tissue::Tissue> {
+    let c = match incise_fem::checkpoint::read(path) {
+        Ok(Some(c)) => c,
+        Ok(None) => return Ok(tissue),
+        Err(e) => {
+            eprintln!("incise fem: {e}: starting from the scene's rest state");
+            return Ok(tissue);
+        }
+    };
+    if c.setup != fingerprint {
+        eprintln!(
+            "incise fem: checkpoint {}: it is of another configuration ({}): starting from the scene's rest state",
+            path.display(),
+            c.setup
+        );
+        return Ok(tissue);
+    }
+    let t = std::time::Instant::now();
+    match tissue.resume(&c, path) {
+        Ok(()) => {
+            eprintln!(
+                "incise fem: resumed from checkpoint {} at step {} ({} cuts replayed, {} faces severed, {} voxels removed) in {:.0} ms",
+                path.display(),
+                c.steps,
+                c.cuts.len(),
+                tissue.severed_faces,
+                tissue.removed_voxels,
+                t.elapsed().as_secs_f64() * 1e3
+            );
+            Ok(tissue)
+        }
+        Err(e) => {
+            eprintln!("incise fem: {e}: starting from the scene's rest state");
+            Ok(setup.build()?.1)
+        }
+    }
 }

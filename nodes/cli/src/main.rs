@@ -105,6 +105,9 @@ enum BenchCommand {
     /// End-to-end pose → force latency and loop jitter under load, over shared memory and
     /// ROS 2, beside cyclictest, a raw iceoryx2 ping-pong and a raw RustDDS round trip.
     Latency(incise_bench::latency::BenchLatencyArgs),
+    /// The fem for a long session (10 min) of pressing, cutting, pulling and squeezing: step
+    /// rate and memory minute by minute, non-finite states, open surfaces, recoveries.
+    Soak(incise_bench::soak::BenchSoakArgs),
     /// Collision between cut parts per step, the GPU path beside the CPU path on the same
     /// surfaces after cuts.
     Collision(incise_bench::collision::BenchCollisionArgs),
@@ -141,6 +144,7 @@ fn bench(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Loop(a) => b::haptic_loop::run(a),
         BenchCommand::Bridge(a) => b::bridge::run(a),
         BenchCommand::Latency(a) => b::latency::run(a),
+        BenchCommand::Soak(a) => b::soak::run(a),
         BenchCommand::Collision(a) => b::collision::bench(a),
         BenchCommand::Bimanual(a) => b::bimanual::run(a),
         BenchCommand::Pong(a) => b::latency::pong(a),

@@ -122,6 +122,16 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
     if let Some(out) = &a.record {
         graph.node.insert(0, recorder_spec(&graph, out)?);
     }
+    // each restarting fem keeps a checkpoint in this session's directory (removed at the end):
+    // a fem that dies comes back where it was, its cuts in place
+    let session_dir = tempfile::Builder::new().prefix("incise-run-").tempdir()?;
+    let names = graph.names();
+    for (n, name) in graph.node.iter_mut().zip(names) {
+        if n.kind == NodeKind::Fem && n.restart && n.flag("checkpoint").is_none() {
+            let file = session_dir.path().join(format!("{name}.checkpoint.json"));
+            n.args.extend(["--checkpoint".into(), file.display().to_string()]);
+        }
+    }
     let bus = Bus::new("incise-run")?;
     let wrench = bus.subscriber(topic::TOOL_WRENCH)?;
     let stats = bus.subscriber(topic::SIM_STATS)?;

@@ -123,6 +123,7 @@ impl Tissue {
     /// re-extraction of the surface.
     pub(crate) fn apply_cut(&mut self, cut: &Cut) -> CutApplied {
         let t0 = Instant::now();
+        self.cut_log.push(cut.clone());
         let mut changed = false;
         let (mut removed, mut severed) = (0, 0);
         let mut touched: Vec<u32> = Vec::new();
@@ -188,6 +189,17 @@ impl Tissue {
             touched.push(g as u32);
             touched.push((g + [1, dims[0], dims[0] * dims[1]][d]) as u32);
         }
+        if self.min_fragment_voxels > 0 && removed + severed > 0 {
+            let frag = self.fragments(&touched);
+            if !frag.is_empty() {
+                let mass = self.sim.grid.mass();
+                let upd = self.sim.remove_voxels(&frag);
+                changed |= upd.topology_changed;
+                self.dropped_voxels += upd.removed_voxels;
+                self.dropped_mass += mass - self.sim.grid.mass();
+                touched.extend_from_slice(&frag);
+            }
+        }
         self.removed_voxels += removed;
         self.severed_faces += severed;
         let t1 = Instant::now();
@@ -206,6 +218,54 @@ impl Tissue {
             grid_update: (t1 - t0).as_secs_f64(),
             remesh: (t2 - t1).as_secs_f64(),
         }
+    }
+
+    /// The voxels of every part of at most `min_fragment_voxels` voxels that holds one of
+    /// `seeds` (the voxels a cut touched): a flood over unsevered faces from each seed that
+    /// stops as soon as it passes the bound, so the cost is the cut's, not the body's. Such a
+    /// part would get whole-cell elements whose far nodes hold a sliver of a voxel's mass (a
+    /// stiff, nearly massless element: the worst-conditioned in the system); it is dropped, its
+    /// mass counted in `dropped_mass`. Sorted, once.
+    fn fragments(&self, seeds: &[u32]) -> Vec<u32> {
+        let grid = &self.sim.grid;
+        let d = grid.dims;
+        let bound = self.min_fragment_voxels as usize;
+        let present = |g: usize| grid.voxel_element[g] != NONE;
+        let mut seen: std::collections::HashSet<u32> = std::collections::HashSet::new();
+        let mut out = Vec::new();
+        for &s in seeds {
+            if seen.contains(&s) || !present(s as usize) {
+                continue;
+            }
+            let mut part = vec![s];
+            let mut inside: std::collections::HashSet<u32> = [s].into();
+            let mut k = 0;
+            while k < part.len() && part.len() <= bound {
+                let g = part[k] as usize;
+                k += 1;
+                let (x, y, z) = (g % d[0], (g / d[0]) % d[1], g / (d[0] * d[1]));
+                let steps = [
+                    (x > 0).then(|| g - 1),
+                    (x + 1 < d[0]).then(|| g + 1),
+                    (y > 0).then(|| g - d[0]),
+                    (y + 1 < d[1]).then(|| g + d[0]),
+                    (z > 0).then(|| g - d[0] * d[1]),
+                    (z + 1 < d[2]).then(|| g + d[0] * d[1]),
+                ];
+                for h in steps.into_iter().flatten() {
+                    if present(h) && !grid.is_severed(g, h) && inside.insert(h as u32) {
+                        part.push(h as u32);
+                    }
+                }
+            }
+            seen.extend(part.iter().copied());
+            if part.len() <= bound {
+                out.extend(part);
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+        out
     }
 
     /// What every tool's cutting shape cut since the last step. The shape's motion from its last

@@ -79,6 +79,8 @@ pub enum SimError {
     NotPositiveDefinite(String),
     #[error("the conjugate-gradient solve did not converge in {iterations} iterations (residual {residual:e})")]
     NoConvergence { iterations: usize, residual: f64 },
+    #[error("the static solve did not converge: after {iterations} iterations (and load steps down to 1/64 of the load) the out-of-balance force is {residual:e} of the load")]
+    StaticNoConvergence { iterations: usize, residual: f64 },
     #[error("the simulation state became non-finite at step {step}")]
     NonFinite { step: u64 },
     #[error("probe point ({x}, {y}, {z}) m is not inside the material")]

@@ -5,6 +5,7 @@
 //! hexahedral elements, whose stiffness and mass are [`condense`]d from the fine voxels → a
 //! corotational implicit [`sim`]ulation solved with faer ([`solver`]). A [`scene`] TOML ties them.
 
+pub mod checkpoint;
 pub mod collide;
 pub mod condense;
 pub mod contact;
@@ -17,6 +18,7 @@ pub mod morton;
 pub mod nifti;
 pub mod node;
 pub mod phantom;
+pub mod recover;
 pub mod rotation;
 pub mod scene;
 pub mod sim;
@@ -31,5 +33,5 @@ pub mod volume;
 pub use error::{NiftiError, SceneError, SimError, VolumeError};
 pub use grid::{BranchedGrid, Material, Materials};
 pub use scene::Scene;
-pub use sim::{Simulation, SolverParams, StepStats};
+pub use sim::{Simulation, SolverParams, StaticSolve, StepStats};
 pub use volume::{Frame, LabelVolume};

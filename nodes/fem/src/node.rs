@@ -3,8 +3,9 @@
 //! haptic loop extrapolates, paper §3.4), the deformed surface for viewers at their own rate, and
 //! the step's stats. `incise fem` is this node paced to real time; `FemNode::step` is one period.
 
+use crate::checkpoint::Checkpoint;
 use crate::error::SimError;
-use crate::tissue::{Entry, Tissue};
+use crate::tissue::{CutStepStats, Entry, Tissue};
 use crate::tool::Pose;
 use incise_msgs::bus::{
     drain, publish, publish_surface, Bus, BusError, Pub, SendError, SendFailures, Sub, SurfacePub,
@@ -20,11 +21,111 @@ use nalgebra::Vector3;
 pub struct FemNodeConfig {
     /// Publish the deformed surface (`incise/sim/surface`) at this rate, Hz (0: never).
     pub surface_hz: f64,
+    /// Keep a checkpoint of the tissue here (see [`crate::checkpoint`]).
+    #[serde(default)]
+    pub checkpoint: Option<CheckpointConfig>,
 }
 
 impl Default for FemNodeConfig {
     fn default() -> Self {
-        Self { surface_hz: 30.0 }
+        Self {
+            surface_hz: 30.0,
+            checkpoint: None,
+        }
+    }
+}
+
+/// Where and how often the fem node writes its checkpoint: after every step that cuts (a
+/// restarted fem must find the cut in place) and otherwise every `every_s`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointConfig {
+    pub path: std::path::PathBuf,
+    /// The configuration the tissue was built from (what a resume must match).
+    pub setup: String,
+    pub every_s: f64,
+}
+
+/// Writes checkpoints on a thread of its own (a step never waits on the disk): it takes the
+/// newest one when free.
+struct CheckpointWriter {
+    path: std::path::PathBuf,
+    setup: String,
+    every_ns: u64,
+    last: u64,
+    slot: std::sync::Arc<(std::sync::Mutex<Option<Option<Checkpoint>>>, std::sync::Condvar)>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl CheckpointWriter {
+    fn start(cfg: &CheckpointConfig) -> Self {
+        type Slot = (std::sync::Mutex<Option<Option<Checkpoint>>>, std::sync::Condvar);
+        let slot: std::sync::Arc<Slot> = Default::default();
+        let (s, path) = (slot.clone(), cfg.path.clone());
+        let thread = std::thread::Builder::new()
+            .name("fem-checkpoint".into())
+            .spawn(move || {
+                let mut failed = false;
+                loop {
+                    let next = {
+                        let mut g = s.0.lock().unwrap();
+                        loop {
+                            if let Some(n) = g.take() {
+                                break n;
+                            }
+                            g = s.1.wait(g).unwrap();
+                        }
+                    };
+                    // None: the node is done
+                    let Some(c) = next else { break };
+                    match crate::checkpoint::write(&path, &c) {
+                        Ok(()) => failed = false,
+                        Err(e) if !failed => {
+                            failed = true;
+                            tracing::warn!("{e} (the session goes on without a checkpoint until a write succeeds)");
+                        }
+                        Err(_) => {}
+                    }
+                }
+            })
+            .ok();
+        Self {
+            path: cfg.path.clone(),
+            setup: cfg.setup.clone(),
+            every_ns: (cfg.every_s.max(0.0) * 1e9) as u64,
+            last: 0,
+            slot,
+            thread,
+        }
+    }
+
+    fn offer(&mut self, tissue: &Tissue, cut: bool, now: u64) {
+        if !cut && now.saturating_sub(self.last) < self.every_ns {
+            return;
+        }
+        self.last = now;
+        let c = tissue.checkpoint(&self.setup);
+        *self.slot.0.lock().unwrap() = Some(Some(c));
+        self.slot.1.notify_one();
+    }
+}
+
+impl Drop for CheckpointWriter {
+    fn drop(&mut self) {
+        // the newest offered one is written, then the thread ends
+        {
+            let mut g = self.slot.0.lock().unwrap();
+            if g.is_none() {
+                *g = Some(None);
+            }
+        }
+        self.slot.1.notify_one();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        if self.slot.0.lock().unwrap().as_ref().is_some_and(|c| c.is_some()) {
+            tracing::warn!("{}: the last checkpoint was not written", self.path.display());
+        }
     }
 }
 
@@ -67,6 +168,9 @@ pub struct FemNode {
     pub seq: u64,
     /// Samples that did not go out, on any of its topics (the first is logged with its topic).
     pub send_failures: SendFailures,
+    /// Steps that ended in an error after the fem phase (the node went on).
+    pub step_errors: u64,
+    checkpoint: Option<CheckpointWriter>,
 }
 
 impl FemNode {
@@ -109,6 +213,8 @@ impl FemNode {
             unknown_ids: 0,
             seq: 0,
             send_failures: SendFailures::default(),
+            step_errors: 0,
+            checkpoint: cfg.checkpoint.as_ref().map(CheckpointWriter::start),
         })
     }
 
@@ -149,7 +255,35 @@ impl FemNode {
             }
         });
         let before: Vec<Entry> = self.tissue.tools.iter().map(|t| t.entry).collect();
-        let st = self.tissue.step_tools()?;
+        // the fem phase is a transaction (a failed one is rolled back and remedied, see
+        // `crate::recover`); an error after it (the contact model, the collision between parts)
+        // costs this step's models and cut, never the session
+        let st = match self.tissue.step_tools() {
+            Ok(st) => st,
+            Err(e) => {
+                self.step_errors += 1;
+                if self.step_errors <= 10 || self.step_errors.is_multiple_of(1000) {
+                    tracing::warn!(
+                        "fem step {}: {e} (the node goes on; {} such steps so far)",
+                        self.tissue.sim.steps,
+                        self.step_errors
+                    );
+                }
+                CutStepStats::default()
+            }
+        };
+        if let Some(r) = &self.tissue.recovered {
+            let n = self.tissue.recoveries.total();
+            if n <= 20 || n.is_multiple_of(100) {
+                tracing::warn!(
+                    "fem step {}: {}: {} (so far: {})",
+                    r.step,
+                    r.reason,
+                    r.action,
+                    self.tissue.recoveries
+                );
+            }
+        }
         for (i, (t, was)) in self.tissue.tools.iter().zip(before).enumerate() {
             match (was, t.entry) {
                 (Entry::Unchecked, Entry::HeldOut) => tracing::warn!(
@@ -204,6 +338,10 @@ impl FemNode {
             },
         );
         note(&mut self.send_failures, sent, topic::SIM_STATS.name);
+        if let Some(w) = &mut self.checkpoint {
+            let cut = st.removed_voxels + st.severed_faces > 0 || self.tissue.recovered.is_some();
+            w.offer(&self.tissue, cut, now);
+        }
         Ok(())
     }
 

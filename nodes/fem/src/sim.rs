@@ -16,6 +16,72 @@ use crate::volume::Frame;
 use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
 use std::time::Instant;
 
+/// What a static solve did: its Newton iterations (all load steps), the load steps it needed
+/// (1: the full load at once), and the out-of-balance force left, relative to the load.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StaticSolve {
+    pub iterations: usize,
+    pub load_steps: usize,
+    pub residual: f64,
+}
+
+/// What a step changes in a body whose grid it does not change: what a failed step is rolled
+/// back to ([`Simulation::motion`], [`Simulation::restore`]).
+#[derive(Clone, Debug)]
+pub struct Motion {
+    pub x: Vec<Vector3<f64>>,
+    pub v: Vec<Vector3<f64>>,
+    rotations: Vec<UnitQuaternion<f64>>,
+    f_ext: Vec<Vector3<f64>>,
+    springs: Vec<ContactSpring>,
+    pub steps: u64,
+}
+
+/// The body as it was before a grid update (a cut): to undo it ([`Simulation::structure`]).
+#[derive(Clone, Debug)]
+pub struct Structure {
+    grid: BranchedGrid,
+    rest: Vec<Vector3<f64>>,
+    fixed: Vec<bool>,
+    mass: Vec<f64>,
+    motion: Motion,
+}
+
+/// Why a step was not accepted ([`Simulation::check_step`]).
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum Rejected {
+    #[error("the step failed: {0}")]
+    Failed(String),
+    #[error("the state became non-finite")]
+    NonFinite,
+    #[error("the kinetic energy jumped from {before:.3e} J to {after:.3e} J in one step (the bound: {bound:.3e} J)")]
+    Energy { before: f64, after: f64, bound: f64 },
+    #[error("{after} elements are inverted after the step ({before} before; at most {bound} more may invert in a step)")]
+    Inverted { before: usize, after: usize, bound: usize },
+}
+
+/// What a step must satisfy to be accepted.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepLimits {
+    /// The kinetic energy may grow in one step at most by this factor …
+    pub energy_growth: f64,
+    /// … beyond the energy of the whole body moving at this speed, m/s (nothing a hand does in
+    /// surgery moves tissue faster than ~1 m/s; a blow-up exceeds it by orders of magnitude).
+    pub speed: f64,
+    /// Elements that may newly invert in one step: this share of all, at least one.
+    pub inverted_share: f64,
+}
+
+impl Default for StepLimits {
+    fn default() -> Self {
+        Self {
+            energy_growth: 8.0,
+            speed: 1.0,
+            inverted_share: 0.01,
+        }
+    }
+}
+
 /// Time integration and solver settings (scene `[solver]`).
 #[derive(Clone, Debug)]
 pub struct SolverParams {
@@ -110,6 +176,16 @@ pub struct Simulation {
     pub f_ext: Vec<Vector3<f64>>,
     /// Contact springs of this step (their forces are in `f_ext`).
     pub springs: Vec<ContactSpring>,
+    /// The share of gravity and `f_ext` applied (1; less inside a static solve's load steps).
+    load_scale: f64,
+    /// Σ ½ uᵀ K u over the elements at the last force evaluation (corotational strain energy), J.
+    strain_energy: f64,
+    /// Assemble the consistent tangent (with the rotations' derivative, [`rotation_tangent`])
+    /// instead of the warped stiffness Σ R K Rᵀ (static solves).
+    consistent_tangent: bool,
+    /// Iterations of the rotation extraction (warm-started: a step needs one or two; a static
+    /// solve, whose residual it bounds, runs it to convergence).
+    rotation_iterations: usize,
     rotations: Vec<UnitQuaternion<f64>>,
     /// Free-node equation number of each node, or NONE.
     eq: Vec<u32>,
@@ -156,6 +232,10 @@ impl Simulation {
             v: vec![Vector3::zeros(); nn],
             f_ext: vec![Vector3::zeros(); nn],
             springs: Vec::new(),
+            load_scale: 1.0,
+            strain_energy: 0.0,
+            consistent_tangent: false,
+            rotation_iterations: 30,
             force: vec![Vector3::zeros(); nn],
             rest,
             fixed,
@@ -407,7 +487,7 @@ impl Simulation {
             let h = self.grid.element_size(e);
             let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
             let f = hex::centre_deformation_gradient(&xs, h);
-            rotation::extract(&f, &mut self.rotations[e], 30);
+            rotation::extract(&f, &mut self.rotations[e], self.rotation_iterations);
         }
     }
 
@@ -430,6 +510,7 @@ impl Simulation {
                 }
             }
         }
+        let mut energy = 0.0;
         for (e, el) in self.grid.elements.iter().enumerate() {
             let r = self.rotations[e].to_rotation_matrix().into_inner();
             let rt = r.transpose();
@@ -443,6 +524,7 @@ impl Simulation {
                 u.fixed_rows_mut::<3>(3 * a).copy_from(&d);
             }
             let fl = k * u;
+            energy += 0.5 * u.dot(&fl);
             for a in 0..8 {
                 let n = el.nodes[a] as usize;
                 self.force[n] -= r * fl.fixed_rows::<3>(3 * a);
@@ -450,10 +532,15 @@ impl Simulation {
             if !assemble {
                 continue;
             }
+            let extra = if self.consistent_tangent {
+                rotation_tangent(&r, k, &fl, &u, &self.x, &self.rest, &el.nodes, self.grid.element_size(e))
+            } else {
+                [[Matrix3::zeros(); 8]; 8]
+            };
             for hb in &self.hanging_blocks[e] {
                 let (a, b) = (hb.a as usize, hb.b as usize);
                 let kab: Matrix3<f64> = k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
-                let g = (r * kab * rt) * (ck * hb.w);
+                let g = (r * kab * rt + extra[a][b]) * (ck * hb.w);
                 for cj in 0..3 {
                     for ci in 0..3 {
                         self.system.values[hb.base as usize + cj * hb.ln as usize + ci] +=
@@ -477,7 +564,7 @@ impl Simulation {
                         continue;
                     }
                     let kab: Matrix3<f64> = k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
-                    let g = (r * kab * rt) * ck;
+                    let g = (r * kab * rt + extra[a][b]) * ck;
                     let ln_b = self.col_len[self.eq[el.nodes[b] as usize] as usize] as usize;
                     let base = base_ab as usize;
                     for cj in 0..3 {
@@ -497,6 +584,7 @@ impl Simulation {
                 }
             }
         }
+        self.strain_energy = energy;
     }
 
     /// Add the contact springs `ck · k w_a w_b n nᵀ` to the assembled system.
@@ -557,8 +645,10 @@ impl Simulation {
     fn fill_rhs(&mut self, rhs: impl Fn(f64, f64, f64) -> f64, guess: impl Fn(f64, f64) -> f64) {
         let g = self.gravity_grid();
         // forces on hanging nodes act on their masters (their mass is lumped there already)
+        // (× 1.0 in a step: the same bits as without the scale)
+        let ls = self.load_scale;
         for (h, list) in &self.hang {
-            let f = self.force[*h as usize] + self.f_ext[*h as usize];
+            let f = self.force[*h as usize] + self.f_ext[*h as usize] * ls;
             for &(m, w) in list {
                 self.gathered[m as usize] += f * w;
             }
@@ -568,7 +658,7 @@ impl Simulation {
             if e == NONE {
                 continue;
             }
-            let mut f = self.force[n] + self.f_ext[n] + g * self.mass[n];
+            let mut f = self.force[n] + self.f_ext[n] * ls + g * self.mass[n] * ls;
             if !self.hang.is_empty() {
                 f += self.gathered[e as usize];
                 self.gathered[e as usize] = Vector3::zeros();
@@ -618,37 +708,392 @@ impl Simulation {
         })
     }
 
-    /// Static equilibrium under gravity and `f_ext` (corotational fixed-point iteration on the
-    /// warped stiffness; one iteration is the linear solution). Returns the iterations used.
-    pub fn solve_static(&mut self, max_iterations: usize) -> Result<usize, SimError> {
+    /// `n` steps of dt/n counted as one (a failed step's retry): the contact springs and
+    /// external forces as they are.
+    pub fn step_split(&mut self, n: u32) -> Result<StepStats, SimError> {
+        let (dt, steps) = (self.params.dt, self.steps);
+        self.params.dt = dt / n as f64;
+        let mut total = StepStats::default();
+        let mut result = Ok(());
+        for _ in 0..n.max(1) {
+            match self.step() {
+                Ok(st) => {
+                    total.fem += st.fem;
+                    total.solve += st.solve;
+                    total.integrate += st.integrate;
+                    total.solve_stats.iterations += st.solve_stats.iterations;
+                    total.solve_stats.refactored |= st.solve_stats.refactored;
+                    total.solve_stats.residual = st.solve_stats.residual;
+                }
+                Err(e) => {
+                    result = Err(e);
+                    break;
+                }
+            }
+        }
+        self.params.dt = dt;
+        self.steps = steps + 1;
+        result.map(|_| total)
+    }
+
+    pub fn solver_method(&self) -> Method {
+        self.solver.method
+    }
+    pub fn solver_tolerance(&self) -> f64 {
+        self.solver.tolerance
+    }
+    pub fn solver_iterations(&self) -> usize {
+        self.solver.max_iterations
+    }
+
+    /// Change the step's linear solver (its factor is refreshed).
+    pub fn set_solver(&mut self, method: Method, tolerance: f64, max_iterations: usize) {
+        if method != self.solver.method {
+            self.solver.refresh();
+        }
+        self.solver.method = method;
+        self.solver.tolerance = tolerance;
+        self.solver.max_iterations = max_iterations;
+    }
+
+    /// Each element's rotation (the corotational frames), in element order.
+    pub fn rotations(&self) -> &[UnitQuaternion<f64>] {
+        &self.rotations
+    }
+
+    /// Set the whole state (a resumed checkpoint: one entry per node, per element).
+    pub fn set_state(
+        &mut self,
+        x: Vec<Vector3<f64>>,
+        v: Vec<Vector3<f64>>,
+        rotations: Vec<UnitQuaternion<f64>>,
+        steps: u64,
+    ) {
+        assert!(x.len() == self.x.len() && v.len() == self.v.len());
+        assert_eq!(rotations.len(), self.rotations.len());
+        self.x = x;
+        self.v = v;
+        self.rotations = rotations;
+        self.steps = steps;
+        self.solver.refresh();
+    }
+
+    /// The state a step changes, to roll a failed one back to.
+    pub fn motion(&self) -> Motion {
+        Motion {
+            x: self.x.clone(),
+            v: self.v.clone(),
+            rotations: self.rotations.clone(),
+            f_ext: self.f_ext.clone(),
+            springs: self.springs.clone(),
+            steps: self.steps,
+        }
+    }
+
+    /// Back to `m` (taken on this grid); the next solve refactorises (the factor may hold the
+    /// failed step's values).
+    pub fn restore(&mut self, m: &Motion) {
+        self.x.clone_from(&m.x);
+        self.v.clone_from(&m.v);
+        self.rotations.clone_from(&m.rotations);
+        self.f_ext.clone_from(&m.f_ext);
+        self.springs.clone_from(&m.springs);
+        self.steps = m.steps;
+        self.solver.refresh();
+    }
+
+    /// The grid and the state, to undo the grid update that comes next.
+    pub fn structure(&self) -> Structure {
+        Structure {
+            grid: self.grid.clone(),
+            rest: self.rest.clone(),
+            fixed: self.fixed.clone(),
+            mass: self.mass.clone(),
+            motion: self.motion(),
+        }
+    }
+
+    /// Back to a [`Structure`]: the grid, its numbering and pattern, and the state, as they were
+    /// (the step count stays: an undo does not take time back).
+    pub fn restore_structure(&mut self, s: Structure) {
+        let steps = self.steps;
+        self.grid = s.grid;
+        self.rest = s.rest;
+        self.fixed = s.fixed;
+        self.mass = s.mass;
+        self.force = vec![Vector3::zeros(); self.grid.nodes()];
+        self.build_pattern();
+        self.restore(&s.motion);
+        self.steps = steps;
+    }
+
+    /// Elements whose centre deformation gradient has det F ≤ 0 (inverted or flat).
+    pub fn inverted_elements(&self) -> usize {
+        (0..self.grid.elements.len())
+            .filter(|&e| {
+                let el = &self.grid.elements[e];
+                let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
+                !(hex::centre_deformation_gradient(&xs, self.grid.element_size(e)).determinant()
+                    > 0.0)
+            })
+            .count()
+    }
+
+    /// Whether the step from `before` to now is one to accept: a finite state, a kinetic energy
+    /// that did not jump, not many more inverted elements. `inverted_before` is the count at
+    /// `before` (the caller keeps it from the last accepted step).
+    pub fn check_step(
+        &self,
+        before: &Motion,
+        inverted_before: usize,
+        limits: &StepLimits,
+    ) -> Result<usize, Rejected> {
+        let finite = |v: &[Vector3<f64>]| v.iter().all(|p| p.iter().all(|c| c.is_finite()));
+        if !finite(&self.x) || !finite(&self.v) {
+            return Err(Rejected::NonFinite);
+        }
+        let ke = |v: &[Vector3<f64>]| -> f64 {
+            v.iter()
+                .zip(&self.mass)
+                .map(|(v, m)| 0.5 * m * v.norm_squared())
+                .sum()
+        };
+        let (k0, k1) = (ke(&before.v), ke(&self.v));
+        let floor = 0.5 * self.mass.iter().sum::<f64>() * limits.speed * limits.speed;
+        let bound = limits.energy_growth * k0.max(floor);
+        if k1 > bound {
+            return Err(Rejected::Energy {
+                before: k0,
+                after: k1,
+                bound,
+            });
+        }
+        let inv = self.inverted_elements();
+        let more = ((limits.inverted_share * self.grid.elements.len() as f64) as usize).max(1);
+        if inv > inverted_before + more {
+            return Err(Rejected::Inverted {
+                before: inverted_before,
+                after: inv,
+                bound: more,
+            });
+        }
+        Ok(inv)
+    }
+
+    /// The out-of-balance force at the current positions over the free dofs (elastic + the
+    /// applied share of gravity and `f_ext`), left in `rhs` with the system assembled at these
+    /// positions (the next Newton step's matrix); its Euclidean norm, N.
+    fn residual(&mut self) -> f64 {
+        self.update_rotations();
+        self.forces_and_assemble(0.0, 1.0);
+        self.assemble_springs(1.0);
+        self.fill_rhs(|_, _, f| f, |_, _| 0.0);
+        self.rhs.iter().map(|r| r * r).sum::<f64>().sqrt()
+    }
+
+    /// The total potential energy at the current positions, after [`residual`](Self::residual):
+    /// the corotational strain energy less the work of the applied share of gravity and `f_ext`
+    /// (the static solve's merit function: the corotational forces are, to first order, its
+    /// negative gradient; the out-of-balance force is not a descent measure along the
+    /// corotational step, which lacks the geometric stiffness: on a bending bar it grows
+    /// quadratically along the very step that solves it), J.
+    fn potential(&self) -> f64 {
+        let g = self.gravity_grid();
+        let mut work = 0.0;
+        for n in 0..self.x.len() {
+            if self.fixed[n] {
+                continue;
+            }
+            let u = self.x[n] - self.rest[n];
+            work += (self.f_ext[n] + g * self.mass[n]).dot(&u);
+        }
+        self.strain_energy - self.load_scale * work
+    }
+
+    /// |gravity + f_ext| over the free dofs at full load, N (the residual's yardstick).
+    fn load_norm(&mut self) -> f64 {
+        let (x, ls) = (self.x.clone(), self.load_scale);
+        // the load alone: the elastic forces at rest are zero
+        self.x.clone_from(&self.rest);
+        self.load_scale = 1.0;
+        let n = self.residual();
+        self.x = x;
+        self.load_scale = ls;
+        n
+    }
+
+    /// Static equilibrium under gravity and `f_ext`: Newton-like iterations on the corotational
+    /// stiffness K_R = Σ R K Rᵀ (the first is the linear solution), each step cut back by a
+    /// backtracking line search until the out-of-balance force falls (without it soft tissue —
+    /// E of a few kPa, large rotations under its own weight — makes the plain iteration run
+    /// away); where that stalls, the load is applied in steps (continuation: 1/4, 2/4, … then
+    /// finer), each converged before the next. Converged: the residual below 1e-9 of the load
+    /// (or the step below 1e-12 of a cell). Otherwise an error with the residual reached, and
+    /// the positions are those before the solve: never a silent wrong answer.
+    pub fn solve_static(&mut self, max_iterations: usize) -> Result<StaticSolve, SimError> {
+        self.consistent_tangent = true;
+        self.rotation_iterations = 200;
+        let r = self.solve_static_steps(max_iterations);
+        self.consistent_tangent = false;
+        self.rotation_iterations = 30;
+        r
+    }
+
+    fn solve_static_steps(&mut self, max_iterations: usize) -> Result<StaticSolve, SimError> {
+        let start = self.x.clone();
+        let load = self.load_norm();
+        let mut last_err = None;
+        for pieces in [1usize, 4, 16, 64] {
+            self.x.clone_from(&start);
+            self.follow_masters();
+            let mut total = StaticSolve {
+                iterations: 0,
+                load_steps: pieces,
+                residual: 0.0,
+            };
+            let mut ok = true;
+            for k in 1..=pieces {
+                self.load_scale = k as f64 / pieces as f64;
+                match self.newton_static(max_iterations, load) {
+                    Ok((it, r)) => {
+                        total.iterations += it;
+                        total.residual = r;
+                    }
+                    Err(e) => {
+                        last_err = Some(e);
+                        ok = false;
+                        break;
+                    }
+                }
+            }
+            self.load_scale = 1.0;
+            if ok {
+                return Ok(total);
+            }
+        }
+        self.x = start;
+        self.follow_masters();
+        Err(last_err.unwrap_or(SimError::StaticNoConvergence {
+            iterations: max_iterations,
+            residual: f64::NAN,
+        }))
+    }
+
+    /// Iterate to equilibrium at the current load share: (iterations, relative residual).
+    fn newton_static(
+        &mut self,
+        max_iterations: usize,
+        load: f64,
+    ) -> Result<(usize, f64), SimError> {
         let mut lin = LinearSolver::new(Method::Direct, 0.0, 0, 0);
         let scale = self.grid.cell_size.iter().cloned().fold(0.0, f64::max);
+        let mut r = self.residual();
+        // a load of zero (prescribed displacements only): the first residual is the yardstick
+        let yardstick = if load > 0.0 {
+            load
+        } else {
+            r.max(f64::MIN_POSITIVE)
+        };
+        let mut xk = self.x.clone();
+        let mut d = vec![Vector3::zeros(); self.x.len()];
+        let mut recent: Vec<f64> = Vec::with_capacity(5);
         for it in 1..=max_iterations {
-            self.update_rotations();
-            self.forces_and_assemble(0.0, 1.0);
-            self.assemble_springs(1.0);
-            self.fill_rhs(|_, _, f| f, |_, _| 0.0);
-            lin.solve(&self.system, &self.rhs, &mut self.sol)?;
+            if r <= 1e-9 * yardstick {
+                return Ok((it - 1, r / yardstick));
+            }
+            if let Err(e) = lin.solve(&self.system, &self.rhs, &mut self.sol) {
+                // the consistent tangent of a compressed body can be indefinite: this
+                // iteration on the warped stiffness (positive definite where the body is held)
+                if !self.consistent_tangent {
+                    return Err(e);
+                }
+                self.consistent_tangent = false;
+                self.residual();
+                self.consistent_tangent = true;
+                lin.solve(&self.system, &self.rhs, &mut self.sol)?;
+            }
             let mut dmax: f64 = 0.0;
             for n in 0..self.eq.len() {
                 let e = self.eq[n];
-                if e == NONE {
-                    continue;
+                d[n] = if e == NONE {
+                    Vector3::zeros()
+                } else {
+                    let i = 3 * e as usize;
+                    Vector3::new(self.sol[i], self.sol[i + 1], self.sol[i + 2])
+                };
+                dmax = dmax.max(d[n].amax());
+            }
+            xk.clone_from(&self.x);
+            let pi_k = self.potential();
+            // the step's directional derivative of the potential: −r·d
+            let slope: f64 = -(0..self.sol.len())
+                .map(|i| self.rhs[i] * self.sol[i])
+                .sum::<f64>();
+            let mut alpha = 1.0;
+            if recent.len() == 5 {
+                recent.remove(0);
+            }
+            recent.push(r);
+            let accepted = loop {
+                for n in 0..self.x.len() {
+                    self.x[n] = xk[n] + d[n] * alpha;
                 }
-                let i = 3 * e as usize;
-                let d = Vector3::new(self.sol[i], self.sol[i + 1], self.sol[i + 2]);
-                dmax = dmax.max(d.amax());
-                self.x[n] += d;
+                self.follow_masters();
+                let finite = self.x.iter().all(|p| p.iter().all(|c| c.is_finite()));
+                let r_new = if finite {
+                    self.residual()
+                } else {
+                    f64::INFINITY
+                };
+                let pi = if finite {
+                    self.potential()
+                } else {
+                    f64::INFINITY
+                };
+                // sufficient decrease of the potential (Armijo) — or, where the potential's
+                // changes are down to its round-off near the solution, of the residual
+                let armijo = pi <= pi_k + 1e-4 * alpha * slope.min(0.0);
+                // non-monotone (Grippo et al. 1986): against the largest of the last five
+                // residuals, so that the iteration's own linear convergence is not cut short
+                // by a merit its forces are not the exact gradient of
+                let r_ref = recent.iter().copied().fold(r, f64::max);
+                let smaller = r_new <= (1.0 - 1e-4 * alpha) * r_ref;
+                if ((armijo || smaller) && r_new.is_finite()) || r_new <= 1e-9 * yardstick {
+                    r = r_new;
+                    break true;
+                }
+                alpha *= 0.5;
+                if alpha < 1.0 / 64.0 {
+                    break false;
+                }
+            };
+            if std::env::var_os("INCISE_DEBUG_STATIC").is_some() {
+                eprintln!("load {} it {it}: accepted {accepted} alpha {alpha} r {:.3e} dmax {dmax:.3e}", self.load_scale, r / yardstick);
             }
-            self.follow_masters();
-            if !self.x.iter().all(|p| p.iter().all(|c| c.is_finite())) {
-                return Err(SimError::NonFinite { step: self.steps });
+            if !accepted {
+                self.x.clone_from(&xk);
+                self.follow_masters();
+                // no step lowers the potential any more: at its minimum, to round-off
+                if r <= 1e-6 * yardstick {
+                    self.residual();
+                    return Ok((it, r / yardstick));
+                }
+                return Err(SimError::StaticNoConvergence {
+                    iterations: it,
+                    residual: r / yardstick,
+                });
             }
-            if dmax <= 1e-12 * scale {
-                return Ok(it);
+            if alpha * dmax <= 1e-12 * scale {
+                return Ok((it, r / yardstick));
             }
         }
-        Ok(max_iterations)
+        if r <= 1e-6 * yardstick {
+            return Ok((max_iterations, r / yardstick));
+        }
+        Err(SimError::StaticNoConvergence {
+            iterations: max_iterations,
+            residual: r / yardstick,
+        })
     }
 
     /// Solve (K + contact springs + M/T²) X = B for several right-hand sides over the free dofs
@@ -787,4 +1232,65 @@ fn lumped_mass(grid: &BranchedGrid) -> Vec<f64> {
         }
     }
     mass
+}
+
+/// The part of the corotational element's tangent stiffness that comes from its rotation
+/// turning with the nodes, symmetrised, per corner pair (a, b) with a ≤ b (the lower pairs are
+/// the transposes): what the warped stiffness R K Rᵀ leaves out, and what makes a soft body
+/// under load converge (a hanging sheet's tension stiffens its bending modes by far more than
+/// their own stiffness: without it the static iteration oscillates in them).
+///
+/// With f_a = −R m_a, m = K u, u_b = Rᵀ(x_b − x_0) − (X_b − X_0) = y_b − (X_b − X_0), and R the
+/// rotation of the centre F = Σ_c x_c g_cᵀ = R S: dR = R [w]×, where (from Rᵀ dF − dFᵀ R =
+/// [w]× S + S [w]× = [(tr S I − S) w]×) w = (tr S I − S)⁻¹ Σ_c [g_c]× Rᵀ dx_c. Then
+///   −df_a = R K_ac Rᵀ dx_c − R ([m_a]× − Σ_b K_ab [y_b]×) w,
+/// so the extra block is E_ac = −R C_a (tr S I − S)⁻¹ [g_c]× Rᵀ, C_a = [m_a]× − Σ_b K_ab [y_b]×.
+/// E is not symmetric (the corotational force is not the exact gradient of its energy); its
+/// symmetric part keeps the system a Cholesky factorisation can take.
+#[allow(clippy::too_many_arguments)]
+fn rotation_tangent(
+    r: &Matrix3<f64>,
+    k: &Mat24,
+    m: &SMatrix<f64, 24, 1>,
+    u: &SMatrix<f64, 24, 1>,
+    x: &[Vector3<f64>],
+    rest: &[Vector3<f64>],
+    nodes: &[u32; 8],
+    h: [f64; 3],
+) -> [[Matrix3<f64>; 8]; 8] {
+    let rt = r.transpose();
+    let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| x[nodes[a] as usize]);
+    let f = hex::centre_deformation_gradient(&xs, h);
+    let s = rt * f;
+    let s = (s + s.transpose()) * 0.5;
+    let gmat = Matrix3::identity() * s.trace() - s;
+    let mut out = [[Matrix3::zeros(); 8]; 8];
+    let Some(ginv) = gmat.try_inverse() else {
+        return out; // a degenerate element: no rotation derivative to add
+    };
+    // y_b = u_b + (X_b − X_0)
+    let r0 = rest[nodes[0] as usize];
+    let y: [Vector3<f64>; 8] = std::array::from_fn(|b| {
+        Vector3::new(u[3 * b], u[3 * b + 1], u[3 * b + 2]) + (rest[nodes[b] as usize] - r0)
+    });
+    let p: [Matrix3<f64>; 8] = std::array::from_fn(|c| {
+        let g = hex::shape_gradient(c, [0.5; 3], h);
+        ginv * g.cross_matrix() * rt
+    });
+    let e: [[Matrix3<f64>; 8]; 8] = std::array::from_fn(|a| {
+        let ma = Vector3::new(m[3 * a], m[3 * a + 1], m[3 * a + 2]);
+        let mut c = ma.cross_matrix();
+        for b in 0..8 {
+            let kab: Matrix3<f64> = k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
+            c -= kab * y[b].cross_matrix();
+        }
+        let rc = r * c;
+        std::array::from_fn(|cc| -(rc * p[cc]))
+    });
+    for a in 0..8 {
+        for b in 0..8 {
+            out[a][b] = (e[a][b] + e[b][a].transpose()) * 0.5;
+        }
+    }
+    out
 }

@@ -236,6 +236,14 @@ impl LinearSolver {
         }
     }
 
+    /// Refactorise at the next solve (the factor may hold a rolled-back step's values).
+    pub fn refresh(&mut self) {
+        self.refactor_next = true;
+        if let Some(f) = self.factor.as_mut() {
+            f.ready = false;
+        }
+    }
+
     /// Forget the symbolic analysis and the factor (the pattern changed).
     pub fn invalidate_pattern(&mut self) {
         self.factor = None;

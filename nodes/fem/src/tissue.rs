@@ -8,7 +8,8 @@ use crate::contact::{contact_row, perpendiculars, ContactModel};
 use crate::error::SimError;
 use crate::grid::NONE;
 use crate::hex;
-use crate::sim::{ContactSpring, Simulation, StepStats};
+use crate::recover::{Action, Fault, FaultKind, Recoveries, Recovered};
+use crate::sim::{ContactSpring, Motion, Simulation, StepLimits, StepStats, Structure};
 use crate::surface::Surface;
 use crate::tool::{Pose, Tool};
 use nalgebra::{Vector3, Vector6};
@@ -151,6 +152,10 @@ pub struct ToolState {
     first_spring: usize,
     /// Whether the tool may touch, cut and grasp yet (see [`Entry`]).
     pub entry: Entry,
+    /// The side of the repulsion box's thin axis each surface vertex near it came from
+    /// ([`crate::tool::Shape::side_of`]): kept while the vertex stays beside the blade, so that
+    /// contact never pushes it through.
+    pub(crate) contact_sides: std::collections::HashMap<u32, (usize, f64)>,
     /// The pose its cutting shape was at after the last step: this step cuts what the shape
     /// sweeps from there to its pose now (`None`: the end pose only).
     pub swept_from: Option<Pose>,
@@ -178,6 +183,7 @@ impl ToolState {
             first_spring: 0,
             cross_springs: Vec::new(),
             entry: Entry::Free,
+            contact_sides: std::collections::HashMap::new(),
             swept_from: None,
             sheet: None,
             edge_pressure: 0.0,
@@ -212,8 +218,35 @@ pub enum Entry {
     HeldOut,
 }
 
+/// What a cut changed, as it was before: to undo the cut if the step after it fails
+/// ([`crate::recover`]).
+struct CutUndo {
+    sim: Structure,
+    surface: Surface,
+    removed_voxels: usize,
+    severed_faces: usize,
+    dropped: (usize, f64),
+    sides: std::collections::HashMap<u32, u32>,
+    sheets: u32,
+    cut_log: usize,
+}
+
 /// Body + surface + tools.
 pub struct Tissue {
+    /// Faults to inject (drills, tests: [`Fault`]).
+    pub faults: Vec<Fault>,
+    /// What a step must satisfy to be accepted.
+    pub limits: StepLimits,
+    /// Steps recovered so far, by remedy.
+    pub recoveries: Recoveries,
+    /// The last step's recovery, if it needed one.
+    pub recovered: Option<Recovered>,
+    /// Inverted elements after the last accepted step.
+    inverted: usize,
+    /// The last step's cut, undoable during the next step.
+    undo: Option<Box<CutUndo>>,
+    /// Every cut applied so far, in order (a checkpoint replays them on the scene's grid).
+    pub cut_log: Vec<crate::cut::Cut>,
     /// This step's broad phase (each cell's deformed box), kept for the cut's sweep.
     pub(crate) boxes: Vec<(u32, Vector3<f64>, Vector3<f64>)>,
     pub sim: Simulation,
@@ -226,6 +259,12 @@ pub struct Tissue {
     pub removed_voxels: usize,
     /// Faces severed so far (`separate` mode).
     pub severed_faces: usize,
+    /// `[cutting] min_fragment_voxels`: parts a cut frees with at most this many voxels are
+    /// dropped (0: kept).
+    pub min_fragment_voxels: u32,
+    /// Voxels dropped so far as fragments, and their mass, kg.
+    pub dropped_voxels: usize,
+    pub dropped_mass: f64,
     /// How the tools' cutting shapes cut (scene `[cutting] mode`).
     pub cut_mode: crate::cut::CutMode,
     /// `separate` mode: the level the coarse cells a cut reaches are refined to first (scene
@@ -249,6 +288,9 @@ pub struct Tissue {
     pub(crate) stamp: u32,
     /// Collision between parts after cuts, and folds (scene `[collision]`); `None`: off.
     pub part_collision: Option<PartCollision>,
+    /// Keep each vertex near a blade on the side it came from ([`ToolState::contact_sides`];
+    /// off: the plain nearest face, for comparison).
+    pub track_sides: bool,
 }
 
 impl Tissue {
@@ -262,11 +304,21 @@ impl Tissue {
         let mut surface = Surface::extract(&sim.grid);
         surface.deform(&sim.x, &sim.fixed, &sim.frame);
         Self {
+            faults: Vec::new(),
+            limits: StepLimits::default(),
+            recoveries: Recoveries::default(),
+            recovered: None,
+            inverted: sim.inverted_elements(),
+            undo: None,
+            cut_log: Vec::new(),
             sim,
             surface,
             tools: tools.into_iter().map(ToolState::new).collect(),
             removed_voxels: 0,
             severed_faces: 0,
+            min_fragment_voxels: 0,
+            dropped_voxels: 0,
+            dropped_mass: 0.0,
             cut_mode: crate::cut::CutMode::default(),
             refine_to: u32::MAX,
             sides: std::collections::HashMap::new(),
@@ -277,6 +329,7 @@ impl Tissue {
             visit: Vec::new(),
             stamp: 0,
             part_collision: None,
+            track_sides: true,
             boxes: Vec::new(),
         }
     }
@@ -349,14 +402,35 @@ impl Tissue {
         st.part_contacts = self.collide_parts()?;
         st.part_collision = tp.elapsed().as_secs_f64();
         let t2 = Instant::now();
-        let x_before = if in_contact {
-            self.sim.x.clone()
-        } else {
-            Vec::new()
-        };
-        st.fem_stats = self.sim.step()?;
+        let before = self.sim.motion();
+        let (fem_stats, recovered) = self.fem_transaction(&before);
+        st.fem_stats = fem_stats;
+        let undone = recovered
+            .as_ref()
+            .is_some_and(|r| r.action == Action::CutUndone);
+        if let Some(r) = &recovered {
+            self.recoveries.count(r.action);
+        }
+        self.recovered = recovered;
+        if undone {
+            // the contacts, the springs and the models belong to the grid the cut made: this
+            // step ends at the state before the cut (the next one collides again)
+            self.sim.springs.clear();
+            for t in &mut self.tools {
+                t.model = ContactModel::empty(t.pose);
+                t.held.clear();
+                t.grasp_contacts = 0;
+                t.cross_springs.clear();
+                t.sheet = None;
+                t.swept_from = None;
+            }
+            self.surface
+                .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
+            st.fem = t2.elapsed().as_secs_f64();
+            return Ok(st);
+        }
         if in_contact {
-            self.settle_contacts(&x_before);
+            self.settle_contacts(&before.x);
         }
         let t3 = Instant::now();
         // the contact models belong to this step's contacts and grid: before the cut renumbers it
@@ -371,6 +445,16 @@ impl Tissue {
         let t5 = Instant::now();
         let (mut grid_update, mut remesh) = (0.0, 0.0);
         if !cut.is_empty() {
+            self.undo = Some(Box::new(CutUndo {
+                sim: self.sim.structure(),
+                surface: self.surface.clone(),
+                removed_voxels: self.removed_voxels,
+                severed_faces: self.severed_faces,
+                dropped: (self.dropped_voxels, self.dropped_mass),
+                sides: self.sides.clone(),
+                sheets: self.sheets,
+                cut_log: self.cut_log.len(),
+            }));
             let c = self.apply_cut(&cut);
             (grid_update, remesh) = (c.grid_update, c.remesh);
             st.removed_voxels = c.removed;
@@ -391,6 +475,127 @@ impl Tissue {
         st.grid_update = grid_update;
         st.remesh = remesh;
         Ok(st)
+    }
+
+    /// After the state was set by hand (a resumed checkpoint): the surface follows it, the
+    /// inverted elements are counted again, nothing is undoable.
+    pub(crate) fn refresh_after_resume(&mut self) {
+        self.surface
+            .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
+        self.inverted = self.sim.inverted_elements();
+        self.undo = None;
+    }
+
+    /// The fem phase as a transaction: tried, checked ([`Simulation::check_step`]) and, where
+    /// it fails, rolled back to `before` and remedied ([`crate::recover`]). Faults to inject
+    /// are applied to the tries they name.
+    fn fem_transaction(&mut self, before: &Motion) -> (StepStats, Option<Recovered>) {
+        let step = before.steps + 1;
+        let mut reason: Option<String> = None;
+        for attempt in 0..=crate::recover::RETRIES {
+            let split = 1u32 << attempt;
+            let saved = self.inject(step, attempt);
+            let tried = self
+                .sim
+                .step_split(split)
+                .map_err(|e| e.to_string())
+                .and_then(|st| {
+                    self.sim
+                        .check_step(before, self.inverted, &self.limits)
+                        .map(|inv| (st, inv))
+                        .map_err(|r| r.to_string())
+                });
+            self.uninject(saved);
+            match tried {
+                Ok((st, inv)) => {
+                    self.inverted = inv;
+                    self.undo = None;
+                    let rec = reason.map(|reason| Recovered {
+                        step,
+                        reason,
+                        action: Action::Split(split),
+                    });
+                    return (st, rec);
+                }
+                Err(why) => {
+                    reason.get_or_insert(why);
+                    self.sim.restore(before);
+                }
+            }
+        }
+        let reason = reason.unwrap_or_default();
+        if let Some(u) = self.undo.take() {
+            self.sim.restore_structure(u.sim);
+            self.surface = u.surface;
+            self.removed_voxels = u.removed_voxels;
+            self.severed_faces = u.severed_faces;
+            (self.dropped_voxels, self.dropped_mass) = u.dropped;
+            self.sides = u.sides;
+            self.sheets = u.sheets;
+            self.cut_log.truncate(u.cut_log);
+            self.sim.steps = step;
+            self.inverted = self.sim.inverted_elements();
+            let rec = Recovered {
+                step,
+                reason,
+                action: Action::CutUndone,
+            };
+            return (StepStats::default(), Some(rec));
+        }
+        // hold: where the last accepted step left it, at rest (nothing moves on a step nobody
+        // could compute)
+        for v in &mut self.sim.v {
+            *v = Vector3::zeros();
+        }
+        self.sim.steps = step;
+        let rec = Recovered {
+            step,
+            reason,
+            action: Action::Held,
+        };
+        (StepStats::default(), Some(rec))
+    }
+
+    /// Apply the faults that hit try `attempt` of step `step`; what [`Self::uninject`] puts back.
+    fn inject(&mut self, step: u64, attempt: u32) -> Option<(f64, crate::solver::Method, f64, usize)> {
+        let hits: Vec<FaultKind> = self
+            .faults
+            .iter()
+            .filter(|f| f.hits(step, attempt))
+            .map(|f| f.kind)
+            .collect();
+        if hits.is_empty() {
+            return None;
+        }
+        let s = &mut self.sim;
+        let saved = (s.params.dt, s.solver_method(), s.solver_tolerance(), s.solver_iterations());
+        for k in hits {
+            match k {
+                FaultKind::NanContact => {
+                    // restored with the step's state on the rollback
+                    let node = match s.springs.first_mut() {
+                        Some(sp) => {
+                            sp.stiffness = f64::NAN;
+                            s.grid.elements[sp.element as usize].nodes[0] as usize
+                        }
+                        None => 0,
+                    };
+                    s.f_ext[node] = Vector3::repeat(f64::NAN);
+                }
+                FaultKind::SolverStall => {
+                    s.set_solver(crate::solver::Method::PcgJacobi, 1e-300, 1);
+                }
+                FaultKind::Dt100 => s.params.dt *= 100.0,
+            }
+        }
+        Some(saved)
+    }
+
+    fn uninject(&mut self, saved: Option<(f64, crate::solver::Method, f64, usize)>) {
+        if let Some((dt, method, tol, its)) = saved {
+            self.sim.params.dt = dt;
+            self.sim.set_solver(method, tol, its);
+        }
     }
 
     /// The deformed box of each non-empty cell's elements, grown by one voxel diagonal
@@ -570,13 +775,36 @@ impl Tissue {
         let bound = tool.repulsion.bound();
         let held = &t.held;
         let sim = &mut self.sim;
+        // the sides vertices near a blade took: kept for those still beside it, taken for new
+        // ones (a vertex is near when within two voxels of the blade's faces)
+        let margin = 2.0 * sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
+        let mut sides = std::collections::HashMap::new();
         for &v in &t.candidates {
             let vert = &self.surface.vertices[v as usize];
             let p = self.surface.positions[v as usize];
             if (p - pose.position).norm() > bound {
                 continue;
             }
-            let (d, n_local) = tool.repulsion.distance(&pose.to_local(&p));
+            let local = pose.to_local(&p);
+            let (d, n_local) = match t.contact_sides.get(&v).copied() {
+                Some(side) if tool.repulsion.beside(&local, side, margin) => {
+                    sides.insert(v, side);
+                    tool.repulsion.distance_on_side(&local, side)
+                }
+                _ => {
+                    if self.track_sides && tool.repulsion.side_of(&local, margin).is_some() {
+                        // the side of the vertex's material: its voxel's centre (a vertex of
+                        // a fresh cut lies on the sheet itself, its side undecided by its
+                        // own position)
+                        let (e, w) = voxel_embedding(sim, vert.voxel as usize);
+                        let c = pose.to_local(&voxel_world(sim, e, &w));
+                        if let Some(side) = tool.repulsion.side_of(&c, f64::INFINITY) {
+                            sides.insert(v, side);
+                        }
+                    }
+                    tool.repulsion.distance(&local)
+                }
+            };
             if d >= 0.0 || vert.area <= 0.0 {
                 continue;
             }
@@ -631,6 +859,7 @@ impl Tissue {
         t.first_spring = first_spring;
         t.grasp_contacts = grasp_contacts;
         t.cross_springs = cross;
+        t.contact_sides = sides;
         let previous = std::mem::replace(&mut t.model, model);
         // between refreshes the last compliant stiffness stands (a refresh due this step replaces
         // it after the FEM step); a contact that has just begun has the penalty stiffness until then

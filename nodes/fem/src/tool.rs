@@ -111,6 +111,54 @@ impl Shape {
         }
     }
 
+    /// A box's thin axis (0, 1, 2) and the side (±1) of local point `p` across it, if `p` lies
+    /// within the box's extent along the other two axes and within `margin` of the box along
+    /// the thin one: where a vertex is as it comes near a blade (the side it must stay on).
+    pub fn side_of(&self, p: &Vector3<f64>, margin: f64) -> Option<(usize, f64)> {
+        let Shape::Box { centre, half } = *self else {
+            return None;
+        };
+        let k = half.imin();
+        let q = p - centre;
+        let lateral = (0..3).all(|j| j == k || q[j].abs() <= half[j]);
+        (lateral && q[k].abs() <= half[k] + margin).then(|| (k, if q[k] >= 0.0 { 1.0 } else { -1.0 }))
+    }
+
+    /// Whether a point that took `side` is still beside the box: within its extent along the
+    /// other two axes, and not farther than `margin` out on its own side (on the other side, or
+    /// through the box, it is still beside it: that is what the side is kept for).
+    pub fn beside(&self, p: &Vector3<f64>, side: (usize, f64), margin: f64) -> bool {
+        let Shape::Box { centre, half } = *self else {
+            return false;
+        };
+        let (k, s) = side;
+        let q = p - centre;
+        (0..3).all(|j| j == k || q[j].abs() <= half[j]) && s * q[k] <= half[k] + margin
+    }
+
+    /// [`Shape::distance`] for a point known to belong to `side` of a box's thin axis
+    /// ([`Shape::side_of`]): past the mid-plane, or through the box and out of its other face,
+    /// it is still pushed back out of its own face — the depth measured from that face — where
+    /// the plain nearest face would push it on through a thin blade (the paper's stated
+    /// limitation: a blade squeezed between the two lips of its cut). Elsewhere the same as
+    /// `distance`.
+    pub fn distance_on_side(&self, p: &Vector3<f64>, side: (usize, f64)) -> (f64, Vector3<f64>) {
+        let plain = self.distance(p);
+        let Shape::Box { centre, half } = *self else {
+            return plain;
+        };
+        let (k, s) = side;
+        let q = p - centre;
+        let lateral = (0..3).all(|j| j == k || q[j].abs() <= half[j]);
+        // on its own half, or laterally outside the blade: nothing to correct
+        if !lateral || s * q[k] >= 0.0 {
+            return plain;
+        }
+        let mut n = Vector3::zeros();
+        n[k] = s;
+        (s * q[k] - half[k], n)
+    }
+
     /// Radius of a ball about the tool origin that contains the shape.
     /// The shape's smallest extent (m): a ball's or capsule's diameter, a box's thinnest side.
     pub fn thinnest(&self) -> f64 {

@@ -456,3 +456,40 @@ fn parse_error(text: &str) -> String {
     .unwrap_err()
     .to_string()
 }
+
+/// `[cutting] min_fragment_voxels`: a part a cut frees with at most that many voxels is dropped,
+/// its mass counted (a 4 × 4 end slab of 16 voxels here); a bigger part, or a bound below it,
+/// keeps it — as a part of its own.
+#[test]
+fn fragments_up_to_the_bound_are_dropped_with_their_mass_counted() {
+    let scene = |min: u32| {
+        let text = format!(
+            "[volume]\nphantom = \"box\"\nsize = [8, 4, 4]\nvoxel_size = 0.01\n[grid]\nlevels = 1\n\
+             [cutting]\nmode = \"separate\"\nmin_fragment_voxels = {min}\n\
+             [[cut]]\nbox = {{ min = [0.016, -1, -1], max = [0.016, 1, 1] }}\n"
+        );
+        let s = incise_fem::Scene::parse(
+            &text,
+            std::path::Path::new("mem.toml"),
+            std::path::Path::new("."),
+        )
+        .unwrap();
+        s.tissue(&mut |_, _| {}).unwrap()
+    };
+    let voxel_mass = 1000.0 * 1e-6;
+    // the plane x = 16 mm cuts off the slab of voxel columns 0 and 1: 2 × 4 × 4 = 32 voxels
+    for (min, dropped) in [(32, 32), (31, 0), (0, 0)] {
+        let t = scene(min);
+        assert_eq!(t.dropped_voxels, dropped, "min_fragment_voxels = {min}");
+        assert!((t.dropped_mass - dropped as f64 * voxel_mass).abs() < 1e-12);
+        let parts = if dropped > 0 { 1 } else { 2 };
+        assert_eq!(t.sim.grid.voxel_parts(), parts, "min_fragment_voxels = {min}");
+        let m = voxel_mass * (128 - dropped) as f64;
+        assert!((t.sim.grid.mass() - m).abs() < 1e-12, "{} vs {m}", t.sim.grid.mass());
+        t.surface.check_closed_manifold().unwrap();
+    }
+    let e = parse_error(
+        "[volume]\nphantom = \"box\"\nsize = [8, 4, 4]\nvoxel_size = 0.01\n[cutting]\nmin_fragment_voxels = -1\n",
+    );
+    assert!(e.contains("cutting.min_fragment_voxels") && e.contains("-1"), "{e}");
+}

@@ -347,3 +347,129 @@ fn tissue_matters_two_labels_with_different_moduli_sag_in_their_ratio() {
         "equal tissue sags alike: {a:e} vs {b:e}"
     );
 }
+
+/// The sheet of issue #15: 40 × 4 × 40 voxels of 1 mm (ν 0.3, ρ 1000), hanging from its top face
+/// under its own weight, at `levels`.
+fn hanging_sheet(e: f64, levels: u32) -> Simulation {
+    let vol = phantom::build("box", [40, 4, 40], [0.001; 3]).unwrap();
+    let grid = BranchedGrid::build(&vol, levels, &material(e, 0.3, 1000.0), &mut |_, _| {});
+    let top = (0..grid.nodes())
+        .map(|i| grid.node_rest(i).z)
+        .fold(f64::MIN, f64::max);
+    let fixed: Vec<bool> = (0..grid.nodes())
+        .map(|i| grid.node_rest(i).z >= top - 1e-9)
+        .collect();
+    let params = SolverParams {
+        dt: 0.005,
+        gravity: Vector3::new(0.0, 0.0, -9.81),
+        // well damped, so that the dynamic run settles in a few seconds (the rest state does
+        // not depend on the damping)
+        rayleigh_mass: 20.0,
+        rayleigh_stiffness: 0.0,
+        method: Method::Direct,
+        ..Default::default()
+    };
+    Simulation::new(grid, Frame::identity(), params, fixed)
+}
+
+fn sag(sim: &Simulation) -> f64 {
+    (0..sim.grid.nodes())
+        .map(|n| -sim.displacement(n).z)
+        .fold(0.0, f64::max)
+}
+
+/// Soft tissue's static solve converges (issue #15: the plain corotational iteration ran away to
+/// 1.1 m on this sheet at 10 kPa) and agrees with a dynamic run of the same model settled to
+/// rest, within 2 %, at 10 kPa (2 % strain; there also with scikit-fem's linear solution, 0.78
+/// mm, quoted in the issue), at 1 kPa (brain-soft: ~20 %) and at 500 Pa.
+#[test]
+fn a_soft_hanging_sheet_sags_to_where_its_dynamics_settle() {
+    for e in [1.0e4, 1.0e3, 500.0] {
+        let mut stat = hanging_sheet(e, 1);
+        let solved = stat
+            .solve_static(40)
+            .unwrap_or_else(|err| panic!("E = {e} Pa: {err}"));
+        assert!(solved.residual <= 1e-6, "E = {e}: {solved:?}");
+        let s_static = sag(&stat);
+        let mut dynamic = hanging_sheet(e, 1);
+        let mut last = 0.0;
+        let mut steps = 0;
+        // until it is at rest: the sag still for 100 steps
+        loop {
+            for _ in 0..100 {
+                dynamic.step().unwrap();
+            }
+            steps += 100;
+            let s = sag(&dynamic);
+            if (s - last).abs() <= 1e-5 * s || steps >= 4000 {
+                last = s;
+                break;
+            }
+            last = s;
+        }
+        let rel = (s_static - last).abs() / last;
+        eprintln!(
+            "E = {e} Pa: static sag {:.4} mm ({} iterations, {} load steps, residual {:.1e}); dynamic at rest after {steps} steps {:.4} mm; {:.3} %",
+            s_static * 1e3,
+            solved.iterations,
+            solved.load_steps,
+            solved.residual,
+            last * 1e3,
+            rel * 100.0
+        );
+        assert!(steps < 4000, "E = {e}: the dynamic run did not settle");
+        assert!(
+            rel < 0.02,
+            "E = {e}: static {s_static} m vs settled {last} m"
+        );
+        // a sag, not a run-away: below the sheet's own height
+        assert!(s_static < 0.02, "E = {e}: {s_static} m");
+        if e == 1.0e4 {
+            assert!((s_static - 0.78e-3).abs() < 0.02 * 0.78e-3, "scikit-fem: 0.78 mm; {s_static} m");
+        }
+    }
+}
+
+/// A column of 1 × 1 × 3 elements held at its base, its top pushed down through its base (the
+/// top element inverted, det F < 0; with `depth` > 1 past its own mirror image), then let go
+/// without any load: a corotational element that inverts must come back to its rest shape.
+fn inverted_column_recovers(depth: f64) -> (usize, f64, usize) {
+    let vol = phantom::build("box", [2, 2, 6], [0.005; 3]).unwrap();
+    let grid = BranchedGrid::build(&vol, 1, &material(2000.0, 0.3, 1000.0), &mut |_, _| {});
+    let fixed: Vec<bool> = (0..grid.nodes())
+        .map(|i| grid.node_rest(i).z <= 1e-9)
+        .collect();
+    let params = SolverParams {
+        dt: 0.005,
+        gravity: Vector3::zeros(),
+        rayleigh_mass: 5.0,
+        rayleigh_stiffness: 0.0,
+        method: Method::Direct,
+        ..Default::default()
+    };
+    let mut sim = Simulation::new(grid, Frame::identity(), params, fixed);
+    let h = 0.01;
+    // the top layer of nodes (z = 3h) pushed to below the layer under it (z = 2h − depth·h):
+    // the top element turned inside out along z
+    for n in 0..sim.x.len() {
+        if sim.rest[n].z > 2.5 * h {
+            sim.x[n].z = 2.0 * h - depth * h;
+        }
+    }
+    let inverted = sim.inverted_elements();
+    for _ in 0..2000 {
+        sim.step().unwrap();
+    }
+    (inverted, sim.max_displacement() / h, sim.inverted_elements())
+}
+
+#[test]
+fn an_inverted_element_recovers_its_rest_shape_when_released() {
+    for depth in [0.5, 1.5, 3.0] {
+        let (before, rest, after) = inverted_column_recovers(depth);
+        eprintln!("depth {depth}: {before} inverted; after release {after}, max displacement {rest:.2e} of a cell");
+        assert!(before >= 1, "depth {depth}: the element is not inverted");
+        assert_eq!(after, 0, "depth {depth}: still inverted");
+        assert!(rest < 1e-3, "depth {depth}: {rest} of a cell from rest");
+    }
+}

@@ -514,3 +514,78 @@ fn the_cut_starts_at_a_pressure_whatever_the_voxel_size() {
     assert!(most > 2.7, "the face pressed with ~3 N ({most})");
     assert_eq!(cut_flat, 0, "the broad face does not cut");
 }
+
+/// The paper's stated limitation: a thin blade squeezed between the two lips of its own cut.
+/// A 20 × 10 × 10 mm block cut through at x = 10 mm, a 1 mm blade in the cut, and the block's
+/// ends pushed 3 mm towards it (the lips press on both faces of the blade). Each lip's vertices
+/// must stay on their own side — the plain nearest-face push flips at the blade's mid-plane and
+/// pushes a lip that presses in past it straight through — and the force on the blade grows and
+/// holds smoothly, without any rate limiter (the fem's own force, each step).
+/// Returns (the deepest a vertex went past the blade's far face, m; the largest step-to-step
+/// change of the total contact force over its largest value; that largest value, N).
+fn squeezed_blade(track_sides: bool) -> (f64, f64, f64) {
+    let h = 0.001;
+    let fix = |p: Vector3<f64>| p.x < 1e-9 || p.x > 0.02 - 1e-9;
+    let sim = block([20, 10, 10], h, 1, 5e3, 0.0, fix);
+    let mut blade = Tool::blade(0.03, 0.03, 0.001, 0.0002, 2e6);
+    blade.cutting = None;
+    let mut t = Tissue::new(sim, blade);
+    t.track_sides = track_sides;
+    // the cut: every face between voxel columns 9 and 10
+    let d = t.sim.grid.dims;
+    let faces: Vec<u64> = (0..d[1] * d[2])
+        .map(|yz| (9 + d[0] * yz) as u64 * 3)
+        .collect();
+    t.sever_faces(&faces);
+    assert_eq!(t.sim.grid.voxel_parts(), 2);
+    let mid = 0.010;
+    let pose = Pose::at(Vector3::new(mid, 0.005, 0.005));
+    let ends: Vec<usize> = (0..t.sim.x.len()).filter(|&n| t.sim.fixed[n]).collect();
+    let (mut through, mut jump, mut fmax, mut last): (f64, f64, f64, Option<f64>) =
+        (0.0, 0.0, 0.0, None);
+    for i in 1..=300 {
+        let s = 0.003 * (i as f64 / 150.0).min(1.0);
+        for &n in &ends {
+            let r = t.sim.rest[n];
+            t.sim.x[n].x = if r.x < mid { r.x + s } else { r.x - s };
+        }
+        t.step(pose).unwrap();
+        // each vertex against its material's side: its voxel's centre at rest
+        for (v, vert) in t.surface.vertices.iter().enumerate() {
+            if !t.surface.is_live(v as u32) {
+                continue;
+            }
+            let side = if t.sim.grid.voxel_coords(vert.voxel as usize)[0] < 10 { -1.0 } else { 1.0 };
+            let x = t.surface.positions[v].x;
+            // past the far face: side · (x − mid) < −thickness / 2
+            through = through.max(-side * (x - mid) - 0.0005);
+        }
+        let f: f64 = t.model().contacts.iter().map(|c| c.stiffness * c.depth).sum();
+        assert!(f.is_finite());
+        // (the first steps: the lips give way around the blade just put into the cut)
+        if let (Some(l), true) = (last, i > 20) {
+            if (f - l).abs() > jump {
+                jump = (f - l).abs();
+                if std::env::var_os("INCISE_DEBUG_BLADE").is_some() {
+                    eprintln!("step {i}: force {l} → {f} N");
+                }
+            }
+        }
+        last = Some(f);
+        fmax = fmax.max(f);
+    }
+    (through, jump / fmax, fmax)
+}
+
+#[test]
+fn a_thin_blade_squeezed_by_the_lips_of_its_cut_holds_them_apart() {
+    let (through, jump, fmax) = squeezed_blade(true);
+    eprintln!("sides kept: {:.3} mm past the far face at most; force up to {fmax:.4} N, step change ≤ {:.1} % of it", through * 1e3, jump * 100.0);
+    let (through_plain, jump_plain, fmax_plain) = squeezed_blade(false);
+    eprintln!("plain nearest face: {:.3} mm past the far face; force up to {fmax_plain:.4} N, step change ≤ {:.1} %", through_plain * 1e3, jump_plain * 100.0);
+    assert!(fmax > 0.01, "the lips pressed on the blade: {fmax} N");
+    assert!(through <= 0.0, "a lip went through the blade: {through} m past its far face");
+    assert!(jump < 0.05, "the force jumped by {jump} of its peak in one step");
+    // without the sides, a lip goes through (what the test would catch)
+    assert!(through_plain > 0.0005, "the plain push did not go through: {through_plain}");
+}

@@ -31,6 +31,7 @@ pub(super) struct SceneFile {
 pub(super) struct CuttingSection {
     pub(super) mode: Option<Spanned<String>>,
     pub(super) refine_to: Option<Spanned<i64>>,
+    pub(super) min_fragment_voxels: Option<Spanned<i64>>,
 }
 
 /// `[[cut]]`: voxels removed before the first step (a cut planned ahead).

@@ -22,7 +22,7 @@ mod tools;
 
 use file::{Ctx, SceneFile};
 use sections::{
-    parse_collision, parse_cuts, parse_cutting, parse_fixed, parse_levels, parse_materials,
+    parse_collision, parse_cuts, parse_cutting, parse_min_fragment, parse_fixed, parse_levels, parse_materials,
     parse_solver, parse_volume,
 };
 use tools::parse_tools;
@@ -84,6 +84,9 @@ pub struct Scene {
     /// `[cutting] refine_to`: the level the cells a cut reaches (and their neighbours) are
     /// refined to in `separate` mode; None: not refined.
     pub refine_to: Option<u32>,
+    /// `[cutting] min_fragment_voxels`: a part a cut frees with at most this many voxels is
+    /// dropped (0: every part kept).
+    pub min_fragment_voxels: u32,
 }
 
 /// The TOML text of a scene file or built-in scene (what a recording keeps of its scene).
@@ -164,6 +167,7 @@ impl Scene {
             cuts: Vec::new(),
             cut_mode: crate::cut::CutMode::default(),
             refine_to: None,
+            min_fragment_voxels: 0,
         }
     }
 
@@ -185,6 +189,7 @@ impl Scene {
             Some(c) => Some(parse_collision(&cx, c, &volume, tools.first())?),
         };
         let (cut_mode, refine_to) = parse_cutting(&cx, &file.cutting, levels)?;
+        let min_fragment_voxels = parse_min_fragment(&cx, &file.cutting)?;
         let cuts = parse_cuts(&cx, &file.cut, &volume, cut_mode)?;
         Ok(Scene {
             tools,
@@ -192,6 +197,7 @@ impl Scene {
             cuts,
             cut_mode,
             refine_to,
+            min_fragment_voxels,
             source: path.into(),
             text: src.into(),
             volume,
@@ -322,6 +328,7 @@ impl Scene {
             crate::tissue::Tissue::with_tools(self.simulation(progress)?, self.tools.clone());
         t.cut_mode = self.cut_mode;
         t.refine_to = self.refine_to.unwrap_or(u32::MAX);
+        t.min_fragment_voxels = self.min_fragment_voxels;
         for &(lo, hi) in &self.cuts {
             match self.cut_mode {
                 crate::cut::CutMode::Remove => {
@@ -333,6 +340,8 @@ impl Scene {
                 }
             }
         }
+        // the planned cuts are the scene's: a checkpoint replays only the session's
+        t.cut_log.clear();
         t.part_collision = self.collision.map(|p| {
             crate::tissue::PartCollision::new(p, Box::<crate::collide::CpuLdi>::default())
         });

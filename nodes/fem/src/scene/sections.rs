@@ -346,6 +346,27 @@ pub(super) fn parse_solver(cx: &Ctx, s: &SolverSection) -> Result<SolverParams, 
 /// A `[[cut]]` box: its world corners (min, max), m.
 pub(super) type CutBox = (Vector3<f64>, Vector3<f64>);
 
+/// `[cutting] min_fragment_voxels` (default 0: none dropped).
+pub(super) fn parse_min_fragment(
+    cx: &Ctx,
+    c: &super::file::CuttingSection,
+) -> Result<u32, SceneError> {
+    match &c.min_fragment_voxels {
+        None => Ok(0),
+        Some(r) => {
+            let v = *r.get_ref();
+            if !(0..=1_000_000).contains(&v) {
+                return cx.err(
+                    r.span(),
+                    "cutting.min_fragment_voxels",
+                    format!("{v}: expected a voxel count from 0 (keep every fragment) to 1000000"),
+                );
+            }
+            Ok(v as u32)
+        }
+    }
+}
+
 /// `[cutting] mode` and `refine_to` (None: no refinement).
 pub(super) fn parse_cutting(
     cx: &Ctx,
