@@ -931,10 +931,16 @@ impl Simulation {
     /// (or the step below 1e-12 of a cell). Otherwise an error with the residual reached, and
     /// the positions are those before the solve: never a silent wrong answer.
     pub fn solve_static(&mut self, max_iterations: usize) -> Result<StaticSolve, SimError> {
-        self.consistent_tangent = true;
         self.rotation_iterations = 200;
-        let r = self.solve_static_steps(max_iterations);
-        self.consistent_tangent = false;
+        // the warped stiffness first (it converges where large rotations dominate, e.g. a
+        // bent arm); where it cannot — soft tissue hanging under its own weight, whose tension
+        // stiffens bending modes far beyond their own stiffness — the consistent tangent
+        let mut r = self.solve_static_steps(max_iterations);
+        if r.is_err() {
+            self.consistent_tangent = true;
+            r = self.solve_static_steps(max_iterations);
+            self.consistent_tangent = false;
+        }
         self.rotation_iterations = 30;
         r
     }

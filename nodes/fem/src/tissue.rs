@@ -792,7 +792,14 @@ impl Tissue {
                     tool.repulsion.distance_on_side(&local, side)
                 }
                 _ => {
-                    if self.track_sides && tool.repulsion.side_of(&local, margin).is_some() {
+                    let plain = tool.repulsion.distance(&local);
+                    // a side only for a vertex that meets the blade's broad faces (one that
+                    // comes in under its edge is pushed by the edge, as before)
+                    let broad = tool
+                        .repulsion
+                        .side_of(&local, margin)
+                        .is_some_and(|(k, _)| plain.1[k] != 0.0 && plain.1.amax() == plain.1[k].abs());
+                    if self.track_sides && broad {
                         // the side of the vertex's material: its voxel's centre (a vertex of
                         // a fresh cut lies on the sheet itself, its side undecided by its
                         // own position)
@@ -802,7 +809,7 @@ impl Tissue {
                             sides.insert(v, side);
                         }
                     }
-                    tool.repulsion.distance(&local)
+                    plain
                 }
             };
             if d >= 0.0 || vert.area <= 0.0 {

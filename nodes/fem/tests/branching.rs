@@ -46,9 +46,10 @@ fn u_tube_arms_in_one_cell_get_superimposed_elements_and_move_independently() {
         g.elements[right as usize].nodes,
     );
     assert!(ln.iter().all(|n| !rn.contains(n)));
-    // push the left arm's top face sideways
+    // push the left arm's top face sideways (1 mN a node: a bend of millimetres, which a static
+    // solve converges on; 50 times that bent the 10 kPa arm by metres, no equilibrium near)
     for a in 4..8 {
-        sim.f_ext[ln[a] as usize] = Vector3::new(0.05, 0.0, 0.0);
+        sim.f_ext[ln[a] as usize] = Vector3::new(0.001, 0.0, 0.0);
     }
     sim.solve_static(20).unwrap();
     let left_tip = sim.displacement(ln[7] as usize).norm();
@@ -134,7 +135,7 @@ fn merged_grid_right_arm_motion(vol: &LabelVolume) -> f64 {
     let nodes = sim.grid.elements[top].nodes;
     for a in [4usize, 6] {
         // the x = 0 side of the top face: the left arm's side
-        sim.f_ext[nodes[a] as usize] = Vector3::new(0.05, 0.0, 0.0);
+        sim.f_ext[nodes[a] as usize] = Vector3::new(0.001, 0.0, 0.0);
     }
     sim.solve_static(20).unwrap();
     // right arm voxel at the top, x = 6: interpolate its displacement
