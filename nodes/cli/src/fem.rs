@@ -43,6 +43,11 @@ pub struct FemArgs {
     /// session, so lockstep replay injects it too.
     #[arg(long = "fault", value_name = "KIND@STEP[xTRIES]")]
     pub faults: Vec<incise_fem::recover::Fault>,
+    /// Contact as before vertices kept their side of a blade: each pushed out of the blade's
+    /// nearest face (through a thin blade, past its mid-plane). What recordings made before
+    /// sides were kept replay with.
+    #[arg(long)]
+    pub plain_contact: bool,
     /// Keep a checkpoint of the tissue in this file, and resume from it at start if it holds
     /// this configuration's tissue (`incise run` gives each restarting fem one).
     #[arg(long, value_name = "FILE")]
@@ -69,6 +74,10 @@ pub struct FemSetup {
     /// Faults injected on purpose (none in a recording made before there were any).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub faults: Vec<incise_fem::recover::Fault>,
+    /// Vertices near a blade keep their side (`Tissue::track_sides`); a recording made before
+    /// they did has no such key, and replays with the plain nearest face.
+    #[serde(default)]
+    pub keep_sides: bool,
 }
 
 /// The cutting mode of a recording whose configuration predates `[cutting] mode`.
@@ -84,6 +93,7 @@ impl FemSetup {
             collision: a.collision,
             cut_mode: a.cut_mode,
             faults: a.faults.clone(),
+            keep_sides: !a.plain_contact,
         }
     }
 
@@ -101,6 +111,7 @@ impl FemSetup {
         // a fem node (and its lockstep replay) may start with a device already in the body
         tissue.guard_entry();
         tissue.faults = self.faults.clone();
+        tissue.track_sides = self.keep_sides;
         let path = incise_gpu::collision::apply(&mut tissue, &scene, self.collision)
             .with_context(|| format!("--collision {}", self.collision))?;
         Ok((scene, tissue, path))

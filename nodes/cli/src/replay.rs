@@ -253,9 +253,11 @@ fn lockstep(a: &ReplayArgs) -> Result<()> {
             } else {
                 let f = crate::fem::fem_args_of(&fem_args)
                     .with_context(|| format!("{}: recorded fem_args", a.file.display()))?;
-                // argv was recorded before the typed configuration, and before cutting modes
+                // argv was recorded before the typed configuration, before cutting modes and
+                // before blade sides were kept
                 let setup = crate::fem::FemSetup {
                     cut_mode: crate::fem::removal_before_modes(),
+                    keep_sides: false,
                     ..crate::fem::FemSetup::of(&f)
                 };
                 Some((setup, "fem_args"))

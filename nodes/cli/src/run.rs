@@ -129,7 +129,8 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
     for (n, name) in graph.node.iter_mut().zip(names) {
         if n.kind == NodeKind::Fem && n.restart && n.flag("checkpoint").is_none() {
             let file = session_dir.path().join(format!("{name}.checkpoint.json"));
-            n.args.extend(["--checkpoint".into(), file.display().to_string()]);
+            n.args
+                .extend(["--checkpoint".into(), file.display().to_string()]);
         }
     }
     let bus = Bus::new("incise-run")?;

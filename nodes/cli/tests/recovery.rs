@@ -14,6 +14,15 @@ use incise_recorder::{cdr, read};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// One test at a time: the graphs here are real-time sessions on the brain, and a fem that
+/// builds its grid slowly beside another test starts with the device already in the body
+/// (held out: no cut).
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn brain() -> (incise_fem::Scene, Tissue) {
     let scene = incise_fem::scene::open("brain", None).unwrap();
     let tissue = scene.tissue(&mut |_, _| {}).unwrap();
@@ -43,7 +52,10 @@ fn reference(steps: u64) -> Vec<(usize, usize)> {
     (1..=steps)
         .map(|i| {
             let st = t.step(pose(&scene, &t, i)).unwrap();
-            assert!(t.recovered.is_none(), "step {i} of a clean run needed a recovery");
+            assert!(
+                t.recovered.is_none(),
+                "step {i} of a clean run needed a recovery"
+            );
             (st.contacts, t.severed_faces)
         })
         .collect()
@@ -53,12 +65,20 @@ fn reference(steps: u64) -> Vec<(usize, usize)> {
 /// state finite, and the cut goes on as in a clean run.
 #[test]
 fn injected_faults_are_rolled_back_and_the_fem_goes_on() {
-    let steps = 160;
+    let _one = serial();
+    let steps = 300;
     let clean = reference(steps);
     // the first step in contact, and the first that cuts
     let touch = clean.iter().position(|c| c.0 > 0).unwrap() as u64 + 1;
-    let cut = clean.iter().position(|c| c.1 > 0).expect("the clean run cuts") as u64 + 1;
-    assert!(touch + 10 < cut && cut + 20 < steps, "touch {touch}, cut {cut}");
+    let cut = clean
+        .iter()
+        .position(|c| c.1 > 0)
+        .expect("the clean run cuts") as u64
+        + 1;
+    assert!(
+        touch + 10 < cut && cut + 20 < steps,
+        "touch {touch}, cut {cut}"
+    );
     let faults: Vec<Fault> = [
         format!("nan-contact@{}", touch + 2),
         format!("solver-stall@{}", touch + 5),
@@ -92,8 +112,15 @@ fn injected_faults_are_rolled_back_and_the_fem_goes_on() {
     assert!(stall.2.contains("did not converge"), "{stall:?}");
     // dt × 100: a step of a whole second; whether it is caught (energy, inversion) or not, the
     // body is finite and cutting goes on
-    assert!(t.recoveries.total() >= 2 && t.recoveries.held == 0, "{:?}", t.recoveries);
-    assert!(t.severed_faces > clean[cut as usize + 9].1, "the cut went on");
+    assert!(
+        t.recoveries.total() >= 2 && t.recoveries.held == 0,
+        "{:?}",
+        t.recoveries
+    );
+    assert!(
+        t.severed_faces > clean[cut as usize + 9].1,
+        "the cut went on"
+    );
     t.surface.check_closed_manifold().unwrap();
 }
 
@@ -102,7 +129,8 @@ fn injected_faults_are_rolled_back_and_the_fem_goes_on() {
 /// without a cut before it holds the body at rest for that step.
 #[test]
 fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
-    let steps = 120;
+    let _one = serial();
+    let steps = 250;
     let clean = reference(steps);
     let cut = clean.iter().position(|c| c.1 > 0).unwrap() as u64 + 1;
     let touch = clean.iter().position(|c| c.0 > 0).unwrap() as u64 + 1;
@@ -126,13 +154,19 @@ fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
         t.step(pose(&scene, &t, i)).unwrap();
         assert!(finite(&t), "step {i}");
         if i == touch + 1 {
-            let r = t.recovered.clone().expect("the step in contact failed every try");
+            let r = t
+                .recovered
+                .clone()
+                .expect("the step in contact failed every try");
             assert_eq!(r.action, Action::Held, "{r:?}");
             assert_eq!(t.sim.x, x0, "a held step leaves the body where it was");
             assert!(t.sim.v.iter().all(|v| v.norm() == 0.0));
         }
         if i == cut + 1 {
-            let r = t.recovered.clone().expect("the step after the cut failed every try");
+            let r = t
+                .recovered
+                .clone()
+                .expect("the step after the cut failed every try");
             assert_eq!(r.action, Action::CutUndone, "{r:?}");
             let now = (
                 t.severed_faces,
@@ -141,7 +175,11 @@ fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
                 t.surface.triangle_count(),
                 t.cut_log.len(),
             );
-            assert_eq!(Some(now), before_cut, "the cut undone: grid, surface and log as before it");
+            assert_eq!(
+                Some(now),
+                before_cut,
+                "the cut undone: grid, surface and log as before it"
+            );
             t.surface.check_closed_manifold().unwrap();
         }
     }
@@ -160,6 +198,7 @@ fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
 /// same body: the same grid, surface and state bit for bit, and the two go on identically.
 #[test]
 fn a_checkpoint_resumes_the_cut_tissue_bit_for_bit() {
+    let _one = serial();
     let (scene, mut t) = brain();
     let mut i = 0;
     while t.severed_faces < 40 {
@@ -175,8 +214,18 @@ fn a_checkpoint_resumes_the_cut_tissue_bit_for_bit() {
     let (_, mut r) = brain();
     r.resume(&c, &path).unwrap();
     assert_eq!(
-        (r.severed_faces, r.sim.grid.elements.len(), r.surface.triangle_count(), r.sim.steps),
-        (t.severed_faces, t.sim.grid.elements.len(), t.surface.triangle_count(), t.sim.steps)
+        (
+            r.severed_faces,
+            r.sim.grid.elements.len(),
+            r.surface.triangle_count(),
+            r.sim.steps
+        ),
+        (
+            t.severed_faces,
+            t.sim.grid.elements.len(),
+            t.surface.triangle_count(),
+            t.sim.steps
+        )
     );
     assert_eq!(r.sim.x, t.sim.x);
     assert_eq!(r.sim.v, t.sim.v);
@@ -200,11 +249,45 @@ fn a_checkpoint_resumes_the_cut_tissue_bit_for_bit() {
     // a torn file is an error that names it, not a panic
     std::fs::write(&path, &std::fs::read(&path).unwrap()[..100]).unwrap();
     let e = incise_fem::checkpoint::read(&path).unwrap_err().to_string();
-    assert!(e.contains("fem.checkpoint.json") && e.contains("not a checkpoint"), "{e}");
+    assert!(
+        e.contains("fem.checkpoint.json") && e.contains("not a checkpoint"),
+        "{e}"
+    );
 }
 
-fn repo(p: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)
+/// The scripted cut as a tool path that first waits 2 s above the body (`t, x, y, z`, 100 Hz):
+/// a fem that takes a second to start (a debug build) meets the blade coming in, not already in
+/// the body (where it would hold it out).
+fn waiting_cut_path(dir: &std::path::Path) -> std::path::PathBuf {
+    let (scene, t) = brain();
+    let (lo, hi, _) = incise_devsim::body_box(&scene);
+    let margin = t.tool().unwrap().repulsion.bound();
+    let mut text = String::new();
+    for i in 0..2000 {
+        let s = i as f64 * 0.01;
+        let p = incise_devsim::scripted_cut(lo, hi, margin, (s - 2.0).max(0.0)).position;
+        text += &format!("{s}, {}, {}, {}\n", p.x, p.y, p.z);
+    }
+    let path = dir.join("cut.csv");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A graph of the brain's fem (with `fem_options`), the haptic loop and a device on
+/// [`waiting_cut_path`].
+fn graph(dir: &std::path::Path, fem_options: &str) -> std::path::PathBuf {
+    let path = waiting_cut_path(dir);
+    let g = dir.join("graph.toml");
+    std::fs::write(
+        &g,
+        format!(
+            "[[node]]\nkind = \"fem\"\nargs = [\"brain\", \"--surface-hz\", \"0.5\"]\n{fem_options}\n\
+             [[node]]\nkind = \"haptic\"\n[[node]]\nkind = \"devsim\"\nargs = [\"--scene\", \"brain\", \"--tool-path\", {:?}]\n",
+            path.display().to_string()
+        ),
+    )
+    .unwrap();
+    g
 }
 
 /// A session on the brain with the three faults injected into the running fem node: the node
@@ -213,27 +296,31 @@ fn repo(p: &str) -> std::path::PathBuf {
 /// replays in lockstep (the faults are part of the recorded configuration).
 #[test]
 fn a_faulted_session_goes_on_and_replays_in_lockstep() {
+    let _one = serial();
     let dir = tempfile::tempdir().unwrap();
-    let graph = dir.path().join("faults.toml");
-    // the fem steps at 100 Hz: the tool touches the cortex after ~1.3 s, cuts from ~2 s
-    std::fs::write(
-        &graph,
-        "[[node]]\nkind = \"fem\"\nargs = [\"brain\", \"--surface-hz\", \"0.5\"]\n\
-         [node.options]\nfault = [\"nan-contact@180\", \"solver-stall@230\", \"dt100@300\"]\n\
-         [[node]]\nkind = \"haptic\"\n[[node]]\nkind = \"devsim\"\nargs = [\"--scene\", \"brain\", \"--cut\"]\n",
-    )
-    .unwrap();
+    // the fem steps at up to 100 Hz from ~1 s (slower once it cuts, in a debug build): the
+    // blade touches the cortex at fem step ~150, cuts from ~200
+    let graph = graph(
+        dir.path(),
+        "[node.options]\nfault = [\"nan-contact@180\", \"solver-stall@200\", \"dt100@225\"]",
+    );
     let bag = dir.path().join("faults.mcap");
     let domain = format!("faults-{}", std::process::id());
     let out = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args(["run", graph.to_str().unwrap(), "--duration", "5", "--record"])
+        .args([
+            "run",
+            graph.to_str().unwrap(),
+            "--duration",
+            "7",
+            "--record",
+        ])
         .arg(&bag)
         .env(incise_msgs::bus::DOMAIN_VAR, &domain)
         .output()
         .unwrap();
     let log = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{log}");
-    for step in [180, 230] {
+    for step in [180, 200] {
         assert!(
             log.contains(&format!("fem step {step}: ")) && log.contains("rolled back"),
             "step {step} not reported: {log}"
@@ -269,12 +356,14 @@ fn a_faulted_session_goes_on_and_replays_in_lockstep() {
 /// cut in place (the faces severed before the kill are severed after it), at the step it was.
 #[test]
 fn a_fem_killed_mid_cut_resumes_from_its_checkpoint() {
+    let _one = serial();
     let domain = format!("resume-{}", std::process::id());
     let bus = incise_msgs::bus::Bus::in_domain(&format!("incise-test-{domain}"), &domain).unwrap();
     let stats = bus.subscriber(topic::SIM_STATS).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let graph = graph(dir.path(), "restart = true");
     let mut run = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args(["run", repo("bags/brain-cut.toml").to_str().unwrap(), "--duration", "14"])
-        .current_dir(repo(""))
+        .args(["run", graph.to_str().unwrap(), "--duration", "16"])
         .env(incise_msgs::bus::DOMAIN_VAR, &domain)
         .stderr(Stdio::piped())
         .spawn()
@@ -283,7 +372,7 @@ fn a_fem_killed_mid_cut_resumes_from_its_checkpoint() {
     let t0 = Instant::now();
     // mid-cut: well into the sweep
     while last.is_none_or(|s| s.severed_faces < 150) {
-        assert!(t0.elapsed() < Duration::from_secs(12), "no cut: {last:?}");
+        assert!(t0.elapsed() < Duration::from_secs(14), "no cut: {last:?}");
         drain(&stats, |s| last = Some(s));
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -304,7 +393,10 @@ fn a_fem_killed_mid_cut_resumes_from_its_checkpoint() {
     let mut after = None;
     let t1 = Instant::now();
     while after.is_none() {
-        assert!(t1.elapsed() < Duration::from_secs(10), "the fem did not come back");
+        assert!(
+            t1.elapsed() < Duration::from_secs(10),
+            "the fem did not come back"
+        );
         drain(&stats, |s: SimStats| {
             if after.is_none() && s.seq < before.seq / 2 {
                 after = Some(s);
@@ -324,5 +416,10 @@ fn a_fem_killed_mid_cut_resumes_from_its_checkpoint() {
         before.severed_faces,
         after.severed_faces
     );
-    assert!(after.step + 20 >= before.step, "step {} → {}", before.step, after.step);
+    assert!(
+        after.step + 20 >= before.step,
+        "step {} → {}",
+        before.step,
+        after.step
+    );
 }

@@ -57,7 +57,11 @@ fn bits3(v: &Vector3<f64>) -> [u64; 3] {
 }
 
 fn vec3(b: &[u64; 3]) -> Vector3<f64> {
-    Vector3::new(f64::from_bits(b[0]), f64::from_bits(b[1]), f64::from_bits(b[2]))
+    Vector3::new(
+        f64::from_bits(b[0]),
+        f64::from_bits(b[1]),
+        f64::from_bits(b[2]),
+    )
 }
 
 impl Tissue {
@@ -108,7 +112,9 @@ impl Tissue {
             )));
         }
         if self.sim.steps != 0 || !self.cut_log.is_empty() {
-            return Err(bad("the tissue to resume has already stepped or been cut".into()));
+            return Err(bad(
+                "the tissue to resume has already stepped or been cut".into()
+            ));
         }
         let voxels = self.sim.grid.voxel_element.len();
         for (k, (vox, faces)) in c.cuts.iter().enumerate() {

@@ -75,7 +75,7 @@ pub enum SceneError {
 
 #[derive(Debug, Error)]
 pub enum SimError {
-    #[error("the linear system is not positive definite ({0}); a part of the body is probably not held by any [[fixed]] region, which a static solve needs")]
+    #[error("the linear system is not positive definite ({0}): a NaN or Inf in it, or, in a static solve, a part of the body not held by any [[fixed]] region")]
     NotPositiveDefinite(String),
     #[error("the conjugate-gradient solve did not converge in {iterations} iterations (residual {residual:e})")]
     NoConvergence { iterations: usize, residual: f64 },

@@ -53,13 +53,19 @@ struct CheckpointWriter {
     setup: String,
     every_ns: u64,
     last: u64,
-    slot: std::sync::Arc<(std::sync::Mutex<Option<Option<Checkpoint>>>, std::sync::Condvar)>,
+    slot: std::sync::Arc<(
+        std::sync::Mutex<Option<Option<Checkpoint>>>,
+        std::sync::Condvar,
+    )>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl CheckpointWriter {
     fn start(cfg: &CheckpointConfig) -> Self {
-        type Slot = (std::sync::Mutex<Option<Option<Checkpoint>>>, std::sync::Condvar);
+        type Slot = (
+            std::sync::Mutex<Option<Option<Checkpoint>>>,
+            std::sync::Condvar,
+        );
         let slot: std::sync::Arc<Slot> = Default::default();
         let (s, path) = (slot.clone(), cfg.path.clone());
         let thread = std::thread::Builder::new()
@@ -123,8 +129,18 @@ impl Drop for CheckpointWriter {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
-        if self.slot.0.lock().unwrap().as_ref().is_some_and(|c| c.is_some()) {
-            tracing::warn!("{}: the last checkpoint was not written", self.path.display());
+        if self
+            .slot
+            .0
+            .lock()
+            .unwrap()
+            .as_ref()
+            .is_some_and(|c| c.is_some())
+        {
+            tracing::warn!(
+                "{}: the last checkpoint was not written",
+                self.path.display()
+            );
         }
     }
 }

@@ -83,7 +83,7 @@ impl fmt::Display for Recoveries {
 /// A fault to inject (drills and tests).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FaultKind {
-    /// The first contact's force and stiffness NaN (no contact: a node's external force).
+    /// The first contact's force and stiffness NaN (no contact: a free node's external force).
     NanContact,
     /// The linear solver cannot converge: one block-Jacobi CG iteration to a tolerance of 1e-300.
     SolverStall,
@@ -92,7 +92,11 @@ pub enum FaultKind {
 }
 
 impl FaultKind {
-    pub const ALL: [FaultKind; 3] = [FaultKind::NanContact, FaultKind::SolverStall, FaultKind::Dt100];
+    pub const ALL: [FaultKind; 3] = [
+        FaultKind::NanContact,
+        FaultKind::SolverStall,
+        FaultKind::Dt100,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -146,7 +150,12 @@ impl std::str::FromStr for Fault {
         let kind = FaultKind::ALL
             .into_iter()
             .find(|k| k.name() == kind)
-            .ok_or_else(|| format!("`{s}`: unknown fault `{kind}` (expected one of {})", kinds()))?;
+            .ok_or_else(|| {
+                format!(
+                    "`{s}`: unknown fault `{kind}` (expected one of {})",
+                    kinds()
+                )
+            })?;
         let (step, tries) = match at.split_once('x') {
             Some((a, b)) => (a, b),
             None => (at, "1"),
@@ -195,6 +204,9 @@ mod tests {
             .contains("unknown fault `nan` (expected one of nan-contact, solver-stall, dt100)"));
         assert!("dt100@0".parse::<Fault>().unwrap_err().contains("step `0`"));
         assert!("dt100".parse::<Fault>().unwrap_err().contains("KIND@STEP"));
-        assert!("dt100@4x0".parse::<Fault>().unwrap_err().contains("tries `0`"));
+        assert!("dt100@4x0"
+            .parse::<Fault>()
+            .unwrap_err()
+            .contains("tries `0`"));
     }
 }

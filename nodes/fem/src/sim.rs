@@ -57,7 +57,11 @@ pub enum Rejected {
     #[error("the kinetic energy jumped from {before:.3e} J to {after:.3e} J in one step (the bound: {bound:.3e} J)")]
     Energy { before: f64, after: f64, bound: f64 },
     #[error("{after} elements are inverted after the step ({before} before; at most {bound} more may invert in a step)")]
-    Inverted { before: usize, after: usize, bound: usize },
+    Inverted {
+        before: usize,
+        after: usize,
+        bound: usize,
+    },
 }
 
 /// What a step must satisfy to be accepted.
@@ -533,7 +537,16 @@ impl Simulation {
                 continue;
             }
             let extra = if self.consistent_tangent {
-                rotation_tangent(&r, k, &fl, &u, &self.x, &self.rest, &el.nodes, self.grid.element_size(e))
+                rotation_tangent(
+                    &r,
+                    k,
+                    &fl,
+                    &u,
+                    &self.x,
+                    &self.rest,
+                    &el.nodes,
+                    self.grid.element_size(e),
+                )
             } else {
                 [[Matrix3::zeros(); 8]; 8]
             };
@@ -1074,7 +1087,11 @@ impl Simulation {
                 }
             };
             if std::env::var_os("INCISE_DEBUG_STATIC").is_some() {
-                eprintln!("load {} it {it}: accepted {accepted} alpha {alpha} r {:.3e} dmax {dmax:.3e}", self.load_scale, r / yardstick);
+                eprintln!(
+                    "load {} it {it}: accepted {accepted} alpha {alpha} r {:.3e} dmax {dmax:.3e}",
+                    self.load_scale,
+                    r / yardstick
+                );
             }
             if !accepted {
                 self.x.clone_from(&xk);

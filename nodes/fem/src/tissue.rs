@@ -8,7 +8,7 @@ use crate::contact::{contact_row, perpendiculars, ContactModel};
 use crate::error::SimError;
 use crate::grid::NONE;
 use crate::hex;
-use crate::recover::{Action, Fault, FaultKind, Recoveries, Recovered};
+use crate::recover::{Action, Fault, FaultKind, Recovered, Recoveries};
 use crate::sim::{ContactSpring, Motion, Simulation, StepLimits, StepStats, Structure};
 use crate::surface::Surface;
 use crate::tool::{Pose, Tool};
@@ -557,7 +557,11 @@ impl Tissue {
     }
 
     /// Apply the faults that hit try `attempt` of step `step`; what [`Self::uninject`] puts back.
-    fn inject(&mut self, step: u64, attempt: u32) -> Option<(f64, crate::solver::Method, f64, usize)> {
+    fn inject(
+        &mut self,
+        step: u64,
+        attempt: u32,
+    ) -> Option<(f64, crate::solver::Method, f64, usize)> {
         let hits: Vec<FaultKind> = self
             .faults
             .iter()
@@ -568,7 +572,12 @@ impl Tissue {
             return None;
         }
         let s = &mut self.sim;
-        let saved = (s.params.dt, s.solver_method(), s.solver_tolerance(), s.solver_iterations());
+        let saved = (
+            s.params.dt,
+            s.solver_method(),
+            s.solver_tolerance(),
+            s.solver_iterations(),
+        );
         for k in hits {
             match k {
                 FaultKind::NanContact => {
@@ -578,7 +587,8 @@ impl Tissue {
                             sp.stiffness = f64::NAN;
                             s.grid.elements[sp.element as usize].nodes[0] as usize
                         }
-                        None => 0,
+                        // no contact: a node that moves
+                        None => s.fixed.iter().position(|f| !f).unwrap_or(0),
                     };
                     s.f_ext[node] = Vector3::repeat(f64::NAN);
                 }
@@ -798,7 +808,9 @@ impl Tissue {
                     let broad = tool
                         .repulsion
                         .side_of(&local, margin)
-                        .is_some_and(|(k, _)| plain.1[k] != 0.0 && plain.1.amax() == plain.1[k].abs());
+                        .is_some_and(|(k, _)| {
+                            plain.1[k] != 0.0 && plain.1.amax() == plain.1[k].abs()
+                        });
                     if self.track_sides && broad {
                         // the side of the vertex's material: its voxel's centre (a vertex of
                         // a fresh cut lies on the sheet itself, its side undecided by its

@@ -121,7 +121,8 @@ impl Shape {
         let k = half.imin();
         let q = p - centre;
         let lateral = (0..3).all(|j| j == k || q[j].abs() <= half[j]);
-        (lateral && q[k].abs() <= half[k] + margin).then(|| (k, if q[k] >= 0.0 { 1.0 } else { -1.0 }))
+        (lateral && q[k].abs() <= half[k] + margin)
+            .then(|| (k, if q[k] >= 0.0 { 1.0 } else { -1.0 }))
     }
 
     /// Whether a point that took `side` is still beside the box: within its extent along the

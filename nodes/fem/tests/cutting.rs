@@ -483,13 +483,24 @@ fn fragments_up_to_the_bound_are_dropped_with_their_mass_counted() {
         assert_eq!(t.dropped_voxels, dropped, "min_fragment_voxels = {min}");
         assert!((t.dropped_mass - dropped as f64 * voxel_mass).abs() < 1e-12);
         let parts = if dropped > 0 { 1 } else { 2 };
-        assert_eq!(t.sim.grid.voxel_parts(), parts, "min_fragment_voxels = {min}");
+        assert_eq!(
+            t.sim.grid.voxel_parts(),
+            parts,
+            "min_fragment_voxels = {min}"
+        );
         let m = voxel_mass * (128 - dropped) as f64;
-        assert!((t.sim.grid.mass() - m).abs() < 1e-12, "{} vs {m}", t.sim.grid.mass());
+        assert!(
+            (t.sim.grid.mass() - m).abs() < 1e-12,
+            "{} vs {m}",
+            t.sim.grid.mass()
+        );
         t.surface.check_closed_manifold().unwrap();
     }
     let e = parse_error(
         "[volume]\nphantom = \"box\"\nsize = [8, 4, 4]\nvoxel_size = 0.01\n[cutting]\nmin_fragment_voxels = -1\n",
     );
-    assert!(e.contains("cutting.min_fragment_voxels") && e.contains("-1"), "{e}");
+    assert!(
+        e.contains("cutting.min_fragment_voxels") && e.contains("-1"),
+        "{e}"
+    );
 }

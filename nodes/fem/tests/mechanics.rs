@@ -425,7 +425,10 @@ fn a_soft_hanging_sheet_sags_to_where_its_dynamics_settle() {
         // a sag, not a run-away: below the sheet's own height
         assert!(s_static < 0.02, "E = {e}: {s_static} m");
         if e == 1.0e4 {
-            assert!((s_static - 0.78e-3).abs() < 0.02 * 0.78e-3, "scikit-fem: 0.78 mm; {s_static} m");
+            assert!(
+                (s_static - 0.78e-3).abs() < 0.02 * 0.78e-3,
+                "scikit-fem: 0.78 mm; {s_static} m"
+            );
         }
     }
 }
@@ -460,7 +463,11 @@ fn inverted_column_recovers(depth: f64) -> (usize, f64, usize) {
     for _ in 0..2000 {
         sim.step().unwrap();
     }
-    (inverted, sim.max_displacement() / h, sim.inverted_elements())
+    (
+        inverted,
+        sim.max_displacement() / h,
+        sim.inverted_elements(),
+    )
 }
 
 #[test]

@@ -555,12 +555,21 @@ fn squeezed_blade(track_sides: bool) -> (f64, f64, f64) {
             if !t.surface.is_live(v as u32) {
                 continue;
             }
-            let side = if t.sim.grid.voxel_coords(vert.voxel as usize)[0] < 10 { -1.0 } else { 1.0 };
+            let side = if t.sim.grid.voxel_coords(vert.voxel as usize)[0] < 10 {
+                -1.0
+            } else {
+                1.0
+            };
             let x = t.surface.positions[v].x;
             // past the far face: side · (x − mid) < −thickness / 2
             through = through.max(-side * (x - mid) - 0.0005);
         }
-        let f: f64 = t.model().contacts.iter().map(|c| c.stiffness * c.depth).sum();
+        let f: f64 = t
+            .model()
+            .contacts
+            .iter()
+            .map(|c| c.stiffness * c.depth)
+            .sum();
         assert!(f.is_finite());
         // (the first steps: the lips give way around the blade just put into the cut)
         if let (Some(l), true) = (last, i > 20) {
@@ -584,8 +593,17 @@ fn a_thin_blade_squeezed_by_the_lips_of_its_cut_holds_them_apart() {
     let (through_plain, jump_plain, fmax_plain) = squeezed_blade(false);
     eprintln!("plain nearest face: {:.3} mm past the far face; force up to {fmax_plain:.4} N, step change ≤ {:.1} %", through_plain * 1e3, jump_plain * 100.0);
     assert!(fmax > 0.01, "the lips pressed on the blade: {fmax} N");
-    assert!(through <= 0.0, "a lip went through the blade: {through} m past its far face");
-    assert!(jump < 0.05, "the force jumped by {jump} of its peak in one step");
+    assert!(
+        through <= 0.0,
+        "a lip went through the blade: {through} m past its far face"
+    );
+    assert!(
+        jump < 0.05,
+        "the force jumped by {jump} of its peak in one step"
+    );
     // without the sides, a lip goes through (what the test would catch)
-    assert!(through_plain > 0.0005, "the plain push did not go through: {through_plain}");
+    assert!(
+        through_plain > 0.0005,
+        "the plain push did not go through: {through_plain}"
+    );
 }

@@ -22,8 +22,8 @@ mod tools;
 
 use file::{Ctx, SceneFile};
 use sections::{
-    parse_collision, parse_cuts, parse_cutting, parse_min_fragment, parse_fixed, parse_levels, parse_materials,
-    parse_solver, parse_volume,
+    parse_collision, parse_cuts, parse_cutting, parse_fixed, parse_levels, parse_materials,
+    parse_min_fragment, parse_solver, parse_volume,
 };
 use tools::parse_tools;
 
