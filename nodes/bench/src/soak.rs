@@ -26,6 +26,9 @@ pub struct BenchSoakArgs {
     /// Check the surface is closed every this many steps.
     #[arg(long, default_value_t = 100)]
     pub check_every: u64,
+    /// Keep vertices on their side of the blade (`incise fem --keep-sides`).
+    #[arg(long)]
+    pub keep_sides: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -65,12 +68,13 @@ struct Minute {
 
 pub fn run(a: BenchSoakArgs) -> Result<()> {
     anyhow::ensure!(
-        a.duration.is_finite() && a.duration >= 60.0,
+        a.duration.is_finite() && a.duration >= 60.0 - 1e-9,
         "--duration {}: expected at least 60 s (the report compares minutes)",
         a.duration
     );
     let scene = crate::progress::open_scene(&a.scene, None)?;
     let mut tissue = scene.tissue(&mut |_, _| {})?;
+    tissue.track_sides = a.keep_sides;
     let (lo, hi, _) = incise_devsim::body_box(&scene);
     let margin = tissue
         .tool()
@@ -84,12 +88,26 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
     let mut minutes: Vec<Minute> = Vec::new();
     let (mut steps, mut in_minute, mut non_finite, mut open_surfaces) = (0u64, 0u64, 0u64, 0u64);
     let mut first_open: Option<String> = None;
+    // why steps needed a recovery: the reason's kind (its words before any number) → count
+    let mut reasons: std::collections::BTreeMap<String, u64> = Default::default();
     let mut minute_start = Instant::now();
     while t0.elapsed().as_secs_f64() < a.duration {
         steps += 1;
         in_minute += 1;
         let pose = hand(lo, hi, margin, steps as f64 * dt);
         tissue.step(pose)?;
+        if let Some(r) = &tissue.recovered {
+            let kind: String = r
+                .reason
+                .split_whitespace()
+                .filter(|w| !w.chars().any(|c| c.is_ascii_digit()))
+                .take(6)
+                .collect::<Vec<_>>()
+                .join(" ");
+            *reasons
+                .entry(format!("{kind} → {:?}", r.action))
+                .or_default() += 1;
+        }
         let finite = tissue
             .sim
             .x
@@ -144,6 +162,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         "surface_checks_failed": open_surfaces,
         "first_open_surface": first_open,
         "recoveries": tissue.recoveries,
+        "recovery_reasons": reasons,
         "targets": { "rate_last_over_first": ">= 0.9", "rss_growth": "< 0.05", "non_finite_steps": 0, "surface_checks_failed": 0 },
         "pass": pass,
     });

@@ -43,11 +43,11 @@ pub struct FemArgs {
     /// session, so lockstep replay injects it too.
     #[arg(long = "fault", value_name = "KIND@STEP[xTRIES]")]
     pub faults: Vec<incise_fem::recover::Fault>,
-    /// Contact as before vertices kept their side of a blade: each pushed out of the blade's
-    /// nearest face (through a thin blade, past its mid-plane). What recordings made before
-    /// sides were kept replay with.
+    /// Keep each vertex near a blade on the side it came from, so that a thin blade squeezed
+    /// between the lips of its cut holds them apart (off: each is pushed out of the blade's
+    /// nearest face, through a thin blade past its mid-plane). Opt-in for now (see README).
     #[arg(long)]
-    pub plain_contact: bool,
+    pub keep_sides: bool,
     /// Keep a checkpoint of the tissue in this file, and resume from it at start if it holds
     /// this configuration's tissue (`incise run` gives each restarting fem one).
     #[arg(long, value_name = "FILE")]
@@ -75,7 +75,7 @@ pub struct FemSetup {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub faults: Vec<incise_fem::recover::Fault>,
     /// Vertices near a blade keep their side (`Tissue::track_sides`); a recording made before
-    /// they did has no such key, and replays with the plain nearest face.
+    /// they could has no such key, and replays with the plain nearest face.
     #[serde(default)]
     pub keep_sides: bool,
 }
@@ -93,7 +93,7 @@ impl FemSetup {
             collision: a.collision,
             cut_mode: a.cut_mode,
             faults: a.faults.clone(),
-            keep_sides: !a.plain_contact,
+            keep_sides: a.keep_sides,
         }
     }
 

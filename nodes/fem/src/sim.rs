@@ -81,7 +81,11 @@ impl Default for StepLimits {
         Self {
             energy_growth: 8.0,
             speed: 1.0,
-            inverted_share: 0.01,
+            // the corotational element recovers from inversion on its own
+            // (`an_inverted_element_recovers_its_rest_shape_when_released`), and a cut inverts
+            // a few of its slivers routinely (a 10-minute soak on the brain at 1 %: 2 of 250
+            // elements: 1 step in 200 held): only a collapse of a tenth of the body is a failure
+            inverted_share: 0.1,
         }
     }
 }

@@ -288,8 +288,10 @@ pub struct Tissue {
     pub(crate) stamp: u32,
     /// Collision between parts after cuts, and folds (scene `[collision]`); `None`: off.
     pub part_collision: Option<PartCollision>,
-    /// Keep each vertex near a blade on the side it came from ([`ToolState::contact_sides`];
-    /// off: the plain nearest face, for comparison).
+    /// Keep each vertex near a blade on the side it came from ([`ToolState::contact_sides`]).
+    /// Off by default for now: on, a 10-minute soak on the brain cut a pattern whose surface
+    /// update left an edge used twice (`incise bench soak --keep-sides`); off: the plain nearest
+    /// face, as before.
     pub track_sides: bool,
 }
 
@@ -329,7 +331,7 @@ impl Tissue {
             visit: Vec::new(),
             stamp: 0,
             part_collision: None,
-            track_sides: true,
+            track_sides: false,
             boxes: Vec::new(),
         }
     }

@@ -406,19 +406,7 @@ proptest! {
 /// mode a box removes the voxels whose centres it holds.
 #[test]
 fn scripted_cuts_follow_the_cutting_mode() {
-    let scene = |mode: &str, cut: &str| {
-        let text = format!(
-            "[volume]\nphantom = \"box\"\nsize = [8, 4, 4]\nvoxel_size = 0.01\n[grid]\nlevels = 1\n\
-             [cutting]\nmode = \"{mode}\"\n[[cut]]\nbox = {cut}\n"
-        );
-        let s = incise_fem::Scene::parse(
-            &text,
-            std::path::Path::new("mem.toml"),
-            std::path::Path::new("."),
-        )
-        .unwrap();
-        s.tissue(&mut |_, _| {}).unwrap()
-    };
+    let scene = |mode: &str, cut: &str| bar(&format!("mode = \"{mode}\""), cut);
     // the plane x = 36 mm, between voxel columns 3 and 4 (their centres at 35 and 45 mm)
     let t = scene("separate", "{ min = [0.036, -1, -1], max = [0.036, 1, 1] }");
     assert_eq!((t.severed_faces, t.removed_voxels), (4 * 4, 0));
@@ -446,6 +434,21 @@ fn scripted_cuts_follow_the_cutting_mode() {
     );
 }
 
+/// The 8 × 4 × 4 bar of 1 cm voxels at level 1 with these `[cutting]` keys and one `[[cut]]` box.
+fn bar(cutting: &str, cut: &str) -> incise_fem::tissue::Tissue {
+    let text = format!(
+        "[volume]\nphantom = \"box\"\nsize = [8, 4, 4]\nvoxel_size = 0.01\n[grid]\nlevels = 1\n\
+         [cutting]\n{cutting}\n[[cut]]\nbox = {cut}\n"
+    );
+    let s = incise_fem::Scene::parse(
+        &text,
+        std::path::Path::new("mem.toml"),
+        std::path::Path::new("."),
+    )
+    .unwrap();
+    s.tissue(&mut |_, _| {}).unwrap()
+}
+
 /// The error a scene text gives (it must give one).
 fn parse_error(text: &str) -> String {
     incise_fem::Scene::parse(
@@ -463,18 +466,10 @@ fn parse_error(text: &str) -> String {
 #[test]
 fn fragments_up_to_the_bound_are_dropped_with_their_mass_counted() {
     let scene = |min: u32| {
-        let text = format!(
-            "[volume]\nphantom = \"box\"\nsize = [8, 4, 4]\nvoxel_size = 0.01\n[grid]\nlevels = 1\n\
-             [cutting]\nmode = \"separate\"\nmin_fragment_voxels = {min}\n\
-             [[cut]]\nbox = {{ min = [0.016, -1, -1], max = [0.016, 1, 1] }}\n"
-        );
-        let s = incise_fem::Scene::parse(
-            &text,
-            std::path::Path::new("mem.toml"),
-            std::path::Path::new("."),
+        bar(
+            &format!("mode = \"separate\"\nmin_fragment_voxels = {min}"),
+            "{ min = [0.016, -1, -1], max = [0.016, 1, 1] }",
         )
-        .unwrap();
-        s.tissue(&mut |_, _| {}).unwrap()
     };
     let voxel_mass = 1000.0 * 1e-6;
     // the plane x = 16 mm cuts off the slab of voxel columns 0 and 1: 2 × 4 × 4 = 32 voxels
