@@ -469,6 +469,17 @@ fn a_restarted_fem_does_not_cut_or_push_with_a_tool_it_did_not_see_come_in() {
     let mut rec = Recorder::new(&bus);
     let fem = nodes.spawn(&["fem", "breast", "--surface-hz", "0"]);
     nodes.spawn(&["haptic"]);
+    // the device comes in once the fem steps: a fem that starts late (beside the other graphs
+    // of this binary) would otherwise see the blade already in the body at its start, and
+    // rightly hold it out (what the restart below is about)
+    let up = std::time::Instant::now();
+    while rec.stat.is_empty() {
+        rec.record(Duration::from_millis(50));
+        assert!(
+            up.elapsed() < Duration::from_secs(20),
+            "the fem did not start"
+        );
+    }
     nodes.spawn(&[
         "devsim",
         "--scene",

@@ -885,6 +885,11 @@ impl Simulation {
                 bound,
             });
         }
+        // a collapse that inverts elements is a motion that gains energy: where the body lost
+        // kinetic energy in the step, the count stands (one pass over the elements saved)
+        if k1 <= k0 {
+            return Ok(inverted_before);
+        }
         let inv = self.inverted_elements();
         let more = ((limits.inverted_share * self.grid.elements.len() as f64) as usize).max(1);
         if inv > inverted_before + more {
