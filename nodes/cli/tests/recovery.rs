@@ -230,7 +230,9 @@ fn a_checkpoint_resumes_the_cut_tissue_bit_for_bit() {
     assert_eq!(r.sim.x, t.sim.x);
     assert_eq!(r.sim.v, t.sim.v);
     assert_eq!(r.surface.positions, t.surface.positions);
-    // the tool withdrawn: both settle identically, bit for bit
+    // the tool withdrawn: both settle identically, bit for bit (from the same solver state: a
+    // resumed fem factorises afresh, so the original does here too)
+    t.sim.refresh_solver();
     let away = Pose::at(nalgebra::Vector3::new(1.0, 1.0, 1.0));
     for _ in 0..20 {
         t.step(away).unwrap();

@@ -773,6 +773,13 @@ impl Simulation {
         self.solver.max_iterations = max_iterations;
     }
 
+    /// Refactorise at the next solve (what a resumed body does: the preconditioning factor of
+    /// the PCG method is not part of the state, and a different one moves the result within the
+    /// solver's tolerance).
+    pub fn refresh_solver(&mut self) {
+        self.solver.refresh();
+    }
+
     /// Each element's rotation (the corotational frames), in element order.
     pub fn rotations(&self) -> &[UnitQuaternion<f64>] {
         &self.rotations
@@ -884,11 +891,6 @@ impl Simulation {
                 after: k1,
                 bound,
             });
-        }
-        // a collapse that inverts elements is a motion that gains energy: where the body lost
-        // kinetic energy in the step, the count stands (one pass over the elements saved)
-        if k1 <= k0 {
-            return Ok(inverted_before);
         }
         let inv = self.inverted_elements();
         let more = ((limits.inverted_share * self.grid.elements.len() as f64) as usize).max(1);
