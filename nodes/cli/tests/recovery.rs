@@ -139,16 +139,20 @@ fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
         format!("solver-stall@{}x9", cut + 1).parse().unwrap(),
         format!("solver-stall@{}x9", touch + 1).parse().unwrap(),
     ];
+    // what a cut changes: faces severed, elements, nodes, triangles, the cut log
+    let shape = |t: &Tissue| {
+        (
+            t.severed_faces,
+            t.sim.grid.elements.len(),
+            t.sim.grid.nodes(),
+            t.surface.triangle_count(),
+            t.cut_log.len(),
+        )
+    };
     let mut before_cut = None;
     for i in 1..=steps {
         if i == cut {
-            before_cut = Some((
-                t.severed_faces,
-                t.sim.grid.elements.len(),
-                t.sim.grid.nodes(),
-                t.surface.triangle_count(),
-                t.cut_log.len(),
-            ));
+            before_cut = Some(shape(&t));
         }
         let x0 = t.sim.x.clone();
         t.step(pose(&scene, &t, i)).unwrap();
@@ -168,13 +172,7 @@ fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
                 .clone()
                 .expect("the step after the cut failed every try");
             assert_eq!(r.action, Action::CutUndone, "{r:?}");
-            let now = (
-                t.severed_faces,
-                t.sim.grid.elements.len(),
-                t.sim.grid.nodes(),
-                t.surface.triangle_count(),
-                t.cut_log.len(),
-            );
+            let now = shape(&t);
             assert_eq!(
                 Some(now),
                 before_cut,
