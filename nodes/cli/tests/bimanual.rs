@@ -19,12 +19,9 @@ fn repo(p: &str) -> PathBuf {
 /// The haptic loop's device force-rate limit (the default profile), N/s.
 const MAX_FORCE_RATE: f64 = 500.0;
 
-/// The two graphs would share the 2 cores of the reference machine: one at a time.
-static ONE_GRAPH: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 #[test]
 fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
-    let _one = ONE_GRAPH.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_graph();
     let dir = tempfile::tempdir().unwrap();
     let bag = dir.path().join("bimanual.mcap");
     let run = common::json_of(
@@ -151,7 +148,7 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
 
 #[test]
 fn killing_one_device_fades_only_its_force() {
-    let _one = ONE_GRAPH.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = common::one_graph();
     let mut g = Nodes::new("bimanual-kill");
     let bus = g.bus();
     let mut rec = Recorder::new(&bus);

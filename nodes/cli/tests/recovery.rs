@@ -14,15 +14,6 @@ use incise_recorder::{cdr, read};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// One test at a time: the graphs here are real-time sessions on the brain, and a fem that
-/// builds its grid slowly beside another test starts with the device already in the body
-/// (held out: no cut).
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 fn brain() -> (incise_fem::Scene, Tissue) {
     let scene = incise_fem::scene::open("brain", None).unwrap();
     let tissue = scene.tissue(&mut |_, _| {}).unwrap();
@@ -65,7 +56,7 @@ fn reference(steps: u64) -> Vec<(usize, usize)> {
 /// state finite, and the cut goes on as in a clean run.
 #[test]
 fn injected_faults_are_rolled_back_and_the_fem_goes_on() {
-    let _one = serial();
+    let _one = common::one_graph();
     let steps = 300;
     let clean = reference(steps);
     // the first step in contact, and the first that cuts
@@ -124,15 +115,21 @@ fn injected_faults_are_rolled_back_and_the_fem_goes_on() {
     t.surface.check_closed_manifold().unwrap();
 }
 
-/// A step that fails in every try right after a cut: the cut is undone (the faces whole again,
-/// the grid and the surface as before it) and the session goes on; one that fails in every try
-/// without a cut before it holds the body at rest for that step.
+/// A step that fails in every try right after a cut (the session's third): the cut is undone (the
+/// faces whole again, the grid and the surface as before it, the earlier cuts kept) and the
+/// session goes on; one that fails in every try without a cut before it holds the body at rest
+/// for that step.
 #[test]
 fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
-    let _one = serial();
+    let _one = common::one_graph();
     let steps = 250;
     let clean = reference(steps);
-    let cut = clean.iter().position(|c| c.1 > 0).unwrap() as u64 + 1;
+    // the third step that cuts: an undo replays the cuts before it (not only the first)
+    let cut = (1..clean.len())
+        .filter(|&i| clean[i].1 > clean[i - 1].1)
+        .nth(2)
+        .expect("the clean run cut on three steps") as u64
+        + 1;
     let touch = clean.iter().position(|c| c.0 > 0).unwrap() as u64 + 1;
     let (scene, mut t) = brain();
     t.faults = vec![
@@ -196,7 +193,7 @@ fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
 /// same body: the same grid, surface and state bit for bit, and the two go on identically.
 #[test]
 fn a_checkpoint_resumes_the_cut_tissue_bit_for_bit() {
-    let _one = serial();
+    let _one = common::one_graph();
     let (scene, mut t) = brain();
     let mut i = 0;
     while t.severed_faces < 40 {
@@ -296,7 +293,7 @@ fn graph(dir: &std::path::Path, fem_options: &str) -> std::path::PathBuf {
 /// replays in lockstep (the faults are part of the recorded configuration).
 #[test]
 fn a_faulted_session_goes_on_and_replays_in_lockstep() {
-    let _one = serial();
+    let _one = common::one_graph();
     let dir = tempfile::tempdir().unwrap();
     // the fem steps at up to 100 Hz from ~1 s (slower once it cuts, in a debug build): the
     // blade touches the cortex at fem step ~150, cuts from ~200
@@ -356,7 +353,7 @@ fn a_faulted_session_goes_on_and_replays_in_lockstep() {
 /// cut in place (the faces severed before the kill are severed after it), at the step it was.
 #[test]
 fn a_fem_killed_mid_cut_resumes_from_its_checkpoint() {
-    let _one = serial();
+    let _one = common::one_graph();
     let domain = format!("resume-{}", std::process::id());
     let bus = incise_msgs::bus::Bus::in_domain(&format!("incise-test-{domain}"), &domain).unwrap();
     let stats = bus.subscriber(topic::SIM_STATS).unwrap();

@@ -55,6 +55,7 @@ struct Garbage {
 
 #[test]
 fn a_ros2_device_feels_the_sphere_through_the_bridge() {
+    let _one = common::one_graph();
     let ros_domain: u16 = ros_domain(0).parse().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let summary = dir.path().join("bridge.json");
@@ -460,6 +461,7 @@ fn press_with(
 /// best-effort force) must feel nothing with the omni driver.
 #[test]
 fn replicas_of_the_real_drivers_feel_the_press_through_their_profiles() {
+    let _one = common::one_graph();
     if !common::cyclone_or_skip("replicas_of_the_real_drivers") {
         return;
     }
@@ -609,6 +611,7 @@ fn replicas_of_the_real_drivers_feel_the_press_through_their_profiles() {
 /// counted — and keeps running; nothing reaches the driver.
 #[test]
 fn a_driver_with_the_wrong_qos_is_named() {
+    let _one = common::one_graph();
     if !common::cyclone_or_skip("a_driver_with_the_wrong_qos_is_named") {
         return;
     }
@@ -648,6 +651,7 @@ fn a_driver_with_the_wrong_qos_is_named() {
 /// own bridge to its own scene tool: each gets only its own force.
 #[test]
 fn two_replicated_arms_each_get_only_their_own_force() {
+    let _one = common::one_graph();
     if !common::cyclone_or_skip("two_replicated_arms") {
         return;
     }
@@ -750,6 +754,7 @@ fn two_replicated_arms_each_get_only_their_own_force() {
 /// (position and orientation), the gripper's states and /clock, in order, at the recorded rate.
 #[test]
 fn replay_on_ros_is_two_whole_drivers_and_a_clock() {
+    let _one = common::one_graph();
     if !common::cyclone_or_skip("replay_on_ros_is_two_whole_drivers") {
         return;
     }
@@ -908,6 +913,7 @@ fn replay_on_ros_is_two_whole_drivers_and_a_clock() {
 /// the hand aims, by F / k_grip at rest.
 #[test]
 fn devsim_on_ros2_closes_the_loop_through_the_hand() {
+    let _one = common::one_graph();
     let mut nodes = Nodes::new("devsim-ros");
     // a ROS domain of its own (the other tests use pid % 100 + 1 and + 100)
     nodes.env.push((
@@ -924,6 +930,7 @@ fn devsim_on_ros2_closes_the_loop_through_the_hand() {
 /// standard schema, log time = reception, publish time = the message's stamp.
 #[test]
 fn the_recorder_records_ros2_topics() {
+    let _one = common::one_graph();
     let ros_domain = 231u16;
     let dir = tempfile::tempdir().unwrap();
     let bag = dir.path().join("ros.mcap");
@@ -1031,6 +1038,7 @@ fn the_recorder_records_ros2_topics() {
 /// the bus as the pose's `buttons` and `gripper`.
 #[test]
 fn the_drivers_grasper_state_reaches_the_bus() {
+    let _one = common::one_graph();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("close.csv");
     // open for 0.6 s, then closed
@@ -1097,6 +1105,7 @@ fn the_drivers_grasper_state_reaches_the_bus() {
 /// replica's last force is exactly zero, not the press's.
 #[test]
 fn a_stopped_bridge_leaves_the_device_at_zero_force() {
+    let _one = common::one_graph();
     if !common::cyclone_or_skip("a_stopped_bridge_leaves_the_device_at_zero_force") {
         return;
     }

@@ -16,14 +16,6 @@ use std::time::{Duration, Instant};
 
 const NODE_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/interop/node");
 
-/// One session at a time: each test runs a whole real-time graph (and one a browser) on this
-/// 2-core machine; two at once starve each other's fem, recorder and view.
-static ONE_SESSION: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one_session() -> std::sync::MutexGuard<'static, ()> {
-    ONE_SESSION.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 /// Whether node and the npm packages of tests/interop/node are there (tests/run.sh installs
 /// them); a skip (a failure under INCISE_REQUIRE_ALL) otherwise.
 fn node_or_skip(test: &str) -> bool {
@@ -130,7 +122,7 @@ fn a_foxglove_client_decodes_what_the_fem_published() {
     if !node_or_skip(test) {
         return;
     }
-    let _one = one_session();
+    let _one = common::one_graph();
     let dir = tempfile::tempdir().unwrap();
     let bag = dir.path().join("session.mcap");
     let port = free_port_pair();
@@ -438,7 +430,7 @@ fn the_page_shows_the_tissue_and_a_moving_force_plot_in_chromium() {
     if !node_or_skip(test) {
         return;
     }
-    let _one = one_session();
+    let _one = common::one_graph();
     let Some(browser) = chromium() else {
         common::skip(test, "Debian's `chromium` is not installed (apt-get install chromium; tests/run.sh does as root)");
         return;

@@ -46,12 +46,76 @@ mod tests {
         assert!(q.angle_to(&r) < 1e-8, "angle {}", q.angle_to(&r));
     }
 
+    /// The rotation that invertible FEM (Irving, Teran & Fedkiw 2004) takes for an inverted
+    /// element: the polar decomposition through the SVD F = U Σ Vᵀ with the sign of the
+    /// smallest singular value moved into Σ, so R = U diag(1, 1, det(U Vᵀ)) Vᵀ is proper.
+    fn sign_corrected_polar(f: &Matrix3<f64>) -> Matrix3<f64> {
+        let svd = f.svd(true, true);
+        let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+        // nalgebra's singular values are sorted descending: the last is the smallest
+        let mut d = Matrix3::identity();
+        d[(2, 2)] = (u * vt).determinant().signum();
+        u * d * vt
+    }
+
+    /// A unit hexahedron turned by `q` and squashed through itself along its own z: the top face
+    /// at −`depth` below the bottom one (an inverted element, F = Q diag(1, 1, −depth)).
+    fn inverted_hex(q: &UnitQuaternion<f64>, depth: f64) -> ([Vector3<f64>; 8], [Vector3<f64>; 8]) {
+        let rest: [Vector3<f64>; 8] = std::array::from_fn(|a| {
+            let c = crate::hex::corner(a);
+            Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64)
+        });
+        let x = rest.map(|p| q * Vector3::new(p.x, p.y, -depth * p.z));
+        (rest, x)
+    }
+
+    /// The corotated elastic force's power towards the element's rest shape in its own
+    /// (rotated) frame, Σ_a f_a · (Q X_a − x_a) with f = −R K (Rᵀ x − X) (paper eq. 4's warped
+    /// stiffness, as `Simulation` applies it): > 0 pushes the element out of its inversion.
+    fn power_towards_rest(r: &Matrix3<f64>, q: &UnitQuaternion<f64>, depth: f64) -> f64 {
+        let (rest, x) = inverted_hex(q, depth);
+        let k = crate::hex::stiffness([1.0; 3], 1000.0, 0.3);
+        let mut u = nalgebra::SMatrix::<f64, 24, 1>::zeros();
+        for a in 0..8 {
+            let d = r.transpose() * (x[a] - x[0]) - (rest[a] - rest[0]);
+            u.fixed_rows_mut::<3>(3 * a).copy_from(&d);
+        }
+        let fl = k * u;
+        (0..8)
+            .map(|a| (-(r * fl.fixed_rows::<3>(3 * a))).dot(&(q * rest[a] - x[a])))
+            .sum()
+    }
+
     #[test]
-    fn inverted_element_still_gives_a_rotation() {
-        let f = Matrix3::new(-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
-        let mut q = UnitQuaternion::identity();
-        extract(&f, &mut q, 50);
-        let r = q.to_rotation_matrix().into_inner();
-        assert!((r.determinant() - 1.0).abs() < 1e-12);
+    fn inverted_element_gets_the_sign_corrected_rotation_and_is_pushed_back() {
+        let q = UnitQuaternion::from_euler_angles(0.4, -0.3, 0.7);
+        for depth in [0.2, 0.5, 0.8] {
+            let (_, x) = inverted_hex(&q, depth);
+            let f = crate::hex::centre_deformation_gradient(&x, [1.0; 3]);
+            assert!(f.determinant() < 0.0, "depth {depth}: not inverted");
+            // warm-started from the rest (identity), as after a step that inverted it
+            let mut got = UnitQuaternion::identity();
+            extract(&f, &mut got, 200);
+            let r = got.to_rotation_matrix().into_inner();
+            assert!((r.determinant() - 1.0).abs() < 1e-12);
+            let want = sign_corrected_polar(&f);
+            assert!(
+                (r - want).norm() < 1e-6,
+                "depth {depth}: {r} vs the sign-corrected polar {want}"
+            );
+            assert!(
+                power_towards_rest(&r, &q, depth) > 0.0,
+                "depth {depth}: the element is not pushed out of its inversion"
+            );
+            // what the fix is for: a plain polar decomposition (U Vᵀ) is a reflection here,
+            // and with it the element is pushed further into its mirror image
+            let svd = f.svd(true, true);
+            let polar = svd.u.unwrap() * svd.v_t.unwrap();
+            assert!(polar.determinant() < 0.0);
+            assert!(
+                power_towards_rest(&polar, &q, depth) < 0.0,
+                "depth {depth}: the reflection would push it back too"
+            );
+        }
     }
 }

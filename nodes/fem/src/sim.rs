@@ -826,6 +826,14 @@ impl Simulation {
         self.solver.refresh();
     }
 
+    /// Whether `m` was taken on a grid numbered as this one is (its nodes and elements).
+    pub fn fits(&self, m: &Motion) -> bool {
+        m.x.len() == self.x.len()
+            && m.v.len() == self.v.len()
+            && m.rotations.len() == self.rotations.len()
+            && m.f_ext.len() == self.f_ext.len()
+    }
+
     /// The grid and the state, to undo the grid update that comes next.
     pub fn structure(&self) -> Structure {
         Structure {

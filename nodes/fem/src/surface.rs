@@ -228,7 +228,15 @@ impl Surface {
             // triangulate without a diagonal on a cube face: a loop that crosses one face twice
             // (diagonal corners, a cut) would otherwise put a diagonal there that the
             // neighbouring cube puts there too, or on a cut's fold
-            triangulate(&ends, &lp, &mut tris);
+            if !triangulate(&ends, &lp, &mut tris) {
+                // no such triangulation (a loop at a cut's edge that runs from one sheet to the
+                // other and back over the same faces): a fan around a vertex of its own at the
+                // loop's centre, which no other cube shares, puts no diagonal on any face
+                let centre = self.loop_centre(grid, id, start, &lp);
+                for i in 0..lp.len() {
+                    tris.push([centre, lp[(i + 1) % lp.len()], lp[i]]);
+                }
+            }
         }
         for t in &tris {
             let third = self.raw_area(t) / 3.0;
@@ -275,6 +283,37 @@ impl Surface {
         for k in 0..3 {
             raw[k] = ((qa[k] + qb[k]) as f64 * 0.5 - 0.5) * self.spacing[k];
         }
+        let axis = if severed { d as u8 } else { NO_AXIS };
+        self.add_vertex(grid, g, raw, key, axis)
+    }
+
+    /// The vertex at the centre of a cube's loop (the loop from end `start` of cube `cube`),
+    /// created on first use: in the voxel of the loop's first vertex, at the mean of the loop's
+    /// vertices.
+    fn loop_centre(&mut self, grid: &BranchedGrid, cube: u32, start: u8, lp: &[u32]) -> u32 {
+        // a key no cube edge has (theirs are below 2⁶³): one per cube and loop
+        let key = (1u64 << 63) | ((cube as u64) << 8) | start as u64;
+        if let Some(&v) = self.edge_vertex.get(&key) {
+            return v;
+        }
+        let g = self.vertices[lp[0] as usize].voxel as usize;
+        let raw = lp
+            .iter()
+            .map(|&v| self.vertices[v as usize].raw)
+            .sum::<Vector3<f64>>()
+            / lp.len() as f64;
+        self.add_vertex(grid, g, raw, key, NO_AXIS)
+    }
+
+    /// A new vertex of inside voxel `g` at `raw` (grid frame), under `key`.
+    fn add_vertex(
+        &mut self,
+        grid: &BranchedGrid,
+        g: usize,
+        raw: Vector3<f64>,
+        key: u64,
+        severed_axis: u8,
+    ) -> u32 {
         let vert = Vertex {
             voxel: g as u32,
             raw,
@@ -285,7 +324,7 @@ impl Surface {
             area: 0.0,
             nodes: grid.elements[grid.voxel_element[g] as usize].nodes,
             motion: 0,
-            severed_axis: if severed { d as u8 } else { NO_AXIS },
+            severed_axis,
         };
         let id = match self.free.pop() {
             Some(slot) => {
@@ -645,8 +684,8 @@ fn face_corners(d: usize, side: usize) -> [usize; 4] {
 
 /// Triangles of a loop (ends in loop order, their vertices `lp`), oriented as the loop is
 /// reversed: a triangulation none of whose diagonals joins two ends on one cube face (dynamic
-/// programming over the loop's intervals); a fan where there is none.
-fn triangulate(ends: &[u8], lp: &[u32], tris: &mut Vec<[u32; 3]>) {
+/// programming over the loop's intervals). False (nothing added) where there is none.
+fn triangulate(ends: &[u8], lp: &[u32], tris: &mut Vec<[u32; 3]>) -> bool {
     let n = ends.len();
     // the fan from the loop's first end where it is valid (every loop of a cube without a
     // severed edge or a doubly crossed face): the triangles, and their order, as always
@@ -654,7 +693,7 @@ fn triangulate(ends: &[u8], lp: &[u32], tris: &mut Vec<[u32; 3]>) {
         for i in 1..n - 1 {
             tris.push([lp[0], lp[i + 1], lp[i]]);
         }
-        return;
+        return true;
     }
     let ok =
         |a: usize, b: usize| b == a + 1 || (a == 0 && b == n - 1) || !share_face(ends[a], ends[b]);
@@ -675,10 +714,7 @@ fn triangulate(ends: &[u8], lp: &[u32], tris: &mut Vec<[u32; 3]>) {
         }
     }
     if split[0][n - 1] == usize::MAX {
-        for i in 1..n - 1 {
-            tris.push([lp[0], lp[i + 1], lp[i]]);
-        }
-        return;
+        return false;
     }
     let mut stack = vec![(0, n - 1)];
     while let Some((i, j)) = stack.pop() {
@@ -690,6 +726,7 @@ fn triangulate(ends: &[u8], lp: &[u32], tris: &mut Vec<[u32; 3]>) {
         stack.push((i, k));
         stack.push((k, j));
     }
+    true
 }
 
 /// Do the cube edges of two segment ends lie on one face of the cube?

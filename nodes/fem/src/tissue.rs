@@ -27,7 +27,7 @@ pub struct CutStepStats {
     pub fem: f64,
     /// Finding the voxels inside the cutting shape.
     pub propagation: f64,
-    /// Branched-grid update and state transfer.
+    /// Branched-grid update and state transfer (and the snapshot that keeps the cut undoable).
     pub grid_update: f64,
     /// Local surface re-extraction.
     pub remesh: f64,
@@ -218,17 +218,27 @@ pub enum Entry {
     HeldOut,
 }
 
-/// What a cut changed, as it was before: to undo the cut if the step after it fails
-/// ([`crate::recover`]).
+/// What the last step's cut changed, as it was before, to undo it if the step after it fails
+/// ([`crate::recover`]): the state the cut began from and the counters. The grid and the
+/// surface are not copied (a copy per cut step cost 5 ms on the 3 mm brain, and grows with the
+/// body): an undo replays the session's cuts before this one on [`CutBase`] — the same replay a
+/// checkpoint's resume does, so the numbering is the one `motion` was taken on.
 struct CutUndo {
-    sim: Structure,
-    surface: Surface,
+    motion: Motion,
     removed_voxels: usize,
     severed_faces: usize,
     dropped: (usize, f64),
     sides: std::collections::HashMap<u32, u32>,
     sheets: u32,
     cut_log: usize,
+}
+
+/// The grid and surface before the first cut of [`Tissue::cut_log`] from `cuts` on, taken once
+/// (at the session's first cut step): what an undo replays the later cuts on.
+struct CutBase {
+    sim: Structure,
+    surface: Surface,
+    cuts: usize,
 }
 
 /// Body + surface + tools.
@@ -245,6 +255,8 @@ pub struct Tissue {
     inverted: usize,
     /// The last step's cut, undoable during the next step.
     undo: Option<Box<CutUndo>>,
+    /// What an undo replays the cuts on.
+    cut_base: Option<Box<CutBase>>,
     /// Every cut applied so far, in order (a checkpoint replays them on the scene's grid).
     pub cut_log: Vec<crate::cut::Cut>,
     /// This step's broad phase (each cell's deformed box), kept for the cut's sweep.
@@ -312,6 +324,7 @@ impl Tissue {
             recovered: None,
             inverted: sim.inverted_elements(),
             undo: None,
+            cut_base: None,
             cut_log: Vec::new(),
             sim,
             surface,
@@ -447,9 +460,16 @@ impl Tissue {
         let t5 = Instant::now();
         let (mut grid_update, mut remesh) = (0.0, 0.0);
         if !cut.is_empty() {
+            let ts = Instant::now();
+            if self.cut_base.is_none() {
+                self.cut_base = Some(Box::new(CutBase {
+                    sim: self.sim.structure(),
+                    surface: self.surface.clone(),
+                    cuts: self.cut_log.len(),
+                }));
+            }
             self.undo = Some(Box::new(CutUndo {
-                sim: self.sim.structure(),
-                surface: self.surface.clone(),
+                motion: self.sim.motion(),
                 removed_voxels: self.removed_voxels,
                 severed_faces: self.severed_faces,
                 dropped: (self.dropped_voxels, self.dropped_mass),
@@ -457,8 +477,10 @@ impl Tissue {
                 sheets: self.sheets,
                 cut_log: self.cut_log.len(),
             }));
+            // keeping the cut undoable is part of its grid update
+            let snapshot = ts.elapsed().as_secs_f64();
             let c = self.apply_cut(&cut);
-            (grid_update, remesh) = (c.grid_update, c.remesh);
+            (grid_update, remesh) = (snapshot + c.grid_update, c.remesh);
             st.removed_voxels = c.removed;
             st.severed_faces = c.severed;
             st.topology_changed = c.topology_changed;
@@ -486,6 +508,49 @@ impl Tissue {
             .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
         self.inverted = self.sim.inverted_elements();
         self.undo = None;
+    }
+
+    /// Undo the last step's cut: the grid and surface of [`CutBase`] with the session's cuts
+    /// before this one replayed on them, the state and counters as the cut found them. False
+    /// (nothing changed) where there is no base to replay on.
+    fn undo_cut(&mut self, u: CutUndo) -> bool {
+        let Some(base) = &self.cut_base else {
+            return false;
+        };
+        if u.cut_log < base.cuts || u.cut_log > self.cut_log.len() {
+            return false;
+        }
+        let (sim, surface, from) = (base.sim.clone(), base.surface.clone(), base.cuts);
+        let cuts = self.cut_log.split_off(from);
+        self.sim.restore_structure(sim);
+        self.surface = surface;
+        for c in &cuts[..u.cut_log - from] {
+            self.apply_cut(c);
+        }
+        if self.sim.fits(&u.motion) {
+            self.sim.restore(&u.motion);
+        } else {
+            // not reached (the replay is the checkpoint's, tested to give the same numbering);
+            // were it, the body would start again from rest on the grid before the cut
+            tracing::error!(
+                "undoing a cut: the replayed grid is numbered differently: the body is put at rest"
+            );
+            let rest = self.sim.rest.clone();
+            let (nodes, elements) = (rest.len(), self.sim.grid.elements.len());
+            let steps = self.sim.steps;
+            self.sim.set_state(
+                rest,
+                vec![Vector3::zeros(); nodes],
+                vec![nalgebra::UnitQuaternion::identity(); elements],
+                steps,
+            );
+        }
+        self.removed_voxels = u.removed_voxels;
+        self.severed_faces = u.severed_faces;
+        (self.dropped_voxels, self.dropped_mass) = u.dropped;
+        self.sides = u.sides;
+        self.sheets = u.sheets;
+        true
     }
 
     /// The fem phase as a transaction: tried, checked ([`Simulation::check_step`]) and, where
@@ -527,22 +592,16 @@ impl Tissue {
         }
         let reason = reason.unwrap_or_default();
         if let Some(u) = self.undo.take() {
-            self.sim.restore_structure(u.sim);
-            self.surface = u.surface;
-            self.removed_voxels = u.removed_voxels;
-            self.severed_faces = u.severed_faces;
-            (self.dropped_voxels, self.dropped_mass) = u.dropped;
-            self.sides = u.sides;
-            self.sheets = u.sheets;
-            self.cut_log.truncate(u.cut_log);
-            self.sim.steps = step;
-            self.inverted = self.sim.inverted_elements();
-            let rec = Recovered {
-                step,
-                reason,
-                action: Action::CutUndone,
-            };
-            return (StepStats::default(), Some(rec));
+            if self.undo_cut(*u) {
+                self.sim.steps = step;
+                self.inverted = self.sim.inverted_elements();
+                let rec = Recovered {
+                    step,
+                    reason,
+                    action: Action::CutUndone,
+                };
+                return (StepStats::default(), Some(rec));
+            }
         }
         // hold: where the last accepted step left it, at rest (nothing moves on a step nobody
         // could compute)

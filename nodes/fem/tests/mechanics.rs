@@ -433,12 +433,16 @@ fn a_soft_hanging_sheet_sags_to_where_its_dynamics_settle() {
     }
 }
 
-/// A column of 1 × 1 × 3 elements held at its base, its top pushed down through its base (the
-/// top element inverted, det F < 0; with `depth` > 1 past its own mirror image), then let go
-/// without any load: a corotational element that inverts must come back to its rest shape.
-fn inverted_column_recovers(depth: f64) -> (usize, f64, usize) {
+/// A column of 1 × 1 × 3 elements (2 kPa) held at its base, its top loaded downwards with
+/// `load` times the force that would shorten it by its own length in linear elasticity (E·A):
+/// past 1 the elements are pushed through themselves (det F < 0) and held there under the load;
+/// then the load is released: a corotational element that inverted must come back to its rest
+/// shape. (Returns the elements inverted under load, the largest displacement after release in
+/// cells, and the elements still inverted.)
+fn inverted_column_recovers(load: f64) -> (usize, f64, usize) {
     let vol = phantom::build("box", [2, 2, 6], [0.005; 3]).unwrap();
-    let grid = BranchedGrid::build(&vol, 1, &material(2000.0, 0.3, 1000.0), &mut |_, _| {});
+    let e_mod = 2000.0;
+    let grid = BranchedGrid::build(&vol, 1, &material(e_mod, 0.3, 1000.0), &mut |_, _| {});
     let fixed: Vec<bool> = (0..grid.nodes())
         .map(|i| grid.node_rest(i).z <= 1e-9)
         .collect();
@@ -452,14 +456,20 @@ fn inverted_column_recovers(depth: f64) -> (usize, f64, usize) {
     };
     let mut sim = Simulation::new(grid, Frame::identity(), params, fixed);
     let h = 0.01;
-    // the top layer of nodes (z = 3h) pushed to below the layer under it (z = 2h − depth·h):
-    // the top element turned inside out along z
-    for n in 0..sim.x.len() {
-        if sim.rest[n].z > 2.5 * h {
-            sim.x[n].z = 2.0 * h - depth * h;
-        }
+    let top: Vec<usize> = (0..sim.x.len())
+        .filter(|&n| sim.rest[n].z > 2.5 * h)
+        .collect();
+    let total = load * e_mod * h * h;
+    for &n in &top {
+        sim.f_ext[n] = Vector3::new(0.0, 0.0, -total / top.len() as f64);
+    }
+    for _ in 0..1500 {
+        sim.step().unwrap();
     }
     let inverted = sim.inverted_elements();
+    for f in &mut sim.f_ext {
+        *f = Vector3::zeros();
+    }
     for _ in 0..2000 {
         sim.step().unwrap();
     }
@@ -472,11 +482,14 @@ fn inverted_column_recovers(depth: f64) -> (usize, f64, usize) {
 
 #[test]
 fn an_inverted_element_recovers_its_rest_shape_when_released() {
-    for depth in [0.5, 1.5, 3.0] {
-        let (before, rest, after) = inverted_column_recovers(depth);
-        eprintln!("depth {depth}: {before} inverted; after release {after}, max displacement {rest:.2e} of a cell");
-        assert!(before >= 1, "depth {depth}: the element is not inverted");
-        assert_eq!(after, 0, "depth {depth}: still inverted");
-        assert!(rest < 1e-3, "depth {depth}: {rest} of a cell from rest");
+    for load in [1.5, 3.0] {
+        let (under, rest, after) = inverted_column_recovers(load);
+        eprintln!("load {load} E·A: {under} inverted under it; after release {after}, max displacement {rest:.2e} of a cell");
+        assert!(
+            under >= 1,
+            "load {load}: no element inverted under the load"
+        );
+        assert_eq!(after, 0, "load {load}: still inverted after release");
+        assert!(rest < 1e-3, "load {load}: {rest} of a cell from rest");
     }
 }

@@ -200,3 +200,103 @@ fn local_reextraction_after_cuts_equals_full_extraction() {
         assert!((raw - full.enclosed_volume(&full.rest_positions(false))).abs() < 1e-15);
     }
 }
+
+/// A cut's edge as the brain's soak cut it with the blade's sides kept (step 420 of `incise
+/// bench soak --keep-sides`, the faces severed and voxels empty within 3 voxels of where its
+/// surface opened, offsets from voxel (4, 4, 4)): a loop of one cube there runs from one sheet to
+/// the other and back over the same two faces, so that every triangulation of it has a diagonal
+/// on a cube face, which the cube beside it drew too (the surface was not closed: "directed
+/// edge … used 2 times"). Extracted whole and updated locally, the surface is closed.
+#[test]
+fn the_edge_of_a_cut_that_crosses_a_face_twice_is_closed() {
+    const SEVERED: [([i64; 3], usize); 17] = [
+        ([-3, -1, 3], 0),
+        ([-3, 0, 3], 0),
+        ([-3, 0, 3], 2),
+        ([-3, 1, 3], 0),
+        ([-2, -1, 2], 2),
+        ([-2, 0, 2], 2),
+        ([-2, 1, 2], 2),
+        ([-2, 1, 3], 1),
+        ([-2, 2, 3], 2),
+        ([-2, 3, 3], 2),
+        ([-1, -2, 2], 1),
+        ([-1, -1, 2], 0),
+        ([-1, -1, 2], 2),
+        ([-1, 0, 2], 2),
+        ([-1, 1, 2], 2),
+        ([0, 0, 0], 0),
+        ([0, 1, 0], 0),
+    ];
+    const EMPTY: [[i64; 3]; 36] = [
+        [3, -2, -3],
+        [2, -1, -3],
+        [3, -1, -3],
+        [1, 0, -3],
+        [2, 0, -3],
+        [3, 0, -3],
+        [1, 1, -3],
+        [2, 1, -3],
+        [3, 1, -3],
+        [0, 2, -3],
+        [1, 2, -3],
+        [2, 2, -3],
+        [3, 2, -3],
+        [-1, 3, -3],
+        [0, 3, -3],
+        [1, 3, -3],
+        [2, 3, -3],
+        [3, 3, -3],
+        [3, -1, -2],
+        [2, 0, -2],
+        [3, 0, -2],
+        [2, 1, -2],
+        [3, 1, -2],
+        [1, 2, -2],
+        [2, 2, -2],
+        [3, 2, -2],
+        [0, 3, -2],
+        [1, 3, -2],
+        [2, 3, -2],
+        [3, 3, -2],
+        [3, 1, -1],
+        [2, 2, -1],
+        [3, 2, -1],
+        [2, 3, -1],
+        [3, 3, -1],
+        [-3, 3, 0],
+    ];
+    let at = |o: [i64; 3]| o.map(|c| (c + 4) as usize);
+    let mut vol = incise_fem::phantom::build("box", [9, 9, 9], [0.003; 3]).unwrap();
+    for o in EMPTY {
+        let [i, j, k] = at(o);
+        let g = vol.index(i, j, k);
+        vol.labels[g] = 0;
+    }
+    let mut grid = BranchedGrid::build(&vol, 2, &mats(), &mut |_, _| {});
+    let mut s = Surface::extract(&grid);
+    s.check_closed_manifold().unwrap();
+    let faces: Vec<u64> = SEVERED
+        .iter()
+        .map(|&(o, d)| {
+            let [i, j, k] = at(o);
+            incise_fem::grid::face_key(vol.index(i, j, k), d)
+        })
+        .collect();
+    grid.sever_faces(&faces);
+    let full = Surface::extract(&grid);
+    full.check_closed_manifold()
+        .unwrap_or_else(|e| panic!("extracted whole: {e}"));
+    let dims = grid.dims;
+    let touched: Vec<u32> = faces
+        .iter()
+        .flat_map(|&f| {
+            let (g, d) = ((f / 3) as usize, (f % 3) as usize);
+            [g as u32, (g + [1, dims[0], dims[0] * dims[1]][d]) as u32]
+        })
+        .collect();
+    s.update_removed(&grid, &touched);
+    s.check_closed_manifold()
+        .unwrap_or_else(|e| panic!("updated locally: {e}"));
+    assert_eq!(s.triangle_count(), full.triangle_count());
+}

@@ -7,6 +7,16 @@ use incise_msgs::shm::{topic, ContactModel, SimStats, ToolPose, ToolWrench};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
+/// One real-time graph at a time within a test binary: each test runs fem, haptic, bridge and
+/// a device on the 2 cores of the reference machine, and two at once starve each other (a
+/// driver replica stalled for 50 ms at a time under CI's load).
+static ONE_GRAPH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Hold this for the whole test (a failed test's poisoned lock is taken as well).
+pub fn one_graph() -> std::sync::MutexGuard<'static, ()> {
+    ONE_GRAPH.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Nodes of one test graph, in their own bus domain (tests of one binary run in parallel), killed
 /// when dropped so that a failing assertion leaves no node running.
 pub struct Nodes {
