@@ -63,6 +63,10 @@ struct Minute {
     steps_per_s: f64,
     rss_mib: f64,
     severed_faces: usize,
+    /// The body's size at the minute's end: a cut refines the cells it reaches, so a rate that
+    /// falls while these grow is the body's, not a leak's.
+    elements: usize,
+    dofs: usize,
     recoveries: u64,
 }
 
@@ -132,13 +136,15 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
                 steps_per_s: in_minute as f64 / el,
                 rss_mib: rss(),
                 severed_faces: tissue.severed_faces,
+                elements: tissue.sim.grid.elements.len(),
+                dofs: tissue.sim.dofs(),
                 recoveries: tissue.recoveries.total(),
             });
             if !a.json {
                 let m = minutes.last().unwrap();
                 eprintln!(
-                    "minute {}: {:.1} steps/s, RSS {:.1} MiB, {} faces severed, {} recoveries",
-                    m.minute, m.steps_per_s, m.rss_mib, m.severed_faces, m.recoveries
+                    "minute {}: {:.1} steps/s, RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} recoveries",
+                    m.minute, m.steps_per_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.recoveries
                 );
             }
             in_minute = 0;

@@ -123,8 +123,17 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
         graph.node.insert(0, recorder_spec(&graph, out)?);
     }
     // each restarting fem keeps a checkpoint in this session's directory (removed at the end):
-    // a fem that dies comes back where it was, its cuts in place
-    let session_dir = tempfile::Builder::new().prefix("incise-run-").tempdir()?;
+    // a fem that dies comes back where it was, its cuts in place. In shared memory where there
+    // is some (/dev/shm): the checkpoint need only outlive the fem, not the machine, and on disk
+    // its writes (after every cutting step) held up the recorder's (a recorded session lost
+    // poses)
+    let shm = std::path::Path::new("/dev/shm");
+    let builder = tempfile::Builder::new().prefix("incise-run-").to_owned();
+    let session_dir = if shm.is_dir() {
+        builder.tempdir_in(shm).or_else(|_| builder.tempdir())?
+    } else {
+        builder.tempdir()?
+    };
     let names = graph.names();
     for (n, name) in graph.node.iter_mut().zip(names) {
         if n.kind == NodeKind::Fem && n.restart && n.flag("checkpoint").is_none() {

@@ -644,11 +644,17 @@ fn shipped_bags_show_in_foxglove_and_rviz() {
             surface["points"].as_u64().unwrap() > 3000,
             "{name}: {surface}"
         );
+        // each tool's shapes in its frame (in the order the tools' first poses came: either
+        // device may be first in a live recording)
         let tool_frames: Vec<String> = ids.iter().map(|i| format!("incise_tool_{i}")).collect();
-        assert_eq!(
-            r["markers"]["/incise/viz/tool"]["frames"],
-            serde_json::json!(tool_frames)
-        );
+        let mut frames: Vec<String> = r["markers"]["/incise/viz/tool"]["frames"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| f.as_str().unwrap().to_string())
+            .collect();
+        frames.sort();
+        assert_eq!(frames, tool_frames, "{name}");
         assert_eq!(r["metadata"]["rosbag2"]["ROS_DISTRO"], "humble");
     }
 }

@@ -169,8 +169,19 @@ impl Tissue {
     }
 }
 
-/// Write `c` to `path` whole or not at all.
+/// Write `c` to `path` whole or not at all (a temporary file renamed over it), and durably
+/// (synced to disk, its directory too) before returning.
 pub fn write(path: &Path, c: &Checkpoint) -> Result<(), CheckpointError> {
+    write_as(path, c, true)
+}
+
+/// [`write`]; `durable` false skips the syncs: the file is still whole or absent for a process
+/// that dies at any point (the rename is atomic, the page cache outlives the process), only a
+/// machine that loses power may lose it. The fem node syncs at most once a second: a sync per
+/// cutting step (up to 100 a second) queued the recorder's own once-a-second sync behind them
+/// long enough for its 1 s of buffered poses to overflow (half the poses of a recorded
+/// session lost).
+pub fn write_as(path: &Path, c: &Checkpoint, durable: bool) -> Result<(), CheckpointError> {
     let io = |source| CheckpointError::Io {
         path: path.to_path_buf(),
         source,
@@ -181,9 +192,14 @@ pub fn write(path: &Path, c: &Checkpoint) -> Result<(), CheckpointError> {
         use std::io::Write;
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(&bytes)?;
-        f.sync_all()?;
+        if durable {
+            f.sync_all()?;
+        }
         std::fs::rename(&tmp, path)?;
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if let Some(dir) = path
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty() && durable)
+        {
             std::fs::File::open(dir)?.sync_all()?;
         }
         Ok(())

@@ -53,6 +53,8 @@ struct CheckpointWriter {
     setup: String,
     every_ns: u64,
     last: u64,
+    /// A cut since the last checkpoint offered.
+    pending: bool,
     slot: std::sync::Arc<(
         std::sync::Mutex<Option<Option<Checkpoint>>>,
         std::sync::Condvar,
@@ -72,6 +74,7 @@ impl CheckpointWriter {
             .name("fem-checkpoint".into())
             .spawn(move || {
                 let mut failed = false;
+                let mut synced: Option<std::time::Instant> = None;
                 loop {
                     let next = {
                         let mut g = s.0.lock().unwrap();
@@ -84,8 +87,15 @@ impl CheckpointWriter {
                     };
                     // None: the node is done
                     let Some(c) = next else { break };
-                    match crate::checkpoint::write(&path, &c) {
-                        Ok(()) => failed = false,
+                    // synced at most once a second (see `checkpoint::write_as`)
+                    let durable = synced.is_none_or(|t| t.elapsed().as_secs_f64() >= 1.0);
+                    match crate::checkpoint::write_as(&path, &c, durable) {
+                        Ok(()) => {
+                            failed = false;
+                            if durable {
+                                synced = Some(std::time::Instant::now());
+                            }
+                        }
                         Err(e) if !failed => {
                             failed = true;
                             tracing::warn!("{e} (the session goes on without a checkpoint until a write succeeds)");
@@ -100,15 +110,22 @@ impl CheckpointWriter {
             setup: cfg.setup.clone(),
             every_ns: (cfg.every_s.max(0.0) * 1e9) as u64,
             last: 0,
+            pending: false,
             slot,
             thread,
         }
     }
 
     fn offer(&mut self, tissue: &Tissue, cut: bool, now: u64) {
-        if !cut && now.saturating_sub(self.last) < self.every_ns {
+        // after a cut at most every MIN_GAP_NS (a cutting fem steps at up to 100 Hz; the
+        // newest state is what counts), else every `every_ns`
+        const MIN_GAP_NS: u64 = 50_000_000;
+        self.pending |= cut;
+        let since = now.saturating_sub(self.last);
+        if !(self.pending && since >= MIN_GAP_NS) && since < self.every_ns {
             return;
         }
+        self.pending = false;
         self.last = now;
         let c = tissue.checkpoint(&self.setup);
         *self.slot.0.lock().unwrap() = Some(Some(c));
