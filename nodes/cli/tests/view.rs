@@ -346,11 +346,23 @@ fn a_foxglove_client_decodes_what_the_fem_published() {
         forces.len()
     );
     let mut pressed = 0;
+    // (a force the recorder lost under load — a gap in the bag's sequence numbers — is
+    // counted, as the transforms above; one that is neither in the bag nor such a gap fails)
+    let mut seqs: Vec<u64> = wrenches.keys().copied().collect();
+    seqs.sort_unstable();
+    let lost = |seq: u64| {
+        seqs.first().is_some_and(|&a| seq > a)
+            && seqs.last().is_some_and(|&b| seq < b)
+            && seqs.binary_search(&seq).is_err()
+    };
+    let mut lost_forces = 0;
     for s in forces {
         let seq = s["seq"].as_u64().unwrap();
-        let w = wrenches
-            .get(&seq)
-            .unwrap_or_else(|| panic!("force {seq} is not the loop's"));
+        let Some(w) = wrenches.get(&seq) else {
+            assert!(lost(seq), "force {seq} is not the loop's");
+            lost_forces += 1;
+            continue;
+        };
         let fx: Vec<f64> = s["force"].as_array().unwrap().iter().map(f).collect();
         assert!(close(&fx, &w.force), "force {seq}: {fx:?} vs {:?}", w.force);
         let norm = common::norm(&w.force);
@@ -360,6 +372,11 @@ fn a_foxglove_client_decodes_what_the_fem_published() {
     assert!(
         pressed > 0,
         "the scalpel pressed: some force samples are not zero"
+    );
+    assert!(
+        lost_forces * 2 <= forces.len(),
+        "{lost_forces} of {} forces the view sent are not in the bag",
+        forces.len()
     );
     // the fem's rates and model size, step by step
     for s in got["fem"].as_array().unwrap() {

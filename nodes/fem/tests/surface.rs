@@ -203,67 +203,27 @@ fn local_reextraction_after_cuts_equals_full_extraction() {
 
 /// A cut's edge as the brain's soak cut it with the blade's sides kept (step 420 of `incise
 /// bench soak --keep-sides`, the faces severed and voxels empty within 3 voxels of where its
-/// surface opened, offsets from voxel (4, 4, 4)): a loop of one cube there runs from one sheet to
-/// the other and back over the same two faces, so that every triangulation of it has a diagonal
-/// on a cube face, which the cube beside it drew too (the surface was not closed: "directed
-/// edge … used 2 times"). Extracted whole and updated locally, the surface is closed.
+/// surface opened, offsets from voxel (4, 4, 4)): loops of cubes there, at the cut's edge, have
+/// no triangulation free of diagonals on cube faces; the fan they got put one where the cube
+/// beside it drew one too (the surface was not closed: "directed edge … used 2 times"; this
+/// test failed so before the loops got centre vertices). Extracted whole and updated locally,
+/// the surface is closed.
 #[test]
 fn the_edge_of_a_cut_that_crosses_a_face_twice_is_closed() {
+    #[rustfmt::skip]
     const SEVERED: [([i64; 3], usize); 17] = [
-        ([-3, -1, 3], 0),
-        ([-3, 0, 3], 0),
-        ([-3, 0, 3], 2),
-        ([-3, 1, 3], 0),
-        ([-2, -1, 2], 2),
-        ([-2, 0, 2], 2),
-        ([-2, 1, 2], 2),
-        ([-2, 1, 3], 1),
-        ([-2, 2, 3], 2),
-        ([-2, 3, 3], 2),
-        ([-1, -2, 2], 1),
-        ([-1, -1, 2], 0),
-        ([-1, -1, 2], 2),
-        ([-1, 0, 2], 2),
-        ([-1, 1, 2], 2),
-        ([0, 0, 0], 0),
-        ([0, 1, 0], 0),
+        ([-3, -1, 3], 0), ([-3, 0, 3], 0), ([-3, 0, 3], 2), ([-3, 1, 3], 0), ([-2, -1, 2], 2),
+        ([-2, 0, 2], 2), ([-2, 1, 2], 2), ([-2, 1, 3], 1), ([-2, 2, 3], 2), ([-2, 3, 3], 2),
+        ([-1, -2, 2], 1), ([-1, -1, 2], 0), ([-1, -1, 2], 2), ([-1, 0, 2], 2), ([-1, 1, 2], 2),
+        ([0, 0, 0], 0), ([0, 1, 0], 0),
     ];
+    #[rustfmt::skip]
     const EMPTY: [[i64; 3]; 36] = [
-        [3, -2, -3],
-        [2, -1, -3],
-        [3, -1, -3],
-        [1, 0, -3],
-        [2, 0, -3],
-        [3, 0, -3],
-        [1, 1, -3],
-        [2, 1, -3],
-        [3, 1, -3],
-        [0, 2, -3],
-        [1, 2, -3],
-        [2, 2, -3],
-        [3, 2, -3],
-        [-1, 3, -3],
-        [0, 3, -3],
-        [1, 3, -3],
-        [2, 3, -3],
-        [3, 3, -3],
-        [3, -1, -2],
-        [2, 0, -2],
-        [3, 0, -2],
-        [2, 1, -2],
-        [3, 1, -2],
-        [1, 2, -2],
-        [2, 2, -2],
-        [3, 2, -2],
-        [0, 3, -2],
-        [1, 3, -2],
-        [2, 3, -2],
-        [3, 3, -2],
-        [3, 1, -1],
-        [2, 2, -1],
-        [3, 2, -1],
-        [2, 3, -1],
-        [3, 3, -1],
+        [3, -2, -3], [2, -1, -3], [3, -1, -3], [1, 0, -3], [2, 0, -3], [3, 0, -3], [1, 1, -3],
+        [2, 1, -3], [3, 1, -3], [0, 2, -3], [1, 2, -3], [2, 2, -3], [3, 2, -3], [-1, 3, -3],
+        [0, 3, -3], [1, 3, -3], [2, 3, -3], [3, 3, -3], [3, -1, -2], [2, 0, -2], [3, 0, -2],
+        [2, 1, -2], [3, 1, -2], [1, 2, -2], [2, 2, -2], [3, 2, -2], [0, 3, -2], [1, 3, -2],
+        [2, 3, -2], [3, 3, -2], [3, 1, -1], [2, 2, -1], [3, 2, -1], [2, 3, -1], [3, 3, -1],
         [-3, 3, 0],
     ];
     let at = |o: [i64; 3]| o.map(|c| (c + 4) as usize);
