@@ -142,8 +142,21 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
         serde_json::from_str(&info.metadata["incise"]["haptic_config"]).unwrap();
     assert_eq!(setup.devices.len(), 2, "{setup:?}");
     assert!(r["forces_compared"].as_u64().unwrap() as usize == w[0].len() + w[1].len());
-    // the haptic node's stop (its fade-out) is in the bag and replays too
-    assert!(r["forces_faded"].as_u64().unwrap() >= 2 * 8, "{r}");
+    // the haptic node's stop (its fade-out, 10 ms of time: fewer ticks where the loop missed
+    // deadlines) is in the bag for each device, ending at zero, and replays too
+    use incise_msgs::shm::wrench_flags::STOPPING;
+    let mut faded = 0;
+    for (id, forces) in w.iter().enumerate() {
+        let fade: Vec<&ToolWrench> = forces.iter().filter(|x| x.flags & STOPPING != 0).collect();
+        assert!(fade.len() >= 2, "device {id}: {} faded forces", fade.len());
+        assert_eq!(
+            fade.last().unwrap().force,
+            [0.0; 3],
+            "device {id}: the fade ends at zero"
+        );
+        faded += fade.len();
+    }
+    assert_eq!(r["forces_faded"].as_u64().unwrap() as usize, faded, "{r}");
 }
 
 #[test]
