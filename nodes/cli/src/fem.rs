@@ -52,7 +52,7 @@ pub struct FemArgs {
     /// this configuration's tissue (`incise run` gives each restarting fem one).
     #[arg(long, value_name = "FILE")]
     pub checkpoint: Option<std::path::PathBuf>,
-    /// With --checkpoint: write it after every step that cuts and at least this often (s).
+    /// With --checkpoint: write it within 50 ms of a step that cuts and at least this often (s).
     #[arg(long, default_value_t = 1.0, value_parser = incise_launch::flags::within(0.01, 3600.0, "s"), allow_hyphen_values = true)]
     pub checkpoint_every: f64,
 }

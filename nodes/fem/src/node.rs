@@ -35,7 +35,7 @@ impl Default for FemNodeConfig {
     }
 }
 
-/// Where and how often the fem node writes its checkpoint: after every step that cuts (a
+/// Where and how often the fem node writes its checkpoint: within 50 ms of a step that cuts (a
 /// restarted fem must find the cut in place) and otherwise every `every_s`.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
