@@ -117,6 +117,7 @@ impl Tissue {
             ));
         }
         let voxels = self.sim.grid.voxel_element.len();
+        let mut cuts = Vec::with_capacity(c.cuts.len());
         for (k, (vox, faces)) in c.cuts.iter().enumerate() {
             if vox.iter().any(|&g| g as usize >= voxels)
                 || faces.iter().any(|&f| (f / 3) as usize >= voxels)
@@ -125,11 +126,12 @@ impl Tissue {
                     "cut {k} names a voxel outside the scene's {voxels}"
                 )));
             }
-            self.apply_cut(&crate::cut::Cut {
+            cuts.push(crate::cut::Cut {
                 voxels: vox.clone(),
                 faces: faces.clone(),
             });
         }
+        self.replay_cuts(&cuts);
         let (nodes, elements) = (self.sim.grid.nodes(), self.sim.grid.elements.len());
         let tris = self.surface.triangle_count();
         if (nodes, elements, tris) != (c.nodes, c.elements, c.triangles)

@@ -119,6 +119,14 @@ impl Tissue {
         changed
     }
 
+    /// Apply `cuts` in order, as they were first applied (logged again): the same code, so the
+    /// same node and element numbering (a checkpoint's resume, a cut's undo).
+    pub(crate) fn replay_cuts(&mut self, cuts: &[Cut]) {
+        for c in cuts {
+            self.apply_cut(c);
+        }
+    }
+
     /// Remove voxels and sever faces (each sorted): branched-grid update, then the local
     /// re-extraction of the surface.
     pub(crate) fn apply_cut(&mut self, cut: &Cut) -> CutApplied {

@@ -524,9 +524,7 @@ impl Tissue {
         let cuts = self.cut_log.split_off(from);
         self.sim.restore_structure(sim);
         self.surface = surface;
-        for c in &cuts[..u.cut_log - from] {
-            self.apply_cut(c);
-        }
+        self.replay_cuts(&cuts[..u.cut_log - from]);
         if self.sim.fits(&u.motion) {
             self.sim.restore(&u.motion);
         } else {
