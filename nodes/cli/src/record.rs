@@ -134,13 +134,13 @@ pub fn record(a: RecordArgs) -> Result<()> {
             ..Default::default()
         }),
     };
-    let counts = incise_recorder::node::record(&bus, &cfg, tap_ref, &done)
+    let summary = incise_recorder::node::record(&bus, &cfg, tap_ref, &done)
         .with_context(|| format!("recording to {}", a.output.display()))?;
     // stderr: in `incise run --record … --json` stdout is the run's report
     eprintln!(
         "recorded {}: {}",
         a.output.display(),
-        serde_json::to_string(&counts)?
+        serde_json::to_string(&summary)?
     );
     Ok(())
 }

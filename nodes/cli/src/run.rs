@@ -124,9 +124,8 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
     }
     // each restarting fem keeps a checkpoint in this session's directory (removed at the end):
     // a fem that dies comes back where it was, its cuts in place. In shared memory where there
-    // is some (/dev/shm): the checkpoint need only outlive the fem, not the machine, and on disk
-    // its writes (after every cutting step) held up the recorder's (a recorded session lost
-    // poses)
+    // is some (/dev/shm): the checkpoint need only outlive the fem, not the machine, and a
+    // cutting fem writes one every 50 ms
     let shm = std::path::Path::new("/dev/shm");
     let builder = tempfile::Builder::new().prefix("incise-run-").to_owned();
     let session_dir = if shm.is_dir() {

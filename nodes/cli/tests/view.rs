@@ -112,6 +112,13 @@ fn close(a: &[f64], b: &[f64]) -> bool {
             .all(|(x, y)| (x - y).abs() <= 4.0 * f64::EPSILON * x.abs().max(y.abs()))
 }
 
+/// How many sequence numbers are missing between the first and the last of `seqs`.
+fn missing_seqs(seqs: impl Iterator<Item = u64>) -> u64 {
+    let mut s: Vec<u64> = seqs.collect();
+    s.sort_unstable();
+    s.windows(2).map(|w| w[1].saturating_sub(w[0] + 1)).sum()
+}
+
 fn f(v: &Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
 }
@@ -292,8 +299,7 @@ fn a_foxglove_client_decodes_what_the_fem_published() {
             f(&t["translation"]["z"]),
         ];
         // within 1e-12 m: far below a tick's motion (~20 µm at 2 cm/s), far above JSON's last
-        // digit; a transform of a pose the recorder missed (a gap in its sequence numbers, the
-        // suite loading this machine) is counted, not matched
+        // digit
         let Some(pose) = poses.iter().find(|q| {
             q.position
                 .iter()
@@ -318,14 +324,16 @@ fn a_foxglove_client_decodes_what_the_fem_published() {
         assert!(stamp >= last, "transform stamps go back");
         last = stamp;
     }
-    let seqs: Vec<u64> = poses.iter().map(|p| p.seq).collect();
-    let gaps: u64 = seqs.windows(2).map(|w| w[1].saturating_sub(w[0] + 1)).sum();
-    // (as with the surfaces: under the suite's load on 2 cores the recorder may lose poses —
-    // a gap in their sequence numbers — that the view sent; every unmatched transform must be
-    // such a pose, and most must match)
+    // the recorder keeps every pose (its writer, not its receiving, waits on the disk and the
+    // compressor), so every transform the view sent is one of them
+    assert_eq!(
+        missing_seqs(poses.iter().map(|p| p.seq)),
+        0,
+        "poses lost in the bag"
+    );
     assert!(
-        unmatched.len() as u64 <= gaps && unmatched.len() * 2 <= tfs.len(),
-        "{} of {} transforms are no pose the device sent ({gaps} poses missing from the bag): {unmatched:?}",
+        unmatched.is_empty(),
+        "{} of {} transforms are no pose the device sent: {unmatched:?}",
         unmatched.len(),
         tfs.len()
     );
@@ -346,23 +354,16 @@ fn a_foxglove_client_decodes_what_the_fem_published() {
         forces.len()
     );
     let mut pressed = 0;
-    // (a force the recorder lost under load — a gap in the bag's sequence numbers — is
-    // counted, as the transforms above; one that is neither in the bag nor such a gap fails)
-    let mut seqs: Vec<u64> = wrenches.keys().copied().collect();
-    seqs.sort_unstable();
-    let lost = |seq: u64| {
-        seqs.first().is_some_and(|&a| seq > a)
-            && seqs.last().is_some_and(|&b| seq < b)
-            && seqs.binary_search(&seq).is_err()
-    };
-    let mut lost_forces = 0;
+    assert_eq!(
+        missing_seqs(wrenches.keys().copied()),
+        0,
+        "forces lost in the bag"
+    );
     for s in forces {
         let seq = s["seq"].as_u64().unwrap();
-        let Some(w) = wrenches.get(&seq) else {
-            assert!(lost(seq), "force {seq} is not the loop's");
-            lost_forces += 1;
-            continue;
-        };
+        let w = wrenches
+            .get(&seq)
+            .unwrap_or_else(|| panic!("force {seq} is not the loop's"));
         let fx: Vec<f64> = s["force"].as_array().unwrap().iter().map(f).collect();
         assert!(close(&fx, &w.force), "force {seq}: {fx:?} vs {:?}", w.force);
         let norm = common::norm(&w.force);
@@ -372,11 +373,6 @@ fn a_foxglove_client_decodes_what_the_fem_published() {
     assert!(
         pressed > 0,
         "the scalpel pressed: some force samples are not zero"
-    );
-    assert!(
-        lost_forces * 2 <= forces.len(),
-        "{lost_forces} of {} forces the view sent are not in the bag",
-        forces.len()
     );
     // the fem's rates and model size, step by step
     for s in got["fem"].as_array().unwrap() {

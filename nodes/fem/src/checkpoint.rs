@@ -179,10 +179,9 @@ pub fn write(path: &Path, c: &Checkpoint) -> Result<(), CheckpointError> {
 
 /// [`write`]; `durable` false skips the syncs: the file is still whole or absent for a process
 /// that dies at any point (the rename is atomic, the page cache outlives the process), only a
-/// machine that loses power may lose it. The fem node syncs at most once a second: a sync per
-/// cutting step (up to 100 a second) queued the recorder's own once-a-second sync behind them
-/// long enough for its 1 s of buffered poses to overflow (half the poses of a recorded
-/// session lost).
+/// machine that loses power may lose it. The fem node syncs at most once a second: a cutting
+/// fem offers a checkpoint every 50 ms, and a sync each time would keep the disk busy for the
+/// whole machine (a recorder, other sessions) to save at most a second of a cut.
 pub fn write_as(path: &Path, c: &Checkpoint, durable: bool) -> Result<(), CheckpointError> {
     let io = |source| CheckpointError::Io {
         path: path.to_path_buf(),

@@ -27,6 +27,29 @@ pub fn encode<T: Serialize>(value: &T) -> Result<Vec<u8>, CdrError> {
     Ok(out)
 }
 
+/// [`encode`] of a surface, the same bytes written directly: the generic serializer works out
+/// the padding before each of a 40k-triangle surface's 400k numbers (19 % of the recorder's time
+/// in a recorded session). Its layout: three uint64 at body offsets 0, 8, 16, the sequence
+/// length (uint32) at 24, then each triangle's nine float32 and its uint32 label, all 4-aligned
+/// from offset 28 on, so no padding anywhere.
+pub fn encode_surface(s: &incise_msgs::shm::Surface) -> Vec<u8> {
+    let mut out = Vec::with_capacity(4 + 28 + 40 * s.triangles.len());
+    out.extend_from_slice(&CDR_LE);
+    for v in [s.seq, s.stamp_ns, s.sim_step] {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out.extend_from_slice(&(s.triangles.len() as u32).to_le_bytes());
+    for t in &s.triangles {
+        for p in &t.vertices {
+            for c in p {
+                out.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        out.extend_from_slice(&t.label.to_le_bytes());
+    }
+    out
+}
+
 /// Decode a message written by any ROS 2 middleware (either byte order).
 pub fn decode<T: DeserializeOwned>(data: &[u8]) -> Result<T, CdrError> {
     if data.len() < 4 {
@@ -68,6 +91,29 @@ mod tests {
         .concat();
         assert_eq!(encode(&h).unwrap(), want);
         assert_eq!(decode::<Header>(&want).unwrap(), h);
+    }
+
+    #[test]
+    fn a_surface_written_directly_is_what_the_serializer_writes() {
+        use incise_msgs::shm::{Surface, SurfaceTriangle};
+        for n in [0usize, 1, 7, 1000] {
+            let s = Surface {
+                seq: 3 + n as u64,
+                stamp_ns: 1_797_730_967_369_188_000,
+                sim_step: u64::MAX - n as u64,
+                triangles: (0..n)
+                    .map(|i| SurfaceTriangle {
+                        vertices: std::array::from_fn(|a| {
+                            std::array::from_fn(|b| (i * 9 + a * 3 + b) as f32 * -0.37e-3)
+                        }),
+                        label: (i % 7) as u32,
+                    })
+                    .collect(),
+            };
+            let direct = encode_surface(&s);
+            assert_eq!(direct, encode(&s).unwrap(), "{n} triangles");
+            assert_eq!(decode::<Surface>(&direct).unwrap(), s);
+        }
     }
 
     #[test]

@@ -19,6 +19,8 @@ pub enum RecordError {
     Bus(#[from] BusError),
     #[error("encoding a message on {topic}: {message}")]
     Encode { topic: String, message: String },
+    #[error("recorder: {0}")]
+    Writer(String),
 }
 
 /// The bag topic of each incise service, and its ROS type.
@@ -77,28 +79,119 @@ fn put<T: serde::Serialize>(
     Ok(bag.write(topic, log, publish, &data)?)
 }
 
-/// A viewer message derived from a sample: `(viz, bag, log ns, stamp ns, sample)`.
-type Derive<T> = fn(&mut crate::viz::Viz, &mut BagWriter, u64, u64, &T) -> Result<(), BagError>;
+/// A sample as it came off the bus, with its log time (received) and publish time (its own
+/// stamp), on its way to the writer.
+enum Item {
+    Pose(u64, u64, ToolPose),
+    Wrench(u64, u64, ToolWrench),
+    Contact(u64, u64, Box<ContactModel>),
+    Stats(u64, u64, SimStats),
+    Surface(u64, u64, Surface),
+    Tap(String, u64, u64, Vec<u8>),
+}
 
-#[allow(clippy::too_many_arguments)]
-fn drain_into<T: serde::Serialize + Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+/// The most surface bytes queued for the writer; a surface that would exceed it is skipped
+/// (the bus itself keeps only the newest surfaces: they are the fem's output, re-made by a
+/// lockstep replay of the poses, which are never skipped). 64 MiB is ~30 surfaces of the 3 mm
+/// brain, seconds of them.
+const SURFACE_BACKLOG: usize = 64 << 20;
+
+/// The writer's side: encode, derive the viewers' messages and compress into the bag, on a
+/// thread of its own so that receiving never waits on it. (Receiving and writing on one thread
+/// lost poses: a 2 MB surface took 100–400 ms to encode and compress on a loaded 2-core machine,
+/// surfaces kept coming, and the drain of the 1 kHz poses waited behind them for seconds, past
+/// their 1 s buffer.)
+struct Writer {
+    bag: BagWriter,
+    viz: Option<crate::viz::Viz>,
+    surface_backlog: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl Writer {
+    fn write(&mut self, item: Item) -> Result<(), RecordError> {
+        use crate::viz::Viz;
+        let (bag, viz) = (&mut self.bag, &mut self.viz);
+        match item {
+            Item::Pose(log, publish, v) => {
+                put(bag, topic_of(service::TOOL_POSE), log, publish, &v)?;
+                if let Some(viz) = viz {
+                    Viz::pose(viz, bag, log, publish, &v)?;
+                }
+            }
+            Item::Wrench(log, publish, v) => {
+                put(bag, topic_of(service::TOOL_WRENCH), log, publish, &v)?;
+                if let Some(viz) = viz {
+                    Viz::wrench(viz, bag, log, publish, &v)?;
+                }
+            }
+            Item::Contact(log, publish, v) => {
+                put(bag, topic_of(service::SIM_CONTACT), log, publish, &*v)?;
+                if let Some(viz) = viz {
+                    Viz::contacts(viz, bag, log, publish, &v)?;
+                }
+            }
+            Item::Stats(log, publish, v) => {
+                put(bag, topic_of(service::SIM_STATS), log, publish, &v)?
+            }
+            Item::Surface(log, publish, v) => {
+                let bytes = surface_bytes(&v);
+                bag.write(
+                    topic_of(service::SIM_SURFACE),
+                    log,
+                    publish,
+                    &cdr::encode_surface(&v),
+                )?;
+                if let Some(viz) = viz {
+                    viz.surface(bag, log, publish, &v)?;
+                }
+                self.surface_backlog
+                    .fetch_sub(bytes, std::sync::atomic::Ordering::Relaxed);
+            }
+            Item::Tap(topic, log, publish, data) => bag.write(&topic, log, publish, &data)?,
+        }
+        Ok(())
+    }
+
+    /// Write what arrives until the receiving side hangs up; a chunk closes at least once a
+    /// second even when nothing arrives.
+    fn run(
+        mut self,
+        rx: std::sync::mpsc::Receiver<Item>,
+    ) -> Result<BTreeMap<String, u64>, RecordError> {
+        use std::sync::mpsc::RecvTimeoutError;
+        let mut last_flush = monotonic_ns();
+        loop {
+            match rx.recv_timeout(std::time::Duration::from_millis(100)) {
+                Ok(item) => self.write(item)?,
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+            if monotonic_ns() - last_flush >= 1_000_000_000 {
+                self.bag.flush()?;
+                last_flush = monotonic_ns();
+            }
+        }
+        Ok(self.bag.finish()?)
+    }
+}
+
+fn surface_bytes(s: &Surface) -> usize {
+    std::mem::size_of_val(s.triangles.as_slice())
+}
+
+/// Take every sample `sub` holds, stamped as received.
+fn drain<T: Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
     sub: &Sub<T>,
-    bag: &mut BagWriter,
-    viz: &mut Option<crate::viz::Viz>,
-    derive: Derive<T>,
-    topic: &str,
     clock: &RosClock,
     stamp: impl Fn(&T) -> u64,
-) -> Result<(), RecordError> {
+    mut out: impl FnMut(u64, u64, T) -> bool,
+) {
     while let Ok(Some(s)) = sub.receive() {
         let v = *s.payload();
-        let (log, publish) = (ros_now_ns(), clock.ros(stamp(&v)));
-        put(bag, topic, log, publish, &v)?;
-        if let Some(viz) = viz.as_mut() {
-            derive(viz, bag, log, publish, &v)?;
+        if !out(ros_now_ns(), clock.ros(stamp(&v)), v) {
+            return;
         }
     }
-    Ok(())
 }
 
 /// Another source of messages for the bag (the CLI plugs ROS 2 topics in through this: the
@@ -125,13 +218,13 @@ pub struct RecorderConfig {
     pub viz: Option<crate::viz::VizConfig>,
 }
 
-/// Record until `stop()`; the messages written per topic.
+/// Record until `stop()`; what was written.
 pub fn record(
     bus: &Bus,
     cfg: &RecorderConfig,
     mut tap: Option<&mut dyn Tap>,
     stop: &dyn Fn() -> bool,
-) -> Result<BTreeMap<String, u64>, RecordError> {
+) -> Result<RecordSummary, RecordError> {
     let mut r = Recorder::new(bus, cfg, tap.as_deref())?;
     loop {
         // one last drain after stop, so nothing received before it is lost
@@ -145,18 +238,28 @@ pub fn record(
     r.finish()
 }
 
-/// The recorder node: its subscriptions to every incise service and the bag they go into
-/// (`new`, `step` every millisecond or so, `finish`).
+/// What a recording wrote: messages per topic, and the surfaces skipped because the writer had
+/// [`SURFACE_BACKLOG`] of them queued.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct RecordSummary {
+    pub counts: BTreeMap<String, u64>,
+    pub surfaces_skipped: u64,
+}
+
+/// The recorder node: its subscriptions to every incise service, drained on the caller's thread
+/// (`new`, `step` every millisecond or so, `finish`), and the bag they go into, written on a
+/// thread of its own.
 pub struct Recorder {
     poses: Sub<ToolPose>,
     wrenches: Sub<ToolWrench>,
     contacts: Sub<ContactModel>,
     stats: Sub<SimStats>,
     surfaces: SurfaceSub,
-    bag: BagWriter,
-    viz: Option<crate::viz::Viz>,
     clock: RosClock,
-    last_flush: u64,
+    tx: Option<std::sync::mpsc::Sender<Item>>,
+    writer: Option<std::thread::JoinHandle<Result<BTreeMap<String, u64>, RecordError>>>,
+    surface_backlog: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    surfaces_skipped: u64,
 }
 
 impl Recorder {
@@ -194,94 +297,153 @@ impl Recorder {
         }
         metadata.insert("incise_version".into(), env!("CARGO_PKG_VERSION").into());
         bag.metadata("incise", metadata)?;
+        let surface_backlog = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let writer = Writer {
+            bag,
+            viz,
+            surface_backlog: surface_backlog.clone(),
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        let writer = std::thread::Builder::new()
+            .name("record-writer".into())
+            .spawn(move || writer.run(rx))
+            .map_err(|e| {
+                RecordError::Bag(BagError::Io {
+                    path: path.to_path_buf(),
+                    message: format!("starting the writer thread: {e}"),
+                })
+            })?;
         Ok(Self {
             poses,
             wrenches,
             contacts,
             stats,
             surfaces,
-            bag,
-            viz,
             clock: RosClock::new(),
-            last_flush: monotonic_ns(),
+            tx: Some(tx),
+            writer: Some(writer),
+            surface_backlog,
+            surfaces_skipped: 0,
         })
     }
 
-    /// Everything that has arrived into the bag (and the tap's messages); a chunk closes at
-    /// least once a second even when nothing arrives.
+    /// Hand everything that has arrived (and the tap's messages) to the writer; the writer's
+    /// error if it has stopped on one.
     pub fn step(&mut self, tap: Option<&mut (dyn Tap + '_)>) -> Result<(), RecordError> {
-        use crate::viz::Viz;
-        let (bag, clock, viz) = (&mut self.bag, &self.clock, &mut self.viz);
-        drain_into(
+        let Some(tx) = self.tx.as_ref() else {
+            return Err(self.writer_error());
+        };
+        let clock = &self.clock;
+        let mut sent = true;
+        drain(
             &self.poses,
-            bag,
-            viz,
-            Viz::pose,
-            topic_of(service::TOOL_POSE),
             clock,
             |p| p.stamp_ns,
-        )?;
-        drain_into(
+            |l, p, v| {
+                sent = tx.send(Item::Pose(l, p, v)).is_ok();
+                sent
+            },
+        );
+        drain(
             &self.wrenches,
-            bag,
-            viz,
-            Viz::wrench,
-            topic_of(service::TOOL_WRENCH),
             clock,
             |w| w.stamp_ns,
-        )?;
-        drain_into(
+            |l, p, v| {
+                sent &= tx.send(Item::Wrench(l, p, v)).is_ok();
+                sent
+            },
+        );
+        drain(
             &self.contacts,
-            bag,
-            viz,
-            Viz::contacts,
-            topic_of(service::SIM_CONTACT),
             clock,
             |m| m.stamp_ns,
-        )?;
-        drain_into(
+            |l, p, v| {
+                sent &= tx.send(Item::Contact(l, p, Box::new(v))).is_ok();
+                sent
+            },
+        );
+        drain(
             &self.stats,
-            bag,
-            viz,
-            |_, _, _, _, _| Ok(()),
-            topic_of(service::SIM_STATS),
             clock,
             |s| s.stamp_ns,
-        )?;
-        while let Ok(Some(s)) = self.surfaces.receive() {
+            |l, p, v| {
+                sent &= tx.send(Item::Stats(l, p, v)).is_ok();
+                sent
+            },
+        );
+        // the bus keeps two surfaces: take those there now (not what arrives meanwhile)
+        for _ in 0..2 {
+            let Ok(Some(s)) = self.surfaces.receive() else {
+                break;
+            };
             let h = *s.user_header();
+            let (log, publish) = (ros_now_ns(), clock.ros(h.stamp_ns));
+            let bytes = std::mem::size_of_val(s.payload());
+            use std::sync::atomic::Ordering::Relaxed;
+            if self.surface_backlog.load(Relaxed) + bytes > SURFACE_BACKLOG {
+                self.surfaces_skipped += 1;
+                if self.surfaces_skipped == 1 {
+                    tracing::warn!(
+                        "recorder: the bag's writer has {} MiB of surfaces queued: skipping surfaces until it catches up (poses, forces and contact models are all kept)",
+                        SURFACE_BACKLOG >> 20
+                    );
+                }
+                continue;
+            }
+            self.surface_backlog.fetch_add(bytes, Relaxed);
             let v = Surface {
                 seq: h.seq,
                 stamp_ns: h.stamp_ns,
                 sim_step: h.sim_step,
                 triangles: s.payload().to_vec(),
             };
-            let (log, publish) = (ros_now_ns(), clock.ros(h.stamp_ns));
-            put(bag, topic_of(service::SIM_SURFACE), log, publish, &v)?;
-            if let Some(viz) = viz.as_mut() {
-                viz.surface(bag, log, publish, &v)?;
-            }
+            sent &= tx.send(Item::Surface(log, publish, v)).is_ok();
         }
         if let Some(t) = tap {
-            let mut failed = None;
             t.drain(&mut |topic, log, publish, data| {
-                if failed.is_none() {
-                    failed = bag.write(topic, log, publish, &data).err();
-                }
+                sent &= tx
+                    .send(Item::Tap(topic.to_string(), log, publish, data))
+                    .is_ok();
             });
-            if let Some(e) = failed {
-                return Err(e.into());
-            }
         }
-        if monotonic_ns() - self.last_flush >= 1_000_000_000 {
-            self.bag.flush()?;
-            self.last_flush = monotonic_ns();
+        if sent {
+            Ok(())
+        } else {
+            Err(self.writer_error())
         }
-        Ok(())
     }
 
-    /// Close the bag; the messages written per topic.
-    pub fn finish(self) -> Result<BTreeMap<String, u64>, RecordError> {
-        Ok(self.bag.finish()?)
+    /// The error the writer stopped on (it hung up).
+    fn writer_error(&mut self) -> RecordError {
+        self.tx = None;
+        match self.writer.take().map(|w| w.join()) {
+            Some(Ok(Err(e))) => e,
+            Some(Err(_)) => RecordError::Writer("the bag's writer thread panicked".into()),
+            Some(Ok(Ok(_))) | None => RecordError::Writer("the bag's writer has stopped".into()),
+        }
+    }
+
+    /// Let the writer write what it has, close the bag; what was written.
+    pub fn finish(mut self) -> Result<RecordSummary, RecordError> {
+        self.tx = None;
+        let counts = match self.writer.take().map(|w| w.join()) {
+            Some(Ok(r)) => r?,
+            Some(Err(_)) => {
+                return Err(RecordError::Writer(
+                    "the bag's writer thread panicked".into(),
+                ))
+            }
+            None => return Err(RecordError::Writer("the bag's writer has stopped".into())),
+        };
+        if self.surfaces_skipped > 0 {
+            tracing::warn!(
+                "recorder: {} surfaces skipped while the writer caught up",
+                self.surfaces_skipped
+            );
+        }
+        Ok(RecordSummary {
+            counts,
+            surfaces_skipped: self.surfaces_skipped,
+        })
     }
 }
