@@ -84,6 +84,10 @@ pub struct SimReport {
     /// The load steps it needed (1: the full load at once).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub static_load_steps: Option<usize>,
+    /// Steps of dynamic relaxation before its iterations (0: none needed; a soft body that
+    /// collapses under its own weight needs them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_relaxation_steps: Option<usize>,
     pub method: String,
     pub elements: usize,
     pub dofs: usize,

@@ -3,12 +3,16 @@
 //! stay up, flat in memory and in rate, finite, its surface closed? Minute by minute: the step
 //! rate, the resident memory, what the transactional step recovered.
 //!
-//! The hand's cycle over the body's box (lo, hi), 14 s: the benchmark's scripted cut for 8 s
-//! (down over the centre at 2 cm/s to 30 % of the height, then back and forth along x), out
-//! along z to above the body in 2 s (pulling the lips it holds), then 4 s pressing 40 % of the
-//! way down at 6 mm beside the cut line (squeezing the cut shut), and up again. Every cycle
-//! re-cuts the same sheet: after the first, little is new to sever, so a falling rate is the
-//! code's, not the cut's.
+//! The hand's cycle over the body's box ([`Hand`], 16 s on the brain): two plunges of the
+//! blade, edge first at 2 cm/s down to 30 % of the body's height and straight back out, a
+//! blade's length apart along it (one slit, twice the blade long), then 4 s pressing the
+//! blade's back into the body 6 mm beside the slit (squeezing the lip) and up again. Every
+//! cycle re-cuts the same slit: after the first, little is new to sever, so a falling rate is
+//! the code's, not the cut's. (The devsim's scripted cut, which after its plunge pushes the
+//! blade face first along its thin axis, is no loop to repeat: each pass severs a shelf under
+//! the tissue it plows, a little elsewhere each time, and the slivers between them part into
+//! fragments the next pass shreds: on the brain, 55 parts and 2,000 → 14,000 faces severed in
+//! four minutes.)
 
 use anyhow::Result;
 use clap::Args;
@@ -29,31 +33,72 @@ pub struct BenchSoakArgs {
     /// Keep vertices on their side of the blade (`incise fem --keep-sides`).
     #[arg(long)]
     pub keep_sides: bool,
+    /// Drop the parts a cut frees with at most this many voxels (`[cutting]
+    /// min_fragment_voxels`; default: the scene's).
+    #[arg(long)]
+    pub min_fragment_voxels: Option<u32>,
     #[arg(long)]
     pub json: bool,
 }
 
-const CYCLE: f64 = 14.0;
+/// The hand's speed in the body, m/s (the benchmark's scripted cut's).
+const SPEED: f64 = 0.02;
+/// The press beside the cut: down and up, s.
+const PRESS_S: f64 = 4.0;
 
-/// The hand's pose at session time t.
-fn hand(lo: Vector3<f64>, hi: Vector3<f64>, margin: f64, t: f64) -> Pose {
-    let tc = t % CYCLE;
-    let c = (lo + hi) * 0.5;
-    let top = hi.z + margin;
-    if tc < 8.0 {
-        return incise_devsim::scripted_cut(lo, hi, margin, tc);
+/// The hand's loop over the body's box (lo, hi): two plunges of the blade, edge first, to 30 %
+/// of the body's height at [`SPEED`] and back out (the second a blade's length, `reach_y`,
+/// along the blade from the first: one slit twice the blade's length), then the press beside
+/// the slit with the blade's back.
+struct Hand {
+    lo: Vector3<f64>,
+    hi: Vector3<f64>,
+    /// Start and end of each plunge above the body's top.
+    top: f64,
+    bottom: f64,
+    reach_y: f64,
+    /// How far below the body's top the tool origin goes in the press.
+    press: f64,
+}
+
+impl Hand {
+    /// One plunge: down and back out, s.
+    fn plunge_s(&self) -> f64 {
+        2.0 * (self.top - self.bottom) / SPEED
     }
-    if tc < 10.0 {
-        // pull straight out from where the cut left it
-        let from = incise_devsim::scripted_cut(lo, hi, margin, 8.0).position;
-        let s = (tc - 8.0) / 2.0;
-        return Pose::at(from + (Vector3::new(from.x, from.y, top) - from) * s);
+
+    fn cycle_s(&self) -> f64 {
+        2.0 * self.plunge_s() + PRESS_S
     }
-    // press beside the cut line, down and back up (a triangle in depth)
-    let s = (tc - 10.0) / 4.0;
-    let depth = 0.4 * (hi.z - lo.z) + margin;
-    let z = top - depth * (1.0 - (2.0 * s - 1.0).abs());
-    Pose::at(Vector3::new(c.x, c.y + 0.006, z))
+
+    /// The hand's pose at session time t.
+    fn pose(&self, t: f64) -> Pose {
+        let tc = t % self.cycle_s();
+        let c = (self.lo + self.hi) * 0.5;
+        let plunge = self.plunge_s();
+        if tc < 2.0 * plunge {
+            // down edge first (it cuts), then straight back out along its own slit (the lips
+            // close behind it)
+            let (k, s) = ((tc / plunge) as usize, tc % plunge);
+            let y = c.y + if k == 0 { -0.5 } else { 0.5 } * self.reach_y;
+            let down = (self.top - self.bottom) * (1.0 - (2.0 * s / plunge - 1.0).abs());
+            return Pose::at(Vector3::new(c.x, y, self.top - down));
+        }
+        // press beside the slit (6 mm across it, along the blade's thin axis x), down and back
+        // up, the tool turned over about y: a scalpel's blunt back squeezes the lip, its origin
+        // down to `press` below the body's top (a blade's back half its height into the body,
+        // its edge still out: an edge pressed in would cut a second slit beside the first, and
+        // the strip between them would be shredded a little more every cycle)
+        let s = (tc - 2.0 * plunge) / PRESS_S;
+        let depth = (self.top - self.hi.z + self.press) * (1.0 - (2.0 * s - 1.0).abs());
+        Pose {
+            position: Vector3::new(c.x + 0.006, c.y, self.top - depth),
+            rotation: nalgebra::UnitQuaternion::from_axis_angle(
+                &Vector3::y_axis(),
+                std::f64::consts::PI,
+            ),
+        }
+    }
 }
 
 #[derive(serde::Serialize)]
@@ -67,6 +112,10 @@ struct Minute {
     /// falls while these grow is the body's, not a leak's.
     elements: usize,
     dofs: usize,
+    /// Connected parts of the body (a cut that frees a fragment adds one), and the voxels
+    /// dropped as fragments so far (`--min-fragment-voxels`).
+    parts: usize,
+    dropped_voxels: u64,
     recoveries: u64,
 }
 
@@ -79,12 +128,28 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
     let scene = crate::progress::open_scene(&a.scene, None)?;
     let mut tissue = scene.tissue(&mut |_, _| {})?;
     tissue.track_sides = a.keep_sides;
+    if let Some(n) = a.min_fragment_voxels {
+        tissue.min_fragment_voxels = n;
+    }
     let (lo, hi, _) = incise_devsim::body_box(&scene);
-    let margin = tissue
-        .tool()
-        .ok_or_else(|| anyhow::anyhow!("--scene {}: the soak needs a scene with a tool", a.scene))?
-        .repulsion
-        .bound();
+    let tool = tissue.tool().ok_or_else(|| {
+        anyhow::anyhow!("--scene {}: the soak needs a scene with a tool", a.scene)
+    })?;
+    let margin = tool.repulsion.bound();
+    // a box (a blade's plate): plunges a plate's length apart, its back pressed half its height
+    // in; any other tool: one place, pressed 40 % of the body's height
+    let (reach_y, press) = match tool.repulsion {
+        incise_fem::tool::Shape::Box { half, .. } => (2.0 * half.y, 0.0),
+        _ => (0.0, 0.4 * (hi.z - lo.z)),
+    };
+    let hand = Hand {
+        lo,
+        hi,
+        top: hi.z + margin,
+        bottom: hi.z - 0.3 * (hi.z - lo.z),
+        reach_y,
+        press,
+    };
     let dt = tissue.sim.params.dt;
     let pid = std::process::id();
     let rss = || crate::stats::proc_status_mib(pid, "VmRSS").unwrap_or(f64::NAN);
@@ -98,7 +163,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
     while t0.elapsed().as_secs_f64() < a.duration {
         steps += 1;
         in_minute += 1;
-        let pose = hand(lo, hi, margin, steps as f64 * dt);
+        let pose = hand.pose(steps as f64 * dt);
         tissue.step(pose)?;
         if let Some(r) = &tissue.recovered {
             let kind: String = r
@@ -138,13 +203,15 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
                 severed_faces: tissue.severed_faces,
                 elements: tissue.sim.grid.elements.len(),
                 dofs: tissue.sim.dofs(),
+                parts: tissue.sim.grid.components(),
+                dropped_voxels: tissue.dropped_voxels as u64,
                 recoveries: tissue.recoveries.total(),
             });
             if !a.json {
                 let m = minutes.last().unwrap();
                 eprintln!(
-                    "minute {}: {:.1} steps/s, RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} recoveries",
-                    m.minute, m.steps_per_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.recoveries
+                    "minute {}: {:.1} steps/s, RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} parts, {} voxels dropped, {} recoveries",
+                    m.minute, m.steps_per_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.parts, m.dropped_voxels, m.recoveries
                 );
             }
             in_minute = 0;
@@ -160,7 +227,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         "scene": a.scene,
         "duration_s": t0.elapsed().as_secs_f64(),
         "steps": steps,
-        "cycle_s": CYCLE,
+        "cycle_s": hand.cycle_s(),
         "minutes": minutes,
         "rate_last_over_first": rate_ratio,
         "rss_growth": rss_growth,

@@ -243,6 +243,7 @@ pub fn sim(a: SimArgs) -> Result<()> {
         static_solve: a.static_solve,
         static_residual: static_solved.map(|s: incise_fem::StaticSolve| s.residual),
         static_load_steps: static_solved.map(|s| s.load_steps),
+        static_relaxation_steps: static_solved.map(|s| s.relaxation_steps),
         method: if a.static_solve {
             "direct (static)".into()
         } else {
@@ -277,7 +278,8 @@ pub fn print_sim_report(report: &SimReport, json: bool) -> Result<()> {
         println!("elements / dofs   {} / {}", report.elements, report.dofs);
         if report.static_solve {
             println!(
-                "static solve      {} corotational iterations, {} load step(s), residual {:.1e} of the load",
+                "static solve      {} relaxation steps, {} corotational iterations, {} load step(s), residual {:.1e} of the load",
+                report.static_relaxation_steps.unwrap_or(0),
                 report.iterations_mean,
                 report.static_load_steps.unwrap_or(1),
                 report.static_residual.unwrap_or(f64::NAN)
@@ -403,6 +405,7 @@ fn sim_with_tool_path(scene: &incise_fem::Scene, a: &SimArgs) -> anyhow::Result<
         static_solve: false,
         static_residual: None,
         static_load_steps: None,
+        static_relaxation_steps: None,
         method: scene.solver.method.name().into(),
         elements: tissue.sim.grid.elements.len(),
         dofs: tissue.sim.dofs(),

@@ -23,6 +23,9 @@ pub struct StaticSolve {
     pub iterations: usize,
     pub load_steps: usize,
     pub residual: f64,
+    /// Steps of dynamic relaxation before the iterations (0: none were needed).
+    #[serde(default)]
+    pub relaxation_steps: usize,
 }
 
 /// What a step changes in a body whose grid it does not change: what a failed step is rolled
@@ -959,7 +962,9 @@ impl Simulation {
     /// backtracking line search until the out-of-balance force falls (without it soft tissue —
     /// E of a few kPa, large rotations under its own weight — makes the plain iteration run
     /// away); where that stalls, the load is applied in steps (continuation: 1/4, 2/4, … then
-    /// finer), each converged before the next. Converged: the residual below 1e-9 of the load
+    /// finer), each converged before the next; where even that stalls, the body is let settle
+    /// by dynamic relaxation first ([`Self::solve_static_relaxed`]). Converged: the residual
+    /// below 1e-9 of the load
     /// (or the step below 1e-12 of a cell). Otherwise an error with the residual reached, and
     /// the positions are those before the solve: never a silent wrong answer.
     pub fn solve_static(&mut self, max_iterations: usize) -> Result<StaticSolve, SimError> {
@@ -973,8 +978,87 @@ impl Simulation {
             r = self.solve_static_steps(max_iterations);
             self.consistent_tangent = false;
         }
+        if r.is_err() {
+            r = self.solve_static_relaxed(max_iterations, 100 * max_iterations.max(1));
+        }
         self.rotation_iterations = 30;
         r
+    }
+
+    /// Dynamic relaxation (Otter 1966) with kinetic damping (Cundall 1976) where the
+    /// Newton-like iterations stall — a soft body that collapses under its own weight (the 8 cm
+    /// sphere at 500 Pa sags by a third of its height; its tangent is near-singular or
+    /// indefinite along the way): the scene's own implicit steps from rest, every velocity
+    /// zeroed at each peak of the kinetic energy (the body settles as it would, without
+    /// ringing), until the out-of-balance force is small enough for the iterations to finish
+    /// from there (tried at 1e-3 of the load, then at each tenth less). At most `max_steps`
+    /// steps; on failure the positions and velocities are those before it.
+    fn solve_static_relaxed(
+        &mut self,
+        max_iterations: usize,
+        max_steps: usize,
+    ) -> Result<StaticSolve, SimError> {
+        let (x0, v0, steps0) = (self.x.clone(), self.v.clone(), self.steps);
+        let load = self.load_norm();
+        self.load_scale = 1.0;
+        self.v.iter_mut().for_each(|v| *v = Vector3::zeros());
+        let (mut ke_last, mut try_at, mut r) = (0.0, 1e-3, f64::NAN);
+        let mut result = None;
+        for k in 1..=max_steps {
+            if let Err(e) = self.step() {
+                result = Some(Err(e));
+                break;
+            }
+            let ke = self.kinetic_energy();
+            if ke < ke_last {
+                self.v.iter_mut().for_each(|v| *v = Vector3::zeros());
+                ke_last = 0.0;
+            } else {
+                ke_last = ke;
+            }
+            if !k.is_multiple_of(10) {
+                continue;
+            }
+            r = self.residual() / load;
+            if std::env::var_os("INCISE_DEBUG_STATIC").is_some() {
+                eprintln!("relaxation step {k}: r {r:.3e} kinetic {ke:.3e} J");
+            }
+            if r > try_at {
+                continue;
+            }
+            let xr = self.x.clone();
+            for consistent in [false, true] {
+                self.consistent_tangent = consistent;
+                let polished = self.newton_static(max_iterations, load);
+                self.consistent_tangent = false;
+                if let Ok((iterations, residual)) = polished {
+                    result = Some(Ok(StaticSolve {
+                        iterations,
+                        load_steps: 1,
+                        residual,
+                        relaxation_steps: k,
+                    }));
+                    break;
+                }
+                self.x.clone_from(&xr);
+                self.follow_masters();
+            }
+            if result.is_some() {
+                break;
+            }
+            try_at *= 0.1;
+        }
+        self.steps = steps0;
+        self.v = v0;
+        let result = result.unwrap_or(Err(SimError::StaticNoConvergence {
+            iterations: max_steps,
+            residual: r,
+        }));
+        if result.is_err() {
+            self.x = x0;
+            self.follow_masters();
+        }
+        result
     }
 
     fn solve_static_steps(&mut self, max_iterations: usize) -> Result<StaticSolve, SimError> {
@@ -988,6 +1072,7 @@ impl Simulation {
                 iterations: 0,
                 load_steps: pieces,
                 residual: 0.0,
+                relaxation_steps: 0,
             };
             let mut ok = true;
             for k in 1..=pieces {

@@ -493,3 +493,71 @@ fn an_inverted_element_recovers_its_rest_shape_when_released() {
         assert!(rest < 1e-3, "load {load}: {rest} of a cell from rest");
     }
 }
+
+/// Every shipped scene that holds its body (a fixed face) made as soft as brain tissue gets (all
+/// its materials at 500 Pa): the static solve under gravity converges, and what it returns is an
+/// equilibrium by a measure of its own — the scene's dynamics started at rest from it barely
+/// move (< 1 % of the static displacement in 20 steps). Too few iterations for it: an error
+/// with the residual reached, and the body where it was (never a silent wrong answer).
+#[test]
+fn static_solves_of_the_scenes_converge_at_500_pa() {
+    for name in ["cantilever", "sphere", "u-tube", "liver", "brain"] {
+        let mut scene = Scene::load(name).unwrap();
+        for m in &mut scene.materials.list {
+            m.young_modulus = 500.0;
+        }
+        let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
+        // (a body held nowhere has no static state; one without gravity, the u-tube, no load)
+        if !sim.fixed.iter().any(|&f| f) || sim.params.gravity.norm() == 0.0 {
+            continue;
+        }
+        let solved = sim
+            .solve_static(60)
+            .unwrap_or_else(|e| panic!("{name} at 500 Pa: {e}"));
+        let u = sim.max_displacement();
+        assert!(u.is_finite() && u > 0.0, "{name}: {u}");
+        let x0 = sim.x.clone();
+        for _ in 0..20 {
+            sim.step().unwrap();
+        }
+        let moved = sim
+            .x
+            .iter()
+            .zip(&x0)
+            .map(|(a, b)| (a - b).norm())
+            .fold(0.0, f64::max);
+        eprintln!(
+            "{name} at 500 Pa: {} relaxation steps, {} iterations, {} load steps, residual {:.1e}; max displacement {:.3} mm; dynamics from it moved {:.2e} mm in 20 steps",
+            solved.relaxation_steps,
+            solved.iterations,
+            solved.load_steps,
+            solved.residual,
+            u * 1e3,
+            moved * 1e3
+        );
+        assert!(
+            moved < 0.01 * u,
+            "{name}: the static state is no equilibrium: moved {moved} m of {u} m"
+        );
+
+        let mut again = scene.simulation(&mut |_, _| {}).unwrap();
+        let rest = again.x.clone();
+        match again.solve_static(1) {
+            Err(incise_fem::SimError::StaticNoConvergence {
+                iterations,
+                residual,
+            }) => {
+                assert!(iterations >= 1, "{name}: {iterations}");
+                assert!(
+                    residual.is_finite() && residual > 1e-9,
+                    "{name}: {residual}"
+                );
+            }
+            other => panic!("{name}: one iteration at 500 Pa: {other:?}"),
+        }
+        assert_eq!(
+            again.x, rest,
+            "{name}: a failed static solve leaves the body where it was"
+        );
+    }
+}
