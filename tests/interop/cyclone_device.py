@@ -22,7 +22,7 @@ arrival times: for `incise replay --ros`, which plays a recorded device as its d
 DDS stays on loopback: CYCLONEDDS_URI is set below (no multicast, unicast discovery to
 127.0.0.1) unless the caller set one. ROS_DOMAIN_ID is honoured.
 """
-import argparse, json, math, os, sys, time
+import argparse, collections, json, math, os, statistics, sys, time
 from dataclasses import dataclass, field
 
 os.environ.setdefault(
@@ -390,6 +390,9 @@ def press(a, dp, d):
     seen, tool_tf, static_tf, logs = {}, {}, {}, []
     start = time.time()
     received, rendered, dropped, peak, last = 0, 0, 0, 0.0, None
+    # the newest rendered forces: their median is the held press (one sample may be the fade
+    # of a model that went stale on a loaded machine)
+    recent = collections.deque(maxlen=50)
     sent, rtts = set(), []
     buttons_sent = None
     while time.time() - start < a.seconds:
@@ -441,6 +444,7 @@ def press(a, dp, d):
                 if n > peak:
                     peak = n
                 last = fw
+                recent.append(fw)
         for m in take(tf_reader, 100):
             for tr in m.transforms:
                 if tr.child_frame_id.startswith("incise_tool_"):
@@ -461,7 +465,8 @@ def press(a, dp, d):
     rtts.sort()
     pct = lambda q: rtts[min(len(rtts) - 1, int(q * len(rtts)))] if rtts else None
     return {"driver": a.driver, "received": received, "rendered": rendered, "dropped": dropped,
-            "peak_n": peak, "last": last, "absolute": state["absolute"], "tool_tf": tool_tf,
+            "peak_n": peak, "last": last,
+            "steady": [statistics.median(f[i] for f in recent) for i in range(3)] if recent else None, "absolute": state["absolute"], "tool_tf": tool_tf,
             "static_tf": static_tf, "rosout": logs,
             "round_trip_us": {"p50": pct(0.5), "p99": pct(0.99), "max": rtts[-1] if rtts else None,
                               "samples": len(rtts)},

@@ -91,6 +91,8 @@ fn coupled_press(dir: &std::path::Path, mode: &str) -> Recorder {
 
 #[test]
 fn extrapolation_beats_zero_order_hold_against_the_fem_at_1khz() {
+    // real-time graphs: one at a time (five side by side on 2 cores miss their deadlines)
+    let _one = common::one_graph();
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("press.toml"), PRESS_SCENE).unwrap();
     std::fs::write(
@@ -228,6 +230,8 @@ contact_stiffness = 2.0e7
 
 #[test]
 fn the_device_force_stays_within_the_rate_limit_through_a_cut() {
+    // real-time graphs: one at a time (five side by side on 2 cores miss their deadlines)
+    let _one = common::one_graph();
     // the device profile's force-rate limit (incise_haptic::DeviceProfile::default): 500 N/s
     let rate = incise_haptic::DeviceProfile::default().max_force_rate;
     let dir = tempfile::tempdir().unwrap();
@@ -359,6 +363,8 @@ fn the_device_force_stays_within_the_rate_limit_through_a_cut() {
 /// (the same relation the ROS 2 devsim's test checks).
 #[test]
 fn devsim_on_shared_memory_closes_the_loop_through_the_hand() {
+    // real-time graphs: one at a time (five side by side on 2 cores miss their deadlines)
+    let _one = common::one_graph();
     let mut nodes = Nodes::new("devsim-hand");
     nodes.spawn(&["fem", "sphere", "--surface-hz", "0"]);
     nodes.spawn(&["haptic"]);
@@ -370,6 +376,8 @@ fn devsim_on_shared_memory_closes_the_loop_through_the_hand() {
 /// device's fade time (10 ms), linearly in time, flagged STOPPING, the last exactly 0.
 #[test]
 fn a_stopped_haptic_node_fades_the_force_out_first() {
+    // real-time graphs: one at a time (five side by side on 2 cores miss their deadlines)
+    let _one = common::one_graph();
     let mut nodes = Nodes::new("haptic-stop");
     let bus = nodes.bus();
     let mut rec = Recorder::new(&bus);
@@ -464,6 +472,8 @@ fn a_stopped_haptic_node_fades_the_force_out_first() {
 /// twice the force and cut voxels nobody cut. The device's force fades out instead of jumping.
 #[test]
 fn a_restarted_fem_does_not_cut_or_push_with_a_tool_it_did_not_see_come_in() {
+    // real-time graphs: one at a time (five side by side on 2 cores miss their deadlines)
+    let _one = common::one_graph();
     let mut nodes = Nodes::new("fem-restart");
     let bus = nodes.bus();
     let mut rec = Recorder::new(&bus);

@@ -497,15 +497,21 @@ fn replicas_of_the_real_drivers_feel_the_press_through_their_profiles() {
             peak <= limit + 1e-9,
             "{driver}: within the device's {limit} N: {r}"
         );
-        // upwards in the world, whatever the device's base
-        let last: Vec<f64> = r["last"]
+        // upwards in the world, whatever the device's base: the held press, the median of the
+        // last 50 forces rendered (the very last may be the fade of a model gone stale on a
+        // loaded machine: zero)
+        let held: Vec<f64> = r["steady"]
             .as_array()
-            .unwrap()
+            .unwrap_or_else(|| panic!("{driver}: no force rendered: {r}"))
             .iter()
             .map(|v| v.as_f64().unwrap())
             .collect();
-        let n = (last[0] * last[0] + last[1] * last[1] + last[2] * last[2]).sqrt();
-        assert!(last[2] > 0.9 * n, "{driver}: the force pushes up: {last:?}");
+        let n = (held[0] * held[0] + held[1] * held[1] + held[2] * held[2]).sqrt();
+        assert!(
+            held[2] > 0.9 * n && n > 0.0,
+            "{driver}: the force pushes up: {held:?} (the last: {})",
+            r["last"]
+        );
         felt.push((driver, n));
         // the tool is where the replica's pose says, in the world frame
         let tf = &r["tool_tf"]["incise_tool_0"];

@@ -453,7 +453,9 @@ fn the_page_shows_the_tissue_and_a_moving_force_plot_in_chromium() {
     };
     let dir = tempfile::tempdir().unwrap();
     let port = free_port_pair();
-    let mut run = run_with_view(port, 16, &[]);
+    // (30 s: the session must outlast chromium's start and the page's checks on a loaded
+    // 2-core machine, where the page draws in over a second; at 16 s it ended first)
+    let mut run = run_with_view(port, 30, &[]);
     wait_listening(port + 1, &mut run, Duration::from_secs(30));
     let url = format!("http://127.0.0.1:{}/", port + 1);
     let shots = dir.path().to_str().unwrap();

@@ -79,6 +79,11 @@ impl BagWriter {
             .profile(profile)
             .library(library)
             .compression(Some(mcap::Compression::Zstd))
+            // zstd's level 1, not its default 3: on a session's surfaces (float triangles) 3×
+            // the speed (224 vs 75 MB/s on one core of this project's VM) for a 25 % larger
+            // file; at level 3 a brain session's surfaces alone took most of a core beside the
+            // graph they record
+            .compression_level(1)
             .chunk_size(Some(1 << 20))
             .create(BufWriter::new(f))
             .map_err(|e| io(&e))?;
