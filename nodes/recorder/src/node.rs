@@ -413,28 +413,28 @@ impl Recorder {
         }
     }
 
-    /// The error the writer stopped on (it hung up).
-    fn writer_error(&mut self) -> RecordError {
+    /// Hang up on the writer and wait for it: what it wrote, or the error it stopped on.
+    fn join_writer(&mut self) -> Result<BTreeMap<String, u64>, RecordError> {
         self.tx = None;
         match self.writer.take().map(|w| w.join()) {
-            Some(Ok(Err(e))) => e,
-            Some(Err(_)) => RecordError::Writer("the bag's writer thread panicked".into()),
-            Some(Ok(Ok(_))) | None => RecordError::Writer("the bag's writer has stopped".into()),
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(RecordError::Writer(
+                "the bag's writer thread panicked".into(),
+            )),
+            None => Err(RecordError::Writer("the bag's writer has stopped".into())),
         }
+    }
+
+    /// The error the writer stopped on (it hung up).
+    fn writer_error(&mut self) -> RecordError {
+        self.join_writer()
+            .err()
+            .unwrap_or_else(|| RecordError::Writer("the bag's writer has stopped".into()))
     }
 
     /// Let the writer write what it has, close the bag; what was written.
     pub fn finish(mut self) -> Result<RecordSummary, RecordError> {
-        self.tx = None;
-        let counts = match self.writer.take().map(|w| w.join()) {
-            Some(Ok(r)) => r?,
-            Some(Err(_)) => {
-                return Err(RecordError::Writer(
-                    "the bag's writer thread panicked".into(),
-                ))
-            }
-            None => return Err(RecordError::Writer("the bag's writer has stopped".into())),
-        };
+        let counts = self.join_writer()?;
         if self.surfaces_skipped > 0 {
             tracing::warn!(
                 "recorder: {} surfaces skipped while the writer caught up",
