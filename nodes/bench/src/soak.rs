@@ -37,6 +37,14 @@ pub struct BenchSoakArgs {
     /// min_fragment_voxels`; default: the scene's).
     #[arg(long)]
     pub min_fragment_voxels: Option<u32>,
+    /// Stop after this many steps (deterministic: the hand moves with the step count) instead
+    /// of at `--duration`.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Print a line to stderr at every step that severs faces, changes the parts or needs a
+    /// recovery, and every 500 steps (step, phase of the hand, kinetic energy, …).
+    #[arg(long)]
+    pub trace: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -69,6 +77,22 @@ impl Hand {
 
     fn cycle_s(&self) -> f64 {
         2.0 * self.plunge_s() + PRESS_S
+    }
+
+    /// What the hand is doing at session time t (for `--trace`).
+    fn phase(&self, t: f64) -> &'static str {
+        let tc = t % self.cycle_s();
+        let plunge = self.plunge_s();
+        if tc < 2.0 * plunge {
+            let (k, s) = ((tc / plunge) as usize, tc % plunge);
+            return match (k, s < plunge / 2.0) {
+                (0, true) => "plunge 1 down",
+                (0, false) => "plunge 1 out",
+                (_, true) => "plunge 2 down",
+                (_, false) => "plunge 2 out",
+            };
+        }
+        "press"
     }
 
     /// The hand's pose at session time t.
@@ -121,7 +145,7 @@ struct Minute {
 
 pub fn run(a: BenchSoakArgs) -> Result<()> {
     anyhow::ensure!(
-        a.duration.is_finite() && a.duration >= 60.0 - 1e-9,
+        a.steps.is_some() || (a.duration.is_finite() && a.duration >= 60.0 - 1e-9),
         "--duration {}: expected at least 60 s (the report compares minutes)",
         a.duration
     );
@@ -160,11 +184,47 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
     // why steps needed a recovery: the reason's kind (its words before any number) → count
     let mut reasons: std::collections::BTreeMap<String, u64> = Default::default();
     let mut minute_start = Instant::now();
-    while t0.elapsed().as_secs_f64() < a.duration {
+    let (mut last_severed, mut last_parts) = (tissue.severed_faces, tissue.sim.grid.components());
+    // whole minutes: the report compares the first with the last
+    let want_minutes = (a.duration / 60.0).round().max(1.0) as usize;
+    while match a.steps {
+        Some(n) => steps < n,
+        None => minutes.len() < want_minutes,
+    } {
         steps += 1;
         in_minute += 1;
-        let pose = hand.pose(steps as f64 * dt);
+        let t = steps as f64 * dt;
+        let pose = hand.pose(t);
         tissue.step(pose)?;
+        if a.trace {
+            let parts = if tissue.severed_faces != last_severed || steps.is_multiple_of(500) {
+                tissue.sim.grid.components()
+            } else {
+                last_parts
+            };
+            if tissue.severed_faces != last_severed
+                || parts != last_parts
+                || tissue.recovered.is_some()
+                || steps.is_multiple_of(500)
+            {
+                eprintln!(
+                    "step {steps} t {t:.3} s {}: z {:.4} m, +{} faces ({} severed), {parts} parts, {} dofs, kinetic {:.3e} J, fastest node {:.3} m/s, largest displacement {:.1} mm{}",
+                    hand.phase(t),
+                    pose.position.z,
+                    tissue.severed_faces - last_severed,
+                    tissue.severed_faces,
+                    tissue.sim.dofs(),
+                    tissue.kinetic_energy(),
+                    tissue.sim.v.iter().map(|v| v.norm()).fold(0.0, f64::max),
+                    tissue.sim.max_displacement() * 1e3,
+                    tissue
+                        .recovered
+                        .as_ref()
+                        .map_or(String::new(), |r| format!(", recovered: {} ({:?})", r.reason, r.action))
+                );
+            }
+            (last_severed, last_parts) = (tissue.severed_faces, parts);
+        }
         if let Some(r) = &tissue.recovered {
             let kind: String = r
                 .reason
@@ -194,7 +254,12 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
             }
         }
         let el = minute_start.elapsed().as_secs_f64();
-        if el >= 60.0 {
+        let ended = match a.steps {
+            Some(n) => steps >= n,
+            None => false,
+        };
+        // a run by `--steps` shorter than a minute reports its one partial minute
+        if el >= 60.0 || (ended && minutes.is_empty()) {
             minutes.push(Minute {
                 minute: minutes.len() + 1,
                 steps: in_minute,

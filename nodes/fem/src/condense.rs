@@ -36,6 +36,28 @@ impl Condensed {
             m: Mat24::zeros(),
         }
     }
+    /// The centre of the element's mass in its unit cube: Σ_ab M_ab ξ_b / Σ_ab M_ab (the
+    /// consistent mass matrix's first moment, ∫ρ N_a Σ_b N_b ξ_b = ∫ρ ξ summed over a, since
+    /// Σ_b N_b ξ_b = ξ for the trilinear shape functions). The cube's centre for a full
+    /// homogeneous element or one without mass.
+    pub fn mass_centre(&self) -> [f64; 3] {
+        let (mut total, mut moment) = (0.0, [0.0; 3]);
+        for a in 0..8 {
+            for b in 0..8 {
+                let m = self.m[(3 * a, 3 * b)];
+                total += m;
+                let c = crate::hex::corner(b);
+                for d in 0..3 {
+                    moment[d] += m * c[d] as f64;
+                }
+            }
+        }
+        if !(total > 0.0) {
+            return [0.5; 3];
+        }
+        moment.map(|x| (x / total).clamp(0.0, 1.0))
+    }
+
     /// Σ of the mass matrix over one displacement component = the element's mass (kg).
     pub fn total_mass(&self) -> f64 {
         let mut s = 0.0;
@@ -89,6 +111,61 @@ pub fn direct(voxels: &mut [CellVoxel], levels: u32, mats: &[FineMatrices]) -> C
         start = end;
     }
     out
+}
+
+/// The void's share of an element's stiffness, relative to the same element full of tissue
+/// (the finite cell method's α: Parvizian, Düster & Rank 2007, "Finite cell method", Comput.
+/// Mech. 41:121–133, fill a cell's void with α·E so that no node is left without stiffness).
+/// Where a cell holds a few voxels in one corner, the corner node across from them has ~1/4096
+/// of a voxel's mass and ~10⁻⁷ of a full element's stiffness (its shape function barely reaches
+/// them): with nothing to hold it, it drifted metres from its rest place in the brain's soak
+/// (one at 9 m, 210 m/s), turning its element's rotation with it and pulling the voxels
+/// embedded near it out of place. At 10⁻³ such a node is held by its element ~10⁴ times more
+/// firmly than by its voxels, and a half-empty element is 0.05 % stiffer.
+pub const VOID_STIFFNESS: f64 = 1e-3;
+
+/// What fills the void ([`VOID_STIFFNESS`]): the softest material's fine K₀ (least trace), so
+/// that the void never stiffens a body more than α of its softest tissue.
+fn void_k0(mats: &[FineMatrices]) -> Option<&Mat24> {
+    mats.iter()
+        .map(|m| &m.k0)
+        .min_by(|a, b| a.trace().total_cmp(&b.trace()))
+}
+
+/// The void's stiffness per empty voxel of an element at `levels`: α · 2^L K₀ / 8^L (the
+/// element full of the void's material, eq. 2 with one sub-node at the element's level, shared
+/// out over its voxels: additive, so eq. 5's update and a fresh condensation agree).
+fn void_per_voxel(levels: u32, mats: &[FineMatrices]) -> Option<Mat24> {
+    let k0 = void_k0(mats)?;
+    Some(k0 * (VOID_STIFFNESS * (1u64 << levels) as f64 / (1u64 << (3 * levels)) as f64))
+}
+
+/// An element's condensed matrices: [`direct`] condensation of its voxels (paper eq. 2–4) plus
+/// the stiffness of its void ([`VOID_STIFFNESS`]). No mass is added: Σ M = ρV stays exact.
+/// Sorts `voxels` in place.
+pub fn element(voxels: &mut [CellVoxel], levels: u32, mats: &[FineMatrices]) -> Condensed {
+    let mut out = direct(voxels, levels, mats);
+    let empty = (1usize << (3 * levels)).saturating_sub(voxels.len());
+    if empty > 0 {
+        if let Some(k) = void_per_voxel(levels, mats) {
+            out.k += k * empty as f64;
+        }
+    }
+    out
+}
+
+/// Paper eq. (5) on an element of [`element`]: the voxel's contribution subtracted, its place
+/// given to the void.
+pub fn element_without_voxel(
+    c: &mut Condensed,
+    voxel: CellVoxel,
+    levels: u32,
+    mats: &[FineMatrices],
+) {
+    remove_voxel(c, voxel, levels, mats);
+    if let Some(k) = void_per_voxel(levels, mats) {
+        c.k += k;
+    }
 }
 
 /// Recursive condensation (Nesme et al. 2006, paper eq. 1): level by level, each non-empty
@@ -152,6 +229,55 @@ mod tests {
 
     fn rel(a: &Mat24, b: &Mat24) -> f64 {
         (a - b).norm() / b.norm().max(1e-300)
+    }
+
+    /// The void's stiffness: none in a full element; eq. 5's update of an element and a fresh
+    /// condensation of what is left agree; every node of a one-voxel corner element is held
+    /// (K restricted to the far corner is no longer ~10⁻⁷ of a full element's).
+    #[test]
+    fn the_void_holds_every_node_and_updates_like_a_fresh_element() {
+        let m = mats();
+        let all: Vec<CellVoxel> = (0..64u64)
+            .map(|i| CellVoxel {
+                material: (i % 2) as u16,
+                morton: i,
+            })
+            .collect();
+        let full = element(&mut all.clone(), 2, &m);
+        assert!(rel(&full.k, &direct(&mut all.clone(), 2, &m).k) == 0.0);
+        let mut updated = full.clone();
+        for &v in &all[1..] {
+            element_without_voxel(&mut updated, v, 2, &m);
+        }
+        let one = element(&mut all[..1].to_vec(), 2, &m);
+        assert!(
+            rel(&updated.k, &one.k) < 1e-9,
+            "{}",
+            rel(&updated.k, &one.k)
+        );
+        assert!(rel(&updated.m, &one.m) < 1e-9);
+        // the far corner (7) of an element holding voxel 0 only
+        let bare = direct(&mut all[..1].to_vec(), 2, &m);
+        let far = |c: &Condensed| c.k[(21, 21)];
+        // level 2 (64 voxels): the far corner of one voxel holds 3e-5 of a full element's
+        // stiffness (at level 3, 512 voxels, ~10⁻⁶); the void gives it α of the softest tissue
+        let soft = element(&mut Vec::new(), 2, &m);
+        let full_soft = {
+            let mut all0 = all.clone();
+            all0.iter_mut().for_each(|v| v.material = 0);
+            element(&mut all0, 2, &m)
+        };
+        assert!(rel(&soft.k, &(full_soft.k * VOID_STIFFNESS)) < 1e-12);
+        assert!(
+            far(&bare) < 1e-4 * far(&full),
+            "{} vs {}",
+            far(&bare),
+            far(&full)
+        );
+        let held = far(&one) - far(&bare);
+        let want = VOID_STIFFNESS * 63.0 / 64.0 * far(&full_soft);
+        assert!((held - want).abs() < 1e-9 * want, "{held} vs {want}");
+        assert!(held > 10.0 * far(&bare), "{} vs {}", held, far(&bare));
     }
 
     proptest! {

@@ -367,10 +367,10 @@ impl BranchedGrid {
             let mat = cv[0].material;
             return shared
                 .entry(mat)
-                .or_insert_with(|| Arc::new(condense::direct(&mut cv, level, &self.fine)))
+                .or_insert_with(|| Arc::new(condense::element(&mut cv, level, &self.fine)))
                 .clone();
         }
-        Arc::new(condense::direct(&mut cv, level, &self.fine))
+        Arc::new(condense::element(&mut cv, level, &self.fine))
     }
 
     /// An element's voxels as (material, octree index within the cell).

@@ -169,9 +169,15 @@ pub fn condense_into(acc: &mut Mat24, a: &Mat24, w: &[[f64; 8]; 8], scale: f64) 
 /// Deformation gradient at the element centre from the 8 deformed corner positions, for a box of
 /// size `h`: F = Σ_a x_a ⊗ ∇N_a(centre). At rest F = I.
 pub fn centre_deformation_gradient(x: &[Vector3<f64>; 8], h: [f64; 3]) -> Matrix3<f64> {
+    deformation_gradient_at(x, [0.5; 3], h)
+}
+
+/// Deformation gradient at unit-cube point `u`: F = Σ_a x_a ⊗ ∇N_a(u). Exact (= I at rest, the
+/// same F) for an affine motion at any `u`; for any other it is the motion's gradient there.
+pub fn deformation_gradient_at(x: &[Vector3<f64>; 8], u: [f64; 3], h: [f64; 3]) -> Matrix3<f64> {
     let mut f = Matrix3::zeros();
     for (a, xa) in x.iter().enumerate() {
-        f += xa * shape_gradient(a, [0.5; 3], h).transpose();
+        f += xa * shape_gradient(a, u, h).transpose();
     }
     f
 }

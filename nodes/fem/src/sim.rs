@@ -198,6 +198,13 @@ pub struct Simulation {
     /// solve, whose residual it bounds, runs it to convergence).
     rotation_iterations: usize,
     rotations: Vec<UnitQuaternion<f64>>,
+    /// Per element, where in its unit cube its rotation is taken: the centre of its mass
+    /// ([`crate::condense::Condensed::mass_centre`]). An element of a few voxels in one corner
+    /// has a far corner node of ~1/4096 of a voxel's mass and stiffness; at the cube's centre
+    /// that node would weigh in F as much as the others, turn the element with it, and the
+    /// corotated rest shape would carry the node round (measured on the brain's soak: one
+    /// node 9 m from rest at 210 m/s); where the material is, its shape gradient is ~1/64.
+    rotation_point: Vec<[f64; 3]>,
     /// Free-node equation number of each node, or NONE.
     eq: Vec<u32>,
     /// Per element, per corner pair (a, b): value index of block (a, b) entry (0, 0), or NONE.
@@ -260,6 +267,7 @@ impl Simulation {
             pattern: Vec::new(),
             hang: Vec::new(),
             hanging_blocks: Vec::new(),
+            rotation_point: Vec::new(),
             gathered: Vec::new(),
             system: System::default(),
             solver,
@@ -279,6 +287,12 @@ impl Simulation {
 
     /// (Re)build the sparsity pattern and scatter maps; call after a topology change.
     pub fn build_pattern(&mut self) {
+        self.rotation_point = self
+            .grid
+            .elements
+            .iter()
+            .map(|el| el.matrices.mass_centre())
+            .collect();
         let nn = self.grid.nodes();
         self.eq = vec![NONE; nn];
         let mut nf = 0u32;
@@ -497,7 +511,7 @@ impl Simulation {
         for (e, el) in self.grid.elements.iter().enumerate() {
             let h = self.grid.element_size(e);
             let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
-            let f = hex::centre_deformation_gradient(&xs, h);
+            let f = hex::deformation_gradient_at(&xs, self.rotation_point[e], h);
             rotation::extract(&f, &mut self.rotations[e], self.rotation_iterations);
         }
     }
@@ -552,6 +566,7 @@ impl Simulation {
                     &self.x,
                     &self.rest,
                     &el.nodes,
+                    self.rotation_point[e],
                     self.grid.element_size(e),
                 )
             } else {
@@ -862,13 +877,15 @@ impl Simulation {
         self.steps = steps;
     }
 
-    /// Elements whose centre deformation gradient has det F ≤ 0 (inverted or flat).
+    /// Elements whose deformation gradient where their rotation is taken (their mass centre)
+    /// has det F ≤ 0 (inverted or flat).
     pub fn inverted_elements(&self) -> usize {
         (0..self.grid.elements.len())
             .filter(|&e| {
                 let el = &self.grid.elements[e];
                 let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
-                !(hex::centre_deformation_gradient(&xs, self.grid.element_size(e)).determinant()
+                let at = self.rotation_point[e];
+                !(hex::deformation_gradient_at(&xs, at, self.grid.element_size(e)).determinant()
                     > 0.0)
             })
             .count()
@@ -1383,11 +1400,12 @@ fn rotation_tangent(
     x: &[Vector3<f64>],
     rest: &[Vector3<f64>],
     nodes: &[u32; 8],
+    at: [f64; 3],
     h: [f64; 3],
 ) -> [[Matrix3<f64>; 8]; 8] {
     let rt = r.transpose();
     let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| x[nodes[a] as usize]);
-    let f = hex::centre_deformation_gradient(&xs, h);
+    let f = hex::deformation_gradient_at(&xs, at, h);
     let s = rt * f;
     let s = (s + s.transpose()) * 0.5;
     let gmat = Matrix3::identity() * s.trace() - s;
@@ -1401,7 +1419,7 @@ fn rotation_tangent(
         Vector3::new(u[3 * b], u[3 * b + 1], u[3 * b + 2]) + (rest[nodes[b] as usize] - r0)
     });
     let p: [Matrix3<f64>; 8] = std::array::from_fn(|c| {
-        let g = hex::shape_gradient(c, [0.5; 3], h);
+        let g = hex::shape_gradient(c, at, h);
         ginv * g.cross_matrix() * rt
     });
     let e: [[Matrix3<f64>; 8]; 8] = std::array::from_fn(|a| {

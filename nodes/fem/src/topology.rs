@@ -64,7 +64,7 @@ impl BranchedGrid {
             let cv = self.cell_voxel(el, g);
             // paper eq. (5): subtract the voxel's contribution
             let level = self.elements[e as usize].level;
-            condense::remove_voxel(
+            condense::element_without_voxel(
                 Arc::make_mut(&mut self.elements[e as usize].matrices),
                 cv,
                 level,
@@ -310,7 +310,7 @@ impl BranchedGrid {
                     .iter()
                     .map(|&g| self.cell_voxel(&el, g as usize))
                     .collect();
-                el.matrices = Arc::new(condense::direct(&mut cv, el.level, &self.fine));
+                el.matrices = Arc::new(condense::element(&mut cv, el.level, &self.fine));
                 if i == 0 {
                     self.elements[e as usize] = el;
                 } else {
@@ -740,7 +740,7 @@ impl BranchedGrid {
                             .iter()
                             .map(|&g| self.cell_voxel(&el, g as usize))
                             .collect();
-                        el.matrices = Arc::new(condense::direct(&mut cv, r, &self.fine));
+                        el.matrices = Arc::new(condense::element(&mut cv, r, &self.fine));
                         self.elements.push(el);
                         element_source.push(e);
                         new_list.push(id);

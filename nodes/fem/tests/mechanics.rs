@@ -501,6 +501,7 @@ fn an_inverted_element_recovers_its_rest_shape_when_released() {
 /// with the residual reached, and the body where it was (never a silent wrong answer).
 #[test]
 fn static_solves_of_the_scenes_converge_at_500_pa() {
+    let mut failed_at_one = 0;
     for name in ["cantilever", "sphere", "u-tube", "liver", "brain"] {
         let mut scene = Scene::load(name).unwrap();
         for m in &mut scene.materials.list {
@@ -552,12 +553,65 @@ fn static_solves_of_the_scenes_converge_at_500_pa() {
                     residual.is_finite() && residual > 1e-9,
                     "{name}: {residual}"
                 );
+                assert_eq!(
+                    again.x, rest,
+                    "{name}: a failed static solve leaves the body where it was"
+                );
+                failed_at_one += 1;
             }
-            other => panic!("{name}: one iteration at 500 Pa: {other:?}"),
+            // (the brain, held over its lower half, settles within the relaxation's first
+            // steps and one iteration finishes it: then it must be the same answer)
+            Ok(s) => {
+                let v = again.max_displacement();
+                assert!(
+                    s.residual <= 1e-6 && (v - u).abs() <= 0.01 * u,
+                    "{name}: one iteration at 500 Pa: {s:?}, {v} m against {u} m"
+                );
+            }
+            Err(e) => panic!("{name}: one iteration at 500 Pa: {e}"),
         }
-        assert_eq!(
-            again.x, rest,
-            "{name}: a failed static solve leaves the body where it was"
-        );
     }
+    assert!(
+        failed_at_one >= 2,
+        "the failure path ran on {failed_at_one} scenes"
+    );
+}
+
+/// No node of the brain hangs loose: under its own weight (in CSF, held over its lower half) the
+/// largest displacement of a node is the tissue's, within twice the largest displacement of a
+/// voxel's centre (each interpolated in its element). Without the void's stiffness
+/// (`condense::VOID_STIFFNESS`) the empty corner of a surface element, ~1/4096 of a voxel's
+/// mass and ~10⁻⁷ of an element's stiffness, sagged 9.7 mm where the tissue sagged 0.36 mm
+/// (with it: 0.49 mm and 0.36 mm).
+#[test]
+fn no_node_of_the_brain_hangs_loose_under_its_weight() {
+    let scene = Scene::load("brain").unwrap();
+    let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
+    sim.solve_static(60).unwrap();
+    let nodes = sim.max_displacement();
+    let g = &sim.grid;
+    let mut tissue = 0.0f64;
+    for el in &g.elements {
+        let s = (1usize << el.level) as f64;
+        for &v in &el.voxels {
+            let p = g.voxel_coords(v as usize);
+            let u: [f64; 3] =
+                std::array::from_fn(|d| (p[d] as f64 + 0.5 - el.origin[d] as f64) / s);
+            let mut d = nalgebra::Vector3::zeros();
+            for a in 0..8 {
+                d += sim.displacement(el.nodes[a] as usize) * incise_fem::hex::shape_value(a, u);
+            }
+            tissue = tissue.max(d.norm());
+        }
+    }
+    eprintln!(
+        "brain under its weight: nodes {:.3} mm, voxel centres {:.3} mm",
+        nodes * 1e3,
+        tissue * 1e3
+    );
+    assert!(tissue > 1e-5, "the brain sags: {tissue} m");
+    assert!(
+        nodes <= 2.0 * tissue,
+        "a node hangs loose: {nodes} m against the tissue's {tissue} m"
+    );
 }
