@@ -193,6 +193,14 @@ fn a_step_that_fails_every_try_undoes_the_cut_before_it_or_holds() {
 /// same body: the same grid, surface and state bit for bit, and the two go on identically.
 #[test]
 fn a_checkpoint_resumes_the_cut_tissue_bit_for_bit() {
+    // the surface's live vertices and where they are (a vertex a cut let go keeps whatever
+    // place it had: the session's, or the replayed cut's, and no consumer reads it)
+    let live = |s: &incise_fem::surface::Surface| -> Vec<(usize, [f64; 3])> {
+        (0..s.positions.len())
+            .filter(|&i| s.is_live(i as u32))
+            .map(|i| (i, [s.positions[i].x, s.positions[i].y, s.positions[i].z]))
+            .collect()
+    };
     let _one = common::one_graph();
     let (scene, mut t) = brain();
     let mut i = 0;
@@ -224,7 +232,7 @@ fn a_checkpoint_resumes_the_cut_tissue_bit_for_bit() {
     );
     assert_eq!(r.sim.x, t.sim.x);
     assert_eq!(r.sim.v, t.sim.v);
-    assert_eq!(r.surface.positions, t.surface.positions);
+    assert_eq!(live(&r.surface), live(&t.surface));
     // the tool withdrawn: both settle identically, bit for bit (from the same solver state: a
     // resumed fem factorises afresh, so the original does here too)
     t.sim.refresh_solver();
@@ -234,7 +242,7 @@ fn a_checkpoint_resumes_the_cut_tissue_bit_for_bit() {
         r.step(away).unwrap();
     }
     assert_eq!(r.sim.x, t.sim.x);
-    assert_eq!(r.surface.positions, t.surface.positions);
+    assert_eq!(live(&r.surface), live(&t.surface));
     // one of another scene's tissue is refused, naming the file
     let (_, mut other) = {
         let s = incise_fem::scene::open("cantilever", None).unwrap();

@@ -98,7 +98,8 @@ fn a_scene_and_a_bag_render_with_the_tool() {
     assert_eq!((img.width, img.height), (320, 240));
     let c = img.covered();
     assert!(c > 0.05 && c < 0.9, "the bar fills {c} of the picture");
-    // the bag's blade above the brain at 0.8 s: steel pixels, gone with --no-tool
+    // the bag's blade above the brain at 1.2 s (its first surface is the fem's first step's,
+    // at 0.85 s; the blade meets the brain at ~4.5 s): steel pixels, gone with --no-tool
     let with = dir.path().join("with.png");
     let without = dir.path().join("without.png");
     for (p, extra) in [(&with, None), (&without, Some("--no-tool"))] {
@@ -106,7 +107,7 @@ fn a_scene_and_a_bag_render_with_the_tool() {
             "render",
             "bags/brain-cut.mcap",
             "--at",
-            "0.8",
+            "1.2",
             "-o",
             p.to_str().unwrap(),
         ];

@@ -321,9 +321,8 @@ impl Tissue {
                     }
                     _ => vec![pose],
                 };
-                let facing = self.tools[i].tool.edge_facing();
                 cut.faces
-                    .extend(self.faces_swept(i, &shape, facing, &poses, &boxes, edge_reach));
+                    .extend(self.faces_swept(i, &shape, &poses, &boxes, edge_reach));
                 continue;
             }
             let candidates = std::mem::take(&mut self.tools[i].candidates);
@@ -393,18 +392,11 @@ impl Tissue {
     /// keeps it: the cut is decided in the material, so tissue sliding along the blade is not
     /// cut twice (no slivers, no bridges). A face between voxels on opposite sides is severed
     /// where the shape has reached: its midpoint, projected onto the plane, inside the shape
-    /// (or within `edge_reach` of it, once a cut pressure is exceeded). An edge that faces one
-    /// way (`facing`, tool frame: a blade's, away from its plate) and is withdrawn (moves
-    /// against the way it faces) cuts only where the tissue comes into it faster than it
-    /// withdraws (their motions over the sample at the face): a blade drawn back out of its
-    /// slit trails its edge and cuts nothing, a flap that springs back into a withdrawing edge
-    /// is cut. (Advancing, it cuts as before: under a pushing edge the tissue moves nearly
-    /// with it, and a rule on their difference there would stall the cut.)
+    /// (or within `edge_reach` of it, once a cut pressure is exceeded).
     fn faces_swept(
         &mut self,
         tool: usize,
         shape: &Shape,
-        facing: Option<Vector3<f64>>,
         poses: &[Pose],
         boxes: &[(u32, Vector3<f64>, Vector3<f64>)],
         edge_reach: f64,
@@ -529,21 +521,6 @@ impl Tissue {
                     let on = m - plane.1 * (m - plane.0).dot(&plane.1);
                     if shape.distance(&on).0 > edge_reach {
                         continue;
-                    }
-                    if let (Some(ahead), Edge::Segment(..), true) = (facing, edge, k > 0) {
-                        // the edge's motion over this sample at the face, less the tissue's
-                        // (its velocity at the step's end: x = x₀ + Δt·v, implicit Euler)
-                        let q = poses[k - 1];
-                        let edge_moved = p.to_world(&on) - q.to_world(&on);
-                        let v =
-                            (self.voxel_velocity_world(lo) + self.voxel_velocity_world(hi)) / 2.0;
-                        let tissue_moved = v * (self.sim.params.dt / last as f64);
-                        let ahead = p.rotation * ahead;
-                        if edge_moved.dot(&ahead) < 0.0
-                            && (edge_moved - tissue_moved).dot(&ahead) <= 0.0
-                        {
-                            continue; // a withdrawing edge the tissue does not catch up with
-                        }
                     }
                     faces.push(crate::grid::face_key(lo, d));
                 }

@@ -1049,17 +1049,6 @@ impl Tissue {
         voxel_world(&self.sim, e, &w)
     }
 
-    /// Velocity of a non-empty voxel's centre (world frame), interpolated in its element, m/s.
-    pub fn voxel_velocity_world(&self, g: usize) -> Vector3<f64> {
-        let (e, w) = voxel_embedding(&self.sim, g);
-        let el = &self.sim.grid.elements[e as usize];
-        let mut v = Vector3::zeros();
-        for a in 0..8 {
-            v += self.sim.v[el.nodes[a] as usize] * w[a];
-        }
-        self.sim.frame.vector_to_world(&v)
-    }
-
     /// Total energy-like check quantity: kinetic energy of the body, J.
     pub fn kinetic_energy(&self) -> f64 {
         self.sim.kinetic_energy()

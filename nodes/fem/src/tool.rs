@@ -351,22 +351,6 @@ impl Tool {
             namespace: "/".into(),
         }
     }
-    /// The way the cutting edge faces (tool frame, unit): from the centre of the shape that
-    /// carries it toward the edge, across the edge — a blade's edge faces away from its plate
-    /// (−z). `None` where the edge cuts whichever way it moves (a wire: a capsule that is its
-    /// own repulsion shape; a box's mid-plane).
-    pub fn edge_facing(&self) -> Option<Vector3<f64>> {
-        let (Some(Shape::Capsule { a, b, .. }), Shape::Box { centre, .. }) =
-            (self.cutting, self.repulsion)
-        else {
-            return None;
-        };
-        let axis = (b - a).try_normalize(0.0)?;
-        let off = (a + b) / 2.0 - centre;
-        let across = off - axis * off.dot(&axis);
-        across.try_normalize(1e-9)
-    }
-
     /// A blade: a thin plate (`thickness` along x, `length` along y, `height` along z) whose
     /// cutting shape is its lower edge — a capsule of `edge_radius` along y just inside the plate
     /// at z = −height/2 (paper Fig. 11b: the plate pushes, the sharp edge cuts).

@@ -607,38 +607,3 @@ fn a_thin_blade_squeezed_by_the_lips_of_its_cut_holds_them_apart() {
         "the plain push did not go through: {through_plain}"
     );
 }
-
-/// A blade pushed edge first into a block and drawn straight back out along its own slit: on
-/// the way out its edge trails (it faces down, it moves up) and cuts nothing. The brain's scalpel
-/// in a block of its tissue (E 1.4 kPa, 3 mm voxels, 24 mm elements): the plunge severs 210
-/// faces; with a rule that cut wherever the edge's capsule passed, the way out cut 16 more at
-/// the slit's ends, where the tissue the plunge dragged down lies across the rising edge's
-/// rounded tips (in the soak's loop of plunges, thousands).
-#[test]
-fn a_blade_drawn_back_out_of_its_slit_cuts_nothing() {
-    let (h, n) = (0.003, [24, 24, 20]);
-    let sim = block(n, h, 3, 1400.0, 0.0, |p| p.z < 1e-9);
-    let mut t = Tissue::new(sim, Tool::blade(0.04, 0.02, 0.006, 0.002, 1e7));
-    let (top, mid) = (n[2] as f64 * h, n[0] as f64 * h / 2.0);
-    let dt = t.sim.params.dt;
-    // the edge from 0.1 mm above the top down 40 mm at 2 cm/s, then back up 48 mm
-    let (start, depth) = (top + 0.0101, 0.04);
-    let at = |z: f64| Pose::at(Vector3::new(mid + 0.0005, mid, z));
-    let steps = (depth / (0.02 * dt)).round() as usize;
-    for i in 1..=steps {
-        t.step(at(start - depth * i as f64 / steps as f64)).unwrap();
-    }
-    let plunged = t.severed_faces;
-    for i in 1..=steps + steps / 5 {
-        t.step(at(start - depth + depth * i as f64 / steps as f64))
-            .unwrap();
-    }
-    let out = t.severed_faces - plunged;
-    eprintln!("plunge severed {plunged} faces, the way out {out}");
-    assert!(plunged > 100, "the plunge cut: {plunged} faces");
-    assert!(
-        out * 50 <= plunged,
-        "drawing the blade back out cut {out} faces (the plunge {plunged})"
-    );
-    t.surface.check_closed_manifold().unwrap();
-}
