@@ -141,6 +141,22 @@ struct Minute {
     parts: usize,
     dropped_voxels: u64,
     recoveries: u64,
+    /// The machine's CPU time stolen by its hypervisor over the minute, share of all CPU time
+    /// (/proc/stat): a rate that moves with it is the VM's, not the code's.
+    steal: f64,
+}
+
+/// (steal, total) CPU ticks of the whole machine so far (/proc/stat's first line), if readable.
+fn cpu_ticks() -> Option<(u64, u64)> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let line = stat.lines().next()?;
+    let v: Vec<u64> = line
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    // user nice system idle iowait irq softirq steal …
+    Some((*v.get(7)?, v.iter().take(8).sum()))
 }
 
 pub fn run(a: BenchSoakArgs) -> Result<()> {
@@ -184,6 +200,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
     // why steps needed a recovery: the reason's kind (its words before any number) → count
     let mut reasons: std::collections::BTreeMap<String, u64> = Default::default();
     let mut minute_start = Instant::now();
+    let mut ticks_start = cpu_ticks();
     let (mut last_severed, mut last_parts) = (tissue.severed_faces, tissue.sim.grid.components());
     // whole minutes: the report compares the first with the last
     let want_minutes = (a.duration / 60.0).round().max(1.0) as usize;
@@ -271,12 +288,19 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
                 parts: tissue.sim.grid.components(),
                 dropped_voxels: tissue.dropped_voxels as u64,
                 recoveries: tissue.recoveries.total(),
+                steal: match (ticks_start, cpu_ticks()) {
+                    (Some((s0, t0)), Some((s1, t1))) if t1 > t0 => {
+                        (s1 - s0) as f64 / (t1 - t0) as f64
+                    }
+                    _ => f64::NAN,
+                },
             });
+            ticks_start = cpu_ticks();
             if !a.json {
                 let m = minutes.last().unwrap();
                 eprintln!(
-                    "minute {}: {:.1} steps/s, RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} parts, {} voxels dropped, {} recoveries",
-                    m.minute, m.steps_per_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.parts, m.dropped_voxels, m.recoveries
+                    "minute {}: {:.1} steps/s, RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} parts, {} voxels dropped, {} recoveries, {:.1} % of the CPU stolen",
+                    m.minute, m.steps_per_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.parts, m.dropped_voxels, m.recoveries, m.steal * 100.0
                 );
             }
             in_minute = 0;
