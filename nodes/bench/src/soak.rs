@@ -271,10 +271,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
             }
         }
         let el = minute_start.elapsed().as_secs_f64();
-        let ended = match a.steps {
-            Some(n) => steps >= n,
-            None => false,
-        };
+        let ended = a.steps.is_some_and(|n| steps >= n);
         // a run by `--steps` shorter than a minute reports its one partial minute
         if el >= 60.0 || (ended && minutes.is_empty()) {
             minutes.push(Minute {

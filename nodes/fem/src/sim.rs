@@ -286,13 +286,19 @@ impl Simulation {
     }
 
     /// (Re)build the sparsity pattern and scatter maps; call after a topology change.
-    pub fn build_pattern(&mut self) {
+    /// Where each element's rotation is taken ([`Self::rotation_point`]): after any change of
+    /// its matrices (a topology change, or eq. 5's voxel removal within an element).
+    fn update_rotation_points(&mut self) {
         self.rotation_point = self
             .grid
             .elements
             .iter()
             .map(|el| el.matrices.mass_centre())
             .collect();
+    }
+
+    pub fn build_pattern(&mut self) {
+        self.update_rotation_points();
         let nn = self.grid.nodes();
         self.eq = vec![NONE; nn];
         let mut nf = 0u32;
@@ -503,6 +509,8 @@ impl Simulation {
         self.mass = lumped_mass(&self.grid);
         if upd.topology_changed {
             self.build_pattern();
+        } else {
+            self.update_rotation_points();
         }
     }
 
