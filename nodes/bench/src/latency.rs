@@ -174,21 +174,6 @@ fn terminate(c: &mut Child) {
     incise_launch::terminate(c, std::time::Duration::from_secs(20));
 }
 
-/// CPU seconds a process has used (user + system), from /proc.
-fn cpu_seconds(pid: u32) -> Option<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // the command may hold spaces and parentheses: fields start after the last ')'
-    let rest = &stat[stat.rfind(')')? + 1..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let (u, s) = (
-        f.get(11)?.parse::<f64>().ok()?,
-        f.get(12)?.parse::<f64>().ok()?,
-    );
-    // SAFETY: sysconf has no preconditions
-    let tck = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
-    Some((u + s) / tck)
-}
-
 /// Peak resident memory of a process, MiB (VmHWM).
 fn peak_rss_mib(pid: u32) -> Option<f64> {
     crate::stats::proc_status_mib(pid, "VmHWM")
@@ -205,12 +190,12 @@ struct Usage {
 impl Usage {
     fn sample(pids: &[(String, u32)]) -> Vec<(String, u32, Option<f64>)> {
         pids.iter()
-            .map(|(n, p)| (n.clone(), *p, cpu_seconds(*p)))
+            .map(|(n, p)| (n.clone(), *p, crate::stats::cpu_seconds(*p)))
             .collect()
     }
     fn add(&mut self, before: Vec<(String, u32, Option<f64>)>, window_s: f64) {
         for (name, pid, c0) in before {
-            if let (Some(c0), Some(c1)) = (c0, cpu_seconds(pid)) {
+            if let (Some(c0), Some(c1)) = (c0, crate::stats::cpu_seconds(pid)) {
                 *self.cpu_s.entry(name.clone()).or_default() += c1 - c0;
             }
             if let Some(m) = peak_rss_mib(pid) {

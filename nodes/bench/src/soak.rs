@@ -1,7 +1,9 @@
 //! `incise bench soak`: the fem for a long session (default 10 minutes) with a scripted hand that
 //! presses, cuts, pulls out and presses beside the cut (squeezing its lips) in a loop: does it
 //! stay up, flat in memory and in rate, finite, its surface closed? Minute by minute: the step
-//! rate, the resident memory, what the transactional step recovered.
+//! rate, the resident memory, what the transactional step recovered. The rate judged flat is
+//! steps per CPU second of the process (the code's cost); steps per wall-clock second, which on a
+//! shared VM follows the neighbours' load (its stolen share is in each minute), is beside it.
 //!
 //! The hand's cycle over the body's box ([`Hand`], 16 s on the brain): two plunges of the
 //! blade, edge first at 2 cm/s down to 30 % of the body's height and straight back out, a
@@ -129,7 +131,11 @@ impl Hand {
 struct Minute {
     minute: usize,
     steps: u64,
+    /// Steps per second of wall-clock time (what a user sees) and per second of this process's
+    /// CPU time (what the code costs: on a shared VM the first moves with the neighbours, by
+    /// ±25 % within one run here, while the work per cycle is the same).
     steps_per_s: f64,
+    steps_per_cpu_s: f64,
     rss_mib: f64,
     severed_faces: usize,
     /// The body's size at the minute's end: a cut refines the cells it reaches, so a rate that
@@ -201,6 +207,8 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
     let mut reasons: std::collections::BTreeMap<String, u64> = Default::default();
     let mut minute_start = Instant::now();
     let mut ticks_start = cpu_ticks();
+    let cpu_s = || crate::stats::cpu_seconds(pid).unwrap_or(f64::NAN);
+    let mut cpu_start = cpu_s();
     let (mut last_severed, mut last_parts) = (tissue.severed_faces, tissue.sim.grid.components());
     // whole minutes: the report compares the first with the last
     let want_minutes = (a.duration / 60.0).round().max(1.0) as usize;
@@ -278,6 +286,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
                 minute: minutes.len() + 1,
                 steps: in_minute,
                 steps_per_s: in_minute as f64 / el,
+                steps_per_cpu_s: in_minute as f64 / (cpu_s() - cpu_start),
                 rss_mib: rss(),
                 severed_faces: tissue.severed_faces,
                 elements: tissue.sim.grid.elements.len(),
@@ -293,11 +302,12 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
                 },
             });
             ticks_start = cpu_ticks();
+            cpu_start = cpu_s();
             if !a.json {
                 let m = minutes.last().unwrap();
                 eprintln!(
-                    "minute {}: {:.1} steps/s, RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} parts, {} voxels dropped, {} recoveries, {:.1} % of the CPU stolen",
-                    m.minute, m.steps_per_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.parts, m.dropped_voxels, m.recoveries, m.steal * 100.0
+                    "minute {}: {:.1} steps/s ({:.1} per CPU second), RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} parts, {} voxels dropped, {} recoveries, {:.1} % of the CPU stolen",
+                    m.minute, m.steps_per_s, m.steps_per_cpu_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.parts, m.dropped_voxels, m.recoveries, m.steal * 100.0
                 );
             }
             in_minute = 0;
@@ -305,9 +315,11 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         }
     }
     let (first, last) = (&minutes[0], minutes.last().unwrap());
+    // the rate judged is the code's (steps per CPU second); the wall-clock one is reported beside
+    let cpu_ratio = last.steps_per_cpu_s / first.steps_per_cpu_s;
     let rate_ratio = last.steps_per_s / first.steps_per_s;
     let rss_growth = last.rss_mib / first.rss_mib - 1.0;
-    let pass = rate_ratio >= 0.9 && rss_growth < 0.05 && non_finite == 0 && open_surfaces == 0;
+    let pass = cpu_ratio >= 0.9 && rss_growth < 0.05 && non_finite == 0 && open_surfaces == 0;
     let report = serde_json::json!({
         "machine": crate::stats::machine(),
         "scene": a.scene,
@@ -315,6 +327,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         "steps": steps,
         "cycle_s": hand.cycle_s(),
         "minutes": minutes,
+        "cpu_rate_last_over_first": cpu_ratio,
         "rate_last_over_first": rate_ratio,
         "rss_growth": rss_growth,
         "non_finite_steps": non_finite,
@@ -322,16 +335,17 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         "first_open_surface": first_open,
         "recoveries": tissue.recoveries,
         "recovery_reasons": reasons,
-        "targets": { "rate_last_over_first": ">= 0.9", "rss_growth": "< 0.05", "non_finite_steps": 0, "surface_checks_failed": 0 },
+        "targets": { "cpu_rate_last_over_first": ">= 0.9", "rss_growth": "< 0.05", "non_finite_steps": 0, "surface_checks_failed": 0 },
         "pass": pass,
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "soak {} for {:.0} s: {steps} steps; rate last/first minute {:.3} (≥ 0.9), RSS growth {:+.2} % (< 5 %), {non_finite} non-finite steps, {open_surfaces} surface checks failed, recoveries: {}: {}",
+            "soak {} for {:.0} s: {steps} steps; rate last/first minute {:.3} per CPU second (≥ 0.9), {:.3} per wall-clock second, RSS growth {:+.2} % (< 5 %), {non_finite} non-finite steps, {open_surfaces} surface checks failed, recoveries: {}: {}",
             a.scene,
             t0.elapsed().as_secs_f64(),
+            cpu_ratio,
             rate_ratio,
             rss_growth * 100.0,
             tissue.recoveries,

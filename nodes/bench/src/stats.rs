@@ -151,6 +151,21 @@ pub fn histogram_add_json(h: &mut Histogram<u64>, v: &serde_json::Value) -> bool
     true
 }
 
+/// CPU seconds a process has used (user + system), from /proc.
+pub fn cpu_seconds(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // the command may hold spaces and parentheses: fields start after the last ')'
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let (u, s) = (
+        f.get(11)?.parse::<f64>().ok()?,
+        f.get(12)?.parse::<f64>().ok()?,
+    );
+    // SAFETY: sysconf has no preconditions
+    let tck = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    Some((u + s) / tck)
+}
+
 /// A memory line of `/proc/PID/status` (`VmRSS`, `VmHWM`, …), MiB.
 pub fn proc_status_mib(pid: u32, key: &str) -> Option<f64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
