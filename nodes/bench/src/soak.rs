@@ -2,8 +2,9 @@
 //! presses, cuts, pulls out and presses beside the cut (squeezing its lips) in a loop: does it
 //! stay up, flat in memory and in rate, finite, its surface closed? Minute by minute: the step
 //! rate, the resident memory, what the transactional step recovered. The rate judged flat is
-//! steps per CPU second of the process (the code's cost); steps per wall-clock second, which on a
-//! shared VM follows the neighbours' load (its stolen share is in each minute), is beside it.
+//! the soak's over a reference's measured beside it (a second body held pressed, stepped once
+//! every ten soak steps): on a shared VM the plain rate follows the neighbours' load, ±25 %
+//! within a run here whether or not the hypervisor counts it as stolen time (each minute says).
 //!
 //! The hand's cycle over the body's box ([`Hand`], 16 s on the brain): two plunges of the
 //! blade, edge first at 2 cm/s down to 30 % of the body's height and straight back out, a
@@ -50,6 +51,9 @@ pub struct BenchSoakArgs {
     #[arg(long)]
     pub json: bool,
 }
+
+/// One reference step after this many soak steps.
+const REFERENCE_EVERY: u64 = 10;
 
 /// The hand's speed in the body, m/s (the benchmark's scripted cut's).
 const SPEED: f64 = 0.02;
@@ -131,11 +135,14 @@ impl Hand {
 struct Minute {
     minute: usize,
     steps: u64,
-    /// Steps per second of wall-clock time (what a user sees) and per second of this process's
-    /// CPU time (what the code costs: on a shared VM the first moves with the neighbours, by
-    /// ±25 % within one run here, while the work per cycle is the same).
+    /// Soak steps per second of their own wall-clock time.
     steps_per_s: f64,
-    steps_per_cpu_s: f64,
+    /// Steps per second of the reference (a second tissue of the scene held pressed still,
+    /// stepped once every [`REFERENCE_EVERY`] soak steps: the same work each step), and the
+    /// soak's rate over it: the machine's speed, which on this shared VM moves by ±25 % within
+    /// a run (with its steal time and without), divides out; what is left is the code's.
+    reference_steps_per_s: f64,
+    relative_rate: f64,
     rss_mib: f64,
     severed_faces: usize,
     /// The body's size at the minute's end: a cut refines the cells it reaches, so a rate that
@@ -207,8 +214,17 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
     let mut reasons: std::collections::BTreeMap<String, u64> = Default::default();
     let mut minute_start = Instant::now();
     let mut ticks_start = cpu_ticks();
-    let cpu_s = || crate::stats::cpu_seconds(pid).unwrap_or(f64::NAN);
-    let mut cpu_start = cpu_s();
+    // the reference: the scene's body pressed by the blade's back to the press's full depth,
+    // then held there (settled untimed first: the same work every step after)
+    let mut reference = scene.tissue(&mut |_, _| {})?;
+    reference.track_sides = tissue.track_sides;
+    reference.min_fragment_voxels = tissue.min_fragment_voxels;
+    let press_t = 2.0 * hand.plunge_s();
+    let held = hand.pose(press_t + 0.5 * PRESS_S);
+    for i in 0..(0.5 * PRESS_S / dt).ceil() as usize + 100 {
+        reference.step(hand.pose((press_t + i as f64 * dt).min(press_t + 0.5 * PRESS_S)))?;
+    }
+    let (mut soak_s, mut ref_s, mut ref_steps) = (0.0f64, 0.0f64, 0u64);
     let (mut last_severed, mut last_parts) = (tissue.severed_faces, tissue.sim.grid.components());
     // whole minutes: the report compares the first with the last
     let want_minutes = (a.duration / 60.0).round().max(1.0) as usize;
@@ -220,7 +236,15 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         in_minute += 1;
         let t = steps as f64 * dt;
         let pose = hand.pose(t);
+        let clock = Instant::now();
         tissue.step(pose)?;
+        soak_s += clock.elapsed().as_secs_f64();
+        if steps.is_multiple_of(REFERENCE_EVERY) {
+            let clock = Instant::now();
+            reference.step(held)?;
+            ref_s += clock.elapsed().as_secs_f64();
+            ref_steps += 1;
+        }
         if a.trace {
             let parts = if tissue.severed_faces != last_severed || steps.is_multiple_of(500) {
                 tissue.sim.grid.components()
@@ -285,8 +309,9 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
             minutes.push(Minute {
                 minute: minutes.len() + 1,
                 steps: in_minute,
-                steps_per_s: in_minute as f64 / el,
-                steps_per_cpu_s: in_minute as f64 / (cpu_s() - cpu_start),
+                steps_per_s: in_minute as f64 / soak_s,
+                reference_steps_per_s: ref_steps as f64 / ref_s,
+                relative_rate: (in_minute as f64 / soak_s) / (ref_steps as f64 / ref_s),
                 rss_mib: rss(),
                 severed_faces: tissue.severed_faces,
                 elements: tissue.sim.grid.elements.len(),
@@ -302,12 +327,12 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
                 },
             });
             ticks_start = cpu_ticks();
-            cpu_start = cpu_s();
+            (soak_s, ref_s, ref_steps) = (0.0, 0.0, 0);
             if !a.json {
                 let m = minutes.last().unwrap();
                 eprintln!(
-                    "minute {}: {:.1} steps/s ({:.1} per CPU second), RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} parts, {} voxels dropped, {} recoveries, {:.1} % of the CPU stolen",
-                    m.minute, m.steps_per_s, m.steps_per_cpu_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.parts, m.dropped_voxels, m.recoveries, m.steal * 100.0
+                    "minute {}: {:.1} steps/s ({:.3} of the reference's {:.1}), RSS {:.1} MiB, {} faces severed, {} elements, {} dofs, {} parts, {} voxels dropped, {} recoveries, {:.1} % of the CPU stolen",
+                    m.minute, m.steps_per_s, m.relative_rate, m.reference_steps_per_s, m.rss_mib, m.severed_faces, m.elements, m.dofs, m.parts, m.dropped_voxels, m.recoveries, m.steal * 100.0
                 );
             }
             in_minute = 0;
@@ -315,11 +340,12 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         }
     }
     let (first, last) = (&minutes[0], minutes.last().unwrap());
-    // the rate judged is the code's (steps per CPU second); the wall-clock one is reported beside
-    let cpu_ratio = last.steps_per_cpu_s / first.steps_per_cpu_s;
+    // the rate judged is the code's (the soak's over the reference's, measured side by side);
+    // the plain one is reported beside it
+    let relative_ratio = last.relative_rate / first.relative_rate;
     let rate_ratio = last.steps_per_s / first.steps_per_s;
     let rss_growth = last.rss_mib / first.rss_mib - 1.0;
-    let pass = cpu_ratio >= 0.9 && rss_growth < 0.05 && non_finite == 0 && open_surfaces == 0;
+    let pass = relative_ratio >= 0.9 && rss_growth < 0.05 && non_finite == 0 && open_surfaces == 0;
     let report = serde_json::json!({
         "machine": crate::stats::machine(),
         "scene": a.scene,
@@ -327,7 +353,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         "steps": steps,
         "cycle_s": hand.cycle_s(),
         "minutes": minutes,
-        "cpu_rate_last_over_first": cpu_ratio,
+        "relative_rate_last_over_first": relative_ratio,
         "rate_last_over_first": rate_ratio,
         "rss_growth": rss_growth,
         "non_finite_steps": non_finite,
@@ -335,17 +361,17 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         "first_open_surface": first_open,
         "recoveries": tissue.recoveries,
         "recovery_reasons": reasons,
-        "targets": { "cpu_rate_last_over_first": ">= 0.9", "rss_growth": "< 0.05", "non_finite_steps": 0, "surface_checks_failed": 0 },
+        "targets": { "relative_rate_last_over_first": ">= 0.9", "rss_growth": "< 0.05", "non_finite_steps": 0, "surface_checks_failed": 0 },
         "pass": pass,
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "soak {} for {:.0} s: {steps} steps; rate last/first minute {:.3} per CPU second (≥ 0.9), {:.3} per wall-clock second, RSS growth {:+.2} % (< 5 %), {non_finite} non-finite steps, {open_surfaces} surface checks failed, recoveries: {}: {}",
+            "soak {} for {:.0} s: {steps} steps; rate last/first minute {:.3} over the reference's (≥ 0.9), {:.3} plain, RSS growth {:+.2} % (< 5 %), {non_finite} non-finite steps, {open_surfaces} surface checks failed, recoveries: {}: {}",
             a.scene,
             t0.elapsed().as_secs_f64(),
-            cpu_ratio,
+            relative_ratio,
             rate_ratio,
             rss_growth * 100.0,
             tissue.recoveries,
