@@ -182,8 +182,9 @@ fn bench_sim_reports_rates_and_condensation() {
 #[test]
 fn bench_soak_reports_its_rate_against_a_reference_measured_beside_it() {
     // deterministic in steps: 600 steps of the brain's plunge cut (the blade is in by step ~300)
-    let (_, v): (serde_json::Value, _) =
-        ok_json(&["bench", "soak", "--scene", "brain", "--steps", "600", "--json"]);
+    let (_, v): (serde_json::Value, _) = ok_json(&[
+        "bench", "soak", "--scene", "brain", "--steps", "600", "--json",
+    ]);
     assert_eq!(v["steps"], 600);
     let m = &v["minutes"][0];
     assert_eq!(m["steps"], 600, "{m}");
@@ -193,7 +194,10 @@ fn bench_soak_reports_its_rate_against_a_reference_measured_beside_it() {
     );
     assert!(rate > 0.0 && reference > 0.0, "{m}");
     assert!((m["relative_rate"].as_f64().unwrap() - rate / reference).abs() < 1e-9 * rate);
-    assert!(m["severed_faces"].as_u64().unwrap() > 0, "the plunge cut: {m}");
+    assert!(
+        m["severed_faces"].as_u64().unwrap() > 0,
+        "the plunge cut: {m}"
+    );
     assert_eq!(v["non_finite_steps"], 0);
     assert_eq!(v["surface_checks_failed"], 0);
     assert_eq!(v["pass"], true, "{v}");
