@@ -130,7 +130,8 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
     nodes.spawn(&["fem", "sphere", "--duration", "20"]);
     let t_restart = Instant::now();
     nodes.terminate(devsim);
-    let _ = nodes.children.remove(devsim);
+    // terminated (and reaped) above: the wait only returns its status
+    let _ = nodes.children.remove(devsim).wait();
     nodes.spawn(&devsim_args);
     let resumed = wait_for_contact(&wrench, 0.05, Duration::from_secs(8));
     eprintln!(
