@@ -12,6 +12,10 @@
 //! 300 ms left out), then cyclictest's, then the transport baseline's — turns, so that the
 //! baselines and the loop meet the same load and the same drifts of a shared machine, and the
 //! busy-polling baselines do not steal the loop's CPU.
+//!
+//! `--sweep SPIN:WINDOW,…` measures the loop under several timing settings in one run, their
+//! turns interleaved within each round (each with its own cyclictest and baseline turns), and
+//! reports the trade between missed deadlines and pose → force p99 with its Pareto front.
 
 use crate::bridge::RosRig;
 use crate::stats::percentiles;
@@ -104,7 +108,32 @@ impl Transport {
     }
 }
 
-#[derive(Args)]
+/// The loop's timing settings that trade latency against deadlines (`incise haptic --spin-us
+/// --pose-window-us`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub struct LoopSetting {
+    pub spin_us: u64,
+    pub pose_window_us: u64,
+}
+
+fn loop_setting(text: &str) -> Result<LoopSetting, String> {
+    let (spin, window) = text
+        .split_once(':')
+        .ok_or_else(|| format!("{text:?}: expected SPIN_US:POSE_WINDOW_US, e.g. 400:150"))?;
+    let us = |v: &str, what: &str| {
+        v.trim()
+            .parse::<u64>()
+            .ok()
+            .filter(|&x| x <= 1_000_000)
+            .ok_or_else(|| format!("{text:?}: {what} {v:?} is not a whole number of µs up to 1 s"))
+    };
+    Ok(LoopSetting {
+        spin_us: us(spin, "the spin")?,
+        pose_window_us: us(window, "the pose window")?,
+    })
+}
+
+#[derive(Args, Clone)]
 pub struct BenchLatencyArgs {
     /// Seconds the loop is measured per transport and load (split over the rounds); the
     /// baselines get half as long again each.
@@ -121,6 +150,16 @@ pub struct BenchLatencyArgs {
     /// The loop's spin before each deadline, µs (`incise haptic --spin-us`).
     #[arg(long, default_value_t = 400)]
     pub spin_us: u64,
+    /// The loop's wait after each deadline for that period's pose, µs (`incise haptic
+    /// --pose-window-us`).
+    #[arg(long, default_value_t = 900)]
+    pub pose_window_us: u64,
+    /// Measure the loop under each of these settings, `SPIN_US:POSE_WINDOW_US` (comma
+    /// separated, e.g. `400:900,400:150,200:150`), side by side in one run — each with its own
+    /// cyclictest and baseline turns — and report the trade between missed deadlines and
+    /// pose → force latency, with its Pareto front. Overrides `--spin-us` / `--pose-window-us`.
+    #[arg(long, value_delimiter = ',', value_parser = loop_setting)]
+    pub sweep: Vec<LoopSetting>,
     /// Turns of loop / cyclictest / baseline per transport and load.
     #[arg(long, default_value_t = 2)]
     pub rounds: u32,
@@ -293,6 +332,14 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
         Load::All => vec![Load::None, Load::Cpu, Load::Cut, Load::Flood],
         l => vec![l],
     };
+    let settings = if a.sweep.is_empty() {
+        vec![LoopSetting {
+            spin_us: a.spin_us,
+            pose_window_us: a.pose_window_us,
+        }]
+    } else {
+        a.sweep.clone()
+    };
     let mut scenarios = Vec::new();
     let mut failure = None;
     'all: for &t in &transports {
@@ -307,12 +354,17 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
             } {
                 let with = if view { " with the view" } else { "" };
                 eprintln!(
-                    "bench latency: {} under load {}{with} …",
+                    "bench latency: {} under load {}{with}{} …",
                     t.name(),
-                    l.name()
+                    l.name(),
+                    if a.sweep.is_empty() {
+                        String::new()
+                    } else {
+                        format!(", {} loop settings in turns", settings.len())
+                    }
                 );
-                match scenario(&a, &g, &bus, t, l, view) {
-                    Ok(s) => scenarios.push(s),
+                match scenario(&a, &g, &bus, t, l, view, &settings) {
+                    Ok(s) => scenarios.extend(s),
                     Err(e) => {
                         failure =
                             Some(e.context(format!("{} under load {}{with}", t.name(), l.name())));
@@ -344,6 +396,7 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
         "targets": { "shm_p99_ratio_to_raw_iceoryx2": TARGET_SHM, "ros2_p99_ratio_to_raw_rustdds": TARGET_ROS2 },
         "scenarios": scenarios.iter().map(|s| s.report.clone()).collect::<Vec<_>>(),
         "view_cost": view_cost(&scenarios),
+        "sweep": if a.sweep.is_empty() { Value::Null } else { sweep_summary(&scenarios) },
         "recording": recording,
     });
     if let Some(d) = &a.report {
@@ -358,6 +411,91 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A missed-deadline rate per mille, from a count and the number of chances.
+fn per_mille(n: &Value, of: &Value) -> Option<f64> {
+    match (n.as_f64(), of.as_f64()) {
+        (Some(n), Some(of)) if of > 0.0 => Some(1e3 * n / of),
+        _ => None,
+    }
+}
+
+/// The sweep's trade per transport and loop setting, over the loads: the worst excess of the
+/// loop's missed deadlines over cyclictest's in the same cell (‰), the worst pose → force p99
+/// ratio to the baseline, the loop's CPU; and which settings no other beats on both the first
+/// two (the Pareto front).
+fn sweep_summary(scenarios: &[Scenario]) -> Value {
+    let mut rows: Vec<Value> = Vec::new();
+    for t in [Transport::Shm, Transport::Ros2] {
+        let mut settings: Vec<(u64, u64)> = scenarios
+            .iter()
+            .filter(|s| s.transport == t)
+            .filter_map(|s| {
+                let l = &s.report["loop_setting"];
+                Some((l["spin_us"].as_u64()?, l["pose_window_us"].as_u64()?))
+            })
+            .collect();
+        settings.sort();
+        settings.dedup();
+        let mut mine = Vec::new();
+        for (spin, window) in settings {
+            let cells: Vec<&Value> = scenarios
+                .iter()
+                .filter(|s| s.transport == t)
+                .map(|s| &s.report)
+                .filter(|r| {
+                    r["loop_setting"]["spin_us"] == spin
+                        && r["loop_setting"]["pose_window_us"] == window
+                })
+                .collect();
+            let mut loads = Vec::new();
+            let (mut excess, mut ratio, mut cpu) = (f64::NEG_INFINITY, f64::NEG_INFINITY, 0.0);
+            let mut meets = true;
+            for r in &cells {
+                let ours = per_mille(&r["loop"]["missed_deadlines"], &r["loop"]["ticks"]);
+                let theirs = per_mille(&r["cyclictest_missed"], &r["cyclictest_us"]["samples"]);
+                let p99 = r["ratio_to_baseline"]["p99"].as_f64();
+                let c = r["nodes"]["haptic"]["cpu_percent"].as_f64();
+                if let (Some(o), Some(c)) = (ours, theirs) {
+                    excess = excess.max(o - c);
+                    // the bar: ≤ 1.5× cyclictest's, or within 1 ‰ where it is below 1
+                    meets &= o <= (1.5 * c).max(c + 1.0);
+                } else {
+                    meets = false;
+                }
+                ratio = ratio.max(p99.unwrap_or(f64::NAN));
+                cpu += c.unwrap_or(f64::NAN) / cells.len() as f64;
+                loads.push(json!({
+                    "load": r["load"], "missed_per_mille": ours, "cyclictest_missed_per_mille": theirs,
+                    "p99_ratio": p99, "haptic_cpu_percent": c,
+                }));
+            }
+            mine.push(json!({
+                "transport": t.name(), "spin_us": spin, "pose_window_us": window,
+                "worst_missed_excess_per_mille": excess, "worst_p99_ratio": ratio,
+                "mean_haptic_cpu_percent": cpu, "meets_deadline_target": meets, "loads": loads,
+            }));
+        }
+        let key = |v: &Value| {
+            (
+                v["worst_missed_excess_per_mille"]
+                    .as_f64()
+                    .unwrap_or(f64::INFINITY),
+                v["worst_p99_ratio"].as_f64().unwrap_or(f64::INFINITY),
+            )
+        };
+        for i in 0..mine.len() {
+            let (e, r) = key(&mine[i]);
+            let dominated = mine.iter().enumerate().any(|(j, o)| {
+                let (e2, r2) = key(o);
+                j != i && e2 <= e && r2 <= r && (e2 < e || r2 < r)
+            });
+            mine[i]["pareto"] = json!(!dominated);
+        }
+        rows.extend(mine);
+    }
+    Value::Array(rows)
 }
 
 /// Whether SCHED_FIFO is granted here (asked from a throwaway thread; the children ask the
@@ -412,17 +550,19 @@ fn scenario(
     t: Transport,
     load: Load,
     view: bool,
-) -> Result<Scenario> {
+    settings: &[LoopSetting],
+) -> Result<Vec<Scenario>> {
     let (scene, cut) = scene_of(load);
     let script = incise_devsim::Script::for_scene_named(scene, cut, 0.01, 0.006)?;
     let rounds = a.rounds.max(1);
     let turn = a.duration / rounds as f64;
     // the children's own bound, should we die: they are stopped at the end
-    let total = format!("{}", 3.0 * a.duration + 120.0 * rounds as f64 + 120.0);
+    let n = settings.len().max(1) as f64;
+    let total = format!("{}", n * (3.0 * a.duration + 120.0 * rounds as f64) + 120.0);
     let prio = a.priority.to_string();
     let dev_prio = (a.priority + 1).min(99).to_string();
     let mut children: Vec<(String, Child)> = Vec::new();
-    let result = (|| -> Result<Scenario> {
+    let result = (|| -> Result<Vec<Scenario>> {
         let mut fem = vec!["fem", scene, "--surface-hz", "1", "--duration", &total];
         if load == Load::Cut {
             fem.push("--free-run");
@@ -522,8 +662,16 @@ fn scenario(
         } else {
             None
         };
-        let mut m = Measured::default();
-        for _ in 0..rounds {
+        // one measurement per loop setting, taken in turns within each round (the machine's
+        // state drifts over minutes here: settings measured one after the other would compare
+        // the machine's moods, not the settings)
+        let mut ms: Vec<Measured> = settings.iter().map(|_| Measured::default()).collect();
+        let turns = (0..rounds).flat_map(|_| settings.iter().enumerate());
+        for (k, setting) in turns {
+            let m = &mut ms[k];
+            let mut b = a.clone();
+            (b.spin_us, b.pose_window_us) = (setting.spin_us, setting.pose_window_us);
+            let a = &b;
             ensure!(!incise_launch::stopped(), "stopped");
             let pids: Vec<(String, u32)> = children
                 .iter()
@@ -535,7 +683,7 @@ fn scenario(
                     std::process::id(),
                 )))
                 .collect();
-            loop_turn(a, g, bus, t, rig.as_mut(), &device_at, turn, &pids, &mut m)?;
+            loop_turn(a, g, bus, t, rig.as_mut(), &device_at, turn, &pids, m)?;
             let bt = (turn / 2.0).max(1.0);
             match crate::haptic_loop::cyclictest(&prio, bt) {
                 Ok(h) => {
@@ -596,9 +744,21 @@ fn scenario(
                 bridge_summary.display()
             );
         }
-        let mut s = m.into_scenario(a, t, load, bridge, ros, flood_sent);
-        s.report["view"] = viewer;
-        Ok(s)
+        Ok(ms
+            .into_iter()
+            .zip(settings)
+            .map(|(m, setting)| {
+                let mut s = m.into_scenario(a, t, load, bridge.clone(), ros.clone(), flood_sent);
+                s.report["view"] = viewer.clone();
+                if !a.sweep.is_empty() {
+                    s.report["loop_setting"] = json!({
+                        "spin_us": setting.spin_us,
+                        "pose_window_us": setting.pose_window_us,
+                    });
+                }
+                s
+            })
+            .collect())
     })();
     for (_, c) in children.iter_mut() {
         if c.try_wait().ok().flatten().is_none() {
@@ -827,6 +987,8 @@ fn loop_turn(
         "1",
         "--spin-us",
         &a.spin_us.to_string(),
+        "--pose-window-us",
+        &a.pose_window_us.to_string(),
         "--duration",
         &format!("{}", secs + 60.0),
         "--summary",
@@ -1166,6 +1328,18 @@ fn fmt(v: &Value) -> String {
     }
 }
 
+/// A cell's load, with the loop's setting when the run sweeps them.
+fn load_label(sc: &Value) -> String {
+    let load = sc["load"].as_str().unwrap_or("?");
+    match (
+        sc["loop_setting"]["spin_us"].as_u64(),
+        sc["loop_setting"]["pose_window_us"].as_u64(),
+    ) {
+        (Some(spin), Some(w)) => format!("{load} ({spin}:{w})"),
+        _ => load.into(),
+    }
+}
+
 /// The report's tables (Markdown, also what the command prints).
 fn markdown_table(r: &Value) -> String {
     let mut s = String::new();
@@ -1182,7 +1356,7 @@ fn markdown_table(r: &Value) -> String {
         s.push_str(&format!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} | ≤ {} ({ok}) | {} | {} | {} | {} | {} | {} of {} |\n",
             sc["transport"].as_str().unwrap_or("?"),
-            sc["load"].as_str().unwrap_or("?"),
+            load_label(sc),
             fmt(&o["p50"]),
             fmt(&o["p90"]),
             fmt(&o["p99"]),
@@ -1198,14 +1372,13 @@ fn markdown_table(r: &Value) -> String {
             fmt(&sc["cyclictest_us"]["p99"]),
             {
                 // per thousand periods: cyclictest runs half as long as the loop
-                let per_mille = |n: &Value, of: &Value| match (n.as_f64(), of.as_f64()) {
-                    (Some(n), Some(of)) if of > 0.0 => format!("{:.1}", 1000.0 * n / of),
-                    _ => "—".into(),
+                let pm = |n: &Value, of: &Value| {
+                    per_mille(n, of).map_or("—".into(), |x| format!("{x:.1}"))
                 };
                 format!(
                     "{} / {}",
-                    per_mille(&sc["loop"]["missed_deadlines"], &sc["loop"]["ticks"]),
-                    per_mille(&sc["cyclictest_missed"], &sc["cyclictest_us"]["samples"])
+                    pm(&sc["loop"]["missed_deadlines"], &sc["loop"]["ticks"]),
+                    pm(&sc["cyclictest_missed"], &sc["cyclictest_us"]["samples"])
                 )
             },
             sc["messages"]["lost"],
@@ -1213,6 +1386,32 @@ fn markdown_table(r: &Value) -> String {
             sc["baseline_lost"],
             sc["baseline_sent"],
         ));
+    }
+    if let Some(v) = r["sweep"].as_array().filter(|v| !v.is_empty()) {
+        s.push_str("\nThe loop's settings side by side (each cell with its own cyclictest and baseline): the worst over the loads of the missed deadlines' excess over cyclictest's (‰) and of the pose → force p99 ratio; the Pareto front is the settings no other beats on both:\n\n| transport | spin µs | pose window µs | worst missed excess ‰ | worst p99 ratio | haptic CPU % | deadlines ≤ 1.5× cyclictest's | Pareto |\n|---|---:|---:|---:|---:|---:|---|---|\n");
+        for c in v {
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                c["transport"].as_str().unwrap_or("?"),
+                c["spin_us"],
+                c["pose_window_us"],
+                c["worst_missed_excess_per_mille"]
+                    .as_f64()
+                    .map_or("—".into(), |x| format!("{x:.1}")),
+                c["worst_p99_ratio"]
+                    .as_f64()
+                    .map_or("—".into(), |x| format!("{x:.2}")),
+                c["mean_haptic_cpu_percent"]
+                    .as_f64()
+                    .map_or("—".into(), |x| format!("{x:.1}")),
+                if c["meets_deadline_target"] == true {
+                    "yes"
+                } else {
+                    "no"
+                },
+                if c["pareto"] == true { "**front**" } else { "" },
+            ));
+        }
     }
     if let Some(v) = r["view_cost"].as_array().filter(|v| !v.is_empty()) {
         s.push_str("\nThe live view's cost: pose → force p99 with a `view` node and a viewer subscribed to every channel, over without (same run):\n\n| transport | load | p99 without | p99 with | ratio | target | viewer got |\n|---|---|---:|---:|---:|---:|---:|\n");
@@ -1243,7 +1442,7 @@ fn markdown_table(r: &Value) -> String {
                 s.push_str(&format!(
                     "| {} | {} | {name} | {} | {} |\n",
                     sc["transport"].as_str().unwrap_or("?"),
-                    sc["load"].as_str().unwrap_or("?"),
+                    load_label(sc),
                     fmt(&v["cpu_percent"]),
                     fmt(&v["peak_rss_mib"]),
                 ));

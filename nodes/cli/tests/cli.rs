@@ -1263,6 +1263,105 @@ fn the_default_run_presses_and_cuts() {
     assert!(v["max_force_n"].as_f64().unwrap() > 0.1, "it presses: {v}");
 }
 
+/// `incise bench latency --sweep`: the loop under each setting side by side in one run, each
+/// cell with its own cyclictest and baseline, and the summary's worst values and Pareto front
+/// recomputed here from the cells.
+#[test]
+fn bench_latency_sweeps_the_loop_settings_side_by_side() {
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args([
+            "bench",
+            "latency",
+            "--duration",
+            "2",
+            "--rounds",
+            "1",
+            "--load",
+            "none",
+            "--transport",
+            "shm",
+            "--sweep",
+            "400:900,100:150",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "bench latency --sweep failed: {stderr}"
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let cells = v["scenarios"].as_array().unwrap();
+    if cells.iter().any(|c| c["cyclictest_missed"].is_null()) {
+        // the deadlines are judged against cyclictest's in the same cell
+        return common::skip(
+            "bench_latency_sweeps_the_loop_settings_side_by_side",
+            &format!(
+                "cyclictest missing or refused (needs Debian rt-tests and root): {}",
+                cells[0]["cyclictest_missing"]
+            ),
+        );
+    }
+    let settings: Vec<(u64, u64)> = cells
+        .iter()
+        .map(|c| {
+            let l = &c["loop_setting"];
+            (
+                l["spin_us"].as_u64().unwrap(),
+                l["pose_window_us"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(settings, [(400, 900), (100, 150)]);
+    let sweep = v["sweep"].as_array().unwrap();
+    assert_eq!(sweep.len(), 2, "{v}");
+    let per_mille = |n: &serde_json::Value, of: &serde_json::Value| {
+        1e3 * n.as_f64().unwrap() / of.as_f64().unwrap()
+    };
+    let mut key = Vec::new();
+    for row in sweep {
+        let cell = cells
+            .iter()
+            .find(|c| {
+                c["loop_setting"]["spin_us"] == row["spin_us"]
+                    && c["loop_setting"]["pose_window_us"] == row["pose_window_us"]
+            })
+            .unwrap();
+        let excess = per_mille(&cell["loop"]["missed_deadlines"], &cell["loop"]["ticks"])
+            - per_mille(
+                &cell["cyclictest_missed"],
+                &cell["cyclictest_us"]["samples"],
+            );
+        let ratio = cell["ratio_to_baseline"]["p99"].as_f64().unwrap();
+        let (e, r) = (
+            row["worst_missed_excess_per_mille"].as_f64().unwrap(),
+            row["worst_p99_ratio"].as_f64().unwrap(),
+        );
+        assert!(
+            (e - excess).abs() < 1e-9 && (r - ratio).abs() < 1e-9,
+            "{row} vs {cell}"
+        );
+        key.push((e, r, row["pareto"].as_bool().unwrap()));
+    }
+    // a setting is off the front exactly when the other is no worse on both and better on one
+    for i in 0..2 {
+        let (o, m) = (key[1 - i], key[i]);
+        let dominated = o.0 <= m.0 && o.1 <= m.1 && (o.0 < m.0 || o.1 < m.1);
+        assert_eq!(m.2, !dominated, "{sweep:?}");
+    }
+    let bad = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["bench", "latency", "--sweep", "400"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        err.contains("--sweep") && err.contains("SPIN_US:POSE_WINDOW_US"),
+        "{err}"
+    );
+}
+
 /// `incise bench latency --view`: each cell twice in the same run, without and with the live
 /// view and a viewer subscribed to every channel; `view_cost` is the p99 of the one over the
 /// other's (a ratio of this run's numbers, not a timing asserted here: the bench reports it).
