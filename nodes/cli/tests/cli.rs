@@ -1263,35 +1263,41 @@ fn the_default_run_presses_and_cuts() {
     assert!(v["max_force_n"].as_f64().unwrap() > 0.1, "it presses: {v}");
 }
 
+/// A short `incise bench latency` (2 s, one round, shared memory, no load) with these extra
+/// flags: its JSON report.
+fn short_latency_run(extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "bench",
+        "latency",
+        "--duration",
+        "2",
+        "--rounds",
+        "1",
+        "--load",
+        "none",
+        "--transport",
+        "shm",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "incise {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 /// `incise bench latency --sweep`: the loop under each setting side by side in one run, each
 /// cell with its own cyclictest and baseline, and the summary's worst values and Pareto front
 /// recomputed here from the cells.
 #[test]
 fn bench_latency_sweeps_the_loop_settings_side_by_side() {
-    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args([
-            "bench",
-            "latency",
-            "--duration",
-            "2",
-            "--rounds",
-            "1",
-            "--load",
-            "none",
-            "--transport",
-            "shm",
-            "--sweep",
-            "400:900,100:150",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "bench latency --sweep failed: {stderr}"
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = short_latency_run(&["--sweep", "400:900,100:150"]);
     let cells = v["scenarios"].as_array().unwrap();
     if cells.iter().any(|c| c["cyclictest_missed"].is_null()) {
         // the deadlines are judged against cyclictest's in the same cell
@@ -1367,29 +1373,7 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
 /// other's (a ratio of this run's numbers, not a timing asserted here: the bench reports it).
 #[test]
 fn bench_latency_measures_the_view_on_and_off() {
-    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args([
-            "bench",
-            "latency",
-            "--duration",
-            "2",
-            "--rounds",
-            "1",
-            "--load",
-            "none",
-            "--transport",
-            "shm",
-            "--view",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "bench latency --view failed: {stderr}"
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = short_latency_run(&["--view"]);
     let s = v["scenarios"].as_array().unwrap();
     assert_eq!(s.len(), 2, "{v}");
     assert_eq!(
