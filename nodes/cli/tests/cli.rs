@@ -621,31 +621,14 @@ fn bench_loop_reports_the_documented_keys() {
 #[test]
 fn bench_latency_report_adds_up() {
     let dir = tempfile::tempdir().unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args([
-            "bench",
-            "latency",
-            "--duration",
-            "2",
-            "--rounds",
-            "1",
-            "--load",
-            "none",
-            "--transport",
-            "both",
-            "--json",
-            "--report",
-        ])
-        .arg(dir.path())
-        .env(
+    let v = short_latency_run(
+        "both",
+        &["--report", dir.path().to_str().unwrap()],
+        &[(
             "ROS_DOMAIN_ID",
             format!("{}", 100 + std::process::id() % 50),
-        )
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "bench latency failed: {stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        )],
+    );
     let on_disk: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("report.json")).unwrap())
             .unwrap();
@@ -1263,9 +1246,9 @@ fn the_default_run_presses_and_cuts() {
     assert!(v["max_force_n"].as_f64().unwrap() > 0.1, "it presses: {v}");
 }
 
-/// A short `incise bench latency` (2 s, one round, shared memory, no load) with these extra
-/// flags: its JSON report.
-fn short_latency_run(extra: &[&str]) -> serde_json::Value {
+/// A short `incise bench latency` (2 s, one round, no load) over `transport` with these extra
+/// flags and environment: its JSON report.
+fn short_latency_run(transport: &str, extra: &[&str], env: &[(&str, String)]) -> serde_json::Value {
     let mut args = vec![
         "bench",
         "latency",
@@ -1276,12 +1259,13 @@ fn short_latency_run(extra: &[&str]) -> serde_json::Value {
         "--load",
         "none",
         "--transport",
-        "shm",
+        transport,
         "--json",
     ];
     args.extend_from_slice(extra);
     let out = Command::new(env!("CARGO_BIN_EXE_incise"))
         .args(&args)
+        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
         .output()
         .unwrap();
     assert!(
@@ -1297,7 +1281,7 @@ fn short_latency_run(extra: &[&str]) -> serde_json::Value {
 /// recomputed here from the cells.
 #[test]
 fn bench_latency_sweeps_the_loop_settings_side_by_side() {
-    let v = short_latency_run(&["--sweep", "400:900,100:150"]);
+    let v = short_latency_run("shm", &["--sweep", "400:900,100:150"], &[]);
     let cells = v["scenarios"].as_array().unwrap();
     if cells.iter().any(|c| c["cyclictest_missed"].is_null()) {
         // the deadlines are judged against cyclictest's in the same cell
@@ -1373,7 +1357,7 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
 /// other's (a ratio of this run's numbers, not a timing asserted here: the bench reports it).
 #[test]
 fn bench_latency_measures_the_view_on_and_off() {
-    let v = short_latency_run(&["--view"]);
+    let v = short_latency_run("shm", &["--view"], &[]);
     let s = v["scenarios"].as_array().unwrap();
     assert_eq!(s.len(), 2, "{v}");
     assert_eq!(
