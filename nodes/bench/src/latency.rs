@@ -1554,6 +1554,41 @@ fn write_report(dir: &Path, report: &Value, scenarios: &[Scenario]) -> Result<()
         &jitter,
     )?;
     plots.push("jitter.png".into());
+    // the sweep's trade, one plot per transport: missed deadlines against latency
+    for t in [Transport::Shm, Transport::Ros2] {
+        let rows: Vec<&Value> = report["sweep"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(|r| r["transport"] == t.name())
+            .collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let points: Vec<crate::plot::TradePoint> = rows
+            .iter()
+            .map(|r| crate::plot::TradePoint {
+                label: format!("{}:{}", r["spin_us"], r["pose_window_us"]),
+                x: r["worst_missed_excess_per_mille"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN),
+                y: r["worst_p99_ratio"].as_f64().unwrap_or(f64::NAN),
+                front: r["pareto"] == true,
+            })
+            .collect();
+        let name = format!("sweep-{}.png", t.name());
+        crate::plot::trade_off(
+            &dir.join(&name),
+            &format!(
+                "{}: the loop's settings (spin µs : pose window µs), worst over the loads",
+                t.name()
+            ),
+            "missed deadlines over cyclictest's (‰)",
+            "pose → force p99 / baseline p99",
+            &points,
+        )?;
+        plots.push(name);
+    }
     let mut md = format!(
         "# incise bench latency\n\n- machine: {}\n- command: `incise {}`\n- {} s measured per transport and load in {} rounds; SCHED_FIFO {} ({})\n- run recorded: {}\n\n",
         report["machine"].as_str().unwrap_or("?"),

@@ -217,3 +217,94 @@ fn draw_over_time(
     root.present().map_err(err)?;
     Ok(())
 }
+
+/// One point of a trade-off plot: its label, (x, y), and whether it is on the Pareto front.
+pub struct TradePoint {
+    pub label: String,
+    pub x: f64,
+    pub y: f64,
+    pub front: bool,
+}
+
+/// A trade between two costs (both lower is better): each setting a labelled point, the Pareto
+/// front's points filled and joined in x order; log y.
+pub fn trade_off(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    points: &[TradePoint],
+) -> Result<()> {
+    incise_msgs::output::write_via(path, &[], anyhow::Error::from, |tmp| {
+        draw_trade_off(tmp, title, x_desc, y_desc, points)
+    })
+}
+
+fn draw_trade_off(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    points: &[TradePoint],
+) -> Result<()> {
+    register_font();
+    let finite: Vec<&TradePoint> = points
+        .iter()
+        .filter(|p| p.x.is_finite() && p.y.is_finite() && p.y > 0.0)
+        .collect();
+    let (mut x0, mut x1, mut y0, mut y1) =
+        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, 0.0f64);
+    for p in &finite {
+        (x0, x1, y0, y1) = (x0.min(p.x), x1.max(p.x), y0.min(p.y), y1.max(p.y));
+    }
+    if finite.is_empty() {
+        (x0, x1, y0, y1) = (0.0, 1.0, 1.0, 10.0);
+    }
+    let pad = ((x1 - x0) * 0.15).max(1.0);
+    let root = BitMapBackend::new(path, (900, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let mut chart = builder(&root, title)
+        .build_cartesian_2d(
+            x0 - pad..x1 + pad,
+            ((y0 * 0.7).max(1e-3)..y1 * 1.5).log_scale(),
+        )
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .draw()
+        .map_err(err)?;
+    let mut front: Vec<(f64, f64)> = finite
+        .iter()
+        .filter(|p| p.front)
+        .map(|p| (p.x, p.y))
+        .collect();
+    front.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let blue = PALETTE[0];
+    chart
+        .draw_series(LineSeries::new(front, blue.stroke_width(2)))
+        .map_err(err)?
+        .label("Pareto front")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], blue.stroke_width(2)));
+    for p in &finite {
+        let style = if p.front {
+            blue.filled()
+        } else {
+            BLACK.stroke_width(1)
+        };
+        chart
+            .draw_series(std::iter::once(Circle::new((p.x, p.y), 6, style)))
+            .map_err(err)?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                p.label.clone(),
+                (p.x, p.y * 1.08),
+                ("sans-serif", 14),
+            )))
+            .map_err(err)?;
+    }
+    legend(&mut chart)?;
+    root.present().map_err(err)?;
+    Ok(())
+}

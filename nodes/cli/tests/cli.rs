@@ -1281,7 +1281,29 @@ fn short_latency_run(transport: &str, extra: &[&str], env: &[(&str, String)]) ->
 /// recomputed here from the cells.
 #[test]
 fn bench_latency_sweeps_the_loop_settings_side_by_side() {
-    let v = short_latency_run("shm", &["--sweep", "400:900,100:150"], &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let v = short_latency_run(
+        "shm",
+        &[
+            "--sweep",
+            "400:900,100:150",
+            "--report",
+            dir.path().to_str().unwrap(),
+        ],
+        &[],
+    );
+    // the trade as a plot beside the table, in the report
+    let png = std::fs::read(dir.path().join("sweep-shm.png")).unwrap();
+    assert!(
+        png.starts_with(b"\x89PNG") && png.len() > 10_000,
+        "{} bytes",
+        png.len()
+    );
+    let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(
+        md.contains("](sweep-shm.png)") && md.contains("| Pareto |"),
+        "{md}"
+    );
     let cells = v["scenarios"].as_array().unwrap();
     if cells.iter().any(|c| c["cyclictest_missed"].is_null()) {
         // the deadlines are judged against cyclictest's in the same cell
