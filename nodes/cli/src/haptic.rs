@@ -56,6 +56,11 @@ pub struct HapticArgs {
     /// force fades out over `--fade-ms` (each device on its own).
     #[arg(long, default_value_t = 50.0, value_parser = incise_launch::flags::above(0.0, 1e6, "ms"), allow_hyphen_values = true)]
     pub pose_stale_ms: f64,
+    /// A tick whose pose is late (older than a period) evaluates the contact where the device is
+    /// predicted to be — its newest pose moved on at its last velocity — for up to this long
+    /// (ms); 0: the newest pose held.
+    #[arg(long, default_value_t = 0.0, value_parser = incise_launch::flags::within(0.0, 10.0, "ms"), allow_hyphen_values = true)]
+    pub pose_prediction_ms: f64,
     /// Serve the scene's tools, each with the force limit of its device profile (unless
     /// `--max-force` is given). Without it every device gets `--max-force`.
     #[arg(long)]
@@ -92,6 +97,7 @@ pub fn haptic_config(a: &HapticArgs) -> Result<HapticConfig> {
         stale_after: a.stale_ms * 1e-3,
         fade: a.fade_ms * 1e-3,
         pose_stale_after: a.pose_stale_ms * 1e-3,
+        pose_prediction: a.pose_prediction_ms * 1e-3,
         extrapolation: match a.extrapolation {
             ExtrapolationArg::Model => incise_haptic::Extrapolation::Model,
             ExtrapolationArg::Hold => incise_haptic::Extrapolation::Hold,

@@ -20,6 +20,9 @@ pub use model::{Extrapolation, Prepared};
 use nalgebra::Vector3;
 pub use safety::{DeviceProfile, Passivity};
 
+/// No hand moves a device faster than this, m/s: the pose prediction's velocity is capped to it.
+pub const MAX_DEVICE_SPEED: f64 = 10.0;
+
 /// Settings of the haptic core.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -41,6 +44,12 @@ pub struct HapticConfig {
     pub passivity: bool,
     /// Largest damping the passivity controller may add, N·s/m.
     pub max_damping: f64,
+    /// A tick whose newest pose is older than one period (a late or lost pose) evaluates the
+    /// model where the device is predicted to be: its newest pose moved on at the velocity of
+    /// its last two poses, for the pose's age up to this long, s (0: the newest pose held, the
+    /// behaviour before issue 17). The watchdogs still age by the pose's own stamp.
+    #[serde(default)]
+    pub pose_prediction: f64,
 }
 
 impl Default for HapticConfig {
@@ -56,6 +65,7 @@ impl Default for HapticConfig {
             extrapolation: Extrapolation::Model,
             passivity: true,
             max_damping: 40.0,
+            pose_prediction: 0.0,
         }
     }
 }
@@ -126,6 +136,8 @@ pub struct HapticCore {
     last_silent_gain: f64,
     resumed: Option<(u64, f64)>,
     pose: Option<ToolPose>,
+    /// The device's velocity from its last two poses (by their stamps), m/s.
+    pose_velocity: Vector3<f64>,
     last_pose_position: Option<Vector3<f64>>,
     last_tick_ns: Option<u64>,
     last_force: Vector3<f64>,
@@ -148,6 +160,7 @@ impl HapticCore {
             last_silent_gain: 1.0,
             resumed: None,
             pose: None,
+            pose_velocity: Vector3::zeros(),
             last_pose_position: None,
             last_tick_ns: None,
             last_force: Vector3::zeros(),
@@ -192,6 +205,12 @@ impl HapticCore {
             return false;
         }
         if self.pose.is_none_or(|q| p.stamp_ns >= q.stamp_ns) {
+            if let Some(q) = self.pose.filter(|q| p.stamp_ns > q.stamp_ns) {
+                let dt = (p.stamp_ns - q.stamp_ns) as f64 * 1e-9;
+                let v = (Vector3::from(p.position) - Vector3::from(q.position)) / dt;
+                // two poses stamped a few ns apart would predict a device flying off
+                self.pose_velocity = v * (MAX_DEVICE_SPEED / v.norm().max(MAX_DEVICE_SPEED));
+            }
             self.pose = Some(*p);
         }
         true
@@ -211,7 +230,13 @@ impl HapticCore {
         let Some(pose) = self.pose else {
             return self.output(now_ns, Vector3::zeros(), Vector3::zeros(), 0, 0, flags);
         };
-        let x = Vector3::from(pose.position);
+        let mut x = Vector3::from(pose.position);
+        // a late pose: where the device has moved on to since (bounded, so that a silent device
+        // is not driven on through the tissue while its watchdog fades it)
+        let age = now_ns.saturating_sub(pose.stamp_ns) as f64 * 1e-9;
+        if self.config.pose_prediction > 0.0 && age > 1e-3 {
+            x += self.pose_velocity * age.min(self.config.pose_prediction);
+        }
         let q = incise_msgs::quat::from_xyzw(pose.orientation);
         let v = match self.last_pose_position {
             Some(p) => (x - p) / dt,

@@ -451,3 +451,70 @@ fn after_a_device_silence_the_force_fades_back_in() {
     }
     assert!((forces.last().unwrap() - full).abs() < 1e-9, "{forces:?}");
 }
+
+/// Issue 17: a tick whose pose is late evaluates the model where the device has moved on to
+/// (`pose_prediction`), not where it was: on a press at 5 cm/s with every fourth pose lost, the
+/// force of those ticks against a core that got every pose, predicted vs held; and the
+/// prediction is bounded, so a device that falls silent is not driven on through the tissue.
+#[test]
+fn a_late_pose_is_predicted_not_held() {
+    let config = |pose_prediction: f64| HapticConfig {
+        passivity: false,
+        stale_after: 1e9,
+        pose_prediction,
+        ..Default::default()
+    };
+    let (mut truth, mut held, mut predicted) = (
+        HapticCore::new(config(0.0)),
+        HapticCore::new(config(0.0)),
+        HapticCore::new(config(0.002)),
+    );
+    for h in [&mut truth, &mut held, &mut predicted] {
+        h.offer_model(&plane_model(1, 0, 0.001, 300.0, 0.5), 0);
+    }
+    let z = |k: u64| -0.05 * k as f64 * 1e-3; // 5 cm/s down
+    let (mut e_held, mut e_pred, mut n) = (0.0f64, 0.0f64, 0);
+    for k in 1..200u64 {
+        let p = pose(k, z(k));
+        truth.offer_pose(&p);
+        let lost = k % 4 == 0;
+        if !lost {
+            held.offer_pose(&p);
+            predicted.offer_pose(&p);
+        }
+        // each tick 20 µs after the pose's stamp
+        let now = k * MS + 20_000;
+        let (t, h, q) = (
+            truth.tick(now).force[2],
+            held.tick(now).force[2],
+            predicted.tick(now).force[2],
+        );
+        if lost && k > 8 {
+            e_held = e_held.max((h - t).abs());
+            e_pred = e_pred.max((q - t).abs());
+            n += 1;
+        } else if !lost {
+            assert!(
+                (q - h).abs() < 1e-12,
+                "an on-time pose is not predicted ({q} vs {h})"
+            );
+        }
+    }
+    assert!(n > 40);
+    eprintln!("late ticks: worst force error held {e_held:.2e} N, predicted {e_pred:.2e} N");
+    assert!(e_held > 1e-3, "the press moves the force: {e_held}");
+    assert!(
+        e_pred < 0.05 * e_held,
+        "predicted {e_pred} vs held {e_held}"
+    );
+
+    // the device falls silent: the prediction stops 2 ms on
+    let last = pose(200, z(200));
+    predicted.offer_pose(&last);
+    let f2 = predicted.tick(200 * MS + 2 * MS).force[2];
+    let f50 = predicted.tick(200 * MS + 50 * MS).force[2];
+    assert!(
+        (f50 - f2).abs() < 1e-9,
+        "bounded: 2 ms {f2} N, 50 ms {f50} N"
+    );
+}
