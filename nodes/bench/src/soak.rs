@@ -173,6 +173,7 @@ fn cpu_ticks() -> Option<(u64, u64)> {
 }
 
 pub fn run(a: BenchSoakArgs) -> Result<()> {
+    anyhow::ensure!(a.steps != Some(0), "--steps 0: expected at least one step");
     anyhow::ensure!(
         a.steps.is_some() || (a.duration.is_finite() && a.duration >= 60.0 - 1e-9),
         "--duration {}: expected at least 60 s (the report compares minutes)",
@@ -239,7 +240,8 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
         let clock = Instant::now();
         tissue.step(pose)?;
         soak_s += clock.elapsed().as_secs_f64();
-        if steps.is_multiple_of(REFERENCE_EVERY) {
+        // the first step of each minute too: a minute (or a short `--steps` run) always has one
+        if (in_minute - 1).is_multiple_of(REFERENCE_EVERY) {
             let clock = Instant::now();
             reference.step(held)?;
             ref_s += clock.elapsed().as_secs_f64();
@@ -311,7 +313,7 @@ pub fn run(a: BenchSoakArgs) -> Result<()> {
                 steps: in_minute,
                 steps_per_s: in_minute as f64 / soak_s,
                 reference_steps_per_s: ref_steps as f64 / ref_s,
-                relative_rate: (in_minute as f64 / soak_s) / (ref_steps as f64 / ref_s),
+                relative_rate: (in_minute as f64 / soak_s) * ref_s / ref_steps as f64,
                 rss_mib: rss(),
                 severed_faces: tissue.severed_faces,
                 elements: tissue.sim.grid.elements.len(),

@@ -205,6 +205,10 @@ fn bench_soak_reports_its_rate_against_a_reference_measured_beside_it() {
         &["bench", "soak", "--duration", "30"],
         &["--duration 30", "at least 60 s"],
     );
+    fails_with(
+        &["bench", "soak", "--steps", "0"],
+        &["--steps 0", "at least one step"],
+    );
 }
 
 #[test]
