@@ -175,6 +175,24 @@ pub struct BenchSimReport {
     pub steps_per_s_median: f64,
     pub iterations_mean: f64,
     pub refactorizations: u64,
+    /// The solver's relative residual: the largest any measured step's solve left (0 for the
+    /// direct method), and the tolerance it was asked for.
+    #[serde(default)]
+    pub residual_max: f64,
+    #[serde(default)]
+    pub tolerance: f64,
+    /// `pcg-multigrid`: the dofs on each of its levels, finest first.
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub multigrid_levels: Vec<usize>,
+    /// Seconds to build the branched grid (voxels to condensed elements) and the simulation.
+    #[serde(default)]
+    pub build_s: f64,
+    /// Peak resident memory of the bench process, MiB (VmHWM).
+    #[serde(default)]
+    pub peak_rss_mib: f64,
+    /// `--compare-method`: the main cutting run again with that method, same run.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub compared: Option<MethodComparison>,
     pub condensation: CondensationBench,
     /// With `--cut`: voxels removed, and the paper's phase split beside ours.
     #[serde(skip_serializing_if = "Option::is_none", default)]
@@ -187,6 +205,19 @@ pub struct BenchSimReport {
     /// With `--cut`: steps/s median of `separate` over `remove`, same run.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub separate_over_remove: Option<f64>,
+}
+
+/// `incise bench sim --compare-method M`: the main run again with method M, same trajectory.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MethodComparison {
+    pub method: String,
+    pub step: Timing,
+    pub steps_per_s_median: f64,
+    pub phases: BTreeMap<String, Timing>,
+    pub iterations_mean: f64,
+    pub residual_max: f64,
+    /// The main run's median steps/s over this method's.
+    pub speedup: f64,
 }
 
 /// One cutting mode's run of `incise bench sim --cut`.

@@ -13,6 +13,8 @@ pub struct CutSeries {
     pub refactorizations: u64,
     pub max_force: f64,
     pub topology_changes: u64,
+    /// The largest relative residual a step's linear solve left.
+    pub residual_max: f64,
 }
 
 impl Default for CutSeries {
@@ -29,6 +31,7 @@ impl CutSeries {
             refactorizations: 0,
             max_force: 0.0,
             topology_changes: 0,
+            residual_max: 0.0,
         }
     }
     pub fn record(&mut self, st: &CutStepStats, force: f64) {
@@ -48,6 +51,7 @@ impl CutSeries {
         }
         self.iterations += f.solve_stats.iterations;
         self.refactorizations += f.solve_stats.refactored as u64;
+        self.residual_max = self.residual_max.max(f.solve_stats.residual);
         self.max_force = self.max_force.max(force);
         self.topology_changes += st.topology_changed as u64;
     }

@@ -40,6 +40,10 @@ pub struct BenchSimArgs {
     /// scene's `[cutting] refine_to`).
     #[arg(long)]
     pub refine_to: Option<u32>,
+    /// Run the same steps again with this method and report the ratio (same run, same
+    /// trajectory; with --cut the main cutting mode only).
+    #[arg(long)]
+    pub compare_method: Option<Method>,
     /// Repeats of each condensation measurement.
     #[arg(long, default_value_t = 15)]
     pub condense_repeats: usize,
@@ -64,24 +68,23 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
     if a.cut {
         return cut(&scene, &a);
     }
-    let (mut sim, _) = build_simulation(&scene)?;
-    let dt = sim.params.dt;
-    let mut series = StepSeries::new();
-    // warm-up (first factorisation, caches), not recorded
-    let warm = (a.steps / 20).clamp(5, 50);
-    for i in 0..warm + a.steps {
-        let t = (i as f64) * dt;
-        let acc = Vector3::new(3.0 * (2.0 * std::f64::consts::PI * 2.0 * t).sin(), 0.0, 0.0);
-        let acc = sim.frame.vector_to_grid(&acc);
-        for n in 0..sim.f_ext.len() {
-            sim.f_ext[n] = acc * sim.mass[n];
+    let (series, sim, build_s) = shake_run(&scene, a.steps)?;
+    let compared = match a.compare_method {
+        Some(m) => {
+            let mut other = scene.clone();
+            other.solver.method = m;
+            let (s2, _, _) = shake_run(&other, a.steps)?;
+            Some(comparison(
+                m,
+                s2.step(),
+                s2.phases(),
+                s2.iterations as f64 / a.steps.max(1) as f64,
+                s2.residual_max,
+                1e3 / series.step().median_ms,
+            ))
         }
-        let st = sim.step()?;
-        if i < warm {
-            continue;
-        }
-        series.record(&st);
-    }
+        None => None,
+    };
     let condensation = condensation_bench(&sim.grid, a.condense_repeats.max(3));
     let st = series.step();
     let report = BenchSimReport {
@@ -98,6 +101,12 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
         phases: series.phases(),
         iterations_mean: series.iterations as f64 / a.steps.max(1) as f64,
         refactorizations: series.refactorizations,
+        residual_max: series.residual_max,
+        tolerance: scene.solver.tolerance,
+        multigrid_levels: sim.multigrid_levels(),
+        build_s,
+        peak_rss_mib: peak_rss_mib(),
+        compared,
         condensation,
         removed_voxels: None,
         paper_split: None,
@@ -105,6 +114,59 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
         separate_over_remove: None,
     };
     print_report(&report, a.json)
+}
+
+/// `steps` shaken steps (after a warm-up) of a fresh simulation of the scene: the series, the
+/// simulation and the seconds its build took.
+fn shake_run(
+    scene: &incise_fem::Scene,
+    steps: u64,
+) -> Result<(StepSeries, incise_fem::Simulation, f64)> {
+    let (mut sim, build_s) = build_simulation(scene)?;
+    let dt = sim.params.dt;
+    let mut series = StepSeries::new();
+    // warm-up (first factorisation, caches), not recorded
+    let warm = (steps / 20).clamp(5, 50);
+    for i in 0..warm + steps {
+        let t = (i as f64) * dt;
+        let acc = Vector3::new(3.0 * (2.0 * std::f64::consts::PI * 2.0 * t).sin(), 0.0, 0.0);
+        let acc = sim.frame.vector_to_grid(&acc);
+        for n in 0..sim.f_ext.len() {
+            sim.f_ext[n] = acc * sim.mass[n];
+        }
+        let st = sim.step()?;
+        if i < warm {
+            continue;
+        }
+        series.record(&st);
+    }
+    Ok((series, sim, build_s))
+}
+
+/// The comparison run's summary beside the main run's median rate.
+fn comparison(
+    m: Method,
+    step: incise_msgs::Timing,
+    phases: std::collections::BTreeMap<String, incise_msgs::Timing>,
+    iterations_mean: f64,
+    residual_max: f64,
+    main_rate: f64,
+) -> incise_msgs::MethodComparison {
+    let rate = 1e3 / step.median_ms;
+    incise_msgs::MethodComparison {
+        method: m.name().into(),
+        step,
+        steps_per_s_median: rate,
+        phases,
+        iterations_mean,
+        residual_max,
+        speedup: main_rate / rate,
+    }
+}
+
+/// This process's peak resident memory, MiB.
+fn peak_rss_mib() -> f64 {
+    crate::stats::proc_status_mib(std::process::id(), "VmHWM").unwrap_or(f64::NAN)
 }
 
 fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
@@ -119,6 +181,20 @@ fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
         println!(
             "method     {} — {:.2} iterations/step, {} factorisations in {} steps",
             report.method, report.iterations_mean, report.refactorizations, report.steps
+        );
+        println!(
+            "residual   {:.2e} at most (tolerance {:.0e}){}",
+            report.residual_max,
+            report.tolerance,
+            if report.multigrid_levels.is_empty() {
+                String::new()
+            } else {
+                format!("; multigrid levels {:?} dofs", report.multigrid_levels)
+            }
+        );
+        println!(
+            "build      {:.2} s; peak RSS {:.0} MiB",
+            report.build_s, report.peak_rss_mib
         );
         println!("load       {}", report.excitation);
         println!(
@@ -139,7 +215,22 @@ fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
             "{:<10} {:>10.3} {:>10.3} {:>10.3}",
             "step", report.step.median_ms, report.step.p99_ms, report.step.max_ms
         );
-        println!("steps/s    {:.0} (median)", report.steps_per_s_median);
+        println!("steps/s    {:.1} (median)", report.steps_per_s_median);
+        if let Some(c) = &report.compared {
+            println!(
+                "compared   {}: {:.1} steps/s (median), step p99 {:.1} ms, {:.2} iterations/step, residual {:.2e}: {} is {:.2}× its rate (same run)",
+                c.method,
+                c.steps_per_s_median,
+                c.step.p99_ms,
+                c.iterations_mean,
+                c.residual_max,
+                report.method,
+                c.speedup
+            );
+            for (k, t) in &c.phases {
+                println!("  {k:<14} {:>10.3} ms median", t.median_ms);
+            }
+        }
         let c = &report.condensation;
         println!("condensation, direct vs recursive (same run):");
         println!(
@@ -204,8 +295,25 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
         CutMode::Separate => CutMode::Remove,
         CutMode::Remove => CutMode::Separate,
     };
-    let (series, tissue, main) = cut_run(scene, a, first)?;
-    let (_, _, second) = cut_run(scene, a, other)?;
+    let (series, tissue, main, build_s) = cut_run(scene, a, first)?;
+    let (_, _, second, _) = cut_run(scene, a, other)?;
+    let compared = match a.compare_method {
+        Some(m) => {
+            let mut s = scene.clone();
+            s.solver.method = m;
+            let (s2, _, _, _) = cut_run(&s, a, first)?;
+            let t2 = s2.timings();
+            Some(comparison(
+                m,
+                t2["step"],
+                t2.clone(),
+                s2.iterations as f64 / a.steps.max(1) as f64,
+                s2.residual_max,
+                main.steps_per_s_median,
+            ))
+        }
+        None => None,
+    };
     let rate = |m: CutMode| {
         [&main, &second]
             .iter()
@@ -269,6 +377,12 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
         step,
         iterations_mean: series.iterations as f64 / a.steps.max(1) as f64,
         refactorizations: series.refactorizations,
+        residual_max: series.residual_max,
+        tolerance: scene.solver.tolerance,
+        multigrid_levels: tissue.sim.multigrid_levels(),
+        build_s,
+        peak_rss_mib: peak_rss_mib(),
+        compared,
         condensation: condensation_bench(&tissue.sim.grid, a.condense_repeats.max(3)),
         removed_voxels: Some(tissue.removed_voxels),
         paper_split: Some(paper_split),
@@ -288,6 +402,7 @@ fn cut_run(
     crate::cut_series::CutSeries,
     incise_fem::tissue::Tissue,
     incise_msgs::CutModeBench,
+    f64,
 )> {
     use crate::cut_series::CutSeries;
     use incise_devsim::scripted_cut;
@@ -301,7 +416,9 @@ fn cut_run(
         );
         scene.refine_to = Some(r);
     }
+    let t_build = Instant::now();
     let mut tissue = scene.tissue(&mut |_, _| {})?;
+    let build_s = t_build.elapsed().as_secs_f64();
     tissue.compliance_every = a.model_every;
     let mass_before = tissue.sim.grid.mass();
     let (lo, hi, _) = incise_devsim::body_box(&scene);
@@ -334,7 +451,7 @@ fn cut_run(
         elements_after: tissue.sim.grid.elements.len(),
         triangles_after: tissue.surface.triangle_count(),
     };
-    Ok((series, tissue, summary))
+    Ok((series, tissue, summary, build_s))
 }
 
 fn time_it<F: FnMut()>(repeats: usize, mut f: F) -> f64 {

@@ -75,6 +75,8 @@ pub struct StepSeries {
     step: Series,
     pub iterations: usize,
     pub refactorizations: u64,
+    /// The largest relative residual a step's linear solve left.
+    pub residual_max: f64,
 }
 
 impl Default for StepSeries {
@@ -92,9 +94,11 @@ impl StepSeries {
             step: Series::new(),
             iterations: 0,
             refactorizations: 0,
+            residual_max: 0.0,
         }
     }
     pub fn record(&mut self, st: &StepStats) {
+        self.residual_max = self.residual_max.max(st.solve_stats.residual);
         self.fem.record(st.fem);
         self.solve.record(st.solve);
         self.integrate.record(st.integrate);

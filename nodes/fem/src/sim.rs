@@ -110,6 +110,8 @@ pub struct SolverParams {
     pub max_iterations: usize,
     /// PCG iterations above which the preconditioning factor is refreshed.
     pub refactor_iterations: usize,
+    /// [`Method::PcgMultigrid`]: the coarsest level's most node blocks ([`crate::mg`]).
+    pub multigrid_coarsest: usize,
 }
 
 impl Default for SolverParams {
@@ -123,6 +125,7 @@ impl Default for SolverParams {
             tolerance: 1e-6,
             max_iterations: 500,
             refactor_iterations: 8,
+            multigrid_coarsest: crate::mg::COARSEST_BLOCKS,
         }
     }
 }
@@ -130,7 +133,7 @@ impl Default for SolverParams {
 /// A penalty contact spring on one surface point, added to the implicit system so that contact
 /// is integrated implicitly (stable for stiff penalties): stiffness `k` along `normal` (grid
 /// frame) at the point with trilinear `weights` in `element`.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ContactSpring {
     pub element: u32,
     pub weights: [f64; 8],
@@ -226,6 +229,11 @@ pub struct Simulation {
     solver: LinearSolver,
     /// Direct solver for the contact model's compliance (its symbolic analysis is kept).
     compliance_solver: LinearSolver,
+    /// The multigrid compliance's last solution (column-major): the next call's initial guess.
+    compliance_guess: Vec<f64>,
+    /// What `system` holds when it is a step's matrix cm·M + ck·(K + springs) at the current
+    /// rotations: (cm, ck) and the springs it was assembled with (`None`: anything else).
+    assembled: Option<(f64, f64, Vec<ContactSpring>)>,
     rhs: Vec<f64>,
     sol: Vec<f64>,
     force: Vec<Vector3<f64>>,
@@ -238,12 +246,15 @@ impl Simulation {
         assert_eq!(fixed.len(), nn);
         let rest: Vec<Vector3<f64>> = (0..nn).map(|n| grid.node_rest(n)).collect();
         let mass = lumped_mass(&grid);
-        let solver = LinearSolver::new(
+        let mut solver = LinearSolver::new(
             params.method,
             params.tolerance,
             params.max_iterations,
             params.refactor_iterations,
         );
+        solver.coarsest_blocks = params.multigrid_coarsest;
+        let mut compliance_solver = compliance_solver(params.method);
+        compliance_solver.coarsest_blocks = params.multigrid_coarsest;
         let mut sim = Self {
             rotations: vec![UnitQuaternion::identity(); grid.elements.len()],
             x: rest.clone(),
@@ -271,7 +282,9 @@ impl Simulation {
             gathered: Vec::new(),
             system: System::default(),
             solver,
-            compliance_solver: LinearSolver::new(Method::Direct, 0.0, 0, 0),
+            compliance_solver,
+            compliance_guess: Vec::new(),
+            assembled: None,
             rhs: Vec::new(),
             sol: Vec::new(),
             steps: 0,
@@ -417,9 +430,35 @@ impl Simulation {
         self.gathered = vec![Vector3::zeros(); nn];
         self.solver.invalidate_pattern();
         self.compliance_solver.invalidate_pattern();
+        self.compliance_guess.clear();
+        self.assembled = None;
+        if self.solver.method == Method::PcgMultigrid {
+            let (mesh, size) = (self.multigrid_mesh(), 1u32 << self.grid.levels);
+            self.solver.set_mesh(mesh.clone(), size);
+            self.compliance_solver.set_mesh(mesh, size);
+        }
         let n = self.system.n;
         self.rhs = vec![0.0; n];
         self.sol = vec![0.0; n];
+    }
+
+    /// The elements over the unknowns, as the multigrid coarsens them ([`crate::mg`]).
+    pub fn multigrid_mesh(&self) -> crate::mg::Mesh {
+        crate::mg::Mesh {
+            elements: self
+                .grid
+                .elements
+                .iter()
+                .map(|el| crate::mg::MeshElement {
+                    origin: el.origin,
+                    size: 1 << el.level,
+                    nodes: el.nodes,
+                })
+                .collect(),
+            lattice: self.grid.node_corner.clone(),
+            unknown: self.eq.clone(),
+            unknowns: self.system.blocks(),
+        }
     }
 
     /// Remove fine voxels (cutting): update the branched grid (paper §2.1 cases), carry the
@@ -461,6 +500,7 @@ impl Simulation {
     /// After a grid update: every new or duplicated node takes its source's state, every element
     /// its source's rotation; masses again; the pattern again if the topology changed.
     fn carry_over(&mut self, upd: &crate::topology::TopologyUpdate) {
+        self.assembled = None;
         let (x_old, v_old, fixed_old) = if upd.interpolated.is_empty() {
             (Vec::new(), Vec::new(), Vec::new())
         } else {
@@ -532,6 +572,7 @@ impl Simulation {
         }
         let assemble = ck != 0.0 || cm != 0.0;
         if assemble {
+            self.assembled = None;
             self.system.values.fill(0.0);
             for n in 0..self.eq.len() {
                 let e = self.eq[n];
@@ -722,6 +763,7 @@ impl Simulation {
         self.update_rotations();
         self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt);
         self.assemble_springs(dt * beta + dt * dt);
+        self.assembled = Some((1.0 + dt * alpha, dt * beta + dt * dt, self.springs.clone()));
         // (M + dt C + dt² K) v⁺ = M v + dt f, solved from the guess v⁺ = v
         self.fill_rhs(|m, v, f| m * v + dt * f, |_, v| v);
         let t1 = Instant::now();
@@ -779,6 +821,12 @@ impl Simulation {
         result.map(|_| total)
     }
 
+    /// The step solver's multigrid dofs per level, finest first (empty unless
+    /// [`Method::PcgMultigrid`] has solved).
+    pub fn multigrid_levels(&self) -> Vec<usize> {
+        self.solver.multigrid_levels(self.system.n)
+    }
+
     pub fn solver_method(&self) -> Method {
         self.solver.method
     }
@@ -791,10 +839,17 @@ impl Simulation {
 
     /// Change the step's linear solver (its factor is refreshed).
     pub fn set_solver(&mut self, method: Method, tolerance: f64, max_iterations: usize) {
-        if method != self.solver.method {
+        let was = self.solver.method;
+        if method != was {
             self.solver.refresh();
         }
         self.solver.method = method;
+        self.solver.coarsest_blocks = self.params.multigrid_coarsest;
+        if (method == Method::PcgMultigrid) != (was == Method::PcgMultigrid) {
+            self.compliance_solver = compliance_solver(method);
+            self.compliance_solver.coarsest_blocks = self.params.multigrid_coarsest;
+            self.build_pattern();
+        }
         self.solver.tolerance = tolerance;
         self.solver.max_iterations = max_iterations;
     }
@@ -819,6 +874,7 @@ impl Simulation {
         rotations: Vec<UnitQuaternion<f64>>,
         steps: u64,
     ) {
+        self.assembled = None;
         assert!(x.len() == self.x.len() && v.len() == self.v.len());
         assert_eq!(rotations.len(), self.rotations.len());
         self.x = x;
@@ -843,6 +899,7 @@ impl Simulation {
     /// Back to `m` (taken on this grid); the next solve refactorises (the factor may hold the
     /// failed step's values).
     pub fn restore(&mut self, m: &Motion) {
+        self.assembled = None;
         self.x.clone_from(&m.x);
         self.v.clone_from(&m.v);
         self.rotations.clone_from(&m.rotations);
@@ -874,6 +931,7 @@ impl Simulation {
     /// Back to a [`Structure`]: the grid, its numbering and pattern, and the state, as they were
     /// (the step count stays: an undo does not take time back).
     pub fn restore_structure(&mut self, s: Structure) {
+        self.assembled = None;
         let steps = self.steps;
         self.grid = s.grid;
         self.rest = s.rest;
@@ -1133,7 +1191,15 @@ impl Simulation {
         max_iterations: usize,
         load: f64,
     ) -> Result<(usize, f64), SimError> {
-        let mut lin = LinearSolver::new(Method::Direct, 0.0, 0, 0);
+        // the multigrid scenes (too fine to factorise) solve Newton's systems with it, tightly
+        let mut lin = if self.solver.method == Method::PcgMultigrid {
+            let mut l = LinearSolver::new(Method::PcgMultigrid, 1e-10, 2000, 0);
+            l.coarsest_blocks = self.params.multigrid_coarsest;
+            l.set_mesh(self.multigrid_mesh(), 1 << self.grid.levels);
+            l
+        } else {
+            LinearSolver::new(Method::Direct, 0.0, 0, 0)
+        };
         let scale = self.grid.cell_size.iter().cloned().fold(0.0, f64::max);
         let mut r = self.residual();
         // a load of zero (prescribed displacements only): the first residual is the yardstick
@@ -1253,9 +1319,55 @@ impl Simulation {
     /// contact model needs (T → ∞ is the static compliance; a finite T keeps parts that a cut set
     /// free well-posed). Overwrites the assembled system (the next step rebuilds it).
     pub fn solve_compliance(&mut self, b: &mut [Vec<f64>], horizon: f64) -> Result<(), SimError> {
-        self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
-        self.assemble_springs(1.0);
+        let mg = self.compliance_solver.method == Method::PcgMultigrid;
+        match self.assembled.take() {
+            // the step's matrix holds K + springs already: (A − cm M)/ck + M/T², no assembly
+            Some((cm, ck, springs)) if mg && springs == self.springs => {
+                let inv = 1.0 / ck;
+                for v in &mut self.system.values {
+                    *v *= inv;
+                }
+                let shift = 1.0 / (horizon * horizon) - cm / ck;
+                for n in 0..self.eq.len() {
+                    let e = self.eq[n];
+                    if e != NONE {
+                        for c in 0..3 {
+                            self.system.values[self.system.diag[3 * e as usize + c]] +=
+                                shift * self.mass[n];
+                        }
+                    }
+                }
+            }
+            _ => {
+                self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
+                self.assemble_springs(1.0);
+            }
+        }
         let n = self.system.n;
+        if mg {
+            // multigrid CG, all columns at once, from the last call's solution where it had as
+            // many (the contacts move little between steps): no factorisation of the fine system
+            let k = b.len();
+            let rhs: Vec<f64> = b.iter().flat_map(|c| c.iter().copied()).collect();
+            if self.compliance_guess.len() != rhs.len() {
+                self.compliance_guess = vec![0.0; rhs.len()];
+            }
+            let most = crate::solver::MAX_COLS;
+            for c0 in (0..k).step_by(most) {
+                let kk = (k - c0).min(most);
+                let rg = c0 * n..(c0 + kk) * n;
+                self.compliance_solver.solve_cols(
+                    &self.system,
+                    &rhs[rg.clone()],
+                    &mut self.compliance_guess[rg],
+                    kk,
+                )?;
+            }
+            for (i, col) in b.iter_mut().enumerate() {
+                col.copy_from_slice(&self.compliance_guess[i * n..(i + 1) * n]);
+            }
+            return Ok(());
+        }
         self.compliance_solver.factor_only(&self.system)?;
         // all columns (six per tool) in multi-right-hand-side solves of up to MAX_COLS
         let mut packed: Vec<f64> = b.iter().flat_map(|c| c.iter().copied()).collect();
@@ -1368,6 +1480,17 @@ impl Simulation {
 
 /// Row-sum lumped nodal masses of the condensed element mass matrices; a hanging node's mass
 /// is lumped onto its masters by its weights (Σ M unchanged).
+/// The contact model's compliance solver: a direct factorisation, or with the multigrid method
+/// multigrid CG to a relative residual of 10⁻³: the 6×6 stiffness is a Rayleigh quotient of the
+/// solution (Hᵀ X), its error second order in X's — measured on the 1 mm brain's blade, 3·10⁻⁴
+/// of the stiffness against 10⁻⁹ (10⁻²: 2.5·10⁻³).
+fn compliance_solver(method: Method) -> LinearSolver {
+    match method {
+        Method::PcgMultigrid => LinearSolver::new(Method::PcgMultigrid, 1e-3, 500, 0),
+        _ => LinearSolver::new(Method::Direct, 0.0, 0, 0),
+    }
+}
+
 fn lumped_mass(grid: &BranchedGrid) -> Vec<f64> {
     let mut mass = vec![0.0; grid.nodes()];
     for el in &grid.elements {

@@ -8,6 +8,8 @@
 //!   `refactor_iterations`. The symbolic analysis is reused until the topology changes.
 //! - [`Method::Direct`]: a fresh numeric Cholesky every step (symbolic reused). Exact, slower.
 //! - [`Method::PcgJacobi`]: CG with a 3×3 block-Jacobi preconditioner. No factorisation at all.
+//! - [`Method::PcgMultigrid`]: CG preconditioned by a V-cycle over the branched grid's own levels
+//!   ([`crate::mg`]): cost linear in the dofs, for the fine scans a factorisation cannot follow.
 
 use crate::error::SimError;
 use faer::dyn_stack::{MemBuffer, MemStack};
@@ -21,7 +23,7 @@ use nalgebra::Matrix3;
 
 /// A sparse Cholesky factor whose symbolic analysis, value storage and scratch are kept and
 /// reused: refactorising with the same pattern allocates nothing.
-struct Factor {
+pub(crate) struct Factor {
     symbolic: SymbolicCholesky<usize>,
     values: Vec<f64>,
     numeric_scratch: MemBuffer,
@@ -30,7 +32,7 @@ struct Factor {
 }
 
 impl Factor {
-    fn analyse(a: SymbolicSparseColMatRef<'_, usize>) -> Result<Self, SimError> {
+    pub(crate) fn analyse(a: SymbolicSparseColMatRef<'_, usize>) -> Result<Self, SimError> {
         // faer picks simplicial or supernodal by flop ratio; forcing simplicial was measured
         // slower here (breast cut bench: 151–168 vs 176–213 steps/s).
         let params = CholeskySymbolicParams::default();
@@ -52,7 +54,7 @@ impl Factor {
         })
     }
 
-    fn factorize(&mut self, a: SparseColMatRef<'_, usize, f64>) -> Result<(), SimError> {
+    pub(crate) fn factorize(&mut self, a: SparseColMatRef<'_, usize, f64>) -> Result<(), SimError> {
         self.ready = false;
         self.symbolic
             .factorize_numeric_llt(
@@ -70,7 +72,7 @@ impl Factor {
     }
 
     /// x ← A⁻¹ x for `cols` column-major right-hand sides (at most 6).
-    fn solve_cols(&mut self, x: &mut [f64], cols: usize) {
+    pub(crate) fn solve_cols(&mut self, x: &mut [f64], cols: usize) {
         let n = x.len() / cols;
         LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(
             Conj::No,
@@ -80,7 +82,7 @@ impl Factor {
         );
     }
 
-    fn solve(&mut self, x: &mut [f64]) {
+    pub(crate) fn solve(&mut self, x: &mut [f64]) {
         self.solve_cols(x, 1);
     }
 }
@@ -94,11 +96,17 @@ pub enum Method {
     PcgFactor,
     Direct,
     PcgJacobi,
+    PcgMultigrid,
 }
 
 impl Method {
     /// Every method, in the order the messages list them.
-    pub const ALL: [Method; 3] = [Method::PcgFactor, Method::Direct, Method::PcgJacobi];
+    pub const ALL: [Method; 4] = [
+        Method::PcgFactor,
+        Method::Direct,
+        Method::PcgJacobi,
+        Method::PcgMultigrid,
+    ];
 
     /// The one name of each method: the scene key's, the `--method` flag's, the reports'.
     pub fn name(self) -> &'static str {
@@ -106,6 +114,7 @@ impl Method {
             Method::PcgFactor => "pcg-factor",
             Method::Direct => "direct",
             Method::PcgJacobi => "pcg-jacobi",
+            Method::PcgMultigrid => "pcg-multigrid",
         }
     }
 
@@ -135,6 +144,10 @@ pub struct System {
     pub values: Vec<f64>,
     /// Value index of each diagonal entry.
     pub diag: Vec<usize>,
+    /// The block pattern: node block b's column couples to blocks `nb[nb_ptr[b]..nb_ptr[b + 1]]`
+    /// (sorted), the values of its column 3b + c at `col_ptr[3b + c] + 3·k + row component`.
+    pub nb_ptr: Vec<usize>,
+    pub nb: Vec<u32>,
 }
 
 impl System {
@@ -161,16 +174,68 @@ impl System {
             }
         }
         let nnz = row_idx.len();
+        let mut nb_ptr = Vec::with_capacity(nn + 1);
+        nb_ptr.push(0);
+        let mut nb = Vec::new();
+        for l in neighbours {
+            nb.extend_from_slice(l);
+            nb_ptr.push(nb.len());
+        }
         Self {
             n,
             col_ptr,
             row_idx,
             values: vec![0.0; nnz],
             diag,
+            nb_ptr,
+            nb,
         }
     }
 
-    fn symbolic(&self) -> SymbolicSparseColMatRef<'_, usize> {
+    /// Node blocks per side.
+    pub fn blocks(&self) -> usize {
+        self.nb_ptr.len().saturating_sub(1)
+    }
+
+    /// The blocks node block `b`'s columns couple to.
+    pub fn block_column(&self, b: usize) -> &[u32] {
+        &self.nb[self.nb_ptr[b]..self.nb_ptr[b + 1]]
+    }
+
+    /// Node block `b`'s 3×3 diagonal block.
+    pub fn diagonal_block(&self, b: usize) -> Matrix3<f64> {
+        // the block's rows are consecutive in each column: row 3b + i sits i − j from the diagonal
+        Matrix3::from_fn(|i, j| self.values[self.diag[3 * b + j] + i - j])
+    }
+
+    /// (A x) over node block `b`'s three rows: the dot products of its columns with x (A is
+    /// symmetric: column j is row j). The three columns in one pass, x read once per block.
+    #[inline]
+    pub fn block_row_times(&self, b: usize, x: &[f64]) -> [f64; 3] {
+        let nbs = self.block_column(b);
+        let m = 3 * nbs.len();
+        let col = |c: usize| {
+            let s = self.col_ptr[3 * b + c];
+            &self.values[s..s + m]
+        };
+        let (v0, v1, v2) = (col(0), col(1), col(2));
+        let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+        for (((&a, c0), c1), c2) in nbs
+            .iter()
+            .zip(v0.chunks_exact(3))
+            .zip(v1.chunks_exact(3))
+            .zip(v2.chunks_exact(3))
+        {
+            let a = 3 * a as usize;
+            let xa = &x[a..a + 3];
+            s0 += c0[0] * xa[0] + c0[1] * xa[1] + c0[2] * xa[2];
+            s1 += c1[0] * xa[0] + c1[1] * xa[1] + c1[2] * xa[2];
+            s2 += c2[0] * xa[0] + c2[1] * xa[1] + c2[2] * xa[2];
+        }
+        [s0, s1, s2]
+    }
+
+    pub(crate) fn symbolic(&self) -> SymbolicSparseColMatRef<'_, usize> {
         SymbolicSparseColMatRef::new_checked(self.n, self.n, &self.col_ptr, None, &self.row_idx)
     }
 
@@ -178,8 +243,25 @@ impl System {
         SparseColMatRef::new(self.symbolic(), &self.values)
     }
 
-    /// y = A x.
+    /// Y = A X for `k` columns (column-major), block row by block row.
+    pub fn mul_cols(&self, x: &[f64], y: &mut [f64], k: usize) {
+        let n = self.n;
+        for b in 0..self.blocks() {
+            for col in 0..k {
+                let v = self.block_row_times(b, &x[col * n..(col + 1) * n]);
+                y[col * n + 3 * b..col * n + 3 * b + 3].copy_from_slice(&v);
+            }
+        }
+    }
+
+    /// y = A x, block row by block row (gathers: no scattered writes).
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
+        if self.blocks() * 3 == self.n {
+            for b in 0..self.blocks() {
+                y[3 * b..3 * b + 3].copy_from_slice(&self.block_row_times(b, x));
+            }
+            return;
+        }
         y.fill(0.0);
         for j in 0..self.n {
             let xj = x[j];
@@ -212,6 +294,14 @@ pub struct LinearSolver {
     z: Vec<f64>,
     p: Vec<f64>,
     ap: Vec<f64>,
+    /// The mesh the multigrid coarsens, and its cells' edge in voxels ([`LinearSolver::set_mesh`]).
+    mesh: Option<(crate::mg::Mesh, u32)>,
+    mg: Option<crate::mg::Multigrid>,
+    /// CG iterations right after the multigrid's last refresh: its coarse operators are renewed
+    /// when a solve needs half as many again (they were computed from an older system).
+    mg_base_iterations: usize,
+    /// The multigrid's coarsest level has at most this many node blocks (factorised there).
+    pub coarsest_blocks: usize,
 }
 
 impl LinearSolver {
@@ -233,7 +323,27 @@ impl LinearSolver {
             z: Vec::new(),
             p: Vec::new(),
             ap: Vec::new(),
+            mesh: None,
+            mg: None,
+            mg_base_iterations: 0,
+            coarsest_blocks: crate::mg::COARSEST_BLOCKS,
         }
+    }
+
+    /// The mesh of the system's unknowns (the branched grid's elements, cells of `size` voxels):
+    /// what [`Method::PcgMultigrid`] coarsens. Set it again whenever the pattern changes.
+    pub fn set_mesh(&mut self, mesh: crate::mg::Mesh, size: u32) {
+        self.mesh = Some((mesh, size));
+        self.mg = None;
+    }
+
+    /// The multigrid's dofs per level, finest first (empty before its first solve, or for the
+    /// other methods).
+    pub fn multigrid_levels(&self, fine: usize) -> Vec<usize> {
+        self.mg
+            .as_ref()
+            .map(|m| m.level_dofs(fine))
+            .unwrap_or_default()
     }
 
     /// Refactorise at the next solve (the factor may hold a rolled-back step's values).
@@ -247,6 +357,7 @@ impl LinearSolver {
     /// Forget the symbolic analysis and the factor (the pattern changed).
     pub fn invalidate_pattern(&mut self) {
         self.factor = None;
+        self.mg = None;
         self.refactor_next = true;
     }
 
@@ -314,6 +425,7 @@ impl LinearSolver {
                     Err(e) => Err(e),
                 }
             }
+            Method::PcgMultigrid => self.solve_cols(a, b, x, 1),
             Method::PcgJacobi => {
                 self.block_inv.clear();
                 for nb in 0..n / 3 {
@@ -337,8 +449,177 @@ impl LinearSolver {
         }
     }
 
-    fn precondition(&mut self, r: &[f64], z: &mut [f64]) {
+    /// Solve A X = B for `k` ≤ [`MAX_COLS`] columns (column-major; `x` holds the initial guesses)
+    /// with multigrid CG, one CG per column sharing every pass over the matrix. The stats: the
+    /// most iterations and the largest relative residual of any column.
+    pub fn solve_cols(
+        &mut self,
+        a: &System,
+        b: &[f64],
+        x: &mut [f64],
+        k: usize,
+    ) -> Result<SolveStats, SimError> {
+        assert!(self.method == Method::PcgMultigrid && (1..=MAX_COLS).contains(&k));
+        assert!(b.len() == a.n * k && x.len() == b.len());
+        if a.n == 0 {
+            return Ok(SolveStats::default());
+        }
+        if self.mg.is_none() {
+            let (mesh, size) = self
+                .mesh
+                .as_ref()
+                .ok_or_else(|| SimError::Solver("pcg-multigrid needs the system's mesh".into()))?;
+            self.mg = Some(crate::mg::Multigrid::build(
+                mesh,
+                *size,
+                a,
+                self.coarsest_blocks,
+            ));
+        }
+        let mg = self.mg.as_mut().unwrap();
+        let mut refreshed = false;
+        if self.refactor_next || !mg.is_ready() {
+            mg.refresh(a)?;
+            self.refactor_next = false;
+            refreshed = true;
+        }
+        mg.prepare(a)?;
+        let guess = x.to_vec();
+        let st = match self.pcg_cols(a, b, x, k) {
+            Err(_) if !refreshed => {
+                // the coarse operators have aged too far: renew them and start again
+                self.mg.as_mut().unwrap().refresh(a)?;
+                refreshed = true;
+                x.copy_from_slice(&guess);
+                self.pcg_cols(a, b, x, k)?
+            }
+            r => r?,
+        };
+        if refreshed {
+            self.mg_base_iterations = st.iterations;
+        } else if st.iterations > self.mg_base_iterations * 3 / 2 + 2 {
+            self.refactor_next = true;
+        }
+        Ok(SolveStats {
+            refactored: refreshed,
+            ..st
+        })
+    }
+
+    /// `k` preconditioned CGs in lockstep (column-major vectors): each column its own step
+    /// lengths and stopping test, the matrix and the V-cycle applied to all columns at once.
+    fn pcg_cols(
+        &mut self,
+        a: &System,
+        b: &[f64],
+        x: &mut [f64],
+        k: usize,
+    ) -> Result<SolveStats, SimError> {
+        let n = a.n;
+        let mut r = std::mem::take(&mut self.r);
+        let mut z = std::mem::take(&mut self.z);
+        let mut p = std::mem::take(&mut self.p);
+        let mut ap = std::mem::take(&mut self.ap);
+        for v in [&mut r, &mut z, &mut p, &mut ap] {
+            v.resize(n * k, 0.0);
+        }
+        let col = |c: usize| -> std::ops::Range<usize> { c * n..(c + 1) * n };
+        let result = (|| {
+            let bnorm: Vec<f64> = (0..k).map(|c| dot(&b[col(c)], &b[col(c)]).sqrt()).collect();
+            a.mul_cols(x, &mut ap, k);
+            for i in 0..n * k {
+                r[i] = b[i] - ap[i];
+            }
+            let mut rnorm: Vec<f64> = (0..k).map(|c| dot(&r[col(c)], &r[col(c)]).sqrt()).collect();
+            // a guess worse than none (a warm start from a model that moved away) is dropped
+            for c in 0..k {
+                if bnorm[c] == 0.0 || rnorm[c] > bnorm[c] {
+                    let rg = col(c);
+                    x[rg.clone()].fill(0.0);
+                    r[rg.clone()].copy_from_slice(&b[rg]);
+                    rnorm[c] = bnorm[c];
+                }
+            }
+            let tol: Vec<f64> = bnorm.iter().map(|b| self.tolerance * b).collect();
+            let mut done: Vec<bool> = (0..k).map(|c| rnorm[c] <= tol[c]).collect();
+            let relative = |rnorm: &[f64]| {
+                (0..k)
+                    .map(|c| {
+                        if bnorm[c] > 0.0 {
+                            rnorm[c] / bnorm[c]
+                        } else {
+                            0.0
+                        }
+                    })
+                    .fold(0.0, f64::max)
+            };
+            if done.iter().all(|d| *d) {
+                return Ok(SolveStats {
+                    iterations: 0,
+                    refactored: false,
+                    residual: relative(&rnorm),
+                });
+            }
+            self.mg.as_mut().unwrap().apply(a, &r, &mut z, k);
+            p.copy_from_slice(&z);
+            let mut rz: Vec<f64> = (0..k).map(|c| dot(&r[col(c)], &z[col(c)])).collect();
+            for it in 1..=self.max_iterations {
+                a.mul_cols(&p, &mut ap, k);
+                for c in 0..k {
+                    if done[c] {
+                        continue;
+                    }
+                    let rg = col(c);
+                    let pap = dot(&p[rg.clone()], &ap[rg.clone()]);
+                    if !(pap > 0.0) {
+                        return Err(SimError::NotPositiveDefinite(format!(
+                            "pᵀAp = {pap:e} in CG (column {c})"
+                        )));
+                    }
+                    let alpha = rz[c] / pap;
+                    for i in rg.clone() {
+                        x[i] += alpha * p[i];
+                        r[i] -= alpha * ap[i];
+                    }
+                    rnorm[c] = dot(&r[rg.clone()], &r[rg]).sqrt();
+                    done[c] = rnorm[c] <= tol[c];
+                }
+                if done.iter().all(|d| *d) {
+                    return Ok(SolveStats {
+                        iterations: it,
+                        refactored: false,
+                        residual: relative(&rnorm),
+                    });
+                }
+                self.mg.as_mut().unwrap().apply(a, &r, &mut z, k);
+                for c in 0..k {
+                    if done[c] {
+                        continue;
+                    }
+                    let rg = col(c);
+                    let rz_new = dot(&r[rg.clone()], &z[rg.clone()]);
+                    let beta = rz_new / rz[c];
+                    rz[c] = rz_new;
+                    for i in rg {
+                        p[i] = z[i] + beta * p[i];
+                    }
+                }
+            }
+            Err(SimError::NoConvergence {
+                iterations: self.max_iterations,
+                residual: relative(&rnorm),
+            })
+        })();
+        self.r = r;
+        self.z = z;
+        self.p = p;
+        self.ap = ap;
+        result
+    }
+
+    fn precondition(&mut self, a: &System, r: &[f64], z: &mut [f64]) {
         match self.method {
+            Method::PcgMultigrid => self.mg.as_mut().unwrap().apply(a, r, z, 1),
             Method::PcgJacobi => {
                 for (nb, inv) in self.block_inv.iter().enumerate() {
                     let v = inv * nalgebra::Vector3::new(r[3 * nb], r[3 * nb + 1], r[3 * nb + 2]);
@@ -380,7 +661,7 @@ impl LinearSolver {
                     residual: rnorm / bnorm,
                 });
             }
-            self.precondition(&r, &mut z);
+            self.precondition(a, &r, &mut z);
             p.copy_from_slice(&z);
             let mut rz = dot(&r, &z);
             for it in 1..=self.max_iterations {
@@ -404,7 +685,7 @@ impl LinearSolver {
                         residual: rnorm / bnorm,
                     });
                 }
-                self.precondition(&r, &mut z);
+                self.precondition(a, &r, &mut z);
                 let rz_new = dot(&r, &z);
                 let beta = rz_new / rz;
                 rz = rz_new;
@@ -441,7 +722,7 @@ mod method_names {
         }
         assert_eq!(
             "magic".parse::<Method>(),
-            Err("`magic`: expected pcg-factor, direct or pcg-jacobi".to_string())
+            Err("`magic`: expected pcg-factor, direct, pcg-jacobi or pcg-multigrid".to_string())
         );
     }
 }

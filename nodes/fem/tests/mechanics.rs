@@ -46,21 +46,28 @@ fn cantilever_converges_to_beam_theory() {
     let eb = q * len.powi(4) / (8.0 * e * i);
     let gmod = e / (2.0 * (1.0 + nu));
     let timoshenko = eb + q * len * len / (2.0 * (5.0 / 6.0) * gmod * t * t);
-    let mut errors = Vec::new();
-    for k in [1usize, 2, 4, 8] {
-        let mut sim = cantilever([8 * k, k, k], t / k as f64, 0, e, nu, rho, g);
-        sim.solve_static(20).unwrap();
-        let d = tip_deflection(&sim, len, t, t);
-        errors.push(((d - timoshenko) / timoshenko).abs());
-        eprintln!("{k} elements through the thickness: tip {d:.6e} m, EB {eb:.6e}, Timoshenko {timoshenko:.6e}, error {:.2}%", 100.0 * errors.last().unwrap());
+    // the static solves' linear systems by the direct factorisation, then by the multigrid
+    for method in [Method::Direct, Method::PcgMultigrid] {
+        let mut errors = Vec::new();
+        for k in [1usize, 2, 4, 8] {
+            let mut sim = cantilever([8 * k, k, k], t / k as f64, 0, e, nu, rho, g);
+            if method == Method::PcgMultigrid {
+                sim.set_solver(method, 1e-10, 2000);
+            }
+            sim.solve_static(20).unwrap();
+            let d = tip_deflection(&sim, len, t, t);
+            errors.push(((d - timoshenko) / timoshenko).abs());
+            eprintln!("{}: {k} elements through the thickness: tip {d:.6e} m, EB {eb:.6e}, Timoshenko {timoshenko:.6e}, error {:.2}%", method.name(), 100.0 * errors.last().unwrap());
+        }
+        for w in errors.windows(2) {
+            assert!(w[1] < w[0], "error must fall under refinement: {errors:?}");
+        }
+        assert!(
+            *errors.last().unwrap() < 0.03,
+            "{}: finest mesh within 3% of beam theory: {errors:?}",
+            method.name()
+        );
     }
-    for w in errors.windows(2) {
-        assert!(w[1] < w[0], "error must fall under refinement: {errors:?}");
-    }
-    assert!(
-        *errors.last().unwrap() < 0.03,
-        "finest mesh within 3% of beam theory: {errors:?}"
-    );
 }
 
 #[test]
@@ -243,10 +250,12 @@ fn damped_dynamics_settle_to_the_static_solution() {
 #[test]
 fn solver_strategies_agree() {
     let mut runs = Vec::new();
-    for m in [Method::Direct, Method::PcgFactor, Method::PcgJacobi] {
+    for m in Method::ALL {
         let mut scene = Scene::load("sphere").unwrap();
         scene.solver.method = m;
         scene.solver.tolerance = 1e-12;
+        // the multigrid with coarse levels even on this small scene
+        scene.solver.multigrid_coarsest = 10;
         let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
         for _ in 0..40 {
             sim.step().unwrap();
@@ -280,6 +289,12 @@ fn anisotropic_voxels_make_box_elements() {
 /// the difference is the tissue's, not the pillars' place in the grid.
 #[test]
 fn tissue_matters_two_labels_with_different_moduli_sag_in_their_ratio() {
+    for method in [Method::Direct, Method::PcgMultigrid] {
+        two_labels_sag_in_their_ratio(method);
+    }
+}
+
+fn two_labels_sag_in_their_ratio(method: Method) {
     let sag = |e1: f64, e2: f64| -> (f64, f64) {
         let h = 0.003;
         let mut vol = incise_fem::LabelVolume::new([12, 4, 16], [h; 3], Frame::identity()).unwrap();
@@ -318,6 +333,11 @@ fn tissue_matters_two_labels_with_different_moduli_sag_in_their_ratio() {
             ..Default::default()
         };
         let mut sim = Simulation::new(grid, Frame::identity(), params, fixed);
+        if method == Method::PcgMultigrid {
+            // coarse levels even on these two small pillars
+            sim.params.multigrid_coarsest = 4;
+            sim.set_solver(method, 1e-10, 2000);
+        }
         sim.solve_static(30).unwrap();
         let top = |left: bool| {
             (0..sim.grid.nodes())
@@ -338,7 +358,8 @@ fn tissue_matters_two_labels_with_different_moduli_sag_in_their_ratio() {
     let ratio = grey / white;
     assert!(
         (ratio - 1895.0 / 1389.0).abs() < 0.01 * 1895.0 / 1389.0,
-        "sag ratio {ratio} vs E ratio {}",
+        "{}: sag ratio {ratio} vs E ratio {}",
+        method.name(),
         1895.0 / 1389.0
     );
     let (a, b) = sag(1389.0, 1389.0);

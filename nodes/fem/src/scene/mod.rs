@@ -28,7 +28,7 @@ use sections::{
 use tools::parse_tools;
 
 /// The scenes compiled into the binary.
-pub const BUILTIN: [(&str, &str); 9] = [
+pub const BUILTIN: [(&str, &str); 10] = [
     ("liver", include_str!("../../../../config/liver.toml")),
     ("breast", include_str!("../../../../config/breast.toml")),
     (
@@ -38,6 +38,10 @@ pub const BUILTIN: [(&str, &str); 9] = [
     ("sphere", include_str!("../../../../config/sphere.toml")),
     ("u-tube", include_str!("../../../../config/u-tube.toml")),
     ("brain", include_str!("../../../../config/brain.toml")),
+    (
+        "brain-1mm",
+        include_str!("../../../../config/brain-1mm.toml"),
+    ),
     ("fold", include_str!("../../../../config/fold.toml")),
     ("flaps", include_str!("../../../../config/flaps.toml")),
     ("flap", include_str!("../../../../config/flap.toml")),
