@@ -235,4 +235,47 @@ fn the_brain_scene_is_rebuilt_from_nilearn_and_matches() {
         a.spacing, [0.003; 3],
         "3 mm (the maps' unknown units read as mm)"
     );
+    // brain-1mm: the maps' own voxels, the same rule
+    let out1 = dir.path().join("brain-1mm.nii.gz");
+    let made = Command::new("bash")
+        .arg(root.join("config/brain/make.sh"))
+        .args(["--mm", "1"])
+        .arg(&out1)
+        .env("INCISE", env!("CARGO_BIN_EXE_incise"))
+        .output()
+        .unwrap();
+    assert!(
+        made.status.success(),
+        "make.sh --mm 1: {}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&made.stdout).unwrap();
+    assert_eq!(report["label_counts"]["1"], 1_079_544, "{report}");
+    assert_eq!(report["label_counts"]["2"], 632_002, "{report}");
+    let (a, b) = (
+        incise_fem::nifti::read(&root.join("config/brain/mni152-gm-wm-1mm.nii.gz")).unwrap(),
+        incise_fem::nifti::read(&out1).unwrap(),
+    );
+    assert_eq!((a.dims, a.spacing), (b.dims, b.spacing));
+    assert_eq!(a.spacing, [0.001; 3]);
+    assert!(
+        a.labels == b.labels,
+        "brain-1mm: labels differ from the committed file"
+    );
+    let text = std::fs::read_to_string(root.join("config/brain-1mm.toml")).unwrap();
+    assert!(text.contains("1,711,546 voxels (grey 1,079,544, white 632,002)"));
+}
+
+/// The shipped 1 mm brain builds to the size its scene and the README give.
+#[test]
+fn the_1mm_brain_scene_has_the_documented_size() {
+    let info = incise(&["scene", "info", "brain-1mm", "--json"]);
+    assert!(
+        info.status.success(),
+        "{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
+    let info: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert_eq!(info["fine_voxels"], 1_711_546, "{info}");
+    assert_eq!(info["elements"], 4745, "{info}");
 }

@@ -120,48 +120,31 @@ impl Transfer {
         &self.t_from[self.t_ptr[c] as usize..self.t_ptr[c + 1] as usize]
     }
 
-    /// rc = Pᵀ r, for `k` columns (column-major).
+    /// rc = Pᵀ r, for `k` columns (interleaved: unknown i's column c at i·k + c).
     fn restrict(&self, r: &[f64], rc: &mut [f64], k: usize) {
-        let (nf, nc) = (r.len() / k, 3 * self.coarse);
-        for col in 0..k {
-            self.restrict_one(
-                &r[col * nf..(col + 1) * nf],
-                &mut rc[col * nc..(col + 1) * nc],
-            );
-        }
-    }
-
-    fn restrict_one(&self, r: &[f64], rc: &mut [f64]) {
+        let m = 3 * k;
         for c in 0..self.coarse {
-            let mut s = [0.0; 3];
+            let out = &mut rc[c * m..(c + 1) * m];
+            out.fill(0.0);
             for &(f, w) in self.col(c) {
-                let f = 3 * f as usize;
-                s[0] += w * r[f];
-                s[1] += w * r[f + 1];
-                s[2] += w * r[f + 2];
+                let f = f as usize * m;
+                for (o, v) in out.iter_mut().zip(&r[f..f + m]) {
+                    *o += w * v;
+                }
             }
-            rc[3 * c..3 * c + 3].copy_from_slice(&s);
         }
     }
 
-    /// x += P ec, for `k` columns (column-major).
+    /// x += P ec, for `k` columns (interleaved).
     fn prolong_add(&self, ec: &[f64], x: &mut [f64], k: usize) {
-        let (nf, nc) = (x.len() / k, 3 * self.coarse);
-        for col in 0..k {
-            self.prolong_add_one(
-                &ec[col * nc..(col + 1) * nc],
-                &mut x[col * nf..(col + 1) * nf],
-            );
-        }
-    }
-
-    fn prolong_add_one(&self, ec: &[f64], x: &mut [f64]) {
-        for f in 0..self.ptr.len() - 1 {
+        let m = 3 * k;
+        for f in 0..self.rows() {
+            let out = &mut x[f * m..(f + 1) * m];
             for &(c, w) in self.row(f) {
-                let c = 3 * c as usize;
-                x[3 * f] += w * ec[c];
-                x[3 * f + 1] += w * ec[c + 1];
-                x[3 * f + 2] += w * ec[c + 2];
+                let c = c as usize * m;
+                for (o, v) in out.iter_mut().zip(&ec[c..c + m]) {
+                    *o += w * v;
+                }
             }
         }
     }
@@ -378,8 +361,8 @@ fn diagonal_inverses(a: &System, out: &mut Vec<Matrix3<f64>>) -> Result<(), SimE
 }
 
 /// One Gauss–Seidel sweep over the node blocks of A x = r: x_b += D_b⁻¹ (r − A x)_b, in order
-/// (`forward`) or in reverse; `k` columns (column-major), each node block's columns together
-/// (its matrix entries read once from memory).
+/// (`forward`) or in reverse; `k` columns interleaved, each node block's matrix entries read
+/// once for all of them.
 fn gauss_seidel(
     a: &System,
     dinv: &[Matrix3<f64>],
@@ -388,21 +371,23 @@ fn gauss_seidel(
     k: usize,
     forward: bool,
 ) {
-    let (nb, n) = (a.blocks(), a.n);
+    let nb = a.blocks();
+    let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
+    let m = 3 * k;
     for q in 0..nb {
         let b = if forward { q } else { nb - 1 - q };
-        for col in 0..k {
-            let (xs, rs) = (&mut x[col * n..(col + 1) * n], &r[col * n..(col + 1) * n]);
-            let ax = a.block_row_times(b, xs);
-            let d = Vector3::new(
-                rs[3 * b] - ax[0],
-                rs[3 * b + 1] - ax[1],
-                rs[3 * b + 2] - ax[2],
+        a.block_row_times_k(b, x, k, &mut ax[..m]);
+        let d = &dinv[b];
+        for c in 0..k {
+            let res = Vector3::new(
+                r[b * m + c] - ax[c],
+                r[b * m + k + c] - ax[k + c],
+                r[b * m + 2 * k + c] - ax[2 * k + c],
             );
-            let dx = dinv[b] * d;
-            xs[3 * b] += dx.x;
-            xs[3 * b + 1] += dx.y;
-            xs[3 * b + 2] += dx.z;
+            let dx = d * res;
+            x[b * m + c] += dx.x;
+            x[b * m + k + c] += dx.y;
+            x[b * m + 2 * k + c] += dx.z;
         }
     }
 }
@@ -425,6 +410,8 @@ pub struct Multigrid {
     fine_dinv: Vec<Matrix3<f64>>,
     fine_res: Vec<f64>,
     coarsest: Option<Factor>,
+    /// The coarsest level's right-hand sides, column-major for the factor.
+    coarse_cols: Vec<f64>,
     slot: Vec<u32>,
     /// Gauss–Seidel sweeps before and after each coarse correction.
     pub sweeps: usize,
@@ -470,6 +457,7 @@ impl Multigrid {
             fine_dinv: Vec::new(),
             fine_res: Vec::new(),
             coarsest: None,
+            coarse_cols: Vec::new(),
             slot: Vec::new(),
             sweeps: SWEEPS,
             ready: false,
@@ -531,7 +519,7 @@ impl Multigrid {
     }
 
     /// z ← one V-cycle on A z = r from z = 0, for `k` ≤ [`crate::solver::MAX_COLS`] columns
-    /// (column-major).
+    /// (interleaved: unknown i's column c at i·k + c).
     pub fn apply(&mut self, a: &System, r: &[f64], z: &mut [f64], k: usize) {
         let factor = self.coarsest.as_mut().expect("refresh before apply");
         self.fine_res.resize(a.n * k, 0.0);
@@ -540,6 +528,8 @@ impl Multigrid {
                 v.resize(l.a.n * k, 0.0);
             }
         }
+        self.coarse_cols
+            .resize(self.levels.last().map_or(a.n, |l| l.a.n) * k, 0.0);
         vcycle(
             a,
             &self.fine_dinv,
@@ -548,6 +538,7 @@ impl Multigrid {
             &mut self.fine_res,
             &mut self.levels,
             factor,
+            &mut self.coarse_cols,
             self.sweeps,
             k,
         );
@@ -563,13 +554,25 @@ fn vcycle(
     res: &mut [f64],
     coarser: &mut [Level],
     factor: &mut Factor,
+    cols: &mut [f64],
     sweeps: usize,
     k: usize,
 ) {
     match coarser.split_first_mut() {
         None => {
-            x.copy_from_slice(r);
-            factor.solve_cols(x, k);
+            // the factor solves column-major right-hand sides
+            let n = r.len() / k;
+            for i in 0..n {
+                for c in 0..k {
+                    cols[c * n + i] = r[i * k + c];
+                }
+            }
+            factor.solve_cols(cols, k);
+            for i in 0..n {
+                for c in 0..k {
+                    x[i * k + c] = cols[c * n + i];
+                }
+            }
         }
         Some((next, rest)) => {
             x.fill(0.0);
@@ -589,7 +592,7 @@ fn vcycle(
                 res: resc,
             } = next;
             p.restrict(res, rc, k);
-            vcycle(ac, dc, rc, xc, resc, rest, factor, sweeps, k);
+            vcycle(ac, dc, rc, xc, resc, rest, factor, cols, sweeps, k);
             p.prolong_add(xc, x, k);
             for _ in 0..sweeps {
                 gauss_seidel(a, dinv, r, x, k, false);

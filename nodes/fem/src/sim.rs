@@ -1345,26 +1345,35 @@ impl Simulation {
         }
         let n = self.system.n;
         if mg {
-            // multigrid CG, all columns at once, from the last call's solution where it had as
-            // many (the contacts move little between steps): no factorisation of the fine system
+            // multigrid CG, all columns at once (interleaved), from the last call's solution
+            // where it had as many (the contacts move little between steps): no factorisation
+            // of the fine system
             let k = b.len();
-            let rhs: Vec<f64> = b.iter().flat_map(|c| c.iter().copied()).collect();
-            if self.compliance_guess.len() != rhs.len() {
-                self.compliance_guess = vec![0.0; rhs.len()];
-            }
             let most = crate::solver::MAX_COLS;
+            if self.compliance_guess.len() != n * k {
+                self.compliance_guess = vec![0.0; n * k];
+            }
             for c0 in (0..k).step_by(most) {
                 let kk = (k - c0).min(most);
-                let rg = c0 * n..(c0 + kk) * n;
-                self.compliance_solver.solve_cols(
-                    &self.system,
-                    &rhs[rg.clone()],
-                    &mut self.compliance_guess[rg],
-                    kk,
-                )?;
+                let mut rhs = vec![0.0; n * kk];
+                let mut x = vec![0.0; n * kk];
+                let guess = &self.compliance_guess[c0 * n..(c0 + kk) * n];
+                for c in 0..kk {
+                    for i in 0..n {
+                        rhs[i * kk + c] = b[c0 + c][i];
+                        x[i * kk + c] = guess[c * n + i];
+                    }
+                }
+                self.compliance_solver
+                    .solve_cols(&self.system, &rhs, &mut x, kk)?;
+                for c in 0..kk {
+                    for i in 0..n {
+                        b[c0 + c][i] = x[i * kk + c];
+                    }
+                }
             }
-            for (i, col) in b.iter_mut().enumerate() {
-                col.copy_from_slice(&self.compliance_guess[i * n..(i + 1) * n]);
+            for (i, col) in b.iter().enumerate() {
+                self.compliance_guess[i * n..(i + 1) * n].copy_from_slice(col);
             }
             return Ok(());
         }

@@ -243,25 +243,55 @@ impl System {
         SparseColMatRef::new(self.symbolic(), &self.values)
     }
 
-    /// Y = A X for `k` columns (column-major), block row by block row.
+    /// Y = A X for `k` columns interleaved (unknown i's column c at i·k + c), block row by
+    /// block row: each matrix entry read once for all columns.
     pub fn mul_cols(&self, x: &[f64], y: &mut [f64], k: usize) {
-        let n = self.n;
+        let m = 3 * k;
         for b in 0..self.blocks() {
-            for col in 0..k {
-                let v = self.block_row_times(b, &x[col * n..(col + 1) * n]);
-                y[col * n + 3 * b..col * n + 3 * b + 3].copy_from_slice(&v);
+            self.block_row_times_k(b, x, k, &mut y[b * m..(b + 1) * m]);
+        }
+    }
+
+    /// (A X) over node block `b`'s rows for `k` interleaved columns: `out[i·k + c]` for row
+    /// component i, column c.
+    #[inline]
+    pub fn block_row_times_k(&self, b: usize, x: &[f64], k: usize, out: &mut [f64]) {
+        if k == 1 {
+            out[..3].copy_from_slice(&self.block_row_times(b, x));
+            return;
+        }
+        let nbs = self.block_column(b);
+        let len = 3 * nbs.len();
+        let col = |c: usize| {
+            let s = self.col_ptr[3 * b + c];
+            &self.values[s..s + len]
+        };
+        let (v0, v1, v2) = (col(0), col(1), col(2));
+        let m = 3 * k;
+        out[..m].fill(0.0);
+        let (o0, rest) = out[..m].split_at_mut(k);
+        let (o1, o2) = rest.split_at_mut(k);
+        for (((&a, c0), c1), c2) in nbs
+            .iter()
+            .zip(v0.chunks_exact(3))
+            .zip(v1.chunks_exact(3))
+            .zip(v2.chunks_exact(3))
+        {
+            let xa = &x[a as usize * m..(a as usize + 1) * m];
+            let (x0, rest) = xa.split_at(k);
+            let (x1, x2) = rest.split_at(k);
+            for c in 0..k {
+                let (p, q, r) = (x0[c], x1[c], x2[c]);
+                o0[c] += c0[0] * p + c0[1] * q + c0[2] * r;
+                o1[c] += c1[0] * p + c1[1] * q + c1[2] * r;
+                o2[c] += c2[0] * p + c2[1] * q + c2[2] * r;
             }
         }
     }
 
-    /// y = A x, block row by block row (gathers: no scattered writes).
+    /// y = A x, column by column (scattered: the summation order every recorded bag was made
+    /// with — [`System::mul_cols`] gathers, in another order).
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
-        if self.blocks() * 3 == self.n {
-            for b in 0..self.blocks() {
-                y[3 * b..3 * b + 3].copy_from_slice(&self.block_row_times(b, x));
-            }
-            return;
-        }
         y.fill(0.0);
         for j in 0..self.n {
             let xj = x[j];
@@ -449,7 +479,8 @@ impl LinearSolver {
         }
     }
 
-    /// Solve A X = B for `k` ≤ [`MAX_COLS`] columns (column-major; `x` holds the initial guesses)
+    /// Solve A X = B for `k` ≤ [`MAX_COLS`] columns (interleaved: unknown i's column c at
+    /// i·k + c; `x` holds the initial guesses)
     /// with multigrid CG, one CG per column sharing every pass over the matrix. The stats: the
     /// most iterations and the largest relative residual of any column.
     pub fn solve_cols(
@@ -506,8 +537,9 @@ impl LinearSolver {
         })
     }
 
-    /// `k` preconditioned CGs in lockstep (column-major vectors): each column its own step
-    /// lengths and stopping test, the matrix and the V-cycle applied to all columns at once.
+    /// `k` preconditioned CGs in lockstep (vectors interleaved: unknown i's column c at
+    /// i·k + c): each column its own step lengths and stopping test, the matrix and the V-cycle
+    /// applied to all columns at once.
     fn pcg_cols(
         &mut self,
         a: &System,
@@ -523,26 +555,39 @@ impl LinearSolver {
         for v in [&mut r, &mut z, &mut p, &mut ap] {
             v.resize(n * k, 0.0);
         }
-        let col = |c: usize| -> std::ops::Range<usize> { c * n..(c + 1) * n };
+        // per-column dot products of interleaved vectors
+        let dots = |u: &[f64], v: &[f64]| -> [f64; MAX_COLS] {
+            let mut d = [0.0; MAX_COLS];
+            for (cu, cv) in u.chunks_exact(k).zip(v.chunks_exact(k)) {
+                for c in 0..k {
+                    d[c] += cu[c] * cv[c];
+                }
+            }
+            d
+        };
         let result = (|| {
-            let bnorm: Vec<f64> = (0..k).map(|c| dot(&b[col(c)], &b[col(c)]).sqrt()).collect();
+            let bnorm = dots(b, b).map(f64::sqrt);
             a.mul_cols(x, &mut ap, k);
             for i in 0..n * k {
                 r[i] = b[i] - ap[i];
             }
-            let mut rnorm: Vec<f64> = (0..k).map(|c| dot(&r[col(c)], &r[col(c)]).sqrt()).collect();
+            let mut rnorm = dots(&r, &r).map(f64::sqrt);
             // a guess worse than none (a warm start from a model that moved away) is dropped
             for c in 0..k {
                 if bnorm[c] == 0.0 || rnorm[c] > bnorm[c] {
-                    let rg = col(c);
-                    x[rg.clone()].fill(0.0);
-                    r[rg.clone()].copy_from_slice(&b[rg]);
+                    for i in (c..n * k).step_by(k) {
+                        x[i] = 0.0;
+                        r[i] = b[i];
+                    }
                     rnorm[c] = bnorm[c];
                 }
             }
-            let tol: Vec<f64> = bnorm.iter().map(|b| self.tolerance * b).collect();
-            let mut done: Vec<bool> = (0..k).map(|c| rnorm[c] <= tol[c]).collect();
-            let relative = |rnorm: &[f64]| {
+            let tol = bnorm.map(|b| self.tolerance * b);
+            let mut done = [true; MAX_COLS];
+            for c in 0..k {
+                done[c] = rnorm[c] <= tol[c];
+            }
+            let relative = |rnorm: &[f64; MAX_COLS]| {
                 (0..k)
                     .map(|c| {
                         if bnorm[c] > 0.0 {
@@ -562,27 +607,40 @@ impl LinearSolver {
             }
             self.mg.as_mut().unwrap().apply(a, &r, &mut z, k);
             p.copy_from_slice(&z);
-            let mut rz: Vec<f64> = (0..k).map(|c| dot(&r[col(c)], &z[col(c)])).collect();
+            let mut rz = dots(&r, &z);
             for it in 1..=self.max_iterations {
                 a.mul_cols(&p, &mut ap, k);
+                let pap = dots(&p, &ap);
+                let mut alpha = [0.0; MAX_COLS];
                 for c in 0..k {
                     if done[c] {
                         continue;
                     }
-                    let rg = col(c);
-                    let pap = dot(&p[rg.clone()], &ap[rg.clone()]);
-                    if !(pap > 0.0) {
+                    if !(pap[c] > 0.0) {
                         return Err(SimError::NotPositiveDefinite(format!(
-                            "pᵀAp = {pap:e} in CG (column {c})"
+                            "pᵀAp = {:e} in CG (column {c})",
+                            pap[c]
                         )));
                     }
-                    let alpha = rz[c] / pap;
-                    for i in rg.clone() {
-                        x[i] += alpha * p[i];
-                        r[i] -= alpha * ap[i];
+                    alpha[c] = rz[c] / pap[c];
+                }
+                // a converged column's alpha is 0: its x and r stay as they are
+                for ((xi, ri), (pi, api)) in x
+                    .chunks_exact_mut(k)
+                    .zip(r.chunks_exact_mut(k))
+                    .zip(p.chunks_exact(k).zip(ap.chunks_exact(k)))
+                {
+                    for c in 0..k {
+                        xi[c] += alpha[c] * pi[c];
+                        ri[c] -= alpha[c] * api[c];
                     }
-                    rnorm[c] = dot(&r[rg.clone()], &r[rg]).sqrt();
-                    done[c] = rnorm[c] <= tol[c];
+                }
+                let rr = dots(&r, &r);
+                for c in 0..k {
+                    if !done[c] {
+                        rnorm[c] = rr[c].sqrt();
+                        done[c] = rnorm[c] <= tol[c];
+                    }
                 }
                 if done.iter().all(|d| *d) {
                     return Ok(SolveStats {
@@ -592,16 +650,19 @@ impl LinearSolver {
                     });
                 }
                 self.mg.as_mut().unwrap().apply(a, &r, &mut z, k);
+                let rz_new = dots(&r, &z);
+                let mut beta = [0.0; MAX_COLS];
                 for c in 0..k {
-                    if done[c] {
-                        continue;
+                    if !done[c] {
+                        beta[c] = rz_new[c] / rz[c];
+                        rz[c] = rz_new[c];
                     }
-                    let rg = col(c);
-                    let rz_new = dot(&r[rg.clone()], &z[rg.clone()]);
-                    let beta = rz_new / rz[c];
-                    rz[c] = rz_new;
-                    for i in rg {
-                        p[i] = z[i] + beta * p[i];
+                }
+                for (pi, zi) in p.chunks_exact_mut(k).zip(z.chunks_exact(k)) {
+                    for c in 0..k {
+                        if !done[c] {
+                            pi[c] = zi[c] + beta[c] * pi[c];
+                        }
                     }
                 }
             }
