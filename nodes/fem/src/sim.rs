@@ -564,6 +564,18 @@ impl Simulation {
         }
     }
 
+    /// The system's diagonal += `cm` · the lumped mass of each free node.
+    fn add_mass(&mut self, cm: f64) {
+        for n in 0..self.eq.len() {
+            let e = self.eq[n];
+            if e != NONE {
+                for c in 0..3 {
+                    self.system.values[self.system.diag[3 * e as usize + c]] += cm * self.mass[n];
+                }
+            }
+        }
+    }
+
     /// Corotational elastic forces into `self.force`, and (if `ck` or `cm` ≠ 0) the system matrix
     /// `cm·M + ck·Σ R K Rᵀ` over the free dofs.
     fn forces_and_assemble(&mut self, cm: f64, ck: f64) {
@@ -574,15 +586,7 @@ impl Simulation {
         if assemble {
             self.assembled = None;
             self.system.values.fill(0.0);
-            for n in 0..self.eq.len() {
-                let e = self.eq[n];
-                if e != NONE {
-                    for c in 0..3 {
-                        self.system.values[self.system.diag[3 * e as usize + c]] +=
-                            cm * self.mass[n];
-                    }
-                }
-            }
+            self.add_mass(cm);
         }
         let mut energy = 0.0;
         for (e, el) in self.grid.elements.iter().enumerate() {
@@ -1327,16 +1331,7 @@ impl Simulation {
                 for v in &mut self.system.values {
                     *v *= inv;
                 }
-                let shift = 1.0 / (horizon * horizon) - cm / ck;
-                for n in 0..self.eq.len() {
-                    let e = self.eq[n];
-                    if e != NONE {
-                        for c in 0..3 {
-                            self.system.values[self.system.diag[3 * e as usize + c]] +=
-                                shift * self.mass[n];
-                        }
-                    }
-                }
+                self.add_mass(1.0 / (horizon * horizon) - cm / ck);
             }
             _ => {
                 self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);

@@ -212,13 +212,7 @@ impl System {
     /// symmetric: column j is row j). The three columns in one pass, x read once per block.
     #[inline]
     pub fn block_row_times(&self, b: usize, x: &[f64]) -> [f64; 3] {
-        let nbs = self.block_column(b);
-        let m = 3 * nbs.len();
-        let col = |c: usize| {
-            let s = self.col_ptr[3 * b + c];
-            &self.values[s..s + m]
-        };
-        let (v0, v1, v2) = (col(0), col(1), col(2));
+        let (nbs, [v0, v1, v2]) = self.block_values(b);
         let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
         for (((&a, c0), c1), c2) in nbs
             .iter()
@@ -233,6 +227,18 @@ impl System {
             s2 += c2[0] * xa[0] + c2[1] * xa[1] + c2[2] * xa[2];
         }
         [s0, s1, s2]
+    }
+
+    /// Node block `b`'s neighbour blocks and its three columns' values (3 per neighbour each).
+    #[inline]
+    fn block_values(&self, b: usize) -> (&[u32], [&[f64]; 3]) {
+        let nbs = self.block_column(b);
+        let m = 3 * nbs.len();
+        let col = |c: usize| {
+            let s = self.col_ptr[3 * b + c];
+            &self.values[s..s + m]
+        };
+        (nbs, [col(0), col(1), col(2)])
     }
 
     pub(crate) fn symbolic(&self) -> SymbolicSparseColMatRef<'_, usize> {
@@ -260,13 +266,7 @@ impl System {
             out[..3].copy_from_slice(&self.block_row_times(b, x));
             return;
         }
-        let nbs = self.block_column(b);
-        let len = 3 * nbs.len();
-        let col = |c: usize| {
-            let s = self.col_ptr[3 * b + c];
-            &self.values[s..s + len]
-        };
-        let (v0, v1, v2) = (col(0), col(1), col(2));
+        let (nbs, [v0, v1, v2]) = self.block_values(b);
         let m = 3 * k;
         out[..m].fill(0.0);
         let (o0, rest) = out[..m].split_at_mut(k);
