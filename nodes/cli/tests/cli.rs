@@ -179,6 +179,57 @@ fn bench_sim_reports_rates_and_condensation() {
     assert!(r.condensation.full_l3_speedup > 1.0);
 }
 
+/// `--compare-method`: the same pushing and cutting steps with a second method in the same run,
+/// the ratio of their medians, and each method's residual within its tolerance.
+#[test]
+fn bench_sim_compares_a_second_method_in_the_same_run() {
+    let (r, v): (BenchSimReport, serde_json::Value) = ok_json(&[
+        "bench",
+        "sim",
+        "--scene",
+        "brain",
+        "--cut",
+        "--steps",
+        "20",
+        "--method",
+        "pcg-multigrid",
+        "--compare-method",
+        "pcg-factor",
+        "--condense-repeats",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(r.method, "pcg-multigrid");
+    assert!(r.residual_max <= r.tolerance && r.tolerance == 1e-6, "{v}");
+    assert_eq!(r.multigrid_levels.first(), Some(&r.dofs), "{v}");
+    assert!(r.build_s > 0.0 && r.peak_rss_mib > 1.0, "{v}");
+    let c = r.compared.as_ref().expect("the compared run");
+    assert_eq!(c.method, "pcg-factor");
+    assert_eq!(c.step.samples, 20);
+    assert!(c.residual_max <= 1e-6, "{v}");
+    assert!(
+        (c.speedup - r.steps_per_s_median / c.steps_per_s_median).abs() < 1e-9 * c.speedup,
+        "{v}"
+    );
+    for k in ["fem", "solve", "contact_model"] {
+        assert!(c.phases.contains_key(k), "{k}: {v}");
+    }
+    // a method that does not exist is a usage error naming the flag and the choices
+    let out = incise(&[
+        "bench",
+        "sim",
+        "--scene",
+        "brain",
+        "--compare-method",
+        "magic",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    for x in ["--compare-method", "magic", "pcg-multigrid"] {
+        assert!(err.contains(x), "{x}: {err}");
+    }
+}
+
 #[test]
 fn bench_soak_reports_its_rate_against_a_reference_measured_beside_it() {
     // deterministic in steps: 600 steps of the brain's plunge cut (the blade is in by step ~300)
