@@ -179,6 +179,43 @@ fn bench_sim_reports_rates_and_condensation() {
     assert!(r.condensation.full_l3_speedup > 1.0);
 }
 
+/// The multigrid through cuts that change the grid (refined cells, hanging nodes): every
+/// step's solve within the tolerance, its hierarchy rebuilt on each new grid.
+#[test]
+fn bench_sim_cuts_refined_cells_with_the_multigrid() {
+    let out = incise(&[
+        "bench",
+        "sim",
+        "--scene",
+        "brain",
+        "--cut",
+        "--steps",
+        "300",
+        "--method",
+        "pcg-multigrid",
+        "--refine-to",
+        "2",
+        "--condense-repeats",
+        "3",
+        "--json",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let r: BenchSimReport = serde_json::from_slice(&out.stdout).unwrap();
+    let changes: u64 = err
+        .lines()
+        .find_map(|l| l.strip_prefix("separate: topology changes in "))
+        .and_then(|l| l.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no topology count: {err}"));
+    assert!(changes > 0, "the cut changed the grid: {err}");
+    assert!(r.residual_max <= r.tolerance, "{}", r.residual_max);
+    assert!(r.cut_modes[0].severed_faces > 0);
+    // a hierarchy that shrinks level by level, over the grid the cuts left
+    let l = &r.multigrid_levels;
+    assert!(l.len() >= 2 && l.windows(2).all(|w| w[1] < w[0]), "{l:?}");
+}
+
 /// `--compare-method`: the same pushing and cutting steps with a second method in the same run,
 /// the ratio of their medians, and each method's residual within its tolerance.
 #[test]

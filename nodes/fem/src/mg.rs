@@ -245,9 +245,8 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
             continue;
         }
         let (ce, l) = owner[n];
-        debug_assert_ne!(ce, NONE, "an unknown in no element");
         if ce == NONE {
-            continue;
+            continue; // a node no element holds any more: the smoother alone reaches it
         }
         let t: [f64; 3] = std::array::from_fn(|d| l[d] as f64 / size as f64);
         let row = &mut rows[u as usize];
