@@ -17,7 +17,8 @@ pub struct BenchSimArgs {
     /// Built-in scene name (liver, breast, …) or scene TOML.
     #[arg(long)]
     pub scene: String,
-    #[arg(long, default_value_t = 1000)]
+    /// Measured steps (at least 1; a warm-up runs before them).
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
     pub steps: u64,
     /// Override the scene's solver method.
     #[arg(long)]

@@ -265,6 +265,20 @@ fn bench_sim_compares_a_second_method_in_the_same_run() {
     for x in ["--compare-method", "magic", "pcg-multigrid"] {
         assert!(err.contains(x), "{x}: {err}");
     }
+    // no steps to measure is refused by name (it panicked on an empty series with --cut)
+    for cut in [false, true] {
+        let mut args = vec!["bench", "sim", "--scene", "brain", "--steps", "0"];
+        if cut {
+            args.push("--cut");
+        }
+        let out = incise(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(
+            err.contains("--steps") && !err.contains("panicked"),
+            "{err}"
+        );
+    }
 }
 
 #[test]

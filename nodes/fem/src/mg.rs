@@ -411,6 +411,9 @@ pub struct Multigrid {
     coarsest: Option<Factor>,
     /// The coarsest level's right-hand sides, column-major for the factor.
     coarse_cols: Vec<f64>,
+    /// The coarsest operator's values with its diagonal shift, what is factorised (a buffer
+    /// kept between renewals).
+    shifted: Vec<f64>,
     slot: Vec<u32>,
     /// Gauss–Seidel sweeps before and after each coarse correction.
     pub sweeps: usize,
@@ -457,6 +460,7 @@ impl Multigrid {
             fine_res: Vec::new(),
             coarsest: None,
             coarse_cols: Vec::new(),
+            shifted: Vec::new(),
             slot: Vec::new(),
             sweeps: SWEEPS,
             ready: false,
@@ -496,15 +500,19 @@ impl Multigrid {
         // a coarse function that only fixed or cut-off fine nodes would carry makes Pᵀ A P
         // singular along it; a shift far below the diagonal keeps the factor defined there
         // without changing the correction elsewhere
-        let mut shifted = coarsest.clone();
-        for b in 0..shifted.n {
-            let d = shifted.diag[b];
-            shifted.values[d] *= 1.0 + 1e-10;
-            if !(shifted.values[d] > 0.0) {
-                shifted.values[d] = 1e-30;
+        let shifted = &mut self.shifted;
+        shifted.clear();
+        shifted.extend_from_slice(&coarsest.values);
+        for &d in &coarsest.diag {
+            shifted[d] *= 1.0 + 1e-10;
+            if !(shifted[d] > 0.0) {
+                shifted[d] = 1e-30;
             }
         }
-        factor.factorize(shifted.as_faer())?;
+        factor.factorize(faer::sparse::SparseColMatRef::new(
+            coarsest.symbolic(),
+            shifted,
+        ))?;
         self.ready = true;
         Ok(())
     }

@@ -231,6 +231,8 @@ pub struct Simulation {
     compliance_solver: LinearSolver,
     /// The multigrid compliance's last solution (column-major): the next call's initial guess.
     compliance_guess: Vec<f64>,
+    /// The compliance's right-hand sides and solutions, interleaved (buffers).
+    compliance_work: (Vec<f64>, Vec<f64>),
     /// What `system` holds when it is a step's matrix cm·M + ck·(K + springs) at the current
     /// rotations: (cm, ck) and the springs it was assembled with (`None`: anything else).
     assembled: Option<(f64, f64, Vec<ContactSpring>)>,
@@ -284,6 +286,7 @@ impl Simulation {
             solver,
             compliance_solver,
             compliance_guess: Vec::new(),
+            compliance_work: (Vec::new(), Vec::new()),
             assembled: None,
             rhs: Vec::new(),
             sol: Vec::new(),
@@ -1350,8 +1353,10 @@ impl Simulation {
             }
             for c0 in (0..k).step_by(most) {
                 let kk = (k - c0).min(most);
-                let mut rhs = vec![0.0; n * kk];
-                let mut x = vec![0.0; n * kk];
+                // interleaved copies in buffers kept between steps
+                let (mut rhs, mut x) = std::mem::take(&mut self.compliance_work);
+                rhs.resize(n * kk, 0.0);
+                x.resize(n * kk, 0.0);
                 let guess = &self.compliance_guess[c0 * n..(c0 + kk) * n];
                 for c in 0..kk {
                     for i in 0..n {
@@ -1359,13 +1364,16 @@ impl Simulation {
                         x[i * kk + c] = guess[c * n + i];
                     }
                 }
-                self.compliance_solver
-                    .solve_cols(&self.system, &rhs, &mut x, kk)?;
+                let solved = self
+                    .compliance_solver
+                    .solve_cols(&self.system, &rhs, &mut x, kk);
                 for c in 0..kk {
                     for i in 0..n {
                         b[c0 + c][i] = x[i * kk + c];
                     }
                 }
+                self.compliance_work = (rhs, x);
+                solved?;
             }
             for (i, col) in b.iter().enumerate() {
                 self.compliance_guess[i * n..(i + 1) * n].copy_from_slice(col);

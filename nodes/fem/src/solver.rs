@@ -332,6 +332,8 @@ pub struct LinearSolver {
     mg_base_iterations: usize,
     /// The multigrid's coarsest level has at most this many node blocks (factorised there).
     pub coarsest_blocks: usize,
+    /// The initial guess of a multigrid solve, for its one restart.
+    guess: Vec<f64>,
 }
 
 impl LinearSolver {
@@ -357,6 +359,7 @@ impl LinearSolver {
             mg: None,
             mg_base_iterations: 0,
             coarsest_blocks: crate::mg::COARSEST_BLOCKS,
+            guess: Vec::new(),
         }
     }
 
@@ -515,13 +518,18 @@ impl LinearSolver {
             refreshed = true;
         }
         mg.prepare(a)?;
-        let guess = x.to_vec();
-        let st = match self.pcg_cols(a, b, x, k) {
+        // kept for a restart (a buffer reused step after step: no allocation in a step)
+        let mut guess = std::mem::take(&mut self.guess);
+        guess.clear();
+        guess.extend_from_slice(x);
+        let first = self.pcg_cols(a, b, x, k);
+        self.guess = guess;
+        let st = match first {
             Err(_) if !refreshed => {
                 // the coarse operators have aged too far: renew them and start again
                 self.mg.as_mut().unwrap().refresh(a)?;
                 refreshed = true;
-                x.copy_from_slice(&guess);
+                x.copy_from_slice(&self.guess);
                 self.pcg_cols(a, b, x, k)?
             }
             r => r?,
