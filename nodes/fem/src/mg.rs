@@ -359,34 +359,217 @@ fn diagonal_inverses(a: &System, out: &mut Vec<Matrix3<f64>>) -> Result<(), SimE
     Ok(())
 }
 
+/// A level's operator as the smoother reads it: each node block row's 3×3 blocks one after the
+/// other in the block pattern's order, each stored by columns padded to four (block column j at
+/// `[4j, 4j + 3)`: one column times one x component is one 4-wide multiply-add), in single
+/// precision (the V-cycle is only a preconditioner: CG keeps its residual in double precision
+/// against the double-precision matrix, so the tolerance holds; the smoother streams half the
+/// bytes), and the inverse of each diagonal block.
+#[derive(Default)]
+struct Smoother {
+    blocks: Vec<f32>,
+    dinv: Vec<Matrix3<f64>>,
+    /// The same blocks in double precision, for CG's own products on the fine level (empty
+    /// elsewhere, or where the vector kernels do not run).
+    exact: Vec<f64>,
+}
+
+/// Values per stored block: three columns of four.
+const BLOCK: usize = 12;
+
+impl Smoother {
+    /// From `a`'s current values; the diagonal inverses in double precision; `exact`: also
+    /// the double-precision copy.
+    fn load(&mut self, a: &System, exact: bool) -> Result<(), SimError> {
+        let exact = exact && vector_kernels();
+        self.blocks.clear();
+        self.blocks.reserve(BLOCK * a.nb.len());
+        self.exact.clear();
+        if exact {
+            self.exact.reserve(BLOCK * a.nb.len());
+        }
+        for b in 0..a.blocks() {
+            let (_, cols) = a.block_values(b);
+            // A is symmetric: A(3b + l, 3q + j) is column 3b + l's entry at row 3q + j
+            for q in 0..cols[0].len() / 3 {
+                for j in 0..3 {
+                    let v = [
+                        cols[0][3 * q + j],
+                        cols[1][3 * q + j],
+                        cols[2][3 * q + j],
+                        0.0,
+                    ];
+                    self.blocks.extend(v.map(|v| v as f32));
+                    if exact {
+                        self.exact.extend(v);
+                    }
+                }
+            }
+        }
+        diagonal_inverses(a, &mut self.dinv)
+    }
+}
+
+impl Smoother {
+    /// Y = A X for `k` interleaved columns, in double precision: from the copy with the vector
+    /// kernels where they run (and the copy was loaded from `a`), else from `a` itself.
+    fn mul(&self, a: &System, x: &[f64], y: &mut [f64], k: usize) {
+        assert!(x.len() == a.n * k && y.len() == x.len());
+        #[cfg(target_arch = "x86_64")]
+        if (k == 1 || k == 6) && self.exact.len() == BLOCK * a.nb.len() && vector_kernels() {
+            // SAFETY: the CPU has the features (checked); the kernels bounds-check their reads
+            unsafe {
+                match k {
+                    1 => simd::mul_1(a, &self.exact, x, y),
+                    _ => simd::mul_6(a, &self.exact, x, y),
+                }
+            };
+            return;
+        }
+        a.mul_cols(x, y, k);
+    }
+}
+
+/// Whether this CPU runs the vector kernels (x86-64 with AVX2 and FMA; detected once, then a
+/// cached load).
+fn vector_kernels() -> bool {
+    #[cfg(test)]
+    if tests::PORTABLE.with(|p| p.get()) {
+        return false;
+    }
+    #[cfg(target_arch = "x86_64")]
+    return is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+    #[allow(unreachable_code)]
+    false
+}
+
+/// (A X) over node block `b`'s rows for `k` interleaved columns, from the smoother's blocks:
+/// `out[i·k + c]` (the portable kernel; [`simd`] has the one-column one). `K` is `k` known at
+/// compile time (0: not), so one tool's six columns unroll. `lower`: only the neighbours
+/// before `b` (the others are zero in the first sweep from zero).
+#[inline(always)]
+fn block_row<const K: usize>(
+    a: &System,
+    blocks: &[f32],
+    b: usize,
+    x: &[f64],
+    k: usize,
+    lower: bool,
+    out: &mut [f64; 3 * crate::solver::MAX_COLS],
+) {
+    let (nbs, vals) = row_blocks(a, blocks, b, lower);
+    let k = if K == 0 { k } else { K };
+    let m = 3 * k;
+    out[..m].fill(0.0);
+    for (&q, v) in nbs.iter().zip(vals.chunks_exact(BLOCK)) {
+        let xa = &x[q as usize * m..q as usize * m + m];
+        for j in 0..3 {
+            for i in 0..3 {
+                let c = v[4 * j + i] as f64;
+                for cc in 0..k {
+                    out[i * k + cc] += c * xa[j * k + cc];
+                }
+            }
+        }
+    }
+}
+
+/// Node block `b`'s neighbours and their stored blocks (`lower`: those before `b` only).
+#[inline(always)]
+fn row_blocks<'a>(
+    a: &'a System,
+    blocks: &'a [f32],
+    b: usize,
+    lower: bool,
+) -> (&'a [u32], &'a [f32]) {
+    let (s, mut e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
+    if lower {
+        // sorted: the neighbours before b
+        e = s + a.nb[s..e].partition_point(|&q| (q as usize) < b);
+    }
+    (&a.nb[s..e], &blocks[BLOCK * s..BLOCK * e])
+}
+
 /// One Gauss–Seidel sweep over the node blocks of A x = r: x_b += D_b⁻¹ (r − A x)_b, in order
 /// (`forward`) or in reverse; `k` columns interleaved, each node block's matrix entries read
-/// once for all of them.
-fn gauss_seidel(
+/// once for all of them. `from_zero`: x is zero on entry (only the blocks already visited count).
+#[allow(clippy::too_many_arguments)]
+fn gauss_seidel<const K: usize>(
     a: &System,
-    dinv: &[Matrix3<f64>],
+    sm: &Smoother,
     r: &[f64],
     x: &mut [f64],
     k: usize,
     forward: bool,
+    from_zero: bool,
 ) {
+    let k = if K == 0 { k } else { K };
+    assert!(x.len() == 3 * k * a.blocks() && r.len() == x.len());
+    #[cfg(target_arch = "x86_64")]
+    if (k == 1 || k == 6) && vector_kernels() {
+        // SAFETY: the CPU has the features (checked); the kernels bounds-check their reads
+        unsafe {
+            match k {
+                1 => simd::gauss_seidel_1(a, sm, r, x, forward, from_zero),
+                _ => simd::gauss_seidel_6(a, sm, r, x, forward, from_zero),
+            }
+        };
+        return;
+    }
     let nb = a.blocks();
     let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
-    let m = 3 * k;
     for q in 0..nb {
         let b = if forward { q } else { nb - 1 - q };
-        a.block_row_times_k(b, x, k, &mut ax[..m]);
-        let d = &dinv[b];
-        for c in 0..k {
-            let res = Vector3::new(
-                r[b * m + c] - ax[c],
-                r[b * m + k + c] - ax[k + c],
-                r[b * m + 2 * k + c] - ax[2 * k + c],
-            );
-            let dx = d * res;
-            x[b * m + c] += dx.x;
-            x[b * m + k + c] += dx.y;
-            x[b * m + 2 * k + c] += dx.z;
+        block_row::<K>(a, &sm.blocks, b, x, k, from_zero && forward, &mut ax);
+        update(&sm.dinv[b], &ax, r, x, b, k);
+    }
+}
+
+/// x_b += D_b⁻¹ (r − A x)_b for each of the `k` columns, `ax` = (A x)_b.
+#[inline(always)]
+fn update(d: &Matrix3<f64>, ax: &[f64], r: &[f64], x: &mut [f64], b: usize, k: usize) {
+    let m = 3 * k;
+    for c in 0..k {
+        let res = Vector3::new(
+            r[b * m + c] - ax[c],
+            r[b * m + k + c] - ax[k + c],
+            r[b * m + 2 * k + c] - ax[2 * k + c],
+        );
+        let dx = d * res;
+        x[b * m + c] += dx.x;
+        x[b * m + k + c] += dx.y;
+        x[b * m + 2 * k + c] += dx.z;
+    }
+}
+
+/// res = r − A x from the smoother's blocks.
+fn residual<const K: usize>(
+    a: &System,
+    sm: &Smoother,
+    r: &[f64],
+    x: &[f64],
+    res: &mut [f64],
+    k: usize,
+) {
+    let k = if K == 0 { k } else { K };
+    assert!(x.len() == 3 * k * a.blocks() && r.len() == x.len() && res.len() == x.len());
+    #[cfg(target_arch = "x86_64")]
+    if (k == 1 || k == 6) && vector_kernels() {
+        // SAFETY: as in gauss_seidel
+        unsafe {
+            match k {
+                1 => simd::residual_1(a, sm, r, x, res),
+                _ => simd::residual_6(a, sm, r, x, res),
+            }
+        };
+        return;
+    }
+    let m = 3 * k;
+    let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
+    for b in 0..a.blocks() {
+        block_row::<K>(a, &sm.blocks, b, x, k, false, &mut ax);
+        for j in 0..m {
+            res[b * m + j] = r[b * m + j] - ax[j];
         }
     }
 }
@@ -396,7 +579,7 @@ fn gauss_seidel(
 struct Level {
     p: Transfer,
     a: System,
-    dinv: Vec<Matrix3<f64>>,
+    sm: Smoother,
     r: Vec<f64>,
     x: Vec<f64>,
     res: Vec<f64>,
@@ -406,7 +589,7 @@ struct Level {
 /// operators and the coarsest factor (refreshed when they have aged).
 pub struct Multigrid {
     levels: Vec<Level>,
-    fine_dinv: Vec<Matrix3<f64>>,
+    fine: Smoother,
     fine_res: Vec<f64>,
     coarsest: Option<Factor>,
     /// The coarsest level's right-hand sides, column-major for the factor.
@@ -446,7 +629,7 @@ impl Multigrid {
             levels.push(Level {
                 p,
                 a: ac,
-                dinv: Vec::new(),
+                sm: Smoother::default(),
                 r: Vec::new(),
                 x: Vec::new(),
                 res: Vec::new(),
@@ -456,7 +639,7 @@ impl Multigrid {
         }
         Self {
             levels,
-            fine_dinv: Vec::new(),
+            fine: Smoother::default(),
             fine_res: Vec::new(),
             coarsest: None,
             coarse_cols: Vec::new(),
@@ -490,7 +673,7 @@ impl Multigrid {
         let last = self.levels.len();
         for k in 0..last.saturating_sub(1) {
             let l = &mut self.levels[k];
-            diagonal_inverses(&l.a, &mut l.dinv)?;
+            l.sm.load(&l.a, false)?;
         }
         let coarsest = self.levels.last().map(|l| &l.a).unwrap_or(a);
         let factor = match self.coarsest.as_mut() {
@@ -520,9 +703,14 @@ impl Multigrid {
     /// Prepare a cycle on `a` (the current system): the fine smoother's diagonal.
     pub fn prepare(&mut self, a: &System) -> Result<(), SimError> {
         if !self.levels.is_empty() {
-            diagonal_inverses(a, &mut self.fine_dinv)?;
+            self.fine.load(a, true)?;
         }
         Ok(())
+    }
+
+    /// y = A x on the prepared fine system (`a`, as [`Multigrid::prepare`] was given it).
+    pub fn mul(&self, a: &System, x: &[f64], y: &mut [f64], k: usize) {
+        self.fine.mul(a, x, y, k);
     }
 
     /// z ← one V-cycle on A z = r from z = 0, for `k` ≤ [`crate::solver::MAX_COLS`] columns
@@ -537,9 +725,15 @@ impl Multigrid {
         }
         self.coarse_cols
             .resize(self.levels.last().map_or(a.n, |l| l.a.n) * k, 0.0);
-        vcycle(
+        let run = match k {
+            1 => vcycle::<1>,
+            6 => vcycle::<6>,
+            12 => vcycle::<12>,
+            _ => vcycle::<0>,
+        };
+        run(
             a,
-            &self.fine_dinv,
+            &self.fine,
             r,
             z,
             &mut self.fine_res,
@@ -553,9 +747,9 @@ impl Multigrid {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn vcycle(
+fn vcycle<const K: usize>(
     a: &System,
-    dinv: &[Matrix3<f64>],
+    sm: &Smoother,
     r: &[f64],
     x: &mut [f64],
     res: &mut [f64],
@@ -583,26 +777,396 @@ fn vcycle(
         }
         Some((next, rest)) => {
             x.fill(0.0);
-            for _ in 0..sweeps {
-                gauss_seidel(a, dinv, r, x, k, true);
+            for s in 0..sweeps {
+                gauss_seidel::<K>(a, sm, r, x, k, true, s == 0);
             }
-            a.mul_cols(x, res, k);
-            for (q, ri) in res.iter_mut().zip(r) {
-                *q = ri - *q;
-            }
+            residual::<K>(a, sm, r, x, res, k);
             let Level {
                 p,
                 a: ac,
-                dinv: dc,
+                sm: dc,
                 r: rc,
                 x: xc,
                 res: resc,
             } = next;
             p.restrict(res, rc, k);
-            vcycle(ac, dc, rc, xc, resc, rest, factor, cols, sweeps, k);
+            vcycle::<K>(ac, dc, rc, xc, resc, rest, factor, cols, sweeps, k);
             p.prolong_add(xc, x, k);
             for _ in 0..sweeps {
-                gauss_seidel(a, dinv, r, x, k, false);
+                gauss_seidel::<K>(a, sm, r, x, k, false, false);
+            }
+        }
+    }
+}
+
+/// The one-column smoother with AVX2 and FMA, chosen at run time (the build targets baseline
+/// x86-64, whose SSE2 the compiler's vectorisation of the portable kernel barely used: measured
+/// on the 1 mm brain's pattern, 2.5–4.7× the portable kernel's rate). Each block column is one
+/// 4-wide multiply-add by a broadcast x component; two neighbours at a time into separate sums
+/// so that consecutive multiply-adds do not wait on each other.
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use super::{row_blocks, update, Smoother, BLOCK};
+    use crate::solver::System;
+    use std::arch::x86_64::*;
+
+    /// (A x)_b from neighbours `$nbs` and their stored blocks `$vals` (`$ld` loads one padded
+    /// block column as four doubles), x checked per neighbour. A macro, not a function: the
+    /// body must be compiled inside each caller's `target_feature`.
+    macro_rules! row {
+        ($nbs:expr, $vals:expr, $x:expr, $ld:expr) => {{
+            let (nbs, vals, x) = ($nbs, $vals, $x);
+            let ld = $ld;
+            let (mut a0, mut a1, mut a2) = (
+                _mm256_setzero_pd(),
+                _mm256_setzero_pd(),
+                _mm256_setzero_pd(),
+            );
+            let (mut b0, mut b1, mut b2) = (
+                _mm256_setzero_pd(),
+                _mm256_setzero_pd(),
+                _mm256_setzero_pd(),
+            );
+            let n = nbs.len();
+            assert!(vals.len() == BLOCK * n);
+            let mut i = 0;
+            while i < n {
+                let q = 3 * nbs[i] as usize;
+                assert!(q + 3 <= x.len());
+                // SAFETY: block i is within vals, components q..q + 3 within x (asserted)
+                let (v, xp) = (vals.as_ptr().add(BLOCK * i), x.as_ptr().add(q));
+                a0 = _mm256_fmadd_pd(ld(v), _mm256_broadcast_sd(&*xp), a0);
+                a1 = _mm256_fmadd_pd(ld(v.add(4)), _mm256_broadcast_sd(&*xp.add(1)), a1);
+                a2 = _mm256_fmadd_pd(ld(v.add(8)), _mm256_broadcast_sd(&*xp.add(2)), a2);
+                if i + 1 < n {
+                    let q = 3 * nbs[i + 1] as usize;
+                    assert!(q + 3 <= x.len());
+                    // SAFETY: as above, block i + 1
+                    let (v, xp) = (vals.as_ptr().add(BLOCK * (i + 1)), x.as_ptr().add(q));
+                    b0 = _mm256_fmadd_pd(ld(v), _mm256_broadcast_sd(&*xp), b0);
+                    b1 = _mm256_fmadd_pd(ld(v.add(4)), _mm256_broadcast_sd(&*xp.add(1)), b1);
+                    b2 = _mm256_fmadd_pd(ld(v.add(8)), _mm256_broadcast_sd(&*xp.add(2)), b2);
+                }
+                i += 2;
+            }
+            let s = _mm256_add_pd(
+                _mm256_add_pd(_mm256_add_pd(a0, b0), _mm256_add_pd(a1, b1)),
+                _mm256_add_pd(a2, b2),
+            );
+            let mut o = [0.0; 4];
+            _mm256_storeu_pd(o.as_mut_ptr(), s);
+            [o[0], o[1], o[2]]
+        }};
+    }
+
+    /// (A X)_b for six interleaved columns (one tool's twists): `out[i·6 + c]`. Each stored
+    /// value times one component's six columns (a 4-wide and a 2-wide multiply-add). `$ld`
+    /// loads one stored value as a double.
+    macro_rules! row6 {
+        ($nbs:expr, $vals:expr, $x:expr, $ld:expr) => {{
+            let (nbs, vals, x) = ($nbs, $vals, $x);
+            let ld = $ld;
+            let mut lo = [_mm256_setzero_pd(); 3];
+            let mut hi = [_mm_setzero_pd(); 3];
+            let n = nbs.len();
+            assert!(vals.len() == BLOCK * n);
+            for i in 0..n {
+                let q = 18 * nbs[i] as usize;
+                assert!(q + 18 <= x.len());
+                // SAFETY: block i is within vals, components q..q + 18 within x (asserted)
+                let (v, xp) = (vals.as_ptr().add(BLOCK * i), x.as_ptr().add(q));
+                for j in 0..3 {
+                    let xl = _mm256_loadu_pd(xp.add(6 * j));
+                    let xh = _mm_loadu_pd(xp.add(6 * j + 4));
+                    for r in 0..3 {
+                        let c = ld(v.add(4 * j + r));
+                        lo[r] = _mm256_fmadd_pd(_mm256_set1_pd(c), xl, lo[r]);
+                        hi[r] = _mm_fmadd_pd(_mm_set1_pd(c), xh, hi[r]);
+                    }
+                }
+            }
+            let mut out = [0.0; 18];
+            for r in 0..3 {
+                _mm256_storeu_pd(out.as_mut_ptr().add(6 * r), lo[r]);
+                _mm_storeu_pd(out.as_mut_ptr().add(6 * r + 4), hi[r]);
+            }
+            out
+        }};
+    }
+
+    /// Six columns' Gauss–Seidel sweep. Safety: AVX2 and FMA present.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn gauss_seidel_6(
+        a: &System,
+        sm: &Smoother,
+        r: &[f64],
+        x: &mut [f64],
+        forward: bool,
+        from_zero: bool,
+    ) {
+        let nb = a.blocks();
+        for q in 0..nb {
+            let b = if forward { q } else { nb - 1 - q };
+            let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
+            let ax = row6!(nbs, vals, &*x, |p: *const f32| *p as f64);
+            update(&sm.dinv[b], &ax, r, x, b, 6);
+        }
+    }
+
+    /// res = r − A X, six columns. Safety: AVX2 and FMA present.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn residual_6(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
+        for b in 0..a.blocks() {
+            let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
+            let ax = row6!(nbs, vals, x, |p: *const f32| *p as f64);
+            for i in 0..18 {
+                res[18 * b + i] = r[18 * b + i] - ax[i];
+            }
+        }
+    }
+
+    /// Y = A X, six columns, from the double-precision blocks. Safety: AVX2 and FMA present.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn mul_6(a: &System, exact: &[f64], x: &[f64], y: &mut [f64]) {
+        for b in 0..a.blocks() {
+            let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
+            let ax = row6!(
+                &a.nb[s..e],
+                &exact[BLOCK * s..BLOCK * e],
+                x,
+                |p: *const f64| *p
+            );
+            y[18 * b..18 * b + 18].copy_from_slice(&ax);
+        }
+    }
+
+    /// One column's Gauss–Seidel sweep. Safety: AVX2 and FMA present.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn gauss_seidel_1(
+        a: &System,
+        sm: &Smoother,
+        r: &[f64],
+        x: &mut [f64],
+        forward: bool,
+        from_zero: bool,
+    ) {
+        let nb = a.blocks();
+        for q in 0..nb {
+            let b = if forward { q } else { nb - 1 - q };
+            let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
+            let ax = row!(nbs, vals, &*x, |p: *const f32| _mm256_cvtps_pd(
+                _mm_loadu_ps(p)
+            ));
+            update(&sm.dinv[b], &ax, r, x, b, 1);
+        }
+    }
+
+    /// res = r − A x, one column. Safety: AVX2 and FMA present.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn residual_1(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
+        for b in 0..a.blocks() {
+            let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
+            let ax = row!(nbs, vals, x, |p: *const f32| _mm256_cvtps_pd(_mm_loadu_ps(
+                p
+            )));
+            for i in 0..3 {
+                res[3 * b + i] = r[3 * b + i] - ax[i];
+            }
+        }
+    }
+
+    /// y = A x, one column, from the double-precision blocks. Safety: AVX2 and FMA present.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn mul_1(a: &System, exact: &[f64], x: &[f64], y: &mut [f64]) {
+        for b in 0..a.blocks() {
+            let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
+            let ax = row!(
+                &a.nb[s..e],
+                &exact[BLOCK * s..BLOCK * e],
+                x,
+                |p: *const f64| { _mm256_loadu_pd(p) }
+            );
+            y[3 * b..3 * b + 3].copy_from_slice(&ax);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::cell::Cell;
+
+    thread_local! {
+        /// Set: this thread runs the portable kernels only (to compare them with the vector
+        /// ones on a machine that has both).
+        pub static PORTABLE: Cell<bool> = const { Cell::new(false) };
+    }
+
+    /// A symmetric, diagonally dominant system on a 27-point lattice of 5 × 4 × 3 nodes, the
+    /// fine level's pattern, with values from a fixed pseudo-random sequence.
+    fn lattice_system() -> System {
+        let (nx, ny, nz) = (5i32, 4i32, 3i32);
+        let id = |i: i32, j: i32, k: i32| ((k * ny + j) * nx + i) as u32;
+        let mut pattern = Vec::new();
+        for k in 0..nz {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let mut l = Vec::new();
+                    for (dk, dj, di) in (0..27).map(|t| (t / 9 - 1, t / 3 % 3 - 1, t % 3 - 1)) {
+                        let (a, b, c) = (i + di, j + dj, k + dk);
+                        if (0..nx).contains(&a) && (0..ny).contains(&b) && (0..nz).contains(&c) {
+                            l.push(id(a, b, c));
+                        }
+                    }
+                    l.sort();
+                    pattern.push(l);
+                }
+            }
+        }
+        let mut a = System::from_block_pattern(&pattern);
+        let mut seed = 0x9e3779b97f4a7c15u64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for b in 0..pattern.len() {
+            for (q, &c) in pattern[b].iter().enumerate() {
+                if (c as usize) < b {
+                    continue;
+                }
+                let back = pattern[c as usize].binary_search(&(b as u32)).unwrap();
+                for cj in 0..3 {
+                    for ci in 0..3 {
+                        // A(3c + ci, 3b + cj), and its mirror A(3b + cj, 3c + ci)
+                        let mut v = rnd();
+                        if c as usize == b {
+                            if ci < cj {
+                                continue;
+                            }
+                            v += if ci == cj { 40.0 } else { 0.0 };
+                        }
+                        a.values[a.col_ptr[3 * b + cj] + 3 * q + ci] = v;
+                        a.values[a.col_ptr[3 * c as usize + ci] + 3 * back + cj] = v;
+                    }
+                }
+            }
+        }
+        a
+    }
+
+    fn max_diff(u: &[f64], v: &[f64]) -> f64 {
+        u.iter()
+            .zip(v)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    }
+
+    /// The vector kernels (one column, six) compute what the portable ones do, to the rounding
+    /// of a fused multiply-add: both Gauss–Seidel directions, the first sweep from zero, the
+    /// residual and the double-precision product; and that product is `System::mul`'s.
+    #[test]
+    fn vector_and_portable_kernels_agree() {
+        if !vector_kernels() {
+            // the comparison's vector half cannot run on this CPU: said where people see it,
+            // a failure where every test must run (CI)
+            let why =
+                "no AVX2 + FMA on this CPU: the portable kernels are compared with themselves";
+            assert!(
+                std::env::var_os("INCISE_REQUIRE_ALL").is_none(),
+                "vector_and_portable_kernels_agree: INCISE_REQUIRE_ALL is set but {why}"
+            );
+            eprintln!("skipped vector_and_portable_kernels_agree: {why}");
+            // where tests/run.sh lists the skips (the integration tests' CARGO_TARGET_TMPDIR)
+            let log = std::env::var_os("INCISE_SKIP_LOG")
+                .map(std::path::PathBuf::from)
+                .unwrap_or_else(|| {
+                    concat!(
+                        env!("CARGO_MANIFEST_DIR"),
+                        "/../../target/tmp/incise-skipped.txt"
+                    )
+                    .into()
+                });
+            use std::io::Write;
+            if let Ok(mut f) = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(log)
+            {
+                let _ = writeln!(f, "vector_and_portable_kernels_agree: {why}");
+            }
+        }
+        let a = lattice_system();
+        let mut sm = Smoother::default();
+        sm.load(&a, true).unwrap();
+        let mut y = vec![0.0; a.n];
+        let x: Vec<f64> = (0..a.n).map(|i| (i as f64 * 0.37).sin()).collect();
+        a.mul(&x, &mut y);
+        let mut y1 = vec![0.0; a.n];
+        sm.mul(&a, &x, &mut y1, 1);
+        assert!(max_diff(&y, &y1) < 1e-12, "{}", max_diff(&y, &y1));
+        for k in [1usize, 6] {
+            let r: Vec<f64> = (0..a.n * k).map(|i| (i as f64 * 0.11).cos()).collect();
+            let run = |portable: bool| {
+                PORTABLE.with(|p| p.set(portable));
+                let mut x = vec![0.0; a.n * k];
+                let mut res = vec![0.0; a.n * k];
+                let mut prod = vec![0.0; a.n * k];
+                type Sweep = fn(&System, &Smoother, &[f64], &mut [f64], usize, bool, bool);
+                type Residual = fn(&System, &Smoother, &[f64], &[f64], &mut [f64], usize);
+                let (gs, rs): (Sweep, Residual) = match k {
+                    1 => (gauss_seidel::<1>, residual::<1>),
+                    _ => (gauss_seidel::<6>, residual::<6>),
+                };
+                gs(&a, &sm, &r, &mut x, k, true, true);
+                gs(&a, &sm, &r, &mut x, k, true, false);
+                gs(&a, &sm, &r, &mut x, k, false, false);
+                rs(&a, &sm, &r, &x, &mut res, k);
+                sm.mul(&a, &x, &mut prod, k);
+                // and the kernel for any width, on the same data
+                let mut xg = vec![0.0; a.n * k];
+                gauss_seidel::<0>(&a, &sm, &r, &mut xg, k, true, true);
+                PORTABLE.with(|p| p.set(false));
+                (x, res, prod, xg)
+            };
+            let (xv, rv, pv, _) = run(false);
+            let (xp, rp, pp, xg) = run(true);
+            let scale = xp.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(scale > 1e-3, "the sweeps moved x");
+            assert!(
+                max_diff(&xv, &xp) < 1e-12 * scale,
+                "k = {k}: sweeps {}",
+                max_diff(&xv, &xp)
+            );
+            assert!(
+                max_diff(&rv, &rp) < 1e-11,
+                "k = {k}: residual {}",
+                max_diff(&rv, &rp)
+            );
+            assert!(
+                max_diff(&pv, &pp) < 1e-11,
+                "k = {k}: product {}",
+                max_diff(&pv, &pp)
+            );
+            // the first sweep from zero alone, through the any-width kernel
+            let mut x1 = vec![0.0; a.n * k];
+            PORTABLE.with(|p| p.set(true));
+            match k {
+                1 => gauss_seidel::<1>(&a, &sm, &r, &mut x1, k, true, false),
+                _ => gauss_seidel::<6>(&a, &sm, &r, &mut x1, k, true, false),
+            }
+            PORTABLE.with(|p| p.set(false));
+            assert!(
+                max_diff(&x1, &xg) < 1e-12 * scale,
+                "k = {k}: from zero {}",
+                max_diff(&x1, &xg)
+            );
+            // the six columns are six one-column problems
+            if k == 6 {
+                let mut exact = vec![0.0; a.n * 6];
+                a.mul_cols(&xp, &mut exact, 6);
+                assert!(max_diff(&exact, &pp) < 1e-11, "six-column product");
             }
         }
     }

@@ -231,7 +231,7 @@ impl System {
 
     /// Node block `b`'s neighbour blocks and its three columns' values (3 per neighbour each).
     #[inline]
-    fn block_values(&self, b: usize) -> (&[u32], [&[f64]; 3]) {
+    pub(crate) fn block_values(&self, b: usize) -> (&[u32], [&[f64]; 3]) {
         let nbs = self.block_column(b);
         let m = 3 * nbs.len();
         let col = |c: usize| {
@@ -575,7 +575,7 @@ impl LinearSolver {
         };
         let result = (|| {
             let bnorm = dots(b, b).map(f64::sqrt);
-            a.mul_cols(x, &mut ap, k);
+            self.mg.as_ref().unwrap().mul(a, x, &mut ap, k);
             for i in 0..n * k {
                 r[i] = b[i] - ap[i];
             }
@@ -617,7 +617,7 @@ impl LinearSolver {
             p.copy_from_slice(&z);
             let mut rz = dots(&r, &z);
             for it in 1..=self.max_iterations {
-                a.mul_cols(&p, &mut ap, k);
+                self.mg.as_ref().unwrap().mul(a, &p, &mut ap, k);
                 let pap = dots(&p, &ap);
                 let mut alpha = [0.0; MAX_COLS];
                 for c in 0..k {
