@@ -382,27 +382,27 @@ impl Smoother {
     /// the double-precision copy.
     fn load(&mut self, a: &System, exact: bool) -> Result<(), SimError> {
         let exact = exact && vector_kernels();
-        self.blocks.clear();
-        self.blocks.reserve(BLOCK * a.nb.len());
-        self.exact.clear();
-        if exact {
-            self.exact.reserve(BLOCK * a.nb.len());
-        }
+        let len = BLOCK * a.nb.len();
+        // written in place, block by block (the padding stays zero)
+        self.blocks.resize(len, 0.0);
+        self.exact.resize(if exact { len } else { 0 }, 0.0);
         for b in 0..a.blocks() {
-            let (_, cols) = a.block_values(b);
+            let (_, [c0, c1, c2]) = a.block_values(b);
+            let s = BLOCK * a.nb_ptr[b];
+            let n = c0.len() / 3;
+            let out = &mut self.blocks[s..s + BLOCK * n];
             // A is symmetric: A(3b + l, 3q + j) is column 3b + l's entry at row 3q + j
-            for q in 0..cols[0].len() / 3 {
-                for j in 0..3 {
-                    let v = [
-                        cols[0][3 * q + j],
-                        cols[1][3 * q + j],
-                        cols[2][3 * q + j],
-                        0.0,
-                    ];
-                    self.blocks.extend(v.map(|v| v as f32));
-                    if exact {
-                        self.exact.extend(v);
-                    }
+            for (o, ((v0, v1), v2)) in out.chunks_exact_mut(4).zip(c0.iter().zip(c1).zip(c2)) {
+                o[0] = *v0 as f32;
+                o[1] = *v1 as f32;
+                o[2] = *v2 as f32;
+            }
+            if exact {
+                let out = &mut self.exact[s..s + BLOCK * n];
+                for (o, ((v0, v1), v2)) in out.chunks_exact_mut(4).zip(c0.iter().zip(c1).zip(c2)) {
+                    o[0] = *v0;
+                    o[1] = *v1;
+                    o[2] = *v2;
                 }
             }
         }
