@@ -894,101 +894,75 @@ mod simd {
         }};
     }
 
-    /// Six columns' Gauss–Seidel sweep. Safety: AVX2 and FMA present.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn gauss_seidel_6(
-        a: &System,
-        sm: &Smoother,
-        r: &[f64],
-        x: &mut [f64],
-        forward: bool,
-        from_zero: bool,
-    ) {
-        let nb = a.blocks();
-        for q in 0..nb {
-            let b = if forward { q } else { nb - 1 - q };
-            let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
-            let ax = row6!(nbs, vals, &*x, |p: *const f32| *p as f64);
-            update(&sm.dinv[b], &ax, r, x, b, 6);
-        }
-    }
-
-    /// res = r − A X, six columns. Safety: AVX2 and FMA present.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn residual_6(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
-        for b in 0..a.blocks() {
-            let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
-            let ax = row6!(nbs, vals, x, |p: *const f32| *p as f64);
-            for i in 0..18 {
-                res[18 * b + i] = r[18 * b + i] - ax[i];
+    /// The three kernels of one width (`$k` interleaved columns, `$row` its row macro, `$ld32`
+    /// and `$ld64` its loaders of the single and double blocks): a Gauss–Seidel sweep, the
+    /// residual, the double-precision product. Each is `unsafe` only for its target features:
+    /// the caller checks that the CPU has AVX2 and FMA; the reads are bounds-checked.
+    macro_rules! kernels {
+        ($gs:ident, $res:ident, $mul:ident, $row:ident, $k:expr, $ld32:expr, $ld64:expr) => {
+            /// One Gauss–Seidel sweep. Safety: AVX2 and FMA present.
+            #[target_feature(enable = "avx2,fma")]
+            pub unsafe fn $gs(
+                a: &System,
+                sm: &Smoother,
+                r: &[f64],
+                x: &mut [f64],
+                forward: bool,
+                from_zero: bool,
+            ) {
+                let nb = a.blocks();
+                for q in 0..nb {
+                    let b = if forward { q } else { nb - 1 - q };
+                    let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
+                    let ax = $row!(nbs, vals, &*x, $ld32);
+                    update(&sm.dinv[b], &ax, r, x, b, $k);
+                }
             }
-        }
-    }
 
-    /// Y = A X, six columns, from the double-precision blocks. Safety: AVX2 and FMA present.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn mul_6(a: &System, exact: &[f64], x: &[f64], y: &mut [f64]) {
-        for b in 0..a.blocks() {
-            let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
-            let ax = row6!(
-                &a.nb[s..e],
-                &exact[BLOCK * s..BLOCK * e],
-                x,
-                |p: *const f64| *p
-            );
-            y[18 * b..18 * b + 18].copy_from_slice(&ax);
-        }
-    }
-
-    /// One column's Gauss–Seidel sweep. Safety: AVX2 and FMA present.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn gauss_seidel_1(
-        a: &System,
-        sm: &Smoother,
-        r: &[f64],
-        x: &mut [f64],
-        forward: bool,
-        from_zero: bool,
-    ) {
-        let nb = a.blocks();
-        for q in 0..nb {
-            let b = if forward { q } else { nb - 1 - q };
-            let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
-            let ax = row!(nbs, vals, &*x, |p: *const f32| _mm256_cvtps_pd(
-                _mm_loadu_ps(p)
-            ));
-            update(&sm.dinv[b], &ax, r, x, b, 1);
-        }
-    }
-
-    /// res = r − A x, one column. Safety: AVX2 and FMA present.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn residual_1(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
-        for b in 0..a.blocks() {
-            let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
-            let ax = row!(nbs, vals, x, |p: *const f32| _mm256_cvtps_pd(_mm_loadu_ps(
-                p
-            )));
-            for i in 0..3 {
-                res[3 * b + i] = r[3 * b + i] - ax[i];
+            /// res = r − A X. Safety: AVX2 and FMA present.
+            #[target_feature(enable = "avx2,fma")]
+            pub unsafe fn $res(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
+                let m = 3 * $k;
+                for b in 0..a.blocks() {
+                    let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
+                    let ax = $row!(nbs, vals, x, $ld32);
+                    for i in 0..m {
+                        res[m * b + i] = r[m * b + i] - ax[i];
+                    }
+                }
             }
-        }
+
+            /// Y = A X from the double-precision blocks. Safety: AVX2 and FMA present.
+            #[target_feature(enable = "avx2,fma")]
+            pub unsafe fn $mul(a: &System, exact: &[f64], x: &[f64], y: &mut [f64]) {
+                let m = 3 * $k;
+                for b in 0..a.blocks() {
+                    let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
+                    let ax = $row!(&a.nb[s..e], &exact[BLOCK * s..BLOCK * e], x, $ld64);
+                    y[m * b..m * b + m].copy_from_slice(&ax);
+                }
+            }
+        };
     }
 
-    /// y = A x, one column, from the double-precision blocks. Safety: AVX2 and FMA present.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn mul_1(a: &System, exact: &[f64], x: &[f64], y: &mut [f64]) {
-        for b in 0..a.blocks() {
-            let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
-            let ax = row!(
-                &a.nb[s..e],
-                &exact[BLOCK * s..BLOCK * e],
-                x,
-                |p: *const f64| { _mm256_loadu_pd(p) }
-            );
-            y[3 * b..3 * b + 3].copy_from_slice(&ax);
-        }
-    }
+    kernels!(
+        gauss_seidel_1,
+        residual_1,
+        mul_1,
+        row,
+        1,
+        |p: *const f32| _mm256_cvtps_pd(_mm_loadu_ps(p)),
+        |p: *const f64| _mm256_loadu_pd(p)
+    );
+    kernels!(
+        gauss_seidel_6,
+        residual_6,
+        mul_6,
+        row6,
+        6,
+        |p: *const f32| *p as f64,
+        |p: *const f64| *p
+    );
 }
 
 #[cfg(test)]
