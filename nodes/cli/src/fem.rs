@@ -55,6 +55,19 @@ pub struct FemArgs {
     /// With --checkpoint: write it within 50 ms of a step that cuts and at least this often (s).
     #[arg(long, default_value_t = 1.0, value_parser = incise_launch::flags::within(0.01, 3600.0, "s"), allow_hyphen_values = true)]
     pub checkpoint_every: f64,
+    /// Run on these CPUs only (`1`, `1-3`, `0,2-3`): off the haptic loop's core (`incise haptic
+    /// --cpu N`). `incise run` gives the fem every other CPU when its haptic node is pinned.
+    /// Refused → a warning, any CPU.
+    #[arg(long, value_name = "LIST", value_parser = cpus_parser)]
+    pub cpus: Option<Cpus>,
+}
+
+/// `--cpus`' value: the CPUs, sorted.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Cpus(pub Vec<usize>);
+
+fn cpus_parser(s: &str) -> Result<Cpus, String> {
+    incise_haptic::rt::parse_cpu_list(s).map(Cpus)
 }
 
 /// What of the fem node's configuration decides its results: a recording keeps it (metadata
@@ -152,6 +165,13 @@ pub fn fem_scene(a: &FemSetup) -> Result<incise_fem::Scene> {
 /// dt), or free-running.
 pub fn fem(a: FemArgs) -> Result<()> {
     install_stop_handler();
+    // first, so that every thread the node starts inherits it
+    if let Some(Cpus(cpus)) = &a.cpus {
+        match incise_haptic::rt::pin(cpus) {
+            Ok(()) => eprintln!("incise fem: on CPUs {}", incise_haptic::rt::cpu_list(cpus)),
+            Err(w) => tracing::warn!("--cpus: {w}"),
+        }
+    }
     let setup = FemSetup::of(&a);
     let (scene, mut tissue, collision) = setup.build()?;
     if let Some(path) = collision {

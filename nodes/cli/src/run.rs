@@ -133,6 +133,23 @@ pub fn run(a: RunArgs, validate: incise_launch::graph::Validate<'_>) -> Result<(
     } else {
         builder.tempdir()?
     };
+    // a pinned haptic loop keeps its core: the fem nodes take every other one (unless they say)
+    let haptic_cpu = graph
+        .first(NodeKind::Haptic)
+        .and_then(|h| h.flag("cpu"))
+        .and_then(|c| c.parse::<usize>().ok());
+    if let Some(rt_cpu) = haptic_cpu {
+        let others: Vec<usize> = incise_haptic::rt::allowed_cpus()
+            .into_iter()
+            .filter(|&c| c != rt_cpu)
+            .collect();
+        for n in graph.node.iter_mut() {
+            if n.kind == NodeKind::Fem && n.flag("cpus").is_none() && !others.is_empty() {
+                n.args
+                    .extend(["--cpus".into(), incise_haptic::rt::cpu_list(&others)]);
+            }
+        }
+    }
     let names = graph.names();
     for (n, name) in graph.node.iter_mut().zip(names) {
         if n.kind == NodeKind::Fem && n.restart && n.flag("checkpoint").is_none() {

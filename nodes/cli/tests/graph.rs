@@ -164,3 +164,108 @@ fn killing_the_fem_fades_the_force_and_a_restart_resumes_contact() {
         "corrupt models counted: {s}"
     );
 }
+
+/// Each thread's allowed CPUs (`Cpus_allowed_list` of /proc/PID/task/*/status).
+fn thread_cpus(pid: u32) -> Vec<String> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return Vec::new();
+    };
+    tasks
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("status")).ok())
+        .filter_map(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+                .map(|v| v.trim().to_string())
+        })
+        .collect()
+}
+
+/// Wait until every thread of `pid` is allowed exactly `want`; the threads' lists otherwise.
+fn wait_for_cpus(pid: u32, want: &str) -> Result<(), Vec<String>> {
+    let t = Instant::now();
+    loop {
+        let now = thread_cpus(pid);
+        if !now.is_empty() && now.iter().all(|c| c == want) {
+            // and still so a moment later, when the node has started its threads
+            std::thread::sleep(Duration::from_millis(500));
+            let later = thread_cpus(pid);
+            return if later.iter().all(|c| c == want) {
+                Ok(())
+            } else {
+                Err(later)
+            };
+        }
+        if t.elapsed() > Duration::from_secs(20) {
+            return Err(now);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The fem keeps off the haptic loop's core: `incise fem --cpus L` holds every thread of the
+/// node on L, and `incise run` with a pinned haptic node (`--cpu N`) starts its fem on every
+/// other CPU (the kernel's own account, /proc/PID/task/*/status).
+#[test]
+fn the_fem_keeps_off_the_haptic_loops_core() {
+    let allowed = incise_haptic::rt::allowed_cpus();
+    if allowed.len() < 2 {
+        common::skip(
+            "the_fem_keeps_off_the_haptic_loops_core",
+            &format!("one CPU allowed here ({allowed:?}): nothing to keep apart"),
+        );
+        return;
+    }
+    let (rt_cpu, others) = (allowed[0], allowed[1..].to_vec());
+    let others_list = incise_haptic::rt::cpu_list(&others);
+    let last = allowed[allowed.len() - 1].to_string();
+    let mut nodes = Nodes::new("pinned");
+    let fem = nodes.spawn(&["fem", "--cpus", &last, "--duration", "30"]);
+    let pid = nodes.children[fem].id();
+    wait_for_cpus(pid, &last).unwrap_or_else(|l| panic!("fem --cpus {last}: threads on {l:?}"));
+    nodes.terminate(fem);
+
+    // through the supervisor: its fem child gets the complement of the haptic node's CPU
+    let dir = tempfile::tempdir().unwrap();
+    let graph = dir.path().join("pinned.toml");
+    std::fs::write(
+        &graph,
+        format!(
+            "[[node]]\nkind = \"fem\"\n\n[[node]]\nkind = \"haptic\"\nargs = [\"--cpu\", \"{rt_cpu}\"]\n"
+        ),
+    )
+    .unwrap();
+    let run = nodes.spawn(&["run", graph.to_str().unwrap(), "--duration", "30"]);
+    let run_pid = nodes.children[run].id();
+    let t = Instant::now();
+    let fem_pid = loop {
+        // the run's child whose command line is `… fem …`
+        let found = std::fs::read_dir("/proc").unwrap().find_map(|e| {
+            let pid: u32 = e.ok()?.file_name().to_str()?.parse().ok()?;
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+            let ppid: u32 = stat
+                .rsplit(')')
+                .next()?
+                .split_whitespace()
+                .nth(1)?
+                .parse()
+                .ok()?;
+            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+            let fem = cmd.split(|b| *b == 0).any(|a| a == b"fem");
+            (ppid == run_pid && fem).then_some(pid)
+        });
+        if let Some(p) = found {
+            break p;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "incise run started no fem"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    wait_for_cpus(fem_pid, &others_list).unwrap_or_else(|l| {
+        panic!(
+            "incise run with haptic --cpu {rt_cpu}: its fem's threads on {l:?}, not {others_list}"
+        )
+    });
+    nodes.terminate(run);
+}

@@ -26,16 +26,8 @@ pub fn apply(setup: &RtSetup) -> Vec<String> {
         }
     }
     if let Some(cpu) = setup.cpu {
-        // SAFETY: a zeroed cpu_set_t is valid; CPU_SET writes inside it.
-        unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            libc::CPU_SET(cpu, &mut set);
-            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-                warnings.push(format!(
-                    "CPU affinity to {cpu} refused ({})",
-                    std::io::Error::last_os_error()
-                ));
-            }
+        if let Err(w) = pin(&[cpu]) {
+            warnings.push(w);
         }
     }
     if let Some(prio) = setup.fifo_priority {
@@ -51,6 +43,96 @@ pub fn apply(setup: &RtSetup) -> Vec<String> {
         }
     }
     warnings
+}
+
+/// Keep the calling thread, and the threads it starts from now on, on `cpus` (what keeps the
+/// fem off the haptic loop's core). The error says what was refused.
+pub fn pin(cpus: &[usize]) -> Result<(), String> {
+    let most = 8 * std::mem::size_of::<libc::cpu_set_t>();
+    if let Some(c) = cpus.iter().find(|&&c| c >= most) {
+        return Err(format!(
+            "CPU {c} is beyond the {most} an affinity set holds"
+        ));
+    }
+    // SAFETY: a zeroed cpu_set_t is valid; CPU_SET writes inside it (each CPU < its size).
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for &c in cpus {
+            libc::CPU_SET(c, &mut set);
+        }
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(format!(
+                "CPU affinity to {} refused ({})",
+                cpu_list(cpus),
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The CPUs the calling thread may run on.
+pub fn allowed_cpus() -> Vec<usize> {
+    // SAFETY: a zeroed cpu_set_t is valid; sched_getaffinity fills it; CPU_ISSET reads inside.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return Vec::new();
+        }
+        (0..8 * std::mem::size_of::<libc::cpu_set_t>())
+            .filter(|&c| libc::CPU_ISSET(c, &set))
+            .collect()
+    }
+}
+
+/// A CPU list as the kernel writes one (`0,2-3`).
+pub fn cpu_list(cpus: &[usize]) -> String {
+    let mut v = cpus.to_vec();
+    v.sort_unstable();
+    v.dedup();
+    let mut out: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < v.len() {
+        let mut j = i;
+        while j + 1 < v.len() && v[j + 1] == v[j] + 1 {
+            j += 1;
+        }
+        out.push(if j > i {
+            format!("{}-{}", v[i], v[j])
+        } else {
+            v[i].to_string()
+        });
+        i = j + 1;
+    }
+    out.join(",")
+}
+
+/// Parse a CPU list (`1`, `1-3`, `0,2-3`: the kernel's `Cpus_allowed_list` form).
+pub fn parse_cpu_list(s: &str) -> Result<Vec<usize>, String> {
+    let mut cpus = Vec::new();
+    for part in s.split(',') {
+        let bad = || {
+            format!("`{part}` in `{s}` is not a CPU or a range A-B (a list like 1 or 1-3 or 0,2-3)")
+        };
+        let part = part.trim();
+        let (a, b) = match part.split_once('-') {
+            Some((a, b)) => (a.trim(), b.trim()),
+            None => (part, part),
+        };
+        let (a, b): (usize, usize) = (a.parse().map_err(|_| bad())?, b.parse().map_err(|_| bad())?);
+        if a > b {
+            return Err(bad());
+        }
+        if b >= 8 * std::mem::size_of::<libc::cpu_set_t>() {
+            return Err(format!(
+                "CPU {b} in `{s}` is beyond what an affinity set holds"
+            ));
+        }
+        cpus.extend(a..=b);
+    }
+    cpus.sort_unstable();
+    cpus.dedup();
+    Ok(cpus)
 }
 
 /// The largest value in each fixed window of time: the loop's jitter over time, for plots.
@@ -205,5 +287,25 @@ mod tests {
         w.record(5000, 1);
         assert_eq!(w.values.len(), 3);
         assert_eq!(w.values.capacity(), 3);
+    }
+}
+
+#[cfg(test)]
+mod cpu_tests {
+    use super::*;
+
+    #[test]
+    fn cpu_lists_parse_and_print_as_the_kernel_writes_them() {
+        assert_eq!(parse_cpu_list("1").unwrap(), vec![1]);
+        assert_eq!(parse_cpu_list("0,2-3").unwrap(), vec![0, 2, 3]);
+        assert_eq!(parse_cpu_list("3-3, 1").unwrap(), vec![1, 3]);
+        assert_eq!(cpu_list(&[3, 0, 2, 1, 5]), "0-3,5");
+        assert_eq!(cpu_list(&[4]), "4");
+        for bad in ["", "a", "1-", "3-1", "1,,2", "-2"] {
+            let e = parse_cpu_list(bad).unwrap_err();
+            assert!(e.contains(&format!("`{bad}`")), "{bad}: {e}");
+        }
+        assert!(parse_cpu_list("100000").unwrap_err().contains("beyond"));
+        assert!(pin(&[100000]).unwrap_err().contains("beyond"));
     }
 }
