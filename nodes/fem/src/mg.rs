@@ -1055,6 +1055,10 @@ mod tests {
             // where tests/run.sh lists the skips (the integration tests' CARGO_TARGET_TMPDIR)
             let log = std::env::var_os("INCISE_SKIP_LOG")
                 .map(std::path::PathBuf::from)
+                .or_else(|| {
+                    std::env::var_os("CARGO_TARGET_DIR")
+                        .map(|t| std::path::PathBuf::from(t).join("tmp/incise-skipped.txt"))
+                })
                 .unwrap_or_else(|| {
                     concat!(
                         env!("CARGO_MANIFEST_DIR"),
