@@ -6,11 +6,32 @@ use crate::hex::{self, Mat24};
 use crate::morton;
 use std::collections::BTreeMap;
 
-/// The level-0 (fine voxel) matrices K₀ and M₀ of one material.
+/// The level-0 (fine voxel) matrices K₀ and M₀ of one material, and its sub-nodes'
+/// contributions as they are first needed ([`FineMatrices::add_sub_node`]).
 #[derive(Clone, Debug)]
 pub struct FineMatrices {
     pub k0: Mat24,
     pub m0: Mat24,
+    /// Shared between clones: a contribution depends only on K₀, M₀ and its place.
+    table: std::sync::Arc<SubNodeTable>,
+}
+
+/// The sub-node contributions are tabulated for elements of up to this many levels, ...
+const TABLE_LEVELS: usize = 8;
+/// ... for sub-nodes at most this many levels below their element (8³ = 512 places at most:
+/// one material's table for a 3-level element is 585 entries, 5.4 MB once filled; the fine
+/// voxels of a 4-level element, 4,096 places, are condensed as they come instead).
+const TABLE_DEPTH: u32 = 3;
+
+/// H_(L−l)ᵀ (2^l K₀) H and H_(L−l)ᵀ (8^l M₀) H (eq. 2, 3) of every sub-node place, filled
+/// lazily and safely across threads. There are few places (Σ 8^d over the depths d = L − l) and
+/// many sub-nodes — 1.7 million voxels share 585 places in the 1 mm brain — so an element's
+/// condensation becomes a sum of tabulated matrices: each entry is exactly what
+/// [`hex::condense_into`] adds to a zero matrix, so the sums are bit for bit the direct ones.
+#[derive(Debug, Default)]
+struct SubNodeTable {
+    /// By element levels L: by depth d = L − l and place, `(8^d − 1)/7 + x + 2^d (y + 2^d z)`.
+    by_levels: [std::sync::OnceLock<Box<[std::sync::OnceLock<Box<Condensed>>]>>; TABLE_LEVELS],
 }
 
 impl FineMatrices {
@@ -18,6 +39,53 @@ impl FineMatrices {
         Self {
             k0: hex::stiffness(voxel, young_modulus, poisson_ratio),
             m0: hex::mass(voxel, density),
+            table: Default::default(),
+        }
+    }
+
+    /// `out += sign · (H_(L−l)ᵀ (2^l K₀) H, H_(L−l)ᵀ (8^l M₀) H)` for the sub-node at level `l`
+    /// whose place in the element of `levels` is `off` (in sub-node sizes): eq. 2 and 3 for one
+    /// full sub-node, and with sign −1 and l = 0 eq. 5.
+    pub fn add_sub_node(
+        &self,
+        out: &mut Condensed,
+        levels: u32,
+        l: u32,
+        off: [usize; 3],
+        sign: f64,
+    ) {
+        let depth = levels - l;
+        let span = 1usize << depth;
+        if (levels as usize) >= TABLE_LEVELS || depth > TABLE_DEPTH {
+            let w = hex::interpolation(off, span);
+            hex::condense_into(&mut out.k, &self.k0, &w, sign * (1u64 << l) as f64);
+            hex::condense_into(&mut out.m, &self.m0, &w, sign * (1u64 << (3 * l)) as f64);
+            return;
+        }
+        let places = self.table.by_levels[levels as usize].get_or_init(|| {
+            let n: usize = (0..=TABLE_DEPTH.min(levels))
+                .map(|d| 1usize << (3 * d))
+                .sum();
+            (0..n).map(|_| std::sync::OnceLock::new()).collect()
+        });
+        let index = ((1usize << (3 * depth)) - 1) / 7 + off[0] + span * (off[1] + span * off[2]);
+        let c = places[index].get_or_init(|| {
+            let w = hex::interpolation(off, span);
+            let mut c = Box::new(Condensed::zero());
+            hex::condense_into(&mut c.k, &self.k0, &w, (1u64 << l) as f64);
+            hex::condense_into(&mut c.m, &self.m0, &w, (1u64 << (3 * l)) as f64);
+            c
+        });
+        // (−1)·x and −x are the same number, so the subtraction is eq. 5's update bit for bit
+        if sign == 1.0 {
+            out.k += &c.k;
+            out.m += &c.m;
+        } else if sign == -1.0 {
+            out.k -= &c.k;
+            out.m -= &c.m;
+        } else {
+            out.k += &c.k * sign;
+            out.m += &c.m * sign;
         }
     }
 }
@@ -103,10 +171,7 @@ pub fn direct(voxels: &mut [CellVoxel], levels: u32, mats: &[FineMatrices]) -> C
                 (p[1] >> l) as usize,
                 (p[2] >> l) as usize,
             ];
-            let w = hex::interpolation(off, 1 << (levels - l));
-            hex::condense_into(&mut out.k, &fm.k0, &w, (1u64 << l) as f64); // eq. (2)
-            hex::condense_into(&mut out.m, &fm.m0, &w, (1u64 << (3 * l)) as f64);
-            // eq. (3)
+            fm.add_sub_node(&mut out, levels, l, off, 1.0); // eq. (2), (3)
         }
         start = end;
     }
@@ -204,10 +269,8 @@ pub fn apply_voxel(
     sign: f64,
 ) {
     let p = morton::decode3(voxel.morton);
-    let w = hex::interpolation([p[0] as usize, p[1] as usize, p[2] as usize], 1 << levels);
-    let fm = &mats[voxel.material as usize];
-    hex::condense_into(&mut c.k, &fm.k0, &w, sign);
-    hex::condense_into(&mut c.m, &fm.m0, &w, sign);
+    let off = [p[0] as usize, p[1] as usize, p[2] as usize];
+    mats[voxel.material as usize].add_sub_node(c, levels, 0, off, sign);
 }
 
 /// Paper eq. (5): remove a fine voxel from a coarse element.
@@ -306,6 +369,78 @@ mod tests {
             // Σ M = ρ V for the partial element
             let expect: f64 = vox.iter().map(|v| if v.material == 0 { 1000.0 } else { 1100.0 } * 0.002 * 0.002 * 0.003).sum();
             prop_assert!((d.total_mass() - expect).abs() < 1e-12 * expect);
+        }
+    }
+
+    /// The tabulated sub-nodes add exactly what eq. 2–3 computed straight from K₀ and M₀ add
+    /// (every bit), at 3 levels (all tabulated) and 4 (the fine voxels condensed as they come),
+    /// for a table filled by earlier elements; and eq. 5 likewise.
+    #[test]
+    fn tabulated_sub_nodes_are_the_direct_products_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let m = mats();
+        let untabulated = |vox: &[CellVoxel], levels: u32, sign: f64, out: &mut Condensed| {
+            let mut vox = vox.to_vec();
+            vox.sort_unstable();
+            for mat in [0u16, 1] {
+                let idx: Vec<u64> = vox
+                    .iter()
+                    .filter(|v| v.material == mat)
+                    .map(|v| v.morton)
+                    .collect();
+                for node in morton::full_nodes(&idx, 3, levels) {
+                    let l = node.level;
+                    let p = morton::decode3(node.start);
+                    let off = [
+                        (p[0] >> l) as usize,
+                        (p[1] >> l) as usize,
+                        (p[2] >> l) as usize,
+                    ];
+                    let w = hex::interpolation(off, 1 << (levels - l));
+                    let fm = &m[mat as usize];
+                    hex::condense_into(&mut out.k, &fm.k0, &w, sign * (1u64 << l) as f64);
+                    hex::condense_into(&mut out.m, &fm.m0, &w, sign * (1u64 << (3 * l)) as f64);
+                }
+            }
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for levels in [3u32, 4] {
+            let s = 1u32 << levels;
+            for _ in 0..3 {
+                let mut vox = Vec::new();
+                for z in 0..s {
+                    for y in 0..s {
+                        for x in 0..s {
+                            if (x / 2 + y / 2 + z / 2) % 3 == 0 || rng.gen::<f64>() < 0.4 {
+                                let material = u16::from(rng.gen::<f64>() < 0.3);
+                                vox.push(CellVoxel {
+                                    material,
+                                    morton: morton::encode3(x, y, z),
+                                });
+                            }
+                        }
+                    }
+                }
+                let d = direct(&mut vox.clone(), levels, &m);
+                let mut e = Condensed::zero();
+                untabulated(&vox, levels, 1.0, &mut e);
+                assert!(
+                    d.k == e.k && d.m == e.m,
+                    "{levels} levels: tabulated ≠ direct"
+                );
+                let gone = vox[vox.len() / 2];
+                let (mut a, mut b) = (d.clone(), e.clone());
+                remove_voxel(&mut a, gone, levels, &m);
+                let p = morton::decode3(gone.morton);
+                let w =
+                    hex::interpolation([p[0] as usize, p[1] as usize, p[2] as usize], s as usize);
+                hex::condense_into(&mut b.k, &m[gone.material as usize].k0, &w, -1.0);
+                hex::condense_into(&mut b.m, &m[gone.material as usize].m0, &w, -1.0);
+                assert!(
+                    a.k == b.k && a.m == b.m,
+                    "{levels} levels: eq. 5 tabulated ≠ direct"
+                );
+            }
         }
     }
 

@@ -340,37 +340,79 @@ impl BranchedGrid {
             refine_to: levels,
             hanging: BTreeMap::new(),
         };
-        // 3. condensation (direct), sharing matrices of full homogeneous cells
+        // 3. condensation (direct), sharing matrices of full homogeneous cells; the elements
+        // are independent, so every CPU this process may use takes a share (a build is not
+        // on the real-time path: `incise fem --cpus` still bounds it)
         let mut shared: HashMap<u16, Arc<Condensed>> = HashMap::new();
         let n = grid.elements.len();
+        let mut own = Vec::new();
         for e in 0..n {
-            let m = grid.condense_element(e, &mut shared);
-            grid.elements[e].matrices = m;
-            if e % 64 == 0 {
-                progress(total / 2 + (total / 2) * e / n.max(1), total);
+            match grid.shared_matrices(e, &mut shared) {
+                Some(m) => grid.elements[e].matrices = m,
+                None => own.push(e),
             }
+        }
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |t| t.get())
+            .clamp(1, own.len().div_ceil(64).max(1));
+        let chunk = own.len().div_ceil(threads).max(1);
+        let condensed: Vec<Vec<Arc<Condensed>>> = std::thread::scope(|scope| {
+            let grid = &grid;
+            let workers: Vec<_> = own
+                .chunks(chunk)
+                .map(|part| {
+                    scope.spawn(move || {
+                        part.iter()
+                            .map(|&e| {
+                                let mut cv = grid.cell_voxels(e);
+                                let level = grid.elements[e].level;
+                                Arc::new(condense::element(&mut cv, level, &grid.fine))
+                            })
+                            .collect()
+                    })
+                })
+                .collect();
+            workers
+                .into_iter()
+                .map(|w| w.join().expect("a condensation thread panicked"))
+                .collect()
+        });
+        for (e, m) in own.iter().zip(condensed.into_iter().flatten()) {
+            grid.elements[*e].matrices = m;
         }
         progress(total, total);
         grid
     }
 
-    fn condense_element(
+    /// The matrices of element `e` if it is a full homogeneous cell of the grid's level (one
+    /// shared matrix per material, condensed on first use); `None` for any other.
+    fn shared_matrices(
         &self,
         e: usize,
         shared: &mut HashMap<u16, Arc<Condensed>>,
-    ) -> Arc<Condensed> {
-        let mut cv = self.cell_voxels(e);
-        let level = self.elements[e].level;
-        let s = 1usize << level;
-        let homogeneous = cv.iter().all(|v| v.material == cv[0].material);
-        if cv.len() == s * s * s && homogeneous && level == self.levels {
-            let mat = cv[0].material;
-            return shared
-                .entry(mat)
-                .or_insert_with(|| Arc::new(condense::element(&mut cv, level, &self.fine)))
-                .clone();
+    ) -> Option<Arc<Condensed>> {
+        let el = &self.elements[e];
+        let s = 1usize << el.level;
+        if el.level != self.levels || el.voxels.len() != s * s * s {
+            return None;
         }
-        Arc::new(condense::element(&mut cv, level, &self.fine))
+        let mat = self.voxel_material[el.voxels[0] as usize];
+        if !el
+            .voxels
+            .iter()
+            .all(|&v| self.voxel_material[v as usize] == mat)
+        {
+            return None;
+        }
+        Some(
+            shared
+                .entry(mat)
+                .or_insert_with(|| {
+                    let mut cv = self.cell_voxels(e);
+                    Arc::new(condense::element(&mut cv, el.level, &self.fine))
+                })
+                .clone(),
+        )
     }
 
     /// An element's voxels as (material, octree index within the cell).
