@@ -31,8 +31,11 @@ const TABLE_DEPTH: u32 = 3;
 #[derive(Debug, Default)]
 struct SubNodeTable {
     /// By element levels L: by depth d = L − l and place, `(8^d − 1)/7 + x + 2^d (y + 2^d z)`.
-    by_levels: [std::sync::OnceLock<Box<[std::sync::OnceLock<Box<Condensed>>]>>; TABLE_LEVELS],
+    by_levels: [std::sync::OnceLock<Places>; TABLE_LEVELS],
 }
+
+/// One element level's places, each filled on first use.
+type Places = Box<[std::sync::OnceLock<Box<Condensed>>]>;
 
 impl FineMatrices {
     pub fn new(voxel: [f64; 3], young_modulus: f64, poisson_ratio: f64, density: f64) -> Self {
@@ -84,8 +87,8 @@ impl FineMatrices {
             out.k -= &c.k;
             out.m -= &c.m;
         } else {
-            out.k += &c.k * sign;
-            out.m += &c.m * sign;
+            out.k += c.k * sign;
+            out.m += c.m * sign;
         }
     }
 }

@@ -410,60 +410,73 @@ impl Surface {
     /// Taubin smoothing of the given vertices (others stay), starting from their raw positions.
     /// `scan`: the cubes whose triangles can touch `which` (None: all).
     fn smooth(&mut self, grid: &BranchedGrid, which: &[u32], scan: Option<&BTreeSet<u32>>) {
-        let set: std::collections::HashSet<u32> = which.iter().copied().collect();
-        let mut nbrs: HashMap<u32, BTreeSet<u32>> = HashMap::new();
+        let mut set = vec![false; self.vertices.len()];
+        for &v in which {
+            set[v as usize] = true;
+        }
         let lists: Vec<&Vec<[u32; 3]>> = match scan {
             None => self.cubes.values().collect(),
             Some(ids) => ids.iter().filter_map(|id| self.cubes.get(id)).collect(),
         };
+        // each vertex's neighbours, ascending (the order of the sums below), as one sorted list
+        // of (vertex, neighbour) pairs: no map is looked up in the iterations
+        let mut pairs: Vec<(u32, u32)> = Vec::new();
         for tris in lists {
             for t in tris {
                 for i in 0..3 {
-                    if set.contains(&t[i]) {
-                        let e = nbrs.entry(t[i]).or_default();
-                        e.insert(t[(i + 1) % 3]);
-                        e.insert(t[(i + 2) % 3]);
+                    if set[t[i] as usize] {
+                        pairs.push((t[i], t[(i + 1) % 3]));
+                        pairs.push((t[i], t[(i + 2) % 3]));
                     }
                 }
             }
+        }
+        pairs.sort_unstable();
+        pairs.dedup();
+        let mut range = HashMap::with_capacity(which.len());
+        let mut start = 0;
+        while start < pairs.len() {
+            let v = pairs[start].0;
+            let end = start + pairs[start..].partition_point(|p| p.0 == v);
+            range.insert(v, (start, end));
+            start = end;
         }
         for &v in which {
             let raw = self.vertices[v as usize].raw;
             self.vertices[v as usize].rest = raw;
         }
-        let order: Vec<u32> = which
+        let (order, ranges): (Vec<u32>, Vec<(usize, usize)>) = which
             .iter()
-            .copied()
-            .filter(|v| nbrs.contains_key(v))
-            .collect();
+            .filter_map(|v| range.get(v).map(|r| (*v, *r)))
+            .unzip();
+        let nbrs: Vec<u32> = pairs.iter().map(|p| p.1).collect();
+        let mut moved: Vec<Vector3<f64>> = Vec::with_capacity(order.len());
         for _ in 0..self.smoothing_iterations {
             for f in [LAMBDA, MU] {
-                let moved: Vec<Vector3<f64>> = order
-                    .iter()
-                    .map(|v| {
-                        let n = &nbrs[v];
-                        let avg = n
-                            .iter()
-                            .map(|&u| self.vertices[u as usize].rest)
-                            .sum::<Vector3<f64>>()
-                            / n.len() as f64;
-                        let vert = &self.vertices[*v as usize];
-                        let mut p = vert.rest + (avg - vert.rest) * f;
-                        // constrained: a vertex stays within half a voxel of its voxel face, so
-                        // thin (two-voxel) structures keep their volume too
-                        for d in 0..3 {
-                            let h = 0.5 * self.spacing[d];
-                            p[d] = p[d].clamp(vert.raw[d] - h, vert.raw[d] + h);
-                        }
-                        if vert.severed_axis != NO_AXIS {
-                            let d = vert.severed_axis as usize;
-                            p[d] = vert.raw[d];
-                        }
-                        p
-                    })
-                    .collect();
-                for (v, p) in order.iter().zip(moved) {
-                    self.vertices[*v as usize].rest = p;
+                moved.clear();
+                moved.extend(order.iter().zip(&ranges).map(|(v, &(a, b))| {
+                    let n = &nbrs[a..b];
+                    let avg = n
+                        .iter()
+                        .map(|&u| self.vertices[u as usize].rest)
+                        .sum::<Vector3<f64>>()
+                        / n.len() as f64;
+                    let vert = &self.vertices[*v as usize];
+                    let mut p = vert.rest + (avg - vert.rest) * f;
+                    // constrained: a vertex stays within half a voxel of its voxel face, so
+                    // thin (two-voxel) structures keep their volume too
+                    for d in 0..3 {
+                        let h = 0.5 * self.spacing[d];
+                        p[d] = p[d].clamp(vert.raw[d] - h, vert.raw[d] + h);
+                    }
+                    if vert.severed_axis != NO_AXIS {
+                        let d = vert.severed_axis as usize;
+                        p[d] = vert.raw[d];
+                    }
+                    p
+                }));
+                for (v, p) in order.iter().zip(&moved) {
+                    self.vertices[*v as usize].rest = *p;
                 }
             }
         }

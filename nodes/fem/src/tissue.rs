@@ -672,6 +672,13 @@ impl Tissue {
     pub(crate) fn cell_boxes(&self) -> Vec<(u32, Vector3<f64>, Vector3<f64>)> {
         let grid = &self.sim.grid;
         let grow = Vector3::repeat(grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt());
+        // each node once (a node is a corner of up to eight cells' elements)
+        let world: Vec<Vector3<f64>> = self
+            .sim
+            .x
+            .iter()
+            .map(|x| self.sim.frame.to_world(x))
+            .collect();
         grid.cells
             .iter()
             .map(|(&cell, elems)| {
@@ -681,9 +688,9 @@ impl Tissue {
                 );
                 for &e in elems {
                     for &n in &grid.elements[e as usize].nodes {
-                        let w = self.sim.frame.to_world(&self.sim.x[n as usize]);
-                        lo = lo.inf(&w);
-                        hi = hi.sup(&w);
+                        let w = &world[n as usize];
+                        lo = lo.inf(w);
+                        hi = hi.sup(w);
                     }
                 }
                 (cell as u32, lo - grow, hi + grow)
