@@ -205,6 +205,9 @@ pub struct BenchSimReport {
     /// With `--cut`: steps/s median of `separate` over `remove`, same run.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub separate_over_remove: Option<f64>,
+    /// `--cut`: one cut at a time of growing size on the fresh body, what each cost.
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub cut_cost: Vec<CutCost>,
 }
 
 /// `incise bench sim --compare-method M`: the main run again with method M, same trajectory.
@@ -218,6 +221,26 @@ pub struct MethodComparison {
     pub residual_max: f64,
     /// The main run's median steps/s over this method's.
     pub speedup: f64,
+}
+
+/// One cut of `incise bench sim --cut`'s cost table: a square patch of faces severed
+/// (`separate`) or a slab of voxels removed (`remove`) on the body at rest, timed by itself.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct CutCost {
+    pub mode: String,
+    /// The patch's side, voxels (side² faces or voxels asked for).
+    pub side: usize,
+    /// What the cut did: faces newly severed, voxels removed.
+    pub severed_faces: usize,
+    pub removed_voxels: usize,
+    /// Elements or nodes came or went (the system's pattern and the solver's analysis follow).
+    pub topology_changed: bool,
+    /// The branched grid's update with the state's transfer, and the surface's re-extraction, ms.
+    pub grid_update_ms: f64,
+    pub remesh_ms: f64,
+    /// The step after the cut, and its solve (which renews what the topology change voided), ms.
+    pub next_step_ms: f64,
+    pub next_solve_ms: f64,
 }
 
 /// One cutting mode's run of `incise bench sim --cut`.

@@ -30,9 +30,10 @@ pub struct BenchSimArgs {
     #[arg(long)]
     pub cut: bool,
     /// With --cut: refresh the contact model's tissue compliance every N steps (the penalty part,
-    /// the wrench and the contacts are fresh every step).
-    #[arg(long, default_value_t = 1)]
-    pub model_every: u64,
+    /// the wrench and the contacts are fresh every step; default: the scene's
+    /// `[solver] compliance_every`).
+    #[arg(long)]
+    pub model_every: Option<u64>,
     /// With --cut: the cutting mode of the main run (default: the scene's `[cutting] mode`); the
     /// other mode runs after it on the same trajectory, for the ratio.
     #[arg(long)]
@@ -113,6 +114,7 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
         paper_split: None,
         cut_modes: Vec::new(),
         separate_over_remove: None,
+        cut_cost: Vec::new(),
     };
     print_report(&report, a.json)
 }
@@ -266,6 +268,35 @@ fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
             if let Some(r) = report.separate_over_remove {
                 println!("separate / remove: {r:.2}× the steps/s (same run)");
             }
+            if !report.cut_cost.is_empty() {
+                println!("cost of one cut against its size (fresh body, each cut alone):");
+                println!(
+                    "{:<10} {:>5} {:>8} {:>8} {:>9} {:>11} {:>10} {:>10} {:>10}",
+                    "mode",
+                    "side",
+                    "severed",
+                    "removed",
+                    "topology",
+                    "grid ms",
+                    "remesh ms",
+                    "next step",
+                    "its solve"
+                );
+                for c in &report.cut_cost {
+                    println!(
+                        "{:<10} {:>5} {:>8} {:>8} {:>9} {:>11.2} {:>10.2} {:>10.2} {:>10.2}",
+                        c.mode,
+                        c.side,
+                        c.severed_faces,
+                        c.removed_voxels,
+                        if c.topology_changed { "changed" } else { "—" },
+                        c.grid_update_ms,
+                        c.remesh_ms,
+                        c.next_step_ms,
+                        c.next_solve_ms
+                    );
+                }
+            }
         }
         if let (Some(r), Some(split)) = (report.removed_voxels, &report.paper_split) {
             println!("cut        {r} voxels removed (main run)");
@@ -371,7 +402,7 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
         excitation: format!(
             "{} down over the centre at 2 cm/s to 30 % of the height, then back and forth along x at 2 cm/s; gravity; contact-model compliance every {} step(s)",
             tissue.tool().unwrap().name,
-            a.model_every
+            tissue.compliance_every
         ),
         phases,
         steps_per_s_median: 1e3 / step.median_ms,
@@ -389,8 +420,75 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
         paper_split: Some(paper_split),
         cut_modes: vec![main, second],
         separate_over_remove: Some(separate_over_remove),
+        cut_cost: cut_cost(scene)?,
     };
     print_report(&report, a.json)
+}
+
+/// The cost of one cut against its size: on a fresh body (the tool away from it), square
+/// patches of side 1, 2, 4, … 32 voxels across a plane at a third of the volume's width — faces
+/// severed (`separate`) or a one-voxel slab removed (`remove`), each patch beside the last, each
+/// timed alone, then one step.
+fn cut_cost(scene: &incise_fem::Scene) -> Result<Vec<incise_msgs::CutCost>> {
+    use incise_fem::cut::CutMode;
+    let mut out = Vec::new();
+    let (_, hi, _) = incise_devsim::body_box(scene);
+    let away = incise_fem::tool::Pose::at(hi + nalgebra::Vector3::new(0.0, 0.0, 0.05));
+    for mode in [CutMode::Separate, CutMode::Remove] {
+        let mut scene = scene.clone();
+        scene.set_cut_mode(mode)?;
+        let mut t = scene.tissue(&mut |_, _| {})?;
+        // the steps before: the solver's set-up and warm start are not the cut's
+        for _ in 0..3 {
+            t.step(away)?;
+        }
+        let d = t.sim.grid.dims;
+        let x = d[0] / 3;
+        let index = |y: usize, z: usize| x + d[0] * (y + d[1] * z);
+        let vol = &scene.volume;
+        // a patch wholly in tissue on both sides of the plane
+        let inside = |y0: usize, z0: usize, side: usize| {
+            (y0..y0 + side).all(|y| {
+                (z0..z0 + side)
+                    .all(|z| vol.labels[index(y, z)] != 0 && vol.labels[index(y, z) + 1] != 0)
+            })
+        };
+        let mut y_free = 0;
+        for side in [1usize, 2, 4, 8, 16, 32] {
+            let Some((y0, z0)) = (y_free..d[1].saturating_sub(side))
+                .flat_map(|y| (0..d[2].saturating_sub(side)).map(move |z| (y, z)))
+                .find(|&(y, z)| inside(y, z, side))
+            else {
+                break;
+            };
+            let cells = (y0..y0 + side).flat_map(|y| (z0..z0 + side).map(move |z| (y, z)));
+            let applied = match mode {
+                CutMode::Separate => t.sever_faces(
+                    &cells
+                        .map(|(y, z)| incise_fem::grid::face_key(index(y, z), 0))
+                        .collect::<Vec<_>>(),
+                ),
+                CutMode::Remove => {
+                    t.remove_voxels(&cells.map(|(y, z)| index(y, z) as u32).collect::<Vec<_>>())
+                }
+            };
+            let st = t.step(away)?;
+            out.push(incise_msgs::CutCost {
+                mode: mode.name().into(),
+                side,
+                severed_faces: applied.severed,
+                removed_voxels: applied.removed,
+                topology_changed: applied.topology_changed,
+                grid_update_ms: applied.grid_update * 1e3,
+                remesh_ms: applied.remesh * 1e3,
+                next_step_ms: st.total() * 1e3,
+                next_solve_ms: st.fem_stats.solve * 1e3,
+            });
+            // the next patch clear of this one's cells
+            y_free = y0 + side + (1 << t.sim.grid.levels);
+        }
+    }
+    Ok(out)
 }
 
 /// One run of the cutting trajectory in `mode`: its step series, the tissue at the end and the
@@ -420,7 +518,9 @@ fn cut_run(
     let t_build = Instant::now();
     let mut tissue = scene.tissue(&mut |_, _| {})?;
     let build_s = t_build.elapsed().as_secs_f64();
-    tissue.compliance_every = a.model_every;
+    if let Some(n) = a.model_every {
+        tissue.compliance_every = n;
+    }
     let mass_before = tissue.sim.grid.mass();
     let (lo, hi, _) = incise_devsim::body_box(&scene);
     let margin = tissue.tool().unwrap().repulsion.bound();

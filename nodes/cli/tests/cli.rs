@@ -504,6 +504,36 @@ fn bench_sim_cut_reports_the_paper_split() {
         total > 50.0 && total <= 100.0 + 1e-9,
         "shares of one step ({total})"
     );
+    // the cost of one cut against its size: each patch whole in the tissue, cut by itself
+    for mode in ["separate", "remove"] {
+        let rows: Vec<_> = r.cut_cost.iter().filter(|c| c.mode == mode).collect();
+        assert!(
+            rows.len() >= 2,
+            "{mode}: patches of two sizes at least: {rows:?}"
+        );
+        for (i, c) in rows.iter().enumerate() {
+            assert_eq!(c.side, 1 << i, "{mode}: sides 1, 2, 4, …");
+            let (faces, voxels) = if mode == "separate" {
+                (c.side * c.side, 0)
+            } else {
+                (0, c.side * c.side)
+            };
+            assert_eq!(
+                (c.severed_faces, c.removed_voxels),
+                (faces, voxels),
+                "{mode}: {c:?}"
+            );
+            for ms in [
+                c.grid_update_ms,
+                c.remesh_ms,
+                c.next_step_ms,
+                c.next_solve_ms,
+            ] {
+                assert!(ms.is_finite() && ms >= 0.0, "{c:?}");
+            }
+            assert!(c.next_step_ms >= c.next_solve_ms, "{c:?}");
+        }
+    }
 }
 
 #[test]

@@ -79,8 +79,8 @@ pub struct CutApplied {
 
 impl Tissue {
     /// Remove fine voxels as a cut does (grid update, state transfer, local remeshing), e.g. a
-    /// cut planned ahead; returns whether the topology changed.
-    pub fn remove_voxels(&mut self, voxels: &[u32]) -> bool {
+    /// cut planned ahead; returns what it did (and whether the topology changed).
+    pub fn remove_voxels(&mut self, voxels: &[u32]) -> CutApplied {
         let mut cut: Vec<u32> = voxels
             .iter()
             .copied()
@@ -98,8 +98,8 @@ impl Tissue {
     }
 
     /// Sever faces ([`crate::grid::face_key`]) as a cut in `separate` mode does, e.g. a cut
-    /// planned ahead; returns whether the topology changed.
-    pub fn sever_faces(&mut self, faces: &[u64]) -> bool {
+    /// planned ahead; returns what it did (and whether the topology changed).
+    pub fn sever_faces(&mut self, faces: &[u64]) -> CutApplied {
         let mut faces = faces.to_vec();
         faces.sort_unstable();
         faces.dedup();
@@ -109,14 +109,14 @@ impl Tissue {
         })
     }
 
-    fn cut_by_hand(&mut self, cut: Cut) -> bool {
+    fn cut_by_hand(&mut self, cut: Cut) -> CutApplied {
         if cut.is_empty() {
-            return false;
+            return CutApplied::default();
         }
-        let changed = self.apply_cut(&cut).topology_changed;
+        let applied = self.apply_cut(&cut);
         self.surface
             .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
-        changed
+        applied
     }
 
     /// Apply `cuts` in order, as they were first applied (logged again): the same code, so the

@@ -112,6 +112,10 @@ pub struct SolverParams {
     pub refactor_iterations: usize,
     /// [`Method::PcgMultigrid`]: the coarsest level's most node blocks ([`crate::mg`]).
     pub multigrid_coarsest: usize,
+    /// The contact model's tissue compliance is computed every this many steps, and stands in
+    /// between (0: never, the penalty stiffness alone); the contacts, the wrench and the
+    /// penalty part are every step's ([`crate::tissue::Tissue::compliance_every`]).
+    pub compliance_every: u64,
 }
 
 impl Default for SolverParams {
@@ -126,6 +130,7 @@ impl Default for SolverParams {
             max_iterations: 500,
             refactor_iterations: 8,
             multigrid_coarsest: crate::mg::COARSEST_BLOCKS,
+            compliance_every: 1,
         }
     }
 }

@@ -66,6 +66,18 @@ pub struct Surface {
     pub cell_vertices: HashMap<u32, Vec<u32>>,
     /// Bumped whenever the triangles change (a cut): what caches of them compare.
     pub generation: u64,
+    /// The moving vertices' embeddings, packed ([`Surface::deform`] streams these, not the
+    /// whole vertices: a third of the bytes at 1 mm); rebuilt after any vertex changed.
+    moving: Vec<Moving>,
+    moving_stale: bool,
+}
+
+/// A moving vertex's embedding, as [`Surface::deform`] reads it.
+#[derive(Clone, Debug)]
+struct Moving {
+    vertex: u32,
+    nodes: [u32; 8],
+    weights: [f64; 8],
 }
 
 const LAMBDA: f64 = 0.5;
@@ -86,6 +98,8 @@ impl Surface {
             smoothing_iterations: 6,
             cell_vertices: HashMap::new(),
             generation: 0,
+            moving: Vec::new(),
+            moving_stale: true,
         };
         let [cx, cy, cz] = s.cube_dims();
         for k in 0..cz {
@@ -138,6 +152,7 @@ impl Surface {
 
     /// Triangulate one cube (replacing what it had).
     fn extract_cube(&mut self, grid: &BranchedGrid, c: [usize; 3]) {
+        self.moving_stale = true;
         let id = self.cube_id(c);
         if let Some(old) = self.cubes.remove(&id) {
             for t in old {
@@ -357,6 +372,7 @@ impl Surface {
     /// Embed every vertex again, weights and nodes (after cells were refined: the elements
     /// its voxel lies in are smaller now).
     pub fn reembed(&mut self, grid: &BranchedGrid) {
+        self.moving_stale = true;
         for v in self.vertices.iter_mut() {
             let e = grid.voxel_element[v.voxel as usize];
             if v.refs > 0 && e != NONE {
@@ -369,6 +385,7 @@ impl Surface {
 
     /// Refresh every vertex's embedding nodes (after the grid's topology changed).
     pub fn refresh_nodes(&mut self, grid: &BranchedGrid) {
+        self.moving_stale = true;
         for v in self.vertices.iter_mut() {
             let e = grid.voxel_element[v.voxel as usize];
             if v.refs > 0 && e != NONE {
@@ -384,6 +401,7 @@ impl Surface {
     }
 
     fn release(&mut self, v: u32) {
+        self.moving_stale = true;
         let vert = &mut self.vertices[v as usize];
         vert.refs -= 1;
         if vert.refs == 0 {
@@ -410,6 +428,7 @@ impl Surface {
     /// Taubin smoothing of the given vertices (others stay), starting from their raw positions.
     /// `scan`: the cubes whose triangles can touch `which` (None: all).
     fn smooth(&mut self, grid: &BranchedGrid, which: &[u32], scan: Option<&BTreeSet<u32>>) {
+        self.moving_stale = true;
         let mut set = vec![false; self.vertices.len()];
         for &v in which {
             set[v as usize] = true;
@@ -541,7 +560,23 @@ impl Surface {
     /// Vertices whose weighted nodes are all `fixed` are computed once and then skipped.
     pub fn deform(&mut self, x: &[Vector3<f64>], fixed: &[bool], frame: &Frame) {
         self.positions.resize(self.vertices.len(), Vector3::zeros());
-        for (vert, out) in self.vertices.iter_mut().zip(self.positions.iter_mut()) {
+        if !self.moving_stale {
+            for m in &self.moving {
+                let mut p = Vector3::zeros();
+                for a in 0..8 {
+                    p += x[m.nodes[a] as usize] * m.weights[a];
+                }
+                self.positions[m.vertex as usize] = frame.to_world(&p);
+            }
+            return;
+        }
+        self.moving.clear();
+        for (i, (vert, out)) in self
+            .vertices
+            .iter_mut()
+            .zip(self.positions.iter_mut())
+            .enumerate()
+        {
             if vert.refs == 0 || vert.motion == 1 {
                 continue;
             }
@@ -554,7 +589,15 @@ impl Surface {
                 let still = (0..8).all(|a| vert.weights[a] == 0.0 || fixed[vert.nodes[a] as usize]);
                 vert.motion = if still { 1 } else { 2 };
             }
+            if vert.motion == 2 {
+                self.moving.push(Moving {
+                    vertex: i as u32,
+                    nodes: vert.nodes,
+                    weights: vert.weights,
+                });
+            }
         }
+        self.moving_stale = false;
     }
 
     /// All triangles (deterministic order).

@@ -317,6 +317,7 @@ impl Tissue {
     pub fn with_tools(sim: Simulation, tools: Vec<Tool>) -> Self {
         let mut surface = Surface::extract(&sim.grid);
         surface.deform(&sim.x, &sim.fixed, &sim.frame);
+        let compliance_every = sim.params.compliance_every;
         Self {
             faults: Vec::new(),
             limits: StepLimits::default(),
@@ -338,7 +339,7 @@ impl Tissue {
             refine_to: u32::MAX,
             sides: std::collections::HashMap::new(),
             sheets: 0,
-            compliance_every: 1,
+            compliance_every,
             model_horizon: 0.025,
             idle_model: ContactModel::empty(Pose::identity()),
             visit: Vec::new(),

@@ -376,6 +376,11 @@ fn scene_good_file_parses_and_uses_every_key() {
     assert_eq!(s.solver.dt, 0.01);
     let sim = s.simulation(&mut |_, _| {}).unwrap();
     assert_eq!(sim.fixed.iter().filter(|&&f| f).count(), 4);
+    // the contact model's compliance: every step unless the scene says otherwise
+    assert_eq!(s.tissue(&mut |_, _| {}).unwrap().compliance_every, 1);
+    let every = GOOD.replace("[solver]", "[solver]\ncompliance_every = 4");
+    let s = Scene::parse(&every, Path::new("scene.toml"), Path::new(".")).unwrap();
+    assert_eq!(s.tissue(&mut |_, _| {}).unwrap().compliance_every, 4);
 }
 
 #[test]
@@ -440,6 +445,14 @@ fn scene_errors_name_the_file_line_and_key() {
         (
             GOOD.replace("[solver]", "[solver]\nmethod = \"magic\""),
             &["solver.method", "magic"],
+        ),
+        (
+            GOOD.replace("[solver]", "[solver]\ncompliance_every = -1"),
+            &["scene.toml:", "solver.compliance_every", "-1", "0 (never"],
+        ),
+        (
+            GOOD.replace("[solver]", "[solver]\ncompliance_every = 2.5"),
+            &["compliance_every"],
         ),
         (
             GOOD.replace("gravity = [0, 0, -9.81]", "gravity = [0, 0]"),

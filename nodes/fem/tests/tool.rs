@@ -266,6 +266,25 @@ fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
                 .check_closed_manifold()
                 .unwrap_or_else(|e| panic!("step {i}: {e}"));
         }
+        // the deformed surface is its embedding of this step's nodes, whatever was cut before
+        // (the packed list of moving vertices is kept in step with the vertices)
+        if st.removed_voxels > 0 || i % 101 == 0 {
+            for (v, vert) in t.surface.vertices.iter().enumerate() {
+                if !t.surface.is_live(v as u32) {
+                    continue;
+                }
+                let mut p = Vector3::zeros();
+                for a in 0..8 {
+                    p += t.sim.x[vert.nodes[a] as usize] * vert.weights[a];
+                }
+                let p = t.sim.frame.to_world(&p);
+                assert!(
+                    t.surface.positions[v] == p,
+                    "step {i}: vertex {v} at {:?}, its embedding {p:?}",
+                    t.surface.positions[v]
+                );
+            }
+        }
     }
     t.surface.check_closed_manifold().unwrap();
     let remaining = t.sim.grid.occupied_voxels();

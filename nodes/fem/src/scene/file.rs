@@ -174,6 +174,7 @@ pub(super) struct SolverSection {
     pub(super) tolerance: Option<Spanned<f64>>,
     pub(super) max_iterations: Option<Spanned<i64>>,
     pub(super) refactor_iterations: Option<Spanned<i64>>,
+    pub(super) compliance_every: Option<Spanned<i64>>,
 }
 
 pub(super) struct Ctx<'a> {

@@ -339,6 +339,17 @@ pub(super) fn parse_solver(cx: &Ctx, s: &SolverSection) -> Result<SolverParams, 
             *target = n as usize;
         }
     }
+    if let Some(v) = &s.compliance_every {
+        let n = *v.get_ref();
+        if !(0..=1_000_000).contains(&n) {
+            return cx.err(
+                v.span(),
+                "solver.compliance_every",
+                format!("{n}: expected 0 (never: the penalty stiffness alone) to 1000000 steps"),
+            );
+        }
+        solver.compliance_every = n as u64;
+    }
 
     Ok(solver)
 }
