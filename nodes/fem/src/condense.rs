@@ -167,18 +167,17 @@ pub fn direct(voxels: &mut [CellVoxel], levels: u32, mats: &[FineMatrices]) -> C
         indices.extend(voxels[start..end].iter().map(|v| v.morton));
         let fm = &mats[mat as usize];
         for node in morton::full_nodes(&indices, 3, levels) {
-            let l = node.level;
-            let p = morton::decode3(node.start);
-            let off = [
-                (p[0] >> l) as usize,
-                (p[1] >> l) as usize,
-                (p[2] >> l) as usize,
-            ];
-            fm.add_sub_node(&mut out, levels, l, off, 1.0); // eq. (2), (3)
+            fm.add_sub_node(&mut out, levels, node.level, place(&node), 1.0); // eq. (2), (3)
         }
         start = end;
     }
     out
+}
+
+/// A full sub-node's place in its element, in sub-node sizes.
+fn place(node: &morton::FullNode) -> [usize; 3] {
+    let p = morton::decode3(node.start);
+    p.map(|c| (c >> node.level) as usize)
 }
 
 /// The void's share of an element's stiffness, relative to the same element full of tissue
@@ -392,13 +391,7 @@ mod tests {
                     .map(|v| v.morton)
                     .collect();
                 for node in morton::full_nodes(&idx, 3, levels) {
-                    let l = node.level;
-                    let p = morton::decode3(node.start);
-                    let off = [
-                        (p[0] >> l) as usize,
-                        (p[1] >> l) as usize,
-                        (p[2] >> l) as usize,
-                    ];
+                    let (l, off) = (node.level, place(&node));
                     let w = hex::interpolation(off, 1 << (levels - l));
                     let fm = &m[mat as usize];
                     hex::condense_into(&mut out.k, &fm.k0, &w, sign * (1u64 << l) as f64);
