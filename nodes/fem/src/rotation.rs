@@ -4,13 +4,28 @@
 //! Extract the Rotational Part of Deformations" (MIG 2016), on the deformation gradient at the
 //! element centre, warm-started from the previous step's rotation. Why: it always returns a proper
 //! rotation (no reflection even for an inverted element, unlike a plain polar decomposition
-//! through SVD), converges in one or two iterations when warm-started (cheaper than SVD or
+//! through SVD), converges in a few iterations when warm-started (with Newton's step near the answer) (cheaper than SVD or
 //! Gram–Schmidt on edges), and depends on all eight corners symmetrically (unlike SOFA's
 //! edge-based "large" frame, which favours one corner).
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
+/// Below this angle (rad) of Müller's step, and where the rotation is a maximum of tr(Rᵀ F),
+/// the step is Newton's instead (see `extract`).
+const NEWTON_BELOW: f64 = 0.1;
+
 /// Rotate `q` in place towards the rotational part of `f`.
+///
+/// Müller et al.'s step ω = Σ rᵢ × fᵢ / |Σ rᵢ · fᵢ| (their eq. 9) is robust from any start, but
+/// near the answer it takes only part of the way: with M = Rᵀ F and S its symmetric part, the
+/// axial vector v = Σ eᵢ × mᵢ of M's skew part is −(tr(S) I − S) δ for a rotation δ away from
+/// the polar rotation (from [δ]× S + S [δ]× = [(tr(S) I − S) δ]×), so dividing by tr(S) leaves
+/// S δ / tr(S), a third of the error when S ≈ I: ~17 iterations from a warm start to 10⁻¹².
+/// Newton's step solves H ω = v with H = tr(S) I − S instead, which converges quadratically
+/// (3–4 iterations). H is positive definite exactly where R is a local maximum of tr(Rᵀ F)
+/// (the polar rotation of a non-inverted element, its sign-corrected one for an inverted
+/// element is not); elsewhere, and for steps longer than `NEWTON_BELOW`, Müller's step keeps
+/// its robustness. Both stop at the same fixed point v = 0.
 pub fn extract(f: &Matrix3<f64>, q: &mut UnitQuaternion<f64>, max_iter: usize) {
     for _ in 0..max_iter {
         let r = q.to_rotation_matrix().into_inner();
@@ -22,10 +37,17 @@ pub fn extract(f: &Matrix3<f64>, q: &mut UnitQuaternion<f64>, max_iter: usize) {
             num += rc.cross(&fc);
             den += rc.dot(&fc);
         }
-        let omega = num / (den.abs() + 1e-9);
+        let mut omega = num / (den.abs() + 1e-9);
         let w = omega.norm();
         if !(w > 1e-12) {
             break;
+        }
+        if w < NEWTON_BELOW && den > 0.0 {
+            let m = r.transpose() * f;
+            let h = Matrix3::identity() * den - (m + m.transpose()) * 0.5;
+            if let Some(ch) = h.cholesky() {
+                omega = r * ch.solve(&(r.transpose() * num));
+            }
         }
         *q = UnitQuaternion::from_scaled_axis(omega) * *q;
         q.renormalize();
@@ -44,6 +66,28 @@ mod tests {
         let mut q = UnitQuaternion::identity();
         extract(&f, &mut q, 100);
         assert!(q.angle_to(&r) < 1e-8, "angle {}", q.angle_to(&r));
+    }
+
+    /// Warm-started a few hundredths of a radian away (a step's motion), Newton's step reaches
+    /// the polar rotation (SVD) to 10⁻¹² in four iterations; Müller's alone leaves ~S δ / tr(S)
+    /// of the error each time (still ~10⁻⁴ rad after four).
+    #[test]
+    fn warm_start_converges_quadratically() {
+        let s = Matrix3::new(1.3, 0.2, 0.0, 0.2, 0.8, 0.1, 0.0, 0.1, 1.05);
+        for (i, axis) in [(1.0, 0.2, -0.4), (-0.3, 1.0, 0.5), (0.1, -0.2, 1.0)]
+            .into_iter()
+            .enumerate()
+        {
+            let r = UnitQuaternion::from_euler_angles(0.3 * i as f64, -0.8, 1.4);
+            let f = r.to_rotation_matrix().into_inner() * s;
+            let svd = f.svd(true, true);
+            let want = svd.u.unwrap() * svd.v_t.unwrap();
+            let off = Vector3::new(axis.0, axis.1, axis.2).normalize() * 0.04;
+            let mut q = UnitQuaternion::from_scaled_axis(off) * r;
+            extract(&f, &mut q, 4);
+            let got = q.to_rotation_matrix().into_inner();
+            assert!((got - want).norm() < 1e-12, "{i}: {}", (got - want).norm());
+        }
     }
 
     /// The rotation that invertible FEM (Irving, Teran & Fedkiw 2004) takes for an inverted
