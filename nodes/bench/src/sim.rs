@@ -426,9 +426,10 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
 }
 
 /// The cost of one cut against its size: on a fresh body (the tool away from it), square
-/// patches of side 1, 2, 4, … 32 voxels across a plane at a third of the volume's width — faces
-/// severed (`separate`) or a one-voxel slab removed (`remove`), each patch beside the last, each
-/// timed alone, then one step.
+/// patches of side 1, 2, 4, … 32 voxels across planes x = const from a third of the volume's
+/// width on — faces severed (`separate`) or a one-voxel slab removed (`remove`), each patch on
+/// a plane one element (2^levels voxels) past the last one's, so that no two share an element,
+/// each timed alone, then one step.
 fn cut_cost(scene: &incise_fem::Scene) -> Result<Vec<incise_msgs::CutCost>> {
     use incise_fem::cut::CutMode;
     let mut out = Vec::new();
@@ -443,21 +444,24 @@ fn cut_cost(scene: &incise_fem::Scene) -> Result<Vec<incise_msgs::CutCost>> {
             t.step(away)?;
         }
         let d = t.sim.grid.dims;
-        let x = d[0] / 3;
-        let index = |y: usize, z: usize| x + d[0] * (y + d[1] * z);
+        let gap = 1usize << t.sim.grid.levels;
         let vol = &scene.volume;
-        // a patch wholly in tissue on both sides of the plane
-        let inside = |y0: usize, z0: usize, side: usize| {
-            (y0..y0 + side).all(|y| {
-                (z0..z0 + side)
-                    .all(|z| vol.labels[index(y, z)] != 0 && vol.labels[index(y, z) + 1] != 0)
-            })
-        };
-        let mut y_free = 0;
+        let mut x = d[0] / 3;
         for side in [1usize, 2, 4, 8, 16, 32] {
-            let Some((y0, z0)) = (y_free..d[1].saturating_sub(side))
-                .flat_map(|y| (0..d[2].saturating_sub(side)).map(move |z| (y, z)))
-                .find(|&(y, z)| inside(y, z, side))
+            if x + 1 >= d[0] || side > d[1].min(d[2]) {
+                break;
+            }
+            let index = |y: usize, z: usize| x + d[0] * (y + d[1] * z);
+            // a patch wholly in tissue on both sides of the plane
+            let inside = |y0: usize, z0: usize| {
+                (y0..y0 + side).all(|y| {
+                    (z0..z0 + side)
+                        .all(|z| vol.labels[index(y, z)] != 0 && vol.labels[index(y, z) + 1] != 0)
+                })
+            };
+            let Some((y0, z0)) = (0..=d[1] - side)
+                .flat_map(|y| (0..=d[2] - side).map(move |z| (y, z)))
+                .find(|&(y, z)| inside(y, z))
             else {
                 break;
             };
@@ -484,8 +488,8 @@ fn cut_cost(scene: &incise_fem::Scene) -> Result<Vec<incise_msgs::CutCost>> {
                 next_step_ms: st.total() * 1e3,
                 next_solve_ms: st.fem_stats.solve * 1e3,
             });
-            // the next patch clear of this one's cells
-            y_free = y0 + side + (1 << t.sim.grid.levels);
+            // the next patch clear of this one's elements
+            x += gap;
         }
     }
     Ok(out)

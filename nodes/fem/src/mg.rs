@@ -61,6 +61,14 @@ pub const COARSEST_BLOCKS: usize = 250;
 /// 12.8 CG iterations a step, 2: 6.7, 3: 5.4 (the fastest solve), 4: 4.4, 6: 3.6.
 pub const SWEEPS: usize = 3;
 
+/// Gauss–Seidel sweeps before and after the correction on the coarser levels. The 1 mm brain's
+/// first coarse level has a sixth of the fine level's 3×3 blocks (13,906 of 82,798); measured
+/// there (`incise bench sim --scene brain-1mm`), CG iterations a step with 3 / 2 / 1 sweeps on
+/// the coarse levels: 5.84 / 5.83 / 5.91. One is too few where there are more levels: the bar of
+/// `tests/multigrid.rs` then needs 9 / 12 / 14 iterations at 2 / 4 / 8 elements through its
+/// thickness (8 / 9 / 10 with two, 8 / 9 / 9 with three).
+pub const COARSE_SWEEPS: usize = 2;
+
 /// The prolongation from a coarse level's unknowns to a finer one's, node block by node block
 /// (the same weight on x, y and z), and its transpose.
 #[derive(Clone, Debug, Default)]
@@ -598,8 +606,10 @@ pub struct Multigrid {
     /// kept between renewals).
     shifted: Vec<f64>,
     slot: Vec<u32>,
-    /// Gauss–Seidel sweeps before and after each coarse correction.
+    /// Gauss–Seidel sweeps before and after each coarse correction, on the fine level.
     pub sweeps: usize,
+    /// The same on the coarser levels.
+    pub coarse_sweeps: usize,
     ready: bool,
 }
 
@@ -646,6 +656,7 @@ impl Multigrid {
             shifted: Vec::new(),
             slot: Vec::new(),
             sweeps: SWEEPS,
+            coarse_sweeps: COARSE_SWEEPS,
             ready: false,
         }
     }
@@ -741,6 +752,7 @@ impl Multigrid {
             factor,
             &mut self.coarse_cols,
             self.sweeps,
+            self.coarse_sweeps,
             k,
         );
     }
@@ -757,6 +769,7 @@ fn vcycle<const K: usize>(
     factor: &mut Factor,
     cols: &mut [f64],
     sweeps: usize,
+    coarse_sweeps: usize,
     k: usize,
 ) {
     match coarser.split_first_mut() {
@@ -790,7 +803,8 @@ fn vcycle<const K: usize>(
                 res: resc,
             } = next;
             p.restrict(res, rc, k);
-            vcycle::<K>(ac, dc, rc, xc, resc, rest, factor, cols, sweeps, k);
+            let cs = coarse_sweeps;
+            vcycle::<K>(ac, dc, rc, xc, resc, rest, factor, cols, cs, cs, k);
             p.prolong_add(xc, x, k);
             for _ in 0..sweeps {
                 gauss_seidel::<K>(a, sm, r, x, k, false, false);
