@@ -328,27 +328,14 @@ pub(super) fn parse_solver(cx: &Ctx, s: &SolverSection) -> Result<SolverParams, 
         ),
     ] {
         if let Some(v) = value {
-            let n = *v.get_ref();
-            if !(1..=1_000_000).contains(&n) {
-                return cx.err(
-                    v.span(),
-                    &format!("solver.{field}"),
-                    format!("{n}: expected 1 to 1000000"),
-                );
-            }
-            *target = n as usize;
+            let key = format!("solver.{field}");
+            *target = int_in(cx, v, &key, 1..=1_000_000, "1 to 1000000")? as usize;
         }
     }
     if let Some(v) = &s.compliance_every {
-        let n = *v.get_ref();
-        if !(0..=1_000_000).contains(&n) {
-            return cx.err(
-                v.span(),
-                "solver.compliance_every",
-                format!("{n}: expected 0 (never: the penalty stiffness alone) to 1000000 steps"),
-            );
-        }
-        solver.compliance_every = n as u64;
+        let why = "0 (never: the penalty stiffness alone) to 1000000 steps";
+        solver.compliance_every =
+            int_in(cx, v, "solver.compliance_every", 0..=1_000_000, why)? as u64;
     }
 
     Ok(solver)
@@ -365,17 +352,25 @@ pub(super) fn parse_min_fragment(
     match &c.min_fragment_voxels {
         None => Ok(0),
         Some(r) => {
-            let v = *r.get_ref();
-            if !(0..=1_000_000).contains(&v) {
-                return cx.err(
-                    r.span(),
-                    "cutting.min_fragment_voxels",
-                    format!("{v}: expected a voxel count from 0 (keep every fragment) to 1000000"),
-                );
-            }
-            Ok(v as u32)
+            let why = "a voxel count from 0 (keep every fragment) to 1000000";
+            Ok(int_in(cx, r, "cutting.min_fragment_voxels", 0..=1_000_000, why)? as u32)
         }
     }
+}
+
+/// The integer at `key` if it lies in `range`, else the error "N: expected `expected`" at it.
+fn int_in(
+    cx: &Ctx,
+    v: &Spanned<i64>,
+    key: &str,
+    range: std::ops::RangeInclusive<i64>,
+    expected: &str,
+) -> Result<i64, SceneError> {
+    let n = *v.get_ref();
+    if !range.contains(&n) {
+        return cx.err(v.span(), key, format!("{n}: expected {expected}"));
+    }
+    Ok(n)
 }
 
 /// `[cutting] mode` and `refine_to` (None: no refinement).
