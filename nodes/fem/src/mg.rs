@@ -803,7 +803,7 @@ fn vcycle<const K: usize>(
                 res: resc,
             } = next;
             p.restrict(res, rc, k);
-            let cs = coarse_sweeps;
+            let cs = coarse_sweeps; // every coarser level sweeps as the coarse ones do
             vcycle::<K>(ac, dc, rc, xc, resc, rest, factor, cols, cs, cs, k);
             p.prolong_add(xc, x, k);
             for _ in 0..sweeps {

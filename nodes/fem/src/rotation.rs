@@ -4,9 +4,9 @@
 //! Extract the Rotational Part of Deformations" (MIG 2016), on the deformation gradient at the
 //! element centre, warm-started from the previous step's rotation. Why: it always returns a proper
 //! rotation (no reflection even for an inverted element, unlike a plain polar decomposition
-//! through SVD), converges in a few iterations when warm-started (with Newton's step near the answer) (cheaper than SVD or
-//! Gram–Schmidt on edges), and depends on all eight corners symmetrically (unlike SOFA's
-//! edge-based "large" frame, which favours one corner).
+//! through SVD), converges in a few iterations when warm-started (Newton's step near the
+//! answer; cheaper than SVD or Gram–Schmidt on edges), and depends on all eight corners
+//! symmetrically (unlike SOFA's edge-based "large" frame, which favours one corner).
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
