@@ -385,6 +385,10 @@ struct Smoother {
 /// Values per stored block: three columns of four.
 const BLOCK: usize = 12;
 
+/// Values per double block: three columns of three, packed (the product streams a quarter
+/// fewer bytes than padded: it is bound by memory on the fine level).
+const EXACT: usize = 9;
+
 impl Smoother {
     /// From `a`'s current values; the diagonal inverses in double precision; `exact`: also
     /// the double-precision copy.
@@ -393,7 +397,8 @@ impl Smoother {
         let len = BLOCK * a.nb.len();
         // written in place, block by block (the padding stays zero)
         self.blocks.resize(len, 0.0);
-        self.exact.resize(if exact { len } else { 0 }, 0.0);
+        self.exact
+            .resize(if exact { EXACT * a.nb.len() + 1 } else { 0 }, 0.0);
         for b in 0..a.blocks() {
             let (_, [c0, c1, c2]) = a.block_values(b);
             let s = BLOCK * a.nb_ptr[b];
@@ -406,8 +411,9 @@ impl Smoother {
                 o[2] = *v2 as f32;
             }
             if exact {
-                let out = &mut self.exact[s..s + BLOCK * n];
-                for (o, ((v0, v1), v2)) in out.chunks_exact_mut(4).zip(c0.iter().zip(c1).zip(c2)) {
+                let s = EXACT * a.nb_ptr[b];
+                let out = &mut self.exact[s..s + EXACT * n];
+                for (o, ((v0, v1), v2)) in out.chunks_exact_mut(3).zip(c0.iter().zip(c1).zip(c2)) {
                     o[0] = *v0;
                     o[1] = *v1;
                     o[2] = *v2;
@@ -424,7 +430,7 @@ impl Smoother {
     fn mul(&self, a: &System, x: &[f64], y: &mut [f64], k: usize) {
         assert!(x.len() == a.n * k && y.len() == x.len());
         #[cfg(target_arch = "x86_64")]
-        if (k == 1 || k == 6) && self.exact.len() == BLOCK * a.nb.len() && vector_kernels() {
+        if (k == 1 || k == 6) && self.exact.len() == EXACT * a.nb.len() + 1 && vector_kernels() {
             // SAFETY: the CPU has the features (checked); the kernels bounds-check their reads
             unsafe {
                 match k {
@@ -817,51 +823,81 @@ fn vcycle<const K: usize>(
 /// x86-64, whose SSE2 the compiler's vectorisation of the portable kernel barely used: measured
 /// on the 1 mm brain's pattern, 2.5–4.7× the portable kernel's rate). Each block column is one
 /// 4-wide multiply-add by a broadcast x component; two neighbours at a time into separate sums
-/// so that consecutive multiply-adds do not wait on each other.
+/// so that consecutive multiply-adds do not wait on each other. The one-column smoother sums in
+/// single precision ([`gauss_seidel_1`]); the products CG itself uses are double.
 #[cfg(target_arch = "x86_64")]
 mod simd {
-    use super::{row_blocks, update, Smoother, BLOCK};
+    use super::{row_blocks, update, Smoother, BLOCK, EXACT};
     use crate::solver::System;
     use std::arch::x86_64::*;
 
-    /// (A x)_b from neighbours `$nbs` and their stored blocks `$vals` (`$ld` loads one padded
-    /// block column as four doubles), x checked per neighbour. A macro, not a function: the
-    /// body must be compiled inside each caller's `target_feature`.
+    /// How far ahead of the block being read the kernels prefetch, in stored values (24
+    /// blocks, about one node row: the hardware's prefetcher alone left the backward sweep,
+    /// whose rows come in descending order, at twice the forward sweep's time on the 1 mm
+    /// brain's fine level; negative: the sweep runs backward and reads each row from its end).
+    const PF: isize = 24 * BLOCK as isize;
+
+    /// (A x)_b in double precision from neighbours `$nbs` and their packed double blocks
+    /// `$vals` ([`EXACT`] values each, by columns, and one value more at the end: each column
+    /// is read as four doubles whose last, the next column's first, is dropped), x checked per
+    /// neighbour. A macro, not a function: the body must be compiled inside each caller's
+    /// `target_feature`.
     macro_rules! row {
-        ($nbs:expr, $vals:expr, $x:expr, $ld:expr) => {{
-            let (nbs, vals, x) = ($nbs, $vals, $x);
-            let ld = $ld;
-            let (mut a0, mut a1, mut a2) = (
-                _mm256_setzero_pd(),
-                _mm256_setzero_pd(),
-                _mm256_setzero_pd(),
-            );
-            let (mut b0, mut b1, mut b2) = (
-                _mm256_setzero_pd(),
-                _mm256_setzero_pd(),
-                _mm256_setzero_pd(),
-            );
+        ($nbs:expr, $vals:expr, $x:expr) => {{
+            let (nbs, vals, x): (&[u32], &[f64], &[f64]) = ($nbs, $vals, $x);
+            let z = _mm256_setzero_pd();
+            let (mut a0, mut a1, mut a2, mut b0, mut b1, mut b2) = (z, z, z, z, z, z);
             let n = nbs.len();
-            assert!(vals.len() == BLOCK * n);
-            let mut i = 0;
-            while i < n {
+            assert!(vals.len() == EXACT * n + 1);
+            let at = |i: usize| {
                 let q = 3 * nbs[i] as usize;
                 assert!(q + 3 <= x.len());
-                // SAFETY: block i is within vals, components q..q + 3 within x (asserted)
-                let (v, xp) = (vals.as_ptr().add(BLOCK * i), x.as_ptr().add(q));
-                a0 = _mm256_fmadd_pd(ld(v), _mm256_broadcast_sd(&*xp), a0);
-                a1 = _mm256_fmadd_pd(ld(v.add(4)), _mm256_broadcast_sd(&*xp.add(1)), a1);
-                a2 = _mm256_fmadd_pd(ld(v.add(8)), _mm256_broadcast_sd(&*xp.add(2)), a2);
-                if i + 1 < n {
-                    let q = 3 * nbs[i + 1] as usize;
-                    assert!(q + 3 <= x.len());
-                    // SAFETY: as above, block i + 1
-                    let (v, xp) = (vals.as_ptr().add(BLOCK * (i + 1)), x.as_ptr().add(q));
-                    b0 = _mm256_fmadd_pd(ld(v), _mm256_broadcast_sd(&*xp), b0);
-                    b1 = _mm256_fmadd_pd(ld(v.add(4)), _mm256_broadcast_sd(&*xp.add(1)), b1);
-                    b2 = _mm256_fmadd_pd(ld(v.add(8)), _mm256_broadcast_sd(&*xp.add(2)), b2);
-                }
+                // SAFETY: block i and the value after it are within vals, components
+                // q..q + 3 within x (asserted)
+                (vals.as_ptr().add(EXACT * i), x.as_ptr().add(q))
+            };
+            let mut i = 0;
+            while i + 1 < n {
+                let (v, xp) = at(i);
+                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(PF) as *const i8);
+                a0 = _mm256_fmadd_pd(_mm256_loadu_pd(v), _mm256_broadcast_sd(&*xp), a0);
+                a1 = _mm256_fmadd_pd(
+                    _mm256_loadu_pd(v.add(3)),
+                    _mm256_broadcast_sd(&*xp.add(1)),
+                    a1,
+                );
+                a2 = _mm256_fmadd_pd(
+                    _mm256_loadu_pd(v.add(6)),
+                    _mm256_broadcast_sd(&*xp.add(2)),
+                    a2,
+                );
+                let (v, xp) = at(i + 1);
+                b0 = _mm256_fmadd_pd(_mm256_loadu_pd(v), _mm256_broadcast_sd(&*xp), b0);
+                b1 = _mm256_fmadd_pd(
+                    _mm256_loadu_pd(v.add(3)),
+                    _mm256_broadcast_sd(&*xp.add(1)),
+                    b1,
+                );
+                b2 = _mm256_fmadd_pd(
+                    _mm256_loadu_pd(v.add(6)),
+                    _mm256_broadcast_sd(&*xp.add(2)),
+                    b2,
+                );
                 i += 2;
+            }
+            if i < n {
+                let (v, xp) = at(i);
+                a0 = _mm256_fmadd_pd(_mm256_loadu_pd(v), _mm256_broadcast_sd(&*xp), a0);
+                a1 = _mm256_fmadd_pd(
+                    _mm256_loadu_pd(v.add(3)),
+                    _mm256_broadcast_sd(&*xp.add(1)),
+                    a1,
+                );
+                a2 = _mm256_fmadd_pd(
+                    _mm256_loadu_pd(v.add(6)),
+                    _mm256_broadcast_sd(&*xp.add(2)),
+                    a2,
+                );
             }
             let s = _mm256_add_pd(
                 _mm256_add_pd(_mm256_add_pd(a0, b0), _mm256_add_pd(a1, b1)),
@@ -875,25 +911,26 @@ mod simd {
 
     /// (A X)_b for six interleaved columns (one tool's twists): `out[i·6 + c]`. Each stored
     /// value times one component's six columns (a 4-wide and a 2-wide multiply-add). `$ld`
-    /// loads one stored value as a double.
+    /// loads one stored value as a double; `$pf` as in [`row`].
     macro_rules! row6 {
-        ($nbs:expr, $vals:expr, $x:expr, $ld:expr) => {{
-            let (nbs, vals, x) = ($nbs, $vals, $x);
+        ($nbs:expr, $vals:expr, $x:expr, $ld:expr, $pf:expr, $stride:expr, $col:expr) => {{
+            let (nbs, vals, x, pf) = ($nbs, $vals, $x, $pf);
             let ld = $ld;
             let mut lo = [_mm256_setzero_pd(); 3];
             let mut hi = [_mm_setzero_pd(); 3];
             let n = nbs.len();
-            assert!(vals.len() == BLOCK * n);
+            assert!(vals.len() >= $stride * n);
             for i in 0..n {
                 let q = 18 * nbs[i] as usize;
                 assert!(q + 18 <= x.len());
                 // SAFETY: block i is within vals, components q..q + 18 within x (asserted)
-                let (v, xp) = (vals.as_ptr().add(BLOCK * i), x.as_ptr().add(q));
+                let (v, xp) = (vals.as_ptr().add($stride * i), x.as_ptr().add(q));
+                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
                 for j in 0..3 {
                     let xl = _mm256_loadu_pd(xp.add(6 * j));
                     let xh = _mm_loadu_pd(xp.add(6 * j + 4));
                     for r in 0..3 {
-                        let c = ld(v.add(4 * j + r));
+                        let c = ld(v.add($col * j + r));
                         lo[r] = _mm256_fmadd_pd(_mm256_set1_pd(c), xl, lo[r]);
                         hi[r] = _mm_fmadd_pd(_mm_set1_pd(c), xh, hi[r]);
                     }
@@ -908,12 +945,12 @@ mod simd {
         }};
     }
 
-    /// The three kernels of one width (`$k` interleaved columns, `$row` its row macro, `$ld32`
-    /// and `$ld64` its loaders of the single and double blocks): a Gauss–Seidel sweep, the
-    /// residual, the double-precision product. Each is `unsafe` only for its target features:
-    /// the caller checks that the CPU has AVX2 and FMA; the reads are bounds-checked.
-    macro_rules! kernels {
-        ($gs:ident, $res:ident, $mul:ident, $row:ident, $k:expr, $ld32:expr, $ld64:expr) => {
+    /// The smoother's two kernels of one width (`$k` interleaved columns, `$row` its row
+    /// macro, `$ld32` its loader of the single blocks): a Gauss–Seidel sweep and the residual.
+    /// Each is `unsafe` only for its target features: the caller checks that the CPU has AVX2
+    /// and FMA; the reads are bounds-checked.
+    macro_rules! smoother {
+        ($gs:ident, $res:ident, $row:ident, $k:expr, $ld32:expr) => {
             /// One Gauss–Seidel sweep. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $gs(
@@ -925,10 +962,11 @@ mod simd {
                 from_zero: bool,
             ) {
                 let nb = a.blocks();
+                let pf = if forward { PF } else { -PF };
                 for q in 0..nb {
                     let b = if forward { q } else { nb - 1 - q };
                     let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
-                    let ax = $row!(nbs, vals, &*x, $ld32);
+                    let ax = $row!(nbs, vals, &*x, $ld32, pf, BLOCK, 4);
                     update(&sm.dinv[b], &ax, r, x, b, $k);
                 }
             }
@@ -939,44 +977,141 @@ mod simd {
                 let m = 3 * $k;
                 for b in 0..a.blocks() {
                     let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
-                    let ax = $row!(nbs, vals, x, $ld32);
+                    let ax = $row!(nbs, vals, x, $ld32, PF, BLOCK, 4);
                     for i in 0..m {
                         res[m * b + i] = r[m * b + i] - ax[i];
                     }
                 }
             }
+        };
+    }
 
+    /// The double-precision product of one width (`$extra`: the row macro's arguments after
+    /// x). Safety as for [`smoother`]'s.
+    macro_rules! product {
+        ($mul:ident, $row:ident, $k:expr $(, $extra:expr)*) => {
             /// Y = A X from the double-precision blocks. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $mul(a: &System, exact: &[f64], x: &[f64], y: &mut [f64]) {
                 let m = 3 * $k;
                 for b in 0..a.blocks() {
                     let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
-                    let ax = $row!(&a.nb[s..e], &exact[BLOCK * s..BLOCK * e], x, $ld64);
+                    let ax = $row!(&a.nb[s..e], &exact[EXACT * s..EXACT * e + 1], x $(, $extra)*);
                     y[m * b..m * b + m].copy_from_slice(&ax);
                 }
             }
         };
     }
 
-    kernels!(
-        gauss_seidel_1,
-        residual_1,
-        mul_1,
-        row,
-        1,
-        |p: *const f32| _mm256_cvtps_pd(_mm_loadu_ps(p)),
-        |p: *const f64| _mm256_loadu_pd(p)
-    );
-    kernels!(
-        gauss_seidel_6,
-        residual_6,
-        mul_6,
-        row6,
-        6,
-        |p: *const f32| *p as f64,
-        |p: *const f64| *p
-    );
+    product!(mul_1, row, 1);
+    smoother!(gauss_seidel_6, residual_6, row6, 6, |p: *const f32| *p
+        as f64);
+    product!(mul_6, row6, 6, |p: *const f64| *p, PF, EXACT, 3);
+
+    /// (A x)_b in single precision from `x32` (x rounded to single), then widened: each block
+    /// column one 4-wide single multiply-add by a broadcast component, three neighbours at a
+    /// time into separate sums. Zen 1 splits every 256-bit double operation in two and widening
+    /// the stored singles was one more such operation per column; 128-bit single ones are one
+    /// each, and need no widening (measured on a 16³-node lattice, the fine level's size, in
+    /// cache: 4.5 ns a block in double, see the note at [`gauss_seidel_1`]). `pf` as in [`row`].
+    macro_rules! row32 {
+        ($nbs:expr, $vals:expr, $x:expr, $pf:expr) => {{
+            let (nbs, vals, x, pf): (&[u32], &[f32], &[f32], isize) = ($nbs, $vals, $x, $pf);
+            let z = _mm_setzero_ps();
+            let (mut a0, mut a1, mut a2, mut b0, mut b1, mut b2) = (z, z, z, z, z, z);
+            let n = nbs.len();
+            assert!(vals.len() == BLOCK * n);
+            // block `i` of the row in reading order (from the end where pf < 0)
+            let at = |i: usize| {
+                let ia = if pf < 0 { n - 1 - i } else { i };
+                let q = 3 * nbs[ia] as usize;
+                assert!(q + 3 <= x.len());
+                // SAFETY: block ia is within vals, components q..q + 3 within x (asserted)
+                (vals.as_ptr().add(BLOCK * ia), x.as_ptr().add(q))
+            };
+            let mut i = 0;
+            while i + 1 < n {
+                let (v, xp) = at(i);
+                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
+                a0 = _mm_fmadd_ps(_mm_loadu_ps(v), _mm_broadcast_ss(&*xp), a0);
+                a1 = _mm_fmadd_ps(_mm_loadu_ps(v.add(4)), _mm_broadcast_ss(&*xp.add(1)), a1);
+                a2 = _mm_fmadd_ps(_mm_loadu_ps(v.add(8)), _mm_broadcast_ss(&*xp.add(2)), a2);
+                let (v, xp) = at(i + 1);
+                b0 = _mm_fmadd_ps(_mm_loadu_ps(v), _mm_broadcast_ss(&*xp), b0);
+                b1 = _mm_fmadd_ps(_mm_loadu_ps(v.add(4)), _mm_broadcast_ss(&*xp.add(1)), b1);
+                b2 = _mm_fmadd_ps(_mm_loadu_ps(v.add(8)), _mm_broadcast_ss(&*xp.add(2)), b2);
+                i += 2;
+            }
+            if i < n {
+                let (v, xp) = at(i);
+                a0 = _mm_fmadd_ps(_mm_loadu_ps(v), _mm_broadcast_ss(&*xp), a0);
+                a1 = _mm_fmadd_ps(_mm_loadu_ps(v.add(4)), _mm_broadcast_ss(&*xp.add(1)), a1);
+                a2 = _mm_fmadd_ps(_mm_loadu_ps(v.add(8)), _mm_broadcast_ss(&*xp.add(2)), a2);
+            }
+            let s = _mm_add_ps(
+                _mm_add_ps(_mm_add_ps(a0, b0), _mm_add_ps(a1, b1)),
+                _mm_add_ps(a2, b2),
+            );
+            let mut o = [0.0; 4];
+            _mm256_storeu_pd(o.as_mut_ptr(), _mm256_cvtps_pd(s));
+            [o[0], o[1], o[2]]
+        }};
+    }
+
+    thread_local! {
+        /// x rounded to single precision, what the one-column smoother reads (a buffer kept
+        /// per thread so that a sweep allocates nothing once it has run).
+        static X32: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    /// One Gauss–Seidel sweep on one column, the row sums in single precision. The V-cycle is
+    /// only CG's preconditioner and each of its levels solves a residual equation from zero, so
+    /// single-precision sums (relative error ~1e-7 of a row's |A x|) are far below what the
+    /// smoothing itself leaves; CG's own residual and product stay in double precision, so its
+    /// tolerance holds. x (double) stays what is updated; its single copy follows each row's
+    /// update. Safety: AVX2 and FMA present.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn gauss_seidel_1(
+        a: &System,
+        sm: &Smoother,
+        r: &[f64],
+        x: &mut [f64],
+        forward: bool,
+        from_zero: bool,
+    ) {
+        X32.with_borrow_mut(|x32| {
+            x32.clear();
+            x32.extend(x.iter().map(|&v| v as f32));
+            let nb = a.blocks();
+            let pf = if forward { PF } else { -PF };
+            for q in 0..nb {
+                let b = if forward { q } else { nb - 1 - q };
+                let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
+                let ax = row32!(nbs, vals, &x32[..], pf);
+                update(&sm.dinv[b], &ax, r, x, b, 1);
+                for c in 3 * b..3 * b + 3 {
+                    x32[c] = x[c] as f32;
+                }
+            }
+        })
+    }
+
+    /// res = r − A x on one column, A x summed in single precision as in [`gauss_seidel_1`].
+    /// Safety: AVX2 and FMA present.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn residual_1(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
+        X32.with_borrow_mut(|x32| {
+            x32.clear();
+            x32.extend(x.iter().map(|&v| v as f32));
+            for b in 0..a.blocks() {
+                let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
+                let ax = row32!(nbs, vals, &x32[..], PF);
+                for i in 0..3 {
+                    res[3 * b + i] = r[3 * b + i] - ax[i];
+                }
+            }
+        })
+    }
 }
 
 #[cfg(test)]
@@ -1126,18 +1261,22 @@ mod tests {
             let (xp, rp, pp, xg) = run(true);
             let scale = xp.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             assert!(scale > 1e-3, "the sweeps moved x");
+            // the one-column vector kernels sum each row in single precision (their note):
+            // (measured: 1.7e-7 of the scale apart, the residuals 1.7e-7), and the product
+            // of their x differs by as much; the double product itself is checked above
+            let (sweep_tol, res_tol) = if k == 1 { (1e-5, 1e-5) } else { (1e-12, 1e-11) };
             assert!(
-                max_diff(&xv, &xp) < 1e-12 * scale,
+                max_diff(&xv, &xp) < sweep_tol * scale,
                 "k = {k}: sweeps {}",
                 max_diff(&xv, &xp)
             );
             assert!(
-                max_diff(&rv, &rp) < 1e-11,
+                max_diff(&rv, &rp) < res_tol,
                 "k = {k}: residual {}",
                 max_diff(&rv, &rp)
             );
             assert!(
-                max_diff(&pv, &pp) < 1e-11,
+                max_diff(&pv, &pp) < res_tol,
                 "k = {k}: product {}",
                 max_diff(&pv, &pp)
             );
