@@ -109,17 +109,44 @@ impl Transport {
 }
 
 /// The loop's timing settings that trade latency against deadlines (`incise haptic --spin-us
-/// --pose-window-us`).
+/// --pose-window-us --pose-prediction-ms`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
 pub struct LoopSetting {
     pub spin_us: u64,
     pub pose_window_us: u64,
+    /// A pose older than a period when the window closes is predicted this far on (0: held).
+    pub pose_prediction_ms: u64,
+}
+
+impl LoopSetting {
+    /// `SPIN:WINDOW:PREDICTION`, as the flag takes it.
+    fn label(&self) -> String {
+        format!(
+            "{}:{}:{}",
+            self.spin_us, self.pose_window_us, self.pose_prediction_ms
+        )
+    }
+
+    /// The setting a cell's report was measured with (the run's own when it did not sweep).
+    fn of(report: &Value) -> Option<Self> {
+        let l = &report["loop_setting"];
+        Some(Self {
+            spin_us: l["spin_us"].as_u64()?,
+            pose_window_us: l["pose_window_us"].as_u64()?,
+            pose_prediction_ms: l["pose_prediction_ms"].as_u64().unwrap_or(0),
+        })
+    }
 }
 
 fn loop_setting(text: &str) -> Result<LoopSetting, String> {
-    let (spin, window) = text
-        .split_once(':')
-        .ok_or_else(|| format!("{text:?}: expected SPIN_US:POSE_WINDOW_US, e.g. 400:150"))?;
+    let expected = || {
+        format!("{text:?}: expected SPIN_US:POSE_WINDOW_US[:POSE_PREDICTION_MS], e.g. 400:150:2")
+    };
+    let (spin, rest) = text.split_once(':').ok_or_else(expected)?;
+    let (window, prediction) = match rest.split_once(':') {
+        Some((w, p)) => (w, Some(p)),
+        None => (rest, None),
+    };
     let us = |v: &str, what: &str| {
         v.trim()
             .parse::<u64>()
@@ -127,9 +154,21 @@ fn loop_setting(text: &str) -> Result<LoopSetting, String> {
             .filter(|&x| x <= 1_000_000)
             .ok_or_else(|| format!("{text:?}: {what} {v:?} is not a whole number of µs up to 1 s"))
     };
+    let prediction = match prediction {
+        None => 0,
+        Some(p) => p
+            .trim()
+            .parse::<u64>()
+            .ok()
+            .filter(|&x| x <= 100)
+            .ok_or_else(|| {
+                format!("{text:?}: the pose prediction {p:?} is not a whole number of ms up to 100")
+            })?,
+    };
     Ok(LoopSetting {
         spin_us: us(spin, "the spin")?,
         pose_window_us: us(window, "the pose window")?,
+        pose_prediction_ms: prediction,
     })
 }
 
@@ -154,10 +193,14 @@ pub struct BenchLatencyArgs {
     /// --pose-window-us`).
     #[arg(long, default_value_t = 900)]
     pub pose_window_us: u64,
-    /// Measure the loop under each of these settings, `SPIN_US:POSE_WINDOW_US` (comma
-    /// separated, e.g. `400:900,400:150,200:150`), side by side in one run — each with its own
+    /// How far the loop predicts a pose older than a period on, ms (`incise haptic
+    /// --pose-prediction-ms`; 0: held).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=100))]
+    pub pose_prediction_ms: u64,
+    /// Measure the loop under each of these settings, `SPIN_US:POSE_WINDOW_US[:PREDICTION_MS]`
+    /// (comma separated, e.g. `400:900,400:150:2,200:150:2`), side by side in one run — each with its own
     /// cyclictest and baseline turns — and report the trade between missed deadlines and
-    /// pose → force latency, with its Pareto front. Overrides `--spin-us` / `--pose-window-us`.
+    /// pose → force latency, with its Pareto front. Overrides `--spin-us`, `--pose-window-us` and `--pose-prediction-ms`.
     #[arg(long, value_delimiter = ',', value_parser = loop_setting)]
     pub sweep: Vec<LoopSetting>,
     /// Turns of loop / cyclictest / baseline per transport and load.
@@ -336,6 +379,7 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
         vec![LoopSetting {
             spin_us: a.spin_us,
             pose_window_us: a.pose_window_us,
+            pose_prediction_ms: a.pose_prediction_ms,
         }]
     } else {
         a.sweep.clone()
@@ -428,26 +472,20 @@ fn per_mille(n: &Value, of: &Value) -> Option<f64> {
 fn sweep_summary(scenarios: &[Scenario]) -> Value {
     let mut rows: Vec<Value> = Vec::new();
     for t in [Transport::Shm, Transport::Ros2] {
-        let mut settings: Vec<(u64, u64)> = scenarios
+        let mut settings: Vec<LoopSetting> = scenarios
             .iter()
             .filter(|s| s.transport == t)
-            .filter_map(|s| {
-                let l = &s.report["loop_setting"];
-                Some((l["spin_us"].as_u64()?, l["pose_window_us"].as_u64()?))
-            })
+            .filter_map(|s| LoopSetting::of(&s.report))
             .collect();
         settings.sort();
         settings.dedup();
         let mut mine = Vec::new();
-        for (spin, window) in settings {
+        for setting in settings {
             let cells: Vec<&Value> = scenarios
                 .iter()
                 .filter(|s| s.transport == t)
                 .map(|s| &s.report)
-                .filter(|r| {
-                    r["loop_setting"]["spin_us"] == spin
-                        && r["loop_setting"]["pose_window_us"] == window
-                })
+                .filter(|r| LoopSetting::of(r) == Some(setting))
                 .collect();
             let mut loads = Vec::new();
             let (mut excess, mut ratio, mut cpu) = (f64::NEG_INFINITY, f64::NEG_INFINITY, 0.0);
@@ -472,7 +510,9 @@ fn sweep_summary(scenarios: &[Scenario]) -> Value {
                 }));
             }
             mine.push(json!({
-                "transport": t.name(), "spin_us": spin, "pose_window_us": window,
+                "transport": t.name(), "spin_us": setting.spin_us,
+                "pose_window_us": setting.pose_window_us,
+                "pose_prediction_ms": setting.pose_prediction_ms, "setting": setting.label(),
                 "worst_missed_excess_per_mille": excess, "worst_p99_ratio": ratio,
                 "mean_haptic_cpu_percent": cpu, "meets_deadline_target": meets, "loads": loads,
             }));
@@ -563,7 +603,17 @@ fn scenario(
     let dev_prio = (a.priority + 1).min(99).to_string();
     let mut children: Vec<(String, Child)> = Vec::new();
     let result = (|| -> Result<Vec<Scenario>> {
-        let mut fem = vec!["fem", scene, "--surface-hz", "1", "--duration", &total];
+        // the fem off the loop's CPU (1), as `incise run` places it beside a pinned haptic node
+        let mut fem = vec![
+            "fem",
+            scene,
+            "--surface-hz",
+            "1",
+            "--duration",
+            &total,
+            "--cpus",
+            "0",
+        ];
         if load == Load::Cut {
             fem.push("--free-run");
         }
@@ -670,7 +720,11 @@ fn scenario(
         for (k, setting) in turns {
             let m = &mut ms[k];
             let mut b = a.clone();
-            (b.spin_us, b.pose_window_us) = (setting.spin_us, setting.pose_window_us);
+            (b.spin_us, b.pose_window_us, b.pose_prediction_ms) = (
+                setting.spin_us,
+                setting.pose_window_us,
+                setting.pose_prediction_ms,
+            );
             let a = &b;
             ensure!(!incise_launch::stopped(), "stopped");
             let pids: Vec<(String, u32)> = children
@@ -754,6 +808,7 @@ fn scenario(
                     s.report["loop_setting"] = json!({
                         "spin_us": setting.spin_us,
                         "pose_window_us": setting.pose_window_us,
+                        "pose_prediction_ms": setting.pose_prediction_ms,
                     });
                 }
                 s
@@ -989,6 +1044,8 @@ fn loop_turn(
         &a.spin_us.to_string(),
         "--pose-window-us",
         &a.pose_window_us.to_string(),
+        "--pose-prediction-ms",
+        &a.pose_prediction_ms.to_string(),
         "--duration",
         &format!("{}", secs + 60.0),
         "--summary",
@@ -1331,12 +1388,9 @@ fn fmt(v: &Value) -> String {
 /// A cell's load, with the loop's setting when the run sweeps them.
 fn load_label(sc: &Value) -> String {
     let load = sc["load"].as_str().unwrap_or("?");
-    match (
-        sc["loop_setting"]["spin_us"].as_u64(),
-        sc["loop_setting"]["pose_window_us"].as_u64(),
-    ) {
-        (Some(spin), Some(w)) => format!("{load} ({spin}:{w})"),
-        _ => load.into(),
+    match LoopSetting::of(sc) {
+        Some(l) => format!("{load} ({})", l.label()),
+        None => load.into(),
     }
 }
 
@@ -1388,13 +1442,14 @@ fn markdown_table(r: &Value) -> String {
         ));
     }
     if let Some(v) = r["sweep"].as_array().filter(|v| !v.is_empty()) {
-        s.push_str("\nThe loop's settings side by side (each cell with its own cyclictest and baseline): the worst over the loads of the missed deadlines' excess over cyclictest's (‰) and of the pose → force p99 ratio; the Pareto front is the settings no other beats on both:\n\n| transport | spin µs | pose window µs | worst missed excess ‰ | worst p99 ratio | haptic CPU % | deadlines ≤ 1.5× cyclictest's | Pareto |\n|---|---:|---:|---:|---:|---:|---|---|\n");
+        s.push_str("\nThe loop's settings side by side (each cell with its own cyclictest and baseline): the worst over the loads of the missed deadlines' excess over cyclictest's (‰) and of the pose → force p99 ratio; the Pareto front is the settings no other beats on both:\n\n| transport | spin µs | pose window µs | prediction ms | worst missed excess ‰ | worst p99 ratio | haptic CPU % | deadlines ≤ 1.5× cyclictest's | Pareto |\n|---|---:|---:|---:|---:|---:|---:|---|---|\n");
         for c in v {
             s.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 c["transport"].as_str().unwrap_or("?"),
                 c["spin_us"],
                 c["pose_window_us"],
+                c["pose_prediction_ms"],
                 c["worst_missed_excess_per_mille"]
                     .as_f64()
                     .map_or("—".into(), |x| format!("{x:.1}")),
@@ -1568,7 +1623,7 @@ fn write_report(dir: &Path, report: &Value, scenarios: &[Scenario]) -> Result<()
         let points: Vec<crate::plot::TradePoint> = rows
             .iter()
             .map(|r| crate::plot::TradePoint {
-                label: format!("{}:{}", r["spin_us"], r["pose_window_us"]),
+                label: r["setting"].as_str().unwrap_or("?").into(),
                 x: r["worst_missed_excess_per_mille"]
                     .as_f64()
                     .unwrap_or(f64::NAN),
@@ -1580,7 +1635,7 @@ fn write_report(dir: &Path, report: &Value, scenarios: &[Scenario]) -> Result<()
         crate::plot::trade_off(
             &dir.join(&name),
             &format!(
-                "{}: the loop's settings (spin µs : pose window µs), worst over the loads",
+                "{}: the loop's settings (spin µs : pose window µs : prediction ms), worst over the loads",
                 t.name()
             ),
             "missed deadlines over cyclictest's (‰)",

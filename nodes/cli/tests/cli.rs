@@ -1422,7 +1422,7 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
         "shm",
         &[
             "--sweep",
-            "400:900,100:150",
+            "400:900,100:150:2",
             "--report",
             dir.path().to_str().unwrap(),
         ],
@@ -1451,17 +1451,19 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
             ),
         );
     }
-    let settings: Vec<(u64, u64)> = cells
+    let settings: Vec<(u64, u64, u64)> = cells
         .iter()
         .map(|c| {
             let l = &c["loop_setting"];
             (
                 l["spin_us"].as_u64().unwrap(),
                 l["pose_window_us"].as_u64().unwrap(),
+                l["pose_prediction_ms"].as_u64().unwrap(),
             )
         })
         .collect();
-    assert_eq!(settings, [(400, 900), (100, 150)]);
+    // a setting without its third field holds the late pose (prediction 0)
+    assert_eq!(settings, [(400, 900, 0), (100, 150, 2)]);
     let sweep = v["sweep"].as_array().unwrap();
     assert_eq!(sweep.len(), 2, "{v}");
     let per_mille = |n: &serde_json::Value, of: &serde_json::Value| {
@@ -1472,8 +1474,11 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
         let cell = cells
             .iter()
             .find(|c| {
-                c["loop_setting"]["spin_us"] == row["spin_us"]
-                    && c["loop_setting"]["pose_window_us"] == row["pose_window_us"]
+                let l = &c["loop_setting"];
+                format!(
+                    "{}:{}:{}",
+                    l["spin_us"], l["pose_window_us"], l["pose_prediction_ms"]
+                ) == row["setting"].as_str().unwrap()
             })
             .unwrap();
         let excess = per_mille(&cell["loop"]["missed_deadlines"], &cell["loop"]["ticks"])
@@ -1506,6 +1511,16 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(
         err.contains("--sweep") && err.contains("SPIN_US:POSE_WINDOW_US"),
+        "{err}"
+    );
+    let bad = Command::new(env!("CARGO_BIN_EXE_incise"))
+        .args(["bench", "latency", "--sweep", "400:150:soon"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        err.contains("400:150:soon") && err.contains("pose prediction"),
         "{err}"
     );
 }

@@ -222,6 +222,11 @@ impl HapticLoop {
     /// force per period (its watchdog fades it). The deadlines lock to the phase of the first
     /// device. Returns the first device's last force of the period.
     pub fn tick(&mut self) -> ToolWrench {
+        if self.periods == 0 {
+            // the deadlines begin with the loop: connecting the ports and taking the devices on
+            // (milliseconds, after `new` made the ticker) missed none of them
+            self.ticker.restart();
+        }
         let (poses, wrench) = (&self.poses, &self.wrench);
         let (woke, late) = self.ticker.wait_warm(|| {
             warm_subscriber(poses);

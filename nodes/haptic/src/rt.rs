@@ -209,6 +209,13 @@ impl Ticker {
         }
     }
 
+    /// Start the deadlines again from now (the next multiple of the period), as [`Ticker::new`]
+    /// does: for a loop whose set-up ran between the two, so that the periods that passed before
+    /// its first wait are not counted as deadlines it missed.
+    pub fn restart(&mut self) {
+        self.next_ns = (monotonic_ns() / self.period_ns + 1) * self.period_ns;
+    }
+
     /// The deadline the last `wait` returned for.
     pub fn last_deadline(&self) -> u64 {
         self.next_ns - self.period_ns
@@ -272,7 +279,21 @@ impl Ticker {
 
 #[cfg(test)]
 mod tests {
-    use super::WindowMax;
+    use super::{Ticker, WindowMax};
+
+    /// Periods that passed between the ticker's making and the loop's first wait are deadlines
+    /// missed only if nothing says the loop began later: `restart` does.
+    #[test]
+    fn a_restarted_ticker_counts_no_deadline_from_before_it() {
+        let (mut kept, mut restarted) = (Ticker::new(1_000_000, 0), Ticker::new(1_000_000, 0));
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        kept.wait();
+        restarted.restart();
+        restarted.wait();
+        // the 5 ms sleep passed at least 4 whole deadlines (a later wake-up only adds)
+        assert!(kept.missed >= 4, "{}", kept.missed);
+        assert_eq!(restarted.missed, 0);
+    }
 
     #[test]
     fn window_max_keeps_each_windows_maximum_and_never_grows() {

@@ -57,6 +57,24 @@ fn ports(name: &str) -> (Bus, Pub<ToolPose>, Pub<ContactModel>) {
     (bus, poses, models)
 }
 
+/// The loop's deadlines begin at its first tick: set-up after the loop is made (ports, devices,
+/// a binary's RT setup — here 20 ms of it) is not a run of missed deadlines.
+#[test]
+fn set_up_before_the_first_tick_misses_no_deadline() {
+    let (bus, _poses, _models) = ports("setup");
+    let mut lp = test_loop(&bus, HapticConfig::default());
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    for _ in 0..3 {
+        lp.tick();
+    }
+    // a stall of a whole period inside these 3 ms would count: rare, and not 20 of them
+    assert!(
+        lp.ticker.missed < 2,
+        "{} deadlines missed",
+        lp.ticker.missed
+    );
+}
+
 #[test]
 fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
     let (bus, poses, models) = ports("node");
