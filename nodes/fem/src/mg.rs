@@ -823,8 +823,8 @@ fn vcycle<const K: usize>(
 /// x86-64, whose SSE2 the compiler's vectorisation of the portable kernel barely used: measured
 /// on the 1 mm brain's pattern, 2.5–4.7× the portable kernel's rate). Each block column is one
 /// 4-wide multiply-add by a broadcast x component; two neighbours at a time into separate sums
-/// so that consecutive multiply-adds do not wait on each other. The one-column smoother sums in
-/// single precision ([`gauss_seidel_1`]); the products CG itself uses are double.
+/// so that consecutive multiply-adds do not wait on each other. The smoothers sum in single
+/// precision (`smoother!`); the products CG itself uses are double.
 #[cfg(target_arch = "x86_64")]
 mod simd {
     use super::{row_blocks, update, Smoother, BLOCK, EXACT};
@@ -909,9 +909,10 @@ mod simd {
         }};
     }
 
-    /// (A X)_b for six interleaved columns (one tool's twists): `out[i·6 + c]`. Each stored
-    /// value times one component's six columns (a 4-wide and a 2-wide multiply-add). `$ld`
-    /// loads one stored value as a double; `$pf` as in [`row`].
+    /// (A X)_b in double precision for six interleaved columns (one tool's twists):
+    /// `out[i·6 + c]`. Each stored value times one component's six columns (a 4-wide and a
+    /// 2-wide multiply-add). `$ld` loads one stored value as a double, `$pf` the prefetch
+    /// offset, `$stride` and `$col` the values per block and per block column.
     macro_rules! row6 {
         ($nbs:expr, $vals:expr, $x:expr, $ld:expr, $pf:expr, $stride:expr, $col:expr) => {{
             let (nbs, vals, x, pf) = ($nbs, $vals, $x, $pf);
@@ -945,49 +946,9 @@ mod simd {
         }};
     }
 
-    /// The smoother's two kernels of one width (`$k` interleaved columns, `$row` its row
-    /// macro, `$ld32` its loader of the single blocks): a Gauss–Seidel sweep and the residual.
-    /// Each is `unsafe` only for its target features: the caller checks that the CPU has AVX2
-    /// and FMA; the reads are bounds-checked.
-    macro_rules! smoother {
-        ($gs:ident, $res:ident, $row:ident, $k:expr, $ld32:expr) => {
-            /// One Gauss–Seidel sweep. Safety: AVX2 and FMA present.
-            #[target_feature(enable = "avx2,fma")]
-            pub unsafe fn $gs(
-                a: &System,
-                sm: &Smoother,
-                r: &[f64],
-                x: &mut [f64],
-                forward: bool,
-                from_zero: bool,
-            ) {
-                let nb = a.blocks();
-                let pf = if forward { PF } else { -PF };
-                for q in 0..nb {
-                    let b = if forward { q } else { nb - 1 - q };
-                    let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
-                    let ax = $row!(nbs, vals, &*x, $ld32, pf, BLOCK, 4);
-                    update(&sm.dinv[b], &ax, r, x, b, $k);
-                }
-            }
-
-            /// res = r − A X. Safety: AVX2 and FMA present.
-            #[target_feature(enable = "avx2,fma")]
-            pub unsafe fn $res(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
-                let m = 3 * $k;
-                for b in 0..a.blocks() {
-                    let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
-                    let ax = $row!(nbs, vals, x, $ld32, PF, BLOCK, 4);
-                    for i in 0..m {
-                        res[m * b + i] = r[m * b + i] - ax[i];
-                    }
-                }
-            }
-        };
-    }
-
     /// The double-precision product of one width (`$extra`: the row macro's arguments after
-    /// x). Safety as for [`smoother`]'s.
+    /// x). `unsafe` only for its target features: the caller checks that the CPU has AVX2 and
+    /// FMA; the reads are bounds-checked.
     macro_rules! product {
         ($mul:ident, $row:ident, $k:expr $(, $extra:expr)*) => {
             /// Y = A X from the double-precision blocks. Safety: AVX2 and FMA present.
@@ -1004,16 +965,15 @@ mod simd {
     }
 
     product!(mul_1, row, 1);
-    smoother!(gauss_seidel_6, residual_6, row6, 6, |p: *const f32| *p
-        as f64);
     product!(mul_6, row6, 6, |p: *const f64| *p, PF, EXACT, 3);
 
     /// (A x)_b in single precision from `x32` (x rounded to single), then widened: each block
-    /// column one 4-wide single multiply-add by a broadcast component, three neighbours at a
+    /// column one 4-wide single multiply-add by a broadcast component, two neighbours at a
     /// time into separate sums. Zen 1 splits every 256-bit double operation in two and widening
     /// the stored singles was one more such operation per column; 128-bit single ones are one
     /// each, and need no widening (measured on a 16³-node lattice, the fine level's size, in
-    /// cache: 4.5 ns a block in double, see the note at [`gauss_seidel_1`]). `pf` as in [`row`].
+    /// cache: 4.5 ns a block in double). `pf`: the prefetch offset ([`PF`]; negative reads
+    /// the row from its end, for a backward sweep).
     macro_rules! row32 {
         ($nbs:expr, $vals:expr, $x:expr, $pf:expr) => {{
             let (nbs, vals, x, pf): (&[u32], &[f32], &[f32], isize) = ($nbs, $vals, $x, $pf);
@@ -1058,60 +1018,127 @@ mod simd {
         }};
     }
 
+    /// (A X)_b in single precision for six interleaved columns from `x32`, then widened
+    /// (`out[i·6 + c]`): each stored value broadcast times one component's six columns (a
+    /// 4-wide and a 2-wide single multiply-add, one operation each on Zen 1 where the double
+    /// ones were three), two neighbours at a time into separate sums. `pf` as in [`row32`].
+    macro_rules! row6_32 {
+        ($nbs:expr, $vals:expr, $x:expr, $pf:expr) => {{
+            let (nbs, vals, x, pf): (&[u32], &[f32], &[f32], isize) = ($nbs, $vals, $x, $pf);
+            let z = _mm_setzero_ps();
+            let (mut lo, mut hi) = ([z; 3], [z; 3]);
+            let (mut lo2, mut hi2) = ([z; 3], [z; 3]);
+            let n = nbs.len();
+            assert!(vals.len() == BLOCK * n);
+            let at = |i: usize| {
+                let ia = if pf < 0 { n - 1 - i } else { i };
+                let q = 18 * nbs[ia] as usize;
+                assert!(q + 18 <= x.len());
+                // SAFETY: block ia is within vals, components q..q + 18 within x (asserted)
+                (vals.as_ptr().add(BLOCK * ia), x.as_ptr().add(q))
+            };
+            // one block into sums (lo, hi): columns 0–3 and 4–5 of each of its three rows
+            let one =
+                |v: *const f32, xp: *const f32, lo: &mut [__m128; 3], hi: &mut [__m128; 3]| {
+                    for j in 0..3 {
+                        let xl = _mm_loadu_ps(xp.add(6 * j));
+                        let xh =
+                            _mm_castsi128_ps(_mm_loadl_epi64(xp.add(6 * j + 4) as *const __m128i));
+                        for r in 0..3 {
+                            let c = _mm_broadcast_ss(&*v.add(4 * j + r));
+                            lo[r] = _mm_fmadd_ps(c, xl, lo[r]);
+                            hi[r] = _mm_fmadd_ps(c, xh, hi[r]);
+                        }
+                    }
+                };
+            let mut i = 0;
+            while i + 1 < n {
+                let (v, xp) = at(i);
+                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
+                one(v, xp, &mut lo, &mut hi);
+                let (v, xp) = at(i + 1);
+                one(v, xp, &mut lo2, &mut hi2);
+                i += 2;
+            }
+            if i < n {
+                let (v, xp) = at(i);
+                one(v, xp, &mut lo, &mut hi);
+            }
+            let mut out = [0.0; 18];
+            for r in 0..3 {
+                let (l, h) = (_mm_add_ps(lo[r], lo2[r]), _mm_add_ps(hi[r], hi2[r]));
+                _mm256_storeu_pd(out.as_mut_ptr().add(6 * r), _mm256_cvtps_pd(l));
+                _mm_storeu_pd(out.as_mut_ptr().add(6 * r + 4), _mm_cvtps_pd(h));
+            }
+            out
+        }};
+    }
+
     thread_local! {
-        /// x rounded to single precision, what the one-column smoother reads (a buffer kept
-        /// per thread so that a sweep allocates nothing once it has run).
+        /// x rounded to single precision, what the smoother's kernels read (a buffer kept per
+        /// thread so that a sweep allocates nothing once it has run).
         static X32: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
 
-    /// One Gauss–Seidel sweep on one column, the row sums in single precision. The V-cycle is
-    /// only CG's preconditioner and each of its levels solves a residual equation from zero, so
-    /// single-precision sums (relative error ~1e-7 of a row's |A x|) are far below what the
-    /// smoothing itself leaves; CG's own residual and product stay in double precision, so its
-    /// tolerance holds. x (double) stays what is updated; its single copy follows each row's
-    /// update. Safety: AVX2 and FMA present.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn gauss_seidel_1(
-        a: &System,
-        sm: &Smoother,
-        r: &[f64],
-        x: &mut [f64],
-        forward: bool,
-        from_zero: bool,
-    ) {
-        X32.with_borrow_mut(|x32| {
-            x32.clear();
-            x32.extend(x.iter().map(|&v| v as f32));
-            let nb = a.blocks();
-            let pf = if forward { PF } else { -PF };
-            for q in 0..nb {
-                let b = if forward { q } else { nb - 1 - q };
-                let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
-                let ax = row32!(nbs, vals, &x32[..], pf);
-                update(&sm.dinv[b], &ax, r, x, b, 1);
-                for c in 3 * b..3 * b + 3 {
-                    x32[c] = x[c] as f32;
-                }
+    /// The smoother's two kernels of one width (`$k` interleaved columns, `$row` its
+    /// single-precision row macro): a Gauss–Seidel sweep and the residual, the row sums in
+    /// single precision. The V-cycle is only CG's preconditioner and each of its levels solves
+    /// a residual equation from zero, so single-precision sums (relative error ~1e-7 of a row's
+    /// |A x|) are far below what the smoothing itself leaves; CG's own residual and products
+    /// stay in double precision, so its tolerance holds. x (double) is what is updated; its
+    /// single copy follows each row's update. Each is `unsafe` only for its target features:
+    /// the caller checks that the CPU has AVX2 and FMA; the reads are bounds-checked.
+    macro_rules! smoother {
+        ($gs:ident, $res:ident, $row:ident, $k:expr) => {
+            /// One Gauss–Seidel sweep. Safety: AVX2 and FMA present.
+            #[target_feature(enable = "avx2,fma")]
+            pub unsafe fn $gs(
+                a: &System,
+                sm: &Smoother,
+                r: &[f64],
+                x: &mut [f64],
+                forward: bool,
+                from_zero: bool,
+            ) {
+                const M: usize = 3 * $k;
+                X32.with_borrow_mut(|x32| {
+                    x32.clear();
+                    x32.extend(x.iter().map(|&v| v as f32));
+                    let nb = a.blocks();
+                    let pf = if forward { PF } else { -PF };
+                    for q in 0..nb {
+                        let b = if forward { q } else { nb - 1 - q };
+                        let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
+                        let ax = $row!(nbs, vals, &x32[..], pf);
+                        update(&sm.dinv[b], &ax, r, x, b, $k);
+                        for c in M * b..M * b + M {
+                            x32[c] = x[c] as f32;
+                        }
+                    }
+                })
             }
-        })
+
+            /// res = r − A X, A X summed in single precision. Safety: AVX2 and FMA present.
+            #[target_feature(enable = "avx2,fma")]
+            pub unsafe fn $res(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
+                const M: usize = 3 * $k;
+                X32.with_borrow_mut(|x32| {
+                    x32.clear();
+                    x32.extend(x.iter().map(|&v| v as f32));
+                    for b in 0..a.blocks() {
+                        let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
+                        let ax = $row!(nbs, vals, &x32[..], PF);
+                        for i in 0..M {
+                            res[M * b + i] = r[M * b + i] - ax[i];
+                        }
+                    }
+                })
+            }
+        };
     }
 
-    /// res = r − A x on one column, A x summed in single precision as in [`gauss_seidel_1`].
-    /// Safety: AVX2 and FMA present.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn residual_1(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
-        X32.with_borrow_mut(|x32| {
-            x32.clear();
-            x32.extend(x.iter().map(|&v| v as f32));
-            for b in 0..a.blocks() {
-                let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
-                let ax = row32!(nbs, vals, &x32[..], PF);
-                for i in 0..3 {
-                    res[3 * b + i] = r[3 * b + i] - ax[i];
-                }
-            }
-        })
-    }
+    smoother!(gauss_seidel_1, residual_1, row32, 1);
+    smoother!(gauss_seidel_6, residual_6, row6_32, 6);
 }
 
 #[cfg(test)]
@@ -1261,10 +1288,10 @@ mod tests {
             let (xp, rp, pp, xg) = run(true);
             let scale = xp.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             assert!(scale > 1e-3, "the sweeps moved x");
-            // the one-column vector kernels sum each row in single precision (their note):
+            // the vector smoother kernels sum each row in single precision (their note):
             // (measured: 1.7e-7 of the scale apart, the residuals 1.7e-7), and the product
             // of their x differs by as much; the double product itself is checked above
-            let (sweep_tol, res_tol) = if k == 1 { (1e-5, 1e-5) } else { (1e-12, 1e-11) };
+            let (sweep_tol, res_tol) = (1e-5, 1e-5);
             assert!(
                 max_diff(&xv, &xp) < sweep_tol * scale,
                 "k = {k}: sweeps {}",

@@ -618,8 +618,10 @@ impl Simulation {
             if !assemble {
                 continue;
             }
+            // the rotation's part of the tangent, only where asked (an 8 × 8 of zeros otherwise:
+            // 4.6 kB cleared per element, 22 MB an assembly on the 1 mm brain)
             let extra = if self.consistent_tangent {
-                rotation_tangent(
+                Some(rotation_tangent(
                     &r,
                     k,
                     &fl,
@@ -629,14 +631,21 @@ impl Simulation {
                     &el.nodes,
                     self.rotation_point[e],
                     self.grid.element_size(e),
-                )
+                ))
             } else {
-                [[Matrix3::zeros(); 8]; 8]
+                None
+            };
+            let rkr = |a: usize, b: usize| {
+                let kab: Matrix3<f64> = k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
+                let g = r * kab * rt;
+                match &extra {
+                    Some(x) => g + x[a][b],
+                    None => g,
+                }
             };
             for hb in &self.hanging_blocks[e] {
                 let (a, b) = (hb.a as usize, hb.b as usize);
-                let kab: Matrix3<f64> = k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
-                let g = (r * kab * rt + extra[a][b]) * (ck * hb.w);
+                let g = rkr(a, b) * (ck * hb.w);
                 for cj in 0..3 {
                     for ci in 0..3 {
                         self.system.values[hb.base as usize + cj * hb.ln as usize + ci] +=
@@ -659,8 +668,7 @@ impl Simulation {
                     if base_ab == NONE {
                         continue;
                     }
-                    let kab: Matrix3<f64> = k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
-                    let g = (r * kab * rt + extra[a][b]) * ck;
+                    let g = rkr(a, b) * ck;
                     let ln_b = self.col_len[self.eq[el.nodes[b] as usize] as usize] as usize;
                     let base = base_ab as usize;
                     for cj in 0..3 {
