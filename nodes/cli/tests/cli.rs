@@ -1503,22 +1503,21 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
         let dominated = o.0 <= m.0 && o.1 <= m.1 && (o.0 < m.0 || o.1 < m.1);
         assert_eq!(m.2, !dominated, "{sweep:?}");
     }
-    let bad = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args(["bench", "latency", "--sweep", "400"])
-        .output()
-        .unwrap();
-    assert!(!bad.status.success());
-    let err = String::from_utf8_lossy(&bad.stderr);
+    // a malformed setting is refused, naming the flag or the value and what it wants
+    let refused = |setting: &str| {
+        let bad = Command::new(env!("CARGO_BIN_EXE_incise"))
+            .args(["bench", "latency", "--sweep", setting])
+            .output()
+            .unwrap();
+        assert!(!bad.status.success());
+        String::from_utf8_lossy(&bad.stderr).into_owned()
+    };
+    let err = refused("400");
     assert!(
         err.contains("--sweep") && err.contains("SPIN_US:POSE_WINDOW_US"),
         "{err}"
     );
-    let bad = Command::new(env!("CARGO_BIN_EXE_incise"))
-        .args(["bench", "latency", "--sweep", "400:150:soon"])
-        .output()
-        .unwrap();
-    assert!(!bad.status.success());
-    let err = String::from_utf8_lossy(&bad.stderr);
+    let err = refused("400:150:soon");
     assert!(
         err.contains("400:150:soon") && err.contains("pose prediction"),
         "{err}"

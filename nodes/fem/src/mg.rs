@@ -844,68 +844,67 @@ mod simd {
     /// `target_feature`.
     macro_rules! row {
         ($nbs:expr, $vals:expr, $x:expr) => {{
-            let (nbs, vals, x): (&[u32], &[f64], &[f64]) = ($nbs, $vals, $x);
-            let z = _mm256_setzero_pd();
-            let (mut a0, mut a1, mut a2, mut b0, mut b1, mut b2) = (z, z, z, z, z, z);
-            let n = nbs.len();
-            assert!(vals.len() == EXACT * n + 1);
-            let at = |i: usize| {
-                let q = 3 * nbs[i] as usize;
-                assert!(q + 3 <= x.len());
-                // SAFETY: block i and the value after it are within vals, components
-                // q..q + 3 within x (asserted)
-                (vals.as_ptr().add(EXACT * i), x.as_ptr().add(q))
-            };
-            let mut i = 0;
-            while i + 1 < n {
-                let (v, xp) = at(i);
-                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(PF) as *const i8);
-                a0 = _mm256_fmadd_pd(_mm256_loadu_pd(v), _mm256_broadcast_sd(&*xp), a0);
-                a1 = _mm256_fmadd_pd(
-                    _mm256_loadu_pd(v.add(3)),
-                    _mm256_broadcast_sd(&*xp.add(1)),
-                    a1,
-                );
-                a2 = _mm256_fmadd_pd(
-                    _mm256_loadu_pd(v.add(6)),
-                    _mm256_broadcast_sd(&*xp.add(2)),
-                    a2,
-                );
-                let (v, xp) = at(i + 1);
-                b0 = _mm256_fmadd_pd(_mm256_loadu_pd(v), _mm256_broadcast_sd(&*xp), b0);
-                b1 = _mm256_fmadd_pd(
-                    _mm256_loadu_pd(v.add(3)),
-                    _mm256_broadcast_sd(&*xp.add(1)),
-                    b1,
-                );
-                b2 = _mm256_fmadd_pd(
-                    _mm256_loadu_pd(v.add(6)),
-                    _mm256_broadcast_sd(&*xp.add(2)),
-                    b2,
-                );
-                i += 2;
-            }
-            if i < n {
-                let (v, xp) = at(i);
-                a0 = _mm256_fmadd_pd(_mm256_loadu_pd(v), _mm256_broadcast_sd(&*xp), a0);
-                a1 = _mm256_fmadd_pd(
-                    _mm256_loadu_pd(v.add(3)),
-                    _mm256_broadcast_sd(&*xp.add(1)),
-                    a1,
-                );
-                a2 = _mm256_fmadd_pd(
-                    _mm256_loadu_pd(v.add(6)),
-                    _mm256_broadcast_sd(&*xp.add(2)),
-                    a2,
-                );
-            }
-            let s = _mm256_add_pd(
-                _mm256_add_pd(_mm256_add_pd(a0, b0), _mm256_add_pd(a1, b1)),
-                _mm256_add_pd(a2, b2),
+            let (vals, x): (&[f64], &[f64]) = ($vals, $x);
+            let s = row_sum!(
+                $nbs,
+                vals,
+                x,
+                PF,
+                EXACT,
+                3,
+                _mm256_setzero_pd,
+                _mm256_loadu_pd,
+                _mm256_broadcast_sd,
+                _mm256_fmadd_pd,
+                _mm256_add_pd
             );
             let mut o = [0.0; 4];
             _mm256_storeu_pd(o.as_mut_ptr(), s);
             [o[0], o[1], o[2]]
+        }};
+    }
+
+    /// The one-column row sum both precisions share: Σ over the neighbours of block column j
+    /// (four values from `$col`·j, the fourth dropped) times x component j, two neighbours at a
+    /// time into separate sums so that consecutive multiply-adds do not wait on each other;
+    /// `$pf` the prefetch offset (negative: the row read from its end), `$stride` the values
+    /// per block; the rest the width's intrinsics. Returns the sum vector (lanes 0–2).
+    macro_rules! row_sum {
+        ($nbs:expr, $vals:expr, $x:expr, $pf:expr, $stride:expr, $col:expr, $zero:ident,
+         $ld:ident, $bc:ident, $fma:ident, $add:ident) => {{
+            let (nbs, vals, x, pf): (&[u32], _, _, isize) = ($nbs, $vals, $x, $pf);
+            let z = $zero();
+            let (mut a, mut b) = ([z; 3], [z; 3]);
+            let n = nbs.len();
+            // the last block's last column ends within vals
+            assert!(n == 0 || $stride * (n - 1) + 2 * $col + 4 <= vals.len());
+            // block `i` of the row in reading order (from the end where pf < 0)
+            let at = |i: usize| {
+                let ia = if pf < 0 { n - 1 - i } else { i };
+                let q = 3 * nbs[ia] as usize;
+                assert!(q + 3 <= x.len());
+                // SAFETY: block ia's columns are within vals, components q..q + 3 within x
+                // (asserted)
+                (vals.as_ptr().add($stride * ia), x.as_ptr().add(q))
+            };
+            // block i into the sums `acc`: column j times x component j
+            let one = |i: usize, acc: &mut [_; 3]| {
+                let (v, xp) = at(i);
+                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
+                for j in 0..3 {
+                    acc[j] = $fma($ld(v.add($col * j)), $bc(&*xp.add(j)), acc[j]);
+                }
+            };
+            let mut i = 0;
+            while i + 1 < n {
+                one(i, &mut a);
+                one(i + 1, &mut b);
+                i += 2;
+            }
+            if i < n {
+                one(i, &mut a);
+            }
+            $add($add($add(a[0], b[0]), $add(a[1], b[1])), $add(a[2], b[2]))
         }};
     }
 
@@ -976,41 +975,19 @@ mod simd {
     /// the row from its end, for a backward sweep).
     macro_rules! row32 {
         ($nbs:expr, $vals:expr, $x:expr, $pf:expr) => {{
-            let (nbs, vals, x, pf): (&[u32], &[f32], &[f32], isize) = ($nbs, $vals, $x, $pf);
-            let z = _mm_setzero_ps();
-            let (mut a0, mut a1, mut a2, mut b0, mut b1, mut b2) = (z, z, z, z, z, z);
-            let n = nbs.len();
-            assert!(vals.len() == BLOCK * n);
-            // block `i` of the row in reading order (from the end where pf < 0)
-            let at = |i: usize| {
-                let ia = if pf < 0 { n - 1 - i } else { i };
-                let q = 3 * nbs[ia] as usize;
-                assert!(q + 3 <= x.len());
-                // SAFETY: block ia is within vals, components q..q + 3 within x (asserted)
-                (vals.as_ptr().add(BLOCK * ia), x.as_ptr().add(q))
-            };
-            let mut i = 0;
-            while i + 1 < n {
-                let (v, xp) = at(i);
-                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
-                a0 = _mm_fmadd_ps(_mm_loadu_ps(v), _mm_broadcast_ss(&*xp), a0);
-                a1 = _mm_fmadd_ps(_mm_loadu_ps(v.add(4)), _mm_broadcast_ss(&*xp.add(1)), a1);
-                a2 = _mm_fmadd_ps(_mm_loadu_ps(v.add(8)), _mm_broadcast_ss(&*xp.add(2)), a2);
-                let (v, xp) = at(i + 1);
-                b0 = _mm_fmadd_ps(_mm_loadu_ps(v), _mm_broadcast_ss(&*xp), b0);
-                b1 = _mm_fmadd_ps(_mm_loadu_ps(v.add(4)), _mm_broadcast_ss(&*xp.add(1)), b1);
-                b2 = _mm_fmadd_ps(_mm_loadu_ps(v.add(8)), _mm_broadcast_ss(&*xp.add(2)), b2);
-                i += 2;
-            }
-            if i < n {
-                let (v, xp) = at(i);
-                a0 = _mm_fmadd_ps(_mm_loadu_ps(v), _mm_broadcast_ss(&*xp), a0);
-                a1 = _mm_fmadd_ps(_mm_loadu_ps(v.add(4)), _mm_broadcast_ss(&*xp.add(1)), a1);
-                a2 = _mm_fmadd_ps(_mm_loadu_ps(v.add(8)), _mm_broadcast_ss(&*xp.add(2)), a2);
-            }
-            let s = _mm_add_ps(
-                _mm_add_ps(_mm_add_ps(a0, b0), _mm_add_ps(a1, b1)),
-                _mm_add_ps(a2, b2),
+            let (vals, x): (&[f32], &[f32]) = ($vals, $x);
+            let s = row_sum!(
+                $nbs,
+                vals,
+                x,
+                $pf,
+                BLOCK,
+                4,
+                _mm_setzero_ps,
+                _mm_loadu_ps,
+                _mm_broadcast_ss,
+                _mm_fmadd_ps,
+                _mm_add_ps
             );
             let mut o = [0.0; 4];
             _mm256_storeu_pd(o.as_mut_ptr(), _mm256_cvtps_pd(s));
