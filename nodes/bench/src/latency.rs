@@ -138,6 +138,10 @@ impl LoopSetting {
     }
 }
 
+/// The longest pose prediction `incise haptic --pose-prediction-ms` takes, ms: a setting beyond
+/// it is refused here, not by the loop's process halfway through a run.
+const MAX_PREDICTION_MS: u64 = 10;
+
 fn loop_setting(text: &str) -> Result<LoopSetting, String> {
     let expected = || {
         format!("{text:?}: expected SPIN_US:POSE_WINDOW_US[:POSE_PREDICTION_MS], e.g. 400:150:2")
@@ -160,9 +164,11 @@ fn loop_setting(text: &str) -> Result<LoopSetting, String> {
             .trim()
             .parse::<u64>()
             .ok()
-            .filter(|&x| x <= 100)
+            .filter(|&x| x <= MAX_PREDICTION_MS)
             .ok_or_else(|| {
-                format!("{text:?}: the pose prediction {p:?} is not a whole number of ms up to 100")
+                format!(
+                    "{text:?}: the pose prediction {p:?} is not a whole number of ms up to {MAX_PREDICTION_MS}"
+                )
             })?,
     };
     Ok(LoopSetting {
@@ -195,7 +201,7 @@ pub struct BenchLatencyArgs {
     pub pose_window_us: u64,
     /// How far the loop predicts a pose older than a period on, ms (`incise haptic
     /// --pose-prediction-ms`; 0: held).
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=100))]
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=MAX_PREDICTION_MS))]
     pub pose_prediction_ms: u64,
     /// Measure the loop under each of these settings, `SPIN_US:POSE_WINDOW_US[:PREDICTION_MS]`
     /// (comma separated, e.g. `400:900,400:150:2,200:150:2`), side by side in one run — each with its own

@@ -1522,6 +1522,12 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
         err.contains("400:150:soon") && err.contains("pose prediction"),
         "{err}"
     );
+    // more than `incise haptic --pose-prediction-ms` takes: refused before any cell runs
+    let err = refused("400:150:20");
+    assert!(
+        err.contains("400:150:20") && err.contains("up to 10"),
+        "{err}"
+    );
 }
 
 /// `incise bench latency --view`: each cell twice in the same run, without and with the live

@@ -909,28 +909,26 @@ mod simd {
     }
 
     /// (A X)_b in double precision for six interleaved columns (one tool's twists):
-    /// `out[i·6 + c]`. Each stored value times one component's six columns (a 4-wide and a
-    /// 2-wide multiply-add). `$ld` loads one stored value as a double, `$pf` the prefetch
-    /// offset, `$stride` and `$col` the values per block and per block column.
+    /// `out[i·6 + c]`, from the packed double blocks as [`row`] reads them. Each stored value
+    /// times one component's six columns (a 4-wide and a 2-wide multiply-add).
     macro_rules! row6 {
-        ($nbs:expr, $vals:expr, $x:expr, $ld:expr, $pf:expr, $stride:expr, $col:expr) => {{
-            let (nbs, vals, x, pf) = ($nbs, $vals, $x, $pf);
-            let ld = $ld;
+        ($nbs:expr, $vals:expr, $x:expr) => {{
+            let (nbs, vals, x): (&[u32], &[f64], &[f64]) = ($nbs, $vals, $x);
             let mut lo = [_mm256_setzero_pd(); 3];
             let mut hi = [_mm_setzero_pd(); 3];
             let n = nbs.len();
-            assert!(vals.len() >= $stride * n);
+            assert!(vals.len() >= EXACT * n);
             for i in 0..n {
                 let q = 18 * nbs[i] as usize;
                 assert!(q + 18 <= x.len());
                 // SAFETY: block i is within vals, components q..q + 18 within x (asserted)
-                let (v, xp) = (vals.as_ptr().add($stride * i), x.as_ptr().add(q));
-                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
+                let (v, xp) = (vals.as_ptr().add(EXACT * i), x.as_ptr().add(q));
+                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(PF) as *const i8);
                 for j in 0..3 {
                     let xl = _mm256_loadu_pd(xp.add(6 * j));
                     let xh = _mm_loadu_pd(xp.add(6 * j + 4));
                     for r in 0..3 {
-                        let c = ld(v.add($col * j + r));
+                        let c = *v.add(3 * j + r);
                         lo[r] = _mm256_fmadd_pd(_mm256_set1_pd(c), xl, lo[r]);
                         hi[r] = _mm_fmadd_pd(_mm_set1_pd(c), xh, hi[r]);
                     }
@@ -945,18 +943,17 @@ mod simd {
         }};
     }
 
-    /// The double-precision product of one width (`$extra`: the row macro's arguments after
-    /// x). `unsafe` only for its target features: the caller checks that the CPU has AVX2 and
+    /// The double-precision product of one width (`$row` its row macro). `unsafe` only for its target features: the caller checks that the CPU has AVX2 and
     /// FMA; the reads are bounds-checked.
     macro_rules! product {
-        ($mul:ident, $row:ident, $k:expr $(, $extra:expr)*) => {
+        ($mul:ident, $row:ident, $k:expr) => {
             /// Y = A X from the double-precision blocks. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $mul(a: &System, exact: &[f64], x: &[f64], y: &mut [f64]) {
                 let m = 3 * $k;
                 for b in 0..a.blocks() {
                     let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
-                    let ax = $row!(&a.nb[s..e], &exact[EXACT * s..EXACT * e + 1], x $(, $extra)*);
+                    let ax = $row!(&a.nb[s..e], &exact[EXACT * s..EXACT * e + 1], x);
                     y[m * b..m * b + m].copy_from_slice(&ax);
                 }
             }
@@ -964,7 +961,7 @@ mod simd {
     }
 
     product!(mul_1, row, 1);
-    product!(mul_6, row6, 6, |p: *const f64| *p, PF, EXACT, 3);
+    product!(mul_6, row6, 6);
 
     /// (A x)_b in single precision from `x32` (x rounded to single), then widened: each block
     /// column one 4-wide single multiply-add by a broadcast component, two neighbours at a

@@ -176,6 +176,12 @@ impl WindowMax {
     }
 }
 
+/// The first multiple of `period_ns` of CLOCK_MONOTONIC after now: where a ticker's deadlines
+/// begin.
+fn next_multiple(period_ns: u64) -> u64 {
+    (monotonic_ns() / period_ns + 1) * period_ns
+}
+
 /// Periodic wake-ups at absolute deadlines: sleep until `spin` before the deadline, then spin.
 pub struct Ticker {
     pub period_ns: u64,
@@ -198,11 +204,10 @@ impl Ticker {
     pub fn new(period_ns: u64, spin_ns: u64) -> Self {
         // a zero period would divide by zero below and spin without end
         let period_ns = period_ns.max(1);
-        let now = monotonic_ns();
         Self {
             period_ns,
             spin_ns,
-            next_ns: (now / period_ns + 1) * period_ns,
+            next_ns: next_multiple(period_ns),
             missed: 0,
             last_sleep_late_ns: None,
             last_spin_gap_ns: 0,
@@ -213,7 +218,7 @@ impl Ticker {
     /// does: for a loop whose set-up ran between the two, so that the periods that passed before
     /// its first wait are not counted as deadlines it missed.
     pub fn restart(&mut self) {
-        self.next_ns = (monotonic_ns() / self.period_ns + 1) * self.period_ns;
+        self.next_ns = next_multiple(self.period_ns);
     }
 
     /// The deadline the last `wait` returned for.
