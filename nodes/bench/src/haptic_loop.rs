@@ -390,7 +390,7 @@ pub(crate) fn cyclictest(prio: &str, secs: f64) -> Result<hdrhistogram::Histogra
             "-D",
             &format!("{}", secs.ceil().max(1.0) as u64),
             "-h",
-            "20000",
+            &CYCLICTEST_HIST_US.to_string(),
         ])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -405,10 +405,24 @@ pub(crate) fn cyclictest(prio: &str, secs: f64) -> Result<hdrhistogram::Histogra
     )))
 }
 
-/// cyclictest -h: lines "NNNNNN CCCCCC" (µs, count) for the one thread.
+/// cyclictest's histogram bound (`-h`), µs: wake-ups this late or later are only counted, as
+/// "Histogram Overflows".
+const CYCLICTEST_HIST_US: u64 = 20_000;
+
+/// cyclictest -h: lines "NNNNNN CCCCCC" (µs, count) for the one thread, and its overflow count
+/// ("# Histogram Overflows: 00002"), recorded at the bound — the least they can be, so that
+/// what is derived from them (the deadlines missed) never charges cyclictest more than it did.
 fn parse_cyclictest_histogram(text: &str) -> hdrhistogram::Histogram<u64> {
     let mut h = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000, 3).unwrap();
     for line in text.lines() {
+        if let Some(rest) = line.strip_prefix("# Histogram Overflows:") {
+            if let Some(Ok(n)) = rest.split_whitespace().next().map(str::parse::<u64>) {
+                if n > 0 {
+                    let _ = h.record_n(CYCLICTEST_HIST_US, n);
+                }
+            }
+            continue;
+        }
         if line.starts_with('#') {
             continue;
         }
@@ -424,8 +438,39 @@ fn parse_cyclictest_histogram(text: &str) -> hdrhistogram::Histogram<u64> {
     h
 }
 
+/// The deadlines a periodic thread missed, from its wake-up latencies (any unit, with `period`
+/// in the same): a wake-up `L` late has let ⌊L / period⌋ later deadlines pass, which get no
+/// wake-up of their own — cyclictest skips them (rt-tests src/cyclictest/cyclictest.c,
+/// `timerthread`: "while (tsgreater(&now, &next))" after each sample), as the loop's `Ticker`
+/// does, which counts each one it skips. So a 5 ms stall is five deadlines for both, not one.
+pub(crate) fn missed_deadlines(latency: &hdrhistogram::Histogram<u64>, period: u64) -> u64 {
+    latency
+        .iter_recorded()
+        .map(|v| latency.lowest_equivalent(v.value_iterated_to()) / period * v.count_at_value())
+        .sum()
+}
+
 fn tempfile_dir() -> Result<std::path::PathBuf> {
     let d = std::env::temp_dir().join(format!("incise-bench-loop-{}", std::process::id()));
     std::fs::create_dir_all(&d)?;
     Ok(d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{missed_deadlines, parse_cyclictest_histogram};
+
+    /// What `cyclictest -q -h 20000` prints (rt-tests src/cyclictest/cyclictest.c, `print_hist`),
+    /// cut to its non-empty rows: 5 wake-ups at 12 µs, one 1.5 ms late (one deadline passed),
+    /// one 3.2 ms late (three), and two over the bound (20 each at the least).
+    const OUTPUT: &str = "# Histogram\n000011 000000\n000012 000005\n001500 000001\n003200 000001\n# Total: 000000009\n# Min Latencies: 00012\n# Avg Latencies: 00020\n# Max Latencies: 25000\n# Histogram Overflows: 00002\n# Histogram Overflow at cycle number:\n# Thread 0: 01234 05678\n";
+
+    #[test]
+    fn cyclictest_misses_every_deadline_its_late_wake_ups_let_pass() {
+        let h = parse_cyclictest_histogram(OUTPUT);
+        assert_eq!(h.len(), 9, "every wake-up, the overflows too");
+        assert_eq!(missed_deadlines(&h, 1000), 1 + 3 + 2 * 20);
+        // the wake-ups a period late or more: what was counted before, one per stall
+        assert_eq!(h.count_between(1000, u64::MAX), 4);
+    }
 }

@@ -188,8 +188,11 @@ pub struct BenchLatencyArgs {
     pub load: Load,
     #[arg(long, value_enum, default_value = "both")]
     pub transport: Transport,
-    /// SCHED_FIFO priority of the loop, cyclictest and the ping-pong echo; the devices and the
-    /// pinger one above (refused without privileges: the report says so).
+    /// SCHED_FIFO priority of the loop, cyclictest and the ping-pong echo; devsim and the
+    /// iceoryx2 pinger one above. The bridge, and on ROS 2 the device, its pinger and the raw
+    /// echo (this process), run at normal priority (a bridge at SCHED_FIFO was tried: its DDS
+    /// threads then starved the device's, p50 19 ms). Refused without privileges: the report
+    /// says so.
     #[arg(long, default_value_t = 80)]
     pub priority: i32,
     /// The loop's spin before each deadline, µs (`incise haptic --spin-us`).
@@ -984,8 +987,8 @@ impl Measured {
                 "wakeup_max_us_per_100ms": self.jitter,
             },
             "cyclictest_us": ct,
-            // wake-ups a whole period late or more: the deadlines cyclictest would have missed
-            "cyclictest_missed": self.cyclictest.as_ref().map(|h| h.count_between(1000, u64::MAX)),
+            // the deadlines its late wake-ups let pass, counted as the loop's are (µs, 1 ms period)
+            "cyclictest_missed": self.cyclictest.as_ref().map(|h| crate::haptic_loop::missed_deadlines(h, 1000)),
             "cyclictest_missing": self.cyclictest_missing,
             "loop_wakeup_to_cyclictest_p99": ct_ratio,
             "messages": {
