@@ -135,6 +135,67 @@ impl Bus {
             })
     }
 
+    /// The event service beside `topic`'s samples (`<topic>/sent`): its publishers notify it
+    /// after each sample, so that a reader can block until one is out instead of polling.
+    fn sent_event(
+        &self,
+        service: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, BusError> {
+        let full = self.service_name(&format!("{service}/sent"));
+        let name = ServiceName::new(&full).map_err(|e| BusError::Service {
+            service: full.clone(),
+            why: format!("{e:?}"),
+        })?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(4)
+            .max_listeners(8)
+            .open_or_create()
+            .map_err(|e| BusError::Service {
+                service: full,
+                why: format!("{e:?}"),
+            })
+    }
+
+    /// A publisher that also wakes `topic`'s [`Bus::sent_listener`]s after each sample: for the
+    /// poses, which the haptic loop may wait for blocked (`--pose-wake event`) rather than
+    /// spinning. Without a listener a notification costs a look at an empty list.
+    pub fn waking_publisher<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        topic: crate::shm::Topic<T>,
+    ) -> Result<WakingPub<T>, BusError> {
+        let sent = self
+            .sent_event(topic.name)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                port: "notifier",
+                service: format!("{}/sent", topic.name),
+                why: format!("{e:?}"),
+            })?;
+        Ok(WakingPub {
+            port: self.publisher(topic)?,
+            sent,
+        })
+    }
+
+    /// Woken each time a [`WakingPub`] has sent a sample on `topic`.
+    pub fn sent_listener<T>(&self, topic: crate::shm::Topic<T>) -> Result<SentListener, BusError> {
+        let listener = self
+            .sent_event(topic.name)?
+            .listener_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                port: "listener",
+                service: format!("{}/sent", topic.name),
+                why: format!("{e:?}"),
+            })?;
+        // SAFETY: the descriptor is only polled, and lives as long as the listener beside it
+        let fd = unsafe { listener.file_descriptor().native_handle() };
+        Ok(SentListener { listener, fd })
+    }
+
     pub fn publisher<T: Debug + ZeroCopySend + 'static>(
         &self,
         topic: crate::shm::Topic<T>,
@@ -288,6 +349,55 @@ pub fn publish_surface(
         .send()
         .map(|_| ())
         .map_err(|_| SendError::Deliver)
+}
+
+/// A publisher whose every sample also wakes the topic's listeners ([`Bus::waking_publisher`]).
+pub struct WakingPub<T: Debug + ZeroCopySend + 'static> {
+    pub port: Pub<T>,
+    sent: iceoryx2::port::notifier::Notifier<ipc::Service>,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> WakingPub<T> {
+    /// [`publish`], then wake the listeners. A wake-up that fails loses nothing: the sample is
+    /// out, and a listener waits with a timeout (the loop's deadline) and reads it then.
+    pub fn publish(&self, value: T) -> Result<(), SendError> {
+        publish(&self.port, value)?;
+        let _ = self.sent.notify();
+        Ok(())
+    }
+}
+
+/// Woken when a sample is out on a topic ([`Bus::sent_listener`]).
+pub struct SentListener {
+    listener: iceoryx2::port::listener::Listener<ipc::Service>,
+    fd: i32,
+}
+
+impl SentListener {
+    /// Block until a sample is sent or CLOCK_MONOTONIC reaches `until_ns`, whichever is first;
+    /// true if woken by a sample (every notification waiting is taken). The timeout is the
+    /// kernel's high-resolution one (`ppoll`): iceoryx2's own timed wait sets SO_RCVTIMEO,
+    /// which the kernel rounds up to whole jiffies — a 200 µs wait took 1–4 ms. No allocation.
+    pub fn wait_until(&self, until_ns: u64) -> bool {
+        let left = until_ns.saturating_sub(crate::shm::monotonic_ns());
+        let ts = libc::timespec {
+            tv_sec: (left / 1_000_000_000) as libc::time_t,
+            tv_nsec: (left % 1_000_000_000) as libc::c_long,
+        };
+        let mut pfd = libc::pollfd {
+            fd: self.fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd, a valid relative timeout, no signal mask.
+        let n = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+        if n > 0 {
+            let _ = self.listener.try_wait(|_| {});
+            true
+        } else {
+            false
+        }
+    }
 }
 
 /// Send a copy of `value` (fixed-size payloads are small: one memcpy into shared memory).

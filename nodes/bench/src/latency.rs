@@ -108,21 +108,45 @@ impl Transport {
     }
 }
 
+/// How the loop waits for the poses (`incise haptic --pose-wake`).
+#[derive(ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord)]
+pub enum PoseWake {
+    /// Spin before each deadline and after it for the pose.
+    #[default]
+    Spin,
+    /// Blocked on the pose topic's event, each pose answered as it comes.
+    Event,
+}
+
+impl PoseWake {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Spin => "spin",
+            Self::Event => "event",
+        }
+    }
+}
+
 /// The loop's timing settings that trade latency against deadlines (`incise haptic --spin-us
-/// --pose-window-us --pose-prediction-ms`).
+/// --pose-window-us --pose-prediction-ms --pose-wake`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
 pub struct LoopSetting {
     pub spin_us: u64,
     pub pose_window_us: u64,
     /// A pose older than a period when the window closes is predicted this far on (0: held).
     pub pose_prediction_ms: u64,
+    pub wake: PoseWake,
 }
 
 impl LoopSetting {
-    /// `SPIN:WINDOW:PREDICTION`, as the flag takes it.
+    /// `SPIN:WINDOW:PREDICTION[:event]`, as the flag takes it.
     fn label(&self) -> String {
+        let wake = match self.wake {
+            PoseWake::Spin => "",
+            PoseWake::Event => ":event",
+        };
         format!(
-            "{}:{}:{}",
+            "{}:{}:{}{wake}",
             self.spin_us, self.pose_window_us, self.pose_prediction_ms
         )
     }
@@ -134,6 +158,10 @@ impl LoopSetting {
             spin_us: l["spin_us"].as_u64()?,
             pose_window_us: l["pose_window_us"].as_u64()?,
             pose_prediction_ms: l["pose_prediction_ms"].as_u64().unwrap_or(0),
+            wake: match l["pose_wake"].as_str() {
+                Some("event") => PoseWake::Event,
+                _ => PoseWake::Spin,
+            },
         })
     }
 }
@@ -144,12 +172,26 @@ const MAX_PREDICTION_MS: u64 = 10;
 
 fn loop_setting(text: &str) -> Result<LoopSetting, String> {
     let expected = || {
-        format!("{text:?}: expected SPIN_US:POSE_WINDOW_US[:POSE_PREDICTION_MS], e.g. 400:150:2")
+        format!("{text:?}: expected SPIN_US:POSE_WINDOW_US[:POSE_PREDICTION_MS[:spin|event]], e.g. 400:150:2 or 50:50:2:event")
     };
     let (spin, rest) = text.split_once(':').ok_or_else(expected)?;
     let (window, prediction) = match rest.split_once(':') {
         Some((w, p)) => (w, Some(p)),
         None => (rest, None),
+    };
+    let (prediction, wake) = match prediction.map(|p| p.split_once(':')) {
+        Some(Some((p, w))) => (Some(p), Some(w)),
+        Some(None) => (prediction, None),
+        None => (None, None),
+    };
+    let wake = match wake.map(str::trim) {
+        None | Some("spin") => PoseWake::Spin,
+        Some("event") => PoseWake::Event,
+        Some(w) => {
+            return Err(format!(
+                "{text:?}: the pose wake {w:?} is neither `spin` nor `event`"
+            ))
+        }
     };
     let us = |v: &str, what: &str| {
         v.trim()
@@ -175,6 +217,7 @@ fn loop_setting(text: &str) -> Result<LoopSetting, String> {
         spin_us: us(spin, "the spin")?,
         pose_window_us: us(window, "the pose window")?,
         pose_prediction_ms: prediction,
+        wake,
     })
 }
 
@@ -206,10 +249,13 @@ pub struct BenchLatencyArgs {
     /// --pose-prediction-ms`; 0: held).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=MAX_PREDICTION_MS))]
     pub pose_prediction_ms: u64,
-    /// Measure the loop under each of these settings, `SPIN_US:POSE_WINDOW_US[:PREDICTION_MS]`
-    /// (comma separated, e.g. `400:900,400:150:2,200:150:2`), side by side in one run — each with its own
+    /// How the loop waits for the poses (`incise haptic --pose-wake`).
+    #[arg(long, value_enum, default_value = "spin")]
+    pub pose_wake: PoseWake,
+    /// Measure the loop under each of these settings, `SPIN_US:POSE_WINDOW_US[:PREDICTION_MS[:spin|event]]`
+    /// (comma separated, e.g. `400:900,400:150:2,50:50:2:event`), side by side in one run — each with its own
     /// cyclictest and baseline turns — and report the trade between missed deadlines and
-    /// pose → force latency, with its Pareto front. Overrides `--spin-us`, `--pose-window-us` and `--pose-prediction-ms`.
+    /// pose → force latency, with its Pareto front. Overrides `--spin-us`, `--pose-window-us`, `--pose-prediction-ms` and `--pose-wake`.
     #[arg(long, value_delimiter = ',', value_parser = loop_setting)]
     pub sweep: Vec<LoopSetting>,
     /// Turns of loop / cyclictest / baseline per transport and load.
@@ -389,6 +435,7 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
             spin_us: a.spin_us,
             pose_window_us: a.pose_window_us,
             pose_prediction_ms: a.pose_prediction_ms,
+            wake: a.pose_wake,
         }]
     } else {
         a.sweep.clone()
@@ -521,7 +568,8 @@ fn sweep_summary(scenarios: &[Scenario]) -> Value {
             mine.push(json!({
                 "transport": t.name(), "spin_us": setting.spin_us,
                 "pose_window_us": setting.pose_window_us,
-                "pose_prediction_ms": setting.pose_prediction_ms, "setting": setting.label(),
+                "pose_prediction_ms": setting.pose_prediction_ms, "pose_wake": setting.wake.name(),
+                "setting": setting.label(),
                 "worst_missed_excess_per_mille": excess, "worst_p99_ratio": ratio,
                 "mean_haptic_cpu_percent": cpu, "meets_deadline_target": meets, "loads": loads,
             }));
@@ -729,10 +777,11 @@ fn scenario(
         for (k, setting) in turns {
             let m = &mut ms[k];
             let mut b = a.clone();
-            (b.spin_us, b.pose_window_us, b.pose_prediction_ms) = (
+            (b.spin_us, b.pose_window_us, b.pose_prediction_ms, b.pose_wake) = (
                 setting.spin_us,
                 setting.pose_window_us,
                 setting.pose_prediction_ms,
+                setting.wake,
             );
             let a = &b;
             ensure!(!incise_launch::stopped(), "stopped");
@@ -818,6 +867,7 @@ fn scenario(
                         "spin_us": setting.spin_us,
                         "pose_window_us": setting.pose_window_us,
                         "pose_prediction_ms": setting.pose_prediction_ms,
+                        "pose_wake": setting.wake.name(),
                     });
                 }
                 s
@@ -1055,6 +1105,8 @@ fn loop_turn(
         &a.pose_window_us.to_string(),
         "--pose-prediction-ms",
         &a.pose_prediction_ms.to_string(),
+        "--pose-wake",
+        a.pose_wake.name(),
         "--duration",
         &format!("{}", secs + 60.0),
         "--summary",
@@ -1451,11 +1503,12 @@ fn markdown_table(r: &Value) -> String {
         ));
     }
     if let Some(v) = r["sweep"].as_array().filter(|v| !v.is_empty()) {
-        s.push_str("\nThe loop's settings side by side (each cell with its own cyclictest and baseline): the worst over the loads of the missed deadlines' excess over cyclictest's (‰) and of the pose → force p99 ratio; the Pareto front is the settings no other beats on both:\n\n| transport | spin µs | pose window µs | prediction ms | worst missed excess ‰ | worst p99 ratio | haptic CPU % | deadlines ≤ 1.5× cyclictest's | Pareto |\n|---|---:|---:|---:|---:|---:|---:|---|---|\n");
+        s.push_str("\nThe loop's settings side by side (each cell with its own cyclictest and baseline): the worst over the loads of the missed deadlines' excess over cyclictest's (‰) and of the pose → force p99 ratio; the Pareto front is the settings no other beats on both:\n\n| transport | wake | spin µs | pose window µs | prediction ms | worst missed excess ‰ | worst p99 ratio | haptic CPU % | deadlines ≤ 1.5× cyclictest's | Pareto |\n|---|---|---:|---:|---:|---:|---:|---:|---|---|\n");
         for c in v {
             s.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 c["transport"].as_str().unwrap_or("?"),
+                c["pose_wake"].as_str().unwrap_or("spin"),
                 c["spin_us"],
                 c["pose_window_us"],
                 c["pose_prediction_ms"],

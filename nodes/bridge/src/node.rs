@@ -6,7 +6,7 @@ use crate::dds;
 use crate::names::grip_topic;
 pub use crate::names::{force_qos, pose_qos, ros_now_ns, topic_name, BridgeError};
 use crate::profile::{ForceMsg, ForceType, Profile};
-use incise_msgs::bus::{drain, publish, Bus};
+use incise_msgs::bus::{drain, Bus};
 use incise_msgs::ros::{
     Bool, DiagnosticArray, DiagnosticStatus, Float64MultiArray, Header, KeyValue, OmniFeedback,
     PoseStamped, TFMessage, Time, Transform, TransformStamped, Vector3 as RosVector3,
@@ -554,7 +554,7 @@ pub struct Bridge<'a> {
     cfg: &'a BridgeConfig,
     ros: RosSide,
     waiter: dds::Waiter,
-    pose_pub: incise_msgs::bus::Pub<ToolPose>,
+    pose_pub: incise_msgs::bus::WakingPub<ToolPose>,
     wrench_sub: incise_msgs::bus::Sub<ToolWrench>,
     stats_sub: incise_msgs::bus::Sub<SimStats>,
     viz: crate::viz::Viz,
@@ -610,7 +610,7 @@ impl<'a> Bridge<'a> {
         // SAFETY: PR_SET_TIMERSLACK takes an integer argument and touches no memory.
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1_000 as libc::c_ulong, 0, 0, 0) };
         let bus = Bus::new("incise-bridge")?;
-        let pose_pub = bus.publisher(topic::TOOL_POSE)?;
+        let pose_pub = bus.waking_publisher(topic::TOOL_POSE)?;
         let wrench_sub = bus.subscriber(topic::TOOL_WRENCH)?;
         let stats_sub = bus.subscriber(topic::SIM_STATS)?;
         let viz = crate::viz::Viz::new(&mut ros.node, &bus, cfg.viz.clone())?;
@@ -719,7 +719,7 @@ impl<'a> Bridge<'a> {
                                 gripper: self.gripper,
                                 buttons: self.buttons,
                             };
-                            if let Err(e) = publish(&self.pose_pub, tp) {
+                            if let Err(e) = self.pose_pub.publish(tp) {
                                 self.st.poses_not_forwarded += 1;
                                 if self.logged.poses_not_forwarded == 0 {
                                     self.ros.log(LogLevel::Warn, &format!("{}: a pose did not go onto the bus: {e} (counting, logged once)", topic::TOOL_POSE.name));

@@ -61,10 +61,22 @@ pub struct HapticArgs {
     /// (ms); 0: the newest pose held.
     #[arg(long, default_value_t = 0.0, value_parser = incise_launch::flags::within(0.0, 10.0, "ms"), allow_hyphen_values = true)]
     pub pose_prediction_ms: f64,
+    /// How the loop waits for the poses: `spin` before each deadline and after it for the pose
+    /// (`--spin-us`, `--pose-window-us`); `event`: blocked on the pose topic's sent event, each
+    /// pose answered as it comes, the deadlines half a period after the arrivals (`--spin-us` /
+    /// `--pose-window-us` then spin that long before / after the expected arrival).
+    #[arg(long, value_enum, default_value = "spin")]
+    pub pose_wake: PoseWakeArg,
     /// Serve the scene's tools, each with the force limit of its device profile (unless
     /// `--max-force` is given). Without it every device gets `--max-force`.
     #[arg(long)]
     pub scene: Option<String>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PoseWakeArg {
+    Spin,
+    Event,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -149,6 +161,10 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
             period_ns: (1e9 / a.rate) as u64,
             spin_ns: a.spin_us * 1000,
             pose_window_ns: a.pose_window_us * 1000,
+            wake: match a.pose_wake {
+                PoseWakeArg::Spin => incise_haptic::node::PoseWake::Spin,
+                PoseWakeArg::Event => incise_haptic::node::PoseWake::Event,
+            },
             warmup_ns: a.warmup_ms * 1_000_000,
         },
     )?;

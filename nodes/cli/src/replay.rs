@@ -69,7 +69,7 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
     let stop = incise_launch::stopped;
     let (played, ros) = match &a.ros.profile {
         None => {
-            let mut sink = replay::BusSink::new(bus.publisher(topic::TOOL_POSE)?);
+            let mut sink = replay::BusSink::new(bus.waking_publisher(topic::TOOL_POSE)?);
             (
                 replay::timed(&poses, a.rate, a.repeat, &mut sink, &stop),
                 None,

@@ -4,7 +4,7 @@ use crate::hand::{HandSummary, HeldHandle};
 use crate::Script;
 use incise_bridge::device::RosDevice;
 use incise_haptic::rt::Ticker;
-use incise_msgs::bus::{drain, publish, warm_publisher, Bus, BusError, Pub, SendFailures, Sub};
+use incise_msgs::bus::{drain, warm_publisher, Bus, BusError, SendFailures, Sub, WakingPub};
 use incise_msgs::shm::{monotonic_ns, topic, ToolPose, ToolWrench};
 use nalgebra::Vector3;
 
@@ -44,7 +44,7 @@ fn period_ns(rate: f64) -> Result<u64, DevsimError> {
 
 /// The virtual device on the bus: the script's pose on `incise/tool/pose`, once a period.
 pub struct Devsim {
-    publisher: Pub<ToolPose>,
+    publisher: WakingPub<ToolPose>,
     script: Script,
     cfg: DevsimConfig,
     period_ns: u64,
@@ -60,7 +60,7 @@ impl Devsim {
     pub fn new(bus: &Bus, script: Script, cfg: DevsimConfig) -> Result<Self, DevsimError> {
         Ok(Self {
             period_ns: period_ns(cfg.rate)?,
-            publisher: bus.publisher(topic::TOOL_POSE)?,
+            publisher: bus.waking_publisher(topic::TOOL_POSE)?,
             script,
             cfg,
             seq: 0,
@@ -105,8 +105,7 @@ impl Devsim {
             pose.position = handle.step(&pose.position, force, self.period_ns as f64 * 1e-9);
         }
         self.seq += 1;
-        let sent = publish(
-            &self.publisher,
+        let sent = self.publisher.publish(
             ToolPose {
                 seq: self.seq,
                 stamp_ns: monotonic_ns(),
@@ -135,7 +134,7 @@ impl Devsim {
         let t0 = monotonic_ns();
         incise_haptic::rt_alloc::enable_for_this_thread();
         while !done() {
-            let publisher = &self.publisher;
+            let publisher = &self.publisher.port;
             let (now, _) = ticker.wait_warm(|| warm_publisher(publisher));
             self.publish_at((now - t0) as f64 * 1e-9);
         }

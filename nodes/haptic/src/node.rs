@@ -7,7 +7,7 @@ use crate::rt::{Ticker, WindowMax};
 use crate::{Counters, HapticConfig, HapticCore};
 use hdrhistogram::Histogram;
 use incise_msgs::bus::{
-    publish, warm_publisher, warm_subscriber, Bus, BusError, Pub, SendFailures, Sub,
+    publish, warm_publisher, warm_subscriber, Bus, BusError, Pub, SendFailures, SentListener, Sub,
 };
 use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose, ToolWrench, MAX_TOOLS};
 
@@ -16,14 +16,39 @@ use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ToolPose, ToolWrench, 
 #[serde(deny_unknown_fields)]
 pub struct LoopConfig {
     pub period_ns: u64,
-    /// Sleep until this long before each deadline, then spin.
+    /// Sleep until this long before each deadline, then spin ([`PoseWake::Event`]: before each
+    /// pose's expected arrival).
     pub spin_ns: u64,
-    /// After the deadline, wait (spinning) up to this long for this period's pose.
+    /// After the deadline, wait (spinning) up to this long for this period's pose
+    /// ([`PoseWake::Event`]: spin on this long after the expected arrival).
     pub pose_window_ns: u64,
+    /// How the loop waits for the poses.
+    #[serde(default)]
+    pub wake: PoseWake,
     /// The histograms start this long after the loop does: the first periods of a process
     /// connect ports, fault pages in and fill the allocation cache (a few ms), which is start-up,
     /// not the loop's steady latency.
     pub warmup_ns: u64,
+}
+
+/// How the loop waits for a device's pose.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoseWake {
+    /// Sleep until `spin_ns` before each deadline, spin to it, then spin (and sleep in short
+    /// looks) up to `pose_window_ns` for this period's pose; the deadlines lock to just before
+    /// the device's arrivals, so a punctual pose is answered within microseconds. The loop runs
+    /// for ~40 % of its core.
+    #[default]
+    Spin,
+    /// Blocked on the pose topic's sent event ([`Bus::sent_listener`]): every pose is answered
+    /// as it comes, at whatever phase, and the loop runs only for that. The deadlines lock to
+    /// half a period after the device's arrivals: there a device whose pose has not come gets
+    /// its force from the held (or predicted, `pose_prediction`) pose — a late pose waits at
+    /// most half a period, never for the next one. `spin_ns` / `pose_window_ns` spin this long
+    /// before / after the expected arrival (a transport whose poses keep their phase to a few
+    /// µs is then answered without the event's wake-up; 0 / 0: never spin).
+    Event,
 }
 
 /// One device the loop serves: the tool it drives and its own core (contact model, blending,
@@ -75,6 +100,9 @@ pub struct HapticLoop {
     models: Sub<ContactModel>,
     wrench: Pub<ToolWrench>,
     window_ns: u64,
+    /// [`PoseWake::Event`]: woken by each pose sent, and the spin before its expected arrival.
+    arrivals: Option<SentListener>,
+    arrival_spin_ns: u64,
     /// Phase lock to the device: the filtered arrival of its poses relative to our deadline, ns.
     pub device_phase_ns: f64,
     /// Total phase correction applied so far, ns.
@@ -86,6 +114,11 @@ pub struct HapticLoop {
 
 /// Where the phase lock puts the device's pose arrivals: this long after our deadline.
 pub const PHASE_TARGET_NS: i64 = 20_000;
+/// [`PoseWake::Event`]: the arrivals half a period before the deadline (1 kHz), where neither
+/// an early nor a late pose crosses it.
+fn event_phase_target_ns(period_ns: u64) -> i64 {
+    -((period_ns / 2) as i64)
+}
 /// Spin this long after the deadline for the pose, then sleep [`LOOK_EVERY_NS`] between looks.
 pub const YIELD_AFTER_NS: u64 = 150_000;
 /// How often a delayed pose is looked for. A sleep, not `sched_yield`: under SCHED_FIFO a yield
@@ -110,7 +143,15 @@ impl HapticLoop {
             unserved: 0,
             send_failures: SendFailures::default(),
             periods: 0,
-            ticker: Ticker::new(cfg.period_ns, cfg.spin_ns),
+            // on events the loop never spins to a deadline: it is there for the poses
+            ticker: Ticker::new(
+                cfg.period_ns,
+                if cfg.wake == PoseWake::Event {
+                    0
+                } else {
+                    cfg.spin_ns
+                },
+            ),
             wakeup: histogram(),
             timer_wakeup: histogram(),
             pose_to_force: histogram(),
@@ -121,6 +162,11 @@ impl HapticLoop {
             models: bus.subscriber(topic::SIM_CONTACT)?,
             wrench: bus.publisher(topic::TOOL_WRENCH)?,
             window_ns: cfg.pose_window_ns,
+            arrivals: match cfg.wake {
+                PoseWake::Event => Some(bus.sent_listener(topic::TOOL_POSE)?),
+                PoseWake::Spin => None,
+            },
+            arrival_spin_ns: cfg.spin_ns,
             device_phase_ns: 0.0,
             phase_shift_ns: 0,
             record_after_ns: monotonic_ns() + cfg.warmup_ns,
@@ -136,17 +182,27 @@ impl HapticLoop {
     /// deadline earlier quickly, late ones push it later slowly: the lock follows the early edge
     /// of the arrival jitter, so few poses wait.
     fn lock_phase(&mut self, arrival_ns: i64) {
-        // the arrival relative to the nearest deadline: −½ … +½ period
         let p = self.ticker.period_ns as i64;
-        let arrival_ns = (arrival_ns + p / 2).rem_euclid(p) - p / 2;
-        let err = arrival_ns - PHASE_TARGET_NS;
-        let step = if err < 0 { err / 2 } else { err / 32 };
+        let (target, event) = match self.arrivals {
+            Some(_) => (event_phase_target_ns(self.ticker.period_ns), true),
+            None => (PHASE_TARGET_NS, false),
+        };
+        // the arrival's error from the target, −½ … +½ period
+        let err = (arrival_ns - target + p / 2).rem_euclid(p) - p / 2;
+        // on events an early pose waits for nothing: the lock may follow the mean both ways
+        let step = if event {
+            err / 16
+        } else if err < 0 {
+            err / 2
+        } else {
+            err / 32
+        };
         let step = step.clamp(-50_000, 50_000);
         if step != 0 {
             self.ticker.shift(step);
             self.phase_shift_ns += step;
         }
-        self.device_phase_ns += (arrival_ns as f64 - self.device_phase_ns) * 0.01;
+        self.device_phase_ns += ((target + err) as f64 - self.device_phase_ns) * 0.01;
     }
 
     /// Serve tool `tool_id` with its own core and `config` (e.g. its device's force limit);
@@ -227,6 +283,9 @@ impl HapticLoop {
             // (milliseconds, after `new` made the ticker) missed none of them
             self.ticker.restart();
         }
+        if self.arrivals.is_some() {
+            return self.tick_on_arrivals();
+        }
         let (poses, wrench) = (&self.poses, &self.wrench);
         let (woke, late) = self.ticker.wait_warm(|| {
             warm_subscriber(poses);
@@ -238,7 +297,6 @@ impl HapticLoop {
         // bit i: device i streams / has this period's pose
         let mut streaming = 0u32;
         for (i, d) in self.devices.iter_mut().enumerate() {
-            d.answered = false;
             if woke.saturating_sub(d.last_pose_ns) < 10_000_000 {
                 streaming |= 1 << i;
             }
@@ -246,30 +304,7 @@ impl HapticLoop {
         let mut fresh = 0u32;
         let mut first = None;
         loop {
-            let mut newest = [None::<ToolPose>; MAX_TOOLS];
-            while let Ok(Some(sample)) = self.poses.receive() {
-                let p = *sample.payload();
-                drop(sample);
-                let Some(i) = self.slot(p.tool_id) else {
-                    continue;
-                };
-                self.devices[i].core.offer_pose(&p);
-                newest[i] = Some(p);
-                if p.stamp_ns >= fresh_after {
-                    fresh |= 1 << i;
-                }
-            }
-            for (i, p) in newest.iter().enumerate() {
-                if let Some(p) = p {
-                    if i == 0 {
-                        self.lock_phase(p.stamp_ns as i64 - deadline as i64);
-                    }
-                    let w = self.answer(i, Some(*p));
-                    if i == 0 {
-                        first = Some(w);
-                    }
-                }
-            }
+            fresh |= self.take_poses(fresh_after, deadline, &mut first);
             let now = monotonic_ns();
             if streaming & !fresh == 0 || now >= deadline + self.window_ns {
                 break;
@@ -285,8 +320,93 @@ impl HapticLoop {
                 std::hint::spin_loop();
             }
         }
-        // a force for every device this period, streaming or not (and devices whose first
-        // model has just come)
+        self.close_period(woke, late, first)
+    }
+
+    /// [`PoseWake::Event`]'s period: until the deadline, blocked on the pose topic's event, each
+    /// pose answered as it comes (a spin around the phase-locked arrival catches a punctual one
+    /// without the wake-up); at the deadline, half a period after the expected arrival, a force
+    /// for every device whose pose has not come.
+    fn tick_on_arrivals(&mut self) -> ToolWrench {
+        let half = self.ticker.period_ns / 2;
+        let mut first = None;
+        loop {
+            let next = self.ticker.next_deadline();
+            let now = monotonic_ns();
+            if now >= next {
+                break;
+            }
+            let expected = next.saturating_sub(half);
+            let (spin_from, spin_to) = (
+                expected.saturating_sub(self.arrival_spin_ns),
+                (expected + self.window_ns).min(next),
+            );
+            // the first device's pose is what the spin is for; the others wake the loop
+            let waiting = self.devices.first().is_some_and(|d| !d.answered);
+            if waiting && now >= spin_from && now < spin_to {
+                warm_publisher(&self.wrench);
+                std::hint::spin_loop();
+            } else {
+                let until = if waiting && now < spin_from {
+                    spin_from
+                } else {
+                    next
+                };
+                if let Some(l) = &self.arrivals {
+                    l.wait_until(until);
+                }
+            }
+            let reference = self.ticker.last_deadline();
+            self.take_poses(0, reference, &mut first);
+        }
+        // a pose that came as the wait ended (or while this thread was stalled past the
+        // deadline) is answered as its own, not held
+        let reference = self.ticker.last_deadline();
+        self.take_poses(0, reference, &mut first);
+        // past the deadline already (the wait above ended there): the lateness and any deadline
+        // passed are counted as in the spinning loop
+        let (woke, late) = self.ticker.wait();
+        self.periods += 1;
+        self.close_period(woke, late, first)
+    }
+
+    /// Every pose waiting, offered in order to its device's core; each device's newest answered
+    /// at once (the first device's arrival, relative to `reference`, locks the phase). Returns
+    /// the devices (bits) whose newest pose was stamped at `fresh_after` or later; the first
+    /// device's force goes to `first`.
+    fn take_poses(&mut self, fresh_after: u64, reference: u64, first: &mut Option<ToolWrench>) -> u32 {
+        let mut fresh = 0u32;
+        let mut newest = [None::<ToolPose>; MAX_TOOLS];
+        while let Ok(Some(sample)) = self.poses.receive() {
+            let p = *sample.payload();
+            drop(sample);
+            let Some(i) = self.slot(p.tool_id) else {
+                continue;
+            };
+            self.devices[i].core.offer_pose(&p);
+            newest[i] = Some(p);
+            if p.stamp_ns >= fresh_after {
+                fresh |= 1 << i;
+            }
+        }
+        for (i, p) in newest.iter().enumerate() {
+            if let Some(p) = p {
+                if i == 0 {
+                    self.lock_phase(p.stamp_ns as i64 - reference as i64);
+                }
+                let w = self.answer(i, Some(*p));
+                if i == 0 {
+                    *first = Some(w);
+                }
+            }
+        }
+        fresh
+    }
+
+    /// The end of a period: a force for every device not answered in it, streaming or not (and
+    /// devices whose first model has just come); the period's timing into the histograms.
+    /// Returns the first device's last force.
+    fn close_period(&mut self, woke: u64, late: u64, mut first: Option<ToolWrench>) -> ToolWrench {
         self.take_models(monotonic_ns());
         for i in 0..self.devices.len() {
             if !self.devices[i].answered {
@@ -295,6 +415,10 @@ impl HapticLoop {
                     first = Some(w);
                 }
             }
+        }
+        // the next period's answers begin now (on events, with the poses before its deadline)
+        for d in &mut self.devices {
+            d.answered = false;
         }
         if monotonic_ns() >= self.record_after_ns {
             self.wakeup.saturating_record(late.max(1));

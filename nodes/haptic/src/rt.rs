@@ -221,6 +221,11 @@ impl Ticker {
         self.next_ns = next_multiple(self.period_ns);
     }
 
+    /// The deadline the next `wait` returns for.
+    pub fn next_deadline(&self) -> u64 {
+        self.next_ns
+    }
+
     /// The deadline the last `wait` returned for.
     pub fn last_deadline(&self) -> u64 {
         self.next_ns - self.period_ns

@@ -7,7 +7,7 @@ use incise_haptic::rt_alloc::{self, RtAlloc};
 #[global_allocator]
 static A: RtAlloc = RtAlloc;
 
-use incise_haptic::node::{HapticLoop, LoopConfig};
+use incise_haptic::node::{HapticLoop, LoopConfig, PoseWake};
 use incise_haptic::HapticConfig;
 use incise_msgs::bus::{latest, publish, Bus, Pub};
 use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ContactPoint, ToolPose, ToolWrench};
@@ -15,13 +15,18 @@ use incise_msgs::shm::{monotonic_ns, topic, ContactModel, ContactPoint, ToolPose
 /// The loop's timing in these tests: poses are published before each tick, so there is
 /// nothing to wait for.
 fn test_loop(bus: &Bus, cfg: HapticConfig) -> HapticLoop {
+    loop_waking(bus, cfg, PoseWake::Spin)
+}
+
+fn loop_waking(bus: &Bus, cfg: HapticConfig, wake: PoseWake) -> HapticLoop {
     HapticLoop::new(
         bus,
         cfg,
         LoopConfig {
             period_ns: 1_000_000,
-            spin_ns: 200_000,
+            spin_ns: if wake == PoseWake::Spin { 200_000 } else { 0 },
             pose_window_ns: 0,
+            wake,
             warmup_ns: 0,
         },
     )
@@ -77,9 +82,23 @@ fn set_up_before_the_first_tick_misses_no_deadline() {
 
 #[test]
 fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
-    let (bus, poses, models) = ports("node");
+    warm_periods_allocate_nothing(PoseWake::Spin);
+}
+
+/// Blocked on the poses' event instead of spinning: the wait (ppoll, the listener's drain)
+/// allocates nothing either.
+#[test]
+fn a_warm_period_on_pose_events_never_calls_the_system_allocator() {
+    warm_periods_allocate_nothing(PoseWake::Event);
+}
+
+fn warm_periods_allocate_nothing(wake: PoseWake) {
+    let name = format!("node-{wake:?}");
+    let (bus, _, models) = ports(&name);
+    // the device's poses wake the loop's listener (a plain publisher would not)
+    let poses = bus.waking_publisher(topic::TOOL_POSE).unwrap();
     let wrenches = bus.subscriber(topic::TOOL_WRENCH).unwrap();
-    let mut lp = test_loop(&bus, HapticConfig::default());
+    let mut lp = loop_waking(&bus, HapticConfig::default(), wake);
     // one contact 1 mm deep under the tool at the origin, 200 N/m: 0.2 N upwards
     let model = |seq: u64| one_contact(0, seq, 0.001, 200.0);
     let mut total = 0;
@@ -87,15 +106,13 @@ fn a_warm_period_of_the_loop_never_calls_the_system_allocator() {
     rt_alloc::enable_for_this_thread();
     let mut last = ToolWrench::default();
     for i in 1..=600u64 {
-        publish(
-            &poses,
-            ToolPose {
+        poses
+            .publish(ToolPose {
                 seq: i,
                 stamp_ns: monotonic_ns(),
                 ..Default::default()
-            },
-        )
-        .unwrap();
+            })
+            .unwrap();
         if i % 25 == 1 {
             publish(&models, model(i)).unwrap();
         }
@@ -191,4 +208,52 @@ fn the_loop_serves_each_device_from_its_own_model() {
                 && w.flags & incise_msgs::shm::wrench_flags::DEVICE_SILENT != 0)
     );
     assert_eq!(lp.devices.len(), 2);
+}
+
+/// On events the loop answers each pose when it comes, not at a set time: a device whose poses
+/// jitter over 600 µs of each period, as a ROS 2 driver's do (a thread here, with its own bus),
+/// gets each force a wake-up after its pose, and the loop's deadlines lock half a period after
+/// the arrivals' mean. A loop that looked only at set times (the expected arrival, the deadline)
+/// would keep the later half of the poses waiting for hundreds of µs.
+#[test]
+fn on_pose_events_each_pose_is_answered_when_it_comes() {
+    let (bus, _, _) = ports("event-phase");
+    let domain = format!("haptic-event-phase-{}", std::process::id());
+    let mut lp = loop_waking(&bus, HapticConfig::default(), PoseWake::Event);
+    let device = std::thread::spawn(move || {
+        let bus = Bus::in_domain("incise-test-haptic-device", &domain).unwrap();
+        let poses = bus.waking_publisher(topic::TOOL_POSE).unwrap();
+        // 300 µs off the loop's (unlocked) deadlines to begin with
+        let mut t = incise_haptic::rt::Ticker::new(1_000_000, 0);
+        t.shift(300_000);
+        for seq in 1..=400u64 {
+            let (woke, _) = t.wait();
+            // a spread of 0–600 µs, the same every run
+            let jitter = (seq * 7919) % 600 * 1000;
+            // slept, not spun: the tests beside this one keep their CPU
+            std::thread::sleep(std::time::Duration::from_nanos(
+                (woke + jitter).saturating_sub(monotonic_ns()),
+            ));
+            let _ = poses.publish(ToolPose {
+                seq,
+                stamp_ns: monotonic_ns(),
+                ..Default::default()
+            });
+        }
+    });
+    let start = monotonic_ns();
+    while !device.is_finished() && monotonic_ns() - start < 5_000_000_000 {
+        lp.tick();
+    }
+    device.join().unwrap();
+    let answered = lp.pose_to_force.len();
+    assert!(answered >= 360, "{answered} of 400 poses answered");
+    let p90 = lp.pose_to_force.value_at_quantile(0.9);
+    assert!(p90 < 250_000, "pose → force p90 {p90} ns");
+    let phase = lp.device_phase_ns;
+    assert!(
+        (-800_000.0..=-200_000.0).contains(&phase),
+        "the arrivals {:.0} µs from the deadline, not half a period before it",
+        phase * 1e-3
+    );
 }

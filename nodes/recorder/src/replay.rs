@@ -6,7 +6,7 @@
 use crate::cdr;
 use crate::read::{self, BagContents, ReadError};
 use incise_haptic::{HapticCore, HapticSetup};
-use incise_msgs::bus::{publish, Pub, SendError, SendFailures};
+use incise_msgs::bus::{SendError, SendFailures, WakingPub};
 use incise_msgs::shm::{monotonic_ns, wrench_flags, ContactModel, ToolPose, ToolWrench};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -68,12 +68,12 @@ pub trait PoseSink {
 /// The poses back onto the shared-memory bus, numbered afresh and stamped as they go out (a
 /// device's stamps are its sample times).
 pub struct BusSink {
-    pub publisher: Pub<ToolPose>,
+    pub publisher: WakingPub<ToolPose>,
     seq: u64,
 }
 
 impl BusSink {
-    pub fn new(publisher: Pub<ToolPose>) -> Self {
+    pub fn new(publisher: WakingPub<ToolPose>) -> Self {
         Self { publisher, seq: 0 }
     }
 }
@@ -86,7 +86,7 @@ impl PoseSink for BusSink {
             stamp_ns: monotonic_ns(),
             ..*p
         };
-        publish(&self.publisher, q)
+        self.publisher.publish(q)
     }
 }
 
