@@ -1422,7 +1422,7 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
         "shm",
         &[
             "--sweep",
-            "400:900,100:150:2",
+            "400:900,100:150:2,50:50:2:event",
             "--report",
             dir.path().to_str().unwrap(),
         ],
@@ -1451,7 +1451,7 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
             ),
         );
     }
-    let settings: Vec<(u64, u64, u64)> = cells
+    let settings: Vec<(u64, u64, u64, &str)> = cells
         .iter()
         .map(|c| {
             let l = &c["loop_setting"];
@@ -1459,13 +1459,25 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
                 l["spin_us"].as_u64().unwrap(),
                 l["pose_window_us"].as_u64().unwrap(),
                 l["pose_prediction_ms"].as_u64().unwrap(),
+                l["pose_wake"].as_str().unwrap(),
             )
         })
         .collect();
-    // a setting without its third field holds the late pose (prediction 0)
-    assert_eq!(settings, [(400, 900, 0), (100, 150, 2)]);
+    // a setting without its third field holds the late pose (prediction 0), without its
+    // fourth it spins
+    assert_eq!(
+        settings,
+        [
+            (400, 900, 0, "spin"),
+            (100, 150, 2, "spin"),
+            (50, 50, 2, "event")
+        ]
+    );
+    // the loop that waited on the poses' event ran for less of its core than the spinning one
+    let cpu = |i: usize| cells[i]["nodes"]["haptic"]["cpu_percent"].as_f64().unwrap();
+    assert!(cpu(2) < cpu(0), "haptic CPU {} % on events, {} % spinning", cpu(2), cpu(0));
     let sweep = v["sweep"].as_array().unwrap();
-    assert_eq!(sweep.len(), 2, "{v}");
+    assert_eq!(sweep.len(), 3, "{v}");
     let per_mille = |n: &serde_json::Value, of: &serde_json::Value| {
         1e3 * n.as_f64().unwrap() / of.as_f64().unwrap()
     };
@@ -1475,8 +1487,9 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
             .iter()
             .find(|c| {
                 let l = &c["loop_setting"];
+                let wake = if l["pose_wake"] == "event" { ":event" } else { "" };
                 format!(
-                    "{}:{}:{}",
+                    "{}:{}:{}{wake}",
                     l["spin_us"], l["pose_window_us"], l["pose_prediction_ms"]
                 ) == row["setting"].as_str().unwrap()
             })
@@ -1497,10 +1510,11 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
         );
         key.push((e, r, row["pareto"].as_bool().unwrap()));
     }
-    // a setting is off the front exactly when the other is no worse on both and better on one
-    for i in 0..2 {
-        let (o, m) = (key[1 - i], key[i]);
-        let dominated = o.0 <= m.0 && o.1 <= m.1 && (o.0 < m.0 || o.1 < m.1);
+    // a setting is off the front exactly when another is no worse on both and better on one
+    for (i, m) in key.iter().enumerate() {
+        let dominated = key.iter().enumerate().any(|(j, o)| {
+            j != i && o.0 <= m.0 && o.1 <= m.1 && (o.0 < m.0 || o.1 < m.1)
+        });
         assert_eq!(m.2, !dominated, "{sweep:?}");
     }
     // a malformed setting is refused, naming the flag or the value and what it wants
@@ -1520,6 +1534,11 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
     let err = refused("400:150:soon");
     assert!(
         err.contains("400:150:soon") && err.contains("pose prediction"),
+        "{err}"
+    );
+    let err = refused("50:50:2:sleep");
+    assert!(
+        err.contains("50:50:2:sleep") && err.contains("neither `spin` nor `event`"),
         "{err}"
     );
     // more than `incise haptic --pose-prediction-ms` takes: refused before any cell runs
