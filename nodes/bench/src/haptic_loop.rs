@@ -376,33 +376,62 @@ fn print_table(report: &serde_json::Value, a: &BenchLoopArgs) {
 
 /// One cyclictest run on CPU 1 at `prio`, 1 ms period, for `secs`; its latency histogram (µs).
 pub(crate) fn cyclictest(prio: &str, secs: f64) -> Result<hdrhistogram::Histogram<u64>> {
-    let out = Command::new("cyclictest")
-        .args([
-            "-t1",
-            "-p",
-            prio,
-            "-i",
-            "1000",
-            "-a",
-            "1",
-            "-m",
-            "-q",
-            "-D",
-            &format!("{}", secs.ceil().max(1.0) as u64),
-            "-h",
-            &CYCLICTEST_HIST_US.to_string(),
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .output()?;
-    anyhow::ensure!(
-        out.status.success(),
-        "cyclictest exited with {}",
-        out.status
-    );
-    Ok(parse_cyclictest_histogram(&String::from_utf8_lossy(
-        &out.stdout,
-    )))
+    CyclictestRun::start(prio, secs)?.finish()
+}
+
+/// cyclictest running in the background (CPU 1, 1 ms period) until [`CyclictestRun::finish`]
+/// or its duration; dropped unfinished, it is killed (it never outlives the bench).
+pub(crate) struct CyclictestRun(Option<std::process::Child>);
+
+impl CyclictestRun {
+    pub(crate) fn start(prio: &str, secs: f64) -> Result<Self> {
+        let child = Command::new("cyclictest")
+            .args([
+                "-t1",
+                "-p",
+                prio,
+                "-i",
+                "1000",
+                "-a",
+                "1",
+                "-m",
+                "-q",
+                "-D",
+                &format!("{}", secs.ceil().max(1.0) as u64),
+                "-h",
+                &CYCLICTEST_HIST_US.to_string(),
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()?;
+        Ok(Self(Some(child)))
+    }
+
+    /// Stop it now (SIGINT: cyclictest then prints its histogram, rt-tests
+    /// src/cyclictest/cyclictest.c `sighand`) and read its histogram.
+    pub(crate) fn finish(mut self) -> Result<hdrhistogram::Histogram<u64>> {
+        let child = self.0.take().expect("finished once");
+        // SAFETY: kill with a pid of our own child, which has not been waited for yet.
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+        let out = child.wait_with_output()?;
+        anyhow::ensure!(
+            out.status.success(),
+            "cyclictest exited with {}",
+            out.status
+        );
+        Ok(parse_cyclictest_histogram(&String::from_utf8_lossy(
+            &out.stdout,
+        )))
+    }
+}
+
+impl Drop for CyclictestRun {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
 }
 
 /// cyclictest's histogram bound (`-h`), µs: wake-ups this late or later are only counted, as

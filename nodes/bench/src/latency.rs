@@ -3,15 +3,16 @@
 //! cutting the tissue, over shared memory (devsim) and over ROS 2 (this process as the device's
 //! driver), each under a load: none, CPU hogs, the fem cutting at full speed, a message flood on
 //! the bridge. Pose → force latency comes from the stamps inside the messages; beside it, in the
-//! same run and under the same load, its baselines: cyclictest at the loop's priority, a raw
+//! same run and under the same load, its baselines: cyclictest beside the loop, a raw
 //! iceoryx2 ping-pong (shared memory), a raw RustDDS round trip (ROS 2). Every figure is reported
 //! with its baseline and the ratio to it; `--report DIR` writes JSON, a Markdown summary, PNG
 //! plots and an MCAP recording of the run.
 //!
 //! Per transport and load, `--rounds` times: the loop's turn (a fresh haptic process, its first
-//! 300 ms left out), then cyclictest's, then the transport baseline's — turns, so that the
-//! baselines and the loop meet the same load and the same drifts of a shared machine, and the
-//! busy-polling baselines do not steal the loop's CPU.
+//! 300 ms left out) with cyclictest beside it on its CPU, one priority above it (the machine's
+//! own missed deadlines at the same moments, under the same traffic), then the transport
+//! baseline's — turns, so that the baselines and the loop meet the same load and the same drifts
+//! of a shared machine, and the busy-polling baselines do not steal the loop's CPU.
 //!
 //! `--sweep SPIN:WINDOW,…` measures the loop under several timing settings in one run, their
 //! turns interleaved within each round (each with its own cyclictest and baseline turns), and
@@ -231,8 +232,8 @@ pub struct BenchLatencyArgs {
     pub load: Load,
     #[arg(long, value_enum, default_value = "both")]
     pub transport: Transport,
-    /// SCHED_FIFO priority of the loop, cyclictest and the ping-pong echo; devsim and the
-    /// iceoryx2 pinger one above. The bridge, and on ROS 2 the device, its pinger and the raw
+    /// SCHED_FIFO priority of the loop and the ping-pong echo; devsim, the iceoryx2 pinger and
+    /// cyclictest (beside the loop on its CPU) one above. The bridge, and on ROS 2 the device, its pinger and the raw
     /// echo (this process), run at normal priority (a bridge at SCHED_FIFO was tried: its DDS
     /// threads then starved the device's, p50 19 ms). Refused without privileges: the report
     /// says so.
@@ -254,11 +255,11 @@ pub struct BenchLatencyArgs {
     pub pose_wake: PoseWake,
     /// Measure the loop under each of these settings, `SPIN_US:POSE_WINDOW_US[:PREDICTION_MS[:spin|event]]`
     /// (comma separated, e.g. `400:900,400:150:2,50:50:2:event`), side by side in one run — each with its own
-    /// cyclictest and baseline turns — and report the trade between missed deadlines and
+    /// cyclictest and baseline — and report the trade between missed deadlines and
     /// pose → force latency, with its Pareto front. Overrides `--spin-us`, `--pose-window-us`, `--pose-prediction-ms` and `--pose-wake`.
     #[arg(long, value_delimiter = ',', value_parser = loop_setting)]
     pub sweep: Vec<LoopSetting>,
-    /// Turns of loop / cyclictest / baseline per transport and load.
+    /// Turns of loop (with cyclictest beside it) / baseline per transport and load.
     #[arg(long, default_value_t = 2)]
     pub rounds: u32,
     /// Poses per second of the flood load.
@@ -656,7 +657,6 @@ fn scenario(
     // the children's own bound, should we die: they are stopped at the end
     let n = settings.len().max(1) as f64;
     let total = format!("{}", n * (3.0 * a.duration + 120.0 * rounds as f64) + 120.0);
-    let prio = a.priority.to_string();
     let dev_prio = (a.priority + 1).min(99).to_string();
     let mut children: Vec<(String, Child)> = Vec::new();
     let result = (|| -> Result<Vec<Scenario>> {
@@ -797,16 +797,6 @@ fn scenario(
                 .collect();
             loop_turn(a, g, bus, t, rig.as_mut(), &device_at, turn, &pids, m)?;
             let bt = (turn / 2.0).max(1.0);
-            match crate::haptic_loop::cyclictest(&prio, bt) {
-                Ok(h) => {
-                    m.cyclictest
-                        .get_or_insert_with(|| {
-                            Histogram::new_with_bounds(1, 10_000_000, 3).expect("static bounds")
-                        })
-                        .add(&h)?;
-                }
-                Err(e) => m.cyclictest_missing = Some(format!("{e:#}")),
-            }
             // ROS 2's baseline, the raw RustDDS round trip, ran interleaved with the loop's turn
             // (a ping half a period after each pose); shared memory's busy-polls: a turn apart
             if rig.is_none() {
@@ -1093,6 +1083,11 @@ fn loop_turn(
         )),
         _ => None,
     };
+    // the machine's own deadlines, at the same moments and on the same CPU: cyclictest beside
+    // the loop, one priority above it so that the loop never delays it (its microseconds a
+    // period delay the loop as little)
+    let ct_prio = (a.priority + 1).min(99).to_string();
+    let ct = crate::haptic_loop::CyclictestRun::start(&ct_prio, secs + 120.0);
     let mut haptic = g.spawn(&[
         "haptic",
         "--fifo",
@@ -1128,6 +1123,16 @@ fn loop_turn(
         Ok(())
     })();
     terminate(&mut haptic);
+    match ct.and_then(|c| c.finish()) {
+        Ok(h) => {
+            m.cyclictest
+                .get_or_insert_with(|| {
+                    Histogram::new_with_bounds(1, 10_000_000, 3).expect("static bounds")
+                })
+                .add(&h)?;
+        }
+        Err(e) => m.cyclictest_missing = Some(format!("{e:#}")),
+    }
     result?;
     let hs: Value = serde_json::from_str(
         &std::fs::read_to_string(&summary)
