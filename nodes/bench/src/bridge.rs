@@ -20,9 +20,9 @@ pub struct BenchBridgeArgs {
     /// Seconds of measurement (after discovery and contact).
     #[arg(long, default_value_t = 10.0, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: f64,
-    /// The haptic loop's spin before each deadline, µs (`incise haptic --spin-us`).
-    #[arg(long, default_value_t = 400)]
-    pub spin_us: u64,
+    /// The haptic loop's spin, µs (`incise haptic --spin-us`; its default unless given).
+    #[arg(long)]
+    pub spin_us: Option<u64>,
     /// Run the haptic loop at this SCHED_FIFO priority (`incise haptic --fifo`).
     #[arg(long)]
     pub fifo: Option<i32>,
@@ -50,8 +50,6 @@ pub fn run(a: BenchBridgeArgs) -> Result<()> {
     };
     let mut haptic_args: Vec<String> = [
         "haptic",
-        "--spin-us",
-        &a.spin_us.to_string(),
         "--duration",
         &total,
         "--summary",
@@ -61,6 +59,9 @@ pub fn run(a: BenchBridgeArgs) -> Result<()> {
     .to_vec();
     if let Some(p) = a.fifo {
         haptic_args.extend(["--fifo".into(), p.to_string()]);
+    }
+    if let Some(u) = a.spin_us {
+        haptic_args.extend(["--spin-us".into(), u.to_string()]);
     }
     if let Some(c) = a.cpu {
         haptic_args.extend(["--cpu".into(), c.to_string()]);

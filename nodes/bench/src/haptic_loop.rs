@@ -248,6 +248,9 @@ impl Measured {
             "1",
             "--duration",
             &format!("{}", t.secs),
+            // the spinning loop's timer wake-ups are what this bench measures
+            "--pose-wake",
+            "spin",
             "--spin-us",
             &t.spin_us.to_string(),
             "--summary",

@@ -113,9 +113,9 @@ impl Transport {
 #[derive(ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord)]
 pub enum PoseWake {
     /// Spin before each deadline and after it for the pose.
-    #[default]
     Spin,
-    /// Blocked on the pose topic's event, each pose answered as it comes.
+    /// Blocked on the pose topic's event, each pose answered as it comes (the default).
+    #[default]
     Event,
 }
 
@@ -124,6 +124,13 @@ impl PoseWake {
         match self {
             Self::Spin => "spin",
             Self::Event => "event",
+        }
+    }
+
+    fn wake(self) -> incise_haptic::node::PoseWake {
+        match self {
+            Self::Spin => incise_haptic::node::PoseWake::Spin,
+            Self::Event => incise_haptic::node::PoseWake::Event,
         }
     }
 }
@@ -224,8 +231,8 @@ fn loop_setting(text: &str) -> Result<LoopSetting, String> {
 
 #[derive(Args, Clone)]
 pub struct BenchLatencyArgs {
-    /// Seconds the loop is measured per transport and load (split over the rounds); the
-    /// baselines get half as long again each.
+    /// Seconds the loop (and cyclictest beside it) is measured per transport and load (split
+    /// over the rounds); the transport baseline gets half as long again.
     #[arg(long, default_value_t = 10.0, value_parser = incise_launch::flags::seconds, allow_hyphen_values = true)]
     pub duration: f64,
     #[arg(long, value_enum, default_value = "all")]
@@ -239,19 +246,20 @@ pub struct BenchLatencyArgs {
     /// says so.
     #[arg(long, default_value_t = 80)]
     pub priority: i32,
-    /// The loop's spin before each deadline, µs (`incise haptic --spin-us`).
-    #[arg(long, default_value_t = 400)]
-    pub spin_us: u64,
-    /// The loop's wait after each deadline for that period's pose, µs (`incise haptic
-    /// --pose-window-us`).
-    #[arg(long, default_value_t = 900)]
-    pub pose_window_us: u64,
+    /// The loop's spin, µs (`incise haptic --spin-us`: before each deadline, or on events before
+    /// each pose's expected arrival; default 400 / 50).
+    #[arg(long)]
+    pub spin_us: Option<u64>,
+    /// The loop's wait for the period's pose, µs (`incise haptic --pose-window-us`: after each
+    /// deadline, or on events after the expected arrival; default 900 / 50).
+    #[arg(long)]
+    pub pose_window_us: Option<u64>,
     /// How far the loop predicts a pose older than a period on, ms (`incise haptic
     /// --pose-prediction-ms`; 0: held).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=MAX_PREDICTION_MS))]
     pub pose_prediction_ms: u64,
     /// How the loop waits for the poses (`incise haptic --pose-wake`).
-    #[arg(long, value_enum, default_value = "spin")]
+    #[arg(long, value_enum, default_value = "event")]
     pub pose_wake: PoseWake,
     /// Measure the loop under each of these settings, `SPIN_US:POSE_WINDOW_US[:PREDICTION_MS[:spin|event]]`
     /// (comma separated, e.g. `400:900,400:150:2,50:50:2:event`), side by side in one run — each with its own
@@ -275,6 +283,19 @@ pub struct BenchLatencyArgs {
     /// `view_cost`: pose → force p99 with it over without).
     #[arg(long)]
     pub view: bool,
+}
+
+impl BenchLatencyArgs {
+    /// The loop's setting these flags give (the spin and the window default by the wake mode).
+    fn setting(&self) -> LoopSetting {
+        let wake = self.pose_wake.wake();
+        LoopSetting {
+            spin_us: self.spin_us.unwrap_or(wake.default_spin_us()),
+            pose_window_us: self.pose_window_us.unwrap_or(wake.default_window_us()),
+            pose_prediction_ms: self.pose_prediction_ms,
+            wake: self.pose_wake,
+        }
+    }
 }
 
 fn have(program: &str) -> bool {
@@ -432,12 +453,7 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
         l => vec![l],
     };
     let settings = if a.sweep.is_empty() {
-        vec![LoopSetting {
-            spin_us: a.spin_us,
-            pose_window_us: a.pose_window_us,
-            pose_prediction_ms: a.pose_prediction_ms,
-            wake: a.pose_wake,
-        }]
+        vec![a.setting()]
     } else {
         a.sweep.clone()
     };
@@ -778,8 +794,8 @@ fn scenario(
             let m = &mut ms[k];
             let mut b = a.clone();
             (b.spin_us, b.pose_window_us, b.pose_prediction_ms, b.pose_wake) = (
-                setting.spin_us,
-                setting.pose_window_us,
+                Some(setting.spin_us),
+                Some(setting.pose_window_us),
                 setting.pose_prediction_ms,
                 setting.wake,
             );
@@ -1088,6 +1104,7 @@ fn loop_turn(
     // period delay the loop as little)
     let ct_prio = (a.priority + 1).min(99).to_string();
     let ct = crate::haptic_loop::CyclictestRun::start(&ct_prio, secs + 120.0);
+    let setting = a.setting();
     let mut haptic = g.spawn(&[
         "haptic",
         "--fifo",
@@ -1095,9 +1112,9 @@ fn loop_turn(
         "--cpu",
         "1",
         "--spin-us",
-        &a.spin_us.to_string(),
+        &setting.spin_us.to_string(),
         "--pose-window-us",
-        &a.pose_window_us.to_string(),
+        &setting.pose_window_us.to_string(),
         "--pose-prediction-ms",
         &a.pose_prediction_ms.to_string(),
         "--pose-wake",
@@ -1491,7 +1508,7 @@ fn markdown_table(r: &Value) -> String {
             fmt(&sc["loop"]["wakeup_us"]["p99"]),
             fmt(&sc["cyclictest_us"]["p99"]),
             {
-                // per thousand periods: cyclictest runs half as long as the loop
+                // per thousand periods: cyclictest ran beside the loop, its chances its own samples
                 let pm = |n: &Value, of: &Value| {
                     per_mille(n, of).map_or("—".into(), |x| format!("{x:.1}"))
                 };

@@ -28,17 +28,20 @@ pub struct HapticArgs {
     /// Write a JSON summary (counters, wake-up latency) here at exit.
     #[arg(long)]
     pub summary: Option<PathBuf>,
-    /// After each deadline, wait up to this long (µs, spinning) for the device's pose of this
-    /// period, so that the force answers it at once (device and loop tick in phase; a late device
-    /// is still answered within its period).
-    #[arg(long, default_value_t = 900, value_parser = clap::value_parser!(u64).range(..=1_000_000))]
-    pub pose_window_us: u64,
-    /// Sleep until this long (µs) before each deadline, then spin: wake-ups later than this
-    /// reach the loop as latency. On the reference VM timer wake-ups are p99 80–310 µs late
-    /// (idle is worse than loaded); 400 µs spends ~40 % of the loop's core spinning and met
-    /// pose → force p99 ≤ 20 µs there. On bare metal with an RT kernel ~100 µs suffices.
-    #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(..=1_000_000))]
-    pub spin_us: u64,
+    /// `--pose-wake spin`: after each deadline, wait up to this long (µs, spinning) for the
+    /// device's pose of this period, so that the force answers it at once (device and loop tick
+    /// in phase; a late device is still answered within its period). Default 900.
+    /// `--pose-wake event`: spin on this long after each pose's expected arrival. Default 50.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(..=1_000_000))]
+    pub pose_window_us: Option<u64>,
+    /// `--pose-wake spin`: sleep until this long (µs) before each deadline, then spin: wake-ups
+    /// later than this reach the loop as latency. On the reference VM timer wake-ups are p99
+    /// 80–310 µs late (idle is worse than loaded); 400 µs spends ~40 % of the loop's core
+    /// spinning and met pose → force p99 ≤ 20 µs there. Default 400.
+    /// `--pose-wake event`: spin from this long before each pose's expected arrival (a
+    /// punctual pose is then answered without the event's ~30 µs wake-up). Default 50.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(..=1_000_000))]
+    pub spin_us: Option<u64>,
     /// Leave the first ms out of the latency histograms (start-up: ports, page faults, caches).
     #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     pub warmup_ms: u64,
@@ -61,11 +64,13 @@ pub struct HapticArgs {
     /// (ms); 0: the newest pose held.
     #[arg(long, default_value_t = 0.0, value_parser = incise_launch::flags::within(0.0, 10.0, "ms"), allow_hyphen_values = true)]
     pub pose_prediction_ms: f64,
-    /// How the loop waits for the poses: `spin` before each deadline and after it for the pose
-    /// (`--spin-us`, `--pose-window-us`); `event`: blocked on the pose topic's sent event, each
-    /// pose answered as it comes, the deadlines half a period after the arrivals (`--spin-us` /
-    /// `--pose-window-us` then spin that long before / after the expected arrival).
-    #[arg(long, value_enum, default_value = "spin")]
+    /// How the loop waits for the poses. `event` (default): blocked on the pose topic's sent
+    /// event, each pose answered as it comes, whatever its phase; the deadlines half a period
+    /// after the arrivals, where a device whose pose has not come gets its force from the held
+    /// (or predicted) pose; a short spin around the expected arrival (`--spin-us`,
+    /// `--pose-window-us`). The loop runs for ~10 % of its core. `spin`: the earlier loop — spin
+    /// before each deadline and after it for the pose, ~45–65 % of its core.
+    #[arg(long, value_enum, default_value = "event")]
     pub pose_wake: PoseWakeArg,
     /// Serve the scene's tools, each with the force limit of its device profile (unless
     /// `--max-force` is given). Without it every device gets `--max-force`.
@@ -77,6 +82,15 @@ pub struct HapticArgs {
 pub enum PoseWakeArg {
     Spin,
     Event,
+}
+
+impl PoseWakeArg {
+    pub fn wake(self) -> incise_haptic::node::PoseWake {
+        match self {
+            Self::Spin => incise_haptic::node::PoseWake::Spin,
+            Self::Event => incise_haptic::node::PoseWake::Event,
+        }
+    }
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -159,12 +173,12 @@ pub fn haptic(a: HapticArgs) -> Result<()> {
         setup.base,
         LoopConfig {
             period_ns: (1e9 / a.rate) as u64,
-            spin_ns: a.spin_us * 1000,
-            pose_window_ns: a.pose_window_us * 1000,
-            wake: match a.pose_wake {
-                PoseWakeArg::Spin => incise_haptic::node::PoseWake::Spin,
-                PoseWakeArg::Event => incise_haptic::node::PoseWake::Event,
-            },
+            spin_ns: a.spin_us.unwrap_or(a.pose_wake.wake().default_spin_us()) * 1000,
+            pose_window_ns: a
+                .pose_window_us
+                .unwrap_or(a.pose_wake.wake().default_window_us())
+                * 1000,
+            wake: a.pose_wake.wake(),
             warmup_ns: a.warmup_ms * 1_000_000,
         },
     )?;

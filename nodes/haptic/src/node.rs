@@ -51,6 +51,25 @@ pub enum PoseWake {
     Event,
 }
 
+impl PoseWake {
+    /// The spin (`LoopConfig::spin_ns`) unless one is given, µs: what `incise bench latency
+    /// --sweep` measured for each (spin 400:900, event 50:50).
+    pub fn default_spin_us(self) -> u64 {
+        match self {
+            Self::Spin => 400,
+            Self::Event => 50,
+        }
+    }
+
+    /// The pose window (`LoopConfig::pose_window_ns`) unless one is given, µs.
+    pub fn default_window_us(self) -> u64 {
+        match self {
+            Self::Spin => 900,
+            Self::Event => 50,
+        }
+    }
+}
+
 /// One device the loop serves: the tool it drives and its own core (contact model, blending,
 /// passivity, watchdogs), so that a stale or dead device never disturbs another.
 pub struct Device {
