@@ -109,6 +109,16 @@ impl Bus {
         }
     }
 
+    /// `service`'s iceoryx2 name in this domain (as text too, for errors), or why it is none.
+    fn checked_name(&self, service: &str) -> Result<(String, ServiceName), BusError> {
+        let full = self.service_name(service);
+        let name = ServiceName::new(&full).map_err(|e| BusError::Service {
+            service: full.clone(),
+            why: format!("{e:?}"),
+        })?;
+        Ok((full, name))
+    }
+
     fn service<T: Debug + ZeroCopySend + 'static>(
         &self,
         service: &str,
@@ -116,11 +126,7 @@ impl Bus {
         iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
         BusError,
     > {
-        let full = self.service_name(service);
-        let name = ServiceName::new(&full).map_err(|e| BusError::Service {
-            service: full.clone(),
-            why: format!("{e:?}"),
-        })?;
+        let (_, name) = self.checked_name(service)?;
         self.node
             .service_builder(&name)
             .publish_subscribe::<T>()
@@ -141,11 +147,7 @@ impl Bus {
         &self,
         service: &str,
     ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, BusError> {
-        let full = self.service_name(&format!("{service}/sent"));
-        let name = ServiceName::new(&full).map_err(|e| BusError::Service {
-            service: full.clone(),
-            why: format!("{e:?}"),
-        })?;
+        let (full, name) = self.checked_name(&format!("{service}/sent"))?;
         self.node
             .service_builder(&name)
             .event()
@@ -169,11 +171,7 @@ impl Bus {
             .sent_event(topic.name)?
             .notifier_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                port: "notifier",
-                service: format!("{}/sent", topic.name),
-                why: format!("{e:?}"),
-            })?;
+            .map_err(sent_port_error("notifier", topic.name))?;
         Ok(WakingPub {
             port: self.publisher(topic)?,
             sent,
@@ -186,11 +184,7 @@ impl Bus {
             .sent_event(topic.name)?
             .listener_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                port: "listener",
-                service: format!("{}/sent", topic.name),
-                why: format!("{e:?}"),
-            })?;
+            .map_err(sent_port_error("listener", topic.name))?;
         // SAFETY: the descriptor is only polled, and lives as long as the listener beside it
         let fd = unsafe { listener.file_descriptor().native_handle() };
         Ok(SentListener { listener, fd })
@@ -349,6 +343,16 @@ pub fn publish_surface(
         .send()
         .map(|_| ())
         .map_err(|_| SendError::Deliver)
+}
+
+/// A notifier or listener on `service`'s sent event that could not be made.
+fn sent_port_error<E: Debug>(port: &'static str, service: &str) -> impl FnOnce(E) -> BusError {
+    let service = format!("{service}/sent");
+    move |e| BusError::Port {
+        port,
+        service,
+        why: format!("{e:?}"),
+    }
 }
 
 /// A publisher whose every sample also wakes the topic's listeners ([`Bus::waking_publisher`]).
