@@ -379,7 +379,7 @@ fn print_table(report: &serde_json::Value, a: &BenchLoopArgs) {
 
 /// One cyclictest run on CPU 1 at `prio`, 1 ms period, for `secs`; its latency histogram (µs).
 pub(crate) fn cyclictest(prio: &str, secs: f64) -> Result<hdrhistogram::Histogram<u64>> {
-    CyclictestRun::start(prio, secs)?.finish()
+    CyclictestRun::start(prio, secs)?.result(false)
 }
 
 /// cyclictest running in the background (CPU 1, 1 ms period) until [`CyclictestRun::finish`]
@@ -411,11 +411,19 @@ impl CyclictestRun {
     }
 
     /// Stop it now (SIGINT: cyclictest then prints its histogram, rt-tests
-    /// src/cyclictest/cyclictest.c `sighand`) and read its histogram.
-    pub(crate) fn finish(mut self) -> Result<hdrhistogram::Histogram<u64>> {
-        let child = self.0.take().expect("finished once");
-        // SAFETY: kill with a pid of our own child, which has not been waited for yet.
-        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    /// src/cyclictest/cyclictest.c `sighand`) and read its histogram. Not within its first
+    /// moments: a SIGINT before it has set its handler up ends it without one.
+    pub(crate) fn finish(self) -> Result<hdrhistogram::Histogram<u64>> {
+        self.result(true)
+    }
+
+    /// Its histogram, once it has ended: stopped now (`stop`), or at the end of its duration.
+    fn result(mut self, stop: bool) -> Result<hdrhistogram::Histogram<u64>> {
+        let child = self.0.take().expect("read once");
+        if stop {
+            // SAFETY: kill with a pid of our own child, which has not been waited for yet.
+            unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+        }
         let out = child.wait_with_output()?;
         anyhow::ensure!(
             out.status.success(),
