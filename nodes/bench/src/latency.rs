@@ -793,7 +793,12 @@ fn scenario(
         for (k, setting) in turns {
             let m = &mut ms[k];
             let mut b = a.clone();
-            (b.spin_us, b.pose_window_us, b.pose_prediction_ms, b.pose_wake) = (
+            (
+                b.spin_us,
+                b.pose_window_us,
+                b.pose_prediction_ms,
+                b.pose_wake,
+            ) = (
                 Some(setting.spin_us),
                 Some(setting.pose_window_us),
                 setting.pose_prediction_ms,

@@ -1475,7 +1475,12 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
     );
     // the loop that waited on the poses' event ran for less of its core than the spinning one
     let cpu = |i: usize| cells[i]["nodes"]["haptic"]["cpu_percent"].as_f64().unwrap();
-    assert!(cpu(2) < cpu(0), "haptic CPU {} % on events, {} % spinning", cpu(2), cpu(0));
+    assert!(
+        cpu(2) < cpu(0),
+        "haptic CPU {} % on events, {} % spinning",
+        cpu(2),
+        cpu(0)
+    );
     let sweep = v["sweep"].as_array().unwrap();
     assert_eq!(sweep.len(), 3, "{v}");
     let per_mille = |n: &serde_json::Value, of: &serde_json::Value| {
@@ -1487,7 +1492,11 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
             .iter()
             .find(|c| {
                 let l = &c["loop_setting"];
-                let wake = if l["pose_wake"] == "event" { ":event" } else { "" };
+                let wake = if l["pose_wake"] == "event" {
+                    ":event"
+                } else {
+                    ""
+                };
                 format!(
                     "{}:{}:{}{wake}",
                     l["spin_us"], l["pose_window_us"], l["pose_prediction_ms"]
@@ -1512,9 +1521,10 @@ fn bench_latency_sweeps_the_loop_settings_side_by_side() {
     }
     // a setting is off the front exactly when another is no worse on both and better on one
     for (i, m) in key.iter().enumerate() {
-        let dominated = key.iter().enumerate().any(|(j, o)| {
-            j != i && o.0 <= m.0 && o.1 <= m.1 && (o.0 < m.0 || o.1 < m.1)
-        });
+        let dominated = key
+            .iter()
+            .enumerate()
+            .any(|(j, o)| j != i && o.0 <= m.0 && o.1 <= m.1 && (o.0 < m.0 || o.1 < m.1));
         assert_eq!(m.2, !dominated, "{sweep:?}");
     }
     // a malformed setting is refused, naming the flag or the value and what it wants

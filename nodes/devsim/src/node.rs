@@ -105,17 +105,15 @@ impl Devsim {
             pose.position = handle.step(&pose.position, force, self.period_ns as f64 * 1e-9);
         }
         self.seq += 1;
-        let sent = self.publisher.publish(
-            ToolPose {
-                seq: self.seq,
-                stamp_ns: monotonic_ns(),
-                tool_id: self.cfg.tool_id,
-                position: [pose.position.x, pose.position.y, pose.position.z],
-                orientation: incise_msgs::quat::to_xyzw(&pose.rotation),
-                gripper: self.script.gripper(t),
-                ..Default::default()
-            },
-        );
+        let sent = self.publisher.publish(ToolPose {
+            seq: self.seq,
+            stamp_ns: monotonic_ns(),
+            tool_id: self.cfg.tool_id,
+            position: [pose.position.x, pose.position.y, pose.position.z],
+            orientation: incise_msgs::quat::to_xyzw(&pose.rotation),
+            gripper: self.script.gripper(t),
+            ..Default::default()
+        });
         if self.send_failures.note(sent) {
             tracing::warn!(
                 "{}: a pose did not go out: {} (counting, logged once)",

@@ -393,7 +393,12 @@ impl HapticLoop {
     /// at once (the first device's arrival, relative to `reference`, locks the phase). Returns
     /// the devices (bits) whose newest pose was stamped at `fresh_after` or later; the first
     /// device's force goes to `first`.
-    fn take_poses(&mut self, fresh_after: u64, reference: u64, first: &mut Option<ToolWrench>) -> u32 {
+    fn take_poses(
+        &mut self,
+        fresh_after: u64,
+        reference: u64,
+        first: &mut Option<ToolWrench>,
+    ) -> u32 {
         let mut fresh = 0u32;
         let mut newest = [None::<ToolPose>; MAX_TOOLS];
         while let Ok(Some(sample)) = self.poses.receive() {
