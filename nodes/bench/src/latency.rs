@@ -109,7 +109,8 @@ impl Transport {
     }
 }
 
-/// How the loop waits for the poses (`incise haptic --pose-wake`).
+/// How the loop waits for the poses: the flag of `incise haptic --pose-wake` and of this bench
+/// ([`incise_haptic::node::PoseWake`], which has no clap).
 #[derive(ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord)]
 pub enum PoseWake {
     /// Spin before each deadline and after it for the pose.
@@ -120,14 +121,14 @@ pub enum PoseWake {
 }
 
 impl PoseWake {
-    fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             Self::Spin => "spin",
             Self::Event => "event",
         }
     }
 
-    fn wake(self) -> incise_haptic::node::PoseWake {
+    pub fn wake(self) -> incise_haptic::node::PoseWake {
         match self {
             Self::Spin => incise_haptic::node::PoseWake::Spin,
             Self::Event => incise_haptic::node::PoseWake::Event,

@@ -71,26 +71,11 @@ pub struct HapticArgs {
     /// `--pose-window-us`). The loop runs for ~10 % of its core. `spin`: the earlier loop — spin
     /// before each deadline and after it for the pose, ~45–65 % of its core.
     #[arg(long, value_enum, default_value = "event")]
-    pub pose_wake: PoseWakeArg,
+    pub pose_wake: incise_bench::latency::PoseWake,
     /// Serve the scene's tools, each with the force limit of its device profile (unless
     /// `--max-force` is given). Without it every device gets `--max-force`.
     #[arg(long)]
     pub scene: Option<String>,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PoseWakeArg {
-    Spin,
-    Event,
-}
-
-impl PoseWakeArg {
-    pub fn wake(self) -> incise_haptic::node::PoseWake {
-        match self {
-            Self::Spin => incise_haptic::node::PoseWake::Spin,
-            Self::Event => incise_haptic::node::PoseWake::Event,
-        }
-    }
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]

@@ -350,6 +350,10 @@ impl HapticLoop {
         let half = self.ticker.period_ns / 2;
         let mut first = None;
         loop {
+            // every pose that has come, first: also the one that came as a wait ended, or
+            // while this thread was stalled past the deadline (answered as its own, not held)
+            let reference = self.ticker.last_deadline();
+            self.take_poses(0, reference, &mut first);
             let next = self.ticker.next_deadline();
             let now = monotonic_ns();
             if now >= next {
@@ -365,23 +369,14 @@ impl HapticLoop {
             if waiting && now >= spin_from && now < spin_to {
                 warm_publisher(&self.wrench);
                 std::hint::spin_loop();
-            } else {
-                let until = if waiting && now < spin_from {
+            } else if let Some(l) = &self.arrivals {
+                l.wait_until(if waiting && now < spin_from {
                     spin_from
                 } else {
                     next
-                };
-                if let Some(l) = &self.arrivals {
-                    l.wait_until(until);
-                }
+                });
             }
-            let reference = self.ticker.last_deadline();
-            self.take_poses(0, reference, &mut first);
         }
-        // a pose that came as the wait ended (or while this thread was stalled past the
-        // deadline) is answered as its own, not held
-        let reference = self.ticker.last_deadline();
-        self.take_poses(0, reference, &mut first);
         // past the deadline already (the wait above ended there): the lateness and any deadline
         // passed are counted as in the spinning loop
         let (woke, late) = self.ticker.wait();
