@@ -6,7 +6,7 @@
 mod common;
 
 use common::{norm, Nodes, Recorder};
-use incise_msgs::shm::{wrench_flags, ToolWrench};
+use incise_msgs::shm::{wrench_flags, ToolPose, ToolWrench};
 use incise_recorder::{cdr, read};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -38,18 +38,26 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
     assert!(run["severed_faces"].as_u64().unwrap() > 0, "{run}");
     // both hands' forces, as recorded
     let mut w: [Vec<ToolWrench>; 2] = [Vec::new(), Vec::new()];
+    let mut poses: [Vec<ToolPose>; 2] = [Vec::new(), Vec::new()];
     read::read_messages(&bag, |m| {
         if m.channel.topic == "/incise/tool/wrench" {
             let x: ToolWrench = cdr::decode(m.data).unwrap();
             if (x.tool_id as usize) < 2 {
                 w[x.tool_id as usize].push(x);
             }
+        } else if m.channel.topic == "/incise/tool/pose" {
+            let x: ToolPose = cdr::decode(m.data).unwrap();
+            if (x.tool_id as usize) < 2 {
+                poses[x.tool_id as usize].push(x);
+            }
         }
     })
     .unwrap();
     // the first force of either device (the second device's may come first)
     let t0 = w[0][0].stamp_ns.min(w[1][0].stamp_ns);
-    let at = |s: &ToolWrench| (s.stamp_ns - t0) as f64 * 1e-9;
+    // (poses may come before the first force)
+    let secs = |stamp_ns: u64| (stamp_ns as i64 - t0 as i64) as f64 * 1e-9;
+    let at = |s: &ToolWrench| secs(s.stamp_ns);
     for (id, forces) in w.iter().enumerate() {
         // one force per period: the median interval is the 1 ms period (a shared 2-core
         // machine may make the loop miss some deadlines, not change its period)
@@ -66,7 +74,33 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
             forces.len()
         );
     }
-    // the grasper (tool 0): taut after the pull (2.2–2.7 s: the scalpel has not touched yet)
+    // the scripts' moments, from the recorded poses rather than from the first force: how long
+    // the fem takes to publish its first model (the first force) after the devsims began their
+    // scripts is the machine's (under load, 0.1 s more put the grasper's lift inside a window
+    // fixed on the first force)
+    let scalpel_out = poses[1]
+        .iter()
+        .skip_while(|p| p.position[2] > 0.01)
+        .find(|p| p.position[2] >= 0.03)
+        .map(|p| secs(p.stamp_ns))
+        .expect("the scalpel comes down into the flap and back out to 3 cm");
+    let hold = poses[0]
+        .iter()
+        .rfind(|p| secs(p.stamp_ns) <= scalpel_out)
+        .expect("the grasper's pose while the scalpel leaves")
+        .position;
+    let lifted = poses[0]
+        .iter()
+        .filter(|p| secs(p.stamp_ns) > scalpel_out)
+        .find(|p| p.position[2] - hold[2] > 5e-4)
+        .map_or(f64::INFINITY, |p| secs(p.stamp_ns));
+    // on the script 3 cm up is 4.13 s and the lift's first half millimetre 5.05 s
+    assert!(
+        lifted - scalpel_out > 0.8,
+        "the scalpel out at {scalpel_out:.2} s, the grasper lifting at {lifted:.2} s"
+    );
+    // the grasper (tool 0): taut after the pull (2.2–2.7 s on the script: the scalpel has not
+    // touched yet)
     let g = &w[0];
     let window = |a: f64, b: f64| -> Vec<f64> {
         g.iter()
@@ -74,21 +108,36 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
             .map(|s| -s.force[0])
             .collect()
     };
-    let taut = window(2.2, 2.7);
+    let taut = window(scalpel_out - 1.9, scalpel_out - 1.4);
     let tension = taut.iter().sum::<f64>() / taut.len() as f64;
     // E ε A of the flap: 2e4 Pa × (1 cm / 7 cm) × 2 cm² = 0.57 N
     assert!(
         tension > 0.3 && tension < 1.2,
         "tension {tension} N before the cut"
     );
-    // the cut completes while the scalpel comes down (2.5–3.75 s, devsim's clock) and the
-    // scalpel is out of it by ~4.1 s (the cut severs, no kerf: the lips hold the blade until it
-    // leaves): the tension drops below a tenth of what it was, and stays down
-    let freed = window(4.2, 4.9);
+    // the cut completes while the scalpel comes down (2.5–3.75 s on the script) and the scalpel
+    // is out of it by ~4.1 s (the cut severs, no kerf: the lips hold the blade until it leaves):
+    // the tension drops below a tenth of what it was, and stays down until the grasper lifts the
+    // freed part (5 s)
+    let (freed_from, freed_to) = (scalpel_out + 0.15, lifted.min(scalpel_out + 1.0) - 0.15);
+    let freed = window(freed_from, freed_to);
     let left = freed.iter().fold(0.0f64, |a, f| a.max(f.abs()));
+    // the grasper's pull every 0.1 s, to tell a late cut from one that left tissue whole
+    let timeline: Vec<String> = (20..55)
+        .map(|k| {
+            let f = window(k as f64 * 0.1, k as f64 * 0.1 + 0.1);
+            let mean = f.iter().sum::<f64>() / f.len().max(1) as f64;
+            format!("{:.1} s {mean:.3}", k as f64 * 0.1)
+        })
+        .collect();
     assert!(
         left < 0.1 * tension,
-        "after the cut the grasper still feels {left} N (taut: {tension} N)"
+        "after the cut ({:.2}–{:.2} s: the scalpel out at {scalpel_out:.2} s, the grasper lifting \
+         at {lifted:.2} s) the grasper still feels {left} N (taut: {tension} N); its pull by \
+         0.1 s: {}; {run}",
+        freed_from,
+        freed_to,
+        timeline.join(", ")
     );
     // the drop at 1 kHz: bounded by the device's force-rate limit, spread over several ticks
     let mut steepest = 0.0f64;
@@ -108,7 +157,7 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
     );
     let falling: Vec<&ToolWrench> = g
         .iter()
-        .filter(|s| at(s) > 2.7 && at(s) < 4.2)
+        .filter(|s| at(s) > scalpel_out - 1.4 && at(s) < freed_from)
         .filter(|s| -s.force[0] < 0.9 * tension && -s.force[0] > 0.1 * tension)
         .collect();
     assert!(
@@ -117,7 +166,8 @@ fn grasp_pull_cut_the_grasper_feels_the_tension_drop_at_1_khz() {
         falling.len()
     );
     eprintln!(
-        "tension {tension:.3} N → {left:.4} N; steepest {steepest:.0} N/s; {} ticks in the drop",
+        "tension {tension:.3} N → {left:.4} N; steepest {steepest:.0} N/s; {} ticks in the drop; \
+         the scalpel out at {scalpel_out:.2} s, the grasper lifting at {lifted:.2} s",
         falling.len()
     );
     // the scalpel (tool 1) pressed while cutting
