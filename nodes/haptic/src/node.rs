@@ -345,7 +345,8 @@ impl HapticLoop {
     /// [`PoseWake::Event`]'s period: until the deadline, blocked on the pose topic's event, each
     /// pose answered as it comes (a spin around the phase-locked arrival catches a punctual one
     /// without the wake-up); at the deadline, half a period after the expected arrival, a force
-    /// for every device whose pose has not come.
+    /// for every device whose pose has not come. A period in which every device has been
+    /// answered ends with its last answer (its deadline met, no wake-up on it).
     fn tick_on_arrivals(&mut self) -> ToolWrench {
         let half = self.ticker.period_ns / 2;
         let mut first = None;
@@ -358,6 +359,16 @@ impl HapticLoop {
             let now = monotonic_ns();
             if now >= next {
                 break;
+            }
+            // every device has its force for this period: the deadline is met, and the period
+            // ends now rather than at a wake-up on the deadline — a second timer wake a period,
+            // and one that could come late while no device is waiting for it. Only once the
+            // period has begun: one closed early runs ahead of the clock, and a pose within
+            // it (a late one's successor) is this period's, not the next's
+            if now >= reference && !self.devices.is_empty() && self.devices.iter().all(|d| d.answered) {
+                self.ticker.met();
+                self.periods += 1;
+                return self.close_period(now, 0, first);
             }
             let expected = next.saturating_sub(half);
             let (spin_from, spin_to) = (

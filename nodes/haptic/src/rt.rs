@@ -238,6 +238,14 @@ impl Ticker {
         self.next_ns = (self.next_ns as i64 + delta_ns).max(floor as i64) as u64;
     }
 
+    /// The next deadline met before it came (a loop that has done the period's work and need
+    /// not wake on it): the deadlines go on from it, none missed.
+    pub fn met(&mut self) {
+        self.next_ns += self.period_ns;
+        self.last_sleep_late_ns = None;
+        self.last_spin_gap_ns = 0;
+    }
+
     /// Wait for the next deadline. Returns (now, wake-up latency past the deadline), ns.
     pub fn wait(&mut self) -> (u64, u64) {
         self.wait_warm(|| {})

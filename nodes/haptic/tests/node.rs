@@ -257,3 +257,45 @@ fn on_pose_events_each_pose_is_answered_when_it_comes() {
         phase * 1e-3
     );
 }
+
+/// On events, a period whose device has been answered ends then: its deadline (half a period
+/// after the arrival) is met without a wake-up on it, so the loop wakes once a period, as
+/// cyclictest does, not twice. A punctual device (poses on its own 1 ms deadlines, each slept
+/// to): after the phase has locked, nearly every tick returns before the deadline it closed.
+#[test]
+fn on_pose_events_an_answered_period_ends_before_its_deadline() {
+    let (bus, _, _) = ports("event-early");
+    let domain = format!("haptic-event-early-{}", std::process::id());
+    let mut lp = loop_waking(&bus, HapticConfig::default(), PoseWake::Event);
+    let device = std::thread::spawn(move || {
+        let bus = Bus::in_domain("incise-test-haptic-device", &domain).unwrap();
+        let poses = bus.waking_publisher(topic::TOOL_POSE).unwrap();
+        let mut t = incise_haptic::rt::Ticker::new(1_000_000, 0);
+        for seq in 1..=400u64 {
+            t.wait();
+            let _ = poses.publish(ToolPose {
+                seq,
+                stamp_ns: monotonic_ns(),
+                ..Default::default()
+            });
+        }
+    });
+    let (mut ticks, mut early) = (0u32, 0u32);
+    let start = monotonic_ns();
+    while !device.is_finished() && monotonic_ns() - start < 5_000_000_000 {
+        lp.tick();
+        // the first 100 ms: the phase locking on
+        if monotonic_ns() - start > 100_000_000 {
+            ticks += 1;
+            early += u32::from(monotonic_ns() < lp.ticker.last_deadline());
+        }
+    }
+    device.join().unwrap();
+    assert!(ticks >= 250, "{ticks} ticks");
+    assert!(
+        early as f64 >= 0.8 * ticks as f64,
+        "{early} of {ticks} periods ended before their deadline"
+    );
+    // and each of them was met: the loop ran one period for each of the device's
+    assert!(lp.ticker.missed < 10, "{} deadlines missed", lp.ticker.missed);
+}
