@@ -151,7 +151,7 @@ pub fn private_ros_domain() -> Result<u16> {
 /// Discovery and contact first (the device presses until it feels the sphere), then
 /// `duration` of poses each millisecond and pings half a period after them.
 fn measure(a: &BenchBridgeArgs, ros_domain: u16) -> Result<(RosDevice, RawPing, u64)> {
-    let mut rig = RosRig::new(ros_domain)?;
+    let mut rig = RosRig::new(ros_domain, 0)?;
     // the 1 cm tool descends on the sphere (top 8 cm up, sagging under gravity) at 5 mm/s
     // until it feels it, then holds 3 mm deeper than the first touch
     let start_z = 0.08 + 0.01 + 0.004;
@@ -187,10 +187,27 @@ pub struct RosRig {
 const PERIOD_NS: u64 = 1_000_000;
 
 impl RosRig {
-    pub fn new(ros_domain: u16) -> Result<Self> {
+    /// `echo_nice`: the raw echo's nice value, the bridge's (`incise bridge --nice`), so that
+    /// the baseline's hop has the weight the bridge's has; the device and the pinger stay at
+    /// this thread's.
+    pub fn new(ros_domain: u16, echo_nice: i32) -> Result<Self> {
+        // made on a thread of its own at that nice: the echo's thread and its participant's
+        // DDS threads, started from there, inherit it
+        let echo = std::thread::scope(|s| {
+            s.spawn(|| {
+                if echo_nice != 0 {
+                    if let Err(w) = incise_haptic::rt::set_nice(echo_nice) {
+                        tracing::warn!("the raw echo: {w}");
+                    }
+                }
+                RawEcho::start(ros_domain, None)
+            })
+            .join()
+            .map_err(|_| anyhow::anyhow!("the raw echo's set-up thread panicked"))
+        })??;
         Ok(Self {
             dev: RosDevice::new(Profile::load("generic")?, "/", ros_domain, None)?,
-            echo: RawEcho::start(ros_domain, None)?,
+            echo,
             ping: RawPing::new(ros_domain, None)?,
             ticker: Ticker::new(PERIOD_NS, 0),
             t0: monotonic_ns(),

@@ -247,6 +247,12 @@ pub struct BenchLatencyArgs {
     /// says so.
     #[arg(long, default_value_t = 80)]
     pub priority: i32,
+    /// The bridge's nice value (`incise bridge --nice`), and the raw RustDDS echo's, whose hop
+    /// the bridge's is compared with; the device and its pinger stay at 0. Beside CPU hogs a
+    /// bridge at 0 waited for the hogs' time slices (ROS 2 cpu p99 2.1–2.6 ms at 0, 1.2–1.7 ms
+    /// at −10); a lab raises it as it raises the loop to SCHED_FIFO.
+    #[arg(long, default_value_t = -10, allow_hyphen_values = true, value_parser = clap::value_parser!(i32).range(-20..=19))]
+    pub bridge_nice: i32,
     /// The loop's spin, µs (`incise haptic --spin-us`: before each deadline, or on events before
     /// each pose's expected arrival; default 400 / 50).
     #[arg(long)]
@@ -510,6 +516,7 @@ pub fn run(a: BenchLatencyArgs) -> Result<()> {
         "duration_s": a.duration,
         "rounds": a.rounds.max(1),
         "priority": a.priority,
+        "bridge_nice": a.bridge_nice,
         "fifo": fifo_permitted(),
         "targets": { "shm_p99_ratio_to_raw_iceoryx2": TARGET_SHM, "ros2_p99_ratio_to_raw_rustdds": TARGET_ROS2 },
         "scenarios": scenarios.iter().map(|s| s.report.clone()).collect::<Vec<_>>(),
@@ -697,16 +704,18 @@ fn scenario(
         let _ = std::fs::remove_file(&bridge_summary);
         let with_bridge = t == Transport::Ros2 || load == Load::Flood;
         if with_bridge {
-            children.push((
-                "bridge".into(),
-                g.spawn(&[
-                    "bridge",
-                    "--duration",
-                    &total,
-                    "--summary",
-                    bridge_summary.to_str().unwrap_or_default(),
-                ])?,
-            ));
+            let nice = a.bridge_nice.to_string();
+            let mut bridge = vec![
+                "bridge",
+                "--duration",
+                &total,
+                "--summary",
+                bridge_summary.to_str().unwrap_or_default(),
+            ];
+            if a.bridge_nice != 0 {
+                bridge.extend(["--nice", &nice]);
+            }
+            children.push(("bridge".into(), g.spawn(&bridge)?));
         }
         if t == Transport::Shm {
             let mut dev = vec![
@@ -782,7 +791,7 @@ fn scenario(
         };
         let device_at = |t: f64| script.at(t).position;
         let mut rig = if t == Transport::Ros2 {
-            Some(RosRig::new(g.ros_domain)?)
+            Some(RosRig::new(g.ros_domain, a.bridge_nice)?)
         } else {
             None
         };
@@ -1735,13 +1744,14 @@ fn write_report(dir: &Path, report: &Value, scenarios: &[Scenario]) -> Result<()
         plots.push(name);
     }
     let mut md = format!(
-        "# incise bench latency\n\n- machine: {}\n- command: `incise {}`\n- {} s measured per transport and load in {} rounds; SCHED_FIFO {} ({})\n- run recorded: {}\n\n",
+        "# incise bench latency\n\n- machine: {}\n- command: `incise {}`\n- {} s measured per transport and load in {} rounds; SCHED_FIFO {} ({}); the bridge and the raw RustDDS echo at nice {}\n- run recorded: {}\n\n",
         report["machine"].as_str().unwrap_or("?"),
         report["command"].as_str().unwrap_or(""),
         report["duration_s"],
         report["rounds"],
         report["priority"],
         if report["fifo"].as_bool() == Some(true) { "granted" } else { "not permitted: normal priority" },
+        report["bridge_nice"],
         report["recording"]["path"].as_str().map(|p| format!("`{p}` ({} messages)", report["recording"]["messages"])).unwrap_or("no".into()),
     );
     md.push_str(&markdown_table(report));

@@ -44,11 +44,22 @@ pub struct BridgeArgs {
     /// Decimate surface markers to at most this many triangles.
     #[arg(long, default_value_t = 20_000)]
     pub max_triangles: usize,
+    /// Run at this nice value (−20 … 19; negative needs root or CAP_SYS_NICE): a larger share
+    /// of a busy CPU for the bridge's hop on the haptic path, which stays off SCHED_FIFO (its
+    /// DDS threads would starve a driver at normal priority). Refused: a warning, and on.
+    #[arg(long, allow_hyphen_values = true, value_parser = clap::value_parser!(i32).range(-20..=19))]
+    pub nice: Option<i32>,
 }
 
 /// `incise bridge`: ROS 2 device topics ↔ the shared-memory bus (`ROS_DOMAIN_ID` honoured).
 pub fn bridge(a: BridgeArgs) -> Result<()> {
     install_stop_handler();
+    // before DDS starts its threads: they inherit it
+    if let Some(n) = a.nice {
+        if let Err(w) = incise_haptic::rt::set_nice(n) {
+            tracing::warn!("incise bridge: {w}");
+        }
+    }
     // the scene's tool of this device: its driver's profile and namespace
     let tool = match &a.scene {
         Some(sc) => incise_fem::scene::open(sc, None)?

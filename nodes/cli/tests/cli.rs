@@ -774,6 +774,13 @@ fn bench_latency_report_adds_up() {
     );
     let scenarios = v["scenarios"].as_array().unwrap();
     assert_eq!(scenarios.len(), 2, "shm and ros2 under no load: {v}");
+    // the bridge and the raw echo at the same raised weight, and the report says so
+    assert_eq!(v["bridge_nice"], -10, "{v}");
+    let md = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
+    assert!(
+        md.contains("the bridge and the raw RustDDS echo at nice -10"),
+        "{md}"
+    );
     let ordered = |h: &serde_json::Value, what: &str| {
         let q = |k: &str| h[k].as_f64().unwrap_or_else(|| panic!("{what}.{k} in {h}"));
         assert!(

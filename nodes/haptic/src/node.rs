@@ -365,7 +365,10 @@ impl HapticLoop {
             // and one that could come late while no device is waiting for it. Only once the
             // period has begun: one closed early runs ahead of the clock, and a pose within
             // it (a late one's successor) is this period's, not the next's
-            if now >= reference && !self.devices.is_empty() && self.devices.iter().all(|d| d.answered) {
+            if now >= reference
+                && !self.devices.is_empty()
+                && self.devices.iter().all(|d| d.answered)
+            {
                 self.ticker.met();
                 self.periods += 1;
                 return self.close_period(now, 0, first);

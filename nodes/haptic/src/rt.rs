@@ -45,6 +45,22 @@ pub fn apply(setup: &RtSetup) -> Vec<String> {
     warnings
 }
 
+/// Give the calling thread, and the threads it starts from now on, this nice value (−20 … 19:
+/// a larger share of a contended CPU under the normal scheduler, for a node on the haptic path
+/// that must not run at SCHED_FIFO — the bridge, whose DDS threads would starve the driver's).
+/// The error says what was refused (a negative value needs CAP_SYS_NICE).
+pub fn set_nice(nice: i32) -> Result<(), String> {
+    // SAFETY: setpriority has no memory-safety preconditions; on Linux PRIO_PROCESS with 0 is
+    // the calling thread, which the threads it creates later inherit.
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) } != 0 {
+        return Err(format!(
+            "nice {nice} refused ({}); running at the normal weight",
+            std::io::Error::last_os_error()
+        ));
+    }
+    Ok(())
+}
+
 /// Keep the calling thread, and the threads it starts from now on, on `cpus` (what keeps the
 /// fem off the haptic loop's core). The error says what was refused.
 pub fn pin(cpus: &[usize]) -> Result<(), String> {
@@ -332,6 +348,28 @@ mod tests {
 #[cfg(test)]
 mod cpu_tests {
     use super::*;
+
+    /// The nice value is the calling thread's and the threads it starts later inherit it (what
+    /// the bridge relies on for its DDS threads); the rest of the process keeps its own. 5, not
+    /// a negative value: raising it needs no privilege.
+    #[test]
+    fn a_nice_value_is_the_threads_and_passes_to_the_threads_it_starts() {
+        // SAFETY (each): getpriority reads the calling thread's nice value (errno is not
+        // needed: the values compared are in range)
+        let mine = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+        let (set, child) = std::thread::spawn(|| {
+            set_nice(5).unwrap();
+            let set = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+            let child = std::thread::spawn(|| unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) })
+                .join()
+                .unwrap();
+            (set, child)
+        })
+        .join()
+        .unwrap();
+        assert_eq!((set, child), (5, 5));
+        assert_eq!(unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) }, mine);
+    }
 
     #[test]
     fn cpu_lists_parse_and_print_as_the_kernel_writes_them() {

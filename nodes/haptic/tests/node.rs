@@ -297,5 +297,9 @@ fn on_pose_events_an_answered_period_ends_before_its_deadline() {
         "{early} of {ticks} periods ended before their deadline"
     );
     // and each of them was met: the loop ran one period for each of the device's
-    assert!(lp.ticker.missed < 10, "{} deadlines missed", lp.ticker.missed);
+    assert!(
+        lp.ticker.missed < 10,
+        "{} deadlines missed",
+        lp.ticker.missed
+    );
 }
