@@ -210,6 +210,33 @@ fn the_loop_serves_each_device_from_its_own_model() {
     assert_eq!(lp.devices.len(), 2);
 }
 
+/// A device on its own thread and bus in `domain`: 400 poses on a waking publisher, each
+/// `jitter(seq)` ns after its 1 ms deadline (shifted by `shift_ns`) — slept, not spun: the tests
+/// beside it keep their CPU.
+fn waking_device(
+    domain: String,
+    shift_ns: i64,
+    jitter: impl Fn(u64) -> u64 + Send + 'static,
+) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let bus = Bus::in_domain("incise-test-haptic-device", &domain).unwrap();
+        let poses = bus.waking_publisher(topic::TOOL_POSE).unwrap();
+        let mut t = incise_haptic::rt::Ticker::new(1_000_000, 0);
+        t.shift(shift_ns);
+        for seq in 1..=400u64 {
+            let (woke, _) = t.wait();
+            std::thread::sleep(std::time::Duration::from_nanos(
+                (woke + jitter(seq)).saturating_sub(monotonic_ns()),
+            ));
+            let _ = poses.publish(ToolPose {
+                seq,
+                stamp_ns: monotonic_ns(),
+                ..Default::default()
+            });
+        }
+    })
+}
+
 /// On events the loop answers each pose when it comes, not at a set time: a device whose poses
 /// jitter over 600 µs of each period, as a ROS 2 driver's do (a thread here, with its own bus),
 /// gets each force a wake-up after its pose, and the loop's deadlines lock half a period after
@@ -220,27 +247,9 @@ fn on_pose_events_each_pose_is_answered_when_it_comes() {
     let (bus, _, _) = ports("event-phase");
     let domain = format!("haptic-event-phase-{}", std::process::id());
     let mut lp = loop_waking(&bus, HapticConfig::default(), PoseWake::Event);
-    let device = std::thread::spawn(move || {
-        let bus = Bus::in_domain("incise-test-haptic-device", &domain).unwrap();
-        let poses = bus.waking_publisher(topic::TOOL_POSE).unwrap();
-        // 300 µs off the loop's (unlocked) deadlines to begin with
-        let mut t = incise_haptic::rt::Ticker::new(1_000_000, 0);
-        t.shift(300_000);
-        for seq in 1..=400u64 {
-            let (woke, _) = t.wait();
-            // a spread of 0–600 µs, the same every run
-            let jitter = (seq * 7919) % 600 * 1000;
-            // slept, not spun: the tests beside this one keep their CPU
-            std::thread::sleep(std::time::Duration::from_nanos(
-                (woke + jitter).saturating_sub(monotonic_ns()),
-            ));
-            let _ = poses.publish(ToolPose {
-                seq,
-                stamp_ns: monotonic_ns(),
-                ..Default::default()
-            });
-        }
-    });
+    // 300 µs off the loop's (unlocked) deadlines to begin with, then a spread of 0–600 µs, the
+    // same every run
+    let device = waking_device(domain, 300_000, |seq| (seq * 7919) % 600 * 1000);
     let start = monotonic_ns();
     while !device.is_finished() && monotonic_ns() - start < 5_000_000_000 {
         lp.tick();
@@ -267,19 +276,7 @@ fn on_pose_events_an_answered_period_ends_before_its_deadline() {
     let (bus, _, _) = ports("event-early");
     let domain = format!("haptic-event-early-{}", std::process::id());
     let mut lp = loop_waking(&bus, HapticConfig::default(), PoseWake::Event);
-    let device = std::thread::spawn(move || {
-        let bus = Bus::in_domain("incise-test-haptic-device", &domain).unwrap();
-        let poses = bus.waking_publisher(topic::TOOL_POSE).unwrap();
-        let mut t = incise_haptic::rt::Ticker::new(1_000_000, 0);
-        for seq in 1..=400u64 {
-            t.wait();
-            let _ = poses.publish(ToolPose {
-                seq,
-                stamp_ns: monotonic_ns(),
-                ..Default::default()
-            });
-        }
-    });
+    let device = waking_device(domain, 0, |_| 0);
     let (mut ticks, mut early) = (0u32, 0u32);
     let start = monotonic_ns();
     while !device.is_finished() && monotonic_ns() - start < 5_000_000_000 {
