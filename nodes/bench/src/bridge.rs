@@ -195,10 +195,8 @@ impl RosRig {
         // DDS threads, started from there, inherit it
         let echo = std::thread::scope(|s| {
             s.spawn(|| {
-                if echo_nice != 0 {
-                    if let Err(w) = incise_haptic::rt::set_nice(echo_nice) {
-                        tracing::warn!("the raw echo: {w}");
-                    }
+                if let Err(w) = incise_haptic::rt::set_nice(echo_nice) {
+                    tracing::warn!("the raw echo: {w}");
                 }
                 RawEcho::start(ros_domain, None)
             })

@@ -704,18 +704,18 @@ fn scenario(
         let _ = std::fs::remove_file(&bridge_summary);
         let with_bridge = t == Transport::Ros2 || load == Load::Flood;
         if with_bridge {
-            let nice = a.bridge_nice.to_string();
-            let mut bridge = vec![
-                "bridge",
-                "--duration",
-                &total,
-                "--summary",
-                bridge_summary.to_str().unwrap_or_default(),
-            ];
-            if a.bridge_nice != 0 {
-                bridge.extend(["--nice", &nice]);
-            }
-            children.push(("bridge".into(), g.spawn(&bridge)?));
+            children.push((
+                "bridge".into(),
+                g.spawn(&[
+                    "bridge",
+                    "--duration",
+                    &total,
+                    "--summary",
+                    bridge_summary.to_str().unwrap_or_default(),
+                    "--nice",
+                    &a.bridge_nice.to_string(),
+                ])?,
+            ));
         }
         if t == Transport::Shm {
             let mut dev = vec![
