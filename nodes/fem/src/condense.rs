@@ -57,6 +57,7 @@ impl FineMatrices {
         off: [usize; 3],
         sign: f64,
     ) {
+        out.mass_changed();
         let depth = levels - l;
         let span = 1usize << depth;
         if (levels as usize) >= TABLE_LEVELS || depth > TABLE_DEPTH {
@@ -97,7 +98,55 @@ impl FineMatrices {
 #[derive(Clone, Debug)]
 pub struct Condensed {
     pub k: Mat24,
+    /// Mutate only inside this module, through paths that call [`Condensed::mass_changed`]:
+    /// the summary below is derived from it.
     pub m: Mat24,
+    /// What the step and a cut read of M, per element and every cut: its 64 scalar entries
+    /// m(3a, 3b) lie on 24 cache lines of the 4.6 kB matrix, and a pass over the 1 mm brain's
+    /// elements read 7 MB for 8 numbers each (~1 ms, twice a cut). Filled on first use.
+    summary: std::sync::OnceLock<MassSummary>,
+}
+
+/// The scalar mass matrix's row sums (the lumped nodal masses), its first moment's centre and
+/// its total, each summed exactly as it was summed from M before it was kept.
+#[derive(Clone, Debug, PartialEq)]
+struct MassSummary {
+    lumped: [f64; 8],
+    centre: [f64; 3],
+    total: f64,
+}
+
+impl MassSummary {
+    fn of(m: &Mat24) -> Self {
+        let lumped = std::array::from_fn(|a| (0..8).map(|b| m[(3 * a, 3 * b)]).sum());
+        let (mut total, mut moment) = (0.0, [0.0; 3]);
+        for a in 0..8 {
+            for b in 0..8 {
+                let v = m[(3 * a, 3 * b)];
+                total += v;
+                let c = crate::hex::corner(b);
+                for d in 0..3 {
+                    moment[d] += v * c[d] as f64;
+                }
+            }
+        }
+        let centre = if total > 0.0 {
+            moment.map(|x| (x / total).clamp(0.0, 1.0))
+        } else {
+            [0.5; 3]
+        };
+        let mut sum = 0.0;
+        for a in 0..8 {
+            for b in 0..8 {
+                sum += m[(3 * a, 3 * b)];
+            }
+        }
+        Self {
+            lumped,
+            centre,
+            total: sum,
+        }
+    }
 }
 
 impl Condensed {
@@ -105,39 +154,37 @@ impl Condensed {
         Self {
             k: Mat24::zeros(),
             m: Mat24::zeros(),
+            summary: std::sync::OnceLock::new(),
         }
     }
+
+    /// M changed: its summary is derived again when next read.
+    fn mass_changed(&mut self) {
+        self.summary.take();
+    }
+
+    fn summary(&self) -> &MassSummary {
+        let s = self.summary.get_or_init(|| MassSummary::of(&self.m));
+        debug_assert_eq!(*s, MassSummary::of(&self.m), "M changed without mass_changed");
+        s
+    }
+
+    /// Row-sum lumped masses of the element's corners (kg): Σ_b M(3a, 3b).
+    pub fn lumped(&self) -> &[f64; 8] {
+        &self.summary().lumped
+    }
+
     /// The centre of the element's mass in its unit cube: Σ_ab M_ab ξ_b / Σ_ab M_ab (the
     /// consistent mass matrix's first moment, ∫ρ N_a Σ_b N_b ξ_b = ∫ρ ξ summed over a, since
     /// Σ_b N_b ξ_b = ξ for the trilinear shape functions). The cube's centre for a full
     /// homogeneous element or one without mass.
     pub fn mass_centre(&self) -> [f64; 3] {
-        let (mut total, mut moment) = (0.0, [0.0; 3]);
-        for a in 0..8 {
-            for b in 0..8 {
-                let m = self.m[(3 * a, 3 * b)];
-                total += m;
-                let c = crate::hex::corner(b);
-                for d in 0..3 {
-                    moment[d] += m * c[d] as f64;
-                }
-            }
-        }
-        if !(total > 0.0) {
-            return [0.5; 3];
-        }
-        moment.map(|x| (x / total).clamp(0.0, 1.0))
+        self.summary().centre
     }
 
     /// Σ of the mass matrix over one displacement component = the element's mass (kg).
     pub fn total_mass(&self) -> f64 {
-        let mut s = 0.0;
-        for a in 0..8 {
-            for b in 0..8 {
-                s += self.m[(3 * a, 3 * b)];
-            }
-        }
-        s
+        self.summary().total
     }
 }
 

@@ -1519,9 +1519,7 @@ fn compliance_solver(method: Method) -> LinearSolver {
 fn lumped_mass(grid: &BranchedGrid) -> Vec<f64> {
     let mut mass = vec![0.0; grid.nodes()];
     for el in &grid.elements {
-        let m = &el.matrices.m;
-        for a in 0..8 {
-            let row: f64 = (0..8).map(|b| m[(3 * a, 3 * b)]).sum();
+        for (a, row) in el.matrices.lumped().iter().enumerate() {
             mass[el.nodes[a] as usize] += row;
         }
     }

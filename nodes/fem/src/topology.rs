@@ -324,14 +324,27 @@ impl BranchedGrid {
         let mut element_source: Vec<u32> = (0..old_elements as u32).collect();
         element_source.extend(split_source);
         // cells: refresh the element lists of the affected cells (dead ones leave later)
+        // (a cell's elements are the old ones its list held, and the new ones in it: the cut's
+        // cells, not a pass over every element for each)
+        let mut born: BTreeMap<[u32; 3], Vec<u32>> = BTreeMap::new();
+        for e in old_elements..self.elements.len() {
+            born.entry(self.elements[e].cell).or_default().push(e as u32);
+        }
         for c in &affected_cells {
             let ci = cell_index(
                 [c[0] as usize, c[1] as usize, c[2] as usize],
                 self.cell_dims,
             );
-            let list: Vec<u32> = (0..self.elements.len() as u32)
-                .filter(|&e| self.elements[e as usize].cell == *c && !dead.contains(&e))
-                .collect();
+            let mut list: Vec<u32> = self.cells.get(&ci).cloned().unwrap_or_default();
+            list.retain(|e| !dead.contains(e));
+            list.extend(born.get(c).into_iter().flatten());
+            debug_assert_eq!(
+                list,
+                (0..self.elements.len() as u32)
+                    .filter(|&e| self.elements[e as usize].cell == *c && !dead.contains(&e))
+                    .collect::<Vec<_>>(),
+                "cell {c:?}'s element list"
+            );
             self.cells.insert(ci, list);
         }
 
@@ -348,7 +361,7 @@ impl BranchedGrid {
         self.set_hanging(pending);
         upd.new_nodes = node_source.len() - old_nodes as usize;
 
-        let src = self.compact_elements(&dead, &element_source, upd.new_elements > 0);
+        let src = self.compact_elements(&dead, &element_source);
         let (nsrc, nodes_dropped, _) = self.compact_nodes(&node_source, old_nodes);
 
         upd.cells_removed = dead.len();
@@ -378,8 +391,12 @@ impl BranchedGrid {
         &mut self,
         dead: &HashSet<u32>,
         element_source: &[u32],
-        added: bool,
     ) -> Vec<u32> {
+        if dead.is_empty() {
+            // nothing to drop: the numbering stands (a cut that only severs, the common case,
+            // costs the cut's cells, not a pass over the body)
+            return element_source.to_vec();
+        }
         let mut emap = vec![NONE; self.elements.len()];
         let mut kept = Vec::with_capacity(self.elements.len());
         let mut src = Vec::with_capacity(self.elements.len());
@@ -392,19 +409,17 @@ impl BranchedGrid {
             src.push(element_source[e]);
         }
         self.elements = kept;
-        if !dead.is_empty() || added {
-            for v in self.voxel_element.iter_mut() {
-                if *v != NONE {
-                    *v = emap[*v as usize];
-                }
+        for v in self.voxel_element.iter_mut() {
+            if *v != NONE {
+                *v = emap[*v as usize];
             }
-            for list in self.cells.values_mut() {
-                for e in list.iter_mut() {
-                    *e = emap[*e as usize];
-                }
-            }
-            self.cells.retain(|_, l| !l.is_empty());
         }
+        for list in self.cells.values_mut() {
+            for e in list.iter_mut() {
+                *e = emap[*e as usize];
+            }
+        }
+        self.cells.retain(|_, l| !l.is_empty());
         src
     }
 
@@ -776,7 +791,7 @@ impl BranchedGrid {
         let mut pending = Vec::new();
         self.reshare_points(points, &dead, &mut node_source, &mut renamed, &mut pending);
         self.set_hanging(pending);
-        let src = self.compact_elements(&dead, &element_source, true);
+        let src = self.compact_elements(&dead, &element_source);
         let (nsrc, _, nmap) = self.compact_nodes(&node_source, old_nodes);
         upd.interpolated = interp
             .into_iter()
