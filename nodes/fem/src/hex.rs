@@ -54,6 +54,11 @@ pub fn shape_value(a: usize, u: [f64; 3]) -> f64 {
         .product()
 }
 
+/// All eight shape functions at `u`.
+pub fn shape_values(u: [f64; 3]) -> [f64; 8] {
+    std::array::from_fn(|a| shape_value(a, u))
+}
+
 /// Stiffness of one box element of size `h` (m), 2×2×2 Gauss quadrature. For a trilinear field
 /// the integrand is at most cubic per axis, so this is exact — which is why condensing eight
 /// full children reproduces the parent exactly (paper eq. 2).

@@ -13,7 +13,7 @@
 //! applied in the rest state, locally after a cut.
 
 use crate::grid::{BranchedGrid, NONE};
-use crate::hex;
+use crate::hex::{self, shape_values};
 use crate::volume::Frame;
 use nalgebra::Vector3;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -27,8 +27,10 @@ pub struct Vertex {
     pub raw: Vector3<f64>,
     /// Smoothed rest position (grid frame).
     pub rest: Vector3<f64>,
-    /// Trilinear weights of `rest` in the inside voxel's cell.
+    /// Trilinear weights of `rest` in the inside voxel's cell: the shape functions at `local`.
     pub weights: [f64; 8],
+    /// `rest` in the unit cube of its element.
+    local: [f64; 3],
     /// Triangles using this vertex (0 = free slot).
     refs: u32,
     /// Key of the cube edge it lies on.
@@ -70,14 +72,20 @@ pub struct Surface {
     /// whole vertices: a third of the bytes at 1 mm); rebuilt after any vertex changed.
     moving: Vec<Moving>,
     moving_stale: bool,
+    /// Each vertex's index in `moving` (or [`NONE`]).
+    slot: Vec<u32>,
+    /// Vertices whose embedding or life changed since the last deform: a cut's own vertices,
+    /// listed again there, so that a cut's embedding costs what it touched.
+    dirty: Vec<u32>,
 }
 
-/// A moving vertex's embedding, as [`Surface::deform`] reads it.
+/// A moving vertex's embedding, as [`Surface::deform`] reads it: its place in the element,
+/// whose shape functions are its weights (recomputed: 64 bytes a vertex streamed, not 104).
 #[derive(Clone, Debug)]
 struct Moving {
     vertex: u32,
     nodes: [u32; 8],
-    weights: [f64; 8],
+    local: [f64; 3],
 }
 
 const LAMBDA: f64 = 0.5;
@@ -100,6 +108,8 @@ impl Surface {
             generation: 0,
             moving: Vec::new(),
             moving_stale: true,
+            slot: Vec::new(),
+            dirty: Vec::new(),
         };
         let [cx, cy, cz] = s.cube_dims();
         for k in 0..cz {
@@ -152,7 +162,6 @@ impl Surface {
 
     /// Triangulate one cube (replacing what it had).
     fn extract_cube(&mut self, grid: &BranchedGrid, c: [usize; 3]) {
-        self.moving_stale = true;
         let id = self.cube_id(c);
         if let Some(old) = self.cubes.remove(&id) {
             for t in old {
@@ -329,11 +338,13 @@ impl Surface {
         key: u64,
         severed_axis: u8,
     ) -> u32 {
+        let local = Self::local(grid, g, &raw);
         let vert = Vertex {
             voxel: g as u32,
             raw,
             rest: raw,
-            weights: Self::weights(grid, g, &raw),
+            weights: shape_values(local),
+            local,
             refs: 0,
             key,
             area: 0.0,
@@ -351,6 +362,7 @@ impl Surface {
                 (self.vertices.len() - 1) as u32
             }
         };
+        self.dirty.push(id);
         self.edge_vertex.insert(key, id);
         let cell = self.cell_of(g);
         self.cell_vertices.entry(cell).or_default().push(id);
@@ -376,7 +388,8 @@ impl Surface {
         for v in self.vertices.iter_mut() {
             let e = grid.voxel_element[v.voxel as usize];
             if v.refs > 0 && e != NONE {
-                v.weights = Self::weights(grid, v.voxel as usize, &v.rest);
+                v.local = Self::local(grid, v.voxel as usize, &v.rest);
+                v.weights = shape_values(v.local);
                 v.nodes = grid.elements[e as usize].nodes;
                 v.motion = 0;
             }
@@ -401,7 +414,7 @@ impl Surface {
     }
 
     fn release(&mut self, v: u32) {
-        self.moving_stale = true;
+        self.dirty.push(v);
         let vert = &mut self.vertices[v as usize];
         vert.refs -= 1;
         if vert.refs == 0 {
@@ -419,16 +432,14 @@ impl Surface {
         }
     }
 
-    /// Trilinear weights of grid-frame point `q` in the element of voxel `g`.
-    fn weights(grid: &BranchedGrid, g: usize, q: &Vector3<f64>) -> [f64; 8] {
-        let u = grid.local_coords(grid.voxel_element[g] as usize, q);
-        std::array::from_fn(|a| hex::shape_value(a, u))
+    /// Grid-frame point `q` in the unit cube of the element of voxel `g`.
+    fn local(grid: &BranchedGrid, g: usize, q: &Vector3<f64>) -> [f64; 3] {
+        grid.local_coords(grid.voxel_element[g] as usize, q)
     }
 
     /// Taubin smoothing of the given vertices (others stay), starting from their raw positions.
     /// `scan`: the cubes whose triangles can touch `which` (None: all).
     fn smooth(&mut self, grid: &BranchedGrid, which: &[u32], scan: Option<&BTreeSet<u32>>) {
-        self.moving_stale = true;
         let mut set = vec![false; self.vertices.len()];
         for &v in which {
             set[v as usize] = true;
@@ -501,10 +512,13 @@ impl Surface {
         }
         for &v in &order {
             let vert = &self.vertices[v as usize];
-            let w = Self::weights(grid, vert.voxel as usize, &vert.rest);
-            self.vertices[v as usize].weights = w;
-            self.vertices[v as usize].motion = 0;
+            let u = Self::local(grid, vert.voxel as usize, &vert.rest);
+            let vert = &mut self.vertices[v as usize];
+            vert.local = u;
+            vert.weights = shape_values(u);
+            vert.motion = 0;
         }
+        self.dirty.extend_from_slice(&order);
     }
 
     /// Re-extract the cubes the removed voxels define (and smooth around them).
@@ -556,48 +570,82 @@ impl Surface {
         self.smooth(grid, &near, Some(&scan));
     }
 
-    /// Deformed positions (world frame) from the current node positions.
-    /// Vertices whose weighted nodes are all `fixed` are computed once and then skipped.
+    /// Deformed positions (world frame) from the current node positions: the moving vertices'
+    /// streamed, the vertices a cut changed classified again (all of them only after the nodes
+    /// were renumbered or re-embedded).
     pub fn deform(&mut self, x: &[Vector3<f64>], fixed: &[bool], frame: &Frame) {
-        self.positions.resize(self.vertices.len(), Vector3::zeros());
-        if !self.moving_stale {
-            for m in &self.moving {
-                let mut p = Vector3::zeros();
-                for a in 0..8 {
-                    p += x[m.nodes[a] as usize] * m.weights[a];
+        let nv = self.vertices.len();
+        self.positions.resize(nv, Vector3::zeros());
+        self.slot.resize(nv, NONE);
+        let dirty = std::mem::take(&mut self.dirty);
+        if self.moving_stale {
+            self.moving.clear();
+            self.slot.fill(NONE);
+            for v in 0..nv as u32 {
+                self.classify(v, x, fixed, frame);
+            }
+            self.moving_stale = false;
+        } else {
+            for &v in &dirty {
+                self.unlist(v);
+            }
+            for &v in &dirty {
+                // (listed already: a vertex changed twice)
+                if self.slot[v as usize] == NONE {
+                    self.classify(v, x, fixed, frame);
                 }
-                self.positions[m.vertex as usize] = frame.to_world(&p);
             }
-            return;
         }
-        self.moving.clear();
-        for (i, (vert, out)) in self
-            .vertices
-            .iter_mut()
-            .zip(self.positions.iter_mut())
-            .enumerate()
-        {
-            if vert.refs == 0 || vert.motion == 1 {
-                continue;
-            }
+        self.dirty = dirty;
+        self.dirty.clear();
+        for m in &self.moving {
             let mut p = Vector3::zeros();
             for a in 0..8 {
-                p += x[vert.nodes[a] as usize] * vert.weights[a];
+                p += x[m.nodes[a] as usize] * hex::shape_value(a, m.local);
             }
-            *out = frame.to_world(&p);
-            if vert.motion == 0 {
-                let still = (0..8).all(|a| vert.weights[a] == 0.0 || fixed[vert.nodes[a] as usize]);
-                vert.motion = if still { 1 } else { 2 };
-            }
-            if vert.motion == 2 {
-                self.moving.push(Moving {
-                    vertex: i as u32,
-                    nodes: vert.nodes,
-                    weights: vert.weights,
-                });
-            }
+            self.positions[m.vertex as usize] = frame.to_world(&p);
         }
-        self.moving_stale = false;
+    }
+
+    /// A live vertex's position, its motion classified where it is not yet; a moving one is
+    /// listed for the stream.
+    fn classify(&mut self, v: u32, x: &[Vector3<f64>], fixed: &[bool], frame: &Frame) {
+        let vert = &mut self.vertices[v as usize];
+        if vert.refs == 0 || vert.motion == 1 {
+            return;
+        }
+        let mut p = Vector3::zeros();
+        for a in 0..8 {
+            p += x[vert.nodes[a] as usize] * vert.weights[a];
+        }
+        self.positions[v as usize] = frame.to_world(&p);
+        if vert.motion == 0 {
+            let still = (0..8).all(|a| vert.weights[a] == 0.0 || fixed[vert.nodes[a] as usize]);
+            vert.motion = if still { 1 } else { 2 };
+        }
+        if vert.motion == 2 {
+            self.slot[v as usize] = self.moving.len() as u32;
+            self.moving.push(Moving {
+                vertex: v,
+                nodes: vert.nodes,
+                local: vert.local,
+            });
+        }
+    }
+
+    /// Take a vertex off the moving list (the last entry takes its place).
+    fn unlist(&mut self, v: u32) {
+        let Some(&i) = self.slot.get(v as usize) else {
+            return;
+        };
+        if i == NONE {
+            return;
+        }
+        self.moving.swap_remove(i as usize);
+        if let Some(m) = self.moving.get(i as usize) {
+            self.slot[m.vertex as usize] = i;
+        }
+        self.slot[v as usize] = NONE;
     }
 
     /// All triangles (deterministic order).

@@ -1071,7 +1071,7 @@ fn voxel_embedding(sim: &Simulation, g: usize) -> (u32, [f64; 8]) {
     let p = grid.voxel_coords(g);
     let s = (1usize << el.level) as f64;
     let u: [f64; 3] = std::array::from_fn(|d| (p[d] as f64 + 0.5 - el.origin[d] as f64) / s);
-    (e, std::array::from_fn(|a| hex::shape_value(a, u)))
+    (e, hex::shape_values(u))
 }
 
 /// The deformed world point with weights `w` in element `e`.

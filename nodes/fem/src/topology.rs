@@ -884,5 +884,5 @@ impl BranchedGrid {
 fn old_weights(old: &Element, p: [u32; 3]) -> [f64; 8] {
     let s = (1u32 << old.level) as f64;
     let u: [f64; 3] = std::array::from_fn(|d| (p[d] as f64 - old.origin[d] as f64) / s);
-    std::array::from_fn(|a| crate::hex::shape_value(a, u))
+    crate::hex::shape_values(u)
 }

@@ -260,3 +260,77 @@ fn the_edge_of_a_cut_that_crosses_a_face_twice_is_closed() {
         .unwrap_or_else(|e| panic!("updated locally: {e}"));
     assert_eq!(s.triangle_count(), full.triangle_count());
 }
+
+/// After each cut the embedding is updated for the vertices the cut changed only (the moving
+/// list kept, not rebuilt): the positions must be those of a full rebuild, bit for bit, on a
+/// body deformed everywhere but where it is held.
+#[test]
+fn the_embedding_a_cut_updates_equals_a_full_one() {
+    let scene = Scene::load("sphere").unwrap();
+    let mut grid = scene.build_grid(&mut |_, _| {});
+    let mut s = Surface::extract(&grid);
+    let frame = Frame::identity();
+    let state = |grid: &BranchedGrid| -> (Vec<Vector3<f64>>, Vec<bool>) {
+        (0..grid.nodes())
+            .map(|n| {
+                let r = grid.node_rest(n);
+                let held = r.z < 0.3 * r.norm().max(1e-9) - 0.01;
+                let d = Vector3::new((40.0 * r.y).sin(), (30.0 * r.z).cos(), (20.0 * r.x).sin());
+                (if held { r } else { r + d * 1e-3 }, held)
+            })
+            .unzip()
+    };
+    let (x, fixed) = state(&grid);
+    s.deform(&x, &fixed, &frame);
+    let dims = scene.volume.dims;
+    let mut kept = 0;
+    for cut in 0..6 {
+        let mut touched = Vec::new();
+        let (ci, ck) = (dims[0] / 2 + cut, dims[2] / 2);
+        let changed = if cut % 2 == 1 {
+            // severed, not removed: a few faces along y at the middle, and a slab of them
+            let faces: Vec<u64> = (0..dims[1])
+                .filter(|&j| cut == 5 || j % 5 == 0)
+                .map(|j| 3 * scene.volume.index(ci, j, ck) as u64)
+                .collect();
+            let (upd, _) = grid.sever_faces(&faces);
+            for &f in &upd.severed {
+                let g = (f / 3) as u32;
+                touched.extend([g, g + 1]);
+            }
+            upd.topology_changed
+        } else {
+            // a column of voxels at x = ci, z = ck (the last one long: a slit)
+            for j in 0..dims[1] {
+                let g = scene.volume.index(ci, j, ck);
+                if (cut == 4 || j % 4 == 0) && grid.voxel_element[g] != incise_fem::grid::NONE {
+                    touched.push(g as u32);
+                }
+            }
+            grid.remove_voxels(&touched).topology_changed
+        };
+        kept += usize::from(!changed);
+        assert!(!touched.is_empty(), "cut {cut} cut nothing");
+        s.update_removed(&grid, &touched);
+        if changed {
+            s.refresh_nodes(&grid);
+        }
+        let (x, fixed) = state(&grid);
+        s.deform(&x, &fixed, &frame);
+        let mut full = s.clone();
+        full.refresh_nodes(&grid); // every vertex classified and placed again
+        full.deform(&x, &fixed, &frame);
+        let live: Vec<usize> = (0..s.vertices.len())
+            .filter(|&v| s.is_live(v as u32))
+            .collect();
+        assert!(live.len() > 100);
+        for &v in &live {
+            assert_eq!(
+                s.positions[v], full.positions[v],
+                "cut {cut}, vertex {v}: updated vs rebuilt embedding"
+            );
+        }
+    }
+    // (a cut that changes the topology re-embeds every vertex: the update is the others')
+    assert!(kept >= 2, "only {kept} cuts kept the topology");
+}
