@@ -115,7 +115,7 @@ impl Tissue {
         }
         let applied = self.apply_cut(&cut);
         self.surface
-            .deform(&self.sim.grid, &self.sim.x, &self.sim.fixed, &self.sim.frame);
+            .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
         applied
     }
 

@@ -39,8 +39,6 @@ pub struct Vertex {
     pub area: f64,
     /// The embedding element's nodes (refreshed after topology changes).
     pub nodes: [u32; 8],
-    /// The embedding element (its number in the grid; refreshed with `nodes`).
-    element: u32,
     /// 0: not yet classified, 1: static (every weighted node is fixed; position stored),
     /// 2: moving. Reset when the vertex or its nodes change.
     motion: u8,
@@ -81,14 +79,12 @@ pub struct Surface {
     dirty: Vec<u32>,
 }
 
-/// A moving vertex's embedding, as [`Surface::deform`] reads it: its element (whose nodes the
-/// grid holds: a few thousand elements, in cache, for hundreds of thousands of vertices) and
-/// its place there, whose shape functions are its weights (recomputed): 32 bytes a vertex
-/// streamed, not 104.
+/// A moving vertex's embedding, as [`Surface::deform`] reads it: its place in the element,
+/// whose shape functions are its weights (recomputed: 64 bytes a vertex streamed, not 104).
 #[derive(Clone, Debug)]
 struct Moving {
     vertex: u32,
-    element: u32,
+    nodes: [u32; 8],
     local: [f64; 3],
 }
 
@@ -353,7 +349,6 @@ impl Surface {
             key,
             area: 0.0,
             nodes: grid.elements[grid.voxel_element[g] as usize].nodes,
-            element: grid.voxel_element[g],
             motion: 0,
             severed_axis,
         };
@@ -396,7 +391,6 @@ impl Surface {
                 v.local = Self::local(grid, v.voxel as usize, &v.rest);
                 v.weights = shape_values(v.local);
                 v.nodes = grid.elements[e as usize].nodes;
-                v.element = e;
                 v.motion = 0;
             }
         }
@@ -409,7 +403,6 @@ impl Surface {
             let e = grid.voxel_element[v.voxel as usize];
             if v.refs > 0 && e != NONE {
                 v.nodes = grid.elements[e as usize].nodes;
-                v.element = e;
                 v.motion = 0;
             }
         }
@@ -580,15 +573,7 @@ impl Surface {
     /// Deformed positions (world frame) from the current node positions: the moving vertices'
     /// streamed, the vertices a cut changed classified again (all of them only after the nodes
     /// were renumbered or re-embedded).
-    ///
-    /// `grid` is the one the surface was last embedded in (extracted, updated, re-pointed).
-    pub fn deform(
-        &mut self,
-        grid: &BranchedGrid,
-        x: &[Vector3<f64>],
-        fixed: &[bool],
-        frame: &Frame,
-    ) {
+    pub fn deform(&mut self, x: &[Vector3<f64>], fixed: &[bool], frame: &Frame) {
         let nv = self.vertices.len();
         self.positions.resize(nv, Vector3::zeros());
         self.slot.resize(nv, NONE);
@@ -597,7 +582,7 @@ impl Surface {
             self.moving.clear();
             self.slot.fill(NONE);
             for v in 0..nv as u32 {
-                self.classify(grid, v, x, fixed, frame);
+                self.classify(v, x, fixed, frame);
             }
             self.moving_stale = false;
         } else {
@@ -607,17 +592,16 @@ impl Surface {
             for &v in &dirty {
                 // (listed already: a vertex changed twice)
                 if self.slot[v as usize] == NONE {
-                    self.classify(grid, v, x, fixed, frame);
+                    self.classify(v, x, fixed, frame);
                 }
             }
         }
         self.dirty = dirty;
         self.dirty.clear();
         for m in &self.moving {
-            let nodes = &grid.elements[m.element as usize].nodes;
             let mut p = Vector3::zeros();
             for a in 0..8 {
-                p += x[nodes[a] as usize] * hex::shape_value(a, m.local);
+                p += x[m.nodes[a] as usize] * hex::shape_value(a, m.local);
             }
             self.positions[m.vertex as usize] = frame.to_world(&p);
         }
@@ -625,14 +609,7 @@ impl Surface {
 
     /// A live vertex's position, its motion classified where it is not yet; a moving one is
     /// listed for the stream.
-    fn classify(
-        &mut self,
-        grid: &BranchedGrid,
-        v: u32,
-        x: &[Vector3<f64>],
-        fixed: &[bool],
-        frame: &Frame,
-    ) {
+    fn classify(&mut self, v: u32, x: &[Vector3<f64>], fixed: &[bool], frame: &Frame) {
         let vert = &mut self.vertices[v as usize];
         if vert.refs == 0 || vert.motion == 1 {
             return;
@@ -648,10 +625,9 @@ impl Surface {
         }
         if vert.motion == 2 {
             self.slot[v as usize] = self.moving.len() as u32;
-            debug_assert_eq!(vert.nodes, grid.elements[vert.element as usize].nodes);
             self.moving.push(Moving {
                 vertex: v,
-                element: vert.element,
+                nodes: vert.nodes,
                 local: vert.local,
             });
         }

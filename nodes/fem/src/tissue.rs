@@ -316,7 +316,7 @@ impl Tissue {
     /// A tissue with several tools (ids as the tools say: each device's poses drive its tool).
     pub fn with_tools(sim: Simulation, tools: Vec<Tool>) -> Self {
         let mut surface = Surface::extract(&sim.grid);
-        surface.deform(&sim.grid, &sim.x, &sim.fixed, &sim.frame);
+        surface.deform(&sim.x, &sim.fixed, &sim.frame);
         let compliance_every = sim.params.compliance_every;
         Self {
             faults: Vec::new(),
@@ -441,7 +441,7 @@ impl Tissue {
                 t.swept_from = None;
             }
             self.surface
-                .deform(&self.sim.grid, &self.sim.x, &self.sim.fixed, &self.sim.frame);
+                .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
             st.fem = t2.elapsed().as_secs_f64();
             return Ok(st);
         }
@@ -490,7 +490,7 @@ impl Tissue {
         // embed: the surface follows the new state (new vertices of a cut included), so that
         // the next collision, viewers and exports all see the step's result
         self.surface
-            .deform(&self.sim.grid, &self.sim.x, &self.sim.fixed, &self.sim.frame);
+            .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
         let t8 = Instant::now();
         st.embed = (t8 - t7).as_secs_f64();
         st.collision = (t2 - t1).as_secs_f64() - st.part_collision;
@@ -506,7 +506,7 @@ impl Tissue {
     /// inverted elements are counted again, nothing is undoable.
     pub(crate) fn refresh_after_resume(&mut self) {
         self.surface
-            .deform(&self.sim.grid, &self.sim.x, &self.sim.fixed, &self.sim.frame);
+            .deform(&self.sim.x, &self.sim.fixed, &self.sim.frame);
         self.inverted = self.sim.inverted_elements();
         self.undo = None;
     }

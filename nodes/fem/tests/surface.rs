@@ -117,7 +117,7 @@ fn surface_follows_a_rigid_motion_of_the_nodes() {
     let x: Vec<Vector3<f64>> = (0..grid.nodes())
         .map(|n| rot * grid.node_rest(n) + t)
         .collect();
-    s.deform(&grid, &x, &vec![false; grid.nodes()], &Frame::identity());
+    s.deform(&x, &vec![false; grid.nodes()], &Frame::identity());
     for (v, vert) in s.vertices.iter().enumerate() {
         if s.is_live(v as u32) {
             let expect = rot * vert.rest + t;
@@ -281,7 +281,7 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
             .unzip()
     };
     let (x, fixed) = state(&grid);
-    s.deform(&grid, &x, &fixed, &frame);
+    s.deform(&x, &fixed, &frame);
     let dims = scene.volume.dims;
     let mut kept = 0;
     for cut in 0..6 {
@@ -316,10 +316,10 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
             s.refresh_nodes(&grid);
         }
         let (x, fixed) = state(&grid);
-        s.deform(&grid, &x, &fixed, &frame);
+        s.deform(&x, &fixed, &frame);
         let mut full = s.clone();
         full.refresh_nodes(&grid); // every vertex classified and placed again
-        full.deform(&grid, &x, &fixed, &frame);
+        full.deform(&x, &fixed, &frame);
         let live: Vec<usize> = (0..s.vertices.len())
             .filter(|&v| s.is_live(v as u32))
             .collect();
