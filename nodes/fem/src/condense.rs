@@ -165,7 +165,11 @@ impl Condensed {
 
     fn summary(&self) -> &MassSummary {
         let s = self.summary.get_or_init(|| MassSummary::of(&self.m));
-        debug_assert_eq!(*s, MassSummary::of(&self.m), "M changed without mass_changed");
+        debug_assert_eq!(
+            *s,
+            MassSummary::of(&self.m),
+            "M changed without mass_changed"
+        );
         s
     }
 

@@ -328,7 +328,9 @@ impl BranchedGrid {
         // cells, not a pass over every element for each)
         let mut born: BTreeMap<[u32; 3], Vec<u32>> = BTreeMap::new();
         for e in old_elements..self.elements.len() {
-            born.entry(self.elements[e].cell).or_default().push(e as u32);
+            born.entry(self.elements[e].cell)
+                .or_default()
+                .push(e as u32);
         }
         for c in &affected_cells {
             let ci = cell_index(
@@ -387,11 +389,7 @@ impl BranchedGrid {
 
     /// Drop the dead elements and renumber the rest (voxels, cells follow); each kept
     /// element's source (the element whose state it inherits).
-    fn compact_elements(
-        &mut self,
-        dead: &HashSet<u32>,
-        element_source: &[u32],
-    ) -> Vec<u32> {
+    fn compact_elements(&mut self, dead: &HashSet<u32>, element_source: &[u32]) -> Vec<u32> {
         if dead.is_empty() {
             // nothing to drop: the numbering stands (a cut that only severs, the common case,
             // costs the cut's cells, not a pass over the body)
