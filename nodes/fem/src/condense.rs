@@ -135,16 +135,10 @@ impl MassSummary {
         } else {
             [0.5; 3]
         };
-        let mut sum = 0.0;
-        for a in 0..8 {
-            for b in 0..8 {
-                sum += m[(3 * a, 3 * b)];
-            }
-        }
         Self {
             lumped,
             centre,
-            total: sum,
+            total,
         }
     }
 }

@@ -69,7 +69,8 @@ pub struct Surface {
     /// Bumped whenever the triangles change (a cut): what caches of them compare.
     pub generation: u64,
     /// The moving vertices' embeddings, packed ([`Surface::deform`] streams these, not the
-    /// whole vertices: a third of the bytes at 1 mm); rebuilt after any vertex changed.
+    /// whole vertices: a third of the bytes at 1 mm); the vertices a cut changed are listed
+    /// again ([`Surface::deform`]), all of them after the nodes were renumbered.
     moving: Vec<Moving>,
     moving_stale: bool,
     /// Each vertex's index in `moving` (or [`NONE`]).
