@@ -425,6 +425,15 @@ impl Smoother {
 }
 
 impl Smoother {
+    /// Its sweeps on its own operator (no shift).
+    fn sweep(&self) -> Sweep<'_> {
+        Sweep {
+            blocks: &self.blocks,
+            dinv: &self.dinv,
+            shift: &[],
+        }
+    }
+
     /// Y = A X for `k` interleaved columns, in double precision: from the copy with the vector
     /// kernels where they run (and the copy was loaded from `a`), else from `a` itself.
     fn mul(&self, a: &System, x: &[f64], y: &mut [f64], k: usize) {
@@ -510,7 +519,7 @@ fn row_blocks<'a>(
 #[allow(clippy::too_many_arguments)]
 fn gauss_seidel<const K: usize>(
     a: &System,
-    sm: &Smoother,
+    sm: Sweep<'_>,
     r: &[f64],
     x: &mut [f64],
     k: usize,
@@ -534,8 +543,39 @@ fn gauss_seidel<const K: usize>(
     let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
     for q in 0..nb {
         let b = if forward { q } else { nb - 1 - q };
-        block_row::<K>(a, &sm.blocks, b, x, k, from_zero && forward, &mut ax);
-        update(&sm.dinv[b], &ax, r, x, b, k);
+        block_row::<K>(a, sm.blocks, b, x, k, from_zero && forward, &mut ax);
+        sm.update(&mut ax, r, x, b, k);
+    }
+}
+
+/// What a level's sweeps read: its stored blocks, the inverses of its diagonal blocks, and an
+/// optional diagonal shift: with `shift` (one value s_b per node block) the sweeps and the
+/// residual are those of A − S, S = diag(s_b I), from A's blocks (`dinv` then holds
+/// (D_b − s_b I)⁻¹): the contact model's compliance runs on the step's fine level this way.
+#[derive(Clone, Copy)]
+struct Sweep<'a> {
+    blocks: &'a [f32],
+    dinv: &'a [Matrix3<f64>],
+    shift: &'a [f64],
+}
+
+impl Sweep<'_> {
+    /// (A x)_b → ((A − S) x)_b in `ax`, for the `k` columns of node block `b`.
+    #[inline(always)]
+    fn shifted(&self, ax: &mut [f64], x: &[f64], b: usize, k: usize) {
+        if let Some(&s) = self.shift.get(b) {
+            let m = 3 * k;
+            for (o, xi) in ax[..m].iter_mut().zip(&x[b * m..b * m + m]) {
+                *o -= s * xi;
+            }
+        }
+    }
+
+    /// x_b += D_b⁻¹ (r − A x)_b for each of the `k` columns, `ax` = (A x)_b (shifted here).
+    #[inline(always)]
+    fn update(&self, ax: &mut [f64], r: &[f64], x: &mut [f64], b: usize, k: usize) {
+        self.shifted(ax, x, b, k);
+        update(&self.dinv[b], ax, r, x, b, k);
     }
 }
 
@@ -559,7 +599,7 @@ fn update(d: &Matrix3<f64>, ax: &[f64], r: &[f64], x: &mut [f64], b: usize, k: u
 /// res = r − A x from the smoother's blocks.
 fn residual<const K: usize>(
     a: &System,
-    sm: &Smoother,
+    sm: Sweep<'_>,
     r: &[f64],
     x: &[f64],
     res: &mut [f64],
@@ -581,7 +621,8 @@ fn residual<const K: usize>(
     let m = 3 * k;
     let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
     for b in 0..a.blocks() {
-        block_row::<K>(a, &sm.blocks, b, x, k, false, &mut ax);
+        block_row::<K>(a, sm.blocks, b, x, k, false, &mut ax);
+        sm.shifted(&mut ax, x, b, k);
         for j in 0..m {
             res[b * m + j] = r[b * m + j] - ax[j];
         }
@@ -617,6 +658,35 @@ pub struct Multigrid {
     /// The same on the coarser levels.
     pub coarse_sweeps: usize,
     ready: bool,
+    /// Counts the renewals of the coarse operators (what [`Shifted`] was made from).
+    generation: u64,
+    /// V-cycles for a shifted system A − S on the same hierarchy
+    /// ([`Multigrid::prepare_shifted`]).
+    second: Option<Shifted>,
+}
+
+/// A coarser level's operator for the shifted system: Pᵀ (finer A − S) P = A_c − S_c, and its
+/// smoother.
+struct ShiftedLevel {
+    /// S_c = Pᵀ S_finer P on the level's pattern (fixed while the shift and hierarchy are).
+    mass: System,
+    a: System,
+    sm: Smoother,
+}
+
+/// V-cycles for A − S, S = diag(s_b I) over the fine node blocks, on a hierarchy built for A:
+/// the fine level sweeps A's own stored blocks with the shift ([`Sweep`]); the coarser ones
+/// hold A_c − S_c, S_c the Galerkin product of S (exact: the same coarse operators as a
+/// hierarchy of A − S's own, for a few small passes instead of a fine load and refresh).
+struct Shifted {
+    shift: Vec<f64>,
+    fine_dinv: Vec<Matrix3<f64>>,
+    levels: Vec<ShiftedLevel>,
+    coarsest: Option<Factor>,
+    /// The coarsest shifted values with the factor's tiny diagonal shift (a buffer).
+    values: Vec<f64>,
+    /// The [`Multigrid::generation`] its coarse operators are from (`None`: not yet made).
+    generation: Option<u64>,
 }
 
 impl Multigrid {
@@ -664,6 +734,8 @@ impl Multigrid {
             sweeps: SWEEPS,
             coarse_sweeps: COARSE_SWEEPS,
             ready: false,
+            generation: 0,
+            second: None,
         }
     }
 
@@ -697,24 +769,129 @@ impl Multigrid {
             Some(f) => f,
             None => self.coarsest.insert(Factor::analyse(coarsest.symbolic())?),
         };
-        // a coarse function that only fixed or cut-off fine nodes would carry makes Pᵀ A P
-        // singular along it; a shift far below the diagonal keeps the factor defined there
-        // without changing the correction elsewhere
-        let shifted = &mut self.shifted;
-        shifted.clear();
-        shifted.extend_from_slice(&coarsest.values);
-        for &d in &coarsest.diag {
-            shifted[d] *= 1.0 + 1e-10;
-            if !(shifted[d] > 0.0) {
-                shifted[d] = 1e-30;
-            }
-        }
-        factor.factorize(faer::sparse::SparseColMatRef::new(
-            coarsest.symbolic(),
-            shifted,
-        ))?;
+        factorize_coarsest(factor, coarsest, &mut self.shifted)?;
+        self.generation += 1;
         self.ready = true;
         Ok(())
+    }
+
+    /// Prepare V-cycles for A − S ([`Multigrid::apply_shifted`]), S = diag(s_b I) with
+    /// `shift` one s_b ≥ 0 per node block and A − S positive definite, on `a`, the system
+    /// [`Multigrid::prepare`] was last given (its fine blocks are what the sweeps read). The
+    /// coarse S_c are made when the shift changes, the coarse A_c − S_c when A_c were renewed.
+    pub fn prepare_shifted(&mut self, a: &System, shift: &[f64]) -> Result<(), SimError> {
+        assert!(self.ready, "refresh before prepare_shifted");
+        assert_eq!(shift.len(), a.blocks());
+        let second = match &mut self.second {
+            Some(s) if s.shift == shift => s,
+            slot => {
+                // S_c level by level from the fine diagonal (a pattern of its diagonal blocks)
+                let diag: Vec<Vec<u32>> = (0..a.blocks() as u32).map(|b| vec![b]).collect();
+                let mut finer = System::from_block_pattern(&diag);
+                for (b, &sb) in shift.iter().enumerate() {
+                    for c in 0..3 {
+                        let d = finer.diag[3 * b + c];
+                        finer.values[d] = sb;
+                    }
+                }
+                let mut levels = Vec::with_capacity(self.levels.len());
+                for l in &self.levels {
+                    let mut mass = l.a.clone();
+                    galerkin_values(&finer, &l.p, &mut mass, &mut self.slot);
+                    finer = mass.clone();
+                    levels.push(ShiftedLevel {
+                        mass,
+                        a: l.a.clone(),
+                        sm: Smoother::default(),
+                    });
+                }
+                slot.insert(Shifted {
+                    shift: shift.to_vec(),
+                    fine_dinv: Vec::new(),
+                    levels,
+                    coarsest: None,
+                    values: Vec::new(),
+                    generation: None,
+                })
+            }
+        };
+        if second.generation != Some(self.generation) {
+            second.generation = None;
+            for (l, sl) in self.levels.iter().zip(&mut second.levels) {
+                for ((o, v), m) in sl.a.values.iter_mut().zip(&l.a.values).zip(&sl.mass.values) {
+                    *o = v - m;
+                }
+            }
+            let last = second.levels.len();
+            for l in second.levels.iter_mut().take(last.saturating_sub(1)) {
+                l.sm.load(&l.a, false)?;
+            }
+            // the coarsest shifted operator: the last level's, or the fine one's shifted
+            let fine_shifted;
+            let coarsest = match second.levels.last() {
+                Some(l) => &l.a,
+                None => {
+                    let mut f = a.clone();
+                    for (b, &sb) in shift.iter().enumerate() {
+                        for c in 0..3 {
+                            f.values[f.diag[3 * b + c]] -= sb;
+                        }
+                    }
+                    fine_shifted = f;
+                    &fine_shifted
+                }
+            };
+            let factor = match second.coarsest.as_mut() {
+                Some(f) => f,
+                None => second
+                    .coarsest
+                    .insert(Factor::analyse(coarsest.symbolic())?),
+            };
+            factorize_coarsest(factor, coarsest, &mut second.values)?;
+            second.generation = Some(self.generation);
+        }
+        // the fine diagonal blocks are this step's: their shifted inverses every time
+        second.fine_dinv.clear();
+        for (b, &sb) in shift.iter().enumerate() {
+            let d = a.diagonal_block(b) - Matrix3::identity() * sb;
+            let inv = d.try_inverse().filter(|m| m.iter().all(|x| x.is_finite()));
+            second.fine_dinv.push(inv.ok_or_else(|| {
+                SimError::NotPositiveDefinite(format!(
+                    "singular shifted diagonal block at node {b}"
+                ))
+            })?);
+        }
+        Ok(())
+    }
+
+    /// z ← one V-cycle on (A − S) z = r from z = 0 ([`Multigrid::apply`]'s, after
+    /// [`Multigrid::prepare_shifted`]).
+    pub fn apply_shifted(&mut self, a: &System, r: &[f64], z: &mut [f64], k: usize) {
+        let second = self
+            .second
+            .as_mut()
+            .expect("prepare_shifted before apply_shifted");
+        assert!(second.generation == Some(self.generation) && second.fine_dinv.len() == a.blocks());
+        let factor = second.coarsest.as_mut().expect("made with its operators");
+        let sweep = Sweep {
+            blocks: &self.fine.blocks,
+            dinv: &second.fine_dinv,
+            shift: &second.shift,
+        };
+        cycle(
+            a,
+            sweep,
+            r,
+            z,
+            &mut self.fine_res,
+            &mut self.levels,
+            Some(&second.levels),
+            factor,
+            &mut self.coarse_cols,
+            self.sweeps,
+            self.coarse_sweeps,
+            k,
+        );
     }
 
     /// Prepare a cycle on `a` (the current system): the fine smoother's diagonal.
@@ -734,27 +911,14 @@ impl Multigrid {
     /// (interleaved: unknown i's column c at i·k + c).
     pub fn apply(&mut self, a: &System, r: &[f64], z: &mut [f64], k: usize) {
         let factor = self.coarsest.as_mut().expect("refresh before apply");
-        self.fine_res.resize(a.n * k, 0.0);
-        for l in &mut self.levels {
-            for v in [&mut l.r, &mut l.x, &mut l.res] {
-                v.resize(l.a.n * k, 0.0);
-            }
-        }
-        self.coarse_cols
-            .resize(self.levels.last().map_or(a.n, |l| l.a.n) * k, 0.0);
-        let run = match k {
-            1 => vcycle::<1>,
-            6 => vcycle::<6>,
-            12 => vcycle::<12>,
-            _ => vcycle::<0>,
-        };
-        run(
+        cycle(
             a,
-            &self.fine,
+            self.fine.sweep(),
             r,
             z,
             &mut self.fine_res,
             &mut self.levels,
+            None,
             factor,
             &mut self.coarse_cols,
             self.sweeps,
@@ -764,14 +928,83 @@ impl Multigrid {
     }
 }
 
+/// Factorise `coarsest` into `factor` through `buf`: a coarse function that only fixed or
+/// cut-off fine nodes would carry makes Pᵀ A P singular along it; a shift far below the
+/// diagonal keeps the factor defined there without changing the correction elsewhere.
+fn factorize_coarsest(
+    factor: &mut Factor,
+    coarsest: &System,
+    buf: &mut Vec<f64>,
+) -> Result<(), SimError> {
+    buf.clear();
+    buf.extend_from_slice(&coarsest.values);
+    for &d in &coarsest.diag {
+        buf[d] *= 1.0 + 1e-10;
+        if !(buf[d] > 0.0) {
+            buf[d] = 1e-30;
+        }
+    }
+    factor.factorize(faer::sparse::SparseColMatRef::new(coarsest.symbolic(), buf))
+}
+
+/// One V-cycle from the fine level (`a`, swept by `sm`) with its vectors sized for `k` columns
+/// and the kernel of that width.
+#[allow(clippy::too_many_arguments)]
+fn cycle(
+    a: &System,
+    sm: Sweep<'_>,
+    r: &[f64],
+    z: &mut [f64],
+    fine_res: &mut Vec<f64>,
+    levels: &mut [Level],
+    shifted: Option<&[ShiftedLevel]>,
+    factor: &mut Factor,
+    coarse_cols: &mut Vec<f64>,
+    sweeps: usize,
+    coarse_sweeps: usize,
+    k: usize,
+) {
+    fine_res.resize(a.n * k, 0.0);
+    for l in levels.iter_mut() {
+        for v in [&mut l.r, &mut l.x, &mut l.res] {
+            v.resize(l.a.n * k, 0.0);
+        }
+    }
+    coarse_cols.resize(levels.last().map_or(a.n, |l| l.a.n) * k, 0.0);
+    let run = match k {
+        1 => vcycle::<1>,
+        6 => vcycle::<6>,
+        12 => vcycle::<12>,
+        _ => vcycle::<0>,
+    };
+    run(
+        a,
+        sm,
+        r,
+        z,
+        fine_res,
+        levels,
+        shifted,
+        factor,
+        coarse_cols,
+        sweeps,
+        coarse_sweeps,
+        k,
+    );
+}
+
+/// One V-cycle on level `a` (swept by `sm`) from x = 0. `shifted`: the coarser levels' operators
+/// and smoothers are these (one per level of `coarser`, the same patterns) instead of the
+/// levels' own.
 #[allow(clippy::too_many_arguments)]
 fn vcycle<const K: usize>(
     a: &System,
-    sm: &Smoother,
+    sm: Sweep<'_>,
     r: &[f64],
     x: &mut [f64],
     res: &mut [f64],
     coarser: &mut [Level],
+    shifted: Option<&[ShiftedLevel]>,
     factor: &mut Factor,
     cols: &mut [f64],
     sweeps: usize,
@@ -808,9 +1041,13 @@ fn vcycle<const K: usize>(
                 x: xc,
                 res: resc,
             } = next;
+            let (ac, dc, shifted) = match shifted {
+                Some([l, more @ ..]) => (&l.a, l.sm.sweep(), Some(more)),
+                _ => (&*ac, dc.sweep(), None),
+            };
             p.restrict(res, rc, k);
             let cs = coarse_sweeps; // every coarser level sweeps as the coarse ones do
-            vcycle::<K>(ac, dc, rc, xc, resc, rest, factor, cols, cs, cs, k);
+            vcycle::<K>(ac, dc, rc, xc, resc, rest, shifted, factor, cols, cs, cs, k);
             p.prolong_add(xc, x, k);
             for _ in 0..sweeps {
                 gauss_seidel::<K>(a, sm, r, x, k, false, false);
@@ -827,7 +1064,7 @@ fn vcycle<const K: usize>(
 /// precision (`smoother!`); the products CG itself uses are double.
 #[cfg(target_arch = "x86_64")]
 mod simd {
-    use super::{row_blocks, update, Smoother, BLOCK, EXACT};
+    use super::{row_blocks, Sweep, BLOCK, EXACT};
     use crate::solver::System;
     use std::arch::x86_64::*;
 
@@ -1068,7 +1305,7 @@ mod simd {
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $gs(
                 a: &System,
-                sm: &Smoother,
+                sm: Sweep<'_>,
                 r: &[f64],
                 x: &mut [f64],
                 forward: bool,
@@ -1082,9 +1319,9 @@ mod simd {
                     let pf = if forward { PF } else { -PF };
                     for q in 0..nb {
                         let b = if forward { q } else { nb - 1 - q };
-                        let (nbs, vals) = row_blocks(a, &sm.blocks, b, from_zero && forward);
-                        let ax = $row!(nbs, vals, &x32[..], pf);
-                        update(&sm.dinv[b], &ax, r, x, b, $k);
+                        let (nbs, vals) = row_blocks(a, sm.blocks, b, from_zero && forward);
+                        let mut ax = $row!(nbs, vals, &x32[..], pf);
+                        sm.update(&mut ax, r, x, b, $k);
                         for c in M * b..M * b + M {
                             x32[c] = x[c] as f32;
                         }
@@ -1094,14 +1331,15 @@ mod simd {
 
             /// res = r − A X, A X summed in single precision. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
-            pub unsafe fn $res(a: &System, sm: &Smoother, r: &[f64], x: &[f64], res: &mut [f64]) {
+            pub unsafe fn $res(a: &System, sm: Sweep<'_>, r: &[f64], x: &[f64], res: &mut [f64]) {
                 const M: usize = 3 * $k;
                 X32.with_borrow_mut(|x32| {
                     x32.clear();
                     x32.extend(x.iter().map(|&v| v as f32));
                     for b in 0..a.blocks() {
-                        let (nbs, vals) = row_blocks(a, &sm.blocks, b, false);
-                        let ax = $row!(nbs, vals, &x32[..], PF);
+                        let (nbs, vals) = row_blocks(a, sm.blocks, b, false);
+                        let mut ax = $row!(nbs, vals, &x32[..], PF);
+                        sm.shifted(&mut ax, x, b, $k);
                         for i in 0..M {
                             res[M * b + i] = r[M * b + i] - ax[i];
                         }
@@ -1187,6 +1425,105 @@ mod tests {
             .fold(0.0, f64::max)
     }
 
+    /// The mesh of [`lattice_system`]'s 5 × 4 × 3 nodes: unit cells, every node an unknown.
+    fn lattice_mesh() -> Mesh {
+        let (nx, ny, nz) = (5u32, 4u32, 3u32);
+        let id = |i: u32, j: u32, k: u32| (k * ny + j) * nx + i;
+        let mut elements = Vec::new();
+        for k in 0..nz - 1 {
+            for j in 0..ny - 1 {
+                for i in 0..nx - 1 {
+                    let nodes = std::array::from_fn(|c| {
+                        let [di, dj, dk] = crate::hex::corner(c);
+                        id(i + di as u32, j + dj as u32, k + dk as u32)
+                    });
+                    elements.push(MeshElement {
+                        origin: [i, j, k],
+                        size: 1,
+                        nodes,
+                    });
+                }
+            }
+        }
+        let lattice = (0..nx * ny * nz)
+            .map(|n| [n % nx, n / nx % ny, n / (nx * ny)])
+            .collect();
+        Mesh {
+            elements,
+            lattice,
+            unknown: (0..nx * ny * nz).collect(),
+            unknowns: (nx * ny * nz) as usize,
+        }
+    }
+
+    /// The V-cycle for A − S on A's hierarchy (the fine level sweeping A's blocks with the
+    /// shift, the coarse levels A_c − S_c) is the V-cycle of a hierarchy built for A − S
+    /// itself, to the single precision the smoothers store: its coarse operators are exactly
+    /// Galerkin's, its sweeps exactly Gauss–Seidel's on A − S.
+    #[test]
+    fn the_shifted_cycle_is_the_shifted_systems_own() {
+        let mesh = lattice_mesh();
+        let a = lattice_system();
+        let shift: Vec<f64> = (0..a.blocks()).map(|b| 5.0 + (b % 7) as f64).collect();
+        let mut shifted = a.clone();
+        for (b, &sb) in shift.iter().enumerate() {
+            for c in 0..3 {
+                shifted.values[shifted.diag[3 * b + c]] -= sb;
+            }
+        }
+        let mut own = Multigrid::build(&mesh, 1, &shifted, 10);
+        own.refresh(&shifted).unwrap();
+        own.prepare(&shifted).unwrap();
+        let mut mg = Multigrid::build(&mesh, 1, &a, 10);
+        assert!(mg.level_dofs(a.n).len() >= 3, "{:?}", mg.level_dofs(a.n));
+        mg.refresh(&a).unwrap();
+        mg.prepare(&a).unwrap();
+        mg.prepare_shifted(&a, &shift).unwrap();
+        // the coarse operators themselves, to rounding: Galerkin's of A − S
+        let second = mg.second.as_ref().unwrap();
+        assert_eq!(second.levels.len(), own.levels.len());
+        for (sl, ol) in second.levels.iter().zip(&own.levels) {
+            let scale = ol.a.values.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let d = max_diff(&sl.a.values, &ol.a.values);
+            assert!(d < 1e-12 * scale, "coarse operator {d:e} of {scale:e}");
+        }
+        for k in [1usize, 6] {
+            let r: Vec<f64> = (0..a.n * k).map(|i| (i as f64 * 0.23).sin()).collect();
+            let (mut z, mut z_own, mut z_plain) =
+                (vec![0.0; a.n * k], vec![0.0; a.n * k], vec![0.0; a.n * k]);
+            mg.apply_shifted(&a, &r, &mut z, k);
+            own.apply(&shifted, &r, &mut z_own, k);
+            mg.apply(&a, &r, &mut z_plain, k);
+            let scale = z_own.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let d = max_diff(&z, &z_own);
+            assert!(d < 1e-5 * scale, "k = {k}: {d:e} of {scale:e}");
+            // and the shift matters: A's own cycle is far from it
+            assert!(max_diff(&z_plain, &z_own) > 1e-2 * scale, "k = {k}");
+        }
+        // a renewal of A's coarse operators renews the shifted ones
+        let mut b = a.clone();
+        for v in &mut b.values {
+            *v *= 1.5;
+        }
+        let mut shifted_b = b.clone();
+        for (i, sb) in shift.iter().enumerate() {
+            for c in 0..3 {
+                shifted_b.values[shifted_b.diag[3 * i + c]] -= sb;
+            }
+        }
+        mg.refresh(&b).unwrap();
+        mg.prepare(&b).unwrap();
+        mg.prepare_shifted(&b, &shift).unwrap();
+        own.refresh(&shifted_b).unwrap();
+        own.prepare(&shifted_b).unwrap();
+        let r: Vec<f64> = (0..a.n).map(|i| (i as f64 * 0.41).cos()).collect();
+        let (mut z, mut z_own) = (vec![0.0; a.n], vec![0.0; a.n]);
+        mg.apply_shifted(&b, &r, &mut z, 1);
+        own.apply(&shifted_b, &r, &mut z_own, 1);
+        let scale = z_own.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(max_diff(&z, &z_own) < 1e-5 * scale, "after a renewal");
+    }
+
     /// The vector kernels (one column, six) compute what the portable ones do, to the rounding
     /// of a fused multiply-add: both Gauss–Seidel directions, the first sweep from zero, the
     /// residual and the double-precision product; and that product is `System::mul`'s.
@@ -1241,20 +1578,20 @@ mod tests {
                 let mut x = vec![0.0; a.n * k];
                 let mut res = vec![0.0; a.n * k];
                 let mut prod = vec![0.0; a.n * k];
-                type Sweep = fn(&System, &Smoother, &[f64], &mut [f64], usize, bool, bool);
-                type Residual = fn(&System, &Smoother, &[f64], &[f64], &mut [f64], usize);
-                let (gs, rs): (Sweep, Residual) = match k {
+                type Gs = fn(&System, Sweep<'_>, &[f64], &mut [f64], usize, bool, bool);
+                type Residual = fn(&System, Sweep<'_>, &[f64], &[f64], &mut [f64], usize);
+                let (gs, rs): (Gs, Residual) = match k {
                     1 => (gauss_seidel::<1>, residual::<1>),
                     _ => (gauss_seidel::<6>, residual::<6>),
                 };
-                gs(&a, &sm, &r, &mut x, k, true, true);
-                gs(&a, &sm, &r, &mut x, k, true, false);
-                gs(&a, &sm, &r, &mut x, k, false, false);
-                rs(&a, &sm, &r, &x, &mut res, k);
+                gs(&a, sm.sweep(), &r, &mut x, k, true, true);
+                gs(&a, sm.sweep(), &r, &mut x, k, true, false);
+                gs(&a, sm.sweep(), &r, &mut x, k, false, false);
+                rs(&a, sm.sweep(), &r, &x, &mut res, k);
                 sm.mul(&a, &x, &mut prod, k);
                 // and the kernel for any width, on the same data
                 let mut xg = vec![0.0; a.n * k];
-                gauss_seidel::<0>(&a, &sm, &r, &mut xg, k, true, true);
+                gauss_seidel::<0>(&a, sm.sweep(), &r, &mut xg, k, true, true);
                 PORTABLE.with(|p| p.set(false));
                 (x, res, prod, xg)
             };
@@ -1285,8 +1622,8 @@ mod tests {
             let mut x1 = vec![0.0; a.n * k];
             PORTABLE.with(|p| p.set(true));
             match k {
-                1 => gauss_seidel::<1>(&a, &sm, &r, &mut x1, k, true, false),
-                _ => gauss_seidel::<6>(&a, &sm, &r, &mut x1, k, true, false),
+                1 => gauss_seidel::<1>(&a, sm.sweep(), &r, &mut x1, k, true, false),
+                _ => gauss_seidel::<6>(&a, sm.sweep(), &r, &mut x1, k, true, false),
             }
             PORTABLE.with(|p| p.set(false));
             assert!(

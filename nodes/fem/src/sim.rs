@@ -238,6 +238,8 @@ pub struct Simulation {
     compliance_guess: Vec<f64>,
     /// The compliance's right-hand sides and solutions, interleaved (buffers).
     compliance_work: (Vec<f64>, Vec<f64>),
+    /// The diagonal shift s·M that turns the step's matrix into the compliance's (a buffer).
+    compliance_shift: Vec<f64>,
     /// What `system` holds when it is a step's matrix cm·M + ck·(K + springs) at the current
     /// rotations: (cm, ck) and the springs it was assembled with (`None`: anything else).
     assembled: Option<(f64, f64, Vec<ContactSpring>)>,
@@ -292,6 +294,7 @@ impl Simulation {
             compliance_solver,
             compliance_guess: Vec::new(),
             compliance_work: (Vec::new(), Vec::new()),
+            compliance_shift: Vec::new(),
             assembled: None,
             rhs: Vec::new(),
             sol: Vec::new(),
@@ -783,11 +786,12 @@ impl Simulation {
         self.update_rotations();
         self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt);
         self.assemble_springs(dt * beta + dt * dt);
-        self.assembled = Some((1.0 + dt * alpha, dt * beta + dt * dt, self.springs.clone()));
         // (M + dt C + dt² K) v⁺ = M v + dt f, solved from the guess v⁺ = v
         self.fill_rhs(|m, v, f| m * v + dt * f, |_, v| v);
         let t1 = Instant::now();
         let ss = self.solver.solve(&self.system, &self.rhs, &mut self.sol)?;
+        // only once solved: the solver's multigrid is then prepared on this matrix as well
+        self.assembled = Some((1.0 + dt * alpha, dt * beta + dt * dt, self.springs.clone()));
         let t2 = Instant::now();
         for n in 0..self.eq.len() {
             let e = self.eq[n];
@@ -1337,22 +1341,50 @@ impl Simulation {
     /// Solve (K + contact springs + M/T²) X = B for several right-hand sides over the free dofs
     /// (columns of `b`, length `dofs()` each): the tissue's compliance over a horizon T, which the
     /// contact model needs (T → ∞ is the static compliance; a finite T keeps parts that a cut set
-    /// free well-posed). Overwrites the assembled system (the next step rebuilds it).
+    /// free well-posed). With the multigrid, right after a step, the step's matrix and
+    /// hierarchy serve with a diagonal shift; otherwise this overwrites the assembled system
+    /// (the next step rebuilds it).
     pub fn solve_compliance(&mut self, b: &mut [Vec<f64>], horizon: f64) -> Result<(), SimError> {
         let mg = self.compliance_solver.method == Method::PcgMultigrid;
-        match self.assembled.take() {
-            // the step's matrix holds K + springs already: (A − cm M)/ck + M/T², no assembly
-            Some((cm, ck, springs)) if mg && springs == self.springs => {
-                let inv = 1.0 / ck;
-                for v in &mut self.system.values {
-                    *v *= inv;
+        // The step's matrix A = cm M + ck (K + springs) with M lumped (diagonal), so
+        // ck (K + springs + M/T²) = A − s M, s = cm − ck/T²: the step's own matrix and V-cycle
+        // serve, with a diagonal shift in CG's product (no assembly, load or hierarchy of the
+        // compliance's own). A − s M ⪰ (1 − s/cm) A, so the step's V-cycle preconditions it
+        // (the brain's dt = 10 ms, T = 25 ms: 1 − s/cm = 0.32).
+        let shared = match &self.assembled {
+            Some((cm, ck, springs))
+                if mg && *springs == self.springs && self.solver.multigrid_ready() =>
+            {
+                Some((*cm, *ck))
+            }
+            _ => None,
+        };
+        match shared {
+            Some((cm, ck)) => {
+                let s = cm - ck / (horizon * horizon);
+                let shift = &mut self.compliance_shift;
+                shift.clear();
+                shift.resize(self.system.blocks(), 0.0);
+                for (n, &e) in self.eq.iter().enumerate() {
+                    if e != NONE {
+                        shift[e as usize] = s * self.mass[n];
+                    }
                 }
-                self.add_mass(1.0 / (horizon * horizon) - cm / ck);
             }
-            _ => {
-                self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
-                self.assemble_springs(1.0);
-            }
+            None => match self.assembled.take() {
+                // the step's matrix holds K + springs already: (A − cm M)/ck + M/T², no assembly
+                Some((cm, ck, springs)) if mg && springs == self.springs => {
+                    let inv = 1.0 / ck;
+                    for v in &mut self.system.values {
+                        *v *= inv;
+                    }
+                    self.add_mass(1.0 / (horizon * horizon) - cm / ck);
+                }
+                _ => {
+                    self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
+                    self.assemble_springs(1.0);
+                }
+            },
         }
         let n = self.system.n;
         if mg {
@@ -1371,15 +1403,28 @@ impl Simulation {
                 rhs.resize(n * kk, 0.0);
                 x.resize(n * kk, 0.0);
                 let guess = &self.compliance_guess[c0 * n..(c0 + kk) * n];
+                // the shared matrix is ck times the compliance's: so is its right-hand side
+                let scale = shared.map_or(1.0, |(_, ck)| ck);
                 for c in 0..kk {
                     for i in 0..n {
-                        rhs[i * kk + c] = b[c0 + c][i];
+                        rhs[i * kk + c] = scale * b[c0 + c][i];
                         x[i * kk + c] = guess[c * n + i];
                     }
                 }
-                let solved = self
-                    .compliance_solver
-                    .solve_cols(&self.system, &rhs, &mut x, kk);
+                let solved = match shared {
+                    Some(_) => self.solver.solve_cols_shifted(
+                        &self.system,
+                        &self.compliance_shift,
+                        &rhs,
+                        &mut x,
+                        kk,
+                        self.compliance_solver.tolerance,
+                        self.compliance_solver.max_iterations,
+                    ),
+                    None => self
+                        .compliance_solver
+                        .solve_cols(&self.system, &rhs, &mut x, kk),
+                };
                 for c in 0..kk {
                     for i in 0..n {
                         b[c0 + c][i] = x[i * kk + c];

@@ -522,7 +522,8 @@ impl LinearSolver {
         let mut guess = std::mem::take(&mut self.guess);
         guess.clear();
         guess.extend_from_slice(x);
-        let first = self.pcg_cols(a, b, x, k);
+        let (tol, most) = (self.tolerance, self.max_iterations);
+        let first = self.pcg_cols(a, None, b, x, k, tol, most);
         self.guess = guess;
         let st = match first {
             Err(_) if !refreshed => {
@@ -530,7 +531,7 @@ impl LinearSolver {
                 self.mg.as_mut().unwrap().refresh(a)?;
                 refreshed = true;
                 x.copy_from_slice(&self.guess);
-                self.pcg_cols(a, b, x, k)?
+                self.pcg_cols(a, None, b, x, k, tol, most)?
             }
             r => r?,
         };
@@ -545,15 +546,54 @@ impl LinearSolver {
         })
     }
 
-    /// `k` preconditioned CGs in lockstep (vectors interleaved: unknown i's column c at
-    /// i·k + c): each column its own step lengths and stopping test, the matrix and the V-cycle
-    /// applied to all columns at once.
-    fn pcg_cols(
+    /// Solve (A − S) X = B for `k` ≤ [`MAX_COLS`] interleaved columns, S = diag(s_b I) with
+    /// `shift` one s_b ≥ 0 per node block and A − S positive definite, to relative residual
+    /// `tolerance`, with multigrid CG on the hierarchy this solver's last
+    /// [`LinearSolver::solve_cols`] prepared on `a` (the same system): the fine level sweeps
+    /// A's loaded blocks with the shift, the coarse levels hold A_c − S_c
+    /// ([`crate::mg::Multigrid::prepare_shifted`]); the solver's own state (its refresh
+    /// schedule) is not changed. An error where no such hierarchy is ready.
+    pub fn solve_cols_shifted(
         &mut self,
         a: &System,
+        shift: &[f64],
         b: &[f64],
         x: &mut [f64],
         k: usize,
+        tolerance: f64,
+        max_iterations: usize,
+    ) -> Result<SolveStats, SimError> {
+        assert!((1..=MAX_COLS).contains(&k) && shift.len() == a.blocks());
+        assert!(b.len() == a.n * k && x.len() == b.len());
+        if !self.multigrid_ready() {
+            return Err(SimError::Solver(
+                "a shifted solve needs a multigrid prepared on its system".into(),
+            ));
+        }
+        self.mg.as_mut().unwrap().prepare_shifted(a, shift)?;
+        self.pcg_cols(a, Some(shift), b, x, k, tolerance, max_iterations)
+    }
+
+    /// Whether a multigrid V-cycle is ready (built, its coarse operators computed and its fine
+    /// smoother loaded by the last [`LinearSolver::solve_cols`]).
+    pub fn multigrid_ready(&self) -> bool {
+        self.method == Method::PcgMultigrid && self.mg.as_ref().is_some_and(|m| m.is_ready())
+    }
+
+    /// `k` preconditioned CGs in lockstep (vectors interleaved: unknown i's column c at
+    /// i·k + c) on A − S (A where `shift` is `None`; else S = diag(s_b I) per node block, with
+    /// [`crate::mg::Multigrid::apply_shifted`]'s V-cycle): each column its own step lengths and
+    /// stopping test, the matrix and the V-cycle applied to all columns at once.
+    #[allow(clippy::too_many_arguments)]
+    fn pcg_cols(
+        &mut self,
+        a: &System,
+        shift: Option<&[f64]>,
+        b: &[f64],
+        x: &mut [f64],
+        k: usize,
+        tolerance: f64,
+        max_iterations: usize,
     ) -> Result<SolveStats, SimError> {
         let n = a.n;
         let mut r = std::mem::take(&mut self.r);
@@ -573,9 +613,24 @@ impl LinearSolver {
             }
             d
         };
+        // y = (A − S) x
+        let mul = |mg: &crate::mg::Multigrid, x: &[f64], y: &mut [f64]| {
+            mg.mul(a, x, y, k);
+            if let Some(s) = shift {
+                for ((yb, xb), sb) in y.chunks_exact_mut(3 * k).zip(x.chunks_exact(3 * k)).zip(s) {
+                    for (yi, xi) in yb.iter_mut().zip(xb) {
+                        *yi -= sb * xi;
+                    }
+                }
+            }
+        };
+        let cycle = |mg: &mut crate::mg::Multigrid, r: &[f64], z: &mut [f64]| match shift {
+            Some(_) => mg.apply_shifted(a, r, z, k),
+            None => mg.apply(a, r, z, k),
+        };
         let result = (|| {
             let bnorm = dots(b, b).map(f64::sqrt);
-            self.mg.as_ref().unwrap().mul(a, x, &mut ap, k);
+            mul(self.mg.as_ref().unwrap(), x, &mut ap);
             for i in 0..n * k {
                 r[i] = b[i] - ap[i];
             }
@@ -590,7 +645,7 @@ impl LinearSolver {
                     rnorm[c] = bnorm[c];
                 }
             }
-            let tol = bnorm.map(|b| self.tolerance * b);
+            let tol = bnorm.map(|b| tolerance * b);
             let mut done = [true; MAX_COLS];
             for c in 0..k {
                 done[c] = rnorm[c] <= tol[c];
@@ -613,11 +668,11 @@ impl LinearSolver {
                     residual: relative(&rnorm),
                 });
             }
-            self.mg.as_mut().unwrap().apply(a, &r, &mut z, k);
+            cycle(self.mg.as_mut().unwrap(), &r, &mut z);
             p.copy_from_slice(&z);
             let mut rz = dots(&r, &z);
-            for it in 1..=self.max_iterations {
-                self.mg.as_ref().unwrap().mul(a, &p, &mut ap, k);
+            for it in 1..=max_iterations {
+                mul(self.mg.as_ref().unwrap(), &p, &mut ap);
                 let pap = dots(&p, &ap);
                 let mut alpha = [0.0; MAX_COLS];
                 for c in 0..k {
@@ -657,7 +712,7 @@ impl LinearSolver {
                         residual: relative(&rnorm),
                     });
                 }
-                self.mg.as_mut().unwrap().apply(a, &r, &mut z, k);
+                cycle(self.mg.as_mut().unwrap(), &r, &mut z);
                 let rz_new = dots(&r, &z);
                 let mut beta = [0.0; MAX_COLS];
                 for c in 0..k {
@@ -675,7 +730,7 @@ impl LinearSolver {
                 }
             }
             Err(SimError::NoConvergence {
-                iterations: self.max_iterations,
+                iterations: max_iterations,
                 residual: relative(&rnorm),
             })
         })();
