@@ -1316,15 +1316,26 @@ mod simd {
                     x32.clear();
                     x32.extend(x.iter().map(|&v| v as f32));
                     let nb = a.blocks();
-                    let pf = if forward { PF } else { -PF };
-                    for q in 0..nb {
-                        let b = if forward { q } else { nb - 1 - q };
-                        let (nbs, vals) = row_blocks(a, sm.blocks, b, from_zero && forward);
-                        let mut ax = $row!(nbs, vals, &x32[..], pf);
-                        sm.update(&mut ax, r, x, b, $k);
-                        for c in M * b..M * b + M {
-                            x32[c] = x[c] as f32;
-                        }
+                    // the direction a constant in each copy of the loop: the row's reading
+                    // order and prefetch then cost nothing per block
+                    macro_rules! sweep {
+                        ($pf:expr) => {
+                            for q in 0..nb {
+                                let b = if $pf > 0 { q } else { nb - 1 - q };
+                                let lower = from_zero && $pf > 0;
+                                let (nbs, vals) = row_blocks(a, sm.blocks, b, lower);
+                                let mut ax = $row!(nbs, vals, &x32[..], $pf);
+                                sm.update(&mut ax, r, x, b, $k);
+                                for c in M * b..M * b + M {
+                                    x32[c] = x[c] as f32;
+                                }
+                            }
+                        };
+                    }
+                    if forward {
+                        sweep!(PF)
+                    } else {
+                        sweep!(-PF)
                     }
                 })
             }

@@ -680,23 +680,35 @@ impl Tissue {
             .iter()
             .map(|x| self.sim.frame.to_world(x))
             .collect();
-        grid.cells
-            .iter()
-            .map(|(&cell, elems)| {
-                let (mut lo, mut hi) = (
-                    Vector3::repeat(f64::INFINITY),
-                    Vector3::repeat(f64::NEG_INFINITY),
-                );
-                for &e in elems {
-                    for &n in &grid.elements[e as usize].nodes {
-                        let w = &world[n as usize];
-                        lo = lo.inf(w);
-                        hi = hi.sup(w);
-                    }
-                }
-                (cell as u32, lo - grow, hi + grow)
-            })
-            .collect()
+        // the elements in their own order, each into its cell's box: one pass over a
+        // contiguous list (the cells' element lists, scattered on the heap, cost a cache miss
+        // per cell and another per element: ~1 ms on the 1 mm brain's 4,451 cells)
+        let mut slot = vec![NONE; grid.cell_dims.iter().product()];
+        let mut out: Vec<(u32, Vector3<f64>, Vector3<f64>)> = Vec::with_capacity(grid.cells.len());
+        for el in &grid.elements {
+            let cell = crate::grid::cell_index(el.cell.map(|c| c as usize), grid.cell_dims);
+            if slot[cell] == NONE {
+                slot[cell] = out.len() as u32;
+                let inf = Vector3::repeat(f64::INFINITY);
+                out.push((cell as u32, inf, -inf));
+            }
+            let b = &mut out[slot[cell] as usize];
+            for &n in &el.nodes {
+                let w = &world[n as usize];
+                b.1 = b.1.inf(w);
+                b.2 = b.2.sup(w);
+            }
+        }
+        debug_assert_eq!(
+            out.len(),
+            grid.cells.len(),
+            "every non-empty cell has elements"
+        );
+        for b in &mut out {
+            b.1 -= grow;
+            b.2 += grow;
+        }
+        out
     }
 
     /// Live surface vertices of the cells whose boxes come within `radius` of `centre`.
