@@ -261,6 +261,8 @@ pub struct Tissue {
     pub cut_log: Vec<crate::cut::Cut>,
     /// This step's broad phase (each cell's deformed box), kept for the cut's sweep.
     pub(crate) boxes: Vec<(u32, Vector3<f64>, Vector3<f64>)>,
+    /// [`Tissue::cell_boxes`]'s map from a cell to its box (NONE between calls).
+    box_slot: Vec<u32>,
     pub sim: Simulation,
     /// The embedded surface at the state the last step left (call `Surface::deform` after
     /// changing `sim.x` by hand).
@@ -347,6 +349,7 @@ impl Tissue {
             part_collision: None,
             track_sides: false,
             boxes: Vec::new(),
+            box_slot: Vec::new(),
         }
     }
 
@@ -670,7 +673,7 @@ impl Tissue {
 
     /// The deformed box of each non-empty cell's elements, grown by one voxel diagonal
     /// (vertices lie in their element's hull up to smoothing): the broad phase of every tool.
-    pub(crate) fn cell_boxes(&self) -> Vec<(u32, Vector3<f64>, Vector3<f64>)> {
+    pub(crate) fn cell_boxes(&mut self) -> Vec<(u32, Vector3<f64>, Vector3<f64>)> {
         let grid = &self.sim.grid;
         let grow = Vector3::repeat(grid.voxel.iter().map(|h| h * h).sum::<f64>().sqrt());
         // each node once (a node is a corner of up to eight cells' elements)
@@ -683,7 +686,10 @@ impl Tissue {
         // the elements in their own order, each into its cell's box: one pass over a
         // contiguous list (the cells' element lists, scattered on the heap, cost a cache miss
         // per cell and another per element: ~1 ms on the 1 mm brain's 4,451 cells)
-        let mut slot = vec![NONE; grid.cell_dims.iter().product()];
+        // (each cell's place in `out`: a lattice-sized map kept between steps, all NONE
+        // between calls, so that a call costs its elements, not the lattice's cells)
+        let slot = &mut self.box_slot;
+        slot.resize(grid.cell_dims.iter().product(), NONE);
         let mut out: Vec<(u32, Vector3<f64>, Vector3<f64>)> = Vec::with_capacity(grid.cells.len());
         for el in &grid.elements {
             let cell = crate::grid::cell_index(el.cell.map(|c| c as usize), grid.cell_dims);
@@ -705,6 +711,7 @@ impl Tissue {
             "every non-empty cell has elements"
         );
         for b in &mut out {
+            slot[b.0 as usize] = NONE;
             b.1 -= grow;
             b.2 += grow;
         }
