@@ -872,6 +872,11 @@ impl Multigrid {
             .as_mut()
             .expect("prepare_shifted before apply_shifted");
         assert!(second.generation == Some(self.generation) && second.fine_dinv.len() == a.blocks());
+        debug_assert_eq!(
+            second.levels.len(),
+            self.levels.len(),
+            "one shifted level a level"
+        );
         let factor = second.coarsest.as_mut().expect("made with its operators");
         let sweep = Sweep {
             blocks: &self.fine.blocks,

@@ -1413,13 +1413,14 @@ impl Simulation {
                 }
                 let solved = match shared {
                     Some(_) => self.solver.solve_cols_shifted(
-                        &self.system,
-                        &self.compliance_shift,
+                        (&self.system, &self.compliance_shift),
                         &rhs,
                         &mut x,
                         kk,
-                        self.compliance_solver.tolerance,
-                        self.compliance_solver.max_iterations,
+                        crate::solver::Stop {
+                            tolerance: self.compliance_solver.tolerance,
+                            max_iterations: self.compliance_solver.max_iterations,
+                        },
                     ),
                     None => self
                         .compliance_solver

@@ -303,6 +303,14 @@ impl System {
     }
 }
 
+/// When an iterative solve stops: at a relative residual of `tolerance`, or (an error) after
+/// `max_iterations`.
+#[derive(Clone, Copy, Debug)]
+pub struct Stop {
+    pub tolerance: f64,
+    pub max_iterations: usize,
+}
+
 /// Result of one linear solve.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct SolveStats {
@@ -522,8 +530,11 @@ impl LinearSolver {
         let mut guess = std::mem::take(&mut self.guess);
         guess.clear();
         guess.extend_from_slice(x);
-        let (tol, most) = (self.tolerance, self.max_iterations);
-        let first = self.pcg_cols(a, None, b, x, k, tol, most);
+        let stop = Stop {
+            tolerance: self.tolerance,
+            max_iterations: self.max_iterations,
+        };
+        let first = self.pcg_cols(a, None, b, x, k, stop);
         self.guess = guess;
         let st = match first {
             Err(_) if !refreshed => {
@@ -531,7 +542,7 @@ impl LinearSolver {
                 self.mg.as_mut().unwrap().refresh(a)?;
                 refreshed = true;
                 x.copy_from_slice(&self.guess);
-                self.pcg_cols(a, None, b, x, k, tol, most)?
+                self.pcg_cols(a, None, b, x, k, stop)?
             }
             r => r?,
         };
@@ -547,21 +558,19 @@ impl LinearSolver {
     }
 
     /// Solve (A − S) X = B for `k` ≤ [`MAX_COLS`] interleaved columns, S = diag(s_b I) with
-    /// `shift` one s_b ≥ 0 per node block and A − S positive definite, to relative residual
-    /// `tolerance`, with multigrid CG on the hierarchy this solver's last
+    /// `shift` one s_b ≥ 0 per node block and A − S positive definite, until `stop`, with
+    /// multigrid CG on the hierarchy this solver's last
     /// [`LinearSolver::solve_cols`] prepared on `a` (the same system): the fine level sweeps
     /// A's loaded blocks with the shift, the coarse levels hold A_c − S_c
     /// ([`crate::mg::Multigrid::prepare_shifted`]); the solver's own state (its refresh
     /// schedule) is not changed. An error where no such hierarchy is ready.
     pub fn solve_cols_shifted(
         &mut self,
-        a: &System,
-        shift: &[f64],
+        (a, shift): (&System, &[f64]),
         b: &[f64],
         x: &mut [f64],
         k: usize,
-        tolerance: f64,
-        max_iterations: usize,
+        stop: Stop,
     ) -> Result<SolveStats, SimError> {
         assert!((1..=MAX_COLS).contains(&k) && shift.len() == a.blocks());
         assert!(b.len() == a.n * k && x.len() == b.len());
@@ -571,7 +580,7 @@ impl LinearSolver {
             ));
         }
         self.mg.as_mut().unwrap().prepare_shifted(a, shift)?;
-        self.pcg_cols(a, Some(shift), b, x, k, tolerance, max_iterations)
+        self.pcg_cols(a, Some(shift), b, x, k, stop)
     }
 
     /// Whether a multigrid V-cycle is ready (built, its coarse operators computed and its fine
@@ -584,7 +593,6 @@ impl LinearSolver {
     /// i·k + c) on A − S (A where `shift` is `None`; else S = diag(s_b I) per node block, with
     /// [`crate::mg::Multigrid::apply_shifted`]'s V-cycle): each column its own step lengths and
     /// stopping test, the matrix and the V-cycle applied to all columns at once.
-    #[allow(clippy::too_many_arguments)]
     fn pcg_cols(
         &mut self,
         a: &System,
@@ -592,8 +600,10 @@ impl LinearSolver {
         b: &[f64],
         x: &mut [f64],
         k: usize,
-        tolerance: f64,
-        max_iterations: usize,
+        Stop {
+            tolerance,
+            max_iterations,
+        }: Stop,
     ) -> Result<SolveStats, SimError> {
         let n = a.n;
         let mut r = std::mem::take(&mut self.r);
