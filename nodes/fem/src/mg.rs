@@ -787,18 +787,13 @@ impl Multigrid {
             slot => {
                 // S_c level by level from the fine diagonal (a pattern of its diagonal blocks)
                 let diag: Vec<Vec<u32>> = (0..a.blocks() as u32).map(|b| vec![b]).collect();
-                let mut finer = System::from_block_pattern(&diag);
-                for (b, &sb) in shift.iter().enumerate() {
-                    for c in 0..3 {
-                        let d = finer.diag[3 * b + c];
-                        finer.values[d] = sb;
-                    }
-                }
-                let mut levels = Vec::with_capacity(self.levels.len());
+                let mut fine = System::from_block_pattern(&diag);
+                add_block_diagonal(&mut fine, shift, 1.0);
+                let mut levels: Vec<ShiftedLevel> = Vec::with_capacity(self.levels.len());
                 for l in &self.levels {
                     let mut mass = l.a.clone();
-                    galerkin_values(&finer, &l.p, &mut mass, &mut self.slot);
-                    finer = mass.clone();
+                    let finer = levels.last().map_or(&fine, |f| &f.mass);
+                    galerkin_values(finer, &l.p, &mut mass, &mut self.slot);
                     levels.push(ShiftedLevel {
                         mass,
                         a: l.a.clone(),
@@ -832,11 +827,7 @@ impl Multigrid {
                 Some(l) => &l.a,
                 None => {
                     let mut f = a.clone();
-                    for (b, &sb) in shift.iter().enumerate() {
-                        for c in 0..3 {
-                            f.values[f.diag[3 * b + c]] -= sb;
-                        }
-                    }
+                    add_block_diagonal(&mut f, shift, -1.0);
                     fine_shifted = f;
                     &fine_shifted
                 }
@@ -930,6 +921,15 @@ impl Multigrid {
             self.coarse_sweeps,
             k,
         );
+    }
+}
+
+/// A += `scale` · diag(s_b I), `s` one value per node block.
+fn add_block_diagonal(a: &mut System, s: &[f64], scale: f64) {
+    for (b, &sb) in s.iter().enumerate() {
+        for c in 0..3 {
+            a.values[a.diag[3 * b + c]] += scale * sb;
+        }
     }
 }
 
@@ -1482,11 +1482,7 @@ mod tests {
         let a = lattice_system();
         let shift: Vec<f64> = (0..a.blocks()).map(|b| 5.0 + (b % 7) as f64).collect();
         let mut shifted = a.clone();
-        for (b, &sb) in shift.iter().enumerate() {
-            for c in 0..3 {
-                shifted.values[shifted.diag[3 * b + c]] -= sb;
-            }
-        }
+        add_block_diagonal(&mut shifted, &shift, -1.0);
         let mut own = Multigrid::build(&mesh, 1, &shifted, 10);
         own.refresh(&shifted).unwrap();
         own.prepare(&shifted).unwrap();
@@ -1522,11 +1518,7 @@ mod tests {
             *v *= 1.5;
         }
         let mut shifted_b = b.clone();
-        for (i, sb) in shift.iter().enumerate() {
-            for c in 0..3 {
-                shifted_b.values[shifted_b.diag[3 * i + c]] -= sb;
-            }
-        }
+        add_block_diagonal(&mut shifted_b, &shift, -1.0);
         mg.refresh(&b).unwrap();
         mg.prepare(&b).unwrap();
         mg.prepare_shifted(&b, &shift).unwrap();

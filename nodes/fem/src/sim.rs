@@ -1371,20 +1371,12 @@ impl Simulation {
                     }
                 }
             }
-            None => match self.assembled.take() {
-                // the step's matrix holds K + springs already: (A − cm M)/ck + M/T², no assembly
-                Some((cm, ck, springs)) if mg && springs == self.springs => {
-                    let inv = 1.0 / ck;
-                    for v in &mut self.system.values {
-                        *v *= inv;
-                    }
-                    self.add_mass(1.0 / (horizon * horizon) - cm / ck);
-                }
-                _ => {
-                    self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
-                    self.assemble_springs(1.0);
-                }
-            },
+            // not right after a step with the multigrid (the springs changed since, another
+            // method): the compliance's own matrix (this clears `assembled`)
+            None => {
+                self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
+                self.assemble_springs(1.0);
+            }
         }
         let n = self.system.n;
         if mg {
