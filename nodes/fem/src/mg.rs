@@ -53,8 +53,10 @@ pub struct Mesh {
 
 /// Levels are added while the coarser one has more than this many node blocks (3 dofs each):
 /// below it the direct factorisation is cheaper than another level (the 1 mm brain: levels of
-/// 11,562 / 2,058 / 444 dofs solved 20 % faster than stopping at 2,058).
-pub const COARSEST_BLOCKS: usize = 250;
+/// 11,562 / 2,058 / 444 dofs solved 20 % faster than stopping at 2,058; with the coarse
+/// operators renewed more often (`LinearSolver`'s rule), a fourth level of 378 dofs under the
+/// 684 of the cut brain's third: +3 to +7 % steps/s, the same iterations).
+pub const COARSEST_BLOCKS: usize = 80;
 
 /// Gauss–Seidel sweeps before and after each coarse correction. Measured on the 1 mm brain
 /// (11,562 dofs, 3 levels; `incise bench sim --scene brain-1mm --method pcg-multigrid`): 1 sweep
@@ -320,6 +322,8 @@ fn galerkin_pattern(a: &System, p: &Transfer) -> Vec<Vec<u32>> {
 }
 
 /// A_c ← Pᵀ A P (A_c's pattern from [`galerkin_pattern`]). `slot` is scratch of A_c's size.
+/// A is symmetric, so A_c is: only its blocks on and above the diagonal (ci ≤ cj) are summed,
+/// half the work, and those below are their transposes.
 fn galerkin_values(a: &System, p: &Transfer, ac: &mut System, slot: &mut Vec<u32>) {
     slot.clear();
     slot.resize(p.coarse, NONE);
@@ -340,6 +344,9 @@ fn galerkin_values(a: &System, p: &Transfer, ac: &mut System, slot: &mut Vec<u32
                     col.copy_from_slice(&a.values[abase[c] + 3 * k..abase[c] + 3 * k + 3]);
                 }
                 for &(ci, wi) in p.row(i as usize) {
+                    if ci as usize > cj {
+                        continue;
+                    }
                     let w = wi * wj;
                     let s = 3 * slot[ci as usize] as usize;
                     for (c, col) in blk.iter().enumerate() {
@@ -348,6 +355,155 @@ fn galerkin_values(a: &System, p: &Transfer, ac: &mut System, slot: &mut Vec<u32
                         v[1] += w * col[1];
                         v[2] += w * col[2];
                     }
+                }
+            }
+        }
+    }
+    mirror_upper(ac);
+}
+
+/// Pᵀ A P for one level's patterns in two passes, what [`Multigrid::refresh`] runs each time the
+/// coarse operators age. A one-pass sum ([`galerkin_values`]) meets each fine block once for each
+/// pair of coarse nodes interpolating its row and column (~3.4² on a 2:1 lattice); here
+/// U = Pᵀ A is summed first, one fine column at a time (~3.4 a block), then A_c = U P (~3.4 an
+/// entry of U, the upper half only), with the places of its sums in A_c listed when the
+/// hierarchy is built.
+struct GalerkinPlan {
+    /// U's column i (fine node block i): the coarse blocks cj at `u_nb[u_ptr[i]..u_ptr[i + 1]]`.
+    u_ptr: Vec<u32>,
+    u_nb: Vec<u32>,
+    /// U's blocks, 9 values each by columns (scratch).
+    u: Vec<f64>,
+    /// For each fine i, each (ci, w) of P's row i, each cj of U's column i with cj ≤ ci, in that
+    /// order: block (cj, ci)'s index in A_c's block column ci.
+    place: Vec<u32>,
+}
+
+impl GalerkinPlan {
+    fn new(a: &System, p: &Transfer, ac: &System) -> Self {
+        let mut mark = vec![NONE; p.coarse];
+        let (mut u_ptr, mut u_nb) = (vec![0u32], Vec::new());
+        for i in 0..a.blocks() {
+            let start = u_nb.len();
+            for &j in a.block_column(i) {
+                for &(cj, _) in p.row(j as usize) {
+                    if mark[cj as usize] != i as u32 {
+                        mark[cj as usize] = i as u32;
+                        u_nb.push(cj);
+                    }
+                }
+            }
+            u_nb[start..].sort_unstable();
+            u_ptr.push(u_nb.len() as u32);
+        }
+        let mut place = Vec::new();
+        for i in 0..a.blocks() {
+            let us = &u_nb[u_ptr[i] as usize..u_ptr[i + 1] as usize];
+            for &(ci, _) in p.row(i) {
+                let col = ac.block_column(ci as usize);
+                for &cj in us.iter().take_while(|&&cj| cj <= ci) {
+                    let k = col.binary_search(&cj).expect("A_c's pattern holds U P's");
+                    place.push(k as u32);
+                }
+            }
+        }
+        let u = vec![0.0; 9 * u_nb.len()];
+        Self {
+            u_ptr,
+            u_nb,
+            u,
+            place,
+        }
+    }
+
+    /// A_c ← Pᵀ A P, A symmetric (A_c's lower blocks mirrored from its upper ones). `slot` is
+    /// scratch of A_c's size.
+    fn apply(&mut self, a: &System, p: &Transfer, ac: &mut System, slot: &mut Vec<u32>) {
+        slot.clear();
+        slot.resize(p.coarse, NONE);
+        // U(cj, i) = Σ_j P(j, cj) A(j, i): A(j, i) is column i's block at j
+        for i in 0..a.blocks() {
+            let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
+            for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
+                slot[cj as usize] = (s + k) as u32;
+            }
+            let u = &mut self.u[9 * s..9 * e];
+            u.fill(0.0);
+            let abase: [usize; 3] = std::array::from_fn(|c| a.col_ptr[3 * i + c]);
+            for (k, &j) in a.block_column(i).iter().enumerate() {
+                let blk: [[f64; 3]; 3] = std::array::from_fn(|c| {
+                    let v = &a.values[abase[c] + 3 * k..abase[c] + 3 * k + 3];
+                    [v[0], v[1], v[2]]
+                });
+                for &(cj, wj) in p.row(j as usize) {
+                    let o = 9 * (slot[cj as usize] as usize - s);
+                    let ub = &mut u[o..o + 9];
+                    for c in 0..3 {
+                        for r in 0..3 {
+                            ub[3 * c + r] += wj * blk[c][r];
+                        }
+                    }
+                }
+            }
+        }
+        // A_c(cj, ci) = Σ_i U(cj, i) P(i, ci), cj ≤ ci
+        ac.values.fill(0.0);
+        let mut q = 0;
+        for i in 0..a.blocks() {
+            let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
+            for &(ci, wi) in p.row(i) {
+                let ci = ci as usize;
+                let base: [usize; 3] = std::array::from_fn(|c| ac.col_ptr[3 * ci + c]);
+                for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
+                    if cj as usize > ci {
+                        break;
+                    }
+                    let at = 3 * self.place[q] as usize;
+                    q += 1;
+                    let ub = &self.u[9 * (s + k)..9 * (s + k) + 9];
+                    for c in 0..3 {
+                        let v = &mut ac.values[base[c] + at..base[c] + at + 3];
+                        for r in 0..3 {
+                            v[r] += wi * ub[3 * c + r];
+                        }
+                    }
+                }
+            }
+        }
+        debug_assert_eq!(q, self.place.len());
+        mirror_upper(ac);
+    }
+}
+
+/// A symmetric block system's entries below the diagonal from those above: block (cj, ci),
+/// ci < cj, in column ci, is block (ci, cj)ᵀ, in column cj; a diagonal block's lower
+/// triangle is its upper one's mirror.
+fn mirror_upper(ac: &mut System) {
+    for ci in 0..ac.blocks() {
+        let d = ac.diag[3 * ci];
+        for c in 0..3 {
+            for r in c + 1..3 {
+                // (3ci + r, 3ci + c) = (3ci + c, 3ci + r); a block's rows are consecutive
+                ac.values[ac.col_ptr[3 * ci + c] + (d - ac.col_ptr[3 * ci]) + r] =
+                    ac.values[ac.col_ptr[3 * ci + r] + (d - ac.col_ptr[3 * ci]) + c];
+            }
+        }
+        for k in ac.nb_ptr[ci]..ac.nb_ptr[ci + 1] {
+            let cj = ac.nb[k] as usize;
+            if cj <= ci {
+                continue;
+            }
+            let below = 3 * (k - ac.nb_ptr[ci]);
+            let col_j = ac.block_column(cj);
+            let Ok(pos) = col_j.binary_search(&(ci as u32)) else {
+                unreachable!("a symmetric pattern");
+            };
+            let above = 3 * pos;
+            for c in 0..3 {
+                for r in 0..3 {
+                    // (row 3cj + r, col 3ci + c) = (row 3ci + c, col 3cj + r)
+                    ac.values[ac.col_ptr[3 * ci + c] + below + r] =
+                        ac.values[ac.col_ptr[3 * cj + r] + above + c];
                 }
             }
         }
@@ -634,6 +790,8 @@ fn residual<const K: usize>(
 struct Level {
     p: Transfer,
     a: System,
+    /// How `a` is summed from the level above (its patterns').
+    plan: GalerkinPlan,
     sm: Smoother,
     r: Vec<f64>,
     x: Vec<f64>,
@@ -712,9 +870,11 @@ impl Multigrid {
             let finer = levels.last().map(|l| &l.a).unwrap_or(a);
             let pattern = galerkin_pattern(finer, &p);
             let ac = System::from_block_pattern(&pattern);
+            let plan = GalerkinPlan::new(finer, &p, &ac);
             levels.push(Level {
                 p,
                 a: ac,
+                plan,
                 sm: Smoother::default(),
                 r: Vec::new(),
                 x: Vec::new(),
@@ -757,7 +917,7 @@ impl Multigrid {
             let (done, rest) = self.levels.split_at_mut(k);
             let finer = done.last().map(|l| &l.a).unwrap_or(a);
             let lvl = &mut rest[0];
-            galerkin_values(finer, &lvl.p, &mut lvl.a, &mut self.slot);
+            lvl.plan.apply(finer, &lvl.p, &mut lvl.a, &mut self.slot);
         }
         let last = self.levels.len();
         for k in 0..last.saturating_sub(1) {
@@ -1045,6 +1205,7 @@ fn vcycle<const K: usize>(
                 r: rc,
                 x: xc,
                 res: resc,
+                ..
             } = next;
             let (ac, dc, shifted) = match shifted {
                 Some([l, more @ ..]) => (&l.a, l.sm.sweep(), Some(more)),
@@ -1469,6 +1630,68 @@ mod tests {
             lattice,
             unknown: (0..nx * ny * nz).collect(),
             unknowns: (nx * ny * nz) as usize,
+        }
+    }
+
+    /// Each coarse operator is Pᵀ A P, against the dense triple product of its level's P and
+    /// the level above, and exactly symmetric (its lower blocks are its upper ones mirrored).
+    #[test]
+    fn the_coarse_operators_are_the_dense_galerkin_products() {
+        let mesh = lattice_mesh();
+        let a = lattice_system();
+        let mut mg = Multigrid::build(&mesh, 1, &a, 10);
+        assert!(mg.levels.len() >= 2, "{:?}", mg.level_dofs(a.n));
+        mg.refresh(&a).unwrap();
+        let dense = |s: &System| {
+            let mut d = vec![vec![0.0; s.n]; s.n];
+            for c in 0..s.n {
+                for k in s.col_ptr[c]..s.col_ptr[c + 1] {
+                    d[s.row_idx[k]][c] = s.values[k];
+                }
+            }
+            d
+        };
+        let mut finer = dense(&a);
+        for l in &mg.levels {
+            let (nf, nc) = (finer.len(), l.a.n);
+            // P (nf × nc): unknown 3f + c takes w of coarse unknown 3q + c
+            let mut p = vec![vec![0.0; nc]; nf];
+            for f in 0..nf / 3 {
+                for &(q, w) in l.p.row(f) {
+                    for c in 0..3 {
+                        p[3 * f + c][3 * q as usize + c] = w;
+                    }
+                }
+            }
+            let mut want = vec![vec![0.0; nc]; nc];
+            for i in 0..nc {
+                for j in 0..nc {
+                    let mut sum = 0.0;
+                    for r in 0..nf {
+                        if p[r][i] == 0.0 {
+                            continue;
+                        }
+                        for t in 0..nf {
+                            sum += p[r][i] * finer[r][t] * p[t][j];
+                        }
+                    }
+                    want[i][j] = sum;
+                }
+            }
+            let got = dense(&l.a);
+            let scale = want.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+            for i in 0..nc {
+                for j in 0..nc {
+                    assert!(
+                        (got[i][j] - want[i][j]).abs() < 1e-12 * scale,
+                        "({i}, {j}): {} against {}",
+                        got[i][j],
+                        want[i][j]
+                    );
+                    assert_eq!(got[i][j], got[j][i], "({i}, {j}) not symmetric");
+                }
+            }
+            finer = got;
         }
     }
 

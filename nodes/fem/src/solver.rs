@@ -336,7 +336,10 @@ pub struct LinearSolver {
     mesh: Option<(crate::mg::Mesh, u32)>,
     mg: Option<crate::mg::Multigrid>,
     /// CG iterations right after the multigrid's last refresh: its coarse operators are renewed
-    /// when a solve needs half as many again (they were computed from an older system).
+    /// when a solve needs more (they were computed from an older system). Measured on the 1 mm
+    /// brain's cut (`bench sim --scene brain-1mm --cut`, 1,000 steps): renewing at half as many
+    /// again took 6.77 iterations a step with 97 renewals, at one more 5.69 with 219 (solve
+    /// −8 to −11 %), at every step 5.28 but each renewal costs ~4 ms, more than it saves.
     mg_base_iterations: usize,
     /// The multigrid's coarsest level has at most this many node blocks (factorised there).
     pub coarsest_blocks: usize,
@@ -548,7 +551,7 @@ impl LinearSolver {
         };
         if refreshed {
             self.mg_base_iterations = st.iterations;
-        } else if st.iterations > self.mg_base_iterations * 3 / 2 + 2 {
+        } else if st.iterations > self.mg_base_iterations {
             self.refactor_next = true;
         }
         Ok(SolveStats {
