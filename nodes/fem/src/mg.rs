@@ -321,50 +321,10 @@ fn galerkin_pattern(a: &System, p: &Transfer) -> Vec<Vec<u32>> {
     out
 }
 
-/// A_c ← Pᵀ A P (A_c's pattern from [`galerkin_pattern`]). `slot` is scratch of A_c's size.
-/// A is symmetric, so A_c is: only its blocks on and above the diagonal (ci ≤ cj) are summed,
-/// half the work, and those below are their transposes.
-fn galerkin_values(a: &System, p: &Transfer, ac: &mut System, slot: &mut Vec<u32>) {
-    slot.clear();
-    slot.resize(p.coarse, NONE);
-    ac.values.fill(0.0);
-    for cj in 0..p.coarse {
-        let nbc = &ac.nb[ac.nb_ptr[cj]..ac.nb_ptr[cj + 1]];
-        for (k, &ci) in nbc.iter().enumerate() {
-            slot[ci as usize] = k as u32;
-        }
-        let bases: [usize; 3] = std::array::from_fn(|c| ac.col_ptr[3 * cj + c]);
-        for &(j, wj) in p.col(cj) {
-            let j = j as usize;
-            let nb = a.block_column(j);
-            let abase: [usize; 3] = std::array::from_fn(|c| a.col_ptr[3 * j + c]);
-            for (k, &i) in nb.iter().enumerate() {
-                let mut blk = [[0.0; 3]; 3]; // blk[col][row]
-                for (c, col) in blk.iter_mut().enumerate() {
-                    col.copy_from_slice(&a.values[abase[c] + 3 * k..abase[c] + 3 * k + 3]);
-                }
-                for &(ci, wi) in p.row(i as usize) {
-                    if ci as usize > cj {
-                        continue;
-                    }
-                    let w = wi * wj;
-                    let s = 3 * slot[ci as usize] as usize;
-                    for (c, col) in blk.iter().enumerate() {
-                        let v = &mut ac.values[bases[c] + s..bases[c] + s + 3];
-                        v[0] += w * col[0];
-                        v[1] += w * col[1];
-                        v[2] += w * col[2];
-                    }
-                }
-            }
-        }
-    }
-    mirror_upper(ac);
-}
-
-/// Pᵀ A P for one level's patterns in two passes, what [`Multigrid::refresh`] runs each time the
-/// coarse operators age. A one-pass sum ([`galerkin_values`]) meets each fine block once for each
-/// pair of coarse nodes interpolating its row and column (~3.4² on a 2:1 lattice); here
+/// Pᵀ A P for one level's patterns in two passes (A_c's pattern from [`galerkin_pattern`]), what
+/// [`Multigrid::refresh`] runs each time the coarse operators age. A one-pass sum meets each fine
+/// block once for each pair of coarse nodes interpolating its row and column (~3.4² on a 2:1
+/// lattice: a renewal took twice as long on the 1 mm brain); here
 /// U = Pᵀ A is summed first, one fine column at a time (~3.4 a block), then A_c = U P (~3.4 an
 /// entry of U, the upper half only), with the places of its sums in A_c listed when the
 /// hierarchy is built.
@@ -953,7 +913,12 @@ impl Multigrid {
                 for l in &self.levels {
                     let mut mass = l.a.clone();
                     let finer = levels.last().map_or(&fine, |f| &f.mass);
-                    galerkin_values(finer, &l.p, &mut mass, &mut self.slot);
+                    GalerkinPlan::new(finer, &l.p, &mass).apply(
+                        finer,
+                        &l.p,
+                        &mut mass,
+                        &mut self.slot,
+                    );
                     levels.push(ShiftedLevel {
                         mass,
                         a: l.a.clone(),
