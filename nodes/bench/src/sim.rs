@@ -49,6 +49,11 @@ pub struct BenchSimArgs {
     /// Repeats of each condensation measurement.
     #[arg(long, default_value_t = 15)]
     pub condense_repeats: usize,
+    /// With --cut: a line to stderr for each measured step (its mode, number, whole step, fem
+    /// phase, solve, contact model, embedding and grid update in ms, whether the topology
+    /// changed, the CG iterations): where a run's time goes as the cut goes on.
+    #[arg(long, requires = "cut")]
+    pub trace: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -535,6 +540,21 @@ fn cut_run(
         let pose = scripted_cut(lo, hi, margin, (i + 1) as f64 * dt);
         let st = tissue.step(pose)?;
         if i >= warm {
+            if a.trace {
+                let ms = |s: f64| s * 1e3;
+                eprintln!(
+                    "{} step {i}: total {:.3} fem {:.3} solve {:.3} contact_model {:.3} embed {:.3} grid_update {:.3} ms, topology_changed {}, cg_iterations {}",
+                    mode.name(),
+                    ms(st.total()),
+                    ms(st.fem),
+                    ms(st.fem_stats.solve),
+                    ms(st.contact_model),
+                    ms(st.embed),
+                    ms(st.grid_update),
+                    st.topology_changed,
+                    st.fem_stats.solve_stats.iterations
+                );
+            }
             series.record(&st, tissue.model().wrench.fixed_rows::<3>(0).norm());
         }
     }

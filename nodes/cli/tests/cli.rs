@@ -281,6 +281,67 @@ fn bench_sim_compares_a_second_method_in_the_same_run() {
     }
 }
 
+/// `bench sim --cut --trace`: one stderr line per measured step of each cutting mode, whose
+/// phases fit in its whole step and whose CG iterations the JSON's mean is made of; refused
+/// without `--cut`.
+#[test]
+fn bench_sim_traces_each_measured_step() {
+    let args = [
+        "bench",
+        "sim",
+        "--scene",
+        "brain",
+        "--cut",
+        "--steps",
+        "6",
+        "--trace",
+        "--condense-repeats",
+        "1",
+        "--json",
+    ];
+    let out = incise(&args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let field = |line: &str, key: &str| -> f64 {
+        let rest = line
+            .split(&format!(" {key} "))
+            .nth(1)
+            .unwrap_or_else(|| panic!("{key}: {line}"));
+        rest.split([' ', ','])
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap_or_else(|e| panic!("{key}: {e}: {line}"))
+    };
+    let main = v["cut_modes"][0]["mode"].as_str().unwrap().to_string();
+    let lines: Vec<&str> = err
+        .lines()
+        .filter(|l| l.starts_with(&format!("{main} step ")))
+        .collect();
+    assert_eq!(lines.len(), 6, "{err}");
+    let mut iterations = 0.0;
+    for l in &lines {
+        let step = field(l, "total");
+        let parts = ["fem", "contact_model", "embed", "grid_update"].map(|k| field(l, k));
+        assert!(
+            parts.iter().all(|p| *p >= 0.0) && parts.iter().sum::<f64>() <= step + 1e-3,
+            "{l}"
+        );
+        assert!(field(l, "solve") <= parts[0] + 1e-3, "{l}");
+        iterations += field(l, "cg_iterations");
+    }
+    let mean = v["iterations_mean"].as_f64().unwrap();
+    assert!(
+        (iterations / 6.0 - mean).abs() < 1e-9,
+        "{iterations} / 6 against {mean}"
+    );
+    let out = incise(&["bench", "sim", "--scene", "brain", "--trace"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--trace") && err.contains("--cut"), "{err}");
+}
+
 #[test]
 fn bench_soak_reports_its_rate_against_a_reference_measured_beside_it() {
     // deterministic in steps: 600 steps of the brain's plunge cut (the blade is in by step ~300)
