@@ -379,6 +379,8 @@ impl GalerkinPlan {
     /// A_c ← Pᵀ A P, A symmetric (A_c's lower blocks mirrored from its upper ones). `slot` is
     /// scratch of A_c's size.
     fn apply(&mut self, a: &System, p: &Transfer, ac: &mut System, slot: &mut Vec<u32>) {
+        // the patterns it was made for (a new pattern builds a new hierarchy)
+        debug_assert!(self.u_ptr.len() == a.blocks() + 1 && ac.blocks() == p.coarse);
         slot.clear();
         slot.resize(p.coarse, NONE);
         // U(cj, i) = Σ_j P(j, cj) A(j, i): A(j, i) is column i's block at j
