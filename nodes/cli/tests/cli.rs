@@ -286,19 +286,10 @@ fn bench_sim_compares_a_second_method_in_the_same_run() {
 /// without `--cut`.
 #[test]
 fn bench_sim_traces_each_measured_step() {
-    let args = [
-        "bench",
-        "sim",
-        "--scene",
-        "brain",
-        "--cut",
-        "--steps",
-        "6",
-        "--trace",
-        "--condense-repeats",
-        "1",
-        "--json",
-    ];
+    let args: Vec<&str> =
+        "bench sim --scene brain --cut --steps 6 --trace --condense-repeats 1 --json"
+            .split(' ')
+            .collect();
     let out = incise(&args);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
