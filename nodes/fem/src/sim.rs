@@ -215,6 +215,10 @@ pub struct Simulation {
     rotation_point: Vec<[f64; 3]>,
     /// Free-node equation number of each node, or NONE.
     eq: Vec<u32>,
+    /// The elements through which a free unknown moves (a corner free, or hanging from a free
+    /// master), ascending: the others — all corners held, the skull's half of the brain — have
+    /// neither a force on a free dof nor a block in the system, and a step skips them.
+    free_elements: Vec<u32>,
     /// Per element, per corner pair (a, b): value index of block (a, b) entry (0, 0), or NONE.
     blocks: Vec<[u32; 64]>,
     /// Per free node: length of each of its columns.
@@ -282,6 +286,7 @@ impl Simulation {
             params,
             grid,
             eq: Vec::new(),
+            free_elements: Vec::new(),
             blocks: Vec::new(),
             col_len: Vec::new(),
             pattern: Vec::new(),
@@ -360,6 +365,12 @@ impl Simulation {
         for (h, list) in &self.hang {
             expand[*h as usize] = list.clone();
         }
+        self.free_elements = (0..self.grid.elements.len() as u32)
+            .filter(|&e| {
+                let el = &self.grid.elements[e as usize];
+                el.nodes.iter().any(|&a| !expand[a as usize].is_empty())
+            })
+            .collect();
         let mut nb: Vec<Vec<u32>> = vec![Vec::new(); nf as usize];
         for el in &self.grid.elements {
             for &a in &el.nodes {
@@ -566,8 +577,17 @@ impl Simulation {
     }
 
     /// Element rotations from the current positions (warm-started).
-    fn update_rotations(&mut self) {
-        for (e, el) in self.grid.elements.iter().enumerate() {
+    fn update_rotations(&mut self, which: Elements) {
+        let count = match which {
+            Elements::All => self.grid.elements.len(),
+            Elements::Free => self.free_elements.len(),
+        };
+        for i in 0..count {
+            let e = match which {
+                Elements::All => i,
+                Elements::Free => self.free_elements[i] as usize,
+            };
+            let el = &self.grid.elements[e];
             let h = self.grid.element_size(e);
             let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
             let f = hex::deformation_gradient_at(&xs, self.rotation_point[e], h);
@@ -589,7 +609,7 @@ impl Simulation {
 
     /// Corotational elastic forces into `self.force`, and (if `ck` or `cm` ≠ 0) the system matrix
     /// `cm·M + ck·Σ R K Rᵀ` over the free dofs.
-    fn forces_and_assemble(&mut self, cm: f64, ck: f64) {
+    fn forces_and_assemble(&mut self, cm: f64, ck: f64, which: Elements) {
         for f in &mut self.force {
             *f = Vector3::zeros();
         }
@@ -600,7 +620,16 @@ impl Simulation {
             self.add_mass(cm);
         }
         let mut energy = 0.0;
-        for (e, el) in self.grid.elements.iter().enumerate() {
+        let count = match which {
+            Elements::All => self.grid.elements.len(),
+            Elements::Free => self.free_elements.len(),
+        };
+        for i in 0..count {
+            let e = match which {
+                Elements::All => i,
+                Elements::Free => self.free_elements[i] as usize,
+            };
+            let el = &self.grid.elements[e];
             let r = self.rotations[e].to_rotation_matrix().into_inner();
             let rt = r.transpose();
             let k: &Mat24 = &el.matrices.k;
@@ -783,8 +812,8 @@ impl Simulation {
         let dt = self.params.dt;
         let (alpha, beta) = (self.params.rayleigh_mass, self.params.rayleigh_stiffness);
         let t0 = Instant::now();
-        self.update_rotations();
-        self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt);
+        self.update_rotations(Elements::Free);
+        self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt, Elements::Free);
         self.assemble_springs(dt * beta + dt * dt);
         // (M + dt C + dt² K) v⁺ = M v + dt f, solved from the guess v⁺ = v
         self.fill_rhs(|m, v, f| m * v + dt * f, |_, v| v);
@@ -1026,8 +1055,8 @@ impl Simulation {
     /// applied share of gravity and `f_ext`), left in `rhs` with the system assembled at these
     /// positions (the next Newton step's matrix); its Euclidean norm, N.
     fn residual(&mut self) -> f64 {
-        self.update_rotations();
-        self.forces_and_assemble(0.0, 1.0);
+        self.update_rotations(Elements::All);
+        self.forces_and_assemble(0.0, 1.0, Elements::All);
         self.assemble_springs(1.0);
         self.fill_rhs(|_, _, f| f, |_, _| 0.0);
         self.rhs.iter().map(|r| r * r).sum::<f64>().sqrt()
@@ -1341,10 +1370,21 @@ impl Simulation {
     /// Solve (K + contact springs + M/T²) X = B for several right-hand sides over the free dofs
     /// (columns of `b`, length `dofs()` each): the tissue's compliance over a horizon T, which the
     /// contact model needs (T → ∞ is the static compliance; a finite T keeps parts that a cut set
-    /// free well-posed). With the multigrid, right after a step, the step's matrix and
+    /// free well-posed). `residual` gets each column's B − A X (zero from the direct method; the
+    /// multigrid CG's, which stops at a relative residual): for the variational form of Bᵀ A⁻¹ B
+    /// ([`crate::tissue`]'s contact model). With the multigrid, right after a step, the step's matrix and
     /// hierarchy serve with a diagonal shift; otherwise this overwrites the assembled system
     /// (the next step rebuilds it).
-    pub fn solve_compliance(&mut self, b: &mut [Vec<f64>], horizon: f64) -> Result<(), SimError> {
+    pub fn solve_compliance(
+        &mut self,
+        b: &mut [Vec<f64>],
+        residual: &mut [Vec<f64>],
+        horizon: f64,
+    ) -> Result<(), SimError> {
+        for r in residual.iter_mut() {
+            r.clear();
+            r.resize(self.system.n, 0.0);
+        }
         let mg = self.compliance_solver.method == Method::PcgMultigrid;
         // The step's matrix A = cm M + ck (K + springs) with M lumped (diagonal), so
         // ck (K + springs + M/T²) = A − s M, s = cm − ck/T²: the step's own matrix and V-cycle
@@ -1374,7 +1414,7 @@ impl Simulation {
             // not right after a step with the multigrid (the springs changed since, another
             // method): the compliance's own matrix (this clears `assembled`)
             None => {
-                self.forces_and_assemble(1.0 / (horizon * horizon), 1.0);
+                self.forces_and_assemble(1.0 / (horizon * horizon), 1.0, Elements::Free);
                 self.assemble_springs(1.0);
             }
         }
@@ -1418,9 +1458,14 @@ impl Simulation {
                         .compliance_solver
                         .solve_cols(&self.system, &rhs, &mut x, kk),
                 };
+                let r = match shared {
+                    Some(_) => self.solver.last_residual(),
+                    None => self.compliance_solver.last_residual(),
+                };
                 for c in 0..kk {
                     for i in 0..n {
                         b[c0 + c][i] = x[i * kk + c];
+                        residual[c0 + c][i] = r[i * kk + c] / scale;
                     }
                 }
                 self.compliance_work = (rhs, x);
@@ -1478,8 +1523,8 @@ impl Simulation {
 
     /// Corotational elastic force on every node at the current positions (grid frame), N.
     pub fn elastic_forces(&mut self) -> Vec<Vector3<f64>> {
-        self.update_rotations();
-        self.forces_and_assemble(0.0, 0.0);
+        self.update_rotations(Elements::All);
+        self.forces_and_assemble(0.0, 0.0, Elements::All);
         self.force.clone()
     }
 
@@ -1543,13 +1588,26 @@ impl Simulation {
 
 /// Row-sum lumped nodal masses of the condensed element mass matrices; a hanging node's mass
 /// is lumped onto its masters by its weights (Σ M unchanged).
+/// Which elements a force evaluation visits: all (a static solve's energy, the forces on held
+/// nodes), or those a free unknown moves through ([`Simulation::free_elements`]: a step's, whose
+/// other elements change neither a free dof's force nor the system).
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Elements {
+    All,
+    Free,
+}
+
 /// The contact model's compliance solver: a direct factorisation, or with the multigrid method
 /// multigrid CG to a relative residual of 10⁻³: the 6×6 stiffness is a Rayleigh quotient of the
 /// solution (Hᵀ X), its error second order in X's — measured on the 1 mm brain's blade, 3·10⁻⁴
 /// of the stiffness against 10⁻⁹ (10⁻²: 2.5·10⁻³).
 fn compliance_solver(method: Method) -> LinearSolver {
     match method {
-        Method::PcgMultigrid => LinearSolver::new(Method::PcgMultigrid, 1e-3, 500, 0),
+        // 5·10⁻³: the contact model reads Hᵀ A⁻¹ H in the variational form, whose error is
+        // quadratic in CG's (measured on the 1 mm brain's cut against a 10⁻¹⁰ solve, relative
+        // to the 6×6: median / p90 / max 1.4·10⁻⁴ / 2.6·10⁻³ / 1.1·10⁻² at 1.22 CG iterations a
+        // call; the linear form at 10⁻³ before: 1.3·10⁻³ / 3.1·10⁻³ / 1.2·10⁻² at 1.87)
+        Method::PcgMultigrid => LinearSolver::new(Method::PcgMultigrid, 5e-3, 500, 0),
         _ => LinearSolver::new(Method::Direct, 0.0, 0, 0),
     }
 }

@@ -586,6 +586,12 @@ impl LinearSolver {
         self.pcg_cols(a, Some(shift), b, x, k, stop)
     }
 
+    /// The last CG's final residuals b − A x, interleaved as its vectors were (unknown i's column
+    /// c at i·k + c): the recursively updated ones it stopped on.
+    pub fn last_residual(&self) -> &[f64] {
+        &self.r
+    }
+
     /// Whether a multigrid V-cycle is ready (built, its coarse operators computed and its fine
     /// smoother loaded by the last [`LinearSolver::solve_cols`]).
     pub fn multigrid_ready(&self) -> bool {

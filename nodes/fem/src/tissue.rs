@@ -1013,6 +1013,13 @@ impl Tissue {
     /// [n; r × n] maps tool twist to contact-normal motion and g maps node displacements to it.
     /// One factorization serves every tool in contact (6 right-hand sides each); each tool's
     /// compliance sees the other tools' springs as holding the tissue (their hands stay put).
+    ///
+    /// Hᵀ A⁻¹ H is read in its variational form from an approximate X̃ ≈ A⁻¹ H (an iterative
+    /// solve) and its residual R = H − A X̃: with E = X̃ − X the error and R = −A E,
+    /// X̃ᵀH + HᵀX̃ − X̃ᵀAX̃ = HᵀX − EᵀAE, and X̃ᵀAX̃ = X̃ᵀ(H − R), so
+    ///   Hᵀ A⁻¹ H = HᵀX̃ + X̃ᵀR + EᵀAE:
+    /// the error left is quadratic in the solve's (HᵀX̃ alone is off by XᵀR, linear), so the
+    /// solve can stop far sooner for the same 6×6 ([`Simulation::solve_compliance`]).
     fn compliant_stiffness(&mut self) -> Result<(), SimError> {
         let sim = &mut self.sim;
         let n = sim.dofs();
@@ -1052,16 +1059,19 @@ impl Tissue {
             }
         }
         let mut x = h.clone();
-        sim.solve_compliance(&mut x, self.model_horizon)?;
+        let mut res = vec![Vec::new(); h.len()];
+        sim.solve_compliance(&mut x, &mut res, self.model_horizon)?;
         for (j, &i) in touching.iter().enumerate() {
             let t = &mut self.tools[i];
             let mut k = t.model.penalty_stiffness;
             for r in 0..6 {
                 for c in 0..6 {
+                    // (HᵀX̃ + X̃ᵀR)_rc in one pass
                     k[(r, c)] -= h[6 * j + r]
                         .iter()
                         .zip(&x[6 * j + c])
-                        .map(|(a, b)| a * b)
+                        .zip(x[6 * j + r].iter().zip(&res[6 * j + c]))
+                        .map(|((hr, xc), (xr, rc))| hr * xc + xr * rc)
                         .sum::<f64>();
                 }
             }

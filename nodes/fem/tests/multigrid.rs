@@ -179,6 +179,9 @@ fn the_multigrid_compliance_matches_the_direct_one() {
         ka[(2, 2)] < 0.9 * kp[(2, 2)],
         "the tissue's compliance counts"
     );
+    // the variational form's error is quadratic in CG's (5·10⁻³ there): measured 1.1·10⁻⁶; the
+    // linear form HᵀX̃ from the same solves is off by 5.0·10⁻⁴ (this fails without the form)
     let err = (ka - kb).norm() / ka.norm();
-    assert!(err < 2e-3, "stiffness differs by {err:e} (relative)");
+    eprintln!("6×6 stiffness: multigrid against direct {err:.2e} (relative)");
+    assert!(err < 1e-4, "stiffness differs by {err:e} (relative)");
 }
