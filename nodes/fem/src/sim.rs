@@ -13,7 +13,7 @@ use crate::hex::{self, Mat24};
 use crate::rotation;
 use crate::solver::{LinearSolver, Method, SolveStats, System};
 use crate::volume::Frame;
-use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector3};
 use std::time::Instant;
 
 /// What a static solve did: its Newton iterations (all load steps), the load steps it needed
@@ -238,10 +238,11 @@ pub struct Simulation {
     solver: LinearSolver,
     /// Direct solver for the contact model's compliance (its symbolic analysis is kept).
     compliance_solver: LinearSolver,
-    /// The multigrid compliance's last solution (column-major): the next call's initial guess.
+    /// The multigrid compliance's last solution (interleaved in chunks of up to MAX_COLS
+    /// columns, as it was solved): the next call's initial guess.
     compliance_guess: Vec<f64>,
-    /// The compliance's right-hand sides and solutions, interleaved (buffers).
-    compliance_work: (Vec<f64>, Vec<f64>),
+    /// The compliance's right-hand sides, interleaved (a buffer).
+    compliance_rhs: Vec<f64>,
     /// The diagonal shift s·M that turns the step's matrix into the compliance's (a buffer).
     compliance_shift: Vec<f64>,
     /// What `system` holds when it is a step's matrix cm·M + ck·(K + springs) at the current
@@ -298,7 +299,7 @@ impl Simulation {
             solver,
             compliance_solver,
             compliance_guess: Vec::new(),
-            compliance_work: (Vec::new(), Vec::new()),
+            compliance_rhs: Vec::new(),
             compliance_shift: Vec::new(),
             assembled: None,
             rhs: Vec::new(),
@@ -1367,24 +1368,25 @@ impl Simulation {
         })
     }
 
-    /// Solve (K + contact springs + M/T²) X = B for several right-hand sides over the free dofs
-    /// (columns of `b`, length `dofs()` each): the tissue's compliance over a horizon T, which the
-    /// contact model needs (T → ∞ is the static compliance; a finite T keeps parts that a cut set
-    /// free well-posed). `residual` gets each column's B − A X (zero from the direct method; the
-    /// multigrid CG's, which stops at a relative residual): for the variational form of Bᵀ A⁻¹ B
-    /// ([`crate::tissue`]'s contact model). With the multigrid, right after a step, the step's matrix and
-    /// hierarchy serve with a diagonal shift; otherwise this overwrites the assembled system
-    /// (the next step rebuilds it).
-    pub fn solve_compliance(
+    /// The tissue's compliance over a horizon T for each tool: for every six consecutive columns
+    /// of `h` (length `dofs()` each, over the free dofs) the 6×6 Hᵀ A⁻¹ H, A = K + contact
+    /// springs + M/T², which the contact model needs (T → ∞ is the static compliance; a finite
+    /// T keeps parts that a cut set free well-posed).
+    ///
+    /// The direct method solves X = A⁻¹ H exactly and returns HᵀX. The multigrid CG stops at a
+    /// relative residual R = H − A X̃; with E = X̃ − X the error and R = −A E,
+    /// X̃ᵀH + HᵀX̃ − X̃ᵀAX̃ = HᵀX − EᵀAE and X̃ᵀAX̃ = X̃ᵀ(H − R), so
+    ///   Hᵀ A⁻¹ H = HᵀX̃ + X̃ᵀR + EᵀAE:
+    /// read in this variational form, the error left is quadratic in CG's (HᵀX̃ alone is off by
+    /// XᵀR, linear), so CG can stop far sooner for the same 6×6. With the multigrid, right after
+    /// a step, the step's matrix and hierarchy serve with a diagonal shift; otherwise this
+    /// overwrites the assembled system (the next step rebuilds it).
+    pub fn tool_compliances(
         &mut self,
-        b: &mut [Vec<f64>],
-        residual: &mut [Vec<f64>],
+        h: &[Vec<f64>],
         horizon: f64,
-    ) -> Result<(), SimError> {
-        for r in residual.iter_mut() {
-            r.clear();
-            r.resize(self.system.n, 0.0);
-        }
+    ) -> Result<Vec<Matrix6<f64>>, SimError> {
+        assert!(h.len().is_multiple_of(6));
         let mg = self.compliance_solver.method == Method::PcgMultigrid;
         // The step's matrix A = cm M + ck (K + springs) with M lumped (diagonal), so
         // ck (K + springs + M/T²) = A − s M, s = cm − ck/T²: the step's own matrix and V-cycle
@@ -1419,76 +1421,87 @@ impl Simulation {
             }
         }
         let n = self.system.n;
+        let mut out = vec![Matrix6::zeros(); h.len() / 6];
+        let most = crate::solver::MAX_COLS;
         if mg {
-            // multigrid CG, all columns at once (interleaved), from the last call's solution
-            // where it had as many (the contacts move little between steps): no factorisation
-            // of the fine system
-            let k = b.len();
-            let most = crate::solver::MAX_COLS;
+            // multigrid CG, up to MAX_COLS columns at once (interleaved), from the last call's
+            // solution where it had as many (the contacts move little between steps): no
+            // factorisation of the fine system
+            let k = h.len();
             if self.compliance_guess.len() != n * k {
                 self.compliance_guess = vec![0.0; n * k];
             }
+            // the shared matrix is ck times the compliance's: so is its right-hand side
+            let scale = shared.map_or(1.0, |(_, ck)| ck);
             for c0 in (0..k).step_by(most) {
                 let kk = (k - c0).min(most);
-                // interleaved copies in buffers kept between steps
-                let (mut rhs, mut x) = std::mem::take(&mut self.compliance_work);
+                // the right-hand sides interleaved in a buffer kept between steps; the solution
+                // in place of the guess (kept interleaved as it is solved)
+                let mut rhs = std::mem::take(&mut self.compliance_rhs);
                 rhs.resize(n * kk, 0.0);
-                x.resize(n * kk, 0.0);
-                let guess = &self.compliance_guess[c0 * n..(c0 + kk) * n];
-                // the shared matrix is ck times the compliance's: so is its right-hand side
-                let scale = shared.map_or(1.0, |(_, ck)| ck);
                 for c in 0..kk {
-                    for i in 0..n {
-                        rhs[i * kk + c] = scale * b[c0 + c][i];
-                        x[i * kk + c] = guess[c * n + i];
+                    for (i, v) in h[c0 + c].iter().enumerate() {
+                        rhs[i * kk + c] = scale * v;
                     }
                 }
+                let x = &mut self.compliance_guess[c0 * n..(c0 + kk) * n];
+                let stop = crate::solver::Stop {
+                    tolerance: self.compliance_solver.tolerance,
+                    max_iterations: self.compliance_solver.max_iterations,
+                };
                 let solved = match shared {
                     Some(_) => self.solver.solve_cols_shifted(
                         (&self.system, &self.compliance_shift),
                         &rhs,
-                        &mut x,
+                        x,
                         kk,
-                        crate::solver::Stop {
-                            tolerance: self.compliance_solver.tolerance,
-                            max_iterations: self.compliance_solver.max_iterations,
-                        },
+                        stop,
                     ),
-                    None => self
-                        .compliance_solver
-                        .solve_cols(&self.system, &rhs, &mut x, kk),
+                    None => self.compliance_solver.solve_cols(&self.system, &rhs, x, kk),
                 };
+                self.compliance_rhs = rhs;
+                solved?;
                 let r = match shared {
                     Some(_) => self.solver.last_residual(),
                     None => self.compliance_solver.last_residual(),
                 };
-                for c in 0..kk {
+                // HᵀX̃ + X̃ᵀR per tool, one pass over the interleaved vectors (R and H are
+                // scale times the compliance's)
+                let x = &self.compliance_guess[c0 * n..(c0 + kk) * n];
+                for (t, f) in out[c0 / 6..(c0 + kk) / 6].iter_mut().enumerate() {
+                    let mut acc = [[0.0; 6]; 6];
                     for i in 0..n {
-                        b[c0 + c][i] = x[i * kk + c];
-                        residual[c0 + c][i] = r[i * kk + c] / scale;
+                        let (xi, ri) = (&x[i * kk + 6 * t..][..6], &r[i * kk + 6 * t..][..6]);
+                        for a in 0..6 {
+                            let ha = h[c0 + 6 * t + a][i] * scale;
+                            for b in 0..6 {
+                                acc[a][b] += ha * xi[b] + xi[a] * ri[b];
+                            }
+                        }
                     }
+                    *f = Matrix6::from_fn(|a, b| acc[a][b] / scale);
                 }
-                self.compliance_work = (rhs, x);
-                solved?;
             }
-            for (i, col) in b.iter().enumerate() {
-                self.compliance_guess[i * n..(i + 1) * n].copy_from_slice(col);
-            }
-            return Ok(());
+            return Ok(out);
         }
         self.compliance_solver.factor_only(&self.system)?;
         // all columns (six per tool) in multi-right-hand-side solves of up to MAX_COLS
-        let mut packed: Vec<f64> = b.iter().flat_map(|c| c.iter().copied()).collect();
-        debug_assert_eq!(packed.len(), n * b.len());
-        let most = crate::solver::MAX_COLS;
+        let mut packed: Vec<f64> = h.iter().flat_map(|c| c.iter().copied()).collect();
+        debug_assert_eq!(packed.len(), n * h.len());
         for (k, chunk) in packed.chunks_mut(most * n.max(1)).enumerate() {
-            let cols = (b.len() - most * k).min(most);
+            let cols = (h.len() - most * k).min(most);
             self.compliance_solver.apply_factor(chunk, cols);
         }
-        for (i, col) in b.iter_mut().enumerate() {
-            col.copy_from_slice(&packed[i * n..(i + 1) * n]);
+        for (t, f) in out.iter_mut().enumerate() {
+            *f = Matrix6::from_fn(|a, b| {
+                h[6 * t + a]
+                    .iter()
+                    .zip(&packed[(6 * t + b) * n..(6 * t + b + 1) * n])
+                    .map(|(p, q)| p * q)
+                    .sum::<f64>()
+            });
         }
-        Ok(())
+        Ok(out)
     }
 
     /// Hanging nodes where their masters are: x_h = Σ w x_m, v_h = Σ w v_m.

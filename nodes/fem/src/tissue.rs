@@ -1013,13 +1013,8 @@ impl Tissue {
     /// [n; r × n] maps tool twist to contact-normal motion and g maps node displacements to it.
     /// One factorization serves every tool in contact (6 right-hand sides each); each tool's
     /// compliance sees the other tools' springs as holding the tissue (their hands stay put).
-    ///
-    /// Hᵀ A⁻¹ H is read in its variational form from an approximate X̃ ≈ A⁻¹ H (an iterative
-    /// solve) and its residual R = H − A X̃: with E = X̃ − X the error and R = −A E,
-    /// X̃ᵀH + HᵀX̃ − X̃ᵀAX̃ = HᵀX − EᵀAE, and X̃ᵀAX̃ = X̃ᵀ(H − R), so
-    ///   Hᵀ A⁻¹ H = HᵀX̃ + X̃ᵀR + EᵀAE:
-    /// the error left is quadratic in the solve's (HᵀX̃ alone is off by XᵀR, linear), so the
-    /// solve can stop far sooner for the same 6×6 ([`Simulation::solve_compliance`]).
+    /// Hᵀ A⁻¹ H from [`Simulation::tool_compliances`] (with the multigrid, in its variational
+    /// form: its error quadratic in CG's).
     fn compliant_stiffness(&mut self) -> Result<(), SimError> {
         let sim = &mut self.sim;
         let n = sim.dofs();
@@ -1058,21 +1053,13 @@ impl Tissue {
                 }
             }
         }
-        let mut x = h.clone();
-        let mut res = vec![Vec::new(); h.len()];
-        sim.solve_compliance(&mut x, &mut res, self.model_horizon)?;
-        for (j, &i) in touching.iter().enumerate() {
+        let compliances = sim.tool_compliances(&h, self.model_horizon)?;
+        for (&i, f) in touching.iter().zip(&compliances) {
             let t = &mut self.tools[i];
             let mut k = t.model.penalty_stiffness;
             for r in 0..6 {
                 for c in 0..6 {
-                    // (HᵀX̃ + X̃ᵀR)_rc in one pass
-                    k[(r, c)] -= h[6 * j + r]
-                        .iter()
-                        .zip(&x[6 * j + c])
-                        .zip(x[6 * j + r].iter().zip(&res[6 * j + c]))
-                        .map(|((hr, xc), (xr, rc))| hr * xc + xr * rc)
-                        .sum::<f64>();
+                    k[(r, c)] -= f[(r, c)];
                 }
             }
             t.model.stiffness = (k + k.transpose()) * 0.5;
