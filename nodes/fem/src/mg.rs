@@ -500,7 +500,8 @@ struct Smoother {
     exact: Vec<f64>,
 }
 
-/// Values per stored block: three columns of four.
+/// Values per stored block: three rows of four (block (b, q) of node row b: row i holds
+/// A(3b + i, 3q + j), j = 0..3, and a zero).
 const BLOCK: usize = 12;
 
 /// Values per double block: three columns of three, packed (the product streams a quarter
@@ -518,16 +519,20 @@ impl Smoother {
         self.exact
             .resize(if exact { EXACT * a.nb.len() + 1 } else { 0 }, 0.0);
         for b in 0..a.blocks() {
-            let (_, [c0, c1, c2]) = a.block_values(b);
+            let (_, cols) = a.block_values(b);
             let s = BLOCK * a.nb_ptr[b];
-            let n = c0.len() / 3;
+            let n = cols[0].len() / 3;
             let out = &mut self.blocks[s..s + BLOCK * n];
-            // A is symmetric: A(3b + l, 3q + j) is column 3b + l's entry at row 3q + j
-            for (o, ((v0, v1), v2)) in out.chunks_exact_mut(4).zip(c0.iter().zip(c1).zip(c2)) {
-                o[0] = *v0 as f32;
-                o[1] = *v1 as f32;
-                o[2] = *v2 as f32;
+            // A is symmetric: A(3b + i, 3q + j) is column 3b + i's entry at row 3q + j, so a
+            // stored row is three consecutive entries of a column
+            for (t, o) in out.chunks_exact_mut(BLOCK).enumerate() {
+                for (i, c) in cols.iter().enumerate() {
+                    for j in 0..3 {
+                        o[4 * i + j] = c[3 * t + j] as f32;
+                    }
+                }
             }
+            let [c0, c1, c2] = cols;
             if exact {
                 let s = EXACT * a.nb_ptr[b];
                 let out = &mut self.exact[s..s + EXACT * n];
@@ -606,7 +611,7 @@ fn block_row<const K: usize>(
         let xa = &x[q as usize * m..q as usize * m + m];
         for j in 0..3 {
             for i in 0..3 {
-                let c = v[4 * j + i] as f64;
+                let c = v[4 * i + j] as f64;
                 for cc in 0..k {
                     out[i * k + cc] += c * xa[j * k + cc];
                 }
@@ -1333,31 +1338,52 @@ mod simd {
     product!(mul_1, row, 1);
     product!(mul_6, row6, 6);
 
-    /// (A x)_b in single precision from `x32` (x rounded to single), then widened: each block
-    /// column one 4-wide single multiply-add by a broadcast component, two neighbours at a
-    /// time into separate sums. Zen 1 splits every 256-bit double operation in two and widening
-    /// the stored singles was one more such operation per column; 128-bit single ones are one
-    /// each, and need no widening (measured on a 16³-node lattice, the fine level's size, in
-    /// cache: 4.5 ns a block in double). `pf`: the prefetch offset ([`PF`]; negative reads
-    /// the row from its end, for a backward sweep).
+    /// (A x)_b in single precision from `x32` (x rounded to single, four values a node: the
+    /// fourth zero), then widened: each stored row of a block times the neighbour's x in one
+    /// 4-wide single multiply-add into that row's sum, two neighbours at a time into separate
+    /// sums, the three sums added across at the row's end. Four loads a block (its three rows,
+    /// the neighbour's x) where the block's columns times broadcast components took six: Zen 1
+    /// issues two loads a cycle, and the sweep was bound by them. 128-bit single operations
+    /// are one each on Zen 1 (its 256-bit double ones two, and widening stored singles one
+    /// more). `pf`: the prefetch offset ([`PF`]; negative reads the row from its end, for a
+    /// backward sweep).
     macro_rules! row32 {
         ($nbs:expr, $vals:expr, $x:expr, $pf:expr) => {{
-            let (vals, x): (&[f32], &[f32]) = ($vals, $x);
-            let s = row_sum!(
-                $nbs,
-                vals,
-                x,
-                $pf,
-                BLOCK,
-                4,
-                _mm_setzero_ps,
-                _mm_loadu_ps,
-                _mm_broadcast_ss,
-                _mm_fmadd_ps,
-                _mm_add_ps
-            );
+            let (nbs, vals, x, pf): (&[u32], &[f32], &[f32], isize) = ($nbs, $vals, $x, $pf);
+            let z = _mm_setzero_ps();
+            let (mut a, mut b) = ([z; 3], [z; 3]);
+            let n = nbs.len();
+            assert!(vals.len() == BLOCK * n);
+            // block `i` of the row in reading order (from the end where pf < 0)
+            let at = |i: usize| {
+                let ia = if pf < 0 { n - 1 - i } else { i };
+                let q = 4 * nbs[ia] as usize;
+                assert!(q + 4 <= x.len());
+                // SAFETY: block ia is within vals, components q..q + 4 within x (asserted)
+                (vals.as_ptr().add(BLOCK * ia), x.as_ptr().add(q))
+            };
+            let one = |i: usize, acc: &mut [__m128; 3]| {
+                let (v, xp) = at(i);
+                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
+                let xq = _mm_loadu_ps(xp);
+                for r in 0..3 {
+                    acc[r] = _mm_fmadd_ps(_mm_loadu_ps(v.add(4 * r)), xq, acc[r]);
+                }
+            };
+            let mut i = 0;
+            while i + 1 < n {
+                one(i, &mut a);
+                one(i + 1, &mut b);
+                i += 2;
+            }
+            if i < n {
+                one(i, &mut a);
+            }
+            let s: [__m128; 3] = std::array::from_fn(|r| _mm_add_ps(a[r], b[r]));
+            // [Σ s0, Σ s1, Σ s2, 0]
+            let h = _mm_hadd_ps(_mm_hadd_ps(s[0], s[1]), _mm_hadd_ps(s[2], z));
             let mut o = [0.0; 4];
-            _mm256_storeu_pd(o.as_mut_ptr(), _mm256_cvtps_pd(s));
+            _mm256_storeu_pd(o.as_mut_ptr(), _mm256_cvtps_pd(h));
             [o[0], o[1], o[2]]
         }};
     }
@@ -1389,7 +1415,7 @@ mod simd {
                         let xh =
                             _mm_castsi128_ps(_mm_loadl_epi64(xp.add(6 * j + 4) as *const __m128i));
                         for r in 0..3 {
-                            let c = _mm_broadcast_ss(&*v.add(4 * j + r));
+                            let c = _mm_broadcast_ss(&*v.add(4 * r + j));
                             lo[r] = _mm_fmadd_ps(c, xl, lo[r]);
                             hi[r] = _mm_fmadd_ps(c, xh, hi[r]);
                         }
@@ -1433,7 +1459,7 @@ mod simd {
     /// single copy follows each row's update. Each is `unsafe` only for its target features:
     /// the caller checks that the CPU has AVX2 and FMA; the reads are bounds-checked.
     macro_rules! smoother {
-        ($gs:ident, $res:ident, $row:ident, $k:expr) => {
+        ($gs:ident, $res:ident, $row:ident, $k:expr, $pad:expr) => {
             /// One Gauss–Seidel sweep. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $gs(
@@ -1446,9 +1472,8 @@ mod simd {
             ) {
                 const M: usize = 3 * $k;
                 X32.with_borrow_mut(|x32| {
-                    x32.clear();
-                    x32.extend(x.iter().map(|&v| v as f32));
                     let nb = a.blocks();
+                    to_single(x, x32, nb, M, $pad);
                     // the direction a constant in each copy of the loop: the row's reading
                     // order and prefetch then cost nothing per block
                     macro_rules! sweep {
@@ -1459,8 +1484,8 @@ mod simd {
                                 let (nbs, vals) = row_blocks(a, sm.blocks, b, lower);
                                 let mut ax = $row!(nbs, vals, &x32[..], $pf);
                                 sm.update(&mut ax, r, x, b, $k);
-                                for c in M * b..M * b + M {
-                                    x32[c] = x[c] as f32;
+                                for c in 0..M {
+                                    x32[$pad * b + c] = x[M * b + c] as f32;
                                 }
                             }
                         };
@@ -1478,8 +1503,7 @@ mod simd {
             pub unsafe fn $res(a: &System, sm: Sweep<'_>, r: &[f64], x: &[f64], res: &mut [f64]) {
                 const M: usize = 3 * $k;
                 X32.with_borrow_mut(|x32| {
-                    x32.clear();
-                    x32.extend(x.iter().map(|&v| v as f32));
+                    to_single(x, x32, a.blocks(), M, $pad);
                     for b in 0..a.blocks() {
                         let (nbs, vals) = row_blocks(a, sm.blocks, b, false);
                         let mut ax = $row!(nbs, vals, &x32[..], PF);
@@ -1493,8 +1517,20 @@ mod simd {
         };
     }
 
-    smoother!(gauss_seidel_1, residual_1, row32, 1);
-    smoother!(gauss_seidel_6, residual_6, row6_32, 6);
+    /// x (`m` values a node block) rounded to single precision into `x32`, `pad` ≥ m values a
+    /// node block (the rest zero).
+    fn to_single(x: &[f64], x32: &mut Vec<f32>, nb: usize, m: usize, pad: usize) {
+        x32.clear();
+        x32.resize(pad * nb, 0.0);
+        for (o, v) in x32.chunks_exact_mut(pad).zip(x.chunks_exact(m)) {
+            for (o, v) in o.iter_mut().zip(v) {
+                *o = *v as f32;
+            }
+        }
+    }
+
+    smoother!(gauss_seidel_1, residual_1, row32, 1, 4);
+    smoother!(gauss_seidel_6, residual_6, row6_32, 6, 18);
 }
 
 #[cfg(test)]
