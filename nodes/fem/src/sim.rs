@@ -1000,7 +1000,10 @@ impl Simulation {
     /// Elements whose deformation gradient where their rotation is taken (their mass centre)
     /// has det F ≤ 0 (inverted or flat).
     pub fn inverted_elements(&self) -> usize {
-        (0..self.grid.elements.len())
+        // an element no free unknown moves through stays where it rests (all its corners held)
+        self.free_elements
+            .iter()
+            .map(|&e| e as usize)
             .filter(|&e| {
                 let el = &self.grid.elements[e];
                 let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
