@@ -1239,6 +1239,39 @@ mod simd {
         }};
     }
 
+    /// Blocks 0..n of a row through `$one`, alternately into the sums `$a` and `$b` (so that
+    /// consecutive multiply-adds do not wait on each other).
+    macro_rules! in_pairs {
+        ($n:expr, $one:ident, $a:ident, $b:ident) => {
+            let mut i = 0;
+            while i + 1 < $n {
+                $one(i, &mut $a);
+                $one(i + 1, &mut $b);
+                i += 2;
+            }
+            if i < $n {
+                $one(i, &mut $a);
+            }
+        };
+    }
+
+    /// The closure giving block `i` of a row in reading order (from the row's end where `$pf` <
+    /// 0): pointers to its stored values (`$stride` a block) and to its neighbour's `$xw`
+    /// values of x, both bounds-checked (the last block's values by the caller).
+    macro_rules! block_at {
+        ($nbs:expr, $vals:expr, $x:expr, $pf:expr, $stride:expr, $xw:expr) => {
+            |i: usize| {
+                let n = $nbs.len();
+                let ia = if $pf < 0 { n - 1 - i } else { i };
+                let q = $xw * $nbs[ia] as usize;
+                assert!(q + $xw <= $x.len());
+                // SAFETY: block ia is within vals (the caller asserts), components q..q + xw
+                // within x (asserted)
+                ($vals.as_ptr().add($stride * ia), $x.as_ptr().add(q))
+            }
+        };
+    }
+
     /// The one-column row sum both precisions share: Σ over the neighbours of block column j
     /// (four values from `$col`·j, the fourth dropped) times x component j, two neighbours at a
     /// time into separate sums so that consecutive multiply-adds do not wait on each other;
@@ -1254,14 +1287,7 @@ mod simd {
             // the last block's last column ends within vals
             assert!(n == 0 || $stride * (n - 1) + 2 * $col + 4 <= vals.len());
             // block `i` of the row in reading order (from the end where pf < 0)
-            let at = |i: usize| {
-                let ia = if pf < 0 { n - 1 - i } else { i };
-                let q = 3 * nbs[ia] as usize;
-                assert!(q + 3 <= x.len());
-                // SAFETY: block ia's columns are within vals, components q..q + 3 within x
-                // (asserted)
-                (vals.as_ptr().add($stride * ia), x.as_ptr().add(q))
-            };
+            let at = block_at!(nbs, vals, x, pf, $stride, 3);
             // block i into the sums `acc`: column j times x component j
             let one = |i: usize, acc: &mut [_; 3]| {
                 let (v, xp) = at(i);
@@ -1270,15 +1296,7 @@ mod simd {
                     acc[j] = $fma($ld(v.add($col * j)), $bc(&*xp.add(j)), acc[j]);
                 }
             };
-            let mut i = 0;
-            while i + 1 < n {
-                one(i, &mut a);
-                one(i + 1, &mut b);
-                i += 2;
-            }
-            if i < n {
-                one(i, &mut a);
-            }
+            in_pairs!(n, one, a, b);
             $add($add($add(a[0], b[0]), $add(a[1], b[1])), $add(a[2], b[2]))
         }};
     }
@@ -1355,13 +1373,7 @@ mod simd {
             let n = nbs.len();
             assert!(vals.len() == BLOCK * n);
             // block `i` of the row in reading order (from the end where pf < 0)
-            let at = |i: usize| {
-                let ia = if pf < 0 { n - 1 - i } else { i };
-                let q = 4 * nbs[ia] as usize;
-                assert!(q + 4 <= x.len());
-                // SAFETY: block ia is within vals, components q..q + 4 within x (asserted)
-                (vals.as_ptr().add(BLOCK * ia), x.as_ptr().add(q))
-            };
+            let at = block_at!(nbs, vals, x, pf, BLOCK, 4);
             let one = |i: usize, acc: &mut [__m128; 3]| {
                 let (v, xp) = at(i);
                 _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
@@ -1370,15 +1382,7 @@ mod simd {
                     acc[r] = _mm_fmadd_ps(_mm_loadu_ps(v.add(4 * r)), xq, acc[r]);
                 }
             };
-            let mut i = 0;
-            while i + 1 < n {
-                one(i, &mut a);
-                one(i + 1, &mut b);
-                i += 2;
-            }
-            if i < n {
-                one(i, &mut a);
-            }
+            in_pairs!(n, one, a, b);
             let s: [__m128; 3] = std::array::from_fn(|r| _mm_add_ps(a[r], b[r]));
             // [Σ s0, Σ s1, Σ s2, 0]
             let h = _mm_hadd_ps(_mm_hadd_ps(s[0], s[1]), _mm_hadd_ps(s[2], z));
@@ -1400,13 +1404,7 @@ mod simd {
             let (mut lo2, mut hi2) = ([z; 3], [z; 3]);
             let n = nbs.len();
             assert!(vals.len() == BLOCK * n);
-            let at = |i: usize| {
-                let ia = if pf < 0 { n - 1 - i } else { i };
-                let q = 18 * nbs[ia] as usize;
-                assert!(q + 18 <= x.len());
-                // SAFETY: block ia is within vals, components q..q + 18 within x (asserted)
-                (vals.as_ptr().add(BLOCK * ia), x.as_ptr().add(q))
-            };
+            let at = block_at!(nbs, vals, x, pf, BLOCK, 18);
             // one block into sums (lo, hi): columns 0–3 and 4–5 of each of its three rows
             let one =
                 |v: *const f32, xp: *const f32, lo: &mut [__m128; 3], hi: &mut [__m128; 3]| {

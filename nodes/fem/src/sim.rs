@@ -579,15 +579,8 @@ impl Simulation {
 
     /// Element rotations from the current positions (warm-started).
     fn update_rotations(&mut self, which: Elements) {
-        let count = match which {
-            Elements::All => self.grid.elements.len(),
-            Elements::Free => self.free_elements.len(),
-        };
-        for i in 0..count {
-            let e = match which {
-                Elements::All => i,
-                Elements::Free => self.free_elements[i] as usize,
-            };
+        for i in 0..which.len(self.grid.elements.len(), &self.free_elements) {
+            let e = which.nth(i, &self.free_elements);
             let el = &self.grid.elements[e];
             let h = self.grid.element_size(e);
             let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
@@ -621,15 +614,8 @@ impl Simulation {
             self.add_mass(cm);
         }
         let mut energy = 0.0;
-        let count = match which {
-            Elements::All => self.grid.elements.len(),
-            Elements::Free => self.free_elements.len(),
-        };
-        for i in 0..count {
-            let e = match which {
-                Elements::All => i,
-                Elements::Free => self.free_elements[i] as usize,
-            };
+        for i in 0..which.len(self.grid.elements.len(), &self.free_elements) {
+            let e = which.nth(i, &self.free_elements);
             let el = &self.grid.elements[e];
             let r = self.rotations[e].to_rotation_matrix().into_inner();
             let rt = r.transpose();
@@ -1611,6 +1597,24 @@ impl Simulation {
 enum Elements {
     All,
     Free,
+}
+
+impl Elements {
+    /// How many it visits of `all` elements, `free` the free elements' list.
+    fn len(self, all: usize, free: &[u32]) -> usize {
+        match self {
+            Elements::All => all,
+            Elements::Free => free.len(),
+        }
+    }
+
+    /// The `i`-th element it visits.
+    fn nth(self, i: usize, free: &[u32]) -> usize {
+        match self {
+            Elements::All => i,
+            Elements::Free => free[i] as usize,
+        }
+    }
 }
 
 /// The contact model's compliance solver: a direct factorisation, or with the multigrid method
