@@ -1449,7 +1449,11 @@ impl Simulation {
                     None => self.compliance_solver.solve_cols(&self.system, &rhs, x, kk),
                 };
                 self.compliance_rhs = rhs;
-                solved?;
+                if let Err(e) = solved {
+                    // a failed CG leaves its last iterate in the guess: not one to start from
+                    self.compliance_guess.clear();
+                    return Err(e);
+                }
                 let r = match shared {
                     Some(_) => self.solver.last_residual(),
                     None => self.compliance_solver.last_residual(),
