@@ -54,9 +54,13 @@ pub fn shape_value(a: usize, u: [f64; 3]) -> f64 {
         .product()
 }
 
-/// All eight shape functions at `u`.
+/// All eight shape functions at `u`: [`shape_value`]'s products, (x·y)·z, the four x·y shared.
+#[inline]
 pub fn shape_values(u: [f64; 3]) -> [f64; 8] {
-    std::array::from_fn(|a| shape_value(a, u))
+    let t = |d: usize| [1.0 - u[d], u[d]];
+    let (x, y, z) = (t(0), t(1), t(2));
+    let xy = [x[0] * y[0], x[1] * y[0], x[0] * y[1], x[1] * y[1]];
+    std::array::from_fn(|a| xy[a & 3] * z[a >> 2])
 }
 
 /// Stiffness of one box element of size `h` (m), 2×2×2 Gauss quadrature. For a trilinear field
@@ -291,5 +295,23 @@ mod tests {
         });
         let f = centre_deformation_gradient(&x, h);
         assert!((f - Matrix3::identity()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn the_eight_shape_values_are_each_ones_bits() {
+        // the embedding streams them together and must give the one-at-a-time positions
+        for i in 0..1000u64 {
+            let f = |k: u64| ((i * 2654435761 + k * 40503) % 100003) as f64 / 100003.0;
+            let u = [f(1), f(2), f(3)];
+            let all = shape_values(u);
+            for a in 0..8 {
+                assert_eq!(
+                    all[a].to_bits(),
+                    shape_value(a, u).to_bits(),
+                    "corner {a} at {u:?}"
+                );
+            }
+            assert!((all.iter().sum::<f64>() - 1.0).abs() < 1e-15);
+        }
     }
 }

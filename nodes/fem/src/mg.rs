@@ -391,12 +391,13 @@ impl GalerkinPlan {
             }
             let u = &mut self.u[9 * s..9 * e];
             u.fill(0.0);
-            let abase: [usize; 3] = std::array::from_fn(|c| a.col_ptr[3 * i + c]);
-            for (k, &j) in a.block_column(i).iter().enumerate() {
-                let blk: [[f64; 3]; 3] = std::array::from_fn(|c| {
-                    let v = &a.values[abase[c] + 3 * k..abase[c] + 3 * k + 3];
-                    [v[0], v[1], v[2]]
-                });
+            for (&j, v) in a
+                .block_column(i)
+                .iter()
+                .zip(a.column_values(i).chunks_exact(9))
+            {
+                // blk[c][r] = A(3j + r, 3i + c)
+                let blk: [[f64; 3]; 3] = std::array::from_fn(|c| [v[c], v[3 + c], v[6 + c]]);
                 for &(cj, wj) in p.row(j as usize) {
                     let o = 9 * (slot[cj as usize] as usize - s);
                     let ub = &mut u[o..o + 9];
@@ -415,18 +416,19 @@ impl GalerkinPlan {
             let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
             for &(ci, wi) in p.row(i) {
                 let ci = ci as usize;
-                let base: [usize; 3] = std::array::from_fn(|c| ac.col_ptr[3 * ci + c]);
+                let base = ac.nb_ptr[ci];
                 for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
                     if cj as usize > ci {
                         break;
                     }
-                    let at = 3 * self.place[q] as usize;
+                    let at = System::at(base + self.place[q] as usize, 0, 0);
                     q += 1;
                     let ub = &self.u[9 * (s + k)..9 * (s + k) + 9];
+                    // U's block by columns (ub[3c + r]: row r), A_c's by rows
+                    let v = &mut ac.values[at..at + 9];
                     for c in 0..3 {
-                        let v = &mut ac.values[base[c] + at..base[c] + at + 3];
                         for r in 0..3 {
-                            v[r] += wi * ub[3 * c + r];
+                            v[3 * r + c] += wi * ub[3 * c + r];
                         }
                     }
                 }
@@ -445,9 +447,8 @@ fn mirror_upper(ac: &mut System) {
         let d = ac.diag[3 * ci];
         for c in 0..3 {
             for r in c + 1..3 {
-                // (3ci + r, 3ci + c) = (3ci + c, 3ci + r); a block's rows are consecutive
-                ac.values[ac.col_ptr[3 * ci + c] + (d - ac.col_ptr[3 * ci]) + r] =
-                    ac.values[ac.col_ptr[3 * ci + r] + (d - ac.col_ptr[3 * ci]) + c];
+                // (3ci + r, 3ci + c) = (3ci + c, 3ci + r)
+                ac.values[d + 3 * r + c] = ac.values[d + 3 * c + r];
             }
         }
         for k in ac.nb_ptr[ci]..ac.nb_ptr[ci + 1] {
@@ -455,17 +456,14 @@ fn mirror_upper(ac: &mut System) {
             if cj <= ci {
                 continue;
             }
-            let below = 3 * (k - ac.nb_ptr[ci]);
-            let col_j = ac.block_column(cj);
-            let Ok(pos) = col_j.binary_search(&(ci as u32)) else {
+            let Some(above) = ac.slot(ci as u32, cj as u32) else {
                 unreachable!("a symmetric pattern");
             };
-            let above = 3 * pos;
+            let (below, above) = (System::at(k, 0, 0), System::at(above, 0, 0));
             for c in 0..3 {
                 for r in 0..3 {
                     // (row 3cj + r, col 3ci + c) = (row 3ci + c, col 3cj + r)
-                    ac.values[ac.col_ptr[3 * ci + c] + below + r] =
-                        ac.values[ac.col_ptr[3 * cj + r] + above + c];
+                    ac.values[below + 3 * r + c] = ac.values[above + 3 * c + r];
                 }
             }
         }
@@ -486,8 +484,8 @@ fn diagonal_inverses(a: &System, out: &mut Vec<Matrix3<f64>>) -> Result<(), SimE
 }
 
 /// A level's operator as the smoother reads it: each node block row's 3×3 blocks one after the
-/// other in the block pattern's order, each stored by columns padded to four (block column j at
-/// `[4j, 4j + 3)`: one column times one x component is one 4-wide multiply-add), in single
+/// other in the block pattern's order, each stored by rows padded to four (row i at
+/// `[4i, 4i + 3)`: one row times the neighbour's x, padded to four, is one 4-wide product), in single
 /// precision (the V-cycle is only a preconditioner: CG keeps its residual in double precision
 /// against the double-precision matrix, so the tolerance holds; the smoother streams half the
 /// bytes), and the inverse of each diagonal block.
@@ -495,51 +493,32 @@ fn diagonal_inverses(a: &System, out: &mut Vec<Matrix3<f64>>) -> Result<(), SimE
 struct Smoother {
     blocks: Vec<f32>,
     dinv: Vec<Matrix3<f64>>,
-    /// The same blocks in double precision, for CG's own products on the fine level (empty
-    /// elsewhere, or where the vector kernels do not run).
-    exact: Vec<f64>,
 }
 
 /// Values per stored block: three rows of four (block (b, q) of node row b: row i holds
 /// A(3b + i, 3q + j), j = 0..3, and a zero).
 const BLOCK: usize = 12;
 
-/// Values per double block: three columns of three, packed (the product streams a quarter
-/// fewer bytes than padded: it is bound by memory on the fine level).
-const EXACT: usize = 9;
+/// Values per double block: the system's own ([`System`]: block (b, q) of node row b by
+/// columns, packed; the CG products read them there).
+const EXACT: usize = crate::solver::BLOCK_VALUES;
 
 impl Smoother {
-    /// From `a`'s current values; the diagonal inverses in double precision; `exact`: also
-    /// the double-precision copy.
-    fn load(&mut self, a: &System, exact: bool) -> Result<(), SimError> {
-        let exact = exact && vector_kernels();
+    /// From `a`'s current values; the diagonal inverses in double precision.
+    fn load(&mut self, a: &System) -> Result<(), SimError> {
         let len = BLOCK * a.nb.len();
         // written in place, block by block (the padding stays zero)
         self.blocks.resize(len, 0.0);
-        self.exact
-            .resize(if exact { EXACT * a.nb.len() + 1 } else { 0 }, 0.0);
-        for b in 0..a.blocks() {
-            let (_, cols) = a.block_values(b);
-            let s = BLOCK * a.nb_ptr[b];
-            let n = cols[0].len() / 3;
-            let out = &mut self.blocks[s..s + BLOCK * n];
-            // A is symmetric: A(3b + i, 3q + j) is column 3b + i's entry at row 3q + j, so a
-            // stored row is three consecutive entries of a column
-            for (t, o) in out.chunks_exact_mut(BLOCK).enumerate() {
-                for (i, c) in cols.iter().enumerate() {
-                    for j in 0..3 {
-                        o[4 * i + j] = c[3 * t + j] as f32;
-                    }
-                }
-            }
-            let [c0, c1, c2] = cols;
-            if exact {
-                let s = EXACT * a.nb_ptr[b];
-                let out = &mut self.exact[s..s + EXACT * n];
-                for (o, ((v0, v1), v2)) in out.chunks_exact_mut(3).zip(c0.iter().zip(c1).zip(c2)) {
-                    o[0] = *v0;
-                    o[1] = *v1;
-                    o[2] = *v2;
+        for (o, v) in self
+            .blocks
+            .chunks_exact_mut(BLOCK)
+            .zip(a.values.chunks_exact(EXACT))
+        {
+            // A is symmetric: A(3b + i, 3q + j) is column block b's entry (row 3q + j,
+            // column 3b + i), at 3j + i
+            for i in 0..3 {
+                for j in 0..3 {
+                    o[4 * i + j] = v[3 * j + i] as f32;
                 }
             }
         }
@@ -557,17 +536,17 @@ impl Smoother {
         }
     }
 
-    /// Y = A X for `k` interleaved columns, in double precision: from the copy with the vector
-    /// kernels where they run (and the copy was loaded from `a`), else from `a` itself.
+    /// Y = A X for `k` interleaved columns, in double precision, from `a`'s blocks (with the
+    /// vector kernels where they run).
     fn mul(&self, a: &System, x: &[f64], y: &mut [f64], k: usize) {
         assert!(x.len() == a.n * k && y.len() == x.len());
         #[cfg(target_arch = "x86_64")]
-        if (k == 1 || k == 6) && self.exact.len() == EXACT * a.nb.len() + 1 && vector_kernels() {
+        if (k == 1 || k == 6) && a.values.len() == EXACT * a.nb.len() + 1 && vector_kernels() {
             // SAFETY: the CPU has the features (checked); the kernels bounds-check their reads
             unsafe {
                 match k {
-                    1 => simd::mul_1(a, &self.exact, x, y),
-                    _ => simd::mul_6(a, &self.exact, x, y),
+                    1 => simd::mul_1(a, &a.values, x, y),
+                    _ => simd::mul_6(a, &a.values, x, y),
                 }
             };
             return;
@@ -889,7 +868,7 @@ impl Multigrid {
         let last = self.levels.len();
         for k in 0..last.saturating_sub(1) {
             let l = &mut self.levels[k];
-            l.sm.load(&l.a, false)?;
+            l.sm.load(&l.a)?;
         }
         let coarsest = self.levels.last().map(|l| &l.a).unwrap_or(a);
         let factor = match self.coarsest.as_mut() {
@@ -951,7 +930,7 @@ impl Multigrid {
             }
             let last = second.levels.len();
             for l in second.levels.iter_mut().take(last.saturating_sub(1)) {
-                l.sm.load(&l.a, false)?;
+                l.sm.load(&l.a)?;
             }
             // the coarsest shifted operator: the last level's, or the fine one's shifted
             let fine_shifted;
@@ -1025,7 +1004,7 @@ impl Multigrid {
     /// Prepare a cycle on `a` (the current system): the fine smoother's diagonal.
     pub fn prepare(&mut self, a: &System) -> Result<(), SimError> {
         if !self.levels.is_empty() {
-            self.fine.load(a, true)?;
+            self.fine.load(a)?;
         }
         Ok(())
     }
@@ -1073,9 +1052,9 @@ fn factorize_coarsest(
     coarsest: &System,
     buf: &mut Vec<f64>,
 ) -> Result<(), SimError> {
-    buf.clear();
-    buf.extend_from_slice(&coarsest.values);
-    for &d in &coarsest.diag {
+    coarsest.to_csc(buf);
+    for r in 0..coarsest.n {
+        let d = coarsest.csc_diag(r);
         buf[d] *= 1.0 + 1e-10;
         if !(buf[d] > 0.0) {
             buf[d] = 1e-30;
@@ -1572,11 +1551,10 @@ mod tests {
             (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
         };
         for b in 0..pattern.len() {
-            for (q, &c) in pattern[b].iter().enumerate() {
+            for &c in &pattern[b] {
                 if (c as usize) < b {
                     continue;
                 }
-                let back = pattern[c as usize].binary_search(&(b as u32)).unwrap();
                 for cj in 0..3 {
                     for ci in 0..3 {
                         // A(3c + ci, 3b + cj), and its mirror A(3b + cj, 3c + ci)
@@ -1587,8 +1565,8 @@ mod tests {
                             }
                             v += if ci == cj { 40.0 } else { 0.0 };
                         }
-                        a.values[a.col_ptr[3 * b + cj] + 3 * q + ci] = v;
-                        a.values[a.col_ptr[3 * c as usize + ci] + 3 * back + cj] = v;
+                        *a.get_mut(3 * c as usize + ci, 3 * b + cj) = v;
+                        *a.get_mut(3 * b + cj, 3 * c as usize + ci) = v;
                     }
                 }
             }
@@ -1646,8 +1624,8 @@ mod tests {
         let dense = |s: &System| {
             let mut d = vec![vec![0.0; s.n]; s.n];
             for c in 0..s.n {
-                for k in s.col_ptr[c]..s.col_ptr[c + 1] {
-                    d[s.row_idx[k]][c] = s.values[k];
+                for r in 0..s.n {
+                    d[r][c] = s.get(r, c);
                 }
             }
             d
@@ -1796,7 +1774,7 @@ mod tests {
         }
         let a = lattice_system();
         let mut sm = Smoother::default();
-        sm.load(&a, true).unwrap();
+        sm.load(&a).unwrap();
         let mut y = vec![0.0; a.n];
         let x: Vec<f64> = (0..a.n).map(|i| (i as f64 * 0.37).sin()).collect();
         a.mul(&x, &mut y);

@@ -154,9 +154,7 @@ struct HangingBlock {
     b: u8,
     w: f64,
     base: u32,
-    ln: u32,
     base_t: u32,
-    ln_t: u32,
 }
 
 /// Wall time of each phase of a step, seconds.
@@ -219,18 +217,15 @@ pub struct Simulation {
     /// master), ascending: the others — all corners held, the skull's half of the brain — have
     /// neither a force on a free dof nor a block in the system, and a step skips them.
     free_elements: Vec<u32>,
-    /// Per element, per corner pair (a, b): value index of block (a, b) entry (0, 0), or NONE.
+    /// Per element, per corner pair (a, b): value index of block (a, b) entry (0, 0), or NONE
+    /// (the block's entry (i, j) is 3i + j further: [`System`]'s blocks are by rows).
     blocks: Vec<[u32; 64]>,
-    /// Per free node: length of each of its columns.
-    col_len: Vec<u32>,
-    /// The free nodes each free-dof row couples to (the block pattern, sorted per column).
-    pattern: Vec<Vec<u32>>,
     /// Hanging nodes ([`BranchedGrid::hanging`]): each with its masters' equation numbers and
     /// weights (fixed masters left out: they do not move).
     hang: Vec<(u32, Vec<(u32, f64)>)>,
     /// Per element with a hanging corner: the blocks of its corner pairs that involve one, as
-    /// (a, b, weight, block (row a's master, col b's master), its column length, the transposed
-    /// block and its column length) — the constraint eliminated, Pᵀ K P.
+    /// (a, b, weight, block (row a's master, col b's master), the transposed block) — the
+    /// constraint eliminated, Pᵀ K P.
     hanging_blocks: Vec<Vec<HangingBlock>>,
     /// Forces on hanging nodes, gathered to their masters (scratch).
     gathered: Vec<Vector3<f64>>,
@@ -289,8 +284,6 @@ impl Simulation {
             eq: Vec::new(),
             free_elements: Vec::new(),
             blocks: Vec::new(),
-            col_len: Vec::new(),
-            pattern: Vec::new(),
             hang: Vec::new(),
             hanging_blocks: Vec::new(),
             rotation_point: Vec::new(),
@@ -389,10 +382,12 @@ impl Simulation {
             l.dedup();
         }
         self.system = System::from_block_pattern(&nb);
-        self.col_len = nb.iter().map(|l| 3 * l.len() as u32).collect();
         let block = |i: u32, j: u32| -> u32 {
-            let pos = nb[j as usize].binary_search(&i).unwrap();
-            (self.system.col_ptr[3 * j as usize] + 3 * pos) as u32
+            let s = self
+                .system
+                .slot(i, j)
+                .expect("the pattern holds the element's blocks");
+            System::at(s, 0, 0) as u32
         };
         self.blocks = self
             .grid
@@ -438,9 +433,7 @@ impl Simulation {
                                     b: b as u8,
                                     w: wa * wb,
                                     base: block(ma, mb),
-                                    ln: self.col_len[mb as usize],
                                     base_t: block(mb, ma),
-                                    ln_t: self.col_len[ma as usize],
                                 });
                             }
                         }
@@ -449,7 +442,6 @@ impl Simulation {
                 out
             })
             .collect();
-        self.pattern = nb;
         self.gathered = vec![Vector3::zeros(); nn];
         self.solver.invalidate_pattern();
         self.compliance_solver.invalidate_pattern();
@@ -665,19 +657,9 @@ impl Simulation {
             for hb in &self.hanging_blocks[e] {
                 let (a, b) = (hb.a as usize, hb.b as usize);
                 let g = rkr(a, b) * (ck * hb.w);
-                for cj in 0..3 {
-                    for ci in 0..3 {
-                        self.system.values[hb.base as usize + cj * hb.ln as usize + ci] +=
-                            g[(ci, cj)];
-                    }
-                }
+                add_block(&mut self.system.values, hb.base as usize, &g, false);
                 if a != b {
-                    for cj in 0..3 {
-                        for ci in 0..3 {
-                            self.system.values[hb.base_t as usize + cj * hb.ln_t as usize + ci] +=
-                                g[(cj, ci)];
-                        }
-                    }
+                    add_block(&mut self.system.values, hb.base_t as usize, &g, true);
                 }
             }
             let blk = &self.blocks[e];
@@ -688,21 +670,9 @@ impl Simulation {
                         continue;
                     }
                     let g = rkr(a, b) * ck;
-                    let ln_b = self.col_len[self.eq[el.nodes[b] as usize] as usize] as usize;
-                    let base = base_ab as usize;
-                    for cj in 0..3 {
-                        for ci in 0..3 {
-                            self.system.values[base + cj * ln_b + ci] += g[(ci, cj)];
-                        }
-                    }
+                    add_block(&mut self.system.values, base_ab as usize, &g, false);
                     if a != b {
-                        let base_ba = blk[b * 8 + a] as usize;
-                        let ln_a = self.col_len[self.eq[el.nodes[a] as usize] as usize] as usize;
-                        for cj in 0..3 {
-                            for ci in 0..3 {
-                                self.system.values[base_ba + cj * ln_a + ci] += g[(cj, ci)];
-                            }
-                        }
+                        add_block(&mut self.system.values, blk[b * 8 + a] as usize, &g, true);
                     }
                 }
             }
@@ -729,12 +699,14 @@ impl Simulation {
                 }
                 for &(i, wi) in &eff {
                     for &(j, wj) in &eff {
-                        let pos = self.pattern[j as usize].binary_search(&i).unwrap();
-                        let base = self.system.col_ptr[3 * j as usize] + 3 * pos;
-                        let ln = self.col_len[j as usize] as usize;
-                        for cj in 0..3 {
-                            for ci in 0..3 {
-                                self.system.values[base + cj * ln + ci] += wi * wj * nn[(ci, cj)];
+                        let s = self
+                            .system
+                            .slot(i, j)
+                            .expect("the pattern holds the spring's");
+                        let base = System::at(s, 0, 0);
+                        for ci in 0..3 {
+                            for cj in 0..3 {
+                                self.system.values[base + 3 * ci + cj] += wi * wj * nn[(ci, cj)];
                             }
                         }
                     }
@@ -747,11 +719,10 @@ impl Simulation {
                     if base == NONE {
                         continue;
                     }
-                    let ln_b = self.col_len[self.eq[el.nodes[b] as usize] as usize] as usize;
                     let w = sp.weights[a] * sp.weights[b];
-                    for cj in 0..3 {
-                        for ci in 0..3 {
-                            self.system.values[base as usize + cj * ln_b + ci] += w * nn[(ci, cj)];
+                    for ci in 0..3 {
+                        for cj in 0..3 {
+                            self.system.values[base as usize + 3 * ci + cj] += w * nn[(ci, cj)];
                         }
                     }
                 }
@@ -1633,6 +1604,18 @@ fn compliance_solver(method: Method) -> LinearSolver {
         // call; the linear form at 10⁻³ before: 1.3·10⁻³ / 3.1·10⁻³ / 1.2·10⁻² at 1.87)
         Method::PcgMultigrid => LinearSolver::new(Method::PcgMultigrid, 5e-3, 500, 0),
         _ => LinearSolver::new(Method::Direct, 0.0, 0, 0),
+    }
+}
+
+/// `values[base + 3i + j] += g(i, j)` (`transposed`: g(j, i)): one 3×3 block of a [`System`],
+/// stored by rows, from a column-major `g`.
+#[inline(always)]
+fn add_block(values: &mut [f64], base: usize, g: &Matrix3<f64>, transposed: bool) {
+    let v = &mut values[base..base + 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            v[3 * i + j] += if transposed { g[(j, i)] } else { g[(i, j)] };
+        }
     }
 }
 

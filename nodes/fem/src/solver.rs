@@ -135,7 +135,16 @@ impl std::str::FromStr for Method {
     }
 }
 
-/// A symmetric matrix stored with both triangles, CSC, and 3×3 node blocks.
+/// A symmetric matrix stored with both triangles in 3×3 node blocks: the pattern as CSC
+/// (`col_ptr`, `row_idx`: what the factorisations analyse) and the values block by block.
+///
+/// Node block b's column couples to blocks `nb[s]`, s in `nb_ptr[b]..nb_ptr[b + 1]` (sorted);
+/// block s holds A(3 nb[s] + r, 3b + c) at `values[9s + 3r + c]` ([`System::at`]): by rows. A
+/// being symmetric, that is block (b, nb[s]) by columns, what a product over b's rows reads.
+/// One block is one or two cache lines: the assembly adds each element block there, the
+/// multigrid's CG products and smoother loads stream them in order (the CSC order put a
+/// block's three columns in three places; the values in CSC order are [`System::to_csc`]'s).
+/// One value more at the end, zero: the vector kernels read each block column as four values.
 #[derive(Clone, Debug, Default)]
 pub struct System {
     pub n: usize,
@@ -144,11 +153,12 @@ pub struct System {
     pub values: Vec<f64>,
     /// Value index of each diagonal entry.
     pub diag: Vec<usize>,
-    /// The block pattern: node block b's column couples to blocks `nb[nb_ptr[b]..nb_ptr[b + 1]]`
-    /// (sorted), the values of its column 3b + c at `col_ptr[3b + c] + 3·k + row component`.
     pub nb_ptr: Vec<usize>,
     pub nb: Vec<u32>,
 }
+
+/// Values per stored block.
+pub const BLOCK_VALUES: usize = 9;
 
 impl System {
     /// Pattern from the sorted block neighbour lists of each free node.
@@ -157,39 +167,70 @@ impl System {
         let n = 3 * nn;
         let mut col_ptr = Vec::with_capacity(n + 1);
         let mut row_idx = Vec::new();
-        let mut diag = vec![0; n];
         col_ptr.push(0);
         for (b, nb) in neighbours.iter().enumerate() {
-            for cj in 0..3 {
+            debug_assert!(nb.binary_search(&(b as u32)).is_ok(), "a diagonal block");
+            for _cj in 0..3 {
                 for &a in nb {
                     for ci in 0..3 {
-                        let r = 3 * a as usize + ci;
-                        if r == 3 * b + cj {
-                            diag[r] = row_idx.len();
-                        }
-                        row_idx.push(r);
+                        row_idx.push(3 * a as usize + ci);
                     }
                 }
                 col_ptr.push(row_idx.len());
             }
         }
-        let nnz = row_idx.len();
         let mut nb_ptr = Vec::with_capacity(nn + 1);
         nb_ptr.push(0);
         let mut nb = Vec::new();
-        for l in neighbours {
+        let mut diag = vec![0; n];
+        for (b, l) in neighbours.iter().enumerate() {
+            if let Ok(p) = l.binary_search(&(b as u32)) {
+                for c in 0..3 {
+                    diag[3 * b + c] = Self::at(nb.len() + p, c, c);
+                }
+            }
             nb.extend_from_slice(l);
             nb_ptr.push(nb.len());
         }
+        let nnz = row_idx.len();
+        debug_assert_eq!(nnz, BLOCK_VALUES * nb.len());
         Self {
             n,
             col_ptr,
             row_idx,
-            values: vec![0.0; nnz],
+            values: vec![0.0; nnz + 1],
             diag,
             nb_ptr,
             nb,
         }
+    }
+
+    /// The value index of row component `r`, column component `c` of block `s`.
+    #[inline(always)]
+    pub const fn at(s: usize, r: usize, c: usize) -> usize {
+        BLOCK_VALUES * s + 3 * r + c
+    }
+
+    /// Block (row block `q`, column block `b`)'s number, if the pattern has it.
+    pub fn slot(&self, q: u32, b: u32) -> Option<usize> {
+        let s = self.nb_ptr[b as usize];
+        self.block_column(b as usize)
+            .binary_search(&q)
+            .ok()
+            .map(|p| s + p)
+    }
+
+    /// Entry (`row`, `col`) (in the pattern).
+    pub fn get(&self, row: usize, col: usize) -> f64 {
+        let s = self.slot((row / 3) as u32, (col / 3) as u32);
+        s.map_or(0.0, |s| self.values[Self::at(s, row % 3, col % 3)])
+    }
+
+    /// Entry (`row`, `col`), which the pattern must hold.
+    pub fn get_mut(&mut self, row: usize, col: usize) -> &mut f64 {
+        let s = self.slot((row / 3) as u32, (col / 3) as u32);
+        let s = s.expect("an entry of the pattern");
+        &mut self.values[Self::at(s, row % 3, col % 3)]
     }
 
     /// Node blocks per side.
@@ -202,51 +243,60 @@ impl System {
         &self.nb[self.nb_ptr[b]..self.nb_ptr[b + 1]]
     }
 
+    /// The values of node block `b`'s column blocks, [`BLOCK_VALUES`] each.
+    #[inline]
+    pub fn column_values(&self, b: usize) -> &[f64] {
+        &self.values[BLOCK_VALUES * self.nb_ptr[b]..BLOCK_VALUES * self.nb_ptr[b + 1]]
+    }
+
     /// Node block `b`'s 3×3 diagonal block.
     pub fn diagonal_block(&self, b: usize) -> Matrix3<f64> {
-        // the block's rows are consecutive in each column: row 3b + i sits i − j from the diagonal
-        Matrix3::from_fn(|i, j| self.values[self.diag[3 * b + j] + i - j])
+        let d = self.diag[3 * b]; // (0, 0) of the block
+        Matrix3::from_fn(|i, j| self.values[d + 3 * i + j])
+    }
+
+    /// The values in CSC order (what the factorisations take), into `out`.
+    pub fn to_csc(&self, out: &mut Vec<f64>) {
+        out.clear();
+        out.reserve(self.row_idx.len());
+        for b in 0..self.blocks() {
+            let vals = self.column_values(b);
+            for c in 0..3 {
+                for v in vals.chunks_exact(BLOCK_VALUES) {
+                    out.extend_from_slice(&[v[c], v[3 + c], v[6 + c]]);
+                }
+            }
+        }
+    }
+
+    /// The CSC index ([`System::to_csc`]) of diagonal entry `r`.
+    pub fn csc_diag(&self, r: usize) -> usize {
+        let (b, c) = (r / 3, r % 3);
+        let p = (self.diag[3 * b] / BLOCK_VALUES) - self.nb_ptr[b];
+        self.col_ptr[r] + 3 * p + c
     }
 
     /// (A x) over node block `b`'s three rows: the dot products of its columns with x (A is
     /// symmetric: column j is row j). The three columns in one pass, x read once per block.
     #[inline]
     pub fn block_row_times(&self, b: usize, x: &[f64]) -> [f64; 3] {
-        let (nbs, [v0, v1, v2]) = self.block_values(b);
         let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
-        for (((&a, c0), c1), c2) in nbs
+        for (&a, v) in self
+            .block_column(b)
             .iter()
-            .zip(v0.chunks_exact(3))
-            .zip(v1.chunks_exact(3))
-            .zip(v2.chunks_exact(3))
+            .zip(self.column_values(b).chunks_exact(BLOCK_VALUES))
         {
             let a = 3 * a as usize;
             let xa = &x[a..a + 3];
-            s0 += c0[0] * xa[0] + c0[1] * xa[1] + c0[2] * xa[2];
-            s1 += c1[0] * xa[0] + c1[1] * xa[1] + c1[2] * xa[2];
-            s2 += c2[0] * xa[0] + c2[1] * xa[1] + c2[2] * xa[2];
+            s0 += v[0] * xa[0] + v[3] * xa[1] + v[6] * xa[2];
+            s1 += v[1] * xa[0] + v[4] * xa[1] + v[7] * xa[2];
+            s2 += v[2] * xa[0] + v[5] * xa[1] + v[8] * xa[2];
         }
         [s0, s1, s2]
     }
 
-    /// Node block `b`'s neighbour blocks and its three columns' values (3 per neighbour each).
-    #[inline]
-    pub(crate) fn block_values(&self, b: usize) -> (&[u32], [&[f64]; 3]) {
-        let nbs = self.block_column(b);
-        let m = 3 * nbs.len();
-        let col = |c: usize| {
-            let s = self.col_ptr[3 * b + c];
-            &self.values[s..s + m]
-        };
-        (nbs, [col(0), col(1), col(2)])
-    }
-
     pub(crate) fn symbolic(&self) -> SymbolicSparseColMatRef<'_, usize> {
         SymbolicSparseColMatRef::new_checked(self.n, self.n, &self.col_ptr, None, &self.row_idx)
-    }
-
-    pub fn as_faer(&self) -> SparseColMatRef<'_, usize, f64> {
-        SparseColMatRef::new(self.symbolic(), &self.values)
     }
 
     /// Y = A X for `k` columns interleaved (unknown i's column c at i·k + c), block row by
@@ -266,25 +316,23 @@ impl System {
             out[..3].copy_from_slice(&self.block_row_times(b, x));
             return;
         }
-        let (nbs, [v0, v1, v2]) = self.block_values(b);
         let m = 3 * k;
         out[..m].fill(0.0);
         let (o0, rest) = out[..m].split_at_mut(k);
         let (o1, o2) = rest.split_at_mut(k);
-        for (((&a, c0), c1), c2) in nbs
+        for (&a, v) in self
+            .block_column(b)
             .iter()
-            .zip(v0.chunks_exact(3))
-            .zip(v1.chunks_exact(3))
-            .zip(v2.chunks_exact(3))
+            .zip(self.column_values(b).chunks_exact(BLOCK_VALUES))
         {
             let xa = &x[a as usize * m..(a as usize + 1) * m];
             let (x0, rest) = xa.split_at(k);
             let (x1, x2) = rest.split_at(k);
             for c in 0..k {
                 let (p, q, r) = (x0[c], x1[c], x2[c]);
-                o0[c] += c0[0] * p + c0[1] * q + c0[2] * r;
-                o1[c] += c1[0] * p + c1[1] * q + c1[2] * r;
-                o2[c] += c2[0] * p + c2[1] * q + c2[2] * r;
+                o0[c] += v[0] * p + v[3] * q + v[6] * r;
+                o1[c] += v[1] * p + v[4] * q + v[7] * r;
+                o2[c] += v[2] * p + v[5] * q + v[8] * r;
             }
         }
     }
@@ -293,11 +341,16 @@ impl System {
     /// with — [`System::mul_cols`] gathers, in another order).
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
         y.fill(0.0);
-        for j in 0..self.n {
-            let xj = x[j];
-            let (s, e) = (self.col_ptr[j], self.col_ptr[j + 1]);
-            for (r, v) in self.row_idx[s..e].iter().zip(&self.values[s..e]) {
-                y[*r] += v * xj;
+        for b in 0..self.blocks() {
+            let (nbs, vals) = (self.block_column(b), self.column_values(b));
+            for c in 0..3 {
+                let xj = x[3 * b + c];
+                for (&q, v) in nbs.iter().zip(vals.chunks_exact(BLOCK_VALUES)) {
+                    let r = 3 * q as usize;
+                    y[r] += v[c] * xj;
+                    y[r + 1] += v[3 + c] * xj;
+                    y[r + 2] += v[6 + c] * xj;
+                }
             }
         }
     }
@@ -345,6 +398,8 @@ pub struct LinearSolver {
     pub coarsest_blocks: usize,
     /// The initial guess of a multigrid solve, for its one restart.
     guess: Vec<f64>,
+    /// The system's values in CSC order, for the factorisation (scratch).
+    csc: Vec<f64>,
 }
 
 impl LinearSolver {
@@ -371,6 +426,7 @@ impl LinearSolver {
             mg_base_iterations: 0,
             coarsest_blocks: crate::mg::COARSEST_BLOCKS,
             guess: Vec::new(),
+            csc: Vec::new(),
         }
     }
 
@@ -409,7 +465,9 @@ impl LinearSolver {
         if self.factor.is_none() {
             self.factor = Some(Factor::analyse(a.symbolic())?);
         }
-        self.factor.as_mut().unwrap().factorize(a.as_faer())?;
+        a.to_csc(&mut self.csc);
+        let values = SparseColMatRef::new(a.symbolic(), &self.csc);
+        self.factor.as_mut().unwrap().factorize(values)?;
         self.refactor_next = false;
         Ok(())
     }
@@ -473,16 +531,7 @@ impl LinearSolver {
             Method::PcgJacobi => {
                 self.block_inv.clear();
                 for nb in 0..n / 3 {
-                    let mut m = Matrix3::zeros();
-                    for cj in 0..3 {
-                        let j = 3 * nb + cj;
-                        for k in a.col_ptr[j]..a.col_ptr[j + 1] {
-                            let r = a.row_idx[k];
-                            if r / 3 == nb {
-                                m[(r % 3, cj)] = a.values[k];
-                            }
-                        }
-                    }
+                    let m = a.diagonal_block(nb);
                     let inv = m.try_inverse().ok_or_else(|| {
                         SimError::NotPositiveDefinite("singular diagonal block".into())
                     })?;

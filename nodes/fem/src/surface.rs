@@ -599,7 +599,23 @@ impl Surface {
         }
         self.dirty = dirty;
         self.dirty.clear();
-        for m in &self.moving {
+        // Four vertices in lockstep: each one's sum over its corners is a chain of dependent
+        // adds (perf: the stream waited on them), four chains overlap. Each vertex's arithmetic
+        // is the one-at-a-time loop's, in its order: the same bits.
+        let mut quads = self.moving.chunks_exact(4);
+        for q in &mut quads {
+            let w: [[f64; 8]; 4] = std::array::from_fn(|j| hex::shape_values(q[j].local));
+            let mut p = [Vector3::zeros(); 4];
+            for a in 0..8 {
+                for j in 0..4 {
+                    p[j] += x[q[j].nodes[a] as usize] * w[j][a];
+                }
+            }
+            for j in 0..4 {
+                self.positions[q[j].vertex as usize] = frame.to_world(&p[j]);
+            }
+        }
+        for m in quads.remainder() {
             let mut p = Vector3::zeros();
             for a in 0..8 {
                 p += x[m.nodes[a] as usize] * hex::shape_value(a, m.local);
