@@ -599,29 +599,7 @@ impl Surface {
         }
         self.dirty = dirty;
         self.dirty.clear();
-        // Four vertices in lockstep: each one's sum over its corners is a chain of dependent
-        // adds (perf: the stream waited on them), four chains overlap. Each vertex's arithmetic
-        // is the one-at-a-time loop's, in its order: the same bits.
-        let mut quads = self.moving.chunks_exact(4);
-        for q in &mut quads {
-            let w: [[f64; 8]; 4] = std::array::from_fn(|j| hex::shape_values(q[j].local));
-            let mut p = [Vector3::zeros(); 4];
-            for a in 0..8 {
-                for j in 0..4 {
-                    p[j] += x[q[j].nodes[a] as usize] * w[j][a];
-                }
-            }
-            for j in 0..4 {
-                self.positions[q[j].vertex as usize] = frame.to_world(&p[j]);
-            }
-        }
-        for m in quads.remainder() {
-            let mut p = Vector3::zeros();
-            for a in 0..8 {
-                p += x[m.nodes[a] as usize] * hex::shape_value(a, m.local);
-            }
-            self.positions[m.vertex as usize] = frame.to_world(&p);
-        }
+        embed(&self.moving, x, frame, &mut self.positions);
     }
 
     /// A live vertex's position, its motion classified where it is not yet; a moving one is
@@ -867,4 +845,161 @@ fn share_face(e1: u8, e2: u8) -> bool {
 fn end_key(a: usize, b: usize) -> u8 {
     let (lo, hi) = if a < b { (a, b) } else { (b, a) };
     ((lo * 8 + hi) * 2 + (a > b) as usize) as u8
+}
+
+/// The moving vertices' deformed positions, world frame: Σ_a N_a(ξ) x_a over their elements'
+/// corners (trilinear), then the frame. Four vertices at a time: each one's sum over its
+/// corners is a chain of dependent adds, and four chains overlap (perf: the one-at-a-time
+/// stream waited on them). Each vertex's arithmetic is [`hex::shape_value`]'s and the
+/// one-at-a-time sum's, in their order: the same bits on every path.
+fn embed(moving: &[Moving], x: &[Vector3<f64>], frame: &Frame, out: &mut [Vector3<f64>]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") && !tests_portable() {
+        // SAFETY: the CPU has AVX (checked); every read and write is bounds-checked
+        unsafe { embed_avx(moving, x, frame, out) };
+        return;
+    }
+    let mut quads = moving.chunks_exact(4);
+    for q in &mut quads {
+        let w: [[f64; 8]; 4] = std::array::from_fn(|j| shape_values(q[j].local));
+        let mut p = [Vector3::zeros(); 4];
+        for a in 0..8 {
+            for j in 0..4 {
+                p[j] += x[q[j].nodes[a] as usize] * w[j][a];
+            }
+        }
+        for j in 0..4 {
+            out[q[j].vertex as usize] = frame.to_world(&p[j]);
+        }
+    }
+    embed_one_by_one(quads.remainder(), x, frame, out);
+}
+
+fn embed_one_by_one(
+    moving: &[Moving],
+    x: &[Vector3<f64>],
+    frame: &Frame,
+    out: &mut [Vector3<f64>],
+) {
+    for m in moving {
+        let mut p = Vector3::zeros();
+        for a in 0..8 {
+            p += x[m.nodes[a] as usize] * hex::shape_value(a, m.local);
+        }
+        out[m.vertex as usize] = frame.to_world(&p);
+    }
+}
+
+/// [`embed`] with the four vertices in the lanes of AVX registers (multiplies and adds, no
+/// fused multiply-add: the scalar rounding). The build targets baseline x86-64, so chosen at
+/// run time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn embed_avx(
+    moving: &[Moving],
+    x: &[Vector3<f64>],
+    frame: &Frame,
+    out: &mut [Vector3<f64>],
+) {
+    use std::arch::x86_64::*;
+    let mut quads = moving.chunks_exact(4);
+    let one = _mm256_set1_pd(1.0);
+    for q in &mut quads {
+        let lane =
+            |d: usize| _mm256_set_pd(q[3].local[d], q[2].local[d], q[1].local[d], q[0].local[d]);
+        let (u0, u1, u2) = (lane(0), lane(1), lane(2));
+        // shape_values: per axis (1 − u, u); the four x·y products; each corner's (x·y)·z
+        let (x0, y0, z0) = (
+            _mm256_sub_pd(one, u0),
+            _mm256_sub_pd(one, u1),
+            _mm256_sub_pd(one, u2),
+        );
+        let xy = [
+            _mm256_mul_pd(x0, y0),
+            _mm256_mul_pd(u0, y0),
+            _mm256_mul_pd(x0, u1),
+            _mm256_mul_pd(u0, u1),
+        ];
+        let z = [z0, u2];
+        let mut p = [_mm256_setzero_pd(); 3];
+        for a in 0..8 {
+            let w = _mm256_mul_pd(xy[a & 3], z[a >> 2]);
+            let c: [&Vector3<f64>; 4] = std::array::from_fn(|j| &x[q[j].nodes[a] as usize]);
+            for (d, pd) in p.iter_mut().enumerate() {
+                let g = _mm256_set_pd(c[3][d], c[2][d], c[1][d], c[0][d]);
+                *pd = _mm256_add_pd(*pd, _mm256_mul_pd(g, w));
+            }
+        }
+        let mut v = [[0.0f64; 4]; 3];
+        for d in 0..3 {
+            _mm256_storeu_pd(v[d].as_mut_ptr(), p[d]);
+        }
+        for j in 0..4 {
+            out[q[j].vertex as usize] = frame.to_world(&Vector3::new(v[0][j], v[1][j], v[2][j]));
+        }
+    }
+    embed_one_by_one(quads.remainder(), x, frame, out);
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Set: this thread's embedding runs the portable path (to compare it with the vector one).
+    static PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn tests_portable() -> bool {
+    #[cfg(test)]
+    return PORTABLE.with(|p| p.get());
+    #[allow(unreachable_code)]
+    false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every path gives the one-at-a-time positions, bit for bit (the collision and the bags
+    /// read them).
+    #[test]
+    fn the_embedding_paths_agree_bit_for_bit() {
+        let mut seed = 0x2545f4914f6cdd1du64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let x: Vec<Vector3<f64>> = (0..50)
+            .map(|_| Vector3::new(rnd() - 0.5, rnd() * 0.2, -rnd()) * 0.1)
+            .collect();
+        // 4·k + 3 vertices: the quads and the remainder
+        let moving: Vec<Moving> = (0..103u32)
+            .map(|v| Moving {
+                vertex: (v * 37) % 103,
+                nodes: std::array::from_fn(|_| (rnd() * 50.0) as u32 % 50),
+                local: [rnd(), rnd(), if v % 9 == 0 { 0.0 } else { rnd() }],
+            })
+            .collect();
+        let frame = Frame {
+            rotation: *nalgebra::Rotation3::from_euler_angles(0.3, -1.1, 2.0).matrix(),
+            translation: Vector3::new(0.01, -0.2, 0.05),
+        };
+        let mut reference = vec![Vector3::zeros(); 103];
+        embed_one_by_one(&moving, &x, &frame, &mut reference);
+        for portable in [true, false] {
+            PORTABLE.with(|p| p.set(portable));
+            let mut out = vec![Vector3::zeros(); 103];
+            embed(&moving, &x, &frame, &mut out);
+            for (v, (a, b)) in out.iter().zip(&reference).enumerate() {
+                for d in 0..3 {
+                    assert_eq!(
+                        a[d].to_bits(),
+                        b[d].to_bits(),
+                        "vertex {v}, portable {portable}"
+                    );
+                }
+            }
+        }
+        PORTABLE.with(|p| p.set(false));
+    }
 }
