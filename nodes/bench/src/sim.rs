@@ -51,7 +51,8 @@ pub struct BenchSimArgs {
     pub condense_repeats: usize,
     /// With --cut: a line to stderr for each measured step (its mode, number, whole step, fem
     /// phase, solve, contact model, embedding and grid update in ms, whether the topology
-    /// changed, the CG iterations): where a run's time goes as the cut goes on.
+    /// changed, the CG iterations, the tool's force, the faces severed so far): where a run's
+    /// time goes as the cut goes on, and what two runs' trajectories did step by step.
     #[arg(long, requires = "cut")]
     pub trace: bool,
     #[arg(long)]
@@ -543,7 +544,7 @@ fn cut_run(
             if a.trace {
                 let ms = |s: f64| s * 1e3;
                 eprintln!(
-                    "{} step {i}: total {:.3} fem {:.3} solve {:.3} contact_model {:.3} embed {:.3} grid_update {:.3} ms, topology_changed {}, cg_iterations {}",
+                    "{} step {i}: total {:.3} fem {:.3} solve {:.3} contact_model {:.3} embed {:.3} grid_update {:.3} ms, topology_changed {}, cg_iterations {}, force {:.9e} N, faces {}",
                     mode.name(),
                     ms(st.total()),
                     ms(st.fem),
@@ -552,7 +553,9 @@ fn cut_run(
                     ms(st.embed),
                     ms(st.grid_update),
                     st.topology_changed,
-                    st.fem_stats.solve_stats.iterations
+                    st.fem_stats.solve_stats.iterations,
+                    tissue.model().wrench.fixed_rows::<3>(0).norm(),
+                    tissue.severed_faces,
                 );
             }
             series.record(&st, tissue.model().wrench.fixed_rows::<3>(0).norm());
