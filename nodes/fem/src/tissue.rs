@@ -882,6 +882,13 @@ impl Tissue {
                 continue;
             }
             let local = pose.to_local(&p);
+            // most of the ball's vertices are off a blade's extent: no contact, no side
+            if !tool
+                .repulsion
+                .may_touch(&local, margin, || t.contact_sides.contains_key(&v))
+            {
+                continue;
+            }
             let (d, n_local) = match t.contact_sides.get(&v).copied() {
                 Some(side) if tool.repulsion.beside(&local, side, margin) => {
                     sides.insert(v, side);

@@ -160,6 +160,23 @@ impl Shape {
         (s * q[k] - half[k], n)
     }
 
+    /// Whether local point `p` may meet the shape or be beside it: false only where
+    /// [`Shape::distance`] is positive, [`Shape::side_of`] with `margin` is `None`, and — if
+    /// `sided()`, the point having taken a side — [`Shape::beside`] is false, so that the
+    /// contact loop may pass over it (a box: off its extent along a broad axis, or along the
+    /// thin one farther than `margin` without a side; everything near a ball or capsule).
+    pub fn may_touch(&self, p: &Vector3<f64>, margin: f64, sided: impl FnOnce() -> bool) -> bool {
+        let Shape::Box { centre, half } = *self else {
+            return true;
+        };
+        let k = half.imin();
+        let q = p - centre;
+        if (0..3).any(|j| j != k && q[j].abs() > half[j]) {
+            return false;
+        }
+        q[k].abs() <= half[k] + margin || sided()
+    }
+
     /// Radius of a ball about the tool origin that contains the shape.
     /// The shape's smallest extent (m): a ball's or capsule's diameter, a box's thinnest side.
     pub fn thinnest(&self) -> f64 {
@@ -426,5 +443,47 @@ mod tests {
                 assert!(t.repulsion.distance(&(p + off)).0 <= 1e-12);
             }
         }
+    }
+
+    /// Where `may_touch` passes a point over, the contact loop would have done nothing with
+    /// it: outside the shape, no side to take, not beside the side it has.
+    #[test]
+    fn what_may_touch_passes_over_touches_nothing() {
+        let b = Shape::Box {
+            centre: Vector3::new(0.001, -0.002, 0.0),
+            half: Vector3::new(0.02, 0.003, 0.01),
+        };
+        let margin = 0.002;
+        let mut seed = 0x9e3779b97f4a7c15u64;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let (mut passed, mut kept) = (0, 0);
+        for _ in 0..20000 {
+            let p = Vector3::new(rnd() * 0.06, rnd() * 0.03, rnd() * 0.03);
+            for sided in [false, true] {
+                if b.may_touch(&p, margin, || sided) {
+                    kept += 1;
+                    continue;
+                }
+                passed += 1;
+                assert!(b.distance(&p).0 > 0.0, "{p:?}");
+                assert!(b.side_of(&p, margin).is_none(), "{p:?}");
+                if sided {
+                    for s in [1.0, -1.0] {
+                        assert!(!b.beside(&p, (1, s), margin), "{p:?}");
+                    }
+                }
+            }
+        }
+        assert!(passed > 10000 && kept > 1000, "{passed} / {kept}");
+        let ball = Shape::Sphere {
+            centre: Vector3::zeros(),
+            radius: 0.01,
+        };
+        assert!(ball.may_touch(&Vector3::new(1.0, 0.0, 0.0), margin, || false));
     }
 }
