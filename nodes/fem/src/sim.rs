@@ -152,6 +152,11 @@ pub struct ContactSpring {
 struct HangingBlock {
     a: u8,
     b: u8,
+    /// Whether the write at `base` / `base_t` is its block's first in an assembly.
+    first: bool,
+    first_t: bool,
+    /// The masters' node block where both are the same (a diagonal block), else NONE.
+    diag: u32,
     w: f64,
     base: u32,
     base_t: u32,
@@ -220,6 +225,14 @@ pub struct Simulation {
     /// Per element, per corner pair (a, b): value index of block (a, b) entry (0, 0), or NONE
     /// (the block's entry (i, j) is 3i + j further: [`System`]'s blocks are by rows).
     blocks: Vec<[u32; 64]>,
+    /// Per element, bit a·8 + b: whether its write at `blocks[e][a·8 + b]` is that block's
+    /// first in an assembly's order (it stores, the later ones add: no pass clearing the
+    /// values first). `first_writes`: every block of the pattern has one (else the values
+    /// are cleared and added to, as a fallback).
+    first_write: Vec<u64>,
+    first_writes: bool,
+    /// cm · the lumped mass of each node block, for its diagonal block's first writer (scratch).
+    block_mass: Vec<f64>,
     /// Hanging nodes ([`BranchedGrid::hanging`]): each with its masters' equation numbers and
     /// weights (fixed masters left out: they do not move).
     hang: Vec<(u32, Vec<(u32, f64)>)>,
@@ -286,6 +299,9 @@ impl Simulation {
             blocks: Vec::new(),
             hang: Vec::new(),
             hanging_blocks: Vec::new(),
+            first_write: Vec::new(),
+            first_writes: false,
+            block_mass: Vec::new(),
             rotation_point: Vec::new(),
             gathered: Vec::new(),
             system: System::default(),
@@ -431,6 +447,9 @@ impl Simulation {
                                 out.push(HangingBlock {
                                     a: a as u8,
                                     b: b as u8,
+                                    first: false,
+                                    first_t: false,
+                                    diag: if ma == mb { ma } else { NONE },
                                     w: wa * wb,
                                     base: block(ma, mb),
                                     base_t: block(mb, ma),
@@ -442,6 +461,7 @@ impl Simulation {
                 out
             })
             .collect();
+        self.mark_first_writes();
         self.gathered = vec![Vector3::zeros(); nn];
         self.solver.invalidate_pattern();
         self.compliance_solver.invalidate_pattern();
@@ -455,6 +475,43 @@ impl Simulation {
         let n = self.system.n;
         self.rhs = vec![0.0; n];
         self.sol = vec![0.0; n];
+    }
+
+    /// Each block's first write in [`Simulation::forces_and_assemble`]'s order (elements
+    /// ascending — the free ones are a subsequence, and the others write nothing — each one's
+    /// hanging blocks, then its corner pairs a ≤ b, (a, b) before (b, a)): that write stores,
+    /// so that an assembly need not clear 7 MB of values first on the 1 mm brain. The same sums
+    /// in the same order: 0 + g, or cm·m + g on a diagonal, then the others added.
+    fn mark_first_writes(&mut self) {
+        let mut written = vec![false; self.system.nb.len()];
+        let mut fresh = |base: u32| {
+            let s = base as usize / crate::solver::BLOCK_VALUES;
+            !std::mem::replace(&mut written[s], true)
+        };
+        self.first_write = vec![0; self.grid.elements.len()];
+        for e in 0..self.grid.elements.len() {
+            for hb in &mut self.hanging_blocks[e] {
+                hb.first = fresh(hb.base);
+                hb.first_t = hb.a != hb.b && fresh(hb.base_t);
+            }
+            let blk = &self.blocks[e];
+            let mut bits = 0u64;
+            for a in 0..8 {
+                for b in a..8 {
+                    if blk[a * 8 + b] == NONE {
+                        continue;
+                    }
+                    if fresh(blk[a * 8 + b]) {
+                        bits |= 1 << (a * 8 + b);
+                    }
+                    if a != b && fresh(blk[b * 8 + a]) {
+                        bits |= 1 << (b * 8 + a);
+                    }
+                }
+            }
+            self.first_write[e] = bits;
+        }
+        self.first_writes = written.iter().all(|&w| w);
     }
 
     /// The elements over the unknowns, as the multigrid coarsens them ([`crate::mg`]).
@@ -600,10 +657,22 @@ impl Simulation {
             *f = Vector3::zeros();
         }
         let assemble = ck != 0.0 || cm != 0.0;
+        // each block's first write stores (`mark_first_writes`), unless some block has none
+        let stores = assemble && self.first_writes;
         if assemble {
             self.assembled = None;
-            self.system.values.fill(0.0);
-            self.add_mass(cm);
+            if stores {
+                self.block_mass.clear();
+                self.block_mass.resize(self.system.blocks(), 0.0);
+                for (n, &e) in self.eq.iter().enumerate() {
+                    if e != NONE {
+                        self.block_mass[e as usize] = cm * self.mass[n];
+                    }
+                }
+            } else {
+                self.system.values.fill(0.0);
+                self.add_mass(cm);
+            }
         }
         let mut energy = 0.0;
         for i in 0..which.len(self.grid.elements.len(), &self.free_elements) {
@@ -657,12 +726,15 @@ impl Simulation {
             for hb in &self.hanging_blocks[e] {
                 let (a, b) = (hb.a as usize, hb.b as usize);
                 let g = rkr(a, b) * (ck * hb.w);
-                add_block(&mut self.system.values, hb.base as usize, &g, false);
+                let m = (stores && hb.diag != NONE).then(|| self.block_mass[hb.diag as usize]);
+                let v = &mut self.system.values;
+                add_block(v, hb.base as usize, &g, false, stores && hb.first, m);
                 if a != b {
-                    add_block(&mut self.system.values, hb.base_t as usize, &g, true);
+                    add_block(v, hb.base_t as usize, &g, true, stores && hb.first_t, m);
                 }
             }
-            let blk = &self.blocks[e];
+            let (blk, first) = (&self.blocks[e], self.first_write[e]);
+            let stored = |i: usize| stores && first & (1 << i) != 0;
             for a in 0..8 {
                 for b in a..8 {
                     let base_ab = blk[a * 8 + b];
@@ -670,9 +742,21 @@ impl Simulation {
                         continue;
                     }
                     let g = rkr(a, b) * ck;
-                    add_block(&mut self.system.values, base_ab as usize, &g, false);
-                    if a != b {
-                        add_block(&mut self.system.values, blk[b * 8 + a] as usize, &g, true);
+                    let v = &mut self.system.values;
+                    if a == b {
+                        let m =
+                            stores.then(|| self.block_mass[self.eq[el.nodes[a] as usize] as usize]);
+                        add_block(v, base_ab as usize, &g, false, stored(a * 8 + a), m);
+                    } else {
+                        add_block(v, base_ab as usize, &g, false, stored(a * 8 + b), None);
+                        add_block(
+                            v,
+                            blk[b * 8 + a] as usize,
+                            &g,
+                            true,
+                            stored(b * 8 + a),
+                            None,
+                        );
                     }
                 }
             }
@@ -1608,13 +1692,28 @@ fn compliance_solver(method: Method) -> LinearSolver {
 }
 
 /// `values[base + 3i + j] += g(i, j)` (`transposed`: g(j, i)): one 3×3 block of a [`System`],
-/// stored by rows, from a column-major `g`.
+/// stored by rows, from a column-major `g`. `first`: the block's first write of an assembly,
+/// which stores 0 + g, or `mass` + g on the diagonal where given — what clearing the values and
+/// adding the mass before the elements gave, bit for bit.
 #[inline(always)]
-fn add_block(values: &mut [f64], base: usize, g: &Matrix3<f64>, transposed: bool) {
+fn add_block(
+    values: &mut [f64],
+    base: usize,
+    g: &Matrix3<f64>,
+    transposed: bool,
+    first: bool,
+    mass: Option<f64>,
+) {
     let v = &mut values[base..base + 9];
     for i in 0..3 {
         for j in 0..3 {
-            v[3 * i + j] += if transposed { g[(j, i)] } else { g[(i, j)] };
+            let gij = if transposed { g[(j, i)] } else { g[(i, j)] };
+            v[3 * i + j] = if first {
+                let m = if i == j { mass.unwrap_or(0.0) } else { 0.0 };
+                m + gij
+            } else {
+                v[3 * i + j] + gij
+            };
         }
     }
 }
@@ -1695,4 +1794,58 @@ fn rotation_tangent(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An assembly that stores each block's first write gives the bits of one that clears the
+    /// values and adds to them, whatever the values held before (every block has a first
+    /// writer), on a branched grid with hanging nodes, superimposed cells and contact springs.
+    #[test]
+    fn first_writes_store_what_clearing_and_adding_gave() {
+        let scene = crate::Scene::load("brain").unwrap();
+        let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
+        // hanging nodes where refined cells meet coarse ones
+        let levels = sim.grid.levels;
+        let cells: std::collections::BTreeSet<usize> = sim
+            .free_elements
+            .iter()
+            .map(|&e| &sim.grid.elements[e as usize])
+            .filter(|el| el.level == levels)
+            .step_by(7)
+            .take(6)
+            .map(|el| {
+                let c = el.origin.map(|o| (o >> levels) as usize);
+                crate::grid::cell_index(c, sim.grid.cell_dims)
+            })
+            .collect();
+        sim.refine_cells(&cells, 1);
+        assert!(sim.first_writes, "every block has a first writer");
+        assert!(sim.hanging_blocks.iter().any(|h| !h.is_empty()), "hanging nodes");
+        for n in 0..sim.x.len() {
+            if !sim.fixed[n] {
+                sim.f_ext[n] = Vector3::new(0.0, 0.01, -0.02);
+            }
+        }
+        for _ in 0..3 {
+            sim.step().unwrap();
+        }
+        let (cm, ck) = (1.3, 2.5e-4);
+        for which in [Elements::Free, Elements::All] {
+            sim.system.values.fill(f64::NAN);
+            sim.forces_and_assemble(cm, ck, which);
+            let stored = sim.system.values.clone();
+            sim.first_writes = false;
+            sim.system.values.fill(f64::NAN);
+            sim.forces_and_assemble(cm, ck, which);
+            sim.first_writes = true;
+            let (nnz, pad) = (stored.len() - 1, sim.system.values.len() - 1);
+            assert_eq!(nnz, pad);
+            for (i, (a, b)) in stored[..nnz].iter().zip(&sim.system.values).enumerate() {
+                assert_eq!(a.to_bits(), b.to_bits(), "value {i}: {a} against {b}");
+            }
+        }
+    }
 }
