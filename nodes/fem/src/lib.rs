@@ -36,3 +36,14 @@ pub use grid::{BranchedGrid, Material, Materials};
 pub use scene::Scene;
 pub use sim::{Simulation, SolverParams, StaticSolve, StepStats};
 pub use volume::{Frame, LabelVolume};
+
+/// The unit tests' pseudo-random numbers: xorshift64 from `seed`, uniform in [0, 1) (53 bits).
+#[cfg(test)]
+pub(crate) fn test_rng(mut seed: u64) -> impl FnMut() -> f64 {
+    move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        (seed >> 11) as f64 / (1u64 << 53) as f64
+    }
+}

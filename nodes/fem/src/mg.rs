@@ -1543,13 +1543,8 @@ mod tests {
             }
         }
         let mut a = System::from_block_pattern(&pattern);
-        let mut seed = 0x9e3779b97f4a7c15u64;
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        let mut uniform = crate::test_rng(0x9e3779b97f4a7c15u64);
+        let mut rnd = move || uniform() - 0.5;
         for b in 0..pattern.len() {
             for &c in &pattern[b] {
                 if (c as usize) < b {

@@ -1823,7 +1823,10 @@ mod tests {
             .collect();
         sim.refine_cells(&cells, 1);
         assert!(sim.first_writes, "every block has a first writer");
-        assert!(sim.hanging_blocks.iter().any(|h| !h.is_empty()), "hanging nodes");
+        assert!(
+            sim.hanging_blocks.iter().any(|h| !h.is_empty()),
+            "hanging nodes"
+        );
         for n in 0..sim.x.len() {
             if !sim.fixed[n] {
                 sim.f_ext[n] = Vector3::new(0.0, 0.01, -0.02);

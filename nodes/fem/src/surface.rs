@@ -962,13 +962,7 @@ mod tests {
     /// read them).
     #[test]
     fn the_embedding_paths_agree_bit_for_bit() {
-        let mut seed = 0x2545f4914f6cdd1du64;
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rnd = crate::test_rng(0x2545f4914f6cdd1du64);
         let x: Vec<Vector3<f64>> = (0..50)
             .map(|_| Vector3::new(rnd() - 0.5, rnd() * 0.2, -rnd()) * 0.1)
             .collect();

@@ -454,13 +454,8 @@ mod tests {
             half: Vector3::new(0.02, 0.003, 0.01),
         };
         let margin = 0.002;
-        let mut seed = 0x9e3779b97f4a7c15u64;
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        };
+        let mut uniform = crate::test_rng(0x9e3779b97f4a7c15u64);
+        let mut rnd = move || uniform() - 0.5;
         let (mut passed, mut kept) = (0, 0);
         for _ in 0..20000 {
             let p = Vector3::new(rnd() * 0.06, rnd() * 0.03, rnd() * 0.03);
