@@ -1,5 +1,5 @@
-//! Sparse SPD solves for the implicit step: the assembled system in faer's CSC form, and three
-//! strategies.
+//! Sparse SPD solves for the implicit step: the assembled system (3×3 blocks, [`System`]; faer's
+//! CSC order for the factorisations), and four strategies.
 //!
 //! - [`Method::PcgFactor`] (default): preconditioned CG whose preconditioner is a sparse Cholesky
 //!   factorisation of the system of an earlier step. Corotational systems change slowly (only the
