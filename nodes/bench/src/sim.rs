@@ -541,6 +541,7 @@ fn cut_run(
         let pose = scripted_cut(lo, hi, margin, (i + 1) as f64 * dt);
         let st = tissue.step(pose)?;
         if i >= warm {
+            let force = tissue.model().wrench.fixed_rows::<3>(0).norm();
             if a.trace {
                 let ms = |s: f64| s * 1e3;
                 eprintln!(
@@ -554,11 +555,11 @@ fn cut_run(
                     ms(st.grid_update),
                     st.topology_changed,
                     st.fem_stats.solve_stats.iterations,
-                    tissue.model().wrench.fixed_rows::<3>(0).norm(),
+                    force,
                     tissue.severed_faces,
                 );
             }
-            series.record(&st, tissue.model().wrench.fixed_rows::<3>(0).norm());
+            series.record(&st, force);
         }
     }
     eprintln!(

@@ -47,3 +47,19 @@ pub(crate) fn test_rng(mut seed: u64) -> impl FnMut() -> f64 {
         (seed >> 11) as f64 / (1u64 << 53) as f64
     }
 }
+
+#[cfg(test)]
+thread_local! {
+    /// Set: this thread runs the portable code only, not the vector kernels chosen at run time
+    /// (to compare them on a machine that has both).
+    pub(crate) static PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether a test asked this thread for the portable code ([`PORTABLE`]); false outside tests.
+#[inline(always)]
+pub(crate) fn portable_only() -> bool {
+    #[cfg(test)]
+    return PORTABLE.with(|p| p.get());
+    #[allow(unreachable_code)]
+    false
+}

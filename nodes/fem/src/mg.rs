@@ -558,8 +558,7 @@ impl Smoother {
 /// Whether this CPU runs the vector kernels (x86-64 with AVX2 and FMA; detected once, then a
 /// cached load).
 fn vector_kernels() -> bool {
-    #[cfg(test)]
-    if tests::PORTABLE.with(|p| p.get()) {
+    if crate::portable_only() {
         return false;
     }
     #[cfg(target_arch = "x86_64")]
@@ -1513,13 +1512,7 @@ mod simd {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::cell::Cell;
-
-    thread_local! {
-        /// Set: this thread runs the portable kernels only (to compare them with the vector
-        /// ones on a machine that has both).
-        pub static PORTABLE: Cell<bool> = const { Cell::new(false) };
-    }
+    use crate::PORTABLE;
 
     /// A symmetric, diagonally dominant system on a 27-point lattice of 5 × 4 × 3 nodes, the
     /// fine level's pattern, with values from a fixed pseudo-random sequence.

@@ -1677,9 +1677,8 @@ impl Elements {
 }
 
 /// The contact model's compliance solver: a direct factorisation, or with the multigrid method
-/// multigrid CG to a relative residual of 10⁻³: the 6×6 stiffness is a Rayleigh quotient of the
-/// solution (Hᵀ X), its error second order in X's — measured on the 1 mm brain's blade, 3·10⁻⁴
-/// of the stiffness against 10⁻⁹ (10⁻²: 2.5·10⁻³).
+/// multigrid CG to a relative residual of 5·10⁻³, the 6×6 read in its variational form
+/// ([`Simulation::tool_compliances`]: its error quadratic in CG's; the measurement below).
 fn compliance_solver(method: Method) -> LinearSolver {
     match method {
         // 5·10⁻³: the contact model reads Hᵀ A⁻¹ H in the variational form, whose error is

@@ -221,13 +221,15 @@ impl System {
     }
 
     /// Entry (`row`, `col`) (in the pattern).
-    pub fn get(&self, row: usize, col: usize) -> f64 {
+    #[cfg(test)]
+    pub(crate) fn get(&self, row: usize, col: usize) -> f64 {
         let s = self.slot((row / 3) as u32, (col / 3) as u32);
         s.map_or(0.0, |s| self.values[Self::at(s, row % 3, col % 3)])
     }
 
     /// Entry (`row`, `col`), which the pattern must hold.
-    pub fn get_mut(&mut self, row: usize, col: usize) -> &mut f64 {
+    #[cfg(test)]
+    pub(crate) fn get_mut(&mut self, row: usize, col: usize) -> &mut f64 {
         let s = self.slot((row / 3) as u32, (col / 3) as u32);
         let s = s.expect("an entry of the pattern");
         &mut self.values[Self::at(s, row % 3, col % 3)]

@@ -854,7 +854,7 @@ fn end_key(a: usize, b: usize) -> u8 {
 /// one-at-a-time sum's, in their order: the same bits on every path.
 fn embed(moving: &[Moving], x: &[Vector3<f64>], frame: &Frame, out: &mut [Vector3<f64>]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx") && !tests_portable() {
+    if std::arch::is_x86_feature_detected!("avx") && !crate::portable_only() {
         // SAFETY: the CPU has AVX (checked); every read and write is bounds-checked
         unsafe { embed_avx(moving, x, frame, out) };
         return;
@@ -942,21 +942,9 @@ unsafe fn embed_avx(
 }
 
 #[cfg(test)]
-thread_local! {
-    /// Set: this thread's embedding runs the portable path (to compare it with the vector one).
-    static PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-fn tests_portable() -> bool {
-    #[cfg(test)]
-    return PORTABLE.with(|p| p.get());
-    #[allow(unreachable_code)]
-    false
-}
-
-#[cfg(test)]
 mod tests {
     use super::*;
+    use crate::PORTABLE;
 
     /// Every path gives the one-at-a-time positions, bit for bit (the collision and the bags
     /// read them).
