@@ -557,7 +557,11 @@ impl Tissue {
         let bound = shape.bound() + grid.voxel.iter().cloned().fold(0.0, f64::max) * 2.0 + margin;
         let inside = |g: usize| -> bool {
             let c = self.voxel_centre_world(g);
-            (c - pose.position).norm() <= bound && shape.distance(&pose.to_local(&c)).0 < margin
+            if (c - pose.position).norm() > bound {
+                return false;
+            }
+            let l = pose.to_local(&c);
+            !shape.farther_than(&l, margin) && shape.distance(&l).0 < margin
         };
         visit.resize(grid.voxel_element.len(), 0);
         let mut seen = |g: u32| -> bool {
@@ -571,11 +575,11 @@ impl Tissue {
         for &v in candidates {
             let vert = &self.surface.vertices[v as usize];
             // only vertices near the shape can seed (their voxel centre is within a voxel)
-            if shape
-                .distance(&pose.to_local(&self.surface.positions[v as usize]))
-                .0
-                > 2.0 * near + margin
-            {
+            let (l, far) = (
+                pose.to_local(&self.surface.positions[v as usize]),
+                2.0 * near + margin,
+            );
+            if shape.farther_than(&l, far) || shape.distance(&l).0 > far {
                 continue;
             }
             if seen(vert.voxel) && inside(vert.voxel as usize) {

@@ -493,6 +493,64 @@ fn diagonal_inverses(a: &System, out: &mut Vec<Matrix3<f64>>) -> Result<(), SimE
 struct Smoother {
     blocks: Vec<f32>,
     dinv: Vec<Matrix3<f64>>,
+    pattern: Pattern,
+}
+
+/// The block pattern the smoother's blocks were loaded in, checked when it was taken: each node
+/// block row's extent `ptr[b]..ptr[b + 1]` within `cols`, every neighbour in `cols` a row, and
+/// `lower[b]` the end of row b's neighbours before b. The vector kernels read it without a check
+/// per block (the checks took a third of their instructions).
+#[derive(Default, Clone, PartialEq)]
+struct Pattern {
+    ptr: Vec<usize>,
+    cols: Vec<u32>,
+    lower: Vec<usize>,
+}
+
+impl Pattern {
+    /// Node block rows.
+    fn rows(&self) -> usize {
+        self.lower.len()
+    }
+
+    /// Row `b`'s extent (`lower`: its neighbours before `b` only).
+    #[inline(always)]
+    fn extent(&self, b: usize, lower: bool) -> (usize, usize) {
+        (
+            self.ptr[b],
+            if lower {
+                self.lower[b]
+            } else {
+                self.ptr[b + 1]
+            },
+        )
+    }
+
+    /// `a`'s pattern, checked (a violation is a bug in the pattern's construction: it panics).
+    fn checked(a: &System) -> Self {
+        let rows = a.blocks();
+        assert!(a.nb_ptr.len() == rows + 1 && a.nb_ptr[0] == 0 && a.nb_ptr[rows] == a.nb.len());
+        assert!(
+            a.nb_ptr.windows(2).all(|w| w[0] <= w[1]),
+            "row extents in order"
+        );
+        assert!(
+            a.nb.iter().all(|&q| (q as usize) < rows),
+            "every neighbour a row"
+        );
+        let lower = (0..rows)
+            .map(|b| {
+                let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
+                // sorted: the neighbours before b
+                s + a.nb[s..e].partition_point(|&q| (q as usize) < b)
+            })
+            .collect();
+        Self {
+            ptr: a.nb_ptr.clone(),
+            cols: a.nb.clone(),
+            lower,
+        }
+    }
 }
 
 /// Values per stored block: three rows of four (block (b, q) of node row b: row i holds
@@ -506,6 +564,10 @@ const EXACT: usize = crate::solver::BLOCK_VALUES;
 impl Smoother {
     /// From `a`'s current values; the diagonal inverses in double precision.
     fn load(&mut self, a: &System) -> Result<(), SimError> {
+        // the pattern changes only with the topology: compared (a memcmp) before it is taken
+        if self.pattern.cols != a.nb || self.pattern.ptr != a.nb_ptr {
+            self.pattern = Pattern::checked(a);
+        }
         let len = BLOCK * a.nb.len();
         // written in place, block by block (the padding stays zero)
         self.blocks.resize(len, 0.0);
@@ -529,10 +591,19 @@ impl Smoother {
 impl Smoother {
     /// Its sweeps on its own operator (no shift).
     fn sweep(&self) -> Sweep<'_> {
+        self.sweep_with(&self.dinv, &[])
+    }
+
+    /// Its sweeps on its operator less diag(`shift`), `dinv` the shifted diagonal's inverses.
+    fn sweep_with<'a>(&'a self, dinv: &'a [Matrix3<f64>], shift: &'a [f64]) -> Sweep<'a> {
+        let rows = self.pattern.lower.len();
+        assert!(self.blocks.len() == BLOCK * self.pattern.cols.len());
+        assert!(dinv.len() == rows && (shift.is_empty() || shift.len() == rows));
         Sweep {
             blocks: &self.blocks,
-            dinv: &self.dinv,
-            shift: &[],
+            dinv,
+            shift,
+            pattern: &self.pattern,
         }
     }
 
@@ -540,13 +611,18 @@ impl Smoother {
     /// vector kernels where they run).
     fn mul(&self, a: &System, x: &[f64], y: &mut [f64], k: usize) {
         assert!(x.len() == a.n * k && y.len() == x.len());
+        // the kernels read a's values in the pattern it was loaded with (the same while the
+        // topology is: a new one is a new hierarchy, loaded before it multiplies)
+        let loaded = self.pattern.cols.len() == a.nb.len() && self.pattern.rows() == a.blocks();
+        debug_assert!(!loaded || (self.pattern.cols == a.nb && self.pattern.ptr == a.nb_ptr));
         #[cfg(target_arch = "x86_64")]
-        if (k == 1 || k == 6) && a.values.len() == EXACT * a.nb.len() + 1 && vector_kernels() {
-            // SAFETY: the CPU has the features (checked); the kernels bounds-check their reads
+        if (k == 1 || k == 6) && loaded && vector_kernels() {
+            // SAFETY: the CPU has the features (checked); the kernels check the sizes their
+            // unchecked reads within the pattern rest on
             unsafe {
                 match k {
-                    1 => simd::mul_1(a, &a.values, x, y),
-                    _ => simd::mul_6(a, &a.values, x, y),
+                    1 => simd::mul_1(&self.pattern, &a.values, x, y),
+                    _ => simd::mul_6(&self.pattern, &a.values, x, y),
                 }
             };
             return;
@@ -573,15 +649,14 @@ fn vector_kernels() -> bool {
 /// before `b` (the others are zero in the first sweep from zero).
 #[inline(always)]
 fn block_row<const K: usize>(
-    a: &System,
-    blocks: &[f32],
+    sm: Sweep<'_>,
     b: usize,
     x: &[f64],
     k: usize,
     lower: bool,
     out: &mut [f64; 3 * crate::solver::MAX_COLS],
 ) {
-    let (nbs, vals) = row_blocks(a, blocks, b, lower);
+    let (nbs, vals) = sm.row(b, lower);
     let k = if K == 0 { k } else { K };
     let m = 3 * k;
     out[..m].fill(0.0);
@@ -598,22 +673,6 @@ fn block_row<const K: usize>(
     }
 }
 
-/// Node block `b`'s neighbours and their stored blocks (`lower`: those before `b` only).
-#[inline(always)]
-fn row_blocks<'a>(
-    a: &'a System,
-    blocks: &'a [f32],
-    b: usize,
-    lower: bool,
-) -> (&'a [u32], &'a [f32]) {
-    let (s, mut e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
-    if lower {
-        // sorted: the neighbours before b
-        e = s + a.nb[s..e].partition_point(|&q| (q as usize) < b);
-    }
-    (&a.nb[s..e], &blocks[BLOCK * s..BLOCK * e])
-}
-
 /// One Gauss–Seidel sweep over the node blocks of A x = r: x_b += D_b⁻¹ (r − A x)_b, in order
 /// (`forward`) or in reverse; `k` columns interleaved, each node block's matrix entries read
 /// once for all of them. `from_zero`: x is zero on entry (only the blocks already visited count).
@@ -628,14 +687,14 @@ fn gauss_seidel<const K: usize>(
     from_zero: bool,
 ) {
     let k = if K == 0 { k } else { K };
-    assert!(x.len() == 3 * k * a.blocks() && r.len() == x.len());
+    assert!(x.len() == 3 * k * a.blocks() && r.len() == x.len() && sm.rows() == a.blocks());
     #[cfg(target_arch = "x86_64")]
     if (k == 1 || k == 6) && vector_kernels() {
         // SAFETY: the CPU has the features (checked); the kernels bounds-check their reads
         unsafe {
             match k {
-                1 => simd::gauss_seidel_1(a, sm, r, x, forward, from_zero),
-                _ => simd::gauss_seidel_6(a, sm, r, x, forward, from_zero),
+                1 => simd::gauss_seidel_1(sm, r, x, forward, from_zero),
+                _ => simd::gauss_seidel_6(sm, r, x, forward, from_zero),
             }
         };
         return;
@@ -644,7 +703,7 @@ fn gauss_seidel<const K: usize>(
     let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
     for q in 0..nb {
         let b = if forward { q } else { nb - 1 - q };
-        block_row::<K>(a, sm.blocks, b, x, k, from_zero && forward, &mut ax);
+        block_row::<K>(sm, b, x, k, from_zero && forward, &mut ax);
         sm.update(&mut ax, r, x, b, k);
     }
 }
@@ -658,9 +717,30 @@ struct Sweep<'a> {
     blocks: &'a [f32],
     dinv: &'a [Matrix3<f64>],
     shift: &'a [f64],
+    /// The pattern `blocks` are in (checked: [`Pattern`]); made only by [`Smoother::sweep_with`],
+    /// which checks that `blocks` and `dinv` fit it.
+    pattern: &'a Pattern,
 }
 
-impl Sweep<'_> {
+impl<'a> Sweep<'a> {
+    /// Node block rows.
+    fn rows(&self) -> usize {
+        self.pattern.rows()
+    }
+
+    /// Row `b`'s extent in the pattern (`lower`: its neighbours before `b` only).
+    #[inline(always)]
+    fn extent(&self, b: usize, lower: bool) -> (usize, usize) {
+        self.pattern.extent(b, lower)
+    }
+
+    /// Row `b`'s neighbours and their stored blocks (`lower`: those before `b` only).
+    #[inline(always)]
+    fn row(&self, b: usize, lower: bool) -> (&'a [u32], &'a [f32]) {
+        let (s, e) = self.extent(b, lower);
+        (&self.pattern.cols[s..e], &self.blocks[BLOCK * s..BLOCK * e])
+    }
+
     /// (A x)_b → ((A − S) x)_b in `ax`, for the `k` columns of node block `b`.
     #[inline(always)]
     fn shifted(&self, ax: &mut [f64], x: &[f64], b: usize, k: usize) {
@@ -708,13 +788,14 @@ fn residual<const K: usize>(
 ) {
     let k = if K == 0 { k } else { K };
     assert!(x.len() == 3 * k * a.blocks() && r.len() == x.len() && res.len() == x.len());
+    assert_eq!(sm.rows(), a.blocks());
     #[cfg(target_arch = "x86_64")]
     if (k == 1 || k == 6) && vector_kernels() {
         // SAFETY: as in gauss_seidel
         unsafe {
             match k {
-                1 => simd::residual_1(a, sm, r, x, res),
-                _ => simd::residual_6(a, sm, r, x, res),
+                1 => simd::residual_1(sm, r, x, res),
+                _ => simd::residual_6(sm, r, x, res),
             }
         };
         return;
@@ -722,7 +803,7 @@ fn residual<const K: usize>(
     let m = 3 * k;
     let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
     for b in 0..a.blocks() {
-        block_row::<K>(a, sm.blocks, b, x, k, false, &mut ax);
+        block_row::<K>(sm, b, x, k, false, &mut ax);
         sm.shifted(&mut ax, x, b, k);
         for j in 0..m {
             res[b * m + j] = r[b * m + j] - ax[j];
@@ -979,11 +1060,7 @@ impl Multigrid {
             "one shifted level a level"
         );
         let factor = second.coarsest.as_mut().expect("made with its operators");
-        let sweep = Sweep {
-            blocks: &self.fine.blocks,
-            dinv: &second.fine_dinv,
-            shift: &second.shift,
-        };
+        let sweep = self.fine.sweep_with(&second.fine_dinv, &second.shift);
         cycle(
             a,
             sweep,
@@ -1180,8 +1257,7 @@ fn vcycle<const K: usize>(
 /// precision (`smoother!`); the products CG itself uses are double.
 #[cfg(target_arch = "x86_64")]
 mod simd {
-    use super::{row_blocks, Sweep, BLOCK, EXACT};
-    use crate::solver::System;
+    use super::{Pattern, Sweep, BLOCK, EXACT};
     use std::arch::x86_64::*;
 
     /// How far ahead of the block being read the kernels prefetch, in stored values (24
@@ -1190,26 +1266,68 @@ mod simd {
     /// brain's fine level; negative: the sweep runs backward and reads each row from its end).
     const PF: isize = 24 * BLOCK as isize;
 
-    /// (A x)_b in double precision from neighbours `$nbs` and their packed double blocks
+    /// Row `$b` of pattern or sweep `$sm` (`$lower`: its neighbours before `$b` only) through
+    /// `$one(index in the pattern, sums)`, alternately into the sums `$a` and `$b2` (so that
+    /// consecutive multiply-adds do not wait on each other), from the row's end where `$pf` < 0
+    /// (a backward sweep, the rows descending). The indices are the row's extent, checked with
+    /// the pattern ([`super::Pattern`]); the caller has x at `pad` values a row.
+    macro_rules! in_row {
+        ($sm:expr, $b:expr, $lower:expr, $pf:expr, $one:ident, $a:ident, $b2:ident) => {
+            let (s, e) = $sm.extent($b, $lower);
+            if $pf > 0 {
+                let mut i = s;
+                while i + 1 < e {
+                    $one(i, &mut $a);
+                    $one(i + 1, &mut $b2);
+                    i += 2;
+                }
+                if i < e {
+                    $one(i, &mut $a);
+                }
+            } else {
+                let mut i = e;
+                while i >= s + 2 {
+                    $one(i - 1, &mut $a);
+                    $one(i - 2, &mut $b2);
+                    i -= 2;
+                }
+                if i > s {
+                    $one(i - 1, &mut $a);
+                }
+            }
+        };
+    }
+
+    /// (A x)_b in double precision over pattern `$p`'s row `$b` from the packed double blocks
     /// `$vals` ([`EXACT`] values each, by columns, and one value more at the end: each column
-    /// is read as four doubles whose last, the next column's first, is dropped), x checked per
-    /// neighbour. A macro, not a function: the body must be compiled inside each caller's
+    /// is read as four doubles whose last, the next column's first, is dropped): column j of a
+    /// block times the neighbour's x component j, two neighbours at a time into separate sums.
+    /// A macro, not a function: the body must be compiled inside each caller's
     /// `target_feature`.
     macro_rules! row {
-        ($nbs:expr, $vals:expr, $x:expr) => {{
-            let (vals, x): (&[f64], &[f64]) = ($vals, $x);
-            let s = row_sum!(
-                $nbs,
-                vals,
-                x,
-                PF,
-                EXACT,
-                3,
-                _mm256_setzero_pd,
-                _mm256_loadu_pd,
-                _mm256_broadcast_sd,
-                _mm256_fmadd_pd,
-                _mm256_add_pd
+        ($p:expr, $b:expr, $vals:expr, $x:expr) => {{
+            let (p, vals, x): (&Pattern, &[f64], &[f64]) = ($p, $vals, $x);
+            let z = _mm256_setzero_pd();
+            let (mut a, mut b) = ([z; 3], [z; 3]);
+            let (vp, xs) = (vals.as_ptr(), x.as_ptr());
+            let one = |ia: usize, acc: &mut [__m256d; 3]| {
+                // SAFETY: ia within the row's extent, so within the pattern and (the caller
+                // checks) its values; the neighbour a row, its three values within x
+                let v = vp.add(EXACT * ia);
+                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(PF) as *const i8);
+                let xp = xs.add(3 * *p.cols.get_unchecked(ia) as usize);
+                for j in 0..3 {
+                    acc[j] = _mm256_fmadd_pd(
+                        _mm256_loadu_pd(v.add(3 * j)),
+                        _mm256_broadcast_sd(&*xp.add(j)),
+                        acc[j],
+                    );
+                }
+            };
+            in_row!(p, $b, false, PF, one, a, b);
+            let s = _mm256_add_pd(
+                _mm256_add_pd(_mm256_add_pd(a[0], b[0]), _mm256_add_pd(a[1], b[1])),
+                _mm256_add_pd(a[2], b[2]),
             );
             let mut o = [0.0; 4];
             _mm256_storeu_pd(o.as_mut_ptr(), s);
@@ -1217,83 +1335,19 @@ mod simd {
         }};
     }
 
-    /// Blocks 0..n of a row through `$one`, alternately into the sums `$a` and `$b` (so that
-    /// consecutive multiply-adds do not wait on each other).
-    macro_rules! in_pairs {
-        ($n:expr, $one:ident, $a:ident, $b:ident) => {
-            let mut i = 0;
-            while i + 1 < $n {
-                $one(i, &mut $a);
-                $one(i + 1, &mut $b);
-                i += 2;
-            }
-            if i < $n {
-                $one(i, &mut $a);
-            }
-        };
-    }
-
-    /// The closure giving block `i` of a row in reading order (from the row's end where `$pf` <
-    /// 0): pointers to its stored values (`$stride` a block) and to its neighbour's `$xw`
-    /// values of x, both bounds-checked (the last block's values by the caller).
-    macro_rules! block_at {
-        ($nbs:expr, $vals:expr, $x:expr, $pf:expr, $stride:expr, $xw:expr) => {
-            |i: usize| {
-                let n = $nbs.len();
-                let ia = if $pf < 0 { n - 1 - i } else { i };
-                let q = $xw * $nbs[ia] as usize;
-                assert!(q + $xw <= $x.len());
-                // SAFETY: block ia is within vals (the caller asserts), components q..q + xw
-                // within x (asserted)
-                ($vals.as_ptr().add($stride * ia), $x.as_ptr().add(q))
-            }
-        };
-    }
-
-    /// The one-column row sum both precisions share: Σ over the neighbours of block column j
-    /// (four values from `$col`·j, the fourth dropped) times x component j, two neighbours at a
-    /// time into separate sums so that consecutive multiply-adds do not wait on each other;
-    /// `$pf` the prefetch offset (negative: the row read from its end), `$stride` the values
-    /// per block; the rest the width's intrinsics. Returns the sum vector (lanes 0–2).
-    macro_rules! row_sum {
-        ($nbs:expr, $vals:expr, $x:expr, $pf:expr, $stride:expr, $col:expr, $zero:ident,
-         $ld:ident, $bc:ident, $fma:ident, $add:ident) => {{
-            let (nbs, vals, x, pf): (&[u32], _, _, isize) = ($nbs, $vals, $x, $pf);
-            let z = $zero();
-            let (mut a, mut b) = ([z; 3], [z; 3]);
-            let n = nbs.len();
-            // the last block's last column ends within vals
-            assert!(n == 0 || $stride * (n - 1) + 2 * $col + 4 <= vals.len());
-            // block `i` of the row in reading order (from the end where pf < 0)
-            let at = block_at!(nbs, vals, x, pf, $stride, 3);
-            // block i into the sums `acc`: column j times x component j
-            let one = |i: usize, acc: &mut [_; 3]| {
-                let (v, xp) = at(i);
-                _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
-                for j in 0..3 {
-                    acc[j] = $fma($ld(v.add($col * j)), $bc(&*xp.add(j)), acc[j]);
-                }
-            };
-            in_pairs!(n, one, a, b);
-            $add($add($add(a[0], b[0]), $add(a[1], b[1])), $add(a[2], b[2]))
-        }};
-    }
-
     /// (A X)_b in double precision for six interleaved columns (one tool's twists):
     /// `out[i·6 + c]`, from the packed double blocks as [`row`] reads them. Each stored value
     /// times one component's six columns (a 4-wide and a 2-wide multiply-add).
     macro_rules! row6 {
-        ($nbs:expr, $vals:expr, $x:expr) => {{
-            let (nbs, vals, x): (&[u32], &[f64], &[f64]) = ($nbs, $vals, $x);
+        ($p:expr, $b:expr, $vals:expr, $x:expr) => {{
+            let (p, vals, x): (&Pattern, &[f64], &[f64]) = ($p, $vals, $x);
             let mut lo = [_mm256_setzero_pd(); 3];
             let mut hi = [_mm_setzero_pd(); 3];
-            let n = nbs.len();
-            assert!(vals.len() >= EXACT * n);
-            for i in 0..n {
-                let q = 18 * nbs[i] as usize;
-                assert!(q + 18 <= x.len());
-                // SAFETY: block i is within vals, components q..q + 18 within x (asserted)
-                let (v, xp) = (vals.as_ptr().add(EXACT * i), x.as_ptr().add(q));
+            let (s, e) = p.extent($b, false);
+            for i in s..e {
+                // SAFETY: as in [`row`], the neighbour's 18 values within x
+                let v = vals.as_ptr().add(EXACT * i);
+                let xp = x.as_ptr().add(18 * *p.cols.get_unchecked(i) as usize);
                 _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(PF) as *const i8);
                 for j in 0..3 {
                     let xl = _mm256_loadu_pd(xp.add(6 * j));
@@ -1314,17 +1368,20 @@ mod simd {
         }};
     }
 
-    /// The double-precision product of one width (`$row` its row macro). `unsafe` only for its target features: the caller checks that the CPU has AVX2 and
-    /// FMA; the reads are bounds-checked.
+    /// The double-precision product of one width (`$row` its row macro) over a checked
+    /// pattern. `unsafe` only for its target features: the caller checks that the CPU has AVX2
+    /// and FMA; the sizes the unchecked reads rest on are checked here.
     macro_rules! product {
         ($mul:ident, $row:ident, $k:expr) => {
             /// Y = A X from the double-precision blocks. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
-            pub unsafe fn $mul(a: &System, exact: &[f64], x: &[f64], y: &mut [f64]) {
+            pub unsafe fn $mul(p: &Pattern, exact: &[f64], x: &[f64], y: &mut [f64]) {
                 let m = 3 * $k;
-                for b in 0..a.blocks() {
-                    let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
-                    let ax = $row!(&a.nb[s..e], &exact[EXACT * s..EXACT * e + 1], x);
+                let rows = p.rows();
+                assert!(exact.len() == EXACT * p.cols.len() + 1);
+                assert!(x.len() == m * rows && y.len() == x.len());
+                for b in 0..rows {
+                    let ax = $row!(p, b, exact, x);
                     y[m * b..m * b + m].copy_from_slice(&ax);
                 }
             }
@@ -1344,23 +1401,22 @@ mod simd {
     /// more). `pf`: the prefetch offset ([`PF`]; negative reads the row from its end, for a
     /// backward sweep).
     macro_rules! row32 {
-        ($nbs:expr, $vals:expr, $x:expr, $pf:expr) => {{
-            let (nbs, vals, x, pf): (&[u32], &[f32], &[f32], isize) = ($nbs, $vals, $x, $pf);
+        ($sm:expr, $b:expr, $lower:expr, $x:expr, $pf:expr) => {{
+            let (sm, x, pf): (Sweep<'_>, &[f32], isize) = ($sm, $x, $pf);
             let z = _mm_setzero_ps();
             let (mut a, mut b) = ([z; 3], [z; 3]);
-            let n = nbs.len();
-            assert!(vals.len() == BLOCK * n);
-            // block `i` of the row in reading order (from the end where pf < 0)
-            let at = block_at!(nbs, vals, x, pf, BLOCK, 4);
-            let one = |i: usize, acc: &mut [__m128; 3]| {
-                let (v, xp) = at(i);
+            let (vals, xs) = (sm.blocks.as_ptr(), x.as_ptr());
+            let one = |ia: usize, acc: &mut [__m128; 3]| {
+                // SAFETY: ia within the row's extent, so within the pattern and its blocks;
+                // the neighbour a row, whose four values lie within x ([`in_row!`])
+                let v = vals.add(BLOCK * ia);
                 _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
-                let xq = _mm_loadu_ps(xp);
+                let xq = _mm_loadu_ps(xs.add(4 * *sm.pattern.cols.get_unchecked(ia) as usize));
                 for r in 0..3 {
                     acc[r] = _mm_fmadd_ps(_mm_loadu_ps(v.add(4 * r)), xq, acc[r]);
                 }
             };
-            in_pairs!(n, one, a, b);
+            in_row!(sm, $b, $lower, pf, one, a, b);
             let s: [__m128; 3] = std::array::from_fn(|r| _mm_add_ps(a[r], b[r]));
             // [Σ s0, Σ s1, Σ s2, 0]
             let h = _mm_hadd_ps(_mm_hadd_ps(s[0], s[1]), _mm_hadd_ps(s[2], z));
@@ -1375,41 +1431,31 @@ mod simd {
     /// 4-wide and a 2-wide single multiply-add, one operation each on Zen 1 where the double
     /// ones were three), two neighbours at a time into separate sums. `pf` as in [`row32`].
     macro_rules! row6_32 {
-        ($nbs:expr, $vals:expr, $x:expr, $pf:expr) => {{
-            let (nbs, vals, x, pf): (&[u32], &[f32], &[f32], isize) = ($nbs, $vals, $x, $pf);
+        ($sm:expr, $b:expr, $lower:expr, $x:expr, $pf:expr) => {{
+            let (sm, x, pf): (Sweep<'_>, &[f32], isize) = ($sm, $x, $pf);
             let z = _mm_setzero_ps();
             let (mut lo, mut hi) = ([z; 3], [z; 3]);
             let (mut lo2, mut hi2) = ([z; 3], [z; 3]);
-            let n = nbs.len();
-            assert!(vals.len() == BLOCK * n);
-            let at = block_at!(nbs, vals, x, pf, BLOCK, 18);
+            let (vals, xs) = (sm.blocks.as_ptr(), x.as_ptr());
             // one block into sums (lo, hi): columns 0–3 and 4–5 of each of its three rows
-            let one =
-                |v: *const f32, xp: *const f32, lo: &mut [__m128; 3], hi: &mut [__m128; 3]| {
-                    for j in 0..3 {
-                        let xl = _mm_loadu_ps(xp.add(6 * j));
-                        let xh =
-                            _mm_castsi128_ps(_mm_loadl_epi64(xp.add(6 * j + 4) as *const __m128i));
-                        for r in 0..3 {
-                            let c = _mm_broadcast_ss(&*v.add(4 * r + j));
-                            lo[r] = _mm_fmadd_ps(c, xl, lo[r]);
-                            hi[r] = _mm_fmadd_ps(c, xh, hi[r]);
-                        }
-                    }
-                };
-            let mut i = 0;
-            while i + 1 < n {
-                let (v, xp) = at(i);
+            let one = |ia: usize, acc: &mut ([__m128; 3], [__m128; 3])| {
+                // SAFETY: as in [`row32`], the neighbour's 18 values within x
+                let v = vals.add(BLOCK * ia);
                 _mm_prefetch::<_MM_HINT_T0>(v.wrapping_offset(pf) as *const i8);
-                one(v, xp, &mut lo, &mut hi);
-                let (v, xp) = at(i + 1);
-                one(v, xp, &mut lo2, &mut hi2);
-                i += 2;
-            }
-            if i < n {
-                let (v, xp) = at(i);
-                one(v, xp, &mut lo, &mut hi);
-            }
+                let xp = xs.add(18 * *sm.pattern.cols.get_unchecked(ia) as usize);
+                for j in 0..3 {
+                    let xl = _mm_loadu_ps(xp.add(6 * j));
+                    let xh = _mm_castsi128_ps(_mm_loadl_epi64(xp.add(6 * j + 4) as *const __m128i));
+                    for r in 0..3 {
+                        let c = _mm_broadcast_ss(&*v.add(4 * r + j));
+                        acc.0[r] = _mm_fmadd_ps(c, xl, acc.0[r]);
+                        acc.1[r] = _mm_fmadd_ps(c, xh, acc.1[r]);
+                    }
+                }
+            };
+            let (mut p, mut q) = ((lo, hi), (lo2, hi2));
+            in_row!(sm, $b, $lower, pf, one, p, q);
+            (lo, hi, lo2, hi2) = (p.0, p.1, q.0, q.1);
             let mut out = [0.0; 18];
             for r in 0..3 {
                 let (l, h) = (_mm_add_ps(lo[r], lo2[r]), _mm_add_ps(hi[r], hi2[r]));
@@ -1439,7 +1485,6 @@ mod simd {
             /// One Gauss–Seidel sweep. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $gs(
-                a: &System,
                 sm: Sweep<'_>,
                 r: &[f64],
                 x: &mut [f64],
@@ -1448,7 +1493,9 @@ mod simd {
             ) {
                 const M: usize = 3 * $k;
                 X32.with_borrow_mut(|x32| {
-                    let nb = a.blocks();
+                    let nb = sm.rows();
+                    // what the row kernels' unchecked reads rest on (with the pattern's checks)
+                    assert!(x.len() == M * nb && r.len() == x.len());
                     to_single(x, x32, nb, M, $pad);
                     // the direction a constant in each copy of the loop: the row's reading
                     // order and prefetch then cost nothing per block
@@ -1457,8 +1504,7 @@ mod simd {
                             for q in 0..nb {
                                 let b = if $pf > 0 { q } else { nb - 1 - q };
                                 let lower = from_zero && $pf > 0;
-                                let (nbs, vals) = row_blocks(a, sm.blocks, b, lower);
-                                let mut ax = $row!(nbs, vals, &x32[..], $pf);
+                                let mut ax = $row!(sm, b, lower, &x32[..], $pf);
                                 sm.update(&mut ax, r, x, b, $k);
                                 for c in 0..M {
                                     x32[$pad * b + c] = x[M * b + c] as f32;
@@ -1476,13 +1522,14 @@ mod simd {
 
             /// res = r − A X, A X summed in single precision. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
-            pub unsafe fn $res(a: &System, sm: Sweep<'_>, r: &[f64], x: &[f64], res: &mut [f64]) {
+            pub unsafe fn $res(sm: Sweep<'_>, r: &[f64], x: &[f64], res: &mut [f64]) {
                 const M: usize = 3 * $k;
                 X32.with_borrow_mut(|x32| {
-                    to_single(x, x32, a.blocks(), M, $pad);
-                    for b in 0..a.blocks() {
-                        let (nbs, vals) = row_blocks(a, sm.blocks, b, false);
-                        let mut ax = $row!(nbs, vals, &x32[..], PF);
+                    let nb = sm.rows();
+                    assert!(x.len() == M * nb && r.len() == x.len() && res.len() == x.len());
+                    to_single(x, x32, nb, M, $pad);
+                    for b in 0..nb {
+                        let mut ax = $row!(sm, b, false, &x32[..], PF);
                         sm.shifted(&mut ax, x, b, $k);
                         for i in 0..M {
                             res[M * b + i] = r[M * b + i] - ax[i];

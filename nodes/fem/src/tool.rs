@@ -160,6 +160,19 @@ impl Shape {
         (s * q[k] - half[k], n)
     }
 
+    /// Whether local point `p` is surely farther than `d` ≥ 0 from the shape: true only where
+    /// [`Shape::distance`] is greater than `d`, from one axis of a box (no square root; the
+    /// norm of the outside part is at least its largest component, exactly so in floating
+    /// point); false says nothing (a ball, a capsule, or near).
+    #[inline]
+    pub fn farther_than(&self, p: &Vector3<f64>, d: f64) -> bool {
+        let Shape::Box { centre, half } = *self else {
+            return false;
+        };
+        let q = p - centre;
+        (0..3).any(|j| q[j].abs() - half[j] > d)
+    }
+
     /// Whether local point `p` may meet the shape or be beside it: false only where
     /// [`Shape::distance`] is positive, [`Shape::side_of`] with `margin` is `None`, and — if
     /// `sided()`, the point having taken a side — [`Shape::beside`] is false, so that the
@@ -480,5 +493,38 @@ mod tests {
             radius: 0.01,
         };
         assert!(ball.may_touch(&Vector3::new(1.0, 0.0, 0.0), margin, || false));
+    }
+
+    /// `farther_than` is true only where the distance is greater, and on most points far from
+    /// a box (including those exactly one axis's `d` off it, where it must be false).
+    #[test]
+    fn farther_than_is_true_only_where_the_distance_is_greater() {
+        let b = Shape::Box {
+            centre: Vector3::new(0.001, -0.002, 0.0),
+            half: Vector3::new(0.02, 0.003, 0.01),
+        };
+        let mut uniform = crate::test_rng(0x2545f4914f6cdd1du64);
+        let mut rnd = move || uniform() - 0.5;
+        let (mut far, mut said) = (0, 0);
+        for i in 0..40000 {
+            let mut p = Vector3::new(rnd() * 0.08, rnd() * 0.04, rnd() * 0.04);
+            let d = [0.0, 0.001, 0.004][i % 3];
+            if i % 7 == 0 {
+                // on the boundary of the test: |q_x| − half_x = d exactly
+                p.x = 0.001 + 0.02 + d;
+            }
+            let dist = b.distance(&p).0;
+            if b.farther_than(&p, d) {
+                said += 1;
+                assert!(dist > d, "{p:?} {d}: {dist}");
+            }
+            far += (dist > d) as usize;
+        }
+        assert!(said > far * 9 / 10 && said > 20000, "{said} of {far}");
+        let ball = Shape::Sphere {
+            centre: Vector3::zeros(),
+            radius: 0.01,
+        };
+        assert!(!ball.farther_than(&Vector3::new(1.0, 0.0, 0.0), 0.0));
     }
 }
