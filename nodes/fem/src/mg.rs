@@ -1492,7 +1492,11 @@ mod simd {
                 from_zero: bool,
             ) {
                 const M: usize = 3 * $k;
-                X32.with_borrow_mut(|x32| {
+                // the buffer taken out of its cell, not borrowed in a closure: the compiler
+                // left such a closure out of line, and the sweep's code then depended on it
+                let mut x32 = X32.take();
+                {
+                    let x32 = &mut x32;
                     let nb = sm.rows();
                     // what the row kernels' unchecked reads rest on (with the pattern's checks)
                     assert!(x.len() == M * nb && r.len() == x.len());
@@ -1517,14 +1521,17 @@ mod simd {
                     } else {
                         sweep!(-PF)
                     }
-                })
+                }
+                X32.set(x32);
             }
 
             /// res = r − A X, A X summed in single precision. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $res(sm: Sweep<'_>, r: &[f64], x: &[f64], res: &mut [f64]) {
                 const M: usize = 3 * $k;
-                X32.with_borrow_mut(|x32| {
+                let mut x32 = X32.take();
+                {
+                    let x32 = &mut x32;
                     let nb = sm.rows();
                     assert!(x.len() == M * nb && r.len() == x.len() && res.len() == x.len());
                     to_single(x, x32, nb, M, $pad);
@@ -1535,13 +1542,15 @@ mod simd {
                             res[M * b + i] = r[M * b + i] - ax[i];
                         }
                     }
-                })
+                }
+                X32.set(x32);
             }
         };
     }
 
     /// x (`m` values a node block) rounded to single precision into `x32`, `pad` ≥ m values a
     /// node block (the rest zero).
+    #[inline(always)]
     fn to_single(x: &[f64], x32: &mut Vec<f32>, nb: usize, m: usize, pad: usize) {
         x32.clear();
         x32.resize(pad * nb, 0.0);

@@ -384,6 +384,8 @@ pub struct LinearSolver {
     refactor_next: bool,
     block_inv: Vec<Matrix3<f64>>,
     r: Vec<f64>,
+    /// How much of `r` the last multi-column solve used (its n·k).
+    r_len: usize,
     z: Vec<f64>,
     p: Vec<f64>,
     ap: Vec<f64>,
@@ -420,6 +422,7 @@ impl LinearSolver {
             refactor_next: true,
             block_inv: Vec::new(),
             r: Vec::new(),
+            r_len: 0,
             z: Vec::new(),
             p: Vec::new(),
             ap: Vec::new(),
@@ -640,7 +643,7 @@ impl LinearSolver {
     /// The last CG's final residuals b − A x, interleaved as its vectors were (unknown i's column
     /// c at i·k + c): the recursively updated ones it stopped on.
     pub fn last_residual(&self) -> &[f64] {
-        &self.r
+        &self.r[..self.r_len.min(self.r.len())]
     }
 
     /// Whether a multigrid V-cycle is ready (built, its coarse operators computed and its fine
@@ -666,13 +669,19 @@ impl LinearSolver {
         }: Stop,
     ) -> Result<SolveStats, SimError> {
         let n = a.n;
-        let mut r = std::mem::take(&mut self.r);
-        let mut z = std::mem::take(&mut self.z);
-        let mut p = std::mem::take(&mut self.p);
-        let mut ap = std::mem::take(&mut self.ap);
-        for v in [&mut r, &mut z, &mut p, &mut ap] {
-            v.resize(n * k, 0.0);
+        let (mut rv, mut zv) = (std::mem::take(&mut self.r), std::mem::take(&mut self.z));
+        let (mut pv, mut apv) = (std::mem::take(&mut self.p), std::mem::take(&mut self.ap));
+        // grown, never shrunk: the step's one column and the compliance's six alternate, and
+        // each regrowth cleared 5 n values in four vectors (all are written before read)
+        let len = n * k;
+        for v in [&mut rv, &mut zv, &mut pv, &mut apv] {
+            if v.len() < len {
+                v.resize(len, 0.0);
+            }
         }
+        self.r_len = len;
+        let (r, z) = (&mut rv[..len], &mut zv[..len]);
+        let (p, ap) = (&mut pv[..len], &mut apv[..len]);
         // per-column dot products of interleaved vectors
         let dots = |u: &[f64], v: &[f64]| -> [f64; MAX_COLS] {
             let mut d = [0.0; MAX_COLS];
@@ -700,11 +709,11 @@ impl LinearSolver {
         };
         let result = (|| {
             let bnorm = dots(b, b).map(f64::sqrt);
-            mul(self.mg.as_ref().unwrap(), x, &mut ap);
+            mul(self.mg.as_ref().unwrap(), x, ap);
             for i in 0..n * k {
                 r[i] = b[i] - ap[i];
             }
-            let mut rnorm = dots(&r, &r).map(f64::sqrt);
+            let mut rnorm = dots(r, r).map(f64::sqrt);
             // a guess worse than none (a warm start from a model that moved away) is dropped
             for c in 0..k {
                 if bnorm[c] == 0.0 || rnorm[c] > bnorm[c] {
@@ -738,12 +747,12 @@ impl LinearSolver {
                     residual: relative(&rnorm),
                 });
             }
-            cycle(self.mg.as_mut().unwrap(), &r, &mut z);
-            p.copy_from_slice(&z);
-            let mut rz = dots(&r, &z);
+            cycle(self.mg.as_mut().unwrap(), r, z);
+            p.copy_from_slice(z);
+            let mut rz = dots(r, z);
             for it in 1..=max_iterations {
-                mul(self.mg.as_ref().unwrap(), &p, &mut ap);
-                let pap = dots(&p, &ap);
+                mul(self.mg.as_ref().unwrap(), p, ap);
+                let pap = dots(p, ap);
                 let mut alpha = [0.0; MAX_COLS];
                 for c in 0..k {
                     if done[c] {
@@ -768,7 +777,7 @@ impl LinearSolver {
                         ri[c] -= alpha[c] * api[c];
                     }
                 }
-                let rr = dots(&r, &r);
+                let rr = dots(r, r);
                 for c in 0..k {
                     if !done[c] {
                         rnorm[c] = rr[c].sqrt();
@@ -782,8 +791,8 @@ impl LinearSolver {
                         residual: relative(&rnorm),
                     });
                 }
-                cycle(self.mg.as_mut().unwrap(), &r, &mut z);
-                let rz_new = dots(&r, &z);
+                cycle(self.mg.as_mut().unwrap(), r, z);
+                let rz_new = dots(r, z);
                 let mut beta = [0.0; MAX_COLS];
                 for c in 0..k {
                     if !done[c] {
@@ -804,10 +813,7 @@ impl LinearSolver {
                 residual: relative(&rnorm),
             })
         })();
-        self.r = r;
-        self.z = z;
-        self.p = p;
-        self.ap = ap;
+        (self.r, self.z, self.p, self.ap) = (rv, zv, pv, apv);
         result
     }
 

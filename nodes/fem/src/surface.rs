@@ -78,6 +78,10 @@ pub struct Surface {
     /// Vertices whose embedding or life changed since the last deform: a cut's own vertices,
     /// listed again there, so that a cut's embedding costs what it touched.
     dirty: Vec<u32>,
+    /// One bit a vertex, set while it is live (some triangle uses it): what the broad phase
+    /// asks of tens of thousands of vertices a step, in 8 bytes per 64 instead of a 200-byte
+    /// vertex each (a cache miss).
+    live: Vec<u64>,
 }
 
 /// A moving vertex's embedding, as [`Surface::deform`] reads it: its place in the element,
@@ -110,6 +114,7 @@ impl Surface {
             moving: Vec::new(),
             moving_stale: true,
             slot: Vec::new(),
+            live: Vec::new(),
             dirty: Vec::new(),
         };
         let [cx, cy, cz] = s.cube_dims();
@@ -266,6 +271,9 @@ impl Surface {
         for t in &tris {
             let third = self.raw_area(t) / 3.0;
             for &v in t {
+                if self.vertices[v as usize].refs == 0 {
+                    self.live[v as usize / 64] |= 1 << (v % 64);
+                }
                 self.vertices[v as usize].refs += 1;
                 self.vertices[v as usize].area += third;
             }
@@ -360,9 +368,12 @@ impl Surface {
             }
             None => {
                 self.vertices.push(vert);
+                self.live.resize(self.vertices.len().div_ceil(64), 0);
                 (self.vertices.len() - 1) as u32
             }
         };
+        // not live until a triangle uses it (a free slot's bit was cleared when it died)
+        debug_assert!(self.live[id as usize / 64] & (1 << (id % 64)) == 0);
         self.dirty.push(id);
         self.edge_vertex.insert(key, id);
         let cell = self.cell_of(g);
@@ -419,6 +430,7 @@ impl Surface {
         let vert = &mut self.vertices[v as usize];
         vert.refs -= 1;
         if vert.refs == 0 {
+            self.live[v as usize / 64] &= !(1 << (v % 64));
             vert.area = 0.0;
             let key = vert.key;
             let g = vert.voxel as usize;
@@ -657,8 +669,11 @@ impl Surface {
         self.vertices.iter().filter(|v| v.refs > 0).count()
     }
 
+    #[inline]
     pub fn is_live(&self, v: u32) -> bool {
-        self.vertices[v as usize].refs > 0
+        let live = self.live[v as usize / 64] & (1 << (v % 64)) != 0;
+        debug_assert_eq!(live, self.vertices[v as usize].refs > 0, "vertex {v}");
+        live
     }
 
     /// Closed, consistently oriented 2-manifold: every directed edge once, and its reverse once.

@@ -725,16 +725,39 @@ impl Tissue {
         centre: &Vector3<f64>,
         radius: f64,
     ) -> Vec<u32> {
-        let mut out = Vec::new();
-        for (cell, lo, hi) in boxes {
-            if (centre.sup(lo).inf(hi) - centre).norm() <= radius {
-                if let Some(vs) = self.surface.cell_vertices.get(cell) {
-                    out.extend(vs.iter().copied().filter(|&v| self.surface.is_live(v)));
+        thread_local! {
+            /// One bit a vertex, all clear between calls (a buffer kept per thread).
+            static BITS: std::cell::RefCell<Vec<u64>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        // ascending, as a sort would give them (each vertex is in one cell's list), from a
+        // bit a vertex: a pass over the words between the least and the greatest instead of
+        // a sort of tens of thousands
+        BITS.with_borrow_mut(|bits| {
+            bits.resize(self.surface.vertices.len().div_ceil(64), 0);
+            let (mut lo_word, mut hi_word, mut count) = (usize::MAX, 0, 0);
+            for (cell, lo, hi) in boxes {
+                if (centre.sup(lo).inf(hi) - centre).norm() <= radius {
+                    if let Some(vs) = self.surface.cell_vertices.get(cell) {
+                        for &v in vs.iter().filter(|&&v| self.surface.is_live(v)) {
+                            let w = v as usize / 64;
+                            bits[w] |= 1 << (v % 64);
+                            (lo_word, hi_word) = (lo_word.min(w), hi_word.max(w));
+                            count += 1;
+                        }
+                    }
                 }
             }
-        }
-        out.sort_unstable();
-        out
+            let mut out = Vec::with_capacity(count);
+            for w in lo_word..=hi_word.min(bits.len().saturating_sub(1)) {
+                let mut word = std::mem::take(&mut bits[w]);
+                while word != 0 {
+                    out.push((64 * w) as u32 + word.trailing_zeros());
+                    word &= word - 1;
+                }
+            }
+            debug_assert_eq!(out.len(), count, "a vertex in two cells' lists");
+            out
+        })
     }
 
     /// The tools' contacts with the deformed surface: penalty contact of each repulsion shape,

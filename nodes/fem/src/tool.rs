@@ -161,16 +161,23 @@ impl Shape {
     }
 
     /// Whether local point `p` is surely farther than `d` ≥ 0 from the shape: true only where
-    /// [`Shape::distance`] is greater than `d`, from one axis of a box (no square root; the
-    /// norm of the outside part is at least its largest component, exactly so in floating
-    /// point); false says nothing (a ball, a capsule, or near).
+    /// [`Shape::distance`] is greater than `d`, from one axis (no square root); false says
+    /// nothing. A box: the norm of the outside part is at least its largest component, exactly
+    /// so in floating point. A ball or capsule: its axis-aligned box (the segment's, grown by
+    /// the radius) is nearer than it, and a nanometre more than `d` there leaves room for the
+    /// distance's own rounding.
     #[inline]
     pub fn farther_than(&self, p: &Vector3<f64>, d: f64) -> bool {
-        let Shape::Box { centre, half } = *self else {
-            return false;
+        let (lo, hi, radius) = match *self {
+            Shape::Box { centre, half } => {
+                let q = p - centre;
+                return (0..3).any(|j| q[j].abs() - half[j] > d);
+            }
+            Shape::Sphere { centre, radius } => (centre, centre, radius),
+            Shape::Capsule { a, b, radius } => (a.inf(&b), a.sup(&b), radius),
         };
-        let q = p - centre;
-        (0..3).any(|j| q[j].abs() - half[j] > d)
+        let d = d + radius + 1e-9;
+        (0..3).any(|j| lo[j] - p[j] > d || p[j] - hi[j] > d)
     }
 
     /// Whether local point `p` may meet the shape or be beside it: false only where
@@ -521,10 +528,31 @@ mod tests {
             far += (dist > d) as usize;
         }
         assert!(said > far * 9 / 10 && said > 20000, "{said} of {far}");
+        let capsule = Shape::Capsule {
+            a: Vector3::new(-0.018, 0.0, -0.008),
+            b: Vector3::new(0.018, 0.0, -0.008),
+            radius: 0.002,
+        };
         let ball = Shape::Sphere {
-            centre: Vector3::zeros(),
+            centre: Vector3::new(0.0, 0.01, 0.0),
             radius: 0.01,
         };
-        assert!(!ball.farther_than(&Vector3::new(1.0, 0.0, 0.0), 0.0));
+        for s in [capsule, ball] {
+            let (mut far, mut said) = (0, 0);
+            for i in 0..40000 {
+                let p = Vector3::new(rnd() * 0.08, rnd() * 0.04, rnd() * 0.04);
+                let d = [0.0, 0.001, 0.004][i % 3];
+                let dist = s.distance(&p).0;
+                if s.farther_than(&p, d) {
+                    said += 1;
+                    assert!(dist > d, "{s:?} {p:?} {d}: {dist}");
+                }
+                far += (dist > d) as usize;
+            }
+            // the box about a ball leaves out its corners
+            assert!(said > far / 2 && said > 10000, "{s:?}: {said} of {far}");
+        }
+        assert!(!ball.farther_than(&Vector3::new(0.0, 0.025, 0.0), 0.005));
+        assert!(ball.farther_than(&Vector3::new(0.0, 0.0251, 0.0), 0.005));
     }
 }
