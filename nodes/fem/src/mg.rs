@@ -500,7 +500,7 @@ struct Smoother {
 /// block row's extent `ptr[b]..ptr[b + 1]` within `cols`, every neighbour in `cols` a row, and
 /// `lower[b]` the end of row b's neighbours before b. The vector kernels read it without a check
 /// per block (the checks took a third of their instructions).
-#[derive(Default, Clone, PartialEq)]
+#[derive(Default)]
 struct Pattern {
     ptr: Vec<usize>,
     cols: Vec<u32>,
@@ -690,7 +690,8 @@ fn gauss_seidel<const K: usize>(
     assert!(x.len() == 3 * k * a.blocks() && r.len() == x.len() && sm.rows() == a.blocks());
     #[cfg(target_arch = "x86_64")]
     if (k == 1 || k == 6) && vector_kernels() {
-        // SAFETY: the CPU has the features (checked); the kernels bounds-check their reads
+        // SAFETY: the CPU has the features (checked); the kernels read within the sweep's
+        // checked pattern and check the vectors' sizes against it
         unsafe {
             match k {
                 1 => simd::gauss_seidel_1(sm, r, x, forward, from_zero),
