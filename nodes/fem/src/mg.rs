@@ -513,17 +513,15 @@ impl Pattern {
         self.lower.len()
     }
 
-    /// Row `b`'s extent (`lower`: its neighbours before `b` only).
+    /// Row `b`'s extent: all its neighbours, those before `b` or those after it.
     #[inline(always)]
-    fn extent(&self, b: usize, lower: bool) -> (usize, usize) {
-        (
-            self.ptr[b],
-            if lower {
-                self.lower[b]
-            } else {
-                self.ptr[b + 1]
-            },
-        )
+    fn extent(&self, b: usize, part: Part) -> (usize, usize) {
+        match part {
+            Part::All => (self.ptr[b], self.ptr[b + 1]),
+            Part::Lower => (self.ptr[b], self.lower[b]),
+            // the diagonal block is at lower[b] (checked)
+            Part::Upper => (self.lower[b] + 1, self.ptr[b + 1]),
+        }
     }
 
     /// `a`'s pattern, checked (a violation is a bug in the pattern's construction: it panics).
@@ -541,8 +539,13 @@ impl Pattern {
         let lower = (0..rows)
             .map(|b| {
                 let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
-                // sorted: the neighbours before b
-                s + a.nb[s..e].partition_point(|&q| (q as usize) < b)
+                // sorted: the neighbours before b, then b itself
+                let l = s + a.nb[s..e].partition_point(|&q| (q as usize) < b);
+                assert!(
+                    l < e && a.nb[l] as usize == b,
+                    "row {b} holds its diagonal block"
+                );
+                l
             })
             .collect();
         Self {
@@ -551,6 +554,16 @@ impl Pattern {
             lower,
         }
     }
+}
+
+/// Which of a row's neighbours a kernel reads.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Part {
+    All,
+    /// Those before the row (a sweep from zero: the others are zero).
+    Lower,
+    /// Those after it (the residual after a forward sweep, [`upper_residual`]).
+    Upper,
 }
 
 /// Values per stored block: three rows of four (block (b, q) of node row b: row i holds
@@ -653,10 +666,10 @@ fn block_row<const K: usize>(
     b: usize,
     x: &[f64],
     k: usize,
-    lower: bool,
+    part: Part,
     out: &mut [f64; 3 * crate::solver::MAX_COLS],
 ) {
-    let (nbs, vals) = sm.row(b, lower);
+    let (nbs, vals) = sm.row(b, part);
     let k = if K == 0 { k } else { K };
     let m = 3 * k;
     out[..m].fill(0.0);
@@ -704,7 +717,12 @@ fn gauss_seidel<const K: usize>(
     let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
     for q in 0..nb {
         let b = if forward { q } else { nb - 1 - q };
-        block_row::<K>(sm, b, x, k, from_zero && forward, &mut ax);
+        let part = if from_zero && forward {
+            Part::Lower
+        } else {
+            Part::All
+        };
+        block_row::<K>(sm, b, x, k, part, &mut ax);
         sm.update(&mut ax, r, x, b, k);
     }
 }
@@ -729,16 +747,16 @@ impl<'a> Sweep<'a> {
         self.pattern.rows()
     }
 
-    /// Row `b`'s extent in the pattern (`lower`: its neighbours before `b` only).
+    /// Row `b`'s extent in the pattern.
     #[inline(always)]
-    fn extent(&self, b: usize, lower: bool) -> (usize, usize) {
-        self.pattern.extent(b, lower)
+    fn extent(&self, b: usize, part: Part) -> (usize, usize) {
+        self.pattern.extent(b, part)
     }
 
-    /// Row `b`'s neighbours and their stored blocks (`lower`: those before `b` only).
+    /// Row `b`'s neighbours (`part` of them) and their stored blocks.
     #[inline(always)]
-    fn row(&self, b: usize, lower: bool) -> (&'a [u32], &'a [f32]) {
-        let (s, e) = self.extent(b, lower);
+    fn row(&self, b: usize, part: Part) -> (&'a [u32], &'a [f32]) {
+        let (s, e) = self.extent(b, part);
         (&self.pattern.cols[s..e], &self.blocks[BLOCK * s..BLOCK * e])
     }
 
@@ -804,10 +822,40 @@ fn residual<const K: usize>(
     let m = 3 * k;
     let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
     for b in 0..a.blocks() {
-        block_row::<K>(sm, b, x, k, false, &mut ax);
+        block_row::<K>(sm, b, x, k, Part::All, &mut ax);
         sm.shifted(&mut ax, x, b, k);
         for j in 0..m {
             res[b * m + j] = r[b * m + j] - ax[j];
+        }
+    }
+}
+
+/// res ← r − (A − S) x after a forward Gauss–Seidel sweep from x₀ (`res` holds x₀ on entry):
+/// the sweep left each row b at r_b − (L + D − S)_b x − U_b x₀ = 0, so the residual is
+/// −U (x − x₀), U the blocks after the diagonal — half a pass instead of a whole one (the shift
+/// is diagonal: none of it is in U).
+fn upper_residual<const K: usize>(a: &System, sm: Sweep<'_>, x: &[f64], res: &mut [f64], k: usize) {
+    let k = if K == 0 { k } else { K };
+    assert!(x.len() == 3 * k * a.blocks() && res.len() == x.len());
+    assert_eq!(sm.rows(), a.blocks());
+    #[cfg(target_arch = "x86_64")]
+    if (k == 1 || k == 6) && vector_kernels() {
+        // SAFETY: as in gauss_seidel
+        unsafe {
+            match k {
+                1 => simd::upper_residual_1(sm, x, res),
+                _ => simd::upper_residual_6(sm, x, res),
+            }
+        };
+        return;
+    }
+    let m = 3 * k;
+    let change: Vec<f64> = x.iter().zip(res.iter()).map(|(x, x0)| x - x0).collect();
+    let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
+    for b in 0..a.blocks() {
+        block_row::<K>(sm, b, &change, k, Part::Upper, &mut ax);
+        for j in 0..m {
+            res[b * m + j] = -ax[j];
         }
     }
 }
@@ -1222,10 +1270,17 @@ fn vcycle<const K: usize>(
         }
         Some((next, rest)) => {
             x.fill(0.0);
-            for s in 0..sweeps {
-                gauss_seidel::<K>(a, sm, r, x, k, true, s == 0);
+            if sweeps == 0 {
+                residual::<K>(a, sm, r, x, res, k);
+            } else {
+                for s in 0..sweeps - 1 {
+                    gauss_seidel::<K>(a, sm, r, x, k, true, s == 0);
+                }
+                // the last sweep's residual from its change (half a pass)
+                res.copy_from_slice(x);
+                gauss_seidel::<K>(a, sm, r, x, k, true, sweeps == 1);
+                upper_residual::<K>(a, sm, x, res, k);
             }
-            residual::<K>(a, sm, r, x, res, k);
             let Level {
                 p,
                 a: ac,
@@ -1258,7 +1313,7 @@ fn vcycle<const K: usize>(
 /// precision (`smoother!`); the products CG itself uses are double.
 #[cfg(target_arch = "x86_64")]
 mod simd {
-    use super::{Pattern, Sweep, BLOCK, EXACT};
+    use super::{Part, Pattern, Sweep, BLOCK, EXACT};
     use std::arch::x86_64::*;
 
     /// How far ahead of the block being read the kernels prefetch, in stored values (24
@@ -1325,7 +1380,7 @@ mod simd {
                     );
                 }
             };
-            in_row!(p, $b, false, PF, one, a, b);
+            in_row!(p, $b, Part::All, PF, one, a, b);
             let s = _mm256_add_pd(
                 _mm256_add_pd(_mm256_add_pd(a[0], b[0]), _mm256_add_pd(a[1], b[1])),
                 _mm256_add_pd(a[2], b[2]),
@@ -1344,7 +1399,7 @@ mod simd {
             let (p, vals, x): (&Pattern, &[f64], &[f64]) = ($p, $vals, $x);
             let mut lo = [_mm256_setzero_pd(); 3];
             let mut hi = [_mm_setzero_pd(); 3];
-            let (s, e) = p.extent($b, false);
+            let (s, e) = p.extent($b, Part::All);
             for i in s..e {
                 // SAFETY: as in [`row`], the neighbour's 18 values within x
                 let v = vals.as_ptr().add(EXACT * i);
@@ -1482,7 +1537,34 @@ mod simd {
     /// single copy follows each row's update. Each is `unsafe` only for its target features:
     /// the caller checks that the CPU has AVX2 and FMA; the reads are bounds-checked.
     macro_rules! smoother {
-        ($gs:ident, $res:ident, $row:ident, $k:expr, $pad:expr) => {
+        ($gs:ident, $res:ident, $up:ident, $row:ident, $k:expr, $pad:expr) => {
+            /// res ← −U (x − res): the residual after a forward sweep from `res` (what x
+            /// was before it), summed in single precision. Safety: AVX2 and FMA present.
+            #[target_feature(enable = "avx2,fma")]
+            pub unsafe fn $up(sm: Sweep<'_>, x: &[f64], res: &mut [f64]) {
+                const M: usize = 3 * $k;
+                let mut x32 = X32.take();
+                {
+                    let nb = sm.rows();
+                    assert!(x.len() == M * nb && res.len() == x.len());
+                    // the sweep's change, padded as the row kernels read x
+                    x32.clear();
+                    x32.resize($pad * nb, 0.0);
+                    for b in 0..nb {
+                        for c in 0..M {
+                            x32[$pad * b + c] = (x[M * b + c] - res[M * b + c]) as f32;
+                        }
+                    }
+                    for b in 0..nb {
+                        let ax = $row!(sm, b, Part::Upper, &x32[..], PF);
+                        for i in 0..M {
+                            res[M * b + i] = -ax[i];
+                        }
+                    }
+                }
+                X32.set(x32);
+            }
+
             /// One Gauss–Seidel sweep. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
             pub unsafe fn $gs(
@@ -1508,8 +1590,12 @@ mod simd {
                         ($pf:expr) => {
                             for q in 0..nb {
                                 let b = if $pf > 0 { q } else { nb - 1 - q };
-                                let lower = from_zero && $pf > 0;
-                                let mut ax = $row!(sm, b, lower, &x32[..], $pf);
+                                let part = if from_zero && $pf > 0 {
+                                    Part::Lower
+                                } else {
+                                    Part::All
+                                };
+                                let mut ax = $row!(sm, b, part, &x32[..], $pf);
                                 sm.update(&mut ax, r, x, b, $k);
                                 for c in 0..M {
                                     x32[$pad * b + c] = x[M * b + c] as f32;
@@ -1537,7 +1623,7 @@ mod simd {
                     assert!(x.len() == M * nb && r.len() == x.len() && res.len() == x.len());
                     to_single(x, x32, nb, M, $pad);
                     for b in 0..nb {
-                        let mut ax = $row!(sm, b, false, &x32[..], PF);
+                        let mut ax = $row!(sm, b, Part::All, &x32[..], PF);
                         sm.shifted(&mut ax, x, b, $k);
                         for i in 0..M {
                             res[M * b + i] = r[M * b + i] - ax[i];
@@ -1562,8 +1648,8 @@ mod simd {
         }
     }
 
-    smoother!(gauss_seidel_1, residual_1, row32, 1, 4);
-    smoother!(gauss_seidel_6, residual_6, row6_32, 6, 18);
+    smoother!(gauss_seidel_1, residual_1, upper_residual_1, row32, 1, 4);
+    smoother!(gauss_seidel_6, residual_6, upper_residual_6, row6_32, 6, 18);
 }
 
 #[cfg(test)]
@@ -1782,6 +1868,70 @@ mod tests {
     /// The vector kernels (one column, six) compute what the portable ones do, to the rounding
     /// of a fused multiply-add: both Gauss–Seidel directions, the first sweep from zero, the
     /// residual and the double-precision product; and that product is `System::mul`'s.
+    /// After a forward sweep, `upper_residual` (−U times the sweep's change) is the residual
+    /// `residual` computes, for both widths, both kernels, from zero and from a guess, with and
+    /// without a diagonal shift; and it differs where the sweep's start is not what `res` held.
+    #[test]
+    fn the_residual_after_a_forward_sweep_is_minus_u_times_its_change() {
+        let a = lattice_system();
+        let mut sm = Smoother::default();
+        sm.load(&a).unwrap();
+        let shift: Vec<f64> = (0..a.blocks()).map(|b| 0.05 * (b % 3) as f64).collect();
+        let mut dinv = Vec::new();
+        for (b, &sb) in shift.iter().enumerate() {
+            dinv.push(
+                (a.diagonal_block(b) - Matrix3::identity() * sb)
+                    .try_inverse()
+                    .unwrap(),
+            );
+        }
+        for k in [1usize, 6] {
+            let r: Vec<f64> = (0..a.n * k).map(|i| (i as f64 * 0.23).cos()).collect();
+            let guess: Vec<f64> = (0..a.n * k)
+                .map(|i| 0.1 * (i as f64 * 0.41).sin())
+                .collect();
+            for portable in [true, false] {
+                PORTABLE.with(|p| p.set(portable));
+                for shifted in [false, true] {
+                    let sw = if shifted {
+                        sm.sweep_with(&dinv, &shift)
+                    } else {
+                        sm.sweep()
+                    };
+                    for from_zero in [true, false] {
+                        let mut x = if from_zero {
+                            vec![0.0; a.n * k]
+                        } else {
+                            guess.clone()
+                        };
+                        let mut up = x.clone();
+                        type Gs = fn(&System, Sweep<'_>, &[f64], &mut [f64], usize, bool, bool);
+                        type Res = fn(&System, Sweep<'_>, &[f64], &[f64], &mut [f64], usize);
+                        type Up = fn(&System, Sweep<'_>, &[f64], &mut [f64], usize);
+                        let (gs, rs, us): (Gs, Res, Up) = match k {
+                            1 => (gauss_seidel::<1>, residual::<1>, upper_residual::<1>),
+                            _ => (gauss_seidel::<6>, residual::<6>, upper_residual::<6>),
+                        };
+                        gs(&a, sw, &r, &mut x, k, true, from_zero);
+                        let mut full = vec![0.0; a.n * k];
+                        rs(&a, sw, &r, &x, &mut full, k);
+                        us(&a, sw, &x, &mut up, k);
+                        let scale = full.iter().fold(0.0f64, |m, v: &f64| m.max(v.abs()));
+                        let d = max_diff(&full, &up);
+                        assert!(scale > 1e-3 && d < 1e-5 * scale.max(1.0), "k {k} portable {portable} shifted {shifted} from zero {from_zero}: {d} of {scale}");
+                        // a wrong start (zero where the sweep began at the guess) is not it
+                        if !from_zero {
+                            let mut wrong = vec![0.0; a.n * k];
+                            us(&a, sw, &x, &mut wrong, k);
+                            assert!(max_diff(&full, &wrong) > 1e-2 * scale, "k {k}");
+                        }
+                    }
+                }
+            }
+            PORTABLE.with(|p| p.set(false));
+        }
+    }
+
     #[test]
     fn vector_and_portable_kernels_agree() {
         if !vector_kernels() {
