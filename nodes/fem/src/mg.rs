@@ -850,10 +850,14 @@ fn upper_residual<const K: usize>(a: &System, sm: Sweep<'_>, x: &[f64], res: &mu
         return;
     }
     let m = 3 * k;
-    let change: Vec<f64> = x.iter().zip(res.iter()).map(|(x, x0)| x - x0).collect();
+    // the change in place of x₀ (no allocation): row b reads only rows after it, which are
+    // still the change when it is written, rows ascending
+    for (c, x) in res.iter_mut().zip(x) {
+        *c = x - *c;
+    }
     let mut ax = [0.0; 3 * crate::solver::MAX_COLS];
     for b in 0..a.blocks() {
-        block_row::<K>(sm, b, &change, k, Part::Upper, &mut ax);
+        block_row::<K>(sm, b, res, k, Part::Upper, &mut ax);
         for j in 0..m {
             res[b * m + j] = -ax[j];
         }
