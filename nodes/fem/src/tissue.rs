@@ -163,6 +163,10 @@ pub struct ToolState {
     pub(crate) sheet: Option<crate::cut::Sheet>,
     /// The contact pressure on its cutting edge at the last step, Pa (with `cut_pressure_pa`).
     pub edge_pressure: f64,
+    /// Its contact began this step (none the step before): the contact model's compliance is
+    /// refreshed now whatever the cadence, so that no model goes out with the penalty
+    /// stiffness alone (rigid tissue: tens of times the tissue's) until the next refresh.
+    contact_began: bool,
     /// The springs of the grasp across each pull (zero force, stiffness only): their index in
     /// `sim.springs` and their row a = [t; r × t] in the contact model's stiffness.
     cross_springs: Vec<(usize, Vector6<f64>)>,
@@ -187,6 +191,7 @@ impl ToolState {
             swept_from: None,
             sheet: None,
             edge_pressure: 0.0,
+            contact_began: false,
         }
     }
 
@@ -289,8 +294,8 @@ pub struct Tissue {
     pub(crate) sides: std::collections::HashMap<u32, u32>,
     /// Sheets started so far (their ids).
     pub(crate) sheets: u32,
-    /// Compute the 6×6 contact stiffness with the tissue's compliance every this many steps
-    /// (0 = never; the penalty part is always computed).
+    /// Compute the 6×6 contact stiffness with the tissue's compliance every this many steps and
+    /// at the step a tool's contact begins (0 = never; the penalty part is always computed).
     pub compliance_every: u64,
     /// Horizon T of the contact model, s: the tissue's compliance includes its inertia over T
     /// (M/T²), the time the haptic loop extrapolates one model (a ~40 Hz update: 25 ms).
@@ -454,8 +459,9 @@ impl Tissue {
         let t3 = Instant::now();
         // the contact models belong to this step's contacts and grid: before the cut renumbers it
         if self.compliance_every > 0
-            && self.sim.steps.is_multiple_of(self.compliance_every)
             && in_contact
+            && (self.sim.steps.is_multiple_of(self.compliance_every)
+                || self.tools.iter().any(|t| t.contact_began))
         {
             self.compliant_stiffness()?;
         }
@@ -996,8 +1002,9 @@ impl Tissue {
         t.cross_springs = cross;
         t.contact_sides = sides;
         let previous = std::mem::replace(&mut t.model, model);
+        t.contact_began = !t.model.contacts.is_empty() && previous.contacts.is_empty();
         // between refreshes the last compliant stiffness stands (a refresh due this step replaces
-        // it after the FEM step); a contact that has just begun has the penalty stiffness until then
+        // it after the FEM step); a contact that has just begun is refreshed this step
         if self.compliance_every > 1
             && !t.model.contacts.is_empty()
             && !previous.contacts.is_empty()

@@ -311,31 +311,38 @@ fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
     );
 }
 
+/// The compliant 6×6 goes out from a contact's first step, whatever the cadence (a refresh at
+/// the onset), and stands between refreshes: never the penalty springs alone, which take the
+/// tissue for rigid.
 #[test]
 fn between_compliance_refreshes_the_last_compliant_stiffness_stands() {
     let sim = block([12, 12, 6], 0.004, 1, 5e3, 0.0, |p| p.z < 1e-9);
     let mut t = Tissue::new(sim, Tool::sphere(0.01, 0.0, 1e7));
     t.compliance_every = 5;
-    let pose = Pose::at(Vector3::new(0.024, 0.024, 0.024 + 0.0085));
-    let mut refreshed = false;
+    let mut first_contact = None;
     for i in 1..=40u64 {
-        t.step(pose).unwrap();
+        // from above the block down to 1.5 mm into it at 0.5 mm a step
+        let z = 0.024 + 0.01 + 0.003 - 0.0005 * i.min(10) as f64;
+        t.step(Pose::at(Vector3::new(0.024, 0.024, z))).unwrap();
         if t.model().contacts.is_empty() {
+            assert!(first_contact.is_none(), "step {i}: the contact broke off");
             continue;
         }
+        first_contact.get_or_insert(t.sim.steps);
         let k = t.model().stiffness[(2, 2)];
         let kp = t.model().penalty_stiffness[(2, 2)];
-        if t.sim.steps.is_multiple_of(5) {
-            refreshed = true;
-        }
-        if refreshed {
-            assert!(
-                k < 0.9 * kp,
-                "step {i}: the published stiffness fell back to the penalty springs ({k} vs {kp})"
-            );
-        }
+        assert!(
+            k < 0.9 * kp,
+            "step {i}: the published stiffness is the penalty springs' ({k} vs {kp})"
+        );
     }
-    assert!(refreshed);
+    // the onset between two refreshes of the cadence: without the refresh there, the first
+    // steps would publish the penalty stiffness
+    let first = first_contact.expect("the sphere touched");
+    assert!(
+        !first.is_multiple_of(5),
+        "contact began at step {first}: a cadence step"
+    );
 }
 
 /// A tissue that starts with the blade already 4 mm in it (a fem node restarted mid-cut) holds
