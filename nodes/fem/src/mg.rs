@@ -132,9 +132,31 @@ impl Transfer {
 
     /// rc = Pᵀ r, for `k` columns (interleaved: unknown i's column c at i·k + c).
     fn restrict(&self, r: &[f64], rc: &mut [f64], k: usize) {
-        let m = 3 * k;
+        // a node's values as a fixed-size array where the width is a cycle's (the same
+        // arithmetic in the same order: no bounds check or loop count a weight)
+        match k {
+            1 => self.restrict_w::<3>(r, rc, 3),
+            6 => self.restrict_w::<18>(r, rc, 18),
+            _ => self.restrict_w::<0>(r, rc, 3 * k),
+        }
+    }
+
+    fn restrict_w<const M: usize>(&self, r: &[f64], rc: &mut [f64], m: usize) {
+        assert!(r.len() >= self.rows() * m && rc.len() >= self.coarse * m);
         for c in 0..self.coarse {
             let out = &mut rc[c * m..(c + 1) * m];
+            if M > 0 {
+                let out: &mut [f64; M] = out.try_into().unwrap();
+                let mut acc = [0.0; M];
+                for &(f, w) in self.col(c) {
+                    let v: &[f64; M] = r[f as usize * M..][..M].try_into().unwrap();
+                    for i in 0..M {
+                        acc[i] += w * v[i];
+                    }
+                }
+                *out = acc;
+                continue;
+            }
             out.fill(0.0);
             for &(f, w) in self.col(c) {
                 let f = f as usize * m;
@@ -147,9 +169,27 @@ impl Transfer {
 
     /// x += P ec, for `k` columns (interleaved).
     fn prolong_add(&self, ec: &[f64], x: &mut [f64], k: usize) {
-        let m = 3 * k;
+        match k {
+            1 => self.prolong_add_w::<3>(ec, x, 3),
+            6 => self.prolong_add_w::<18>(ec, x, 18),
+            _ => self.prolong_add_w::<0>(ec, x, 3 * k),
+        }
+    }
+
+    fn prolong_add_w<const M: usize>(&self, ec: &[f64], x: &mut [f64], m: usize) {
+        assert!(x.len() >= self.rows() * m && ec.len() >= self.coarse * m);
         for f in 0..self.rows() {
             let out = &mut x[f * m..(f + 1) * m];
+            if M > 0 {
+                let out: &mut [f64; M] = out.try_into().unwrap();
+                for &(c, w) in self.row(f) {
+                    let v: &[f64; M] = ec[c as usize * M..][..M].try_into().unwrap();
+                    for i in 0..M {
+                        out[i] += w * v[i];
+                    }
+                }
+                continue;
+            }
             for &(c, w) in self.row(f) {
                 let c = c as usize * m;
                 for (o, v) in out.iter_mut().zip(&ec[c..c + m]) {
