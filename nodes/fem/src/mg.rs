@@ -71,6 +71,18 @@ pub const SWEEPS: usize = 3;
 /// thickness (8 / 9 / 10 with two, 8 / 9 / 9 with three).
 pub const COARSE_SWEEPS: usize = 2;
 
+/// `s.f::<M>(args…, m)` with m = 3k a node's values in `k` columns, M = m where `k` is one of
+/// the cycles' widths (one for the step, six for the contact model), else 0 (m at run time).
+macro_rules! node_width {
+    ($k:expr, $s:ident . $f:ident($($a:expr),*)) => {
+        match $k {
+            1 => $s.$f::<3>($($a),*, 3),
+            6 => $s.$f::<18>($($a),*, 18),
+            k => $s.$f::<0>($($a),*, 3 * k),
+        }
+    };
+}
+
 /// The prolongation from a coarse level's unknowns to a finer one's, node block by node block
 /// (the same weight on x, y and z), and its transpose.
 #[derive(Clone, Debug, Default)]
@@ -134,11 +146,7 @@ impl Transfer {
     fn restrict(&self, r: &[f64], rc: &mut [f64], k: usize) {
         // a node's values as a fixed-size array where the width is a cycle's (the same
         // arithmetic in the same order: no bounds check or loop count a weight)
-        match k {
-            1 => self.restrict_w::<3>(r, rc, 3),
-            6 => self.restrict_w::<18>(r, rc, 18),
-            _ => self.restrict_w::<0>(r, rc, 3 * k),
-        }
+        node_width!(k, self.restrict_w(r, rc))
     }
 
     fn restrict_w<const M: usize>(&self, r: &[f64], rc: &mut [f64], m: usize) {
@@ -169,11 +177,7 @@ impl Transfer {
 
     /// x += P ec, for `k` columns (interleaved).
     fn prolong_add(&self, ec: &[f64], x: &mut [f64], k: usize) {
-        match k {
-            1 => self.prolong_add_w::<3>(ec, x, 3),
-            6 => self.prolong_add_w::<18>(ec, x, 18),
-            _ => self.prolong_add_w::<0>(ec, x, 3 * k),
-        }
+        node_width!(k, self.prolong_add_w(ec, x))
     }
 
     fn prolong_add_w<const M: usize>(&self, ec: &[f64], x: &mut [f64], m: usize) {

@@ -683,7 +683,7 @@ impl LinearSolver {
         let (r, z) = (&mut rv[..len], &mut zv[..len]);
         let (p, ap) = (&mut pv[..len], &mut apv[..len]);
         // per-column dot products of interleaved vectors
-        let dots = |u: &[f64], v: &[f64]| col_dots(u, v, k);
+        let dots = |u: &[f64], v: &[f64]| at_width!(k, col_dots(u, v));
         // y = (A − S) x
         let mul = |mg: &crate::mg::Multigrid, x: &[f64], y: &mut [f64]| {
             mg.mul(a, x, y, k);
@@ -759,7 +759,7 @@ impl LinearSolver {
                     alpha[c] = rz[c] / pap[c];
                 }
                 // a converged column's alpha is 0: its x and r stay as they are
-                col_steps(x, r, p, ap, &alpha, k);
+                at_width!(k, col_steps(x, r, p, ap, &alpha));
                 let rr = dots(r, r);
                 for c in 0..k {
                     if !done[c] {
@@ -783,7 +783,7 @@ impl LinearSolver {
                         rz[c] = rz_new[c];
                     }
                 }
-                col_directions(p, z, &beta, &done, k);
+                at_width!(k, col_directions(p, z, &beta, &done));
             }
             Err(SimError::NoConvergence {
                 iterations: max_iterations,
@@ -890,31 +890,38 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 
 // The CG's vector operations on `k` interleaved columns (unknown i's column c at i·k + c), with
 // the width a constant for the widths the solvers use (one for the step, six for the contact
-// model): the same arithmetic in the same order as the general loop, without its per-value loop
-// over the columns (a dynamic width of one left the step's CG a loop of one per unknown).
+// model; 0: `k` at run time): the same arithmetic in the same order as the general loop, without
+// its per-value loop over the columns (a dynamic width of one left the step's CG a loop of one
+// per unknown).
+
+/// `f::<K>(args…, k)` with K = `k` where it is one of the solvers' widths, else 0.
+macro_rules! at_width {
+    ($k:expr, $f:ident($($a:expr),*)) => {
+        match $k {
+            1 => $f::<1>($($a),*, 1),
+            6 => $f::<6>($($a),*, 6),
+            k => $f::<0>($($a),*, k),
+        }
+    };
+}
+use at_width;
 
 /// Per-column dot products.
-fn col_dots(u: &[f64], v: &[f64], k: usize) -> [f64; MAX_COLS] {
-    #[inline(always)]
-    fn w<const K: usize>(u: &[f64], v: &[f64], k: usize) -> [f64; MAX_COLS] {
-        let k = if K == 0 { k } else { K };
-        let mut d = [0.0; MAX_COLS];
-        for (cu, cv) in u.chunks_exact(k).zip(v.chunks_exact(k)) {
-            for c in 0..k {
-                d[c] += cu[c] * cv[c];
-            }
+#[inline(always)]
+fn col_dots<const K: usize>(u: &[f64], v: &[f64], k: usize) -> [f64; MAX_COLS] {
+    let k = if K == 0 { k } else { K };
+    let mut d = [0.0; MAX_COLS];
+    for (cu, cv) in u.chunks_exact(k).zip(v.chunks_exact(k)) {
+        for c in 0..k {
+            d[c] += cu[c] * cv[c];
         }
-        d
     }
-    match k {
-        1 => w::<1>(u, v, 1),
-        6 => w::<6>(u, v, 6),
-        _ => w::<0>(u, v, k),
-    }
+    d
 }
 
 /// x += α p, r −= α A p, per column.
-fn col_steps(
+#[inline(always)]
+fn col_steps<const K: usize>(
     x: &mut [f64],
     r: &mut [f64],
     p: &[f64],
@@ -922,63 +929,35 @@ fn col_steps(
     alpha: &[f64; MAX_COLS],
     k: usize,
 ) {
-    #[inline(always)]
-    fn w<const K: usize>(
-        x: &mut [f64],
-        r: &mut [f64],
-        p: &[f64],
-        ap: &[f64],
-        alpha: &[f64; MAX_COLS],
-        k: usize,
-    ) {
-        let k = if K == 0 { k } else { K };
-        for ((xi, ri), (pi, api)) in x
-            .chunks_exact_mut(k)
-            .zip(r.chunks_exact_mut(k))
-            .zip(p.chunks_exact(k).zip(ap.chunks_exact(k)))
-        {
-            for c in 0..k {
-                xi[c] += alpha[c] * pi[c];
-                ri[c] -= alpha[c] * api[c];
-            }
+    let k = if K == 0 { k } else { K };
+    for ((xi, ri), (pi, api)) in x
+        .chunks_exact_mut(k)
+        .zip(r.chunks_exact_mut(k))
+        .zip(p.chunks_exact(k).zip(ap.chunks_exact(k)))
+    {
+        for c in 0..k {
+            xi[c] += alpha[c] * pi[c];
+            ri[c] -= alpha[c] * api[c];
         }
-    }
-    match k {
-        1 => w::<1>(x, r, p, ap, alpha, 1),
-        6 => w::<6>(x, r, p, ap, alpha, 6),
-        _ => w::<0>(x, r, p, ap, alpha, k),
     }
 }
 
 /// p ← z + β p in the columns not yet converged.
-fn col_directions(
+#[inline(always)]
+fn col_directions<const K: usize>(
     p: &mut [f64],
     z: &[f64],
     beta: &[f64; MAX_COLS],
     done: &[bool; MAX_COLS],
     k: usize,
 ) {
-    #[inline(always)]
-    fn w<const K: usize>(
-        p: &mut [f64],
-        z: &[f64],
-        beta: &[f64; MAX_COLS],
-        done: &[bool; MAX_COLS],
-        k: usize,
-    ) {
-        let k = if K == 0 { k } else { K };
-        for (pi, zi) in p.chunks_exact_mut(k).zip(z.chunks_exact(k)) {
-            for c in 0..k {
-                if !done[c] {
-                    pi[c] = zi[c] + beta[c] * pi[c];
-                }
+    let k = if K == 0 { k } else { K };
+    for (pi, zi) in p.chunks_exact_mut(k).zip(z.chunks_exact(k)) {
+        for c in 0..k {
+            if !done[c] {
+                pi[c] = zi[c] + beta[c] * pi[c];
             }
         }
-    }
-    match k {
-        1 => w::<1>(p, z, beta, done, 1),
-        6 => w::<6>(p, z, beta, done, 6),
-        _ => w::<0>(p, z, beta, done, k),
     }
 }
 
