@@ -208,6 +208,10 @@ pub struct BenchSimReport {
     /// `--cut`: one cut at a time of growing size on the fresh body, what each cost.
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
     pub cut_cost: Vec<CutCost>,
+    /// With `--cut`: how much the contact model's 6×6 changed between two of its refreshes,
+    /// by how many steps apart they were (what a model of that age is off by).
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub model_change: Vec<ModelChange>,
 }
 
 /// `incise bench sim --compare-method M`: the main run again with method M, same trajectory.
@@ -221,6 +225,17 @@ pub struct MethodComparison {
     pub residual_max: f64,
     /// The main run's median steps/s over this method's.
     pub speedup: f64,
+}
+
+/// `incise bench sim --cut`: the first tool's contact-model stiffness K (6×6) at two refreshes
+/// `lag_steps` apart, ‖K_i − K_j‖_F / ‖K_i‖_F over every such pair of the run.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ModelChange {
+    pub lag_steps: u64,
+    pub samples: usize,
+    pub median: f64,
+    pub p90: f64,
+    pub max: f64,
 }
 
 /// One cut of `incise bench sim --cut`'s cost table: a square patch of faces severed

@@ -29,9 +29,11 @@ pub struct BenchSimArgs {
     /// then back and forth), and time the whole step: FEM, contact, cut, grid update, surface.
     #[arg(long)]
     pub cut: bool,
-    /// With --cut: refresh the contact model's tissue compliance every N steps (the penalty part,
-    /// the wrench and the contacts are fresh every step; default: the scene's
-    /// `[solver] compliance_every`).
+    /// With --cut: refresh the contact model's tissue compliance every N steps and at a
+    /// contact's onset (the penalty part, the wrench and the contacts are fresh every step;
+    /// default: the scene's `[solver] compliance_every`). The report gives the 6×6's change
+    /// between refreshes by how many steps apart they were (`--model-every 1`: what a model of
+    /// each age is off by).
     #[arg(long)]
     pub model_every: Option<u64>,
     /// With --cut: the cutting mode of the main run (default: the scene's `[cutting] mode`); the
@@ -121,6 +123,7 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
         cut_modes: Vec::new(),
         separate_over_remove: None,
         cut_cost: Vec::new(),
+        model_change: Vec::new(),
     };
     print_report(&report, a.json)
 }
@@ -224,6 +227,24 @@ fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
             "{:<10} {:>10.3} {:>10.3} {:>10.3}",
             "step", report.step.median_ms, report.step.p99_ms, report.step.max_ms
         );
+        if !report.model_change.is_empty() {
+            let lags: Vec<String> = report
+                .model_change
+                .iter()
+                .map(|m| {
+                    format!(
+                        "{}: {:.2} / {:.2} %",
+                        m.lag_steps,
+                        100.0 * m.median,
+                        100.0 * m.p90
+                    )
+                })
+                .collect();
+            println!(
+                "contact model's change between refreshes, by steps apart (median / p90): {}",
+                lags.join(", ")
+            );
+        }
         println!("steps/s    {:.1} (median)", report.steps_per_s_median);
         if let Some(c) = &report.compared {
             println!(
@@ -427,6 +448,7 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
         cut_modes: vec![main, second],
         separate_over_remove: Some(separate_over_remove),
         cut_cost: cut_cost(scene)?,
+        model_change: series.model_change(),
     };
     print_report(&report, a.json)
 }
@@ -560,6 +582,10 @@ fn cut_run(
                 );
             }
             series.record(&st, force);
+            if st.model_refreshed {
+                let k = tissue.model().stiffness;
+                series.record_model(i, &std::array::from_fn(|j| k[j]));
+            }
         }
     }
     eprintln!(

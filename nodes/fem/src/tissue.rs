@@ -44,6 +44,8 @@ pub struct CutStepStats {
     pub part_contacts: usize,
     /// The cut changed the grid's topology (new pattern, new symbolic analysis).
     pub topology_changed: bool,
+    /// The contact model's compliance was computed this step (else the last one stands).
+    pub model_refreshed: bool,
 }
 
 impl CutStepStats {
@@ -464,6 +466,7 @@ impl Tissue {
                 || self.tools.iter().any(|t| t.contact_began))
         {
             self.compliant_stiffness()?;
+            st.model_refreshed = true;
         }
         let t4 = Instant::now();
         let cut = self.propagate();
