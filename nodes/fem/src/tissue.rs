@@ -169,6 +169,9 @@ pub struct ToolState {
     /// refreshed now whatever the cadence, so that no model goes out with the penalty
     /// stiffness alone (rigid tissue: tens of times the tissue's) until the next refresh.
     contact_began: bool,
+    /// Its contacts when its compliance was last refreshed: a refresh is also due once their
+    /// number has changed by more than a quarter since (a press's contact area grows fast).
+    contacts_at_refresh: usize,
     /// The springs of the grasp across each pull (zero force, stiffness only): their index in
     /// `sim.springs` and their row a = [t; r × t] in the contact model's stiffness.
     cross_springs: Vec<(usize, Vector6<f64>)>,
@@ -194,6 +197,7 @@ impl ToolState {
             sheet: None,
             edge_pressure: 0.0,
             contact_began: false,
+            contacts_at_refresh: 0,
         }
     }
 
@@ -296,8 +300,9 @@ pub struct Tissue {
     pub(crate) sides: std::collections::HashMap<u32, u32>,
     /// Sheets started so far (their ids).
     pub(crate) sheets: u32,
-    /// Compute the 6×6 contact stiffness with the tissue's compliance every this many steps and
-    /// at the step a tool's contact begins (0 = never; the penalty part is always computed).
+    /// Compute the 6×6 contact stiffness with the tissue's compliance every this many steps, at
+    /// the step a tool's contact begins and once its contacts changed by more than a quarter
+    /// since the last refresh (0 = never; the penalty part is always computed).
     pub compliance_every: u64,
     /// Horizon T of the contact model, s: the tissue's compliance includes its inertia over T
     /// (M/T²), the time the haptic loop extrapolates one model (a ~40 Hz update: 25 ms).
@@ -463,10 +468,16 @@ impl Tissue {
         if self.compliance_every > 0
             && in_contact
             && (self.sim.steps.is_multiple_of(self.compliance_every)
-                || self.tools.iter().any(|t| t.contact_began))
+                || self.tools.iter().any(|t| {
+                    let (n, m) = (t.model.contacts.len(), t.contacts_at_refresh);
+                    t.contact_began || 4 * n.abs_diff(m) > m
+                }))
         {
             self.compliant_stiffness()?;
             st.model_refreshed = true;
+            for t in &mut self.tools {
+                t.contacts_at_refresh = t.model.contacts.len();
+            }
         }
         let t4 = Instant::now();
         let cut = self.propagate();

@@ -312,21 +312,33 @@ fn ten_thousand_random_steps_with_cutting_stay_finite_and_consistent() {
 }
 
 /// The compliant 6×6 goes out from a contact's first step, whatever the cadence (a refresh at
-/// the onset), and stands between refreshes: never the penalty springs alone, which take the
-/// tissue for rigid.
+/// the onset), is refreshed again once the contacts changed by more than a quarter, and
+/// stands between refreshes: never the penalty springs alone, which take the tissue for rigid.
 #[test]
 fn between_compliance_refreshes_the_last_compliant_stiffness_stands() {
     let sim = block([12, 12, 6], 0.004, 1, 5e3, 0.0, |p| p.z < 1e-9);
     let mut t = Tissue::new(sim, Tool::sphere(0.01, 0.0, 1e7));
     t.compliance_every = 5;
     let mut first_contact = None;
+    let (mut at_refresh, mut between) = (0usize, 0);
     for i in 1..=40u64 {
-        // from above the block down to 1.5 mm into it at 0.5 mm a step
-        let z = 0.024 + 0.01 + 0.003 - 0.0005 * i.min(10) as f64;
-        t.step(Pose::at(Vector3::new(0.024, 0.024, z))).unwrap();
+        // from above the block down to 3 mm into it at 1 mm a step
+        let z = 0.024 + 0.01 + 0.003 - 0.001 * i.min(6) as f64;
+        let st = t.step(Pose::at(Vector3::new(0.024, 0.024, z))).unwrap();
         if t.model().contacts.is_empty() {
             assert!(first_contact.is_none(), "step {i}: the contact broke off");
             continue;
+        }
+        // a refresh is also due once the contacts grew or shrank by more than a quarter
+        let n = t.model().contacts.len();
+        if st.model_refreshed {
+            at_refresh = n;
+        } else {
+            between += 1;
+            assert!(
+                4 * n.abs_diff(at_refresh) <= at_refresh,
+                "step {i}: {n} contacts against {at_refresh} at the last refresh, none due"
+            );
         }
         first_contact.get_or_insert(t.sim.steps);
         let k = t.model().stiffness[(2, 2)];
@@ -342,6 +354,10 @@ fn between_compliance_refreshes_the_last_compliant_stiffness_stands() {
     assert!(
         !first.is_multiple_of(5),
         "contact began at step {first}: a cadence step"
+    );
+    assert!(
+        between > 10,
+        "{between} steps between refreshes: the model stood in none"
     );
 }
 
