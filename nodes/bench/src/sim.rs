@@ -30,8 +30,9 @@ pub struct BenchSimArgs {
     #[arg(long)]
     pub cut: bool,
     /// With --cut: refresh the contact model's tissue compliance every N steps, at a
-    /// contact's onset and once its contacts changed by more than a quarter (the penalty part, the wrench and the contacts are fresh every step;
-    /// default: the scene's `[solver] compliance_every`). The report gives the 6×6's change
+    /// contact's onset and once its contacts changed by more than a quarter (the penalty part,
+    /// the wrench and the contacts are fresh every step; default: the scene's
+    /// `[solver] compliance_every`). The report gives the 6×6's change
     /// between refreshes by how many steps apart they were (`--model-every 1`: what a model of
     /// each age is off by).
     #[arg(long)]

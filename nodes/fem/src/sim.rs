@@ -113,9 +113,9 @@ pub struct SolverParams {
     /// [`Method::PcgMultigrid`]: the coarsest level's most node blocks ([`crate::mg`]).
     pub multigrid_coarsest: usize,
     /// The contact model's tissue compliance is computed every this many steps, at the step
-    /// a tool's contact begins and once its contacts changed by more than a quarter, and stands in between (0: never, the penalty stiffness alone);
-    /// the contacts, the wrench and the
-    /// penalty part are every step's ([`crate::tissue::Tissue::compliance_every`]).
+    /// a tool's contact begins and once its contacts changed by more than a quarter, and
+    /// stands in between (0: never, the penalty stiffness alone); the contacts, the wrench and
+    /// the penalty part are every step's ([`crate::tissue::Tissue::compliance_every`]).
     pub compliance_every: u64,
 }
 
