@@ -165,12 +165,10 @@ pub struct ToolState {
     pub(crate) sheet: Option<crate::cut::Sheet>,
     /// The contact pressure on its cutting edge at the last step, Pa (with `cut_pressure_pa`).
     pub edge_pressure: f64,
-    /// Its contact began this step (none the step before): the contact model's compliance is
-    /// refreshed now whatever the cadence, so that no model goes out with the penalty
-    /// stiffness alone (rigid tissue: tens of times the tissue's) until the next refresh.
-    contact_began: bool,
-    /// Its contacts when its compliance was last refreshed: a refresh is also due once their
-    /// number has changed by more than a quarter since (a press's contact area grows fast).
+    /// Its contacts when its compliance was last refreshed (0 while it touches nothing): a
+    /// refresh is due, whatever the cadence, once their number has changed by more than a
+    /// quarter since — at a contact's onset, so that no model goes out with the penalty
+    /// stiffness alone (the tissue taken for rigid), and as a press's contact area grows.
     contacts_at_refresh: usize,
     /// The springs of the grasp across each pull (zero force, stiffness only): their index in
     /// `sim.springs` and their row a = [t; r × t] in the contact model's stiffness.
@@ -196,7 +194,6 @@ impl ToolState {
             swept_from: None,
             sheet: None,
             edge_pressure: 0.0,
-            contact_began: false,
             contacts_at_refresh: 0,
         }
     }
@@ -470,7 +467,7 @@ impl Tissue {
             && (self.sim.steps.is_multiple_of(self.compliance_every)
                 || self.tools.iter().any(|t| {
                     let (n, m) = (t.model.contacts.len(), t.contacts_at_refresh);
-                    t.contact_began || 4 * n.abs_diff(m) > m
+                    4 * n.abs_diff(m) > m
                 }))
         {
             self.compliant_stiffness()?;
@@ -1016,7 +1013,9 @@ impl Tissue {
         t.cross_springs = cross;
         t.contact_sides = sides;
         let previous = std::mem::replace(&mut t.model, model);
-        t.contact_began = !t.model.contacts.is_empty() && previous.contacts.is_empty();
+        if t.model.contacts.is_empty() {
+            t.contacts_at_refresh = 0;
+        }
         // between refreshes the last compliant stiffness stands (a refresh due this step replaces
         // it after the FEM step); a contact that has just begun is refreshed this step
         if self.compliance_every > 1
