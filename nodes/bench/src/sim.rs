@@ -568,7 +568,7 @@ fn cut_run(
             if a.trace {
                 let ms = |s: f64| s * 1e3;
                 eprintln!(
-                    "{} step {i}: total {:.3} fem {:.3} solve {:.3} contact_model {:.3} embed {:.3} grid_update {:.3} ms, topology_changed {}, cg_iterations {}, force {:.9e} N, faces {}",
+                    "{} step {i}: total {:.3} fem {:.3} solve {:.3} contact_model {:.3} embed {:.3} grid_update {:.3} collision {:.3} propagation {:.3} remesh {:.3} ms, topology_changed {}, cg_iterations {}, force {:.9e} N, faces {}",
                     mode.name(),
                     ms(st.total()),
                     ms(st.fem),
@@ -576,6 +576,10 @@ fn cut_run(
                     ms(st.contact_model),
                     ms(st.embed),
                     ms(st.grid_update),
+                    // the tool's and the parts' collision together
+                    ms(st.collision + st.part_collision),
+                    ms(st.propagation),
+                    ms(st.remesh),
                     st.topology_changed,
                     st.fem_stats.solve_stats.iterations,
                     force,

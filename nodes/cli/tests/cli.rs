@@ -282,7 +282,7 @@ fn bench_sim_compares_a_second_method_in_the_same_run() {
 }
 
 /// `bench sim --cut --trace`: one stderr line per measured step of each cutting mode, whose
-/// phases fit in its whole step and whose CG iterations the JSON's mean is made of; refused
+/// phases add up to its whole step and whose CG iterations the JSON's mean is made of; refused
 /// without `--cut`.
 #[test]
 fn bench_sim_traces_each_measured_step() {
@@ -314,9 +314,19 @@ fn bench_sim_traces_each_measured_step() {
     let mut iterations = 0.0;
     for l in &lines {
         let step = field(l, "total");
-        let parts = ["fem", "contact_model", "embed", "grid_update"].map(|k| field(l, k));
+        let parts = [
+            "fem",
+            "contact_model",
+            "embed",
+            "grid_update",
+            "collision",
+            "propagation",
+            "remesh",
+        ]
+        .map(|k| field(l, k));
+        // every phase of the step, each printed to 1 µs: they add up to the whole
         assert!(
-            parts.iter().all(|p| *p >= 0.0) && parts.iter().sum::<f64>() <= step + 1e-3,
+            parts.iter().all(|p| *p >= 0.0) && (parts.iter().sum::<f64>() - step).abs() <= 5e-3,
             "{l}"
         );
         assert!(field(l, "solve") <= parts[0] + 1e-3, "{l}");
