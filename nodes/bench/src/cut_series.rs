@@ -46,7 +46,9 @@ impl CutSeries {
     /// A contact-model refresh at `step` gave stiffness `k` (6×6 by columns): its relative
     /// change from each refresh of the last [`MODEL_LAGS`] steps.
     pub fn record_model(&mut self, step: u64, k: &[f64; 36]) {
-        self.models.retain(|(s, _)| step - s <= MODEL_LAGS);
+        // (a step before an earlier record's — not how the bench calls it — starts afresh)
+        self.models
+            .retain(|(s, _)| *s <= step && step - s <= MODEL_LAGS);
         let norm = |d: &mut dyn Iterator<Item = f64>| d.map(|x| x * x).sum::<f64>().sqrt();
         let nk = norm(&mut k.iter().copied());
         for (s, old) in &self.models {
