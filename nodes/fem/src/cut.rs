@@ -9,6 +9,7 @@
 //! Either way the branched grid is updated locally and the surface re-extracted in the cubes the
 //! cut touches.
 
+use rustc_hash::{FxHashMap, FxHashSet};
 use crate::grid::NONE;
 use crate::tissue::Tissue;
 use crate::tool::{Pose, Shape};
@@ -239,14 +240,14 @@ impl Tissue {
         let d = grid.dims;
         let bound = self.min_fragment_voxels as usize;
         let present = |g: usize| grid.voxel_element[g] != NONE;
-        let mut seen: std::collections::HashSet<u32> = std::collections::HashSet::new();
+        let mut seen: FxHashSet<u32> = FxHashSet::default();
         let mut out = Vec::new();
         for &s in seeds {
             if seen.contains(&s) || !present(s as usize) {
                 continue;
             }
             let mut part = vec![s];
-            let mut inside: std::collections::HashSet<u32> = [s].into();
+            let mut inside: FxHashSet<u32> = std::iter::once(s).collect();
             let mut k = 0;
             while k < part.len() && part.len() <= bound {
                 let g = part[k] as usize;
@@ -407,8 +408,8 @@ impl Tissue {
         let dims = self.sim.grid.dims;
         let steps = [1, dims[0], dims[0] * dims[1]];
         let mut faces = Vec::new();
-        let mut centres: std::collections::HashMap<u32, Vector3<f64>> =
-            std::collections::HashMap::new();
+        let mut centres: FxHashMap<u32, Vector3<f64>> =
+            FxHashMap::default();
         let last = poses.len() - 1;
         let mut cut_any = false;
         for k in 0..poses.len() {

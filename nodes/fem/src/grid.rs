@@ -11,7 +11,8 @@
 use crate::condense::{self, CellVoxel, Condensed, FineMatrices};
 use crate::morton;
 use crate::volume::{face_neighbours, LabelVolume};
-use std::collections::{BTreeMap, HashMap, HashSet};
+use rustc_hash::{FxHashMap, FxHashSet};
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 pub const NONE: u32 = u32::MAX;
@@ -101,14 +102,14 @@ pub struct BranchedGrid {
     /// Material index of each fine voxel (meaningless where empty).
     pub voxel_material: Vec<u16>,
     /// Elements of each non-empty cell.
-    pub cells: HashMap<usize, Vec<u32>>,
+    pub cells: FxHashMap<usize, Vec<u32>>,
     pub materials: Materials,
     /// Fine (level-0) K₀, M₀ per material.
     pub fine: Vec<FineMatrices>,
     /// Severed faces between fine voxels ([`face_key`]): a cut in `separate` mode. Voxels joined
     /// by a severed face are not connected — components and node sharing follow the faces that
     /// remain, exactly as if the material were absent there, but no voxel is lost.
-    pub severed: HashSet<u64>,
+    pub severed: FxHashSet<u64>,
     /// Coarse cells refined where a cut passed (cell indices), their elements at level
     /// `refine_to` ([`BranchedGrid::refine_cells`]).
     pub refined: std::collections::BTreeSet<usize>,
@@ -148,7 +149,7 @@ fn share_nodes(
     vol: &LabelVolume,
     s: usize,
     voxel_element: &[u32],
-    severed: &HashSet<u64>,
+    severed: &FxHashSet<u64>,
     elements: &mut [Element],
 ) -> Vec<[u32; 3]> {
     let dims = vol.dims;
@@ -184,7 +185,7 @@ fn share_nodes(
             }
         }
     }
-    let mut compact = HashMap::new();
+    let mut compact = FxHashMap::default();
     let mut node_corner = Vec::new();
     for (e, el) in elements.iter_mut().enumerate() {
         for a in 0..8 {
@@ -207,7 +208,7 @@ impl BranchedGrid {
         materials: &Materials,
         progress: &mut dyn FnMut(usize, usize),
     ) -> Self {
-        Self::build_severed(vol, levels, materials, HashSet::new(), progress)
+        Self::build_severed(vol, levels, materials, FxHashSet::default(), progress)
     }
 
     /// Build the grid of a volume some of whose faces are severed (a fresh build of a cut body:
@@ -216,7 +217,7 @@ impl BranchedGrid {
         vol: &LabelVolume,
         levels: u32,
         materials: &Materials,
-        severed: HashSet<u64>,
+        severed: FxHashSet<u64>,
         progress: &mut dyn FnMut(usize, usize),
     ) -> Self {
         let s = 1usize << levels;
@@ -234,7 +235,7 @@ impl BranchedGrid {
         let voxel_material: Vec<u16> = vol.labels.iter().map(|&l| materials.of_label(l)).collect();
         let mut voxel_element = vec![NONE; vol.labels.len()];
         let mut elements: Vec<Element> = Vec::new();
-        let mut cells: HashMap<usize, Vec<u32>> = HashMap::new();
+        let mut cells: FxHashMap<usize, Vec<u32>> = FxHashMap::default();
         let total = cell_dims[0] * cell_dims[1] * cell_dims[2];
         // per-cell scratch, clipped to the volume so that many levels over a small volume stay small
         let ext = [s.min(dims[0]), s.min(dims[1]), s.min(dims[2])];
@@ -343,7 +344,7 @@ impl BranchedGrid {
         // 3. condensation (direct), sharing matrices of full homogeneous cells; the elements
         // are independent, so every CPU this process may use takes a share (a build is not
         // on the real-time path: `incise fem --cpus` still bounds it)
-        let mut shared: HashMap<u16, Arc<Condensed>> = HashMap::new();
+        let mut shared: FxHashMap<u16, Arc<Condensed>> = FxHashMap::default();
         let n = grid.elements.len();
         let mut own = Vec::new();
         for e in 0..n {
@@ -389,7 +390,7 @@ impl BranchedGrid {
     fn shared_matrices(
         &self,
         e: usize,
-        shared: &mut HashMap<u16, Arc<Condensed>>,
+        shared: &mut FxHashMap<u16, Arc<Condensed>>,
     ) -> Option<Arc<Condensed>> {
         let el = &self.elements[e];
         let s = 1usize << el.level;

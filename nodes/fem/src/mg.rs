@@ -30,7 +30,7 @@ use crate::error::SimError;
 use crate::grid::{UnionFind, NONE};
 use crate::solver::{Factor, System};
 use nalgebra::{Matrix3, Vector3};
-use std::collections::HashMap;
+use rustc_hash::FxHashMap;
 
 /// One element of a level's mesh: lower corner and edge in voxels, corner nodes in
 /// [`crate::hex::corner`] order.
@@ -210,7 +210,7 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
     let cell_of = |e: &MeshElement| -> [u32; 3] { std::array::from_fn(|d| e.origin[d] / size) };
     // components of the finer elements inside each coarse cell: elements sharing a node
     let mut uf = UnionFind::new(ne);
-    let mut seen: HashMap<([u32; 3], u32), u32> = HashMap::with_capacity(8 * ne);
+    let mut seen: FxHashMap<([u32; 3], u32), u32> = FxHashMap::with_capacity_and_hasher(8 * ne, Default::default());
     for (i, e) in fine.elements.iter().enumerate() {
         let c = cell_of(e);
         for &n in &e.nodes {
@@ -223,7 +223,7 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
         }
     }
     let mut coarse_of = vec![NONE; ne];
-    let mut roots: HashMap<usize, u32> = HashMap::new();
+    let mut roots: FxHashMap<usize, u32> = FxHashMap::default();
     let mut origins: Vec<[u32; 3]> = Vec::new();
     for (i, e) in fine.elements.iter().enumerate() {
         let r = uf.find(i);
@@ -238,7 +238,7 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
     // corner slots (8 per coarse element), shared where a finer node on their common boundary
     // belongs to both coarse elements
     let mut slots = UnionFind::new(8 * nc);
-    let mut at: HashMap<(u32, [u32; 3]), u32> = HashMap::new();
+    let mut at: FxHashMap<(u32, [u32; 3]), u32> = FxHashMap::default();
     // (coarse element, local coordinates ×size) of each finer node, from its first element
     let mut owner: Vec<(u32, [u32; 3])> = vec![(NONE, [0; 3]); fine.lattice.len()];
     for (i, e) in fine.elements.iter().enumerate() {
@@ -272,7 +272,7 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
         }
     }
     // coarse nodes: the slots' roots, numbered in order of appearance
-    let mut node_of_root: HashMap<usize, u32> = HashMap::new();
+    let mut node_of_root: FxHashMap<usize, u32> = FxHashMap::default();
     let mut lattice = Vec::new();
     let mut elements = Vec::with_capacity(nc);
     for (ce, o) in origins.iter().enumerate() {

@@ -16,7 +16,8 @@ use crate::grid::{BranchedGrid, NONE};
 use crate::hex::{self, shape_values};
 use crate::volume::Frame;
 use nalgebra::Vector3;
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use rustc_hash::FxHashMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 /// Surface vertex.
 #[derive(Clone, Debug)]
@@ -57,7 +58,7 @@ pub struct Surface {
     levels: u32,
     pub vertices: Vec<Vertex>,
     free: Vec<u32>,
-    edge_vertex: HashMap<u64, u32>,
+    edge_vertex: FxHashMap<u64, u32>,
     /// Triangles of each non-empty cube (cube id over the padded lattice).
     pub cubes: BTreeMap<u32, Vec<[u32; 3]>>,
     /// Deformed vertex positions (world frame), updated by [`Surface::deform`].
@@ -65,7 +66,7 @@ pub struct Surface {
     /// Taubin iterations (λ = 0.5, μ = −0.53).
     pub smoothing_iterations: usize,
     /// Live vertices of each coarse cell (by the cell of their voxel): the broad phase of contact.
-    pub cell_vertices: HashMap<u32, Vec<u32>>,
+    pub cell_vertices: FxHashMap<u32, Vec<u32>>,
     /// Bumped whenever the triangles change (a cut): what caches of them compare.
     pub generation: u64,
     /// The moving vertices' embeddings, packed ([`Surface::deform`] streams these, not the
@@ -105,11 +106,11 @@ impl Surface {
             levels: grid.levels,
             vertices: Vec::new(),
             free: Vec::new(),
-            edge_vertex: HashMap::new(),
+            edge_vertex: FxHashMap::default(),
             cubes: BTreeMap::new(),
             positions: Vec::new(),
             smoothing_iterations: 6,
-            cell_vertices: HashMap::new(),
+            cell_vertices: FxHashMap::default(),
             generation: 0,
             moving: Vec::new(),
             moving_stale: true,
@@ -476,7 +477,7 @@ impl Surface {
         }
         pairs.sort_unstable();
         pairs.dedup();
-        let mut range = HashMap::with_capacity(which.len());
+        let mut range = FxHashMap::with_capacity_and_hasher(which.len(), Default::default());
         let mut start = 0;
         while start < pairs.len() {
             let v = pairs[start].0;
@@ -678,7 +679,7 @@ impl Surface {
 
     /// Closed, consistently oriented 2-manifold: every directed edge once, and its reverse once.
     pub fn check_closed_manifold(&self) -> Result<(), String> {
-        let mut directed: HashMap<(u32, u32), u32> = HashMap::new();
+        let mut directed: FxHashMap<(u32, u32), u32> = FxHashMap::default();
         for t in self.triangles() {
             if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
                 return Err(format!("degenerate triangle {t:?}"));

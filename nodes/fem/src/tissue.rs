@@ -3,6 +3,7 @@
 //! cutting ([`crate::cut`]). One [`Tissue::step`] runs the paper's phases (§3): collision,
 //! PDE/FEM/integration, propagation, branched-grid update, remeshing.
 
+use rustc_hash::FxHashMap;
 use crate::collide::{self, Intersections, LdiBackend, LdiParams, PartContact};
 use crate::contact::{contact_row, perpendiculars, ContactModel};
 use crate::error::SimError;
@@ -157,7 +158,7 @@ pub struct ToolState {
     /// The side of the repulsion box's thin axis each surface vertex near it came from
     /// ([`crate::tool::Shape::side_of`]): kept while the vertex stays beside the blade, so that
     /// contact never pushes it through.
-    pub(crate) contact_sides: std::collections::HashMap<u32, (usize, f64)>,
+    pub(crate) contact_sides: FxHashMap<u32, (usize, f64)>,
     /// The pose its cutting shape was at after the last step: this step cuts what the shape
     /// sweeps from there to its pose now (`None`: the end pose only).
     pub swept_from: Option<Pose>,
@@ -190,7 +191,7 @@ impl ToolState {
             first_spring: 0,
             cross_springs: Vec::new(),
             entry: Entry::Free,
-            contact_sides: std::collections::HashMap::new(),
+            contact_sides: FxHashMap::default(),
             swept_from: None,
             sheet: None,
             edge_pressure: 0.0,
@@ -236,7 +237,7 @@ struct CutUndo {
     removed_voxels: usize,
     severed_faces: usize,
     dropped: (usize, f64),
-    sides: std::collections::HashMap<u32, u32>,
+    sides: FxHashMap<u32, u32>,
     sheets: u32,
     cut_log: usize,
 }
@@ -294,7 +295,7 @@ pub struct Tissue {
     pub refine_to: u32,
     /// `separate` mode: the side of its cut sheet each voxel near a blade took when the blade
     /// first came near ([`crate::cut::Sheet`]).
-    pub(crate) sides: std::collections::HashMap<u32, u32>,
+    pub(crate) sides: FxHashMap<u32, u32>,
     /// Sheets started so far (their ids).
     pub(crate) sheets: u32,
     /// Compute the 6×6 contact stiffness with the tissue's compliance every this many steps, at
@@ -348,7 +349,7 @@ impl Tissue {
             dropped_mass: 0.0,
             cut_mode: crate::cut::CutMode::default(),
             refine_to: u32::MAX,
-            sides: std::collections::HashMap::new(),
+            sides: FxHashMap::default(),
             sheets: 0,
             compliance_every,
             model_horizon: 0.025,
@@ -914,7 +915,7 @@ impl Tissue {
         // the sides vertices near a blade took: kept for those still beside it, taken for new
         // ones (a vertex is near when within two voxels of the blade's faces)
         let margin = 2.0 * sim.grid.voxel.iter().cloned().fold(0.0, f64::max);
-        let mut sides = std::collections::HashMap::new();
+        let mut sides = FxHashMap::default();
         for &v in &t.candidates {
             let vert = &self.surface.vertices[v as usize];
             let p = self.surface.positions[v as usize];

@@ -14,7 +14,8 @@
 use crate::condense;
 use crate::grid::{cell_index, BranchedGrid, Element, UnionFind, NONE};
 use crate::volume::{face_neighbours, linear};
-use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
+use rustc_hash::{FxHashMap, FxHashSet};
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 
 /// What a removal did, and how to carry the mechanical state over.
@@ -266,8 +267,8 @@ impl BranchedGrid {
             return upd;
         }
         let old_elements = self.elements.len();
-        let mut dead: HashSet<u32> = HashSet::new();
-        let mut split_set: HashSet<u32> = HashSet::new();
+        let mut dead: FxHashSet<u32> = FxHashSet::default();
+        let mut split_set: FxHashSet<u32> = FxHashSet::default();
         let mut split_source: Vec<u32> = Vec::new();
         let mut affected_cells: BTreeSet<[u32; 3]> = cells;
         for &e in &touched {
@@ -357,7 +358,7 @@ impl BranchedGrid {
         for c in &affected_cells {
             self.cell_points(*c, &mut points);
         }
-        let mut renamed: HashSet<u32> = HashSet::new();
+        let mut renamed: FxHashSet<u32> = FxHashSet::default();
         let mut pending = Vec::new();
         self.reshare_points(points, &dead, &mut node_source, &mut renamed, &mut pending);
         self.set_hanging(pending);
@@ -389,7 +390,7 @@ impl BranchedGrid {
 
     /// Drop the dead elements and renumber the rest (voxels, cells follow); each kept
     /// element's source (the element whose state it inherits).
-    fn compact_elements(&mut self, dead: &HashSet<u32>, element_source: &[u32]) -> Vec<u32> {
+    fn compact_elements(&mut self, dead: &FxHashSet<u32>, element_source: &[u32]) -> Vec<u32> {
         if dead.is_empty() {
             // nothing to drop: the numbering stands (a cut that only severs, the common case,
             // costs the cut's cells, not a pass over the body)
@@ -501,7 +502,7 @@ impl BranchedGrid {
 
     /// The elements with a corner at lattice point `p` (voxels), and which corner: by corner a
     /// of the coarse cells around p (the cell p − bits(a)), each cell's elements in its order.
-    fn members_at(&self, p: [u32; 3], dead: &HashSet<u32>) -> Vec<(u32, usize)> {
+    fn members_at(&self, p: [u32; 3], dead: &FxHashSet<u32>) -> Vec<(u32, usize)> {
         let big = 1u32 << self.levels;
         let mut out = Vec::new();
         for a in 0..8usize {
@@ -556,9 +557,9 @@ impl BranchedGrid {
     fn reshare_point(
         &mut self,
         p: [u32; 3],
-        dead: &HashSet<u32>,
+        dead: &FxHashSet<u32>,
         node_source: &mut Vec<u32>,
-        renamed: &mut HashSet<u32>,
+        renamed: &mut FxHashSet<u32>,
         pending: &mut Vec<([u32; 3], u32, u32, usize, usize)>,
     ) {
         let members = self.members_at(p, dead);
@@ -593,8 +594,8 @@ impl BranchedGrid {
                 }
             }
         }
-        let mut claimed: HashMap<u32, usize> = HashMap::new(); // node id → group root
-        let mut group_node: HashMap<usize, u32> = HashMap::new();
+        let mut claimed: FxHashMap<u32, usize> = FxHashMap::default(); // node id → group root
+        let mut group_node: FxHashMap<usize, u32> = FxHashMap::default();
         for i in 0..members.len() {
             let root = uf.find(i);
             if group_node.contains_key(&root) {
@@ -639,9 +640,9 @@ impl BranchedGrid {
     fn reshare_points(
         &mut self,
         points: BTreeSet<[u32; 3]>,
-        dead: &HashSet<u32>,
+        dead: &FxHashSet<u32>,
         node_source: &mut Vec<u32>,
-        renamed: &mut HashSet<u32>,
+        renamed: &mut FxHashSet<u32>,
         pending: &mut Vec<([u32; 3], u32, u32, usize, usize)>,
     ) {
         for &p in &points {
@@ -705,9 +706,9 @@ impl BranchedGrid {
         let old_nodes = self.nodes() as u32;
         let mut node_source: Vec<u32> = (0..old_nodes).collect();
         let mut element_source: Vec<u32> = (0..old_elements as u32).collect();
-        let mut dead: HashSet<u32> = HashSet::new();
+        let mut dead: FxHashSet<u32> = FxHashSet::default();
         // placeholder node → (the old element's nodes, its weights there)
-        let mut interp: HashMap<u32, ([u32; 8], [f64; 8])> = HashMap::new();
+        let mut interp: FxHashMap<u32, ([u32; 8], [f64; 8])> = FxHashMap::default();
         let sub = 1u32 << r;
         for &ci in &todo {
             self.refined.insert(ci);
@@ -785,7 +786,7 @@ impl BranchedGrid {
                 }
             }
         }
-        let mut renamed: HashSet<u32> = HashSet::new();
+        let mut renamed: FxHashSet<u32> = FxHashSet::default();
         let mut pending = Vec::new();
         self.reshare_points(points, &dead, &mut node_source, &mut renamed, &mut pending);
         self.set_hanging(pending);
@@ -850,8 +851,8 @@ impl BranchedGrid {
 
     /// Parts (6-connected over faces not severed) of a set of voxels.
     fn parts_of(&self, voxels: &[u32]) -> Vec<Vec<u32>> {
-        let set: HashSet<u32> = voxels.iter().copied().collect();
-        let mut seen: HashSet<u32> = HashSet::new();
+        let set: FxHashSet<u32> = voxels.iter().copied().collect();
+        let mut seen: FxHashSet<u32> = FxHashSet::default();
         let mut out = Vec::new();
         for &start in voxels {
             if !seen.insert(start) {
