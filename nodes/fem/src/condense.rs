@@ -107,6 +107,15 @@ pub struct Condensed {
     summary: std::sync::OnceLock<MassSummary>,
 }
 
+/// K's 3 × 3 blocks K_ab for a ≤ b, in the order (0,0), (0,1) … (0,7), (1,1) … (7,7), each row
+/// by row, rounded to single precision: 1.3 kB where K is 4.6 kB ([`Condensed::upper_single`]).
+pub type UpperSingle = [[f32; 9]; 36];
+
+/// Where block (a, b), a ≤ b, lies in an [`UpperSingle`]: rows 0 … a−1 hold 8, 7, … blocks.
+pub const fn upper_index(a: usize, b: usize) -> usize {
+    a * 8 - a * (a + 1) / 2 + b
+}
+
 /// The scalar mass matrix's row sums (the lumped nodal masses), its first moment's centre and
 /// its total, each summed exactly as it was summed from M before it was kept.
 #[derive(Clone, Debug, PartialEq)]
@@ -165,6 +174,25 @@ impl Condensed {
             "M changed without mass_changed"
         );
         s
+    }
+
+    /// K's upper blocks in single precision: what the dynamic step streams. On the 1 mm
+    /// brain the step's K u read 14 MB of element matrices a step; these are 3.6 times fewer
+    /// bytes. Rounding changes each entry by at most 2⁻²⁴ of itself, far under the step
+    /// solve's tolerance (10⁻⁶); the static solves read K.
+    pub fn upper_single(&self) -> UpperSingle {
+        let mut out = [[0.0f32; 9]; 36];
+        for a in 0..8 {
+            for b in a..8 {
+                let blk = &mut out[upper_index(a, b)];
+                for i in 0..3 {
+                    for j in 0..3 {
+                        blk[3 * i + j] = self.k[(3 * a + i, 3 * b + j)] as f32;
+                    }
+                }
+            }
+        }
+        out
     }
 
     /// Row-sum lumped masses of the element's corners (kg): Σ_b M(3a, 3b).

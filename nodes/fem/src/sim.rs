@@ -7,8 +7,10 @@
 //! elastic forces f_e = −R_e K_e (R_eᵀ x_e − X_e). M is lumped (row sums of the condensed mass,
 //! which keeps Σ M = ρV exactly). All state is in the grid frame (see [`crate::volume`]).
 
+use std::sync::Arc;
 use crate::error::SimError;
 use crate::grid::{BranchedGrid, NONE};
+use crate::condense::{upper_index, UpperSingle};
 use crate::hex::{self, Mat24};
 use crate::rotation;
 use crate::solver::{LinearSolver, Method, SolveStats, System};
@@ -203,6 +205,14 @@ pub struct Simulation {
     load_scale: f64,
     /// Σ ½ uᵀ K u over the elements at the last force evaluation (corotational strain energy), J.
     strain_energy: f64,
+    /// The element loop's rotated blocks (`rotated_upper`), kept to skip clearing them.
+    rotated: Box<[Matrix3<f64>; 36]>,
+    /// The dynamic step's single-precision K blocks, side by side ([`UpperCache`]).
+    upper: UpperCache,
+    /// Which K the dynamic step reads: single precision, but K itself in a static solve's
+    /// relaxation, whose Newton polish from there is tuned on K's trajectory (and whose
+    /// target, 10⁻⁹ of the load, lies below what K's rounding to f32 moves the equilibrium).
+    step_k: KRead,
     /// Assemble the consistent tangent (with the rotations' derivative, [`rotation_tangent`])
     /// instead of the warped stiffness Σ R K Rᵀ (static solves).
     consistent_tangent: bool,
@@ -286,6 +296,9 @@ impl Simulation {
             springs: Vec::new(),
             load_scale: 1.0,
             strain_energy: 0.0,
+            rotated: Box::new([Matrix3::zeros(); 36]),
+            upper: UpperCache::default(),
+            step_k: KRead::Single,
             consistent_tangent: false,
             rotation_iterations: 30,
             force: vec![Vector3::zeros(); nn],
@@ -653,7 +666,7 @@ impl Simulation {
 
     /// Corotational elastic forces into `self.force`, and (if `ck` or `cm` ≠ 0) the system matrix
     /// `cm·M + ck·Σ R K Rᵀ` over the free dofs.
-    fn forces_and_assemble(&mut self, cm: f64, ck: f64, which: Elements) {
+    fn forces_and_assemble(&mut self, cm: f64, ck: f64, which: Elements, k_read: KRead) {
         for f in &mut self.force {
             *f = Vector3::zeros();
         }
@@ -682,6 +695,9 @@ impl Simulation {
             let r = self.rotations[e].to_rotation_matrix().into_inner();
             let rt = r.transpose();
             let k: &Mat24 = &el.matrices.k;
+            // the rotation's tangent below reads the whole K: that path keeps it
+            let upper = (k_read == KRead::Single && !self.consistent_tangent)
+                .then(|| self.upper.get(e, &el.matrices));
             let x0 = self.x[el.nodes[0] as usize];
             let r0 = self.rest[el.nodes[0] as usize];
             let mut u = SMatrix::<f64, 24, 1>::zeros();
@@ -690,7 +706,10 @@ impl Simulation {
                 let d = rt * (self.x[n] - x0) - (self.rest[n] - r0);
                 u.fixed_rows_mut::<3>(3 * a).copy_from(&d);
             }
-            let fl = k * u;
+            let fl = match upper {
+                Some(kb) => upper_times(kb, &u),
+                None => k * u,
+            };
             energy += 0.5 * u.dot(&fl);
             for a in 0..8 {
                 let n = el.nodes[a] as usize;
@@ -717,16 +736,32 @@ impl Simulation {
                 None
             };
             let rkr = |a: usize, b: usize| {
-                let kab: Matrix3<f64> = k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
+                debug_assert!(a <= b);
+                let kab: Matrix3<f64> = match upper {
+                    Some(kb) => upper_block(kb, a, b),
+                    None => k.fixed_view::<3, 3>(3 * a, 3 * b).into_owned(),
+                };
                 let g = r * kab * rt;
                 match &extra {
                     Some(x) => g + x[a][b],
                     None => g,
                 }
             };
+            // the single path: all 36 rotated blocks at once, scaled by ck
+            let rotated = upper.map(|kb| {
+                rotated_upper(&r, kb, ck, &mut self.rotated);
+                &self.rotated
+            });
+            let block = |a: usize, b: usize| match rotated {
+                Some(gs) => gs[upper_index(a, b)],
+                None => rkr(a, b) * ck,
+            };
             for hb in &self.hanging_blocks[e] {
                 let (a, b) = (hb.a as usize, hb.b as usize);
-                let g = rkr(a, b) * (ck * hb.w);
+                let g = match rotated {
+                    Some(gs) => gs[upper_index(a, b)] * hb.w,
+                    None => rkr(a, b) * (ck * hb.w),
+                };
                 let m = (stores && hb.diag != NONE).then(|| self.block_mass[hb.diag as usize]);
                 let v = &mut self.system.values;
                 add_block(v, hb.base as usize, &g, false, stores && hb.first, m);
@@ -742,7 +777,7 @@ impl Simulation {
                     if base_ab == NONE {
                         continue;
                     }
-                    let g = rkr(a, b) * ck;
+                    let g = block(a, b);
                     let v = &mut self.system.values;
                     if a == b {
                         let m =
@@ -856,7 +891,12 @@ impl Simulation {
         let (alpha, beta) = (self.params.rayleigh_mass, self.params.rayleigh_stiffness);
         let t0 = Instant::now();
         self.update_rotations(Elements::Free);
-        self.forces_and_assemble(1.0 + dt * alpha, dt * beta + dt * dt, Elements::Free);
+        self.forces_and_assemble(
+            1.0 + dt * alpha,
+            dt * beta + dt * dt,
+            Elements::Free,
+            self.step_k,
+        );
         self.assemble_springs(dt * beta + dt * dt);
         // (M + dt C + dt² K) v⁺ = M v + dt f, solved from the guess v⁺ = v
         self.fill_rhs(|m, v, f| m * v + dt * f, |_, v| v);
@@ -1102,7 +1142,7 @@ impl Simulation {
     /// positions (the next Newton step's matrix); its Euclidean norm, N.
     fn residual(&mut self) -> f64 {
         self.update_rotations(Elements::All);
-        self.forces_and_assemble(0.0, 1.0, Elements::All);
+        self.forces_and_assemble(0.0, 1.0, Elements::All, KRead::Double);
         self.assemble_springs(1.0);
         self.fill_rhs(|_, _, f| f, |_, _| 0.0);
         self.rhs.iter().map(|r| r * r).sum::<f64>().sqrt()
@@ -1183,6 +1223,7 @@ impl Simulation {
         let (x0, v0, steps0) = (self.x.clone(), self.v.clone(), self.steps);
         let load = self.load_norm();
         self.load_scale = 1.0;
+        let step_k = std::mem::replace(&mut self.step_k, KRead::Double);
         self.v.iter_mut().for_each(|v| *v = Vector3::zeros());
         let (mut ke_last, mut try_at, mut r) = (0.0, 1e-3, f64::NAN);
         let mut result = None;
@@ -1232,6 +1273,7 @@ impl Simulation {
         }
         self.steps = steps0;
         self.v = v0;
+        self.step_k = step_k;
         let result = result.unwrap_or(Err(SimError::StaticNoConvergence {
             iterations: max_steps,
             residual: r,
@@ -1461,7 +1503,12 @@ impl Simulation {
             // not right after a step with the multigrid (the springs changed since, another
             // method): the compliance's own matrix (this clears `assembled`)
             None => {
-                self.forces_and_assemble(1.0 / (horizon * horizon), 1.0, Elements::Free);
+                self.forces_and_assemble(
+                    1.0 / (horizon * horizon),
+                    1.0,
+                    Elements::Free,
+                    self.step_k,
+                );
                 self.assemble_springs(1.0);
             }
         }
@@ -1586,7 +1633,7 @@ impl Simulation {
     /// Corotational elastic force on every node at the current positions (grid frame), N.
     pub fn elastic_forces(&mut self) -> Vec<Vector3<f64>> {
         self.update_rotations(Elements::All);
-        self.forces_and_assemble(0.0, 0.0, Elements::All);
+        self.forces_and_assemble(0.0, 0.0, Elements::All, KRead::Double);
         self.force.clone()
     }
 
@@ -1689,6 +1736,111 @@ fn compliance_solver(method: Method) -> LinearSolver {
         Method::PcgMultigrid => LinearSolver::new(Method::PcgMultigrid, 5e-3, 500, 0),
         _ => LinearSolver::new(Method::Direct, 0.0, 0, 0),
     }
+}
+
+/// Which K the element loop reads: K itself, or its upper blocks in single precision
+/// ([`Condensed::upper_single`]) — the dynamic step's (and its compliance's, which is derived
+/// from the step's matrix), bound by the element matrices' stream.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum KRead {
+    Double,
+    Single,
+}
+
+/// Each element's [`Condensed::upper_single`], in one array by element number: the step
+/// reads them in that order, so the hardware prefetcher streams them (each element's
+/// `Condensed` is its own allocation, reached through its `Arc`: a miss at every element).
+/// Each entry keeps the `Arc` it was made from, so a replaced or renumbered element's (a cut's
+/// re-condensation, a topology change) is made again when next read, and no entry is stale
+/// (the kept `Arc` also keeps its address from being reused).
+#[derive(Clone, Debug, Default)]
+struct UpperCache {
+    from: Vec<Option<Arc<crate::condense::Condensed>>>,
+    blocks: Vec<UpperSingle>,
+}
+
+impl UpperCache {
+    fn get(&mut self, e: usize, m: &Arc<crate::condense::Condensed>) -> &UpperSingle {
+        if self.from.len() <= e {
+            self.from.resize(e + 1, None);
+            self.blocks.resize(e + 1, [[0.0; 9]; 36]);
+        }
+        if !self.from[e].as_ref().is_some_and(|f| Arc::ptr_eq(f, m)) {
+            self.blocks[e] = m.upper_single();
+            self.from[e] = Some(m.clone());
+        }
+        debug_assert!(self.blocks[e] == m.upper_single(), "element {e}: K changed in place");
+        &self.blocks[e]
+    }
+}
+
+/// Block K_ab (a ≤ b) of an element's single-precision upper blocks, in double precision.
+#[inline(always)]
+fn upper_block(kb: &UpperSingle, a: usize, b: usize) -> Matrix3<f64> {
+    let m = &kb[upper_index(a, b)];
+    Matrix3::new(
+        m[0] as f64,
+        m[1] as f64,
+        m[2] as f64,
+        m[3] as f64,
+        m[4] as f64,
+        m[5] as f64,
+        m[6] as f64,
+        m[7] as f64,
+        m[8] as f64,
+    )
+}
+
+/// `out` = c · R K_ab Rᵀ for each of K's upper blocks (the warped stiffness's blocks, paper
+/// eq. 8's R K Rᵀ), from its single-precision blocks: K_ab Rᵀ, then R times that.
+#[inline(always)]
+fn rotated_upper(r: &Matrix3<f64>, kb: &UpperSingle, c: f64, out: &mut [Matrix3<f64>; 36]) {
+    let rr: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)]));
+    for (blk, o) in kb.iter().zip(out.iter_mut()) {
+        let k: [f64; 9] = blk.map(f64::from);
+        // t = K_ab Rᵀ: t_ij = Σ_m k_im r_jm
+        let t: [[f64; 3]; 3] = std::array::from_fn(|i| {
+            std::array::from_fn(|j| {
+                k[3 * i] * rr[j][0] + k[3 * i + 1] * rr[j][1] + k[3 * i + 2] * rr[j][2]
+            })
+        });
+        // g = c R t: g_ij = c Σ_m r_im t_mj
+        let g = |i: usize, j: usize| {
+            c * (rr[i][0] * t[0][j] + rr[i][1] * t[1][j] + rr[i][2] * t[2][j])
+        };
+        *o = Matrix3::new(
+            g(0, 0),
+            g(0, 1),
+            g(0, 2),
+            g(1, 0),
+            g(1, 1),
+            g(1, 2),
+            g(2, 0),
+            g(2, 1),
+            g(2, 2),
+        );
+    }
+}
+
+/// K u from K's upper blocks (K is symmetric: the blocks below the diagonal are the
+/// transposes, K_ba = K_abᵀ).
+fn upper_times(kb: &UpperSingle, u: &SMatrix<f64, 24, 1>) -> SMatrix<f64, 24, 1> {
+    let ua: [Vector3<f64>; 8] = std::array::from_fn(|a| u.fixed_rows::<3>(3 * a).into_owned());
+    let mut f = [Vector3::<f64>::zeros(); 8];
+    for a in 0..8 {
+        for b in a..8 {
+            let kab = upper_block(kb, a, b);
+            f[a] += kab * ua[b];
+            if a != b {
+                f[b] += kab.tr_mul(&ua[a]);
+            }
+        }
+    }
+    let mut out = SMatrix::<f64, 24, 1>::zeros();
+    for a in 0..8 {
+        out.fixed_rows_mut::<3>(3 * a).copy_from(&f[a]);
+    }
+    out
 }
 
 /// `values[base + 3i + j] += g(i, j)` (`transposed`: g(j, i)): one 3×3 block of a [`System`],
@@ -1838,11 +1990,11 @@ mod tests {
         let (cm, ck) = (1.3, 2.5e-4);
         for which in [Elements::Free, Elements::All] {
             sim.system.values.fill(f64::NAN);
-            sim.forces_and_assemble(cm, ck, which);
+            sim.forces_and_assemble(cm, ck, which, KRead::Single);
             let stored = sim.system.values.clone();
             sim.first_writes = false;
             sim.system.values.fill(f64::NAN);
-            sim.forces_and_assemble(cm, ck, which);
+            sim.forces_and_assemble(cm, ck, which, KRead::Single);
             sim.first_writes = true;
             let (nnz, pad) = (stored.len() - 1, sim.system.values.len() - 1);
             assert_eq!(nnz, pad);
@@ -1851,4 +2003,32 @@ mod tests {
             }
         }
     }
+
+    /// The step's K u from the single-precision upper blocks is the dense product with K's
+    /// entries rounded to f32 (nalgebra's, to the sums' rounding), and within f32's rounding
+    /// of K u itself; every block (a ≤ b) has its own slot.
+    #[test]
+    fn upper_single_blocks_multiply_as_k_rounded() {
+        let mut slots: Vec<usize> = (0..8)
+            .flat_map(|a| (a..8).map(move |b| upper_index(a, b)))
+            .collect();
+        slots.sort_unstable();
+        assert_eq!(slots, (0..36).collect::<Vec<_>>());
+        let mut c = crate::condense::Condensed::zero();
+        c.k = hex::stiffness([2e-3, 3e-3, 1.5e-3], 3.0e3, 0.45);
+        let rounded = c.k.map(|v| v as f32 as f64);
+        let u = SMatrix::<f64, 24, 1>::from_fn(|i, _| 1e-4 * ((i * 7 % 11) as f64 - 5.0));
+        let (ours, dense, exact) = (upper_times(&c.upper_single(), &u), rounded * u, c.k * u);
+        let scale = c.k.abs().max() * u.abs().max() * 24.0;
+        assert!((ours - dense).abs().max() <= 1e-14 * scale, "{}", (ours - dense).abs().max());
+        let off = (ours - exact).abs().max();
+        assert!(off > 0.0 && off <= 2f64.powi(-24) * scale, "{off} against {scale}");
+        for a in 0..8 {
+            for b in a..8 {
+                let blk: Matrix3<f64> = rounded.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
+                assert_eq!(upper_block(&c.upper_single(), a, b), blk, "block ({a}, {b})");
+            }
+        }
+    }
+
 }
