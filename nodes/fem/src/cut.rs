@@ -9,12 +9,12 @@
 //! Either way the branched grid is updated locally and the surface re-extracted in the cubes the
 //! cut touches.
 
-use rustc_hash::{FxHashMap, FxHashSet};
 use crate::grid::NONE;
 use crate::tissue::Tissue;
 use crate::tool::{Pose, Shape};
 use crate::volume::{face_neighbours, linear};
 use nalgebra::Vector3;
+use rustc_hash::{FxHashMap, FxHashSet};
 use std::time::Instant;
 
 /// How a cutting shape cuts (scene `[cutting] mode`).
@@ -408,8 +408,7 @@ impl Tissue {
         let dims = self.sim.grid.dims;
         let steps = [1, dims[0], dims[0] * dims[1]];
         let mut faces = Vec::new();
-        let mut centres: FxHashMap<u32, Vector3<f64>> =
-            FxHashMap::default();
+        let mut centres: FxHashMap<u32, Vector3<f64>> = FxHashMap::default();
         let last = poses.len() - 1;
         let mut cut_any = false;
         for k in 0..poses.len() {

@@ -210,7 +210,8 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
     let cell_of = |e: &MeshElement| -> [u32; 3] { std::array::from_fn(|d| e.origin[d] / size) };
     // components of the finer elements inside each coarse cell: elements sharing a node
     let mut uf = UnionFind::new(ne);
-    let mut seen: FxHashMap<([u32; 3], u32), u32> = FxHashMap::with_capacity_and_hasher(8 * ne, Default::default());
+    let mut seen: FxHashMap<([u32; 3], u32), u32> =
+        FxHashMap::with_capacity_and_hasher(8 * ne, Default::default());
     for (i, e) in fine.elements.iter().enumerate() {
         let c = cell_of(e);
         for &n in &e.nodes {

@@ -7,15 +7,15 @@
 //! elastic forces f_e = −R_e K_e (R_eᵀ x_e − X_e). M is lumped (row sums of the condensed mass,
 //! which keeps Σ M = ρV exactly). All state is in the grid frame (see [`crate::volume`]).
 
-use std::sync::Arc;
+use crate::condense::{upper_index, UpperSingle};
 use crate::error::SimError;
 use crate::grid::{BranchedGrid, NONE};
-use crate::condense::{upper_index, UpperSingle};
 use crate::hex::{self, Mat24};
 use crate::rotation;
 use crate::solver::{LinearSolver, Method, SolveStats, System};
 use crate::volume::Frame;
 use nalgebra::{Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector3};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// What a static solve did: its Newton iterations (all load steps), the load steps it needed
@@ -1769,7 +1769,10 @@ impl UpperCache {
             self.blocks[e] = m.upper_single();
             self.from[e] = Some(m.clone());
         }
-        debug_assert!(self.blocks[e] == m.upper_single(), "element {e}: K changed in place");
+        debug_assert!(
+            self.blocks[e] == m.upper_single(),
+            "element {e}: K changed in place"
+        );
         &self.blocks[e]
     }
 }
@@ -1791,8 +1794,8 @@ fn upper_block(kb: &UpperSingle, a: usize, b: usize) -> Matrix3<f64> {
     )
 }
 
-/// `out` = c · R K_ab Rᵀ for each of K's upper blocks (the warped stiffness's blocks, paper
-/// eq. 8's R K Rᵀ), from its single-precision blocks: K_ab Rᵀ, then R times that.
+/// `out` = c · R K_ab Rᵀ for each of K's upper blocks (the blocks of the warped stiffness
+/// Σ R K Rᵀ of the module doc), from its single-precision blocks: K_ab Rᵀ, then R times that.
 #[inline(always)]
 fn rotated_upper(r: &Matrix3<f64>, kb: &UpperSingle, c: f64, out: &mut [Matrix3<f64>; 36]) {
     let rr: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)]));
@@ -1805,9 +1808,8 @@ fn rotated_upper(r: &Matrix3<f64>, kb: &UpperSingle, c: f64, out: &mut [Matrix3<
             })
         });
         // g = c R t: g_ij = c Σ_m r_im t_mj
-        let g = |i: usize, j: usize| {
-            c * (rr[i][0] * t[0][j] + rr[i][1] * t[1][j] + rr[i][2] * t[2][j])
-        };
+        let g =
+            |i: usize, j: usize| c * (rr[i][0] * t[0][j] + rr[i][1] * t[1][j] + rr[i][2] * t[2][j]);
         *o = Matrix3::new(
             g(0, 0),
             g(0, 1),
@@ -2020,15 +2022,37 @@ mod tests {
         let u = SMatrix::<f64, 24, 1>::from_fn(|i, _| 1e-4 * ((i * 7 % 11) as f64 - 5.0));
         let (ours, dense, exact) = (upper_times(&c.upper_single(), &u), rounded * u, c.k * u);
         let scale = c.k.abs().max() * u.abs().max() * 24.0;
-        assert!((ours - dense).abs().max() <= 1e-14 * scale, "{}", (ours - dense).abs().max());
+        assert!(
+            (ours - dense).abs().max() <= 1e-14 * scale,
+            "{}",
+            (ours - dense).abs().max()
+        );
         let off = (ours - exact).abs().max();
-        assert!(off > 0.0 && off <= 2f64.powi(-24) * scale, "{off} against {scale}");
+        assert!(
+            off > 0.0 && off <= 2f64.powi(-24) * scale,
+            "{off} against {scale}"
+        );
+        // the rotated blocks: c R K_ab Rᵀ by nalgebra's products, to their rounding
+        let r = UnitQuaternion::from_euler_angles(0.3, -1.1, 2.0)
+            .to_rotation_matrix()
+            .into_inner();
+        let mut rotated = [Matrix3::zeros(); 36];
+        rotated_upper(&r, &c.upper_single(), 2.5e-4, &mut rotated);
         for a in 0..8 {
             for b in a..8 {
                 let blk: Matrix3<f64> = rounded.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
-                assert_eq!(upper_block(&c.upper_single(), a, b), blk, "block ({a}, {b})");
+                let want = r * blk * r.transpose() * 2.5e-4;
+                let got = rotated[upper_index(a, b)];
+                assert!(
+                    (got - want).abs().max() <= 1e-14 * c.k.abs().max(),
+                    "rotated block ({a}, {b}): {got} against {want}"
+                );
+                assert_eq!(
+                    upper_block(&c.upper_single(), a, b),
+                    blk,
+                    "block ({a}, {b})"
+                );
             }
         }
     }
-
 }

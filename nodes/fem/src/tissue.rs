@@ -3,7 +3,6 @@
 //! cutting ([`crate::cut`]). One [`Tissue::step`] runs the paper's phases (§3): collision,
 //! PDE/FEM/integration, propagation, branched-grid update, remeshing.
 
-use rustc_hash::FxHashMap;
 use crate::collide::{self, Intersections, LdiBackend, LdiParams, PartContact};
 use crate::contact::{contact_row, perpendiculars, ContactModel};
 use crate::error::SimError;
@@ -14,6 +13,7 @@ use crate::sim::{ContactSpring, Motion, Simulation, StepLimits, StepStats, Struc
 use crate::surface::Surface;
 use crate::tool::{Pose, Tool};
 use nalgebra::{Vector3, Vector6};
+use rustc_hash::FxHashMap;
 use std::time::Instant;
 
 /// Time of each phase of a cutting step, seconds; the paper's split (§4.1) is PDE/FEM/integration
