@@ -205,8 +205,6 @@ pub struct Simulation {
     load_scale: f64,
     /// Σ ½ uᵀ K u over the elements at the last force evaluation (corotational strain energy), J.
     strain_energy: f64,
-    /// The element loop's rotated blocks (`rotated_upper`), kept to skip clearing them.
-    rotated: Box<[Matrix3<f64>; 36]>,
     /// The dynamic step's single-precision K blocks, side by side ([`UpperCache`]).
     upper: UpperCache,
     /// Which K the dynamic step reads: single precision, but K itself in a static solve's
@@ -296,7 +294,6 @@ impl Simulation {
             springs: Vec::new(),
             load_scale: 1.0,
             strain_energy: 0.0,
-            rotated: Box::new([Matrix3::zeros(); 36]),
             upper: UpperCache::default(),
             step_k: KRead::Single,
             consistent_tangent: false,
@@ -689,6 +686,8 @@ impl Simulation {
             }
         }
         let mut energy = 0.0;
+        // an element's rotated blocks (`rotated_upper`), written whole for each element
+        let mut rotated_blocks = [Matrix3::zeros(); 36];
         for i in 0..which.len(self.grid.elements.len(), &self.free_elements) {
             let e = which.nth(i, &self.free_elements);
             let el = &self.grid.elements[e];
@@ -749,8 +748,8 @@ impl Simulation {
             };
             // the single path: all 36 rotated blocks at once, scaled by ck
             let rotated = upper.map(|kb| {
-                rotated_upper(&r, kb, ck, &mut self.rotated);
-                &self.rotated
+                rotated_upper(&r, kb, ck, &mut rotated_blocks);
+                &rotated_blocks
             });
             let block = |a: usize, b: usize| match rotated {
                 Some(gs) => gs[upper_index(a, b)],
