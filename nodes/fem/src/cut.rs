@@ -137,10 +137,13 @@ impl Tissue {
         let (mut removed, mut severed) = (0, 0);
         let mut touched: Vec<u32> = Vec::new();
         let mut severed_now: Vec<u64> = Vec::new();
+        // the cells whose elements or nodes were renumbered (the surface re-points those)
+        let mut renumbered: Vec<usize> = Vec::new();
         if !cut.voxels.is_empty() {
             let upd = self.sim.remove_voxels(&cut.voxels);
             removed = upd.removed_voxels;
             changed |= upd.topology_changed;
+            renumbered.extend(&upd.changed_cells);
             touched.extend_from_slice(&cut.voxels);
             severed += upd.severed.len();
             severed_now.extend(upd.severed);
@@ -190,6 +193,7 @@ impl Tissue {
             let (upd, n) = self.sim.sever_faces(&cut.faces);
             severed += n;
             changed |= upd.topology_changed;
+            renumbered.extend(&upd.changed_cells);
             severed_now.extend(upd.severed);
         }
         let dims = self.sim.grid.dims;
@@ -204,6 +208,7 @@ impl Tissue {
                 let mass = self.sim.grid.mass();
                 let upd = self.sim.remove_voxels(&frag);
                 changed |= upd.topology_changed;
+                renumbered.extend(&upd.changed_cells);
                 self.dropped_voxels += upd.removed_voxels;
                 self.dropped_mass += mass - self.sim.grid.mass();
                 touched.extend_from_slice(&frag);
@@ -215,8 +220,10 @@ impl Tissue {
         if removed + severed > 0 {
             self.surface.update_removed(&self.sim.grid, &touched);
             if changed {
-                // node numbers changed: re-point the embedding of every vertex
-                self.surface.refresh_nodes(&self.sim.grid);
+                // node numbers changed, only in these cells: re-point their vertices
+                renumbered.sort_unstable();
+                renumbered.dedup();
+                self.surface.refresh_cells(&self.sim.grid, &renumbered);
             }
         }
         let t2 = Instant::now();

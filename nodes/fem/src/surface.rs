@@ -409,7 +409,29 @@ impl Surface {
         }
     }
 
-    /// Refresh every vertex's embedding nodes (after the grid's topology changed).
+    /// Refresh the embedding nodes of the vertices in `cells` (coarse cell indices), after a
+    /// topology change that renumbered only the elements and nodes there
+    /// ([`crate::topology::TopologyUpdate::changed_cells`]): a vertex whose nodes changed is
+    /// classified again at the next [`Self::deform`], the rest keep their place in the stream.
+    /// What [`Self::refresh_nodes`] does for the whole surface.
+    pub fn refresh_cells(&mut self, grid: &BranchedGrid, cells: &[usize]) {
+        for &c in cells {
+            let Some(list) = self.cell_vertices.get(&(c as u32)) else {
+                continue;
+            };
+            for &v in list {
+                let vert = &mut self.vertices[v as usize];
+                let e = grid.voxel_element[vert.voxel as usize];
+                if vert.refs > 0 && e != NONE && vert.nodes != grid.elements[e as usize].nodes {
+                    vert.nodes = grid.elements[e as usize].nodes;
+                    vert.motion = 0;
+                    self.dirty.push(v);
+                }
+            }
+        }
+    }
+
+    /// Refresh every vertex's embedding nodes (after the grid's topology changed anywhere).
     pub fn refresh_nodes(&mut self, grid: &BranchedGrid) {
         self.moving_stale = true;
         for v in self.vertices.iter_mut() {

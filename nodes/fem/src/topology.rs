@@ -47,6 +47,11 @@ pub struct TopologyUpdate {
     /// Nodes (new numbering) whose state is interpolated: the old nodes (old numbering) and
     /// their trilinear weights (a refined cell's new nodes, inside the coarse element).
     pub interpolated: Vec<(u32, [u32; 8], [f64; 8])>,
+    /// The coarse cells (cell indices, ascending) whose elements came, went or changed nodes:
+    /// everything else kept its element and node numbers (numbering is stable: a removed
+    /// element or node takes the last one's place), so the surface re-points only the vertices
+    /// in these cells ([`crate::surface::Surface::refresh_cells`]).
+    pub changed_cells: Vec<usize>,
 }
 
 impl BranchedGrid {
@@ -348,7 +353,11 @@ impl BranchedGrid {
                     .collect::<Vec<_>>(),
                 "cell {c:?}'s element list"
             );
-            self.cells.insert(ci, list);
+            if list.is_empty() {
+                self.cells.remove(&ci);
+            } else {
+                self.cells.insert(ci, list);
+            }
         }
 
         // node sharing at every lattice point around the affected cells
@@ -360,12 +369,32 @@ impl BranchedGrid {
         }
         let mut renamed: FxHashSet<u32> = FxHashSet::default();
         let mut pending = Vec::new();
-        self.reshare_points(points, &dead, &mut node_source, &mut renamed, &mut pending);
+        // the nodes that may have lost their last element: the dead elements' and those the
+        // resharing replaced
+        let mut released: Vec<u32> = dead
+            .iter()
+            .flat_map(|&e| self.elements[e as usize].nodes)
+            .collect();
+        self.reshare_points(
+            points,
+            &dead,
+            &mut node_source,
+            &mut renamed,
+            &mut pending,
+            &mut released,
+        );
         self.set_hanging(pending);
         upd.new_nodes = node_source.len() - old_nodes as usize;
+        let mut changed: BTreeSet<usize> = affected_cells
+            .iter()
+            .map(|c| cell_index([c[0] as usize, c[1] as usize, c[2] as usize], self.cell_dims))
+            .collect();
+        changed.extend(renamed.iter().map(|&e| self.element_cell(e)));
 
         let src = self.compact_elements(&dead, &element_source);
-        let (nsrc, nodes_dropped, _) = self.compact_nodes(&node_source, old_nodes);
+        let (nsrc, nodes_dropped, _) =
+            self.compact_nodes(&node_source, old_nodes, released, &mut changed);
+        upd.changed_cells = changed.into_iter().collect();
 
         upd.cells_removed = dead.len();
         upd.splits = split_set.len();
@@ -388,79 +417,119 @@ impl BranchedGrid {
         upd
     }
 
-    /// Drop the dead elements and renumber the rest (voxels, cells follow); each kept
-    /// element's source (the element whose state it inherits).
+    /// Element e's coarse cell (cell index).
+    fn element_cell(&self, e: u32) -> usize {
+        let c = self.elements[e as usize].cell;
+        cell_index([c[0] as usize, c[1] as usize, c[2] as usize], self.cell_dims)
+    }
+
+    /// Drop the dead elements, each one's place taken by the last element (so that no other
+    /// element is renumbered: the cost is the cut's, not a pass over the body); each kept
+    /// element's source (the element whose state it inherits). A moved element's voxels and
+    /// its cell's list follow it. The dead are already out of their cells' lists.
     fn compact_elements(&mut self, dead: &FxHashSet<u32>, element_source: &[u32]) -> Vec<u32> {
-        if dead.is_empty() {
-            // nothing to drop: the numbering stands (a cut that only severs, the common case,
-            // costs the cut's cells, not a pass over the body)
-            return element_source.to_vec();
-        }
-        let mut emap = vec![NONE; self.elements.len()];
-        let mut kept = Vec::with_capacity(self.elements.len());
-        let mut src = Vec::with_capacity(self.elements.len());
-        for (e, el) in std::mem::take(&mut self.elements).into_iter().enumerate() {
-            if dead.contains(&(e as u32)) {
+        let mut src = element_source.to_vec();
+        let mut order: Vec<u32> = dead.iter().copied().collect();
+        order.sort_unstable_by(|a, b| b.cmp(a));
+        // descending: every dead element above the current one is gone, so the last is alive
+        for d in order {
+            let last = (self.elements.len() - 1) as u32;
+            self.elements.swap_remove(d as usize);
+            src.swap_remove(d as usize);
+            if d == last {
                 continue;
             }
-            emap[e] = kept.len() as u32;
-            kept.push(el);
-            src.push(element_source[e]);
-        }
-        self.elements = kept;
-        for v in self.voxel_element.iter_mut() {
-            if *v != NONE {
-                *v = emap[*v as usize];
+            for &g in &self.elements[d as usize].voxels {
+                self.voxel_element[g as usize] = d;
             }
+            let ci = self.element_cell(d);
+            let list = self
+                .cells
+                .get_mut(&ci)
+                .expect("a live element is in its cell's list");
+            let at = list
+                .iter()
+                .position(|&e| e == last)
+                .expect("a live element is in its cell's list");
+            list[at] = d;
+            // ascending, as a fresh build lists them
+            list.sort_unstable();
         }
-        for list in self.cells.values_mut() {
-            for e in list.iter_mut() {
-                *e = emap[*e as usize];
-            }
-        }
-        self.cells.retain(|_, l| !l.is_empty());
         src
     }
 
-    /// Drop the nodes no element uses any more and renumber the rest; each kept node's source
-    /// (a node that existed before the update), whether any old node went, and the renumbering
-    /// (index before → after, or NONE).
-    fn compact_nodes(&mut self, node_source: &[u32], old_nodes: u32) -> (Vec<u32>, bool, Vec<u32>) {
-        let total_nodes = node_source.len();
-        let mut used = vec![false; total_nodes];
-        for el in &self.elements {
-            for &n in &el.nodes {
-                used[n as usize] = true;
+    /// Drop the nodes of `released` (nodes that may have lost their last element) that no
+    /// element uses any more, each one's place taken by the last node, so that only the elements
+    /// at the moved node's lattice point are renumbered (their cells go to `changed`). Returns
+    /// each node's source (a node that existed before the update), whether an old node went, and
+    /// the renumbering of a node before → after (None: dropped).
+    fn compact_nodes(
+        &mut self,
+        node_source: &[u32],
+        old_nodes: u32,
+        mut released: Vec<u32>,
+        changed: &mut BTreeSet<usize>,
+    ) -> (Vec<u32>, bool, impl Fn(u32) -> Option<u32>) {
+        let none = FxHashSet::default();
+        let uses = |g: &Self, n: u32| {
+            g.members_at(g.node_corner[n as usize], &none)
+                .iter()
+                .any(|&(e, a)| g.elements[e as usize].nodes[a] == n)
+        };
+        released.sort_unstable();
+        released.dedup();
+        let mut unused: Vec<u32> = released.into_iter().filter(|&n| !uses(self, n)).collect();
+        unused.reverse();
+        // where each original node is now (only those moved or dropped), and which original
+        // node each moved-to place holds
+        let mut now: FxHashMap<u32, Option<u32>> = FxHashMap::default();
+        let mut holds: FxHashMap<u32, u32> = FxHashMap::default();
+        let mut old_dropped = false;
+        for h in unused {
+            // descending: every unused node above h is gone, so the last is used
+            let last = (self.node_corner.len() - 1) as u32;
+            let gone = holds.remove(&h).unwrap_or(h);
+            now.insert(gone, None);
+            old_dropped |= gone < old_nodes;
+            self.hanging.remove(&h);
+            self.node_corner.swap_remove(h as usize);
+            if h == last {
+                continue;
             }
-        }
-        let mut nmap = vec![NONE; total_nodes];
-        let mut corners = Vec::new();
-        let mut nsrc = Vec::new();
-        for n in 0..total_nodes {
-            if used[n] {
-                nmap[n] = corners.len() as u32;
-                corners.push(self.node_corner[n]);
-                // chase duplicates back to a node that existed before the update
-                let mut s = node_source[n];
-                while s >= old_nodes {
-                    s = node_source[s as usize];
+            let moved = holds.remove(&last).unwrap_or(last);
+            now.insert(moved, Some(h));
+            holds.insert(h, moved);
+            for (e, a) in self.members_at(self.node_corner[h as usize], &none) {
+                if self.elements[e as usize].nodes[a] == last {
+                    self.elements[e as usize].nodes[a] = h;
+                    changed.insert(self.element_cell(e));
                 }
-                nsrc.push(s);
+            }
+            if let Some(m) = self.hanging.remove(&last) {
+                self.hanging.insert(h, m);
+            }
+            // a moved node can be a master of hanging nodes (a coarse element's corner)
+            for m in self.hanging.values_mut() {
+                for (k, _) in m.iter_mut() {
+                    if *k == last {
+                        *k = h;
+                    }
+                }
             }
         }
-        let nodes_dropped = nsrc.len() < old_nodes as usize;
-        for el in &mut self.elements {
-            for n in el.nodes.iter_mut() {
-                *n = nmap[*n as usize];
+        // chase duplicates back to a node that existed before the update
+        let chase = |n: u32| {
+            let mut s = node_source[n as usize];
+            while s >= old_nodes {
+                s = node_source[s as usize];
             }
-        }
-        self.hanging = std::mem::take(&mut self.hanging)
-            .into_iter()
-            .filter(|(n, _)| nmap[*n as usize] != NONE)
-            .map(|(n, m)| (nmap[n as usize], m.map(|(k, w)| (nmap[k as usize], w))))
+            s
+        };
+        let nsrc: Vec<u32> = (0..self.node_corner.len() as u32)
+            .map(|n| chase(holds.get(&n).copied().unwrap_or(n)))
             .collect();
-        self.node_corner = corners;
-        (nsrc, nodes_dropped, nmap)
+        let map = move |n: u32| now.get(&n).copied().unwrap_or(Some(n));
+        (nsrc, old_dropped, map)
     }
 
     /// The elements across face (axis d, `side` 0 low / 1 high) of element e that a voxel of e
@@ -561,6 +630,7 @@ impl BranchedGrid {
         node_source: &mut Vec<u32>,
         renamed: &mut FxHashSet<u32>,
         pending: &mut Vec<([u32; 3], u32, u32, usize, usize)>,
+        released: &mut Vec<u32>,
     ) {
         let members = self.members_at(p, dead);
         if members.is_empty() {
@@ -616,9 +686,11 @@ impl BranchedGrid {
         }
         for (i, &(e, a)) in members.iter().enumerate() {
             let id = group_node[&uf.find(i)];
-            if self.elements[e as usize].nodes[a] != id {
+            let was = self.elements[e as usize].nodes[a];
+            if was != id {
                 self.elements[e as usize].nodes[a] = id;
                 renamed.insert(e);
+                released.push(was);
             }
         }
         // hanging groups at p: their constraints are set once every point is shared
@@ -644,9 +716,10 @@ impl BranchedGrid {
         node_source: &mut Vec<u32>,
         renamed: &mut FxHashSet<u32>,
         pending: &mut Vec<([u32; 3], u32, u32, usize, usize)>,
+        released: &mut Vec<u32>,
     ) {
         for &p in &points {
-            self.reshare_point(p, dead, node_source, renamed, pending);
+            self.reshare_point(p, dead, node_source, renamed, pending, released);
         }
         let again: BTreeSet<[u32; 3]> = self
             .hanging
@@ -659,7 +732,7 @@ impl BranchedGrid {
             .map(|(h, _)| self.node_corner[*h as usize])
             .collect();
         for p in again {
-            self.reshare_point(p, dead, node_source, renamed, pending);
+            self.reshare_point(p, dead, node_source, renamed, pending, released);
         }
     }
 
@@ -788,16 +861,26 @@ impl BranchedGrid {
         }
         let mut renamed: FxHashSet<u32> = FxHashSet::default();
         let mut pending = Vec::new();
-        self.reshare_points(points, &dead, &mut node_source, &mut renamed, &mut pending);
+        // the placeholders, and the nodes of the elements refined away, may be left unused
+        let mut released: Vec<u32> = (old_nodes..node_source.len() as u32).collect();
+        released.extend(dead.iter().flat_map(|&e| self.elements[e as usize].nodes));
+        self.reshare_points(
+            points,
+            &dead,
+            &mut node_source,
+            &mut renamed,
+            &mut pending,
+            &mut released,
+        );
         self.set_hanging(pending);
+        let mut changed: BTreeSet<usize> = todo.iter().copied().collect();
+        changed.extend(renamed.iter().map(|&e| self.element_cell(e)));
         let src = self.compact_elements(&dead, &element_source);
-        let (nsrc, _, nmap) = self.compact_nodes(&node_source, old_nodes);
+        let (nsrc, _, nmap) = self.compact_nodes(&node_source, old_nodes, released, &mut changed);
+        upd.changed_cells = changed.into_iter().collect();
         upd.interpolated = interp
             .into_iter()
-            .filter_map(|(n, (old, w))| {
-                let m = nmap[n as usize];
-                (m != NONE).then_some((m, old, w))
-            })
+            .filter_map(|(n, (old, w))| nmap(n).map(|m| (m, old, w)))
             .collect();
         upd.interpolated.sort_by_key(|t| t.0);
         upd.new_nodes = nsrc.len().saturating_sub(old_nodes as usize);

@@ -284,16 +284,48 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
     s.deform(&x, &fixed, &frame);
     let dims = scene.volume.dims;
     let mut kept = 0;
-    for cut in 0..6 {
+    let (mut removals, mut nodes_dropped) = (0, false);
+    for cut in 0..8 {
         let mut touched = Vec::new();
         let (ci, ck) = (dims[0] / 2 + cut, dims[2] / 2);
-        let changed = if cut % 2 == 1 {
+        let mut renumbered = Vec::new();
+        let changed = if cut == 6 {
+            // a cap of the body, whole cells of it: elements and nodes go, others take
+            // their numbers
+            for g in 0..grid.voxel_element.len() {
+                if grid.voxel_coords(g)[0] < dims[0] / 4
+                    && grid.voxel_element[g] != incise_fem::grid::NONE
+                {
+                    touched.push(g as u32);
+                }
+            }
+            let nodes = grid.nodes();
+            let upd = grid.remove_voxels(&touched);
+            removals = upd.cells_removed;
+            nodes_dropped = upd.node_source.len() < nodes;
+            renumbered = upd.changed_cells;
+            upd.topology_changed
+        } else if cut == 7 {
+            // a sheet across several cells: splits and duplicated nodes
+            let faces: Vec<u64> = (0..dims[1] / 2)
+                .flat_map(|j| (0..dims[2]).map(move |k| (j, k)))
+                .map(|(j, k)| 3 * scene.volume.index(dims[0] / 2 - 3, j, k) as u64)
+                .collect();
+            let (upd, _) = grid.sever_faces(&faces);
+            renumbered = upd.changed_cells.clone();
+            for &f in &upd.severed {
+                let g = (f / 3) as u32;
+                touched.extend([g, g + 1]);
+            }
+            upd.topology_changed
+        } else if cut % 2 == 1 {
             // severed, not removed: a few faces along y at the middle, and a slab of them
             let faces: Vec<u64> = (0..dims[1])
                 .filter(|&j| cut == 5 || j % 5 == 0)
                 .map(|j| 3 * scene.volume.index(ci, j, ck) as u64)
                 .collect();
             let (upd, _) = grid.sever_faces(&faces);
+            renumbered = upd.changed_cells.clone();
             for &f in &upd.severed {
                 let g = (f / 3) as u32;
                 touched.extend([g, g + 1]);
@@ -307,13 +339,16 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
                     touched.push(g as u32);
                 }
             }
-            grid.remove_voxels(&touched).topology_changed
+            let upd = grid.remove_voxels(&touched);
+            renumbered = upd.changed_cells;
+            upd.topology_changed
         };
         kept += usize::from(!changed);
         assert!(!touched.is_empty(), "cut {cut} cut nothing");
         s.update_removed(&grid, &touched);
         if changed {
-            s.refresh_nodes(&grid);
+            // only the cells the update renumbered: the rest kept their numbers
+            s.refresh_cells(&grid, &renumbered);
         }
         let (x, fixed) = state(&grid);
         s.deform(&x, &fixed, &frame);
@@ -331,6 +366,7 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
             );
         }
     }
-    // (a cut that changes the topology re-embeds every vertex: the update is the others')
     assert!(kept >= 2, "only {kept} cuts kept the topology");
+    assert!(kept <= 5, "only {} cuts changed the topology", 8 - kept);
+    assert!(removals > 0 && nodes_dropped, "the cap removed no element or node");
 }
