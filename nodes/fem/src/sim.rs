@@ -12,7 +12,7 @@ use crate::error::SimError;
 use crate::grid::{BranchedGrid, NONE};
 use crate::hex::{self, Mat24};
 use crate::rotation;
-use crate::solver::{LinearSolver, Method, SolveStats, System};
+use crate::solver::{LinearSolver, Method, SolveStats, System, BLOCK_VALUES};
 use crate::volume::Frame;
 use nalgebra::{Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector3};
 use std::sync::Arc;
@@ -225,8 +225,19 @@ pub struct Simulation {
     /// corotated rest shape would carry the node round (measured on the brain's soak: one
     /// node 9 m from rest at 210 m/s); where the material is, its shape gradient is ~1/64.
     rotation_point: Vec<[f64; 3]>,
-    /// Free-node equation number of each node, or NONE.
+    /// Free-node equation number (dof block) of each node, or NONE; and each dof block's node.
+    /// A fresh build numbers them in node order; a topology change keeps every number it can
+    /// (a freed one taken by the last, new ones at the end: [`Simulation::update_pattern`]).
     eq: Vec<u32>,
+    dof_node: Vec<u32>,
+    /// Each dof block's neighbours (the dof blocks an element joins it to), ascending: the
+    /// system's block pattern, kept so that a topology change recomputes only the rows it
+    /// touched.
+    rows: Vec<Vec<u32>>,
+    /// Topology changes whose pattern was updated where they reached, and the rows the last one
+    /// recomputed (what a test and the cut's cost read).
+    pub(crate) pattern_updates: u64,
+    pub(crate) rows_recomputed: usize,
     /// The elements through which a free unknown moves (a corner free, or hanging from a free
     /// master), ascending: the others — all corners held, the skull's half of the brain — have
     /// neither a force on a free dof nor a block in the system, and a step skips them.
@@ -306,6 +317,10 @@ impl Simulation {
             params,
             grid,
             eq: Vec::new(),
+            dof_node: Vec::new(),
+            rows: Vec::new(),
+            pattern_updates: 0,
+            rows_recomputed: 0,
             free_elements: Vec::new(),
             blocks: Vec::new(),
             hang: Vec::new(),
@@ -351,11 +366,11 @@ impl Simulation {
         self.update_rotation_points();
         let nn = self.grid.nodes();
         self.eq = vec![NONE; nn];
-        let mut nf = 0u32;
+        self.dof_node.clear();
         for n in 0..nn {
             if !self.fixed[n] && !self.grid.hanging.contains_key(&(n as u32)) {
-                self.eq[n] = nf;
-                nf += 1;
+                self.eq[n] = self.dof_node.len() as u32;
+                self.dof_node.push(n as u32);
             }
         }
         // a hanging node's unknowns are its masters' (x_h = Σ w x_m)
@@ -373,7 +388,18 @@ impl Simulation {
                 (h, list)
             })
             .collect();
-        let mut expand: Vec<Vec<(u32, f64)>> = (0..nn)
+        let expand = self.expansions();
+        self.rows = self.rows_from(&expand);
+        self.system = System::from_block_pattern(&self.rows);
+        self.blocks = (0..self.grid.elements.len())
+            .map(|e| self.element_blocks(e))
+            .collect();
+        self.finish_pattern(Some(&expand));
+    }
+
+    /// Each node's unknowns with weights: its own dof block, its masters' (hanging), or none.
+    fn expansions(&self) -> Vec<Vec<(u32, f64)>> {
+        let mut expand: Vec<Vec<(u32, f64)>> = (0..self.grid.nodes())
             .map(|n| {
                 let e = self.eq[n];
                 if e != NONE {
@@ -386,13 +412,12 @@ impl Simulation {
         for (h, list) in &self.hang {
             expand[*h as usize] = list.clone();
         }
-        self.free_elements = (0..self.grid.elements.len() as u32)
-            .filter(|&e| {
-                let el = &self.grid.elements[e as usize];
-                el.nodes.iter().any(|&a| !expand[a as usize].is_empty())
-            })
-            .collect();
-        let mut nb: Vec<Vec<u32>> = vec![Vec::new(); nf as usize];
+        expand
+    }
+
+    /// Every dof block's neighbours from the elements, ascending (the full build's pattern).
+    fn rows_from(&self, expand: &[Vec<(u32, f64)>]) -> Vec<Vec<u32>> {
+        let mut nb: Vec<Vec<u32>> = vec![Vec::new(); self.dof_node.len()];
         for el in &self.grid.elements {
             for &a in &el.nodes {
                 for &(ea, _) in &expand[a as usize] {
@@ -408,7 +433,51 @@ impl Simulation {
             l.sort_unstable();
             l.dedup();
         }
-        self.system = System::from_block_pattern(&nb);
+        nb
+    }
+
+    /// Element e's block value indices (corner pair (a, b): block (eq a, eq b)'s entry (0, 0)).
+    fn element_blocks(&self, e: usize) -> [u32; 64] {
+        let el = &self.grid.elements[e];
+        let mut blk = [NONE; 64];
+        for a in 0..8 {
+            let ea = self.eq[el.nodes[a] as usize];
+            if ea == NONE {
+                continue;
+            }
+            for b in 0..8 {
+                let eb = self.eq[el.nodes[b] as usize];
+                if eb == NONE {
+                    continue;
+                }
+                let s = self
+                    .system
+                    .slot(ea, eb)
+                    .expect("the pattern holds the element's blocks");
+                blk[a * 8 + b] = System::at(s, 0, 0) as u32;
+            }
+        }
+        blk
+    }
+
+    /// What follows the pattern and the element blocks: the free elements, the hanging blocks,
+    /// the first writes, the solvers' analyses, the buffers.
+    /// `expand`: [`Self::expansions`] where nodes hang (none: every node is its own dof block
+    /// or none).
+    fn finish_pattern(&mut self, expand: Option<&[Vec<(u32, f64)>]>) {
+        let nn = self.grid.nodes();
+        let moves = |a: u32| match expand {
+            Some(x) => !x[a as usize].is_empty(),
+            None => self.eq[a as usize] != NONE,
+        };
+        self.free_elements = (0..self.grid.elements.len() as u32)
+            .filter(|&e| {
+                self.grid.elements[e as usize]
+                    .nodes
+                    .iter()
+                    .any(|&a| moves(a))
+            })
+            .collect();
         let block = |i: u32, j: u32| -> u32 {
             let s = self
                 .system
@@ -416,28 +485,6 @@ impl Simulation {
                 .expect("the pattern holds the element's blocks");
             System::at(s, 0, 0) as u32
         };
-        self.blocks = self
-            .grid
-            .elements
-            .iter()
-            .map(|el| {
-                let mut blk = [NONE; 64];
-                for a in 0..8 {
-                    let ea = self.eq[el.nodes[a] as usize];
-                    if ea == NONE {
-                        continue;
-                    }
-                    for b in 0..8 {
-                        let eb = self.eq[el.nodes[b] as usize];
-                        if eb == NONE {
-                            continue;
-                        }
-                        blk[a * 8 + b] = block(ea, eb);
-                    }
-                }
-                blk
-            })
-            .collect();
         let hanging = |n: u32| self.grid.hanging.contains_key(&n) && !self.fixed[n as usize];
         self.hanging_blocks = self
             .grid
@@ -445,9 +492,9 @@ impl Simulation {
             .iter()
             .map(|el| {
                 let mut out = Vec::new();
-                if !el.nodes.iter().any(|&n| hanging(n)) {
+                let Some(expand) = expand.filter(|_| el.nodes.iter().any(|&n| hanging(n))) else {
                     return out;
-                }
+                };
                 for a in 0..8 {
                     for b in a..8 {
                         if !hanging(el.nodes[a]) && !hanging(el.nodes[b]) {
@@ -486,6 +533,179 @@ impl Simulation {
         let n = self.system.n;
         self.rhs = vec![0.0; n];
         self.sol = vec![0.0; n];
+    }
+
+    /// The pattern after a topology change, recomputed only where the change reached (what
+    /// the issue calls incremental sparsity): every dof block keeps its number but those of
+    /// dropped nodes (the last takes each one's), the created nodes' come at the end; the rows
+    /// recomputed are those at the corners of the cells the grid renumbered
+    /// ([`crate::topology::TopologyUpdate::changed_cells`]) and those of a renumbered dof and
+    /// its neighbours; the elements that meet none of them keep their blocks, shifted by their
+    /// columns' moves. False (nothing done) where hanging nodes or refined cells are in play:
+    /// their constraints reach past the changed cells, and [`Self::build_pattern`] is used.
+    fn update_pattern(&mut self, upd: &crate::topology::TopologyUpdate) -> bool {
+        if !self.hang.is_empty()
+            || !self.grid.hanging.is_empty()
+            || !self.grid.refined.is_empty()
+            || self.rows.len() != self.dof_node.len()
+        {
+            return false;
+        }
+        self.update_rotation_points();
+        let nn = self.grid.nodes();
+        let none = rustc_hash::FxHashSet::default();
+        // the dof blocks follow their nodes; a dropped node's is freed
+        let mut freed: Vec<u32> = Vec::new();
+        let mut follow: Vec<(u32, u32)> = Vec::new();
+        for &(before, after) in &upd.node_moves {
+            let d = self.eq[before as usize];
+            if d == NONE {
+                continue;
+            } else if after == NONE {
+                freed.push(d);
+            } else {
+                follow.push((after, d));
+            }
+        }
+        for &(before, _) in &upd.node_moves {
+            self.eq[before as usize] = NONE;
+        }
+        self.eq.resize(nn, NONE);
+        for &(after, d) in &follow {
+            self.eq[after as usize] = d;
+            self.dof_node[d as usize] = after;
+        }
+        // the dof blocks whose rows are recomputed
+        let mut dirty: rustc_hash::FxHashSet<u32> = rustc_hash::FxHashSet::default();
+        // a freed number is taken by the last dof block (descending: the last is alive); its
+        // neighbours' rows name it
+        freed.sort_unstable_by(|a, b| b.cmp(a));
+        let freed_set: rustc_hash::FxHashSet<u32> = freed.iter().copied().collect();
+        let mut renamed: rustc_hash::FxHashMap<u32, u32> = Default::default();
+        let mut holds: rustc_hash::FxHashMap<u32, u32> = Default::default();
+        for f in freed {
+            let last = (self.dof_node.len() - 1) as u32;
+            self.dof_node.swap_remove(f as usize);
+            self.rows.swap_remove(f as usize);
+            if f == last {
+                continue;
+            }
+            let orig = holds.remove(&last).unwrap_or(last);
+            holds.insert(f, orig);
+            renamed.insert(orig, f);
+            self.eq[self.dof_node[f as usize] as usize] = f;
+        }
+        for &now in renamed.values() {
+            dirty.insert(now);
+            for &q in &self.rows[now as usize] {
+                if !freed_set.contains(&q) {
+                    dirty.insert(renamed.get(&q).copied().unwrap_or(q));
+                }
+            }
+        }
+        // the created nodes that move get new numbers at the end
+        for &n in &upd.created_nodes {
+            if !self.fixed[n as usize] {
+                let d = self.dof_node.len() as u32;
+                self.eq[n as usize] = d;
+                self.dof_node.push(n);
+                self.rows.push(Vec::new());
+                dirty.insert(d);
+            }
+        }
+        // the rows at the corners of the renumbered cells
+        let big = 1u32 << self.grid.levels;
+        let cd = self.grid.cell_dims;
+        for &c in &upd.changed_cells {
+            let cc = [c % cd[0], (c / cd[0]) % cd[1], c / (cd[0] * cd[1])];
+            for k in 0..8 {
+                let p: [u32; 3] = std::array::from_fn(|d| (cc[d] as u32 + ((k >> d) & 1)) * big);
+                for (e, a) in self.grid.members_at(p, &none) {
+                    let d = self.eq[self.grid.elements[e as usize].nodes[a] as usize];
+                    if d != NONE {
+                        dirty.insert(d);
+                    }
+                }
+            }
+        }
+        // those rows again, from the elements at their nodes; the elements there are the ones
+        // whose blocks are looked up again
+        let mut recompute: rustc_hash::FxHashSet<u32> =
+            upd.created_elements.iter().copied().collect();
+        for &d in &dirty {
+            let n = self.dof_node[d as usize];
+            let mut row = Vec::new();
+            for (e, a) in self
+                .grid
+                .members_at(self.grid.node_corner[n as usize], &none)
+            {
+                let el = &self.grid.elements[e as usize];
+                if el.nodes[a] != n {
+                    continue;
+                }
+                recompute.insert(e);
+                row.extend(
+                    el.nodes
+                        .iter()
+                        .map(|&m| self.eq[m as usize])
+                        .filter(|&q| q != NONE),
+                );
+            }
+            row.sort_unstable();
+            row.dedup();
+            self.rows[d as usize] = row;
+        }
+        self.pattern_updates += 1;
+        self.rows_recomputed = dirty.len();
+        // the element blocks follow their elements, then shift with their columns
+        let old_ptr = std::mem::take(&mut self.system.nb_ptr);
+        self.system = System::from_block_pattern(&self.rows);
+        let moved: Vec<(u32, [u32; 64])> = upd
+            .element_moves
+            .iter()
+            .filter(|m| m.1 != NONE)
+            .map(|&(before, after)| (after, self.blocks[before as usize]))
+            .collect();
+        self.blocks.resize(self.grid.elements.len(), [NONE; 64]);
+        for (after, blk) in moved {
+            self.blocks[after as usize] = blk;
+        }
+        for e in 0..self.grid.elements.len() {
+            if recompute.contains(&(e as u32)) {
+                self.blocks[e] = self.element_blocks(e);
+                continue;
+            }
+            let nodes = self.grid.elements[e].nodes;
+            for (b, &nb) in nodes.iter().enumerate() {
+                let eb = self.eq[nb as usize];
+                if eb == NONE {
+                    continue;
+                }
+                let shift = (BLOCK_VALUES * self.system.nb_ptr[eb as usize]) as i64
+                    - (BLOCK_VALUES * old_ptr[eb as usize]) as i64;
+                for a in 0..8 {
+                    let v = &mut self.blocks[e][a * 8 + b];
+                    if *v != NONE {
+                        *v = (*v as i64 + shift) as u32;
+                    }
+                }
+            }
+        }
+        #[cfg(debug_assertions)]
+        {
+            let expand = self.expansions();
+            assert_eq!(self.rows, self.rows_from(&expand), "the updated pattern");
+            for e in 0..self.grid.elements.len() {
+                assert_eq!(
+                    self.blocks[e],
+                    self.element_blocks(e),
+                    "element {e}'s blocks"
+                );
+            }
+        }
+        // no node hangs here
+        self.finish_pattern(None);
+        true
     }
 
     /// Each block's first write in [`Simulation::forces_and_assemble`]'s order (elements
@@ -631,7 +851,9 @@ impl Simulation {
         }
         self.mass = lumped_mass(&self.grid);
         if upd.topology_changed {
-            self.build_pattern();
+            if !self.update_pattern(upd) {
+                self.build_pattern();
+            }
         } else {
             self.update_rotation_points();
         }
@@ -2052,6 +2274,124 @@ mod tests {
                     "block ({a}, {b})"
                 );
             }
+        }
+    }
+
+    /// A topology change recomputes the pattern's rows only around the cells it renumbered:
+    /// the rows and element blocks are a full build's for the same dof numbers (cell removals
+    /// that drop nodes, splits, duplicated nodes), few rows are recomputed, and the step on the
+    /// updated pattern moves the body as one on a pattern built afresh (numbered in node order).
+    #[test]
+    fn a_topology_change_updates_the_pattern_only_where_it_reached() {
+        let scene = crate::scene::open("brain", Some(2)).unwrap();
+        let make = || {
+            let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
+            for n in 0..sim.x.len() {
+                if !sim.fixed[n] {
+                    sim.f_ext[n] = Vector3::new(0.0, 2e-4, -3e-4);
+                }
+            }
+            for _ in 0..2 {
+                sim.step().unwrap();
+            }
+            sim
+        };
+        let (mut a, mut b) = (make(), make());
+        let g = a.grid.clone();
+        let d = g.dims;
+        let present = |v: usize| g.voxel_element[v] != NONE;
+        let xs: Vec<usize> = (0..g.voxel_element.len())
+            .filter(|&v| present(v))
+            .map(|v| g.voxel_coords(v)[0])
+            .collect();
+        let (x0, x1) = (*xs.iter().min().unwrap(), *xs.iter().max().unwrap());
+        let mid = (x0 + x1) / 2;
+        // the first column of cells along x, emptied
+        let edge = ((x0 >> g.levels) + 1) << g.levels;
+        // a cap of the body (whole cells go, their nodes with them), a sheet severed across
+        // cells, a one-voxel slab through the middle
+        let cap: Vec<u32> = (0..g.voxel_element.len())
+            .filter(|&v| present(v) && g.voxel_coords(v)[0] < edge)
+            .map(|v| v as u32)
+            .collect();
+        let sheet: Vec<u64> = (0..g.voxel_element.len())
+            .filter(|&v| {
+                let c = g.voxel_coords(v);
+                c[0] == mid + 3 && c[1] < d[1] / 2 && present(v) && present(v + 1)
+            })
+            .map(|v| crate::grid::face_key(v, 0))
+            .collect();
+        let slab: Vec<u32> = (0..g.voxel_element.len())
+            .filter(|&v| {
+                let c = g.voxel_coords(v);
+                present(v) && c[0] == mid - 6 && c[2] > d[2] / 2 && c[1] > d[1] / 3
+            })
+            .map(|v| v as u32)
+            .collect();
+        for (k, cut) in [0, 1, 2].into_iter().enumerate() {
+            let before = a.pattern_updates;
+            let upd = match cut {
+                0 => a.remove_voxels(&cap),
+                1 => a.sever_faces(&sheet).0,
+                _ => a.remove_voxels(&slab),
+            };
+            match cut {
+                0 => {
+                    let _ = b.remove_voxels(&cap);
+                    assert!(upd.cells_removed > 0, "the cap removed no element");
+                    assert!(
+                        upd.node_moves.iter().any(|m| m.1 == NONE),
+                        "the cap dropped no node"
+                    );
+                }
+                1 => {
+                    let _ = b.sever_faces(&sheet);
+                }
+                _ => {
+                    let _ = b.remove_voxels(&slab);
+                }
+            }
+            assert!(upd.topology_changed, "cut {k} changed no topology");
+            assert_eq!(
+                a.pattern_updates,
+                before + 1,
+                "cut {k}: updated, not rebuilt"
+            );
+            assert!(
+                a.rows_recomputed > 0 && 4 * a.rows_recomputed < a.rows.len(),
+                "cut {k}: {} of {} rows recomputed",
+                a.rows_recomputed,
+                a.rows.len()
+            );
+            let expand = a.expansions();
+            assert_eq!(a.rows, a.rows_from(&expand), "cut {k}: the updated pattern");
+            for e in 0..a.grid.elements.len() {
+                assert_eq!(
+                    a.blocks[e],
+                    a.element_blocks(e),
+                    "cut {k}: element {e}'s blocks"
+                );
+            }
+            // b's dofs numbered afresh, in node order
+            b.build_pattern();
+            assert_ne!(
+                a.eq, b.eq,
+                "cut {k}: the numbers kept are not a fresh build's"
+            );
+            for _ in 0..2 {
+                a.step().unwrap();
+                b.step().unwrap();
+            }
+            let moved = (0..a.x.len())
+                .map(|n| (b.x[n] - b.rest[n]).norm())
+                .fold(0.0, f64::max);
+            let off = (0..a.x.len())
+                .map(|n| (a.x[n] - b.x[n]).norm())
+                .fold(0.0, f64::max);
+            assert!(
+                moved > 1e-3 && off <= 1e-8 * moved,
+                "cut {k}: {off} m apart of {moved} m"
+            );
         }
     }
 }

@@ -136,7 +136,9 @@ impl std::str::FromStr for Method {
 }
 
 /// A symmetric matrix stored with both triangles in 3×3 node blocks: the pattern as CSC
-/// (`col_ptr`, `row_idx`: what the factorisations analyse) and the values block by block.
+/// ([`System::symbolic`]: what the factorisations analyse, made at its first use — the
+/// multigrid's fine and inner levels are never factorised, and a topology change would
+/// otherwise pay 9 indices per block again) and the values block by block.
 ///
 /// Node block b's column couples to blocks `nb[s]`, s in `nb_ptr[b]..nb_ptr[b + 1]` (sorted);
 /// block s holds A(3 nb[s] + r, 3b + c) at `values[9s + 3r + c]` ([`System::at`]): by rows. A
@@ -148,8 +150,8 @@ impl std::str::FromStr for Method {
 #[derive(Clone, Debug, Default)]
 pub struct System {
     pub n: usize,
-    pub col_ptr: Vec<usize>,
-    pub row_idx: Vec<usize>,
+    /// The scalar CSC pattern (`col_ptr`, `row_idx`), from the block pattern when first asked.
+    csc: std::sync::OnceLock<(Vec<usize>, Vec<usize>)>,
     pub values: Vec<f64>,
     /// Value index of each diagonal entry.
     pub diag: Vec<usize>,
@@ -165,26 +167,14 @@ impl System {
     pub fn from_block_pattern(neighbours: &[Vec<u32>]) -> Self {
         let nn = neighbours.len();
         let n = 3 * nn;
-        let mut col_ptr = Vec::with_capacity(n + 1);
-        let mut row_idx = Vec::new();
-        col_ptr.push(0);
-        for (b, nb) in neighbours.iter().enumerate() {
-            debug_assert!(nb.binary_search(&(b as u32)).is_ok(), "a diagonal block");
-            for _cj in 0..3 {
-                for &a in nb {
-                    for ci in 0..3 {
-                        row_idx.push(3 * a as usize + ci);
-                    }
-                }
-                col_ptr.push(row_idx.len());
-            }
-        }
         let mut nb_ptr = Vec::with_capacity(nn + 1);
         nb_ptr.push(0);
-        let mut nb = Vec::new();
+        let mut nb = Vec::with_capacity(neighbours.iter().map(Vec::len).sum());
         let mut diag = vec![0; n];
         for (b, l) in neighbours.iter().enumerate() {
-            if let Ok(p) = l.binary_search(&(b as u32)) {
+            let p = l.binary_search(&(b as u32));
+            debug_assert!(p.is_ok(), "a diagonal block");
+            if let Ok(p) = p {
                 for c in 0..3 {
                     diag[3 * b + c] = Self::at(nb.len() + p, c, c);
                 }
@@ -192,17 +182,35 @@ impl System {
             nb.extend_from_slice(l);
             nb_ptr.push(nb.len());
         }
-        let nnz = row_idx.len();
-        debug_assert_eq!(nnz, BLOCK_VALUES * nb.len());
+        let nnz = BLOCK_VALUES * nb.len();
         Self {
             n,
-            col_ptr,
-            row_idx,
+            csc: std::sync::OnceLock::new(),
             values: vec![0.0; nnz + 1],
             diag,
             nb_ptr,
             nb,
         }
+    }
+
+    /// The scalar CSC pattern: column 3b + c holds rows 3a + r, a over b's blocks, r = 0..3.
+    fn csc(&self) -> &(Vec<usize>, Vec<usize>) {
+        self.csc.get_or_init(|| {
+            let mut col_ptr = Vec::with_capacity(self.n + 1);
+            let mut row_idx = Vec::with_capacity(BLOCK_VALUES * self.nb.len());
+            col_ptr.push(0);
+            for b in 0..self.blocks() {
+                for _c in 0..3 {
+                    for &a in self.block_column(b) {
+                        for r in 0..3 {
+                            row_idx.push(3 * a as usize + r);
+                        }
+                    }
+                    col_ptr.push(row_idx.len());
+                }
+            }
+            (col_ptr, row_idx)
+        })
     }
 
     /// The value index of row component `r`, column component `c` of block `s`.
@@ -260,7 +268,7 @@ impl System {
     /// The values in CSC order (what the factorisations take), into `out`.
     pub fn to_csc(&self, out: &mut Vec<f64>) {
         out.clear();
-        out.reserve(self.row_idx.len());
+        out.reserve(BLOCK_VALUES * self.nb.len());
         for b in 0..self.blocks() {
             let vals = self.column_values(b);
             for c in 0..3 {
@@ -275,7 +283,7 @@ impl System {
     pub fn csc_diag(&self, r: usize) -> usize {
         let (b, c) = (r / 3, r % 3);
         let p = (self.diag[3 * b] / BLOCK_VALUES) - self.nb_ptr[b];
-        self.col_ptr[r] + 3 * p + c
+        self.csc().0[r] + 3 * p + c
     }
 
     /// (A x) over node block `b`'s three rows: the dot products of its columns with x (A is
@@ -298,7 +306,8 @@ impl System {
     }
 
     pub(crate) fn symbolic(&self) -> SymbolicSparseColMatRef<'_, usize> {
-        SymbolicSparseColMatRef::new_checked(self.n, self.n, &self.col_ptr, None, &self.row_idx)
+        let (col_ptr, row_idx) = self.csc();
+        SymbolicSparseColMatRef::new_checked(self.n, self.n, col_ptr, None, row_idx)
     }
 
     /// Y = A X for `k` columns interleaved (unknown i's column c at i·k + c), block row by

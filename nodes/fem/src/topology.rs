@@ -52,6 +52,13 @@ pub struct TopologyUpdate {
     /// element or node takes the last one's place), so the surface re-points only the vertices
     /// in these cells ([`crate::surface::Surface::refresh_cells`]).
     pub changed_cells: Vec<usize>,
+    /// Elements that existed before whose number changed (before, after; after NONE: removed),
+    /// and the numbers of the elements this update created.
+    pub element_moves: Vec<(u32, u32)>,
+    pub created_elements: Vec<u32>,
+    /// The same for nodes.
+    pub node_moves: Vec<(u32, u32)>,
+    pub created_nodes: Vec<u32>,
 }
 
 impl BranchedGrid {
@@ -387,13 +394,18 @@ impl BranchedGrid {
         upd.new_nodes = node_source.len() - old_nodes as usize;
         let mut changed: BTreeSet<usize> = affected_cells
             .iter()
-            .map(|c| cell_index([c[0] as usize, c[1] as usize, c[2] as usize], self.cell_dims))
+            .map(|c| {
+                cell_index(
+                    [c[0] as usize, c[1] as usize, c[2] as usize],
+                    self.cell_dims,
+                )
+            })
             .collect();
         changed.extend(renamed.iter().map(|&e| self.element_cell(e)));
 
-        let src = self.compact_elements(&dead, &element_source);
+        let src = self.compact_elements(&dead, &element_source, old_elements, &mut upd);
         let (nsrc, nodes_dropped, _) =
-            self.compact_nodes(&node_source, old_nodes, released, &mut changed);
+            self.compact_nodes(&node_source, old_nodes, released, &mut changed, &mut upd);
         upd.changed_cells = changed.into_iter().collect();
 
         upd.cells_removed = dead.len();
@@ -420,25 +432,43 @@ impl BranchedGrid {
     /// Element e's coarse cell (cell index).
     fn element_cell(&self, e: u32) -> usize {
         let c = self.elements[e as usize].cell;
-        cell_index([c[0] as usize, c[1] as usize, c[2] as usize], self.cell_dims)
+        cell_index(
+            [c[0] as usize, c[1] as usize, c[2] as usize],
+            self.cell_dims,
+        )
     }
 
     /// Drop the dead elements, each one's place taken by the last element (so that no other
     /// element is renumbered: the cost is the cut's, not a pass over the body); each kept
     /// element's source (the element whose state it inherits). A moved element's voxels and
     /// its cell's list follow it. The dead are already out of their cells' lists.
-    fn compact_elements(&mut self, dead: &FxHashSet<u32>, element_source: &[u32]) -> Vec<u32> {
+    fn compact_elements(
+        &mut self,
+        dead: &FxHashSet<u32>,
+        element_source: &[u32],
+        old_elements: usize,
+        upd: &mut TopologyUpdate,
+    ) -> Vec<u32> {
         let mut src = element_source.to_vec();
+        let made = self.elements.len() as u32;
         let mut order: Vec<u32> = dead.iter().copied().collect();
         order.sort_unstable_by(|a, b| b.cmp(a));
+        // where each element is now (only those moved or removed), and which element (numbered
+        // as before the compaction) each moved-to place holds
+        let mut now: FxHashMap<u32, u32> = FxHashMap::default();
+        let mut holds: FxHashMap<u32, u32> = FxHashMap::default();
         // descending: every dead element above the current one is gone, so the last is alive
         for d in order {
             let last = (self.elements.len() - 1) as u32;
             self.elements.swap_remove(d as usize);
             src.swap_remove(d as usize);
+            now.insert(holds.remove(&d).unwrap_or(d), NONE);
             if d == last {
                 continue;
             }
+            let moved = holds.remove(&last).unwrap_or(last);
+            now.insert(moved, d);
+            holds.insert(d, moved);
             for &g in &self.elements[d as usize].voxels {
                 self.voxel_element[g as usize] = d;
             }
@@ -455,6 +485,18 @@ impl BranchedGrid {
             // ascending, as a fresh build lists them
             list.sort_unstable();
         }
+        let old = old_elements as u32;
+        upd.element_moves = now
+            .iter()
+            .filter(|(b, _)| **b < old)
+            .map(|(&b, &a)| (b, a))
+            .collect();
+        upd.element_moves.sort_unstable();
+        upd.created_elements = (old..made)
+            .map(|e| now.get(&e).copied().unwrap_or(e))
+            .filter(|&e| e != NONE)
+            .collect();
+        upd.created_elements.sort_unstable();
         src
     }
 
@@ -469,6 +511,7 @@ impl BranchedGrid {
         old_nodes: u32,
         mut released: Vec<u32>,
         changed: &mut BTreeSet<usize>,
+        upd: &mut TopologyUpdate,
     ) -> (Vec<u32>, bool, impl Fn(u32) -> Option<u32>) {
         let none = FxHashSet::default();
         let uses = |g: &Self, n: u32| {
@@ -528,6 +571,16 @@ impl BranchedGrid {
         let nsrc: Vec<u32> = (0..self.node_corner.len() as u32)
             .map(|n| chase(holds.get(&n).copied().unwrap_or(n)))
             .collect();
+        upd.node_moves = now
+            .iter()
+            .filter(|(b, _)| **b < old_nodes)
+            .map(|(&b, a)| (b, a.unwrap_or(NONE)))
+            .collect();
+        upd.node_moves.sort_unstable();
+        upd.created_nodes = (old_nodes..node_source.len() as u32)
+            .filter_map(|n| now.get(&n).copied().unwrap_or(Some(n)))
+            .collect();
+        upd.created_nodes.sort_unstable();
         let map = move |n: u32| now.get(&n).copied().unwrap_or(Some(n));
         (nsrc, old_dropped, map)
     }
@@ -571,7 +624,7 @@ impl BranchedGrid {
 
     /// The elements with a corner at lattice point `p` (voxels), and which corner: by corner a
     /// of the coarse cells around p (the cell p − bits(a)), each cell's elements in its order.
-    fn members_at(&self, p: [u32; 3], dead: &FxHashSet<u32>) -> Vec<(u32, usize)> {
+    pub(crate) fn members_at(&self, p: [u32; 3], dead: &FxHashSet<u32>) -> Vec<(u32, usize)> {
         let big = 1u32 << self.levels;
         let mut out = Vec::new();
         for a in 0..8usize {
@@ -875,8 +928,9 @@ impl BranchedGrid {
         self.set_hanging(pending);
         let mut changed: BTreeSet<usize> = todo.iter().copied().collect();
         changed.extend(renamed.iter().map(|&e| self.element_cell(e)));
-        let src = self.compact_elements(&dead, &element_source);
-        let (nsrc, _, nmap) = self.compact_nodes(&node_source, old_nodes, released, &mut changed);
+        let src = self.compact_elements(&dead, &element_source, old_elements, &mut upd);
+        let (nsrc, _, nmap) =
+            self.compact_nodes(&node_source, old_nodes, released, &mut changed, &mut upd);
         upd.changed_cells = changed.into_iter().collect();
         upd.interpolated = interp
             .into_iter()

@@ -288,7 +288,7 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
     for cut in 0..8 {
         let mut touched = Vec::new();
         let (ci, ck) = (dims[0] / 2 + cut, dims[2] / 2);
-        let mut renumbered = Vec::new();
+        let renumbered: Vec<usize>;
         let changed = if cut == 6 {
             // a cap of the body, whole cells of it: elements and nodes go, others take
             // their numbers
@@ -368,5 +368,8 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
     }
     assert!(kept >= 2, "only {kept} cuts kept the topology");
     assert!(kept <= 5, "only {} cuts changed the topology", 8 - kept);
-    assert!(removals > 0 && nodes_dropped, "the cap removed no element or node");
+    assert!(
+        removals > 0 && nodes_dropped,
+        "the cap removed no element or node"
+    );
 }
