@@ -30,7 +30,6 @@ use crate::error::SimError;
 use crate::grid::{UnionFind, NONE};
 use crate::solver::{Factor, System};
 use nalgebra::{Matrix3, Vector3};
-use rustc_hash::FxHashMap;
 
 /// One element of a level's mesh: lower corner and edge in voxels, corner nodes in
 /// [`crate::hex::corner`] order.
@@ -49,6 +48,10 @@ pub struct Mesh {
     pub lattice: Vec<[u32; 3]>,
     pub unknown: Vec<u32>,
     pub unknowns: usize,
+    /// The system couples only unknowns of a common element (no hanging node's constraint
+    /// reaches a master outside its element): a coarser level's Galerkin pattern is then within
+    /// its own elements' ([`element_pattern`]), true of every coarser level too.
+    pub conforming: bool,
 }
 
 /// Levels are added while the coarser one has more than this many node blocks (3 dofs each):
@@ -204,42 +207,80 @@ impl Transfer {
     }
 }
 
+/// A lattice point (voxels) or cell as one key (each coordinate under 2²¹).
+fn pack(p: [u32; 3]) -> u64 {
+    p[0] as u64 | (p[1] as u64) << 21 | (p[2] as u64) << 42
+}
+
+/// Per node, the keys met so far with the first value met at each: a short linked list per
+/// node in one array (what a map keyed by (node, key) did, without hashing).
+struct NodeLists {
+    head: Vec<u32>,
+    /// (key, first value, next entry of the same node)
+    entries: Vec<(u64, u32, u32)>,
+}
+
+impl NodeLists {
+    fn new(nodes: usize, capacity: usize) -> Self {
+        Self {
+            head: vec![NONE; nodes],
+            entries: Vec::with_capacity(capacity),
+        }
+    }
+
+    /// The first value met at (node, key), or None (and `value` is it from now on).
+    fn first_or_insert(&mut self, node: u32, key: u64, value: u32) -> Option<u32> {
+        let mut k = self.head[node as usize];
+        while k != NONE {
+            let (kk, v, next) = self.entries[k as usize];
+            if kk == key {
+                return Some(v);
+            }
+            k = next;
+        }
+        self.entries.push((key, value, self.head[node as usize]));
+        self.head[node as usize] = (self.entries.len() - 1) as u32;
+        None
+    }
+}
+
 /// One level coarser, cells of edge `size` voxels: its mesh and the prolongation from it.
 pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
     let ne = fine.elements.len();
     let cell_of = |e: &MeshElement| -> [u32; 3] { std::array::from_fn(|d| e.origin[d] / size) };
     // components of the finer elements inside each coarse cell: elements sharing a node
+    // (the first element met at each (cell, node) joins the later ones: a short list per node,
+    // no map — a node has a few elements)
     let mut uf = UnionFind::new(ne);
-    let mut seen: FxHashMap<([u32; 3], u32), u32> =
-        FxHashMap::with_capacity_and_hasher(8 * ne, Default::default());
+    let mut seen = NodeLists::new(fine.lattice.len(), 8 * ne);
     for (i, e) in fine.elements.iter().enumerate() {
-        let c = cell_of(e);
+        let c = pack(cell_of(e));
         for &n in &e.nodes {
-            match seen.entry((c, n)) {
-                std::collections::hash_map::Entry::Occupied(o) => uf.union(*o.get() as usize, i),
-                std::collections::hash_map::Entry::Vacant(v) => {
-                    v.insert(i as u32);
-                }
+            if let Some(first) = seen.first_or_insert(n, c, i as u32) {
+                uf.union(first as usize, i);
             }
         }
     }
     let mut coarse_of = vec![NONE; ne];
-    let mut roots: FxHashMap<usize, u32> = FxHashMap::default();
+    let mut roots = vec![NONE; ne];
     let mut origins: Vec<[u32; 3]> = Vec::new();
     for (i, e) in fine.elements.iter().enumerate() {
         let r = uf.find(i);
-        let id = *roots.entry(r).or_insert_with(|| {
+        if roots[r] == NONE {
             let c = cell_of(e);
             origins.push(std::array::from_fn(|d| c[d] * size));
-            (origins.len() - 1) as u32
-        });
-        coarse_of[i] = id;
+            roots[r] = (origins.len() - 1) as u32;
+        }
+        coarse_of[i] = roots[r];
     }
     let nc = origins.len();
     // corner slots (8 per coarse element), shared where a finer node on their common boundary
     // belongs to both coarse elements
     let mut slots = UnionFind::new(8 * nc);
-    let mut at: FxHashMap<(u32, [u32; 3]), u32> = FxHashMap::default();
+    let mut at = NodeLists::new(fine.lattice.len(), 8 * ne);
+    // the coarse elements met at each finer node (its corners are merged once for each: the
+    // finer elements of one coarse element that share the node would repeat the same unions)
+    let mut met = NodeLists::new(fine.lattice.len(), 8 * ne);
     // (coarse element, local coordinates ×size) of each finer node, from its first element
     let mut owner: Vec<(u32, [u32; 3])> = vec![(NONE, [0; 3]); fine.lattice.len()];
     for (i, e) in fine.elements.iter().enumerate() {
@@ -254,6 +295,9 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
             if u.iter().all(|&x| x != 0 && x != size) {
                 continue; // inside: no other coarse element can hold it
             }
+            if met.first_or_insert(n, ce as u64, ce).is_some() {
+                continue;
+            }
             for c in 0..8 {
                 let b = crate::hex::corner(c);
                 if (0..3).any(|d| (u[d] == 0 && b[d] == 1) || (u[d] == size && b[d] == 0)) {
@@ -261,30 +305,26 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
                 }
                 let q: [u32; 3] = std::array::from_fn(|d| o[d] + b[d] as u32 * size);
                 let slot = 8 * ce + c as u32;
-                match at.entry((n, q)) {
-                    std::collections::hash_map::Entry::Occupied(x) => {
-                        slots.union(*x.get() as usize, slot as usize)
-                    }
-                    std::collections::hash_map::Entry::Vacant(v) => {
-                        v.insert(slot);
-                    }
+                if let Some(first) = at.first_or_insert(n, pack(q), slot) {
+                    slots.union(first as usize, slot as usize);
                 }
             }
         }
     }
     // coarse nodes: the slots' roots, numbered in order of appearance
-    let mut node_of_root: FxHashMap<usize, u32> = FxHashMap::default();
+    let mut node_of_root = vec![NONE; 8 * nc];
     let mut lattice = Vec::new();
     let mut elements = Vec::with_capacity(nc);
     for (ce, o) in origins.iter().enumerate() {
         let mut nodes = [0u32; 8];
         for (c, node) in nodes.iter_mut().enumerate() {
             let r = slots.find(8 * ce + c);
-            *node = *node_of_root.entry(r).or_insert_with(|| {
+            if node_of_root[r] == NONE {
                 let b = crate::hex::corner(c);
                 lattice.push(std::array::from_fn(|d| o[d] + b[d] as u32 * size));
-                (lattice.len() - 1) as u32
-            });
+                node_of_root[r] = (lattice.len() - 1) as u32;
+            }
+            *node = node_of_root[r];
         }
         elements.push(MeshElement {
             origin: *o,
@@ -339,9 +379,33 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
             lattice,
             unknown,
             unknowns,
+            conforming: fine.conforming,
         },
         Transfer::from_rows(rows, unknowns),
     )
+}
+
+/// A block pattern that holds Pᵀ A P's where the finer mesh is conforming: every pair of
+/// unknowns of a coarse element. Why it holds it: A couples finer unknowns i, j only within a
+/// finer element F, F lies in one coarse element C, and P's row of a finer node interpolates
+/// from corners of every coarse element that holds it (the corners are merged where a finer
+/// node on their common boundary belongs to both, [`coarsen`]), so P(i), P(j) ⊆ nodes(C). A few
+/// blocks more than the product's (pairs no finer unknown weights), zeros in A_c; a pass over
+/// the coarse elements instead of one over every finer block for each coarse node (on the 1 mm
+/// brain, 2 ms of each hierarchy's build).
+fn element_pattern(coarse: &Mesh) -> Vec<Vec<u32>> {
+    let mut out: Vec<Vec<u32>> = vec![Vec::new(); coarse.unknowns];
+    for el in &coarse.elements {
+        let u = el.nodes.map(|n| coarse.unknown[n as usize]);
+        for &a in u.iter().filter(|&&a| a != NONE) {
+            out[a as usize].extend(u.iter().filter(|&&b| b != NONE));
+        }
+    }
+    for l in &mut out {
+        l.sort_unstable();
+        l.dedup();
+    }
+    out
 }
 
 /// The block pattern of Pᵀ A P: coarse J couples to every I reached through A's pattern.
@@ -401,13 +465,18 @@ impl GalerkinPlan {
             u_nb[start..].sort_unstable();
             u_ptr.push(u_nb.len() as u32);
         }
-        let mut place = Vec::new();
+        let mut place = Vec::with_capacity(u_nb.len() * 2);
         for i in 0..a.blocks() {
             let us = &u_nb[u_ptr[i] as usize..u_ptr[i + 1] as usize];
             for &(ci, _) in p.row(i) {
+                // both ascending: one walk along A_c's column instead of a search for each
                 let col = ac.block_column(ci as usize);
+                let mut k = 0;
                 for &cj in us.iter().take_while(|&&cj| cj <= ci) {
-                    let k = col.binary_search(&cj).expect("A_c's pattern holds U P's");
+                    while col[k] < cj {
+                        k += 1;
+                    }
+                    assert!(col[k] == cj, "A_c's pattern holds U P's");
                     place.push(k as u32);
                 }
             }
@@ -992,7 +1061,19 @@ impl Multigrid {
                 break; // no longer shrinking: factorise this level
             }
             let finer = levels.last().map(|l| &l.a).unwrap_or(a);
-            let pattern = galerkin_pattern(finer, &p);
+            let pattern = if cur.conforming {
+                let pattern = element_pattern(&coarse);
+                debug_assert!(
+                    galerkin_pattern(finer, &p)
+                        .iter()
+                        .zip(&pattern)
+                        .all(|(exact, held)| exact.iter().all(|b| held.binary_search(b).is_ok())),
+                    "the coarse elements' pattern holds Pᵀ A P's"
+                );
+                pattern
+            } else {
+                galerkin_pattern(finer, &p)
+            };
             let ac = System::from_block_pattern(&pattern);
             let plan = GalerkinPlan::new(finer, &p, &ac);
             levels.push(Level {
@@ -1789,6 +1870,7 @@ mod tests {
             lattice,
             unknown: (0..nx * ny * nz).collect(),
             unknowns: (nx * ny * nz) as usize,
+            conforming: true,
         }
     }
 

@@ -761,6 +761,8 @@ impl Simulation {
             lattice: self.grid.node_corner.clone(),
             unknown: self.eq.clone(),
             unknowns: self.system.blocks(),
+            // a hanging node's masters couple past its element
+            conforming: self.hang.is_empty(),
         }
     }
 
