@@ -208,6 +208,10 @@ pub struct BenchSimReport {
     /// `--cut`: one cut at a time of growing size on the fresh body, what each cost.
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
     pub cut_cost: Vec<CutCost>,
+    /// `--cut --split-cuts N`: N cuts that each split one cell (its whole cross-section
+    /// severed or removed), per mode: the medians of what a topology change costs.
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub split_cost: Vec<SplitCost>,
     /// With `--cut`: how much the contact model's 6×6 changed between two of its refreshes,
     /// by how many steps apart they were (what a model of that age is off by).
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
@@ -256,6 +260,24 @@ pub struct CutCost {
     /// The step after the cut, and its solve (which renews what the topology change voided), ms.
     pub next_step_ms: f64,
     pub next_solve_ms: f64,
+}
+
+/// `incise bench sim --cut --split-cuts N`, one mode: N cuts on the body at rest, each a
+/// cell's cross-section (side 2^levels voxels, on the cell grid, in a cell of its own), each
+/// followed by one step; medians over those that changed the topology.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SplitCost {
+    pub mode: String,
+    /// Cuts made, and how many of them changed the topology (the medians' samples).
+    pub cuts: usize,
+    pub topology_changes: usize,
+    /// Faces severed or voxels removed by each cut (side²).
+    pub size: usize,
+    /// None where no cut changed the topology.
+    pub grid_update_ms: Option<f64>,
+    pub remesh_ms: Option<f64>,
+    pub next_step_ms: Option<f64>,
+    pub next_solve_ms: Option<f64>,
 }
 
 /// One cutting mode's run of `incise bench sim --cut`.

@@ -58,6 +58,11 @@ pub struct BenchSimArgs {
     /// time goes as the cut goes on, and what two runs' trajectories did step by step.
     #[arg(long, requires = "cut")]
     pub trace: bool,
+    /// With --cut: this many cuts per mode that each split one cell on the body at rest (a
+    /// cell's whole cross-section, in a cell of its own), each followed by a step: the medians
+    /// of a topology change's grid update, re-meshing and next step (`split_cost`).
+    #[arg(long, requires = "cut", default_value_t = 0)]
+    pub split_cuts: usize,
     #[arg(long)]
     pub json: bool,
 }
@@ -124,6 +129,7 @@ pub fn sim(a: BenchSimArgs) -> Result<()> {
         cut_modes: Vec::new(),
         separate_over_remove: None,
         cut_cost: Vec::new(),
+        split_cost: Vec::new(),
         model_change: Vec::new(),
     };
     print_report(&report, a.json)
@@ -326,6 +332,25 @@ fn print_report(report: &BenchSimReport, json: bool) -> Result<()> {
                 }
             }
         }
+        for c in &report.split_cost {
+            let (Some(g), Some(r), Some(s), Some(v)) = (
+                c.grid_update_ms,
+                c.remesh_ms,
+                c.next_step_ms,
+                c.next_solve_ms,
+            ) else {
+                println!(
+                    "a cell split, {}: none of {} cuts changed the topology",
+                    c.mode, c.cuts
+                );
+                continue;
+            };
+            println!(
+                "a cell split, {}: {} of {} cuts changed the topology ({} each); medians: grid \
+                 update {:.2} ms, re-meshing {:.2} ms, next step {:.2} ms (its solve {:.2})",
+                c.mode, c.topology_changes, c.cuts, c.size, g, r, s, v
+            );
+        }
         if let (Some(r), Some(split)) = (report.removed_voxels, &report.paper_split) {
             println!("cut        {r} voxels removed (main run)");
             println!("{:<26} {:>8} {:>8}", "phase split (mean)", "ours", "paper");
@@ -449,6 +474,7 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
         cut_modes: vec![main, second],
         separate_over_remove: Some(separate_over_remove),
         cut_cost: cut_cost(scene)?,
+        split_cost: split_cost(scene, a.split_cuts)?,
         model_change: series.model_change(),
     };
     print_report(&report, a.json)
@@ -520,6 +546,93 @@ fn cut_cost(scene: &incise_fem::Scene) -> Result<Vec<incise_msgs::CutCost>> {
             // the next patch clear of this one's elements
             x += gap;
         }
+    }
+    Ok(out)
+}
+
+/// `--split-cuts n`: per mode, up to n cuts on a fresh body (the tool away from it), each the
+/// cross-section of one cell (side 2^levels voxels on the cell grid, half-way through the
+/// cell along x; faces severed or a one-voxel slab removed), wholly in tissue, no two in one
+/// cell or beside each other; each timed alone, then one step. The medians over the cuts that
+/// changed the topology.
+fn split_cost(scene: &incise_fem::Scene, n: usize) -> Result<Vec<incise_msgs::SplitCost>> {
+    use incise_fem::cut::CutMode;
+    let mut out = Vec::new();
+    if n == 0 {
+        return Ok(out);
+    }
+    let (_, hi, _) = incise_devsim::body_box(scene);
+    let away = incise_fem::tool::Pose::at(hi + nalgebra::Vector3::new(0.0, 0.0, 0.05));
+    for mode in [CutMode::Separate, CutMode::Remove] {
+        let mut scene = scene.clone();
+        scene.set_cut_mode(mode)?;
+        let mut t = scene.tissue(&mut |_, _| {})?;
+        for _ in 0..3 {
+            t.step(away)?;
+        }
+        let d = t.sim.grid.dims;
+        let side = 1usize << t.sim.grid.levels;
+        let vol = &scene.volume;
+        let (mut cuts, mut times) = (0, [Vec::new(), Vec::new(), Vec::new(), Vec::new()]);
+        // every other cell along y and z, every other along x: no two cuts share an element
+        'cells: for cx in (1..d[0] / side).step_by(2) {
+            let x = cx * side + side / 2 - 1;
+            for cz in (0..d[2] / side).step_by(2) {
+                for cy in (0..d[1] / side).step_by(2) {
+                    if cuts == n {
+                        break 'cells;
+                    }
+                    let index = |y: usize, z: usize| x + d[0] * (y + d[1] * z);
+                    let patch: Vec<(usize, usize)> = (cy * side..(cy + 1) * side)
+                        .flat_map(|y| (cz * side..(cz + 1) * side).map(move |z| (y, z)))
+                        .collect();
+                    let inside = patch.iter().all(|&(y, z)| {
+                        vol.labels[index(y, z)] != 0 && vol.labels[index(y, z) + 1] != 0
+                    });
+                    if x + 1 >= d[0] || !inside {
+                        continue;
+                    }
+                    let applied = match mode {
+                        CutMode::Separate => t.sever_faces(
+                            &patch
+                                .iter()
+                                .map(|&(y, z)| incise_fem::grid::face_key(index(y, z), 0))
+                                .collect::<Vec<_>>(),
+                        ),
+                        CutMode::Remove => t.remove_voxels(
+                            &patch
+                                .iter()
+                                .map(|&(y, z)| index(y, z) as u32)
+                                .collect::<Vec<_>>(),
+                        ),
+                    };
+                    let st = t.step(away)?;
+                    cuts += 1;
+                    if applied.topology_changed {
+                        for (v, x) in times.iter_mut().zip([
+                            applied.grid_update,
+                            applied.remesh,
+                            st.total(),
+                            st.fem_stats.solve,
+                        ]) {
+                            v.push(x * 1e3);
+                        }
+                    }
+                }
+            }
+        }
+        let changes = times[0].len();
+        let [g, r, s, v] = times.map(|t| (!t.is_empty()).then(|| median(t)));
+        out.push(incise_msgs::SplitCost {
+            mode: mode.name().into(),
+            cuts,
+            topology_changes: changes,
+            size: side * side,
+            grid_update_ms: g,
+            remesh_ms: r,
+            next_step_ms: s,
+            next_solve_ms: v,
+        });
     }
     Ok(out)
 }

@@ -555,9 +555,32 @@ fn bench_sim_cut_reports_the_paper_split() {
         "60",
         "--condense-repeats",
         "3",
+        "--split-cuts",
+        "3",
         "--json",
     ]);
     assert!(v.get("paper_split").is_some() && r.removed_voxels.is_some());
+    // a cut across a cell's whole cross-section splits it: each one a topology change
+    assert_eq!(r.split_cost.len(), 2, "{:?}", r.split_cost);
+    for c in &r.split_cost {
+        assert!(
+            c.cuts == 3 && c.topology_changes == c.cuts,
+            "{}: every cut splits its cell: {c:?}",
+            c.mode
+        );
+        let ms = [
+            c.grid_update_ms,
+            c.remesh_ms,
+            c.next_step_ms,
+            c.next_solve_ms,
+        ];
+        let [_, _, step, solve] = ms.map(|m| m.unwrap_or_else(|| panic!("{c:?}")));
+        assert!(
+            ms.iter().flatten().all(|m| m.is_finite() && *m > 0.0),
+            "{c:?}"
+        );
+        assert!(step >= solve, "{c:?}");
+    }
     let split = r.paper_split.unwrap();
     let phases: Vec<&str> = split.iter().map(|p| p.phase.as_str()).collect();
     assert!(phases.contains(&"propagation") && phases.contains(&"branched grid update"));
