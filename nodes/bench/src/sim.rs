@@ -480,6 +480,54 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
     print_report(&report, a.json)
 }
 
+/// A fresh body of `scene` cut in `mode`, stepped three times with the tool `away` above it: the
+/// solver's set-up and warm start are not a cut's.
+fn body_at_rest(
+    scene: &incise_fem::Scene,
+    mode: incise_fem::cut::CutMode,
+) -> Result<(incise_fem::tissue::Tissue, incise_fem::tool::Pose)> {
+    let (_, hi, _) = incise_devsim::body_box(scene);
+    let away = incise_fem::tool::Pose::at(hi + nalgebra::Vector3::new(0.0, 0.0, 0.05));
+    let mut scene = scene.clone();
+    scene.set_cut_mode(mode)?;
+    let mut t = scene.tissue(&mut |_, _| {})?;
+    for _ in 0..3 {
+        t.step(away)?;
+    }
+    Ok((t, away))
+}
+
+/// Cut at plane x the voxels (x, y, z) of `patch` in `mode` (their faces toward x + 1 severed,
+/// or the voxels removed), then one step with the tool `away`.
+fn cut_patch(
+    t: &mut incise_fem::tissue::Tissue,
+    mode: incise_fem::cut::CutMode,
+    x: usize,
+    patch: &[(usize, usize)],
+    away: incise_fem::tool::Pose,
+) -> Result<(
+    incise_fem::cut::CutApplied,
+    incise_fem::tissue::CutStepStats,
+)> {
+    let d = t.sim.grid.dims;
+    let index = |y: usize, z: usize| x + d[0] * (y + d[1] * z);
+    let applied = match mode {
+        incise_fem::cut::CutMode::Separate => t.sever_faces(
+            &patch
+                .iter()
+                .map(|&(y, z)| incise_fem::grid::face_key(index(y, z), 0))
+                .collect::<Vec<_>>(),
+        ),
+        incise_fem::cut::CutMode::Remove => t.remove_voxels(
+            &patch
+                .iter()
+                .map(|&(y, z)| index(y, z) as u32)
+                .collect::<Vec<_>>(),
+        ),
+    };
+    Ok((applied, t.step(away)?))
+}
+
 /// The cost of one cut against its size: on a fresh body (the tool away from it), square
 /// patches of side 1, 2, 4, … 32 voxels across planes x = const from a third of the volume's
 /// width on — faces severed (`separate`) or a one-voxel slab removed (`remove`), each patch on
@@ -488,16 +536,8 @@ fn cut(scene: &incise_fem::Scene, a: &BenchSimArgs) -> Result<()> {
 fn cut_cost(scene: &incise_fem::Scene) -> Result<Vec<incise_msgs::CutCost>> {
     use incise_fem::cut::CutMode;
     let mut out = Vec::new();
-    let (_, hi, _) = incise_devsim::body_box(scene);
-    let away = incise_fem::tool::Pose::at(hi + nalgebra::Vector3::new(0.0, 0.0, 0.05));
     for mode in [CutMode::Separate, CutMode::Remove] {
-        let mut scene = scene.clone();
-        scene.set_cut_mode(mode)?;
-        let mut t = scene.tissue(&mut |_, _| {})?;
-        // the steps before: the solver's set-up and warm start are not the cut's
-        for _ in 0..3 {
-            t.step(away)?;
-        }
+        let (mut t, away) = body_at_rest(scene, mode)?;
         let d = t.sim.grid.dims;
         let gap = 1usize << t.sim.grid.levels;
         let vol = &scene.volume;
@@ -520,18 +560,10 @@ fn cut_cost(scene: &incise_fem::Scene) -> Result<Vec<incise_msgs::CutCost>> {
             else {
                 break;
             };
-            let cells = (y0..y0 + side).flat_map(|y| (z0..z0 + side).map(move |z| (y, z)));
-            let applied = match mode {
-                CutMode::Separate => t.sever_faces(
-                    &cells
-                        .map(|(y, z)| incise_fem::grid::face_key(index(y, z), 0))
-                        .collect::<Vec<_>>(),
-                ),
-                CutMode::Remove => {
-                    t.remove_voxels(&cells.map(|(y, z)| index(y, z) as u32).collect::<Vec<_>>())
-                }
-            };
-            let st = t.step(away)?;
+            let patch: Vec<(usize, usize)> = (y0..y0 + side)
+                .flat_map(|y| (z0..z0 + side).map(move |z| (y, z)))
+                .collect();
+            let (applied, st) = cut_patch(&mut t, mode, x, &patch, away)?;
             out.push(incise_msgs::CutCost {
                 mode: mode.name().into(),
                 side,
@@ -561,15 +593,8 @@ fn split_cost(scene: &incise_fem::Scene, n: usize) -> Result<Vec<incise_msgs::Sp
     if n == 0 {
         return Ok(out);
     }
-    let (_, hi, _) = incise_devsim::body_box(scene);
-    let away = incise_fem::tool::Pose::at(hi + nalgebra::Vector3::new(0.0, 0.0, 0.05));
     for mode in [CutMode::Separate, CutMode::Remove] {
-        let mut scene = scene.clone();
-        scene.set_cut_mode(mode)?;
-        let mut t = scene.tissue(&mut |_, _| {})?;
-        for _ in 0..3 {
-            t.step(away)?;
-        }
+        let (mut t, away) = body_at_rest(scene, mode)?;
         let d = t.sim.grid.dims;
         let side = 1usize << t.sim.grid.levels;
         let vol = &scene.volume;
@@ -592,21 +617,7 @@ fn split_cost(scene: &incise_fem::Scene, n: usize) -> Result<Vec<incise_msgs::Sp
                     if x + 1 >= d[0] || !inside {
                         continue;
                     }
-                    let applied = match mode {
-                        CutMode::Separate => t.sever_faces(
-                            &patch
-                                .iter()
-                                .map(|&(y, z)| incise_fem::grid::face_key(index(y, z), 0))
-                                .collect::<Vec<_>>(),
-                        ),
-                        CutMode::Remove => t.remove_voxels(
-                            &patch
-                                .iter()
-                                .map(|&(y, z)| index(y, z) as u32)
-                                .collect::<Vec<_>>(),
-                        ),
-                    };
-                    let st = t.step(away)?;
+                    let (applied, st) = cut_patch(&mut t, mode, x, &patch, away)?;
                     cuts += 1;
                     if applied.topology_changed {
                         for (v, x) in times.iter_mut().zip([

@@ -374,23 +374,13 @@ impl BranchedGrid {
         for c in &affected_cells {
             self.cell_points(*c, &mut points);
         }
-        let mut renamed: FxHashSet<u32> = FxHashSet::default();
-        let mut pending = Vec::new();
         // the nodes that may have lost their last element: the dead elements' and those the
         // resharing replaced
         let mut released: Vec<u32> = dead
             .iter()
             .flat_map(|&e| self.elements[e as usize].nodes)
             .collect();
-        self.reshare_points(
-            points,
-            &dead,
-            &mut node_source,
-            &mut renamed,
-            &mut pending,
-            &mut released,
-        );
-        self.set_hanging(pending);
+        let renamed = self.reshare_and_hang(points, &dead, &mut node_source, &mut released);
         upd.new_nodes = node_source.len() - old_nodes as usize;
         let mut changed: BTreeSet<usize> = affected_cells
             .iter()
@@ -789,6 +779,29 @@ impl BranchedGrid {
         }
     }
 
+    /// [`Self::reshare_points`], then the hanging nodes it found constrained
+    /// ([`Self::set_hanging`]); the elements whose nodes changed.
+    fn reshare_and_hang(
+        &mut self,
+        points: BTreeSet<[u32; 3]>,
+        dead: &FxHashSet<u32>,
+        node_source: &mut Vec<u32>,
+        released: &mut Vec<u32>,
+    ) -> FxHashSet<u32> {
+        let mut renamed = FxHashSet::default();
+        let mut pending = Vec::new();
+        self.reshare_points(
+            points,
+            dead,
+            node_source,
+            &mut renamed,
+            &mut pending,
+            released,
+        );
+        self.set_hanging(pending);
+        renamed
+    }
+
     /// Constrain the hanging nodes found by [`Self::reshare_point`] to their coarse faces:
     /// bilinear weights of the point in the face's four corners.
     fn set_hanging(&mut self, pending: Vec<([u32; 3], u32, u32, usize, usize)>) {
@@ -912,20 +925,10 @@ impl BranchedGrid {
                 }
             }
         }
-        let mut renamed: FxHashSet<u32> = FxHashSet::default();
-        let mut pending = Vec::new();
         // the placeholders, and the nodes of the elements refined away, may be left unused
         let mut released: Vec<u32> = (old_nodes..node_source.len() as u32).collect();
         released.extend(dead.iter().flat_map(|&e| self.elements[e as usize].nodes));
-        self.reshare_points(
-            points,
-            &dead,
-            &mut node_source,
-            &mut renamed,
-            &mut pending,
-            &mut released,
-        );
-        self.set_hanging(pending);
+        let renamed = self.reshare_and_hang(points, &dead, &mut node_source, &mut released);
         let mut changed: BTreeSet<usize> = todo.iter().copied().collect();
         changed.extend(renamed.iter().map(|&e| self.element_cell(e)));
         let src = self.compact_elements(&dead, &element_source, old_elements, &mut upd);

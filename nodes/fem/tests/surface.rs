@@ -285,6 +285,15 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
     let dims = scene.volume.dims;
     let mut kept = 0;
     let (mut removals, mut nodes_dropped) = (0, false);
+    // sever `faces`: whether the topology changed, the cells renumbered, the voxels touched
+    let sever = |grid: &mut BranchedGrid, faces: &[u64], touched: &mut Vec<u32>| {
+        let (upd, _) = grid.sever_faces(faces);
+        for &f in &upd.severed {
+            let g = (f / 3) as u32;
+            touched.extend([g, g + 1]);
+        }
+        (upd.topology_changed, upd.changed_cells)
+    };
     for cut in 0..8 {
         let mut touched = Vec::new();
         let (ci, ck) = (dims[0] / 2 + cut, dims[2] / 2);
@@ -311,26 +320,18 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
                 .flat_map(|j| (0..dims[2]).map(move |k| (j, k)))
                 .map(|(j, k)| 3 * scene.volume.index(dims[0] / 2 - 3, j, k) as u64)
                 .collect();
-            let (upd, _) = grid.sever_faces(&faces);
-            renumbered = upd.changed_cells.clone();
-            for &f in &upd.severed {
-                let g = (f / 3) as u32;
-                touched.extend([g, g + 1]);
-            }
-            upd.topology_changed
+            let (changed, cells) = sever(&mut grid, &faces, &mut touched);
+            renumbered = cells;
+            changed
         } else if cut % 2 == 1 {
             // severed, not removed: a few faces along y at the middle, and a slab of them
             let faces: Vec<u64> = (0..dims[1])
                 .filter(|&j| cut == 5 || j % 5 == 0)
                 .map(|j| 3 * scene.volume.index(ci, j, ck) as u64)
                 .collect();
-            let (upd, _) = grid.sever_faces(&faces);
-            renumbered = upd.changed_cells.clone();
-            for &f in &upd.severed {
-                let g = (f / 3) as u32;
-                touched.extend([g, g + 1]);
-            }
-            upd.topology_changed
+            let (changed, cells) = sever(&mut grid, &faces, &mut touched);
+            renumbered = cells;
+            changed
         } else {
             // a column of voxels at x = ci, z = ck (the last one long: a slit)
             for j in 0..dims[1] {
