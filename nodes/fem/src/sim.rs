@@ -50,6 +50,11 @@ pub struct Structure {
     fixed: Vec<bool>,
     mass: Vec<f64>,
     motion: Motion,
+    /// The dof numbers and rows: after topology changes they are the updates' (the history's),
+    /// not a fresh build's, and a replay from here must find them as they were.
+    eq: Vec<u32>,
+    dof_node: Vec<u32>,
+    rows: Vec<Vec<u32>>,
 }
 
 /// Why a step was not accepted ([`Simulation::check_step`]).
@@ -363,7 +368,6 @@ impl Simulation {
     }
 
     pub fn build_pattern(&mut self) {
-        self.update_rotation_points();
         let nn = self.grid.nodes();
         self.eq = vec![NONE; nn];
         self.dof_node.clear();
@@ -373,6 +377,13 @@ impl Simulation {
                 self.dof_node.push(n as u32);
             }
         }
+        self.pattern_from_numbers(None);
+    }
+
+    /// The pattern, scatter maps and solvers' set-up for the dof numbers in `eq` / `dof_node`;
+    /// `rows`: their rows where known (a [`Structure`]'s), else computed from the elements.
+    fn pattern_from_numbers(&mut self, rows: Option<Vec<Vec<u32>>>) {
+        self.update_rotation_points();
         // a hanging node's unknowns are its masters' (x_h = Σ w x_m)
         self.hang = self
             .grid
@@ -389,7 +400,12 @@ impl Simulation {
             })
             .collect();
         let expand = self.expansions();
-        self.rows = self.rows_from(&expand);
+        self.rows = rows.unwrap_or_else(|| self.rows_from(&expand));
+        debug_assert_eq!(
+            self.rows,
+            self.rows_from(&expand),
+            "the rows of these numbers"
+        );
         self.system = System::from_block_pattern(&self.rows);
         self.blocks = (0..self.grid.elements.len())
             .map(|e| self.element_blocks(e))
@@ -1284,6 +1300,9 @@ impl Simulation {
             fixed: self.fixed.clone(),
             mass: self.mass.clone(),
             motion: self.motion(),
+            eq: self.eq.clone(),
+            dof_node: self.dof_node.clone(),
+            rows: self.rows.clone(),
         }
     }
 
@@ -1297,7 +1316,8 @@ impl Simulation {
         self.fixed = s.fixed;
         self.mass = s.mass;
         self.force = vec![Vector3::zeros(); self.grid.nodes()];
-        self.build_pattern();
+        (self.eq, self.dof_node) = (s.eq, s.dof_node);
+        self.pattern_from_numbers(Some(s.rows));
         self.restore(&s.motion);
         self.steps = steps;
     }
@@ -2395,5 +2415,17 @@ mod tests {
                 "cut {k}: {off} m apart of {moved} m"
             );
         }
+        // an undo's restore gives back the numbers the updates made, not a fresh build's
+        let saved = a.structure();
+        let (eq, rows) = (a.eq.clone(), a.rows.clone());
+        let next: Vec<u32> = cap.iter().map(|v| v + (2u32 << g.levels)).collect();
+        let upd = a.remove_voxels(&next);
+        assert!(
+            upd.topology_changed && a.eq != eq,
+            "the next cut renumbered"
+        );
+        a.restore_structure(saved);
+        assert!(a.eq == eq && a.rows == rows, "the restored dof numbers");
+        a.step().unwrap();
     }
 }
