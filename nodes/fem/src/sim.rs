@@ -240,7 +240,7 @@ pub struct Simulation {
     /// touched.
     rows: Vec<Vec<u32>>,
     /// Topology changes whose pattern was updated where they reached, and the rows the last one
-    /// recomputed (what a test and the cut's cost read).
+    /// recomputed (what the pattern's test reads).
     pub(crate) pattern_updates: u64,
     pub(crate) rows_recomputed: usize,
     /// The elements through which a free unknown moves (a corner free, or hanging from a free

@@ -751,18 +751,20 @@ impl BranchedGrid {
     }
 
     /// [`Self::reshare_point`] at each of `points`, then again at the hanging nodes elsewhere
-    /// whose masters lie at one of them (a master renumbered there must be found again).
-    fn reshare_points(
+    /// whose masters lie at one of them (a master renumbered there must be found again), then
+    /// the hanging nodes it found constrained ([`Self::set_hanging`]); the elements whose nodes
+    /// changed.
+    fn reshare_and_hang(
         &mut self,
         points: BTreeSet<[u32; 3]>,
         dead: &FxHashSet<u32>,
         node_source: &mut Vec<u32>,
-        renamed: &mut FxHashSet<u32>,
-        pending: &mut Vec<([u32; 3], u32, u32, usize, usize)>,
         released: &mut Vec<u32>,
-    ) {
+    ) -> FxHashSet<u32> {
+        let mut renamed = FxHashSet::default();
+        let mut pending = Vec::new();
         for &p in &points {
-            self.reshare_point(p, dead, node_source, renamed, pending, released);
+            self.reshare_point(p, dead, node_source, &mut renamed, &mut pending, released);
         }
         let again: BTreeSet<[u32; 3]> = self
             .hanging
@@ -775,29 +777,8 @@ impl BranchedGrid {
             .map(|(h, _)| self.node_corner[*h as usize])
             .collect();
         for p in again {
-            self.reshare_point(p, dead, node_source, renamed, pending, released);
+            self.reshare_point(p, dead, node_source, &mut renamed, &mut pending, released);
         }
-    }
-
-    /// [`Self::reshare_points`], then the hanging nodes it found constrained
-    /// ([`Self::set_hanging`]); the elements whose nodes changed.
-    fn reshare_and_hang(
-        &mut self,
-        points: BTreeSet<[u32; 3]>,
-        dead: &FxHashSet<u32>,
-        node_source: &mut Vec<u32>,
-        released: &mut Vec<u32>,
-    ) -> FxHashSet<u32> {
-        let mut renamed = FxHashSet::default();
-        let mut pending = Vec::new();
-        self.reshare_points(
-            points,
-            dead,
-            node_source,
-            &mut renamed,
-            &mut pending,
-            released,
-        );
         self.set_hanging(pending);
         renamed
     }
