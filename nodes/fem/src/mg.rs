@@ -31,6 +31,9 @@ use crate::grid::{UnionFind, NONE};
 use crate::solver::{Factor, System};
 use nalgebra::{Matrix3, Vector3};
 
+mod update;
+pub use update::MeshChange;
+
 /// One element of a level's mesh: lower corner and edge in voxels, corner nodes in
 /// [`crate::hex::corner`] order.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -103,12 +106,12 @@ impl Transfer {
         self.ptr.len() - 1
     }
 
-    fn from_rows(rows: Vec<Vec<(u32, f64)>>, coarse: usize) -> Self {
+    fn from_rows(rows: &[Vec<(u32, f64)>], coarse: usize) -> Self {
         let mut ptr = Vec::with_capacity(rows.len() + 1);
         let mut to = Vec::new();
         let mut count = vec![0u32; coarse + 1];
         ptr.push(0);
-        for r in &rows {
+        for r in rows {
             for &(c, _) in r {
                 count[c as usize + 1] += 1;
             }
@@ -246,6 +249,16 @@ impl NodeLists {
 
 /// One level coarser, cells of edge `size` voxels: its mesh and the prolongation from it.
 pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
+    let (coarse, rows, _) = coarsen_parts(fine, size);
+    let p = Transfer::from_rows(&rows, coarse.unknowns);
+    (coarse, p)
+}
+
+/// P's rows: for each finer unknown, (coarse unknown, weight), ascending.
+type Rows = Vec<Vec<(u32, f64)>>;
+
+/// [`coarsen`]'s mesh, P's rows and the coarse element of each finer element.
+fn coarsen_parts(fine: &Mesh, size: u32) -> (Mesh, Rows, Vec<u32>) {
     let ne = fine.elements.len();
     let cell_of = |e: &MeshElement| -> [u32; 3] { std::array::from_fn(|d| e.origin[d] / size) };
     // components of the finer elements inside each coarse cell: elements sharing a node
@@ -381,7 +394,8 @@ pub fn coarsen(fine: &Mesh, size: u32) -> (Mesh, Transfer) {
             unknowns,
             conforming: fine.conforming,
         },
-        Transfer::from_rows(rows, unknowns),
+        rows,
+        coarse_of,
     )
 }
 
@@ -444,50 +458,102 @@ struct GalerkinPlan {
     /// U's blocks, 9 values each by columns (scratch).
     u: Vec<f64>,
     /// For each fine i, each (ci, w) of P's row i, each cj of U's column i with cj ≤ ci, in that
-    /// order: block (cj, ci)'s index in A_c's block column ci.
+    /// order: block (cj, ci)'s index in A_c's block column ci (relative to the column's start:
+    /// a column of A_c whose pattern stayed keeps its places, [`GalerkinPlan::splice`]).
     place: Vec<u32>,
+    /// Fine column i's places at `place[p_ptr[i]..p_ptr[i + 1]]`.
+    p_ptr: Vec<u32>,
 }
 
 impl GalerkinPlan {
     fn new(a: &System, p: &Transfer, ac: &System) -> Self {
         let mut mark = vec![NONE; p.coarse];
-        let (mut u_ptr, mut u_nb) = (vec![0u32], Vec::new());
+        let mut plan = Self::empty(a.blocks());
         for i in 0..a.blocks() {
-            let start = u_nb.len();
-            for &j in a.block_column(i) {
-                for &(cj, _) in p.row(j as usize) {
-                    if mark[cj as usize] != i as u32 {
-                        mark[cj as usize] = i as u32;
-                        u_nb.push(cj);
-                    }
-                }
-            }
-            u_nb[start..].sort_unstable();
-            u_ptr.push(u_nb.len() as u32);
+            plan.push_column(a, p, ac, i, &mut mark);
         }
-        let mut place = Vec::with_capacity(u_nb.len() * 2);
-        for i in 0..a.blocks() {
-            let us = &u_nb[u_ptr[i] as usize..u_ptr[i + 1] as usize];
-            for &(ci, _) in p.row(i) {
-                // both ascending: one walk along A_c's column instead of a search for each
-                let col = ac.block_column(ci as usize);
-                let mut k = 0;
-                for &cj in us.iter().take_while(|&&cj| cj <= ci) {
-                    while col[k] < cj {
-                        k += 1;
-                    }
-                    assert!(col[k] == cj, "A_c's pattern holds U P's");
-                    place.push(k as u32);
-                }
-            }
-        }
-        let u = vec![0.0; 9 * u_nb.len()];
+        plan.u = vec![0.0; 9 * plan.u_nb.len()];
+        plan
+    }
+
+    fn empty(columns: usize) -> Self {
+        let (mut u_ptr, mut p_ptr) = (
+            Vec::with_capacity(columns + 1),
+            Vec::with_capacity(columns + 1),
+        );
+        u_ptr.push(0);
+        p_ptr.push(0);
         Self {
             u_ptr,
-            u_nb,
-            u,
-            place,
+            u_nb: Vec::new(),
+            u: Vec::new(),
+            place: Vec::new(),
+            p_ptr,
         }
+    }
+
+    /// Fine column i's part of the plan, appended: U's column (the coarse blocks P's rows of
+    /// A's column i reach, ascending) and the places of its sums. `mark` is scratch of
+    /// A_c's blocks, never yet stamped with i.
+    fn push_column(&mut self, a: &System, p: &Transfer, ac: &System, i: usize, mark: &mut [u32]) {
+        let start = self.u_nb.len();
+        for &j in a.block_column(i) {
+            for &(cj, _) in p.row(j as usize) {
+                if mark[cj as usize] != i as u32 {
+                    mark[cj as usize] = i as u32;
+                    self.u_nb.push(cj);
+                }
+            }
+        }
+        self.u_nb[start..].sort_unstable();
+        self.u_ptr.push(self.u_nb.len() as u32);
+        let us = &self.u_nb[start..];
+        for &(ci, _) in p.row(i) {
+            // both ascending: one walk along A_c's column instead of a search for each
+            let col = ac.block_column(ci as usize);
+            let mut k = 0;
+            for &cj in us.iter().take_while(|&&cj| cj <= ci) {
+                while col[k] < cj {
+                    k += 1;
+                }
+                assert!(col[k] == cj, "A_c's pattern holds U P's");
+                self.place.push(k as u32);
+            }
+        }
+        self.p_ptr.push(self.place.len() as u32);
+    }
+
+    /// The plan for new patterns (after [`Multigrid::update`]): the fine columns marked `dirty`
+    /// made again, every other one copied from the old plan's column `old_of(i)` (its A column,
+    /// the P rows that column reaches, and the A_c columns its P row names kept their
+    /// patterns, renumbered only as a whole).
+    fn splice(
+        &self,
+        a: &System,
+        p: &Transfer,
+        ac: &System,
+        dirty: &[bool],
+        old_of: impl Fn(usize) -> usize,
+    ) -> Self {
+        let mut mark = vec![NONE; p.coarse];
+        let mut plan = Self::empty(a.blocks());
+        plan.u_nb.reserve(self.u_nb.len());
+        plan.place.reserve(self.place.len());
+        for i in 0..a.blocks() {
+            if dirty[i] {
+                plan.push_column(a, p, ac, i, &mut mark);
+                continue;
+            }
+            let o = old_of(i);
+            let (us, ue) = (self.u_ptr[o] as usize, self.u_ptr[o + 1] as usize);
+            let (ps, pe) = (self.p_ptr[o] as usize, self.p_ptr[o + 1] as usize);
+            plan.u_nb.extend_from_slice(&self.u_nb[us..ue]);
+            plan.place.extend_from_slice(&self.place[ps..pe]);
+            plan.u_ptr.push(plan.u_nb.len() as u32);
+            plan.p_ptr.push(plan.place.len() as u32);
+        }
+        plan.u = vec![0.0; 9 * plan.u_nb.len()];
+        plan
     }
 
     /// A_c ← Pᵀ A P, A symmetric (A_c's lower blocks mirrored from its upper ones). `slot` is
@@ -989,6 +1055,8 @@ struct Level {
     r: Vec<f64>,
     x: Vec<f64>,
     res: Vec<f64>,
+    /// What a topology change needs to coarsen again only where it reached (conforming meshes).
+    coarsening: Option<update::Coarsening>,
 }
 
 /// The multigrid preconditioner of one pattern: its levels (built once per topology), the coarse
@@ -1014,6 +1082,9 @@ pub struct Multigrid {
     /// V-cycles for a shifted system A − S on the same hierarchy
     /// ([`Multigrid::prepare_shifted`]).
     second: Option<Shifted>,
+    /// What the last [`Multigrid::update`] redid, level by level: (P rows recomputed, plan
+    /// columns made again, columns).
+    pub reach: Vec<(usize, usize, usize)>,
 }
 
 /// A coarser level's operator for the shifted system: Pᵀ (finer A − S) P = A_c − S_c, and its
@@ -1056,25 +1127,33 @@ impl Multigrid {
         let mut n = mesh.unknowns;
         while n > coarsest_blocks && levels.len() < 8 {
             s *= 2;
-            let (coarse, p) = coarsen(&cur, s);
+            // a conforming mesh's level is kept with what an update needs (the same numbers)
+            let (coarse, p, coarsening) = if cur.conforming {
+                let c = update::Coarsening::new(&cur, s);
+                let p = Transfer::from_rows(&c.rows, c.mesh.unknowns);
+                (c.mesh.clone(), p, Some(c))
+            } else {
+                let (coarse, p) = coarsen(&cur, s);
+                (coarse, p, None)
+            };
             if coarse.unknowns == 0 || 4 * coarse.unknowns > 3 * n {
                 break; // no longer shrinking: factorise this level
             }
             let finer = levels.last().map(|l| &l.a).unwrap_or(a);
-            let pattern = if cur.conforming {
-                let pattern = element_pattern(&coarse);
-                debug_assert!(
-                    galerkin_pattern(finer, &p)
-                        .iter()
-                        .zip(&pattern)
-                        .all(|(exact, held)| exact.iter().all(|b| held.binary_search(b).is_ok())),
-                    "the coarse elements' pattern holds Pᵀ A P's"
-                );
-                pattern
-            } else {
-                galerkin_pattern(finer, &p)
-            };
-            let ac = System::from_block_pattern(&pattern);
+            let pattern =
+                match &coarsening {
+                    Some(c) => {
+                        debug_assert!(
+                            galerkin_pattern(finer, &p).iter().zip(&c.pattern).all(
+                                |(exact, held)| exact.iter().all(|b| held.binary_search(b).is_ok())
+                            ),
+                            "the coarse elements' pattern holds Pᵀ A P's"
+                        );
+                        &c.pattern
+                    }
+                    None => &galerkin_pattern(finer, &p),
+                };
+            let ac = System::from_block_pattern(pattern);
             let plan = GalerkinPlan::new(finer, &p, &ac);
             levels.push(Level {
                 p,
@@ -1084,6 +1163,7 @@ impl Multigrid {
                 r: Vec::new(),
                 x: Vec::new(),
                 res: Vec::new(),
+                coarsening,
             });
             n = coarse.unknowns;
             cur = coarse;
@@ -1101,7 +1181,173 @@ impl Multigrid {
             ready: false,
             generation: 0,
             second: None,
+            reach: Vec::new(),
         }
+    }
+
+    /// The hierarchy after a topology change of its fine mesh (`mesh`, the change `ch`, `a` the
+    /// system on the new pattern): every level coarsened again only in the coarse cells the
+    /// change reached ([`update::Coarsening::update`]), P, A_c's pattern and the Galerkin plan
+    /// spliced there ([`GalerkinPlan::splice`]); the coarse operators are renewed at the next
+    /// solve, as after a build. False where it cannot be (a non-conforming mesh, a level left
+    /// without unknowns): the hierarchy is then not usable, build it afresh.
+    pub fn update(&mut self, mesh: &Mesh, ch: &MeshChange, a: &System) -> bool {
+        if !mesh.conforming
+            || mesh.unknowns != a.blocks()
+            || self.levels.iter().any(|l| l.coarsening.is_none())
+        {
+            return false;
+        }
+        self.ready = false;
+        self.coarsest = None;
+        self.second = None;
+        self.reach.clear();
+        let mut ch = std::borrow::Cow::Borrowed(ch);
+        for k in 0..self.levels.len() {
+            let (done, rest) = self.levels.split_at_mut(k);
+            let (finer_a, finer_mesh) = match done.last() {
+                Some(l) => (&l.a, &l.coarsening.as_ref().unwrap().mesh),
+                None => (a, mesh),
+            };
+            let lvl = &mut rest[0];
+            let c = lvl.coarsening.as_mut().unwrap();
+            let Some(up) = c.update(finer_mesh, &ch) else {
+                return false;
+            };
+            let p = Transfer::from_rows(&c.rows, c.mesh.unknowns);
+            let ac = System::from_block_pattern(&c.pattern);
+            // the fine columns whose part of the plan changed: A's column, a P row it reaches,
+            // an A_c column its P row names
+            let mut dirty = vec![false; finer_a.blocks()];
+            for &i in ch.rows.iter().chain(&ch.created_unknowns) {
+                dirty[i as usize] = true;
+            }
+            for &j in &up.p_rows {
+                for &i in finer_a.block_column(j as usize) {
+                    dirty[i as usize] = true;
+                }
+            }
+            for &ci in &up.coarse.rows {
+                for &(i, _) in p.col(ci as usize) {
+                    dirty[i as usize] = true;
+                }
+            }
+            self.reach.push((
+                up.p_rows.len(),
+                dirty.iter().filter(|&&d| d).count(),
+                dirty.len(),
+            ));
+            let old_of: rustc_hash::FxHashMap<u32, u32> =
+                ch.unknown_moves.iter().map(|&(b, a)| (a, b)).collect();
+            lvl.plan = lvl.plan.splice(finer_a, &p, &ac, &dirty, |i| {
+                old_of.get(&(i as u32)).map_or(i, |&b| b as usize)
+            });
+            lvl.p = p;
+            lvl.a = ac;
+            ch = std::borrow::Cow::Owned(up.coarse);
+        }
+        #[cfg(debug_assertions)]
+        {
+            let size = self.levels[0].coarsening.as_ref().unwrap().size / 2;
+            let fresh = Multigrid::build(mesh, size, a, 0);
+            if let Err(e) = self.equivalent(&fresh) {
+                panic!("the updated hierarchy is not a fresh one renumbered: {e}");
+            }
+        }
+        true
+    }
+
+    /// Whether `other`'s levels (as many as both have) are this one's renumbered: coarse
+    /// unknowns matched by their P columns (the fine level's unknowns are the same), then P's
+    /// rows and A_c's pattern compared under the match; and, where both were renewed on the
+    /// same system, A_c's values to 10⁻¹⁰ of their largest. What tells an update from a
+    /// fresh build apart (`Err`: the first difference).
+    pub fn equivalent(&self, other: &Multigrid) -> Result<(), String> {
+        let mut map: Option<Vec<u32>> = None; // this level's finer unknowns → other's
+        for (k, (l, m)) in self.levels.iter().zip(&other.levels).enumerate() {
+            if l.p.coarse != m.p.coarse || l.p.rows() != m.p.rows() {
+                return Err(format!(
+                    "level {}: {} × {} prolongation against {} × {}",
+                    k + 1,
+                    l.p.rows(),
+                    l.p.coarse,
+                    m.p.rows(),
+                    m.p.coarse
+                ));
+            }
+            let fmap = |f: u32| map.as_ref().map_or(f, |v| v[f as usize]);
+            // a coarse unknown's lattice point and P column (a column alone can be another's:
+            // the finer nodes halfway between two coarse nodes and no others)
+            let column = |l: &Level, c: usize, mapped: bool| -> ([u32; 3], Vec<(u32, u64)>) {
+                let mut col: Vec<(u32, u64)> =
+                    l.p.col(c)
+                        .iter()
+                        .map(|&(f, w)| (if mapped { fmap(f) } else { f }, w.to_bits()))
+                        .collect();
+                col.sort_unstable();
+                let point = l.coarsening.as_ref().map_or([0; 3], |x| x.point(c));
+                (point, col)
+            };
+            let theirs: rustc_hash::FxHashMap<_, u32> = (0..m.p.coarse)
+                .map(|c| (column(m, c, false), c as u32))
+                .collect();
+            let mut next = vec![NONE; l.p.coarse];
+            for (c, n) in next.iter_mut().enumerate() {
+                *n = *theirs
+                    .get(&column(l, c, true))
+                    .ok_or_else(|| format!("level {}: coarse unknown {c} has no match", k + 1))?;
+            }
+            for f in 0..l.p.rows() {
+                let mut mine: Vec<(u32, u64)> =
+                    l.p.row(f)
+                        .iter()
+                        .map(|&(c, w)| (next[c as usize], w.to_bits()))
+                        .collect();
+                mine.sort_unstable();
+                let their: Vec<(u32, u64)> =
+                    m.p.row(fmap(f as u32) as usize)
+                        .iter()
+                        .map(|&(c, w)| (c, w.to_bits()))
+                        .collect();
+                if mine != their {
+                    return Err(format!(
+                        "level {}: P's row {f}: {mine:?} against {their:?}",
+                        k + 1
+                    ));
+                }
+            }
+            let scale = m.a.values.iter().fold(0.0f64, |s, v| s.max(v.abs()));
+            let renewed = self.ready && other.ready;
+            for c in 0..l.p.coarse {
+                let o = next[c] as usize;
+                let mut mine: Vec<u32> =
+                    l.a.block_column(c)
+                        .iter()
+                        .map(|&q| next[q as usize])
+                        .collect();
+                mine.sort_unstable();
+                if mine != m.a.block_column(o) {
+                    return Err(format!("level {}: A_c's column {c}", k + 1));
+                }
+                if !renewed {
+                    continue;
+                }
+                for &q in l.a.block_column(c) {
+                    let (x, y) = (
+                        l.a.slot(q, c as u32).unwrap(),
+                        m.a.slot(next[q as usize], o as u32).unwrap(),
+                    );
+                    let (x, y) = (System::at(x, 0, 0), System::at(y, 0, 0));
+                    for v in 0..crate::solver::BLOCK_VALUES {
+                        if (l.a.values[x + v] - m.a.values[y + v]).abs() > 1e-10 * scale {
+                            return Err(format!("level {}: A_c's block ({q}, {c})", k + 1));
+                        }
+                    }
+                }
+            }
+            map = Some(next);
+        }
+        Ok(())
     }
 
     /// Unknowns (dofs) on each level, finest first.

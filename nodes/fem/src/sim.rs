@@ -410,7 +410,7 @@ impl Simulation {
         self.blocks = (0..self.grid.elements.len())
             .map(|e| self.element_blocks(e))
             .collect();
-        self.finish_pattern(Some(&expand));
+        self.finish_pattern(Some(&expand), None);
     }
 
     /// Each node's unknowns with weights: its own dof block, its masters' (hanging), or none.
@@ -480,7 +480,13 @@ impl Simulation {
     /// the first writes, the solvers' analyses, the buffers.
     /// `expand`: [`Self::expansions`] where nodes hang (none: every node is its own dof block
     /// or none).
-    fn finish_pattern(&mut self, expand: Option<&[Vec<(u32, f64)>]>) {
+    /// `change`: what a topology change did to the multigrid's mesh, where the pattern was
+    /// updated ([`Self::update_pattern`]): its hierarchy is then updated too, not built afresh.
+    fn finish_pattern(
+        &mut self,
+        expand: Option<&[Vec<(u32, f64)>]>,
+        change: Option<&crate::mg::MeshChange>,
+    ) {
         let nn = self.grid.nodes();
         let moves = |a: u32| match expand {
             Some(x) => !x[a as usize].is_empty(),
@@ -537,14 +543,26 @@ impl Simulation {
             .collect();
         self.mark_first_writes();
         self.gathered = vec![Vector3::zeros(); nn];
-        self.solver.invalidate_pattern();
-        self.compliance_solver.invalidate_pattern();
         self.compliance_guess.clear();
         self.assembled = None;
         if self.solver.method == Method::PcgMultigrid {
             let (mesh, size) = (self.multigrid_mesh(), 1u32 << self.grid.levels);
-            self.solver.set_mesh(mesh.clone(), size);
-            self.compliance_solver.set_mesh(mesh, size);
+            match change {
+                Some(ch) => {
+                    self.solver.update_mesh(&mesh, size, ch, &self.system);
+                    self.compliance_solver
+                        .update_mesh(&mesh, size, ch, &self.system);
+                }
+                None => {
+                    self.solver.invalidate_pattern();
+                    self.compliance_solver.invalidate_pattern();
+                    self.solver.set_mesh(mesh.clone(), size);
+                    self.compliance_solver.set_mesh(mesh, size);
+                }
+            }
+        } else {
+            self.solver.invalidate_pattern();
+            self.compliance_solver.invalidate_pattern();
         }
         let n = self.system.n;
         self.rhs = vec![0.0; n];
@@ -620,6 +638,7 @@ impl Simulation {
             }
         }
         // the created nodes that move get new numbers at the end
+        let mut created = Vec::new();
         for &n in &upd.created_nodes {
             if !self.fixed[n as usize] {
                 let d = self.dof_node.len() as u32;
@@ -627,6 +646,7 @@ impl Simulation {
                 self.dof_node.push(n);
                 self.rows.push(Vec::new());
                 dirty.insert(d);
+                created.push(d);
             }
         }
         // the rows at the corners of the renumbered cells
@@ -648,6 +668,7 @@ impl Simulation {
         // whose blocks are looked up again
         let mut recompute: rustc_hash::FxHashSet<u32> =
             upd.created_elements.iter().copied().collect();
+        let mut changed_rows: Vec<u32> = Vec::new();
         for &d in &dirty {
             let n = self.dof_node[d as usize];
             let mut row = Vec::new();
@@ -669,8 +690,20 @@ impl Simulation {
             }
             row.sort_unstable();
             row.dedup();
+            // changed: other than the old row renamed (what the multigrid's plan redoes)
+            let old = &self.rows[d as usize];
+            let name = |q: u32| match freed_set.contains(&q) {
+                true => NONE,
+                false => renamed.get(&q).copied().unwrap_or(q),
+            };
+            let mut was: Vec<u32> = old.iter().map(|&q| name(q)).collect();
+            was.sort_unstable();
+            if was != row {
+                changed_rows.push(d);
+            }
             self.rows[d as usize] = row;
         }
+        changed_rows.sort_unstable();
         self.pattern_updates += 1;
         self.rows_recomputed = dirty.len();
         // the element blocks follow their elements, then shift with their columns
@@ -719,8 +752,26 @@ impl Simulation {
                 );
             }
         }
+        // what the multigrid's mesh went through: the same cells, elements and dofs
+        let mut unknown_moves: Vec<(u32, u32)> = renamed.into_iter().collect();
+        unknown_moves.extend(freed_set.iter().map(|&d| (d, NONE)));
+        unknown_moves.sort_unstable();
+        let change = crate::mg::MeshChange {
+            cells: upd
+                .changed_cells
+                .iter()
+                .map(|&c| {
+                    [c % cd[0], (c / cd[0]) % cd[1], c / (cd[0] * cd[1])].map(|x| x as u32 * big)
+                })
+                .collect(),
+            element_moves: upd.element_moves.clone(),
+            created_elements: upd.created_elements.clone(),
+            unknown_moves,
+            created_unknowns: created,
+            rows: changed_rows,
+        };
         // no node hangs here
-        self.finish_pattern(None);
+        self.finish_pattern(None, Some(&change));
         true
     }
 
@@ -2303,23 +2354,10 @@ mod tests {
     /// the rows and element blocks are a full build's for the same dof numbers (cell removals
     /// that drop nodes, splits, duplicated nodes), few rows are recomputed, and the step on the
     /// updated pattern moves the body as one on a pattern built afresh (numbered in node order).
-    #[test]
-    fn a_topology_change_updates_the_pattern_only_where_it_reached() {
-        let scene = crate::scene::open("brain", Some(2)).unwrap();
-        let make = || {
-            let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
-            for n in 0..sim.x.len() {
-                if !sim.fixed[n] {
-                    sim.f_ext[n] = Vector3::new(0.0, 2e-4, -3e-4);
-                }
-            }
-            for _ in 0..2 {
-                sim.step().unwrap();
-            }
-            sim
-        };
-        let (mut a, mut b) = (make(), make());
-        let g = a.grid.clone();
+    /// Three topology-changing cuts of a body: a cap (its first column of cells along x
+    /// emptied: whole cells go, their nodes with them), a sheet of faces severed across cells,
+    /// a one-voxel slab through the middle.
+    fn three_cuts(g: &crate::grid::BranchedGrid) -> (Vec<u32>, Vec<u64>, Vec<u32>) {
         let d = g.dims;
         let present = |v: usize| g.voxel_element[v] != NONE;
         let xs: Vec<usize> = (0..g.voxel_element.len())
@@ -2350,6 +2388,27 @@ mod tests {
             })
             .map(|v| v as u32)
             .collect();
+        (cap, sheet, slab)
+    }
+
+    #[test]
+    fn a_topology_change_updates_the_pattern_only_where_it_reached() {
+        let scene = crate::scene::open("brain", Some(2)).unwrap();
+        let make = || {
+            let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
+            for n in 0..sim.x.len() {
+                if !sim.fixed[n] {
+                    sim.f_ext[n] = Vector3::new(0.0, 2e-4, -3e-4);
+                }
+            }
+            for _ in 0..2 {
+                sim.step().unwrap();
+            }
+            sim
+        };
+        let (mut a, mut b) = (make(), make());
+        let g = a.grid.clone();
+        let (cap, sheet, slab) = three_cuts(&g);
         for (k, cut) in [0, 1, 2].into_iter().enumerate() {
             let before = a.pattern_updates;
             let upd = match cut {
@@ -2427,5 +2486,100 @@ mod tests {
         a.restore_structure(saved);
         assert!(a.eq == eq && a.rows == rows, "the restored dof numbers");
         a.step().unwrap();
+    }
+    /// After a topology change the multigrid's hierarchy is updated, not built afresh, and only
+    /// where the cut reached: every level a fresh build's renumbered (P, A_c's pattern, and
+    /// A_c's values once both are renewed on the same system), with a minority of the fine
+    /// level's plan columns made again.
+    #[test]
+    fn a_topology_change_updates_the_hierarchy_only_where_it_reached() {
+        let scene = crate::scene::open("brain", Some(2)).unwrap();
+        let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
+        sim.params.multigrid_coarsest = 10;
+        sim.set_solver(Method::PcgMultigrid, 1e-9, 500);
+        for n in 0..sim.x.len() {
+            if !sim.fixed[n] {
+                sim.f_ext[n] = Vector3::new(0.0, 2e-4, -3e-4);
+            }
+        }
+        for _ in 0..2 {
+            sim.step().unwrap();
+        }
+        let levels = sim.multigrid_levels().len();
+        assert!(
+            levels >= 3,
+            "{levels} levels: the test needs two coarse ones"
+        );
+        let g = sim.grid.clone();
+        let (cap, sheet, slab) = three_cuts(&g);
+        // and a small cut: the faces between two layers of whole cells severed over 3 × 3
+        // cells (the nodes inside it duplicated)
+        let w = 1usize << g.levels;
+        let d = g.dims;
+        let full = |o: [usize; 3]| {
+            (0..2 * w).all(|x| {
+                (0..9 * w * w).all(|i| {
+                    let (y, z) = (o[1] + i % (3 * w), o[2] + i / (3 * w));
+                    g.voxel_element[o[0] + x + d[0] * (y + d[1] * z)] != NONE
+                })
+            })
+        };
+        let none = rustc_hash::FxHashSet::default();
+        let free = |o: [usize; 3]| {
+            let p = [o[0] + w, o[1] + w, o[2] + w].map(|c| c as u32);
+            let at = g.members_at(p, &none);
+            !at.is_empty()
+                && at
+                    .iter()
+                    .all(|&(e, a)| !sim.fixed[g.elements[e as usize].nodes[a] as usize])
+        };
+        let o = (0..d[2] / w - 2)
+            .flat_map(|z| (0..d[1] / w - 2).map(move |y| (y, z)))
+            .flat_map(|(y, z)| (0..d[0] / w - 1).map(move |x| [x * w, y * w, z * w]))
+            .find(|&o| full(o) && free(o))
+            .expect("whole cells, free inside");
+        let patch: Vec<u64> = (0..9 * w * w)
+            .map(|i| {
+                let (y, z) = (o[1] + i % (3 * w), o[2] + i / (3 * w));
+                crate::grid::face_key(o[0] + w - 1 + d[0] * (y + d[1] * z), 0)
+            })
+            .collect();
+        for k in 0..4 {
+            let before = sim.solver.hierarchy_updates;
+            let upd = match k {
+                0 => sim.remove_voxels(&cap),
+                1 => sim.sever_faces(&sheet).0,
+                2 => sim.remove_voxels(&slab),
+                _ => sim.sever_faces(&patch).0,
+            };
+            assert!(upd.topology_changed, "cut {k} changed no topology");
+            assert_eq!(
+                sim.solver.hierarchy_updates,
+                before + 1,
+                "cut {k}: the hierarchy updated, not dropped"
+            );
+            let reach = sim.solver.multigrid().unwrap().reach.clone();
+            let (p_rows, redone, columns) = reach[0];
+            assert!(
+                redone > 0 && (k < 3 || 4 * redone < columns),
+                "cut {k}: {p_rows} P rows, {redone} of {columns} plan columns redone"
+            );
+            sim.step().unwrap();
+            assert_eq!(sim.multigrid_levels().len(), levels, "cut {k}: the levels");
+            let mut fresh = crate::mg::Multigrid::build(
+                &sim.multigrid_mesh(),
+                1 << sim.grid.levels,
+                &sim.system,
+                sim.params.multigrid_coarsest,
+            );
+            fresh.refresh(&sim.system).unwrap();
+            let mg = sim.solver.multigrid().unwrap();
+            mg.refresh(&sim.system).unwrap();
+            if let Err(e) = mg.equivalent(&fresh) {
+                panic!("cut {k}: {e}");
+            }
+            // the test can fail: a hierarchy from before the cut is not the fresh one
+            assert!(k > 0 || mg.level_dofs(0) != fresh.level_dofs(0) || upd.cells_removed > 0);
+        }
     }
 }

@@ -411,6 +411,9 @@ pub struct LinearSolver {
     pub coarsest_blocks: usize,
     /// The initial guess of a multigrid solve, for its one restart.
     guess: Vec<f64>,
+    /// Hierarchies updated after a topology change instead of built afresh
+    /// ([`LinearSolver::update_mesh`]).
+    pub hierarchy_updates: usize,
     /// The system's values in CSC order, for the factorisation (scratch).
     csc: Vec<f64>,
 }
@@ -440,6 +443,7 @@ impl LinearSolver {
             mg_base_iterations: 0,
             coarsest_blocks: crate::mg::COARSEST_BLOCKS,
             guess: Vec::new(),
+            hierarchy_updates: 0,
             csc: Vec::new(),
         }
     }
@@ -449,6 +453,29 @@ impl LinearSolver {
     pub fn set_mesh(&mut self, mesh: crate::mg::Mesh, size: u32) {
         self.mesh = Some((mesh, size));
         self.mg = None;
+    }
+
+    /// After a topology change of the system's mesh (`mesh`, `ch` what changed, `a` the system
+    /// on its new pattern): the factor's analysis is forgotten, the multigrid's hierarchy
+    /// updated where the change reached ([`crate::mg::Multigrid::update`]), or dropped (built
+    /// afresh at the next solve) where it cannot be.
+    pub fn update_mesh(
+        &mut self,
+        mesh: &crate::mg::Mesh,
+        size: u32,
+        ch: &crate::mg::MeshChange,
+        a: &System,
+    ) {
+        let same = self.mesh.as_ref().is_some_and(|m| m.1 == size);
+        let mg = self.mg.take().filter(|_| same);
+        self.invalidate_pattern();
+        if let Some(mut mg) = mg {
+            if mg.update(mesh, ch, a) {
+                self.mg = Some(mg);
+                self.hierarchy_updates += 1;
+            }
+        }
+        self.mesh = Some((mesh.clone(), size));
     }
 
     /// The multigrid's dofs per level, finest first (empty before its first solve, or for the
@@ -657,6 +684,11 @@ impl LinearSolver {
 
     /// Whether a multigrid V-cycle is ready (built, its coarse operators computed and its fine
     /// smoother loaded by the last [`LinearSolver::solve_cols`]).
+    /// The multigrid's hierarchy, where one is built.
+    pub fn multigrid(&mut self) -> Option<&mut crate::mg::Multigrid> {
+        self.mg.as_mut()
+    }
+
     pub fn multigrid_ready(&self) -> bool {
         self.method == Method::PcgMultigrid && self.mg.as_ref().is_some_and(|m| m.is_ready())
     }
