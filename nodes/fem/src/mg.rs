@@ -563,59 +563,122 @@ impl GalerkinPlan {
         debug_assert!(self.u_ptr.len() == a.blocks() + 1 && ac.blocks() == p.coarse);
         slot.clear();
         slot.resize(p.coarse, NONE);
-        // U(cj, i) = Σ_j P(j, cj) A(j, i): A(j, i) is column i's block at j
         for i in 0..a.blocks() {
-            let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
-            for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
-                slot[cj as usize] = (s + k) as u32;
-            }
-            let u = &mut self.u[9 * s..9 * e];
-            u.fill(0.0);
-            for (&j, v) in a
-                .block_column(i)
-                .iter()
-                .zip(a.column_values(i).chunks_exact(9))
-            {
-                // blk[c][r] = A(3j + r, 3i + c)
-                let blk: [[f64; 3]; 3] = std::array::from_fn(|c| [v[c], v[3 + c], v[6 + c]]);
-                for &(cj, wj) in p.row(j as usize) {
-                    let o = 9 * (slot[cj as usize] as usize - s);
-                    let ub = &mut u[o..o + 9];
-                    for c in 0..3 {
-                        for r in 0..3 {
-                            ub[3 * c + r] += wj * blk[c][r];
-                        }
-                    }
-                }
-            }
+            self.u_column(a, p, i, slot);
         }
-        // A_c(cj, ci) = Σ_i U(cj, i) P(i, ci), cj ≤ ci
         ac.values.fill(0.0);
         let mut q = 0;
         for i in 0..a.blocks() {
-            let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
-            for &(ci, wi) in p.row(i) {
-                let ci = ci as usize;
-                let base = ac.nb_ptr[ci];
-                for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
-                    if cj as usize > ci {
-                        break;
-                    }
-                    let at = System::at(base + self.place[q] as usize, 0, 0);
-                    q += 1;
-                    let ub = &self.u[9 * (s + k)..9 * (s + k) + 9];
-                    // U's block by columns (ub[3c + r]: row r), A_c's by rows
-                    let v = &mut ac.values[at..at + 9];
-                    for c in 0..3 {
-                        for r in 0..3 {
-                            v[3 * r + c] += wi * ub[3 * c + r];
-                        }
+            q = self.add_column(p, ac, i, q, None);
+        }
+        debug_assert_eq!(q, self.place.len());
+        mirror_upper(ac);
+    }
+
+    /// [`GalerkinPlan::apply`] for A_c's columns marked in `cols` only, the others kept (after
+    /// [`Multigrid::update`]: the columns the change reached renewed, the rest as the last
+    /// renewal left them): the fine columns whose P row names a marked one, each summed as the
+    /// full product sums it (the same values, bit for bit, in the marked columns).
+    fn apply_columns(
+        &mut self,
+        a: &System,
+        p: &Transfer,
+        ac: &mut System,
+        slot: &mut Vec<u32>,
+        cols: &[bool],
+    ) {
+        debug_assert!(self.u_ptr.len() == a.blocks() + 1 && ac.blocks() == p.coarse);
+        slot.clear();
+        slot.resize(p.coarse, NONE);
+        let mut support: Vec<u32> = Vec::new();
+        for ci in (0..p.coarse).filter(|&c| cols[c]) {
+            support.extend(p.col(ci).iter().map(|x| x.0));
+            for k in ac.nb_ptr[ci]..ac.nb_ptr[ci + 1] {
+                if ac.nb[k] as usize <= ci {
+                    let at = System::at(k, 0, 0);
+                    ac.values[at..at + 9].fill(0.0);
+                }
+            }
+        }
+        support.sort_unstable();
+        support.dedup();
+        for &i in &support {
+            self.u_column(a, p, i as usize, slot);
+            self.add_column(
+                p,
+                ac,
+                i as usize,
+                self.p_ptr[i as usize] as usize,
+                Some(cols),
+            );
+        }
+        mirror_upper(ac);
+    }
+
+    /// U(cj, i) = Σ_j P(j, cj) A(j, i) for fine column i (A(j, i) is column i's block at j).
+    #[inline]
+    fn u_column(&mut self, a: &System, p: &Transfer, i: usize, slot: &mut [u32]) {
+        let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
+        for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
+            slot[cj as usize] = (s + k) as u32;
+        }
+        let u = &mut self.u[9 * s..9 * e];
+        u.fill(0.0);
+        for (&j, v) in a
+            .block_column(i)
+            .iter()
+            .zip(a.column_values(i).chunks_exact(9))
+        {
+            // blk[c][r] = A(3j + r, 3i + c)
+            let blk: [[f64; 3]; 3] = std::array::from_fn(|c| [v[c], v[3 + c], v[6 + c]]);
+            for &(cj, wj) in p.row(j as usize) {
+                let o = 9 * (slot[cj as usize] as usize - s);
+                let ub = &mut u[o..o + 9];
+                for c in 0..3 {
+                    for r in 0..3 {
+                        ub[3 * c + r] += wj * blk[c][r];
                     }
                 }
             }
         }
-        debug_assert_eq!(q, self.place.len());
-        mirror_upper(ac);
+    }
+
+    /// A_c(cj, ci) += U(cj, i) P(i, ci), cj ≤ ci, for fine column i whose places start at `q`
+    /// (into the columns marked in `cols`, or every one); returns where the next column's start.
+    #[inline]
+    fn add_column(
+        &self,
+        p: &Transfer,
+        ac: &mut System,
+        i: usize,
+        mut q: usize,
+        cols: Option<&[bool]>,
+    ) -> usize {
+        let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
+        for &(ci, wi) in p.row(i) {
+            let ci = ci as usize;
+            let base = ac.nb_ptr[ci];
+            let skip = cols.is_some_and(|c| !c[ci]);
+            for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
+                if cj as usize > ci {
+                    break;
+                }
+                let at = System::at(base + self.place[q] as usize, 0, 0);
+                q += 1;
+                if skip {
+                    continue;
+                }
+                let ub = &self.u[9 * (s + k)..9 * (s + k) + 9];
+                // U's block by columns (ub[3c + r]: row r), A_c's by rows
+                let v = &mut ac.values[at..at + 9];
+                for c in 0..3 {
+                    for r in 0..3 {
+                        v[3 * r + c] += wi * ub[3 * c + r];
+                    }
+                }
+            }
+        }
+        q
     }
 }
 
@@ -1085,6 +1148,12 @@ pub struct Multigrid {
     /// What the last [`Multigrid::update`] redid, level by level: (P rows recomputed, plan
     /// columns made again, columns).
     pub reach: Vec<(usize, usize, usize)>,
+    /// After an update of a renewed hierarchy, the coarse columns each level's next renewal
+    /// computes (those the change reached: the others kept from the last renewal); `None`:
+    /// the next renewal computes every one.
+    pending: Option<Vec<Vec<bool>>>,
+    /// The columns the last renewal computed, where it was such a partial one.
+    pub last_partial: Option<Vec<Vec<bool>>>,
 }
 
 /// A coarser level's operator for the shifted system: Pᵀ (finer A − S) P = A_c − S_c, and its
@@ -1182,15 +1251,21 @@ impl Multigrid {
             generation: 0,
             second: None,
             reach: Vec::new(),
+            pending: None,
+            last_partial: None,
         }
     }
 
     /// The hierarchy after a topology change of its fine mesh (`mesh`, the change `ch`, `a` the
     /// system on the new pattern): every level coarsened again only in the coarse cells the
     /// change reached ([`update::Coarsening::update`]), P, A_c's pattern and the Galerkin plan
-    /// spliced there ([`GalerkinPlan::splice`]); the coarse operators are renewed at the next
-    /// solve, as after a build. False where it cannot be (a non-conforming mesh, a level left
-    /// without unknowns): the hierarchy is then not usable, build it afresh.
+    /// spliced there ([`GalerkinPlan::splice`]). The coarse operators are renewed at the next
+    /// solve: where they had been renewed before, only in the columns the change reached (the
+    /// changed unknowns' and their neighbours', and those every changed fine block enters;
+    /// [`GalerkinPlan::apply_columns`]), the others' values carried over — aged as between two
+    /// renewals anyway; else all of them, as after a build. False where it cannot be (a
+    /// non-conforming mesh, a level left without unknowns): the hierarchy is then not usable,
+    /// build it afresh.
     pub fn update(&mut self, mesh: &Mesh, ch: &MeshChange, a: &System) -> bool {
         if !mesh.conforming
             || mesh.unknowns != a.blocks()
@@ -1198,8 +1273,11 @@ impl Multigrid {
         {
             return false;
         }
+        // renewed, and not updated since: the next renewal need only compute the columns
+        // this change reaches (the others' values are carried over)
+        let partial = self.ready && self.pending.is_none();
+        let mut masks: Vec<Vec<bool>> = Vec::new();
         self.ready = false;
-        self.coarsest = None;
         self.second = None;
         self.reach.clear();
         let mut ch = std::borrow::Cow::Borrowed(ch);
@@ -1215,7 +1293,16 @@ impl Multigrid {
                 return false;
             };
             let p = Transfer::from_rows(&c.rows, c.mesh.unknowns);
-            let ac = System::from_block_pattern(&c.pattern);
+            let old_ptr = std::mem::take(&mut lvl.a.nb_ptr);
+            let old_values = std::mem::take(&mut lvl.a.values);
+            lvl.a.repattern(&c.pattern);
+            let old_of_coarse: rustc_hash::FxHashMap<u32, u32> = up
+                .coarse
+                .unknown_moves
+                .iter()
+                .map(|&(b, a)| (a, b))
+                .collect();
+            let ac = &lvl.a;
             // the fine columns whose part of the plan changed: A's column, a P row it reaches,
             // an A_c column its P row names
             let mut dirty = vec![false; finer_a.blocks()];
@@ -1239,18 +1326,59 @@ impl Multigrid {
             ));
             let old_of: rustc_hash::FxHashMap<u32, u32> =
                 ch.unknown_moves.iter().map(|&(b, a)| (a, b)).collect();
-            lvl.plan = lvl.plan.splice(finer_a, &p, &ac, &dirty, |i| {
+            lvl.plan = lvl.plan.splice(finer_a, &p, ac, &dirty, |i| {
                 old_of.get(&(i as u32)).map_or(i, |&b| b as usize)
             });
             lvl.p = p;
-            lvl.a = ac;
-            ch = std::borrow::Cow::Owned(up.coarse);
+            // the columns whose values the change reached: the changed ones and their
+            // neighbours (a pair with one changed unknown is stored in the other's column), and
+            // U's columns of the finer columns whose values it reached (every pair a changed
+            // fine block enters); every other column keeps its pattern, its values move with it
+            let mut cols = vec![false; lvl.a.blocks()];
+            for &u in &up.coarse.rows {
+                cols[u as usize] = true;
+                for &q in lvl.a.block_column(u as usize) {
+                    cols[q as usize] = true;
+                }
+            }
+            for &i in ch
+                .touched
+                .iter()
+                .chain(&ch.rows)
+                .chain(&ch.created_unknowns)
+            {
+                let (s, e) = (lvl.plan.u_ptr[i as usize], lvl.plan.u_ptr[i as usize + 1]);
+                for &cj in &lvl.plan.u_nb[s as usize..e as usize] {
+                    cols[cj as usize] = true;
+                }
+            }
+            if partial {
+                let ac = &mut lvl.a;
+                for (ci, _) in cols.iter().enumerate().filter(|x| !*x.1) {
+                    let o = old_of_coarse.get(&(ci as u32)).map_or(ci, |&b| b as usize);
+                    let (from, to) = (EXACT * old_ptr[o], EXACT * ac.nb_ptr[ci]);
+                    let len = EXACT * (ac.nb_ptr[ci + 1] - ac.nb_ptr[ci]);
+                    debug_assert_eq!(len, EXACT * (old_ptr[o + 1] - old_ptr[o]), "column {ci}");
+                    ac.values[to..to + len].copy_from_slice(&old_values[from..from + len]);
+                }
+            }
+            let mut next = up.coarse;
+            next.touched = (0..cols.len() as u32)
+                .filter(|&c| cols[c as usize])
+                .collect();
+            masks.push(cols);
+            ch = std::borrow::Cow::Owned(next);
         }
+        // the coarsest factor's analysis stays where its pattern did
+        if !ch.rows.is_empty() || !ch.created_unknowns.is_empty() || !ch.unknown_moves.is_empty() {
+            self.coarsest = None;
+        }
+        self.pending = partial.then_some(masks);
         #[cfg(debug_assertions)]
         {
             let size = self.levels[0].coarsening.as_ref().unwrap().size / 2;
             let fresh = Multigrid::build(mesh, size, a, 0);
-            if let Err(e) = self.equivalent(&fresh) {
+            if let Err(e) = self.equivalent(&fresh, None) {
                 panic!("the updated hierarchy is not a fresh one renumbered: {e}");
             }
         }
@@ -1262,7 +1390,9 @@ impl Multigrid {
     /// rows and A_c's pattern compared under the match; and, where both were renewed on the
     /// same system, A_c's values to 10⁻¹⁰ of their largest. What tells an update from a
     /// fresh build apart (`Err`: the first difference).
-    pub fn equivalent(&self, other: &Multigrid) -> Result<(), String> {
+    /// `only`: compare the values only of the pairs stored in these columns of each level (a
+    /// partial renewal's).
+    pub fn equivalent(&self, other: &Multigrid, only: Option<&[Vec<bool>]>) -> Result<(), String> {
         let mut map: Option<Vec<u32>> = None; // this level's finer unknowns → other's
         for (k, (l, m)) in self.levels.iter().zip(&other.levels).enumerate() {
             if l.p.coarse != m.p.coarse || l.p.rows() != m.p.rows() {
@@ -1333,6 +1463,10 @@ impl Multigrid {
                     continue;
                 }
                 for &q in l.a.block_column(c) {
+                    // a pair's value is its upper block's, in the later column
+                    if only.is_some_and(|m| !m[k][c.max(q as usize)]) {
+                        continue;
+                    }
                     let (x, y) = (
                         l.a.slot(q, c as u32).unwrap(),
                         m.a.slot(next[q as usize], o as u32).unwrap(),
@@ -1361,15 +1495,23 @@ impl Multigrid {
         self.ready
     }
 
-    /// Recompute the coarse operators from `a` and factorise the coarsest.
+    /// Recompute the coarse operators from `a` (after an update, only where it reached:
+    /// [`Multigrid::update`]) and factorise the coarsest.
     pub fn refresh(&mut self, a: &System) -> Result<(), SimError> {
         self.ready = false;
+        let pending = self.pending.take();
         for k in 0..self.levels.len() {
             let (done, rest) = self.levels.split_at_mut(k);
             let finer = done.last().map(|l| &l.a).unwrap_or(a);
             let lvl = &mut rest[0];
-            lvl.plan.apply(finer, &lvl.p, &mut lvl.a, &mut self.slot);
+            match &pending {
+                Some(m) => lvl
+                    .plan
+                    .apply_columns(finer, &lvl.p, &mut lvl.a, &mut self.slot, &m[k]),
+                None => lvl.plan.apply(finer, &lvl.p, &mut lvl.a, &mut self.slot),
+            }
         }
+        self.last_partial = pending;
         let last = self.levels.len();
         for k in 0..last.saturating_sub(1) {
             let l = &mut self.levels[k];
@@ -2122,6 +2264,48 @@ mod tests {
 
     /// Each coarse operator is Pᵀ A P, against the dense triple product of its level's P and
     /// the level above, and exactly symmetric (its lower blocks are its upper ones mirrored).
+    /// A renewal of the marked columns only ([`GalerkinPlan::apply_columns`]) gives every pair
+    /// stored in a marked column the full product's value, bit for bit, and keeps the others.
+    #[test]
+    fn partial_renewal_sums_the_marked_columns_as_a_full_one() {
+        let mesh = lattice_mesh();
+        let a = lattice_system();
+        let mut mg = Multigrid::build(&mesh, 1, &a, 10);
+        mg.refresh(&a).unwrap();
+        // another system on the same pattern (a shift that differs block by block)
+        let mut b = a.clone();
+        let shift: Vec<f64> = (0..a.blocks()).map(|i| 1.0 + (i % 5) as f64).collect();
+        add_block_diagonal(&mut b, &shift, 1.0);
+        let mut slot = Vec::new();
+        let l = &mut mg.levels[0];
+        let old = l.a.clone();
+        let mut full = l.a.clone();
+        l.plan.apply(&b, &l.p, &mut full, &mut slot);
+        let mask: Vec<bool> = (0..l.a.blocks()).map(|c| c % 3 == 1).collect();
+        let mut part = l.a.clone();
+        l.plan.apply_columns(&b, &l.p, &mut part, &mut slot, &mask);
+        let (mut renewed, mut kept) = (0, 0);
+        for c in 0..part.blocks() {
+            for &q in part.block_column(c) {
+                let at = System::at(part.slot(q, c as u32).unwrap(), 0, 0);
+                let (got, new, was) = (
+                    &part.values[at..at + 9],
+                    &full.values[at..at + 9],
+                    &old.values[at..at + 9],
+                );
+                if mask[c.max(q as usize)] {
+                    assert_eq!(got, new, "block ({q}, {c}) renewed");
+                    renewed += 1;
+                } else {
+                    assert_eq!(got, was, "block ({q}, {c}) kept");
+                    kept += 1;
+                }
+            }
+        }
+        // and the test can tell them apart: the shift changed what was renewed
+        assert!(renewed > 0 && kept > 0 && full.values != old.values);
+    }
+
     #[test]
     fn the_coarse_operators_are_the_dense_galerkin_products() {
         let mesh = lattice_mesh();

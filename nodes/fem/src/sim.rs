@@ -706,9 +706,11 @@ impl Simulation {
         changed_rows.sort_unstable();
         self.pattern_updates += 1;
         self.rows_recomputed = dirty.len();
+        let mut touched: Vec<u32> = dirty.iter().copied().collect();
+        touched.sort_unstable();
         // the element blocks follow their elements, then shift with their columns
         let old_ptr = std::mem::take(&mut self.system.nb_ptr);
-        self.system = System::from_block_pattern(&self.rows);
+        self.system.repattern(&self.rows);
         let moved: Vec<(u32, [u32; 64])> = upd
             .element_moves
             .iter()
@@ -769,6 +771,7 @@ impl Simulation {
             unknown_moves,
             created_unknowns: created,
             rows: changed_rows,
+            touched,
         };
         // no node hangs here
         self.finish_pattern(None, Some(&change));
@@ -2574,12 +2577,29 @@ mod tests {
             );
             fresh.refresh(&sim.system).unwrap();
             let mg = sim.solver.multigrid().unwrap();
+            // the step renewed only the columns the cut reached: on the first coarse level
+            // those are the fresh ones (the coarser ones are summed from it, with the columns
+            // it kept: `partial_renewal_sums_the_marked_columns_as_a_full_one` in mg.rs)
+            let mut partial = mg.last_partial.clone().expect("a partial renewal");
+            let marked: usize = partial
+                .iter()
+                .map(|m| m.iter().filter(|&&x| x).count())
+                .sum();
+            let all: usize = partial.iter().map(Vec::len).sum();
+            assert!(
+                k < 3 || (marked > 0 && 2 * marked < all),
+                "cut {k}: {marked} of {all} columns renewed"
+            );
+            for m in partial.iter_mut().skip(1) {
+                m.fill(false);
+            }
+            if let Err(e) = mg.equivalent(&fresh, Some(&partial)) {
+                panic!("cut {k}, the partial renewal: {e}");
+            }
             mg.refresh(&sim.system).unwrap();
-            if let Err(e) = mg.equivalent(&fresh) {
+            if let Err(e) = mg.equivalent(&fresh, None) {
                 panic!("cut {k}: {e}");
             }
-            // the test can fail: a hierarchy from before the cut is not the fresh one
-            assert!(k > 0 || mg.level_dofs(0) != fresh.level_dofs(0) || upd.cells_removed > 0);
         }
     }
 }

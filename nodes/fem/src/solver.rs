@@ -165,12 +165,28 @@ pub const BLOCK_VALUES: usize = 9;
 impl System {
     /// Pattern from the sorted block neighbour lists of each free node.
     pub fn from_block_pattern(neighbours: &[Vec<u32>]) -> Self {
+        let mut s = Self::pattern_into(neighbours, Vec::new(), Vec::new(), Vec::new());
+        s.values = vec![0.0; BLOCK_VALUES * s.nb.len() + 1];
+        s
+    }
+
+    /// The pattern in the given buffers (their contents dropped, their capacity kept); no
+    /// values.
+    fn pattern_into(
+        neighbours: &[Vec<u32>],
+        mut nb_ptr: Vec<usize>,
+        mut nb: Vec<u32>,
+        mut diag: Vec<usize>,
+    ) -> Self {
         let nn = neighbours.len();
         let n = 3 * nn;
-        let mut nb_ptr = Vec::with_capacity(nn + 1);
+        nb_ptr.clear();
+        nb_ptr.reserve(nn + 1);
         nb_ptr.push(0);
-        let mut nb = Vec::with_capacity(neighbours.iter().map(Vec::len).sum());
-        let mut diag = vec![0; n];
+        nb.clear();
+        nb.reserve(neighbours.iter().map(Vec::len).sum());
+        diag.clear();
+        diag.resize(n, 0);
         for (b, l) in neighbours.iter().enumerate() {
             let p = l.binary_search(&(b as u32));
             debug_assert!(p.is_ok(), "a diagonal block");
@@ -182,15 +198,31 @@ impl System {
             nb.extend_from_slice(l);
             nb_ptr.push(nb.len());
         }
-        let nnz = BLOCK_VALUES * nb.len();
         Self {
             n,
             csc: std::sync::OnceLock::new(),
-            values: vec![0.0; nnz + 1],
+            values: Vec::new(),
             diag,
             nb_ptr,
             nb,
         }
+    }
+
+    /// A new pattern in place (after a topology change), its buffers reused: the values are
+    /// left as they were, not cleared (every user writes them before reading: an assembly
+    /// stores or clears every block, the Galerkin product clears first) — a 1 mm brain's 6 MB
+    /// are not allocated and zeroed again for each cut.
+    pub fn repattern(&mut self, neighbours: &[Vec<u32>]) {
+        use std::mem::take;
+        let mut values = take(&mut self.values);
+        *self = Self::pattern_into(
+            neighbours,
+            take(&mut self.nb_ptr),
+            take(&mut self.nb),
+            take(&mut self.diag),
+        );
+        values.resize(BLOCK_VALUES * self.nb.len() + 1, 0.0);
+        self.values = values;
     }
 
     /// The scalar CSC pattern: column 3b + c holds rows 3a + r, a over b's blocks, r = 0..3.
@@ -473,6 +505,9 @@ impl LinearSolver {
             if mg.update(mesh, ch, a) {
                 self.mg = Some(mg);
                 self.hierarchy_updates += 1;
+                // renewed at the next solve as the update left it (where it can, only the
+                // columns the change reached), not as an aged one
+                self.refactor_next = false;
             }
         }
         self.mesh = Some((mesh.clone(), size));

@@ -36,6 +36,10 @@ pub struct MeshChange {
     /// Unknowns whose row of the system's block pattern changed (a renamed unknown's neighbours
     /// among them).
     pub rows: Vec<u32>,
+    /// Unknowns whose row's values the change may have changed besides (the nodes of changed
+    /// elements): what a renewal of the coarse operators that only computes what the change
+    /// reached must include.
+    pub touched: Vec<u32>,
 }
 
 /// The places `dead` of a numbering of `len` freed, each taken by the last (descending: every
@@ -634,6 +638,7 @@ impl Coarsening {
                     .collect(),
                 created_unknowns,
                 rows: changed.into_iter().collect(),
+                touched: Vec::new(),
             },
             p_rows,
         })
