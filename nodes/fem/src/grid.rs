@@ -553,6 +553,32 @@ impl Element {
     }
 }
 
+/// The places `dead` of a numbering of `len` freed, each taken by the last (descending: every
+/// dead place above is gone, so the last is live): the places in the order to `swap_remove`
+/// them, and the net moves (before, after; after [`NONE`]: removed) of the items that moved.
+pub(crate) fn compaction(mut len: usize, dead: &[u32]) -> (Vec<u32>, Vec<(u32, u32)>) {
+    let mut order = dead.to_vec();
+    order.sort_unstable_by(|a, b| b.cmp(a));
+    order.dedup();
+    // where each original item is now, and which original item each moved-to place holds
+    let mut now: FxHashMap<u32, u32> = FxHashMap::default();
+    let mut holds: FxHashMap<u32, u32> = FxHashMap::default();
+    for &d in &order {
+        let last = (len - 1) as u32;
+        len -= 1;
+        now.insert(holds.remove(&d).unwrap_or(d), NONE);
+        if d == last {
+            continue;
+        }
+        let moved = holds.remove(&last).unwrap_or(last);
+        now.insert(moved, d);
+        holds.insert(d, moved);
+    }
+    let mut moves: Vec<(u32, u32)> = now.into_iter().collect();
+    moves.sort_unstable();
+    (order, moves)
+}
+
 /// Disjoint sets with path halving and union by size.
 pub struct UnionFind {
     parent: Vec<u32>,

@@ -441,24 +441,16 @@ impl BranchedGrid {
     ) -> Vec<u32> {
         let mut src = element_source.to_vec();
         let made = self.elements.len() as u32;
-        let mut order: Vec<u32> = dead.iter().copied().collect();
-        order.sort_unstable_by(|a, b| b.cmp(a));
-        // where each element is now (only those moved or removed), and which element (numbered
-        // as before the compaction) each moved-to place holds
-        let mut now: FxHashMap<u32, u32> = FxHashMap::default();
-        let mut holds: FxHashMap<u32, u32> = FxHashMap::default();
+        let dead: Vec<u32> = dead.iter().copied().collect();
+        let (order, moves) = crate::grid::compaction(self.elements.len(), &dead);
         // descending: every dead element above the current one is gone, so the last is alive
         for d in order {
             let last = (self.elements.len() - 1) as u32;
             self.elements.swap_remove(d as usize);
             src.swap_remove(d as usize);
-            now.insert(holds.remove(&d).unwrap_or(d), NONE);
             if d == last {
                 continue;
             }
-            let moved = holds.remove(&last).unwrap_or(last);
-            now.insert(moved, d);
-            holds.insert(d, moved);
             for &g in &self.elements[d as usize].voxels {
                 self.voxel_element[g as usize] = d;
             }
@@ -476,12 +468,8 @@ impl BranchedGrid {
             list.sort_unstable();
         }
         let old = old_elements as u32;
-        upd.element_moves = now
-            .iter()
-            .filter(|(b, _)| **b < old)
-            .map(|(&b, &a)| (b, a))
-            .collect();
-        upd.element_moves.sort_unstable();
+        let now: FxHashMap<u32, u32> = moves.iter().copied().collect();
+        upd.element_moves = moves.into_iter().filter(|m| m.0 < old).collect();
         upd.created_elements = (old..made)
             .map(|e| now.get(&e).copied().unwrap_or(e))
             .filter(|&e| e != NONE)
@@ -511,27 +499,16 @@ impl BranchedGrid {
         };
         released.sort_unstable();
         released.dedup();
-        let mut unused: Vec<u32> = released.into_iter().filter(|&n| !uses(self, n)).collect();
-        unused.reverse();
-        // where each original node is now (only those moved or dropped), and which original
-        // node each moved-to place holds
-        let mut now: FxHashMap<u32, Option<u32>> = FxHashMap::default();
-        let mut holds: FxHashMap<u32, u32> = FxHashMap::default();
-        let mut old_dropped = false;
-        for h in unused {
+        let unused: Vec<u32> = released.into_iter().filter(|&n| !uses(self, n)).collect();
+        let (order, moves) = crate::grid::compaction(self.node_corner.len(), &unused);
+        for h in order {
             // descending: every unused node above h is gone, so the last is used
             let last = (self.node_corner.len() - 1) as u32;
-            let gone = holds.remove(&h).unwrap_or(h);
-            now.insert(gone, None);
-            old_dropped |= gone < old_nodes;
             self.hanging.remove(&h);
             self.node_corner.swap_remove(h as usize);
             if h == last {
                 continue;
             }
-            let moved = holds.remove(&last).unwrap_or(last);
-            now.insert(moved, Some(h));
-            holds.insert(h, moved);
             for (e, a) in self.members_at(self.node_corner[h as usize], &none) {
                 if self.elements[e as usize].nodes[a] == last {
                     self.elements[e as usize].nodes[a] = h;
@@ -550,6 +527,14 @@ impl BranchedGrid {
                 }
             }
         }
+        let old_dropped = moves.iter().any(|&(b, a)| a == NONE && b < old_nodes);
+        // where each original node is now, and which original node each moved-to place holds
+        let now: FxHashMap<u32, u32> = moves.iter().copied().collect();
+        let holds: FxHashMap<u32, u32> = moves
+            .iter()
+            .filter(|m| m.1 != NONE)
+            .map(|&(b, a)| (a, b))
+            .collect();
         // chase duplicates back to a node that existed before the update
         let chase = |n: u32| {
             let mut s = node_source[n as usize];
@@ -561,17 +546,15 @@ impl BranchedGrid {
         let nsrc: Vec<u32> = (0..self.node_corner.len() as u32)
             .map(|n| chase(holds.get(&n).copied().unwrap_or(n)))
             .collect();
-        upd.node_moves = now
-            .iter()
-            .filter(|(b, _)| **b < old_nodes)
-            .map(|(&b, a)| (b, a.unwrap_or(NONE)))
-            .collect();
-        upd.node_moves.sort_unstable();
+        upd.node_moves = moves.into_iter().filter(|m| m.0 < old_nodes).collect();
+        let map = move |n: u32| match now.get(&n) {
+            Some(&a) => (a != NONE).then_some(a),
+            None => Some(n),
+        };
         upd.created_nodes = (old_nodes..node_source.len() as u32)
-            .filter_map(|n| now.get(&n).copied().unwrap_or(Some(n)))
+            .filter_map(&map)
             .collect();
         upd.created_nodes.sort_unstable();
-        let map = move |n: u32| now.get(&n).copied().unwrap_or(Some(n));
         (nsrc, old_dropped, map)
     }
 

@@ -13,10 +13,10 @@
 //!   the finer nodes in the cells around such points have new rows.
 //!
 //! Numbering: a removed coarse element, node or unknown takes the last one's number
-//! ([`compaction`]), new ones come at the end, as the grid's own ([`crate::topology`]).
+//! ([`crate::grid::compaction`]), new ones come at the end, as the grid's own ([`crate::topology`]).
 
 use super::{pack, Mesh, MeshElement, Rows};
-use crate::grid::{UnionFind, NONE};
+use crate::grid::{compaction, UnionFind, NONE};
 use rustc_hash::{FxHashMap, FxHashSet};
 use std::collections::BTreeSet;
 
@@ -40,32 +40,6 @@ pub struct MeshChange {
     /// elements): what a renewal of the coarse operators that only computes what the change
     /// reached must include.
     pub touched: Vec<u32>,
-}
-
-/// The places `dead` of a numbering of `len` freed, each taken by the last (descending: every
-/// dead place above is gone, so the last is live): the places in the order to `swap_remove`
-/// them, and the net moves (before, after; after [`NONE`]: removed) of the items that moved.
-pub(crate) fn compaction(mut len: usize, dead: &[u32]) -> (Vec<u32>, Vec<(u32, u32)>) {
-    let mut order = dead.to_vec();
-    order.sort_unstable_by(|a, b| b.cmp(a));
-    order.dedup();
-    // where each original item is now, and which original item each moved-to place holds
-    let mut now: FxHashMap<u32, u32> = FxHashMap::default();
-    let mut holds: FxHashMap<u32, u32> = FxHashMap::default();
-    for &d in &order {
-        let last = (len - 1) as u32;
-        len -= 1;
-        now.insert(holds.remove(&d).unwrap_or(d), NONE);
-        if d == last {
-            continue;
-        }
-        let moved = holds.remove(&last).unwrap_or(last);
-        now.insert(moved, d);
-        holds.insert(d, moved);
-    }
-    let mut moves: Vec<(u32, u32)> = now.into_iter().collect();
-    moves.sort_unstable();
-    (order, moves)
 }
 
 fn swap_out<T>(v: &mut Vec<T>, order: &[u32]) {
