@@ -88,20 +88,8 @@ impl Coarsening {
     pub fn new(fine: &Mesh, size: u32) -> Self {
         let (mesh, rows, coarse_of) = super::coarsen_parts(fine, size);
         let pattern = super::element_pattern(&mesh);
-        let mut cell_fine: FxHashMap<u64, Vec<u32>> = FxHashMap::default();
-        for (e, el) in fine.elements.iter().enumerate() {
-            cell_fine
-                .entry(key(el.origin, size))
-                .or_default()
-                .push(e as u32);
-        }
-        let mut cell_coarse: FxHashMap<u64, Vec<u32>> = FxHashMap::default();
-        for (e, el) in mesh.elements.iter().enumerate() {
-            cell_coarse
-                .entry(key(el.origin, size))
-                .or_default()
-                .push(e as u32);
-        }
+        let cell_fine = by_cell(&fine.elements, size);
+        let cell_coarse = by_cell(&mesh.elements, size);
         let mut unknown_node = vec![NONE; mesh.unknowns];
         for (n, &u) in mesh.unknown.iter().enumerate() {
             if u != NONE {
@@ -617,6 +605,15 @@ impl Coarsening {
             p_rows,
         })
     }
+}
+
+/// Elements by the coarse cell (edge `size`) they lie in, ascending.
+fn by_cell(elements: &[MeshElement], size: u32) -> FxHashMap<u64, Vec<u32>> {
+    let mut out: FxHashMap<u64, Vec<u32>> = FxHashMap::default();
+    for (e, el) in elements.iter().enumerate() {
+        out.entry(key(el.origin, size)).or_default().push(e as u32);
+    }
+    out
 }
 
 /// The coarse cell (edge `size`) of a lattice point, packed.
