@@ -205,12 +205,12 @@ impl Tissue {
         if self.min_fragment_voxels > 0 && removed + severed > 0 {
             let frag = self.fragments(&touched);
             if !frag.is_empty() {
-                let mass = self.sim.grid.mass();
+                let mass = self.sim.grid.voxels_mass(&frag);
                 let upd = self.sim.remove_voxels(&frag);
                 changed |= upd.topology_changed;
                 renumbered.extend(&upd.changed_cells);
                 self.dropped_voxels += upd.removed_voxels;
-                self.dropped_mass += mass - self.sim.grid.mass();
+                self.dropped_mass += mass;
                 touched.extend_from_slice(&frag);
             }
         }

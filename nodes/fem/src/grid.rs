@@ -533,6 +533,18 @@ impl BranchedGrid {
     pub fn mass(&self) -> f64 {
         self.elements.iter().map(|e| e.matrices.total_mass()).sum()
     }
+
+    /// The mass of the present voxels among `voxels` (ρ × the voxel's volume), kg: what their
+    /// removal takes from [`Self::mass`], without a pass over every element.
+    pub fn voxels_mass(&self, voxels: &[u32]) -> f64 {
+        let volume = self.voxel[0] * self.voxel[1] * self.voxel[2];
+        voxels
+            .iter()
+            .map(|&g| g as usize)
+            .filter(|&g| g < self.voxel_element.len() && self.voxel_element[g] != NONE)
+            .map(|g| self.materials.list[self.voxel_material[g] as usize].density * volume)
+            .sum()
+    }
 }
 
 #[inline]

@@ -247,8 +247,11 @@ pub struct Simulation {
     /// master), ascending: the others — all corners held, the skull's half of the brain — have
     /// neither a force on a free dof nor a block in the system, and a step skips them.
     free_elements: Vec<u32>,
-    /// Per element, per corner pair (a, b): value index of block (a, b) entry (0, 0), or NONE
-    /// (the block's entry (i, j) is 3i + j further: [`System`]'s blocks are by rows).
+    /// Per element, per corner pair (a, b): where block (a, b)'s entry (0, 0) is among its
+    /// column's values (`System::column_values` of corner b's dof block), or NONE (the
+    /// block's entry (i, j) is 3i + j further: [`System`]'s blocks are by rows). Relative to
+    /// the column, so that a topology change, which moves the columns after it, leaves the
+    /// blocks of every element it did not reach as they were ([`Simulation::block_base`]).
     blocks: Vec<[u32; 64]>,
     /// Per element, bit a·8 + b: whether its write at `blocks[e][a·8 + b]` is that block's
     /// first in an assembly's order (it stores, the later ones add: no pass clearing the
@@ -268,6 +271,9 @@ pub struct Simulation {
     /// Forces on hanging nodes, gathered to their masters (scratch).
     gathered: Vec<Vector3<f64>>,
     system: System,
+    /// [`Method::PcgMultigrid`]: the mesh its hierarchy coarsens ([`Self::multigrid_mesh`]),
+    /// kept and updated where a topology change reached, not copied from the grid each time.
+    mg_mesh: crate::mg::Mesh,
     solver: LinearSolver,
     /// Direct solver for the contact model's compliance (its symbolic analysis is kept).
     compliance_solver: LinearSolver,
@@ -336,6 +342,7 @@ impl Simulation {
             rotation_point: Vec::new(),
             gathered: Vec::new(),
             system: System::default(),
+            mg_mesh: crate::mg::Mesh::default(),
             solver,
             compliance_solver,
             compliance_guess: Vec::new(),
@@ -410,7 +417,7 @@ impl Simulation {
         self.blocks = (0..self.grid.elements.len())
             .map(|e| self.element_blocks(e))
             .collect();
-        self.finish_pattern(Some(&expand), None);
+        self.finish_pattern(Some(&expand));
     }
 
     /// Each node's unknowns with weights: its own dof block, its masters' (hanging), or none.
@@ -452,7 +459,8 @@ impl Simulation {
         nb
     }
 
-    /// Element e's block value indices (corner pair (a, b): block (eq a, eq b)'s entry (0, 0)).
+    /// Element e's blocks (corner pair (a, b): block (eq a, eq b)'s entry (0, 0) in column
+    /// eq b's values).
     fn element_blocks(&self, e: usize) -> [u32; 64] {
         let el = &self.grid.elements[e];
         let mut blk = [NONE; 64];
@@ -470,23 +478,28 @@ impl Simulation {
                     .system
                     .slot(ea, eb)
                     .expect("the pattern holds the element's blocks");
-                blk[a * 8 + b] = System::at(s, 0, 0) as u32;
+                blk[a * 8 + b] = (BLOCK_VALUES * (s - self.system.nb_ptr[eb as usize])) as u32;
             }
         }
         blk
     }
 
+    /// Each corner's column start among the system's values (`BLOCK_VALUES · nb_ptr`), for
+    /// [`Self::blocks`]' offsets; 0 where the corner has no dof block (its blocks are NONE).
+    #[inline]
+    fn column_starts(eq: &[u32], system: &System, nodes: &[u32; 8]) -> [u32; 8] {
+        std::array::from_fn(|b| match eq[nodes[b] as usize] {
+            NONE => 0,
+            d => (BLOCK_VALUES * system.nb_ptr[d as usize]) as u32,
+        })
+    }
+
     /// What follows the pattern and the element blocks: the free elements, the hanging blocks,
     /// the first writes, the solvers' analyses, the buffers.
     /// `expand`: [`Self::expansions`] where nodes hang (none: every node is its own dof block
-    /// or none).
-    /// `change`: what a topology change did to the multigrid's mesh, where the pattern was
-    /// updated ([`Self::update_pattern`]): its hierarchy is then updated too, not built afresh.
-    fn finish_pattern(
-        &mut self,
-        expand: Option<&[Vec<(u32, f64)>]>,
-        change: Option<&crate::mg::MeshChange>,
-    ) {
+    /// or none). After a topology change that [`Self::update_pattern`] followed,
+    /// [`Self::finish_update`] does this where the change reached.
+    fn finish_pattern(&mut self, expand: Option<&[Vec<(u32, f64)>]>) {
         let nn = self.grid.nodes();
         let moves = |a: u32| match expand {
             Some(x) => !x[a as usize].is_empty(),
@@ -546,20 +559,12 @@ impl Simulation {
         self.compliance_guess.clear();
         self.assembled = None;
         if self.solver.method == Method::PcgMultigrid {
-            let (mesh, size) = (self.multigrid_mesh(), 1u32 << self.grid.levels);
-            match change {
-                Some(ch) => {
-                    self.solver.update_mesh(&mesh, size, ch, &self.system);
-                    self.compliance_solver
-                        .update_mesh(&mesh, size, ch, &self.system);
-                }
-                None => {
-                    self.solver.invalidate_pattern();
-                    self.compliance_solver.invalidate_pattern();
-                    self.solver.set_mesh(mesh.clone(), size);
-                    self.compliance_solver.set_mesh(mesh, size);
-                }
-            }
+            let size = 1u32 << self.grid.levels;
+            self.mg_mesh = self.multigrid_mesh();
+            self.solver.invalidate_pattern();
+            self.compliance_solver.invalidate_pattern();
+            self.solver.set_mesh(self.mg_mesh.clone(), size);
+            self.compliance_solver.set_mesh(self.mg_mesh.clone(), size);
         } else {
             self.solver.invalidate_pattern();
             self.compliance_solver.invalidate_pattern();
@@ -585,7 +590,6 @@ impl Simulation {
         {
             return false;
         }
-        self.update_rotation_points();
         let nn = self.grid.nodes();
         let none = rustc_hash::FxHashSet::default();
         // the dof blocks follow their nodes; a dropped node's is freed
@@ -708,45 +712,28 @@ impl Simulation {
         self.rows_recomputed = dirty.len();
         let mut touched: Vec<u32> = dirty.iter().copied().collect();
         touched.sort_unstable();
-        // the element blocks follow their elements, then shift with their columns
-        let old_ptr = std::mem::take(&mut self.system.nb_ptr);
         self.system.repattern(&self.rows);
-        let moved: Vec<(u32, [u32; 64])> = upd
-            .element_moves
-            .iter()
-            .filter(|m| m.1 != NONE)
-            .map(|&(before, after)| (after, self.blocks[before as usize]))
-            .collect();
-        self.blocks.resize(self.grid.elements.len(), [NONE; 64]);
-        for (after, blk) in moved {
-            self.blocks[after as usize] = blk;
+        // the elements the change reached: those at the recomputed rows, in the renumbered
+        // cells, moved, created; every other element kept its number, nodes and columns
+        let ne = self.grid.elements.len();
+        for &c in &upd.changed_cells {
+            if let Some(list) = self.grid.cells.get(&c) {
+                recompute.extend(list);
+            }
         }
-        for e in 0..self.grid.elements.len() {
-            if recompute.contains(&(e as u32)) {
-                self.blocks[e] = self.element_blocks(e);
-                continue;
-            }
-            let nodes = self.grid.elements[e].nodes;
-            for (b, &nb) in nodes.iter().enumerate() {
-                let eb = self.eq[nb as usize];
-                if eb == NONE {
-                    continue;
-                }
-                let shift = (BLOCK_VALUES * self.system.nb_ptr[eb as usize]) as i64
-                    - (BLOCK_VALUES * old_ptr[eb as usize]) as i64;
-                for a in 0..8 {
-                    let v = &mut self.blocks[e][a * 8 + b];
-                    if *v != NONE {
-                        *v = (*v as i64 + shift) as u32;
-                    }
-                }
-            }
+        recompute.extend(upd.element_moves.iter().map(|m| m.1).filter(|&e| e != NONE));
+        let mut reached: Vec<u32> = recompute.into_iter().collect();
+        reached.sort_unstable();
+        // the element blocks, relative to their columns: the others' columns kept their rows
+        self.blocks.resize(ne, [NONE; 64]);
+        for &e in &reached {
+            self.blocks[e as usize] = self.element_blocks(e as usize);
         }
         #[cfg(debug_assertions)]
         {
             let expand = self.expansions();
             assert_eq!(self.rows, self.rows_from(&expand), "the updated pattern");
-            for e in 0..self.grid.elements.len() {
+            for e in 0..ne {
                 assert_eq!(
                     self.blocks[e],
                     self.element_blocks(e),
@@ -754,6 +741,10 @@ impl Simulation {
                 );
             }
         }
+        // the nodes whose dof number changed (the multigrid mesh's `unknown`)
+        let mut renumbered: Vec<u32> = upd.node_inherits.iter().map(|m| m.0).collect();
+        renumbered.extend(renamed.values().map(|&d| self.dof_node[d as usize]));
+        renumbered.extend(created.iter().map(|&d| self.dof_node[d as usize]));
         // what the multigrid's mesh went through: the same cells, elements and dofs
         let mut unknown_moves: Vec<(u32, u32)> = renamed.into_iter().collect();
         unknown_moves.extend(freed_set.iter().map(|&d| (d, NONE)));
@@ -773,9 +764,123 @@ impl Simulation {
             rows: changed_rows,
             touched,
         };
-        // no node hangs here
-        self.finish_pattern(None, Some(&change));
+        self.finish_update(upd, &reached, &renumbered, &change);
         true
+    }
+
+    /// What follows the updated pattern and element blocks ([`Self::update_pattern`]; no
+    /// node hangs): the free elements, the first writes, the multigrid's mesh and hierarchy,
+    /// the buffers — each only at the `reached` elements (ascending) and the `renumbered`
+    /// nodes (their dof number changed). [`Self::finish_pattern`] for a whole body.
+    fn finish_update(
+        &mut self,
+        upd: &crate::topology::TopologyUpdate,
+        reached: &[u32],
+        renumbered: &[u32],
+        change: &crate::mg::MeshChange,
+    ) {
+        let (nn, ne) = (self.grid.nodes(), self.grid.elements.len());
+        // free elements: the reached ones again; the numbers past the end are gone
+        let free = &mut self.free_elements;
+        while free.last().is_some_and(|&e| e as usize >= ne) {
+            free.pop();
+        }
+        for &e in reached {
+            let moves = self.grid.elements[e as usize]
+                .nodes
+                .iter()
+                .any(|&a| self.eq[a as usize] != NONE);
+            match (free.binary_search(&e), moves) {
+                (Ok(i), false) => {
+                    free.remove(i);
+                }
+                (Err(i), true) => free.insert(i, e),
+                _ => {}
+            }
+        }
+        self.hanging_blocks.resize(ne, Vec::new());
+        // first writes: an element's can change where an element sharing a node with it came,
+        // went or was renumbered — the elements at the reached ones' nodes (the dead ones'
+        // neighbours are at the renumbered cells' corners, reached too)
+        self.first_write.resize(ne, 0);
+        let none = rustc_hash::FxHashSet::default();
+        let mut near: Vec<u32> = Vec::new();
+        for &e in reached {
+            for &n in &self.grid.elements[e as usize].nodes {
+                let at = self.grid.node_corner[n as usize];
+                near.extend(self.grid.members_at(at, &none).into_iter().map(|m| m.0));
+            }
+        }
+        near.sort_unstable();
+        near.dedup();
+        for &e in &near {
+            self.first_write[e as usize] = self.first_writes_of(e as usize);
+        }
+        self.first_writes = true; // each block of the elements' pattern is some element's
+        #[cfg(debug_assertions)]
+        {
+            let (free, first) = (self.free_elements.clone(), self.first_write.clone());
+            let all: Vec<u32> = (0..ne as u32)
+                .filter(|&e| {
+                    let el = &self.grid.elements[e as usize];
+                    el.nodes.iter().any(|&a| self.eq[a as usize] != NONE)
+                })
+                .collect();
+            assert_eq!(free, all, "the free elements after an update");
+            self.mark_first_writes();
+            assert!(self.first_writes);
+            assert!(
+                first == self.first_write,
+                "the first writes after an update"
+            );
+        }
+        self.gathered.resize(nn, Vector3::zeros());
+        self.compliance_guess.clear();
+        self.assembled = None;
+        if self.solver.method == Method::PcgMultigrid {
+            // the multigrid's copy of the mesh, where the change reached
+            let m = &mut self.mg_mesh;
+            let blank = crate::mg::MeshElement {
+                origin: [0; 3],
+                size: 0,
+                nodes: [NONE; 8],
+            };
+            m.elements.resize(ne, blank);
+            for &e in reached {
+                let el = &self.grid.elements[e as usize];
+                m.elements[e as usize] = crate::mg::MeshElement {
+                    origin: el.origin,
+                    size: 1 << el.level,
+                    nodes: el.nodes,
+                };
+            }
+            m.lattice.resize(nn, [0; 3]);
+            m.unknown.resize(nn, NONE);
+            for &(n, _) in &upd.node_inherits {
+                m.lattice[n as usize] = self.grid.node_corner[n as usize];
+            }
+            for &n in renumbered {
+                m.unknown[n as usize] = self.eq[n as usize];
+            }
+            m.unknowns = self.system.blocks();
+            m.conforming = true;
+            debug_assert!(
+                self.mg_mesh == self.multigrid_mesh(),
+                "the multigrid's mesh"
+            );
+            let size = 1u32 << self.grid.levels;
+            self.solver
+                .update_mesh(&self.mg_mesh, size, change, &self.system);
+            self.compliance_solver
+                .update_mesh(&self.mg_mesh, size, change, &self.system);
+        } else {
+            self.solver.invalidate_pattern();
+            self.compliance_solver.invalidate_pattern();
+        }
+        let n = self.system.n;
+        // every entry is written before it is read (`fill_rhs`)
+        self.rhs.resize(n, 0.0);
+        self.sol.resize(n, 0.0);
     }
 
     /// Each block's first write in [`Simulation::forces_and_assemble`]'s order (elements
@@ -796,16 +901,17 @@ impl Simulation {
                 hb.first_t = hb.a != hb.b && fresh(hb.base_t);
             }
             let blk = &self.blocks[e];
+            let col = Self::column_starts(&self.eq, &self.system, &self.grid.elements[e].nodes);
             let mut bits = 0u64;
             for a in 0..8 {
                 for b in a..8 {
                     if blk[a * 8 + b] == NONE {
                         continue;
                     }
-                    if fresh(blk[a * 8 + b]) {
+                    if fresh(col[b] + blk[a * 8 + b]) {
                         bits |= 1 << (a * 8 + b);
                     }
-                    if a != b && fresh(blk[b * 8 + a]) {
+                    if a != b && fresh(col[a] + blk[b * 8 + a]) {
                         bits |= 1 << (b * 8 + a);
                     }
                 }
@@ -813,6 +919,40 @@ impl Simulation {
             self.first_write[e] = bits;
         }
         self.first_writes = written.iter().all(|&w| w);
+    }
+
+    /// [`Self::mark_first_writes`] for element e alone, where no node hangs: each block (a, b)
+    /// is written once by each element that has both corners' nodes, so its first write is
+    /// the lowest such element's — found among the elements at corner a's lattice point.
+    fn first_writes_of(&self, e: usize) -> u64 {
+        let grid = &self.grid;
+        let el = &grid.elements[e];
+        let none = rustc_hash::FxHashSet::default();
+        // the lower-numbered elements that have each corner's node
+        let lower: [Vec<u32>; 8] = std::array::from_fn(|a| {
+            let n = el.nodes[a];
+            grid.members_at(grid.node_corner[n as usize], &none)
+                .into_iter()
+                .filter(|&(f, c)| (f as usize) < e && grid.elements[f as usize].nodes[c] == n)
+                .map(|(f, _)| f)
+                .collect()
+        });
+        let mut bits = 0u64;
+        for a in 0..8 {
+            for b in 0..8 {
+                if self.blocks[e][a * 8 + b] == NONE {
+                    continue;
+                }
+                let nb = el.nodes[b];
+                if !lower[a]
+                    .iter()
+                    .any(|&f| grid.elements[f as usize].nodes.contains(&nb))
+                {
+                    bits |= 1 << (a * 8 + b);
+                }
+            }
+        }
+        bits
     }
 
     /// The elements over the unknowns, as the multigrid coarsens them ([`crate::mg`]).
@@ -873,38 +1013,35 @@ impl Simulation {
     }
 
     /// After a grid update: every new or duplicated node takes its source's state, every element
-    /// its source's rotation; masses again; the pattern again if the topology changed.
+    /// its source's rotation; masses and rotation points again where the matrices changed; the
+    /// pattern again if the topology changed. Only what the update lists is visited
+    /// (`node_inherits`, `element_inherits`, `changed_elements`, `changed_cells`): numbering is
+    /// stable, so everything else keeps its place and its values.
     fn carry_over(&mut self, upd: &crate::topology::TopologyUpdate) {
         self.assembled = None;
-        let (x_old, v_old, fixed_old) = if upd.interpolated.is_empty() {
-            (Vec::new(), Vec::new(), Vec::new())
-        } else {
-            (self.x.clone(), self.v.clone(), self.fixed.clone())
-        };
-        let pick = |v: &[Vector3<f64>]| {
-            upd.node_source
-                .iter()
-                .map(|&s| v[s as usize])
-                .collect::<Vec<_>>()
-        };
+        let (nn, ne) = (self.grid.nodes(), self.grid.elements.len());
         if upd.topology_changed {
-            self.x = pick(&self.x);
-            self.v = pick(&self.v);
-            self.f_ext = pick(&self.f_ext);
-            self.fixed = upd
-                .node_source
-                .iter()
-                .map(|&s| self.fixed[s as usize])
-                .collect();
-            self.rotations = upd
-                .element_source
-                .iter()
-                .map(|&s| self.rotations[s as usize])
-                .collect();
-            self.rest = (0..self.grid.nodes())
-                .map(|n| self.grid.node_rest(n))
-                .collect();
-            self.force = vec![Vector3::zeros(); self.grid.nodes()];
+            let (x_old, v_old, fixed_old) = if upd.interpolated.is_empty() {
+                (Vec::new(), Vec::new(), Vec::new())
+            } else {
+                (self.x.clone(), self.v.clone(), self.fixed.clone())
+            };
+            let ni = &upd.node_inherits;
+            let zero = Vector3::zeros();
+            inherit(&mut self.x, ni, nn, zero);
+            inherit(&mut self.v, ni, nn, zero);
+            inherit(&mut self.f_ext, ni, nn, zero);
+            inherit(&mut self.fixed, ni, nn, false);
+            let id = UnitQuaternion::identity();
+            inherit(&mut self.rotations, &upd.element_inherits, ne, id);
+            // a node's rest is its lattice point's: only the renumbered and new ones differ
+            self.rest.resize(nn, zero);
+            self.force.resize(nn, zero);
+            for &(n, _) in ni {
+                self.rest[n as usize] = self.grid.node_rest(n as usize);
+                self.force[n as usize] = zero;
+            }
+            debug_assert!((0..nn).all(|n| self.rest[n] == self.grid.node_rest(n)));
             for (n, old, w) in &upd.interpolated {
                 let (mut x, mut v) = (Vector3::zeros(), Vector3::zeros());
                 let mut held = true;
@@ -921,14 +1058,73 @@ impl Simulation {
                 self.fixed[n] = held;
             }
         }
-        self.mass = lumped_mass(&self.grid);
-        if upd.topology_changed {
-            if !self.update_pattern(upd) {
-                self.build_pattern();
-            }
-        } else {
-            self.update_rotation_points();
+        self.update_mass(upd);
+        // where each element's rotation is taken follows it; changed matrices, a new point
+        inherit(
+            &mut self.rotation_point,
+            &upd.element_inherits,
+            ne,
+            [0.5; 3],
+        );
+        for &e in &upd.changed_elements {
+            self.rotation_point[e as usize] = self.grid.elements[e as usize].matrices.mass_centre();
         }
+        debug_assert!(
+            (0..ne).all(|e| self.rotation_point[e] == self.grid.elements[e].matrices.mass_centre()),
+            "the rotation points after an update"
+        );
+        if upd.topology_changed && !self.update_pattern(upd) {
+            self.build_pattern();
+        }
+    }
+
+    /// The lumped mass after a grid update: recomputed at the nodes the update reached (the
+    /// corners of its changed cells, the changed and the moved elements' nodes, the renumbered
+    /// and new nodes), each summed in element order as [`lumped_mass`] does (the same bits). Where
+    /// nodes hang (their mass goes to masters elsewhere), all of it again.
+    fn update_mass(&mut self, upd: &crate::topology::TopologyUpdate) {
+        if !self.grid.hanging.is_empty() || !self.hang.is_empty() || upd.cells_refined > 0 {
+            self.mass = lumped_mass(&self.grid);
+            return;
+        }
+        let grid = &self.grid;
+        let mut at: rustc_hash::FxHashSet<u32> = upd.node_inherits.iter().map(|m| m.0).collect();
+        // a moved element's nodes too: their sums' order changed (the same bits as a fresh sum)
+        let moved = upd.element_inherits.iter().map(|m| &m.0);
+        for &e in upd.changed_elements.iter().chain(moved) {
+            at.extend(grid.elements[e as usize].nodes);
+        }
+        // the changed cells' lattice points (a refined cell's every point): where the removed
+        // elements' nodes are
+        let none = rustc_hash::FxHashSet::default();
+        let cd = grid.cell_dims;
+        let mut points = std::collections::BTreeSet::new();
+        for &c in &upd.changed_cells {
+            let cc = [c % cd[0], (c / cd[0]) % cd[1], c / (cd[0] * cd[1])];
+            grid.cell_points(cc.map(|x| x as u32), &mut points);
+        }
+        for p in points {
+            for (e, a) in grid.members_at(p, &none) {
+                at.insert(grid.elements[e as usize].nodes[a]);
+            }
+        }
+        self.mass.resize(grid.nodes(), 0.0);
+        for n in at {
+            let mut of: Vec<(u32, usize)> = grid
+                .members_at(grid.node_corner[n as usize], &none)
+                .into_iter()
+                .filter(|&(e, a)| grid.elements[e as usize].nodes[a] == n)
+                .collect();
+            of.sort_unstable();
+            self.mass[n as usize] = of.iter().fold(0.0, |m, &(e, a)| {
+                m + grid.elements[e as usize].matrices.lumped()[a]
+            });
+        }
+        debug_assert_eq!(
+            self.mass,
+            lumped_mass(&self.grid),
+            "the lumped mass after an update"
+        );
     }
 
     /// Element rotations from the current positions (warm-started).
@@ -1063,29 +1259,24 @@ impl Simulation {
                 }
             }
             let (blk, first) = (&self.blocks[e], self.first_write[e]);
+            let col = Self::column_starts(&self.eq, &self.system, &el.nodes);
             let stored = |i: usize| stores && first & (1 << i) != 0;
             for a in 0..8 {
                 for b in a..8 {
-                    let base_ab = blk[a * 8 + b];
-                    if base_ab == NONE {
+                    if blk[a * 8 + b] == NONE {
                         continue;
                     }
+                    let base_ab = (col[b] + blk[a * 8 + b]) as usize;
                     let g = block(a, b);
                     let v = &mut self.system.values;
                     if a == b {
                         let m =
                             stores.then(|| self.block_mass[self.eq[el.nodes[a] as usize] as usize]);
-                        add_block(v, base_ab as usize, &g, false, stored(a * 8 + a), m);
+                        add_block(v, base_ab, &g, false, stored(a * 8 + a), m);
                     } else {
-                        add_block(v, base_ab as usize, &g, false, stored(a * 8 + b), None);
-                        add_block(
-                            v,
-                            blk[b * 8 + a] as usize,
-                            &g,
-                            true,
-                            stored(b * 8 + a),
-                            None,
-                        );
+                        add_block(v, base_ab, &g, false, stored(a * 8 + b), None);
+                        let base_ba = (col[a] + blk[b * 8 + a]) as usize;
+                        add_block(v, base_ba, &g, true, stored(b * 8 + a), None);
                     }
                 }
             }
@@ -1126,12 +1317,13 @@ impl Simulation {
                 }
                 continue;
             }
+            let col = Self::column_starts(&self.eq, &self.system, &el.nodes);
             for a in 0..8 {
                 for b in 0..8 {
-                    let base = blk[a * 8 + b];
-                    if base == NONE {
+                    if blk[a * 8 + b] == NONE {
                         continue;
                     }
+                    let base = col[b] + blk[a * 8 + b];
                     let w = sp.weights[a] * sp.weights[b];
                     for ci in 0..3 {
                         for cj in 0..3 {
@@ -2166,6 +2358,17 @@ fn add_block(
                 v[3 * i + j] + gij
             };
         }
+    }
+}
+
+/// `v` after a renumbering: each (after, source) of `list` takes the source's value (read
+/// before any is written), every other item keeps its own; `len` items, `fill` for new ones
+/// (each of which the list names).
+fn inherit<T: Copy>(v: &mut Vec<T>, list: &[(u32, u32)], len: usize, fill: T) {
+    let from: Vec<T> = list.iter().map(|&(_, s)| v[s as usize]).collect();
+    v.resize(len, fill);
+    for (&(a, _), x) in list.iter().zip(from) {
+        v[a as usize] = x;
     }
 }
 

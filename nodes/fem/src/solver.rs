@@ -430,8 +430,11 @@ pub struct LinearSolver {
     z: Vec<f64>,
     p: Vec<f64>,
     ap: Vec<f64>,
-    /// The mesh the multigrid coarsens, and its cells' edge in voxels ([`LinearSolver::set_mesh`]).
-    mesh: Option<(crate::mg::Mesh, u32)>,
+    /// The mesh the multigrid coarsens, and its cells' edge in voxels ([`LinearSolver::set_mesh`]):
+    /// the mesh only until the hierarchy is built from it (an updated hierarchy holds what
+    /// it needs, [`LinearSolver::update_mesh`]); the edge kept.
+    mesh: Option<crate::mg::Mesh>,
+    mesh_size: Option<u32>,
     mg: Option<crate::mg::Multigrid>,
     /// CG iterations right after the multigrid's last refresh: its coarse operators are renewed
     /// when a solve needs more (they were computed from an older system). Measured on the 1 mm
@@ -471,6 +474,7 @@ impl LinearSolver {
             p: Vec::new(),
             ap: Vec::new(),
             mesh: None,
+            mesh_size: None,
             mg: None,
             mg_base_iterations: 0,
             coarsest_blocks: crate::mg::COARSEST_BLOCKS,
@@ -483,7 +487,8 @@ impl LinearSolver {
     /// The mesh of the system's unknowns (the branched grid's elements, cells of `size` voxels):
     /// what [`Method::PcgMultigrid`] coarsens. Set it again whenever the pattern changes.
     pub fn set_mesh(&mut self, mesh: crate::mg::Mesh, size: u32) {
-        self.mesh = Some((mesh, size));
+        self.mesh = Some(mesh);
+        self.mesh_size = Some(size);
         self.mg = None;
     }
 
@@ -498,7 +503,7 @@ impl LinearSolver {
         ch: &crate::mg::MeshChange,
         a: &System,
     ) {
-        let same = self.mesh.as_ref().is_some_and(|m| m.1 == size);
+        let same = self.mesh_size == Some(size);
         let mg = self.mg.take().filter(|_| same);
         self.invalidate_pattern();
         if let Some(mut mg) = mg {
@@ -508,9 +513,14 @@ impl LinearSolver {
                 // renewed at the next solve as the update left it (where it can, only the
                 // columns the change reached), not as an aged one
                 self.refactor_next = false;
+                // the hierarchy holds what it needs: no copy of the mesh (a pass over the body)
+                self.mesh = None;
+                return;
             }
         }
-        self.mesh = Some((mesh.clone(), size));
+        // built afresh at the next solve, from this mesh
+        self.mesh = Some(mesh.clone());
+        self.mesh_size = Some(size);
     }
 
     /// The multigrid's dofs per level, finest first (empty before its first solve, or for the
@@ -635,13 +645,14 @@ impl LinearSolver {
             return Ok(SolveStats::default());
         }
         if self.mg.is_none() {
-            let (mesh, size) = self
-                .mesh
-                .as_ref()
-                .ok_or_else(|| SimError::Solver("pcg-multigrid needs the system's mesh".into()))?;
+            let (Some(mesh), Some(size)) = (self.mesh.take(), self.mesh_size) else {
+                return Err(SimError::Solver(
+                    "pcg-multigrid needs the system's mesh".into(),
+                ));
+            };
             self.mg = Some(crate::mg::Multigrid::build(
-                mesh,
-                *size,
+                &mesh,
+                size,
                 a,
                 self.coarsest_blocks,
             ));

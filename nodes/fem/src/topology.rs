@@ -33,10 +33,16 @@ pub struct TopologyUpdate {
     pub unchanged: usize,
     /// Nodes created by duplication.
     pub new_nodes: usize,
-    /// For each element after the update, the element it came from.
-    pub element_source: Vec<u32>,
-    /// For each node after the update, the node whose state it inherits.
-    pub node_source: Vec<u32>,
+    /// The elements after the update that moved or were created: (after, the element before
+    /// the update whose state it inherits), ascending. Every other element is its own source
+    /// and kept its place (numbering is stable), so the state follows the cut, not the body.
+    pub element_inherits: Vec<(u32, u32)>,
+    /// The same for nodes: (after, the node before the update whose state it inherits).
+    pub node_inherits: Vec<(u32, u32)>,
+    /// The elements (numbers after) whose matrices changed: updated by eq. 5, re-condensed
+    /// (a split's part), or created — where the lumped mass and the rotation points are
+    /// recomputed.
+    pub changed_elements: Vec<u32>,
     /// Elements or nodes were created or removed (the sparsity pattern changed).
     pub topology_changed: bool,
     /// Faces severed by this update: those asked (new ones), and those beyond, so that the
@@ -274,8 +280,6 @@ impl BranchedGrid {
         mut upd: TopologyUpdate,
     ) -> TopologyUpdate {
         if touched.is_empty() {
-            upd.element_source = (0..self.elements.len() as u32).collect();
-            upd.node_source = (0..self.nodes() as u32).collect();
             return upd;
         }
         let old_elements = self.elements.len();
@@ -334,8 +338,10 @@ impl BranchedGrid {
             // a split part inherits the state of the element it came from (same extent, nodes)
             split_source.extend(std::iter::repeat_n(e, self.elements.len() - first_new));
         }
-        let mut element_source: Vec<u32> = (0..old_elements as u32).collect();
-        element_source.extend(split_source);
+        let element_source = Sources {
+            base: old_elements as u32,
+            extra: split_source,
+        };
         // cells: refresh the element lists of the affected cells (dead ones leave later)
         // (a cell's elements are the old ones its list held, and the new ones in it: the cut's
         // cells, not a pass over every element for each)
@@ -369,7 +375,7 @@ impl BranchedGrid {
 
         // node sharing at every lattice point around the affected cells
         let old_nodes = self.nodes() as u32;
-        let mut node_source: Vec<u32> = (0..old_nodes).collect();
+        let mut node_source = Sources::new(old_nodes);
         let mut points: BTreeSet<[u32; 3]> = BTreeSet::new();
         for c in &affected_cells {
             self.cell_points(*c, &mut points);
@@ -393,10 +399,20 @@ impl BranchedGrid {
             .collect();
         changed.extend(renamed.iter().map(|&e| self.element_cell(e)));
 
-        let src = self.compact_elements(&dead, &element_source, old_elements, &mut upd);
-        let (nsrc, nodes_dropped, _) =
+        self.compact_elements(&dead, &element_source, old_elements, &mut upd);
+        let (nodes_dropped, _) =
             self.compact_nodes(&node_source, old_nodes, released, &mut changed, &mut upd);
         upd.changed_cells = changed.into_iter().collect();
+        // the touched elements' matrices changed (eq. 5 or re-condensed), where they are now
+        let now: FxHashMap<u32, u32> = upd.element_moves.iter().copied().collect();
+        upd.changed_elements = touched
+            .iter()
+            .filter(|e| !dead.contains(e))
+            .map(|&e| now.get(&e).copied().unwrap_or(e))
+            .chain(upd.created_elements.iter().copied())
+            .collect();
+        upd.changed_elements.sort_unstable();
+        upd.changed_elements.dedup();
 
         upd.cells_removed = dead.len();
         upd.splits = split_set.len();
@@ -414,8 +430,6 @@ impl BranchedGrid {
             .count();
         upd.topology_changed =
             upd.cells_removed > 0 || upd.new_elements > 0 || upd.new_nodes > 0 || nodes_dropped;
-        upd.element_source = src;
-        upd.node_source = nsrc;
         upd
     }
 
@@ -435,11 +449,10 @@ impl BranchedGrid {
     fn compact_elements(
         &mut self,
         dead: &FxHashSet<u32>,
-        element_source: &[u32],
+        element_source: &Sources,
         old_elements: usize,
         upd: &mut TopologyUpdate,
-    ) -> Vec<u32> {
-        let mut src = element_source.to_vec();
+    ) {
         let made = self.elements.len() as u32;
         let dead: Vec<u32> = dead.iter().copied().collect();
         let (order, moves) = crate::grid::compaction(self.elements.len(), &dead);
@@ -447,7 +460,6 @@ impl BranchedGrid {
         for d in order {
             let last = (self.elements.len() - 1) as u32;
             self.elements.swap_remove(d as usize);
-            src.swap_remove(d as usize);
             if d == last {
                 continue;
             }
@@ -469,13 +481,13 @@ impl BranchedGrid {
         }
         let old = old_elements as u32;
         let now: FxHashMap<u32, u32> = moves.iter().copied().collect();
-        upd.element_moves = moves.into_iter().filter(|m| m.0 < old).collect();
         upd.created_elements = (old..made)
             .map(|e| now.get(&e).copied().unwrap_or(e))
             .filter(|&e| e != NONE)
             .collect();
         upd.created_elements.sort_unstable();
-        src
+        upd.element_inherits = inherits(&moves, old..made, |e| element_source.get(e));
+        upd.element_moves = moves.into_iter().filter(|m| m.0 < old).collect();
     }
 
     /// Drop the nodes of `released` (nodes that may have lost their last element) that no
@@ -485,12 +497,12 @@ impl BranchedGrid {
     /// the renumbering of a node before → after (None: dropped).
     fn compact_nodes(
         &mut self,
-        node_source: &[u32],
+        node_source: &Sources,
         old_nodes: u32,
         mut released: Vec<u32>,
         changed: &mut BTreeSet<usize>,
         upd: &mut TopologyUpdate,
-    ) -> (Vec<u32>, bool, impl Fn(u32) -> Option<u32>) {
+    ) -> (bool, impl Fn(u32) -> Option<u32>) {
         let none = FxHashSet::default();
         let uses = |g: &Self, n: u32| {
             g.members_at(g.node_corner[n as usize], &none)
@@ -528,34 +540,26 @@ impl BranchedGrid {
             }
         }
         let old_dropped = moves.iter().any(|&(b, a)| a == NONE && b < old_nodes);
-        // where each original node is now, and which original node each moved-to place holds
+        // where each original node is now
         let now: FxHashMap<u32, u32> = moves.iter().copied().collect();
-        let holds: FxHashMap<u32, u32> = moves
-            .iter()
-            .filter(|m| m.1 != NONE)
-            .map(|&(b, a)| (a, b))
-            .collect();
         // chase duplicates back to a node that existed before the update
         let chase = |n: u32| {
-            let mut s = node_source[n as usize];
+            let mut s = node_source.get(n);
             while s >= old_nodes {
-                s = node_source[s as usize];
+                s = node_source.get(s);
             }
             s
         };
-        let nsrc: Vec<u32> = (0..self.node_corner.len() as u32)
-            .map(|n| chase(holds.get(&n).copied().unwrap_or(n)))
-            .collect();
+        let made = node_source.len() as u32;
+        upd.node_inherits = inherits(&moves, old_nodes..made, chase);
         upd.node_moves = moves.into_iter().filter(|m| m.0 < old_nodes).collect();
         let map = move |n: u32| match now.get(&n) {
             Some(&a) => (a != NONE).then_some(a),
             None => Some(n),
         };
-        upd.created_nodes = (old_nodes..node_source.len() as u32)
-            .filter_map(&map)
-            .collect();
+        upd.created_nodes = (old_nodes..made).filter_map(&map).collect();
         upd.created_nodes.sort_unstable();
-        (nsrc, old_dropped, map)
+        (old_dropped, map)
     }
 
     /// The elements across face (axis d, `side` 0 low / 1 high) of element e that a voxel of e
@@ -653,7 +657,7 @@ impl BranchedGrid {
         &mut self,
         p: [u32; 3],
         dead: &FxHashSet<u32>,
-        node_source: &mut Vec<u32>,
+        node_source: &mut Sources,
         renamed: &mut FxHashSet<u32>,
         pending: &mut Vec<([u32; 3], u32, u32, usize, usize)>,
         released: &mut Vec<u32>,
@@ -741,7 +745,7 @@ impl BranchedGrid {
         &mut self,
         points: BTreeSet<[u32; 3]>,
         dead: &FxHashSet<u32>,
-        node_source: &mut Vec<u32>,
+        node_source: &mut Sources,
         released: &mut Vec<u32>,
     ) -> FxHashSet<u32> {
         let mut renamed = FxHashSet::default();
@@ -801,14 +805,12 @@ impl BranchedGrid {
             .filter(|c| r < self.levels && !self.refined.contains(c) && self.cells.contains_key(c))
             .collect();
         if todo.is_empty() {
-            upd.element_source = (0..self.elements.len() as u32).collect();
-            upd.node_source = (0..self.nodes() as u32).collect();
             return upd;
         }
         let old_elements = self.elements.len();
         let old_nodes = self.nodes() as u32;
-        let mut node_source: Vec<u32> = (0..old_nodes).collect();
-        let mut element_source: Vec<u32> = (0..old_elements as u32).collect();
+        let mut node_source = Sources::new(old_nodes);
+        let mut element_source = Sources::new(old_elements as u32);
         let mut dead: FxHashSet<u32> = FxHashSet::default();
         // placeholder node → (the old element's nodes, its weights there)
         let mut interp: FxHashMap<u32, ([u32; 8], [f64; 8])> = FxHashMap::default();
@@ -895,8 +897,8 @@ impl BranchedGrid {
         let renamed = self.reshare_and_hang(points, &dead, &mut node_source, &mut released);
         let mut changed: BTreeSet<usize> = todo.iter().copied().collect();
         changed.extend(renamed.iter().map(|&e| self.element_cell(e)));
-        let src = self.compact_elements(&dead, &element_source, old_elements, &mut upd);
-        let (nsrc, _, nmap) =
+        self.compact_elements(&dead, &element_source, old_elements, &mut upd);
+        let (_, nmap) =
             self.compact_nodes(&node_source, old_nodes, released, &mut changed, &mut upd);
         upd.changed_cells = changed.into_iter().collect();
         upd.interpolated = interp
@@ -904,18 +906,18 @@ impl BranchedGrid {
             .filter_map(|(n, (old, w))| nmap(n).map(|m| (m, old, w)))
             .collect();
         upd.interpolated.sort_by_key(|t| t.0);
-        upd.new_nodes = nsrc.len().saturating_sub(old_nodes as usize);
+        upd.new_nodes = self.nodes().saturating_sub(old_nodes as usize);
         upd.cells_refined = todo.len();
         upd.topology_changed = true;
-        upd.element_source = src;
-        upd.node_source = nsrc;
+        // the refined cells' elements are all new
+        upd.changed_elements = upd.created_elements.clone();
         upd
     }
 
     /// The lattice points (voxels) whose sharing a change in cell c can alter: its corners, every
     /// point of its sub-cells if refined, and the points of refined neighbours on its faces
     /// (their hanging nodes hang on it).
-    fn cell_points(&self, c: [u32; 3], out: &mut BTreeSet<[u32; 3]>) {
+    pub(crate) fn cell_points(&self, c: [u32; 3], out: &mut BTreeSet<[u32; 3]>) {
         let big = 1u32 << self.levels;
         let sub = 1u32 << self.refine_to.min(self.levels);
         let refined = |c: [i64; 3]| {
@@ -988,4 +990,55 @@ fn old_weights(old: &Element, p: [u32; 3]) -> [f64; 8] {
     let s = (1u32 << old.level) as f64;
     let u: [f64; 3] = std::array::from_fn(|d| (p[d] as f64 - old.origin[d] as f64) / s);
     crate::hex::shape_values(u)
+}
+
+/// Sources during an update: item i < `base` (one that existed before) is its own, created
+/// item `base` + k's is `extra[k]` — no list over the whole body.
+struct Sources {
+    base: u32,
+    extra: Vec<u32>,
+}
+
+impl Sources {
+    fn new(base: u32) -> Self {
+        Self {
+            base,
+            extra: Vec::new(),
+        }
+    }
+    fn len(&self) -> usize {
+        self.base as usize + self.extra.len()
+    }
+    fn push(&mut self, source: u32) {
+        self.extra.push(source);
+    }
+    fn get(&self, i: u32) -> u32 {
+        match i.checked_sub(self.base) {
+            Some(k) => self.extra[k as usize],
+            None => i,
+        }
+    }
+}
+
+/// After a compaction (`moves`, [`crate::grid::compaction`]'s) of a numbering that `created`
+/// extended: (after, source) ascending of each moved item and each created one that stayed
+/// (a created item can have its source's number: it is listed, its place is new).
+fn inherits(
+    moves: &[(u32, u32)],
+    created: std::ops::Range<u32>,
+    source: impl Fn(u32) -> u32,
+) -> Vec<(u32, u32)> {
+    let moved: FxHashSet<u32> = moves.iter().map(|m| m.0).collect();
+    let mut out: Vec<(u32, u32)> = moves
+        .iter()
+        .filter(|m| m.1 != NONE)
+        .map(|&(b, a)| (a, source(b)))
+        .chain(
+            created
+                .filter(|c| !moved.contains(c))
+                .map(|c| (c, source(c))),
+        )
+        .collect();
+    out.sort_unstable();
+    out
 }

@@ -311,7 +311,7 @@ fn the_embedding_a_cut_updates_equals_a_full_one() {
             let nodes = grid.nodes();
             let upd = grid.remove_voxels(&touched);
             removals = upd.cells_removed;
-            nodes_dropped = upd.node_source.len() < nodes;
+            nodes_dropped = grid.nodes() < nodes;
             renumbered = upd.changed_cells;
             upd.topology_changed
         } else if cut == 7 {
