@@ -243,10 +243,11 @@ pub struct Simulation {
     /// recomputed (what the pattern's test reads).
     pub(crate) pattern_updates: u64,
     pub(crate) rows_recomputed: usize,
-    /// The elements through which a free unknown moves (a corner free, or hanging from a free
-    /// master), ascending: the others — all corners held, the skull's half of the brain — have
-    /// neither a force on a free dof nor a block in the system, and a step skips them.
-    free_elements: Vec<u32>,
+    /// Per element, whether a free unknown moves through it (a corner free, or hanging from a
+    /// free master): the others — all corners held, the skull's half of the brain — have
+    /// neither a force on a free dof nor a block in the system, and a step skips them. A flag
+    /// per element, not a list, so that a topology change sets only the elements it reached.
+    free_elements: Vec<bool>,
     /// Per element, per corner pair (a, b): where block (a, b)'s entry (0, 0) is among its
     /// column's values (`System::column_values` of corner b's dof block), or NONE (the
     /// block's entry (i, j) is 3i + j further: [`System`]'s blocks are by rows). Relative to
@@ -505,13 +506,8 @@ impl Simulation {
             Some(x) => !x[a as usize].is_empty(),
             None => self.eq[a as usize] != NONE,
         };
-        self.free_elements = (0..self.grid.elements.len() as u32)
-            .filter(|&e| {
-                self.grid.elements[e as usize]
-                    .nodes
-                    .iter()
-                    .any(|&a| moves(a))
-            })
+        self.free_elements = (self.grid.elements.iter())
+            .map(|el| el.nodes.iter().any(|&a| moves(a)))
             .collect();
         let block = |i: u32, j: u32| -> u32 {
             let s = self
@@ -713,15 +709,20 @@ impl Simulation {
         let mut touched: Vec<u32> = dirty.iter().copied().collect();
         touched.sort_unstable();
         self.system.repattern(&self.rows);
-        // the elements the change reached: those at the recomputed rows, in the renumbered
-        // cells, moved, created; every other element kept its number, nodes and columns
+        // the elements the change renumbered (in the renumbered cells, moved, created: their
+        // number or nodes changed), and those it reached (those and the ones at the recomputed
+        // rows: their columns changed); every other element kept its number, nodes and columns
         let ne = self.grid.elements.len();
+        let mut renumbered_elements: Vec<u32> = upd.created_elements.clone();
         for &c in &upd.changed_cells {
             if let Some(list) = self.grid.cells.get(&c) {
-                recompute.extend(list);
+                renumbered_elements.extend(list);
             }
         }
-        recompute.extend(upd.element_moves.iter().map(|m| m.1).filter(|&e| e != NONE));
+        renumbered_elements.extend(upd.element_moves.iter().map(|m| m.1).filter(|&e| e != NONE));
+        renumbered_elements.sort_unstable();
+        renumbered_elements.dedup();
+        recompute.extend(&renumbered_elements);
         let mut reached: Vec<u32> = recompute.into_iter().collect();
         reached.sort_unstable();
         // the element blocks, relative to their columns: the others' columns kept their rows
@@ -764,14 +765,16 @@ impl Simulation {
             rows: changed_rows,
             touched,
         };
-        self.finish_update(upd, &reached, &renumbered, &change);
+        self.finish_update(upd, &renumbered_elements, &renumbered, &change);
         true
     }
 
     /// What follows the updated pattern and element blocks ([`Self::update_pattern`]; no
     /// node hangs): the free elements, the first writes, the multigrid's mesh and hierarchy,
-    /// the buffers — each only at the `reached` elements (ascending) and the `renumbered`
-    /// nodes (their dof number changed). [`Self::finish_pattern`] for a whole body.
+    /// the buffers — each only at the `reached` elements (ascending: those whose number or
+    /// nodes changed) and the `renumbered` nodes (their dof number changed). A dof renamed
+    /// (a freed number taken) changes no element's nodes, nor whether a node moves.
+    /// [`Self::finish_pattern`] for a whole body.
     fn finish_update(
         &mut self,
         upd: &crate::topology::TopologyUpdate,
@@ -780,51 +783,23 @@ impl Simulation {
         change: &crate::mg::MeshChange,
     ) {
         let (nn, ne) = (self.grid.nodes(), self.grid.elements.len());
-        // free elements: the reached ones again; the numbers past the end are gone
-        let free = &mut self.free_elements;
-        while free.last().is_some_and(|&e| e as usize >= ne) {
-            free.pop();
-        }
+        // free elements: the reached ones again
+        self.free_elements.resize(ne, false);
         for &e in reached {
-            let moves = self.grid.elements[e as usize]
+            self.free_elements[e as usize] = self.grid.elements[e as usize]
                 .nodes
                 .iter()
                 .any(|&a| self.eq[a as usize] != NONE);
-            match (free.binary_search(&e), moves) {
-                (Ok(i), false) => {
-                    free.remove(i);
-                }
-                (Err(i), true) => free.insert(i, e),
-                _ => {}
-            }
         }
         self.hanging_blocks.resize(ne, Vec::new());
-        // first writes: an element's can change where an element sharing a node with it came,
-        // went or was renumbered — the elements at the reached ones' nodes (the dead ones'
-        // neighbours are at the renumbered cells' corners, reached too)
         self.first_write.resize(ne, 0);
-        let none = rustc_hash::FxHashSet::default();
-        let mut near: Vec<u32> = Vec::new();
-        for &e in reached {
-            for &n in &self.grid.elements[e as usize].nodes {
-                let at = self.grid.node_corner[n as usize];
-                near.extend(self.grid.members_at(at, &none).into_iter().map(|m| m.0));
-            }
-        }
-        near.sort_unstable();
-        near.dedup();
-        for &e in &near {
-            self.first_write[e as usize] = self.first_writes_of(e as usize);
-        }
+        self.first_writes_near(reached, &upd.changed_cells);
         self.first_writes = true; // each block of the elements' pattern is some element's
         #[cfg(debug_assertions)]
         {
             let (free, first) = (self.free_elements.clone(), self.first_write.clone());
-            let all: Vec<u32> = (0..ne as u32)
-                .filter(|&e| {
-                    let el = &self.grid.elements[e as usize];
-                    el.nodes.iter().any(|&a| self.eq[a as usize] != NONE)
-                })
+            let all: Vec<bool> = (self.grid.elements.iter())
+                .map(|el| el.nodes.iter().any(|&a| self.eq[a as usize] != NONE))
                 .collect();
             assert_eq!(free, all, "the free elements after an update");
             self.mark_first_writes();
@@ -921,38 +896,82 @@ impl Simulation {
         self.first_writes = written.iter().all(|&w| w);
     }
 
-    /// [`Self::mark_first_writes`] for element e alone, where no node hangs: each block (a, b)
-    /// is written once by each element that has both corners' nodes, so its first write is
-    /// the lowest such element's — found among the elements at corner a's lattice point.
-    fn first_writes_of(&self, e: usize) -> u64 {
+    /// [`Self::mark_first_writes`] again where a topology change reached (no node hangs): each
+    /// block (a, b) is written once by each element that has both corners' nodes, so its
+    /// first write is the lowest such element's. An element's can change only where one
+    /// sharing a node with it came, went or was renumbered: the elements that hold a node of
+    /// a `reached` one, and those at the lattice points of the renumbered `cells` (where the
+    /// removed ones were).
+    fn first_writes_near(&mut self, reached: &[u32], cells: &[usize]) {
         let grid = &self.grid;
-        let el = &grid.elements[e];
         let none = rustc_hash::FxHashSet::default();
-        // the lower-numbered elements that have each corner's node
-        let lower: [Vec<u32>; 8] = std::array::from_fn(|a| {
-            let n = el.nodes[a];
-            grid.members_at(grid.node_corner[n as usize], &none)
-                .into_iter()
-                .filter(|&(f, c)| (f as usize) < e && grid.elements[f as usize].nodes[c] == n)
-                .map(|(f, _)| f)
-                .collect()
-        });
-        let mut bits = 0u64;
-        for a in 0..8 {
-            for b in 0..8 {
-                if self.blocks[e][a * 8 + b] == NONE {
-                    continue;
-                }
-                let nb = el.nodes[b];
-                if !lower[a]
-                    .iter()
-                    .any(|&f| grid.elements[f as usize].nodes.contains(&nb))
-                {
-                    bits |= 1 << (a * 8 + b);
-                }
+        // node → the elements that have it, ascending (each found once)
+        let mut holders: rustc_hash::FxHashMap<u32, Vec<u32>> = Default::default();
+        let hold = |holders: &mut rustc_hash::FxHashMap<u32, Vec<u32>>, n: u32| {
+            holders.entry(n).or_insert_with(|| {
+                let mut h: Vec<u32> = grid
+                    .members_at(grid.node_corner[n as usize], &none)
+                    .into_iter()
+                    .filter(|&(f, c)| grid.elements[f as usize].nodes[c] == n)
+                    .map(|(f, _)| f)
+                    .collect();
+                h.sort_unstable();
+                h
+            });
+        };
+        let mut near: Vec<u32> = Vec::new();
+        for &e in reached {
+            for &n in &grid.elements[e as usize].nodes {
+                hold(&mut holders, n);
+                near.extend(&holders[&n]);
             }
         }
-        bits
+        for p in grid.points_of_cells(cells) {
+            near.extend(grid.members_at(p, &none).into_iter().map(|m| m.0));
+        }
+        near.sort_unstable();
+        near.dedup();
+        for &e in &near {
+            for &n in &grid.elements[e as usize].nodes {
+                hold(&mut holders, n);
+            }
+        }
+        let mut bits = Vec::with_capacity(near.len());
+        let mut lower: Vec<u32> = Vec::with_capacity(32);
+        for &e in &near {
+            let el = &grid.elements[e as usize];
+            // the lower-numbered elements sharing a node with e, and which of e's corners each has
+            lower.clear();
+            for n in &el.nodes {
+                lower.extend(holders[n].iter().take_while(|&&f| f < e));
+            }
+            lower.sort_unstable();
+            lower.dedup();
+            // covered[a]: the corners b such that a lower element has both a's and b's nodes
+            let mut covered = [0u8; 8];
+            for &f in &lower {
+                let fn_ = &grid.elements[f as usize].nodes;
+                let mask = (0..8).fold(0u8, |m, b| m | ((fn_.contains(&el.nodes[b]) as u8) << b));
+                for (a, c) in covered.iter_mut().enumerate() {
+                    if mask >> a & 1 == 1 {
+                        *c |= mask;
+                    }
+                }
+            }
+            let blk = &self.blocks[e as usize];
+            let mut b64 = 0u64;
+            for a in 0..8 {
+                for b in 0..8 {
+                    if blk[a * 8 + b] != NONE && covered[a] >> b & 1 == 0 {
+                        b64 |= 1 << (a * 8 + b);
+                    }
+                }
+            }
+            bits.push(b64);
+        }
+        for (&e, b) in near.iter().zip(bits) {
+            self.first_write[e as usize] = b;
+        }
     }
 
     /// The elements over the unknowns, as the multigrid coarsens them ([`crate::mg`]).
@@ -1094,16 +1113,9 @@ impl Simulation {
         for &e in upd.changed_elements.iter().chain(moved) {
             at.extend(grid.elements[e as usize].nodes);
         }
-        // the changed cells' lattice points (a refined cell's every point): where the removed
-        // elements' nodes are
+        // the changed cells' lattice points: where the removed elements' nodes are
         let none = rustc_hash::FxHashSet::default();
-        let cd = grid.cell_dims;
-        let mut points = std::collections::BTreeSet::new();
-        for &c in &upd.changed_cells {
-            let cc = [c % cd[0], (c / cd[0]) % cd[1], c / (cd[0] * cd[1])];
-            grid.cell_points(cc.map(|x| x as u32), &mut points);
-        }
-        for p in points {
+        for p in grid.points_of_cells(&upd.changed_cells) {
             for (e, a) in grid.members_at(p, &none) {
                 at.insert(grid.elements[e as usize].nodes[a]);
             }
@@ -1129,8 +1141,10 @@ impl Simulation {
 
     /// Element rotations from the current positions (warm-started).
     fn update_rotations(&mut self, which: Elements) {
-        for i in 0..which.len(self.grid.elements.len(), &self.free_elements) {
-            let e = which.nth(i, &self.free_elements);
+        for e in 0..self.grid.elements.len() {
+            if !which.visits(e, &self.free_elements) {
+                continue;
+            }
             let el = &self.grid.elements[e];
             let h = self.grid.element_size(e);
             let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
@@ -1178,8 +1192,10 @@ impl Simulation {
         let mut energy = 0.0;
         // an element's rotated blocks (`rotated_upper`), written whole for each element
         let mut rotated_blocks = [Matrix3::zeros(); 36];
-        for i in 0..which.len(self.grid.elements.len(), &self.free_elements) {
-            let e = which.nth(i, &self.free_elements);
+        for e in 0..self.grid.elements.len() {
+            if !which.visits(e, &self.free_elements) {
+                continue;
+            }
             let el = &self.grid.elements[e];
             let r = self.rotations[e].to_rotation_matrix().into_inner();
             let rt = r.transpose();
@@ -1572,9 +1588,8 @@ impl Simulation {
     /// has det F ≤ 0 (inverted or flat).
     pub fn inverted_elements(&self) -> usize {
         // an element no free unknown moves through stays where it rests (all its corners held)
-        self.free_elements
-            .iter()
-            .map(|&e| e as usize)
+        (0..self.grid.elements.len())
+            .filter(|&e| self.free_elements[e])
             .filter(|&e| {
                 let el = &self.grid.elements[e];
                 let xs: [Vector3<f64>; 8] = std::array::from_fn(|a| self.x[el.nodes[a] as usize]);
@@ -2196,19 +2211,12 @@ enum Elements {
 }
 
 impl Elements {
-    /// How many it visits of `all` elements, `free` the free elements' list.
-    fn len(self, all: usize, free: &[u32]) -> usize {
+    /// Whether it visits element `e` (`free`: the free elements' flags).
+    #[inline]
+    fn visits(self, e: usize, free: &[bool]) -> bool {
         match self {
-            Elements::All => all,
-            Elements::Free => free.len(),
-        }
-    }
-
-    /// The `i`-th element it visits.
-    fn nth(self, i: usize, free: &[u32]) -> usize {
-        match self {
-            Elements::All => i,
-            Elements::Free => free[i] as usize,
+            Elements::All => true,
+            Elements::Free => free[e],
         }
     }
 }
@@ -2463,10 +2471,9 @@ mod tests {
         let mut sim = scene.simulation(&mut |_, _| {}).unwrap();
         // hanging nodes where refined cells meet coarse ones
         let levels = sim.grid.levels;
-        let cells: std::collections::BTreeSet<usize> = sim
-            .free_elements
-            .iter()
-            .map(|&e| &sim.grid.elements[e as usize])
+        let cells: std::collections::BTreeSet<usize> = (0..sim.grid.elements.len())
+            .filter(|&e| sim.free_elements[e])
+            .map(|e| &sim.grid.elements[e])
             .filter(|el| el.level == levels)
             .step_by(7)
             .take(6)

@@ -914,10 +914,21 @@ impl BranchedGrid {
         upd
     }
 
+    /// [`Self::cell_points`] of each of `cells` (cell indices).
+    pub(crate) fn points_of_cells(&self, cells: &[usize]) -> BTreeSet<[u32; 3]> {
+        let cd = self.cell_dims;
+        let mut points = BTreeSet::new();
+        for &c in cells {
+            let cc = [c % cd[0], (c / cd[0]) % cd[1], c / (cd[0] * cd[1])];
+            self.cell_points(cc.map(|x| x as u32), &mut points);
+        }
+        points
+    }
+
     /// The lattice points (voxels) whose sharing a change in cell c can alter: its corners, every
     /// point of its sub-cells if refined, and the points of refined neighbours on its faces
     /// (their hanging nodes hang on it).
-    pub(crate) fn cell_points(&self, c: [u32; 3], out: &mut BTreeSet<[u32; 3]>) {
+    fn cell_points(&self, c: [u32; 3], out: &mut BTreeSet<[u32; 3]>) {
         let big = 1u32 << self.levels;
         let sub = 1u32 << self.refine_to.min(self.levels);
         let refined = |c: [i64; 3]| {
