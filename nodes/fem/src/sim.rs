@@ -243,6 +243,10 @@ pub struct Simulation {
     /// recomputed (what the pattern's test reads).
     pub(crate) pattern_updates: u64,
     pub(crate) rows_recomputed: usize,
+    /// The last update's elements whose blocks were looked up again, and those whose first
+    /// writes were (what the test of its reach reads).
+    pub(crate) elements_reached: usize,
+    pub(crate) first_writes_redone: usize,
     /// Per element, whether a free unknown moves through it (a corner free, or hanging from a
     /// free master): the others — all corners held, the skull's half of the brain — have
     /// neither a force on a free dof nor a block in the system, and a step skips them. A flag
@@ -333,6 +337,8 @@ impl Simulation {
             rows: Vec::new(),
             pattern_updates: 0,
             rows_recomputed: 0,
+            elements_reached: 0,
+            first_writes_redone: 0,
             free_elements: Vec::new(),
             blocks: Vec::new(),
             hang: Vec::new(),
@@ -730,6 +736,7 @@ impl Simulation {
         for &e in &reached {
             self.blocks[e as usize] = self.element_blocks(e as usize);
         }
+        self.elements_reached = reached.len();
         #[cfg(debug_assertions)]
         {
             let expand = self.expansions();
@@ -969,6 +976,7 @@ impl Simulation {
             }
             bits.push(b64);
         }
+        self.first_writes_redone = near.len();
         for (&e, b) in near.iter().zip(bits) {
             self.first_write[e as usize] = b;
         }
@@ -2659,13 +2667,40 @@ mod tests {
             );
             let expand = a.expansions();
             assert_eq!(a.rows, a.rows_from(&expand), "cut {k}: the updated pattern");
-            for e in 0..a.grid.elements.len() {
+            let ne = a.grid.elements.len();
+            for e in 0..ne {
                 assert_eq!(
                     a.blocks[e],
                     a.element_blocks(e),
                     "cut {k}: element {e}'s blocks"
                 );
             }
+            // what followed the pattern, visited where the cut reached (a minority of the
+            // elements even for the sheet across the body's middle): what a whole pass gives
+            assert!(
+                a.elements_reached > 0
+                    && 2 * a.elements_reached < ne
+                    && 2 * a.first_writes_redone < ne,
+                "cut {k}: blocks of {} and first writes of {} of {ne} elements redone",
+                a.elements_reached,
+                a.first_writes_redone
+            );
+            assert!(a.mass == lumped_mass(&a.grid), "cut {k}: the lumped mass");
+            for e in 0..ne {
+                let centre = a.grid.elements[e].matrices.mass_centre();
+                assert_eq!(
+                    a.rotation_point[e], centre,
+                    "cut {k}: element {e}'s rotation point"
+                );
+            }
+            let rest = (0..a.x.len()).all(|n| a.rest[n] == a.grid.node_rest(n));
+            assert!(rest, "cut {k}: the rest positions");
+            let first = a.first_write.clone();
+            a.mark_first_writes();
+            assert!(
+                a.first_writes && a.first_write == first,
+                "cut {k}: the first writes"
+            );
             // b's dofs numbered afresh, in node order
             b.build_pattern();
             assert_ne!(
