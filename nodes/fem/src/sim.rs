@@ -256,7 +256,7 @@ pub struct Simulation {
     /// column's values (`System::column_values` of corner b's dof block), or NONE (the
     /// block's entry (i, j) is 3i + j further: [`System`]'s blocks are by rows). Relative to
     /// the column, so that a topology change, which moves the columns after it, leaves the
-    /// blocks of every element it did not reach as they were ([`Simulation::block_base`]).
+    /// blocks of every element it did not reach as they were ([`Simulation::column_starts`]).
     blocks: Vec<[u32; 64]>,
     /// Per element, bit a·8 + b: whether its write at `blocks[e][a·8 + b]` is that block's
     /// first in an assembly's order (it stores, the later ones add: no pass clearing the
@@ -678,14 +678,8 @@ impl Simulation {
         for &d in &dirty {
             let n = self.dof_node[d as usize];
             let mut row = Vec::new();
-            for (e, a) in self
-                .grid
-                .members_at(self.grid.node_corner[n as usize], &none)
-            {
+            for (e, _) in self.grid.node_members(n) {
                 let el = &self.grid.elements[e as usize];
-                if el.nodes[a] != n {
-                    continue;
-                }
                 recompute.insert(e);
                 row.extend(
                     el.nodes
@@ -915,16 +909,9 @@ impl Simulation {
         // node → the elements that have it, ascending (each found once)
         let mut holders: rustc_hash::FxHashMap<u32, Vec<u32>> = Default::default();
         let hold = |holders: &mut rustc_hash::FxHashMap<u32, Vec<u32>>, n: u32| {
-            holders.entry(n).or_insert_with(|| {
-                let mut h: Vec<u32> = grid
-                    .members_at(grid.node_corner[n as usize], &none)
-                    .into_iter()
-                    .filter(|&(f, c)| grid.elements[f as usize].nodes[c] == n)
-                    .map(|(f, _)| f)
-                    .collect();
-                h.sort_unstable();
-                h
-            });
+            holders
+                .entry(n)
+                .or_insert_with(|| grid.node_members(n).into_iter().map(|m| m.0).collect());
         };
         let mut near: Vec<u32> = Vec::new();
         for &e in reached {
@@ -1130,13 +1117,7 @@ impl Simulation {
         }
         self.mass.resize(grid.nodes(), 0.0);
         for n in at {
-            let mut of: Vec<(u32, usize)> = grid
-                .members_at(grid.node_corner[n as usize], &none)
-                .into_iter()
-                .filter(|&(e, a)| grid.elements[e as usize].nodes[a] == n)
-                .collect();
-            of.sort_unstable();
-            self.mass[n as usize] = of.iter().fold(0.0, |m, &(e, a)| {
+            self.mass[n as usize] = grid.node_members(n).iter().fold(0.0, |m, &(e, a)| {
                 m + grid.elements[e as usize].matrices.lumped()[a]
             });
         }

@@ -504,11 +504,7 @@ impl BranchedGrid {
         upd: &mut TopologyUpdate,
     ) -> (bool, impl Fn(u32) -> Option<u32>) {
         let none = FxHashSet::default();
-        let uses = |g: &Self, n: u32| {
-            g.members_at(g.node_corner[n as usize], &none)
-                .iter()
-                .any(|&(e, a)| g.elements[e as usize].nodes[a] == n)
-        };
+        let uses = |g: &Self, n: u32| !g.node_members(n).is_empty();
         released.sort_unstable();
         released.dedup();
         let unused: Vec<u32> = released.into_iter().filter(|&n| !uses(self, n)).collect();
@@ -596,6 +592,14 @@ impl BranchedGrid {
                 }
             }
         }
+        out
+    }
+
+    /// The elements that have node `n`, and at which corner, ascending by element.
+    pub(crate) fn node_members(&self, n: u32) -> Vec<(u32, usize)> {
+        let mut out = self.members_at(self.node_corner[n as usize], &FxHashSet::default());
+        out.retain(|&(e, a)| self.elements[e as usize].nodes[a] == n);
+        out.sort_unstable();
         out
     }
 
