@@ -568,6 +568,7 @@ impl Simulation {
             self.solver.set_mesh(self.mg_mesh.clone(), size);
             self.compliance_solver.set_mesh(self.mg_mesh.clone(), size);
         } else {
+            self.mg_mesh = crate::mg::Mesh::default();
             self.solver.invalidate_pattern();
             self.compliance_solver.invalidate_pattern();
         }

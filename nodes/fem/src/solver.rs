@@ -540,7 +540,9 @@ impl LinearSolver {
         }
     }
 
-    /// Forget the symbolic analysis and the factor (the pattern changed).
+    /// Forget the symbolic analysis and the factor (the pattern changed). The multigrid's
+    /// hierarchy goes too, and the mesh it was built from is not kept: set the new one
+    /// ([`LinearSolver::set_mesh`]) before the next multigrid solve.
     pub fn invalidate_pattern(&mut self) {
         self.factor = None;
         self.mg = None;
