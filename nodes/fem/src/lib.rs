@@ -14,6 +14,7 @@ pub mod error;
 pub mod grid;
 pub mod hex;
 pub mod import;
+pub mod lists;
 pub mod mg;
 pub mod morton;
 pub mod nifti;

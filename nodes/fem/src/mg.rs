@@ -593,8 +593,9 @@ impl GalerkinPlan {
         let mut support: Vec<u32> = Vec::new();
         for ci in (0..p.coarse).filter(|&c| cols[c]) {
             support.extend(p.col(ci).iter().map(|x| x.0));
-            for k in ac.nb_ptr[ci]..ac.nb_ptr[ci + 1] {
-                if ac.nb[k] as usize <= ci {
+            let (s, e) = (ac.column_start(ci), ac.pattern().end(ci));
+            for k in s..e {
+                if ac.pattern().data()[k] as usize <= ci {
                     let at = System::at(k, 0, 0);
                     ac.values[at..at + 9].fill(0.0);
                 }
@@ -657,7 +658,7 @@ impl GalerkinPlan {
         let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
         for &(ci, wi) in p.row(i) {
             let ci = ci as usize;
-            let base = ac.nb_ptr[ci];
+            let base = ac.column_start(ci);
             let skip = cols.is_some_and(|c| !c[ci]);
             for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
                 if cj as usize > ci {
@@ -694,8 +695,9 @@ fn mirror_upper(ac: &mut System) {
                 ac.values[d + 3 * r + c] = ac.values[d + 3 * c + r];
             }
         }
-        for k in ac.nb_ptr[ci]..ac.nb_ptr[ci + 1] {
-            let cj = ac.nb[k] as usize;
+        let (s, e) = (ac.column_start(ci), ac.pattern().end(ci));
+        for k in s..e {
+            let cj = ac.pattern().data()[k] as usize;
             if cj <= ci {
                 continue;
             }
@@ -736,21 +738,34 @@ fn diagonal_inverses(a: &System, out: &mut Vec<Matrix3<f64>>) -> Result<(), SimE
 struct Smoother {
     blocks: Vec<f32>,
     dinv: Vec<Matrix3<f64>>,
-    pattern: Pattern,
+    /// The pattern `blocks` were loaded in ([`System::pattern_id`]).
+    loaded: Option<u64>,
 }
 
-/// The block pattern the smoother's blocks were loaded in, checked when it was taken: each node
-/// block row's extent `ptr[b]..ptr[b + 1]` within `cols`, every neighbour in `cols` a row, and
-/// `lower[b]` the end of row b's neighbours before b. The vector kernels read it without a check
-/// per block (the checks took a third of their instructions).
-#[derive(Default)]
-struct Pattern {
-    ptr: Vec<usize>,
-    cols: Vec<u32>,
-    lower: Vec<usize>,
+/// A system's block pattern as the kernels read it: each node block row's extent
+/// `start[b]..end[b]` within `cols`, and `lower[b]` its diagonal block's place there (the
+/// neighbours before b are those before it). Only made from a [`System`], which keeps its
+/// pattern valid (each row sorted with its diagonal, every neighbour a row): the vector kernels
+/// read it without a check per block (the checks took a third of their instructions).
+#[derive(Clone, Copy)]
+struct Pattern<'a> {
+    start: &'a [usize],
+    end: &'a [usize],
+    lower: &'a [usize],
+    cols: &'a [u32],
 }
 
-impl Pattern {
+impl<'a> Pattern<'a> {
+    fn of(a: &'a System) -> Self {
+        let p = a.pattern();
+        Self {
+            start: p.starts(),
+            end: p.ends(),
+            lower: a.lower(),
+            cols: p.data(),
+        }
+    }
+
     /// Node block rows.
     fn rows(&self) -> usize {
         self.lower.len()
@@ -760,41 +775,10 @@ impl Pattern {
     #[inline(always)]
     fn extent(&self, b: usize, part: Part) -> (usize, usize) {
         match part {
-            Part::All => (self.ptr[b], self.ptr[b + 1]),
-            Part::Lower => (self.ptr[b], self.lower[b]),
-            // the diagonal block is at lower[b] (checked)
-            Part::Upper => (self.lower[b] + 1, self.ptr[b + 1]),
-        }
-    }
-
-    /// `a`'s pattern, checked (a violation is a bug in the pattern's construction: it panics).
-    fn checked(a: &System) -> Self {
-        let rows = a.blocks();
-        assert!(a.nb_ptr.len() == rows + 1 && a.nb_ptr[0] == 0 && a.nb_ptr[rows] == a.nb.len());
-        assert!(
-            a.nb_ptr.windows(2).all(|w| w[0] <= w[1]),
-            "row extents in order"
-        );
-        assert!(
-            a.nb.iter().all(|&q| (q as usize) < rows),
-            "every neighbour a row"
-        );
-        let lower = (0..rows)
-            .map(|b| {
-                let (s, e) = (a.nb_ptr[b], a.nb_ptr[b + 1]);
-                // sorted: the neighbours before b, then b itself
-                let l = s + a.nb[s..e].partition_point(|&q| (q as usize) < b);
-                assert!(
-                    l < e && a.nb[l] as usize == b,
-                    "row {b} holds its diagonal block"
-                );
-                l
-            })
-            .collect();
-        Self {
-            ptr: a.nb_ptr.clone(),
-            cols: a.nb.clone(),
-            lower,
+            Part::All => (self.start[b], self.end[b]),
+            Part::Lower => (self.start[b], self.lower[b]),
+            // the diagonal block is at lower[b] (the system's invariant)
+            Part::Upper => (self.lower[b] + 1, self.end[b]),
         }
     }
 }
@@ -820,12 +804,9 @@ const EXACT: usize = crate::solver::BLOCK_VALUES;
 impl Smoother {
     /// From `a`'s current values; the diagonal inverses in double precision.
     fn load(&mut self, a: &System) -> Result<(), SimError> {
-        // the pattern changes only with the topology: compared (a memcmp) before it is taken
-        if self.pattern.cols != a.nb || self.pattern.ptr != a.nb_ptr {
-            self.pattern = Pattern::checked(a);
-        }
-        let len = BLOCK * a.nb.len();
-        // written in place, block by block (the padding stays zero)
+        let len = BLOCK * a.pattern().slots();
+        // written in place, block by block (the padding stays zero; holes in the pattern are
+        // converted as they are, never read)
         self.blocks.resize(len, 0.0);
         for (o, v) in self
             .blocks
@@ -840,26 +821,38 @@ impl Smoother {
                 }
             }
         }
+        self.loaded = Some(a.pattern_id());
         diagonal_inverses(a, &mut self.dinv)
     }
 }
 
 impl Smoother {
-    /// Its sweeps on its own operator (no shift).
-    fn sweep(&self) -> Sweep<'_> {
-        self.sweep_with(&self.dinv, &[])
+    /// Its sweeps on its own operator `a` (no shift), as loaded.
+    fn sweep<'a>(&'a self, a: &'a System) -> Sweep<'a> {
+        self.sweep_with(a, &self.dinv, &[])
     }
 
-    /// Its sweeps on its operator less diag(`shift`), `dinv` the shifted diagonal's inverses.
-    fn sweep_with<'a>(&'a self, dinv: &'a [Matrix3<f64>], shift: &'a [f64]) -> Sweep<'a> {
-        let rows = self.pattern.lower.len();
-        assert!(self.blocks.len() == BLOCK * self.pattern.cols.len());
+    /// Its sweeps on its operator `a` less diag(`shift`), `dinv` the shifted diagonal's
+    /// inverses. Panics where its blocks were not loaded from `a`'s pattern.
+    fn sweep_with<'a>(
+        &'a self,
+        a: &'a System,
+        dinv: &'a [Matrix3<f64>],
+        shift: &'a [f64],
+    ) -> Sweep<'a> {
+        let pattern = Pattern::of(a);
+        let rows = pattern.rows();
+        assert!(
+            self.loaded == Some(a.pattern_id()),
+            "the smoother loaded from this pattern"
+        );
+        assert!(self.blocks.len() == BLOCK * pattern.cols.len());
         assert!(dinv.len() == rows && (shift.is_empty() || shift.len() == rows));
         Sweep {
             blocks: &self.blocks,
             dinv,
             shift,
-            pattern: &self.pattern,
+            pattern,
         }
     }
 
@@ -867,18 +860,14 @@ impl Smoother {
     /// vector kernels where they run).
     fn mul(&self, a: &System, x: &[f64], y: &mut [f64], k: usize) {
         assert!(x.len() == a.n * k && y.len() == x.len());
-        // the kernels read a's values in the pattern it was loaded with (the same while the
-        // topology is: a new one is a new hierarchy, loaded before it multiplies)
-        let loaded = self.pattern.cols.len() == a.nb.len() && self.pattern.rows() == a.blocks();
-        debug_assert!(!loaded || (self.pattern.cols == a.nb && self.pattern.ptr == a.nb_ptr));
         #[cfg(target_arch = "x86_64")]
-        if (k == 1 || k == 6) && loaded && vector_kernels() {
+        if (k == 1 || k == 6) && vector_kernels() {
             // SAFETY: the CPU has the features (checked); the kernels check the sizes their
             // unchecked reads within the pattern rest on
             unsafe {
                 match k {
-                    1 => simd::mul_1(&self.pattern, &a.values, x, y),
-                    _ => simd::mul_6(&self.pattern, &a.values, x, y),
+                    1 => simd::mul_1(Pattern::of(a), &a.values, x, y),
+                    _ => simd::mul_6(Pattern::of(a), &a.values, x, y),
                 }
             };
             return;
@@ -979,9 +968,9 @@ struct Sweep<'a> {
     blocks: &'a [f32],
     dinv: &'a [Matrix3<f64>],
     shift: &'a [f64],
-    /// The pattern `blocks` are in (checked: [`Pattern`]); made only by [`Smoother::sweep_with`],
+    /// The pattern `blocks` are in ([`Pattern`]); made only by [`Smoother::sweep_with`],
     /// which checks that `blocks` and `dinv` fit it.
-    pattern: &'a Pattern,
+    pattern: Pattern<'a>,
 }
 
 impl<'a> Sweep<'a> {
@@ -1293,15 +1282,16 @@ impl Multigrid {
                 return false;
             };
             let p = Transfer::from_rows(&c.rows, c.mesh.unknowns);
-            let old_ptr = std::mem::take(&mut lvl.a.nb_ptr);
-            let old_values = std::mem::take(&mut lvl.a.values);
-            lvl.a.repattern(&c.pattern);
-            let old_of_coarse: rustc_hash::FxHashMap<u32, u32> = up
-                .coarse
-                .unknown_moves
-                .iter()
-                .map(|&(b, a)| (a, b))
-                .collect();
+            // A_c's columns where the change reached; the others keep their slots and values
+            // (aged as between two renewals anyway: no copy)
+            lvl.a.edit(
+                c.mesh.unknowns,
+                &up.coarse.unknown_moves,
+                up.coarse
+                    .rows
+                    .iter()
+                    .map(|&u| (u, c.pattern[u as usize].as_slice())),
+            );
             let ac = &lvl.a;
             // the fine columns whose part of the plan changed: A's column, a P row it reaches,
             // an A_c column its P row names
@@ -1350,16 +1340,6 @@ impl Multigrid {
                 let (s, e) = (lvl.plan.u_ptr[i as usize], lvl.plan.u_ptr[i as usize + 1]);
                 for &cj in &lvl.plan.u_nb[s as usize..e as usize] {
                     cols[cj as usize] = true;
-                }
-            }
-            if partial {
-                let ac = &mut lvl.a;
-                for (ci, _) in cols.iter().enumerate().filter(|x| !*x.1) {
-                    let o = old_of_coarse.get(&(ci as u32)).map_or(ci, |&b| b as usize);
-                    let (from, to) = (EXACT * old_ptr[o], EXACT * ac.nb_ptr[ci]);
-                    let len = EXACT * (ac.nb_ptr[ci + 1] - ac.nb_ptr[ci]);
-                    debug_assert_eq!(len, EXACT * (old_ptr[o + 1] - old_ptr[o]), "column {ci}");
-                    ac.values[to..to + len].copy_from_slice(&old_values[from..from + len]);
                 }
             }
             let mut next = up.coarse;
@@ -1627,7 +1607,8 @@ impl Multigrid {
             "one shifted level a level"
         );
         let factor = second.coarsest.as_mut().expect("made with its operators");
-        let sweep = self.fine.sweep_with(&second.fine_dinv, &second.shift);
+        let sweep = (!self.levels.is_empty())
+            .then(|| self.fine.sweep_with(a, &second.fine_dinv, &second.shift));
         cycle(
             a,
             sweep,
@@ -1663,7 +1644,7 @@ impl Multigrid {
         let factor = self.coarsest.as_mut().expect("refresh before apply");
         cycle(
             a,
-            self.fine.sweep(),
+            (!self.levels.is_empty()).then(|| self.fine.sweep(a)),
             r,
             z,
             &mut self.fine_res,
@@ -1711,7 +1692,7 @@ fn factorize_coarsest(
 #[allow(clippy::too_many_arguments)]
 fn cycle(
     a: &System,
-    sm: Sweep<'_>,
+    sm: Option<Sweep<'_>>,
     r: &[f64],
     z: &mut [f64],
     fine_res: &mut Vec<f64>,
@@ -1758,7 +1739,7 @@ fn cycle(
 #[allow(clippy::too_many_arguments)]
 fn vcycle<const K: usize>(
     a: &System,
-    sm: Sweep<'_>,
+    sm: Option<Sweep<'_>>,
     r: &[f64],
     x: &mut [f64],
     res: &mut [f64],
@@ -1787,6 +1768,7 @@ fn vcycle<const K: usize>(
             }
         }
         Some((next, rest)) => {
+            let sm = sm.expect("a level that smooths has its sweeps");
             x.fill(0.0);
             if sweeps == 0 {
                 residual::<K>(a, sm, r, x, res, k);
@@ -1808,9 +1790,11 @@ fn vcycle<const K: usize>(
                 res: resc,
                 ..
             } = next;
+            // the coarsest level is factorised: no sweeps (nor a smoother loaded)
+            let smooths = !rest.is_empty();
             let (ac, dc, shifted) = match shifted {
-                Some([l, more @ ..]) => (&l.a, l.sm.sweep(), Some(more)),
-                _ => (&*ac, dc.sweep(), None),
+                Some([l, more @ ..]) => (&l.a, smooths.then(|| l.sm.sweep(&l.a)), Some(more)),
+                _ => (&*ac, smooths.then(|| dc.sweep(ac)), None),
             };
             p.restrict(res, rc, k);
             let cs = coarse_sweeps; // every coarser level sweeps as the coarse ones do
@@ -1880,7 +1864,7 @@ mod simd {
     /// `target_feature`.
     macro_rules! row {
         ($p:expr, $b:expr, $vals:expr, $x:expr) => {{
-            let (p, vals, x): (&Pattern, &[f64], &[f64]) = ($p, $vals, $x);
+            let (p, vals, x): (Pattern<'_>, &[f64], &[f64]) = ($p, $vals, $x);
             let z = _mm256_setzero_pd();
             let (mut a, mut b) = ([z; 3], [z; 3]);
             let (vp, xs) = (vals.as_ptr(), x.as_ptr());
@@ -1914,7 +1898,7 @@ mod simd {
     /// times one component's six columns (a 4-wide and a 2-wide multiply-add).
     macro_rules! row6 {
         ($p:expr, $b:expr, $vals:expr, $x:expr) => {{
-            let (p, vals, x): (&Pattern, &[f64], &[f64]) = ($p, $vals, $x);
+            let (p, vals, x): (Pattern<'_>, &[f64], &[f64]) = ($p, $vals, $x);
             let mut lo = [_mm256_setzero_pd(); 3];
             let mut hi = [_mm_setzero_pd(); 3];
             let (s, e) = p.extent($b, Part::All);
@@ -1949,7 +1933,7 @@ mod simd {
         ($mul:ident, $row:ident, $k:expr) => {
             /// Y = A X from the double-precision blocks. Safety: AVX2 and FMA present.
             #[target_feature(enable = "avx2,fma")]
-            pub unsafe fn $mul(p: &Pattern, exact: &[f64], x: &[f64], y: &mut [f64]) {
+            pub unsafe fn $mul(p: Pattern<'_>, exact: &[f64], x: &[f64], y: &mut [f64]) {
                 let m = 3 * $k;
                 let rows = p.rows();
                 assert!(exact.len() == EXACT * p.cols.len() + 1);
@@ -2455,9 +2439,9 @@ mod tests {
                 PORTABLE.with(|p| p.set(portable));
                 for shifted in [false, true] {
                     let sw = if shifted {
-                        sm.sweep_with(&dinv, &shift)
+                        sm.sweep_with(&a, &dinv, &shift)
                     } else {
-                        sm.sweep()
+                        sm.sweep(&a)
                     };
                     for from_zero in [true, false] {
                         let mut x = if from_zero {
@@ -2550,14 +2534,14 @@ mod tests {
                     1 => (gauss_seidel::<1>, residual::<1>),
                     _ => (gauss_seidel::<6>, residual::<6>),
                 };
-                gs(&a, sm.sweep(), &r, &mut x, k, true, true);
-                gs(&a, sm.sweep(), &r, &mut x, k, true, false);
-                gs(&a, sm.sweep(), &r, &mut x, k, false, false);
-                rs(&a, sm.sweep(), &r, &x, &mut res, k);
+                gs(&a, sm.sweep(&a), &r, &mut x, k, true, true);
+                gs(&a, sm.sweep(&a), &r, &mut x, k, true, false);
+                gs(&a, sm.sweep(&a), &r, &mut x, k, false, false);
+                rs(&a, sm.sweep(&a), &r, &x, &mut res, k);
                 sm.mul(&a, &x, &mut prod, k);
                 // and the kernel for any width, on the same data
                 let mut xg = vec![0.0; a.n * k];
-                gauss_seidel::<0>(&a, sm.sweep(), &r, &mut xg, k, true, true);
+                gauss_seidel::<0>(&a, sm.sweep(&a), &r, &mut xg, k, true, true);
                 PORTABLE.with(|p| p.set(false));
                 (x, res, prod, xg)
             };
@@ -2588,8 +2572,8 @@ mod tests {
             let mut x1 = vec![0.0; a.n * k];
             PORTABLE.with(|p| p.set(true));
             match k {
-                1 => gauss_seidel::<1>(&a, sm.sweep(), &r, &mut x1, k, true, false),
-                _ => gauss_seidel::<6>(&a, sm.sweep(), &r, &mut x1, k, true, false),
+                1 => gauss_seidel::<1>(&a, sm.sweep(&a), &r, &mut x1, k, true, false),
+                _ => gauss_seidel::<6>(&a, sm.sweep(&a), &r, &mut x1, k, true, false),
             }
             PORTABLE.with(|p| p.set(false));
             assert!(

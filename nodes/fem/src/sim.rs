@@ -485,19 +485,20 @@ impl Simulation {
                     .system
                     .slot(ea, eb)
                     .expect("the pattern holds the element's blocks");
-                blk[a * 8 + b] = (BLOCK_VALUES * (s - self.system.nb_ptr[eb as usize])) as u32;
+                blk[a * 8 + b] =
+                    (BLOCK_VALUES * (s - self.system.column_start(eb as usize))) as u32;
             }
         }
         blk
     }
 
-    /// Each corner's column start among the system's values (`BLOCK_VALUES · nb_ptr`), for
+    /// Each corner's column start among the system's values (`BLOCK_VALUES ·` its first slot), for
     /// [`Self::blocks`]' offsets; 0 where the corner has no dof block (its blocks are NONE).
     #[inline]
     fn column_starts(eq: &[u32], system: &System, nodes: &[u32; 8]) -> [u32; 8] {
         std::array::from_fn(|b| match eq[nodes[b] as usize] {
             NONE => 0,
-            d => (BLOCK_VALUES * system.nb_ptr[d as usize]) as u32,
+            d => (BLOCK_VALUES * system.column_start(d as usize)) as u32,
         })
     }
 
@@ -709,7 +710,18 @@ impl Simulation {
         self.rows_recomputed = dirty.len();
         let mut touched: Vec<u32> = dirty.iter().copied().collect();
         touched.sort_unstable();
-        self.system.repattern(&self.rows);
+        // the system's columns where the change reached: the renamed ones follow their
+        // numbers, the freed ones go, the recomputed ones are set (no pass over the others)
+        let mut unknown_moves: Vec<(u32, u32)> = renamed.iter().map(|(&b, &a)| (b, a)).collect();
+        unknown_moves.extend(freed_set.iter().map(|&d| (d, NONE)));
+        unknown_moves.sort_unstable();
+        self.system.edit(
+            self.dof_node.len(),
+            &unknown_moves,
+            touched
+                .iter()
+                .map(|&d| (d, self.rows[d as usize].as_slice())),
+        );
         // the elements the change renumbered (in the renumbered cells, moved, created: their
         // number or nodes changed), and those it reached (those and the ones at the recomputed
         // rows: their columns changed); every other element kept its number, nodes and columns
@@ -749,9 +761,6 @@ impl Simulation {
         renumbered.extend(renamed.values().map(|&d| self.dof_node[d as usize]));
         renumbered.extend(created.iter().map(|&d| self.dof_node[d as usize]));
         // what the multigrid's mesh went through: the same cells, elements and dofs
-        let mut unknown_moves: Vec<(u32, u32)> = renamed.into_iter().collect();
-        unknown_moves.extend(freed_set.iter().map(|&d| (d, NONE)));
-        unknown_moves.sort_unstable();
         let change = crate::mg::MeshChange {
             cells: upd
                 .changed_cells
@@ -866,7 +875,7 @@ impl Simulation {
     /// so that an assembly need not clear 7 MB of values first on the 1 mm brain. The same sums
     /// in the same order: 0 + g, or cm·m + g on a diagonal, then the others added.
     fn mark_first_writes(&mut self) {
-        let mut written = vec![false; self.system.nb.len()];
+        let mut written = vec![false; self.system.pattern().slots()];
         let mut fresh = |base: u32| {
             let s = base as usize / crate::solver::BLOCK_VALUES;
             !std::mem::replace(&mut written[s], true)
@@ -895,7 +904,10 @@ impl Simulation {
             }
             self.first_write[e] = bits;
         }
-        self.first_writes = written.iter().all(|&w| w);
+        // holes and spare room in the pattern's slots are no block's
+        let p = self.system.pattern();
+        self.first_writes =
+            (0..p.count()).all(|b| written[p.start(b)..p.end(b)].iter().all(|&w| w));
     }
 
     /// [`Self::mark_first_writes`] again where a topology change reached (no node hangs): each
@@ -2614,6 +2626,8 @@ mod tests {
         let (cap, sheet, slab) = three_cuts(&g);
         for (k, cut) in [0, 1, 2].into_iter().enumerate() {
             let before = a.pattern_updates;
+            let (starts, compactions) =
+                (a.system.pattern().starts().to_vec(), a.system.compactions);
             let upd = match cut {
                 0 => a.remove_voxels(&cap),
                 1 => a.sever_faces(&sheet).0,
@@ -2649,6 +2663,21 @@ mod tests {
             );
             let expand = a.expansions();
             assert_eq!(a.rows, a.rows_from(&expand), "cut {k}: the updated pattern");
+            // the system's columns are those rows, edited in place: the columns the cut did not
+            // reach kept their slots (unless the holes were packed away)
+            let p = a.system.pattern();
+            assert!(
+                (0..p.count()).all(|d| p.get(d) == a.rows[d].as_slice()),
+                "cut {k}: the system's pattern"
+            );
+            let kept = (starts.iter().zip(p.starts()))
+                .filter(|(s, t)| s == t)
+                .count();
+            assert!(
+                a.system.compactions > compactions || 4 * kept > 3 * starts.len().min(p.count()),
+                "cut {k}: {kept} of {} columns kept their slots",
+                starts.len()
+            );
             let ne = a.grid.elements.len();
             for e in 0..ne {
                 assert_eq!(

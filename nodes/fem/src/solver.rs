@@ -12,6 +12,7 @@
 //!   ([`crate::mg`]): cost linear in the dofs, for the fine scans a factorisation cannot follow.
 
 use crate::error::SimError;
+use crate::lists::Lists;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
@@ -140,13 +141,19 @@ impl std::str::FromStr for Method {
 /// multigrid's fine and inner levels are never factorised, and a topology change would
 /// otherwise pay 9 indices per block again) and the values block by block.
 ///
-/// Node block b's column couples to blocks `nb[s]`, s in `nb_ptr[b]..nb_ptr[b + 1]` (sorted);
-/// block s holds A(3 nb[s] + r, 3b + c) at `values[9s + 3r + c]` ([`System::at`]): by rows. A
-/// being symmetric, that is block (b, nb[s]) by columns, what a product over b's rows reads.
-/// One block is one or two cache lines: the assembly adds each element block there, the
-/// multigrid's CG products and smoother loads stream them in order (the CSC order put a
-/// block's three columns in three places; the values in CSC order are [`System::to_csc`]'s).
-/// One value more at the end, zero: the vector kernels read each block column as four values.
+/// Node block b's column couples to the blocks of list b of its pattern (sorted, [`Lists`]:
+/// the slots `start(b)..end(b)`); slot s holds A(3 q + r, 3b + c), q the block there, at
+/// `values[9s + 3r + c]` ([`System::at`]): by rows. A being symmetric, that is block (b, q) by
+/// columns, what a product over b's rows reads. One block is one or two cache lines: the
+/// assembly adds each element block there, the multigrid's CG products and smoother loads
+/// stream them in order (the CSC order put a block's three columns in three places; the values
+/// in CSC order are [`System::to_csc`]'s). A topology change rewrites only the columns it
+/// reached ([`System::edit`]); the others keep their slots and values. One value more at the
+/// end, zero: the vector kernels read each block column as four values.
+///
+/// The pattern is private and kept valid (checked where it is made or changed): each column
+/// sorted, holding its diagonal block, naming only blocks that exist, and symmetric (block
+/// (a, b) stored where (b, a) is). The vector kernels read it without a check per block.
 #[derive(Clone, Debug, Default)]
 pub struct System {
     pub n: usize,
@@ -155,81 +162,222 @@ pub struct System {
     pub values: Vec<f64>,
     /// Value index of each diagonal entry.
     pub diag: Vec<usize>,
-    pub nb_ptr: Vec<usize>,
-    pub nb: Vec<u32>,
+    nb: Lists<u32>,
+    /// Each column's diagonal block's slot.
+    lower: Vec<usize>,
+    /// This pattern's own number (a new one for each pattern made or changed): what a copy
+    /// of the values in its layout ([`crate::mg`]'s smoother blocks) is checked against.
+    id: u64,
+    /// How many times [`System::edit`] packed the holes away.
+    pub compactions: usize,
+}
+
+/// A number no other pattern had.
+fn pattern_id() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
 /// Values per stored block.
 pub const BLOCK_VALUES: usize = 9;
 
 impl System {
-    /// Pattern from the sorted block neighbour lists of each free node.
+    /// Pattern from the sorted block neighbour lists of each free node. Panics where they are
+    /// not a symmetric pattern with every diagonal block (a bug in the caller's construction).
     pub fn from_block_pattern(neighbours: &[Vec<u32>]) -> Self {
-        let mut s = Self::pattern_into(neighbours, Vec::new(), Vec::new(), Vec::new());
-        s.values = vec![0.0; BLOCK_VALUES * s.nb.len() + 1];
+        let mut s = Self::default();
+        s.repattern(neighbours);
+        s.values.fill(0.0);
         s
     }
 
-    /// The pattern in the given buffers (their contents dropped, their capacity kept); no
-    /// values.
-    fn pattern_into(
-        neighbours: &[Vec<u32>],
-        mut nb_ptr: Vec<usize>,
-        mut nb: Vec<u32>,
-        mut diag: Vec<usize>,
-    ) -> Self {
+    /// A new pattern in place (a whole body's), its buffers reused: the values are left as
+    /// they were, not cleared (every user writes them before reading: an assembly stores or
+    /// clears every block, the Galerkin product clears first) — a 1 mm brain's 6 MB are not
+    /// allocated and zeroed again.
+    pub fn repattern(&mut self, neighbours: &[Vec<u32>]) {
         let nn = neighbours.len();
-        let n = 3 * nn;
-        nb_ptr.clear();
-        nb_ptr.reserve(nn + 1);
-        nb_ptr.push(0);
-        nb.clear();
-        nb.reserve(neighbours.iter().map(Vec::len).sum());
-        diag.clear();
-        diag.resize(n, 0);
         for (b, l) in neighbours.iter().enumerate() {
-            let p = l.binary_search(&(b as u32));
-            debug_assert!(p.is_ok(), "a diagonal block");
-            if let Ok(p) = p {
-                for c in 0..3 {
-                    diag[3 * b + c] = Self::at(nb.len() + p, c, c);
-                }
+            assert!(
+                l.windows(2).all(|w| w[0] < w[1]) && l.iter().all(|&q| (q as usize) < nn),
+                "block column {b}: sorted, within the {nn} blocks"
+            );
+            for &q in l {
+                assert!(
+                    neighbours[q as usize].binary_search(&(b as u32)).is_ok(),
+                    "blocks ({q}, {b}) and ({b}, {q}): a symmetric pattern"
+                );
             }
-            nb.extend_from_slice(l);
-            nb_ptr.push(nb.len());
         }
-        Self {
-            n,
-            csc: std::sync::OnceLock::new(),
-            values: Vec::new(),
-            diag,
-            nb_ptr,
-            nb,
+        self.nb = Lists::packed(neighbours.iter().map(Vec::as_slice));
+        self.n = 3 * nn;
+        self.lower.resize(nn, 0);
+        self.diag.resize(self.n, 0);
+        for b in 0..nn {
+            self.place_diagonal(b);
+        }
+        self.pattern_changed();
+    }
+
+    /// Column `b`'s diagonal block found again (panics where it has none).
+    fn place_diagonal(&mut self, b: usize) {
+        let p = self.nb.get(b).binary_search(&(b as u32));
+        let Ok(p) = p else {
+            panic!("block column {b} holds its diagonal block")
+        };
+        let s = self.nb.start(b) + p;
+        self.lower[b] = s;
+        for c in 0..3 {
+            self.diag[3 * b + c] = Self::at(s, c, c);
         }
     }
 
-    /// A new pattern in place (after a topology change), its buffers reused: the values are
-    /// left as they were, not cleared (every user writes them before reading: an assembly
-    /// stores or clears every block, the Galerkin product clears first) — a 1 mm brain's 6 MB
-    /// are not allocated and zeroed again for each cut.
-    pub fn repattern(&mut self, neighbours: &[Vec<u32>]) {
-        use std::mem::take;
-        let mut values = take(&mut self.values);
-        *self = Self::pattern_into(
-            neighbours,
-            take(&mut self.nb_ptr),
-            take(&mut self.nb),
-            take(&mut self.diag),
-        );
-        values.resize(BLOCK_VALUES * self.nb.len() + 1, 0.0);
-        self.values = values;
+    fn pattern_changed(&mut self) {
+        self.values.resize(BLOCK_VALUES * self.nb.slots() + 1, 0.0);
+        self.csc = std::sync::OnceLock::new();
+        self.id = pattern_id();
+    }
+
+    /// The pattern after a topology change, only where it reached: the columns renumbered
+    /// (`moves`: (before, after), after [`crate::grid::NONE`] where the column went, as
+    /// [`Lists::relabel`]), `count` of them, and the `set` ones given their new lists (every
+    /// column renumbered, new, or whose neighbours changed). The other columns keep their
+    /// slots and values; a set column's values are left as they were where it kept its slots,
+    /// unset where it moved. Holes are packed away when they are a quarter of the slots (every
+    /// column's values moving with it).
+    ///
+    /// The result is checked where it changed, which is enough for the whole pattern to be
+    /// valid (it was before): a set column sorted, with its diagonal, naming columns that
+    /// exist, and symmetric — against a set column both ways; against one not set (its list
+    /// as it was) through the set column's old list: an unchanged column q holds b exactly
+    /// where b's old list held q. And no unchanged column names one that went: each that did
+    /// was named only by the columns its old list named. Panics where a check fails (a bug in
+    /// the caller's pattern).
+    pub fn edit<'a>(
+        &mut self,
+        count: usize,
+        moves: &[(u32, u32)],
+        set: impl IntoIterator<Item = (u32, &'a [u32])>,
+    ) {
+        use rustc_hash::{FxHashMap, FxHashSet};
+        let set: Vec<(u32, &[u32])> = set.into_iter().collect();
+        let old = self.nb.count();
+        // the columns whose number or list changed, with their old lists
+        let mut was: FxHashMap<u32, Vec<u32>> = FxHashMap::default();
+        let mut note = |d: u32, nb: &Lists<u32>| {
+            if d != crate::grid::NONE {
+                was.entry(d).or_insert_with(|| match (d as usize) < old {
+                    true => nb.get(d as usize).to_vec(),
+                    false => Vec::new(),
+                });
+            }
+        };
+        for &(b, a) in moves {
+            note(b, &self.nb);
+            note(a, &self.nb);
+        }
+        for &(d, _) in &set {
+            note(d, &self.nb);
+        }
+        for d in old..count {
+            note(d as u32, &self.nb);
+        }
+        self.nb.relabel(count, moves);
+        let given: FxHashSet<u32> = set.iter().map(|x| x.0).collect();
+        for &(d, list) in &set {
+            assert!(
+                (d as usize) < count,
+                "block column {d} set: there are {count}"
+            );
+            self.nb.set(d as usize, list);
+        }
+        for (&d, old_list) in &was {
+            let di = d as usize;
+            if di >= count {
+                for u in old_list {
+                    assert!(
+                        was.contains_key(u),
+                        "block column {u} still names column {d}, which went"
+                    );
+                }
+                continue;
+            }
+            assert!(
+                given.contains(&d),
+                "block column {d} renumbered or new, not set"
+            );
+            let list = self.nb.get(di);
+            assert!(
+                list.windows(2).all(|w| w[0] < w[1]) && list.iter().all(|&q| (q as usize) < count),
+                "block column {d}: sorted, within the {count} blocks"
+            );
+            for &q in list {
+                let mirrored = match was.contains_key(&q) {
+                    true => self.nb.get(q as usize).binary_search(&d).is_ok(),
+                    false => old_list.binary_search(&q).is_ok(),
+                };
+                assert!(
+                    mirrored,
+                    "blocks ({q}, {d}) and ({d}, {q}): a symmetric pattern"
+                );
+            }
+            for u in old_list {
+                assert!(
+                    was.contains_key(u) || list.binary_search(u).is_ok(),
+                    "blocks ({u}, {d}) and ({d}, {u}): a symmetric pattern"
+                );
+            }
+        }
+        self.n = 3 * count;
+        self.lower.resize(count, 0);
+        self.diag.resize(self.n, 0);
+        if self.nb.wants_compaction() {
+            let old_values = std::mem::take(&mut self.values);
+            let mut values = vec![0.0; BLOCK_VALUES * self.nb.entries() + 1];
+            self.nb.compact_with(|from, to, len| {
+                let (f, t, l) = (BLOCK_VALUES * from, BLOCK_VALUES * to, BLOCK_VALUES * len);
+                values[t..t + l].copy_from_slice(&old_values[f..f + l]);
+            });
+            self.values = values;
+            self.compactions += 1;
+            for b in 0..count {
+                self.place_diagonal(b);
+            }
+        } else {
+            for &(d, _) in &set {
+                self.place_diagonal(d as usize);
+            }
+        }
+        self.pattern_changed();
+    }
+
+    /// The block pattern's columns.
+    pub fn pattern(&self) -> &Lists<u32> {
+        &self.nb
+    }
+
+    /// Each column's diagonal block's slot (within its column's range).
+    pub fn lower(&self) -> &[usize] {
+        &self.lower
+    }
+
+    /// This pattern's number (another for each pattern: [`System::edit`] and
+    /// [`System::repattern`] give a new one).
+    pub fn pattern_id(&self) -> u64 {
+        self.id
+    }
+
+    /// Block column `b`'s first slot.
+    #[inline(always)]
+    pub fn column_start(&self, b: usize) -> usize {
+        self.nb.start(b)
     }
 
     /// The scalar CSC pattern: column 3b + c holds rows 3a + r, a over b's blocks, r = 0..3.
     fn csc(&self) -> &(Vec<usize>, Vec<usize>) {
         self.csc.get_or_init(|| {
             let mut col_ptr = Vec::with_capacity(self.n + 1);
-            let mut row_idx = Vec::with_capacity(BLOCK_VALUES * self.nb.len());
+            let mut row_idx = Vec::with_capacity(BLOCK_VALUES * self.nb.entries());
             col_ptr.push(0);
             for b in 0..self.blocks() {
                 for _c in 0..3 {
@@ -253,7 +401,7 @@ impl System {
 
     /// Block (row block `q`, column block `b`)'s number, if the pattern has it.
     pub fn slot(&self, q: u32, b: u32) -> Option<usize> {
-        let s = self.nb_ptr[b as usize];
+        let s = self.nb.start(b as usize);
         self.block_column(b as usize)
             .binary_search(&q)
             .ok()
@@ -277,18 +425,18 @@ impl System {
 
     /// Node blocks per side.
     pub fn blocks(&self) -> usize {
-        self.nb_ptr.len().saturating_sub(1)
+        self.nb.count()
     }
 
     /// The blocks node block `b`'s columns couple to.
     pub fn block_column(&self, b: usize) -> &[u32] {
-        &self.nb[self.nb_ptr[b]..self.nb_ptr[b + 1]]
+        self.nb.get(b)
     }
 
     /// The values of node block `b`'s column blocks, [`BLOCK_VALUES`] each.
     #[inline]
     pub fn column_values(&self, b: usize) -> &[f64] {
-        &self.values[BLOCK_VALUES * self.nb_ptr[b]..BLOCK_VALUES * self.nb_ptr[b + 1]]
+        &self.values[BLOCK_VALUES * self.nb.start(b)..BLOCK_VALUES * self.nb.end(b)]
     }
 
     /// Node block `b`'s 3×3 diagonal block.
@@ -300,7 +448,7 @@ impl System {
     /// The values in CSC order (what the factorisations take), into `out`.
     pub fn to_csc(&self, out: &mut Vec<f64>) {
         out.clear();
-        out.reserve(BLOCK_VALUES * self.nb.len());
+        out.reserve(BLOCK_VALUES * self.nb.entries());
         for b in 0..self.blocks() {
             let vals = self.column_values(b);
             for c in 0..3 {
@@ -314,7 +462,7 @@ impl System {
     /// The CSC index ([`System::to_csc`]) of diagonal entry `r`.
     pub fn csc_diag(&self, r: usize) -> usize {
         let (b, c) = (r / 3, r % 3);
-        let p = (self.diag[3 * b] / BLOCK_VALUES) - self.nb_ptr[b];
+        let p = self.lower[b] - self.nb.start(b);
         self.csc().0[r] + 3 * p + c
     }
 
@@ -1063,5 +1211,108 @@ mod method_names {
             "magic".parse::<Method>(),
             Err("`magic`: expected pcg-factor, direct, pcg-jacobi or pcg-multigrid".to_string())
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::System;
+    use crate::grid::NONE;
+
+    /// A chain 0 – 1 – … – (n − 1), each value its own index.
+    fn chain(n: u32) -> System {
+        let lists: Vec<Vec<u32>> = (0..n)
+            .map(|b| (b.saturating_sub(1)..(b + 2).min(n)).collect())
+            .collect();
+        let mut a = System::from_block_pattern(&lists);
+        for (i, v) in a.values.iter_mut().enumerate() {
+            *v = i as f64;
+        }
+        a
+    }
+
+    fn columns(a: &System) -> Vec<Vec<u32>> {
+        (0..a.blocks())
+            .map(|b| a.block_column(b).to_vec())
+            .collect()
+    }
+
+    /// Node 1 goes (node 7 takes its number, as a swap-remove): the columns the change
+    /// reached are rewritten, the others keep their slots and values, and the diagonal
+    /// follows.
+    #[test]
+    fn an_edit_rewrites_only_the_columns_it_names() {
+        let mut a = chain(8);
+        let kept: Vec<(usize, Vec<f64>)> = (3..6)
+            .map(|b| (a.column_start(b), a.column_values(b).to_vec()))
+            .collect();
+        let (start2, values2) = (a.column_start(2), a.column_values(2).to_vec());
+        let id = a.pattern_id();
+        let set: [(u32, &[u32]); 4] = [(0, &[0]), (1, &[1, 6]), (2, &[2, 3]), (6, &[1, 5, 6])];
+        a.edit(7, &[(1, NONE), (7, 1)], set);
+        let mut want = columns(&chain(8));
+        want.truncate(7);
+        for (d, l) in set {
+            want[d as usize] = l.to_vec();
+        }
+        assert_eq!(columns(&a), want);
+        assert_eq!((a.n, a.compactions), (21, 0));
+        assert_ne!(a.pattern_id(), id);
+        // the columns it did not name kept slots and values; column 2 shrank in place
+        for (b, (s, v)) in (3..6).zip(kept) {
+            assert_eq!((a.column_start(b), a.column_values(b)), (s, &v[..]));
+        }
+        assert_eq!(a.column_start(2), start2);
+        assert_eq!(a.column_values(2), &values2[..18]);
+        for b in 0..7 {
+            let s = a.slot(b as u32, b as u32).unwrap();
+            assert_eq!(a.diag[3 * b + 1], System::at(s, 1, 1));
+        }
+        // the old column 7 (at slot 20) came with its values to number 1
+        assert_eq!(a.values[System::at(a.column_start(1), 0, 0)], 9.0 * 20.0);
+    }
+
+    /// Where the holes pass a quarter of the slots, the columns are packed again, their
+    /// values with them.
+    #[test]
+    fn an_edit_packs_the_holes_away_with_the_values() {
+        let mut a = chain(4);
+        let values2 = a.column_values(2).to_vec();
+        a.edit(
+            3,
+            &[(1, NONE), (3, 1)],
+            [(0, &[0u32][..]), (1, &[1, 2]), (2, &[1, 2])],
+        );
+        assert_eq!(columns(&a), vec![vec![0], vec![1, 2], vec![1, 2]]);
+        assert_eq!(
+            (a.compactions, a.pattern().holes(), a.pattern().slots()),
+            (1, 0, 5)
+        );
+        // column 2 was [1, 2, 3] and shrank in place to [1, 2]: its first two blocks' values
+        assert_eq!(a.column_values(2), &values2[..18]);
+        assert_eq!(a.values.len(), 9 * 5 + 1);
+        for b in 0..3 {
+            let s = a.slot(b as u32, b as u32).unwrap();
+            assert_eq!(a.diag[3 * b], System::at(s, 0, 0));
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "blocks (0, 1) and (1, 0): a symmetric pattern")]
+    fn an_edit_that_leaves_a_column_naming_a_changed_one_is_refused() {
+        // column 0 still names 1, whose new list does not name it
+        chain(4).edit(3, &[(1, NONE), (3, 1)], [(1, &[1u32, 2][..]), (2, &[1, 2])]);
+    }
+
+    #[test]
+    #[should_panic(expected = "a symmetric pattern")]
+    fn an_asymmetric_edit_is_refused() {
+        chain(4).edit(4, &[], [(2, &[2u32, 3][..])]);
+    }
+
+    #[test]
+    #[should_panic(expected = "renumbered or new, not set")]
+    fn a_renumbered_column_must_be_set() {
+        chain(4).edit(3, &[(1, NONE), (3, 1)], [(0, &[0u32][..]), (2, &[1, 2])]);
     }
 }
