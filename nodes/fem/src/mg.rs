@@ -28,6 +28,7 @@
 
 use crate::error::SimError;
 use crate::grid::{UnionFind, NONE};
+use crate::lists::Lists;
 use crate::solver::{Factor, System};
 use nalgebra::{Matrix3, Vector3};
 
@@ -90,62 +91,116 @@ macro_rules! node_width {
 }
 
 /// The prolongation from a coarse level's unknowns to a finer one's, node block by node block
-/// (the same weight on x, y and z), and its transpose.
+/// (the same weight on x, y and z), and its transpose: P's rows (finer unknown → (coarse
+/// unknown, weight), coarse ascending) and columns (coarse unknown → (finer unknown, weight),
+/// finer ascending), each [`Lists`] that a topology change rewrites where it reached
+/// ([`Transfer::update`]).
 #[derive(Clone, Debug, Default)]
 pub struct Transfer {
-    ptr: Vec<u32>,
-    to: Vec<(u32, f64)>,
-    t_ptr: Vec<u32>,
-    t_from: Vec<(u32, f64)>,
+    to: Lists<(u32, f64)>,
+    from: Lists<(u32, f64)>,
     pub coarse: usize,
 }
 
 impl Transfer {
     /// Finer unknowns (rows).
     pub fn rows(&self) -> usize {
-        self.ptr.len() - 1
+        self.to.count()
     }
 
     fn from_rows(rows: &[Vec<(u32, f64)>], coarse: usize) -> Self {
-        let mut ptr = Vec::with_capacity(rows.len() + 1);
-        let mut to = Vec::new();
-        let mut count = vec![0u32; coarse + 1];
-        ptr.push(0);
-        for r in rows {
-            for &(c, _) in r {
-                count[c as usize + 1] += 1;
-            }
-            to.extend_from_slice(r);
-            ptr.push(to.len() as u32);
-        }
-        for c in 0..coarse {
-            count[c + 1] += count[c];
-        }
-        let t_ptr = count.clone();
-        let mut t_from = vec![(0u32, 0.0); to.len()];
+        let mut cols: Vec<Vec<(u32, f64)>> = vec![Vec::new(); coarse];
         for (f, r) in rows.iter().enumerate() {
             for &(c, w) in r {
-                let k = &mut count[c as usize];
-                t_from[*k as usize] = (f as u32, w);
-                *k += 1;
+                cols[c as usize].push((f as u32, w));
             }
         }
         Self {
-            ptr,
-            to,
-            t_ptr,
-            t_from,
+            to: Lists::packed(rows.iter().map(Vec::as_slice)),
+            from: Lists::packed(cols.iter().map(Vec::as_slice)),
             coarse,
         }
     }
 
+    /// P after a topology change, where it reached: the finer unknowns renumbered
+    /// (`fine_moves`, as [`Lists::relabel`]) and the coarse ones (`coarse_moves`; `coarse` of
+    /// them), the rows `changed` (and the `created` finer unknowns') set from `rows` (P's
+    /// rows, all of them current). A column is made again where a row that changed, moved or
+    /// went named it, before or after, and where its own number changed; from its old finer
+    /// unknowns renumbered and the changed rows, each weighed by its current row.
+    #[allow(clippy::too_many_arguments)]
+    fn update(
+        &mut self,
+        rows: &[Vec<(u32, f64)>],
+        fine_moves: &[(u32, u32)],
+        created: &[u32],
+        changed: &[u32],
+        coarse: usize,
+        coarse_moves: &[(u32, u32)],
+        coarse_created: &[u32],
+    ) {
+        use rustc_hash::{FxHashMap, FxHashSet};
+        let coarse_new: FxHashMap<u32, u32> = coarse_moves.iter().copied().collect();
+        let cnew = |c: u32| coarse_new.get(&c).copied().unwrap_or(c);
+        let fine_new: FxHashMap<u32, u32> = fine_moves.iter().copied().collect();
+        // the columns to make again, in the new coarse numbers
+        let mut cols: FxHashSet<u32> = coarse_created.iter().copied().collect();
+        cols.extend(coarse_moves.iter().map(|m| m.1).filter(|&c| c != NONE));
+        for &(b, _) in fine_moves {
+            cols.extend(self.to.get(b as usize).iter().map(|x| cnew(x.0)));
+        }
+        self.to.relabel(rows.len(), fine_moves);
+        let mut set: Vec<u32> = changed.iter().chain(created).copied().collect();
+        set.sort_unstable();
+        set.dedup();
+        for &f in &set {
+            // its old row (renumbered with it), then its new one
+            cols.extend(self.to.get(f as usize).iter().map(|x| cnew(x.0)));
+            self.to.set(f as usize, &rows[f as usize]);
+            cols.extend(rows[f as usize].iter().map(|x| x.0));
+        }
+        cols.remove(&NONE);
+        self.from.relabel(coarse, coarse_moves);
+        let mut by_col: FxHashMap<u32, Vec<u32>> = FxHashMap::default();
+        for &f in &set {
+            for &(c, _) in &rows[f as usize] {
+                by_col.entry(c).or_default().push(f);
+            }
+        }
+        let mut cols: Vec<u32> = cols.into_iter().collect();
+        cols.sort_unstable();
+        for c in cols {
+            let mut list: Vec<(u32, f64)> = Vec::new();
+            let old = self.from.get(c as usize).iter().map(|x| x.0);
+            let candidates = old
+                .map(|f| fine_new.get(&f).copied().unwrap_or(f))
+                .filter(|&f| f != NONE)
+                .chain(by_col.get(&c).into_iter().flatten().copied());
+            for f in candidates {
+                let row = &rows[f as usize];
+                if let Ok(k) = row.binary_search_by_key(&c, |x| x.0) {
+                    list.push((f, row[k].1));
+                }
+            }
+            list.sort_unstable_by_key(|x| x.0);
+            list.dedup_by_key(|x| x.0);
+            self.from.set(c as usize, &list);
+        }
+        for l in [&mut self.to, &mut self.from] {
+            if l.wants_compaction() {
+                l.compact_with(|_, _, _| {});
+            }
+        }
+        self.coarse = coarse;
+    }
+
     /// Finer unknown `f`'s row: (coarse unknown, weight).
     pub fn row(&self, f: usize) -> &[(u32, f64)] {
-        &self.to[self.ptr[f] as usize..self.ptr[f + 1] as usize]
+        self.to.get(f)
     }
 
     fn col(&self, c: usize) -> &[(u32, f64)] {
-        &self.t_from[self.t_ptr[c] as usize..self.t_ptr[c + 1] as usize]
+        self.from.get(c)
     }
 
     /// rc = Pᵀ r, for `k` columns (interleaved: unknown i's column c at i·k + c).
@@ -452,62 +507,45 @@ fn galerkin_pattern(a: &System, p: &Transfer) -> Vec<Vec<u32>> {
 /// entry of U, the upper half only), with the places of its sums in A_c listed when the
 /// hierarchy is built.
 struct GalerkinPlan {
-    /// U's column i (fine node block i): the coarse blocks cj at `u_nb[u_ptr[i]..u_ptr[i + 1]]`.
-    u_ptr: Vec<u32>,
-    u_nb: Vec<u32>,
-    /// U's blocks, 9 values each by columns (scratch).
+    /// U's column i (fine node block i): the coarse blocks cj, ascending.
+    u_nb: Lists<u32>,
+    /// U's blocks, 9 values each by columns, at `u_nb`'s slots (scratch).
     u: Vec<f64>,
     /// For each fine i, each (ci, w) of P's row i, each cj of U's column i with cj ≤ ci, in that
     /// order: block (cj, ci)'s index in A_c's block column ci (relative to the column's start:
-    /// a column of A_c whose pattern stayed keeps its places, [`GalerkinPlan::splice`]).
-    place: Vec<u32>,
-    /// Fine column i's places at `place[p_ptr[i]..p_ptr[i + 1]]`.
-    p_ptr: Vec<u32>,
+    /// a column of A_c whose pattern stayed keeps its places, [`GalerkinPlan::update`]); list
+    /// i is fine column i's.
+    place: Lists<u32>,
 }
 
 impl GalerkinPlan {
     fn new(a: &System, p: &Transfer, ac: &System) -> Self {
-        let mut mark = vec![NONE; p.coarse];
-        let mut plan = Self::empty(a.blocks());
+        let mut u_lists: Vec<Vec<u32>> = Vec::with_capacity(a.blocks());
+        let mut places: Vec<Vec<u32>> = Vec::with_capacity(a.blocks());
         for i in 0..a.blocks() {
-            plan.push_column(a, p, ac, i, &mut mark);
+            let (us, ps) = Self::column(a, p, ac, i);
+            u_lists.push(us);
+            places.push(ps);
         }
-        plan.u = vec![0.0; 9 * plan.u_nb.len()];
-        plan
-    }
-
-    fn empty(columns: usize) -> Self {
-        let (mut u_ptr, mut p_ptr) = (
-            Vec::with_capacity(columns + 1),
-            Vec::with_capacity(columns + 1),
-        );
-        u_ptr.push(0);
-        p_ptr.push(0);
+        let u_nb = Lists::packed(u_lists.iter().map(Vec::as_slice));
         Self {
-            u_ptr,
-            u_nb: Vec::new(),
-            u: Vec::new(),
-            place: Vec::new(),
-            p_ptr,
+            u: vec![0.0; 9 * u_nb.slots()],
+            u_nb,
+            place: Lists::packed(places.iter().map(Vec::as_slice)),
         }
     }
 
-    /// Fine column i's part of the plan, appended: U's column (the coarse blocks P's rows of
-    /// A's column i reach, ascending) and the places of its sums. `mark` is scratch of
-    /// A_c's blocks, never yet stamped with i.
-    fn push_column(&mut self, a: &System, p: &Transfer, ac: &System, i: usize, mark: &mut [u32]) {
-        let start = self.u_nb.len();
-        for &j in a.block_column(i) {
-            for &(cj, _) in p.row(j as usize) {
-                if mark[cj as usize] != i as u32 {
-                    mark[cj as usize] = i as u32;
-                    self.u_nb.push(cj);
-                }
-            }
-        }
-        self.u_nb[start..].sort_unstable();
-        self.u_ptr.push(self.u_nb.len() as u32);
-        let us = &self.u_nb[start..];
+    /// Fine column i's part of the plan: U's column (the coarse blocks P's rows of A's column
+    /// i reach, ascending) and the places of its sums.
+    fn column(a: &System, p: &Transfer, ac: &System, i: usize) -> (Vec<u32>, Vec<u32>) {
+        let mut us: Vec<u32> = a
+            .block_column(i)
+            .iter()
+            .flat_map(|&j| p.row(j as usize).iter().map(|x| x.0))
+            .collect();
+        us.sort_unstable();
+        us.dedup();
+        let mut places = Vec::new();
         for &(ci, _) in p.row(i) {
             // both ascending: one walk along A_c's column instead of a search for each
             let col = ac.block_column(ci as usize);
@@ -517,61 +555,55 @@ impl GalerkinPlan {
                     k += 1;
                 }
                 assert!(col[k] == cj, "A_c's pattern holds U P's");
-                self.place.push(k as u32);
+                places.push(k as u32);
             }
         }
-        self.p_ptr.push(self.place.len() as u32);
+        (us, places)
     }
 
-    /// The plan for new patterns (after [`Multigrid::update`]): the fine columns marked `dirty`
-    /// made again, every other one copied from the old plan's column `old_of(i)` (its A column,
-    /// the P rows that column reaches, and the A_c columns its P row names kept their
-    /// patterns, renumbered only as a whole).
-    fn splice(
-        &self,
+    /// The plan for new patterns (after [`Multigrid::update`]): the fine columns renumbered as
+    /// the unknowns were (`moves`, as [`Lists::relabel`]; `count` of them), the `dirty` ones
+    /// (every one new besides) made again. Every other column keeps its part: its A column, the
+    /// P rows that column reaches and the A_c columns its P row names kept their patterns
+    /// (renumbered only as a whole).
+    fn update(
+        &mut self,
         a: &System,
         p: &Transfer,
         ac: &System,
-        dirty: &[bool],
-        old_of: impl Fn(usize) -> usize,
-    ) -> Self {
-        let mut mark = vec![NONE; p.coarse];
-        let mut plan = Self::empty(a.blocks());
-        plan.u_nb.reserve(self.u_nb.len());
-        plan.place.reserve(self.place.len());
-        for i in 0..a.blocks() {
-            if dirty[i] {
-                plan.push_column(a, p, ac, i, &mut mark);
-                continue;
-            }
-            let o = old_of(i);
-            let (us, ue) = (self.u_ptr[o] as usize, self.u_ptr[o + 1] as usize);
-            let (ps, pe) = (self.p_ptr[o] as usize, self.p_ptr[o + 1] as usize);
-            plan.u_nb.extend_from_slice(&self.u_nb[us..ue]);
-            plan.place.extend_from_slice(&self.place[ps..pe]);
-            plan.u_ptr.push(plan.u_nb.len() as u32);
-            plan.p_ptr.push(plan.place.len() as u32);
+        moves: &[(u32, u32)],
+        dirty: &[u32],
+    ) {
+        let count = a.blocks();
+        self.u_nb.relabel(count, moves);
+        self.place.relabel(count, moves);
+        for &i in dirty {
+            let (us, ps) = Self::column(a, p, ac, i as usize);
+            self.u_nb.set(i as usize, &us);
+            self.place.set(i as usize, &ps);
         }
-        plan.u = vec![0.0; 9 * plan.u_nb.len()];
-        plan
+        for l in [&mut self.u_nb, &mut self.place] {
+            if l.wants_compaction() {
+                l.compact_with(|_, _, _| {});
+            }
+        }
+        self.u.resize(9 * self.u_nb.slots(), 0.0);
     }
 
     /// A_c ← Pᵀ A P, A symmetric (A_c's lower blocks mirrored from its upper ones). `slot` is
     /// scratch of A_c's size.
     fn apply(&mut self, a: &System, p: &Transfer, ac: &mut System, slot: &mut Vec<u32>) {
         // the patterns it was made for (a new pattern builds a new hierarchy)
-        debug_assert!(self.u_ptr.len() == a.blocks() + 1 && ac.blocks() == p.coarse);
+        debug_assert!(self.u_nb.count() == a.blocks() && ac.blocks() == p.coarse);
         slot.clear();
         slot.resize(p.coarse, NONE);
         for i in 0..a.blocks() {
             self.u_column(a, p, i, slot);
         }
         ac.values.fill(0.0);
-        let mut q = 0;
         for i in 0..a.blocks() {
-            q = self.add_column(p, ac, i, q, None);
+            self.add_column(p, ac, i, None);
         }
-        debug_assert_eq!(q, self.place.len());
         mirror_upper(ac);
     }
 
@@ -587,7 +619,7 @@ impl GalerkinPlan {
         slot: &mut Vec<u32>,
         cols: &[bool],
     ) {
-        debug_assert!(self.u_ptr.len() == a.blocks() + 1 && ac.blocks() == p.coarse);
+        debug_assert!(self.u_nb.count() == a.blocks() && ac.blocks() == p.coarse);
         slot.clear();
         slot.resize(p.coarse, NONE);
         let mut support: Vec<u32> = Vec::new();
@@ -605,13 +637,7 @@ impl GalerkinPlan {
         support.dedup();
         for &i in &support {
             self.u_column(a, p, i as usize, slot);
-            self.add_column(
-                p,
-                ac,
-                i as usize,
-                self.p_ptr[i as usize] as usize,
-                Some(cols),
-            );
+            self.add_column(p, ac, i as usize, Some(cols));
         }
         mirror_upper(ac);
     }
@@ -619,8 +645,8 @@ impl GalerkinPlan {
     /// U(cj, i) = Σ_j P(j, cj) A(j, i) for fine column i (A(j, i) is column i's block at j).
     #[inline]
     fn u_column(&mut self, a: &System, p: &Transfer, i: usize, slot: &mut [u32]) {
-        let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
-        for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
+        let (s, e) = (self.u_nb.start(i), self.u_nb.end(i));
+        for (k, &cj) in self.u_nb.get(i).iter().enumerate() {
             slot[cj as usize] = (s + k) as u32;
         }
         let u = &mut self.u[9 * s..9 * e];
@@ -644,27 +670,22 @@ impl GalerkinPlan {
         }
     }
 
-    /// A_c(cj, ci) += U(cj, i) P(i, ci), cj ≤ ci, for fine column i whose places start at `q`
-    /// (into the columns marked in `cols`, or every one); returns where the next column's start.
+    /// A_c(cj, ci) += U(cj, i) P(i, ci), cj ≤ ci, for fine column i (into the columns marked
+    /// in `cols`, or every one).
     #[inline]
-    fn add_column(
-        &self,
-        p: &Transfer,
-        ac: &mut System,
-        i: usize,
-        mut q: usize,
-        cols: Option<&[bool]>,
-    ) -> usize {
-        let (s, e) = (self.u_ptr[i] as usize, self.u_ptr[i + 1] as usize);
+    fn add_column(&self, p: &Transfer, ac: &mut System, i: usize, cols: Option<&[bool]>) {
+        let s = self.u_nb.start(i);
+        let places = self.place.get(i);
+        let mut q = 0;
         for &(ci, wi) in p.row(i) {
             let ci = ci as usize;
             let base = ac.column_start(ci);
             let skip = cols.is_some_and(|c| !c[ci]);
-            for (k, &cj) in self.u_nb[s..e].iter().enumerate() {
+            for (k, &cj) in self.u_nb.get(i).iter().enumerate() {
                 if cj as usize > ci {
                     break;
                 }
-                let at = System::at(base + self.place[q] as usize, 0, 0);
+                let at = System::at(base + places[q] as usize, 0, 0);
                 q += 1;
                 if skip {
                     continue;
@@ -679,7 +700,7 @@ impl GalerkinPlan {
                 }
             }
         }
-        q
+        debug_assert_eq!(q, places.len());
     }
 }
 
@@ -1138,9 +1159,9 @@ pub struct Multigrid {
     /// columns made again, columns).
     pub reach: Vec<(usize, usize, usize)>,
     /// After an update of a renewed hierarchy, the coarse columns each level's next renewal
-    /// computes (those the change reached: the others kept from the last renewal); `None`:
-    /// the next renewal computes every one.
-    pending: Option<Vec<Vec<bool>>>,
+    /// computes (those the change reached, ascending: the others kept from the last renewal);
+    /// `None`: the next renewal computes every one.
+    pending: Option<Vec<Vec<u32>>>,
     /// The columns the last renewal computed, where it was such a partial one.
     pub last_partial: Option<Vec<Vec<bool>>>,
 }
@@ -1265,7 +1286,7 @@ impl Multigrid {
         // renewed, and not updated since: the next renewal need only compute the columns
         // this change reaches (the others' values are carried over)
         let partial = self.ready && self.pending.is_none();
-        let mut masks: Vec<Vec<bool>> = Vec::new();
+        let mut masks: Vec<Vec<u32>> = Vec::new();
         self.ready = false;
         self.second = None;
         self.reach.clear();
@@ -1281,7 +1302,25 @@ impl Multigrid {
             let Some(up) = c.update(finer_mesh, &ch) else {
                 return false;
             };
-            let p = Transfer::from_rows(&c.rows, c.mesh.unknowns);
+            lvl.p.update(
+                &c.rows,
+                &ch.unknown_moves,
+                &ch.created_unknowns,
+                &up.p_rows,
+                c.mesh.unknowns,
+                &up.coarse.unknown_moves,
+                &up.coarse.created_unknowns,
+            );
+            #[cfg(debug_assertions)]
+            {
+                let fresh = Transfer::from_rows(&c.rows, c.mesh.unknowns);
+                for f in 0..fresh.rows() {
+                    assert_eq!(lvl.p.row(f), fresh.row(f), "level {k}: P's row {f}");
+                }
+                for cc in 0..fresh.coarse {
+                    assert_eq!(lvl.p.col(cc), fresh.col(cc), "level {k}: P's column {cc}");
+                }
+            }
             // A_c's columns where the change reached; the others keep their slots and values
             // (aged as between two renewals anyway: no copy)
             lvl.a.edit(
@@ -1292,44 +1331,34 @@ impl Multigrid {
                     .iter()
                     .map(|&u| (u, c.pattern[u as usize].as_slice())),
             );
-            let ac = &lvl.a;
+            let (ac, p) = (&lvl.a, &lvl.p);
             // the fine columns whose part of the plan changed: A's column, a P row it reaches,
-            // an A_c column its P row names
-            let mut dirty = vec![false; finer_a.blocks()];
-            for &i in ch.rows.iter().chain(&ch.created_unknowns) {
-                dirty[i as usize] = true;
-            }
+            // an A_c column its P row names (every new one among them)
+            let mut dirty: Vec<u32> = ch
+                .rows
+                .iter()
+                .chain(&ch.created_unknowns)
+                .copied()
+                .collect();
             for &j in &up.p_rows {
-                for &i in finer_a.block_column(j as usize) {
-                    dirty[i as usize] = true;
-                }
+                dirty.extend(finer_a.block_column(j as usize));
             }
             for &ci in &up.coarse.rows {
-                for &(i, _) in p.col(ci as usize) {
-                    dirty[i as usize] = true;
-                }
+                dirty.extend(p.col(ci as usize).iter().map(|x| x.0));
             }
-            self.reach.push((
-                up.p_rows.len(),
-                dirty.iter().filter(|&&d| d).count(),
-                dirty.len(),
-            ));
-            let old_of: rustc_hash::FxHashMap<u32, u32> =
-                ch.unknown_moves.iter().map(|&(b, a)| (a, b)).collect();
-            lvl.plan = lvl.plan.splice(finer_a, &p, ac, &dirty, |i| {
-                old_of.get(&(i as u32)).map_or(i, |&b| b as usize)
-            });
-            lvl.p = p;
+            dirty.sort_unstable();
+            dirty.dedup();
+            self.reach
+                .push((up.p_rows.len(), dirty.len(), finer_a.blocks()));
+            lvl.plan.update(finer_a, p, ac, &ch.unknown_moves, &dirty);
             // the columns whose values the change reached: the changed ones and their
             // neighbours (a pair with one changed unknown is stored in the other's column), and
             // U's columns of the finer columns whose values it reached (every pair a changed
-            // fine block enters); every other column keeps its pattern, its values move with it
-            let mut cols = vec![false; lvl.a.blocks()];
+            // fine block enters); every other column keeps its pattern, slots and values
+            let mut cols: Vec<u32> = Vec::new();
             for &u in &up.coarse.rows {
-                cols[u as usize] = true;
-                for &q in lvl.a.block_column(u as usize) {
-                    cols[q as usize] = true;
-                }
+                cols.push(u);
+                cols.extend(lvl.a.block_column(u as usize));
             }
             for &i in ch
                 .touched
@@ -1337,15 +1366,12 @@ impl Multigrid {
                 .chain(&ch.rows)
                 .chain(&ch.created_unknowns)
             {
-                let (s, e) = (lvl.plan.u_ptr[i as usize], lvl.plan.u_ptr[i as usize + 1]);
-                for &cj in &lvl.plan.u_nb[s as usize..e as usize] {
-                    cols[cj as usize] = true;
-                }
+                cols.extend(lvl.plan.u_nb.get(i as usize));
             }
+            cols.sort_unstable();
+            cols.dedup();
             let mut next = up.coarse;
-            next.touched = (0..cols.len() as u32)
-                .filter(|&c| cols[c as usize])
-                .collect();
+            next.touched = cols.clone();
             masks.push(cols);
             ch = std::borrow::Cow::Owned(next);
         }
@@ -1479,7 +1505,16 @@ impl Multigrid {
     /// [`Multigrid::update`]) and factorise the coarsest.
     pub fn refresh(&mut self, a: &System) -> Result<(), SimError> {
         self.ready = false;
-        let pending = self.pending.take();
+        // the columns a partial renewal computes, marked (a renewal passes over each level)
+        let pending: Option<Vec<Vec<bool>>> = self.pending.take().map(|cols| {
+            (self.levels.iter().zip(cols))
+                .map(|(l, c)| {
+                    let mut mark = vec![false; l.a.blocks()];
+                    c.iter().for_each(|&c| mark[c as usize] = true);
+                    mark
+                })
+                .collect()
+        });
         for k in 0..self.levels.len() {
             let (done, rest) = self.levels.split_at_mut(k);
             let finer = done.last().map(|l| &l.a).unwrap_or(a);
