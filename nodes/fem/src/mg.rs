@@ -617,13 +617,15 @@ impl GalerkinPlan {
         p: &Transfer,
         ac: &mut System,
         slot: &mut Vec<u32>,
+        marked: &[u32],
         cols: &[bool],
     ) {
         debug_assert!(self.u_nb.count() == a.blocks() && ac.blocks() == p.coarse);
         slot.clear();
         slot.resize(p.coarse, NONE);
         let mut support: Vec<u32> = Vec::new();
-        for ci in (0..p.coarse).filter(|&c| cols[c]) {
+        for &ci in marked {
+            let ci = ci as usize;
             support.extend(p.col(ci).iter().map(|x| x.0));
             let (s, e) = (ac.column_start(ci), ac.pattern().end(ci));
             for k in s..e {
@@ -639,7 +641,7 @@ impl GalerkinPlan {
             self.u_column(a, p, i as usize, slot);
             self.add_column(p, ac, i as usize, Some(cols));
         }
-        mirror_upper(ac);
+        mirror_columns(ac, marked);
     }
 
     /// U(cj, i) = Σ_j P(j, cj) A(j, i) for fine column i (A(j, i) is column i's block at j).
@@ -709,29 +711,59 @@ impl GalerkinPlan {
 /// triangle is its upper one's mirror.
 fn mirror_upper(ac: &mut System) {
     for ci in 0..ac.blocks() {
-        let d = ac.diag[3 * ci];
-        for c in 0..3 {
-            for r in c + 1..3 {
-                // (3ci + r, 3ci + c) = (3ci + c, 3ci + r)
-                ac.values[d + 3 * r + c] = ac.values[d + 3 * c + r];
-            }
-        }
+        mirror_diagonal(ac, ci);
         let (s, e) = (ac.column_start(ci), ac.pattern().end(ci));
         for k in s..e {
-            let cj = ac.pattern().data()[k] as usize;
-            if cj <= ci {
-                continue;
+            let cj = ac.pattern().data()[k];
+            if cj as usize > ci {
+                mirror_block(ac, cj, ci as u32);
             }
-            let Some(above) = ac.slot(ci as u32, cj as u32) else {
-                unreachable!("a symmetric pattern");
-            };
-            let (below, above) = (System::at(k, 0, 0), System::at(above, 0, 0));
-            for c in 0..3 {
-                for r in 0..3 {
-                    // (row 3cj + r, col 3ci + c) = (row 3ci + c, col 3cj + r)
-                    ac.values[below + 3 * r + c] = ac.values[above + 3 * c + r];
-                }
+        }
+    }
+}
+
+/// [`mirror_upper`] where only the upper blocks of the columns in `cols` changed (a partial
+/// renewal's): each such column's own lower blocks from the upper ones of the columns they
+/// name, and the lower blocks its upper ones mirror into (in the columns before it).
+fn mirror_columns(ac: &mut System, cols: &[u32]) {
+    for &ci in cols {
+        mirror_diagonal(ac, ci as usize);
+        let (s, e) = (ac.column_start(ci as usize), ac.pattern().end(ci as usize));
+        for k in s..e {
+            let cj = ac.pattern().data()[k];
+            if cj > ci {
+                mirror_block(ac, cj, ci);
+            } else if cj < ci {
+                mirror_block(ac, ci, cj);
             }
+        }
+    }
+}
+
+/// Block (`row`, `col`), `col` < `row` (below the diagonal, in column `col`), from block
+/// (`col`, `row`)ᵀ in column `row`.
+#[inline]
+fn mirror_block(ac: &mut System, row: u32, col: u32) {
+    let (Some(below), Some(above)) = (ac.slot(row, col), ac.slot(col, row)) else {
+        unreachable!("a symmetric pattern");
+    };
+    let (below, above) = (System::at(below, 0, 0), System::at(above, 0, 0));
+    for c in 0..3 {
+        for r in 0..3 {
+            // (row 3·row + r, col 3·col + c) = (row 3·col + c, col 3·row + r)
+            ac.values[below + 3 * r + c] = ac.values[above + 3 * c + r];
+        }
+    }
+}
+
+/// Diagonal block `b`'s lower triangle from its upper one.
+#[inline]
+fn mirror_diagonal(ac: &mut System, b: usize) {
+    let d = ac.diag[3 * b];
+    for c in 0..3 {
+        for r in c + 1..3 {
+            // (3b + r, 3b + c) = (3b + c, 3b + r)
+            ac.values[d + 3 * r + c] = ac.values[d + 3 * c + r];
         }
     }
 }
@@ -740,13 +772,15 @@ fn mirror_upper(ac: &mut System) {
 fn diagonal_inverses(a: &System, out: &mut Vec<Matrix3<f64>>) -> Result<(), SimError> {
     out.clear();
     for b in 0..a.blocks() {
-        let d = a.diagonal_block(b);
-        let inv = d.try_inverse().filter(|m| m.iter().all(|x| x.is_finite()));
-        out.push(inv.ok_or_else(|| {
-            SimError::NotPositiveDefinite(format!("singular diagonal block at node {b}"))
-        })?);
+        out.push(diagonal_inverse(a.diagonal_block(b), b)?);
     }
     Ok(())
+}
+
+/// Node `b`'s diagonal block `d` inverted, or why not.
+fn diagonal_inverse(d: Matrix3<f64>, b: usize) -> Result<Matrix3<f64>, SimError> {
+    let inv = d.try_inverse().filter(|m| m.iter().all(|x| x.is_finite()));
+    inv.ok_or_else(|| SimError::NotPositiveDefinite(format!("singular diagonal block at node {b}")))
 }
 
 /// A level's operator as the smoother reads it: each node block row's 3×3 blocks one after the
@@ -761,6 +795,9 @@ struct Smoother {
     dinv: Vec<Matrix3<f64>>,
     /// The pattern `blocks` were loaded in ([`System::pattern_id`]).
     loaded: Option<u64>,
+    /// The pattern `blocks` follow but for the columns a partial renewal changes
+    /// ([`Smoother::follow_edit`]).
+    followed: Option<u64>,
 }
 
 /// A system's block pattern as the kernels read it: each node block row's extent
@@ -834,16 +871,78 @@ impl Smoother {
             .chunks_exact_mut(BLOCK)
             .zip(a.values.chunks_exact(EXACT))
         {
-            // A is symmetric: A(3b + i, 3q + j) is column block b's entry (row 3q + j,
-            // column 3b + i), at 3j + i
-            for i in 0..3 {
-                for j in 0..3 {
-                    o[4 * i + j] = v[3 * j + i] as f32;
-                }
-            }
+            single_block(o, v);
         }
         self.loaded = Some(a.pattern_id());
+        self.followed = None;
         diagonal_inverses(a, &mut self.dinv)
+    }
+
+    /// After `a`'s pattern was edited ([`System::edit`]) from pattern `was`: where these blocks
+    /// were loaded from it and the edit kept every column's slots (no compaction), they follow
+    /// the edit (new slots at the end, the diagonal inverses as many as the columns), for a
+    /// partial renewal to load only what it changed ([`Smoother::load_columns`]).
+    fn follow_edit(&mut self, was: u64, compacted: bool, a: &System) {
+        self.followed = (self.loaded == Some(was) && !compacted).then(|| a.pattern_id());
+        self.loaded = None;
+        if self.followed.is_some() {
+            self.blocks.resize(BLOCK * a.pattern().slots(), 0.0);
+            self.dinv.resize(a.blocks(), Matrix3::identity());
+        }
+    }
+
+    /// [`Smoother::load`] of what a partial renewal of the columns `cols` changed
+    /// ([`GalerkinPlan::apply_columns`], [`mirror_columns`]): their blocks, the lower blocks
+    /// their upper ones mirror into, their diagonal inverses. The whole load where the blocks
+    /// did not follow `a`'s pattern.
+    fn load_columns(&mut self, a: &System, cols: &[u32]) -> Result<(), SimError> {
+        if self.followed != Some(a.pattern_id()) {
+            return self.load(a);
+        }
+        let mut one = |s: usize| {
+            let (o, v) = (BLOCK * s, EXACT * s);
+            single_block(&mut self.blocks[o..o + BLOCK], &a.values[v..v + EXACT]);
+        };
+        for &m in cols {
+            let (s, e) = (a.column_start(m as usize), a.pattern().end(m as usize));
+            for (k, &q) in (s..e).zip(a.block_column(m as usize)) {
+                one(k);
+                if q < m {
+                    one(a.slot(m, q).expect("a symmetric pattern"));
+                }
+            }
+            let d = a.diagonal_block(m as usize);
+            self.dinv[m as usize] = diagonal_inverse(d, m as usize)?;
+        }
+        self.loaded = Some(a.pattern_id());
+        self.followed = None;
+        #[cfg(debug_assertions)]
+        {
+            let mut whole = Smoother::default();
+            whole.load(a)?;
+            let p = a.pattern();
+            for b in 0..a.blocks() {
+                let (s, e) = (BLOCK * p.start(b), BLOCK * p.end(b));
+                assert!(
+                    self.blocks[s..e] == whole.blocks[s..e],
+                    "column {b}'s blocks loaded"
+                );
+            }
+            assert!(self.dinv == whole.dinv, "the diagonal inverses loaded");
+        }
+        Ok(())
+    }
+}
+
+/// One stored block in single precision, by rows padded to four, from the system's `v`: A is
+/// symmetric, so A(3b + i, 3q + j) is column block b's entry (row 3q + j, column 3b + i), at
+/// 3j + i.
+#[inline(always)]
+fn single_block(o: &mut [f32], v: &[f64]) {
+    for i in 0..3 {
+        for j in 0..3 {
+            o[4 * i + j] = v[3 * j + i] as f32;
+        }
     }
 }
 
@@ -1323,6 +1422,7 @@ impl Multigrid {
             }
             // A_c's columns where the change reached; the others keep their slots and values
             // (aged as between two renewals anyway: no copy)
+            let (was, compactions) = (lvl.a.pattern_id(), lvl.a.compactions);
             lvl.a.edit(
                 c.mesh.unknowns,
                 &up.coarse.unknown_moves,
@@ -1331,6 +1431,8 @@ impl Multigrid {
                     .iter()
                     .map(|&u| (u, c.pattern[u as usize].as_slice())),
             );
+            let compacted = lvl.a.compactions != compactions;
+            lvl.sm.follow_edit(was, compacted, &lvl.a);
             let (ac, p) = (&lvl.a, &lvl.p);
             // the fine columns whose part of the plan changed: A's column, a P row it reaches,
             // an A_c column its P row names (every new one among them)
@@ -1505,8 +1607,9 @@ impl Multigrid {
     /// [`Multigrid::update`]) and factorise the coarsest.
     pub fn refresh(&mut self, a: &System) -> Result<(), SimError> {
         self.ready = false;
-        // the columns a partial renewal computes, marked (a renewal passes over each level)
-        let pending: Option<Vec<Vec<bool>>> = self.pending.take().map(|cols| {
+        // the columns a partial renewal computes, and marked (a renewal loads each level)
+        let marked = self.pending.take();
+        let pending: Option<Vec<Vec<bool>>> = marked.as_ref().map(|cols| {
             (self.levels.iter().zip(cols))
                 .map(|(l, c)| {
                     let mut mark = vec![false; l.a.blocks()];
@@ -1519,18 +1622,23 @@ impl Multigrid {
             let (done, rest) = self.levels.split_at_mut(k);
             let finer = done.last().map(|l| &l.a).unwrap_or(a);
             let lvl = &mut rest[0];
-            match &pending {
-                Some(m) => lvl
-                    .plan
-                    .apply_columns(finer, &lvl.p, &mut lvl.a, &mut self.slot, &m[k]),
-                None => lvl.plan.apply(finer, &lvl.p, &mut lvl.a, &mut self.slot),
+            match (&marked, &pending) {
+                (Some(c), Some(m)) => {
+                    let (slot, cols) = (&mut self.slot, (&c[k], &m[k]));
+                    lvl.plan
+                        .apply_columns(finer, &lvl.p, &mut lvl.a, slot, cols.0, cols.1)
+                }
+                _ => lvl.plan.apply(finer, &lvl.p, &mut lvl.a, &mut self.slot),
             }
         }
         self.last_partial = pending;
         let last = self.levels.len();
         for k in 0..last.saturating_sub(1) {
             let l = &mut self.levels[k];
-            l.sm.load(&l.a)?;
+            match &marked {
+                Some(c) => l.sm.load_columns(&l.a, &c[k])?,
+                None => l.sm.load(&l.a)?,
+            }
         }
         let coarsest = self.levels.last().map(|l| &l.a).unwrap_or(a);
         let factor = match self.coarsest.as_mut() {
@@ -2301,8 +2409,12 @@ mod tests {
         let mut full = l.a.clone();
         l.plan.apply(&b, &l.p, &mut full, &mut slot);
         let mask: Vec<bool> = (0..l.a.blocks()).map(|c| c % 3 == 1).collect();
+        let marked: Vec<u32> = (0..l.a.blocks() as u32)
+            .filter(|&c| mask[c as usize])
+            .collect();
         let mut part = l.a.clone();
-        l.plan.apply_columns(&b, &l.p, &mut part, &mut slot, &mask);
+        l.plan
+            .apply_columns(&b, &l.p, &mut part, &mut slot, &marked, &mask);
         let (mut renewed, mut kept) = (0, 0);
         for c in 0..part.blocks() {
             for &q in part.block_column(c) {
