@@ -621,8 +621,10 @@ impl GalerkinPlan {
         cols: &[bool],
     ) {
         debug_assert!(self.u_nb.count() == a.blocks() && ac.blocks() == p.coarse);
-        slot.clear();
-        slot.resize(p.coarse, NONE);
+        // u_column writes each entry it reads: grown, not cleared (no pass over the level)
+        if slot.len() < p.coarse {
+            slot.resize(p.coarse, NONE);
+        }
         let mut support: Vec<u32> = Vec::new();
         for &ci in marked {
             let ci = ci as usize;
