@@ -54,6 +54,7 @@ pub struct Structure {
     /// not a fresh build's, and a replay from here must find them as they were.
     eq: Vec<u32>,
     dof_node: Vec<u32>,
+    /// The system's block pattern, column by column.
     rows: Vec<Vec<u32>>,
 }
 
@@ -235,10 +236,6 @@ pub struct Simulation {
     /// (a freed one taken by the last, new ones at the end: [`Simulation::update_pattern`]).
     eq: Vec<u32>,
     dof_node: Vec<u32>,
-    /// Each dof block's neighbours (the dof blocks an element joins it to), ascending: the
-    /// system's block pattern, kept so that a topology change recomputes only the rows it
-    /// touched.
-    rows: Vec<Vec<u32>>,
     /// Topology changes whose pattern was updated where they reached, and the rows the last one
     /// recomputed (what the pattern's test reads).
     pub(crate) pattern_updates: u64,
@@ -334,7 +331,6 @@ impl Simulation {
             grid,
             eq: Vec::new(),
             dof_node: Vec::new(),
-            rows: Vec::new(),
             pattern_updates: 0,
             rows_recomputed: 0,
             elements_reached: 0,
@@ -414,13 +410,11 @@ impl Simulation {
             })
             .collect();
         let expand = self.expansions();
-        self.rows = rows.unwrap_or_else(|| self.rows_from(&expand));
-        debug_assert_eq!(
-            self.rows,
-            self.rows_from(&expand),
-            "the rows of these numbers"
-        );
-        self.system = System::from_block_pattern(&self.rows);
+        // each dof block's neighbours (the dof blocks an element joins it to): the system's
+        // pattern, which a topology change then updates only where it reached
+        let rows = rows.unwrap_or_else(|| self.rows_from(&expand));
+        debug_assert_eq!(rows, self.rows_from(&expand), "the rows of these numbers");
+        self.system = System::from_block_pattern(&rows);
         self.blocks = (0..self.grid.elements.len())
             .map(|e| self.element_blocks(e))
             .collect();
@@ -590,7 +584,7 @@ impl Simulation {
         if !self.hang.is_empty()
             || !self.grid.hanging.is_empty()
             || !self.grid.refined.is_empty()
-            || self.rows.len() != self.dof_node.len()
+            || self.system.blocks() != self.dof_node.len()
         {
             return false;
         }
@@ -628,7 +622,6 @@ impl Simulation {
         for f in freed {
             let last = (self.dof_node.len() - 1) as u32;
             self.dof_node.swap_remove(f as usize);
-            self.rows.swap_remove(f as usize);
             if f == last {
                 continue;
             }
@@ -637,9 +630,10 @@ impl Simulation {
             renamed.insert(orig, f);
             self.eq[self.dof_node[f as usize] as usize] = f;
         }
-        for &now in renamed.values() {
+        // the rows as they were are the system's columns, at their numbers before the change
+        for (&orig, &now) in &renamed {
             dirty.insert(now);
-            for &q in &self.rows[now as usize] {
+            for &q in self.system.block_column(orig as usize) {
                 if !freed_set.contains(&q) {
                     dirty.insert(renamed.get(&q).copied().unwrap_or(q));
                 }
@@ -652,7 +646,6 @@ impl Simulation {
                 let d = self.dof_node.len() as u32;
                 self.eq[n as usize] = d;
                 self.dof_node.push(n);
-                self.rows.push(Vec::new());
                 dirty.insert(d);
                 created.push(d);
             }
@@ -677,6 +670,8 @@ impl Simulation {
         let mut recompute: rustc_hash::FxHashSet<u32> =
             upd.created_elements.iter().copied().collect();
         let mut changed_rows: Vec<u32> = Vec::new();
+        let created_set: rustc_hash::FxHashSet<u32> = created.iter().copied().collect();
+        let mut rows: Vec<(u32, Vec<u32>)> = Vec::with_capacity(dirty.len());
         for &d in &dirty {
             let n = self.dof_node[d as usize];
             let mut row = Vec::new();
@@ -693,7 +688,12 @@ impl Simulation {
             row.sort_unstable();
             row.dedup();
             // changed: other than the old row renamed (what the multigrid's plan redoes)
-            let old = &self.rows[d as usize];
+            let old: &[u32] = match created_set.contains(&d) {
+                true => &[],
+                false => self
+                    .system
+                    .block_column(holds.get(&d).copied().unwrap_or(d) as usize),
+            };
             let name = |q: u32| match freed_set.contains(&q) {
                 true => NONE,
                 false => renamed.get(&q).copied().unwrap_or(q),
@@ -703,13 +703,13 @@ impl Simulation {
             if was != row {
                 changed_rows.push(d);
             }
-            self.rows[d as usize] = row;
+            rows.push((d, row));
         }
         changed_rows.sort_unstable();
         self.pattern_updates += 1;
         self.rows_recomputed = dirty.len();
-        let mut touched: Vec<u32> = dirty.iter().copied().collect();
-        touched.sort_unstable();
+        rows.sort_unstable_by_key(|r| r.0);
+        let touched: Vec<u32> = rows.iter().map(|r| r.0).collect();
         // the system's columns where the change reached: the renamed ones follow their
         // numbers, the freed ones go, the recomputed ones are set (no pass over the others)
         let mut unknown_moves: Vec<(u32, u32)> = renamed.iter().map(|(&b, &a)| (b, a)).collect();
@@ -718,9 +718,7 @@ impl Simulation {
         self.system.edit(
             self.dof_node.len(),
             &unknown_moves,
-            touched
-                .iter()
-                .map(|&d| (d, self.rows[d as usize].as_slice())),
+            rows.iter().map(|(d, r)| (*d, r.as_slice())),
         );
         // the elements the change renumbered (in the renumbered cells, moved, created: their
         // number or nodes changed), and those it reached (those and the ones at the recomputed
@@ -747,7 +745,11 @@ impl Simulation {
         #[cfg(debug_assertions)]
         {
             let expand = self.expansions();
-            assert_eq!(self.rows, self.rows_from(&expand), "the updated pattern");
+            assert_eq!(
+                self.system.columns(),
+                self.rows_from(&expand),
+                "the updated pattern"
+            );
             for e in 0..ne {
                 assert_eq!(
                     self.blocks[e],
@@ -1566,7 +1568,7 @@ impl Simulation {
             motion: self.motion(),
             eq: self.eq.clone(),
             dof_node: self.dof_node.clone(),
-            rows: self.rows.clone(),
+            rows: self.system.columns(),
         }
     }
 
@@ -2656,20 +2658,20 @@ mod tests {
                 "cut {k}: updated, not rebuilt"
             );
             assert!(
-                a.rows_recomputed > 0 && 4 * a.rows_recomputed < a.rows.len(),
+                a.rows_recomputed > 0 && 4 * a.rows_recomputed < a.system.blocks(),
                 "cut {k}: {} of {} rows recomputed",
                 a.rows_recomputed,
-                a.rows.len()
+                a.system.blocks()
             );
             let expand = a.expansions();
-            assert_eq!(a.rows, a.rows_from(&expand), "cut {k}: the updated pattern");
-            // the system's columns are those rows, edited in place: the columns the cut did not
-            // reach kept their slots (unless the holes were packed away)
-            let p = a.system.pattern();
-            assert!(
-                (0..p.count()).all(|d| p.get(d) == a.rows[d].as_slice()),
-                "cut {k}: the system's pattern"
+            assert_eq!(
+                a.system.columns(),
+                a.rows_from(&expand),
+                "cut {k}: the updated pattern"
             );
+            // edited in place: the columns the cut did not reach kept their slots (unless the
+            // holes were packed away)
+            let p = a.system.pattern();
             let kept = (starts.iter().zip(p.starts()))
                 .filter(|(s, t)| s == t)
                 .count();
@@ -2735,7 +2737,7 @@ mod tests {
         }
         // an undo's restore gives back the numbers the updates made, not a fresh build's
         let saved = a.structure();
-        let (eq, rows) = (a.eq.clone(), a.rows.clone());
+        let (eq, rows) = (a.eq.clone(), a.system.columns());
         let next: Vec<u32> = cap.iter().map(|v| v + (2u32 << g.levels)).collect();
         let upd = a.remove_voxels(&next);
         assert!(
@@ -2743,7 +2745,10 @@ mod tests {
             "the next cut renumbered"
         );
         a.restore_structure(saved);
-        assert!(a.eq == eq && a.rows == rows, "the restored dof numbers");
+        assert!(
+            a.eq == eq && a.system.columns() == rows,
+            "the restored dof numbers"
+        );
         a.step().unwrap();
     }
     /// After a topology change the multigrid's hierarchy is updated, not built afresh, and only

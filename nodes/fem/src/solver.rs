@@ -163,7 +163,8 @@ pub struct System {
     /// Value index of each diagonal entry.
     pub diag: Vec<usize>,
     nb: Lists<u32>,
-    /// Each column's diagonal block's slot.
+    /// Each column's diagonal block's slot (`diag[3b] / 9`, kept apart for the kernels' row
+    /// extents).
     lower: Vec<usize>,
     /// This pattern's own number (a new one for each pattern made or changed): what a copy
     /// of the values in its layout ([`crate::mg`]'s smoother blocks) is checked against.
@@ -421,6 +422,13 @@ impl System {
         let s = self.slot((row / 3) as u32, (col / 3) as u32);
         let s = s.expect("an entry of the pattern");
         &mut self.values[Self::at(s, row % 3, col % 3)]
+    }
+
+    /// The block pattern's columns, each as a list (a copy: for a snapshot or a check).
+    pub fn columns(&self) -> Vec<Vec<u32>> {
+        (0..self.blocks())
+            .map(|b| self.block_column(b).to_vec())
+            .collect()
     }
 
     /// Node blocks per side.
@@ -1231,12 +1239,6 @@ mod tests {
         a
     }
 
-    fn columns(a: &System) -> Vec<Vec<u32>> {
-        (0..a.blocks())
-            .map(|b| a.block_column(b).to_vec())
-            .collect()
-    }
-
     /// Node 1 goes (node 7 takes its number, as a swap-remove): the columns the change
     /// reached are rewritten, the others keep their slots and values, and the diagonal
     /// follows.
@@ -1250,12 +1252,12 @@ mod tests {
         let id = a.pattern_id();
         let set: [(u32, &[u32]); 4] = [(0, &[0]), (1, &[1, 6]), (2, &[2, 3]), (6, &[1, 5, 6])];
         a.edit(7, &[(1, NONE), (7, 1)], set);
-        let mut want = columns(&chain(8));
+        let mut want = chain(8).columns();
         want.truncate(7);
         for (d, l) in set {
             want[d as usize] = l.to_vec();
         }
-        assert_eq!(columns(&a), want);
+        assert_eq!(a.columns(), want);
         assert_eq!((a.n, a.compactions), (21, 0));
         assert_ne!(a.pattern_id(), id);
         // the columns it did not name kept slots and values; column 2 shrank in place
@@ -1283,7 +1285,7 @@ mod tests {
             &[(1, NONE), (3, 1)],
             [(0, &[0u32][..]), (1, &[1, 2]), (2, &[1, 2])],
         );
-        assert_eq!(columns(&a), vec![vec![0], vec![1, 2], vec![1, 2]]);
+        assert_eq!(a.columns(), vec![vec![0], vec![1, 2], vec![1, 2]]);
         assert_eq!(
             (a.compactions, a.pattern().holes(), a.pattern().slots()),
             (1, 0, 5)
