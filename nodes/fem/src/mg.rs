@@ -1370,10 +1370,11 @@ impl Multigrid {
     /// The hierarchy after a topology change of its fine mesh (`mesh`, the change `ch`, `a` the
     /// system on the new pattern): every level coarsened again only in the coarse cells the
     /// change reached ([`update::Coarsening::update`]), P, A_c's pattern and the Galerkin plan
-    /// spliced there ([`GalerkinPlan::splice`]). The coarse operators are renewed at the next
+    /// edited there ([`Transfer::update`], [`System::edit`], [`GalerkinPlan::update`]). The
+    /// coarse operators are renewed at the next
     /// solve: where they had been renewed before, only in the columns the change reached (the
     /// changed unknowns' and their neighbours', and those every changed fine block enters;
-    /// [`GalerkinPlan::apply_columns`]), the others' values carried over — aged as between two
+    /// [`GalerkinPlan::apply_columns`]), the others' values kept in place — aged as between two
     /// renewals anyway; else all of them, as after a build. False where it cannot be (a
     /// non-conforming mesh, a level left without unknowns): the hierarchy is then not usable,
     /// build it afresh.
@@ -1385,7 +1386,7 @@ impl Multigrid {
             return false;
         }
         // renewed, and not updated since: the next renewal need only compute the columns
-        // this change reaches (the others' values are carried over)
+        // this change reaches (the others' values stay where they are)
         let partial = self.ready && self.pending.is_none();
         let mut masks: Vec<Vec<u32>> = Vec::new();
         self.ready = false;

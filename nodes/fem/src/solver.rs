@@ -186,17 +186,6 @@ impl System {
     /// Pattern from the sorted block neighbour lists of each free node. Panics where they are
     /// not a symmetric pattern with every diagonal block (a bug in the caller's construction).
     pub fn from_block_pattern(neighbours: &[Vec<u32>]) -> Self {
-        let mut s = Self::default();
-        s.repattern(neighbours);
-        s.values.fill(0.0);
-        s
-    }
-
-    /// A new pattern in place (a whole body's), its buffers reused: the values are left as
-    /// they were, not cleared (every user writes them before reading: an assembly stores or
-    /// clears every block, the Galerkin product clears first) — a 1 mm brain's 6 MB are not
-    /// allocated and zeroed again.
-    pub fn repattern(&mut self, neighbours: &[Vec<u32>]) {
         let nn = neighbours.len();
         for (b, l) in neighbours.iter().enumerate() {
             assert!(
@@ -210,14 +199,18 @@ impl System {
                 );
             }
         }
-        self.nb = Lists::packed(neighbours.iter().map(Vec::as_slice));
-        self.n = 3 * nn;
-        self.lower.resize(nn, 0);
-        self.diag.resize(self.n, 0);
+        let mut s = Self {
+            nb: Lists::packed(neighbours.iter().map(Vec::as_slice)),
+            n: 3 * nn,
+            lower: vec![0; nn],
+            diag: vec![0; 3 * nn],
+            ..Self::default()
+        };
         for b in 0..nn {
-            self.place_diagonal(b);
+            s.place_diagonal(b);
         }
-        self.pattern_changed();
+        s.pattern_changed();
+        s
     }
 
     /// Column `b`'s diagonal block found again (panics where it has none).
@@ -362,8 +355,8 @@ impl System {
         &self.lower
     }
 
-    /// This pattern's number (another for each pattern: [`System::edit`] and
-    /// [`System::repattern`] give a new one).
+    /// This pattern's number (another for each pattern: [`System::from_block_pattern`] and
+    /// [`System::edit`] give a new one).
     pub fn pattern_id(&self) -> u64 {
         self.id
     }
